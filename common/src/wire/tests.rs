@@ -1,0 +1,167 @@
+//! Tests of the wire schema: the documented examples, and every way a payload can be bad.
+
+use super::*;
+
+/// Decodes `json` as `T`, encodes it again and checks nothing was lost or added.
+fn check_golden<T: WireMessage>(json: &str) {
+    let decoded: T = decode(json.as_bytes()).unwrap_or_else(|e| panic!("{}: {e}", T::NAME));
+    let reencoded: serde_json::Value = serde_json::from_slice(&encode(&decoded)).unwrap();
+    let documented: serde_json::Value = serde_json::from_str(json).unwrap();
+    assert_eq!(reencoded, documented, "{} example in docs/protocol.md drifted from the code", T::NAME);
+}
+
+#[test]
+fn documented_examples_match_the_code() {
+    let examples = examples::all();
+    let mut names: Vec<&str> = examples.iter().map(|(name, _)| *name).collect();
+    for (name, json) in &examples {
+        match *name {
+            "TrackUpdate" => check_golden::<TrackUpdate>(json),
+            "FrameMeta" => check_golden::<FrameMeta>(json),
+            "RobotStatus" => check_golden::<RobotStatus>(json),
+            name if name.starts_with("Command:") => check_golden::<Command>(json),
+            name if name.starts_with("CommandAck:") => check_golden::<CommandAck>(json),
+            "JournalPage" => check_golden::<JournalPage>(json),
+            other => panic!("docs/protocol.md has a golden example of unknown type {other}"),
+        }
+    }
+    names.sort();
+    for required in ["TrackUpdate", "FrameMeta", "RobotStatus", "JournalPage"] {
+        assert!(names.contains(&required), "docs/protocol.md lacks a {required} example");
+    }
+    // Every command action and both ack outcomes have an example.
+    for action in ["select_track", "select_region", "release", "stop", "resume", "set_mode", "set_stream"] {
+        assert!(names.contains(&format!("Command:{action}").as_str()), "no Command:{action} example");
+    }
+    for outcome in ["accepted", "rejected"] {
+        assert!(names.contains(&format!("CommandAck:{outcome}").as_str()), "no CommandAck:{outcome} example");
+    }
+}
+
+fn example(name: &str) -> &'static str {
+    examples::get(name).unwrap_or_else(|| panic!("docs/protocol.md has no {name} example"))
+}
+
+#[test]
+fn wrong_or_missing_version_is_a_typed_error() {
+    let mut status: serde_json::Value = serde_json::from_str(example("RobotStatus")).unwrap();
+    status["schema"] = 2.into();
+    let bytes = serde_json::to_vec(&status).unwrap();
+    assert!(matches!(
+        decode::<RobotStatus>(&bytes),
+        Err(WireError::UnsupportedVersion { message: "RobotStatus", found: 2 })
+    ));
+
+    status["schema"] = "1".into();
+    let bytes = serde_json::to_vec(&status).unwrap();
+    assert!(matches!(decode::<RobotStatus>(&bytes), Err(WireError::MissingVersion { .. })));
+
+    status.as_object_mut().unwrap().remove("schema");
+    let bytes = serde_json::to_vec(&status).unwrap();
+    assert!(matches!(decode::<RobotStatus>(&bytes), Err(WireError::MissingVersion { .. })));
+}
+
+#[test]
+fn malformed_payloads_are_typed_errors() {
+    let cases: &[&[u8]] = &[
+        b"",
+        b"not json",
+        b"[1,2,3]",
+        b"{\"schema\":1}",
+        b"{\"schema\":1,\"robot_id\":\"r/1\"}",
+        &[0xFF, 0xFE, 0x00, 0x01],
+        b"{\"schema\":1,\"robot_id\":\"r1\",\"seq\":-4}",
+    ];
+    for bytes in cases {
+        for result in [
+            decode::<TrackUpdate>(bytes).err(),
+            decode::<RobotStatus>(bytes).err(),
+            decode::<Command>(bytes).err(),
+            decode::<CommandAck>(bytes).err(),
+            decode::<FrameMeta>(bytes).err(),
+            decode::<JournalPage>(bytes).err(),
+        ] {
+            let error = result.unwrap_or_else(|| panic!("{:?} was accepted", String::from_utf8_lossy(bytes)));
+            assert!(matches!(error, WireError::Malformed { .. }), "{error}");
+        }
+    }
+}
+
+#[test]
+fn a_mistyped_field_names_itself() {
+    let json = example("TrackUpdate").replace("\"frame_seq\": 1207", "\"frame_seq\": \"x\"");
+    let error = decode::<TrackUpdate>(json.as_bytes()).unwrap_err().to_string();
+    assert!(error.contains("TrackUpdate payload is malformed"), "{error}");
+    assert!(error.contains("invalid type"), "{error}");
+}
+
+#[test]
+fn oversized_payloads_are_refused_before_parsing() {
+    let bytes = vec![b' '; MAX_JSON_BYTES + 1];
+    assert!(matches!(decode::<Command>(&bytes), Err(WireError::TooLarge { .. })));
+    let jpeg = vec![0u8; MAX_JPEG_BYTES + 1];
+    assert!(matches!(check_jpeg(&jpeg), Err(WireError::TooLarge { .. })));
+}
+
+#[test]
+fn frames_need_metadata_and_a_whole_jpeg() {
+    let meta = example("FrameMeta").as_bytes();
+    let whole = [0xFF, 0xD8, 0x01, 0x02, 0xFF, 0xD9];
+    assert_eq!(decode_frame(&whole, Some(meta)).unwrap().frame_seq, 1207);
+    assert!(matches!(decode_frame(&whole, None), Err(WireError::MissingAttachment)));
+    assert!(matches!(decode_frame(&whole[..4], Some(meta)), Err(WireError::BadJpeg { .. })));
+    assert!(matches!(decode_frame(b"GIF89a", Some(meta)), Err(WireError::BadJpeg { .. })));
+    assert!(matches!(decode_frame(&whole, Some(b"{}")), Err(WireError::MissingVersion { .. })));
+}
+
+#[test]
+fn command_validation() {
+    let mut command: Command = decode(example("Command:select_region").as_bytes()).unwrap();
+    assert_eq!(command.validate(), Ok(()));
+    let bad_regions = [
+        BoxNorm { x: 0.9, y: 0.1, width: 0.2, height: 0.1 },
+        BoxNorm { x: -0.1, y: 0.1, width: 0.2, height: 0.1 },
+        BoxNorm { x: 0.1, y: 0.1, width: 0.0, height: 0.1 },
+        BoxNorm { x: f32::NAN, y: 0.1, width: 0.1, height: 0.1 },
+    ];
+    for bbox_norm in bad_regions {
+        command.action = CommandAction::SelectRegion { bbox_norm };
+        assert_eq!(command.validate().unwrap_err().0, RejectReason::RegionOutOfBounds, "{bbox_norm:?}");
+    }
+    let bad_streams = [
+        StreamChange { max_fps: Some(-1.0), jpeg_quality: None, scale: None },
+        StreamChange { max_fps: None, jpeg_quality: Some(0), scale: None },
+        StreamChange { max_fps: None, jpeg_quality: Some(101), scale: None },
+        StreamChange { max_fps: None, jpeg_quality: None, scale: Some(1.5) },
+        StreamChange { max_fps: None, jpeg_quality: None, scale: Some(0.0) },
+    ];
+    for change in bad_streams {
+        command.action = CommandAction::SetStream { change };
+        assert_eq!(command.validate().unwrap_err().0, RejectReason::InvalidArgument, "{change:?}");
+    }
+    command.action = CommandAction::Stop;
+    command.command_id = String::new();
+    assert_eq!(command.validate().unwrap_err().0, RejectReason::InvalidArgument);
+}
+
+#[test]
+fn journal_query_parameters() {
+    assert_eq!(JournalQuery::parse("").unwrap(), JournalQuery { since: 0, limit: 1000 });
+    assert_eq!(JournalQuery::parse("since=42;limit=5").unwrap(), JournalQuery { since: 42, limit: 5 });
+    assert_eq!(JournalQuery::parse("limit=7&since=3").unwrap(), JournalQuery { since: 3, limit: 7 });
+    let query = JournalQuery { since: 9, limit: 20 };
+    assert_eq!(JournalQuery::parse(&query.to_parameters()).unwrap(), query);
+    for bad in ["since=-1", "since=x", "limit=0", "limit=10001", "until=3", "since"] {
+        assert!(JournalQuery::parse(bad).is_err(), "{bad:?} was accepted");
+    }
+}
+
+#[test]
+fn box_spaces_convert_both_ways() {
+    let image = ImageSize { width_px: 640, height_px: 480 };
+    let bbox_in_image = BoxPx { x: 320.0, y: 120.0, width: 64.0, height: 48.0 };
+    let bbox_norm = bbox_in_image.to_norm(image);
+    assert_eq!(bbox_norm, BoxNorm { x: 0.5, y: 0.25, width: 0.1, height: 0.1 });
+    assert_eq!(bbox_norm.to_px(image), bbox_in_image);
+    assert_eq!(bbox_in_image.center(), (352.0, 144.0));
+}

@@ -1,0 +1,1 @@
+//! seatrack on the robot: frame sources, tracking, detection, the MCU link, the controller and the publishing service (landing issue by issue).

@@ -1,0 +1,1 @@
+//! seatrack on shore: fleet ingest, fleet state, the fleet log and the REST + websocket API (landing issue by issue).

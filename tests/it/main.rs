@@ -1,0 +1,4 @@
+//! seatrack's integration tests, one binary: edge, shore and Zenoh in one process.
+
+mod tidy;
+mod wire_over_zenoh;

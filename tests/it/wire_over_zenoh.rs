@@ -1,0 +1,126 @@
+//! Every wire message round-trips through two real Zenoh sessions on loopback.
+
+use seatrack_common::keys::{RobotId, RobotKey, Topic};
+use seatrack_common::wire::{
+    self, Command, CommandAck, FrameMeta, JournalPage, JournalQuery, RobotStatus, TrackUpdate, WireMessage,
+    examples,
+};
+use seatrack_tests::{SessionPair, within};
+use zenoh::sample::SampleKind;
+
+fn example<T: WireMessage>(name: &str) -> T {
+    wire::decode(examples::get(name).unwrap().as_bytes()).unwrap()
+}
+
+/// Waits until `publisher` sees a matching subscriber, so the first put is not lost.
+async fn wait_for_match(publisher: &zenoh::pubsub::Publisher<'_>) {
+    within("a matching subscriber", async {
+        while !publisher.matching_status().await.expect("matching status").matching() {
+            tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+        }
+    })
+    .await;
+}
+
+/// Publishes `message` on `topic` of its robot from one session and decodes it from
+/// a fleet-wide subscription on the other.
+async fn round_trip<T: WireMessage + PartialEq + std::fmt::Debug>(pair: &SessionPair, robot_id: &RobotId, topic: Topic, message: T) {
+    let subscriber = within("subscribe", pair.connector.declare_subscriber(topic.all_robots())).await.unwrap();
+    let key = robot_id.key(topic).to_string();
+    let publisher = within("declare publisher", pair.listener.declare_publisher(key.clone())).await.unwrap();
+    wait_for_match(&publisher).await;
+    within("put", publisher.put(wire::encode(&message))).await.unwrap();
+    let sample = within("the sample", subscriber.recv_async()).await.unwrap();
+    let parsed: RobotKey = sample.key_expr().as_str().parse().unwrap();
+    assert_eq!(parsed, robot_id.key(topic));
+    let decoded: T = wire::decode(&sample.payload().to_bytes()).unwrap();
+    assert_eq!(decoded, message);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn json_messages_round_trip_over_zenoh() {
+    let pair = SessionPair::open().await;
+    let robot_id = RobotId::new("sphere-01").unwrap();
+    round_trip(&pair, &robot_id, Topic::Tracks, example::<TrackUpdate>("TrackUpdate")).await;
+    round_trip(&pair, &robot_id, Topic::Status, example::<RobotStatus>("RobotStatus")).await;
+    for action in ["select_track", "select_region", "release", "stop", "resume", "set_mode", "set_stream"] {
+        round_trip(&pair, &robot_id, Topic::Cmd, example::<Command>(&format!("Command:{action}"))).await;
+    }
+    round_trip(&pair, &robot_id, Topic::Ack, example::<CommandAck>("CommandAck:accepted")).await;
+    round_trip(&pair, &robot_id, Topic::Ack, example::<CommandAck>("CommandAck:rejected")).await;
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn frames_travel_as_raw_jpeg_with_a_json_attachment() {
+    let pair = SessionPair::open().await;
+    let robot_id = RobotId::new("sphere-02").unwrap();
+    let subscriber = within("subscribe", pair.connector.declare_subscriber(Topic::Frame.all_robots())).await.unwrap();
+    let publisher = within("publisher", pair.listener.declare_publisher(robot_id.key(Topic::Frame).to_string())).await.unwrap();
+    wait_for_match(&publisher).await;
+
+    let meta: FrameMeta = example("FrameMeta");
+    let jpeg: Vec<u8> = [&[0xFF, 0xD8][..], &[7u8; 5000][..], &[0xFF, 0xD9][..]].concat();
+    within("put frame", publisher.put(jpeg.clone()).attachment(wire::encode(&meta))).await.unwrap();
+
+    let sample = within("the frame", subscriber.recv_async()).await.unwrap();
+    let payload = sample.payload().to_bytes();
+    assert_eq!(&payload[..], &jpeg[..], "the payload is the JPEG itself, byte for byte");
+    let attachment = sample.attachment().map(|a| a.to_bytes());
+    let decoded = wire::decode_frame(&payload, attachment.as_deref()).unwrap();
+    assert_eq!(decoded, meta);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn journal_pages_answer_queries() {
+    let pair = SessionPair::open().await;
+    let robot_id = RobotId::new("sphere-03").unwrap();
+    let key = robot_id.key(Topic::Journal).to_string();
+    let queryable = within("queryable", pair.listener.declare_queryable(key.clone())).await.unwrap();
+    let page: JournalPage = example("JournalPage");
+
+    let answer = page.clone();
+    let server = tokio::spawn(async move {
+        let query = queryable.recv_async().await.unwrap();
+        let asked = JournalQuery::parse(query.parameters().as_str()).unwrap();
+        assert_eq!(asked, JournalQuery { since: 88241, limit: 500 });
+        query.reply(query.key_expr().clone(), wire::encode(&answer)).await.unwrap();
+    });
+
+    let selector = format!("{key}?{}", JournalQuery { since: 88241, limit: 500 }.to_parameters());
+    // The queryable is declared before the get, but its declaration may still be
+    // travelling to the other peer: ask until it answers.
+    let reply_page = within("a journal reply", async {
+        loop {
+            let replies = pair.connector.get(selector.as_str()).await.unwrap();
+            if let Ok(reply) = replies.recv_async().await {
+                let sample = reply.result().expect("journal replies ok");
+                break wire::decode::<JournalPage>(&sample.payload().to_bytes()).unwrap();
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+    assert_eq!(reply_page, page);
+    within("the queryable task", server).await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn liveliness_tokens_mark_a_robot_alive_and_gone() {
+    let pair = SessionPair::open().await;
+    let robot_id = RobotId::new("sphere-04").unwrap();
+    let alive = within(
+        "liveliness subscriber",
+        pair.connector.liveliness().declare_subscriber(Topic::Alive.all_robots()).history(true),
+    )
+    .await
+    .unwrap();
+    let token = within("token", pair.listener.liveliness().declare_token(robot_id.key(Topic::Alive).to_string())).await.unwrap();
+
+    let appeared = within("robot appears", alive.recv_async()).await.unwrap();
+    assert_eq!(appeared.kind(), SampleKind::Put);
+    assert_eq!(appeared.key_expr().as_str().parse::<RobotKey>().unwrap().robot_id, robot_id);
+
+    within("undeclare", token.undeclare()).await.unwrap();
+    let gone = within("robot leaves", alive.recv_async()).await.unwrap();
+    assert_eq!(gone.kind(), SampleKind::Delete);
+}
