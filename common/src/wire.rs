@@ -60,6 +60,9 @@ struct VersionProbe {
     schema: Option<serde_json::Value>,
 }
 
+/// How every [`encode`]d message begins.
+const ENCODED_PREFIX: &[u8] = b"{\"schema\":1,";
+
 /// Encodes a message as JSON with the current schema version.
 pub fn encode<T: WireMessage>(message: &T) -> Vec<u8> {
     serde_json::to_vec(&Versioned { schema: SCHEMA_VERSION, body: message })
@@ -73,6 +76,11 @@ pub fn decode<T: WireMessage>(bytes: &[u8]) -> Result<T, WireError> {
     let message = T::NAME;
     if bytes.len() > MAX_JSON_BYTES {
         return Err(WireError::TooLarge { message, len: bytes.len(), max: MAX_JSON_BYTES });
+    }
+    // Fast path: what `encode` writes starts with the version, so the common case
+    // parses once. Any other layout (other writers, other field order) is probed.
+    if bytes.starts_with(ENCODED_PREFIX) {
+        return serde_json::from_slice(bytes).map_err(|source| WireError::Malformed { message, source });
     }
     let probe: VersionProbe =
         serde_json::from_slice(bytes).map_err(|source| WireError::Malformed { message, source })?;

@@ -1,1 +1,4 @@
-//! seatrack on the robot: frame sources, tracking, detection, the MCU link, the controller and the publishing service (landing issue by issue).
+//! seatrack on the robot: frame sources, tracking, detection, the MCU link, the
+//! controller and the publishing service (landing issue by issue).
+
+pub mod link;

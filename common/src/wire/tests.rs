@@ -165,3 +165,18 @@ fn box_spaces_convert_both_ways() {
     assert_eq!(bbox_norm.to_px(image), bbox_in_image);
     assert_eq!(bbox_in_image.center(), (352.0, 144.0));
 }
+
+#[test]
+fn encoded_messages_take_the_fast_path_prefix() {
+    let update: TrackUpdate = decode(example("TrackUpdate").as_bytes()).unwrap();
+    let bytes = encode(&update);
+    assert!(bytes.starts_with(ENCODED_PREFIX), "{}", String::from_utf8_lossy(&bytes[..20]));
+    assert_eq!(ENCODED_PREFIX, format!("{{\"schema\":{SCHEMA_VERSION},").as_bytes(), "prefix follows the version");
+    // A payload in another field order still decodes through the probe.
+    let mut reordered: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
+    let schema = reordered.as_object_mut().unwrap().remove("schema").unwrap();
+    reordered.as_object_mut().unwrap().insert("schema".into(), schema);
+    let text = serde_json::to_string(&reordered).unwrap();
+    assert!(!text.starts_with("{\"schema\""));
+    assert_eq!(decode::<TrackUpdate>(text.as_bytes()).unwrap(), update);
+}

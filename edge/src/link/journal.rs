@@ -1,0 +1,346 @@
+//! The edge's journal: every track update, status change, command and ack, appended
+//! to disk so the shore can backfill whatever it missed.
+//!
+//! Layout: a directory of segment files named by their first sequence number
+//! (`00000000000000000001.seg`). Each record is `len: u32 LE`, `crc32: u32 LE` (of the
+//! payload, IEEE), then `len` bytes of the `JournalEntry` JSON. Segments roll at a
+//! size cap; whole segments are dropped oldest first when the total size or the age
+//! cap is exceeded.
+//!
+//! Crash safety: a crash can leave the newest segment ending in a partial record. On
+//! open, every segment is scanned and the newest one is truncated after its last whole
+//! record whose CRC matches; nothing before that point is lost. Sequence numbers are
+//! contiguous from 1 across restarts, so `dropped = first_available_seq - 1`.
+
+use std::fs::{self, File, OpenOptions};
+use std::io::{self, BufReader, Read, Write};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use seatrack_common::keys::RobotId;
+use seatrack_common::wire::{JournalEntry, JournalPage, JournalQuery, JournalRecord};
+
+const HEADER_BYTES: u64 = 8;
+/// Largest record accepted, in bytes (a `TrackUpdate` is a few kB).
+pub const MAX_RECORD_BYTES: u32 = 1 << 20;
+
+/// Default caps.
+pub const DEFAULT_SEGMENT_BYTES: u64 = 4 << 20;
+pub const DEFAULT_MAX_BYTES: u64 = 256 << 20;
+pub const DEFAULT_MAX_AGE: Duration = Duration::from_secs(7 * 24 * 3600);
+
+/// Size and age caps of a journal.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct JournalCaps {
+    /// A segment is closed and a new one started past this size.
+    pub segment_bytes: u64,
+    /// Oldest segments are dropped while the journal is larger than this.
+    pub max_bytes: u64,
+    /// Segments whose newest record is older than this are dropped.
+    pub max_age: Duration,
+}
+
+impl Default for JournalCaps {
+    fn default() -> Self {
+        JournalCaps { segment_bytes: DEFAULT_SEGMENT_BYTES, max_bytes: DEFAULT_MAX_BYTES, max_age: DEFAULT_MAX_AGE }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum JournalError {
+    #[error("journal {path}: {source}")]
+    Io { path: PathBuf, source: io::Error },
+    #[error("journal record is {len} bytes, at most {MAX_RECORD_BYTES} are allowed")]
+    RecordTooLarge { len: usize },
+    #[error("journal entry seq {seq} is not the next sequence number {expected}")]
+    OutOfSequence { seq: u64, expected: u64 },
+}
+
+/// One segment file and the range of sequence numbers it holds.
+#[derive(Debug, Clone)]
+struct Segment {
+    path: PathBuf,
+    first_seq: u64,
+    /// `first_seq - 1` while empty.
+    last_seq: u64,
+    bytes: u64,
+    newest_recorded_at_us: i64,
+}
+
+/// What opening a journal found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Recovery {
+    /// Bytes cut from the end of the newest segment (a partial or corrupt record).
+    pub truncated_bytes: u64,
+    /// Whole records read back.
+    pub records: u64,
+}
+
+/// An open journal. Not shared between threads by itself: wrap it in a mutex.
+#[derive(Debug)]
+pub struct Journal {
+    dir: PathBuf,
+    caps: JournalCaps,
+    segments: Vec<Segment>,
+    writer: Option<File>,
+    recovery: Recovery,
+}
+
+fn io_error(path: &Path) -> impl FnOnce(io::Error) -> JournalError + '_ {
+    move |source| JournalError::Io { path: path.to_owned(), source }
+}
+
+fn segment_name(first_seq: u64) -> String {
+    format!("{first_seq:020}.seg")
+}
+
+impl Journal {
+    /// Opens (or creates) the journal in `dir`, recovering from a crash mid-write.
+    pub fn open(dir: impl Into<PathBuf>, caps: JournalCaps) -> Result<Journal, JournalError> {
+        let dir = dir.into();
+        fs::create_dir_all(&dir).map_err(io_error(&dir))?;
+        let mut firsts: Vec<u64> = Vec::new();
+        for entry in fs::read_dir(&dir).map_err(io_error(&dir))? {
+            let entry = entry.map_err(io_error(&dir))?;
+            let name = entry.file_name();
+            let Some(first) = name.to_str().and_then(|n| n.strip_suffix(".seg")).and_then(|n| n.parse().ok()) else {
+                continue;
+            };
+            firsts.push(first);
+        }
+        firsts.sort_unstable();
+
+        let mut recovery = Recovery::default();
+        let mut segments = Vec::with_capacity(firsts.len());
+        let count = firsts.len();
+        for (index, first_seq) in firsts.into_iter().enumerate() {
+            let path = dir.join(segment_name(first_seq));
+            let scan = scan_segment(&path, first_seq)?;
+            recovery.records += scan.records;
+            let is_newest = index + 1 == count;
+            if scan.good_bytes < scan.file_bytes && is_newest {
+                let file = OpenOptions::new().write(true).open(&path).map_err(io_error(&path))?;
+                file.set_len(scan.good_bytes).map_err(io_error(&path))?;
+                file.sync_all().map_err(io_error(&path))?;
+                recovery.truncated_bytes = scan.file_bytes - scan.good_bytes;
+                tracing::warn!(path = %path.display(), truncated_bytes = recovery.truncated_bytes, "journal recovered after an interrupted write");
+            }
+            segments.push(Segment {
+                path,
+                first_seq,
+                last_seq: first_seq - 1 + scan.records,
+                bytes: scan.good_bytes,
+                newest_recorded_at_us: scan.newest_recorded_at_us,
+            });
+        }
+        Ok(Journal { dir, caps, segments, writer: None, recovery })
+    }
+
+    /// What [`Journal::open`] found and repaired.
+    pub fn recovery(&self) -> Recovery {
+        self.recovery
+    }
+
+    /// The sequence number the next entry must carry.
+    pub fn next_seq(&self) -> u64 {
+        self.segments.last().map_or(1, |s| s.last_seq + 1)
+    }
+
+    /// Oldest sequence number still held (`next_seq` when empty).
+    pub fn first_available_seq(&self) -> u64 {
+        self.segments.iter().find(|s| s.last_seq >= s.first_seq).map_or(self.next_seq(), |s| s.first_seq)
+    }
+
+    /// Entries dropped by the caps since the journal was created.
+    pub fn dropped(&self) -> u64 {
+        self.first_available_seq() - 1
+    }
+
+    /// Total bytes on disk.
+    pub fn bytes(&self) -> u64 {
+        self.segments.iter().map(|s| s.bytes).sum()
+    }
+
+    /// Appends `record` as the next entry and returns its sequence number. `record`'s
+    /// own `seq` field (where it has one) must already equal [`Journal::next_seq`].
+    pub fn append(&mut self, recorded_at_us: i64, record: JournalRecord) -> Result<u64, JournalError> {
+        let seq = self.next_seq();
+        let entry = JournalEntry { seq, recorded_at_us, record };
+        if let Some(record_seq) = record_seq(&entry.record)
+            && record_seq != seq
+        {
+            return Err(JournalError::OutOfSequence { seq: record_seq, expected: seq });
+        }
+        let payload = serde_json::to_vec(&entry).expect("journal entries always serialise");
+        let len = u32::try_from(payload.len())
+            .ok()
+            .filter(|len| *len <= MAX_RECORD_BYTES)
+            .ok_or(JournalError::RecordTooLarge { len: payload.len() })?;
+        let needs_new_segment = self.segments.last().is_none_or(|s| s.bytes >= self.caps.segment_bytes);
+        if needs_new_segment {
+            self.writer = None;
+            let path = self.dir.join(segment_name(seq));
+            self.segments.push(Segment { path, first_seq: seq, last_seq: seq - 1, bytes: 0, newest_recorded_at_us: recorded_at_us });
+        }
+        let segment = self.segments.last_mut().expect("a segment was just ensured");
+        if self.writer.is_none() {
+            let file = OpenOptions::new().create(true).append(true).open(&segment.path).map_err(io_error(&segment.path))?;
+            self.writer = Some(file);
+        }
+        let writer = self.writer.as_mut().expect("writer was just opened");
+        let mut record = Vec::with_capacity(HEADER_BYTES as usize + payload.len());
+        record.extend_from_slice(&len.to_le_bytes());
+        record.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
+        record.extend_from_slice(&payload);
+        // One write call per record: a crash leaves at most one partial record at the end.
+        writer.write_all(&record).map_err(io_error(&segment.path))?;
+        segment.bytes += record.len() as u64;
+        segment.last_seq = seq;
+        segment.newest_recorded_at_us = recorded_at_us;
+        self.enforce_caps(recorded_at_us)?;
+        Ok(seq)
+    }
+
+    /// Forces written entries to stable storage.
+    pub fn sync(&mut self) -> Result<(), JournalError> {
+        if let (Some(writer), Some(segment)) = (self.writer.as_mut(), self.segments.last()) {
+            writer.sync_data().map_err(io_error(&segment.path))?;
+        }
+        Ok(())
+    }
+
+    fn enforce_caps(&mut self, now_us: i64) -> Result<(), JournalError> {
+        let max_age_us = i64::try_from(self.caps.max_age.as_micros()).unwrap_or(i64::MAX);
+        // Never drop the segment being written.
+        while self.segments.len() > 1 {
+            let oldest = &self.segments[0];
+            let too_big = self.bytes() > self.caps.max_bytes;
+            let too_old = now_us.saturating_sub(oldest.newest_recorded_at_us) > max_age_us;
+            if !(too_big || too_old) {
+                break;
+            }
+            let oldest = self.segments.remove(0);
+            fs::remove_file(&oldest.path).map_err(io_error(&oldest.path))?;
+            tracing::info!(first_seq = oldest.first_seq, last_seq = oldest.last_seq, too_big, too_old, "journal dropped its oldest segment");
+        }
+        Ok(())
+    }
+
+    /// Entries with `seq >= query.since`, at most `query.limit`, as a wire page.
+    pub fn page(&self, robot_id: &RobotId, query: JournalQuery) -> Result<JournalPage, JournalError> {
+        let limit = query.limit as usize;
+        let mut entries = Vec::new();
+        for segment in self.segments.iter().filter(|s| s.last_seq >= query.since.max(s.first_seq)) {
+            if entries.len() > limit {
+                break;
+            }
+            read_segment(&segment.path, segment.bytes, |entry| {
+                if entry.seq >= query.since && entries.len() <= limit {
+                    entries.push(entry);
+                }
+                entries.len() <= limit
+            })?;
+        }
+        let next_since = if entries.len() > limit {
+            entries.truncate(limit);
+            entries.last().map(|e| e.seq + 1)
+        } else {
+            None
+        };
+        Ok(JournalPage {
+            robot_id: robot_id.clone(),
+            entries,
+            first_available_seq: self.first_available_seq(),
+            dropped: self.dropped(),
+            next_since,
+        })
+    }
+}
+
+fn record_seq(record: &JournalRecord) -> Option<u64> {
+    match record {
+        JournalRecord::Track(update) => Some(update.seq),
+        JournalRecord::Status(status) => Some(status.seq),
+        JournalRecord::Ack(ack) => Some(ack.seq),
+        JournalRecord::Command(_) => None,
+    }
+}
+
+struct Scan {
+    records: u64,
+    good_bytes: u64,
+    file_bytes: u64,
+    newest_recorded_at_us: i64,
+}
+
+/// Reads whole, CRC-valid records from the start of a segment, stopping at the first
+/// partial or corrupt one.
+fn scan_segment(path: &Path, first_seq: u64) -> Result<Scan, JournalError> {
+    let file_bytes = fs::metadata(path).map_err(io_error(path))?.len();
+    let mut scan = Scan { records: 0, good_bytes: 0, file_bytes, newest_recorded_at_us: 0 };
+    let mut expected = first_seq;
+    read_records(path, file_bytes, |entry, end| {
+        if entry.seq != expected {
+            return false;
+        }
+        expected += 1;
+        scan.records += 1;
+        scan.good_bytes = end;
+        scan.newest_recorded_at_us = entry.recorded_at_us;
+        true
+    })?;
+    Ok(scan)
+}
+
+fn read_segment(path: &Path, bytes: u64, mut each: impl FnMut(JournalEntry) -> bool) -> Result<(), JournalError> {
+    read_records(path, bytes, |entry, _| each(entry)).map(|_| ())
+}
+
+/// Calls `each(entry, end_offset)` for every valid record up to `limit` bytes until it
+/// returns false or a record is partial or corrupt; returns the offset reached.
+fn read_records(path: &Path, limit: u64, mut each: impl FnMut(JournalEntry, u64) -> bool) -> Result<u64, JournalError> {
+    let file = File::open(path).map_err(io_error(path))?;
+    let mut reader = BufReader::with_capacity(64 * 1024, file.take(limit));
+    let mut offset = 0u64;
+    let mut payload = Vec::new();
+    loop {
+        let mut header = [0u8; HEADER_BYTES as usize];
+        match reader.read_exact(&mut header) {
+            Ok(()) => {}
+            Err(e) if e.kind() == io::ErrorKind::UnexpectedEof => return Ok(offset),
+            Err(e) => return Err(io_error(path)(e)),
+        }
+        let len = u32::from_le_bytes(header[..4].try_into().expect("4 bytes"));
+        let crc = u32::from_le_bytes(header[4..].try_into().expect("4 bytes"));
+        if len > MAX_RECORD_BYTES {
+            return Ok(offset);
+        }
+        payload.resize(len as usize, 0);
+        match reader.read_exact(&mut payload) {
+            Ok(()) => {}
+            Err(e) if e.kind() == io::ErrorKind::UnexpectedEof => return Ok(offset),
+            Err(e) => return Err(io_error(path)(e)),
+        }
+        if crc32fast::hash(&payload) != crc {
+            return Ok(offset);
+        }
+        let Ok(entry) = serde_json::from_slice::<JournalEntry>(&payload) else {
+            return Ok(offset);
+        };
+        offset += HEADER_BYTES + u64::from(len);
+        if !each(entry, offset) {
+            return Ok(offset);
+        }
+    }
+}
+
+/// Used by tests to simulate a crash: the path of the segment being written.
+#[cfg(test)]
+impl Journal {
+    fn newest_segment_path(&self) -> Option<PathBuf> {
+        self.segments.last().map(|s| s.path.clone())
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,157 @@
+//! Journal tests: sequence, caps, paging, and recovery from a crash mid-record.
+
+use std::io::Write;
+
+use seatrack_common::wire::{self, AckOutcome, CommandAck, JournalQuery, JournalRecord, examples};
+
+use super::*;
+
+fn robot() -> RobotId {
+    RobotId::new("sphere-01").unwrap()
+}
+
+fn ack(seq: u64) -> JournalRecord {
+    JournalRecord::Ack(CommandAck {
+        robot_id: robot(),
+        seq,
+        command_id: format!("c-{seq}"),
+        acked_at_us: 1_000 + seq as i64,
+        outcome: AckOutcome::Accepted,
+    })
+}
+
+fn track(seq: u64) -> JournalRecord {
+    let mut update: wire::TrackUpdate = wire::decode(examples::get("TrackUpdate").unwrap().as_bytes()).unwrap();
+    update.seq = seq;
+    update.frame_seq = seq;
+    JournalRecord::Track(update)
+}
+
+fn append_n(journal: &mut Journal, n: u64) {
+    for _ in 0..n {
+        let seq = journal.next_seq();
+        journal.append(seq as i64 * 1_000, if seq % 2 == 0 { ack(seq) } else { track(seq) }).unwrap();
+    }
+}
+
+fn seqs(page: &JournalPage) -> Vec<u64> {
+    page.entries.iter().map(|e| e.seq).collect()
+}
+
+#[test]
+fn sequence_numbers_continue_across_reopen() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut journal = Journal::open(dir.path(), JournalCaps::default()).unwrap();
+    assert_eq!(journal.next_seq(), 1);
+    append_n(&mut journal, 5);
+    journal.sync().unwrap();
+    drop(journal);
+
+    let mut journal = Journal::open(dir.path(), JournalCaps::default()).unwrap();
+    assert_eq!(journal.recovery(), Recovery { truncated_bytes: 0, records: 5 });
+    assert_eq!(journal.next_seq(), 6);
+    append_n(&mut journal, 2);
+    let page = journal.page(&robot(), JournalQuery { since: 0, limit: 100 }).unwrap();
+    assert_eq!(seqs(&page), (1..=7).collect::<Vec<_>>());
+    assert_eq!(page.entries[1].record, ack(2));
+}
+
+#[test]
+fn a_record_out_of_sequence_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut journal = Journal::open(dir.path(), JournalCaps::default()).unwrap();
+    let error = journal.append(0, ack(7)).unwrap_err();
+    assert!(matches!(error, JournalError::OutOfSequence { seq: 7, expected: 1 }), "{error}");
+    assert_eq!(journal.next_seq(), 1, "nothing was written");
+}
+
+#[test]
+fn pages_return_exactly_the_missing_range() {
+    let dir = tempfile::tempdir().unwrap();
+    let caps = JournalCaps { segment_bytes: 4096, ..JournalCaps::default() };
+    let mut journal = Journal::open(dir.path(), caps).unwrap();
+    append_n(&mut journal, 40);
+    assert!(journal.segments.len() > 3, "small segments roll: {}", journal.segments.len());
+
+    let page = journal.page(&robot(), JournalQuery { since: 17, limit: 10 }).unwrap();
+    assert_eq!(seqs(&page), (17..27).collect::<Vec<_>>());
+    assert_eq!(page.next_since, Some(27));
+    let rest = journal.page(&robot(), JournalQuery { since: 27, limit: 100 }).unwrap();
+    assert_eq!(seqs(&rest), (27..=40).collect::<Vec<_>>());
+    assert_eq!(rest.next_since, None);
+    let beyond = journal.page(&robot(), JournalQuery { since: 41, limit: 100 }).unwrap();
+    assert!(beyond.entries.is_empty());
+}
+
+#[test]
+fn size_cap_drops_oldest_segments_and_counts_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let caps = JournalCaps { segment_bytes: 4096, max_bytes: 16 * 1024, ..JournalCaps::default() };
+    let mut journal = Journal::open(dir.path(), caps).unwrap();
+    append_n(&mut journal, 200);
+    assert!(journal.bytes() <= 16 * 1024 + 4096 + 2048, "journal is {} bytes", journal.bytes());
+    let first = journal.first_available_seq();
+    assert!(first > 1);
+    assert_eq!(journal.dropped(), first - 1);
+    let page = journal.page(&robot(), JournalQuery { since: 0, limit: 10_000 }).unwrap();
+    assert_eq!(page.first_available_seq, first);
+    assert_eq!(page.dropped, first - 1);
+    assert_eq!(seqs(&page), (first..=200).collect::<Vec<_>>(), "what is kept is contiguous");
+}
+
+#[test]
+fn age_cap_drops_segments_older_than_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let caps = JournalCaps { segment_bytes: 2048, max_age: Duration::from_millis(10), ..JournalCaps::default() };
+    let mut journal = Journal::open(dir.path(), caps).unwrap();
+    append_n(&mut journal, 30); // recorded_at_us = seq ms: the early segments age out
+    assert!(journal.first_available_seq() > 1);
+    let newest = journal.page(&robot(), JournalQuery { since: 0, limit: 10_000 }).unwrap();
+    assert_eq!(newest.entries.last().unwrap().seq, 30);
+}
+
+#[test]
+fn a_crash_mid_record_is_recovered_up_to_the_last_whole_record() {
+    for cut in [1usize, 4, 8, 20] {
+        let dir = tempfile::tempdir().unwrap();
+        let mut journal = Journal::open(dir.path(), JournalCaps::default()).unwrap();
+        append_n(&mut journal, 10);
+        let path = journal.newest_segment_path().unwrap();
+        drop(journal);
+        // The crash: the 11th record's write stopped `cut` bytes in.
+        let mut partial = Vec::new();
+        let payload = serde_json::to_vec(&JournalEntry { seq: 11, recorded_at_us: 11_000, record: ack(11) }).unwrap();
+        partial.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+        partial.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
+        partial.extend_from_slice(&payload);
+        partial.truncate(cut);
+        std::fs::OpenOptions::new().append(true).open(&path).unwrap().write_all(&partial).unwrap();
+
+        let mut journal = Journal::open(dir.path(), JournalCaps::default()).unwrap();
+        assert_eq!(journal.recovery(), Recovery { truncated_bytes: cut as u64, records: 10 }, "cut at {cut}");
+        assert_eq!(journal.next_seq(), 11);
+        append_n(&mut journal, 1);
+        drop(journal);
+        let journal = Journal::open(dir.path(), JournalCaps::default()).unwrap();
+        let page = journal.page(&robot(), JournalQuery { since: 0, limit: 100 }).unwrap();
+        assert_eq!(seqs(&page), (1..=11).collect::<Vec<_>>(), "cut at {cut}");
+    }
+}
+
+#[test]
+fn corrupt_bytes_at_the_end_are_cut_not_trusted() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut journal = Journal::open(dir.path(), JournalCaps::default()).unwrap();
+    append_n(&mut journal, 3);
+    let path = journal.newest_segment_path().unwrap();
+    drop(journal);
+    // Flip a byte inside the last record's payload: its CRC no longer matches.
+    let mut bytes = std::fs::read(&path).unwrap();
+    let last = bytes.len() - 5;
+    bytes[last] ^= 0x55;
+    std::fs::write(&path, &bytes).unwrap();
+
+    let journal = Journal::open(dir.path(), JournalCaps::default()).unwrap();
+    assert_eq!(journal.next_seq(), 3);
+    assert!(journal.recovery().truncated_bytes > 0);
+}

@@ -1,0 +1,66 @@
+//! Serves the journal on `seatrack/<robot_id>/journal` as a Zenoh queryable, so the
+//! shore can backfill any range it missed (`since=<seq>;limit=<n>`).
+
+use std::sync::{Arc, Mutex};
+
+use seatrack_common::keys::{RobotId, Topic};
+use seatrack_common::wire::{self, JournalQuery};
+use tokio_util::sync::CancellationToken;
+
+use super::journal::Journal;
+
+#[derive(Debug, thiserror::Error)]
+pub enum JournalServerError {
+    #[error("cannot declare the journal queryable on {key}: {message}")]
+    Declare { key: String, message: String },
+}
+
+/// Answers journal queries until `shutdown` is cancelled.
+///
+/// A query with bad parameters gets a Zenoh error reply naming the problem; reading
+/// the journal happens on the blocking pool so disk I/O never stalls the runtime.
+pub async fn serve(
+    session: zenoh::Session,
+    robot_id: RobotId,
+    journal: Arc<Mutex<Journal>>,
+    shutdown: CancellationToken,
+) -> Result<(), JournalServerError> {
+    let key = robot_id.key(Topic::Journal).to_string();
+    let queryable = session
+        .declare_queryable(key.clone())
+        .await
+        .map_err(|e| JournalServerError::Declare { key: key.clone(), message: e.to_string() })?;
+    loop {
+        let query = tokio::select! {
+            _ = shutdown.cancelled() => return Ok(()),
+            query = queryable.recv_async() => match query {
+                Ok(query) => query,
+                Err(_) => return Ok(()), // the session closed
+            },
+        };
+        let parsed = JournalQuery::parse(query.parameters().as_str());
+        let reply = match parsed {
+            Ok(request) => {
+                let journal = journal.clone();
+                let robot_id = robot_id.clone();
+                tokio::task::spawn_blocking(move || {
+                    let journal = journal.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+                    journal.page(&robot_id, request).map_err(|e| e.to_string())
+                })
+                .await
+                .unwrap_or_else(|e| Err(format!("journal reader failed: {e}")))
+            }
+            Err(message) => Err(message),
+        };
+        let sent = match reply {
+            Ok(page) => query.reply(query.key_expr().clone(), wire::encode(&page)).await,
+            Err(message) => {
+                tracing::warn!(robot_id = %robot_id, %message, "journal query refused");
+                query.reply_err(message).await
+            }
+        };
+        if let Err(e) = sent {
+            tracing::warn!(robot_id = %robot_id, error = %e, "journal reply not sent");
+        }
+    }
+}
