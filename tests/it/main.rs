@@ -1,5 +1,6 @@
 //! seatrack's integration tests, one binary: edge, shore and Zenoh in one process.
 
+mod edge_link;
 mod journal;
 mod tidy;
 mod wire_over_zenoh;

@@ -3,3 +3,6 @@
 
 pub mod journal;
 pub mod journal_server;
+pub mod commands;
+pub mod latest;
+pub mod publisher;

@@ -1,0 +1,220 @@
+//! The edge's Zenoh side: journal-then-publish for tracks, status and acks, a
+//! latest-only frame stream on its own thread, and the liveliness token.
+//!
+//! Every message that goes into the fleet log is stamped with the journal's next
+//! sequence number, appended to the journal, and only then published, so whatever the
+//! shore misses live it can backfill by `seq`.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use seatrack_common::keys::{RobotId, Topic};
+use seatrack_common::time::now_us;
+use seatrack_common::wire::{self, Command, CommandAck, FrameMeta, JournalRecord, RobotStatus, TrackUpdate};
+use zenoh::Wait;
+use zenoh::liveliness::LivelinessToken;
+use zenoh::pubsub::Publisher;
+use zenoh::qos::{CongestionControl, Priority};
+
+use super::journal::{Journal, JournalError};
+use super::latest::LatestSlot;
+
+#[derive(Debug, thiserror::Error)]
+pub enum LinkError {
+    #[error("cannot declare {what} on {key}: {message}")]
+    Declare { what: &'static str, key: String, message: String },
+    #[error("cannot publish on {key}: {message}")]
+    Publish { key: String, message: String },
+    #[error(transparent)]
+    Journal(#[from] JournalError),
+}
+
+/// A JPEG frame waiting to be streamed.
+#[derive(Debug, Clone)]
+pub struct OutgoingFrame {
+    pub meta: FrameMeta,
+    pub jpeg: Vec<u8>,
+}
+
+/// Counters of the link, for status and metrics.
+#[derive(Debug, Default)]
+pub struct LinkCounters {
+    pub frames_sent: AtomicU64,
+    pub frames_failed: AtomicU64,
+}
+
+/// The edge's open link to the fleet.
+pub struct EdgeLink {
+    robot_id: RobotId,
+    journal: Arc<Mutex<Journal>>,
+    tracks: Publisher<'static>,
+    status: Publisher<'static>,
+    acks: Publisher<'static>,
+    frames: Arc<LatestSlot<OutgoingFrame>>,
+    frame_thread: Option<JoinHandle<()>>,
+    counters: Arc<LinkCounters>,
+    alive: Option<LivelinessToken>,
+}
+
+async fn publisher(
+    session: &zenoh::Session,
+    robot_id: &RobotId,
+    topic: Topic,
+    priority: Priority,
+    congestion_control: CongestionControl,
+) -> Result<Publisher<'static>, LinkError> {
+    let key = robot_id.key(topic).to_string();
+    session
+        .declare_publisher(key.clone())
+        .priority(priority)
+        .congestion_control(congestion_control)
+        .await
+        .map_err(|e| LinkError::Declare { what: "a publisher", key, message: e.to_string() })
+}
+
+impl EdgeLink {
+    /// Declares the robot's publishers and liveliness token on `session`.
+    ///
+    /// Tracks, status and acks are reliable and block under congestion (they are
+    /// small and must not be lost); frames are low priority, dropped under congestion
+    /// and latest-only, published from their own thread because a blocked `put` must
+    /// never stall the async runtime or the pipeline.
+    pub async fn open(session: &zenoh::Session, robot_id: RobotId, journal: Arc<Mutex<Journal>>) -> Result<EdgeLink, LinkError> {
+        let tracks = publisher(session, &robot_id, Topic::Tracks, Priority::InteractiveHigh, CongestionControl::Block).await?;
+        let status = publisher(session, &robot_id, Topic::Status, Priority::InteractiveLow, CongestionControl::Block).await?;
+        let acks = publisher(session, &robot_id, Topic::Ack, Priority::RealTime, CongestionControl::Block).await?;
+        let frame_publisher = publisher(session, &robot_id, Topic::Frame, Priority::DataLow, CongestionControl::Drop).await?;
+        let alive_key = robot_id.key(Topic::Alive).to_string();
+        let alive = session
+            .liveliness()
+            .declare_token(alive_key.clone())
+            .await
+            .map_err(|e| LinkError::Declare { what: "the liveliness token", key: alive_key, message: e.to_string() })?;
+
+        let frames = Arc::new(LatestSlot::new());
+        let counters = Arc::new(LinkCounters::default());
+        let frame_thread = {
+            let frames = frames.clone();
+            let counters = counters.clone();
+            let thread_robot_id = robot_id.clone();
+            std::thread::Builder::new()
+                .name(format!("frames-{robot_id}"))
+                .spawn(move || stream_frames(&frame_publisher, &frames, &counters, &thread_robot_id))
+                .map_err(|e| LinkError::Declare { what: "the frame thread", key: robot_id.to_string(), message: e.to_string() })?
+        };
+        Ok(EdgeLink { robot_id, journal, tracks, status, acks, frames, frame_thread: Some(frame_thread), counters, alive: Some(alive) })
+    }
+
+    pub fn robot_id(&self) -> &RobotId {
+        &self.robot_id
+    }
+
+    pub fn counters(&self) -> &LinkCounters {
+        &self.counters
+    }
+
+    /// Frames replaced in the latest-only slot before the link could send them.
+    pub fn frames_skipped(&self) -> u64 {
+        self.frames.replaced()
+    }
+
+    fn journal(&self) -> std::sync::MutexGuard<'_, Journal> {
+        self.journal.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
+    /// Stamps `update` with the next sequence number, journals it, publishes it.
+    pub async fn send_tracks(&self, mut update: TrackUpdate) -> Result<u64, LinkError> {
+        let seq = {
+            let mut journal = self.journal();
+            update.seq = journal.next_seq();
+            journal.append(now_us(), JournalRecord::Track(update.clone()))?
+        };
+        put(&self.tracks, wire::encode(&update)).await?;
+        Ok(seq)
+    }
+
+    /// Stamps, journals and publishes a status.
+    pub async fn send_status(&self, mut status: RobotStatus) -> Result<u64, LinkError> {
+        let seq = {
+            let mut journal = self.journal();
+            status.seq = journal.next_seq();
+            journal.append(now_us(), JournalRecord::Status(status.clone()))?
+        };
+        put(&self.status, wire::encode(&status)).await?;
+        Ok(seq)
+    }
+
+    /// Stamps, journals and publishes a command's ack.
+    pub async fn send_ack(&self, mut ack: CommandAck) -> Result<u64, LinkError> {
+        let seq = {
+            let mut journal = self.journal();
+            ack.seq = journal.next_seq();
+            journal.append(now_us(), JournalRecord::Ack(ack.clone()))?
+        };
+        put(&self.acks, wire::encode(&ack)).await?;
+        Ok(seq)
+    }
+
+    /// Journals a command as received (before it is acted on).
+    pub fn record_command(&self, command: &Command) -> Result<u64, LinkError> {
+        Ok(self.journal().append(now_us(), JournalRecord::Command(command.clone()))?)
+    }
+
+    /// Offers a frame to the stream; never waits. An unsent older frame is replaced.
+    pub fn offer_frame(&self, frame: OutgoingFrame) {
+        self.frames.offer(frame);
+    }
+
+    /// Stops the frame thread, flushes the journal and withdraws the liveliness token.
+    pub async fn close(mut self) -> Result<(), LinkError> {
+        self.shutdown_frames();
+        self.journal().sync()?;
+        if let Some(alive) = self.alive.take() {
+            alive.undeclare().await.map_err(|e| LinkError::Publish { key: self.robot_id.key(Topic::Alive).to_string(), message: e.to_string() })?;
+        }
+        Ok(())
+    }
+
+    fn shutdown_frames(&mut self) {
+        self.frames.close();
+        if let Some(thread) = self.frame_thread.take()
+            && thread.join().is_err()
+        {
+            tracing::error!(robot_id = %self.robot_id, "frame thread panicked");
+        }
+    }
+}
+
+impl Drop for EdgeLink {
+    fn drop(&mut self) {
+        self.shutdown_frames();
+    }
+}
+
+async fn put(publisher: &Publisher<'static>, payload: Vec<u8>) -> Result<(), LinkError> {
+    publisher
+        .put(payload)
+        .await
+        .map_err(|e| LinkError::Publish { key: publisher.key_expr().to_string(), message: e.to_string() })
+}
+
+/// The frame thread: send the newest frame whenever there is one, until closed.
+fn stream_frames(publisher: &Publisher<'static>, frames: &LatestSlot<OutgoingFrame>, counters: &LinkCounters, robot_id: &RobotId) {
+    loop {
+        let Some(frame) = frames.take(Duration::from_millis(200)) else {
+            if frames.is_closed() {
+                return;
+            }
+            continue;
+        };
+        match publisher.put(frame.jpeg).attachment(wire::encode(&frame.meta)).wait() {
+            Ok(()) => counters.frames_sent.fetch_add(1, Ordering::Relaxed),
+            Err(e) => {
+                tracing::warn!(robot_id = %robot_id, error = %e, "frame not sent");
+                counters.frames_failed.fetch_add(1, Ordering::Relaxed)
+            }
+        };
+    }
+}
