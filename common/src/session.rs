@@ -65,6 +65,9 @@ pub struct ZenohSettings {
     pub multicast_scouting: Option<bool>,
     /// Zenoh's own JSON5 config file, relative to the working directory.
     pub config_file: Option<PathBuf>,
+    /// Links allowed per peer (`transport/unicast/max_links`): 2 lets frames and
+    /// tracks travel on separate `?prio=` links, since one TCP link is FIFO.
+    pub max_links: Option<u32>,
 }
 
 /// Why a Zenoh configuration could not be built.
@@ -100,7 +103,14 @@ impl ZenohSettings {
     /// Settings for a test or in-process session on loopback: no scouting, only the
     /// given endpoints.
     pub fn loopback(listen: Vec<String>, connect: Vec<String>) -> Self {
-        ZenohSettings { mode: Some(ZenohMode::Peer), connect, listen, multicast_scouting: Some(false), config_file: None }
+        ZenohSettings {
+            mode: Some(ZenohMode::Peer),
+            connect,
+            listen,
+            multicast_scouting: Some(false),
+            config_file: None,
+            max_links: None,
+        }
     }
 
     /// Builds the zenoh configuration these settings describe.
@@ -126,6 +136,9 @@ impl ZenohSettings {
         }
         if let Some(enabled) = self.multicast_scouting {
             set("scouting/multicast/enabled", enabled.to_string())?;
+        }
+        if let Some(max_links) = self.max_links {
+            set("transport/unicast/max_links", max_links.to_string())?;
         }
         Ok(config)
     }
@@ -173,6 +186,8 @@ mod tests {
         assert!(listen.contains("tcp/127.0.0.1:7451"), "{listen}");
         assert_eq!(config.get_json("scouting/multicast/enabled").unwrap(), "false");
         assert_eq!(config.get_json("mode").unwrap(), r#""peer""#);
+        let two_links = ZenohSettings { max_links: Some(2), ..settings }.to_config().unwrap();
+        assert_eq!(two_links.get_json("transport/unicast/max_links").unwrap(), "2");
     }
 
     #[test]

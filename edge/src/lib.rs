@@ -1,4 +1,5 @@
 //! seatrack on the robot: frame sources, tracking, detection, the MCU link, the
 //! controller and the publishing service (landing issue by issue).
 
+pub mod config;
 pub mod link;

@@ -1,0 +1,193 @@
+//! The edge's TOML configuration (`seatrack edge --config FILE`); the documented
+//! example is `docs/edge.example.toml`, parsed by a test so the two cannot drift.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use seatrack_common::keys::RobotId;
+use seatrack_common::session::ZenohSettings;
+use seatrack_common::wire::StreamSettings;
+use serde::Deserialize;
+
+use crate::link::journal::JournalCaps;
+
+pub const DEFAULT_JOURNAL_DIR: &str = "/var/lib/seatrack/journal";
+pub const DEFAULT_JOURNAL_SYNC_MS: u64 = 1000;
+pub const DEFAULT_STREAM_MAX_FPS: f32 = 10.0;
+pub const DEFAULT_STREAM_JPEG_QUALITY: u8 = 70;
+pub const DEFAULT_STREAM_SCALE: f32 = 0.5;
+pub const DEFAULT_COMMAND_MAX_AGE_MS: u64 = 5000;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read {path}: {source}")]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("{path}: {source}")]
+    Parse { path: PathBuf, source: Box<toml::de::Error> },
+    #[error("{path}: {message}")]
+    Invalid { path: PathBuf, message: String },
+}
+
+/// The whole edge configuration.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EdgeConfig {
+    /// The robot's id on the wire, `[A-Za-z0-9_-]{1,64}`.
+    pub robot_id: RobotId,
+    /// Frame source: `sim`, a camera index or `/dev/videoN`, a video file, a URL,
+    /// `gst:<pipeline>`, or an OTB-format folder.
+    pub source: String,
+    /// MCU transport: `sim`, `serial:<device>[@baud]` or `i2c:<bus device>@<address>`.
+    pub mcu: String,
+    #[serde(default)]
+    pub journal: JournalSection,
+    #[serde(default)]
+    pub stream: StreamSection,
+    #[serde(default)]
+    pub commands: CommandsSection,
+    #[serde(default)]
+    pub zenoh: ZenohSettings,
+}
+
+/// `[journal]`: where the journal lives and how much of it to keep.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct JournalSection {
+    pub dir: PathBuf,
+    pub segment_mib: u64,
+    pub max_mib: u64,
+    pub max_age_hours: u64,
+    /// How often written entries are forced to disk.
+    pub sync_interval_ms: u64,
+}
+
+impl Default for JournalSection {
+    fn default() -> Self {
+        let caps = JournalCaps::default();
+        JournalSection {
+            dir: PathBuf::from(DEFAULT_JOURNAL_DIR),
+            segment_mib: caps.segment_bytes >> 20,
+            max_mib: caps.max_bytes >> 20,
+            max_age_hours: caps.max_age.as_secs() / 3600,
+            sync_interval_ms: DEFAULT_JOURNAL_SYNC_MS,
+        }
+    }
+}
+
+impl JournalSection {
+    pub fn caps(&self) -> JournalCaps {
+        JournalCaps {
+            segment_bytes: self.segment_mib << 20,
+            max_bytes: self.max_mib << 20,
+            max_age: Duration::from_secs(self.max_age_hours * 3600),
+        }
+    }
+}
+
+/// `[stream]`: the JPEG stream's starting settings (operators may change them).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StreamSection {
+    pub max_fps: f32,
+    pub jpeg_quality: u8,
+    pub scale: f32,
+}
+
+impl Default for StreamSection {
+    fn default() -> Self {
+        StreamSection { max_fps: DEFAULT_STREAM_MAX_FPS, jpeg_quality: DEFAULT_STREAM_JPEG_QUALITY, scale: DEFAULT_STREAM_SCALE }
+    }
+}
+
+impl StreamSection {
+    pub fn settings(&self) -> StreamSettings {
+        StreamSettings { max_fps: self.max_fps, jpeg_quality: self.jpeg_quality, scale: self.scale }
+    }
+}
+
+/// `[commands]`: how operator commands are accepted.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CommandsSection {
+    /// Commands issued longer ago than this are refused as stale.
+    pub max_age_ms: u64,
+}
+
+impl Default for CommandsSection {
+    fn default() -> Self {
+        CommandsSection { max_age_ms: DEFAULT_COMMAND_MAX_AGE_MS }
+    }
+}
+
+impl EdgeConfig {
+    /// Reads and checks a config file.
+    pub fn load(path: &Path) -> Result<EdgeConfig, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_owned(), source })?;
+        EdgeConfig::parse(&text, path)
+    }
+
+    /// Parses and checks config text; `path` names it in errors.
+    pub fn parse(text: &str, path: &Path) -> Result<EdgeConfig, ConfigError> {
+        let config: EdgeConfig =
+            toml::from_str(text).map_err(|source| ConfigError::Parse { path: path.to_owned(), source: Box::new(source) })?;
+        let invalid = |message: String| Err(ConfigError::Invalid { path: path.to_owned(), message });
+        let stream = config.stream;
+        if !(stream.max_fps.is_finite() && (0.0..=60.0).contains(&stream.max_fps)) {
+            return invalid(format!("stream.max_fps = {} must be within 0..60", stream.max_fps));
+        }
+        if !(1..=100).contains(&stream.jpeg_quality) {
+            return invalid(format!("stream.jpeg_quality = {} must be within 1..100", stream.jpeg_quality));
+        }
+        if !(stream.scale.is_finite() && stream.scale > 0.0 && stream.scale <= 1.0) {
+            return invalid(format!("stream.scale = {} must be within (0, 1]", stream.scale));
+        }
+        if config.journal.segment_mib == 0 || config.journal.max_mib < config.journal.segment_mib {
+            return invalid("journal.max_mib must be at least journal.segment_mib, which must be at least 1".into());
+        }
+        Ok(config)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const EXAMPLE: &str = include_str!("../../docs/edge.example.toml");
+
+    #[test]
+    fn the_documented_example_parses() {
+        let config = EdgeConfig::parse(EXAMPLE, Path::new("docs/edge.example.toml")).unwrap();
+        assert_eq!(config.robot_id.as_str(), "sphere-01");
+        assert_eq!(config.source, "sim");
+        assert_eq!(config.journal.caps().segment_bytes, 4 << 20);
+        assert_eq!(config.stream.settings().jpeg_quality, 70);
+        assert_eq!(config.zenoh.connect, ["tcp/192.0.2.10:7447?prio=1-5", "tcp/192.0.2.10:7447?prio=6-7"]);
+    }
+
+    #[test]
+    fn a_minimal_file_takes_the_defaults() {
+        let config = EdgeConfig::parse("robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\n", Path::new("min.toml")).unwrap();
+        assert_eq!(config.journal, JournalSection::default());
+        assert_eq!(config.stream, StreamSection::default());
+        assert_eq!(config.commands.max_age_ms, DEFAULT_COMMAND_MAX_AGE_MS);
+    }
+
+    #[test]
+    fn bad_files_are_clear_errors() {
+        let cases = [
+            ("robot_id = \"r/1\"\nsource = \"sim\"\nmcu = \"sim\"\n", "only ASCII letters"),
+            ("robot_id = \"r1\"\nsource = \"sim\"\n", "missing field `mcu`"),
+            ("robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\ncamera = 1\n", "unknown field `camera`"),
+            ("robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\n[stream]\njpeg_quality = 0\n", "jpeg_quality = 0"),
+            ("robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\n[stream]\nscale = 2.0\n", "stream.scale = 2"),
+            ("robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\n[journal]\nmax_mib = 1\nsegment_mib = 4\n", "journal.max_mib"),
+        ];
+        for (text, expected) in cases {
+            let error = EdgeConfig::parse(text, Path::new("bad.toml")).unwrap_err().to_string();
+            assert!(error.starts_with("bad.toml: "), "{error}");
+            assert!(error.contains(expected), "expected {expected:?} in {error}");
+        }
+        let missing = EdgeConfig::load(Path::new("/nonexistent/edge.toml")).unwrap_err().to_string();
+        assert!(missing.starts_with("cannot read /nonexistent/edge.toml"), "{missing}");
+    }
+}
