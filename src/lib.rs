@@ -3,3 +3,4 @@
 
 pub mod demo;
 pub mod logging;
+pub mod router;

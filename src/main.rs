@@ -19,6 +19,17 @@ struct Cli {
 enum Command {
     /// Run a whole seatrack system in one process on loopback and show what flows
     Demo(seatrack::demo::DemoArgs),
+    /// Run a Zenoh router linking robot sites and the shore (zenoh's router mode)
+    Router(seatrack::router::RouterArgs),
+}
+
+/// Resolves on the first Ctrl-C or SIGTERM.
+async fn ctrl_c() {
+    let mut terminate = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = async { match terminate.as_mut() { Some(s) => { s.recv().await; } None => std::future::pending().await } } => {}
+    }
 }
 
 fn main() -> anyhow::Result<()> {
@@ -28,6 +39,7 @@ fn main() -> anyhow::Result<()> {
     runtime.block_on(async {
         match cli.command {
             Command::Demo(args) => seatrack::demo::run(args).await,
+            Command::Router(args) => seatrack::router::run(args, ctrl_c()).await,
         }
     })
 }

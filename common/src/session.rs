@@ -113,6 +113,17 @@ impl ZenohSettings {
         }
     }
 
+    /// Settings for a Zenoh router (zenoh's own router mode, the engine of `zenohd`)
+    /// on the given endpoints, without multicast scouting.
+    pub fn router(listen: Vec<String>, connect: Vec<String>) -> Self {
+        ZenohSettings { mode: Some(ZenohMode::Router), ..ZenohSettings::loopback(listen, connect) }
+    }
+
+    /// Settings for a client that reaches the fleet only through `routers`.
+    pub fn client(routers: Vec<String>) -> Self {
+        ZenohSettings { mode: Some(ZenohMode::Client), ..ZenohSettings::loopback(vec![], routers) }
+    }
+
     /// Builds the zenoh configuration these settings describe.
     pub fn to_config(&self) -> Result<zenoh::Config, SessionConfigError> {
         let mut config = match &self.config_file {

@@ -2,5 +2,6 @@
 
 mod edge_link;
 mod journal;
+mod routers;
 mod tidy;
 mod wire_over_zenoh;

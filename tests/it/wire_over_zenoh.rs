@@ -22,15 +22,24 @@ async fn wait_for_match(publisher: &zenoh::pubsub::Publisher<'_>) {
     .await;
 }
 
+type FleetSubscriber = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+
 /// Publishes `message` on `topic` of its robot from one session and decodes it from
-/// a fleet-wide subscription on the other.
-async fn round_trip<T: WireMessage + PartialEq + std::fmt::Debug>(pair: &SessionPair, robot_id: &RobotId, topic: Topic, message: T) {
-    let subscriber = within("subscribe", pair.connector.declare_subscriber(topic.all_robots())).await.unwrap();
+/// the fleet-wide subscription on the other. The subscriber lives for the whole test:
+/// a fresh one per message could race a dropped one's undeclaration, so that the new
+/// publisher "matches" a subscriber that is already gone.
+async fn round_trip<T: WireMessage + PartialEq + std::fmt::Debug>(
+    pair: &SessionPair,
+    fleet: &FleetSubscriber,
+    robot_id: &RobotId,
+    topic: Topic,
+    message: T,
+) {
     let key = robot_id.key(topic).to_string();
     let publisher = within("declare publisher", pair.listener.declare_publisher(key.clone())).await.unwrap();
     wait_for_match(&publisher).await;
     within("put", publisher.put(wire::encode(&message))).await.unwrap();
-    let sample = within("the sample", subscriber.recv_async()).await.unwrap();
+    let sample = within("the sample", fleet.recv_async()).await.unwrap();
     let parsed: RobotKey = sample.key_expr().as_str().parse().unwrap();
     assert_eq!(parsed, robot_id.key(topic));
     let decoded: T = wire::decode(&sample.payload().to_bytes()).unwrap();
@@ -40,14 +49,15 @@ async fn round_trip<T: WireMessage + PartialEq + std::fmt::Debug>(pair: &Session
 #[tokio::test(flavor = "multi_thread")]
 async fn json_messages_round_trip_over_zenoh() {
     let pair = SessionPair::open().await;
+    let fleet = within("subscribe", pair.connector.declare_subscriber(seatrack_common::keys::fleet())).await.unwrap();
     let robot_id = RobotId::new("sphere-01").unwrap();
-    round_trip(&pair, &robot_id, Topic::Tracks, example::<TrackUpdate>("TrackUpdate")).await;
-    round_trip(&pair, &robot_id, Topic::Status, example::<RobotStatus>("RobotStatus")).await;
+    round_trip(&pair, &fleet, &robot_id, Topic::Tracks, example::<TrackUpdate>("TrackUpdate")).await;
+    round_trip(&pair, &fleet, &robot_id, Topic::Status, example::<RobotStatus>("RobotStatus")).await;
     for action in ["select_track", "select_region", "release", "stop", "resume", "set_mode", "set_stream"] {
-        round_trip(&pair, &robot_id, Topic::Cmd, example::<Command>(&format!("Command:{action}"))).await;
+        round_trip(&pair, &fleet, &robot_id, Topic::Cmd, example::<Command>(&format!("Command:{action}"))).await;
     }
-    round_trip(&pair, &robot_id, Topic::Ack, example::<CommandAck>("CommandAck:accepted")).await;
-    round_trip(&pair, &robot_id, Topic::Ack, example::<CommandAck>("CommandAck:rejected")).await;
+    round_trip(&pair, &fleet, &robot_id, Topic::Ack, example::<CommandAck>("CommandAck:accepted")).await;
+    round_trip(&pair, &fleet, &robot_id, Topic::Ack, example::<CommandAck>("CommandAck:rejected")).await;
 }
 
 #[tokio::test(flavor = "multi_thread")]
