@@ -2,6 +2,7 @@
 
 mod edge_link;
 mod journal;
+mod python_client;
 mod routers;
 mod tidy;
 mod wire_over_zenoh;
