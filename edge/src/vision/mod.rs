@@ -1,0 +1,11 @@
+//! Vision on the robot: frames, frame sources, the synthetic sea scene and the trackers.
+//!
+//! Everything here is pure computation over OpenCV `Mat`s (frames in, estimates out),
+//! except [`source`], which is the one place that opens cameras, files and pipelines.
+
+pub mod frame;
+pub mod geometry;
+pub mod synthetic;
+
+pub use frame::{Frame, FrameError};
+pub use geometry::BBox;

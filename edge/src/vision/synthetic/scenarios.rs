@@ -1,0 +1,1 @@
+//! The named benchmark scenarios (filled in below).
