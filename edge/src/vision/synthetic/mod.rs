@@ -321,9 +321,9 @@ pub struct CameraPose {
 }
 
 impl Default for CameraPose {
-    /// A camera 1.2 m above the water looking north, 6 degrees down.
+    /// A camera 1.2 m above the water looking north, 9 degrees down.
     fn default() -> Self {
-        Self { x_m: 0.0, z_m: 0.0, height_m: 1.2, yaw_deg: 0.0, pitch_deg: -6.0, roll_deg: 0.0 }
+        Self { x_m: 0.0, z_m: 0.0, height_m: 1.2, yaw_deg: 0.0, pitch_deg: -9.0, roll_deg: 0.0 }
     }
 }
 
@@ -705,6 +705,9 @@ struct Placed {
 
 fn place(scene: &Scene, view: &View, frame_index: u32, object_index: usize) -> Option<Placed> {
     let obj = &scene.objects[object_index];
+    if !(obj.size_m > 0.0) {
+        return None;
+    }
     let (x, z) = obj.path.at(frame_index as f32);
     let time_s = frame_index as f32 / scene.camera.fps.max(1.0);
     let bob = obj.bob_m * (TAU_BOB * time_s + object_index as f32 * 1.7).sin();
