@@ -6,6 +6,7 @@
 pub mod frame;
 pub mod geometry;
 pub mod synthetic;
+pub mod tracking;
 
 pub use frame::{Frame, FrameError};
 pub use geometry::BBox;

@@ -1,0 +1,118 @@
+//! Each tracker against a fixed accuracy floor on short synthetic scenarios, and the
+//! errors for misuse.
+
+use super::*;
+use crate::vision::synthetic::scenarios::{self, TARGET_INDEX};
+
+/// Runs a tracker over the first `frames` frames of a scenario; returns the fraction
+/// of visible frames whose centre error is within 20 px.
+pub(crate) fn precision_20(kind: TrackerKind, scenario: &str, frames: u32) -> f32 {
+    precision_20_on(kind, &scenarios::by_name(scenario).unwrap().truncated(frames))
+}
+
+fn precision_20_on(kind: TrackerKind, s: &scenarios::Scenario) -> f32 {
+    let mut tracker = kind.create().unwrap();
+    let (first, truths) = s.render(0).unwrap();
+    tracker.init(&first, truths[TARGET_INDEX].bbox_in_image.unwrap()).unwrap();
+    let (mut hits, mut scored) = (0, 0);
+    for f in 1..s.frames {
+        let (frame, truths) = s.render(f).unwrap();
+        let estimate = tracker.update(&frame).unwrap();
+        let truth = &truths[TARGET_INDEX];
+        if !truth.visible {
+            continue;
+        }
+        scored += 1;
+        if let (Some(e), Some(t)) = (estimate.bbox_in_image, truth.bbox_in_image)
+            && e.center_distance(&t) <= 20.0
+        {
+            hits += 1;
+        }
+    }
+    hits as f32 / scored.max(1) as f32
+}
+
+#[test]
+fn every_tracker_follows_a_drifting_ring() {
+    for kind in [TrackerKind::CamShiftKalman, TrackerKind::Kcf, TrackerKind::Csrt] {
+        let p = precision_20(kind, "distractor_crossing", 40);
+        assert!(p >= 0.9, "{kind}: precision@20 {p} on the first 40 frames");
+    }
+}
+
+/// Plain CamShift's hue histogram takes in the water and sky inside the box, so on
+/// the suite its window grows over the sea at once (`docs/tracking.md`). On a
+/// colourless (grey) sea only the target has hue, and there it works.
+#[test]
+fn plain_camshift_follows_a_ring_on_a_grey_sea() {
+    use crate::vision::synthetic::{Lighting, ObjectClass, Path, Scene, SceneObject};
+    let mut scene = Scene::new(9);
+    scene.lighting = Lighting {
+        glare: 0.0,
+        water_bgr: [110.0, 110.0, 110.0],
+        sky_horizon_bgr: [200.0, 200.0, 200.0],
+        sky_zenith_bgr: [170.0, 170.0, 170.0],
+        ..Lighting::day()
+    };
+    scene.objects.push(SceneObject::new(ObjectClass::LifeRing, Path::keys(&[(0, -2.0, 9.0), (60, 2.0, 10.0)])));
+    let s = scenarios::Scenario {
+        name: "grey_sea",
+        description: "a life ring on a colourless sea",
+        scene,
+        camera: scenarios::CameraPath::Fixed(Default::default()),
+        frames: 60,
+    };
+    let p = precision_20_on(TrackerKind::CamShift, &s);
+    assert!(p >= 0.9, "camshift: precision@20 {p}");
+}
+
+#[test]
+fn ours_holds_the_target_through_a_passing_boat() {
+    // frames 0-260 include the full occlusion by the boat
+    let ours = precision_20(TrackerKind::CamShiftKalman, "occlusion", 260);
+    assert!(ours >= 0.9, "camshift-kalman precision@20 {ours}");
+}
+
+#[test]
+fn ours_holds_the_target_through_fast_motion() {
+    let ours = precision_20(TrackerKind::CamShiftKalman, "fast_motion", 90);
+    assert!(ours >= 0.9, "camshift-kalman precision@20 {ours}");
+}
+
+#[test]
+fn misuse_is_an_error() {
+    let s = scenarios::by_name("fog").unwrap();
+    let (frame, _) = s.render(0).unwrap();
+    for kind in TrackerKind::ALL {
+        let mut t = kind.create().unwrap();
+        assert!(matches!(t.update(&frame), Err(TrackError::NotInitialised)), "{kind}");
+        let outside = BBox::new(700.0, 10.0, 20.0, 20.0);
+        assert!(matches!(t.init(&frame, outside), Err(TrackError::BadBox { .. })), "{kind}");
+    }
+    // A grey box has no colour for the CamShift trackers.
+    let grey = opencv::core::Mat::new_rows_cols_with_default(
+        480,
+        640,
+        opencv::core::CV_8UC3,
+        opencv::core::Scalar::all(128.0),
+    )
+    .unwrap();
+    let grey = Frame::new(grey, None, 0, 0).unwrap();
+    let b = BBox::new(10.0, 10.0, 40.0, 40.0);
+    assert!(matches!(TrackerKind::CamShift.create().unwrap().init(&grey, b), Err(TrackError::NoColour)));
+    assert!(matches!(TrackerKind::CamShiftKalman.create().unwrap().init(&grey, b), Err(TrackError::NoColour)));
+    // A frame of another size after init.
+    let mut t = TrackerKind::CamShiftKalman.create().unwrap();
+    t.init(&frame, BBox::new(100.0, 200.0, 40.0, 30.0)).unwrap();
+    let small = opencv::core::Mat::new_rows_cols_with_default(240, 320, opencv::core::CV_8UC3, 0.0.into()).unwrap();
+    let small = Frame::new(small, None, 1, 1).unwrap();
+    assert!(matches!(t.update(&small), Err(TrackError::FrameSize { .. })));
+}
+
+#[test]
+fn names_round_trip() {
+    for kind in TrackerKind::ALL {
+        assert_eq!(kind.name().parse::<TrackerKind>().unwrap(), kind);
+    }
+    assert!("meanshift".parse::<TrackerKind>().is_err());
+}
