@@ -1,7 +1,8 @@
 //! `seatrack`: the one binary. Parses the command line, starts logging, and hands
 //! over to the library that owns each subcommand.
 
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
+use seatrack_edge::eval::TrackerEvalArgs;
 
 /// Robot target tracking at sea: the robot's edge tracker, the shore server and the
 /// operators' dashboard, talking over Eclipse Zenoh.
@@ -19,6 +20,25 @@ struct Cli {
 enum Command {
     /// Run a whole seatrack system in one process on loopback and show what flows
     Demo(seatrack::demo::DemoArgs),
+    /// Evaluate trackers on the synthetic suite and OTB folders: plots, table, summary.json
+    Eval(EvalArgs),
+}
+
+/// `seatrack eval [--suite synthetic] [--otb DIR...] [--trackers ...] --out OUTDIR`, or an
+/// explicit `seatrack eval <what> ...` (room for `eval detector`).
+#[derive(Debug, Args)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+struct EvalArgs {
+    #[command(subcommand)]
+    what: Option<EvalWhat>,
+    #[command(flatten)]
+    trackers: Option<TrackerEvalArgs>,
+}
+
+#[derive(Debug, Subcommand)]
+enum EvalWhat {
+    /// Evaluate trackers (what `seatrack eval` does without a subcommand)
+    Trackers(TrackerEvalArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -28,6 +48,14 @@ fn main() -> anyhow::Result<()> {
     runtime.block_on(async {
         match cli.command {
             Command::Demo(args) => seatrack::demo::run(args).await,
+            // CPU-bound and synchronous (OpenCV): runs to completion on this thread.
+            Command::Eval(EvalArgs { what: Some(EvalWhat::Trackers(args)), .. })
+            | Command::Eval(EvalArgs { what: None, trackers: Some(args) }) => {
+                seatrack_edge::eval::cli::run(&args).map(|_| ())
+            }
+            Command::Eval(EvalArgs { what: None, trackers: None }) => {
+                anyhow::bail!("seatrack eval needs --out OUTDIR (see seatrack eval --help)")
+            }
         }
     })
 }

@@ -1,3 +1,4 @@
 //! seatrack on the robot: frame sources, tracking, detection, the MCU link, the controller and the publishing service (landing issue by issue).
 
+pub mod eval;
 pub mod vision;

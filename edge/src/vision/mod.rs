@@ -5,6 +5,7 @@
 
 pub mod frame;
 pub mod geometry;
+pub mod source;
 pub mod synthetic;
 pub mod tracking;
 

@@ -1,0 +1,145 @@
+//! `seatrack eval` (the tracker evaluation): parses nothing itself beyond its clap
+//! arguments, runs the evaluation with a progress bar, writes the report, and prints
+//! a summary at the end.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context as _;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::report::Report;
+use super::run::{EvalSequence, TrackerSpec, evaluate};
+use crate::vision::source::OtbSequence;
+use crate::vision::synthetic::scenarios;
+use crate::vision::tracking::TrackerKind;
+use crate::vision::tracking::camshift_kalman::{Config, Parts};
+
+/// Benchmark suites shipped in code.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Suite {
+    /// The synthetic maritime scenarios (`edge::vision::synthetic::scenarios`).
+    Synthetic,
+}
+
+/// Arguments of the tracker evaluation.
+#[derive(Debug, Clone, clap::Args)]
+pub struct TrackerEvalArgs {
+    /// Shipped suites to run (the synthetic suite when neither --suite nor --otb is given)
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub suite: Vec<Suite>,
+    /// OTB-format sequence folders (img/0001.jpg..., groundtruth_rect.txt)
+    #[arg(long, value_name = "DIR", num_args = 1..)]
+    pub otb: Vec<PathBuf>,
+    /// Trackers to compare
+    #[arg(long, value_delimiter = ',', default_value = "camshift,camshift-kalman,kcf,csrt")]
+    pub trackers: Vec<TrackerKind>,
+    /// Only these synthetic scenarios (default: all)
+    #[arg(long, value_delimiter = ',', value_name = "NAME")]
+    pub scenarios: Vec<String>,
+    /// Cut every sequence to its first N frames (quick runs)
+    #[arg(long, value_name = "N")]
+    pub max_frames: Option<u32>,
+    /// Also run the ablation of camshift-kalman's parts (writes ablation.md/.json)
+    #[arg(long)]
+    pub ablation: bool,
+    /// Directory for summary.json, table.md and the plots
+    #[arg(long, value_name = "OUTDIR")]
+    pub out: PathBuf,
+}
+
+impl TrackerEvalArgs {
+    fn sequences(&self) -> anyhow::Result<Vec<EvalSequence>> {
+        let mut out = Vec::new();
+        let synthetic = self.suite.contains(&Suite::Synthetic) || (self.suite.is_empty() && self.otb.is_empty());
+        if synthetic {
+            if self.scenarios.is_empty() {
+                out.extend(scenarios::suite().into_iter().map(EvalSequence::Synthetic));
+            } else {
+                for name in &self.scenarios {
+                    let s = scenarios::by_name(name).with_context(|| {
+                        format!("unknown scenario {name:?}; known: {}", scenarios::NAMES.join(", "))
+                    })?;
+                    out.push(EvalSequence::Synthetic(s));
+                }
+            }
+        }
+        for dir in &self.otb {
+            out.push(EvalSequence::Otb(OtbSequence::open(dir)?));
+        }
+        if let Some(n) = self.max_frames {
+            out = out.into_iter().map(|s| s.truncated(n)).collect();
+        }
+        Ok(out)
+    }
+}
+
+/// The ablation's variants: everything on, then each part off in turn.
+pub fn ablation_variants() -> Vec<TrackerSpec> {
+    let all = Parts::default();
+    let variants: [(&str, Parts); 8] = [
+        ("camshift-kalman (all parts)", all),
+        ("- kalman seed", Parts { kalman_seed: false, ..all }),
+        ("- background weighting", Parts { background_weighting: false, ..all }),
+        ("- growth bound", Parts { growth_bound: false, ..all }),
+        ("- occlusion + coasting", Parts { occlusion: false, ..all }),
+        ("- re-acquisition", Parts { reacquisition: false, ..all }),
+        ("- depth", Parts { depth: false, ..all }),
+        ("- region search", Parts { region_search: false, ..all }),
+    ];
+    variants
+        .into_iter()
+        .map(|(label, parts)| TrackerSpec::camshift_kalman(label, Config { parts, ..Config::default() }))
+        .collect()
+}
+
+fn progress(total: u64) -> ProgressBar {
+    let bar = ProgressBar::new(total);
+    if let Ok(style) = ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames  {msg}")
+    {
+        bar.set_style(style);
+    }
+    bar
+}
+
+fn run_one(sequences: &[EvalSequence], trackers: &[TrackerSpec], what: &str) -> anyhow::Result<Report> {
+    let total: u64 = sequences.iter().map(|s| u64::from(s.len())).sum();
+    let bar = progress(total);
+    bar.set_message(what.to_string());
+    let result = evaluate(sequences, trackers, |name| {
+        bar.set_message(format!("{what}: {name}"));
+        bar.inc(1);
+    })?;
+    bar.finish_and_clear();
+    Ok(Report::new(&result))
+}
+
+/// Runs `seatrack eval` and returns the report it wrote.
+pub fn run(args: &TrackerEvalArgs) -> anyhow::Result<Report> {
+    let started = Instant::now();
+    let sequences = args.sequences()?;
+    anyhow::ensure!(!sequences.is_empty(), "no sequences to evaluate");
+    let trackers: Vec<TrackerSpec> = args.trackers.iter().map(|&k| TrackerSpec::of(k)).collect();
+    anyhow::ensure!(!trackers.is_empty(), "no trackers to evaluate");
+    let report = run_one(&sequences, &trackers, "trackers")?;
+    let written = report.write(&args.out).with_context(|| format!("writing the report into {}", args.out.display()))?;
+    if args.ablation {
+        let ablation = run_one(&sequences, &ablation_variants(), "ablation")?;
+        let md = args.out.join("ablation.md");
+        std::fs::write(&md, ablation.markdown_overall()).with_context(|| md.display().to_string())?;
+        let json = args.out.join("ablation.json");
+        let text = serde_json::to_string_pretty(&ablation.summary_json()).unwrap_or_default();
+        std::fs::write(&json, text + "\n").with_context(|| json.display().to_string())?;
+        println!("ablation of camshift-kalman:\n\n{}", ablation.markdown_overall());
+    }
+    println!("{}", report.markdown());
+    println!(
+        "evaluated {} trackers on {} sequences in {:.1} s; wrote {} files into {}",
+        trackers.len(),
+        sequences.len(),
+        started.elapsed().as_secs_f64(),
+        written.len(),
+        args.out.display()
+    );
+    Ok(report)
+}

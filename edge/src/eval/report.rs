@@ -1,0 +1,206 @@
+//! The evaluation's outputs: `summary.json` (the shape scripts rely on), a Markdown
+//! table, and the precision and success plots, overall and per sequence.
+
+use std::path::{Path, PathBuf};
+
+use serde_json::{Map, Value, json};
+
+use super::metrics::{Scores, TrackRecord, mean_curve, precision_curve, success_curve};
+use super::plot::{Curve, PlotError, PlotKind, write_plot};
+use super::run::EvalResult;
+
+/// The scores of one evaluation, ready to write.
+#[derive(Debug, Clone)]
+pub struct Report {
+    pub trackers: Vec<String>,
+    /// Per sequence: its name and each tracker's scores.
+    pub sequences: Vec<(String, Vec<Scores>)>,
+    /// Each tracker over all sequences: curves averaged over sequences (OTB), the
+    /// frame counts summed, the median time over all frames.
+    pub overall: Vec<Scores>,
+    pub overall_precision: Vec<Vec<f32>>,
+    pub overall_success: Vec<Vec<f32>>,
+    per_sequence_curves: Vec<(Vec<Vec<f32>>, Vec<Vec<f32>>)>,
+}
+
+impl Report {
+    pub fn new(result: &EvalResult) -> Self {
+        let n = result.trackers.len();
+        let mut sequences = Vec::new();
+        let mut per_sequence_curves = Vec::new();
+        let mut all = vec![TrackRecord::default(); n];
+        let mut precision_curves: Vec<Vec<Vec<f32>>> = vec![Vec::new(); n];
+        let mut success_curves: Vec<Vec<Vec<f32>>> = vec![Vec::new(); n];
+        for seq in &result.sequences {
+            let scores = seq.records.iter().map(Scores::of).collect();
+            let p: Vec<Vec<f32>> = seq.records.iter().map(|r| precision_curve(&r.center_errors)).collect();
+            let s: Vec<Vec<f32>> = seq.records.iter().map(|r| success_curve(&r.ious)).collect();
+            for k in 0..n {
+                all[k].extend(&seq.records[k]);
+                precision_curves[k].push(p[k].clone());
+                success_curves[k].push(s[k].clone());
+            }
+            sequences.push((seq.name.clone(), scores));
+            per_sequence_curves.push((p, s));
+        }
+        let overall_precision: Vec<Vec<f32>> = precision_curves.iter().map(|c| mean_curve(c)).collect();
+        let overall_success: Vec<Vec<f32>> = success_curves.iter().map(|c| mean_curve(c)).collect();
+        let overall = (0..n)
+            .map(|k| {
+                let mut s = Scores::of(&all[k]);
+                // OTB's overall numbers read the sequence-averaged curves.
+                s.precision_20 = overall_precision[k].get(super::metrics::PRECISION_AT_PX).copied().unwrap_or(0.0);
+                s.success_auc = super::metrics::auc(&overall_success[k]);
+                s
+            })
+            .collect();
+        Self {
+            trackers: result.trackers.clone(),
+            sequences,
+            overall,
+            overall_precision,
+            overall_success,
+            per_sequence_curves,
+        }
+    }
+
+    fn scores_json(s: &Scores) -> Value {
+        let round = |v: f64, digits: i32| {
+            let f = 10f64.powi(digits);
+            (v * f).round() / f
+        };
+        let mean =
+            if s.mean_center_error.is_finite() { json!(round(f64::from(s.mean_center_error), 2)) } else { Value::Null };
+        json!({
+            "precision_20": round(f64::from(s.precision_20), 4),
+            "success_auc": round(f64::from(s.success_auc), 4),
+            "ms_per_frame": round(s.ms_per_frame, 4),
+            "mean_center_error": mean,
+            "frames_lost": s.frames_lost,
+            "frames_scored": s.frames_scored,
+        })
+    }
+
+    /// `{"overall": {tracker: {...}}, "sequences": {sequence: {tracker: {...}}}}`.
+    pub fn summary_json(&self) -> Value {
+        let mut overall = Map::new();
+        for (t, s) in self.trackers.iter().zip(&self.overall) {
+            overall.insert(t.clone(), Self::scores_json(s));
+        }
+        let mut sequences = Map::new();
+        for (name, scores) in &self.sequences {
+            let mut m = Map::new();
+            for (t, s) in self.trackers.iter().zip(scores) {
+                m.insert(t.clone(), Self::scores_json(s));
+            }
+            sequences.insert(name.clone(), Value::Object(m));
+        }
+        json!({ "overall": overall, "sequences": sequences })
+    }
+
+    /// The Markdown table: one row per sequence and tracker, then the overall rows.
+    pub fn markdown(&self) -> String {
+        let mut out = String::from(
+            "| sequence | tracker | precision@20px | success AUC | mean centre error (px) | frames lost | median ms/frame |\n|---|---|---:|---:|---:|---:|---:|\n",
+        );
+        let row = |out: &mut String, seq: &str, tracker: &str, s: &Scores, bold: bool| {
+            let b = if bold { "**" } else { "" };
+            let mean = if s.mean_center_error.is_finite() { format!("{:.1}", s.mean_center_error) } else { "-".into() };
+            out.push_str(&format!(
+                "| {b}{seq}{b} | {b}{tracker}{b} | {b}{:.3}{b} | {b}{:.3}{b} | {mean} | {} | {:.3} |\n",
+                s.precision_20, s.success_auc, s.frames_lost, s.ms_per_frame
+            ));
+        };
+        for (name, scores) in &self.sequences {
+            for (t, s) in self.trackers.iter().zip(scores) {
+                row(&mut out, name, t, s, false);
+            }
+        }
+        for (t, s) in self.trackers.iter().zip(&self.overall) {
+            row(&mut out, "overall", t, s, true);
+        }
+        out
+    }
+
+    /// The overall rows only (for the README).
+    pub fn markdown_overall(&self) -> String {
+        let mut out = String::from(
+            "| tracker | precision@20px | success AUC | mean centre error (px) | frames lost | median ms/frame |\n|---|---:|---:|---:|---:|---:|\n",
+        );
+        for (t, s) in self.trackers.iter().zip(&self.overall) {
+            let mean = if s.mean_center_error.is_finite() { format!("{:.1}", s.mean_center_error) } else { "-".into() };
+            out.push_str(&format!(
+                "| {t} | {:.3} | {:.3} | {mean} | {} | {:.3} |\n",
+                s.precision_20, s.success_auc, s.frames_lost, s.ms_per_frame
+            ));
+        }
+        out
+    }
+
+    /// Writes `summary.json`, `table.md`, `precision.{png,svg}`, `success.{png,svg}`
+    /// and per-sequence plots under `sequences/`; returns the files written.
+    pub fn write(&self, out: &Path) -> Result<Vec<PathBuf>, ReportError> {
+        let io = |path: &Path| {
+            let path = path.to_path_buf();
+            move |source| ReportError::Io { path, source }
+        };
+        std::fs::create_dir_all(out).map_err(io(out))?;
+        let mut written = Vec::new();
+        let summary = out.join("summary.json");
+        let text = serde_json::to_string_pretty(&self.summary_json()).unwrap_or_default();
+        std::fs::write(&summary, text + "\n").map_err(io(&summary))?;
+        written.push(summary);
+        let table = out.join("table.md");
+        std::fs::write(&table, self.markdown()).map_err(io(&table))?;
+        written.push(table);
+
+        let curves = |values: &[Vec<f32>]| -> Vec<Curve> {
+            self.trackers.iter().zip(values).map(|(t, v)| Curve { label: t.clone(), values: v.clone() }).collect()
+        };
+        let n = self.sequences.len();
+        written.extend(write_plot(
+            out,
+            "precision",
+            PlotKind::Precision,
+            &format!("Precision plots of OPE ({n} sequences)"),
+            &curves(&self.overall_precision),
+        )?);
+        written.extend(write_plot(
+            out,
+            "success",
+            PlotKind::Success,
+            &format!("Success plots of OPE ({n} sequences)"),
+            &curves(&self.overall_success),
+        )?);
+        let seq_dir = out.join("sequences");
+        std::fs::create_dir_all(&seq_dir).map_err(io(&seq_dir))?;
+        for ((name, _), (p, s)) in self.sequences.iter().zip(&self.per_sequence_curves) {
+            let safe: String =
+                name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '_' || c == '-' { c } else { '_' }).collect();
+            written.extend(write_plot(
+                &seq_dir,
+                &format!("{safe}_precision"),
+                PlotKind::Precision,
+                &format!("Precision: {name}"),
+                &curves(p),
+            )?);
+            written.extend(write_plot(
+                &seq_dir,
+                &format!("{safe}_success"),
+                PlotKind::Success,
+                &format!("Success: {name}"),
+                &curves(s),
+            )?);
+        }
+        Ok(written)
+    }
+}
+
+/// Why the report could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error(transparent)]
+    Plot(#[from] PlotError),
+}
