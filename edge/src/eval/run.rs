@@ -151,8 +151,12 @@ pub fn evaluate(
         on_frame(&name);
         for index in 1..seq.len() {
             let (frame, truth) = seq.load(index)?;
-            for (k, tracker) in running.iter_mut().enumerate() {
-                let Some(t) = tracker else {
+            // Rotate who goes first: the first tracker to touch a fresh frame pays
+            // for bringing it into the cache.
+            let n = running.len();
+            for j in 0..n {
+                let k = (j + index as usize) % n;
+                let Some(t) = &mut running[k] else {
                     records[k].add(None, truth, 0.0);
                     continue;
                 };
