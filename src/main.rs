@@ -1,7 +1,8 @@
 //! `seatrack`: the one binary. Parses the command line, starts logging, and hands
 //! over to the library that owns each subcommand.
 
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
+use seatrack_edge::eval::TrackerEvalArgs;
 
 /// Robot target tracking at sea: the robot's edge tracker, the shore server and the
 /// operators' dashboard, talking over Eclipse Zenoh.
@@ -21,6 +22,25 @@ enum Command {
     Demo(seatrack::demo::DemoArgs),
     /// Run a Zenoh router linking robot sites and the shore (zenoh's router mode)
     Router(seatrack::router::RouterArgs),
+    /// Evaluate trackers on the synthetic suite and OTB folders: plots, table, summary.json
+    Eval(EvalArgs),
+}
+
+/// `seatrack eval [--suite synthetic] [--otb DIR...] [--trackers ...] --out OUTDIR`, or an
+/// explicit `seatrack eval <what> ...` (room for `eval detector`).
+#[derive(Debug, Args)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+struct EvalArgs {
+    #[command(subcommand)]
+    what: Option<EvalWhat>,
+    #[command(flatten)]
+    trackers: Option<TrackerEvalArgs>,
+}
+
+#[derive(Debug, Subcommand)]
+enum EvalWhat {
+    /// Evaluate trackers (what `seatrack eval` does without a subcommand)
+    Trackers(TrackerEvalArgs),
 }
 
 /// Resolves on the first Ctrl-C or SIGTERM.
@@ -40,6 +60,14 @@ fn main() -> anyhow::Result<()> {
         match cli.command {
             Command::Demo(args) => seatrack::demo::run(args).await,
             Command::Router(args) => seatrack::router::run(args, ctrl_c()).await,
+            // CPU-bound and synchronous (OpenCV): runs to completion on this thread.
+            Command::Eval(EvalArgs { what: Some(EvalWhat::Trackers(args)), .. })
+            | Command::Eval(EvalArgs { what: None, trackers: Some(args) }) => {
+                seatrack_edge::eval::cli::run(&args).map(|_| ())
+            }
+            Command::Eval(EvalArgs { what: None, trackers: None }) => {
+                anyhow::bail!("seatrack eval needs --out OUTDIR (see seatrack eval --help)")
+            }
         }
     })
 }

@@ -2,4 +2,6 @@
 //! controller and the publishing service (landing issue by issue).
 
 pub mod config;
+pub mod eval;
 pub mod link;
+pub mod vision;

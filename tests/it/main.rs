@@ -5,4 +5,5 @@ mod journal;
 mod python_client;
 mod routers;
 mod tidy;
+mod tracking;
 mod wire_over_zenoh;
