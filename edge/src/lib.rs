@@ -1,1 +1,2 @@
 //! seatrack on the robot: frame sources, tracking, detection, the MCU link, the controller and the publishing service (landing issue by issue).
+pub mod robot;

@@ -1,0 +1,8 @@
+//! The robot wing of the edge: the STM32 link protocol (`mcu`), its transports, the
+//! Pi side of the link (`link`), the simulated MCU and robot (`sim`), and the
+//! controller that turns the locked track into drive commands (`control`).
+//!
+//! `docs/mcu-protocol.md` is the API boundary with the firmware.
+
+pub mod mcu;
+pub mod transport;
