@@ -5,4 +5,5 @@
 //! `docs/mcu-protocol.md` is the API boundary with the firmware.
 
 pub mod mcu;
+pub mod sim;
 pub mod transport;

@@ -1,0 +1,510 @@
+//! The simulated MCU and robot: what the STM32 firmware does per `docs/mcu-protocol.md`
+//! (watchdog stop, acks and nacks, telemetry at 10 Hz, the float switch) plus simple
+//! kinematics for the land gait and the water jets, in a world with a shoreline.
+//!
+//! [`SimMcu`] is the pure core: bytes and virtual time in, reply bytes and a pose out;
+//! the closed-loop scenario steps it directly. [`spawn`] runs it as a task over any
+//! [`Transport`] (a pty for `seatrack mcu-sim --pty`, an in-process channel for tests)
+//! on tokio's clock, so tests run it on the paused clock.
+//!
+//! World frame: x east, y north, metres; `heading_rad` clockwise from north (the sign
+//! of a positive yaw rate). Water lies north of the shoreline (`y >= shoreline_y_m`).
+
+use std::time::Duration;
+
+use tokio::sync::{mpsc, watch};
+use tokio::task::JoinHandle;
+use tokio::time::Instant;
+use tokio_util::sync::CancellationToken;
+
+use super::mcu::{self, Decoded, Decoder, Drive, Faults, Frame, Message, MessageType, Mode, NackReason, Telemetry};
+use super::transport::Transport;
+
+/// Default watchdog: actuators stop after this long without a valid frame.
+pub const DEFAULT_WATCHDOG: Duration = Duration::from_millis(500);
+/// Telemetry period (10 Hz).
+pub const TELEMETRY_PERIOD: Duration = Duration::from_millis(100);
+/// Kinematics integration step.
+pub const PHYSICS_STEP: Duration = Duration::from_millis(5);
+
+/// What a mode can do at most.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModeLimits {
+    pub max_yaw_rate_dps: f32,
+    pub max_speed_mps: f32,
+    /// First-order actuator lag, seconds (the gait and the jets do not respond at once).
+    pub response_s: f32,
+}
+
+/// The robot's position and heading in the world.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pose {
+    pub x_m: f64,
+    pub y_m: f64,
+    /// Clockwise from north, radians.
+    pub heading_rad: f64,
+}
+
+/// Simulator settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimConfig {
+    pub watchdog: Duration,
+    pub land: ModeLimits,
+    pub water: ModeLimits,
+    /// Water lies north of this line (y >= it).
+    pub shoreline_y_m: f64,
+    pub start: Pose,
+    pub battery_mv: u16,
+    /// Actuator faults present from the start.
+    pub faults: Faults,
+}
+
+/// Land: the walking gait turns quickly but is slow; water: the jets are faster
+/// ahead but turn slowly and respond sluggishly.
+pub const DEFAULT_LAND: ModeLimits = ModeLimits { max_yaw_rate_dps: 60.0, max_speed_mps: 0.3, response_s: 0.1 };
+pub const DEFAULT_WATER: ModeLimits = ModeLimits { max_yaw_rate_dps: 30.0, max_speed_mps: 0.8, response_s: 0.3 };
+
+impl Default for SimConfig {
+    fn default() -> SimConfig {
+        SimConfig {
+            watchdog: DEFAULT_WATCHDOG,
+            land: DEFAULT_LAND,
+            water: DEFAULT_WATER,
+            shoreline_y_m: 4.0,
+            start: Pose { x_m: 0.0, y_m: 0.0, heading_rad: 0.0 },
+            battery_mv: 11_800,
+            faults: Faults::default(),
+        }
+    }
+}
+
+/// Counters of what the simulated MCU received.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SimCounters {
+    pub frames: u64,
+    pub drives: u64,
+    pub heartbeats: u64,
+    pub acks_sent: u64,
+    pub nacks_sent: u64,
+    pub bad_frames: u64,
+}
+
+/// The simulated MCU and robot; time is virtual, since the simulator started.
+#[derive(Debug)]
+pub struct SimMcu {
+    config: SimConfig,
+    decoder: Decoder,
+    seq_out: u16,
+    mode: Mode,
+    drive: Drive,
+    last_valid_at: Duration,
+    watchdog_armed: bool,
+    watchdog_stopped: bool,
+    watchdog_fired_at: Option<Duration>,
+    stop_latched: bool,
+    watchdog_trips: u16,
+    pose: Pose,
+    yaw_rate_dps: f32,
+    speed_mps: f32,
+    now: Duration,
+    counters: SimCounters,
+    faults: Faults,
+}
+
+impl SimMcu {
+    pub fn new(config: SimConfig) -> SimMcu {
+        SimMcu {
+            decoder: Decoder::new(),
+            seq_out: 0,
+            mode: Mode::Idle,
+            drive: Drive::still(config.land.max_yaw_rate_dps, config.land.max_speed_mps),
+            last_valid_at: Duration::ZERO,
+            watchdog_armed: false,
+            watchdog_stopped: false,
+            watchdog_fired_at: None,
+            stop_latched: false,
+            watchdog_trips: 0,
+            pose: config.start,
+            yaw_rate_dps: 0.0,
+            speed_mps: 0.0,
+            now: Duration::ZERO,
+            counters: SimCounters::default(),
+            faults: config.faults,
+            config,
+        }
+    }
+
+    pub fn pose(&self) -> Pose {
+        self.pose
+    }
+
+    /// The float switch.
+    pub fn in_water(&self) -> bool {
+        self.pose.y_m >= self.config.shoreline_y_m
+    }
+
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    pub fn counters(&self) -> SimCounters {
+        self.counters
+    }
+
+    /// The last drive command accepted (latest wins), zeroed by a stop or the watchdog.
+    pub fn drive(&self) -> Drive {
+        self.drive
+    }
+
+    /// When the watchdog last fired, virtual time.
+    pub fn watchdog_fired_at(&self) -> Option<Duration> {
+        self.watchdog_fired_at
+    }
+
+    /// When the last valid frame arrived, virtual time.
+    pub fn last_valid_at(&self) -> Duration {
+        self.last_valid_at
+    }
+
+    /// When the watchdog fires unless a valid frame arrives first (`None` before the
+    /// first frame, or while it is already stopped).
+    pub fn watchdog_deadline(&self) -> Option<Duration> {
+        self.watchdog_armed.then(|| self.last_valid_at + self.config.watchdog)
+    }
+
+    pub fn set_faults(&mut self, faults: Faults) {
+        self.faults = faults;
+    }
+
+    pub fn set_pose(&mut self, pose: Pose) {
+        self.pose = pose;
+    }
+
+    fn limits(&self) -> ModeLimits {
+        match self.mode {
+            Mode::Water => self.config.water,
+            _ => self.config.land,
+        }
+    }
+
+    fn send(&mut self, message: Message, out: &mut Vec<u8>) {
+        mcu::encode(self.seq_out, &message, out);
+        self.seq_out = self.seq_out.wrapping_add(1);
+        match message {
+            Message::Ack { .. } => self.counters.acks_sent += 1,
+            Message::Nack { .. } => self.counters.nacks_sent += 1,
+            _ => {}
+        }
+    }
+
+    /// Feeds received bytes at virtual time `now`; replies are appended to `out`.
+    pub fn receive(&mut self, bytes: &[u8], now: Duration, out: &mut Vec<u8>) {
+        self.advance(now, out);
+        self.decoder.push(bytes);
+        loop {
+            match self.decoder.next_frame() {
+                Decoded::Incomplete => break,
+                Decoded::Bad(error) => {
+                    self.counters.bad_frames += 1;
+                    tracing::debug!(%error, "mcu-sim refused a frame");
+                    if let Some(nack) = error.nack() {
+                        self.send(nack, out);
+                    }
+                }
+                Decoded::Frame(frame) => self.handle(frame, out),
+            }
+        }
+    }
+
+    fn handle(&mut self, frame: Frame, out: &mut Vec<u8>) {
+        self.counters.frames += 1;
+        self.last_valid_at = self.now;
+        self.watchdog_armed = true;
+        let ack = Message::Ack { seq: frame.seq, message_type: frame.message.message_type() as u8 };
+        match frame.message {
+            Message::Heartbeat { .. } => {
+                self.counters.heartbeats += 1;
+                let uptime_ms = self.now.as_millis() as u32;
+                self.send(Message::Heartbeat { uptime_ms }, out);
+            }
+            Message::Drive(drive) => {
+                self.counters.drives += 1;
+                self.drive = drive;
+            }
+            Message::SetMode(mode) => {
+                let blocked = match mode {
+                    Mode::Land => self.faults.0 & Faults::SERVO != 0,
+                    Mode::Water => {
+                        self.faults.0 & (Faults::JET_1 | Faults::JET_2 | Faults::JET_3 | Faults::JET_4) != 0
+                    }
+                    Mode::Idle => false,
+                };
+                if blocked {
+                    let nack = Message::Nack {
+                        seq: frame.seq,
+                        message_type: MessageType::SetMode as u8,
+                        reason: NackReason::Refused,
+                    };
+                    self.send(nack, out);
+                } else {
+                    if mode != self.mode {
+                        tracing::info!(?mode, "mcu-sim mode changed");
+                    }
+                    self.mode = mode;
+                    self.stop_latched = false;
+                    self.watchdog_stopped = false;
+                    self.send(ack, out);
+                }
+            }
+            Message::Stop => {
+                self.stop_actuators();
+                self.stop_latched = true;
+                self.send(ack, out);
+            }
+            // Messages only the MCU sends: refuse them.
+            Message::Ack { .. } | Message::Nack { .. } | Message::Telemetry(_) => {
+                let nack = Message::Nack {
+                    seq: frame.seq,
+                    message_type: frame.message.message_type() as u8,
+                    reason: NackReason::UnknownType,
+                };
+                self.send(nack, out);
+            }
+        }
+    }
+
+    fn stop_actuators(&mut self) {
+        self.drive = Drive::still(self.drive.max_yaw_rate_dps, self.drive.max_speed_mps);
+        self.mode = Mode::Idle;
+        self.yaw_rate_dps = 0.0;
+        self.speed_mps = 0.0;
+    }
+
+    /// Runs the watchdog and the kinematics up to virtual time `now`. When the watchdog
+    /// fires it stops at exactly its deadline and a telemetry frame reporting it is
+    /// appended to `out`.
+    pub fn advance(&mut self, now: Duration, out: &mut Vec<u8>) {
+        while self.now < now {
+            let mut step_end = (self.now + PHYSICS_STEP).min(now);
+            if let Some(deadline) = self.watchdog_deadline() {
+                step_end = step_end.min(deadline.max(self.now));
+            }
+            let dt = (step_end - self.now).as_secs_f32();
+            self.integrate(dt);
+            self.now = step_end;
+            if self.watchdog_deadline().is_some_and(|deadline| self.now >= deadline) {
+                self.watchdog_armed = false;
+                self.watchdog_stopped = true;
+                self.watchdog_trips = self.watchdog_trips.wrapping_add(1);
+                self.watchdog_fired_at = Some(self.now);
+                self.stop_actuators();
+                tracing::info!(at_ms = self.now.as_millis() as u64, "mcu-sim watchdog stopped the actuators");
+                let telemetry = self.telemetry();
+                self.send(Message::Telemetry(telemetry), out);
+            }
+        }
+    }
+
+    fn integrate(&mut self, dt: f32) {
+        if dt <= 0.0 {
+            return;
+        }
+        let limits = self.limits();
+        let (target_yaw, target_speed) = match self.mode {
+            Mode::Idle => (0.0, 0.0),
+            mode => {
+                let max_yaw = self.drive.max_yaw_rate_dps.min(limits.max_yaw_rate_dps);
+                let mut max_speed = self.drive.max_speed_mps.min(limits.max_speed_mps);
+                // The gait barely moves a floating hull, and jets do nothing on land.
+                if (mode == Mode::Water) != self.in_water() {
+                    max_speed *= 0.1;
+                }
+                (self.drive.yaw_rate * max_yaw, self.drive.forward_speed * max_speed)
+            }
+        };
+        let alpha = (dt / limits.response_s.max(1e-3)).min(1.0);
+        self.yaw_rate_dps += (target_yaw - self.yaw_rate_dps) * alpha;
+        self.speed_mps += (target_speed - self.speed_mps) * alpha;
+        let heading = self.pose.heading_rad + f64::from(self.yaw_rate_dps.to_radians() * dt);
+        self.pose.heading_rad = heading.rem_euclid(std::f64::consts::TAU);
+        let distance = f64::from(self.speed_mps * dt);
+        self.pose.x_m += distance * heading.sin();
+        self.pose.y_m += distance * heading.cos();
+    }
+
+    /// What the MCU reports now.
+    pub fn telemetry(&self) -> Telemetry {
+        Telemetry {
+            uptime_ms: self.now.as_millis() as u32,
+            battery_mv: self.config.battery_mv,
+            in_water: self.in_water(),
+            watchdog_stopped: self.watchdog_stopped,
+            stop_latched: self.stop_latched,
+            mode_in_force: self.mode,
+            faults: self.faults,
+            yaw_rate_dps: self.yaw_rate_dps,
+            forward_speed_mps: self.speed_mps,
+            watchdog_trips: self.watchdog_trips,
+            rx_errors: self.decoder.stats().bad_frames as u16,
+        }
+    }
+
+    /// Appends a telemetry frame to `out` (the 10 Hz report).
+    pub fn send_telemetry(&mut self, out: &mut Vec<u8>) {
+        let telemetry = self.telemetry();
+        self.send(Message::Telemetry(telemetry), out);
+    }
+}
+
+// ---------------------------------------------------------------------------
+// The simulator as a task
+
+/// What the simulator task shows the outside (tests, the synthetic camera).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimSnapshot {
+    pub pose: Pose,
+    pub telemetry: Telemetry,
+    pub drive: Drive,
+    pub counters: SimCounters,
+    /// When the watchdog last fired and when the last valid frame before it came, on tokio's clock.
+    pub watchdog_fired_at: Option<Instant>,
+    pub last_valid_frame_at: Option<Instant>,
+    /// A transport is attached and open.
+    pub connected: bool,
+}
+
+enum SimControl {
+    Attach(Box<dyn Transport>),
+    SetFaults(Faults),
+    SetPose(Pose),
+}
+
+/// A running simulator.
+pub struct SimHandle {
+    snapshot: watch::Receiver<SimSnapshot>,
+    control: mpsc::Sender<SimControl>,
+    task: JoinHandle<()>,
+}
+
+impl SimHandle {
+    /// The latest state, updated every physics step.
+    pub fn snapshot(&self) -> SimSnapshot {
+        self.snapshot.borrow().clone()
+    }
+
+    /// A receiver to watch the state (e.g. the robot's pose for a camera).
+    pub fn watch(&self) -> watch::Receiver<SimSnapshot> {
+        self.snapshot.clone()
+    }
+
+    /// Plugs a new transport in (the Pi reconnected), replacing the old one.
+    pub async fn attach(&self, transport: Box<dyn Transport>) {
+        // A closed channel means the task ended (cancelled): nothing to attach to.
+        let _ = self.control.send(SimControl::Attach(transport)).await;
+    }
+
+    pub async fn set_faults(&self, faults: Faults) {
+        let _ = self.control.send(SimControl::SetFaults(faults)).await;
+    }
+
+    pub async fn set_pose(&self, pose: Pose) {
+        let _ = self.control.send(SimControl::SetPose(pose)).await;
+    }
+
+    /// Waits for the task to end (after its cancellation token fired).
+    pub async fn join(self) {
+        let _ = self.task.await;
+    }
+}
+
+/// Runs the simulator over `transport` until `cancel` fires. Telemetry goes out every
+/// 100 ms while a transport is attached; physics and the watchdog run regardless
+/// (the MCU keeps running when the Pi goes away).
+pub fn spawn(transport: Option<Box<dyn Transport>>, config: SimConfig, cancel: CancellationToken) -> SimHandle {
+    let started = Instant::now();
+    let core = SimMcu::new(config);
+    let initial = snapshot_of(&core, started, transport.is_some());
+    let (snapshot_tx, snapshot_rx) = watch::channel(initial);
+    let (control_tx, control_rx) = mpsc::channel(8);
+    let task = tokio::spawn(run(core, transport, started, snapshot_tx, control_rx, cancel));
+    SimHandle { snapshot: snapshot_rx, control: control_tx, task }
+}
+
+fn snapshot_of(core: &SimMcu, started: Instant, connected: bool) -> SimSnapshot {
+    SimSnapshot {
+        pose: core.pose(),
+        telemetry: core.telemetry(),
+        drive: core.drive(),
+        counters: core.counters(),
+        watchdog_fired_at: core.watchdog_fired_at().map(|at| started + at),
+        last_valid_frame_at: (core.counters().frames > 0).then(|| started + core.last_valid_at()),
+        connected,
+    }
+}
+
+async fn recv_or_pending(transport: &mut Option<Box<dyn Transport>>, buf: &mut [u8]) -> Result<usize, super::transport::TransportError> {
+    match transport {
+        Some(t) => t.recv(buf).await,
+        None => std::future::pending().await,
+    }
+}
+
+async fn run(
+    mut core: SimMcu,
+    mut transport: Option<Box<dyn Transport>>,
+    started: Instant,
+    snapshot_tx: watch::Sender<SimSnapshot>,
+    mut control: mpsc::Receiver<SimControl>,
+    cancel: CancellationToken,
+) {
+    let mut physics = tokio::time::interval(PHYSICS_STEP * 2);
+    physics.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut telemetry = tokio::time::interval(TELEMETRY_PERIOD);
+    telemetry.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut buf = [0u8; 256];
+    let mut out = Vec::with_capacity(256);
+    let mut control_open = true;
+    loop {
+        let watchdog = core.watchdog_deadline().map(|d| started + d);
+        tokio::select! {
+            () = cancel.cancelled() => break,
+            received = recv_or_pending(&mut transport, &mut buf) => match received {
+                Ok(n) => core.receive(&buf[..n], started.elapsed(), &mut out),
+                Err(error) => {
+                    tracing::info!(%error, "mcu-sim lost its transport");
+                    transport = None;
+                }
+            },
+            () = async { match watchdog { Some(at) => tokio::time::sleep_until(at).await, None => std::future::pending().await } } => {
+                core.advance(started.elapsed(), &mut out);
+            }
+            _ = physics.tick() => core.advance(started.elapsed(), &mut out),
+            _ = telemetry.tick(), if transport.is_some() => {
+                core.advance(started.elapsed(), &mut out);
+                core.send_telemetry(&mut out);
+            }
+            command = control.recv(), if control_open => match command {
+                Some(SimControl::Attach(t)) => {
+                    tracing::info!(device = t.device(), "mcu-sim transport attached");
+                    transport = Some(t);
+                }
+                Some(SimControl::SetFaults(faults)) => core.set_faults(faults),
+                Some(SimControl::SetPose(pose)) => core.set_pose(pose),
+                None => control_open = false,
+            },
+        }
+        if !out.is_empty() {
+            if let Some(t) = transport.as_mut() {
+                if let Err(error) = t.send(&out).await {
+                    tracing::info!(%error, "mcu-sim lost its transport");
+                    transport = None;
+                }
+            }
+            out.clear();
+        }
+        snapshot_tx.send_replace(snapshot_of(&core, started, transport.is_some()));
+    }
+}
+
+#[cfg(test)]
+mod tests;
