@@ -5,6 +5,7 @@
 //! `docs/mcu-protocol.md` is the API boundary with the firmware.
 
 pub mod control;
+pub mod link;
 pub mod mcu;
 pub mod sim;
 pub mod transport;
