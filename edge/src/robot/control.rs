@@ -71,10 +71,12 @@ pub const DEFAULT_STANDOFF_M: f32 = 3.0;
 impl Default for ControlConfig {
     fn default() -> ControlConfig {
         ControlConfig {
-            kp: 3.0,
-            ki: 0.4,
+            // Tuned on the closed-loop scenario (`closed_loop`): kp 3 / ki 0.4 centred
+            // 91.6 % of frames, kp 4 / ki 2 99.7 %.
+            kp: 4.0,
+            ki: 2.0,
             kd: 0.15,
-            integral_limit: 0.3,
+            integral_limit: 0.5,
             deadband: 0.01,
             yaw_slew_per_s: 6.0,
             forward_slew_per_s: 1.0,
