@@ -10,3 +10,7 @@ pub mod link;
 pub mod mcu;
 pub mod sim;
 pub mod transport;
+
+/// The shutdown token the link and the simulator take (re-exported so callers need
+/// no direct tokio-util dependency).
+pub use tokio_util::sync::CancellationToken;
