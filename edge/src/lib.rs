@@ -4,4 +4,5 @@
 pub mod config;
 pub mod eval;
 pub mod link;
+pub mod robot;
 pub mod vision;

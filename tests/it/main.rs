@@ -2,6 +2,7 @@
 
 mod edge_link;
 mod journal;
+mod mcu_pty;
 mod python_client;
 mod routers;
 mod tidy;
