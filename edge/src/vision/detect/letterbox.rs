@@ -1,0 +1,202 @@
+//! Letterbox resize and normalisation from a BGR `Mat` straight into the model's
+//! NCHW float input: one resize into a reused buffer, then one pass that swaps to RGB,
+//! scales to 0..1 and writes the three planes. No per-frame allocation.
+
+use opencv::core::{Mat, Size, Vec3b, CV_8UC3};
+use opencv::imgproc;
+use opencv::prelude::*;
+use seatrack_common::wire::BoxPx;
+
+/// Grey (114/255) fills the letterbox bars, as the YOLO exports expect.
+pub const PAD_VALUE: f32 = 114.0 / 255.0;
+
+/// How an image was fitted into the model input: scaled by `scale` (aspect kept) and
+/// centred with `pad_x`/`pad_y` pixels of bars, all in input pixels.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Letterbox {
+    pub image_w: u32,
+    pub image_h: u32,
+    pub input_w: u32,
+    pub input_h: u32,
+    pub scale: f32,
+    pub resized_w: u32,
+    pub resized_h: u32,
+    pub pad_x: u32,
+    pub pad_y: u32,
+}
+
+impl Letterbox {
+    /// The fit of an `image_w` x `image_h` image into an `input_w` x `input_h` input.
+    pub fn new(image_w: u32, image_h: u32, input_w: u32, input_h: u32) -> Letterbox {
+        let scale = (input_w as f32 / image_w.max(1) as f32).min(input_h as f32 / image_h.max(1) as f32);
+        let resized_w = ((image_w as f32 * scale).round() as u32).clamp(1, input_w);
+        let resized_h = ((image_h as f32 * scale).round() as u32).clamp(1, input_h);
+        Letterbox {
+            image_w,
+            image_h,
+            input_w,
+            input_h,
+            scale,
+            resized_w,
+            resized_h,
+            pad_x: (input_w - resized_w) / 2,
+            pad_y: (input_h - resized_h) / 2,
+        }
+    }
+
+    /// A box in input pixels mapped to image pixels, clipped to the image.
+    pub fn to_image(&self, b: &BoxPx) -> BoxPx {
+        let sx = self.resized_w as f32 / self.image_w.max(1) as f32;
+        let sy = self.resized_h as f32 / self.image_h.max(1) as f32;
+        let x0 = ((b.x - self.pad_x as f32) / sx).clamp(0.0, self.image_w as f32);
+        let y0 = ((b.y - self.pad_y as f32) / sy).clamp(0.0, self.image_h as f32);
+        let x1 = ((b.x + b.width - self.pad_x as f32) / sx).clamp(0.0, self.image_w as f32);
+        let y1 = ((b.y + b.height - self.pad_y as f32) / sy).clamp(0.0, self.image_h as f32);
+        BoxPx { x: x0, y: y0, width: x1 - x0, height: y1 - y0 }
+    }
+
+    /// A box in image pixels mapped to input pixels (for labels and tests).
+    pub fn to_input(&self, b: &BoxPx) -> BoxPx {
+        let sx = self.resized_w as f32 / self.image_w.max(1) as f32;
+        let sy = self.resized_h as f32 / self.image_h.max(1) as f32;
+        BoxPx {
+            x: b.x * sx + self.pad_x as f32,
+            y: b.y * sy + self.pad_y as f32,
+            width: b.width * sx,
+            height: b.height * sy,
+        }
+    }
+}
+
+/// Why an image could not be prepared for the model.
+#[derive(Debug, thiserror::Error)]
+pub enum PrepareError {
+    #[error("image is empty")]
+    Empty,
+    #[error("image has OpenCV type {found}, the detector reads 8-bit BGR (CV_8UC3 = {CV_8UC3})")]
+    WrongType { found: i32 },
+    #[error("input buffer holds {found} values, the model needs {needed}")]
+    BufferSize { found: usize, needed: usize },
+    #[error("opencv: {0}")]
+    OpenCv(#[from] opencv::Error),
+}
+
+/// Reusable letterboxing state: the resize buffer and the geometry last drawn, so the
+/// bars are only painted when the image size changes.
+#[derive(Default)]
+pub struct Preprocessor {
+    resized: Mat,
+    last: Option<Letterbox>,
+}
+
+impl Preprocessor {
+    pub fn new() -> Preprocessor {
+        Preprocessor::default()
+    }
+
+    /// Letterboxes the BGR `image` into `input` (NCHW, RGB, 0..1, `input_w` x
+    /// `input_h`), returning the geometry for mapping boxes back.
+    pub fn prepare(&mut self, image: &Mat, input_w: u32, input_h: u32, input: &mut [f32]) -> Result<Letterbox, PrepareError> {
+        let needed = 3 * input_w as usize * input_h as usize;
+        if input.len() != needed {
+            return Err(PrepareError::BufferSize { found: input.len(), needed });
+        }
+        if image.empty() || image.cols() <= 0 || image.rows() <= 0 {
+            return Err(PrepareError::Empty);
+        }
+        if image.typ() != CV_8UC3 {
+            return Err(PrepareError::WrongType { found: image.typ() });
+        }
+        let geometry = Letterbox::new(image.cols() as u32, image.rows() as u32, input_w, input_h);
+        if self.last != Some(geometry) {
+            input.fill(PAD_VALUE);
+            self.last = Some(geometry);
+        }
+        let source: &Mat = if geometry.resized_w == geometry.image_w && geometry.resized_h == geometry.image_h {
+            image
+        } else {
+            // INTER_AREA: averages when shrinking, which keeps small targets visible.
+            imgproc::resize(
+                image,
+                &mut self.resized,
+                Size::new(geometry.resized_w as i32, geometry.resized_h as i32),
+                0.0,
+                0.0,
+                imgproc::INTER_AREA,
+            )?;
+            &self.resized
+        };
+        let plane = input_w as usize * input_h as usize;
+        let (r_plane, rest) = input.split_at_mut(plane);
+        let (g_plane, b_plane) = rest.split_at_mut(plane);
+        const INV: f32 = 1.0 / 255.0;
+        for y in 0..geometry.resized_h as usize {
+            let row: &[Vec3b] = source.at_row::<Vec3b>(y as i32)?;
+            let start = (y + geometry.pad_y as usize) * input_w as usize + geometry.pad_x as usize;
+            let end = start + geometry.resized_w as usize;
+            let (r, g, b) = (&mut r_plane[start..end], &mut g_plane[start..end], &mut b_plane[start..end]);
+            for (i, px) in row.iter().take(geometry.resized_w as usize).enumerate() {
+                b[i] = px[0] as f32 * INV;
+                g[i] = px[1] as f32 * INV;
+                r[i] = px[2] as f32 * INV;
+            }
+        }
+        Ok(geometry)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use opencv::core::{Scalar, CV_8UC1};
+
+    use super::*;
+
+    #[test]
+    fn geometry_of_a_wide_image() {
+        let g = Letterbox::new(640, 480, 160, 160);
+        assert_eq!((g.resized_w, g.resized_h, g.pad_x, g.pad_y), (160, 120, 0, 20));
+        let b = BoxPx { x: 100.0, y: 200.0, width: 40.0, height: 20.0 };
+        let back = g.to_image(&g.to_input(&b));
+        assert!((back.x - b.x).abs() < 1e-3 && (back.y - b.y).abs() < 1e-3);
+        assert!((back.width - b.width).abs() < 1e-3 && (back.height - b.height).abs() < 1e-3);
+        // A box hanging over the bars is clipped to the image.
+        let clipped = g.to_image(&BoxPx { x: -10.0, y: 0.0, width: 20.0, height: 30.0 });
+        assert_eq!((clipped.x, clipped.y), (0.0, 0.0));
+        assert!((clipped.width - 40.0).abs() < 1e-3 && (clipped.height - 40.0).abs() < 1e-3);
+    }
+
+    #[test]
+    fn fills_planes_in_rgb_with_grey_bars() {
+        // A 4x2 image, left half pure blue (BGR 255,0,0), right half red.
+        let mut image = Mat::new_rows_cols_with_default(2, 4, CV_8UC3, Scalar::all(0.0)).unwrap();
+        for y in 0..2 {
+            for x in 0..4 {
+                let px = image.at_2d_mut::<Vec3b>(y, x).unwrap();
+                *px = if x < 2 { Vec3b::from([255, 0, 0]) } else { Vec3b::from([0, 0, 255]) };
+            }
+        }
+        let (w, h) = (4u32, 4u32);
+        let mut input = vec![0.0; 3 * 16];
+        let g = Preprocessor::new().prepare(&image, w, h, &mut input).unwrap();
+        assert_eq!((g.pad_x, g.pad_y, g.resized_w, g.resized_h), (0, 1, 4, 2));
+        let at = |c: usize, y: usize, x: usize| input[c * 16 + y * 4 + x];
+        assert_eq!(at(0, 0, 0), PAD_VALUE); // bar row
+        assert_eq!(at(2, 1, 0), 1.0); // blue plane, left pixel
+        assert_eq!(at(0, 1, 0), 0.0);
+        assert_eq!(at(0, 2, 3), 1.0); // red plane, right pixel
+        assert_eq!(at(1, 2, 3), 0.0);
+        assert_eq!(at(1, 3, 2), PAD_VALUE); // bar row below
+    }
+
+    #[test]
+    fn refuses_bad_images() {
+        let mut input = vec![0.0; 3 * 16];
+        let mut pre = Preprocessor::new();
+        assert!(matches!(pre.prepare(&Mat::default(), 4, 4, &mut input), Err(PrepareError::Empty)));
+        let grey = Mat::new_rows_cols_with_default(4, 4, CV_8UC1, Scalar::all(0.0)).unwrap();
+        let err = pre.prepare(&grey, 4, 4, &mut input).unwrap_err();
+        assert!(matches!(err, PrepareError::WrongType { .. }), "{err}");
+        let ok = Mat::new_rows_cols_with_default(4, 4, CV_8UC3, Scalar::all(0.0)).unwrap();
+        assert!(matches!(pre.prepare(&ok, 8, 8, &mut input), Err(PrepareError::BufferSize { .. })));
+    }
+}
