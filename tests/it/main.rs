@@ -1,4 +1,5 @@
 //! seatrack's integration tests, one binary: edge, shore and Zenoh in one process.
 
+mod detector;
 mod tidy;
 mod wire_over_zenoh;
