@@ -19,6 +19,10 @@ struct Cli {
 enum Command {
     /// Run a whole seatrack system in one process on loopback and show what flows
     Demo(seatrack::demo::DemoArgs),
+    /// Render a labelled synthetic dataset (letterboxed PNGs + YOLO labels) for the detector
+    Dataset(seatrack_edge::vision::dataset::DatasetArgs),
+    /// Score the detector (AP@0.5 per class, mAP, precision/recall, ms) on a held-out synthetic set
+    EvalDetector(seatrack_edge::vision::detect::eval::EvalDetectorArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -28,6 +32,10 @@ fn main() -> anyhow::Result<()> {
     runtime.block_on(async {
         match cli.command {
             Command::Demo(args) => seatrack::demo::run(args).await,
+            Command::Dataset(args) => seatrack_edge::vision::dataset::run(&args).map(|_| ()).map_err(Into::into),
+            Command::EvalDetector(args) => {
+                seatrack_edge::vision::detect::eval::run(&args).map(|_| ()).map_err(Into::into)
+            }
         }
     })
 }

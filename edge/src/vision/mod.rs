@@ -11,4 +11,5 @@ pub use frame::{Frame, FrameError};
 pub use geometry::BBox;
 
 pub mod candidates;
+pub mod dataset;
 pub mod detect;

@@ -81,6 +81,45 @@ pub enum PrepareError {
     OpenCv(#[from] opencv::Error),
 }
 
+/// The letterboxed BGR image itself (resized as [`Preprocessor::prepare`] does, bars
+/// of grey 114): what a dataset stores, so training sees exactly what the detector is fed.
+pub fn letterbox_bgr(image: &Mat, input_w: u32, input_h: u32) -> Result<(Mat, Letterbox), PrepareError> {
+    if image.empty() || image.cols() <= 0 || image.rows() <= 0 {
+        return Err(PrepareError::Empty);
+    }
+    if image.typ() != CV_8UC3 {
+        return Err(PrepareError::WrongType { found: image.typ() });
+    }
+    let g = Letterbox::new(image.cols() as u32, image.rows() as u32, input_w, input_h);
+    let mut resized = Mat::default();
+    let source = if g.resized_w == g.image_w && g.resized_h == g.image_h {
+        image.try_clone()?
+    } else {
+        imgproc::resize(
+            image,
+            &mut resized,
+            Size::new(g.resized_w as i32, g.resized_h as i32),
+            0.0,
+            0.0,
+            imgproc::INTER_AREA,
+        )?;
+        resized
+    };
+    let mut out = Mat::default();
+    let (right, bottom) = (input_w - g.resized_w - g.pad_x, input_h - g.resized_h - g.pad_y);
+    opencv::core::copy_make_border(
+        &source,
+        &mut out,
+        g.pad_y as i32,
+        bottom as i32,
+        g.pad_x as i32,
+        right as i32,
+        opencv::core::BORDER_CONSTANT,
+        opencv::core::Scalar::all(114.0),
+    )?;
+    Ok((out, g))
+}
+
 /// Reusable letterboxing state: the resize buffer and the geometry last drawn, so the
 /// bars are only painted when the image size changes.
 #[derive(Default)]
@@ -186,6 +225,24 @@ mod tests {
         assert_eq!(at(0, 2, 3), 1.0); // red plane, right pixel
         assert_eq!(at(1, 2, 3), 0.0);
         assert_eq!(at(1, 3, 2), PAD_VALUE); // bar row below
+    }
+
+    #[test]
+    fn letterboxed_image_is_what_the_model_is_fed() {
+        let mut image = Mat::new_rows_cols_with_default(30, 40, CV_8UC3, Scalar::all(0.0)).unwrap();
+        for y in 0..30 {
+            for x in 0..40 {
+                *image.at_2d_mut::<Vec3b>(y, x).unwrap() = Vec3b::from([(x * 6) as u8, (y * 8) as u8, 77]);
+            }
+        }
+        let (boxed, g) = letterbox_bgr(&image, 20, 20).unwrap();
+        assert_eq!((boxed.cols(), boxed.rows(), g.pad_y), (20, 20, 2));
+        let mut direct = vec![0.0; 3 * 400];
+        Preprocessor::new().prepare(&image, 20, 20, &mut direct).unwrap();
+        let mut from_boxed = vec![0.0; 3 * 400];
+        Preprocessor::new().prepare(&boxed, 20, 20, &mut from_boxed).unwrap();
+        let worst = direct.iter().zip(&from_boxed).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-6, "letterboxed image differs from the model input by {worst}");
     }
 
     #[test]

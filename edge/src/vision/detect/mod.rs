@@ -6,6 +6,7 @@
 //! Frames in, detections out: no I/O beyond loading the model and its class names.
 
 pub mod decode;
+pub mod eval;
 pub mod letterbox;
 pub mod nms;
 pub mod runtime;
@@ -19,7 +20,7 @@ use ort::value::TensorRef;
 use seatrack_common::wire::BoxPx;
 
 pub use decode::{LayoutMismatch, OutputLayout};
-pub use letterbox::{Letterbox, PrepareError, Preprocessor};
+pub use letterbox::{Letterbox, PrepareError, Preprocessor, letterbox_bgr};
 pub use nms::{iou, nms_class_aware};
 pub use runtime::RuntimeError;
 
