@@ -78,11 +78,16 @@ pub struct DetectorReport {
     pub confidence: f32,
     pub images: u64,
     pub seed: u64,
-    /// Medians over the images, milliseconds.
+    /// Medians over the images, milliseconds of wall-clock time (inflated when other
+    /// processes compete for the cores).
     pub ms_per_image: f64,
     pub preprocess_ms: f64,
     pub inference_ms: f64,
     pub postprocess_ms: f64,
+    /// Median CPU time of the calling thread per `detect` (pre + inference + post),
+    /// milliseconds: the cost on one core whatever the machine's load (Linux
+    /// `/proc/thread-self/schedstat`; `None` elsewhere).
+    pub cpu_ms_per_image: Option<f64>,
     pub input: (u32, u32),
     pub model: PathBuf,
 }
@@ -111,6 +116,7 @@ impl DetectorReport {
             "preprocess_ms": round4(self.preprocess_ms),
             "inference_ms": round4(self.inference_ms),
             "postprocess_ms": round4(self.postprocess_ms),
+            "cpu_ms_per_image": self.cpu_ms_per_image.map(round4),
             "images": self.images,
             "seed": self.seed,
             "input": [self.input.0, self.input.1],
@@ -118,6 +124,14 @@ impl DetectorReport {
             "intra_op_threads": 1,
         })
     }
+}
+
+/// CPU time the calling thread has run, nanoseconds (Linux), for costs that do not
+/// depend on how busy the machine is. ONNX Runtime with one intra-op thread runs the
+/// model on the calling thread, so this covers inference too.
+pub fn thread_cpu_ns() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    text.split_whitespace().next()?.parse().ok()
 }
 
 fn round4(v: f64) -> f64 {
@@ -218,9 +232,14 @@ pub fn evaluate(args: &EvalDetectorArgs, mut progress: impl FnMut(u64)) -> Resul
     let mut scored = Vec::new();
     let mut ground_truth = vec![0usize; names.len()];
     let (mut pre, mut inf, mut post, mut total) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut cpu = Vec::new();
     for index in 0..args.count {
         let sample = dataset::sample(args.seed, index)?;
+        let cpu_before = thread_cpu_ns();
         let detections = detector.detect(&sample.image)?;
+        if let (Some(a), Some(b)) = (cpu_before, thread_cpu_ns()) {
+            cpu.push(b.saturating_sub(a) as f64 / 1e6);
+        }
         let t = detector.last_timings();
         let ms = |us: u32| f64::from(us) / 1000.0;
         pre.push(ms(t.preprocess_us));
@@ -263,6 +282,7 @@ pub fn evaluate(args: &EvalDetectorArgs, mut progress: impl FnMut(u64)) -> Resul
         preprocess_ms: median(&mut pre),
         inference_ms: median(&mut inf),
         postprocess_ms: median(&mut post),
+        cpu_ms_per_image: if cpu.is_empty() { None } else { Some(median(&mut cpu)) },
         input: detector.input_size(),
         model: args.model.clone(),
     })
@@ -292,8 +312,11 @@ pub fn run(args: &EvalDetectorArgs) -> Result<DetectorReport, EvalError> {
         "| **all** | **{:.3}** (mAP) | {:.3} | {:.3} | |",
         report.map50, report.precision, report.recall
     );
+    if let Some(cpu) = report.cpu_ms_per_image {
+        println!("median CPU time per image on the calling thread: {cpu:.2} ms");
+    }
     println!(
-        "{} held-out images (seed {}), input {}x{}, threshold {}: median {:.2} ms/image = pre {:.2} + inference {:.2} + post {:.2} (one thread); wrote {}",
+        "{} held-out images (seed {}), input {}x{}, threshold {}: median {:.2} ms/image = pre {:.2} + inference {:.2} + post {:.2} (wall clock, one thread); wrote {}",
         report.images,
         report.seed,
         report.input.0,
@@ -316,6 +339,18 @@ mod tests {
 
     fn b(x: f32) -> BoxPx {
         BoxPx { x, y: 0.0, width: 10.0, height: 10.0 }
+    }
+
+    #[test]
+    #[cfg(target_os = "linux")]
+    fn thread_cpu_time_advances_with_work() {
+        let before = thread_cpu_ns().expect("linux exposes /proc/thread-self/schedstat");
+        let mut x = 0u64;
+        for i in 0..5_000_000u64 {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(i);
+        }
+        std::hint::black_box(x);
+        assert!(thread_cpu_ns().expect("readable twice") > before);
     }
 
     #[test]
