@@ -26,6 +26,8 @@ enum Command {
     Eval(EvalArgs),
     /// Simulate the robot's STM32 (docs/mcu-protocol.md) on a pty, or run the closed loop
     McuSim(McuSimArgs),
+    /// Render a labelled synthetic dataset (letterboxed PNGs + YOLO labels) for the detector
+    Dataset(seatrack_edge::vision::dataset::DatasetArgs),
 }
 
 /// `seatrack eval [--suite synthetic] [--otb DIR...] [--trackers ...] --out OUTDIR`, or an
@@ -43,6 +45,8 @@ struct EvalArgs {
 enum EvalWhat {
     /// Evaluate trackers (what `seatrack eval` does without a subcommand)
     Trackers(TrackerEvalArgs),
+    /// Score the detector (AP@0.5 per class, mAP, precision/recall, ms) on a held-out synthetic set
+    Detector(seatrack_edge::vision::detect::eval::EvalDetectorArgs),
 }
 
 /// Resolves on the first Ctrl-C or SIGTERM.
@@ -89,6 +93,10 @@ fn main() -> anyhow::Result<()> {
                 anyhow::bail!("seatrack eval needs --out OUTDIR (see seatrack eval --help)")
             }
             Command::McuSim(args) => mcu_sim(args).await,
+            Command::Eval(EvalArgs { what: Some(EvalWhat::Detector(args)), .. }) => {
+                seatrack_edge::vision::detect::eval::run(&args).map(|_| ()).map_err(Into::into)
+            }
+            Command::Dataset(args) => seatrack_edge::vision::dataset::run(&args).map(|_| ()).map_err(Into::into),
         }
     })
 }

@@ -1,5 +1,7 @@
 //! seatrack's integration tests, one binary: edge, shore and Zenoh in one process.
 
+mod detector;
+mod detector_model;
 mod edge_link;
 mod journal;
 mod mcu_pty;

@@ -11,3 +11,7 @@ pub mod tracking;
 
 pub use frame::{Frame, FrameError};
 pub use geometry::BBox;
+
+pub mod candidates;
+pub mod dataset;
+pub mod detect;
