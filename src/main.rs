@@ -19,6 +19,8 @@ struct Cli {
 enum Command {
     /// Run a whole seatrack system in one process on loopback and show what flows
     Demo(seatrack::demo::DemoArgs),
+    /// Run the shore station: fleet ingest, fleet log, REST + websocket API, dashboard
+    Shore(seatrack_shore::cli::ShoreArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -28,6 +30,7 @@ fn main() -> anyhow::Result<()> {
     runtime.block_on(async {
         match cli.command {
             Command::Demo(args) => seatrack::demo::run(args).await,
+            Command::Shore(args) => seatrack_shore::cli::main(args).await,
         }
     })
 }

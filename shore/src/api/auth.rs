@@ -1,0 +1,170 @@
+//! Login, logout, the current user, account management, and the extractor that
+//! turns a bearer token or the session cookie into a [`User`].
+
+use axum::extract::{FromRequestParts, State};
+use axum::http::request::Parts;
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::error::{ApiError, ApiJson, ErrorBody};
+use super::AppState;
+use crate::auth::{self, Role, SESSION_COOKIE, User};
+
+/// The caller, authenticated by `Authorization: Bearer <token>` or the session cookie.
+pub struct AuthUser(pub User);
+
+/// The session token a request carries, if any.
+pub fn request_token(headers: &HeaderMap) -> Option<String> {
+    if let Some(value) = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok())
+        && let Some(token) = value.strip_prefix("Bearer ")
+    {
+        return Some(token.trim().to_owned());
+    }
+    headers
+        .get_all(header::COOKIE)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|cookies| cookies.split(';'))
+        .filter_map(|cookie| cookie.trim().split_once('='))
+        .find(|(name, _)| *name == SESSION_COOKIE)
+        .map(|(_, value)| value.to_owned())
+}
+
+impl FromRequestParts<AppState> for AuthUser {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, Self::Rejection> {
+        let token = request_token(&parts.headers).ok_or(ApiError::Unauthorized)?;
+        match auth::authenticate(&state.ingest.store, &token).await? {
+            Some(user) => Ok(AuthUser(user)),
+            None => Err(ApiError::Unauthorized),
+        }
+    }
+}
+
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LoginRequest {
+    pub username: String,
+    pub password: String,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct LoginResponse {
+    /// Bearer token for scripts (the browser gets the same as an HttpOnly cookie).
+    pub token: String,
+    pub username: String,
+    /// `viewer`, `operator` or `admin`.
+    pub role: String,
+    pub expires_at_us: i64,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct UserView {
+    pub username: String,
+    /// `viewer`, `operator` or `admin`.
+    pub role: String,
+    /// Whether this user may send commands.
+    pub can_command: bool,
+}
+
+impl From<&User> for UserView {
+    fn from(user: &User) -> Self {
+        UserView { username: user.username.clone(), role: user.role.to_string(), can_command: user.role.can_command() }
+    }
+}
+
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NewUser {
+    pub username: String,
+    /// At least 8 characters.
+    pub password: String,
+    /// `viewer`, `operator` or `admin`.
+    pub role: String,
+}
+
+/// Log in: returns a bearer token and sets the session cookie.
+#[utoipa::path(post, path = "/api/v1/auth/login", tag = "auth", request_body = LoginRequest,
+    responses((status = 200, body = LoginResponse), (status = 400, body = ErrorBody), (status = 401, body = ErrorBody)))]
+pub async fn login(State(state): State<AppState>, ApiJson(request): ApiJson<LoginRequest>) -> Result<Response, ApiError> {
+    let login = auth::login(&state.ingest.store, &request.username, &request.password, state.options.session_ttl)
+        .await?
+        .ok_or(ApiError::Unauthorized)?;
+    tracing::info!(username = %login.user.username, role = %login.user.role, "login");
+    let max_age = state.options.session_ttl.as_secs();
+    let secure = if state.options.secure_cookie { "; Secure" } else { "" };
+    let cookie = format!("{SESSION_COOKIE}={}; Path=/; HttpOnly; SameSite=Strict; Max-Age={max_age}{secure}", login.token);
+    let body = LoginResponse {
+        token: login.token,
+        username: login.user.username,
+        role: login.user.role.to_string(),
+        expires_at_us: login.expires_at_us,
+    };
+    let mut response = axum::Json(body).into_response();
+    let cookie = HeaderValue::from_str(&cookie).map_err(|e| ApiError::Internal(e.to_string()))?;
+    response.headers_mut().insert(header::SET_COOKIE, cookie);
+    Ok(response)
+}
+
+/// Log out: ends the session and clears the cookie.
+#[utoipa::path(post, path = "/api/v1/auth/logout", tag = "auth",
+    responses((status = 204), (status = 401, body = ErrorBody)), security(("bearer" = []), ("cookie" = [])))]
+pub async fn logout(State(state): State<AppState>, headers: HeaderMap, AuthUser(_user): AuthUser) -> Result<Response, ApiError> {
+    if let Some(token) = request_token(&headers) {
+        auth::logout(&state.ingest.store, &token).await?;
+    }
+    let clear = HeaderValue::from_static("seatrack_session=; Path=/; HttpOnly; SameSite=Strict; Max-Age=0");
+    Ok((StatusCode::NO_CONTENT, [(header::SET_COOKIE, clear)]).into_response())
+}
+
+/// The logged-in user.
+#[utoipa::path(get, path = "/api/v1/auth/me", tag = "auth",
+    responses((status = 200, body = UserView), (status = 401, body = ErrorBody)), security(("bearer" = []), ("cookie" = [])))]
+pub async fn me(AuthUser(user): AuthUser) -> axum::Json<UserView> {
+    axum::Json(UserView::from(&user))
+}
+
+/// Every account (admins only).
+#[utoipa::path(get, path = "/api/v1/users", tag = "auth",
+    responses((status = 200, body = [UserView]), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])))]
+pub async fn list_users(State(state): State<AppState>, AuthUser(user): AuthUser) -> Result<axum::Json<Vec<UserView>>, ApiError> {
+    require_admin(&user)?;
+    let users = state.ingest.store.users().await?;
+    let views = users
+        .into_iter()
+        .filter_map(|row| {
+            let role: Role = row.role.parse().ok()?;
+            Some(UserView::from(&User { username: row.username, role }))
+        })
+        .collect();
+    Ok(axum::Json(views))
+}
+
+/// Create an account (admins only).
+#[utoipa::path(post, path = "/api/v1/users", tag = "auth", request_body = NewUser,
+    responses((status = 201, body = UserView), (status = 400, body = ErrorBody), (status = 401, body = ErrorBody),
+        (status = 403, body = ErrorBody), (status = 409, body = ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])))]
+pub async fn create_user(
+    State(state): State<AppState>,
+    AuthUser(user): AuthUser,
+    ApiJson(new_user): ApiJson<NewUser>,
+) -> Result<(StatusCode, axum::Json<UserView>), ApiError> {
+    require_admin(&user)?;
+    let role: Role = new_user.role.parse()?;
+    let created = auth::add_user(&state.ingest.store, &new_user.username, &new_user.password, role).await?;
+    tracing::info!(by = %user.username, username = %created.username, role = %created.role, "user created");
+    Ok((StatusCode::CREATED, axum::Json(UserView::from(&created))))
+}
+
+fn require_admin(user: &User) -> Result<(), ApiError> {
+    if user.role == Role::Admin {
+        Ok(())
+    } else {
+        Err(ApiError::Forbidden(format!("{} ({}) is not an admin", user.username, user.role)))
+    }
+}

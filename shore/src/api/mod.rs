@@ -1,0 +1,156 @@
+//! The shore's HTTP API (an **API boundary**, documented in `docs/shore.md`): REST
+//! under `/api/v1`, the websocket at `/api/v1/ws`, `/healthz`, `/metrics`, the
+//! generated OpenAPI document at `/api/v1/openapi.json`, and the dashboard's static
+//! files from `web/` for every other path.
+//!
+//! `app(state)` builds the whole router, so tests drive it with
+//! `tower::ServiceExt::oneshot` and no socket. Every route is declared through
+//! utoipa-axum's `routes!`, so a route cannot exist without its OpenAPI entry.
+//! **Invariant:** every error leaves through [`ApiError`] as a JSON body
+//! `{"error": {"code", "message"}}`; bad JSON, query strings and paths included.
+
+pub mod auth;
+pub mod commands;
+pub mod error;
+pub mod logs;
+pub mod ops;
+pub mod robots;
+pub mod ws;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::Router;
+use axum::http::{HeaderValue, Method, header};
+use tokio_util::sync::CancellationToken;
+use tower_http::cors::CorsLayer;
+use tower_http::services::ServeDir;
+use utoipa::OpenApi;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+pub use error::ApiError;
+
+use crate::ingest::Ingest;
+
+/// Options of the HTTP side.
+#[derive(Debug, Clone)]
+pub struct ApiOptions {
+    /// The dashboard's static files; `None` serves none.
+    pub web_dir: Option<PathBuf>,
+    /// Origins allowed cross-origin requests; empty (the default) sends no CORS
+    /// headers at all, so browsers refuse cross-origin use.
+    pub cors_origins: Vec<String>,
+    pub session_ttl: Duration,
+    /// Mark the session cookie `Secure` (set when served behind TLS).
+    pub secure_cookie: bool,
+}
+
+impl Default for ApiOptions {
+    fn default() -> Self {
+        ApiOptions {
+            web_dir: None,
+            cors_origins: Vec::new(),
+            session_ttl: crate::auth::DEFAULT_SESSION_TTL,
+            secure_cookie: false,
+        }
+    }
+}
+
+/// What every handler gets.
+#[derive(Clone)]
+pub struct AppState {
+    pub ingest: Arc<Ingest>,
+    pub options: Arc<ApiOptions>,
+    /// Cancelled at shutdown: ends websocket sessions and MJPEG streams.
+    pub shutdown: CancellationToken,
+}
+
+#[derive(OpenApi)]
+#[openapi(
+    info(title = "seatrack shore API", version = "1", description = "Fleet state, track history, operator commands and live streams of the seatrack shore station. See docs/shore.md."),
+    components(schemas(error::ErrorBody, error::ErrorDetail)),
+    modifiers(&SecurityAddon),
+    tags(
+        (name = "auth", description = "Login, sessions and accounts"),
+        (name = "robots", description = "Fleet state, history and frames"),
+        (name = "commands", description = "Operator commands and their audit log"),
+        (name = "events", description = "Fleet events"),
+        (name = "live", description = "Websocket and MJPEG streams"),
+        (name = "ops", description = "Health, metrics, this document"),
+    )
+)]
+struct ApiDoc;
+
+struct SecurityAddon;
+
+impl utoipa::Modify for SecurityAddon {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme("bearer", SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()));
+        components.add_security_scheme(
+            "cookie",
+            SecurityScheme::ApiKey(ApiKey::Cookie(ApiKeyValue::new(crate::auth::SESSION_COOKIE))),
+        );
+    }
+}
+
+/// The router and its OpenAPI document, before the document route is added.
+pub fn router_and_openapi() -> (Router<AppState>, utoipa::openapi::OpenApi) {
+    OpenApiRouter::with_openapi(ApiDoc::openapi())
+        .routes(routes!(ops::healthz))
+        .routes(routes!(ops::metrics))
+        .routes(routes!(ops::openapi_document))
+        .routes(routes!(auth::login))
+        .routes(routes!(auth::logout))
+        .routes(routes!(auth::me))
+        .routes(routes!(auth::list_users, auth::create_user))
+        .routes(routes!(robots::list_robots))
+        .routes(routes!(robots::get_robot))
+        .routes(routes!(robots::missions))
+        .routes(routes!(robots::tracks))
+        .routes(routes!(robots::export_tracks))
+        .routes(routes!(robots::latest_frame))
+        .routes(routes!(robots::mjpeg))
+        .routes(routes!(robots::recorded_frames))
+        .routes(routes!(robots::recorded_frame))
+        .routes(routes!(commands::send_command))
+        .routes(routes!(logs::audit_log))
+        .routes(routes!(logs::events))
+        .routes(routes!(ws::websocket))
+        .split_for_parts()
+}
+
+/// The OpenAPI document of [`app`].
+pub fn openapi() -> utoipa::openapi::OpenApi {
+    router_and_openapi().1
+}
+
+/// The whole HTTP application.
+pub fn app(state: AppState) -> Router {
+    let (router, _) = router_and_openapi();
+    let mut router = router.route("/api/{*rest}", axum::routing::any(api_not_found));
+    if let Some(web_dir) = &state.options.web_dir {
+        router = router.fallback_service(ServeDir::new(web_dir).append_index_html_on_directories(true));
+    } else {
+        router = router.fallback(api_not_found);
+    }
+    if !state.options.cors_origins.is_empty() {
+        let origins: Vec<HeaderValue> =
+            state.options.cors_origins.iter().filter_map(|origin| HeaderValue::from_str(origin).ok()).collect();
+        router = router.layer(
+            CorsLayer::new()
+                .allow_origin(origins)
+                .allow_methods([Method::GET, Method::POST])
+                .allow_headers([header::AUTHORIZATION, header::CONTENT_TYPE])
+                .allow_credentials(true),
+        );
+    }
+    router.with_state(state)
+}
+
+async fn api_not_found(uri: axum::http::Uri) -> ApiError {
+    ApiError::NotFound(format!("no such route: {}", uri.path()))
+}

@@ -1,0 +1,349 @@
+//! The websocket `/api/v1/ws`: a client subscribes to robots and receives JSON
+//! track, status and event messages and binary JPEG frames.
+//!
+//! The session logic ([`run_session`]) is written against `Stream`/`Sink` of plain
+//! [`WsIn`]/[`WsOut`] values, so tests drive it with channels; [`websocket`] only
+//! adapts axum's socket to it.
+//!
+//! Delivery promises:
+//! - frames are latest-only per client and robot: a frame waiting to be sent is
+//!   replaced by a newer one (counted in `websocket_frames_dropped`), so a slow
+//!   client never builds a backlog and never slows the others;
+//! - tracks, status and events are never dropped silently: a client that falls
+//!   more than the live buffer behind gets `{"type":"lagged","missed":n}` followed
+//!   by a fresh `snapshot` of its robots (and can page the gap from
+//!   `/api/v1/robots/{robot_id}/tracks`).
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::Arc;
+
+use axum::extract::State;
+use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
+use axum::response::Response;
+use bytes::Bytes;
+use futures_util::{Sink, SinkExt, Stream, StreamExt};
+use seatrack_common::keys::RobotId;
+use seatrack_common::time::now_us;
+use serde::{Deserialize, Serialize};
+use tokio::sync::broadcast::error::{RecvError, TryRecvError};
+use tokio_util::sync::CancellationToken;
+
+use super::AppState;
+use super::auth::AuthUser;
+use super::error::ErrorBody;
+use super::logs::EventView;
+use super::robots::RobotView;
+use crate::auth::User;
+use crate::fleet::{Fleet, Frame, LiveMessage};
+use crate::metrics::Metrics;
+
+/// Version of the websocket message set.
+pub const WS_PROTOCOL: u32 = 1;
+
+/// A message from the client, as the session sees it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum WsIn {
+    Text(String),
+    Binary(Bytes),
+    Close,
+}
+
+/// A message to the client.
+#[derive(Debug, Clone, PartialEq)]
+pub enum WsOut {
+    Text(String),
+    Binary(Bytes),
+}
+
+/// What a client may send.
+#[derive(Debug, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ClientMessage {
+    /// Add robots (`"*"` for all, now and later); `frames` (default true) asks for JPEGs.
+    Subscribe {
+        robots: Vec<String>,
+        #[serde(default = "yes")]
+        frames: bool,
+    },
+    Unsubscribe {
+        robots: Vec<String>,
+    },
+    Ping,
+}
+
+fn yes() -> bool {
+    true
+}
+
+/// What the server sends as text.
+#[derive(Debug, Serialize)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum ServerMessage<'a> {
+    Hello { protocol: u32, username: &'a str, role: &'a str },
+    Subscribed { robots: Vec<String>, all: bool, frames: bool },
+    /// The current state of the subscribed robots (after subscribing or a resync).
+    Snapshot { robots: Vec<RobotView> },
+    Track { robot_id: &'a str, update: &'a seatrack_common::wire::TrackUpdate },
+    Status { robot_id: &'a str, status: &'a seatrack_common::wire::RobotStatus },
+    Event { event: EventView },
+    /// The client fell behind: `missed` track/status/event messages were not sent;
+    /// a snapshot follows.
+    Lagged { missed: u64 },
+    Pong,
+    Error { message: String },
+}
+
+impl ServerMessage<'_> {
+    fn to_out(&self) -> WsOut {
+        // Every field is a string, number, bool or wire type: serialising cannot fail.
+        WsOut::Text(serde_json::to_string(self).unwrap_or_default())
+    }
+}
+
+/// The binary frame message: a 4-byte big-endian length of a JSON header
+/// (`robot_id`, `frame_seq`, `captured_at_us`, `width_px`, `height_px`,
+/// `jpeg_quality`), the header, then the JPEG bytes.
+pub fn encode_frame(frame: &Frame) -> Bytes {
+    let header = serde_json::json!({
+        "robot_id": frame.meta.robot_id.as_str(),
+        "frame_seq": frame.meta.frame_seq,
+        "captured_at_us": frame.meta.captured_at_us,
+        "width_px": frame.meta.image.width_px,
+        "height_px": frame.meta.image.height_px,
+        "jpeg_quality": frame.meta.jpeg_quality,
+    })
+    .to_string();
+    let mut out = Vec::with_capacity(4 + header.len() + frame.jpeg.len());
+    out.extend_from_slice(&(header.len() as u32).to_be_bytes());
+    out.extend_from_slice(header.as_bytes());
+    out.extend_from_slice(&frame.jpeg);
+    Bytes::from(out)
+}
+
+/// Splits a binary frame message into its header JSON and JPEG.
+pub fn decode_frame(message: &[u8]) -> Option<(serde_json::Value, &[u8])> {
+    let length = u32::from_be_bytes(message.get(..4)?.try_into().ok()?) as usize;
+    let header = message.get(4..4 + length)?;
+    Some((serde_json::from_slice(header).ok()?, message.get(4 + length..)?))
+}
+
+#[derive(Default)]
+struct Subscription {
+    all: bool,
+    robots: BTreeSet<RobotId>,
+    frames: bool,
+}
+
+impl Subscription {
+    fn wants(&self, robot_id: &RobotId) -> bool {
+        self.all || self.robots.contains(robot_id)
+    }
+}
+
+/// Serves one websocket client until it closes, the sink fails, or `shutdown`.
+pub async fn run_session<I, O>(
+    fleet: Arc<Fleet>,
+    metrics: Arc<Metrics>,
+    user: User,
+    mut incoming: I,
+    mut outgoing: O,
+    shutdown: CancellationToken,
+) where
+    I: Stream<Item = WsIn> + Unpin,
+    O: Sink<WsOut> + Unpin,
+{
+    metrics.websocket_clients.inc();
+    let mut live = fleet.subscribe_live();
+    let mut frames = fleet.subscribe_frames();
+    let mut subscription = Subscription::default();
+    let mut pending_frames: BTreeMap<RobotId, Arc<Frame>> = BTreeMap::new();
+    let mut last_frame_sent: Option<RobotId> = None;
+    let role = user.role.to_string();
+    let hello = ServerMessage::Hello { protocol: WS_PROTOCOL, username: &user.username, role: &role };
+    let mut open = outgoing.send(hello.to_out()).await.is_ok();
+    while open {
+        tokio::select! {
+            _ = shutdown.cancelled() => break,
+            message = incoming.next() => {
+                let Some(message) = message else { break };
+                open = match message {
+                    WsIn::Close => false,
+                    WsIn::Binary(_) => send(&mut outgoing, &ServerMessage::Error { message: "binary messages are not accepted".into() }).await,
+                    WsIn::Text(text) => handle_client(&text, &fleet, &mut subscription, &mut pending_frames, &mut outgoing).await,
+                };
+            }
+            received = live.recv() => {
+                open = match received {
+                    Ok(message) => forward_live(&message, &subscription, &metrics, &mut outgoing).await,
+                    Err(RecvError::Lagged(missed)) => {
+                        metrics.websocket_resyncs.inc();
+                        tracing::warn!(username = %user.username, missed, "websocket client fell behind; resynchronising");
+                        send(&mut outgoing, &ServerMessage::Lagged { missed }).await
+                            && send_snapshot(&fleet, &subscription, &mut outgoing).await
+                    }
+                    Err(RecvError::Closed) => false,
+                };
+            }
+            received = frames.recv() => {
+                let mut received = Some(received);
+                // Take every frame already waiting, so only the newest per robot is sent.
+                while let Some(result) = received.take() {
+                    match result {
+                        Ok(frame) => {
+                            if subscription.frames && subscription.wants(&frame.meta.robot_id)
+                                && pending_frames.insert(frame.meta.robot_id.clone(), frame).is_some()
+                            {
+                                metrics.websocket_frames_dropped.inc();
+                            }
+                        }
+                        Err(RecvError::Lagged(missed)) => {
+                            metrics.websocket_frames_dropped.inc_by(missed);
+                        }
+                        Err(RecvError::Closed) => open = false,
+                    }
+                    received = match frames.try_recv() {
+                        Ok(frame) => Some(Ok(frame)),
+                        Err(TryRecvError::Lagged(missed)) => Some(Err(RecvError::Lagged(missed))),
+                        Err(TryRecvError::Empty | TryRecvError::Closed) => None,
+                    };
+                }
+            }
+            _ = std::future::ready(()), if !pending_frames.is_empty() => {
+                // Round-robin over robots with a waiting frame.
+                let next = last_frame_sent
+                    .as_ref()
+                    .and_then(|last| pending_frames.range::<RobotId, _>((std::ops::Bound::Excluded(last), std::ops::Bound::Unbounded)).next())
+                    .or_else(|| pending_frames.iter().next())
+                    .map(|(robot_id, _)| robot_id.clone());
+                if let Some(robot_id) = next
+                    && let Some(frame) = pending_frames.remove(&robot_id)
+                {
+                    open = outgoing.send(WsOut::Binary(encode_frame(&frame))).await.is_ok();
+                    metrics.capture_to_websocket.observe((now_us() - frame.meta.captured_at_us).max(0) as f64 / 1e6);
+                    last_frame_sent = Some(robot_id);
+                }
+            }
+        }
+    }
+    let _ = outgoing.close().await;
+    metrics.websocket_clients.dec();
+}
+
+async fn send<O: Sink<WsOut> + Unpin>(outgoing: &mut O, message: &ServerMessage<'_>) -> bool {
+    outgoing.send(message.to_out()).await.is_ok()
+}
+
+async fn send_snapshot<O: Sink<WsOut> + Unpin>(fleet: &Fleet, subscription: &Subscription, outgoing: &mut O) -> bool {
+    let robots = fleet
+        .snapshots()
+        .iter()
+        .filter(|snapshot| subscription.wants(&snapshot.robot_id))
+        .map(RobotView::from_snapshot)
+        .collect();
+    send(outgoing, &ServerMessage::Snapshot { robots }).await
+}
+
+async fn forward_live<O: Sink<WsOut> + Unpin>(
+    message: &LiveMessage,
+    subscription: &Subscription,
+    metrics: &Metrics,
+    outgoing: &mut O,
+) -> bool {
+    match message {
+        LiveMessage::Track(update) if subscription.wants(&update.robot_id) => {
+            let sent = send(outgoing, &ServerMessage::Track { robot_id: update.robot_id.as_str(), update }).await;
+            metrics.capture_to_websocket.observe((now_us() - update.captured_at_us).max(0) as f64 / 1e6);
+            sent
+        }
+        LiveMessage::Status(status) if subscription.wants(&status.robot_id) => {
+            send(outgoing, &ServerMessage::Status { robot_id: status.robot_id.as_str(), status }).await
+        }
+        // Events go to every client: the events panel shows the whole fleet.
+        LiveMessage::Event(event) => send(outgoing, &ServerMessage::Event { event: EventView::from(&**event) }).await,
+        _ => true,
+    }
+}
+
+async fn handle_client<O: Sink<WsOut> + Unpin>(
+    text: &str,
+    fleet: &Fleet,
+    subscription: &mut Subscription,
+    pending_frames: &mut BTreeMap<RobotId, Arc<Frame>>,
+    outgoing: &mut O,
+) -> bool {
+    let message = match serde_json::from_str::<ClientMessage>(text) {
+        Ok(message) => message,
+        Err(error) => return send(outgoing, &ServerMessage::Error { message: format!("bad message: {error}") }).await,
+    };
+    match message {
+        ClientMessage::Ping => send(outgoing, &ServerMessage::Pong).await,
+        ClientMessage::Subscribe { robots, frames } => {
+            let mut ids = Vec::new();
+            for raw in robots {
+                if raw == "*" {
+                    subscription.all = true;
+                    continue;
+                }
+                match RobotId::new(raw) {
+                    Ok(robot_id) => ids.push(robot_id),
+                    Err(error) => return send(outgoing, &ServerMessage::Error { message: error.to_string() }).await,
+                }
+            }
+            subscription.robots.extend(ids);
+            subscription.frames = frames;
+            if !frames {
+                pending_frames.clear();
+            }
+            let robots = subscription.robots.iter().map(ToString::to_string).collect();
+            send(outgoing, &ServerMessage::Subscribed { robots, all: subscription.all, frames }).await
+                && send_snapshot(fleet, subscription, outgoing).await
+        }
+        ClientMessage::Unsubscribe { robots } => {
+            for raw in robots {
+                if raw == "*" {
+                    subscription.all = false;
+                    subscription.robots.clear();
+                } else if let Ok(robot_id) = RobotId::new(raw) {
+                    subscription.robots.remove(&robot_id);
+                }
+            }
+            pending_frames.retain(|robot_id, _| subscription.wants(robot_id));
+            let robots = subscription.robots.iter().map(ToString::to_string).collect();
+            send(outgoing, &ServerMessage::Subscribed { robots, all: subscription.all, frames: subscription.frames }).await
+        }
+    }
+}
+
+/// The live websocket (see docs/shore.md for the messages). Authenticated by the
+/// session cookie or a bearer token on the upgrade request.
+#[utoipa::path(get, path = "/api/v1/ws", tag = "live",
+    responses((status = 101, description = "switching to the websocket protocol"), (status = 401, body = ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])))]
+pub async fn websocket(State(state): State<AppState>, AuthUser(user): AuthUser, upgrade: WebSocketUpgrade) -> Response {
+    upgrade.on_upgrade(move |socket: WebSocket| async move {
+        let (sink, stream) = socket.split();
+        let incoming = stream.filter_map(|message| {
+            std::future::ready(match message {
+                Ok(Message::Text(text)) => Some(WsIn::Text(text.as_str().to_owned())),
+                Ok(Message::Binary(bytes)) => Some(WsIn::Binary(bytes)),
+                Ok(Message::Close(_)) | Err(_) => Some(WsIn::Close),
+                Ok(Message::Ping(_) | Message::Pong(_)) => None,
+            })
+        });
+        let outgoing = sink.with(|message: WsOut| {
+            std::future::ready(Ok::<_, axum::Error>(match message {
+                WsOut::Text(text) => Message::Text(text.into()),
+                WsOut::Binary(bytes) => Message::Binary(bytes),
+            }))
+        });
+        run_session(
+            state.ingest.fleet.clone(),
+            state.ingest.metrics.clone(),
+            user,
+            Box::pin(incoming),
+            Box::pin(outgoing),
+            state.shutdown.clone(),
+        )
+        .await;
+    })
+}

@@ -1,0 +1,271 @@
+//! Operator accounts and sessions: roles, argon2id password hashes, random session
+//! tokens stored only as their SHA-256, and the per-user command rate limit.
+//!
+//! **Invariant:** a password or token is never logged or stored in the clear.
+
+use std::collections::HashMap;
+use std::fmt;
+use std::str::FromStr;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use argon2::password_hash::{PasswordHash, PasswordHasher, PasswordVerifier, SaltString};
+use argon2::Argon2;
+use rand::RngCore;
+use seatrack_common::time::now_us;
+use sha2::{Digest, Sha256};
+
+use crate::store::{Store, StoreError, UserRow};
+
+/// How long a login lasts.
+pub const DEFAULT_SESSION_TTL: Duration = Duration::from_secs(12 * 3600);
+/// Shortest password accepted.
+pub const MIN_PASSWORD_LEN: usize = 8;
+/// Name of the browser's session cookie.
+pub const SESSION_COOKIE: &str = "seatrack_session";
+
+/// What a user may do: viewers see everything, operators also command robots,
+/// admins also manage accounts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Role {
+    Viewer,
+    Operator,
+    Admin,
+}
+
+impl Role {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::Viewer => "viewer",
+            Role::Operator => "operator",
+            Role::Admin => "admin",
+        }
+    }
+
+    pub fn can_command(self) -> bool {
+        self >= Role::Operator
+    }
+}
+
+impl fmt::Display for Role {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl FromStr for Role {
+    type Err = AuthError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "viewer" => Ok(Role::Viewer),
+            "operator" => Ok(Role::Operator),
+            "admin" => Ok(Role::Admin),
+            other => Err(AuthError::BadRole(other.to_owned())),
+        }
+    }
+}
+
+/// Why an account operation failed.
+#[derive(Debug, thiserror::Error)]
+pub enum AuthError {
+    #[error("role {0:?} is not one of viewer, operator, admin")]
+    BadRole(String),
+    #[error("user name must be 1..64 ASCII letters, digits, '.', '-' or '_'")]
+    BadUsername,
+    #[error("password must be at least {MIN_PASSWORD_LEN} characters")]
+    WeakPassword,
+    #[error("user {0:?} already exists")]
+    UserExists(String),
+    #[error("password hashing failed: {0}")]
+    Hash(String),
+    #[error(transparent)]
+    Store(#[from] StoreError),
+}
+
+/// A logged-in user.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct User {
+    pub username: String,
+    pub role: Role,
+}
+
+fn check_username(username: &str) -> Result<(), AuthError> {
+    let valid = !username.is_empty()
+        && username.len() <= 64
+        && username.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | '_'));
+    if valid { Ok(()) } else { Err(AuthError::BadUsername) }
+}
+
+/// An argon2id PHC hash of `password` with a fresh random salt.
+pub fn hash_password(password: &str) -> Result<String, AuthError> {
+    let salt = SaltString::generate(&mut rand::rngs::OsRng);
+    Argon2::default()
+        .hash_password(password.as_bytes(), &salt)
+        .map(|hash| hash.to_string())
+        .map_err(|e| AuthError::Hash(e.to_string()))
+}
+
+/// Whether `password` matches `hash`; a malformed hash never matches.
+pub fn verify_password(hash: &str, password: &str) -> bool {
+    PasswordHash::new(hash).is_ok_and(|parsed| Argon2::default().verify_password(password.as_bytes(), &parsed).is_ok())
+}
+
+/// A new session token: 32 random bytes, hex.
+pub fn new_token() -> String {
+    let mut bytes = [0u8; 32];
+    rand::rngs::OsRng.fill_bytes(&mut bytes);
+    hex(&bytes)
+}
+
+/// What the fleet log stores for a token.
+pub fn token_hash(token: &str) -> String {
+    hex(&Sha256::digest(token.as_bytes()))
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// A random password for the first admin when none is given.
+pub fn random_password() -> String {
+    let mut bytes = [0u8; 12];
+    rand::rngs::OsRng.fill_bytes(&mut bytes);
+    hex(&bytes)
+}
+
+/// Creates an account (hashing off the async workers).
+pub async fn add_user(store: &Store, username: &str, password: &str, role: Role) -> Result<User, AuthError> {
+    check_username(username)?;
+    if password.chars().count() < MIN_PASSWORD_LEN {
+        return Err(AuthError::WeakPassword);
+    }
+    let password = password.to_owned();
+    let password_hash = tokio::task::spawn_blocking(move || hash_password(&password))
+        .await
+        .map_err(|e| AuthError::Hash(e.to_string()))??;
+    let row = UserRow { username: username.to_owned(), role: role.as_str().to_owned(), password_hash, created_at_us: now_us() };
+    if !store.create_user(&row).await? {
+        return Err(AuthError::UserExists(username.to_owned()));
+    }
+    Ok(User { username: username.to_owned(), role })
+}
+
+/// A successful login.
+#[derive(Debug, Clone)]
+pub struct Login {
+    pub token: String,
+    pub user: User,
+    pub expires_at_us: i64,
+}
+
+/// Checks a user name and password; on success opens a session.
+pub async fn login(store: &Store, username: &str, password: &str, ttl: Duration) -> Result<Option<Login>, AuthError> {
+    let row = store.user(username).await?;
+    // Verify against something even for unknown users, so timing does not tell
+    // which user names exist.
+    let hash = row.as_ref().map(|row| row.password_hash.clone()).unwrap_or_else(|| dummy_hash().to_owned());
+    let password = password.to_owned();
+    let matches = tokio::task::spawn_blocking(move || verify_password(&hash, &password))
+        .await
+        .map_err(|e| AuthError::Hash(e.to_string()))?;
+    let Some(row) = row.filter(|_| matches) else { return Ok(None) };
+    let role: Role = row.role.parse()?;
+    let token = new_token();
+    let now = now_us();
+    let expires_at_us = now.saturating_add(i64::try_from(ttl.as_micros()).unwrap_or(i64::MAX));
+    store.create_session(&token_hash(&token), &row.username, now, expires_at_us).await?;
+    Ok(Some(Login { token, user: User { username: row.username, role }, expires_at_us }))
+}
+
+/// The user a session token belongs to, if it is valid and unexpired.
+pub async fn authenticate(store: &Store, token: &str) -> Result<Option<User>, AuthError> {
+    let Some(row) = store.session_user(&token_hash(token), now_us()).await? else { return Ok(None) };
+    Ok(Some(User { role: row.role.parse()?, username: row.username }))
+}
+
+pub async fn logout(store: &Store, token: &str) -> Result<(), AuthError> {
+    Ok(store.delete_session(&token_hash(token)).await?)
+}
+
+/// An argon2id hash of a random string nobody knows, made once.
+fn dummy_hash() -> &'static str {
+    static DUMMY: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    DUMMY.get_or_init(|| hash_password(&random_password()).unwrap_or_default())
+}
+
+/// Per-user token buckets for commands.
+#[derive(Debug)]
+pub struct RateLimiter {
+    per_second: f64,
+    burst: f64,
+    buckets: Mutex<HashMap<String, (f64, Instant)>>,
+}
+
+impl RateLimiter {
+    pub fn new(per_second: f64, burst: u32) -> RateLimiter {
+        RateLimiter { per_second: per_second.max(0.0), burst: f64::from(burst.max(1)), buckets: Mutex::new(HashMap::new()) }
+    }
+
+    /// Takes one token for `username` at `now`; `Err(wait)` if none is left.
+    pub fn check(&self, username: &str, now: Instant) -> Result<(), Duration> {
+        let mut buckets = self.buckets.lock().unwrap_or_else(|p| p.into_inner());
+        let (tokens, at) = buckets.entry(username.to_owned()).or_insert((self.burst, now));
+        let elapsed = now.saturating_duration_since(*at).as_secs_f64();
+        *tokens = (*tokens + elapsed * self.per_second).min(self.burst);
+        *at = now;
+        if *tokens >= 1.0 {
+            *tokens -= 1.0;
+            Ok(())
+        } else if self.per_second > 0.0 {
+            Err(Duration::from_secs_f64((1.0 - *tokens) / self.per_second))
+        } else {
+            Err(Duration::from_secs(3600))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn passwords_verify_only_against_their_hash() {
+        let hash = hash_password("correct horse").unwrap();
+        assert!(hash.starts_with("$argon2id$"), "{hash}");
+        assert!(verify_password(&hash, "correct horse"));
+        assert!(!verify_password(&hash, "wrong horse"));
+        assert!(!verify_password("not a hash", "correct horse"));
+        assert!(dummy_hash().starts_with("$argon2id$"));
+    }
+
+    #[test]
+    fn tokens_are_random_and_hashed() {
+        let (a, b) = (new_token(), new_token());
+        assert_ne!(a, b);
+        assert_eq!(a.len(), 64);
+        assert_eq!(token_hash(&a).len(), 64);
+        assert_ne!(token_hash(&a), a);
+        assert_eq!(token_hash("abc"), "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad");
+    }
+
+    #[test]
+    fn roles_order_permissions() {
+        assert!(!Role::Viewer.can_command());
+        assert!(Role::Operator.can_command() && Role::Admin.can_command());
+        assert_eq!("operator".parse::<Role>().unwrap(), Role::Operator);
+        assert!("root".parse::<Role>().unwrap_err().to_string().contains("not one of"));
+    }
+
+    #[test]
+    fn rate_limit_refills_over_time() {
+        let limiter = RateLimiter::new(2.0, 3);
+        let start = Instant::now();
+        for _ in 0..3 {
+            assert!(limiter.check("alice", start).is_ok());
+        }
+        let wait = limiter.check("alice", start).unwrap_err();
+        assert!(wait <= Duration::from_millis(500), "{wait:?}");
+        assert!(limiter.check("bob", start).is_ok(), "buckets are per user");
+        assert!(limiter.check("alice", start + Duration::from_millis(600)).is_ok());
+    }
+}

@@ -1,0 +1,693 @@
+//! Zenoh in: one subscription over every robot's keys, one liveliness subscription,
+//! the batching fleet-log writer, backfill from the edge journals, frame recording.
+//!
+//! Every payload is decoded through `seatrack_common::wire`; a refused one is counted
+//! per robot and topic and dropped with a rate-limited warning. Tracks go to the live
+//! state at once and to the fleet log through a bounded queue that the writer drains
+//! in multi-row transactions.
+//!
+//! Backfill: each robot has a journal cursor in the fleet log (every entry below it
+//! has been read). When a robot (re)appears, when the shore starts, and every
+//! `backfill_interval` while it is online, the shore pages through
+//! `seatrack/<robot_id>/journal?since=<cursor>` and inserts what it gets; the unique
+//! (robot_id, seq) key drops what live ingest already stored, so after any outage the
+//! log holds every journal entry exactly once.
+
+use std::collections::{HashMap, HashSet};
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use bytes::Bytes;
+use seatrack_common::keys::{self, RobotId, RobotKey, Topic};
+use seatrack_common::time::now_us;
+use seatrack_common::wire::{
+    self, AckOutcome, CommandAck, JournalPage, JournalQuery, JournalRecord, RobotStatus, TrackUpdate, WireError,
+};
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
+use tracing::{debug, info, trace, warn};
+use zenoh::sample::SampleKind;
+
+use crate::commands::CommandBus;
+use crate::fleet::{Fleet, FleetEvent, Frame, PresenceChange};
+use crate::metrics::Metrics;
+use crate::store::{EventRecord, FrameRecord, Store, StoreError, TrackRow, TrackSource};
+
+/// Most track rows waiting for the writer (about 1 minute of 50 robots at 30 Hz);
+/// beyond it rows are counted as lost and backfill recovers them.
+pub const WRITER_QUEUE: usize = 100_000;
+/// The writer flushes when this many rows wait or [`WRITER_FLUSH`] has passed.
+pub const WRITER_BATCH: usize = 2_000;
+pub const WRITER_FLUSH: Duration = Duration::from_millis(50);
+
+/// How ingest behaves.
+#[derive(Debug, Clone)]
+pub struct IngestOptions {
+    /// Re-read online robots' journals this often (catches short gaps without a
+    /// liveliness change).
+    pub backfill_interval: Duration,
+    /// Journal entries per query (the edge caps it at 10 000).
+    pub backfill_page: u32,
+    /// How long to wait for a journal reply.
+    pub backfill_timeout: Duration,
+    /// Record one frame per robot at most this often; `None`: no recording.
+    pub record_frames_every: Option<Duration>,
+    /// Cap on recorded frames on disk; the oldest go first.
+    pub record_frames_max_bytes: u64,
+    /// Where recorded frames are written.
+    pub frames_dir: PathBuf,
+}
+
+impl Default for IngestOptions {
+    fn default() -> Self {
+        IngestOptions {
+            backfill_interval: Duration::from_secs(30),
+            // About 1.2 KB per track entry: 200 keeps a page well under the 1 MiB
+            // JSON cap (and a too-large page is retried with fewer entries).
+            backfill_page: 200,
+            backfill_timeout: Duration::from_secs(5),
+            record_frames_every: None,
+            record_frames_max_bytes: 1 << 30,
+            frames_dir: PathBuf::from("frames"),
+        }
+    }
+}
+
+/// Why backfill of one robot stopped short.
+#[derive(Debug, thiserror::Error)]
+pub enum BackfillError {
+    #[error("fleet log: {0}")]
+    Store(#[from] StoreError),
+    #[error("zenoh query failed: {0}")]
+    Zenoh(String),
+    #[error("journal reply refused: {0}")]
+    Reply(String),
+}
+
+/// How much one backfill run did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct BackfillReport {
+    pub pages: u32,
+    pub entries: u64,
+    /// Track rows that were new (the others were already in the log).
+    pub inserted: u64,
+    /// Journal entries the edge's caps dropped before the shore read them.
+    pub lost: u64,
+    /// Whether any journal answered.
+    pub answered: bool,
+}
+
+/// Everything ingest needs, shared with the API.
+pub struct Ingest {
+    pub session: zenoh::Session,
+    pub store: Store,
+    pub fleet: Arc<Fleet>,
+    pub metrics: Arc<Metrics>,
+    pub commands: Arc<CommandBus>,
+    pub options: IngestOptions,
+    tracks_tx: mpsc::Sender<TrackRow>,
+    tracks_rx: Mutex<Option<mpsc::Receiver<TrackRow>>>,
+    backfill_locks: Mutex<HashMap<RobotId, Arc<tokio::sync::Mutex<()>>>>,
+    recorder: Mutex<Recorder>,
+}
+
+#[derive(Default)]
+struct Recorder {
+    last_recorded: HashMap<RobotId, i64>,
+    total_bytes: u64,
+}
+
+impl Ingest {
+    pub fn new(
+        session: zenoh::Session,
+        store: Store,
+        fleet: Arc<Fleet>,
+        metrics: Arc<Metrics>,
+        commands: Arc<CommandBus>,
+        options: IngestOptions,
+    ) -> Arc<Ingest> {
+        let (tracks_tx, tracks_rx) = mpsc::channel(WRITER_QUEUE);
+        Arc::new(Ingest {
+            session,
+            store,
+            fleet,
+            metrics,
+            commands,
+            options,
+            tracks_tx,
+            tracks_rx: Mutex::new(Some(tracks_rx)),
+            backfill_locks: Mutex::new(HashMap::new()),
+            recorder: Mutex::new(Recorder::default()),
+        })
+    }
+
+    /// Declares the subscriptions and starts ingest's tasks on `tracker`; they stop
+    /// when `shutdown` is cancelled (the writer flushes what it holds first).
+    pub async fn start(
+        self: &Arc<Self>,
+        tracker: &tokio_util::task::TaskTracker,
+        shutdown: CancellationToken,
+    ) -> Result<(), BackfillError> {
+        let closed = self.store.close_open_missions().await?;
+        if closed > 0 {
+            info!(missions = closed, "closed missions left open by the previous shore run");
+        }
+        self.recorder.lock().unwrap_or_else(|p| p.into_inner()).total_bytes = self.store.frames_bytes().await?;
+        let subscriber = self
+            .session
+            .declare_subscriber(keys::fleet())
+            .await
+            .map_err(|e| BackfillError::Zenoh(e.to_string()))?;
+        let liveliness = self
+            .session
+            .liveliness()
+            .declare_subscriber(Topic::Alive.all_robots())
+            .history(true)
+            .await
+            .map_err(|e| BackfillError::Zenoh(e.to_string()))?;
+        let receiver = self.tracks_rx.lock().unwrap_or_else(|p| p.into_inner()).take();
+
+        let ingest = self.clone();
+        let stop = shutdown.clone();
+        tracker.spawn(async move {
+            loop {
+                tokio::select! {
+                    _ = stop.cancelled() => break,
+                    sample = subscriber.recv_async() => match sample {
+                        Ok(sample) => ingest.handle_sample(&sample).await,
+                        Err(_) => break,
+                    },
+                }
+            }
+        });
+
+        let ingest = self.clone();
+        let stop = shutdown.clone();
+        let spawner = tracker.clone();
+        tracker.spawn(async move {
+            loop {
+                tokio::select! {
+                    _ = stop.cancelled() => break,
+                    sample = liveliness.recv_async() => match sample {
+                        Ok(sample) => ingest.handle_liveliness(&sample, &spawner, &stop).await,
+                        Err(_) => break,
+                    },
+                }
+            }
+        });
+
+        if let Some(receiver) = receiver {
+            let ingest = self.clone();
+            let writer_stop = shutdown.clone();
+            tracker.spawn(async move { ingest.run_writer(receiver, writer_stop).await });
+            let ingest = self.clone();
+            let stop = shutdown.clone();
+            tracker.spawn(async move {
+                let mut every = tokio::time::interval(ingest.options.backfill_interval);
+                every.tick().await;
+                loop {
+                    tokio::select! {
+                        _ = stop.cancelled() => break,
+                        _ = every.tick() => {
+                            for robot_id in ingest.fleet.online_robots() {
+                                ingest.backfill_logged(&robot_id).await;
+                            }
+                        }
+                    }
+                }
+            });
+        }
+        Ok(())
+    }
+
+    async fn handle_sample(&self, sample: &zenoh::sample::Sample) {
+        let received_at_us = now_us();
+        let key: RobotKey = match sample.key_expr().as_str().parse() {
+            Ok(key) => key,
+            Err(error) => {
+                let robot_id = robot_of_key(sample.key_expr().as_str());
+                self.refuse(robot_id.as_ref(), None, &error.to_string());
+                return;
+            }
+        };
+        let payload = sample.payload().to_bytes();
+        let topic = key.topic;
+        let result = match topic {
+            Topic::Tracks => self.on_tracks(&key.robot_id, &payload, received_at_us).await,
+            Topic::Status => self.on_status(&key.robot_id, &payload, received_at_us),
+            Topic::Frame => {
+                let attachment = sample.attachment().map(|a| a.to_bytes());
+                self.on_frame(&key.robot_id, Bytes::copy_from_slice(&payload), attachment.as_deref(), received_at_us)
+                    .await
+            }
+            Topic::Ack => self.on_ack(&key.robot_id, &payload, received_at_us).await,
+            // Our own (or another station's) commands: the audit log has ours.
+            Topic::Cmd => Ok(()),
+            Topic::Alive | Topic::Journal => Err(format!("nothing is published on {topic:?}")),
+        };
+        match result {
+            Ok(()) => {
+                self.metrics.ingest_messages.get_or_create(&vec![("topic", topic.as_str().to_owned())]).inc();
+            }
+            Err(reason) => self.refuse(Some(&key.robot_id), Some(topic), &reason),
+        }
+    }
+
+    fn refuse(&self, robot_id: Option<&RobotId>, topic: Option<Topic>, reason: &str) {
+        let robot = robot_id.map(RobotId::to_string).unwrap_or_else(|| "?".to_owned());
+        let topic_name = topic.map(Topic::as_str).unwrap_or("unknown");
+        self.metrics
+            .malformed
+            .get_or_create(&vec![("robot_id", robot.clone()), ("topic", topic_name.to_owned())])
+            .inc();
+        if let Some(count) = self.fleet.count_malformed(robot_id, topic, Instant::now()) {
+            warn!(robot_id = %robot, topic = topic_name, count, reason, "refused payloads (warning at most every 10 s)");
+        }
+    }
+
+    fn observe_latency(&self, topic: Topic, captured_at_us: i64, received_at_us: i64) {
+        let seconds = (received_at_us - captured_at_us).max(0) as f64 / 1e6;
+        self.metrics.capture_to_ingest.get_or_create(&vec![("topic", topic.as_str().to_owned())]).observe(seconds);
+    }
+
+    async fn on_tracks(&self, robot_id: &RobotId, payload: &[u8], received_at_us: i64) -> Result<(), String> {
+        let update = wire::decode::<TrackUpdate>(payload).map_err(|e| e.to_string())?;
+        check_robot(robot_id, &update.robot_id)?;
+        let row = TrackRow::from_update(&update, received_at_us, TrackSource::Live).map_err(|e| e.to_string())?;
+        trace!(robot_id = %robot_id, seq = update.seq, "track update");
+        self.observe_latency(Topic::Tracks, update.captured_at_us, received_at_us);
+        self.fleet.update_tracks(Arc::new(update), received_at_us);
+        if self.tracks_tx.try_send(row).is_err() {
+            // Backfill re-reads this robot's journal from its cursor and recovers it.
+            self.metrics.track_rows_lost.inc();
+        }
+        Ok(())
+    }
+
+    fn on_status(&self, robot_id: &RobotId, payload: &[u8], received_at_us: i64) -> Result<(), String> {
+        let status = wire::decode::<RobotStatus>(payload).map_err(|e| e.to_string())?;
+        check_robot(robot_id, &status.robot_id)?;
+        self.observe_latency(Topic::Status, status.sent_at_us, received_at_us);
+        self.fleet.update_status(Arc::new(status), received_at_us);
+        Ok(())
+    }
+
+    async fn on_frame(
+        &self,
+        robot_id: &RobotId,
+        jpeg: Bytes,
+        attachment: Option<&[u8]>,
+        received_at_us: i64,
+    ) -> Result<(), String> {
+        let meta = wire::decode_frame(&jpeg, attachment).map_err(|e| e.to_string())?;
+        check_robot(robot_id, &meta.robot_id)?;
+        self.observe_latency(Topic::Frame, meta.captured_at_us, received_at_us);
+        let frame = Arc::new(Frame { meta, jpeg, received_at_us });
+        self.fleet.update_frame(frame.clone());
+        self.maybe_record(frame).await;
+        Ok(())
+    }
+
+    async fn on_ack(&self, robot_id: &RobotId, payload: &[u8], received_at_us: i64) -> Result<(), String> {
+        let ack = wire::decode::<CommandAck>(payload).map_err(|e| e.to_string())?;
+        check_robot(robot_id, &ack.robot_id)?;
+        self.fleet.update_presence_seen(robot_id, received_at_us);
+        if !self.commands.resolve(ack.clone()) {
+            // Late (after the timeout) or another station's: the audit log still
+            // records the answer to a command of ours.
+            if let Err(error) = self.store_ack(&ack).await {
+                warn!(robot_id = %robot_id, command_id = %ack.command_id, %error, "cannot record a late ack");
+            }
+        }
+        Ok(())
+    }
+
+    async fn handle_liveliness(
+        self: &Arc<Self>,
+        sample: &zenoh::sample::Sample,
+        tracker: &tokio_util::task::TaskTracker,
+        shutdown: &CancellationToken,
+    ) {
+        let key = match sample.key_expr().as_str().parse::<RobotKey>() {
+            Ok(key) if key.topic == Topic::Alive => key,
+            _ => {
+                debug!(key = %sample.key_expr(), "liveliness token that is not a robot's, ignored");
+                return;
+            }
+        };
+        let robot_id = key.robot_id;
+        let at_us = now_us();
+        let online = sample.kind() == SampleKind::Put;
+        match self.fleet.set_presence(&robot_id, online, at_us) {
+            PresenceChange::CameOnline => {
+                info!(robot_id = %robot_id, "robot online");
+                let mission = async {
+                    self.store.touch_robot(&robot_id, at_us).await?;
+                    self.store.start_mission(&robot_id, at_us).await
+                };
+                match mission.await {
+                    Ok(mission_id) => {
+                        self.fleet.set_mission(&robot_id, Some(mission_id));
+                    }
+                    Err(error) => warn!(robot_id = %robot_id, %error, "cannot record the robot's mission"),
+                }
+                self.emit(FleetEvent::new(Some(robot_id.clone()), at_us, "robot_online", "liveliness token appeared")).await;
+                let ingest = self.clone();
+                let stop = shutdown.clone();
+                tracker.spawn(async move {
+                    tokio::select! {
+                        _ = stop.cancelled() => {}
+                        _ = ingest.backfill_logged(&robot_id) => {}
+                    }
+                });
+            }
+            PresenceChange::WentOffline => {
+                info!(robot_id = %robot_id, "robot offline");
+                if let Some(mission_id) = self.fleet.set_mission(&robot_id, None)
+                    && let Err(error) = self.store.end_mission(&mission_id, at_us).await
+                {
+                    warn!(robot_id = %robot_id, %error, "cannot close the robot's mission");
+                }
+                if let Err(error) = self.store.touch_robot(&robot_id, at_us).await {
+                    warn!(robot_id = %robot_id, %error, "cannot record last-seen time");
+                }
+                self.emit(FleetEvent::new(Some(robot_id), at_us, "robot_offline", "liveliness token gone")).await;
+            }
+            PresenceChange::Unchanged => {}
+        }
+    }
+
+    /// Persists an event and sends it to live clients.
+    pub async fn emit(&self, event: FleetEvent) {
+        let record = EventRecord {
+            event_id: event.event_id.clone(),
+            robot_id: event.robot_id.as_ref().map(RobotId::to_string),
+            at_us: event.at_us,
+            kind: event.kind.clone(),
+            detail: event.detail.clone(),
+        };
+        if let Err(error) = self.store.insert_event(&record).await {
+            warn!(kind = %event.kind, %error, "cannot store event");
+        }
+        self.fleet.publish_event(Arc::new(event));
+    }
+
+    async fn backfill_logged(&self, robot_id: &RobotId) {
+        match self.backfill(robot_id).await {
+            Ok(report) if report.entries > 0 || report.lost > 0 => {
+                info!(robot_id = %robot_id, entries = report.entries, inserted = report.inserted, lost = report.lost, "backfilled from the edge journal")
+            }
+            Ok(report) => debug!(robot_id = %robot_id, answered = report.answered, "backfill: nothing new"),
+            Err(error) => warn!(robot_id = %robot_id, %error, "backfill stopped; retried at the next interval"),
+        }
+    }
+
+    /// Reads `robot_id`'s journal from its cursor to the end and stores what the
+    /// fleet log lacks. Runs of one robot are serialised.
+    pub async fn backfill(&self, robot_id: &RobotId) -> Result<BackfillReport, BackfillError> {
+        let lock = {
+            let mut locks = self.backfill_locks.lock().unwrap_or_else(|p| p.into_inner());
+            locks.entry(robot_id.clone()).or_default().clone()
+        };
+        let _running = lock.lock().await;
+        self.store.touch_robot(robot_id, now_us()).await?;
+        let mut since = self.store.journal_cursor(robot_id).await?;
+        let mut report = BackfillReport::default();
+        let key = zenoh::key_expr::KeyExpr::try_from(robot_id.key(Topic::Journal).to_string())
+            .map_err(|e| BackfillError::Zenoh(e.to_string()))?;
+        let mut limit = self.options.backfill_page.clamp(1, JournalQuery::MAX_LIMIT);
+        loop {
+            let query = JournalQuery { since, limit };
+            let replies = self
+                .session
+                .get((key.clone(), query.to_parameters()))
+                .timeout(self.options.backfill_timeout)
+                .await
+                .map_err(|e| BackfillError::Zenoh(e.to_string()))?;
+            let mut page = None;
+            let mut shrink = false;
+            while let Ok(reply) = replies.recv_async().await {
+                match reply.result() {
+                    Ok(sample) => {
+                        let bytes = sample.payload().to_bytes();
+                        let decoded = match wire::decode::<JournalPage>(&bytes) {
+                            Ok(decoded) => decoded,
+                            // A page over the JSON size cap: ask for fewer entries.
+                            Err(WireError::TooLarge { .. }) if limit > 1 => {
+                                limit = (limit / 4).max(1);
+                                debug!(robot_id = %robot_id, limit, "journal page too large; asking for fewer entries");
+                                shrink = true;
+                                break;
+                            }
+                            Err(error) => return Err(BackfillError::Reply(error.to_string())),
+                        };
+                        if decoded.robot_id != *robot_id {
+                            return Err(BackfillError::Reply(format!(
+                                "journal of {} answered for {}",
+                                decoded.robot_id, robot_id
+                            )));
+                        }
+                        page = Some(decoded);
+                        break;
+                    }
+                    Err(error) => {
+                        let message = String::from_utf8_lossy(&error.payload().to_bytes()).into_owned();
+                        return Err(BackfillError::Reply(message));
+                    }
+                }
+            }
+            if shrink {
+                continue;
+            }
+            let Some(page) = page else {
+                return Ok(report);
+            };
+            report.answered = true;
+            report.pages += 1;
+            // Entries below the journal's oldest were dropped by its caps. On a robot's
+            // first backfill (cursor 0) that is only a loss if the journal says it dropped.
+            let from = since.max(1);
+            if page.first_available_seq > from && (since > 0 || page.dropped > 0) {
+                let lost = page.first_available_seq - from;
+                report.lost += lost;
+                self.emit(FleetEvent::new(
+                    Some(robot_id.clone()),
+                    now_us(),
+                    "journal_gap",
+                    format!(
+                        "entries {from}..{} were dropped by the edge journal's caps before the shore read them",
+                        page.first_available_seq - 1
+                    ),
+                ))
+                .await;
+            }
+            let received_at_us = now_us();
+            let mut rows = Vec::new();
+            let mut last_seq = None;
+            for entry in &page.entries {
+                if entry.seq < since {
+                    continue;
+                }
+                last_seq = Some(last_seq.map_or(entry.seq, |last: u64| last.max(entry.seq)));
+                match &entry.record {
+                    JournalRecord::Track(update) if update.robot_id == *robot_id => {
+                        rows.push(TrackRow::from_update(update, received_at_us, TrackSource::Backfill)?)
+                    }
+                    JournalRecord::Ack(ack) if ack.robot_id == *robot_id => self.store_ack(ack).await?,
+                    _ => {}
+                }
+            }
+            report.entries += page.entries.len() as u64;
+            self.metrics.backfill_entries.inc_by(page.entries.len() as u64);
+            let inserted = self.write_rows(&rows).await?;
+            report.inserted += inserted;
+            let next = match (page.next_since, last_seq) {
+                (Some(next), _) => Some(next),
+                (None, Some(last)) => Some(last + 1),
+                (None, None) => None,
+            };
+            if let Some(next) = next {
+                let next = next.max(page.first_available_seq);
+                self.store.advance_journal_cursor(robot_id, next).await?;
+                if page.next_since.is_none() || next <= since {
+                    return Ok(report);
+                }
+                since = next;
+            } else {
+                return Ok(report);
+            }
+        }
+    }
+
+    async fn store_ack(&self, ack: &CommandAck) -> Result<(), StoreError> {
+        let (outcome, reason, detail) = ack_columns(&ack.outcome);
+        let seq = crate::store::to_db("seq", ack.seq)?;
+        self.store
+            .complete_command(&ack.command_id, outcome, reason.as_deref(), detail.as_deref(), Some(ack.acked_at_us), Some(seq))
+            .await?;
+        Ok(())
+    }
+
+    async fn write_rows(&self, rows: &[TrackRow]) -> Result<u64, StoreError> {
+        if rows.is_empty() {
+            return Ok(0);
+        }
+        let started = Instant::now();
+        let inserted = self.store.insert_tracks(rows).await?;
+        self.metrics.db_write_seconds.observe(started.elapsed().as_secs_f64());
+        self.metrics.track_rows_inserted.inc_by(inserted);
+        self.metrics.track_rows_duplicate.inc_by(rows.len() as u64 - inserted);
+        Ok(inserted)
+    }
+
+    async fn run_writer(&self, mut receiver: mpsc::Receiver<TrackRow>, shutdown: CancellationToken) {
+        let mut batch = Vec::with_capacity(WRITER_BATCH);
+        let mut known: HashSet<String> = HashSet::new();
+        loop {
+            let first = tokio::select! {
+                row = receiver.recv() => row,
+                _ = shutdown.cancelled() => {
+                    receiver.close();
+                    receiver.recv().await
+                }
+            };
+            let Some(first) = first else { break };
+            batch.push(first);
+            let deadline = tokio::time::Instant::now() + WRITER_FLUSH;
+            while batch.len() < WRITER_BATCH {
+                match tokio::time::timeout_at(deadline, receiver.recv()).await {
+                    Ok(Some(row)) => batch.push(row),
+                    Ok(None) | Err(_) => break,
+                }
+            }
+            for row in &batch {
+                if !known.contains(&row.robot_id) {
+                    if let Ok(robot_id) = RobotId::new(row.robot_id.clone())
+                        && self.store.touch_robot(&robot_id, row.received_at_us).await.is_ok()
+                    {
+                        known.insert(row.robot_id.clone());
+                    }
+                }
+            }
+            if let Err(error) = self.write_rows(&batch).await {
+                self.metrics.track_rows_lost.inc_by(batch.len() as u64);
+                warn!(rows = batch.len(), %error, "cannot write track rows; backfill will recover them");
+            }
+            batch.clear();
+        }
+        debug!("fleet-log writer stopped");
+    }
+
+    async fn maybe_record(&self, frame: Arc<Frame>) {
+        let Some(every) = self.options.record_frames_every else { return };
+        {
+            let mut recorder = self.recorder.lock().unwrap_or_else(|p| p.into_inner());
+            let last = recorder.last_recorded.get(&frame.meta.robot_id).copied();
+            let every_us = i64::try_from(every.as_micros()).unwrap_or(i64::MAX);
+            if last.is_some_and(|last| frame.meta.captured_at_us - last < every_us) {
+                return;
+            }
+            recorder.last_recorded.insert(frame.meta.robot_id.clone(), frame.meta.captured_at_us);
+        }
+        if let Err(error) = self.record(&frame).await {
+            warn!(robot_id = %frame.meta.robot_id, %error, "cannot record frame");
+        }
+    }
+
+    async fn record(&self, frame: &Frame) -> Result<(), String> {
+        let Ok(frame_seq) = i64::try_from(frame.meta.frame_seq) else {
+            return Err("frame_seq out of range".into());
+        };
+        let relative = format!("{}/{}-{}.jpg", frame.meta.robot_id, frame.meta.captured_at_us, frame.meta.frame_seq);
+        let path = self.options.frames_dir.join(&relative);
+        let jpeg = frame.jpeg.clone();
+        let write_path = path.clone();
+        tokio::task::spawn_blocking(move || {
+            if let Some(parent) = write_path.parent() {
+                std::fs::create_dir_all(parent)?;
+            }
+            std::fs::write(&write_path, &jpeg)
+        })
+        .await
+        .map_err(|e| e.to_string())?
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+        let record = FrameRecord {
+            robot_id: frame.meta.robot_id.to_string(),
+            captured_at_us: frame.meta.captured_at_us,
+            frame_seq,
+            path: relative,
+            size_bytes: frame.jpeg.len() as i64,
+        };
+        self.store.touch_robot(&frame.meta.robot_id, frame.received_at_us).await.map_err(|e| e.to_string())?;
+        self.store.insert_frame(&record).await.map_err(|e| e.to_string())?;
+        let over = {
+            let mut recorder = self.recorder.lock().unwrap_or_else(|p| p.into_inner());
+            recorder.total_bytes += frame.jpeg.len() as u64;
+            recorder.total_bytes > self.options.record_frames_max_bytes
+        };
+        if over {
+            self.enforce_frame_cap().await.map_err(|e| e.to_string())?;
+        }
+        Ok(())
+    }
+
+    async fn enforce_frame_cap(&self) -> Result<(), StoreError> {
+        loop {
+            let total = self.recorder.lock().unwrap_or_else(|p| p.into_inner()).total_bytes;
+            if total <= self.options.record_frames_max_bytes {
+                return Ok(());
+            }
+            let oldest = self.store.oldest_frames(64).await?;
+            if oldest.is_empty() {
+                self.recorder.lock().unwrap_or_else(|p| p.into_inner()).total_bytes = 0;
+                return Ok(());
+            }
+            for frame in oldest {
+                self.store.delete_frame(&frame).await?;
+                let _ = tokio::fs::remove_file(self.options.frames_dir.join(&frame.path)).await;
+                let mut recorder = self.recorder.lock().unwrap_or_else(|p| p.into_inner());
+                recorder.total_bytes = recorder.total_bytes.saturating_sub(frame.size_bytes as u64);
+                if recorder.total_bytes <= self.options.record_frames_max_bytes {
+                    return Ok(());
+                }
+            }
+        }
+    }
+}
+
+impl Fleet {
+    /// Marks a robot as heard from (an ack) without changing what it last sent.
+    pub fn update_presence_seen(&self, robot_id: &RobotId, at_us: i64) {
+        let online = self.is_online(robot_id).unwrap_or(false);
+        self.set_presence(robot_id, online, at_us);
+    }
+}
+
+/// The audit-log columns of an ack outcome.
+pub fn ack_columns(outcome: &AckOutcome) -> (&'static str, Option<String>, Option<String>) {
+    match outcome {
+        AckOutcome::Accepted => ("accepted", None, None),
+        AckOutcome::Rejected { reason, detail } => {
+            let reason = serde_json::to_value(reason).ok().and_then(|v| v.as_str().map(str::to_owned));
+            ("rejected", reason, Some(detail.clone()))
+        }
+    }
+}
+
+fn check_robot(key_robot: &RobotId, payload_robot: &RobotId) -> Result<(), String> {
+    if key_robot == payload_robot {
+        Ok(())
+    } else {
+        Err(format!("payload names robot {payload_robot} on {key_robot}'s key"))
+    }
+}
+
+/// The robot a (possibly malformed) key names, if its robot chunk is valid.
+fn robot_of_key(key: &str) -> Option<RobotId> {
+    let mut chunks = key.split('/');
+    match (chunks.next(), chunks.next()) {
+        (Some(keys::PREFIX), Some(robot)) => RobotId::new(robot).ok(),
+        _ => None,
+    }
+}

@@ -1,0 +1,140 @@
+//! The shore's Prometheus metrics: ingest rates, malformed payloads, latency
+//! histograms from capture timestamps, websocket clients and dropped frames, fleet-log
+//! write latency, commands. Served as text at `/metrics`.
+
+use prometheus_client::encoding::text::encode;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::Histogram;
+use prometheus_client::registry::Registry;
+
+/// Label set: `(name, value)` pairs.
+pub type Labels = Vec<(&'static str, String)>;
+
+fn latency_buckets() -> impl Iterator<Item = f64> {
+    // 0.5 ms .. ~4 s, doubling.
+    prometheus_client::metrics::histogram::exponential_buckets(0.0005, 2.0, 14)
+}
+
+fn latency_histogram() -> Histogram {
+    Histogram::new(latency_buckets())
+}
+
+/// Every metric the shore exports.
+pub struct Metrics {
+    registry: Registry,
+    /// Messages accepted, by topic.
+    pub ingest_messages: Family<Labels, Counter>,
+    /// Payloads refused, by robot and topic.
+    pub malformed: Family<Labels, Counter>,
+    /// Capture (edge clock) to the shore decoding the message, seconds, by topic.
+    pub capture_to_ingest: Family<Labels, Histogram, fn() -> Histogram>,
+    /// Capture to the message being handed to a websocket client, seconds.
+    pub capture_to_websocket: Histogram,
+    pub websocket_clients: Gauge,
+    /// Frames replaced in a client's latest-only slot before it could send them.
+    pub websocket_frames_dropped: Counter,
+    /// Clients that fell behind on tracks/events and were resynchronised.
+    pub websocket_resyncs: Counter,
+    /// Time of one fleet-log batch write, seconds.
+    pub db_write_seconds: Histogram,
+    pub track_rows_inserted: Counter,
+    /// Track rows already present (live and backfill overlap), skipped.
+    pub track_rows_duplicate: Counter,
+    /// Track updates the writer could not keep (queue full or write failed).
+    pub track_rows_lost: Counter,
+    /// Journal entries read by backfill.
+    pub backfill_entries: Counter,
+    /// Commands by outcome (`accepted`, `rejected`, `timeout`, `forbidden`, `rate_limited`).
+    pub commands: Family<Labels, Counter>,
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        Metrics::new()
+    }
+}
+
+impl Metrics {
+    pub fn new() -> Metrics {
+        let mut registry = Registry::with_prefix("seatrack_shore");
+        let metrics = Metrics {
+            ingest_messages: Family::default(),
+            malformed: Family::default(),
+            capture_to_ingest: Family::new_with_constructor(latency_histogram as fn() -> Histogram),
+            capture_to_websocket: latency_histogram(),
+            websocket_clients: Gauge::default(),
+            websocket_frames_dropped: Counter::default(),
+            websocket_resyncs: Counter::default(),
+            db_write_seconds: latency_histogram(),
+            track_rows_inserted: Counter::default(),
+            track_rows_duplicate: Counter::default(),
+            track_rows_lost: Counter::default(),
+            backfill_entries: Counter::default(),
+            commands: Family::default(),
+            registry: Registry::default(),
+        };
+        registry.register("ingest_messages", "Zenoh messages accepted, by topic", metrics.ingest_messages.clone());
+        registry.register("malformed_payloads", "Zenoh payloads refused, by robot and topic", metrics.malformed.clone());
+        registry.register(
+            "capture_to_ingest_seconds",
+            "Capture timestamp (edge clock) to shore ingest",
+            metrics.capture_to_ingest.clone(),
+        );
+        registry.register(
+            "capture_to_websocket_seconds",
+            "Capture timestamp (edge clock) to websocket send",
+            metrics.capture_to_websocket.clone(),
+        );
+        registry.register("websocket_clients", "Connected websocket clients", metrics.websocket_clients.clone());
+        registry.register(
+            "websocket_frames_dropped",
+            "Frames superseded in a client's latest-only slot",
+            metrics.websocket_frames_dropped.clone(),
+        );
+        registry.register("websocket_resyncs", "Websocket clients told they fell behind and resynchronised", metrics.websocket_resyncs.clone());
+        registry.register("db_write_seconds", "Fleet-log batch write time", metrics.db_write_seconds.clone());
+        registry.register("track_rows_inserted", "Track rows written to the fleet log", metrics.track_rows_inserted.clone());
+        registry.register("track_rows_duplicate", "Track rows already in the fleet log", metrics.track_rows_duplicate.clone());
+        registry.register("track_rows_lost", "Track rows the writer could not store", metrics.track_rows_lost.clone());
+        registry.register("backfill_entries", "Edge journal entries read by backfill", metrics.backfill_entries.clone());
+        registry.register("commands", "Operator commands by outcome", metrics.commands.clone());
+        Metrics { registry, ..metrics }
+    }
+
+    /// The Prometheus text exposition.
+    pub fn render(&self) -> String {
+        let mut text = String::new();
+        // Writing into a String cannot fail.
+        let _ = encode(&mut text, &self.registry);
+        text
+    }
+
+    pub fn count_command(&self, outcome: &str) {
+        self.commands.get_or_create(&vec![("outcome", outcome.to_owned())]).inc();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn render_names_every_family() {
+        let metrics = Metrics::new();
+        metrics.count_command("accepted");
+        metrics.ingest_messages.get_or_create(&vec![("topic", "tracks".into())]).inc();
+        metrics.capture_to_ingest.get_or_create(&vec![("topic", "tracks".into())]).observe(0.002);
+        let text = metrics.render();
+        for name in [
+            "seatrack_shore_ingest_messages_total{topic=\"tracks\"} 1",
+            "seatrack_shore_commands_total{outcome=\"accepted\"} 1",
+            "seatrack_shore_capture_to_ingest_seconds_count{topic=\"tracks\"} 1",
+            "seatrack_shore_websocket_clients 0",
+            "seatrack_shore_db_write_seconds_bucket",
+        ] {
+            assert!(text.contains(name), "{name} missing from\n{text}");
+        }
+    }
+}

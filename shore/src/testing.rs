@@ -1,0 +1,161 @@
+//! Test fixtures (feature `testing`): a throwaway PostgreSQL cluster and fresh
+//! databases in it, so the fleet log's tests run against a real server.
+//!
+//! `SEATRACK_TEST_POSTGRES_URL` (a superuser URL such as
+//! `postgres://postgres@127.0.0.1:5432`) points the tests at an existing server.
+//! Otherwise the first test that asks starts one cluster per test process with
+//! Debian's `initdb` and `postgres` (as the `postgres` user through `runuser` when
+//! running as root, since PostgreSQL refuses to run as root) in a temporary
+//! directory, on a free loopback port, with fsync off. A shell wrapper owns the
+//! server and reads the test process's pipe: when the process exits, the pipe
+//! closes, the wrapper stops the server and deletes the directory.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::sync::{Mutex, OnceLock};
+use std::time::Duration;
+
+use sqlx::Connection;
+
+/// Environment variable naming an existing server to test against.
+pub const POSTGRES_URL_ENV: &str = "SEATRACK_TEST_POSTGRES_URL";
+
+struct Cluster {
+    // Kept open for the life of the test process: closing it stops the server.
+    _wrapper: Mutex<(Child, ChildStdin)>,
+}
+
+static CLUSTER: OnceLock<Result<String, String>> = OnceLock::new();
+static KEEP: OnceLock<Cluster> = OnceLock::new();
+
+fn postgres_bin() -> Result<PathBuf, String> {
+    let root = Path::new("/usr/lib/postgresql");
+    let mut versions: Vec<PathBuf> = std::fs::read_dir(root)
+        .map_err(|_| missing())?
+        .filter_map(|entry| entry.ok().map(|e| e.path().join("bin")))
+        .filter(|bin| bin.join("initdb").is_file() && bin.join("postgres").is_file())
+        .collect();
+    versions.sort();
+    versions.pop().ok_or_else(missing)
+}
+
+fn missing() -> String {
+    "PostgreSQL is not installed (no /usr/lib/postgresql/*/bin/initdb): run scripts/setup, which installs Debian's \
+     postgresql, or set SEATRACK_TEST_POSTGRES_URL to a server's superuser URL"
+        .to_owned()
+}
+
+fn is_root() -> bool {
+    Command::new("id").arg("-u").output().is_ok_and(|out| String::from_utf8_lossy(&out.stdout).trim() == "0")
+}
+
+fn free_port() -> Result<u16, String> {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").map_err(|e| e.to_string())?;
+    Ok(listener.local_addr().map_err(|e| e.to_string())?.port())
+}
+
+fn as_postgres(root: bool, program: &Path) -> Command {
+    if root {
+        let mut command = Command::new("runuser");
+        command.args(["-u", "postgres", "--"]).arg(program);
+        command
+    } else {
+        Command::new(program)
+    }
+}
+
+fn start_cluster() -> Result<String, String> {
+    if let Ok(url) = std::env::var(POSTGRES_URL_ENV) {
+        return Ok(url.trim_end_matches('/').to_owned());
+    }
+    let bin = postgres_bin()?;
+    let root = is_root();
+    let dir = std::env::temp_dir().join(format!("seatrack-pg-{}-{}", std::process::id(), free_port()?));
+    std::fs::create_dir_all(&dir).map_err(|e| format!("cannot create {}: {e}", dir.display()))?;
+    if root {
+        let status = Command::new("chown").arg("postgres:postgres").arg(&dir).status().map_err(|e| e.to_string())?;
+        if !status.success() {
+            return Err(format!("chown postgres {} failed (is Debian's postgresql installed? run scripts/setup)", dir.display()));
+        }
+    }
+    let data = dir.join("data");
+    let initdb = as_postgres(root, &bin.join("initdb"))
+        .arg("-D")
+        .arg(&data)
+        .args(["-U", "postgres", "--auth=trust", "-E", "UTF8", "--no-sync", "--no-instructions"])
+        .stdout(Stdio::null())
+        .output()
+        .map_err(|e| format!("cannot run initdb: {e}"))?;
+    if !initdb.status.success() {
+        return Err(format!("initdb failed: {}", String::from_utf8_lossy(&initdb.stderr)));
+    }
+    let port = free_port()?;
+    let script = format!(
+        "{postgres} -D {data} -p {port} -k {dir} -c listen_addresses=127.0.0.1 -c fsync=off -c synchronous_commit=off \
+         -c full_page_writes=off -c max_connections=200 >{dir}/log 2>&1 & pid=$!; \
+         read _; kill -INT $pid; wait $pid; rm -rf {dir}",
+        postgres = bin.join("postgres").display(),
+        data = data.display(),
+        dir = dir.display(),
+    );
+    let mut command = if root {
+        let mut command = Command::new("runuser");
+        command.args(["-u", "postgres", "--", "sh", "-c", &script]);
+        command
+    } else {
+        let mut command = Command::new("sh");
+        command.args(["-c", &script]);
+        command
+    };
+    let mut child = command
+        .stdin(Stdio::piped())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .map_err(|e| format!("cannot start postgres: {e}"))?;
+    let stdin = child.stdin.take().ok_or("no stdin pipe to the postgres wrapper")?;
+    let _ = KEEP.set(Cluster { _wrapper: Mutex::new((child, stdin)) });
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        if std::time::Instant::now() > deadline {
+            let log = std::fs::read_to_string(dir.join("log")).unwrap_or_default();
+            return Err(format!("postgres did not listen on 127.0.0.1:{port} within 30 s: {log}"));
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    Ok(format!("postgres://postgres@127.0.0.1:{port}"))
+}
+
+/// The superuser URL of the test server (started on first use).
+pub fn postgres_server() -> Result<String, String> {
+    CLUSTER.get_or_init(start_cluster).clone()
+}
+
+/// A new, empty database on the test server; its URL. Panics with a message naming
+/// `scripts/setup` when there is no PostgreSQL.
+pub async fn fresh_postgres_database() -> String {
+    let base = match tokio::task::spawn_blocking(postgres_server).await {
+        Ok(Ok(base)) => base,
+        Ok(Err(message)) => panic!("{message}"),
+        Err(error) => panic!("postgres fixture: {error}"),
+    };
+    sqlx::any::install_default_drivers();
+    let name = format!("seatrack_test_{}", uuid::Uuid::new_v4().simple());
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
+    loop {
+        match sqlx::AnyConnection::connect(&format!("{base}/postgres")).await {
+            Ok(mut conn) => {
+                let sql = format!("CREATE DATABASE {name}");
+                sqlx::query(&sql).execute(&mut conn).await.expect("create a test database");
+                let _ = conn.close().await;
+                return format!("{base}/{name}");
+            }
+            // "the database system is starting up": retry until the deadline.
+            Err(error) if tokio::time::Instant::now() < deadline => {
+                let _ = error;
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            Err(error) => panic!("cannot connect to the test PostgreSQL at {base}: {error}"),
+        }
+    }
+}
