@@ -28,6 +28,8 @@ enum Command {
     McuSim(McuSimArgs),
     /// Render a labelled synthetic dataset (letterboxed PNGs + YOLO labels) for the detector
     Dataset(seatrack_edge::vision::dataset::DatasetArgs),
+    /// Run the shore station: fleet ingest, fleet log, REST + websocket API, dashboard
+    Shore(seatrack_shore::cli::ShoreArgs),
 }
 
 /// `seatrack eval [--suite synthetic] [--otb DIR...] [--trackers ...] --out OUTDIR`, or an
@@ -97,6 +99,7 @@ fn main() -> anyhow::Result<()> {
                 seatrack_edge::vision::detect::eval::run(&args).map(|_| ()).map_err(Into::into)
             }
             Command::Dataset(args) => seatrack_edge::vision::dataset::run(&args).map(|_| ()).map_err(Into::into),
+            Command::Shore(args) => seatrack_shore::cli::main(args).await,
         }
     })
 }
