@@ -5,7 +5,7 @@
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use criterion::{BatchSize, Criterion, Throughput, criterion_group, criterion_main};
+use criterion::{BatchSize, Criterion, Throughput, criterion_group};
 use seatrack_common::keys::RobotId;
 use seatrack_common::wire::{BoxPx, ImageSize, StageTimings, Track, TrackState, TrackUpdate, VelocityPx};
 use seatrack_shore::store::{Store, TrackRow, TrackSource};
@@ -78,5 +78,47 @@ fn inserts(c: &mut Criterion) {
     group.finish();
 }
 
+/// This process's CPU time (user + system), seconds: unlike wall time it does not
+/// count the time other processes on a shared machine take (SQLite runs on sqlx's
+/// worker thread, inside this process).
+fn process_cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let after = stat.rsplit_once(')').map(|(_, rest)| rest).unwrap_or("");
+    let fields: Vec<&str> = after.split_whitespace().collect();
+    let ticks = |i: usize| fields.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    (ticks(11) + ticks(12)) / 100.0
+}
+
+/// Rows per wall second and per CPU second for both ways, one fixed run each.
+fn cpu_report() {
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let store = runtime.block_on(Store::open_sqlite_in(dir.path())).unwrap();
+    let robots: Vec<RobotId> = (0..50).map(|i| RobotId::new(format!("robot-{i:02}")).unwrap()).collect();
+    let next_seq = AtomicU64::new(1);
+    let mut measure = |name: &str, total: u64, chunk: u64, batched: bool| -> f64 {
+        let batches: Vec<Vec<TrackRow>> = (0..total / chunk).map(|_| rows(&next_seq, &robots, chunk)).collect();
+        let (cpu, wall) = (process_cpu_seconds(), std::time::Instant::now());
+        for batch in &batches {
+            if batched {
+                runtime.block_on(store.insert_tracks(batch)).unwrap();
+            } else {
+                runtime.block_on(store.insert_tracks_row_by_row(batch)).unwrap();
+            }
+        }
+        let (cpu, wall) = ((process_cpu_seconds() - cpu).max(0.01), wall.elapsed().as_secs_f64());
+        println!("{name}: {total} rows, {:.0} rows/s wall, {:.0} rows per CPU-second", total as f64 / wall, total as f64 / cpu);
+        total as f64 / cpu
+    };
+    let batched = measure("batched (2000-row transactions)", 60_000, 2000, true);
+    let single = measure("row-at-a-time baseline", 6_000, 100, false);
+    println!("ratio batched/baseline (CPU): x{:.1}", batched / single);
+}
+
 criterion_group!(benches, inserts);
-criterion_main!(benches);
+
+fn main() {
+    cpu_report();
+    benches();
+    criterion::Criterion::default().configure_from_args().final_summary();
+}

@@ -3,7 +3,8 @@
 //!
 //! Both backends go through sqlx's runtime `Any` driver with one set of migrations
 //! (`shore/migrations`, SQL both dialects accept) and one set of queries written with
-//! `$N` placeholders, which SQLite and PostgreSQL both read. Rows are plain Rust
+//! `$N` placeholders, which SQLite and PostgreSQL both read (the multi-row track
+//! insert alone uses `?` on SQLite, see [`track_insert_sql`]). Rows are plain Rust
 //! structs converted by hand; wire messages are stored as their wire JSON.
 //!
 //! **Invariant:** a track row is unique by (robot_id, seq); every insert path uses
@@ -387,7 +388,7 @@ impl Store {
         let mut tx = self.pool.begin().await?;
         let mut inserted = 0;
         for chunk in rows.chunks(TRACK_BATCH_ROWS) {
-            let sql = track_insert_sql(chunk.len());
+            let sql = track_insert_sql(chunk.len(), self.backend);
             let mut query = sqlx::query(&sql);
             for row in chunk {
                 query = query
@@ -410,7 +411,7 @@ impl Store {
     /// Inserts `rows` one statement and one transaction each: the naive way, kept as
     /// the benchmark's baseline.
     pub async fn insert_tracks_row_by_row(&self, rows: &[TrackRow]) -> Result<u64, StoreError> {
-        let sql = track_insert_sql(1);
+        let sql = track_insert_sql(1, self.backend);
         let mut inserted = 0;
         for row in rows {
             inserted += sqlx::query(&sql)
@@ -771,7 +772,11 @@ impl Store {
     }
 }
 
-fn track_insert_sql(rows: usize) -> String {
+/// The multi-row insert. SQLite gets anonymous `?` placeholders here: sqlx looks up
+/// every parameter's name (`sqlite3_bind_parameter_name`, a linear scan), which made
+/// named `$N` placeholders quadratic in the parameters of one statement (36% of the
+/// CPU at 4500 parameters, measured with perf). PostgreSQL needs `$N`.
+fn track_insert_sql(rows: usize, backend: Backend) -> String {
     const COLUMNS: usize = 9;
     let mut sql = String::with_capacity(160 + rows * 48);
     sql.push_str(
@@ -786,8 +791,13 @@ fn track_insert_sql(rows: usize) -> String {
             if column > 0 {
                 sql.push(',');
             }
-            sql.push('$');
-            sql.push_str(&(row * COLUMNS + column + 1).to_string());
+            match backend {
+                Backend::Sqlite => sql.push('?'),
+                Backend::Postgres => {
+                    sql.push('$');
+                    sql.push_str(&(row * COLUMNS + column + 1).to_string());
+                }
+            }
         }
         sql.push(')');
     }
@@ -840,9 +850,11 @@ mod tests {
 
     #[test]
     fn insert_sql_numbers_every_placeholder() {
-        let sql = track_insert_sql(2);
+        let sql = track_insert_sql(2, Backend::Postgres);
         assert!(sql.contains("($1,$2,$3,$4,$5,$6,$7,$8,$9),($10,$11,$12,$13,$14,$15,$16,$17,$18)"), "{sql}");
         assert!(sql.ends_with("ON CONFLICT (robot_id, seq) DO NOTHING"));
+        let sql = track_insert_sql(2, Backend::Sqlite);
+        assert!(sql.contains("VALUES (?,?,?,?,?,?,?,?,?),(?,?,?,?,?,?,?,?,?) ON CONFLICT"), "{sql}");
     }
 
     #[test]

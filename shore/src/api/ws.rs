@@ -162,7 +162,11 @@ pub async fn run_session<I, O>(
     let hello = ServerMessage::Hello { protocol: WS_PROTOCOL, username: &user.username, role: &role };
     let mut open = outgoing.send(hello.to_out()).await.is_ok();
     while open {
+        // Biased, in this order: tracks and events before frames, so a 60 KB JPEG
+        // never waits in front of a track update (frames are latest-only and can
+        // afford to yield).
         tokio::select! {
+            biased;
             _ = shutdown.cancelled() => break,
             message = incoming.next() => {
                 let Some(message) = message else { break };
