@@ -70,7 +70,10 @@ fn start_cluster() -> Result<String, String> {
     }
     let bin = postgres_bin()?;
     let root = is_root();
-    let dir = std::env::temp_dir().join(format!("seatrack-pg-{}-{}", std::process::id(), free_port()?));
+    // As root the cluster runs as `postgres`, which must reach the directory: use
+    // /tmp rather than a TMPDIR that may sit under /root.
+    let base = if root { PathBuf::from("/tmp") } else { std::env::temp_dir() };
+    let dir = base.join(format!("seatrack-pg-{}-{}", std::process::id(), free_port()?));
     std::fs::create_dir_all(&dir).map_err(|e| format!("cannot create {}: {e}", dir.display()))?;
     if root {
         let status = Command::new("chown").arg("postgres:postgres").arg(&dir).status().map_err(|e| e.to_string())?;

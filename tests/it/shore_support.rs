@@ -51,6 +51,8 @@ pub fn test_options(dir: &std::path::Path) -> ShoreOptions {
         ack_timeout: Duration::from_secs(2),
         // The rate limit has its own test.
         command_burst: 1000,
+        // Test tracks carry fixed 2025 capture times: retention would purge them.
+        retention: None,
         ..ShoreOptions::default()
     }
 }
