@@ -131,6 +131,19 @@ pub struct LinkStatus {
     pub nacks: u64,
 }
 
+impl LinkStatus {
+    /// The link as `RobotStatus.mcu` reports it to the shore.
+    pub fn to_wire(&self) -> seatrack_common::wire::McuStatus {
+        use seatrack_common::wire::LinkState;
+        seatrack_common::wire::McuStatus {
+            link: if self.connected { LinkState::Connected } else { LinkState::Reconnecting },
+            mode_in_force: self.telemetry.map(|t| t.mode_in_force.into()),
+            in_water: self.telemetry.map(|t| t.in_water),
+            faults: self.telemetry.map(|t| t.faults.names()).unwrap_or_default(),
+        }
+    }
+}
+
 struct Request {
     message: Message,
     reply: oneshot::Sender<Result<(), LinkError>>,

@@ -146,6 +146,16 @@ impl Mode {
     }
 }
 
+impl From<Mode> for seatrack_common::wire::DriveMode {
+    fn from(mode: Mode) -> Self {
+        match mode {
+            Mode::Idle => seatrack_common::wire::DriveMode::Idle,
+            Mode::Land => seatrack_common::wire::DriveMode::Land,
+            Mode::Water => seatrack_common::wire::DriveMode::Water,
+        }
+    }
+}
+
 /// Why the MCU refused a frame (the `reason` byte of `Nack`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum NackReason {
