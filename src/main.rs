@@ -1,7 +1,8 @@
 //! `seatrack`: the one binary. Parses the command line, starts logging, and hands
 //! over to the library that owns each subcommand.
 
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
+use seatrack_edge::eval::TrackerEvalArgs;
 
 /// Robot target tracking at sea: the robot's edge tracker, the shore server and the
 /// operators' dashboard, talking over Eclipse Zenoh.
@@ -19,9 +20,44 @@ struct Cli {
 enum Command {
     /// Run a whole seatrack system in one process on loopback and show what flows
     Demo(seatrack::demo::DemoArgs),
+    /// Run a Zenoh router linking robot sites and the shore (zenoh's router mode)
+    Router(seatrack::router::RouterArgs),
+    /// Evaluate trackers on the synthetic suite and OTB folders: plots, table, summary.json
+    Eval(EvalArgs),
     /// Simulate the robot's STM32 (docs/mcu-protocol.md) on a pty, or run the closed loop
     McuSim(McuSimArgs),
+    /// Render a labelled synthetic dataset (letterboxed PNGs + YOLO labels) for the detector
+    Dataset(seatrack_edge::vision::dataset::DatasetArgs),
 }
+
+/// `seatrack eval [--suite synthetic] [--otb DIR...] [--trackers ...] --out OUTDIR`, or an
+/// explicit `seatrack eval <what> ...` (room for `eval detector`).
+#[derive(Debug, Args)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+struct EvalArgs {
+    #[command(subcommand)]
+    what: Option<EvalWhat>,
+    #[command(flatten)]
+    trackers: Option<TrackerEvalArgs>,
+}
+
+#[derive(Debug, Subcommand)]
+enum EvalWhat {
+    /// Evaluate trackers (what `seatrack eval` does without a subcommand)
+    Trackers(TrackerEvalArgs),
+    /// Score the detector (AP@0.5 per class, mAP, precision/recall, ms) on a held-out synthetic set
+    Detector(seatrack_edge::vision::detect::eval::EvalDetectorArgs),
+}
+
+/// Resolves on the first Ctrl-C or SIGTERM.
+async fn ctrl_c() {
+    let mut terminate = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = async { match terminate.as_mut() { Some(s) => { s.recv().await; } None => std::future::pending().await } } => {}
+    }
+}
+
 
 /// `seatrack mcu-sim`: the simulated MCU and robot.
 #[derive(Debug, clap::Args)]
@@ -47,7 +83,20 @@ fn main() -> anyhow::Result<()> {
     runtime.block_on(async {
         match cli.command {
             Command::Demo(args) => seatrack::demo::run(args).await,
+            Command::Router(args) => seatrack::router::run(args, ctrl_c()).await,
+            // CPU-bound and synchronous (OpenCV): runs to completion on this thread.
+            Command::Eval(EvalArgs { what: Some(EvalWhat::Trackers(args)), .. })
+            | Command::Eval(EvalArgs { what: None, trackers: Some(args) }) => {
+                seatrack_edge::eval::cli::run(&args).map(|_| ())
+            }
+            Command::Eval(EvalArgs { what: None, trackers: None }) => {
+                anyhow::bail!("seatrack eval needs --out OUTDIR (see seatrack eval --help)")
+            }
             Command::McuSim(args) => mcu_sim(args).await,
+            Command::Eval(EvalArgs { what: Some(EvalWhat::Detector(args)), .. }) => {
+                seatrack_edge::vision::detect::eval::run(&args).map(|_| ()).map_err(Into::into)
+            }
+            Command::Dataset(args) => seatrack_edge::vision::dataset::run(&args).map(|_| ()).map_err(Into::into),
         }
     })
 }

@@ -1,2 +1,8 @@
-//! seatrack on the robot: frame sources, tracking, detection, the MCU link, the controller and the publishing service (landing issue by issue).
+//! seatrack on the robot: frame sources, tracking, detection, the MCU link, the
+//! controller and the publishing service (landing issue by issue).
+
+pub mod config;
+pub mod eval;
+pub mod link;
 pub mod robot;
+pub mod vision;
