@@ -301,9 +301,114 @@ impl Transport for I2cTransport {
     }
 }
 
+// ---------------------------------------------------------------------------
+// Choosing a transport from config (`mcu = "..."` in the edge's TOML)
+
+/// Which MCU transport the edge's config names.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum McuSpec {
+    /// The in-process simulator (`sim`).
+    Sim,
+    /// `serial:<device>[@baud]`, e.g. `serial:/dev/ttyACM0@115200`.
+    Serial { path: PathBuf, baud: u32 },
+    /// `i2c:<bus device>@<address>`, address hex (`0x42`) or decimal.
+    I2c { bus: PathBuf, address: u16 },
+}
+
+/// Why an MCU transport spec was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("mcu transport {spec:?}: {reason} (expected `sim`, `serial:<device>[@baud]` or `i2c:<bus>@<address>`)")]
+pub struct McuSpecError {
+    pub spec: String,
+    pub reason: &'static str,
+}
+
+impl McuSpec {
+    pub fn parse(spec: &str) -> Result<McuSpec, McuSpecError> {
+        let error = |reason| McuSpecError { spec: spec.to_string(), reason };
+        if spec == "sim" {
+            return Ok(McuSpec::Sim);
+        }
+        if let Some(rest) = spec.strip_prefix("serial:") {
+            let (path, baud) = match rest.rsplit_once('@') {
+                Some((path, baud)) => (path, baud.parse::<u32>().map_err(|_| error("baud is not a number"))?),
+                None => (rest, DEFAULT_BAUD),
+            };
+            if path.is_empty() {
+                return Err(error("no device path"));
+            }
+            if baud == 0 {
+                return Err(error("baud must be positive"));
+            }
+            return Ok(McuSpec::Serial { path: path.into(), baud });
+        }
+        if let Some(rest) = spec.strip_prefix("i2c:") {
+            let (bus, address) = rest.rsplit_once('@').ok_or(error("no @address"))?;
+            let address = match address.strip_prefix("0x").or_else(|| address.strip_prefix("0X")) {
+                Some(hex) => u16::from_str_radix(hex, 16),
+                None => address.parse::<u16>(),
+            }
+            .map_err(|_| error("address is not a number"))?;
+            if bus.is_empty() {
+                return Err(error("no bus device"));
+            }
+            if !(0x08..=0x77).contains(&address) {
+                return Err(error("7-bit address must be 0x08..0x77"));
+            }
+            return Ok(McuSpec::I2c { bus: bus.into(), address });
+        }
+        Err(error("unknown transport"))
+    }
+
+    /// The connector for a hardware transport (`None` for `sim`, which the caller
+    /// wires to an in-process simulator with [`channel_pair`]).
+    pub fn connector(&self) -> Option<std::sync::Arc<dyn Connector>> {
+        match self {
+            McuSpec::Sim => None,
+            McuSpec::Serial { path, baud } => Some(std::sync::Arc::new(SerialConnector::new(path.clone(), *baud))),
+            McuSpec::I2c { bus, address } => Some(std::sync::Arc::new(I2cConnector {
+                bus: bus.clone(),
+                address: *address,
+                poll_interval: DEFAULT_I2C_POLL,
+            })),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn mcu_spec_table() {
+        let ok = [
+            ("sim", McuSpec::Sim),
+            ("serial:/dev/ttyACM0", McuSpec::Serial { path: "/dev/ttyACM0".into(), baud: DEFAULT_BAUD }),
+            ("serial:/dev/ttyUSB0@57600", McuSpec::Serial { path: "/dev/ttyUSB0".into(), baud: 57_600 }),
+            ("i2c:/dev/i2c-1@0x42", McuSpec::I2c { bus: "/dev/i2c-1".into(), address: 0x42 }),
+            ("i2c:/dev/i2c-1@66", McuSpec::I2c { bus: "/dev/i2c-1".into(), address: 66 }),
+        ];
+        for (spec, expected) in ok {
+            assert_eq!(McuSpec::parse(spec), Ok(expected), "{spec}");
+        }
+        let bad = [
+            ("", "unknown transport"),
+            ("usb:/dev/x", "unknown transport"),
+            ("serial:", "no device path"),
+            ("serial:/dev/ttyACM0@fast", "baud is not a number"),
+            ("serial:/dev/ttyACM0@0", "baud must be positive"),
+            ("i2c:/dev/i2c-1", "no @address"),
+            ("i2c:/dev/i2c-1@0xZZ", "address is not a number"),
+            ("i2c:/dev/i2c-1@0x80", "7-bit address must be 0x08..0x77"),
+            ("i2c:@0x42", "no bus device"),
+        ];
+        for (spec, reason) in bad {
+            assert_eq!(McuSpec::parse(spec).map_err(|e| e.reason), Err(reason), "{spec}");
+        }
+        assert!(McuSpec::Sim.connector().is_none());
+        let serial = McuSpec::parse("serial:/dev/ttyACM0").expect("valid").connector().expect("hardware");
+        assert_eq!(serial.device(), "/dev/ttyACM0");
+    }
 
     #[tokio::test]
     async fn channel_pair_carries_bytes_and_reports_the_other_end_gone() {
