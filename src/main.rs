@@ -129,7 +129,7 @@ async fn mcu_sim(args: McuSimArgs) -> anyhow::Result<()> {
     });
     let last = sim::serve_pty(config, cancel, |device| {
         println!("{}", device.display());
-        println!("mcu-sim: serving the MCU protocol on {}; point the edge's serial MCU transport at it. Ctrl-C stops.", device.display());
+        println!("mcu-sim: serving the MCU protocol on {0}; point the edge at it with mcu = \"serial:{0}\". Ctrl-C stops.", device.display());
     })
     .await?;
     println!(
