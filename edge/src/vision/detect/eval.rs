@@ -85,8 +85,8 @@ pub struct DetectorReport {
     pub inference_ms: f64,
     pub postprocess_ms: f64,
     /// Median CPU time of the calling thread per `detect` (pre + inference + post),
-    /// milliseconds: the cost on one core whatever the machine's load (Linux
-    /// `/proc/thread-self/schedstat`; `None` elsewhere).
+    /// milliseconds: the cost on one core whatever the machine's load
+    /// (`CLOCK_THREAD_CPUTIME_ID`; `None` where it is unavailable).
     pub cpu_ms_per_image: Option<f64>,
     pub input: (u32, u32),
     pub model: PathBuf,
@@ -126,12 +126,17 @@ impl DetectorReport {
     }
 }
 
-/// CPU time the calling thread has run, nanoseconds (Linux), for costs that do not
-/// depend on how busy the machine is. ONNX Runtime with one intra-op thread runs the
-/// model on the calling thread, so this covers inference too.
+/// CPU time the calling thread has run, nanoseconds, for costs that do not depend
+/// on how busy the machine is. ONNX Runtime with one intra-op thread runs the model
+/// on the calling thread, so this covers inference too.
 pub fn thread_cpu_ns() -> Option<u64> {
-    let text = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
-    text.split_whitespace().next()?.parse().ok()
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec through a valid, exclusive pointer.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return None;
+    }
+    Some(u64::try_from(ts.tv_sec).ok()? * 1_000_000_000 + u64::try_from(ts.tv_nsec).ok()?)
 }
 
 fn round4(v: f64) -> f64 {
@@ -344,7 +349,7 @@ mod tests {
     #[test]
     #[cfg(target_os = "linux")]
     fn thread_cpu_time_advances_with_work() {
-        let before = thread_cpu_ns().expect("linux exposes /proc/thread-self/schedstat");
+        let before = thread_cpu_ns().expect("linux has CLOCK_THREAD_CPUTIME_ID");
         let mut x = 0u64;
         for i in 0..5_000_000u64 {
             x = x.wrapping_mul(6364136223846793005).wrapping_add(i);
