@@ -1,7 +1,7 @@
 //! Labelled detector data from the synthetic renderer: random seeded sea scenes with
 //! targets (person, life ring, buoy, boat, debris) and distractors (foam, glare, wave
 //! crests, dark blobs), written as letterboxed PNGs with YOLO-format labels for
-//! `tools/train-detector`, and served in memory to `seatrack eval-detector`.
+//! `tools/train-detector`, and served in memory to `seatrack eval detector`.
 //!
 //! There is one renderer (`vision::synthetic`): the tracking suite, the training data
 //! and the evaluation all draw through it. Scene `index` of a dataset with seed `seed`

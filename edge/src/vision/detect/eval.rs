@@ -1,4 +1,4 @@
-//! `seatrack eval-detector`: AP@0.5 per class and their mean over a held-out seeded
+//! `seatrack eval detector`: AP@0.5 per class and their mean over a held-out seeded
 //! synthetic set, precision and recall at the operating threshold, and per-image
 //! latency split into pre-processing, inference and post-processing.
 //!
@@ -22,7 +22,7 @@ pub const MATCH_IOU: f32 = 0.5;
 /// Confidence down to which detections are kept for the precision-recall curve.
 pub const CURVE_MIN_CONFIDENCE: f32 = 0.01;
 
-/// Arguments of `seatrack eval-detector`.
+/// Arguments of `seatrack eval detector`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct EvalDetectorArgs {
     /// Folder to write detector.json into
@@ -85,8 +85,8 @@ pub struct DetectorReport {
     pub inference_ms: f64,
     pub postprocess_ms: f64,
     /// Median CPU time of the calling thread per `detect` (pre + inference + post),
-    /// milliseconds: the cost on one core whatever the machine's load (Linux
-    /// `/proc/thread-self/schedstat`; `None` elsewhere).
+    /// milliseconds: the cost on one core whatever the machine's load
+    /// (`CLOCK_THREAD_CPUTIME_ID`; `None` where it is unavailable).
     pub cpu_ms_per_image: Option<f64>,
     pub input: (u32, u32),
     pub model: PathBuf,
@@ -126,12 +126,17 @@ impl DetectorReport {
     }
 }
 
-/// CPU time the calling thread has run, nanoseconds (Linux), for costs that do not
-/// depend on how busy the machine is. ONNX Runtime with one intra-op thread runs the
-/// model on the calling thread, so this covers inference too.
+/// CPU time the calling thread has run, nanoseconds, for costs that do not depend
+/// on how busy the machine is. ONNX Runtime with one intra-op thread runs the model
+/// on the calling thread, so this covers inference too.
 pub fn thread_cpu_ns() -> Option<u64> {
-    let text = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
-    text.split_whitespace().next()?.parse().ok()
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec through a valid, exclusive pointer.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return None;
+    }
+    Some(u64::try_from(ts.tv_sec).ok()? * 1_000_000_000 + u64::try_from(ts.tv_nsec).ok()?)
 }
 
 fn round4(v: f64) -> f64 {
@@ -288,7 +293,7 @@ pub fn evaluate(args: &EvalDetectorArgs, mut progress: impl FnMut(u64)) -> Resul
     })
 }
 
-/// `seatrack eval-detector`: evaluates with a progress bar, writes
+/// `seatrack eval detector`: evaluates with a progress bar, writes
 /// `OUTDIR/detector.json` and prints a table.
 pub fn run(args: &EvalDetectorArgs) -> Result<DetectorReport, EvalError> {
     let bar = indicatif::ProgressBar::new(args.count);
@@ -344,7 +349,7 @@ mod tests {
     #[test]
     #[cfg(target_os = "linux")]
     fn thread_cpu_time_advances_with_work() {
-        let before = thread_cpu_ns().expect("linux exposes /proc/thread-self/schedstat");
+        let before = thread_cpu_ns().expect("linux has CLOCK_THREAD_CPUTIME_ID");
         let mut x = 0u64;
         for i in 0..5_000_000u64 {
             x = x.wrapping_mul(6364136223846793005).wrapping_add(i);
