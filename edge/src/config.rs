@@ -17,6 +17,16 @@ pub const DEFAULT_STREAM_MAX_FPS: f32 = 10.0;
 pub const DEFAULT_STREAM_JPEG_QUALITY: u8 = 70;
 pub const DEFAULT_STREAM_SCALE: f32 = 0.5;
 pub const DEFAULT_COMMAND_MAX_AGE_MS: u64 = 5000;
+pub const DEFAULT_MODEL: &str = "models/seatrack-det.onnx";
+pub const DEFAULT_DETECT_EVERY: u32 = 5;
+
+fn default_model() -> PathBuf {
+    PathBuf::from(DEFAULT_MODEL)
+}
+
+fn default_detect_every() -> u32 {
+    DEFAULT_DETECT_EVERY
+}
 
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -39,6 +49,12 @@ pub struct EdgeConfig {
     pub source: String,
     /// MCU transport: `sim`, `serial:<device>[@baud]` or `i2c:<bus device>@<address>`.
     pub mcu: String,
+    /// The detector's ONNX model (class names beside it as `<model>.names`).
+    #[serde(default = "default_model")]
+    pub model: PathBuf,
+    /// Run the detector on every Nth frame (tracking runs on every frame).
+    #[serde(default = "default_detect_every")]
+    pub detect_every: u32,
     #[serde(default)]
     pub journal: JournalSection,
     #[serde(default)]
@@ -140,6 +156,9 @@ impl EdgeConfig {
         }
         if !(stream.scale.is_finite() && stream.scale > 0.0 && stream.scale <= 1.0) {
             return invalid(format!("stream.scale = {} must be within (0, 1]", stream.scale));
+        }
+        if config.detect_every == 0 {
+            return invalid("detect_every must be at least 1".into());
         }
         if config.journal.segment_mib == 0 || config.journal.max_mib < config.journal.segment_mib {
             return invalid("journal.max_mib must be at least journal.segment_mib, which must be at least 1".into());

@@ -4,5 +4,6 @@
 pub mod config;
 pub mod eval;
 pub mod link;
+pub mod pipeline;
 pub mod robot;
 pub mod vision;

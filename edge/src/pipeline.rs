@@ -1,0 +1,849 @@
+//! The edge service (`seatrack edge`): capture -> detector -> candidate tracks -> the
+//! locked CamShift+Kalman track -> controller -> MCU, with everything the shore needs
+//! published over Zenoh and journaled.
+//!
+//! Threads: **capture** (its own OS thread, paced at the scenario's rate for `sim`)
+//! hands frames to the **vision** thread through a bounded queue of 2 (a full queue
+//! drops the new frame: capture never waits). The vision thread runs the detector
+//! every `detect_every` frames, the candidate tracker, the locked tracker and the
+//! controller on every frame, drives the MCU (latest-wins, never waits) and encodes
+//! JPEGs at the stream rate. The async side publishes tracks, status and acks, handles
+//! commands, and runs the MCU link, the simulator and the journal queryable.
+//! **Invariant:** a `Stop` reaches the MCU before its ack is sent, and on shutdown the
+//! MCU is stopped before the journal is flushed and the liveliness token withdrawn.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, mpsc as std_mpsc};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use opencv::core::{Mat, Size, Vector};
+use opencv::prelude::*;
+use opencv::{imgcodecs, imgproc};
+use seatrack_common::keys::RobotId;
+use seatrack_common::time::now_us;
+use seatrack_common::wire::{
+    AckOutcome, Battery, BoxNorm, BoxPx, Command, CommandAck, CommandAction, ControllerOutput, DriveMode, FrameMeta, ImageSize,
+    LinkState, ModeRequest, RejectReason, RobotStatus, StageRates, StageTimings, StreamChange, StreamSettings, Track, TrackState,
+    TrackUpdate, VelocityPx,
+};
+use tokio::sync::{mpsc, oneshot, watch};
+use tokio_util::sync::CancellationToken;
+
+use crate::config::EdgeConfig;
+use crate::link::commands::{CommandIntake, Intake};
+use crate::link::journal::{Journal, JournalError};
+use crate::link::journal_server;
+use crate::link::publisher::{EdgeLink, LinkError, OutgoingFrame};
+use crate::robot::control::{ControlConfig, ControlInput, Controller, TrackObservation};
+use crate::robot::link::{LinkConfig, McuLink};
+use crate::robot::mcu::Mode;
+use crate::robot::sim::{self, SimConfig, SimSnapshot};
+use crate::robot::transport::{ChannelConnector, Connector, McuSpec, McuSpecError, channel_pair};
+use crate::vision::candidates::{AutoLockPolicy, CandidateConfig, CandidateTracker};
+use crate::vision::detect::{DetectError, Detector, DetectorConfig};
+use crate::vision::frame::Frame;
+use crate::vision::geometry::BBox;
+use crate::vision::source::{FrameSource, SourceError, SourceSpec, SyntheticSource};
+use crate::vision::synthetic::CameraPose;
+use crate::vision::tracking::{Tracker, TrackerKind};
+
+/// Frames waiting between capture and vision; more are dropped at capture.
+const FRAME_QUEUE: usize = 2;
+/// Track updates waiting between vision and the publisher.
+const TRACK_QUEUE: usize = 256;
+/// How often the status is checked for changes (it is sent at 1 Hz regardless).
+const STATUS_POLL: Duration = Duration::from_millis(100);
+const STATUS_PERIOD: Duration = Duration::from_secs(1);
+/// Ids of operator-selected regions (no detector candidate) start here.
+const REGION_ID_BASE: u32 = 1_000_000;
+/// A camera that fails is reopened after this long.
+const CAMERA_RETRY: Duration = Duration::from_secs(1);
+const OPEN_TIMEOUT: Duration = Duration::from_secs(5);
+
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error(transparent)]
+    Mcu(#[from] McuSpecError),
+    #[error("cannot open the frame source: {0}")]
+    Source(#[from] SourceError),
+    #[error("cannot load the detector: {0}")]
+    Detector(#[from] DetectError),
+    #[error("cannot open the journal: {0}")]
+    Journal(#[from] JournalError),
+    #[error(transparent)]
+    Link(#[from] LinkError),
+    #[error("cannot start the {what} thread: {message}")]
+    Thread { what: &'static str, message: String },
+}
+
+/// What the vision thread and the command handler share.
+struct Shared {
+    operator_stop: AtomicBool,
+    stream: Mutex<StreamSettings>,
+    mode_override: Mutex<Option<Mode>>,
+    vision: Mutex<VisionStatus>,
+    frames_dropped: AtomicU64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct VisionStatus {
+    locked_track_id: Option<u32>,
+    controller: ControllerOutput,
+    camera: LinkState,
+    rates: StageRates,
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+type Reply = oneshot::Sender<Result<(), (RejectReason, String)>>;
+
+/// Requests the vision thread handles between frames.
+enum VisionRequest {
+    SelectTrack(u32, Reply),
+    SelectRegion(BoxNorm, Reply),
+    Release(Reply),
+}
+
+/// One captured frame with its wall-clock stamp.
+struct Captured {
+    frame: Frame,
+    captured_at_us: i64,
+    capture_us: u32,
+}
+
+/// Runs the edge service on `session` until `shutdown` is cancelled.
+pub async fn run(config: EdgeConfig, session: zenoh::Session, shutdown: CancellationToken) -> Result<(), PipelineError> {
+    let robot_id = config.robot_id.clone();
+    let mcu_spec = McuSpec::parse(&config.mcu)?;
+    let source_spec = SourceSpec::parse(&config.source);
+    let detector = Detector::open(&config.model, DetectorConfig::default())?;
+    let journal = Arc::new(Mutex::new(Journal::open(&config.journal.dir, config.journal.caps())?));
+
+    // The MCU: hardware through its connector, or the in-process simulator.
+    let mcu_cancel = CancellationToken::new();
+    let (connector, sim_handle): (Arc<dyn Connector>, Option<sim::SimHandle>) = match mcu_spec.connector() {
+        Some(connector) => (connector, None),
+        None => {
+            let (pi_end, mcu_end) = channel_pair("sim");
+            let handle = sim::spawn(Some(Box::new(mcu_end)), SimConfig::default(), mcu_cancel.clone());
+            let (connector, transports) = ChannelConnector::new("sim");
+            // Capacity 4, empty: cannot fail.
+            let _ = transports.try_send(Box::new(pi_end));
+            (Arc::new(connector), Some(handle))
+        }
+    };
+    let link_cancel = CancellationToken::new();
+    let (mcu, mcu_task) = McuLink::spawn(connector, LinkConfig::default(), link_cancel.clone());
+
+    let link = Arc::new(EdgeLink::open(&session, robot_id.clone(), journal.clone()).await?);
+    let mut intake = CommandIntake::open(&session, robot_id.clone(), Duration::from_millis(config.commands.max_age_ms)).await?;
+    let server_cancel = shutdown.child_token();
+    let server = tokio::spawn(journal_server::serve(session.clone(), robot_id.clone(), journal.clone(), server_cancel.clone()));
+
+    let shared = Arc::new(Shared {
+        operator_stop: AtomicBool::new(false),
+        stream: Mutex::new(config.stream.settings()),
+        mode_override: Mutex::new(None),
+        vision: Mutex::new(VisionStatus {
+            locked_track_id: None,
+            controller: ControllerOutput { yaw_rate: 0.0, forward_speed: 0.0, engaged: false },
+            camera: LinkState::Reconnecting,
+            rates: StageRates { capture_fps: 0.0, detect_fps: 0.0, track_fps: 0.0, stream_fps: 0.0 },
+        }),
+        frames_dropped: AtomicU64::new(0),
+    });
+
+    // Threads: capture -> vision.
+    let threads_stop = Arc::new(AtomicBool::new(false));
+    let (frames_tx, frames_rx) = std_mpsc::sync_channel::<Captured>(FRAME_QUEUE);
+    let (requests_tx, requests_rx) = std_mpsc::channel::<VisionRequest>();
+    let (tracks_tx, mut tracks_rx) = mpsc::channel::<TrackUpdate>(TRACK_QUEUE);
+    let (mode_tx, mut mode_rx) = watch::channel(Mode::Idle);
+    let pose = sim_handle.as_ref().map(sim::SimHandle::watch);
+    let capture = {
+        let (shared, stop) = (shared.clone(), threads_stop.clone());
+        spawn_thread("capture", move || capture_loop(source_spec, pose, frames_tx, &shared, &stop))?
+    };
+    let vision = {
+        let ctx = VisionContext {
+            robot_id: robot_id.clone(),
+            detector,
+            detect_every: config.detect_every.max(1),
+            shared: shared.clone(),
+            link: link.clone(),
+            mcu: mcu.clone(),
+            mode_tx,
+            tracks_tx,
+        };
+        let stop = threads_stop.clone();
+        spawn_thread("vision", move || vision_loop(ctx, frames_rx, requests_rx, &stop))?
+    };
+    tracing::info!(robot_id = %robot_id, source = %config.source, mcu = %config.mcu, "edge pipeline running");
+
+    let mut status_tick = tokio::time::interval(STATUS_POLL);
+    status_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut last_status: Option<(RobotStatus, Instant)> = None;
+    let mut last_sync = Instant::now();
+    let sync_every = Duration::from_millis(config.journal.sync_interval_ms);
+    let mut result = Ok(());
+    let mut mode_open = true;
+    loop {
+        tokio::select! {
+            () = shutdown.cancelled() => break,
+            update = tracks_rx.recv() => match update {
+                Some(mut update) => {
+                    update.timings.capture_to_publish_us = u32::try_from(now_us().saturating_sub(update.captured_at_us)).unwrap_or(u32::MAX);
+                    if let Err(error) = link.send_tracks(update).await {
+                        tracing::warn!(robot_id = %robot_id, %error, "track update not sent");
+                    }
+                }
+                None => {
+                    tracing::error!(robot_id = %robot_id, "the vision thread ended");
+                    result = Err(PipelineError::Thread { what: "vision", message: "ended early".into() });
+                    break;
+                }
+            },
+            changed = mode_rx.changed(), if mode_open => match changed {
+                Ok(()) => {
+                    let mode = *mode_rx.borrow_and_update();
+                    if !shared.operator_stop.load(Ordering::SeqCst)
+                        && let Err(error) = mcu.set_mode(mode).await
+                    {
+                        tracing::warn!(robot_id = %robot_id, ?mode, %error, "mode change refused");
+                    }
+                }
+                Err(_) => mode_open = false,
+            },
+            intake = intake.next() => match intake {
+                Some(Intake::Command(command)) => handle_command(command, &link, &mcu, &shared, &requests_tx, *mode_rx.borrow()).await,
+                Some(Intake::Rejected { command, reason, detail }) => {
+                    record(&link, &command);
+                    ack(&link, &command, AckOutcome::Rejected { reason, detail }).await;
+                }
+                Some(Intake::Malformed(_)) => {}
+                None => break, // the session closed
+            },
+            _ = status_tick.tick() => {
+                let status = build_status(&robot_id, &shared, &mcu);
+                let due = match &last_status {
+                    None => true,
+                    Some((previous, at)) => at.elapsed() >= STATUS_PERIOD || status_changed(previous, &status),
+                };
+                if due {
+                    if let Err(error) = link.send_status(status.clone()).await {
+                        tracing::warn!(robot_id = %robot_id, %error, "status not sent");
+                    }
+                    last_status = Some((status, Instant::now()));
+                }
+                if last_sync.elapsed() >= sync_every {
+                    last_sync = Instant::now();
+                    if let Err(error) = lock(&journal).sync() {
+                        tracing::warn!(robot_id = %robot_id, %error, "journal sync failed");
+                    }
+                }
+            }
+        }
+    }
+
+    // Shutdown: the MCU stops first, then the threads, the journal, liveliness.
+    tracing::info!(robot_id = %robot_id, "edge pipeline stopping");
+    shared.operator_stop.store(true, Ordering::SeqCst);
+    if let Err(error) = mcu.stop().await {
+        tracing::warn!(robot_id = %robot_id, %error, "mcu stop on shutdown failed");
+    }
+    threads_stop.store(true, Ordering::SeqCst);
+    drop(requests_tx);
+    for (name, thread) in [("capture", capture), ("vision", vision)] {
+        let joined = tokio::task::spawn_blocking(move || thread.join().is_ok()).await.unwrap_or(false);
+        if !joined {
+            tracing::error!(robot_id = %robot_id, thread = name, "thread panicked");
+        }
+    }
+    // Track updates already made still go into the journal.
+    while let Ok(update) = tracks_rx.try_recv() {
+        let _ = link.send_tracks(update).await;
+    }
+    link_cancel.cancel();
+    let _ = mcu_task.await;
+    mcu_cancel.cancel();
+    if let Some(handle) = sim_handle {
+        handle.join().await;
+    }
+    server_cancel.cancel();
+    let _ = server.await;
+    match Arc::try_unwrap(link) {
+        Ok(link) => link.close().await?,
+        Err(_) => tracing::error!(robot_id = %robot_id, "edge link still shared at shutdown; journal not flushed"),
+    }
+    tracing::info!(robot_id = %robot_id, "edge pipeline stopped");
+    result
+}
+
+fn spawn_thread(what: &'static str, body: impl FnOnce() + Send + 'static) -> Result<JoinHandle<()>, PipelineError> {
+    std::thread::Builder::new()
+        .name(format!("edge-{what}"))
+        .spawn(body)
+        .map_err(|e| PipelineError::Thread { what, message: e.to_string() })
+}
+
+fn record(link: &EdgeLink, command: &Command) {
+    if let Err(error) = link.record_command(command) {
+        tracing::warn!(command_id = %command.command_id, %error, "command not journaled");
+    }
+}
+
+async fn ack(link: &EdgeLink, command: &Command, outcome: AckOutcome) {
+    tracing::info!(command_id = %command.command_id, ?outcome, "command acked");
+    let ack = CommandAck {
+        robot_id: command.robot_id.clone(),
+        seq: 0,
+        command_id: command.command_id.clone(),
+        acked_at_us: now_us(),
+        outcome,
+    };
+    if let Err(error) = link.send_ack(ack).await {
+        tracing::warn!(command_id = %command.command_id, %error, "ack not sent");
+    }
+}
+
+async fn ask_vision(requests: &std_mpsc::Sender<VisionRequest>, make: impl FnOnce(Reply) -> VisionRequest) -> AckOutcome {
+    let (reply, answer) = oneshot::channel();
+    if requests.send(make(reply)).is_err() {
+        return AckOutcome::Rejected { reason: RejectReason::Unavailable, detail: "the vision thread has stopped".into() };
+    }
+    match answer.await {
+        Ok(Ok(())) => AckOutcome::Accepted,
+        Ok(Err((reason, detail))) => AckOutcome::Rejected { reason, detail },
+        Err(_) => AckOutcome::Rejected { reason: RejectReason::Unavailable, detail: "the vision thread has stopped".into() },
+    }
+}
+
+/// Acts on one checked command, journaling it first and acking it exactly once.
+async fn handle_command(
+    command: Command,
+    link: &EdgeLink,
+    mcu: &McuLink,
+    shared: &Shared,
+    requests: &std_mpsc::Sender<VisionRequest>,
+    desired_mode: Mode,
+) {
+    record(link, &command);
+    let outcome = match &command.action {
+        CommandAction::Stop => {
+            // The flag first so the vision thread issues no drive after the stop.
+            shared.operator_stop.store(true, Ordering::SeqCst);
+            match mcu.stop().await {
+                Ok(()) => AckOutcome::Accepted,
+                Err(error) => AckOutcome::Rejected { reason: RejectReason::Unavailable, detail: error.to_string() },
+            }
+        }
+        CommandAction::Resume => {
+            shared.operator_stop.store(false, Ordering::SeqCst);
+            // The MCU's latched stop clears with the next accepted mode.
+            let mode = lock(&shared.mode_override).unwrap_or(desired_mode);
+            match mcu.set_mode(mode).await {
+                Ok(()) => AckOutcome::Accepted,
+                Err(error) => AckOutcome::Rejected { reason: RejectReason::Unavailable, detail: error.to_string() },
+            }
+        }
+        CommandAction::SetMode { mode } => {
+            let forced = match mode {
+                ModeRequest::Auto => None,
+                ModeRequest::Idle => Some(Mode::Idle),
+                ModeRequest::Land => Some(Mode::Land),
+                ModeRequest::Water => Some(Mode::Water),
+            };
+            *lock(&shared.mode_override) = forced;
+            if let Some(mode) = forced
+                && !shared.operator_stop.load(Ordering::SeqCst)
+            {
+                match mcu.set_mode(mode).await {
+                    Ok(()) => AckOutcome::Accepted,
+                    Err(error) => AckOutcome::Rejected { reason: RejectReason::Unavailable, detail: error.to_string() },
+                }
+            } else {
+                AckOutcome::Accepted
+            }
+        }
+        CommandAction::SetStream { change } => {
+            apply_stream_change(&mut lock(&shared.stream), change);
+            AckOutcome::Accepted
+        }
+        CommandAction::SelectTrack { track_id } => {
+            let id = *track_id;
+            ask_vision(requests, |reply| VisionRequest::SelectTrack(id, reply)).await
+        }
+        CommandAction::SelectRegion { bbox_norm } => {
+            let region = *bbox_norm;
+            ask_vision(requests, |reply| VisionRequest::SelectRegion(region, reply)).await
+        }
+        CommandAction::Release => ask_vision(requests, VisionRequest::Release).await,
+    };
+    ack(link, &command, outcome).await;
+}
+
+fn apply_stream_change(settings: &mut StreamSettings, change: &StreamChange) {
+    if let Some(fps) = change.max_fps {
+        settings.max_fps = fps;
+    }
+    if let Some(quality) = change.jpeg_quality {
+        settings.jpeg_quality = quality;
+    }
+    if let Some(scale) = change.scale {
+        settings.scale = scale;
+    }
+}
+
+fn build_status(robot_id: &RobotId, shared: &Shared, mcu: &McuLink) -> RobotStatus {
+    let link = mcu.status().borrow().clone();
+    let vision = *lock(&shared.vision);
+    let operator_stop = shared.operator_stop.load(Ordering::SeqCst);
+    let mut controller = vision.controller;
+    if operator_stop {
+        controller = ControllerOutput { yaw_rate: 0.0, forward_speed: 0.0, engaged: false };
+    }
+    RobotStatus {
+        robot_id: robot_id.clone(),
+        seq: 0,
+        sent_at_us: now_us(),
+        mode: link.telemetry.map(|t| DriveMode::from(t.mode_in_force)).unwrap_or(DriveMode::Idle),
+        battery: link.telemetry.map(|t| Battery { voltage_v: f32::from(t.battery_mv) / 1000.0, percent: None }),
+        rates: vision.rates,
+        camera: vision.camera,
+        mcu: link.to_wire(),
+        controller,
+        locked_track_id: vision.locked_track_id,
+        stream: *lock(&shared.stream),
+        operator_stop,
+    }
+}
+
+/// A status worth sending before the next 1 Hz tick: anything but stamps, rates,
+/// battery and the controller's continuous outputs changed.
+fn status_changed(a: &RobotStatus, b: &RobotStatus) -> bool {
+    a.mode != b.mode
+        || a.camera != b.camera
+        || a.mcu != b.mcu
+        || a.controller.engaged != b.controller.engaged
+        || a.locked_track_id != b.locked_track_id
+        || a.stream != b.stream
+        || a.operator_stop != b.operator_stop
+}
+
+// ---------------------------------------------------------------------------
+// Capture thread
+
+enum Capture {
+    Synthetic { source: SyntheticSource, base: CameraPose, fps: f64 },
+    Device(Box<dyn FrameSource>),
+}
+
+fn open_capture(spec: &SourceSpec) -> Result<Capture, SourceError> {
+    Ok(match spec {
+        SourceSpec::Synthetic(name) => {
+            let source = SyntheticSource::new(name)?;
+            let base = source.scenario.pose(0);
+            let fps = f64::from(source.scenario.scene.camera.fps.max(1.0));
+            Capture::Synthetic { source, base, fps }
+        }
+        other => Capture::Device(other.open(OPEN_TIMEOUT)?),
+    })
+}
+
+fn set_camera(shared: &Shared, state: LinkState) {
+    let mut vision = lock(&shared.vision);
+    if vision.camera != state {
+        tracing::info!(camera = ?state, "camera state");
+        vision.camera = state;
+    }
+}
+
+fn capture_loop(
+    spec: SourceSpec,
+    pose: Option<watch::Receiver<SimSnapshot>>,
+    frames: std_mpsc::SyncSender<Captured>,
+    shared: &Shared,
+    stop: &AtomicBool,
+) {
+    let mut capture: Option<Capture> = None;
+    let mut next_at = Instant::now();
+    while !stop.load(Ordering::SeqCst) {
+        let Some(current) = capture.as_mut() else {
+            match open_capture(&spec) {
+                Ok(opened) => {
+                    set_camera(shared, LinkState::Connected);
+                    capture = Some(opened);
+                }
+                Err(error) => {
+                    tracing::warn!(%error, "camera not available; retrying");
+                    set_camera(shared, LinkState::Reconnecting);
+                    std::thread::sleep(CAMERA_RETRY);
+                }
+            }
+            continue;
+        };
+        let started = Instant::now();
+        let read = match current {
+            Capture::Synthetic { source, base, fps } => {
+                // Pace at the camera's rate.
+                let now = Instant::now();
+                if next_at > now {
+                    std::thread::sleep(next_at - now);
+                }
+                next_at = next_at.max(now) + Duration::from_secs_f64(1.0 / *fps);
+                if let Some(pose) = &pose {
+                    let robot = pose.borrow().pose;
+                    source.set_pose(CameraPose {
+                        x_m: base.x_m + robot.x_m as f32,
+                        z_m: base.z_m + robot.y_m as f32,
+                        yaw_deg: base.yaw_deg + robot.heading_rad.to_degrees() as f32,
+                        ..*base
+                    });
+                }
+                source.next_frame()
+            }
+            Capture::Device(source) => source.next_frame(),
+        };
+        let captured_at_us = now_us();
+        let capture_us = u32::try_from(started.elapsed().as_micros()).unwrap_or(u32::MAX);
+        match read {
+            Ok(Some(frame)) => match frames.try_send(Captured { frame, captured_at_us, capture_us }) {
+                Ok(()) => {}
+                Err(std_mpsc::TrySendError::Full(_)) => {
+                    shared.frames_dropped.fetch_add(1, Ordering::Relaxed);
+                }
+                Err(std_mpsc::TrySendError::Disconnected(_)) => return,
+            },
+            Ok(None) => {
+                tracing::info!("frame source ended; reopening");
+                capture = None;
+            }
+            Err(error) => {
+                tracing::warn!(%error, "camera read failed; reopening");
+                set_camera(shared, LinkState::Reconnecting);
+                capture = None;
+                std::thread::sleep(CAMERA_RETRY);
+            }
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Vision thread
+
+struct VisionContext {
+    robot_id: RobotId,
+    detector: Detector,
+    detect_every: u32,
+    shared: Arc<Shared>,
+    link: Arc<EdgeLink>,
+    mcu: McuLink,
+    mode_tx: watch::Sender<Mode>,
+    tracks_tx: mpsc::Sender<TrackUpdate>,
+}
+
+/// The locked target: a candidate's id (or a region's), and the tracker on it.
+struct Lock {
+    track_id: u32,
+    tracker: Option<Box<dyn Tracker + Send>>,
+    /// The candidate's box to (re)start the tracker on at the next frame.
+    init_on: Option<BBox>,
+    last: Option<(BoxPx, TrackState, f32)>,
+}
+
+fn to_bbox(b: BoxPx) -> BBox {
+    BBox::new(b.x, b.y, b.width, b.height)
+}
+
+fn iou(a: BoxPx, b: BoxPx) -> f32 {
+    let x0 = a.x.max(b.x);
+    let y0 = a.y.max(b.y);
+    let x1 = (a.x + a.width).min(b.x + b.width);
+    let y1 = (a.y + a.height).min(b.y + b.height);
+    let inter = (x1 - x0).max(0.0) * (y1 - y0).max(0.0);
+    let union = a.width * a.height + b.width * b.height - inter;
+    if union > 0.0 { inter / union } else { 0.0 }
+}
+
+fn start_tracker(frame: &Frame, bbox: BBox) -> Result<Box<dyn Tracker + Send>, String> {
+    let mut tracker = TrackerKind::CamShiftKalman.create().map_err(|e| e.to_string())?;
+    tracker.init(frame, bbox).map_err(|e| e.to_string())?;
+    Ok(tracker)
+}
+
+struct Rates {
+    since: Instant,
+    frames: u32,
+    detections: u32,
+    streamed: u32,
+    captured_dropped_at: u64,
+}
+
+fn vision_loop(
+    mut ctx: VisionContext,
+    frames: std_mpsc::Receiver<Captured>,
+    requests: std_mpsc::Receiver<VisionRequest>,
+    stop: &AtomicBool,
+) {
+    let class_names = ctx.detector.class_names().to_vec();
+    let mut candidates = CandidateTracker::new(CandidateConfig::default());
+    let policy = AutoLockPolicy::default();
+    let mut controller = Controller::new(ControlConfig::default());
+    let started = Instant::now();
+    let mut locked: Option<Lock> = None;
+    // After an operator release, nothing is auto-locked until the next selection.
+    let mut auto_lock = true;
+    let mut next_region_id = REGION_ID_BASE;
+    let mut last_detect_at_us: Option<i64> = None;
+    let mut frame_count: u64 = 0;
+    let mut last_stream_at: Option<Instant> = None;
+    let mut rates = Rates { since: Instant::now(), frames: 0, detections: 0, streamed: 0, captured_dropped_at: 0 };
+    let mut pending_region: Vec<(BoxNorm, Reply)> = Vec::new();
+    let mut last_image = ImageSize { width_px: 640, height_px: 480 };
+
+    while !stop.load(Ordering::SeqCst) {
+        // Requests between frames: selections apply to the next frame.
+        while let Ok(request) = requests.try_recv() {
+            match request {
+                VisionRequest::SelectTrack(track_id, reply) => {
+                    let answer = match candidates.get(track_id) {
+                        Some(candidate) => {
+                            locked = Some(Lock {
+                                track_id,
+                                tracker: None,
+                                init_on: Some(to_bbox(candidate.bbox_in_image)),
+                                last: None,
+                            });
+                            auto_lock = true;
+                            tracing::info!(track_id, "operator locked a candidate");
+                            Ok(())
+                        }
+                        None => Err((RejectReason::UnknownTrack, format!("no candidate track {track_id}"))),
+                    };
+                    let _ = reply.send(answer);
+                }
+                VisionRequest::SelectRegion(region, reply) => pending_region.push((region, reply)),
+                VisionRequest::Release(reply) => {
+                    if let Some(lock) = locked.take() {
+                        tracing::info!(track_id = lock.track_id, "operator released the target");
+                    }
+                    auto_lock = false;
+                    let _ = reply.send(Ok(()));
+                }
+            }
+        }
+        let captured = match frames.recv_timeout(Duration::from_millis(100)) {
+            Ok(captured) => captured,
+            Err(std_mpsc::RecvTimeoutError::Timeout) => continue,
+            Err(std_mpsc::RecvTimeoutError::Disconnected) => return,
+        };
+        let frame = &captured.frame;
+        let image = ImageSize { width_px: frame.width().max(0) as u32, height_px: frame.height().max(0) as u32 };
+        last_image = image;
+        for (region, reply) in pending_region.drain(..) {
+            let answer = start_tracker(frame, to_bbox(region.to_px(image)))
+                .map(|tracker| {
+                    let track_id = next_region_id;
+                    next_region_id = next_region_id.wrapping_add(1).max(REGION_ID_BASE);
+                    locked = Some(Lock { track_id, tracker: Some(tracker), init_on: None, last: None });
+                    auto_lock = true;
+                    tracing::info!(track_id, "operator locked a region");
+                })
+                .map_err(|detail| (RejectReason::InvalidArgument, format!("cannot track that region: {detail}")));
+            let _ = reply.send(answer);
+        }
+
+        // Detector every Nth frame -> candidates.
+        let mut detect_us = None;
+        if frame_count.is_multiple_of(u64::from(ctx.detect_every)) {
+            let t = Instant::now();
+            match ctx.detector.detect(&frame.color) {
+                Ok(detections) => {
+                    let dt_s = last_detect_at_us.map_or(1.0 / 6.0, |at| (captured.captured_at_us - at) as f32 / 1e6).max(1e-3);
+                    last_detect_at_us = Some(captured.captured_at_us);
+                    candidates.update(&detections, dt_s);
+                    rates.detections += 1;
+                    // Verify / re-acquire the locked target against its candidate.
+                    if let Some(lock) = locked.as_mut()
+                        && lock.track_id < REGION_ID_BASE
+                        && let Some(candidate) = candidates.get(lock.track_id)
+                        && matches!(candidate.state, TrackState::Confirmed | TrackState::Tentative)
+                    {
+                        let agrees = lock
+                            .last
+                            .is_some_and(|(b, state, _)| state != TrackState::Lost && iou(b, candidate.bbox_in_image) >= 0.3);
+                        if !agrees {
+                            lock.init_on = Some(to_bbox(candidate.bbox_in_image));
+                        }
+                    }
+                }
+                Err(error) => tracing::warn!(%error, "detector failed on a frame"),
+            }
+            detect_us = Some(u32::try_from(t.elapsed().as_micros()).unwrap_or(u32::MAX));
+        }
+        if locked.is_none() && auto_lock {
+            if let Some(candidate) = policy.choose(candidates.candidates(), &class_names, None) {
+                tracing::info!(track_id = candidate.track_id, "auto-locked a candidate");
+                locked = Some(Lock {
+                    track_id: candidate.track_id,
+                    tracker: None,
+                    init_on: Some(to_bbox(candidate.bbox_in_image)),
+                    last: None,
+                });
+            }
+        }
+
+        // The locked tracker, every frame.
+        let t = Instant::now();
+        if let Some(lock) = locked.as_mut() {
+            if let Some(bbox) = lock.init_on.take() {
+                match start_tracker(frame, bbox) {
+                    Ok(tracker) => lock.tracker = Some(tracker),
+                    Err(error) => tracing::debug!(track_id = lock.track_id, %error, "tracker not started on the candidate"),
+                }
+            }
+            lock.last = match lock.tracker.as_mut().map(|tracker| tracker.update(frame)) {
+                Some(Ok(estimate)) => estimate
+                    .bbox_in_image
+                    .map(|b| (BoxPx { x: b.x, y: b.y, width: b.width, height: b.height }, estimate.state, estimate.confidence)),
+                Some(Err(error)) => {
+                    tracing::debug!(%error, "tracker update failed");
+                    None
+                }
+                None => candidates.get(lock.track_id).map(|c| (c.bbox_in_image, c.state, c.confidence)),
+            };
+        }
+        let track_us = u32::try_from(t.elapsed().as_micros()).unwrap_or(u32::MAX);
+
+        // Controller -> MCU.
+        let operator_stop = ctx.shared.operator_stop.load(Ordering::SeqCst);
+        let observation = locked.as_ref().and_then(|lock| lock.last).map(|(b, state, _)| TrackObservation {
+            state: if state == TrackState::Lost { TrackState::Lost } else { state },
+            bbox_norm: b.to_norm(image),
+            depth_m: None,
+        });
+        let in_water = ctx.mcu.status().borrow().telemetry.map(|t| t.in_water);
+        let output = controller.step(ControlInput { now: started.elapsed(), track: observation, stop: operator_stop, in_water });
+        if !operator_stop {
+            ctx.mcu.drive(output.drive);
+        }
+        let mode = lock(&ctx.shared.mode_override).unwrap_or(output.mode);
+        ctx.mode_tx.send_if_modified(|current| {
+            let changed = *current != mode;
+            *current = mode;
+            changed
+        });
+
+        // The track update.
+        let mut tracks: Vec<Track> = candidates.candidates().iter().map(|c| c.to_wire(&class_names, image)).collect();
+        let locked_track_id = locked.as_ref().map(|l| l.track_id);
+        if let Some(lock) = &locked
+            && let Some((b, state, confidence)) = lock.last
+        {
+            let state = if state == TrackState::Lost { TrackState::Lost } else { TrackState::Locked };
+            match tracks.iter_mut().find(|t| t.track_id == lock.track_id) {
+                Some(track) => {
+                    track.bbox_in_image = b;
+                    track.bbox_norm = b.to_norm(image);
+                    track.state = state;
+                }
+                None => tracks.push(Track {
+                    track_id: lock.track_id,
+                    class: "region".into(),
+                    confidence,
+                    bbox_in_image: b,
+                    bbox_norm: b.to_norm(image),
+                    velocity: VelocityPx { x_px_s: 0.0, y_px_s: 0.0 },
+                    state,
+                }),
+            }
+        }
+        let update = TrackUpdate {
+            robot_id: ctx.robot_id.clone(),
+            seq: 0,
+            frame_seq: frame.frame_seq,
+            captured_at_us: captured.captured_at_us,
+            image,
+            tracks,
+            locked_track_id,
+            timings: StageTimings { capture_us: captured.capture_us, detect_us, track_us, capture_to_publish_us: 0 },
+        };
+        tracing::trace!(frame_seq = frame.frame_seq, track_us, ?detect_us, "frame processed");
+        if ctx.tracks_tx.try_send(update).is_err() {
+            tracing::warn!("track update queue full; update dropped");
+        }
+
+        // The JPEG stream, rate-limited.
+        let stream = *lock(&ctx.shared.stream);
+        let due = stream.max_fps > 0.0
+            && last_stream_at.is_none_or(|at| at.elapsed().as_secs_f32() >= 1.0 / stream.max_fps);
+        if due {
+            last_stream_at = Some(Instant::now());
+            match encode_jpeg(&frame.color, stream) {
+                Ok((jpeg, size)) => {
+                    rates.streamed += 1;
+                    let meta = FrameMeta {
+                        robot_id: ctx.robot_id.clone(),
+                        frame_seq: frame.frame_seq,
+                        captured_at_us: captured.captured_at_us,
+                        image: size,
+                        jpeg_quality: stream.jpeg_quality,
+                    };
+                    ctx.link.offer_frame(OutgoingFrame { meta, jpeg });
+                }
+                Err(error) => tracing::warn!(%error, "jpeg encoding failed"),
+            }
+        }
+
+        // Status figures.
+        frame_count += 1;
+        rates.frames += 1;
+        let elapsed = rates.since.elapsed().as_secs_f32();
+        let mut vision = lock(&ctx.shared.vision);
+        vision.locked_track_id = locked_track_id;
+        vision.controller = ControllerOutput {
+            yaw_rate: output.drive.yaw_rate,
+            forward_speed: output.drive.forward_speed,
+            engaged: output.engaged && !operator_stop,
+        };
+        if elapsed >= 1.0 {
+            let dropped = ctx.shared.frames_dropped.load(Ordering::Relaxed);
+            let captured_frames = rates.frames as u64 + dropped.saturating_sub(rates.captured_dropped_at);
+            vision.rates = StageRates {
+                capture_fps: captured_frames as f32 / elapsed,
+                detect_fps: rates.detections as f32 / elapsed,
+                track_fps: rates.frames as f32 / elapsed,
+                stream_fps: rates.streamed as f32 / elapsed,
+            };
+            rates = Rates { since: Instant::now(), frames: 0, detections: 0, streamed: 0, captured_dropped_at: dropped };
+        }
+    }
+    let _ = last_image;
+    for (_, reply) in pending_region {
+        let _ = reply.send(Err((RejectReason::Unavailable, "the edge is shutting down".into())));
+    }
+}
+
+/// Scales `color` per the stream settings and encodes it as JPEG.
+fn encode_jpeg(color: &Mat, stream: StreamSettings) -> Result<(Vec<u8>, ImageSize), opencv::Error> {
+    let scaled;
+    let image = if stream.scale < 1.0 {
+        let size = Size::new(
+            ((color.cols() as f32 * stream.scale).round() as i32).max(1),
+            ((color.rows() as f32 * stream.scale).round() as i32).max(1),
+        );
+        let mut out = Mat::default();
+        imgproc::resize(color, &mut out, size, 0.0, 0.0, imgproc::INTER_AREA)?;
+        scaled = out;
+        &scaled
+    } else {
+        color
+    };
+    let mut buffer = Vector::<u8>::new();
+    let params = Vector::<i32>::from_slice(&[imgcodecs::IMWRITE_JPEG_QUALITY, i32::from(stream.jpeg_quality)]);
+    imgcodecs::imencode(".jpg", image, &mut buffer, &params)?;
+    Ok((buffer.to_vec(), ImageSize { width_px: image.cols().max(0) as u32, height_px: image.rows().max(0) as u32 }))
+}
