@@ -218,7 +218,10 @@ pub async fn run(config: EdgeConfig, session: zenoh::Session, shutdown: Cancella
                 Err(_) => mode_open = false,
             },
             intake = intake.next() => match intake {
-                Some(Intake::Command(command)) => handle_command(command, &link, &mcu, &shared, &requests_tx, *mode_rx.borrow()).await,
+                Some(Intake::Command(command)) => {
+                    let desired_mode = *mode_rx.borrow();
+                    handle_command(command, &link, &mcu, &shared, &requests_tx, desired_mode).await;
+                }
                 Some(Intake::Rejected { command, reason, detail }) => {
                     record(&link, &command);
                     ack(&link, &command, AckOutcome::Rejected { reason, detail }).await;

@@ -3,6 +3,7 @@
 mod detector;
 mod detector_model;
 mod edge_link;
+mod edge_service;
 mod journal;
 mod mcu_pty;
 mod python_client;
