@@ -7,7 +7,9 @@ use std::path::PathBuf;
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{self, AckOutcome, Command, CommandAck, CommandAction, RejectReason, RobotStatus, TrackState, TrackUpdate, examples};
+use seatrack_common::wire::{JournalQuery, JournalRecord};
 use seatrack_edge::config::EdgeConfig;
+use seatrack_edge::link::journal::{Journal, JournalCaps};
 use seatrack_edge::pipeline;
 use seatrack_tests::{SessionPair, within};
 use tokio_util::sync::CancellationToken;
@@ -95,6 +97,19 @@ async fn the_edge_service_publishes_and_obeys_the_operator() {
         .await
     };
 
+    // Release first (the edge may have auto-locked the candidate), so the selection is seen to act.
+    let ack = send_and_ack(command(&robot_id, "release-1", CommandAction::Release)).await;
+    assert_eq!(ack.outcome, AckOutcome::Accepted);
+    within("updates with nothing locked", async {
+        loop {
+            let update: TrackUpdate = wire::decode(&tracks.recv_async().await.unwrap().payload().to_bytes()).unwrap();
+            if update.locked_track_id.is_none() && update.tracks.iter().any(|t| t.track_id == candidate) {
+                return;
+            }
+        }
+    })
+    .await;
+
     let ack = send_and_ack(command(&robot_id, "select-1", CommandAction::SelectTrack { track_id: candidate })).await;
     assert_eq!(ack.outcome, AckOutcome::Accepted);
     within("updates locked on the selected track", async {
@@ -125,4 +140,26 @@ async fn the_edge_service_publishes_and_obeys_the_operator() {
     shutdown.cancel();
     within("the service to stop", service).await.unwrap().unwrap();
     assert_eq!(within("the robot leaves", alive.recv_async()).await.unwrap().kind(), SampleKind::Delete);
+
+    // The journal (flushed on shutdown) holds every command once and its ack once.
+    let journal = Journal::open(dir.path(), JournalCaps::default()).unwrap();
+    let (mut commands_seen, mut acks_seen) = (Vec::new(), Vec::new());
+    let mut since = 0;
+    loop {
+        let page = journal.page(&robot_id, JournalQuery { since, limit: JournalQuery::MAX_LIMIT }).unwrap();
+        for entry in &page.entries {
+            match &entry.record {
+                JournalRecord::Command(c) => commands_seen.push(c.command_id.clone()),
+                JournalRecord::Ack(a) => acks_seen.push(a.command_id.clone()),
+                _ => {}
+            }
+        }
+        match page.next_since {
+            Some(next) => since = next,
+            None => break,
+        }
+    }
+    let expected = ["release-1", "select-1", "select-unknown", "stop-1"];
+    assert_eq!(commands_seen, expected);
+    assert_eq!(acks_seen, expected);
 }
