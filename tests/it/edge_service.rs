@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{self, AckOutcome, Command, CommandAck, CommandAction, RejectReason, RobotStatus, TrackState, TrackUpdate, examples};
-use seatrack_common::wire::{JournalQuery, JournalRecord};
+use seatrack_common::wire::{BoxNorm, JournalQuery, JournalRecord};
 use seatrack_edge::config::EdgeConfig;
 use seatrack_edge::link::journal::{Journal, JournalCaps};
 use seatrack_edge::pipeline;
@@ -59,13 +59,13 @@ async fn the_edge_service_publishes_and_obeys_the_operator() {
     assert_eq!(within("the robot's liveliness", alive.recv_async()).await.unwrap().kind(), SampleKind::Put);
 
     // Tracks: wait for a confirmed candidate from the detector.
-    let candidate = within("a confirmed candidate", async {
+    let (candidate, candidate_box) = within("a confirmed candidate", async {
         loop {
             let sample = tracks.recv_async().await.unwrap();
             let update: TrackUpdate = wire::decode(&sample.payload().to_bytes()).unwrap();
             assert_eq!(update.robot_id, robot_id);
             if let Some(track) = update.tracks.iter().find(|t| matches!(t.state, TrackState::Confirmed | TrackState::Locked)) {
-                return track.track_id;
+                return (track.track_id, track.bbox_norm);
             }
         }
     })
@@ -125,6 +125,24 @@ async fn the_edge_service_publishes_and_obeys_the_operator() {
     let ack = send_and_ack(command(&robot_id, "select-unknown", CommandAction::SelectTrack { track_id: 999_999 })).await;
     assert!(matches!(ack.outcome, AckOutcome::Rejected { reason: RejectReason::UnknownTrack, .. }), "{:?}", ack.outcome);
 
+    // A region (here the candidate's box) starts the tracker there under a region id.
+    let ack = send_and_ack(command(&robot_id, "region-1", CommandAction::SelectRegion { bbox_norm: candidate_box })).await;
+    assert_eq!(ack.outcome, AckOutcome::Accepted);
+    within("updates locked on the region", async {
+        loop {
+            let update: TrackUpdate = wire::decode(&tracks.recv_async().await.unwrap().payload().to_bytes()).unwrap();
+            if let Some(id) = update.locked_track_id.filter(|&id| id != candidate) {
+                let locked = update.tracks.iter().find(|t| t.track_id == id).expect("the locked region is among the tracks");
+                assert_eq!(locked.class, "region");
+                return;
+            }
+        }
+    })
+    .await;
+    let outside = BoxNorm { x: 0.9, y: 0.9, width: 0.5, height: 0.5 };
+    let ack = send_and_ack(command(&robot_id, "region-outside", CommandAction::SelectRegion { bbox_norm: outside })).await;
+    assert!(matches!(ack.outcome, AckOutcome::Rejected { reason: RejectReason::RegionOutOfBounds, .. }), "{:?}", ack.outcome);
+
     let ack = send_and_ack(command(&robot_id, "stop-1", CommandAction::Stop)).await;
     assert_eq!(ack.outcome, AckOutcome::Accepted);
     within("a status showing the stop", async {
@@ -159,7 +177,7 @@ async fn the_edge_service_publishes_and_obeys_the_operator() {
             None => break,
         }
     }
-    let expected = ["release-1", "select-1", "select-unknown", "stop-1"];
+    let expected = ["release-1", "select-1", "select-unknown", "region-1", "region-outside", "stop-1"];
     assert_eq!(commands_seen, expected);
     assert_eq!(acks_seen, expected);
 }
