@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{self, AckOutcome, Command, CommandAck, CommandAction, RejectReason, RobotStatus, TrackState, TrackUpdate, examples};
-use seatrack_common::wire::{BoxNorm, JournalQuery, JournalRecord};
+use seatrack_common::wire::{BoxNorm, DriveMode, JournalQuery, JournalRecord, LinkState};
 use seatrack_edge::config::EdgeConfig;
 use seatrack_edge::link::journal::{Journal, JournalCaps};
 use seatrack_edge::pipeline;
@@ -142,6 +142,17 @@ async fn the_edge_service_publishes_and_obeys_the_operator() {
     let outside = BoxNorm { x: 0.9, y: 0.9, width: 0.5, height: 0.5 };
     let ack = send_and_ack(command(&robot_id, "region-outside", CommandAction::SelectRegion { bbox_norm: outside })).await;
     assert!(matches!(ack.outcome, AckOutcome::Rejected { reason: RejectReason::RegionOutOfBounds, .. }), "{:?}", ack.outcome);
+
+    // Following the region: the controller is engaged and the MCU took the mode it asked for.
+    within("a status showing the robot following", async {
+        loop {
+            let s: RobotStatus = wire::decode(&status.recv_async().await.unwrap().payload().to_bytes()).unwrap();
+            if s.controller.engaged && s.mcu.mode_in_force == Some(DriveMode::Land) && s.mcu.link == LinkState::Connected {
+                return;
+            }
+        }
+    })
+    .await;
 
     let ack = send_and_ack(command(&robot_id, "stop-1", CommandAction::Stop)).await;
     assert_eq!(ack.outcome, AckOutcome::Accepted);
