@@ -440,14 +440,14 @@ fn status_changed(a: &RobotStatus, b: &RobotStatus) -> bool {
 // Capture thread
 
 enum Capture {
-    Synthetic { source: SyntheticSource, base: CameraPose, fps: f64 },
+    Synthetic { source: Box<SyntheticSource>, base: CameraPose, fps: f64 },
     Device(Box<dyn FrameSource>),
 }
 
 fn open_capture(spec: &SourceSpec) -> Result<Capture, SourceError> {
     Ok(match spec {
         SourceSpec::Synthetic(name) => {
-            let source = SyntheticSource::new(name)?;
+            let source = Box::new(SyntheticSource::new(name)?);
             let base = source.scenario.pose(0);
             let fps = f64::from(source.scenario.scene.camera.fps.max(1.0));
             Capture::Synthetic { source, base, fps }
@@ -605,7 +605,6 @@ fn vision_loop(
     let mut last_stream_at: Option<Instant> = None;
     let mut rates = Rates { since: Instant::now(), frames: 0, detections: 0, streamed: 0, captured_dropped_at: 0 };
     let mut pending_region: Vec<(BoxNorm, Reply)> = Vec::new();
-    let mut last_image = ImageSize { width_px: 640, height_px: 480 };
 
     while !stop.load(Ordering::SeqCst) {
         // Requests between frames: selections apply to the next frame.
@@ -645,7 +644,6 @@ fn vision_loop(
         };
         let frame = &captured.frame;
         let image = ImageSize { width_px: frame.width().max(0) as u32, height_px: frame.height().max(0) as u32 };
-        last_image = image;
         for (region, reply) in pending_region.drain(..) {
             let answer = start_tracker(frame, to_bbox(region.to_px(image)))
                 .map(|tracker| {
@@ -687,16 +685,17 @@ fn vision_loop(
             }
             detect_us = Some(u32::try_from(t.elapsed().as_micros()).unwrap_or(u32::MAX));
         }
-        if locked.is_none() && auto_lock {
-            if let Some(candidate) = policy.choose(candidates.candidates(), &class_names, None) {
-                tracing::info!(track_id = candidate.track_id, "auto-locked a candidate");
-                locked = Some(Lock {
-                    track_id: candidate.track_id,
-                    tracker: None,
-                    init_on: Some(to_bbox(candidate.bbox_in_image)),
-                    last: None,
-                });
-            }
+        if locked.is_none()
+            && auto_lock
+            && let Some(candidate) = policy.choose(candidates.candidates(), &class_names, None)
+        {
+            tracing::info!(track_id = candidate.track_id, "auto-locked a candidate");
+            locked = Some(Lock {
+                track_id: candidate.track_id,
+                tracker: None,
+                init_on: Some(to_bbox(candidate.bbox_in_image)),
+                last: None,
+            });
         }
 
         // The locked tracker, every frame.
@@ -724,7 +723,7 @@ fn vision_loop(
         // Controller -> MCU.
         let operator_stop = ctx.shared.operator_stop.load(Ordering::SeqCst);
         let observation = locked.as_ref().and_then(|lock| lock.last).map(|(b, state, _)| TrackObservation {
-            state: if state == TrackState::Lost { TrackState::Lost } else { state },
+            state,
             bbox_norm: b.to_norm(image),
             depth_m: None,
         });
@@ -824,7 +823,6 @@ fn vision_loop(
             rates = Rates { since: Instant::now(), frames: 0, detections: 0, streamed: 0, captured_dropped_at: dropped };
         }
     }
-    let _ = last_image;
     for (_, reply) in pending_region {
         let _ = reply.send(Err((RejectReason::Unavailable, "the edge is shutting down".into())));
     }
