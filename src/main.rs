@@ -25,7 +25,7 @@ enum Command {
     /// Evaluate trackers on the synthetic suite and OTB folders: plots, table, summary.json
     Eval(EvalArgs),
     /// Simulate the robot's STM32 (docs/mcu-protocol.md) on a pty, or run the closed loop
-    McuSim(McuSimArgs),
+    McuSim(seatrack_edge::robot::cli::McuSimArgs),
     /// Render a labelled synthetic dataset (letterboxed PNGs + YOLO labels) for the detector
     Dataset(seatrack_edge::vision::dataset::DatasetArgs),
     /// Run the shore station: fleet ingest, fleet log, REST + websocket API, dashboard
@@ -61,22 +61,6 @@ async fn ctrl_c() {
 }
 
 
-/// `seatrack mcu-sim`: the simulated MCU and robot.
-#[derive(Debug, clap::Args)]
-struct McuSimArgs {
-    /// Serve the MCU protocol on a pseudo-terminal and print its device path (runs until Ctrl-C)
-    #[arg(long, conflicts_with = "closed_loop")]
-    pty: bool,
-    /// Run the closed-loop scenario (camera, controller, MCU) in virtual time and print the centring figure
-    #[arg(long)]
-    closed_loop: bool,
-    /// Watchdog: stop all actuators after this long without a valid frame, milliseconds
-    #[arg(long, default_value_t = 500, value_name = "MS")]
-    watchdog_ms: u64,
-    /// Length of the closed-loop scenario, seconds of virtual time
-    #[arg(long, default_value_t = 60, value_name = "S")]
-    seconds: u64,
-}
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
@@ -94,7 +78,7 @@ fn main() -> anyhow::Result<()> {
             Command::Eval(EvalArgs { what: None, trackers: None }) => {
                 anyhow::bail!("seatrack eval needs --out OUTDIR (see seatrack eval --help)")
             }
-            Command::McuSim(args) => mcu_sim(args).await,
+            Command::McuSim(args) => seatrack_edge::robot::cli::run(args).await,
             Command::Eval(EvalArgs { what: Some(EvalWhat::Detector(args)), .. }) => {
                 seatrack_edge::vision::detect::eval::run(&args).map(|_| ()).map_err(Into::into)
             }
@@ -102,49 +86,4 @@ fn main() -> anyhow::Result<()> {
             Command::Shore(args) => seatrack_shore::cli::main(args).await,
         }
     })
-}
-
-async fn mcu_sim(args: McuSimArgs) -> anyhow::Result<()> {
-    use seatrack_edge::robot::{closed_loop, sim};
-    let config = sim::SimConfig { watchdog: std::time::Duration::from_millis(args.watchdog_ms), ..sim::SimConfig::default() };
-    if args.closed_loop {
-        let scenario = closed_loop::Scenario {
-            duration: std::time::Duration::from_secs(args.seconds),
-            sim: config,
-            ..closed_loop::Scenario::default()
-        };
-        let report = closed_loop::run(&scenario);
-        println!("{report:#?}");
-        println!(
-            "closed loop: target centred (+/-10 % of image width) in {:.1} % of {} frames after acquisition",
-            report.centred_fraction() * 100.0,
-            report.frames_after_acquisition
-        );
-        return Ok(());
-    }
-    anyhow::ensure!(args.pty, "choose --pty (serve the MCU protocol) or --closed-loop (run the scenario)");
-    let cancel = seatrack_edge::robot::CancellationToken::new();
-    let on_signal = cancel.clone();
-    tokio::spawn(async move {
-        // An error installing the handler leaves the process to be killed instead.
-        let _ = tokio::signal::ctrl_c().await;
-        on_signal.cancel();
-    });
-    let last = sim::serve_pty(config, cancel, |device| {
-        println!("{}", device.display());
-        println!("mcu-sim: serving the MCU protocol on {0}; point the edge at it with mcu = \"serial:{0}\". Ctrl-C stops.", device.display());
-    })
-    .await?;
-    println!(
-        "mcu-sim: stopped. frames {} (drives {}, heartbeats {}, bad {}), watchdog trips {}, final pose x {:.2} m y {:.2} m heading {:.0} deg",
-        last.counters.frames,
-        last.counters.drives,
-        last.counters.heartbeats,
-        last.counters.bad_frames,
-        last.telemetry.watchdog_trips,
-        last.pose.x_m,
-        last.pose.y_m,
-        last.pose.heading_rad.to_degrees()
-    );
-    Ok(())
 }

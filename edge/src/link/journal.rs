@@ -24,6 +24,10 @@ const HEADER_BYTES: u64 = 8;
 /// Largest record accepted, in bytes (a `TrackUpdate` is a few kB).
 pub const MAX_RECORD_BYTES: u32 = 1 << 20;
 
+/// Most bytes of records one page carries, so that its JSON stays well under the
+/// wire's 1 MiB message cap whatever `limit` says.
+pub const MAX_PAGE_BYTES: u64 = 768 << 10;
+
 /// Default caps.
 pub const DEFAULT_SEGMENT_BYTES: u64 = 4 << 20;
 pub const DEFAULT_MAX_BYTES: u64 = 256 << 20;
@@ -226,33 +230,38 @@ impl Journal {
         Ok(())
     }
 
-    /// Entries with `seq >= query.since`, at most `query.limit`, as a wire page.
+    /// Entries with `seq >= query.since`, at most `query.limit` and at most
+    /// [`MAX_PAGE_BYTES`] of them, as a wire page; `next_since` says where to go on.
     pub fn page(&self, robot_id: &RobotId, query: JournalQuery) -> Result<JournalPage, JournalError> {
         let limit = query.limit as usize;
         let mut entries = Vec::new();
+        let mut bytes = 0u64;
+        // Set when the page is cut (by count or size) before the journal's end.
+        let mut cut_at: Option<u64> = None;
         for segment in self.segments.iter().filter(|s| s.last_seq >= query.since.max(s.first_seq)) {
-            if entries.len() > limit {
+            if cut_at.is_some() {
                 break;
             }
-            read_segment(&segment.path, segment.bytes, |entry| {
-                if entry.seq >= query.since && entries.len() <= limit {
-                    entries.push(entry);
+            read_records(&segment.path, segment.bytes, |entry, _, record_bytes| {
+                if entry.seq < query.since {
+                    return true;
                 }
-                entries.len() <= limit
+                let full = entries.len() >= limit || (!entries.is_empty() && bytes + record_bytes > MAX_PAGE_BYTES);
+                if full {
+                    cut_at = Some(entry.seq);
+                    return false;
+                }
+                bytes += record_bytes;
+                entries.push(entry);
+                true
             })?;
         }
-        let next_since = if entries.len() > limit {
-            entries.truncate(limit);
-            entries.last().map(|e| e.seq + 1)
-        } else {
-            None
-        };
         Ok(JournalPage {
             robot_id: robot_id.clone(),
             entries,
             first_available_seq: self.first_available_seq(),
             dropped: self.dropped(),
-            next_since,
+            next_since: cut_at,
         })
     }
 }
@@ -279,7 +288,7 @@ fn scan_segment(path: &Path, first_seq: u64) -> Result<Scan, JournalError> {
     let file_bytes = fs::metadata(path).map_err(io_error(path))?.len();
     let mut scan = Scan { records: 0, good_bytes: 0, file_bytes, newest_recorded_at_us: 0 };
     let mut expected = first_seq;
-    read_records(path, file_bytes, |entry, end| {
+    read_records(path, file_bytes, |entry, end, _| {
         if entry.seq != expected {
             return false;
         }
@@ -292,13 +301,10 @@ fn scan_segment(path: &Path, first_seq: u64) -> Result<Scan, JournalError> {
     Ok(scan)
 }
 
-fn read_segment(path: &Path, bytes: u64, mut each: impl FnMut(JournalEntry) -> bool) -> Result<(), JournalError> {
-    read_records(path, bytes, |entry, _| each(entry)).map(|_| ())
-}
-
-/// Calls `each(entry, end_offset)` for every valid record up to `limit` bytes until it
-/// returns false or a record is partial or corrupt; returns the offset reached.
-fn read_records(path: &Path, limit: u64, mut each: impl FnMut(JournalEntry, u64) -> bool) -> Result<u64, JournalError> {
+/// Calls `each(entry, end_offset, payload_bytes)` for every valid record up to `limit`
+/// bytes until it returns false or a record is partial or corrupt; returns the offset
+/// reached.
+fn read_records(path: &Path, limit: u64, mut each: impl FnMut(JournalEntry, u64, u64) -> bool) -> Result<u64, JournalError> {
     let file = File::open(path).map_err(io_error(path))?;
     let mut reader = BufReader::with_capacity(64 * 1024, file.take(limit));
     let mut offset = 0u64;
@@ -328,7 +334,7 @@ fn read_records(path: &Path, limit: u64, mut each: impl FnMut(JournalEntry, u64)
             return Ok(offset);
         };
         offset += HEADER_BYTES + u64::from(len);
-        if !each(entry, offset) {
+        if !each(entry, offset, u64::from(len)) {
             return Ok(offset);
         }
     }

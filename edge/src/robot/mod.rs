@@ -4,6 +4,7 @@
 //!
 //! `docs/mcu-protocol.md` is the API boundary with the firmware.
 
+pub mod cli;
 pub mod closed_loop;
 pub mod control;
 pub mod link;

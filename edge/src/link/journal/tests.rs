@@ -155,3 +155,25 @@ fn corrupt_bytes_at_the_end_are_cut_not_trusted() {
     assert_eq!(journal.next_seq(), 3);
     assert!(journal.recovery().truncated_bytes > 0);
 }
+
+#[test]
+fn pages_stay_under_the_wire_message_cap() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut journal = Journal::open(dir.path(), JournalCaps::default()).unwrap();
+    // Track updates with many tracks: ~30 kB each, so 10 000 would be far over 1 MiB.
+    for _ in 0..100 {
+        let seq = journal.next_seq();
+        let JournalRecord::Track(mut update) = track(seq) else { unreachable!() };
+        let one = update.tracks[0].clone();
+        update.tracks = vec![one; 100];
+        journal.append(0, JournalRecord::Track(update)).unwrap();
+    }
+    let page = journal.page(&robot(), JournalQuery { since: 1, limit: 10_000 }).unwrap();
+    let encoded = wire::encode(&page);
+    assert!(encoded.len() < wire::MAX_JSON_BYTES, "page is {} bytes", encoded.len());
+    assert!(page.entries.len() > 1 && page.entries.len() < 100, "{} entries", page.entries.len());
+    let next = page.next_since.expect("the page was cut by size");
+    assert_eq!(next, page.entries.last().unwrap().seq + 1);
+    let rest = journal.page(&robot(), JournalQuery { since: next, limit: 10_000 }).unwrap();
+    assert_eq!(rest.entries.first().unwrap().seq, next, "nothing skipped at the cut");
+}
