@@ -12,7 +12,7 @@ use std::time::Duration;
 
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::time::now_us;
-use seatrack_common::wire::{self, Command, CommandAck, FrameMeta, JournalRecord, RobotStatus, TrackUpdate};
+use seatrack_common::wire::{self, Command, CommandAck, FrameMeta, JournalRecord, RobotStatus, TrackUpdate, WireMessage};
 use zenoh::Wait;
 use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::Publisher;
@@ -124,37 +124,37 @@ impl EdgeLink {
         self.journal.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
-    /// Stamps `update` with the next sequence number, journals it, publishes it.
-    pub async fn send_tracks(&self, mut update: TrackUpdate) -> Result<u64, LinkError> {
+    /// Stamps `message` with the journal's next sequence number, appends it, and only
+    /// then publishes it: whatever the shore misses live, it can backfill by `seq`.
+    async fn journal_then_publish<T: WireMessage + Clone>(
+        &self,
+        publisher: &Publisher<'static>,
+        mut message: T,
+        seq_of: fn(&mut T) -> &mut u64,
+        record: fn(T) -> JournalRecord,
+    ) -> Result<u64, LinkError> {
         let seq = {
             let mut journal = self.journal();
-            update.seq = journal.next_seq();
-            journal.append(now_us(), JournalRecord::Track(update.clone()))?
+            *seq_of(&mut message) = journal.next_seq();
+            journal.append(now_us(), record(message.clone()))?
         };
-        put(&self.tracks, wire::encode(&update)).await?;
+        put(publisher, wire::encode(&message)).await?;
         Ok(seq)
     }
 
-    /// Stamps, journals and publishes a status.
-    pub async fn send_status(&self, mut status: RobotStatus) -> Result<u64, LinkError> {
-        let seq = {
-            let mut journal = self.journal();
-            status.seq = journal.next_seq();
-            journal.append(now_us(), JournalRecord::Status(status.clone()))?
-        };
-        put(&self.status, wire::encode(&status)).await?;
-        Ok(seq)
+    /// Journals and publishes a frame's track update; returns its sequence number.
+    pub async fn send_tracks(&self, update: TrackUpdate) -> Result<u64, LinkError> {
+        self.journal_then_publish(&self.tracks, update, |u| &mut u.seq, JournalRecord::Track).await
     }
 
-    /// Stamps, journals and publishes a command's ack.
-    pub async fn send_ack(&self, mut ack: CommandAck) -> Result<u64, LinkError> {
-        let seq = {
-            let mut journal = self.journal();
-            ack.seq = journal.next_seq();
-            journal.append(now_us(), JournalRecord::Ack(ack.clone()))?
-        };
-        put(&self.acks, wire::encode(&ack)).await?;
-        Ok(seq)
+    /// Journals and publishes a status.
+    pub async fn send_status(&self, status: RobotStatus) -> Result<u64, LinkError> {
+        self.journal_then_publish(&self.status, status, |s| &mut s.seq, JournalRecord::Status).await
+    }
+
+    /// Journals and publishes a command's ack.
+    pub async fn send_ack(&self, ack: CommandAck) -> Result<u64, LinkError> {
+        self.journal_then_publish(&self.acks, ack, |a| &mut a.seq, JournalRecord::Ack).await
     }
 
     /// Journals a command as received (before it is acted on).
