@@ -1,93 +1,278 @@
-//! `seatrack demo`: a whole system in one process on loopback.
+//! `seatrack demo`: the whole system in one process. The shore on SQLite (fleet
+//! ingest, fleet log, REST + websocket API, the dashboard) and simulated robots, each
+//! a full edge service (synthetic sea camera, the shipped detector, CamShift+Kalman,
+//! the controller driving the in-process MCU simulator, whose motion turns the
+//! camera: a closed loop), all talking over real Zenoh sessions on loopback.
 //!
-//! Today (foundation) it opens a "robot" and a "shore" Zenoh session on loopback,
-//! publishes one of each wire message from the robot side and prints what the shore
-//! side decodes. It grows into the full demo (shore, dashboard and three simulated
-//! robots) as the edge and shore land.
+//! [`Demo::start`] is what the binary, the browser tests and the end-to-end tests
+//! share, so what a newcomer runs is what is tested.
 
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use anyhow::Context;
-use seatrack_common::keys::{RobotId, RobotKey, Topic};
+use seatrack_common::keys::RobotId;
 use seatrack_common::session::ZenohSettings;
-use seatrack_common::wire::{self, Command, CommandAck, RobotStatus, TrackUpdate, WireMessage, examples};
+use seatrack_edge::config::EdgeConfig;
+use seatrack_edge::pipeline;
+use seatrack_edge::robot::sim::SimProbe;
+use seatrack_shore::auth::{self, Role};
+use seatrack_shore::ingest::IngestOptions;
+use seatrack_shore::store::Store;
+use seatrack_shore::{Shore, ShoreOptions};
+use tokio::net::TcpListener;
+use tokio::task::JoinHandle;
+use tokio_util::sync::CancellationToken;
+
+/// The synthetic scenarios the demo's robots watch, in turn.
+const SCENARIOS: [&str; 3] = ["sim:fog", "sim:dusk", "sim:rocking"];
+/// The most robots one demo process runs.
+pub const MAX_ROBOTS: usize = 8;
+const START_TIMEOUT: Duration = Duration::from_secs(20);
 
 /// Flags of `seatrack demo`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct DemoArgs {
-    /// Loopback TCP port the demo's Zenoh peers meet on
-    #[arg(long, default_value_t = 17447)]
+    /// Where the dashboard and API are served
+    #[arg(long, value_name = "ADDR", default_value = seatrack_shore::DEFAULT_HTTP)]
+    pub http: SocketAddr,
+    /// How many simulated robots to run (1..=8)
+    #[arg(long, value_name = "N", default_value_t = 3)]
+    pub robots: usize,
+    /// Keep the fleet log and the robots' journals here (default: a temporary
+    /// directory removed on exit)
+    #[arg(long, value_name = "DIR")]
+    pub data_dir: Option<PathBuf>,
+    /// Loopback TCP port the Zenoh sessions meet on (0: any free port); a separate
+    /// `seatrack edge --connect tcp/127.0.0.1:PORT --no-multicast-scouting` can join
+    #[arg(long, value_name = "PORT", default_value_t = 0)]
     pub zenoh_port: u16,
 }
 
-pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
-    let endpoint = format!("tcp/127.0.0.1:{}", args.zenoh_port);
-    let robot = zenoh::open(ZenohSettings::loopback(vec![endpoint.clone()], vec![]).to_config()?)
-        .await
-        .map_err(|e| anyhow::anyhow!("cannot open the robot's zenoh session on {endpoint}: {e}"))?;
-    let shore = zenoh::open(ZenohSettings::loopback(vec![], vec![endpoint.clone()]).to_config()?)
-        .await
-        .map_err(|e| anyhow::anyhow!("cannot open the shore's zenoh session: {e}"))?;
-    let fleet = shore
-        .declare_subscriber(seatrack_common::keys::fleet())
-        .await
-        .map_err(|e| anyhow::anyhow!("cannot subscribe: {e}"))?;
-    tracing::info!(%endpoint, "robot and shore sessions up on loopback");
+/// What [`Demo::start`] needs beyond the HTTP listener.
+#[derive(Debug, Clone)]
+pub struct DemoOptions {
+    pub robots: usize,
+    /// The fleet log (`fleet.sqlite`), recorded frames and journals go here.
+    pub data_dir: PathBuf,
+    /// 0 picks a free loopback port.
+    pub zenoh_port: u16,
+    /// Recorded JPEGs per second per robot, for mission replay.
+    pub record_frames_fps: f64,
+}
 
-    let robot_id = RobotId::new("sphere-01")?;
-    let sent = [
-        (Topic::Status, example::<RobotStatus>("RobotStatus")?),
-        (Topic::Tracks, example::<TrackUpdate>("TrackUpdate")?),
-        (Topic::Cmd, example::<Command>("Command:select_track")?),
-        (Topic::Ack, example::<CommandAck>("CommandAck:accepted")?),
-    ];
-    let publisher = robot
-        .declare_publisher(robot_id.key(Topic::Status).to_string())
-        .await
-        .map_err(|e| anyhow::anyhow!("cannot declare a publisher: {e}"))?;
-    tokio::time::timeout(Duration::from_secs(5), async {
-        while !publisher.matching_status().await.map(|s| s.matching()).unwrap_or(false) {
-            tokio::time::sleep(Duration::from_millis(10)).await;
+impl DemoOptions {
+    pub fn new(data_dir: impl Into<PathBuf>) -> DemoOptions {
+        DemoOptions { robots: 3, data_dir: data_dir.into(), zenoh_port: 0, record_frames_fps: 2.0 }
+    }
+}
+
+/// A user the demo created.
+#[derive(Debug, Clone)]
+pub struct Login {
+    pub username: String,
+    pub password: String,
+}
+
+/// One simulated robot of the demo.
+#[derive(Clone)]
+pub struct DemoRobot {
+    pub id: RobotId,
+    /// The robot's MCU simulator: pose, drive, counters, faults.
+    pub sim: SimProbe,
+}
+
+/// A running demo.
+pub struct Demo {
+    /// The dashboard, e.g. `http://127.0.0.1:8080/`.
+    pub url: String,
+    pub http: SocketAddr,
+    /// Where the Zenoh sessions meet (`tcp/127.0.0.1:PORT`).
+    pub zenoh_endpoint: String,
+    pub operator: Login,
+    pub viewer: Login,
+    pub robots: Vec<DemoRobot>,
+    /// The shore's Zenoh session (to watch the robots' keys from outside the shore).
+    pub session: zenoh::Session,
+    shutdown: CancellationToken,
+    shore: JoinHandle<std::io::Result<()>>,
+    edges: Vec<(RobotId, JoinHandle<Result<(), pipeline::PipelineError>>)>,
+    robot_sessions: Vec<zenoh::Session>,
+}
+
+impl Demo {
+    /// Starts the shore on `listener` and `options.robots` simulated robots, and waits
+    /// until every robot runs (its simulator is up and its Zenoh keys declared).
+    pub async fn start(options: DemoOptions, listener: TcpListener) -> anyhow::Result<Demo> {
+        anyhow::ensure!(
+            (1..=MAX_ROBOTS).contains(&options.robots),
+            "--robots {} must be within 1..={MAX_ROBOTS}",
+            options.robots
+        );
+        std::fs::create_dir_all(&options.data_dir)
+            .with_context(|| format!("cannot create the data directory {}", options.data_dir.display()))?;
+        let http = listener.local_addr().context("the HTTP listener has no local address")?;
+        let port = match options.zenoh_port {
+            0 => free_loopback_port()?,
+            port => port,
+        };
+        let zenoh_endpoint = format!("tcp/127.0.0.1:{port}");
+
+        let store = Store::open_sqlite_in(&options.data_dir).await?;
+        let operator = demo_user(&store, "operator", Role::Operator).await?;
+        let viewer = demo_user(&store, "viewer", Role::Viewer).await?;
+
+        let session = open(ZenohSettings::loopback(vec![zenoh_endpoint.clone()], vec![]), "the shore").await?;
+        let shutdown = CancellationToken::new();
+        let shore_options = ShoreOptions {
+            ingest: IngestOptions {
+                record_frames_every: (options.record_frames_fps > 0.0 && options.record_frames_fps.is_finite())
+                    .then(|| Duration::from_secs_f64(1.0 / options.record_frames_fps)),
+                frames_dir: options.data_dir.join("frames"),
+                ..IngestOptions::default()
+            },
+            api: seatrack_shore::api::ApiOptions {
+                web_dir: Some(seatrack_shore::cli::default_web_dir()),
+                ..seatrack_shore::api::ApiOptions::default()
+            },
+            ..ShoreOptions::default()
+        };
+        let shore = Shore::start(store, session.clone(), shore_options, shutdown.child_token()).await?;
+        let shore = tokio::spawn(shore.serve(listener));
+
+        let mut robots = Vec::new();
+        let mut edges = Vec::new();
+        let mut robot_sessions = Vec::new();
+        for index in 0..options.robots {
+            let id = RobotId::new(format!("sphere-{:02}", index + 1))?;
+            let config = robot_config(&id, SCENARIOS[index % SCENARIOS.len()], &options.data_dir.join("journal").join(id.as_str()))?;
+            let robot_session = open(ZenohSettings::loopback(vec![], vec![zenoh_endpoint.clone()]), id.as_str()).await?;
+            let (observed_tx, observed_rx) = tokio::sync::oneshot::channel();
+            let task = tokio::spawn(pipeline::run_observed(config, robot_session.clone(), shutdown.child_token(), move |observed| {
+                let _ = observed_tx.send(observed);
+            }));
+            let observed = match tokio::time::timeout(START_TIMEOUT, observed_rx).await {
+                Ok(Ok(observed)) => observed,
+                _ => {
+                    shutdown.cancel();
+                    let reason = match tokio::time::timeout(START_TIMEOUT, task).await {
+                        Ok(Ok(Err(error))) => error.to_string(),
+                        _ => "it did not start in time".to_owned(),
+                    };
+                    anyhow::bail!("robot {id} did not start: {reason}");
+                }
+            };
+            let sim = observed.sim.context("a demo robot runs the MCU simulator")?;
+            robots.push(DemoRobot { id: id.clone(), sim });
+            edges.push((id, task));
+            robot_sessions.push(robot_session);
         }
-    })
-    .await
-    .context("the shore session never matched the robot's publisher")?;
+        Ok(Demo {
+            url: format!("http://{http}/"),
+            http,
+            zenoh_endpoint,
+            operator,
+            viewer,
+            robots,
+            session,
+            shutdown,
+            shore,
+            edges,
+            robot_sessions,
+        })
+    }
 
-    for (topic, payload) in &sent {
-        robot
-            .put(robot_id.key(*topic).to_string(), payload.clone())
-            .await
-            .map_err(|e| anyhow::anyhow!("put failed: {e}"))?;
+    /// A token that stops the demo when cancelled (e.g. from Ctrl-C).
+    pub fn shutdown_token(&self) -> CancellationToken {
+        self.shutdown.clone()
     }
-    for _ in &sent {
-        let sample = tokio::time::timeout(Duration::from_secs(5), fleet.recv_async())
-            .await
-            .context("no message reached the shore within 5 s")?
-            .map_err(|e| anyhow::anyhow!("subscriber closed: {e}"))?;
-        let key: RobotKey = sample.key_expr().as_str().parse()?;
-        let bytes = sample.payload().to_bytes();
-        let summary = describe(key.topic, &bytes);
-        println!("shore <- {key}: {summary}");
+
+    /// Waits until the demo's shutdown token is cancelled, then stops everything.
+    pub async fn run_until_stopped(self) -> anyhow::Result<()> {
+        self.shutdown.cancelled().await;
+        self.stop().await
     }
-    println!("wire check passed: every message decoded on the shore side");
+
+    /// Stops the robots (each stops its MCU and flushes its journal) and then the
+    /// shore (which drains its fleet-log writer).
+    pub async fn stop(self) -> anyhow::Result<()> {
+        self.shutdown.cancel();
+        let mut failures = Vec::new();
+        for (id, task) in self.edges {
+            match task.await {
+                Ok(Ok(())) => {}
+                Ok(Err(error)) => failures.push(format!("robot {id}: {error}")),
+                Err(error) => failures.push(format!("robot {id}: {error}")),
+            }
+        }
+        match self.shore.await {
+            Ok(Ok(())) => {}
+            Ok(Err(error)) => failures.push(format!("shore: {error}")),
+            Err(error) => failures.push(format!("shore: {error}")),
+        }
+        for session in self.robot_sessions.into_iter().chain([self.session]) {
+            let _ = session.close().await;
+        }
+        anyhow::ensure!(failures.is_empty(), "the demo did not stop cleanly: {}", failures.join("; "));
+        Ok(())
+    }
+}
+
+/// Runs `seatrack demo` until Ctrl-C.
+pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
+    let temporary = match &args.data_dir {
+        Some(_) => None,
+        None => Some(tempfile::Builder::new().prefix("seatrack-demo-").tempdir().context("cannot create a temporary data directory")?),
+    };
+    let data_dir = args.data_dir.clone().unwrap_or_else(|| temporary.as_ref().map(|t| t.path().to_owned()).unwrap_or_default());
+    let listener = TcpListener::bind(args.http).await.with_context(|| format!("cannot listen on {} (pass --http ADDR)", args.http))?;
+    let options = DemoOptions { robots: args.robots, zenoh_port: args.zenoh_port, ..DemoOptions::new(&data_dir) };
+    let demo = Demo::start(options, listener).await?;
+    println!("seatrack demo: {} simulated robots and the shore are running.", demo.robots.len());
+    println!();
+    println!("  dashboard  {}", demo.url);
+    println!("  operator   user `{}`, password `{}`", demo.operator.username, demo.operator.password);
+    println!("  viewer     user `{}`, password `{}`", demo.viewer.username, demo.viewer.password);
+    println!("  zenoh      {} (multicast scouting off)", demo.zenoh_endpoint);
+    println!("  data       {}{}", data_dir.display(), if temporary.is_some() { " (removed on exit)" } else { "" });
+    println!();
+    println!("Press Ctrl-C to stop.");
+    let stop = demo.shutdown_token();
+    tokio::spawn(async move {
+        if tokio::signal::ctrl_c().await.is_ok() {
+            tracing::info!("interrupted; stopping the demo");
+        }
+        stop.cancel();
+    });
+    demo.run_until_stopped().await?;
+    println!("seatrack demo stopped.");
+    drop(temporary);
     Ok(())
 }
 
-fn example<T: WireMessage>(name: &str) -> anyhow::Result<Vec<u8>> {
-    let json = examples::get(name).with_context(|| format!("docs/protocol.md has no {name} example"))?;
-    let message: T = wire::decode(json.as_bytes())?;
-    Ok(wire::encode(&message))
+fn robot_config(id: &RobotId, source: &str, journal: &Path) -> anyhow::Result<EdgeConfig> {
+    let text = format!("robot_id = {:?}\nsource = {source:?}\nmcu = \"sim\"\n", id.as_str());
+    let mut config = EdgeConfig::parse(&text, Path::new("demo"))?;
+    config.model = seatrack_edge::config::default_model_path();
+    config.journal.dir = journal.to_owned();
+    Ok(config)
 }
 
-fn describe(topic: Topic, bytes: &[u8]) -> String {
-    let result = match topic {
-        Topic::Tracks => wire::decode::<TrackUpdate>(bytes)
-            .map(|u| format!("frame {} with {} tracks, locked {:?}", u.frame_seq, u.tracks.len(), u.locked_track_id)),
-        Topic::Status => wire::decode::<RobotStatus>(bytes)
-            .map(|s| format!("mode {:?}, camera {:?}, mcu {:?}", s.mode, s.camera, s.mcu.link)),
-        Topic::Cmd => wire::decode::<Command>(bytes).map(|c| format!("{:?} from {}", c.action, c.issued_by)),
-        Topic::Ack => wire::decode::<CommandAck>(bytes).map(|a| format!("{} {:?}", a.command_id, a.outcome)),
-        other => return format!("{} bytes on {}", bytes.len(), other.as_str()),
-    };
-    result.unwrap_or_else(|e| format!("refused: {e}"))
+/// The demo's own users, with fresh random passwords (an existing one is reset, so a
+/// kept `--data-dir` still logs in with what is printed).
+async fn demo_user(store: &Store, username: &str, role: Role) -> anyhow::Result<Login> {
+    let password = auth::random_password();
+    auth::set_user(store, username, &password, role).await.with_context(|| format!("cannot create the demo user {username}"))?;
+    Ok(Login { username: username.to_owned(), password })
+}
+
+async fn open(settings: ZenohSettings, who: &str) -> anyhow::Result<zenoh::Session> {
+    let config = settings.to_config()?;
+    zenoh::open(config).await.map_err(|e| anyhow::anyhow!("cannot open the zenoh session of {who}: {e}"))
+}
+
+fn free_loopback_port() -> anyhow::Result<u16> {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").context("cannot find a free loopback port")?;
+    Ok(listener.local_addr()?.port())
 }

@@ -135,6 +135,22 @@ pub fn random_password() -> String {
 
 /// Creates an account (hashing off the async workers).
 pub async fn add_user(store: &Store, username: &str, password: &str, role: Role) -> Result<User, AuthError> {
+    let row = user_row(username, password, role).await?;
+    if !store.create_user(&row).await? {
+        return Err(AuthError::UserExists(username.to_owned()));
+    }
+    Ok(User { username: username.to_owned(), role })
+}
+
+/// Creates an account, or gives an existing one this role and password (the demo's
+/// users, reset at every start).
+pub async fn set_user(store: &Store, username: &str, password: &str, role: Role) -> Result<User, AuthError> {
+    let row = user_row(username, password, role).await?;
+    store.upsert_user(&row).await?;
+    Ok(User { username: username.to_owned(), role })
+}
+
+async fn user_row(username: &str, password: &str, role: Role) -> Result<UserRow, AuthError> {
     check_username(username)?;
     if password.chars().count() < MIN_PASSWORD_LEN {
         return Err(AuthError::WeakPassword);
@@ -143,11 +159,7 @@ pub async fn add_user(store: &Store, username: &str, password: &str, role: Role)
     let password_hash = tokio::task::spawn_blocking(move || hash_password(&password))
         .await
         .map_err(|e| AuthError::Hash(e.to_string()))??;
-    let row = UserRow { username: username.to_owned(), role: role.as_str().to_owned(), password_hash, created_at_us: now_us() };
-    if !store.create_user(&row).await? {
-        return Err(AuthError::UserExists(username.to_owned()));
-    }
-    Ok(User { username: username.to_owned(), role })
+    Ok(UserRow { username: username.to_owned(), role: role.as_str().to_owned(), password_hash, created_at_us: now_us() })
 }
 
 /// A successful login.

@@ -118,10 +118,7 @@ pub struct ServerArgs {
 impl ServerArgs {
     /// The shore options these flags describe.
     pub fn options(&self) -> ShoreOptions {
-        let web_dir = self.web_dir.clone().or_else(|| {
-            let repo_web = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../web"));
-            Some(if repo_web.is_dir() { repo_web } else { PathBuf::from("web") })
-        });
+        let web_dir = Some(self.web_dir.clone().unwrap_or_else(default_web_dir));
         ShoreOptions {
             ingest: IngestOptions {
                 record_frames_every: (self.record_frames_fps > 0.0 && self.record_frames_fps.is_finite())
@@ -142,6 +139,13 @@ impl ServerArgs {
             retention: (self.retention_days > 0).then(|| Duration::from_secs(u64::from(self.retention_days) * 86_400)),
         }
     }
+}
+
+/// The dashboard's files when `--web-dir` is not given: the repository's `web/` when
+/// the binary runs from its checkout, else `web/` under the working directory.
+pub fn default_web_dir() -> PathBuf {
+    let repo_web = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../web"));
+    if repo_web.is_dir() { repo_web } else { PathBuf::from("web") }
 }
 
 /// Runs `seatrack shore ...`.

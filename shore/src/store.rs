@@ -681,6 +681,21 @@ impl Store {
         Ok(done.rows_affected() == 1)
     }
 
+    /// Creates a user or replaces an existing one's role and password hash.
+    pub async fn upsert_user(&self, user: &UserRow) -> Result<(), StoreError> {
+        sqlx::query(
+            "INSERT INTO users (username, role, password_hash, created_at_us) VALUES ($1, $2, $3, $4) \
+             ON CONFLICT (username) DO UPDATE SET role = excluded.role, password_hash = excluded.password_hash",
+        )
+        .bind(user.username.as_str())
+        .bind(user.role.as_str())
+        .bind(user.password_hash.as_str())
+        .bind(user.created_at_us)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
     pub async fn user(&self, username: &str) -> Result<Option<UserRow>, StoreError> {
         let row = sqlx::query("SELECT username, role, password_hash, created_at_us FROM users WHERE username = $1")
             .bind(username)

@@ -1,5 +1,6 @@
 //! seatrack's integration tests, one binary: edge, shore and Zenoh in one process.
 
+mod demo;
 mod detector;
 mod detector_model;
 mod edge_link;
