@@ -440,13 +440,16 @@ impl Ingest {
                                 shrink = true;
                                 break;
                             }
-                            Err(error) => return Err(BackfillError::Reply(error.to_string())),
+                            Err(error) => {
+                                let reason = error.to_string();
+                                self.refuse(Some(robot_id), Some(Topic::Journal), &reason);
+                                return Err(BackfillError::Reply(reason));
+                            }
                         };
                         if decoded.robot_id != *robot_id {
-                            return Err(BackfillError::Reply(format!(
-                                "journal of {} answered for {}",
-                                decoded.robot_id, robot_id
-                            )));
+                            let reason = format!("journal of {} answered for {}", decoded.robot_id, robot_id);
+                            self.refuse(Some(robot_id), Some(Topic::Journal), &reason);
+                            return Err(BackfillError::Reply(reason));
                         }
                         page = Some(decoded);
                         break;

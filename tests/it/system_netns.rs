@@ -1,0 +1,381 @@
+//! A WiFi cut between a robot and the shore: the edge runs in a network namespace of
+//! its own, joined to the shore by a veth pair this test creates; the link goes down
+//! for 5 s and comes back. The edge must track on, the shore must mark the robot
+//! offline within the liveliness lease, and after the return the fleet log must hold
+//! every track the edge journaled, each once.
+//!
+//! Why a child process: a socket belongs to the network namespace of the thread that
+//! creates it, and zenoh opens its sockets on its own runtime threads. Those are
+//! process-wide statics created lazily by whichever session starts first, which in a
+//! test binary that runs tests in parallel is usually another test's, in the root
+//! namespace; `setns(2)` on a test thread would then silently leave the edge's
+//! sockets on the host. So the edge runs in a process started inside the namespace
+//! (`ip netns exec`): this same test binary, told by an environment variable to run
+//! this same test as the edge. It stops when its stdin closes, so it cannot outlive
+//! the parent.
+//!
+//! Topology: the edge's end of the veth is in the namespace `seatrack-<pid>`, the
+//! shore's end in the test's own (root) namespace; both carry addresses of one /30
+//! in 10.213.0.0/16 and nothing else, and deleting the namespace removes the pair.
+//! The shore connects to the edge (as a station connects to its robots), so a cut
+//! on the shore's end makes its reconnect attempts fail at once and the first retry
+//! after the return succeeds. Both sides use a 2 s Zenoh lease.
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use seatrack_common::keys::RobotId;
+use seatrack_common::session::ZenohSettings;
+use seatrack_common::time::now_us;
+use seatrack_edge::pipeline;
+use seatrack_shore::store::Store;
+use seatrack_tests::within;
+use tokio_util::sync::CancellationToken;
+
+use crate::system_support::{
+    RunningShore, assert_unique, edge_config, journal_track_seqs, journal_track_seqs_live,
+    serve_journal, within_long,
+};
+
+/// Set in the child: `<robot_id>|<journal dir>|<listen endpoint>`.
+const CHILD_ENV: &str = "SEATRACK_TEST_NETNS_EDGE";
+const THIS_TEST: &str = "system_netns::a_wifi_cut_is_survived_and_backfilled";
+/// Zenoh's link lease on both sides (the default is 10 s).
+const LEASE_MS: u32 = 2_000;
+const CUT: Duration = Duration::from_secs(5);
+const EDGE_PORT: u16 = 7447;
+
+fn zenoh_config(settings: ZenohSettings) -> zenoh::Config {
+    let mut config = settings.to_config().expect("valid zenoh settings");
+    config
+        .insert_json5("transport/link/tx/lease", &LEASE_MS.to_string())
+        .expect("a valid lease setting");
+    config
+}
+
+/// Runs `ip` with `args`; panics with its stderr if it fails.
+fn ip(args: &[&str]) {
+    let output = Command::new("ip")
+        .args(args)
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run ip {args:?}: {e}"));
+    assert!(
+        output.status.success(),
+        "ip {args:?} failed: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+}
+
+/// The namespace and veth pair; dropping it deletes both.
+struct Netns {
+    name: String,
+    shore_if: String,
+    shore_addr: String,
+    edge_addr: String,
+}
+
+impl Netns {
+    /// `None` (with the reason) where this process may not create namespaces.
+    fn create() -> Result<Netns, String> {
+        let pid = std::process::id();
+        let name = format!("seatrack-{pid}");
+        match Command::new("ip").args(["netns", "add", &name]).output() {
+            Err(error) => return Err(format!("cannot run `ip` ({error}); install iproute2")),
+            Ok(output) if !output.status.success() => {
+                let stderr = String::from_utf8_lossy(&output.stderr).into_owned();
+                if stderr.contains("Permission denied")
+                    || stderr.contains("Operation not permitted")
+                {
+                    return Err(format!(
+                        "not allowed to create a network namespace ({})",
+                        stderr.trim()
+                    ));
+                }
+                panic!("ip netns add {name} failed: {stderr}");
+            }
+            Ok(_) => {}
+        }
+        // One /30 per process, so parallel runs on one machine do not collide.
+        let base = (pid % 16_384) * 4;
+        let (third, fourth) = (base >> 8, base & 255);
+        let net = Netns {
+            shore_if: format!("st{pid}s"),
+            shore_addr: format!("10.213.{third}.{}", fourth + 1),
+            edge_addr: format!("10.213.{third}.{}", fourth + 2),
+            name,
+        };
+        let edge_if = format!("st{pid}e");
+        ip(&[
+            "link",
+            "add",
+            &net.shore_if,
+            "type",
+            "veth",
+            "peer",
+            "name",
+            &edge_if,
+        ]);
+        ip(&["link", "set", &edge_if, "netns", &net.name]);
+        ip(&[
+            "addr",
+            "add",
+            &format!("{}/30", net.shore_addr),
+            "dev",
+            &net.shore_if,
+        ]);
+        ip(&["link", "set", &net.shore_if, "up"]);
+        ip(&[
+            "-n",
+            &net.name,
+            "addr",
+            "add",
+            &format!("{}/30", net.edge_addr),
+            "dev",
+            &edge_if,
+        ]);
+        ip(&["-n", &net.name, "link", "set", &edge_if, "up"]);
+        ip(&["-n", &net.name, "link", "set", "lo", "up"]);
+        Ok(net)
+    }
+
+    fn set_link(&self, up: bool) {
+        ip(&[
+            "link",
+            "set",
+            &self.shore_if,
+            if up { "up" } else { "down" },
+        ]);
+    }
+}
+
+impl Drop for Netns {
+    fn drop(&mut self) {
+        // Deleting the namespace destroys the veth pair with it.
+        let _ = Command::new("ip")
+            .args(["link", "del", &self.shore_if])
+            .output();
+        let _ = Command::new("ip")
+            .args(["netns", "del", &self.name])
+            .output();
+    }
+}
+
+/// The edge process; killed if the test fails, its log printed.
+struct EdgeProcess {
+    child: std::process::Child,
+    log: PathBuf,
+}
+
+impl EdgeProcess {
+    fn spawn(net: &Netns, spec: &str, log: &Path) -> EdgeProcess {
+        let exe = std::env::current_exe().expect("the test binary's path");
+        let log_file = std::fs::File::create(log).expect("create the edge's log");
+        let child = Command::new("ip")
+            .args(["netns", "exec", &net.name])
+            .arg(exe)
+            .args([THIS_TEST, "--exact", "--nocapture", "--test-threads=1"])
+            .env(CHILD_ENV, spec)
+            .env("RUST_LOG", "info")
+            .stdin(Stdio::piped())
+            .stdout(log_file.try_clone().expect("log handle"))
+            .stderr(log_file)
+            .spawn()
+            .expect("start the edge in its namespace");
+        EdgeProcess {
+            child,
+            log: log.to_owned(),
+        }
+    }
+
+    /// Closes its stdin (the edge shuts down cleanly) and waits for it to exit.
+    async fn stop(mut self) -> std::process::ExitStatus {
+        drop(self.child.stdin.take());
+        within_long("the edge process to exit", async {
+            loop {
+                if let Some(status) = self.child.try_wait().expect("wait for the edge") {
+                    return status;
+                }
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        })
+        .await
+    }
+}
+
+impl Drop for EdgeProcess {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+            let log = std::fs::read_to_string(&self.log).unwrap_or_default();
+            eprintln!("--- the edge process's output ---\n{log}");
+        }
+    }
+}
+
+/// The child's side: the edge service on a session listening in the namespace, until
+/// stdin closes.
+async fn run_edge(spec: &str) {
+    let [robot_id, journal_dir, listen]: [&str; 3] = spec
+        .split('|')
+        .collect::<Vec<_>>()
+        .try_into()
+        .expect("robot|journal|endpoint");
+    let robot_id = RobotId::new(robot_id).expect("robot id");
+    let session = within(
+        "the edge's session",
+        zenoh::open(zenoh_config(ZenohSettings::loopback(
+            vec![listen.into()],
+            vec![],
+        ))),
+    )
+    .await
+    .expect("the edge's session opens in its namespace");
+    let stop = CancellationToken::new();
+    let on_eof = stop.clone();
+    std::thread::spawn(move || {
+        let mut buffer = [0u8; 64];
+        while matches!(std::io::stdin().read(&mut buffer), Ok(n) if n > 0) {}
+        on_eof.cancel();
+    });
+    let config = edge_config(&robot_id, Path::new(journal_dir));
+    // The parent bounds the run; this bound only keeps an orphan from running forever.
+    tokio::time::timeout(
+        Duration::from_secs(600),
+        pipeline::run(config, session.clone(), stop),
+    )
+    .await
+    .expect("the parent stopped the edge in time")
+    .expect("the edge runs and stops cleanly");
+    let _ = within("the edge's session to close", session.close()).await;
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_wifi_cut_is_survived_and_backfilled() {
+    if let Ok(spec) = std::env::var(CHILD_ENV) {
+        return run_edge(&spec).await;
+    }
+    let net = match Netns::create() {
+        Ok(net) => net,
+        Err(reason) => {
+            eprintln!(
+                "SKIPPED {THIS_TEST}: {reason}; the WiFi-cut test needs to create network namespaces (run as root)"
+            );
+            return;
+        }
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let (journal_dir, data_dir) = (dir.path().join("journal"), dir.path().join("shore"));
+    std::fs::create_dir_all(&data_dir).unwrap();
+    let robot_id = RobotId::new("wifi-1").unwrap();
+    let edge_endpoint = format!("tcp/{}:{EDGE_PORT}", net.edge_addr);
+    let spec = format!("{robot_id}|{}|{edge_endpoint}", journal_dir.display());
+    let edge = EdgeProcess::spawn(&net, &spec, &dir.path().join("edge.log"));
+
+    let store = within("open the fleet log", Store::open_sqlite_in(&data_dir))
+        .await
+        .unwrap();
+    let session = within(
+        "the shore's session",
+        zenoh::open(zenoh_config(ZenohSettings::loopback(
+            vec![],
+            vec![edge_endpoint],
+        ))),
+    )
+    .await
+    .unwrap();
+    let shore = RunningShore::start_on(store, session, &data_dir).await;
+    shore.wait_online(&robot_id, true).await;
+    let before = shore.wait_rows(&robot_id, 30).await;
+
+    // The cut.
+    let cut_at_us = now_us();
+    let cut_at = Instant::now();
+    net.set_link(false);
+    within("the shore to mark the robot offline during the cut", async {
+        while shore.is_online(&robot_id) != Some(false) {
+            assert!(cut_at.elapsed() < CUT, "the shore still shows the robot online {CUT:?} into the cut (lease {LEASE_MS} ms)");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+    tokio::time::sleep(CUT.saturating_sub(cut_at.elapsed())).await;
+    let up_at_us = now_us();
+    net.set_link(true);
+
+    // The return: online again, then a live update captured after it.
+    shore.wait_online(&robot_id, true).await;
+    let first_live = within_long("a live update after the return", async {
+        loop {
+            let latest = shore
+                .shore
+                .state
+                .ingest
+                .fleet
+                .snapshot(&robot_id)
+                .and_then(|s| s.tracks);
+            if let Some(update) = latest.filter(|u| u.captured_at_us > up_at_us) {
+                return update.seq;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+    let produced = journal_track_seqs_live(&shore.session, &robot_id, first_live).await;
+    let stored = shore
+        .wait_contains(&robot_id, |seqs| {
+            produced.iter().all(|seq| seqs.binary_search(seq).is_ok())
+        })
+        .await;
+    assert_unique(&stored);
+    assert!(stored.len() > before.len());
+
+    // The edge tracked on through the cut: updates captured while the link was down
+    // are in the log, brought by backfill.
+    let range = seatrack_shore::store::TimeRange {
+        from_us: Some(cut_at_us + 1_000_000),
+        to_us: Some(up_at_us),
+    };
+    let during = within(
+        "tracks captured during the cut",
+        shore.store.tracks(&robot_id, range, None, 10_000),
+    )
+    .await
+    .unwrap();
+    assert!(
+        !during.is_empty(),
+        "no track captured during the cut reached the fleet log"
+    );
+    assert!(
+        during.iter().all(|row| row.source == "backfill"),
+        "updates captured during the cut can only come from the journal"
+    );
+
+    // The end: the edge stops, its journal is read to the last entry.
+    let status = edge.stop().await;
+    assert!(status.success(), "the edge process failed: {status}");
+    let journal = journal_track_seqs(&journal_dir, &robot_id);
+    let serving = serve_journal(&shore.session, &robot_id, &journal_dir).await;
+    within(
+        "a final backfill",
+        shore.shore.state.ingest.backfill(&robot_id),
+    )
+    .await
+    .unwrap();
+    serving.cancel();
+    assert_eq!(
+        shore.store.track_seqs(&robot_id).await.unwrap(),
+        journal,
+        "every journaled track stored once"
+    );
+    let missions = shore.store.missions(&robot_id).await.unwrap();
+    assert_eq!(
+        missions.len(),
+        2,
+        "one mission before the cut, one after: {missions:?}"
+    );
+    within("the shore to stop", shore.shore.stop()).await;
+    drop(net);
+}

@@ -1,0 +1,527 @@
+//! Fixtures for the whole-system tests: a real edge service (`edge::pipeline`) on its
+//! own Zenoh session, a real shore on a temp-dir SQLite, and the checks they share
+//! (the edge journal's track sequence numbers against the fleet log's).
+
+use std::future::IntoFuture;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use seatrack_common::keys::RobotId;
+use seatrack_common::session::ZenohSettings;
+use seatrack_common::wire::{JournalQuery, JournalRecord};
+use seatrack_edge::config::EdgeConfig;
+use seatrack_edge::link::journal::{Journal, JournalCaps};
+use seatrack_edge::link::journal_server;
+use seatrack_shore::store::Store;
+use seatrack_shore::{Shore, ShoreOptions};
+use seatrack_tests::{open_session, within};
+use tokio_util::sync::CancellationToken;
+
+/// Starting an edge (detector load, first frames) or a reconnect can take longer than
+/// one [`seatrack_tests::STEP_TIMEOUT`] on a loaded 2-core machine.
+pub const SLOW_STEP: Duration = Duration::from_secs(60);
+
+/// Like [`within`], with a longer limit for steps that span a restart or a reconnect.
+pub async fn within_long<F: IntoFuture>(what: &str, future: F) -> F::Output {
+    match tokio::time::timeout(SLOW_STEP, future.into_future()).await {
+        Ok(value) => value,
+        Err(_) => panic!("timed out after {SLOW_STEP:?} waiting for {what}"),
+    }
+}
+
+/// The edge's configuration for a test: the synthetic sea, the shipped detector, the
+/// in-process MCU simulator, the journal in `journal_dir`.
+pub fn edge_config(robot_id: &RobotId, journal_dir: &Path) -> EdgeConfig {
+    let text = format!(
+        "robot_id = {:?}\nsource = \"sim:fog\"\ndetect_every = 2\nmcu = \"sim\"\n",
+        robot_id.as_str()
+    );
+    let mut config =
+        EdgeConfig::parse(&text, Path::new("system-test.toml")).expect("valid test edge config");
+    config.model = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/seatrack-det.onnx");
+    config.journal.dir = journal_dir.to_owned();
+    config
+}
+
+/// The shore's options for these tests: backfill only on (re)appearance or when the
+/// test asks, frames under `dir`, nothing purged.
+pub fn shore_options(dir: &Path) -> ShoreOptions {
+    crate::shore_support::test_options(dir)
+}
+
+/// A shore on the SQLite fleet log in `data_dir` and its own Zenoh session.
+pub struct RunningShore {
+    pub shore: Shore,
+    pub session: zenoh::Session,
+    pub store: Store,
+}
+
+impl RunningShore {
+    pub async fn start(data_dir: &Path, settings: ZenohSettings) -> RunningShore {
+        let store = within("open the fleet log", Store::open_sqlite_in(data_dir))
+            .await
+            .expect("sqlite fleet log");
+        let session = open_session(settings).await;
+        RunningShore::start_on(store, session, data_dir).await
+    }
+
+    pub async fn start_on(store: Store, session: zenoh::Session, data_dir: &Path) -> RunningShore {
+        let shore = within(
+            "the shore to start",
+            Shore::start(
+                store.clone(),
+                session.clone(),
+                shore_options(data_dir),
+                CancellationToken::new(),
+            ),
+        )
+        .await
+        .expect("shore starts");
+        RunningShore {
+            shore,
+            session,
+            store,
+        }
+    }
+
+    pub fn is_online(&self, robot_id: &RobotId) -> Option<bool> {
+        self.shore.state.ingest.fleet.is_online(robot_id)
+    }
+
+    /// Waits (up to [`SLOW_STEP`]) until the fleet state shows `robot_id` `online`.
+    pub async fn wait_online(&self, robot_id: &RobotId, online: bool) {
+        within_long("the robot's presence on the shore", async {
+            while self.is_online(robot_id) != Some(online) {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        })
+        .await;
+    }
+
+    /// Waits until the fleet log holds at least `count` track rows of `robot_id`;
+    /// returns the stored sequence numbers.
+    pub async fn wait_rows(&self, robot_id: &RobotId, count: usize) -> Vec<u64> {
+        within_long("track rows in the fleet log", async {
+            loop {
+                let seqs = self
+                    .store
+                    .track_seqs(robot_id)
+                    .await
+                    .expect("read the fleet log");
+                if seqs.len() >= count {
+                    return seqs;
+                }
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        })
+        .await
+    }
+
+    /// Waits until the fleet log's track sequence numbers of `robot_id` satisfy
+    /// `expected`; returns them.
+    pub async fn wait_contains(
+        &self,
+        robot_id: &RobotId,
+        expected: impl Fn(&[u64]) -> bool,
+    ) -> Vec<u64> {
+        within_long("the fleet log to close the gap", async {
+            loop {
+                let seqs = self
+                    .store
+                    .track_seqs(robot_id)
+                    .await
+                    .expect("read the fleet log");
+                if expected(&seqs) {
+                    return seqs;
+                }
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        })
+        .await
+    }
+
+    /// Stops the shore like a crash: the Zenoh session goes first, mid-stream
+    /// (whatever was in flight is lost), then the tasks end. The fleet log is left
+    /// as the run left it (and closed).
+    pub async fn kill(self) {
+        let _ = within("the shore's session to close", self.session.close()).await;
+        within("the shore to stop", self.shore.stop()).await;
+    }
+}
+
+/// Every track update's sequence number in the journal at `dir` (the edge must have
+/// stopped: opening a journal repairs its tail).
+pub fn journal_track_seqs(dir: &Path, robot_id: &RobotId) -> Vec<u64> {
+    let journal = Journal::open(dir, JournalCaps::default()).expect("open the edge journal");
+    let mut seqs = Vec::new();
+    let mut since = 0;
+    loop {
+        let page = journal
+            .page(
+                robot_id,
+                JournalQuery {
+                    since,
+                    limit: JournalQuery::MAX_LIMIT,
+                },
+            )
+            .expect("journal page");
+        seqs.extend(
+            page.entries
+                .iter()
+                .filter(|e| matches!(e.record, JournalRecord::Track(_)))
+                .map(|e| e.seq),
+        );
+        match page.next_since {
+            Some(next) => since = next,
+            None => return seqs,
+        }
+    }
+}
+
+/// Serves the (stopped) edge's journal on `session` with the edge's own queryable,
+/// as the edge does while it runs; cancel the token to stop.
+pub async fn serve_journal(
+    session: &zenoh::Session,
+    robot_id: &RobotId,
+    dir: &Path,
+) -> CancellationToken {
+    let journal = Arc::new(Mutex::new(
+        Journal::open(dir, JournalCaps::default()).expect("open the edge journal"),
+    ));
+    let stop = CancellationToken::new();
+    let serving = tokio::spawn(journal_server::serve(
+        session.clone(),
+        robot_id.clone(),
+        journal,
+        stop.clone(),
+    ));
+    // The queryable is declared once the task has run; a query before it would find
+    // nothing, so wait until it answers.
+    let key = journal_key(robot_id);
+    within("the journal queryable", async {
+        loop {
+            assert!(!serving.is_finished(), "the journal server ended early");
+            let replies = session
+                .get((key.clone(), "since=1;limit=1"))
+                .await
+                .expect("journal query");
+            if replies.recv_async().await.is_ok() {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+    stop
+}
+
+/// The track sequence numbers in a running edge's journal up to `upto`, read
+/// through its journal queryable as the shore reads it.
+pub async fn journal_track_seqs_live(
+    session: &zenoh::Session,
+    robot_id: &RobotId,
+    upto: u64,
+) -> Vec<u64> {
+    let key = journal_key(robot_id);
+    let mut seqs = Vec::new();
+    let mut since = 1;
+    while since <= upto {
+        let query = JournalQuery { since, limit: 500 };
+        let replies = within(
+            "a journal query",
+            session.get((key.clone(), query.to_parameters())),
+        )
+        .await
+        .expect("journal query");
+        let reply = within("a journal reply", replies.recv_async())
+            .await
+            .expect("the edge answers");
+        let sample = reply.result().expect("a journal page, not an error");
+        let page: seatrack_common::wire::JournalPage =
+            seatrack_common::wire::decode(&sample.payload().to_bytes())
+                .expect("a valid journal page");
+        seqs.extend(
+            page.entries
+                .iter()
+                .filter(|e| e.seq <= upto && matches!(e.record, JournalRecord::Track(_)))
+                .map(|e| e.seq),
+        );
+        match page.next_since {
+            Some(next) => since = next,
+            None => break,
+        }
+    }
+    seqs
+}
+
+fn journal_key(robot_id: &RobotId) -> zenoh::key_expr::KeyExpr<'static> {
+    zenoh::key_expr::KeyExpr::try_from(
+        robot_id
+            .key(seatrack_common::keys::Topic::Journal)
+            .to_string(),
+    )
+    .expect("a valid key")
+}
+
+/// `seqs` is strictly increasing (no sequence number stored twice).
+pub fn assert_unique(seqs: &[u64]) {
+    assert!(
+        seqs.windows(2).all(|w| w[0] < w[1]),
+        "a sequence number is stored twice or out of order: {seqs:?}"
+    );
+}
+
+/// The shore's REST API over a real socket, logged in as one user.
+pub struct Api {
+    pub base: String,
+    client: reqwest::Client,
+    pub token: String,
+}
+
+impl Api {
+    /// Logs in on the shore at `base` (`http://127.0.0.1:PORT/`).
+    pub async fn login(base: &str, username: &str, password: &str) -> Api {
+        let client = reqwest::Client::new();
+        let base = base.trim_end_matches('/').to_owned();
+        let response = within(
+            "login",
+            client
+                .post(format!("{base}/api/v1/auth/login"))
+                .json(&serde_json::json!({"username": username, "password": password}))
+                .send(),
+        )
+        .await
+        .expect("the shore answers");
+        assert_eq!(
+            response.status(),
+            reqwest::StatusCode::OK,
+            "login as {username}"
+        );
+        let body: serde_json::Value = within("the login body", response.json())
+            .await
+            .expect("json");
+        let token = body["token"].as_str().expect("a session token").to_owned();
+        Api {
+            base,
+            client,
+            token,
+        }
+    }
+
+    /// A request with `body` (raw text sent as JSON) to `path`; the status and the
+    /// body parsed as JSON (or as a string if it is not JSON).
+    pub async fn send(
+        &self,
+        method: reqwest::Method,
+        path: &str,
+        body: Option<String>,
+    ) -> (reqwest::StatusCode, serde_json::Value) {
+        let mut request = self
+            .client
+            .request(method, format!("{}{path}", self.base))
+            .bearer_auth(&self.token);
+        if let Some(body) = body {
+            request = request
+                .header(reqwest::header::CONTENT_TYPE, "application/json")
+                .body(body);
+        }
+        let response = within(path, request.send())
+            .await
+            .expect("the shore answers");
+        let status = response.status();
+        let bytes = within("a response body", response.bytes())
+            .await
+            .expect("a body");
+        let value = serde_json::from_slice(&bytes).unwrap_or_else(|_| {
+            serde_json::Value::String(String::from_utf8_lossy(&bytes).into_owned())
+        });
+        (status, value)
+    }
+
+    pub async fn get(&self, path: &str) -> (reqwest::StatusCode, serde_json::Value) {
+        self.send(reqwest::Method::GET, path, None).await
+    }
+
+    /// Sends a command (a `CommandAction` as JSON) and returns the shore's answer.
+    pub async fn command(
+        &self,
+        robot_id: &RobotId,
+        action: serde_json::Value,
+    ) -> (reqwest::StatusCode, serde_json::Value) {
+        self.send(
+            reqwest::Method::POST,
+            &format!("/api/v1/robots/{robot_id}/commands"),
+            Some(action.to_string()),
+        )
+        .await
+    }
+
+    /// A command the robot must accept.
+    pub async fn accepted(&self, robot_id: &RobotId, action: serde_json::Value) {
+        let (status, body) = self.command(robot_id, action.clone()).await;
+        assert_eq!(status, reqwest::StatusCode::OK, "{action} -> {body}");
+        assert_eq!(body["outcome"], "accepted", "{action} -> {body}");
+    }
+}
+
+type Socket =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+/// What the websocket delivers.
+#[derive(Debug)]
+pub enum Live {
+    Json(serde_json::Value),
+    Frame {
+        header: serde_json::Value,
+        jpeg: Vec<u8>,
+    },
+}
+
+/// A real websocket client of `/api/v1/ws`.
+pub struct Ws {
+    socket: Socket,
+}
+
+impl Ws {
+    pub async fn connect(api: &Api) -> Ws {
+        use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+        let url = format!("{}/api/v1/ws", api.base.replacen("http://", "ws://", 1));
+        let mut request = url.into_client_request().expect("a websocket request");
+        request.headers_mut().insert(
+            "authorization",
+            format!("Bearer {}", api.token)
+                .parse()
+                .expect("a header value"),
+        );
+        let (socket, _) = within(
+            "the websocket to connect",
+            tokio_tungstenite::connect_async(request),
+        )
+        .await
+        .expect("upgrade");
+        let mut ws = Ws { socket };
+        match ws.next().await {
+            Live::Json(hello) => assert_eq!(hello["type"], "hello", "{hello}"),
+            other => panic!("expected hello, got {other:?}"),
+        }
+        ws
+    }
+
+    pub async fn send(&mut self, text: String) {
+        use futures_util::SinkExt;
+        within(
+            "a websocket send",
+            self.socket
+                .send(tokio_tungstenite::tungstenite::Message::Text(text.into())),
+        )
+        .await
+        .expect("the websocket is open");
+    }
+
+    /// Subscribes to `robots` and waits for the snapshot that answers it.
+    pub async fn subscribe(&mut self, robots: &[&str], frames: bool) {
+        self.send(
+            serde_json::json!({"type": "subscribe", "robots": robots, "frames": frames})
+                .to_string(),
+        )
+        .await;
+        self.next_json_of("snapshot").await;
+    }
+
+    /// The next text or binary message.
+    pub async fn next(&mut self) -> Live {
+        use futures_util::StreamExt;
+        use tokio_tungstenite::tungstenite::Message;
+        loop {
+            let message = within("a websocket message", self.socket.next())
+                .await
+                .expect("the websocket is open")
+                .expect("a message");
+            match message {
+                Message::Text(text) => {
+                    return Live::Json(
+                        serde_json::from_str(text.as_str()).expect("JSON text messages"),
+                    );
+                }
+                Message::Binary(bytes) => {
+                    let (header, jpeg) = seatrack_shore::api::ws::decode_frame(&bytes)
+                        .expect("a well-formed frame message");
+                    return Live::Frame {
+                        header,
+                        jpeg: jpeg.to_vec(),
+                    };
+                }
+                _ => {}
+            }
+        }
+    }
+
+    /// The next JSON message of type `kind`, skipping others.
+    pub async fn next_json_of(&mut self, kind: &str) -> serde_json::Value {
+        loop {
+            if let Live::Json(value) = self.next().await
+                && value["type"] == kind
+            {
+                return value;
+            }
+        }
+    }
+
+    /// The next track update of `robot_id`, decoded.
+    pub async fn next_track(&mut self, robot_id: &RobotId) -> seatrack_common::wire::TrackUpdate {
+        loop {
+            let message = self.next_json_of("track").await;
+            if message["robot_id"] == robot_id.as_str() {
+                return serde_json::from_value(message["update"].clone()).expect("a TrackUpdate");
+            }
+        }
+    }
+
+    pub async fn close(mut self) {
+        let _ = within("the websocket to close", self.socket.close(None)).await;
+    }
+}
+
+/// An edge service running in this process.
+pub struct EdgeRun {
+    pub stop: CancellationToken,
+    task: tokio::task::JoinHandle<Result<(), seatrack_edge::pipeline::PipelineError>>,
+    /// The MCU simulator, watched from outside.
+    pub sim: seatrack_edge::robot::sim::SimProbe,
+}
+
+impl EdgeRun {
+    /// Starts the edge on `session` and waits until it is up (or fails with its error).
+    pub async fn start(config: EdgeConfig, session: zenoh::Session) -> EdgeRun {
+        let stop = CancellationToken::new();
+        let (observed_tx, observed_rx) = tokio::sync::oneshot::channel();
+        let mut task = tokio::spawn(seatrack_edge::pipeline::run_observed(
+            config,
+            session,
+            stop.clone(),
+            move |observed| {
+                let _ = observed_tx.send(observed);
+            },
+        ));
+        let observed = within_long("the edge to start", async {
+            tokio::select! {
+                observed = observed_rx => observed.ok(),
+                ended = &mut task => panic!("the edge ended at start: {ended:?}"),
+            }
+        })
+        .await
+        .expect("the edge reports what it runs");
+        let sim = observed.sim.expect("the edge runs the MCU simulator");
+        EdgeRun { stop, task, sim }
+    }
+
+    /// Stops the edge (MCU stopped, journal flushed) and checks it ended cleanly.
+    pub async fn stop(self) {
+        self.stop.cancel();
+        within_long("the edge to stop", self.task)
+            .await
+            .expect("the edge task")
+            .expect("the edge stops cleanly");
+    }
+}
