@@ -427,33 +427,28 @@ impl Ingest {
                 .map_err(|e| BackfillError::Zenoh(e.to_string()))?;
             let mut page = None;
             let mut shrink = false;
-            while let Ok(reply) = replies.recv_async().await {
+            // The first reply is the page: the edge's queryable answers once.
+            if let Ok(reply) = replies.recv_async().await {
                 match reply.result() {
-                    Ok(sample) => {
-                        let bytes = sample.payload().to_bytes();
-                        let decoded = match wire::decode::<JournalPage>(&bytes) {
-                            Ok(decoded) => decoded,
-                            // A page over the JSON size cap: ask for fewer entries.
-                            Err(WireError::TooLarge { .. }) if limit > 1 => {
-                                limit = (limit / 4).max(1);
-                                debug!(robot_id = %robot_id, limit, "journal page too large; asking for fewer entries");
-                                shrink = true;
-                                break;
-                            }
-                            Err(error) => {
-                                let reason = error.to_string();
-                                self.refuse(Some(robot_id), Some(Topic::Journal), &reason);
-                                return Err(BackfillError::Reply(reason));
-                            }
-                        };
-                        if decoded.robot_id != *robot_id {
+                    Ok(sample) => match wire::decode::<JournalPage>(&sample.payload().to_bytes()) {
+                        Ok(decoded) if decoded.robot_id != *robot_id => {
                             let reason = format!("journal of {} answered for {}", decoded.robot_id, robot_id);
                             self.refuse(Some(robot_id), Some(Topic::Journal), &reason);
                             return Err(BackfillError::Reply(reason));
                         }
-                        page = Some(decoded);
-                        break;
-                    }
+                        Ok(decoded) => page = Some(decoded),
+                        // A page over the JSON size cap: ask for fewer entries.
+                        Err(WireError::TooLarge { .. }) if limit > 1 => {
+                            limit = (limit / 4).max(1);
+                            debug!(robot_id = %robot_id, limit, "journal page too large; asking for fewer entries");
+                            shrink = true;
+                        }
+                        Err(error) => {
+                            let reason = error.to_string();
+                            self.refuse(Some(robot_id), Some(Topic::Journal), &reason);
+                            return Err(BackfillError::Reply(reason));
+                        }
+                    },
                     Err(error) => {
                         let message = String::from_utf8_lossy(&error.payload().to_bytes()).into_owned();
                         return Err(BackfillError::Reply(message));

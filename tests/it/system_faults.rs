@@ -5,16 +5,28 @@
 //! The fleet log is compared with the edge's own journal: after backfill it holds
 //! every track sequence number the edge produced, each exactly once.
 
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use seatrack_common::keys::RobotId;
+use seatrack::demo::{Demo, DemoOptions};
+
+use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::ZenohSettings;
+use seatrack_common::time::now_us;
+use seatrack_common::wire;
+use seatrack_edge::robot::mcu::{self, Message};
+use seatrack_edge::robot::sim;
+use seatrack_edge::robot::transport::{Transport, channel_pair};
 use seatrack_shore::store::Store;
 use seatrack_tests::{free_port, open_session, within};
 
+use serde_json::json;
+
+use crate::shore_support::{SimRobot, jpeg, track_update};
 use crate::system_support::{
-    EdgeRun, RunningShore, assert_unique, edge_config, journal_track_seqs, journal_track_seqs_live,
-    serve_journal, within_long,
+    Api, EdgeRun, RunningShore, Ws, assert_unique, edge_config, journal_track_seqs,
+    journal_track_seqs_live, serve_journal, within_long,
 };
 
 /// The newest track sequence number the shore's live state has of `robot_id`.
@@ -187,4 +199,491 @@ async fn a_restarted_edge_is_the_same_robot_on_a_new_mission_without_duplicates(
         .await
         .unwrap();
     within("the shore to stop", shore.shore.stop()).await;
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_lost_mcu_link_stops_the_robot_within_the_watchdog_time() {
+    let dir = tempfile::tempdir().unwrap();
+    let robot_id = RobotId::new("mcu-loss-1").unwrap();
+    let session = open_session(ZenohSettings::loopback(vec![], vec![])).await;
+    let edge = EdgeRun::start(
+        edge_config(&robot_id, &dir.path().join("journal")),
+        session.clone(),
+    )
+    .await;
+
+    // The robot follows a target on its own: the MCU is being driven.
+    within_long("the MCU being driven", async {
+        loop {
+            let snapshot = edge.sim.snapshot();
+            if snapshot.connected && snapshot.counters.drives > 10 && snapshot.drive.yaw_rate != 0.0
+            {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    })
+    .await;
+    assert!(edge.sim.snapshot().watchdog_fired_at.is_none());
+
+    // The cable is cut: the simulator's transport is replaced by one nobody writes to.
+    let (mut pi_end, mcu_end) = channel_pair("cut-cable");
+    edge.sim.attach(Box::new(mcu_end)).await;
+    let stopped = within("the watchdog to stop the actuators", async {
+        loop {
+            let snapshot = edge.sim.snapshot();
+            if snapshot.watchdog_fired_at.is_some() {
+                return snapshot;
+            }
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    })
+    .await;
+    let (fired, last_valid) = (
+        stopped.watchdog_fired_at.unwrap(),
+        stopped.last_valid_frame_at.unwrap(),
+    );
+    assert!(
+        fired.duration_since(last_valid) <= sim::DEFAULT_WATCHDOG,
+        "fired {:?} after the last valid frame",
+        fired - last_valid
+    );
+    assert_eq!(
+        (stopped.drive.yaw_rate, stopped.drive.forward_speed),
+        (0.0, 0.0),
+        "the drive is zeroed"
+    );
+    assert!(stopped.telemetry.watchdog_stopped);
+    // And it stays stopped while the link is gone.
+    tokio::time::sleep(sim::DEFAULT_WATCHDOG).await;
+    let later = edge.sim.snapshot();
+    assert_eq!(
+        (later.drive.yaw_rate, later.drive.forward_speed),
+        (0.0, 0.0)
+    );
+
+    // Corrupt bytes on the wire are counted and skipped; a valid frame among them is taken.
+    let before = edge.sim.snapshot().counters;
+    let mut flipped = mcu::encode_to_vec(1, &Message::Heartbeat { uptime_ms: 1 });
+    flipped[2] ^= 0x5A;
+    let mut bytes = vec![0x13, 0x37, 0xFF, 0x00];
+    bytes.extend_from_slice(&flipped);
+    bytes.extend_from_slice(&[0x01, 0x02, 0x03, 0x04, 0x05, 0x06, 0x07, 0x08, 0x00]);
+    bytes.extend_from_slice(&mcu::encode_to_vec(2, &Message::Heartbeat { uptime_ms: 2 }));
+    within("corrupt bytes to the MCU", pi_end.send(&bytes))
+        .await
+        .unwrap();
+    within("the MCU to sort the bytes", async {
+        while edge.sim.snapshot().counters.heartbeats == before.heartbeats {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    })
+    .await;
+    let after = edge.sim.snapshot().counters;
+    assert_eq!(
+        after.bad_frames - before.bad_frames,
+        3,
+        "three corrupt frames counted: {after:?}"
+    );
+    assert_eq!(
+        (
+            after.frames - before.frames,
+            after.heartbeats - before.heartbeats
+        ),
+        (1, 1),
+        "the valid heartbeat taken"
+    );
+    assert_eq!(after.drives, before.drives, "nothing drove the robot");
+
+    edge.stop().await;
+    within("the session to close", session.close())
+        .await
+        .unwrap();
+}
+
+/// One piece of garbage put on a robot's Zenoh key, and the refusal counter it must
+/// raise on the shore (`None`: not the shore's to count).
+struct ZenohCase {
+    what: &'static str,
+    topic: Topic,
+    payload: Vec<u8>,
+    attachment: Option<Vec<u8>>,
+}
+
+fn zenoh_cases(robot_id: &RobotId) -> Vec<ZenohCase> {
+    let oversized_json = || {
+        let mut payload = wire::encode(&track_update(robot_id, 999, &[1]));
+        payload.resize(wire::MAX_JSON_BYTES + 1, b' ');
+        payload
+    };
+    let meta = wire::encode(&wire::FrameMeta {
+        robot_id: robot_id.clone(),
+        frame_seq: 1,
+        captured_at_us: now_us(),
+        image: wire::ImageSize {
+            width_px: 320,
+            height_px: 240,
+        },
+        jpeg_quality: 70,
+    });
+    let mut oversized_jpeg = jpeg(1);
+    oversized_jpeg.splice(2..2, std::iter::repeat_n(0u8, wire::MAX_JPEG_BYTES));
+    let case = |what, topic, payload: &[u8]| ZenohCase {
+        what,
+        topic,
+        payload: payload.to_vec(),
+        attachment: None,
+    };
+    vec![
+        case("tracks: not JSON", Topic::Tracks, b"\xff\xfe not json"),
+        case(
+            "tracks: a future schema",
+            Topic::Tracks,
+            br#"{"schema": 99}"#,
+        ),
+        ZenohCase {
+            what: "tracks: oversized",
+            topic: Topic::Tracks,
+            payload: oversized_json(),
+            attachment: None,
+        },
+        case(
+            "tracks: another robot's update",
+            Topic::Tracks,
+            &wire::encode(&track_update(
+                &RobotId::new("someone-else").unwrap(),
+                1,
+                &[1],
+            )),
+        ),
+        case("status: empty object", Topic::Status, b"{}"),
+        ZenohCase {
+            what: "status: oversized",
+            topic: Topic::Status,
+            payload: oversized_json(),
+            attachment: None,
+        },
+        case("frame: no metadata attachment", Topic::Frame, &jpeg(2)),
+        ZenohCase {
+            what: "frame: truncated JPEG",
+            topic: Topic::Frame,
+            payload: jpeg(3)[..4].to_vec(),
+            attachment: Some(meta.clone()),
+        },
+        ZenohCase {
+            what: "frame: oversized JPEG",
+            topic: Topic::Frame,
+            payload: oversized_jpeg,
+            attachment: Some(meta.clone()),
+        },
+        ZenohCase {
+            what: "frame: garbage metadata",
+            topic: Topic::Frame,
+            payload: jpeg(4),
+            attachment: Some(b"{not json".to_vec()),
+        },
+        case("ack: not JSON", Topic::Ack, b"ack?"),
+        ZenohCase {
+            what: "ack: oversized",
+            topic: Topic::Ack,
+            payload: oversized_json(),
+            attachment: None,
+        },
+    ]
+}
+
+async fn put(session: &zenoh::Session, key: String, payload: Vec<u8>, attachment: Option<Vec<u8>>) {
+    let put = session.put(key, payload);
+    let put = match attachment {
+        Some(attachment) => put.attachment(attachment),
+        None => put,
+    };
+    within("a put", put).await.expect("put");
+}
+
+/// The shore's refusal counters of `robot_id`, through REST.
+async fn malformed(api: &Api, robot_id: &RobotId) -> BTreeMap<String, u64> {
+    let (status, body) = api.get(&format!("/api/v1/robots/{robot_id}")).await;
+    assert_eq!(status, reqwest::StatusCode::OK, "{body}");
+    serde_json::from_value(body["malformed"].clone()).expect("a malformed map")
+}
+
+async fn wait_malformed(api: &Api, robot_id: &RobotId, expected: &BTreeMap<String, u64>) {
+    within("the refusals to be counted", async {
+        while malformed(api, robot_id).await != *expected {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    })
+    .await;
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn garbage_on_every_input_is_refused_and_counted_and_loses_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let options = DemoOptions {
+        robots: 1,
+        record_frames_fps: 0.0,
+        ..DemoOptions::new(dir.path())
+    };
+    let demo = within_long("the demo to start", Demo::start(options, listener))
+        .await
+        .unwrap();
+    let edge = demo.robots[0].id.clone();
+    let api = Api::login(&demo.url, &demo.operator.username, &demo.operator.password).await;
+
+    // A second robot by the protocol, on the same fleet, that also puts garbage.
+    let mut noisy = SimRobot::connect(&demo.zenoh_endpoint, "noisy-2").await;
+    noisy.go_online().await;
+    within_long("the noisy robot online", async {
+        while api
+            .get(&format!("/api/v1/robots/{}", noisy.robot_id))
+            .await
+            .1["online"]
+            != true
+        {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+
+    // Zenoh: each piece of garbage followed by a valid update, which must be kept.
+    let cases = zenoh_cases(&noisy.robot_id);
+    let mut expected = BTreeMap::<String, u64>::new();
+    for (index, case) in cases.into_iter().enumerate() {
+        put(
+            &noisy.session,
+            noisy.robot_id.key(case.topic).to_string(),
+            case.payload,
+            case.attachment,
+        )
+        .await;
+        *expected.entry(case.topic.as_str().to_owned()).or_default() += 1;
+        noisy.track(index as u64 + 1, true).await;
+        wait_malformed(&api, &noisy.robot_id, &expected).await;
+        eprintln!("refused and counted: {}", case.what);
+    }
+    let valid = expected.values().sum::<u64>();
+    // A key of no topic, and one naming no valid robot.
+    put(
+        &noisy.session,
+        "seatrack/noisy-2/video".into(),
+        b"x".to_vec(),
+        None,
+    )
+    .await;
+    expected.insert("unknown".into(), 1);
+    put(
+        &noisy.session,
+        "seatrack/bad.robot/tracks".into(),
+        b"x".to_vec(),
+        None,
+    )
+    .await;
+    noisy.track(valid + 1, true).await;
+    wait_malformed(&api, &noisy.robot_id, &expected).await;
+
+    // Journal replies: a robot whose journal answers garbage, then another robot's page.
+    let liar = within(
+        "a session",
+        open_session(ZenohSettings::loopback(
+            vec![],
+            vec![demo.zenoh_endpoint.clone()],
+        )),
+    )
+    .await;
+    let liar_id = RobotId::new("liar-3").unwrap();
+    let replies = Arc::new(Mutex::new(vec![
+        b"{\"schema\":1, \"robot_id\": 5}".to_vec(),
+        wire::encode(&wire::JournalPage {
+            robot_id: RobotId::new("someone-else").unwrap(),
+            first_available_seq: 1,
+            dropped: 0,
+            next_since: None,
+            entries: vec![],
+        }),
+    ]));
+    let runtime = tokio::runtime::Handle::current();
+    let answers = replies.clone();
+    let _queryable = within(
+        "the liar's journal",
+        liar.declare_queryable(liar_id.key(Topic::Journal).to_string())
+            .callback(move |query| {
+                let payload = answers.lock().unwrap().first().cloned().unwrap_or_default();
+                runtime.spawn(async move {
+                    let _ = query.reply(query.key_expr().clone(), payload).await;
+                });
+            }),
+    )
+    .await
+    .unwrap();
+    let mut liar_expected = BTreeMap::new();
+    for count in 1..=2u64 {
+        // Each appearance makes the shore backfill, and so read one bad reply.
+        let token = within(
+            "the liar's token",
+            liar.liveliness()
+                .declare_token(liar_id.key(Topic::Alive).to_string()),
+        )
+        .await
+        .unwrap();
+        liar_expected.insert("journal".to_owned(), count);
+        within_long("the bad journal reply counted", async {
+            while api.get(&format!("/api/v1/robots/{liar_id}")).await.1["malformed"]
+                != json!(liar_expected)
+            {
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        })
+        .await;
+        within("the token to go", token.undeclare()).await.unwrap();
+        replies.lock().unwrap().remove(0);
+    }
+
+    // Commands: garbage on the real edge's command key is dropped by the edge; it
+    // still answers the next real command.
+    for garbage in [
+        b"not json".to_vec(),
+        br#"{"schema":1}"#.to_vec(),
+        vec![b'{'; wire::MAX_JSON_BYTES + 1],
+    ] {
+        put(
+            &noisy.session,
+            edge.key(Topic::Cmd).to_string(),
+            garbage,
+            None,
+        )
+        .await;
+    }
+    api.accepted(
+        &edge,
+        json!({"type": "set_stream", "change": {"max_fps": 5.0}}),
+    )
+    .await;
+
+    // HTTP: each bad body is refused with a JSON error, and the next good one is served.
+    let commands = format!("/api/v1/robots/{edge}/commands");
+    let big = format!("{{\"type\":\"stop\",\"pad\":\"{}\"}}", "x".repeat(3 << 20));
+    let http_cases: [(&str, &str, String, u16, &str); 5] = [
+        (
+            "not JSON",
+            commands.as_str(),
+            "{not json".into(),
+            400,
+            "bad_request",
+        ),
+        (
+            "an unknown action",
+            commands.as_str(),
+            r#"{"type":"teleport"}"#.into(),
+            400,
+            "bad_request",
+        ),
+        (
+            "a region outside the image",
+            commands.as_str(),
+            r#"{"type":"select_region","bbox_norm":{"x":0.5,"y":0.5,"width":5,"height":1}}"#.into(),
+            400,
+            "bad_request",
+        ),
+        (
+            "an oversized body",
+            commands.as_str(),
+            big,
+            413,
+            "payload_too_large",
+        ),
+        (
+            "a login of the wrong shape",
+            "/api/v1/auth/login",
+            r#"{"username":1}"#.into(),
+            400,
+            "bad_request",
+        ),
+    ];
+    for (what, path, body, status, code) in http_cases {
+        let (got, reply) = api.send(reqwest::Method::POST, path, Some(body)).await;
+        assert_eq!(
+            (got.as_u16(), reply["error"]["code"].as_str()),
+            (status, Some(code)),
+            "{what}: {reply}"
+        );
+    }
+    api.accepted(
+        &edge,
+        json!({"type": "set_stream", "change": {"max_fps": 10.0}}),
+    )
+    .await;
+
+    // Websocket: each bad message gets an error reply on a connection that stays open.
+    let mut ws = Ws::connect(&api).await;
+    for bad in [
+        "not json".to_owned(),
+        r#"{"type":"teleport"}"#.to_owned(),
+        r#"{"type":"subscribe","robots":["bad$"]}"#.to_owned(),
+        "x".repeat(1 << 20),
+    ] {
+        ws.send(bad).await;
+        assert_eq!(ws.next_json_of("error").await["type"], "error");
+    }
+    ws.send_binary(b"\x00\x01garbage".to_vec()).await;
+    ws.next_json_of("error").await;
+    ws.send(json!({"type": "ping"}).to_string()).await;
+    ws.next_json_of("pong").await;
+    ws.subscribe(&[edge.as_str()], false).await;
+    ws.next_track(&edge).await;
+    ws.close().await;
+
+    // /metrics shows the same counts.
+    let (_, metrics) = api.get("/metrics").await;
+    let metrics = metrics.as_str().expect("metrics are text");
+    for (topic, count) in &expected {
+        let line = format!(
+            "seatrack_shore_malformed_payloads_total{{robot_id=\"noisy-2\",topic=\"{topic}\"}} {count}"
+        );
+        assert!(metrics.contains(&line), "{line} in\n{metrics}");
+    }
+    assert!(
+        metrics
+            .contains(r#"seatrack_shore_malformed_payloads_total{robot_id="?",topic="unknown"} 1"#),
+        "{metrics}"
+    );
+    assert!(
+        metrics.contains(
+            r#"seatrack_shore_malformed_payloads_total{robot_id="liar-3",topic="journal"} 2"#
+        ),
+        "{metrics}"
+    );
+
+    // Nothing valid was lost: every interleaved update of the noisy robot is stored,
+    // and the real edge's log has no gap.
+    let (_, log) = api
+        .get(&format!(
+            "/api/v1/robots/{}/tracks?limit=1000",
+            noisy.robot_id
+        ))
+        .await;
+    let seqs: Vec<u64> = log["updates"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|u| u["seq"].as_u64().unwrap())
+        .collect();
+    assert_eq!(seqs, (1..=valid + 1).collect::<Vec<_>>());
+    let edge_journal = dir.path().join("journal").join(edge.as_str());
+    within_long("the demo to stop", demo.stop())
+        .await
+        .expect("nothing failed under garbage");
+    let journal = journal_track_seqs(&edge_journal, &edge);
+    let store = within("reopen the fleet log", Store::open_sqlite_in(dir.path()))
+        .await
+        .unwrap();
+    let stored = store.track_seqs(&edge).await.unwrap();
+    assert!(!stored.is_empty());
+    let last = *stored.last().unwrap();
+    let journaled: Vec<u64> = journal.into_iter().filter(|&seq| seq <= last).collect();
+    assert_eq!(
+        stored, journaled,
+        "the edge's log has every journaled update up to the last stored, once each"
+    );
 }

@@ -419,6 +419,19 @@ impl Ws {
         .expect("the websocket is open");
     }
 
+    pub async fn send_binary(&mut self, bytes: Vec<u8>) {
+        use futures_util::SinkExt;
+        within(
+            "a websocket send",
+            self.socket
+                .send(tokio_tungstenite::tungstenite::Message::Binary(
+                    bytes.into(),
+                )),
+        )
+        .await
+        .expect("the websocket is open");
+    }
+
     /// Subscribes to `robots` and waits for the snapshot that answers it.
     pub async fn subscribe(&mut self, robots: &[&str], frames: bool) {
         self.send(
