@@ -1,6 +1,8 @@
 //! The `seatrack` binary's library: start-up pieces shared by its subcommands, and
-//! the demo, which wires the edge and shore crates together in one process.
+//! the demo, which wires the edge and shore crates together in one process, and the
+//! end-to-end benchmarks run on it.
 
+pub mod bench;
 pub mod demo;
 pub mod logging;
 pub mod router;

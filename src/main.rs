@@ -32,6 +32,8 @@ enum Command {
     Shore(seatrack_shore::cli::ShoreArgs),
     /// Run the robot's edge service: camera, detector, tracker, controller, MCU, Zenoh
     Edge(EdgeArgs),
+    /// Benchmark a whole system in one process: capture -> websocket, command -> MCU latency
+    Bench(seatrack::bench::BenchArgs),
 }
 
 /// `seatrack edge --config FILE` or `seatrack edge --source sim --mcu sim --robot-id ID`.
@@ -112,6 +114,7 @@ fn main() -> anyhow::Result<()> {
             Command::Dataset(args) => seatrack_edge::vision::dataset::run(&args).map(|_| ()).map_err(Into::into),
             Command::Shore(args) => seatrack_shore::cli::main(args).await,
             Command::Edge(args) => edge(args).await,
+            Command::Bench(args) => seatrack::bench::run(args).await,
         }
     })
 }

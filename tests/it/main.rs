@@ -14,6 +14,7 @@ mod shore_ingest;
 mod shore_store;
 mod shore_support;
 mod shore_ws;
+mod system_bench;
 mod system_e2e;
 mod system_faults;
 mod system_netns;
