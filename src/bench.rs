@@ -82,6 +82,9 @@ impl Summary {
 pub struct LatencyReport {
     pub tracks_ws: Summary,
     pub tracks_zenoh: Summary,
+    /// The edge's own share of the websocket client's tracks: capture -> publish as
+    /// the edge stamps it (`timings.capture_to_publish_us`).
+    pub tracks_edge: Summary,
     pub frames_ws: Summary,
     pub frames_zenoh: Summary,
     pub command_rest: Summary,
@@ -114,6 +117,13 @@ impl LatencyReport {
             "capture -> websocket client: tracks (baseline: Zenoh subscriber)",
             &self.tracks_ws,
             &self.tracks_zenoh,
+        );
+        out += &format!(
+            "| of which on the edge: capture -> publish (the updates' own timings) | {} | {:.1} / {:.1} ms | | | {:.1} ms |\n",
+            self.tracks_edge.count,
+            self.tracks_edge.p50_ms,
+            self.tracks_edge.p99_ms,
+            self.tracks_edge.max_ms
         );
         out += &row(
             "capture -> websocket client: frames (baseline: Zenoh subscriber)",
@@ -195,7 +205,8 @@ async fn measure_all(demo: &Demo, measure: Duration) -> anyhow::Result<LatencyRe
         robot.id.clone(),
         measure,
     ));
-    let (tracks_ws, frames_ws, window) = ws.await.context("the websocket client task")??;
+    let (tracks_ws, tracks_edge, frames_ws, window) =
+        ws.await.context("the websocket client task")??;
     let tracks_zenoh = tracks_zenoh.finish(window);
     let frames_zenoh = frames_zenoh.finish(window);
 
@@ -205,6 +216,7 @@ async fn measure_all(demo: &Demo, measure: Duration) -> anyhow::Result<LatencyRe
         tracks_per_s: tracks_ws.len() as f64 / measure.as_secs_f64(),
         frames_per_s: frames_ws.len() as f64 / measure.as_secs_f64(),
         tracks_ws: Summary::of(&tracks_ws).ok_or_else(none)?,
+        tracks_edge: Summary::of(&tracks_edge).ok_or_else(none)?,
         frames_ws: Summary::of(&frames_ws).ok_or_else(none)?,
         tracks_zenoh: Summary::of(&tracks_zenoh).ok_or_else(none)?,
         frames_zenoh: Summary::of(&frames_zenoh).ok_or_else(none)?,
@@ -285,14 +297,15 @@ async fn zenoh_baseline(
 }
 
 /// A websocket client subscribed to `robot_id` with frames, measuring capture ->
-/// receive for `measure` (after a one-second warm-up); returns the tracks', the
-/// frames' latencies and the measuring window (unix microseconds).
+/// receive for `measure` (after a one-second warm-up); returns the tracks'
+/// latencies, the edge's share of them, the frames' latencies and the measuring
+/// window (unix microseconds).
 async fn websocket_client(
     url: String,
     token: String,
     robot_id: RobotId,
     measure: Duration,
-) -> anyhow::Result<(Vec<i64>, Vec<i64>, (i64, i64))> {
+) -> anyhow::Result<(Vec<i64>, Vec<i64>, Vec<i64>, (i64, i64))> {
     use futures_util::SinkExt;
     let url = url.replacen("http://", "ws://", 1);
     let mut request = url.into_client_request()?;
@@ -310,7 +323,7 @@ async fn websocket_client(
     let warm_until = Instant::now() + Duration::from_secs(1);
     let until = warm_until + measure;
     let window_from_us = now_us() + 1_000_000;
-    let (mut tracks, mut frames) = (Vec::new(), Vec::new());
+    let (mut tracks, mut on_edge, mut frames) = (Vec::new(), Vec::new(), Vec::new());
     loop {
         let Ok(next) = tokio::time::timeout_at(until.into(), socket.next()).await else {
             break;
@@ -320,30 +333,36 @@ async fn websocket_client(
         let captured = match &message {
             Message::Text(text) => {
                 let value: Value = serde_json::from_str(text.as_str())?;
-                (value["type"] == "track")
-                    .then(|| value["update"]["captured_at_us"].as_i64())
-                    .flatten()
-                    .map(|c| (c, true))
+                let update = &value["update"];
+                match (value["type"].as_str(), update["captured_at_us"].as_i64()) {
+                    (Some("track"), Some(at)) => {
+                        Some((at, update["timings"]["capture_to_publish_us"].as_i64()))
+                    }
+                    _ => None,
+                }
             }
             Message::Binary(bytes) => {
                 let (header, _) =
                     seatrack_shore::api::ws::decode_frame(bytes).context("a bad frame message")?;
-                header["captured_at_us"].as_i64().map(|c| (c, false))
+                header["captured_at_us"].as_i64().map(|at| (at, None))
             }
             _ => None,
         };
         if Instant::now() < warm_until {
             continue;
         }
-        match captured {
-            Some((at, true)) => tracks.push(received - at),
-            Some((at, false)) => frames.push(received - at),
-            None => {}
+        match (&message, captured) {
+            (Message::Text(_), Some((at, edge))) => {
+                tracks.push(received - at);
+                on_edge.extend(edge);
+            }
+            (_, Some((at, _))) => frames.push(received - at),
+            _ => {}
         }
     }
     let window = (window_from_us, now_us());
     let _ = socket.close(None).await;
-    Ok((tracks, frames, window))
+    Ok((tracks, on_edge, frames, window))
 }
 
 /// Alternates stop and resume, through REST and straight on Zenoh in turn, timing

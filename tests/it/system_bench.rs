@@ -16,6 +16,7 @@ async fn the_latency_bench_measures_every_path() {
     let paths = [
         ("tracks over the websocket", report.tracks_ws),
         ("tracks on zenoh", report.tracks_zenoh),
+        ("tracks on the edge", report.tracks_edge),
         ("frames over the websocket", report.frames_ws),
         ("frames on zenoh", report.frames_zenoh),
         ("commands through REST", report.command_rest),
@@ -35,6 +36,7 @@ async fn the_latency_bench_measures_every_path() {
             .lines()
             .filter(|l| l.starts_with("| ") && l.contains(" ms |"))
             .count(),
-        3
+        4,
+        "a row per path and one for the edge's share"
     );
 }
