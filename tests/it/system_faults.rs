@@ -26,7 +26,7 @@ use serde_json::json;
 use crate::shore_support::{SimRobot, jpeg, track_update};
 use crate::system_support::{
     Api, EdgeRun, RunningShore, Ws, assert_unique, edge_config, journal_track_seqs,
-    journal_track_seqs_live, serve_journal, within_long,
+    journal_track_seqs_live, serve_journal, wait_log_equals_journal, within_long,
 };
 
 /// The newest track sequence number the shore's live state has of `robot_id`.
@@ -104,11 +104,8 @@ async fn a_killed_shore_restarts_and_backfills_every_track_exactly_once() {
     .await
     .unwrap();
     serving.cancel();
-    let stored = second.store.track_seqs(&robot_id).await.unwrap();
-    assert_eq!(
-        stored, journal,
-        "the fleet log holds every track the edge journaled, each once"
-    );
+    // The fleet log holds every track the edge journaled, each once.
+    wait_log_equals_journal(&second.store, &robot_id, &journal).await;
 
     let missions = second.store.missions(&robot_id).await.unwrap();
     assert_eq!(missions.len(), 2, "one mission per shore run: {missions:?}");
@@ -173,8 +170,8 @@ async fn a_restarted_edge_is_the_same_robot_on_a_new_mission_without_duplicates(
     .await
     .unwrap();
     serving.cancel();
-    let stored = shore.store.track_seqs(&robot_id).await.unwrap();
-    assert_eq!(stored, journal, "every track of both runs stored once");
+    // Every track of both runs stored once.
+    wait_log_equals_journal(&shore.store, &robot_id, &journal).await;
 
     let robots = shore.store.robots().await.unwrap();
     assert_eq!(

@@ -36,7 +36,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::system_support::{
     RunningShore, assert_unique, edge_config, journal_track_seqs, journal_track_seqs_live,
-    serve_journal, within_long,
+    serve_journal, wait_log_equals_journal, within_long,
 };
 
 /// Set in the child: `<robot_id>|<journal dir>|<listen endpoint>`.
@@ -365,11 +365,8 @@ async fn a_wifi_cut_is_survived_and_backfilled() {
     .await
     .unwrap();
     serving.cancel();
-    assert_eq!(
-        shore.store.track_seqs(&robot_id).await.unwrap(),
-        journal,
-        "every journaled track stored once"
-    );
+    // Every journaled track stored once.
+    wait_log_equals_journal(&shore.store, &robot_id, &journal).await;
     let missions = shore.store.missions(&robot_id).await.unwrap();
     assert_eq!(
         missions.len(),

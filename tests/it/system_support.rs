@@ -264,6 +264,41 @@ fn journal_key(robot_id: &RobotId) -> zenoh::key_expr::KeyExpr<'static> {
     .expect("a valid key")
 }
 
+/// Waits until the fleet log of `robot_id` holds exactly `journal` (rows still in the
+/// shore's writer batch land within its flush interval); fails on a row the journal
+/// lacks at once, and with the difference if a journaled one never arrives.
+pub async fn wait_log_equals_journal(store: &Store, robot_id: &RobotId, journal: &[u64]) {
+    let deadline = tokio::time::Instant::now() + seatrack_tests::STEP_TIMEOUT;
+    loop {
+        let stored = store
+            .track_seqs(robot_id)
+            .await
+            .expect("read the fleet log");
+        assert_unique(&stored);
+        let extra: Vec<u64> = stored
+            .iter()
+            .copied()
+            .filter(|seq| journal.binary_search(seq).is_err())
+            .collect();
+        assert!(
+            extra.is_empty(),
+            "rows no journal entry accounts for: {extra:?}"
+        );
+        if stored == journal {
+            return;
+        }
+        if tokio::time::Instant::now() >= deadline {
+            let missing: Vec<u64> = journal
+                .iter()
+                .copied()
+                .filter(|seq| stored.binary_search(seq).is_err())
+                .collect();
+            panic!("the fleet log lacks journaled tracks {missing:?}");
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
 /// `seqs` is strictly increasing (no sequence number stored twice).
 pub fn assert_unique(seqs: &[u64]) {
     assert!(
