@@ -405,13 +405,26 @@ async fn malformed(api: &Api, robot_id: &RobotId) -> BTreeMap<String, u64> {
     serde_json::from_value(body["malformed"].clone()).expect("a malformed map")
 }
 
-async fn wait_malformed(api: &Api, robot_id: &RobotId, expected: &BTreeMap<String, u64>) {
-    within("the refusals to be counted", async {
-        while malformed(api, robot_id).await != *expected {
-            tokio::time::sleep(Duration::from_millis(50)).await;
+/// Waits until the shore's refusal counters of `robot_id` are `expected`; on a
+/// timeout, names the case and what was counted instead.
+async fn wait_malformed(
+    api: &Api,
+    robot_id: &RobotId,
+    expected: &BTreeMap<String, u64>,
+    case: &str,
+) {
+    let deadline = tokio::time::Instant::now() + seatrack_tests::STEP_TIMEOUT;
+    loop {
+        let counted = malformed(api, robot_id).await;
+        if counted == *expected {
+            return;
         }
-    })
-    .await;
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "after {case}: counted {counted:?}, expected {expected:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -457,7 +470,7 @@ async fn garbage_on_every_input_is_refused_and_counted_and_loses_nothing() {
         .await;
         *expected.entry(case.topic.as_str().to_owned()).or_default() += 1;
         noisy.track(index as u64 + 1, true).await;
-        wait_malformed(&api, &noisy.robot_id, &expected).await;
+        wait_malformed(&api, &noisy.robot_id, &expected, case.what).await;
         eprintln!("refused and counted: {}", case.what);
     }
     let valid = expected.values().sum::<u64>();
@@ -478,7 +491,13 @@ async fn garbage_on_every_input_is_refused_and_counted_and_loses_nothing() {
     )
     .await;
     noisy.track(valid + 1, true).await;
-    wait_malformed(&api, &noisy.robot_id, &expected).await;
+    wait_malformed(
+        &api,
+        &noisy.robot_id,
+        &expected,
+        "keys of no topic and no robot",
+    )
+    .await;
 
     // Journal replies: a robot whose journal answers garbage, then another robot's page.
     let liar = within(
