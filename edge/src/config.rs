@@ -20,16 +20,12 @@ pub const DEFAULT_COMMAND_MAX_AGE_MS: u64 = 5000;
 pub const DEFAULT_MODEL: &str = "models/seatrack-det.onnx";
 pub const DEFAULT_DETECT_EVERY: u32 = 5;
 
-fn default_model() -> PathBuf {
-    PathBuf::from(DEFAULT_MODEL)
-}
-
-/// The shipped model for embedders that run without a config file (the demo): the
-/// repository's `models/` when the binary runs from its checkout, else
+/// The model when none is configured: the shipped one in the checkout the binary was
+/// built in, while it is there (so the binary runs from any directory), else
 /// [`DEFAULT_MODEL`] under the working directory.
 pub fn default_model_path() -> PathBuf {
     let repo_model = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../")).join(DEFAULT_MODEL);
-    if repo_model.is_file() { repo_model } else { default_model() }
+    if repo_model.is_file() { repo_model } else { PathBuf::from(DEFAULT_MODEL) }
 }
 
 fn default_detect_every() -> u32 {
@@ -58,7 +54,7 @@ pub struct EdgeConfig {
     /// MCU transport: `sim`, `serial:<device>[@baud]` or `i2c:<bus device>@<address>`.
     pub mcu: String,
     /// The detector's ONNX model (class names beside it as `<model>.names`).
-    #[serde(default = "default_model")]
+    #[serde(default = "default_model_path")]
     pub model: PathBuf,
     /// Run the detector on every Nth frame (tracking runs on every frame).
     #[serde(default = "default_detect_every")]

@@ -28,12 +28,18 @@ pub enum RuntimeError {
 
 static ENVIRONMENT: Mutex<Option<Environment>> = Mutex::new(None);
 
-/// The library path: `ORT_DYLIB_PATH` if set (cargo sets it from .cargo/config.toml),
-/// else [`DEFAULT_DYLIB`] under the working directory.
+/// The library path: `ORT_DYLIB_PATH` if set (cargo sets it from .cargo/config.toml
+/// for `cargo run` and tests), else the checkout's library the binary was built with
+/// (the same setting, recorded at build time) when it is still there, so
+/// `target/release/seatrack` runs from any directory, else [`DEFAULT_DYLIB`] under
+/// the working directory.
 pub fn dylib_path() -> (PathBuf, &'static str) {
     match std::env::var_os("ORT_DYLIB_PATH") {
         Some(p) if !p.is_empty() => (PathBuf::from(p), "ORT_DYLIB_PATH"),
-        _ => (PathBuf::from(DEFAULT_DYLIB), "the default path"),
+        _ => match option_env!("ORT_DYLIB_PATH").map(PathBuf::from).filter(|p| p.is_file()) {
+            Some(built_with) => (built_with, "the checkout seatrack was built in"),
+            None => (PathBuf::from(DEFAULT_DYLIB), "the default path"),
+        },
     }
 }
 
