@@ -12,7 +12,7 @@
 //! or replace a value.
 
 use std::collections::{BTreeMap, HashMap};
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
 use std::time::{Duration, Instant};
 
 use bytes::Bytes;
@@ -28,11 +28,45 @@ pub const FRAME_CAPACITY: usize = 256;
 pub const MALFORMED_WARN_INTERVAL: Duration = Duration::from_secs(10);
 
 /// A JPEG frame as received.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct Frame {
     pub meta: FrameMeta,
     pub jpeg: Bytes,
     pub received_at_us: i64,
+    /// The websocket message for it, made by the first client that sends it and
+    /// shared by the rest (see [`Frame::encoded_once`]).
+    encoded: OnceLock<Bytes>,
+}
+
+impl Frame {
+    pub fn new(meta: FrameMeta, jpeg: Bytes, received_at_us: i64) -> Frame {
+        Frame { meta, jpeg, received_at_us, encoded: OnceLock::new() }
+    }
+
+    /// `encode(self)`, computed once however many clients ask.
+    pub fn encoded_once(&self, encode: impl FnOnce(&Frame) -> Bytes) -> Bytes {
+        self.encoded.get_or_init(|| encode(self)).clone()
+    }
+}
+
+/// A live message as broadcast to every websocket client, with its text encoding
+/// made by the first client that sends it and shared by the rest: serialising a
+/// track update once per fleet message instead of once per viewer.
+#[derive(Debug)]
+pub struct Live {
+    pub message: LiveMessage,
+    encoded: OnceLock<String>,
+}
+
+impl Live {
+    fn new(message: LiveMessage) -> Arc<Live> {
+        Arc::new(Live { message, encoded: OnceLock::new() })
+    }
+
+    /// `encode(message)`, computed once however many clients ask.
+    pub fn encoded_once(&self, encode: impl FnOnce(&LiveMessage) -> String) -> String {
+        self.encoded.get_or_init(|| encode(&self.message)).clone()
+    }
 }
 
 /// What happened in the fleet (persisted in the fleet log and sent live).
@@ -116,7 +150,7 @@ impl RobotEntry {
 /// The registry and the fan-outs. Shared as `Arc<Fleet>`.
 pub struct Fleet {
     robots: Mutex<BTreeMap<RobotId, RobotEntry>>,
-    live: broadcast::Sender<LiveMessage>,
+    live: broadcast::Sender<Arc<Live>>,
     frames: broadcast::Sender<Arc<Frame>>,
     /// Payloads on keys that name no valid robot.
     unattributed_malformed: Mutex<u64>,
@@ -152,7 +186,7 @@ impl Fleet {
         self.robots.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
-    pub fn subscribe_live(&self) -> broadcast::Receiver<LiveMessage> {
+    pub fn subscribe_live(&self) -> broadcast::Receiver<Arc<Live>> {
         self.live.subscribe()
     }
 
@@ -206,7 +240,7 @@ impl Fleet {
                 entry.tracks = Some(update.clone());
             }
         }
-        let _ = self.live.send(LiveMessage::Track(update));
+        let _ = self.live.send(Live::new(LiveMessage::Track(update)));
     }
 
     pub fn update_status(&self, status: Arc<RobotStatus>, at_us: i64) {
@@ -216,7 +250,7 @@ impl Fleet {
                 entry.status = Some(status.clone());
             }
         }
-        let _ = self.live.send(LiveMessage::Status(status));
+        let _ = self.live.send(Live::new(LiveMessage::Status(status)));
     }
 
     pub fn update_frame(&self, frame: Arc<Frame>) {
@@ -230,7 +264,7 @@ impl Fleet {
     }
 
     pub fn publish_event(&self, event: Arc<FleetEvent>) {
-        let _ = self.live.send(LiveMessage::Event(event));
+        let _ = self.live.send(Live::new(LiveMessage::Event(event)));
     }
 
     /// Counts a refused payload. Returns `Some(count since the last warning)` when a

@@ -303,7 +303,7 @@ impl Ingest {
         let meta = wire::decode_frame(&jpeg, attachment).map_err(|e| e.to_string())?;
         check_robot(robot_id, &meta.robot_id)?;
         self.observe_latency(Topic::Frame, meta.captured_at_us, received_at_us);
-        let frame = Arc::new(Frame { meta, jpeg, received_at_us });
+        let frame = Arc::new(Frame::new(meta, jpeg, received_at_us));
         self.fleet.update_frame(frame.clone());
         self.maybe_record(frame).await;
         Ok(())

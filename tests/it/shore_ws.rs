@@ -72,17 +72,14 @@ impl Client {
 }
 
 fn frame(robot_id: &RobotId, frame_seq: u64) -> Arc<Frame> {
-    Arc::new(Frame {
-        meta: FrameMeta {
-            robot_id: robot_id.clone(),
-            frame_seq,
-            captured_at_us: 1_000 + frame_seq as i64,
-            image: ImageSize { width_px: 320, height_px: 240 },
-            jpeg_quality: 70,
-        },
-        jpeg: Bytes::from(jpeg(frame_seq as u8)),
-        received_at_us: 0,
-    })
+    let meta = FrameMeta {
+        robot_id: robot_id.clone(),
+        frame_seq,
+        captured_at_us: 1_000 + frame_seq as i64,
+        image: ImageSize { width_px: 320, height_px: 240 },
+        jpeg_quality: 70,
+    };
+    Arc::new(Frame::new(meta, Bytes::from(jpeg(frame_seq as u8)), 0))
 }
 
 #[tokio::test(flavor = "multi_thread")]

@@ -34,7 +34,7 @@ use super::error::ErrorBody;
 use super::logs::EventView;
 use super::robots::RobotView;
 use crate::auth::User;
-use crate::fleet::{Fleet, Frame, LiveMessage};
+use crate::fleet::{Fleet, Frame, Live, LiveMessage};
 use crate::metrics::Metrics;
 
 /// Version of the websocket message set.
@@ -94,9 +94,13 @@ pub enum ServerMessage<'a> {
 }
 
 impl ServerMessage<'_> {
-    fn to_out(&self) -> WsOut {
+    fn to_text(&self) -> String {
         // Every field is a string, number, bool or wire type: serialising cannot fail.
-        WsOut::Text(serde_json::to_string(self).unwrap_or_default())
+        serde_json::to_string(self).unwrap_or_default()
+    }
+
+    fn to_out(&self) -> WsOut {
+        WsOut::Text(self.to_text())
     }
 }
 
@@ -222,7 +226,7 @@ pub async fn run_session<I, O>(
                 if let Some(robot_id) = next
                     && let Some(frame) = pending_frames.remove(&robot_id)
                 {
-                    open = outgoing.send(WsOut::Binary(encode_frame(&frame))).await.is_ok();
+                    open = outgoing.send(WsOut::Binary(frame.encoded_once(encode_frame))).await.is_ok();
                     metrics.capture_to_websocket.observe((now_us() - frame.meta.captured_at_us).max(0) as f64 / 1e6);
                     last_frame_sent = Some(robot_id);
                 }
@@ -248,24 +252,31 @@ async fn send_snapshot<O: Sink<WsOut> + Unpin>(fleet: &Fleet, subscription: &Sub
 }
 
 async fn forward_live<O: Sink<WsOut> + Unpin>(
-    message: &LiveMessage,
+    live: &Live,
     subscription: &Subscription,
     metrics: &Metrics,
     outgoing: &mut O,
 ) -> bool {
-    match message {
-        LiveMessage::Track(update) if subscription.wants(&update.robot_id) => {
-            let sent = send(outgoing, &ServerMessage::Track { robot_id: update.robot_id.as_str(), update }).await;
-            metrics.capture_to_websocket.observe((now_us() - update.captured_at_us).max(0) as f64 / 1e6);
-            sent
-        }
-        LiveMessage::Status(status) if subscription.wants(&status.robot_id) => {
-            send(outgoing, &ServerMessage::Status { robot_id: status.robot_id.as_str(), status }).await
-        }
+    let wanted = match &live.message {
+        LiveMessage::Track(update) => subscription.wants(&update.robot_id),
+        LiveMessage::Status(status) => subscription.wants(&status.robot_id),
         // Events go to every client: the events panel shows the whole fleet.
-        LiveMessage::Event(event) => send(outgoing, &ServerMessage::Event { event: EventView::from(&**event) }).await,
-        _ => true,
+        LiveMessage::Event(_) => true,
+    };
+    if !wanted {
+        return true;
     }
+    // Encoded by the first client to get here, shared by the others.
+    let text = live.encoded_once(|message| match message {
+        LiveMessage::Track(update) => ServerMessage::Track { robot_id: update.robot_id.as_str(), update }.to_text(),
+        LiveMessage::Status(status) => ServerMessage::Status { robot_id: status.robot_id.as_str(), status }.to_text(),
+        LiveMessage::Event(event) => ServerMessage::Event { event: EventView::from(&**event) }.to_text(),
+    });
+    let sent = outgoing.send(WsOut::Text(text)).await.is_ok();
+    if let LiveMessage::Track(update) = &live.message {
+        metrics.capture_to_websocket.observe((now_us() - update.captured_at_us).max(0) as f64 / 1e6);
+    }
+    sent
 }
 
 async fn handle_client<O: Sink<WsOut> + Unpin>(
