@@ -668,32 +668,28 @@ impl Store {
 
     /// Creates a user; `false` if the name is taken.
     pub async fn create_user(&self, user: &UserRow) -> Result<bool, StoreError> {
-        let done = sqlx::query(
-            "INSERT INTO users (username, role, password_hash, created_at_us) VALUES ($1, $2, $3, $4) \
-             ON CONFLICT (username) DO NOTHING",
-        )
-        .bind(user.username.as_str())
-        .bind(user.role.as_str())
-        .bind(user.password_hash.as_str())
-        .bind(user.created_at_us)
-        .execute(&self.pool)
-        .await?;
-        Ok(done.rows_affected() == 1)
+        Ok(self.insert_user(user, "DO NOTHING").await? == 1)
     }
 
     /// Creates a user or replaces an existing one's role and password hash.
     pub async fn upsert_user(&self, user: &UserRow) -> Result<(), StoreError> {
-        sqlx::query(
-            "INSERT INTO users (username, role, password_hash, created_at_us) VALUES ($1, $2, $3, $4) \
-             ON CONFLICT (username) DO UPDATE SET role = excluded.role, password_hash = excluded.password_hash",
-        )
-        .bind(user.username.as_str())
-        .bind(user.role.as_str())
-        .bind(user.password_hash.as_str())
-        .bind(user.created_at_us)
-        .execute(&self.pool)
-        .await?;
+        self.insert_user(user, "DO UPDATE SET role = excluded.role, password_hash = excluded.password_hash").await?;
         Ok(())
+    }
+
+    async fn insert_user(&self, user: &UserRow, on_conflict: &str) -> Result<u64, StoreError> {
+        let sql = format!(
+            "INSERT INTO users (username, role, password_hash, created_at_us) VALUES ($1, $2, $3, $4) \
+             ON CONFLICT (username) {on_conflict}"
+        );
+        let done = sqlx::query(&sql)
+            .bind(user.username.as_str())
+            .bind(user.role.as_str())
+            .bind(user.password_hash.as_str())
+            .bind(user.created_at_us)
+            .execute(&self.pool)
+            .await?;
+        Ok(done.rows_affected())
     }
 
     pub async fn user(&self, username: &str) -> Result<Option<UserRow>, StoreError> {

@@ -171,6 +171,13 @@ async fn events_users_and_sessions(store: Store) {
     assert_eq!(store.user_count().await.unwrap(), 1);
     assert_eq!(store.user("olga").await.unwrap(), Some(user.clone()));
     assert_eq!(store.user("nobody").await.unwrap(), None);
+    // An upsert replaces the role and hash of an existing user and creates a new one.
+    let reset = UserRow { role: "viewer".into(), password_hash: "h2".into(), created_at_us: 2, ..user.clone() };
+    store.upsert_user(&reset).await.unwrap();
+    assert_eq!(store.user("olga").await.unwrap(), Some(UserRow { created_at_us: 1, ..reset }));
+    store.upsert_user(&UserRow { username: "piet".into(), ..user.clone() }).await.unwrap();
+    assert_eq!(store.user_count().await.unwrap(), 2);
+    store.upsert_user(&user).await.unwrap();
 
     store.create_session("live", "olga", 0, 1_000).await.unwrap();
     store.create_session("expired", "olga", 0, 10).await.unwrap();
