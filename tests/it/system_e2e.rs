@@ -115,8 +115,8 @@ async fn an_operator_retargets_and_stops_a_robot_through_rest() {
     let mut ws = Ws::connect(&api).await;
     ws.subscribe(&[robot.id.as_str()], false).await;
 
-    // Release whatever the robot locked on its own: with no target it searches
-    // (turns in place), so candidates sweep across the image.
+    // Release whatever the robot locked on its own, so the turn that follows comes
+    // from the operator's choice (here the released robot holds still).
     api.accepted(&robot.id, json!({"type": "release"})).await;
 
     // Pick a confirmed candidate well off the image centre and select it.
@@ -125,11 +125,14 @@ async fn an_operator_retargets_and_stops_a_robot_through_rest() {
         async {
             loop {
                 let update = ws.next_track(&robot.id).await;
-                let Some(track) = update
-                    .tracks
-                    .iter()
-                    .find(|t| t.state == TrackState::Confirmed && offset_x(t).abs() > 0.15)
-                else {
+                // Not on the side the robot is turning to, should it be turning:
+                // then only following the target can make it turn that way.
+                let turning = robot.sim.snapshot().drive.yaw_rate;
+                let Some(track) = update.tracks.iter().find(|t| {
+                    t.state == TrackState::Confirmed
+                        && offset_x(t).abs() > 0.15
+                        && offset_x(t) * turning <= 0.0
+                }) else {
                     continue;
                 };
                 let (status, body) = api
@@ -169,16 +172,19 @@ async fn an_operator_retargets_and_stops_a_robot_through_rest() {
     })
     .await;
     // ... and turns until the target is centred ...
-    within_long("the target centred in the image", async {
-        loop {
+    // Held there for a second of updates: a robot sweeping past it while searching
+    // (15 deg/s) would cross the +/-0.1 band in well under that.
+    within_long("the target held centred in the image", async {
+        let mut centred = 0;
+        while centred < 30 {
             let update = ws.next_track(&robot.id).await;
-            if update.locked_track_id == Some(track_id)
-                && let Some(track) = update.tracks.iter().find(|t| t.track_id == track_id)
-                && track.state == TrackState::Locked
-                && offset_x(track).abs() < 0.05
-            {
-                return;
-            }
+            let held = update.locked_track_id == Some(track_id)
+                && update
+                    .tracks
+                    .iter()
+                    .find(|t| t.track_id == track_id)
+                    .is_some_and(|t| t.state == TrackState::Locked && offset_x(t).abs() < 0.1);
+            centred = if held { centred + 1 } else { 0 };
         }
     })
     .await;
