@@ -344,9 +344,16 @@ async fn a_wifi_cut_is_survived_and_backfilled() {
     )
     .await
     .unwrap();
+    // About 4 s at 30 fps were captured while the link was down; even a starved
+    // edge makes more than a handful, each a later frame than the one before.
     assert!(
-        !during.is_empty(),
-        "no track captured during the cut reached the fleet log"
+        during.len() >= 10,
+        "only {} tracks captured during the cut reached the fleet log",
+        during.len()
+    );
+    assert!(
+        during.windows(2).all(|w| w[0].update.frame_seq < w[1].update.frame_seq),
+        "the edge tracked frame after frame through the cut"
     );
     assert!(
         during.iter().all(|row| row.source == "backfill"),
