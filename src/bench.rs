@@ -11,6 +11,9 @@
 //!   `SetMode`), against the same command put straight on the robot's Zenoh key
 //!   (so the ratio is what REST, auth, the audit log and the shore's publish add).
 //!
+//! `--robots N` runs N robots at once, all streaming to the one websocket client
+//! (commands go to the first): the fleet-scale variant on one machine.
+//!
 //! Times are wall clock on one machine (capture stamps and receive times share the
 //! clock). Commands are paced under the shore's per-user rate limit.
 
@@ -45,6 +48,10 @@ pub struct LatencyArgs {
     /// Seconds each of the two measurements runs (3 for a quick CI run)
     #[arg(long, default_value_t = 30.0)]
     pub seconds: f64,
+    /// Simulated robots streaming at once (1..=8); the websocket client takes them
+    /// all, commands go to the first
+    #[arg(long, default_value_t = 1)]
+    pub robots: usize,
 }
 
 /// Latency figures of one series, milliseconds.
@@ -92,6 +99,8 @@ pub struct LatencyReport {
     /// Track updates the websocket client received per second.
     pub tracks_per_s: f64,
     pub frames_per_s: f64,
+    /// Robots streaming during the run.
+    pub robots: usize,
 }
 
 impl LatencyReport {
@@ -136,21 +145,25 @@ impl LatencyReport {
             &self.command_zenoh,
         );
         out += &format!(
-            "\nwebsocket client received {:.1} track updates/s and {:.1} frames/s\n",
-            self.tracks_per_s, self.frames_per_s
+            "\n{} robot(s); the websocket client received {:.1} track updates/s and {:.1} frames/s\n",
+            self.robots, self.tracks_per_s, self.frames_per_s
         );
         out
     }
 }
 
-/// Runs the benchmark on a fresh one-robot demo in `data_dir`.
-pub async fn latency(seconds: f64, data_dir: &std::path::Path) -> anyhow::Result<LatencyReport> {
+/// Runs the benchmark on a fresh demo of `robots` robots in `data_dir`.
+pub async fn latency(
+    seconds: f64,
+    robots: usize,
+    data_dir: &std::path::Path,
+) -> anyhow::Result<LatencyReport> {
     let measure = Duration::from_secs_f64(seconds.max(0.5));
     let listener = TcpListener::bind("127.0.0.1:0")
         .await
         .context("cannot bind a loopback HTTP port")?;
     let options = DemoOptions {
-        robots: 1,
+        robots,
         record_frames_fps: 0.0,
         ..DemoOptions::new(data_dir)
     };
@@ -178,9 +191,9 @@ async fn measure_all(demo: &Demo, measure: Duration) -> anyhow::Result<LatencyRe
         .as_str()
         .context("a session token")?
         .to_owned();
-    let command = |action: Value| {
+    let command_to = |robot_id: &RobotId, action: Value| {
         let request = http
-            .post(format!("{base}/api/v1/robots/{}/commands", robot.id))
+            .post(format!("{base}/api/v1/robots/{robot_id}/commands"))
             .bearer_auth(&token)
             .json(&action);
         async move {
@@ -194,15 +207,21 @@ async fn measure_all(demo: &Demo, measure: Duration) -> anyhow::Result<LatencyRe
             Ok::<_, anyhow::Error>(())
         }
     };
+    let command = |action: Value| command_to(&robot.id, action);
     // Every captured frame streamed: the edge's limiter skips a frame that comes even
     // slightly early for its rate, so the rate is set above the camera's 30 fps.
-    command(json!({"type": "set_stream", "change": {"max_fps": 60.0}})).await?;
+    for other in &demo.robots {
+        command_to(
+            &other.id,
+            json!({"type": "set_stream", "change": {"max_fps": 60.0}}),
+        )
+        .await?;
+    }
 
-    let (tracks_zenoh, frames_zenoh) = zenoh_baseline(&demo.session, &robot.id).await?;
+    let (tracks_zenoh, frames_zenoh) = zenoh_baseline(&demo.session).await?;
     let ws = tokio::spawn(websocket_client(
         format!("{base}/api/v1/ws"),
         token.clone(),
-        robot.id.clone(),
         measure,
     ));
     let (tracks_ws, tracks_edge, frames_ws, window) =
@@ -213,6 +232,7 @@ async fn measure_all(demo: &Demo, measure: Duration) -> anyhow::Result<LatencyRe
     let (command_rest, command_zenoh) = command_latencies(demo, &robot, &command, measure).await?;
     let none = || anyhow::anyhow!("no samples: nothing arrived");
     Ok(LatencyReport {
+        robots: demo.robots.len(),
         tracks_per_s: tracks_ws.len() as f64 / measure.as_secs_f64(),
         frames_per_s: frames_ws.len() as f64 / measure.as_secs_f64(),
         tracks_ws: Summary::of(&tracks_ws).ok_or_else(none)?,
@@ -276,17 +296,14 @@ async fn collect(
     })
 }
 
-async fn zenoh_baseline(
-    session: &zenoh::Session,
-    robot_id: &RobotId,
-) -> anyhow::Result<(Collector, Collector)> {
-    let tracks = collect(session, robot_id.key(Topic::Tracks).to_string(), |sample| {
+async fn zenoh_baseline(session: &zenoh::Session) -> anyhow::Result<(Collector, Collector)> {
+    let tracks = collect(session, Topic::Tracks.all_robots(), |sample| {
         wire::decode::<TrackUpdate>(&sample.payload().to_bytes())
             .ok()
             .map(|u| u.captured_at_us)
     })
     .await?;
-    let frames = collect(session, robot_id.key(Topic::Frame).to_string(), |sample| {
+    let frames = collect(session, Topic::Frame.all_robots(), |sample| {
         let attachment = sample.attachment().map(|a| a.to_bytes());
         wire::decode_frame(&sample.payload().to_bytes(), attachment.as_deref())
             .ok()
@@ -296,14 +313,13 @@ async fn zenoh_baseline(
     Ok((tracks, frames))
 }
 
-/// A websocket client subscribed to `robot_id` with frames, measuring capture ->
+/// A websocket client subscribed to every robot with frames, measuring capture ->
 /// receive for `measure` (after a one-second warm-up); returns the tracks'
 /// latencies, the edge's share of them, the frames' latencies and the measuring
 /// window (unix microseconds).
 async fn websocket_client(
     url: String,
     token: String,
-    robot_id: RobotId,
     measure: Duration,
 ) -> anyhow::Result<(Vec<i64>, Vec<i64>, Vec<i64>, (i64, i64))> {
     use futures_util::SinkExt;
@@ -315,7 +331,7 @@ async fn websocket_client(
     let (mut socket, _) = tokio_tungstenite::connect_async(request).await?;
     socket
         .send(Message::Text(
-            json!({"type": "subscribe", "robots": [robot_id.as_str()], "frames": true})
+            json!({"type": "subscribe", "robots": ["*"], "frames": true})
                 .to_string()
                 .into(),
         ))
@@ -449,7 +465,7 @@ pub async fn run(args: BenchArgs) -> anyhow::Result<()> {
             let dir = tempfile::Builder::new()
                 .prefix("seatrack-bench-")
                 .tempdir()?;
-            let report = latency(args.seconds, dir.path()).await?;
+            let report = latency(args.seconds, args.robots, dir.path()).await?;
             print!("{}", report.to_markdown());
             Ok(())
         }

@@ -9,7 +9,7 @@ async fn the_latency_bench_measures_every_path() {
     let dir = tempfile::tempdir().unwrap();
     let report = within_long(
         "a short bench run",
-        seatrack::bench::latency(1.0, dir.path()),
+        seatrack::bench::latency(1.0, 1, dir.path()),
     )
     .await
     .expect("the bench runs");
