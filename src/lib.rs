@@ -5,4 +5,5 @@
 pub mod bench;
 pub mod demo;
 pub mod logging;
+pub mod netns;
 pub mod router;

@@ -14,18 +14,18 @@
 //! this same test as the edge. It stops when its stdin closes, so it cannot outlive
 //! the parent.
 //!
-//! Topology: the edge's end of the veth is in the namespace `seatrack-<pid>`, the
-//! shore's end in the test's own (root) namespace; both carry addresses of one /30
-//! in 10.213.0.0/16 and nothing else, and deleting the namespace removes the pair.
+//! Topology (`seatrack::netns`): the edge's end of the veth is in the namespace, the
+//! shore's end in the test's own (root) namespace, one /30 of 10.213.0.0/16 on them.
 //! The shore connects to the edge (as a station connects to its robots), so a cut
 //! on the shore's end makes its reconnect attempts fail at once and the first retry
 //! after the return succeeds. Both sides use a 2 s Zenoh lease.
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 use std::time::{Duration, Instant};
 
+use seatrack::netns::{Netns, NetnsError};
 use seatrack_common::keys::RobotId;
 use seatrack_common::session::ZenohSettings;
 use seatrack_common::time::now_us;
@@ -55,113 +55,6 @@ fn zenoh_config(settings: ZenohSettings) -> zenoh::Config {
     config
 }
 
-/// Runs `ip` with `args`; panics with its stderr if it fails.
-fn ip(args: &[&str]) {
-    let output = Command::new("ip")
-        .args(args)
-        .output()
-        .unwrap_or_else(|e| panic!("cannot run ip {args:?}: {e}"));
-    assert!(
-        output.status.success(),
-        "ip {args:?} failed: {}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-}
-
-/// The namespace and veth pair; dropping it deletes both.
-struct Netns {
-    name: String,
-    shore_if: String,
-    shore_addr: String,
-    edge_addr: String,
-}
-
-impl Netns {
-    /// `None` (with the reason) where this process may not create namespaces.
-    fn create() -> Result<Netns, String> {
-        let pid = std::process::id();
-        let name = format!("seatrack-{pid}");
-        match Command::new("ip").args(["netns", "add", &name]).output() {
-            Err(error) => return Err(format!("cannot run `ip` ({error}); install iproute2")),
-            Ok(output) if !output.status.success() => {
-                let stderr = String::from_utf8_lossy(&output.stderr).into_owned();
-                if stderr.contains("Permission denied")
-                    || stderr.contains("Operation not permitted")
-                {
-                    return Err(format!(
-                        "not allowed to create a network namespace ({})",
-                        stderr.trim()
-                    ));
-                }
-                panic!("ip netns add {name} failed: {stderr}");
-            }
-            Ok(_) => {}
-        }
-        // One /30 per process, so parallel runs on one machine do not collide.
-        let base = (pid % 16_384) * 4;
-        let (third, fourth) = (base >> 8, base & 255);
-        let net = Netns {
-            shore_if: format!("st{pid}s"),
-            shore_addr: format!("10.213.{third}.{}", fourth + 1),
-            edge_addr: format!("10.213.{third}.{}", fourth + 2),
-            name,
-        };
-        let edge_if = format!("st{pid}e");
-        ip(&[
-            "link",
-            "add",
-            &net.shore_if,
-            "type",
-            "veth",
-            "peer",
-            "name",
-            &edge_if,
-        ]);
-        ip(&["link", "set", &edge_if, "netns", &net.name]);
-        ip(&[
-            "addr",
-            "add",
-            &format!("{}/30", net.shore_addr),
-            "dev",
-            &net.shore_if,
-        ]);
-        ip(&["link", "set", &net.shore_if, "up"]);
-        ip(&[
-            "-n",
-            &net.name,
-            "addr",
-            "add",
-            &format!("{}/30", net.edge_addr),
-            "dev",
-            &edge_if,
-        ]);
-        ip(&["-n", &net.name, "link", "set", &edge_if, "up"]);
-        ip(&["-n", &net.name, "link", "set", "lo", "up"]);
-        Ok(net)
-    }
-
-    fn set_link(&self, up: bool) {
-        ip(&[
-            "link",
-            "set",
-            &self.shore_if,
-            if up { "up" } else { "down" },
-        ]);
-    }
-}
-
-impl Drop for Netns {
-    fn drop(&mut self) {
-        // Deleting the namespace destroys the veth pair with it.
-        let _ = Command::new("ip")
-            .args(["link", "del", &self.shore_if])
-            .output();
-        let _ = Command::new("ip")
-            .args(["netns", "del", &self.name])
-            .output();
-    }
-}
-
 /// The edge process; killed if the test fails, its log printed.
 struct EdgeProcess {
     child: std::process::Child,
@@ -172,9 +65,8 @@ impl EdgeProcess {
     fn spawn(net: &Netns, spec: &str, log: &Path) -> EdgeProcess {
         let exe = std::env::current_exe().expect("the test binary's path");
         let log_file = std::fs::File::create(log).expect("create the edge's log");
-        let child = Command::new("ip")
-            .args(["netns", "exec", &net.name])
-            .arg(exe)
+        let child = net
+            .command(exe)
             .args([THIS_TEST, "--exact", "--nocapture", "--test-threads=1"])
             .env(CHILD_ENV, spec)
             .env("RUST_LOG", "info")
@@ -259,18 +151,19 @@ async fn a_wifi_cut_is_survived_and_backfilled() {
     }
     let net = match Netns::create() {
         Ok(net) => net,
-        Err(reason) => {
+        Err(NetnsError::Unavailable(reason)) => {
             eprintln!(
                 "SKIPPED {THIS_TEST}: {reason}; the WiFi-cut test needs to create network namespaces (run as root)"
             );
             return;
         }
+        Err(error) => panic!("cannot set up the namespace: {error}"),
     };
     let dir = tempfile::tempdir().unwrap();
     let (journal_dir, data_dir) = (dir.path().join("journal"), dir.path().join("shore"));
     std::fs::create_dir_all(&data_dir).unwrap();
     let robot_id = RobotId::new("wifi-1").unwrap();
-    let edge_endpoint = format!("tcp/{}:{EDGE_PORT}", net.edge_addr);
+    let edge_endpoint = format!("tcp/{}:{EDGE_PORT}", net.ns_addr);
     let spec = format!("{robot_id}|{}|{edge_endpoint}", journal_dir.display());
     let edge = EdgeProcess::spawn(&net, &spec, &dir.path().join("edge.log"));
 
@@ -293,7 +186,7 @@ async fn a_wifi_cut_is_survived_and_backfilled() {
     // The cut.
     let cut_at_us = now_us();
     let cut_at = Instant::now();
-    net.set_link(false);
+    net.set_host_link(false).expect("cut the link");
     within("the shore to mark the robot offline during the cut", async {
         while shore.is_online(&robot_id) != Some(false) {
             assert!(cut_at.elapsed() < CUT, "the shore still shows the robot online {CUT:?} into the cut (lease {LEASE_MS} ms)");
@@ -303,7 +196,7 @@ async fn a_wifi_cut_is_survived_and_backfilled() {
     .await;
     tokio::time::sleep(CUT.saturating_sub(cut_at.elapsed())).await;
     let up_at_us = now_us();
-    net.set_link(true);
+    net.set_host_link(true).expect("restore the link");
 
     // The return: online again, then a live update captured after it.
     shore.wait_online(&robot_id, true).await;
@@ -352,7 +245,9 @@ async fn a_wifi_cut_is_survived_and_backfilled() {
         during.len()
     );
     assert!(
-        during.windows(2).all(|w| w[0].update.frame_seq < w[1].update.frame_seq),
+        during
+            .windows(2)
+            .all(|w| w[0].update.frame_seq < w[1].update.frame_seq),
         "the edge tracked frame after frame through the cut"
     );
     assert!(
