@@ -30,6 +30,8 @@ use tokio_tungstenite::tungstenite::{Message, client::IntoClientRequest};
 
 use crate::demo::{Demo, DemoOptions, DemoRobot};
 
+pub mod link;
+
 /// `seatrack bench ...`
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchArgs {
@@ -41,6 +43,9 @@ pub struct BenchArgs {
 pub enum BenchWhat {
     /// Capture -> websocket client, and operator command -> MCU, latency p50/p99
     Latency(LatencyArgs),
+    /// Capture -> websocket latency over a rate-limited robot link (needs root: a
+    /// network namespace)
+    Link(link::LinkArgs),
 }
 
 #[derive(Debug, Clone, clap::Args)]
@@ -467,6 +472,19 @@ pub async fn run(args: BenchArgs) -> anyhow::Result<()> {
                 .tempdir()?;
             let report = latency(args.seconds, args.robots, dir.path()).await?;
             print!("{}", report.to_markdown());
+            Ok(())
+        }
+        BenchWhat::Link(args) => {
+            let dir = tempfile::Builder::new()
+                .prefix("seatrack-bench-")
+                .tempdir()?;
+            let exe = std::env::current_exe().context("cannot find this binary to run the edge")?;
+            let (unthrottled, throttled) =
+                link::link(&exe, args.seconds, &args.rate, args.split_links, dir.path()).await?;
+            print!(
+                "{}",
+                link::to_markdown(&args.rate, &unthrottled, &throttled)
+            );
             Ok(())
         }
     }
