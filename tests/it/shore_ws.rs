@@ -100,8 +100,12 @@ async fn hello_subscribe_and_bad_messages() {
     }
     client.to_session.send(WsIn::Binary(Bytes::from_static(b"x"))).unwrap();
     assert_eq!(client.next_json().await["type"], "error");
+    let before_us = seatrack_common::time::now_us();
     client.send(json!({"type": "ping"}));
-    assert_eq!(client.next_json().await["type"], "pong");
+    let pong = client.next_json().await;
+    assert_eq!(pong["type"], "pong");
+    let server_time_us = pong["server_time_us"].as_i64().expect("pong carries server_time_us");
+    assert!((before_us..=seatrack_common::time::now_us()).contains(&server_time_us), "{pong}");
 
     let r1 = RobotId::new("r1").unwrap();
     let r2 = RobotId::new("r2").unwrap();

@@ -89,7 +89,9 @@ pub enum ServerMessage<'a> {
     /// The client fell behind: `missed` track/status/event messages were not sent;
     /// a snapshot follows.
     Lagged { missed: u64 },
-    Pong,
+    /// `server_time_us` is the shore's clock when answering, so a client can
+    /// estimate its offset from the shore (NTP-style, with the round trip).
+    Pong { server_time_us: i64 },
     Error { message: String },
 }
 
@@ -280,7 +282,7 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
         Err(error) => return send(outgoing, &ServerMessage::Error { message: format!("bad message: {error}") }).await,
     };
     match message {
-        ClientMessage::Ping => send(outgoing, &ServerMessage::Pong).await,
+        ClientMessage::Ping => send(outgoing, &ServerMessage::Pong { server_time_us: now_us() }).await,
         ClientMessage::Subscribe { robots, frames } => {
             let mut ids = Vec::new();
             for raw in robots {
