@@ -1,0 +1,293 @@
+// The dashboard's browser test driver, run by tests/it/web_dashboard.rs against a real
+// shore with simulated robots. Debian's headless Chromium through playwright-core (no
+// bundled browser). It drives the dashboard as an operator and as a viewer, and
+// reports each step as one JSON line on stdout; steps whose effect must be checked
+// on the robot's side wait for the Rust test to answer "ok" on stdin after it has
+// seen that effect in the edge's own data (Zenoh tracks/status, the MCU simulator).
+//
+// Environment: SEATRACK_URL, SEATRACK_ROBOT, SEATRACK_OPERATOR_USER/_PASSWORD,
+// SEATRACK_VIEWER_USER/_PASSWORD, SEATRACK_SCREENSHOT (PNG path), CHROMIUM
+// (default /usr/bin/chromium).
+
+import { createInterface } from "node:readline";
+import { chromium } from "playwright-core";
+
+const STEP_MS = 20_000;
+const env = (name) => {
+  const value = process.env[name];
+  if (!value) throw new Error(`${name} is not set`);
+  return value;
+};
+const url = env("SEATRACK_URL");
+const robotId = env("SEATRACK_ROBOT");
+const screenshot = env("SEATRACK_SCREENSHOT");
+
+function report(step, fields = {}) {
+  process.stdout.write(`${JSON.stringify({ step, ...fields })}\n`);
+}
+
+// Answers from the Rust side, one line each, in order.
+const answers = [];
+const waiters = [];
+createInterface({ input: process.stdin }).on("line", (line) => {
+  const waiter = waiters.shift();
+  if (waiter) waiter(line);
+  else answers.push(line);
+});
+/** Reports `step` and waits until the Rust test confirms it on the edge's side. */
+async function confirmed(step, fields) {
+  report(step, fields);
+  const line = answers.length ? answers.shift() : await new Promise((resolve, reject) => {
+    const timer = setTimeout(() => reject(new Error(`no answer from the test for ${step}`)), 60_000);
+    waiters.push((value) => {
+      clearTimeout(timer);
+      resolve(value);
+    });
+  });
+  if (line !== "ok") throw new Error(`the test refused ${step}: ${line}`);
+}
+
+async function login(context, username, password) {
+  const page = await context.newPage();
+  page.on("pageerror", (error) => report("page_error", { message: String(error) }));
+  await page.goto(url);
+  await page.locator("#login-username").fill(username);
+  await page.locator("#login-password").fill(password);
+  await page.locator("#login-form button[type=submit]").click();
+  await page.locator("#view-fleet").waitFor({ state: "visible", timeout: STEP_MS });
+  return page;
+}
+
+const inspect = (page) => page.evaluate(() => window.seatrack.inspectRobotView());
+
+async function openRobot(page) {
+  await page.locator(`tr[data-robot-id="${robotId}"] td.robot-id a`).click({ timeout: STEP_MS });
+  await page.locator("#view-robot").waitFor({ state: "visible", timeout: STEP_MS });
+  await page.waitForFunction(() => window.seatrack.inspectRobotView().framesPainted >= 2, null, { timeout: STEP_MS });
+}
+
+/** A digest of the video canvas's pixels. */
+const canvasDigest = (page, selector) =>
+  page.evaluate((sel) => {
+    const canvas = document.querySelector(sel);
+    const data = canvas.getContext("2d").getImageData(0, 0, canvas.width, canvas.height).data;
+    let hash = 0;
+    let distinct = new Set();
+    for (let i = 0; i < data.length; i += 4 * 97) {
+      hash = (hash * 31 + data[i] + 7 * data[i + 1] + 13 * data[i + 2]) >>> 0;
+      if (distinct.size < 64) distinct.add(data[i] >> 4);
+    }
+    return { hash, distinct: distinct.size };
+  }, selector);
+
+/** The newest command row for `action` settles; returns its state and text. */
+async function commandOutcome(page, action, previousCount) {
+  const rows = page.locator(`#command-log li[data-action="${action}"]`);
+  await page.waitForFunction(
+    ([a, n]) => document.querySelectorAll(`#command-log li[data-action="${a}"]`).length > n,
+    [action, previousCount],
+    { timeout: STEP_MS },
+  );
+  const row = rows.first();
+  await page.waitForFunction((el) => el.dataset.state !== "pending", await row.elementHandle(), { timeout: STEP_MS });
+  return { state: await row.getAttribute("data-state"), text: await row.innerText() };
+}
+const commandCount = (page, action) => page.locator(`#command-log li[data-action="${action}"]`).count();
+
+/** A lockable candidate box as drawn (page coordinates), the largest, or null. */
+async function candidate(page, { exceptLocked }) {
+  const view = await inspect(page);
+  const boxes = view.boxes.filter(
+    (b) => b.class !== "region" && b.state !== "tentative" && b.state !== "lost" && !(exceptLocked && b.locked) && b.width > 6 && b.height > 6,
+  );
+  boxes.sort((a, b) => b.width * b.height - a.width * a.height);
+  return boxes[0] ?? null;
+}
+
+async function waitForCandidate(page, options) {
+  const deadline = Date.now() + STEP_MS;
+  for (;;) {
+    const box = await candidate(page, options);
+    if (box) return box;
+    if (Date.now() > deadline) throw new Error(`no candidate box drawn: ${JSON.stringify(await inspect(page))}`);
+    await page.waitForFunction((seq) => window.seatrack.inspectRobotView().frameSeq !== seq, (await inspect(page)).frameSeq, { timeout: STEP_MS });
+  }
+}
+
+async function operator(browser) {
+  const context = await browser.newContext({ viewport: { width: 1280, height: 800 }, deviceScaleFactor: 1 });
+  const page = await login(context, env("SEATRACK_OPERATOR_USER"), env("SEATRACK_OPERATOR_PASSWORD"));
+  report("logged_in", { role: "operator" });
+  await page.locator(`tr[data-robot-id="${robotId}"].online`).waitFor({ timeout: STEP_MS });
+  const fleetRows = await page.locator("#fleet-rows tr").count();
+  report("fleet", { rows: fleetRows });
+
+  await openRobot(page);
+  const first = await canvasDigest(page, "#video");
+  const painted = (await inspect(page)).framesPainted;
+  await page.waitForFunction((n) => window.seatrack.inspectRobotView().framesPainted >= n + 3, painted, { timeout: STEP_MS });
+  const second = await canvasDigest(page, "#video");
+  if (first.hash === second.hash) throw new Error("the video canvas did not change while frames arrived");
+  if (second.distinct < 4) throw new Error(`the video canvas looks blank: ${JSON.stringify(second)}`);
+  report("frames", { painted: (await inspect(page)).framesPainted, decoder: (await inspect(page)).decoder });
+
+  // Drag a region around the largest candidate: the edge locks a region.
+  const target = await waitForCandidate(page, { exceptLocked: false });
+  const margin = 12;
+  const regions = await commandCount(page, "select_region");
+  await page.mouse.move(target.x - margin, target.y - margin);
+  await page.mouse.down();
+  await page.mouse.move(target.x + target.width / 2, target.y + target.height / 2, { steps: 4 });
+  await page.mouse.move(target.x + target.width + margin, target.y + target.height + margin, { steps: 4 });
+  await page.mouse.up();
+  const region = await commandOutcome(page, "select_region", regions);
+  if (region.state !== "accepted") throw new Error(`region lock not accepted: ${region.text}`);
+  await confirmed("region_locked");
+  await page.waitForFunction(
+    () => {
+      const view = window.seatrack.inspectRobotView();
+      return view.boxes.some((b) => b.locked && b.class === "region");
+    },
+    null,
+    { timeout: STEP_MS },
+  );
+  const regionId = (await inspect(page)).lockedTrackId;
+  report("region_highlighted", { track_id: regionId });
+
+  // Click a candidate's box: the edge locks that track and the highlight moves to it.
+  let clicked = null;
+  for (let attempt = 0; attempt < 5 && !clicked; attempt++) {
+    const box = await waitForCandidate(page, { exceptLocked: true });
+    const selects = await commandCount(page, "select_track");
+    await page.mouse.click(box.x + box.width / 2, box.y + box.height / 2);
+    const outcome = await commandOutcome(page, "select_track", selects);
+    if (outcome.state === "accepted") clicked = box.track_id;
+    else report("click_rejected", { track_id: box.track_id, text: outcome.text }); // the candidate vanished meanwhile
+  }
+  if (clicked === null) throw new Error("no click on a candidate was accepted");
+  await confirmed("clicked", { track_id: clicked });
+  await page.waitForFunction(
+    (id) => {
+      const view = window.seatrack.inspectRobotView();
+      return view.lockedTrackId === id && view.boxes.some((b) => b.locked && b.track_id === id) && !view.boxes.some((b) => b.locked && b.track_id !== id);
+    },
+    clicked,
+    { timeout: STEP_MS },
+  );
+  await page.locator(`#targets li.locked[data-track-id="${clicked}"]`).waitFor({ timeout: STEP_MS });
+  report("highlight_moved", { from: regionId, to: clicked });
+  await page.screenshot({ path: screenshot });
+  report("screenshot", { path: screenshot });
+
+  // STOP from the keyboard (Space): it reaches the MCU simulator.
+  const stops = await commandCount(page, "stop");
+  await page.locator("#video").focus().catch(() => {});
+  await page.keyboard.press("Space");
+  const stop = await commandOutcome(page, "stop", stops);
+  if (stop.state !== "accepted") throw new Error(`stop not accepted: ${stop.text}`);
+  await confirmed("stopped");
+  await page.locator("#robot-stopped").waitFor({ state: "visible", timeout: STEP_MS });
+  report("stop_shown");
+
+  // Release with Escape: the edge drops the lock.
+  const releases = await commandCount(page, "release");
+  await page.keyboard.press("Escape");
+  const release = await commandOutcome(page, "release", releases);
+  if (release.state !== "accepted") throw new Error(`release not accepted: ${release.text}`);
+  await confirmed("released");
+  await page.waitForFunction(() => window.seatrack.inspectRobotView().lockedTrackId === null, null, { timeout: STEP_MS });
+  report("release_shown");
+
+  // The audit log panel shows the commands.
+  await page.locator("#log-panel [data-tab=audit]").click();
+  await page.locator('#audit li[data-action="stop"][data-outcome="accepted"]').first().waitFor({ timeout: STEP_MS });
+  report("audit_shown");
+
+  // Replay a recorded range: tracks and recorded frames play back.
+  await page.goto(`${url}#/replay/${encodeURIComponent(robotId)}`);
+  await page.locator("#view-replay").waitFor({ state: "visible", timeout: STEP_MS });
+  await page.locator('[data-range-s="60"]').click();
+  await page.locator("#replay-speed").selectOption("8");
+  await page.locator("#replay-load").click();
+  await page.waitForFunction(() => document.querySelector("#view-replay").dataset.replayState === "loaded", null, { timeout: STEP_MS });
+  const loaded = await page.evaluate(() => ({ ...document.querySelector("#view-replay").dataset }));
+  if (!(Number(loaded.replayUpdates) > 0 && Number(loaded.replayFrames) > 1)) throw new Error(`replay loaded too little: ${JSON.stringify(loaded)}`);
+  const startUs = Number(await page.locator("#replay-canvas").getAttribute("data-position-us"));
+  await page.locator("#replay-play").click();
+  await page.waitForFunction(
+    (start) => {
+      const canvas = document.querySelector("#replay-canvas");
+      return Number(canvas.dataset.framesDrawn) >= 2 && Number(canvas.dataset.positionUs) > start + 1_000_000;
+    },
+    startUs,
+    { timeout: STEP_MS },
+  );
+  const replayed = await canvasDigest(page, "#replay-canvas");
+  if (replayed.distinct < 4) throw new Error(`the replay canvas looks blank: ${JSON.stringify(replayed)}`);
+  const drawn = Number(await page.locator("#replay-canvas").getAttribute("data-frames-drawn"));
+  const csvHref = await page.locator("#export-csv").getAttribute("href");
+  const csv = await page.request.get(new URL(csvHref, url).toString());
+  const csvLines = (await csv.text()).trim().split("\n").length;
+  if (!csv.ok() || csvLines < 2) throw new Error(`export gave ${csv.status()} with ${csvLines} lines`);
+  report("replayed", { updates: Number(loaded.replayUpdates), frames: Number(loaded.replayFrames), frames_drawn: drawn, csv_lines: csvLines });
+  await context.close();
+}
+
+async function viewer(browser) {
+  const context = await browser.newContext({ viewport: { width: 1024, height: 768 } });
+  const page = await login(context, env("SEATRACK_VIEWER_USER"), env("SEATRACK_VIEWER_PASSWORD"));
+  const posts = [];
+  page.on("request", (request) => request.method() === "POST" && request.url().includes("/commands") && posts.push(request.url()));
+  report("logged_in", { role: "viewer" });
+  await confirmed("viewer_start");
+  await openRobot(page);
+  for (const selector of ["#btn-stop", "#btn-release", "#btn-resume", '[data-mode="water"]', '[data-stream="high"]']) {
+    if (!(await page.locator(selector).isDisabled())) throw new Error(`${selector} is enabled for a viewer`);
+  }
+  await page.locator("#viewer-banner").waitFor({ state: "visible", timeout: STEP_MS });
+  const box = await waitForCandidate(page, { exceptLocked: false });
+  await page.mouse.click(box.x + box.width / 2, box.y + box.height / 2);
+  await page.keyboard.press("Space");
+  await page.keyboard.press("Escape");
+  // A request issued after those inputs were handled: any command they caused was sent before it.
+  await page.evaluate(() => fetch("/api/v1/auth/me").then((r) => r.json()));
+  if (posts.length) throw new Error(`the viewer's page sent commands: ${posts}`);
+  // The shore refuses a viewer's command even when sent by hand.
+  const status = await page.evaluate(
+    (id) => fetch(`/api/v1/robots/${id}/commands`, { method: "POST", headers: { "content-type": "application/json" }, body: '{"type":"stop"}' }).then((r) => r.status),
+    robotId,
+  );
+  if (status !== 403) throw new Error(`a viewer's hand-made command got ${status}, not 403`);
+  await confirmed("viewer_done", { refused_status: status });
+  await context.close();
+}
+
+let browser;
+try {
+  browser = await chromium.launch({
+    executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
+    headless: true,
+    args: [
+      "--headless",
+      "--no-sandbox",
+      "--disable-gpu",
+      "--disable-background-networking",
+      "--disable-quic",
+      "--no-first-run",
+      "--disable-component-update",
+      "--disable-sync",
+      // no --user-data-dir: playwright gives every launch a fresh temporary one itself
+      // (and refuses the flag in launch())
+    ],
+  });
+  report("browser", { version: browser.version() });
+  await operator(browser);
+  await viewer(browser);
+  report("done");
+} catch (error) {
+  report("failed", { message: String(error?.stack ?? error) });
+  process.exitCode = 1;
+} finally {
+  await browser?.close();
+  process.stdin.destroy();
+}
