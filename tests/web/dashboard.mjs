@@ -198,6 +198,18 @@ async function operator(browser) {
   await page.waitForFunction(() => window.seatrack.inspectRobotView().lockedTrackId === null, null, { timeout: STEP_MS });
   report("release_shown");
 
+  return { context, page };
+}
+
+/** Resume from the button (the first command after the viewer's attempts), then the audit log and replay. */
+async function resumeAndReplay({ context, page }) {
+  const resumes = await commandCount(page, "resume");
+  await page.locator("#btn-resume").click();
+  const resume = await commandOutcome(page, "resume", resumes);
+  if (resume.state !== "accepted") throw new Error(`resume not accepted: ${resume.text}`);
+  await confirmed("resumed");
+  await page.locator("#robot-stopped").waitFor({ state: "hidden", timeout: STEP_MS });
+
   // The audit log panel shows the commands.
   await page.locator("#log-panel [data-tab=audit]").click();
   await page.locator('#audit li[data-action="stop"][data-outcome="accepted"]').first().waitFor({ timeout: STEP_MS });
@@ -281,8 +293,9 @@ try {
     ],
   });
   report("browser", { version: browser.version() });
-  await operator(browser);
+  const operatorPage = await operator(browser);
   await viewer(browser);
+  await resumeAndReplay(operatorPage);
   report("done");
 } catch (error) {
   report("failed", { message: String(error?.stack ?? error) });
