@@ -16,4 +16,5 @@ mod shore_support;
 mod shore_ws;
 mod tidy;
 mod tracking;
+mod web_dashboard;
 mod wire_over_zenoh;

@@ -97,8 +97,13 @@ const commandCount = (page, action) => page.locator(`#command-log li[data-action
 /** A lockable candidate box as drawn (page coordinates), the largest, or null. */
 async function candidate(page, { exceptLocked }) {
   const view = await inspect(page);
+  const inside = (b) => {
+    const cx = b.x + b.width / 2;
+    const cy = b.y + b.height / 2;
+    return cx > view.image.x && cx < view.image.x + view.image.width && cy > view.image.y && cy < view.image.y + view.image.height;
+  };
   const boxes = view.boxes.filter(
-    (b) => b.class !== "region" && b.state !== "tentative" && b.state !== "lost" && !(exceptLocked && b.locked) && b.width > 6 && b.height > 6,
+    (b) => b.class !== "region" && b.state !== "tentative" && b.state !== "lost" && !(exceptLocked && b.locked) && b.width > 6 && b.height > 6 && inside(b),
   );
   boxes.sort((a, b) => b.width * b.height - a.width * a.height);
   return boxes[0] ?? null;
@@ -131,35 +136,33 @@ async function operator(browser) {
   if (second.distinct < 4) throw new Error(`the video canvas looks blank: ${JSON.stringify(second)}`);
   report("frames", { painted: (await inspect(page)).framesPainted, decoder: (await inspect(page)).decoder });
 
-  // Drag a region around the largest candidate: the edge locks a region.
-  const target = await waitForCandidate(page, { exceptLocked: false });
-  const margin = 12;
-  const regions = await commandCount(page, "select_region");
-  await page.mouse.move(target.x - margin, target.y - margin);
-  await page.mouse.down();
-  await page.mouse.move(target.x + target.width / 2, target.y + target.height / 2, { steps: 4 });
-  await page.mouse.move(target.x + target.width + margin, target.y + target.height + margin, { steps: 4 });
-  await page.mouse.up();
-  const region = await commandOutcome(page, "select_region", regions);
-  if (region.state !== "accepted") throw new Error(`region lock not accepted: ${region.text}`);
-  await confirmed("region_locked");
-  await page.waitForFunction(
-    () => {
-      const view = window.seatrack.inspectRobotView();
-      return view.boxes.some((b) => b.locked && b.class === "region");
-    },
-    null,
-    { timeout: STEP_MS },
-  );
-  const regionId = (await inspect(page)).lockedTrackId;
-  report("region_highlighted", { track_id: regionId });
+  // Release with Escape first: the edge drops the lock and auto-lock stays off, so
+  // the click below is the only thing that can lock a candidate.
+  const releases = await commandCount(page, "release");
+  await page.keyboard.press("Escape");
+  const release = await commandOutcome(page, "release", releases);
+  if (release.state !== "accepted") throw new Error(`release not accepted: ${release.text}`);
+  await confirmed("released");
+  await page.waitForFunction(() => window.seatrack.inspectRobotView().lockedTrackId === null, null, { timeout: STEP_MS });
+  report("release_shown");
 
-  // Click a candidate's box: the edge locks that track and the highlight moves to it.
+  // Click a candidate's box: the edge locks that track and it is highlighted.
   let clicked = null;
-  for (let attempt = 0; attempt < 5 && !clicked; attempt++) {
+  for (let attempt = 0; attempt < 5 && clicked === null; attempt++) {
     const box = await waitForCandidate(page, { exceptLocked: true });
     const selects = await commandCount(page, "select_track");
+    const misses = Number((await page.locator("#video").getAttribute("data-misses")) ?? 0);
     await page.mouse.click(box.x + box.width / 2, box.y + box.height / 2);
+    // Either a command, or the box moved away before the click (the dashboard says "no target there").
+    await page.waitForFunction(
+      ([n, m]) => document.querySelectorAll('#command-log li[data-action="select_track"]').length > n || Number(document.querySelector("#video").dataset.misses ?? 0) > m,
+      [selects, misses],
+      { timeout: STEP_MS },
+    );
+    if ((await commandCount(page, "select_track")) === selects) {
+      report("click_missed", { track_id: box.track_id });
+      continue;
+    }
     const outcome = await commandOutcome(page, "select_track", selects);
     if (outcome.state === "accepted") clicked = box.track_id;
     else report("click_rejected", { track_id: box.track_id, text: outcome.text }); // the candidate vanished meanwhile
@@ -175,28 +178,46 @@ async function operator(browser) {
     { timeout: STEP_MS },
   );
   await page.locator(`#targets li.locked[data-track-id="${clicked}"]`).waitFor({ timeout: STEP_MS });
-  report("highlight_moved", { from: regionId, to: clicked });
+  report("click_highlighted", { track_id: clicked });
   await page.screenshot({ path: screenshot });
   report("screenshot", { path: screenshot });
 
+  // Drag a rectangle around the locked candidate: the edge locks a region and the
+  // highlight moves from the candidate to the region.
+  const target = (await inspect(page)).boxes.find((b) => b.track_id === clicked) ?? (await waitForCandidate(page, { exceptLocked: false }));
+  const margin = 12;
+  const image = (await inspect(page)).image;
+  // A box at the image's edge: keep the drag on the image.
+  const clampX = (x) => Math.min(image.x + image.width - 3, Math.max(image.x + 3, x));
+  const clampY = (y) => Math.min(image.y + image.height - 3, Math.max(image.y + 3, y));
+  const regions = await commandCount(page, "select_region");
+  await page.mouse.move(clampX(target.x - margin), clampY(target.y - margin));
+  await page.mouse.down();
+  await page.mouse.move(clampX(target.x + target.width / 2), clampY(target.y + target.height / 2), { steps: 4 });
+  await page.mouse.move(clampX(target.x + target.width + margin), clampY(target.y + target.height + margin), { steps: 4 });
+  await page.mouse.up();
+  const region = await commandOutcome(page, "select_region", regions);
+  if (region.state !== "accepted") throw new Error(`region lock not accepted: ${region.text}`);
+  await confirmed("region_locked");
+  await page.waitForFunction(
+    (id) => {
+      const view = window.seatrack.inspectRobotView();
+      return view.boxes.some((b) => b.locked && b.class === "region") && !view.boxes.some((b) => b.locked && b.track_id === id);
+    },
+    clicked,
+    { timeout: STEP_MS },
+  );
+  const regionId = (await inspect(page)).lockedTrackId;
+  report("highlight_moved", { from: clicked, to: regionId });
+
   // STOP from the keyboard (Space): it reaches the MCU simulator.
   const stops = await commandCount(page, "stop");
-  await page.locator("#video").focus().catch(() => {});
   await page.keyboard.press("Space");
   const stop = await commandOutcome(page, "stop", stops);
   if (stop.state !== "accepted") throw new Error(`stop not accepted: ${stop.text}`);
   await confirmed("stopped");
   await page.locator("#robot-stopped").waitFor({ state: "visible", timeout: STEP_MS });
   report("stop_shown");
-
-  // Release with Escape: the edge drops the lock.
-  const releases = await commandCount(page, "release");
-  await page.keyboard.press("Escape");
-  const release = await commandOutcome(page, "release", releases);
-  if (release.state !== "accepted") throw new Error(`release not accepted: ${release.text}`);
-  await confirmed("released");
-  await page.waitForFunction(() => window.seatrack.inspectRobotView().lockedTrackId === null, null, { timeout: STEP_MS });
-  report("release_shown");
 
   return { context, page };
 }
@@ -257,8 +278,16 @@ async function viewer(browser) {
     if (!(await page.locator(selector).isDisabled())) throw new Error(`${selector} is enabled for a viewer`);
   }
   await page.locator("#viewer-banner").waitFor({ state: "visible", timeout: STEP_MS });
-  const box = await waitForCandidate(page, { exceptLocked: false });
-  await page.mouse.click(box.x + box.width / 2, box.y + box.height / 2);
+  // What would lock a target for an operator: a drag across the video, a click on a
+  // box (or the middle, if the sea shows none right now), Space and Escape.
+  const video = await page.locator("#video").boundingBox();
+  await page.mouse.move(video.x + video.width * 0.4, video.y + video.height * 0.4);
+  await page.mouse.down();
+  await page.mouse.move(video.x + video.width * 0.6, video.y + video.height * 0.6, { steps: 4 });
+  await page.mouse.up();
+  const box = await candidate(page, { exceptLocked: false });
+  const click = box ? { x: box.x + box.width / 2, y: box.y + box.height / 2 } : { x: video.x + video.width / 2, y: video.y + video.height / 2 };
+  await page.mouse.click(click.x, click.y);
   await page.keyboard.press("Space");
   await page.keyboard.press("Escape");
   // A request issued after those inputs were handled: any command they caused was sent before it.
