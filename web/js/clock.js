@@ -7,8 +7,12 @@
 // the smallest). Edge and shore are expected to run NTP/chrony; ClockCheck (per robot)
 // proves a skew between them when a message appears to arrive before it was sent.
 
-/** Wall-clock milliseconds with sub-millisecond resolution. */
-export const wallMs = () => performance.timeOrigin + performance.now();
+/**
+ * Wall-clock milliseconds. Date.now(), not performance.timeOrigin + performance.now():
+ * the edge stamps with the wall clock, and the monotonic one drifts away from it
+ * whenever NTP steps or slews the system clock.
+ */
+export const wallMs = () => Date.now();
 
 const KEEP_SAMPLES = 8;
 
@@ -21,7 +25,11 @@ export class ShoreClock {
   addSample(sentMs, receivedMs, serverTimeUs) {
     const roundTripMs = Math.max(0, receivedMs - sentMs);
     const offsetMs = serverTimeUs / 1000 - (sentMs + receivedMs) / 2;
-    this.samples.push({ roundTripMs, offsetMs });
+    const sample = { roundTripMs, offsetMs };
+    const best = this.best();
+    // Irreconcilable with the best sample: a clock was stepped. Start afresh.
+    if (best && Math.abs(offsetMs - best.offsetMs) > (roundTripMs + best.roundTripMs) / 2 + 1) this.samples = [];
+    this.samples.push(sample);
     if (this.samples.length > KEEP_SAMPLES) this.samples.shift();
   }
 
@@ -77,9 +85,12 @@ export class ClockCheck {
     return Math.min(...this.samples.map((s) => s.oneWayMs));
   }
 
-  /** How far the edge is proven ahead of the shore, ms (0 when not proven). */
-  get edgeAheadMs() {
+  /**
+   * How far the edge is proven ahead of the shore, ms (0 when not proven): beyond
+   * `toleranceMs`, the browser-to-shore uncertainty plus the clocks' 1 ms resolution.
+   */
+  edgeAheadMs(toleranceMs) {
     const min = this.minOneWayMs;
-    return min !== null && min < 0 ? -min : 0;
+    return min !== null && min < -toleranceMs ? -min : 0;
   }
 }

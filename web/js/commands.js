@@ -26,8 +26,10 @@ export function describeAction(action) {
 
 /** The list under the controls; `send` posts a command and tracks it in the list. */
 export class CommandLog {
-  constructor(list) {
+  /** `showRobot`: name the robot in each row (the fleet view's list; the robot view's is for one). */
+  constructor(list, { showRobot }) {
     this.list = list;
+    this.showRobot = showRobot;
   }
 
   async send(robotId, action) {
@@ -36,7 +38,7 @@ export class CommandLog {
     const row = el(
       "li",
       { class: "cmd pending", "data-state": "pending", "data-action": action.type },
-      el("span", { class: "cmd-what" }, `${robotId}: ${describeAction(action)}`),
+      el("span", { class: "cmd-what" }, this.showRobot ? `${robotId}: ${describeAction(action)}` : describeAction(action)),
       state,
     );
     this.list.prepend(row);

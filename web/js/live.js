@@ -5,6 +5,8 @@ import { wallMs } from "./clock.js";
 
 const PING_EVERY_MS = 5000;
 const PONG_TIMEOUT_MS = 10000;
+const QUICK_PINGS = 6;
+const QUICK_PING_MS = 300;
 const RETRY_MIN_MS = 500;
 const RETRY_MAX_MS = 5000;
 
@@ -51,6 +53,7 @@ export class LiveSocket {
       this.retryMs = RETRY_MIN_MS;
       socket.send(JSON.stringify(this.subscription));
       this.setConnected(true);
+      this.quickPings = QUICK_PINGS;
       this.ping();
       this.pingTimer = setInterval(() => this.ping(), PING_EVERY_MS);
     };
@@ -66,6 +69,11 @@ export class LiveSocket {
         if (message.type === "pong" && this.pingSentMs !== null) {
           this.handlers.pong?.(this.pingSentMs, arrivalMs, message.server_time_us);
           this.pingSentMs = null;
+          // A few quick pings after connecting, so the clock estimate settles at once.
+          if (this.quickPings > 0) {
+            this.quickPings -= 1;
+            setTimeout(() => this.ping(), QUICK_PING_MS);
+          }
           return;
         }
         this.handlers.message?.(message, arrivalMs);

@@ -71,8 +71,8 @@ async function start() {
   $("#topbar-session").hidden = false;
 
   const fleet = new FleetState();
-  const robotCommands = new CommandLog($("#command-log"));
-  const fleetCommands = new CommandLog($("#fleet-command-log"));
+  const robotCommands = new CommandLog($("#command-log"), { showRobot: false });
+  const fleetCommands = new CommandLog($("#fleet-command-log"), { showRobot: true });
   const robotView = new RobotView($("#view-robot"), fleet, robotCommands, session);
   const replayView = new ReplayView($("#view-replay"), fleet);
   const fleetView = new FleetView($("#view-fleet"), fleet, {

@@ -53,12 +53,12 @@ function strokeBox(ctx, x, y, w, h, color, lineWidth, dashed) {
   ctx.setLineDash([]);
 }
 
-function label(ctx, text, x, y, locked) {
+function label(ctx, text, x, y, locked, topLimit) {
   ctx.font = `bold ${locked ? 16 : 14}px system-ui, sans-serif`;
   const padding = 4;
   const width = ctx.measureText(text).width + 2 * padding;
   const height = locked ? 22 : 19;
-  const top = y - height < 0 ? y : y - height;
+  const top = y - height < topLimit ? y : y - height;
   ctx.fillStyle = locked ? COLORS.locked : COLORS.label;
   ctx.fillRect(x, top, width, height);
   ctx.fillStyle = locked ? COLORS.lockedLabelText : COLORS.labelText;
@@ -80,7 +80,13 @@ export function drawScene(canvas, { bitmap, aspect, update, trail, region, messa
   const boxes = [];
   if (update) {
     const lockedId = update.locked_track_id;
-    const tracks = update.tracks.filter((t) => t.state !== "lost");
+    // Coasting predictions can drift off the image: what is not on it is not drawn or hit.
+    const onImage = (b) => b.x < 1 && b.x + b.width > 0 && b.y < 1 && b.y + b.height > 0;
+    const tracks = update.tracks.filter((t) => t.state !== "lost" && onImage(t.bbox_norm));
+    ctx.save();
+    ctx.beginPath();
+    ctx.rect(rect.x, rect.y, rect.width, rect.height);
+    ctx.clip();
     // the locked target last, on top
     tracks.sort((a, b) => (a.track_id === lockedId) - (b.track_id === lockedId));
     if (trail && trail.length > 1) {
@@ -114,8 +120,9 @@ export function drawScene(canvas, { bitmap, aspect, update, trail, region, messa
       const color = box.locked ? COLORS.locked : track.state === "tentative" ? COLORS.tentative : COLORS.candidate;
       strokeBox(ctx, box.x, box.y, box.width, box.height, color, box.locked ? 4 : 2, track.state === "tentative" || track.state === "coasting");
       const text = `${box.locked ? "LOCKED " : ""}#${track.track_id} ${track.class} ${Math.round(track.confidence * 100)}%`;
-      label(ctx, text, box.x, box.y, box.locked);
+      label(ctx, text, Math.max(rect.x, box.x), box.y, box.locked, rect.y);
     }
+    ctx.restore();
   }
   if (region) strokeBox(ctx, region.x, region.y, region.width, region.height, COLORS.region, 2, true);
   if (message) {

@@ -59,11 +59,14 @@ export class ReplayView {
       this.seek(this.fromUs + (Number(event.target.value) / 1000) * (this.toUs - this.fromUs));
     });
     for (const button of r.querySelectorAll("[data-range-s]")) {
-      button.addEventListener("click", () => this.setRange(Date.now() - Number(button.dataset.rangeS) * 1000, Date.now()));
+      button.addEventListener("click", () => {
+        const now = this.fleet.clock.shoreNowMs(); // the fleet log is on the robots' clocks, kept with the shore's
+        this.setRange(now - Number(button.dataset.rangeS) * 1000, now);
+      });
     }
     $("#replay-mission", r).addEventListener("change", (event) => {
       const [from, to] = event.target.value.split(":").map(Number);
-      if (from) this.setRange(from / 1000, to ? to / 1000 : Date.now());
+      if (from) this.setRange(from / 1000, to ? to / 1000 : this.fleet.clock.shoreNowMs());
     });
     $("#replay-robot", r).addEventListener("change", () => this.loadMissions());
     for (const id of ["#replay-from", "#replay-to"]) $(id, r).addEventListener("change", () => this.updateExportLinks());
@@ -77,7 +80,10 @@ export class ReplayView {
     if (robotId && !ids.includes(robotId)) ids.push(robotId);
     const current = robotId ?? select.value;
     select.replaceChildren(...ids.map((id) => el("option", { value: id, selected: id === current }, id)));
-    if (!$("#replay-from", this.root).value) this.setRange(Date.now() - 5 * 60_000, Date.now());
+    if (!$("#replay-from", this.root).value) {
+      const now = this.fleet.clock.shoreNowMs();
+      this.setRange(now - 5 * 60_000, now);
+    }
     this.loadMissions();
     this.updateExportLinks();
     this.draw();

@@ -12,6 +12,7 @@ import { LatestFrameDecoder } from "./video.js";
 const DRAG_THRESHOLD_PX = 8;
 const MIN_REGION_NORM = 0.01;
 const STALE_VIDEO_MS = 3000;
+const MISS_NOTICE_MS = 1500;
 /** A frame is drawn with the track update of its own frame_seq, unless that is older than this many frames. */
 const MAX_FRAME_LAG = 30;
 
@@ -128,6 +129,7 @@ export class RobotView {
   }
 
   videoMessage(robot) {
+    if (this.notice && performance.now() < this.notice.untilMs) return this.notice.text;
     if (!robot.online) return "robot offline";
     if (robot.status?.stream.max_fps === 0) return "video paused (stream 0 fps)";
     if (!this.bitmap) return "waiting for video…";
@@ -208,6 +210,7 @@ export class RobotView {
       } else {
         const box = boxAt(this.drawn.boxes, x, y);
         if (box) this.send({ type: "select_track", track_id: box.track_id });
+        else this.missed();
       }
       this.scheduleRender();
     });
@@ -215,6 +218,14 @@ export class RobotView {
       this.pointer = null;
       this.scheduleRender();
     });
+  }
+
+  /** A click on no lockable box: say so on the video for a moment. */
+  missed() {
+    this.misses = (this.misses ?? 0) + 1;
+    this.canvas.dataset.misses = this.misses;
+    this.notice = { text: "No target there: click a box, or drag a rectangle", untilMs: performance.now() + MISS_NOTICE_MS };
+    this.scheduleRender();
   }
 
   /** True when a drag was in progress (Escape cancels it instead of releasing). */
@@ -287,11 +298,15 @@ export class RobotView {
     const uncertainty = clock.uncertaintyMs;
     $("#lat-skew", this.root).textContent =
       uncertainty === null ? "measuring…" : `browser→shore ${clock.offsetMs >= 0 ? "+" : ""}${clock.offsetMs.toFixed(1)} ms, skew est. ±${uncertainty.toFixed(1)} ms`;
-    const ahead = robot.clockCheck.edgeAheadMs;
+    const ahead = robot.clockCheck.edgeAheadMs((uncertainty ?? 0) + 1);
     const edge = $("#lat-edge-clock", this.root);
     edge.textContent = ahead > 0
       ? `edge clock ≥ ${Math.round(ahead)} ms ahead of shore: negative latencies shown as 0 (${latency.clamped} clamped)`
-      : robot.clockCheck.minOneWayMs === null ? "edge clock: no status yet" : `edge clock consistent (min one-way ${formatMs(robot.clockCheck.minOneWayMs)})`;
+      : robot.clockCheck.minOneWayMs === null
+        ? "edge clock: no status yet"
+        : robot.clockCheck.minOneWayMs < 0
+          ? "edge clock consistent with the shore's (within the estimate)"
+          : `edge clock consistent (min one-way ${formatMs(robot.clockCheck.minOneWayMs)})`;
     edge.classList.toggle("warn", ahead > 0);
   }
 
@@ -328,6 +343,7 @@ export class RobotView {
       frameSeq: this.drawn.frameSeq,
       lockedTrackId: this.drawn.lockedTrackId,
       boxes: this.drawn.boxes.map((b) => ({ ...b, x: b.x + bounds.left, y: b.y + bounds.top })),
+      image: this.drawn.rect ? { ...this.drawn.rect, x: this.drawn.rect.x + bounds.left, y: this.drawn.rect.y + bounds.top } : null,
       decoder: this.decoder ? { decoded: this.decoder.decoded, dropped: this.decoder.dropped, failed: this.decoder.failed } : null,
     };
   }
