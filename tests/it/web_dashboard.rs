@@ -120,23 +120,28 @@ async fn the_dashboard_locks_stops_and_replays_real_robots_in_chromium() {
     let mut from_script = BufReader::new(child.stdout.take().unwrap()).lines();
 
     let mut steps: Vec<Value> = Vec::new();
+    let mut clicked: Option<u32> = None;
     let session_result = tokio::time::timeout(SCRIPT_TIMEOUT, async {
         while let Some(line) = from_script.next_line().await.expect("read the driver's output") {
             eprintln!("dashboard.mjs: {line}");
             let step: Value = serde_json::from_str(&line).unwrap_or_else(|e| panic!("driver printed a non-JSON line ({e}): {line}"));
             let name = step["step"].as_str().unwrap_or_default().to_owned();
             let confirmed = match name.as_str() {
-                "region_locked" => {
-                    let update = until_update("the edge to lock the dragged region", &tracks, |u| {
-                        u.tracks.iter().any(|t| Some(t.track_id) == u.locked_track_id && t.class == "region")
-                    })
-                    .await;
-                    eprintln!("edge locked region #{:?}", update.locked_track_id);
-                    true
-                }
                 "clicked" => {
                     let track_id = step["track_id"].as_u64().and_then(|id| u32::try_from(id).ok()).expect("clicked names a track_id");
                     until_update("the edge to lock the clicked candidate", &tracks, |u| u.locked_track_id == Some(track_id)).await;
+                    clicked = Some(track_id);
+                    true
+                }
+                "region_locked" => {
+                    // A new lock, on no candidate: the edge reports it with class "region".
+                    let candidate = clicked.expect("the driver clicks a candidate before dragging a region");
+                    let update = until_update("the edge to lock the dragged region", &tracks, |u| {
+                        u.locked_track_id.is_some_and(|id| id != candidate)
+                            && u.tracks.iter().any(|t| Some(t.track_id) == u.locked_track_id && t.class == "region")
+                    })
+                    .await;
+                    eprintln!("edge locked region #{:?}", update.locked_track_id);
                     true
                 }
                 "stopped" => {
@@ -211,6 +216,7 @@ async fn the_dashboard_locks_stops_and_replays_real_robots_in_chromium() {
         "resumed",
         "audit_shown",
         "replayed",
+        "only_shore_requests",
         "done",
     ] {
         assert!(names.contains(&expected), "the driver never reported {expected}: {names:?}");

@@ -47,9 +47,16 @@ async function confirmed(step, fields) {
   if (line !== "ok") throw new Error(`the test refused ${step}: ${line}`);
 }
 
+// Every request any page makes, to prove nothing is fetched from outside the shore.
+const foreign = [];
+
 async function login(context, username, password) {
   const page = await context.newPage();
   page.on("pageerror", (error) => report("page_error", { message: String(error) }));
+  page.on("request", (request) => {
+    const target = new URL(request.url());
+    if (target.protocol !== "data:" && target.origin !== new URL(url).origin) foreign.push(request.url());
+  });
   await page.goto(url);
   await page.locator("#login-username").fill(username);
   await page.locator("#login-password").fill(password);
@@ -218,6 +225,13 @@ async function operator(browser) {
   await confirmed("stopped");
   await page.locator("#robot-stopped").waitFor({ state: "visible", timeout: STEP_MS });
   report("stop_shown");
+  report("latency", {
+    video: await page.locator("#lat-video").innerText(),
+    video_rate: await page.locator("#lat-video-fps").innerText(),
+    tracks: await page.locator("#lat-tracks").innerText(),
+    clock: await page.locator("#lat-skew").innerText(),
+    edge: await page.locator("#lat-edge-clock").innerText(),
+  });
 
   return { context, page };
 }
@@ -325,6 +339,8 @@ try {
   const operatorPage = await operator(browser);
   await viewer(browser);
   await resumeAndReplay(operatorPage);
+  if (foreign.length) throw new Error(`the dashboard fetched from outside the shore: ${foreign.join(", ")}`);
+  report("only_shore_requests");
   report("done");
 } catch (error) {
   report("failed", { message: String(error?.stack ?? error) });
