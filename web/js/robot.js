@@ -327,7 +327,9 @@ export class RobotView {
           { class: locked ? "target locked" : "target", "data-track-id": track.track_id },
           el("span", { class: "target-name" }, `${locked ? "LOCKED " : ""}#${track.track_id} ${track.class}`),
           el("span", { class: "target-meta" }, `${Math.round(track.confidence * 100)}% · ${track.state}`),
-          el("button", { class: "small", disabled: !lockable, onclick: () => this.send({ type: "select_track", track_id: track.track_id }) }, "Lock"),
+          locked
+            ? el("span", { class: "target-locked" }, "following")
+            : el("button", { class: "small", disabled: !lockable, onclick: () => this.send({ type: "select_track", track_id: track.track_id }) }, "Lock"),
         );
       }),
     );
