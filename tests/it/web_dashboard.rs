@@ -11,7 +11,9 @@ use std::time::Duration;
 
 use seatrack::demo::{Demo, DemoOptions};
 use seatrack_common::keys::{RobotId, Topic};
+use seatrack_common::time::now_us;
 use seatrack_common::wire::{self, Command, CommandAction, RobotStatus, TrackUpdate};
+use seatrack_shore::store::Store;
 use seatrack_tests::within;
 use serde_json::Value;
 use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
@@ -75,6 +77,12 @@ async fn until_status(what: &str, status: &Subscriber<RingChannelHandler<Sample>
 async fn the_dashboard_locks_stops_and_replays_real_robots_in_chromium() {
     let (node, chromium) = browser_tools();
     let data = tempfile::tempdir().unwrap();
+    // A robot the fleet log knows from an earlier mission, offline now: the fleet view
+    // keeps it listed, greyed.
+    let offline_robot = RobotId::new("sphere-99").unwrap();
+    let store = within("the fleet log to open", Store::open_sqlite_in(data.path())).await.unwrap();
+    within("an earlier robot to be recorded", store.touch_robot(&offline_robot, now_us() - 3_600_000_000)).await.unwrap();
+    within("the fleet log to close", store.close()).await;
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let options = DemoOptions { robots: 2, data_dir: data.path().to_owned(), zenoh_port: 0, record_frames_fps: 5.0 };
     let demo = within("the demo system to start", Demo::start(options, listener)).await.expect("demo starts");
@@ -104,6 +112,7 @@ async fn the_dashboard_locks_stops_and_replays_real_robots_in_chromium() {
         .current_dir(repo_root().join("tests/web"))
         .env("SEATRACK_URL", &demo.url)
         .env("SEATRACK_ROBOT", robot_id.as_str())
+        .env("SEATRACK_OFFLINE_ROBOT", offline_robot.as_str())
         .env("SEATRACK_OPERATOR_USER", &demo.operator.username)
         .env("SEATRACK_OPERATOR_PASSWORD", &demo.operator.password)
         .env("SEATRACK_VIEWER_USER", &demo.viewer.username)
@@ -222,7 +231,7 @@ async fn the_dashboard_locks_stops_and_replays_real_robots_in_chromium() {
         assert!(names.contains(&expected), "the driver never reported {expected}: {names:?}");
     }
     let fleet = steps.iter().find(|s| s["step"] == "fleet").unwrap();
-    assert_eq!(fleet["rows"], 2, "both demo robots are listed: {fleet}");
+    assert_eq!(fleet["rows"], 3, "both demo robots and the offline one are listed: {fleet}");
     let viewer = steps.iter().find(|s| s["step"] == "viewer_done").unwrap();
     assert_eq!(viewer["refused_status"], 403);
 

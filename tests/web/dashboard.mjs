@@ -131,8 +131,17 @@ async function operator(browser) {
   const page = await login(context, env("SEATRACK_OPERATOR_USER"), env("SEATRACK_OPERATOR_PASSWORD"));
   report("logged_in", { role: "operator" });
   await page.locator(`tr[data-robot-id="${robotId}"].online`).waitFor({ timeout: STEP_MS });
+  // The robot known only from the fleet log stays listed, offline and greyed.
+  const offline = page.locator(`tr[data-robot-id="${env("SEATRACK_OFFLINE_ROBOT")}"].offline`);
+  await offline.waitFor({ timeout: STEP_MS });
+  const online = page.locator(`tr[data-robot-id="${robotId}"]`);
+  const background = (row) => row.evaluate((el) => getComputedStyle(el).backgroundColor);
+  const [offlineBackground, onlineBackground] = [await background(offline), await background(online)];
+  if (offlineBackground === onlineBackground) throw new Error(`the offline robot is not greyed (${offlineBackground})`);
+  const offlineLink = await offline.locator(".col-link").innerText();
+  if (offlineLink !== "offline") throw new Error(`the offline robot's link reads ${offlineLink}`);
   const fleetRows = await page.locator("#fleet-rows tr").count();
-  report("fleet", { rows: fleetRows });
+  report("fleet", { rows: fleetRows, offline_background: offlineBackground, last_seen: await offline.locator(".col-seen").innerText() });
 
   await openRobot(page);
   const first = await canvasDigest(page, "#video");
