@@ -13,6 +13,7 @@ use seatrack::demo::{Demo, DemoOptions};
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{self, Command, CommandAction, RobotStatus, TrackUpdate};
+use seatrack_edge::robot::mcu::Faults;
 use seatrack_shore::store::Store;
 use seatrack_tests::within;
 use serde_json::Value;
@@ -153,6 +154,22 @@ async fn the_dashboard_locks_stops_and_replays_real_robots_in_chromium() {
                     eprintln!("edge locked region #{:?}", update.locked_track_id);
                     true
                 }
+                "fault_jets" => {
+                    robot.sim.set_faults(Faults(Faults::JET_1)).await;
+                    let mut sim = robot.sim.watch();
+                    within("the MCU simulator to report the jet fault", sim.wait_for(|sim| sim.telemetry.faults.0 & Faults::JET_1 != 0))
+                        .await
+                        .expect("the MCU simulator runs");
+                    true
+                }
+                "rejection_shown" => {
+                    robot.sim.set_faults(Faults(0)).await;
+                    let mut sim = robot.sim.watch();
+                    within("the MCU simulator to clear the fault", sim.wait_for(|sim| sim.telemetry.faults.0 == 0))
+                        .await
+                        .expect("the MCU simulator runs");
+                    true
+                }
                 "stopped" => {
                     until_status("a status with the operator stop and the controller disengaged", &status, |s| {
                         s.operator_stop && !s.controller.engaged
@@ -218,6 +235,8 @@ async fn the_dashboard_locks_stops_and_replays_real_robots_in_chromium() {
         "screenshot",
         "region_locked",
         "highlight_moved",
+        "fault_jets",
+        "rejection_shown",
         "stopped",
         "stop_shown",
         "viewer_start",

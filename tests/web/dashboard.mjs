@@ -226,6 +226,19 @@ async function operator(browser) {
   const regionId = (await inspect(page)).lockedTrackId;
   report("highlight_moved", { from: clicked, to: regionId });
 
+  // A command the robot refuses shows the reason: with a jet fault (the test sets it
+  // on the MCU simulator), the MCU refuses Water and the edge rejects the command.
+  await confirmed("fault_jets");
+  const modes = await commandCount(page, "set_mode");
+  await page.locator('[data-mode="water"]').click();
+  const water = await commandOutcome(page, "set_mode", modes);
+  if (water.state !== "rejected" || !water.text.includes("unavailable")) throw new Error(`water with a jet fault was not rejected as unavailable: ${water.text}`);
+  await confirmed("rejection_shown", { text: water.text }); // the test clears the fault
+  const autos = await commandCount(page, "set_mode");
+  await page.locator('[data-mode="auto"]').click();
+  const auto = await commandOutcome(page, "set_mode", autos);
+  if (auto.state !== "accepted") throw new Error(`mode auto not accepted: ${auto.text}`);
+
   // STOP from the keyboard (Space): it reaches the MCU simulator.
   const stops = await commandCount(page, "stop");
   await page.keyboard.press("Space");
