@@ -170,6 +170,13 @@ async fn the_dashboard_locks_stops_and_replays_real_robots_in_chromium() {
                         .expect("the MCU simulator runs");
                     true
                 }
+                "stream_low" => {
+                    until_status("a status with the Low stream preset (5 fps, quality 40)", &status, |s| {
+                        s.stream.max_fps == 5.0 && s.stream.jpeg_quality == 40
+                    })
+                    .await;
+                    true
+                }
                 "stopped" => {
                     until_status("a status with the operator stop and the controller disengaged", &status, |s| {
                         s.operator_stop && !s.controller.engaged
@@ -237,12 +244,14 @@ async fn the_dashboard_locks_stops_and_replays_real_robots_in_chromium() {
         "highlight_moved",
         "fault_jets",
         "rejection_shown",
+        "stream_low",
         "stopped",
         "stop_shown",
         "viewer_start",
         "viewer_done",
         "resumed",
         "audit_shown",
+        "scrubbed",
         "replayed",
         "only_shore_requests",
         "done",

@@ -239,6 +239,14 @@ async function operator(browser) {
   const auto = await commandOutcome(page, "set_mode", autos);
   if (auto.state !== "accepted") throw new Error(`mode auto not accepted: ${auto.text}`);
 
+  // Stream quality: the Low preset reaches the edge, and the dashboard shows it in force.
+  const streams = await commandCount(page, "set_stream");
+  await page.locator('[data-stream="low"]').click();
+  const low = await commandOutcome(page, "set_stream", streams);
+  if (low.state !== "accepted") throw new Error(`stream low not accepted: ${low.text}`);
+  await confirmed("stream_low");
+  await page.locator('[data-stream="low"].active').waitFor({ timeout: STEP_MS });
+
   // STOP from the keyboard (Space): it reaches the MCU simulator.
   const stops = await commandCount(page, "stop");
   await page.keyboard.press("Space");
@@ -270,6 +278,9 @@ async function resumeAndReplay({ context, page }) {
   // The audit log panel shows the commands.
   await page.locator("#log-panel [data-tab=audit]").click();
   await page.locator('#audit li[data-action="stop"][data-outcome="accepted"]').first().waitFor({ timeout: STEP_MS });
+  await page.locator("#log-panel [data-tab=events]").click();
+  await page.locator('#events li[data-kind="robot_online"]').first().waitFor({ timeout: STEP_MS });
+  await page.locator('#events li[data-kind="command"]').first().waitFor({ timeout: STEP_MS });
   report("audit_shown");
 
   // Replay a recorded range: tracks and recorded frames play back.
@@ -291,6 +302,21 @@ async function resumeAndReplay({ context, page }) {
     startUs,
     { timeout: STEP_MS },
   );
+  // The scrubber seeks: halfway along the timeline is halfway through the range.
+  await page.locator("#replay-play").click(); // pause
+  await page.locator("#replay-scrub").evaluate((input) => {
+    input.value = "500";
+    input.dispatchEvent(new Event("input", { bubbles: true }));
+  });
+  const seek = await page.evaluate(() => {
+    const view = document.querySelector("#view-replay");
+    const canvas = document.querySelector("#replay-canvas").dataset;
+    return { playing: view.dataset.replayPlaying, positionUs: Number(canvas.positionUs), fromUs: Number(canvas.fromUs), toUs: Number(canvas.toUs) };
+  });
+  if (seek.playing !== "false") throw new Error("Play did not pause the replay");
+  const middle = (seek.fromUs + seek.toUs) / 2;
+  if (Math.abs(seek.positionUs - middle) > (seek.toUs - seek.fromUs) / 500) throw new Error(`the scrubber at half did not seek to the middle: ${JSON.stringify(seek)}`);
+  report("scrubbed", seek);
   const replayed = await canvasDigest(page, "#replay-canvas");
   if (replayed.distinct < 4) throw new Error(`the replay canvas looks blank: ${JSON.stringify(replayed)}`);
   const drawn = Number(await page.locator("#replay-canvas").getAttribute("data-frames-drawn"));

@@ -284,6 +284,8 @@ export class ReplayView {
       $("#replay-time", this.root).textContent = `${clockTime(this.positionUs)} · ${((this.positionUs - this.fromUs) / 1e6).toFixed(1)} / ${(span / 1e6).toFixed(1)} s`;
     }
     this.canvas.dataset.positionUs = Math.round(this.positionUs);
+    this.canvas.dataset.fromUs = this.fromUs;
+    this.canvas.dataset.toUs = this.toUs;
     this.canvas.dataset.framesDrawn = this.framesDrawn.size;
   }
 }
