@@ -88,6 +88,8 @@ async function start() {
     badge.className = `badge ${fleet.connected ? "online" : "offline"}`;
   });
   fleet.addEventListener("unauthorized", () => location.reload());
+  // A socket that keeps dropping may mean the session expired (12 h): back to sign-in.
+  fleet.addEventListener("socket-failed", () => api.me().catch((error) => error.status === 401 && location.reload()));
   fleet.start();
   app = { fleet, robotView, replayView, fleetView, session };
   window.seatrack = { inspectRobotView: () => robotView.inspect() };
