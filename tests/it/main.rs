@@ -21,4 +21,5 @@ mod system_netns;
 mod system_support;
 mod tidy;
 mod tracking;
+mod web_dashboard;
 mod wire_over_zenoh;
