@@ -226,10 +226,11 @@ async fn a_wifi_cut_is_survived_and_backfilled() {
     assert!(stored.len() > before.len());
 
     // The edge tracked on through the cut: updates captured while the link was down
-    // are in the log, brought by backfill.
+    // are in the log, brought by backfill. A second is left off either end: an update
+    // captured just before the return may be published (live) just after it.
     let range = seatrack_shore::store::TimeRange {
         from_us: Some(cut_at_us + 1_000_000),
-        to_us: Some(up_at_us),
+        to_us: Some(up_at_us - 1_000_000),
     };
     let during = within(
         "tracks captured during the cut",
@@ -237,8 +238,8 @@ async fn a_wifi_cut_is_survived_and_backfilled() {
     )
     .await
     .unwrap();
-    // About 4 s at 30 fps were captured while the link was down; even a starved
-    // edge makes more than a handful, each a later frame than the one before.
+    // About 3 s at 30 fps fall in that window; even a starved edge makes more than a
+    // handful, each a later frame than the one before.
     assert!(
         during.len() >= 10,
         "only {} tracks captured during the cut reached the fleet log",
@@ -252,7 +253,12 @@ async fn a_wifi_cut_is_survived_and_backfilled() {
     );
     assert!(
         during.iter().all(|row| row.source == "backfill"),
-        "updates captured during the cut can only come from the journal"
+        "updates captured during the cut can only come from the journal: {:?}",
+        during
+            .iter()
+            .filter(|row| row.source != "backfill")
+            .map(|row| (row.seq, row.update.captured_at_us - cut_at_us))
+            .collect::<Vec<_>>()
     );
 
     // The end: the edge stops, its journal is read to the last entry.
