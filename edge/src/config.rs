@@ -24,6 +24,14 @@ fn default_model() -> PathBuf {
     PathBuf::from(DEFAULT_MODEL)
 }
 
+/// The shipped model for embedders that run without a config file (the demo): the
+/// repository's `models/` when the binary runs from its checkout, else
+/// [`DEFAULT_MODEL`] under the working directory.
+pub fn default_model_path() -> PathBuf {
+    let repo_model = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../")).join(DEFAULT_MODEL);
+    if repo_model.is_file() { repo_model } else { default_model() }
+}
+
 fn default_detect_every() -> u32 {
     DEFAULT_DETECT_EVERY
 }

@@ -114,8 +114,26 @@ struct Captured {
     capture_us: u32,
 }
 
+/// What a running service lets its embedder (the demo, tests) watch.
+#[derive(Clone)]
+pub struct Observed {
+    /// The in-process MCU simulator, when `mcu = "sim"`.
+    pub sim: Option<sim::SimProbe>,
+}
+
 /// Runs the edge service on `session` until `shutdown` is cancelled.
 pub async fn run(config: EdgeConfig, session: zenoh::Session, shutdown: CancellationToken) -> Result<(), PipelineError> {
+    run_observed(config, session, shutdown, |_| ()).await
+}
+
+/// [`run`], handing `observe` what can be watched once the service is up (its threads
+/// started, its Zenoh declarations made).
+pub async fn run_observed(
+    config: EdgeConfig,
+    session: zenoh::Session,
+    shutdown: CancellationToken,
+    observe: impl FnOnce(Observed),
+) -> Result<(), PipelineError> {
     let robot_id = config.robot_id.clone();
     let mcu_spec = McuSpec::parse(&config.mcu)?;
     let source_spec = SourceSpec::parse(&config.source);
@@ -162,7 +180,7 @@ pub async fn run(config: EdgeConfig, session: zenoh::Session, shutdown: Cancella
     let (requests_tx, requests_rx) = std_mpsc::channel::<VisionRequest>();
     let (tracks_tx, mut tracks_rx) = mpsc::channel::<TrackUpdate>(TRACK_QUEUE);
     let (mode_tx, mut mode_rx) = watch::channel(Mode::Idle);
-    let pose = sim_handle.as_ref().map(sim::SimHandle::watch);
+    let pose = sim_handle.as_ref().map(|handle| handle.watch());
     let capture = {
         let (shared, stop) = (shared.clone(), threads_stop.clone());
         spawn_thread("capture", move || capture_loop(source_spec, pose, frames_tx, &shared, &stop))?
@@ -182,6 +200,7 @@ pub async fn run(config: EdgeConfig, session: zenoh::Session, shutdown: Cancella
         spawn_thread("vision", move || vision_loop(ctx, frames_rx, requests_rx, &stop))?
     };
     tracing::info!(robot_id = %robot_id, source = %config.source, mcu = %config.mcu, "edge pipeline running");
+    observe(Observed { sim: sim_handle.as_ref().map(sim::SimHandle::probe) });
 
     let mut status_tick = tokio::time::interval(STATUS_POLL);
     status_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);

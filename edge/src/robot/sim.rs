@@ -379,14 +379,15 @@ enum SimControl {
     SetPose(Pose),
 }
 
-/// A running simulator.
-pub struct SimHandle {
+/// A view of a running simulator and its controls; cheap to clone, so a test or the
+/// demo can watch (and fault) the simulated robot inside a running edge service.
+#[derive(Clone)]
+pub struct SimProbe {
     snapshot: watch::Receiver<SimSnapshot>,
     control: mpsc::Sender<SimControl>,
-    task: JoinHandle<()>,
 }
 
-impl SimHandle {
+impl SimProbe {
     /// The latest state, updated every physics step.
     pub fn snapshot(&self) -> SimSnapshot {
         self.snapshot.borrow().clone()
@@ -410,6 +411,26 @@ impl SimHandle {
     pub async fn set_pose(&self, pose: Pose) {
         let _ = self.control.send(SimControl::SetPose(pose)).await;
     }
+}
+
+/// A running simulator: its probe (through `Deref`) and its task.
+pub struct SimHandle {
+    probe: SimProbe,
+    task: JoinHandle<()>,
+}
+
+impl std::ops::Deref for SimHandle {
+    type Target = SimProbe;
+    fn deref(&self) -> &SimProbe {
+        &self.probe
+    }
+}
+
+impl SimHandle {
+    /// A clone of the probe, to hand out.
+    pub fn probe(&self) -> SimProbe {
+        self.probe.clone()
+    }
 
     /// Waits for the task to end (after its cancellation token fired).
     pub async fn join(self) {
@@ -427,7 +448,7 @@ pub fn spawn(transport: Option<Box<dyn Transport>>, config: SimConfig, cancel: C
     let (snapshot_tx, snapshot_rx) = watch::channel(initial);
     let (control_tx, control_rx) = mpsc::channel(8);
     let task = tokio::spawn(run(core, transport, started, snapshot_tx, control_rx, cancel));
-    SimHandle { snapshot: snapshot_rx, control: control_tx, task }
+    SimHandle { probe: SimProbe { snapshot: snapshot_rx, control: control_tx }, task }
 }
 
 fn snapshot_of(core: &SimMcu, started: Instant, connected: bool) -> SimSnapshot {
