@@ -31,32 +31,7 @@ enum Command {
     /// Run the shore station: fleet ingest, fleet log, REST + websocket API, dashboard
     Shore(seatrack_shore::cli::ShoreArgs),
     /// Run the robot's edge service: camera, detector, tracker, controller, MCU, Zenoh
-    Edge(EdgeArgs),
-}
-
-/// `seatrack edge --config FILE` or `seatrack edge --source sim --mcu sim --robot-id ID`.
-#[derive(Debug, clap::Args)]
-struct EdgeArgs {
-    /// The edge's TOML config (docs/edge.example.toml); flags below override it
-    #[arg(long, value_name = "FILE")]
-    config: Option<std::path::PathBuf>,
-    /// The robot's id on the wire
-    #[arg(long, value_name = "ID")]
-    robot_id: Option<String>,
-    /// Frame source: sim, a camera index, /dev/videoN, a file, a URL, gst:...
-    #[arg(long, value_name = "SOURCE")]
-    source: Option<String>,
-    /// MCU transport: sim, serial:<device>[@baud], i2c:<bus>@<address>
-    #[arg(long, value_name = "SPEC")]
-    mcu: Option<String>,
-    /// Where the journal lives
-    #[arg(long, value_name = "DIR")]
-    journal_dir: Option<std::path::PathBuf>,
-    /// The detector's ONNX model
-    #[arg(long, value_name = "FILE")]
-    model: Option<std::path::PathBuf>,
-    #[command(flatten)]
-    zenoh: seatrack_common::session::ZenohArgs,
+    Edge(seatrack_edge::cli::EdgeArgs),
 }
 
 /// `seatrack eval [--suite synthetic] [--otb DIR...] [--trackers ...] --out OUTDIR`, or an
@@ -116,32 +91,12 @@ fn main() -> anyhow::Result<()> {
     })
 }
 
-async fn edge(args: EdgeArgs) -> anyhow::Result<()> {
-    use seatrack_edge::config::EdgeConfig;
-    let mut config = match &args.config {
-        Some(path) => EdgeConfig::load(path)?,
-        None => {
-            let (Some(robot_id), Some(source), Some(mcu)) = (&args.robot_id, &args.source, &args.mcu) else {
-                anyhow::bail!("seatrack edge needs --config FILE, or --robot-id, --source and --mcu");
-            };
-            let text = format!("robot_id = {robot_id:?}\nsource = {source:?}\nmcu = {mcu:?}\n");
-            EdgeConfig::parse(&text, std::path::Path::new("<command line>"))?
-        }
-    };
-    if let Some(robot_id) = &args.robot_id {
-        config.robot_id = seatrack_common::keys::RobotId::new(robot_id)?;
-    }
-    if let Some(source) = &args.source {
-        config.source.clone_from(source);
-    }
-    if let Some(mcu) = &args.mcu {
-        config.mcu.clone_from(mcu);
-    }
-    if let Some(dir) = &args.journal_dir {
-        config.journal.dir.clone_from(dir);
-    }
-    if let Some(model) = &args.model {
-        config.model.clone_from(model);
+async fn edge(args: seatrack_edge::cli::EdgeArgs) -> anyhow::Result<()> {
+    let config = args.to_config()?;
+    if let Some(seconds) = args.bench {
+        let report = seatrack_edge::bench::run(config, std::time::Duration::from_secs_f32(seconds.max(1.0))).await?;
+        println!("{report}");
+        return Ok(());
     }
     let settings = config.zenoh.clone().overridden_by(&args.zenoh);
     let session = zenoh::open(settings.to_config()?).await.map_err(|e| anyhow::anyhow!("cannot open the zenoh session: {e}"))?;

@@ -10,6 +10,7 @@ use seatrack_common::wire::StreamSettings;
 use serde::Deserialize;
 
 use crate::link::journal::JournalCaps;
+use crate::robot::control::ControlConfig;
 
 pub const DEFAULT_JOURNAL_DIR: &str = "/var/lib/seatrack/journal";
 pub const DEFAULT_JOURNAL_SYNC_MS: u64 = 1000;
@@ -70,7 +71,77 @@ pub struct EdgeConfig {
     #[serde(default)]
     pub commands: CommandsSection,
     #[serde(default)]
+    pub controller: ControllerSection,
+    #[serde(default)]
+    pub safety: SafetySection,
+    #[serde(default)]
     pub zenoh: ZenohSettings,
+    /// How a synthetic source is paced. Not in the file: only the benchmark
+    /// (`seatrack edge --bench`) runs the synthetic sea unpaced.
+    #[serde(skip)]
+    pub synthetic_pacing: SyntheticPacing,
+}
+
+/// How fast a synthetic source delivers frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum SyntheticPacing {
+    /// At the scenario camera's frame rate, like a real camera.
+    #[default]
+    CameraRate,
+    /// As fast as the pipeline takes frames: the source renders the next frame as
+    /// soon as the queue to the vision thread has room.
+    Unpaced,
+}
+
+/// `[controller]`: the gains of the follow controller (`robot::control`); the rest of
+/// its tuning keeps the defaults of [`ControlConfig`].
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControllerSection {
+    /// Yaw per unit of horizontal offset (normalised image units -> normalised yaw).
+    pub kp: f32,
+    pub ki: f32,
+    pub kd: f32,
+    /// Distance to hold from the target, metres.
+    pub standoff_m: f32,
+    /// Forward command per metre of range error.
+    pub range_kp: f32,
+}
+
+impl Default for ControllerSection {
+    fn default() -> Self {
+        let c = ControlConfig::default();
+        ControllerSection { kp: c.kp, ki: c.ki, kd: c.kd, standoff_m: c.standoff_m, range_kp: c.range_kp }
+    }
+}
+
+impl ControllerSection {
+    pub fn control_config(&self) -> ControlConfig {
+        ControlConfig {
+            kp: self.kp,
+            ki: self.ki,
+            kd: self.kd,
+            standoff_m: self.standoff_m,
+            range_kp: self.range_kp,
+            ..ControlConfig::default()
+        }
+    }
+}
+
+/// `[safety]`: what the robot does on its own when the operators go quiet.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SafetySection {
+    /// Stop the robot after this many seconds without operator contact (any command
+    /// for this robot that is not stale); it follows again at the next contact.
+    /// Absent (the default): the robot keeps following whatever the shore does.
+    pub stop_after_no_contact_s: Option<f32>,
+}
+
+impl SafetySection {
+    pub fn stop_after_no_contact(&self) -> Option<Duration> {
+        self.stop_after_no_contact_s.map(Duration::from_secs_f32)
+    }
 }
 
 /// `[journal]`: where the journal lives and how much of it to keep.
@@ -154,7 +225,14 @@ impl EdgeConfig {
     pub fn parse(text: &str, path: &Path) -> Result<EdgeConfig, ConfigError> {
         let config: EdgeConfig =
             toml::from_str(text).map_err(|source| ConfigError::Parse { path: path.to_owned(), source: Box::new(source) })?;
-        let invalid = |message: String| Err(ConfigError::Invalid { path: path.to_owned(), message });
+        config.validate().map_err(|message| ConfigError::Invalid { path: path.to_owned(), message })?;
+        Ok(config)
+    }
+
+    /// Checks the ranges the types cannot express (also after command-line overrides).
+    pub fn validate(&self) -> Result<(), String> {
+        let config = self;
+        let invalid = |message: String| Err(message);
         let stream = config.stream;
         if !(stream.max_fps.is_finite() && (0.0..=60.0).contains(&stream.max_fps)) {
             return invalid(format!("stream.max_fps = {} must be within 0..60", stream.max_fps));
@@ -171,7 +249,22 @@ impl EdgeConfig {
         if config.journal.segment_mib == 0 || config.journal.max_mib < config.journal.segment_mib {
             return invalid("journal.max_mib must be at least journal.segment_mib, which must be at least 1".into());
         }
-        Ok(config)
+        if config.journal.max_age_hours == 0 {
+            return invalid("journal.max_age_hours must be at least 1".into());
+        }
+        let c = config.controller;
+        if ![c.kp, c.ki, c.kd, c.range_kp].iter().all(|g| g.is_finite() && *g >= 0.0) {
+            return invalid("controller gains (kp, ki, kd, range_kp) must be finite and not negative".into());
+        }
+        if !(c.standoff_m.is_finite() && c.standoff_m > 0.0) {
+            return invalid(format!("controller.standoff_m = {} must be above 0", c.standoff_m));
+        }
+        if let Some(s) = config.safety.stop_after_no_contact_s
+            && !(s.is_finite() && s > 0.0 && s <= 86_400.0)
+        {
+            return invalid(format!("safety.stop_after_no_contact_s = {s} must be within (0, 86400]"));
+        }
+        Ok(())
     }
 }
 
@@ -189,6 +282,8 @@ mod tests {
         assert_eq!(config.journal.caps().segment_bytes, 4 << 20);
         assert_eq!(config.stream.settings().jpeg_quality, 70);
         assert_eq!(config.zenoh.connect, ["tcp/192.0.2.10:7447?prio=1-5", "tcp/192.0.2.10:7447?prio=6-7"]);
+        assert_eq!(config.controller, ControllerSection::default(), "the example shows the default gains");
+        assert_eq!(config.safety.stop_after_no_contact(), Some(Duration::from_secs(120)));
     }
 
     #[test]
@@ -197,6 +292,8 @@ mod tests {
         assert_eq!(config.journal, JournalSection::default());
         assert_eq!(config.stream, StreamSection::default());
         assert_eq!(config.commands.max_age_ms, DEFAULT_COMMAND_MAX_AGE_MS);
+        assert_eq!(config.controller.control_config(), ControlConfig::default());
+        assert_eq!(config.safety.stop_after_no_contact(), None, "the no-contact stop is off by default");
     }
 
     #[test]
