@@ -373,6 +373,19 @@ pub struct RobotStatus {
     pub stream: StreamSettings,
     /// An operator `stop` is in force until `resume`.
     pub operator_stop: bool,
+    /// A stop the edge made on its own, in force until the next operator contact;
+    /// `None` when there is none. Absent in older messages (read as `None`).
+    #[serde(default)]
+    pub safety_stop: Option<SafetyStop>,
+}
+
+/// Why the edge stopped the robot on its own.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SafetyStop {
+    /// No operator contact (a command for this robot) for longer than the edge's
+    /// `safety.stop_after_no_contact_s`.
+    NoOperatorContact,
 }
 
 impl WireMessage for RobotStatus {
