@@ -10,6 +10,8 @@
 //! World frame: x east, y north, metres; `heading_rad` clockwise from north (the sign
 //! of a positive yaw rate). Water lies north of the shoreline (`y >= shoreline_y_m`).
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use tokio::sync::{mpsc, watch};
@@ -18,7 +20,7 @@ use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 
 use super::mcu::{self, Decoded, Decoder, Drive, Faults, Frame, Message, MessageType, Mode, NackReason, Telemetry};
-use super::transport::Transport;
+use super::transport::{BoxFuture, Connector, Transport, TransportError, channel_pair};
 
 /// Default watchdog: actuators stop after this long without a valid frame.
 pub const DEFAULT_WATCHDOG: Duration = Duration::from_millis(500);
@@ -375,6 +377,8 @@ pub struct SimSnapshot {
 
 enum SimControl {
     Attach(Box<dyn Transport>),
+    /// Drops the attached transport (the cable was pulled).
+    Detach,
     SetFaults(Faults),
     SetPose(Pose),
 }
@@ -385,6 +389,8 @@ enum SimControl {
 pub struct SimProbe {
     snapshot: watch::Receiver<SimSnapshot>,
     control: mpsc::Sender<SimControl>,
+    /// The simulated cable to the Pi: while unplugged, nothing can attach.
+    plugged: Arc<AtomicBool>,
 }
 
 impl SimProbe {
@@ -410,6 +416,52 @@ impl SimProbe {
 
     pub async fn set_pose(&self, pose: Pose) {
         let _ = self.control.send(SimControl::SetPose(pose)).await;
+    }
+
+    /// Pulls the cable (`false`: the attached transport is dropped, so the Pi sees the
+    /// device gone, and no transport attaches until it is plugged back) or plugs it in.
+    pub async fn set_plugged(&self, plugged: bool) {
+        self.plugged.store(plugged, Ordering::SeqCst);
+        if !plugged {
+            let _ = self.control.send(SimControl::Detach).await;
+        }
+    }
+
+    pub fn plugged(&self) -> bool {
+        self.plugged.load(Ordering::SeqCst)
+    }
+}
+
+/// The in-process simulator as a device the Pi can open again and again: each
+/// `connect` plugs a fresh channel pair into the simulator, and fails while the cable
+/// is pulled ([`SimProbe::set_plugged`]), as opening an unplugged serial port does.
+pub struct SimConnector {
+    probe: SimProbe,
+}
+
+impl SimConnector {
+    pub fn new(probe: SimProbe) -> SimConnector {
+        SimConnector { probe }
+    }
+}
+
+impl Connector for SimConnector {
+    fn connect(&self) -> BoxFuture<'_, Result<Box<dyn Transport>, TransportError>> {
+        Box::pin(async move {
+            if !self.probe.plugged() {
+                return Err(TransportError::Open {
+                    device: self.device(),
+                    source: std::io::Error::new(std::io::ErrorKind::NotFound, "the simulated mcu is unplugged"),
+                });
+            }
+            let (pi_end, mcu_end) = channel_pair("sim");
+            self.probe.attach(Box::new(mcu_end)).await;
+            Ok(Box::new(pi_end) as Box<dyn Transport>)
+        })
+    }
+
+    fn device(&self) -> String {
+        "channel:sim".to_owned()
     }
 }
 
@@ -447,8 +499,9 @@ pub fn spawn(transport: Option<Box<dyn Transport>>, config: SimConfig, cancel: C
     let initial = snapshot_of(&core, started, transport.is_some());
     let (snapshot_tx, snapshot_rx) = watch::channel(initial);
     let (control_tx, control_rx) = mpsc::channel(8);
-    let task = tokio::spawn(run(core, transport, started, snapshot_tx, control_rx, cancel));
-    SimHandle { probe: SimProbe { snapshot: snapshot_rx, control: control_tx }, task }
+    let plugged = Arc::new(AtomicBool::new(true));
+    let task = tokio::spawn(run(core, transport, started, snapshot_tx, control_rx, plugged.clone(), cancel));
+    SimHandle { probe: SimProbe { snapshot: snapshot_rx, control: control_tx, plugged }, task }
 }
 
 fn snapshot_of(core: &SimMcu, started: Instant, connected: bool) -> SimSnapshot {
@@ -476,6 +529,7 @@ async fn run(
     started: Instant,
     snapshot_tx: watch::Sender<SimSnapshot>,
     mut control: mpsc::Receiver<SimControl>,
+    plugged: Arc<AtomicBool>,
     cancel: CancellationToken,
 ) {
     let mut physics = tokio::time::interval(PHYSICS_STEP * 2);
@@ -506,8 +560,15 @@ async fn run(
             }
             command = control.recv(), if control_open => match command {
                 Some(SimControl::Attach(t)) => {
-                    tracing::info!(device = t.device(), "mcu-sim transport attached");
-                    transport = Some(t);
+                    if plugged.load(Ordering::SeqCst) {
+                        tracing::info!(device = t.device(), "mcu-sim transport attached");
+                        transport = Some(t);
+                    }
+                }
+                Some(SimControl::Detach) => {
+                    if transport.take().is_some() {
+                        tracing::info!("mcu-sim cable pulled");
+                    }
                 }
                 Some(SimControl::SetFaults(faults)) => core.set_faults(faults),
                 Some(SimControl::SetPose(pose)) => core.set_pose(pose),
