@@ -5,7 +5,11 @@
 //! Each candidate carries a constant-velocity Kalman filter over its box (centre and
 //! size, with their rates). Every detector run, predicted boxes and new detections are
 //! paired by an optimal assignment (Hungarian method) on `1 - IoU`, gated by a minimum
-//! IoU. Lifecycle, named as on the wire ([`TrackState`]):
+//! IoU. A target that moves more than its own size between detector runs (the
+//! detector runs on every 5th frame, so 15-20 px per frame is 75-100 px) overlaps no
+//! prediction, so a second gate pairs same-class boxes by centre distance, within a
+//! few box sizes plus the candidate's own predicted motion; such pairs cost more than
+//! any overlapping pair, so overlap still wins. Lifecycle, named as on the wire ([`TrackState`]):
 //! `tentative` (fewer than `confirm_hits` matches; dropped at its first miss) ->
 //! `confirmed` (matched this update) <-> `coasting` (missed, box predicted) ->
 //! `lost` (missed more than `max_coast_updates` times running; reported once, then
@@ -20,8 +24,13 @@ use super::detect::{Detection, iou};
 pub const DEFAULT_CONFIRM_HITS: u32 = 3;
 /// Default number of consecutive missed updates a confirmed candidate coasts through.
 pub const DEFAULT_MAX_COAST_UPDATES: u32 = 10;
-/// Default minimum IoU between a prediction and a detection to pair them.
+/// Default minimum IoU between a prediction and a detection to pair them by overlap.
 pub const DEFAULT_MIN_IOU: f32 = 0.1;
+/// Default reach of the distance gate, in sizes of the predicted box (its larger side).
+pub const DEFAULT_JUMP_SIZES: f32 = 2.5;
+/// Default reach of the distance gate, in lengths of the candidate's predicted motion
+/// since the last update (a reversal lands up to twice its motion from the prediction).
+pub const DEFAULT_JUMP_MOTIONS: f32 = 2.0;
 
 /// Tuning of the candidate tracker. Noise figures are standard deviations in image
 /// pixels (per second squared for the accelerations).
@@ -30,6 +39,10 @@ pub struct CandidateConfig {
     pub confirm_hits: u32,
     pub max_coast_updates: u32,
     pub min_iou: f32,
+    /// Distance gate for same-class pairs that do not overlap enough: centres within
+    /// `jump_sizes` box sizes plus `jump_motions` times the predicted motion.
+    pub jump_sizes: f32,
+    pub jump_motions: f32,
     /// Extra assignment cost for pairing a detection with a candidate of another
     /// class (the classifier may flicker; a same-class pair wins a close call).
     pub class_switch_cost: f32,
@@ -53,6 +66,8 @@ impl Default for CandidateConfig {
             confirm_hits: DEFAULT_CONFIRM_HITS,
             max_coast_updates: DEFAULT_MAX_COAST_UPDATES,
             min_iou: DEFAULT_MIN_IOU,
+            jump_sizes: DEFAULT_JUMP_SIZES,
+            jump_motions: DEFAULT_JUMP_MOTIONS,
             class_switch_cost: 0.3,
             centre_accel_px_s2: 200.0,
             size_accel_px_s2: 50.0,
@@ -225,15 +240,26 @@ impl CandidateTracker {
             .iter()
             .zip(&self.slots)
             .map(|(p, slot)| {
+                let v = slot.filter.velocity();
+                let motion = v.x_px_s.hypot(v.y_px_s) * dt_s;
+                let reach = self.config.jump_sizes * p.width.max(p.height) + self.config.jump_motions * motion;
                 detections
                     .iter()
                     .map(|d| {
                         let overlap = iou(p, &d.bbox_in_image);
-                        if overlap < self.config.min_iou {
-                            big
-                        } else {
-                            let switch = if d.class_id == slot.candidate.class_id { 0.0 } else { self.config.class_switch_cost };
+                        let same_class = d.class_id == slot.candidate.class_id;
+                        if overlap >= self.config.min_iou {
+                            let switch = if same_class { 0.0 } else { self.config.class_switch_cost };
                             f64::from(1.0 - overlap + switch)
+                        } else {
+                            let ((px, py), (dx, dy)) = (p.center(), d.bbox_in_image.center());
+                            let distance = (dx - px).hypot(dy - py);
+                            // Above every overlapping pair's cost (at most 1 + switch).
+                            if same_class && distance <= reach {
+                                f64::from(1.0 + self.config.class_switch_cost + distance / reach.max(1.0))
+                            } else {
+                                big
+                            }
                         }
                     })
                     .collect()
@@ -601,6 +627,33 @@ mod tests {
         let final_b = tracker.get(ids_b[0]).expect("B alive");
         assert_eq!(final_b.state, TrackState::Confirmed);
         assert!((final_b.velocity.x_px_s + 60.0).abs() < 5.0, "{:?}", final_b.velocity);
+    }
+
+    #[test]
+    fn a_target_faster_than_its_size_keeps_its_id() {
+        // A 40 px ring thrown about at 80 px per detector run (16 px/frame, detector on
+        // every 5th frame at 30 fps), reversing every 4 runs: no prediction overlaps
+        // the next detection, and a buoy sits still nearby.
+        let mut tracker = CandidateTracker::new(CandidateConfig::default());
+        let mut ring_ids = Vec::new();
+        let mut x = 100.0f32;
+        let mut step = 80.0f32;
+        for k in 0..40 {
+            if k % 4 == 0 && k > 0 {
+                step = -step;
+            }
+            x += step;
+            let ring = det(1, 0.8, x + 200.0, 220.0, 40.0, 40.0);
+            let buoy = det(2, 0.9, 560.0, 300.0, 30.0, 30.0);
+            let candidates = tracker.update(&[ring.clone(), buoy], 1.0 / 6.0);
+            let ring_now = candidates.iter().filter(|c| c.class_id == 1 && c.state != TrackState::Lost).collect::<Vec<_>>();
+            assert_eq!(ring_now.len(), 1, "update {k}: one ring candidate, not a new one per jump: {candidates:?}");
+            ring_ids.push(ring_now[0].track_id);
+        }
+        assert!(ring_ids.iter().all(|&id| id == ring_ids[0]), "the ring keeps its id: {ring_ids:?}");
+        assert_eq!(tracker.get(ring_ids[0]).unwrap().state, TrackState::Confirmed);
+        let buoys = tracker.candidates().iter().filter(|c| c.class_id == 2).count();
+        assert_eq!(buoys, 1, "the buoy is never taken for the ring");
     }
 
     #[test]
