@@ -31,6 +31,15 @@ pub enum LinkError {
     Journal(#[from] JournalError),
 }
 
+/// Zenoh priorities of what the edge publishes. Tracks, status and acks (1-3) and
+/// frames (6) fall into different ranges of the two-link split `?prio=1-5` /
+/// `?prio=6-7` (`docs/edge.example.toml`), so a backlog of frames on one TCP link never
+/// queues in front of a track (a single link is FIFO whatever the priority).
+pub const ACK_PRIORITY: Priority = Priority::RealTime;
+pub const TRACKS_PRIORITY: Priority = Priority::InteractiveHigh;
+pub const STATUS_PRIORITY: Priority = Priority::InteractiveLow;
+pub const FRAME_PRIORITY: Priority = Priority::DataLow;
+
 /// A JPEG frame waiting to be streamed.
 #[derive(Debug, Clone)]
 pub struct OutgoingFrame {
@@ -82,10 +91,10 @@ impl EdgeLink {
     /// and latest-only, published from their own thread because a blocked `put` must
     /// never stall the async runtime or the pipeline.
     pub async fn open(session: &zenoh::Session, robot_id: RobotId, journal: Arc<Mutex<Journal>>) -> Result<EdgeLink, LinkError> {
-        let tracks = publisher(session, &robot_id, Topic::Tracks, Priority::InteractiveHigh, CongestionControl::Block).await?;
-        let status = publisher(session, &robot_id, Topic::Status, Priority::InteractiveLow, CongestionControl::Block).await?;
-        let acks = publisher(session, &robot_id, Topic::Ack, Priority::RealTime, CongestionControl::Block).await?;
-        let frame_publisher = publisher(session, &robot_id, Topic::Frame, Priority::DataLow, CongestionControl::Drop).await?;
+        let tracks = publisher(session, &robot_id, Topic::Tracks, TRACKS_PRIORITY, CongestionControl::Block).await?;
+        let status = publisher(session, &robot_id, Topic::Status, STATUS_PRIORITY, CongestionControl::Block).await?;
+        let acks = publisher(session, &robot_id, Topic::Ack, ACK_PRIORITY, CongestionControl::Block).await?;
+        let frame_publisher = publisher(session, &robot_id, Topic::Frame, FRAME_PRIORITY, CongestionControl::Drop).await?;
         let alive_key = robot_id.key(Topic::Alive).to_string();
         let alive = session
             .liveliness()
@@ -216,5 +225,30 @@ fn stream_frames(publisher: &Publisher<'static>, frames: &LatestSlot<OutgoingFra
                 counters.frames_failed.fetch_add(1, Ordering::Relaxed)
             }
         };
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The `prio=a-b` range of a documented endpoint.
+    fn prio_range(endpoint: &str) -> std::ops::RangeInclusive<u8> {
+        let range = endpoint.split("prio=").nth(1).expect("an endpoint with ?prio=");
+        let (low, high) = range.split_once('-').expect("a range a-b");
+        low.parse().unwrap()..=high.parse().unwrap()
+    }
+
+    #[test]
+    fn frames_and_tracks_map_onto_different_links_of_the_documented_split() {
+        let example = include_str!("../../../docs/edge.example.toml");
+        let config = crate::config::EdgeConfig::parse(example, std::path::Path::new("docs/edge.example.toml")).unwrap();
+        let [first, second] = config.zenoh.connect.as_slice() else { panic!("two endpoints: {:?}", config.zenoh.connect) };
+        let (fast, slow) = (prio_range(first), prio_range(second));
+        assert_eq!(config.zenoh.max_links, Some(2));
+        for priority in [ACK_PRIORITY, TRACKS_PRIORITY, STATUS_PRIORITY] {
+            assert!(fast.contains(&(priority as u8)), "{priority:?} on the first link {fast:?}");
+        }
+        assert!(slow.contains(&(FRAME_PRIORITY as u8)) && !fast.contains(&(FRAME_PRIORITY as u8)), "frames on the second link");
     }
 }
