@@ -24,13 +24,13 @@ use seatrack_common::keys::RobotId;
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{
     AckOutcome, Battery, BoxNorm, BoxPx, Command, CommandAck, CommandAction, ControllerOutput, DriveMode, FrameMeta, ImageSize,
-    LinkState, ModeRequest, RejectReason, RobotStatus, StageRates, StageTimings, StreamChange, StreamSettings, Track, TrackState,
-    TrackUpdate, VelocityPx,
+    LinkState, ModeRequest, RejectReason, RobotStatus, SafetyStop, StageRates, StageTimings, StreamChange, StreamSettings, Track,
+    TrackState, TrackUpdate, VelocityPx,
 };
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio_util::sync::CancellationToken;
 
-use crate::config::EdgeConfig;
+use crate::config::{EdgeConfig, SyntheticPacing};
 use crate::link::commands::{CommandIntake, Intake};
 use crate::link::journal::{Journal, JournalError};
 use crate::link::journal_server;
@@ -38,8 +38,9 @@ use crate::link::publisher::{EdgeLink, LinkError, OutgoingFrame};
 use crate::robot::control::{ControlConfig, ControlInput, Controller, TrackObservation};
 use crate::robot::link::{LinkConfig, McuLink};
 use crate::robot::mcu::Mode;
-use crate::robot::sim::{self, SimConfig, SimSnapshot};
-use crate::robot::transport::{ChannelConnector, Connector, McuSpec, McuSpecError, channel_pair};
+use crate::robot::sim::{self, SimConfig, SimConnector, SimSnapshot};
+use crate::robot::transport::{Connector, McuSpec, McuSpecError};
+use crate::stages::{Stage, StageStats};
 use crate::vision::candidates::{AutoLockPolicy, CandidateConfig, CandidateTracker};
 use crate::vision::detect::{DetectError, Detector, DetectorConfig};
 use crate::vision::frame::Frame;
@@ -80,10 +81,20 @@ pub enum PipelineError {
 /// What the vision thread and the command handler share.
 struct Shared {
     operator_stop: AtomicBool,
+    /// The no-operator-contact stop is in force (see `safety` in the config).
+    contact_stop: AtomicBool,
     stream: Mutex<StreamSettings>,
     mode_override: Mutex<Option<Mode>>,
     vision: Mutex<VisionStatus>,
     frames_dropped: AtomicU64,
+    stages: Arc<StageStats>,
+}
+
+impl Shared {
+    /// A stop is in force: the operator's or the edge's own.
+    fn stopped(&self) -> bool {
+        self.operator_stop.load(Ordering::SeqCst) || self.contact_stop.load(Ordering::SeqCst)
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -119,6 +130,8 @@ struct Captured {
 pub struct Observed {
     /// The in-process MCU simulator, when `mcu = "sim"`.
     pub sim: Option<sim::SimProbe>,
+    /// Per-stage timing totals (`seatrack edge --bench` reads them).
+    pub stages: Arc<StageStats>,
 }
 
 /// Runs the edge service on `session` until `shutdown` is cancelled.
@@ -145,12 +158,9 @@ pub async fn run_observed(
     let (connector, sim_handle): (Arc<dyn Connector>, Option<sim::SimHandle>) = match mcu_spec.connector() {
         Some(connector) => (connector, None),
         None => {
-            let (pi_end, mcu_end) = channel_pair("sim");
-            let handle = sim::spawn(Some(Box::new(mcu_end)), SimConfig::default(), mcu_cancel.clone());
-            let (connector, transports) = ChannelConnector::new("sim");
-            // Capacity 4, empty: cannot fail.
-            let _ = transports.try_send(Box::new(pi_end));
-            (Arc::new(connector), Some(handle))
+            // Plugged in by the link's first connect, again after every loss.
+            let handle = sim::spawn(None, SimConfig::default(), mcu_cancel.clone());
+            (Arc::new(SimConnector::new(handle.probe())), Some(handle))
         }
     };
     let link_cancel = CancellationToken::new();
@@ -163,6 +173,7 @@ pub async fn run_observed(
 
     let shared = Arc::new(Shared {
         operator_stop: AtomicBool::new(false),
+        contact_stop: AtomicBool::new(false),
         stream: Mutex::new(config.stream.settings()),
         mode_override: Mutex::new(None),
         vision: Mutex::new(VisionStatus {
@@ -172,6 +183,7 @@ pub async fn run_observed(
             rates: StageRates { capture_fps: 0.0, detect_fps: 0.0, track_fps: 0.0, stream_fps: 0.0 },
         }),
         frames_dropped: AtomicU64::new(0),
+        stages: Arc::new(StageStats::default()),
     });
 
     // Threads: capture -> vision.
@@ -183,13 +195,15 @@ pub async fn run_observed(
     let pose = sim_handle.as_ref().map(|handle| handle.watch());
     let capture = {
         let (shared, stop) = (shared.clone(), threads_stop.clone());
-        spawn_thread("capture", move || capture_loop(source_spec, pose, frames_tx, &shared, &stop))?
+        let pacing = config.synthetic_pacing;
+        spawn_thread("capture", move || capture_loop(source_spec, pacing, pose, frames_tx, &shared, &stop))?
     };
     let vision = {
         let ctx = VisionContext {
             robot_id: robot_id.clone(),
             detector,
             detect_every: config.detect_every.max(1),
+            control: config.controller.control_config(),
             shared: shared.clone(),
             link: link.clone(),
             mcu: mcu.clone(),
@@ -200,7 +214,7 @@ pub async fn run_observed(
         spawn_thread("vision", move || vision_loop(ctx, frames_rx, requests_rx, &stop))?
     };
     tracing::info!(robot_id = %robot_id, source = %config.source, mcu = %config.mcu, "edge pipeline running");
-    observe(Observed { sim: sim_handle.as_ref().map(sim::SimHandle::probe) });
+    observe(Observed { sim: sim_handle.as_ref().map(sim::SimHandle::probe), stages: shared.stages.clone() });
 
     let mut status_tick = tokio::time::interval(STATUS_POLL);
     status_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -209,15 +223,22 @@ pub async fn run_observed(
     let sync_every = Duration::from_millis(config.journal.sync_interval_ms);
     let mut result = Ok(());
     let mut mode_open = true;
+    let mut mcu_status = mcu.status();
+    let mut mcu_connected = mcu_status.borrow().connected;
+    let mut mcu_open = true;
+    let no_contact_limit = config.safety.stop_after_no_contact();
+    let mut last_contact = Instant::now();
     loop {
         tokio::select! {
             () = shutdown.cancelled() => break,
             update = tracks_rx.recv() => match update {
                 Some(mut update) => {
                     update.timings.capture_to_publish_us = u32::try_from(now_us().saturating_sub(update.captured_at_us)).unwrap_or(u32::MAX);
+                    let t = Instant::now();
                     if let Err(error) = link.send_tracks(update).await {
                         tracing::warn!(robot_id = %robot_id, %error, "track update not sent");
                     }
+                    shared.stages.record(Stage::Publish, elapsed_us(t));
                 }
                 None => {
                     tracing::error!(robot_id = %robot_id, "the vision thread ended");
@@ -228,7 +249,7 @@ pub async fn run_observed(
             changed = mode_rx.changed(), if mode_open => match changed {
                 Ok(()) => {
                     let mode = *mode_rx.borrow_and_update();
-                    if !shared.operator_stop.load(Ordering::SeqCst)
+                    if !shared.stopped()
                         && let Err(error) = mcu.set_mode(mode).await
                     {
                         tracing::warn!(robot_id = %robot_id, ?mode, %error, "mode change refused");
@@ -236,12 +257,38 @@ pub async fn run_observed(
                 }
                 Err(_) => mode_open = false,
             },
+            changed = mcu_status.changed(), if mcu_open => {
+                if changed.is_err() {
+                    mcu_open = false; // the link task ended
+                    continue;
+                }
+                let connected = mcu_status.borrow_and_update().connected;
+                if connected && !mcu_connected {
+                    // The MCU may have stopped (its watchdog) while the link was down:
+                    // ask again for the mode the pipeline wants.
+                    let mode = lock(&shared.mode_override).unwrap_or(*mode_rx.borrow());
+                    if !shared.stopped()
+                        && let Err(error) = mcu.set_mode(mode).await
+                    {
+                        tracing::warn!(robot_id = %robot_id, ?mode, %error, "mode not restored after the mcu reconnected");
+                    }
+                }
+                mcu_connected = connected;
+            },
             intake = intake.next() => match intake {
                 Some(Intake::Command(command)) => {
                     let desired_mode = *mode_rx.borrow();
+                    // A stop must not set a mode first (the robot would move before it stops).
+                    let restore = (!matches!(command.action, CommandAction::Stop)).then_some(desired_mode);
+                    operator_contact(&robot_id, &mut last_contact, &shared, &mcu, restore).await;
                     handle_command(command, &link, &mcu, &shared, &requests_tx, desired_mode).await;
                 }
                 Some(Intake::Rejected { command, reason, detail }) => {
+                    // A stale command (old, or for another robot) is no sign of an operator now.
+                    if reason != RejectReason::StaleCommand {
+                        let desired_mode = *mode_rx.borrow();
+                        operator_contact(&robot_id, &mut last_contact, &shared, &mcu, Some(desired_mode)).await;
+                    }
                     record(&link, &command);
                     ack(&link, &command, AckOutcome::Rejected { reason, detail }).await;
                 }
@@ -249,6 +296,15 @@ pub async fn run_observed(
                 None => break, // the session closed
             },
             _ = status_tick.tick() => {
+                if let Some(limit) = no_contact_limit
+                    && last_contact.elapsed() >= limit
+                    && !shared.contact_stop.swap(true, Ordering::SeqCst)
+                {
+                    tracing::warn!(robot_id = %robot_id, silent_s = last_contact.elapsed().as_secs(), "no operator contact; stopping the robot");
+                    if let Err(error) = mcu.stop().await {
+                        tracing::warn!(robot_id = %robot_id, %error, "mcu stop for lost operator contact failed");
+                    }
+                }
                 let status = build_status(&robot_id, &shared, &mcu);
                 let due = match &last_status {
                     None => true,
@@ -302,6 +358,27 @@ pub async fn run_observed(
     }
     tracing::info!(robot_id = %robot_id, "edge pipeline stopped");
     result
+}
+
+fn elapsed_us(since: Instant) -> u32 {
+    u32::try_from(since.elapsed().as_micros()).unwrap_or(u32::MAX)
+}
+
+/// An operator reached the edge: the no-contact clock restarts, and a no-contact stop
+/// ends; the robot takes `restore` mode again (the override wins) unless an operator
+/// stop is in force.
+async fn operator_contact(robot_id: &RobotId, last_contact: &mut Instant, shared: &Shared, mcu: &McuLink, restore: Option<Mode>) {
+    *last_contact = Instant::now();
+    if shared.contact_stop.swap(false, Ordering::SeqCst) {
+        tracing::info!(robot_id = %robot_id, "operator contact again; the no-contact stop ends");
+        let mode = restore.map(|desired_mode| lock(&shared.mode_override).unwrap_or(desired_mode));
+        if let Some(mode) = mode
+            && !shared.operator_stop.load(Ordering::SeqCst)
+            && let Err(error) = mcu.set_mode(mode).await
+        {
+            tracing::warn!(robot_id = %robot_id, %error, "mode not restored after the no-contact stop");
+        }
+    }
 }
 
 fn spawn_thread(what: &'static str, body: impl FnOnce() + Send + 'static) -> Result<JoinHandle<()>, PipelineError> {
@@ -423,8 +500,9 @@ fn build_status(robot_id: &RobotId, shared: &Shared, mcu: &McuLink) -> RobotStat
     let link = mcu.status().borrow().clone();
     let vision = *lock(&shared.vision);
     let operator_stop = shared.operator_stop.load(Ordering::SeqCst);
+    let safety_stop = shared.contact_stop.load(Ordering::SeqCst).then_some(SafetyStop::NoOperatorContact);
     let mut controller = vision.controller;
-    if operator_stop {
+    if operator_stop || safety_stop.is_some() || !link.connected {
         controller = ControllerOutput { yaw_rate: 0.0, forward_speed: 0.0, engaged: false };
     }
     RobotStatus {
@@ -440,6 +518,7 @@ fn build_status(robot_id: &RobotId, shared: &Shared, mcu: &McuLink) -> RobotStat
         locked_track_id: vision.locked_track_id,
         stream: *lock(&shared.stream),
         operator_stop,
+        safety_stop,
     }
 }
 
@@ -453,6 +532,7 @@ fn status_changed(a: &RobotStatus, b: &RobotStatus) -> bool {
         || a.locked_track_id != b.locked_track_id
         || a.stream != b.stream
         || a.operator_stop != b.operator_stop
+        || a.safety_stop != b.safety_stop
 }
 
 // ---------------------------------------------------------------------------
@@ -485,6 +565,7 @@ fn set_camera(shared: &Shared, state: LinkState) {
 
 fn capture_loop(
     spec: SourceSpec,
+    pacing: SyntheticPacing,
     pose: Option<watch::Receiver<SimSnapshot>>,
     frames: std_mpsc::SyncSender<Captured>,
     shared: &Shared,
@@ -507,15 +588,18 @@ fn capture_loop(
             }
             continue;
         };
-        let started = Instant::now();
+        let mut started = Instant::now();
         let read = match current {
             Capture::Synthetic { source, base, fps } => {
                 // Pace at the camera's rate.
-                let now = Instant::now();
-                if next_at > now {
-                    std::thread::sleep(next_at - now);
+                if pacing == SyntheticPacing::CameraRate {
+                    let now = Instant::now();
+                    if next_at > now {
+                        std::thread::sleep(next_at - now);
+                    }
+                    next_at = next_at.max(now) + Duration::from_secs_f64(1.0 / *fps);
+                    started = Instant::now();
                 }
-                next_at = next_at.max(now) + Duration::from_secs_f64(1.0 / *fps);
                 if let Some(pose) = &pose {
                     let robot = pose.borrow().pose;
                     source.set_pose(CameraPose {
@@ -530,11 +614,19 @@ fn capture_loop(
             Capture::Device(source) => source.next_frame(),
         };
         let captured_at_us = now_us();
-        let capture_us = u32::try_from(started.elapsed().as_micros()).unwrap_or(u32::MAX);
+        let capture_us = elapsed_us(started);
+        // Unpaced (the benchmark), the source waits for room rather than render frames
+        // only to drop them; a camera never waits.
+        let unpaced = pacing == SyntheticPacing::Unpaced && matches!(current, Capture::Synthetic { .. });
         match read {
+            Ok(Some(frame)) if unpaced => match frames.send(Captured { frame, captured_at_us, capture_us }) {
+                Ok(()) => shared.stages.record(Stage::Capture, capture_us),
+                Err(_) => return,
+            },
             Ok(Some(frame)) => match frames.try_send(Captured { frame, captured_at_us, capture_us }) {
-                Ok(()) => {}
+                Ok(()) => shared.stages.record(Stage::Capture, capture_us),
                 Err(std_mpsc::TrySendError::Full(_)) => {
+                    shared.stages.record(Stage::Capture, capture_us);
                     shared.frames_dropped.fetch_add(1, Ordering::Relaxed);
                 }
                 Err(std_mpsc::TrySendError::Disconnected(_)) => return,
@@ -560,6 +652,7 @@ struct VisionContext {
     robot_id: RobotId,
     detector: Detector,
     detect_every: u32,
+    control: ControlConfig,
     shared: Arc<Shared>,
     link: Arc<EdgeLink>,
     mcu: McuLink,
@@ -613,7 +706,7 @@ fn vision_loop(
     let class_names = ctx.detector.class_names().to_vec();
     let mut candidates = CandidateTracker::new(CandidateConfig::default());
     let policy = AutoLockPolicy::default();
-    let mut controller = Controller::new(ControlConfig::default());
+    let mut controller = Controller::new(ctx.control.clone());
     let started = Instant::now();
     let mut locked: Option<Lock> = None;
     // After an operator release, nothing is auto-locked until the next selection.
@@ -702,7 +795,9 @@ fn vision_loop(
                 }
                 Err(error) => tracing::warn!(%error, "detector failed on a frame"),
             }
-            detect_us = Some(u32::try_from(t.elapsed().as_micros()).unwrap_or(u32::MAX));
+            let us = elapsed_us(t);
+            ctx.shared.stages.record(Stage::Detect, us);
+            detect_us = Some(us);
         }
         if locked.is_none()
             && auto_lock
@@ -737,18 +832,22 @@ fn vision_loop(
                 None => candidates.get(lock.track_id).map(|c| (c.bbox_in_image, c.state, c.confidence)),
             };
         }
-        let track_us = u32::try_from(t.elapsed().as_micros()).unwrap_or(u32::MAX);
+        let track_us = elapsed_us(t);
+        ctx.shared.stages.record(Stage::Track, track_us);
 
-        // Controller -> MCU.
-        let operator_stop = ctx.shared.operator_stop.load(Ordering::SeqCst);
+        // Controller -> MCU: only over a connected link (no stale drive is queued
+        // for a reconnect), and nothing while a stop is in force.
+        let t = Instant::now();
+        let mcu_connected = ctx.mcu.status().borrow().connected;
+        let hold = ctx.shared.stopped() || !mcu_connected;
         let observation = locked.as_ref().and_then(|lock| lock.last).map(|(b, state, _)| TrackObservation {
             state,
             bbox_norm: b.to_norm(image),
             depth_m: None,
         });
         let in_water = ctx.mcu.status().borrow().telemetry.map(|t| t.in_water);
-        let output = controller.step(ControlInput { now: started.elapsed(), track: observation, stop: operator_stop, in_water });
-        if !operator_stop {
+        let output = controller.step(ControlInput { now: started.elapsed(), track: observation, stop: hold, in_water });
+        if !hold {
             ctx.mcu.drive(output.drive);
         }
         let mode = lock(&ctx.shared.mode_override).unwrap_or(output.mode);
@@ -757,6 +856,7 @@ fn vision_loop(
             *current = mode;
             changed
         });
+        ctx.shared.stages.record(Stage::Control, elapsed_us(t));
 
         // The track update.
         let mut tracks: Vec<Track> = candidates.candidates().iter().map(|c| c.to_wire(&class_names, image)).collect();
@@ -803,7 +903,10 @@ fn vision_loop(
             && last_stream_at.is_none_or(|at| at.elapsed().as_secs_f32() >= 1.0 / stream.max_fps);
         if due {
             last_stream_at = Some(Instant::now());
-            match encode_jpeg(&frame.color, stream) {
+            let t = Instant::now();
+            let encoded = encode_jpeg(&frame.color, stream);
+            ctx.shared.stages.record(Stage::Jpeg, elapsed_us(t));
+            match encoded {
                 Ok((jpeg, size)) => {
                     rates.streamed += 1;
                     let meta = FrameMeta {
@@ -828,7 +931,7 @@ fn vision_loop(
         vision.controller = ControllerOutput {
             yaw_rate: output.drive.yaw_rate,
             forward_speed: output.drive.forward_speed,
-            engaged: output.engaged && !operator_stop,
+            engaged: output.engaged && !hold,
         };
         if elapsed >= 1.0 {
             let dropped = ctx.shared.frames_dropped.load(Ordering::Relaxed);

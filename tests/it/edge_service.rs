@@ -16,7 +16,7 @@ use tokio_util::sync::CancellationToken;
 use zenoh::handlers::RingChannel;
 use zenoh::sample::SampleKind;
 
-fn config(robot_id: &str, journal: &std::path::Path) -> EdgeConfig {
+pub(crate) fn config(robot_id: &str, journal: &std::path::Path) -> EdgeConfig {
     let text = format!("robot_id = {robot_id:?}\nsource = \"sim:fog\"\ndetect_every = 2\nmcu = \"sim\"\n");
     let mut config = EdgeConfig::parse(&text, std::path::Path::new("test.toml")).unwrap();
     config.model = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/seatrack-det.onnx");
@@ -24,7 +24,7 @@ fn config(robot_id: &str, journal: &std::path::Path) -> EdgeConfig {
     config
 }
 
-fn command(robot_id: &RobotId, command_id: &str, action: CommandAction) -> Command {
+pub(crate) fn command(robot_id: &RobotId, command_id: &str, action: CommandAction) -> Command {
     let mut command: Command = wire::decode(examples::get("Command:stop").unwrap().as_bytes()).unwrap();
     command.robot_id = robot_id.clone();
     command.command_id = command_id.to_owned();

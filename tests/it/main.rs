@@ -1,8 +1,11 @@
 //! seatrack's integration tests, one binary: edge, shore and Zenoh in one process.
 
+mod candidate_ids;
 mod demo;
 mod detector;
 mod detector_model;
+mod edge_faults;
+mod edge_frames;
 mod edge_link;
 mod edge_service;
 mod journal;

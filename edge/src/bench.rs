@@ -1,0 +1,326 @@
+//! `seatrack edge --bench SECONDS`: the whole edge pipeline (`pipeline::run`) on the
+//! synthetic source, the process pinned to one core, publishing to a subscriber in
+//! the same process over loopback Zenoh.
+//!
+//! Three measurements in one command, so their ratios hold on a noisy machine:
+//! 1. **baseline**: the synthetic renderer alone (`SyntheticSource::next_frame` in a
+//!    loop), the cost of producing frames at all; rendering is part of the synthetic
+//!    source and so also inside the pipeline's capture stage.
+//! 2. **unpaced**: the pipeline with the source rendering the next frame as soon as
+//!    the vision thread's queue has room; frames per second through the vision thread
+//!    (= track updates the subscriber receives), per-stage ms.
+//! 3. **paced**: the pipeline at the scenario camera's rate (30 fps), for the
+//!    capture -> `TrackUpdate` latency a subscriber sees (unpaced, every frame waits
+//!    in the full queue, which measures the queue, not the pipeline).
+
+use std::fmt;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use seatrack_common::keys::Topic;
+use seatrack_common::session::ZenohSettings;
+use seatrack_common::time::now_us;
+use seatrack_common::wire::{self, TrackUpdate};
+use tokio_util::sync::CancellationToken;
+
+use crate::config::{EdgeConfig, SyntheticPacing};
+use crate::pipeline::{self, PipelineError};
+use crate::stages::{Stage, StageTotals};
+use crate::vision::source::{FrameSource, SourceError, SourceSpec, SyntheticSource};
+
+/// Time the pipeline runs before the measured window (model load, first frames).
+const WARM_UP: Duration = Duration::from_secs(3);
+/// The CPU everything is pinned to.
+const CPU: usize = 0;
+
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    #[error("the benchmark needs a synthetic source (sim or sim:NAME), not {0:?}")]
+    NotSynthetic(String),
+    #[error(transparent)]
+    Source(#[from] SourceError),
+    #[error("cannot pin the process to one cpu: {0}")]
+    Pin(std::io::Error),
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    #[error(transparent)]
+    Pipeline(#[from] PipelineError),
+    #[error("the pipeline did not come up")]
+    NotStarted,
+}
+
+/// One pipeline run's figures over the measured window.
+#[derive(Debug, Clone)]
+pub struct RunFigures {
+    pub seconds: f64,
+    /// Track updates the subscriber received per second (one per processed frame).
+    pub fps: f64,
+    /// Frames the capture stage produced per second (processed or dropped).
+    pub capture_fps: f64,
+    pub frames_streamed: u64,
+    pub stages: StageTotals,
+    pub frames: u64,
+    /// Capture -> received by the subscriber, milliseconds.
+    pub latency_p50_ms: f64,
+    pub latency_p99_ms: f64,
+    pub latency_max_ms: f64,
+}
+
+/// What `seatrack edge --bench` prints.
+#[derive(Debug, Clone)]
+pub struct BenchReport {
+    pub scenario: String,
+    pub detect_every: u32,
+    pub stream_max_fps: f32,
+    pub render_fps: f64,
+    pub render_ms: f64,
+    pub unpaced: RunFigures,
+    pub paced: RunFigures,
+}
+
+/// Pins every thread of this process (and so every thread they start later) to `cpu`.
+pub fn pin_process_to(cpu: usize) -> std::io::Result<()> {
+    // SAFETY: cpu_set_t is plain data; CPU_ZERO/CPU_SET only write inside it.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    unsafe {
+        libc::CPU_ZERO(&mut set);
+        libc::CPU_SET(cpu, &mut set);
+    }
+    for entry in std::fs::read_dir("/proc/self/task")? {
+        let Some(tid) = entry?
+            .file_name()
+            .to_str()
+            .and_then(|s| s.parse::<libc::pid_t>().ok())
+        else {
+            continue;
+        };
+        // SAFETY: a valid set of the right size; a thread that ended meanwhile gives ESRCH.
+        let rc =
+            unsafe { libc::sched_setaffinity(tid, std::mem::size_of::<libc::cpu_set_t>(), &set) };
+        if rc != 0 {
+            let error = std::io::Error::last_os_error();
+            if error.raw_os_error() != Some(libc::ESRCH) {
+                return Err(error);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Runs the three measurements, each pipeline run for `window` after a warm-up.
+pub async fn run(config: EdgeConfig, window: Duration) -> Result<BenchReport, BenchError> {
+    let SourceSpec::Synthetic(scenario) = SourceSpec::parse(&config.source) else {
+        return Err(BenchError::NotSynthetic(config.source.clone()));
+    };
+    pin_process_to(CPU).map_err(BenchError::Pin)?;
+
+    let (render_fps, render_ms) = {
+        let mut source = SyntheticSource::new(&scenario)?;
+        tokio::task::spawn_blocking(move || -> Result<(f64, f64), SourceError> {
+            let started = Instant::now();
+            let mut frames = 0u64;
+            while started.elapsed() < window.min(Duration::from_secs(5)) {
+                source.next_frame()?;
+                frames += 1;
+            }
+            let seconds = started.elapsed().as_secs_f64();
+            Ok((frames as f64 / seconds, seconds * 1000.0 / frames as f64))
+        })
+        .await
+        .map_err(|_| BenchError::NotStarted)??
+    };
+
+    let unpaced = run_pipeline(&config, SyntheticPacing::Unpaced, window).await?;
+    let paced = run_pipeline(&config, SyntheticPacing::CameraRate, window).await?;
+    Ok(BenchReport {
+        scenario,
+        detect_every: config.detect_every,
+        stream_max_fps: config.stream.max_fps,
+        render_fps,
+        render_ms,
+        unpaced,
+        paced,
+    })
+}
+
+fn free_port() -> Result<u16, BenchError> {
+    let listener =
+        std::net::TcpListener::bind("127.0.0.1:0").map_err(|e| BenchError::Zenoh(e.to_string()))?;
+    Ok(listener
+        .local_addr()
+        .map_err(|e| BenchError::Zenoh(e.to_string()))?
+        .port())
+}
+
+async fn open(settings: ZenohSettings) -> Result<zenoh::Session, BenchError> {
+    let config = settings
+        .to_config()
+        .map_err(|e| BenchError::Zenoh(e.to_string()))?;
+    zenoh::open(config)
+        .await
+        .map_err(|e| BenchError::Zenoh(e.to_string()))
+}
+
+#[derive(Default)]
+struct Received {
+    latencies_us: Vec<i64>,
+}
+
+async fn run_pipeline(
+    config: &EdgeConfig,
+    pacing: SyntheticPacing,
+    window: Duration,
+) -> Result<RunFigures, BenchError> {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
+    let edge_session = open(ZenohSettings::loopback(vec![endpoint.clone()], vec![])).await?;
+    let shore = open(ZenohSettings::loopback(vec![], vec![endpoint])).await?;
+    let received = Arc::new(Mutex::new(Received::default()));
+    let tracks = {
+        let received = received.clone();
+        shore
+            .declare_subscriber(config.robot_id.key(Topic::Tracks).to_string())
+            .callback(move |sample| {
+                let at = now_us();
+                if let Ok(update) = wire::decode::<TrackUpdate>(&sample.payload().to_bytes()) {
+                    let mut received = received.lock().unwrap_or_else(|p| p.into_inner());
+                    received.latencies_us.push(at - update.captured_at_us);
+                }
+            })
+            .await
+            .map_err(|e| BenchError::Zenoh(e.to_string()))?
+    };
+    let frames_streamed = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let frames = {
+        let frames_streamed = frames_streamed.clone();
+        shore
+            .declare_subscriber(config.robot_id.key(Topic::Frame).to_string())
+            .callback(move |_| {
+                frames_streamed.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            })
+            .await
+            .map_err(|e| BenchError::Zenoh(e.to_string()))?
+    };
+
+    let mut config = config.clone();
+    config.synthetic_pacing = pacing;
+    let shutdown = CancellationToken::new();
+    let (observed_tx, observed_rx) = tokio::sync::oneshot::channel();
+    let service = tokio::spawn(pipeline::run_observed(
+        config,
+        edge_session.clone(),
+        shutdown.clone(),
+        move |observed| {
+            let _ = observed_tx.send(observed);
+        },
+    ));
+    let Ok(observed) = observed_rx.await else {
+        return Err(match service.await {
+            Ok(Err(error)) => error.into(),
+            _ => BenchError::NotStarted,
+        });
+    };
+    tokio::time::sleep(WARM_UP).await;
+
+    let take = |received: &Mutex<Received>| {
+        std::mem::take(
+            &mut received
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .latencies_us,
+        )
+    };
+    take(&received);
+    let stages_before = observed.stages.snapshot();
+    let streamed_before = frames_streamed.load(std::sync::atomic::Ordering::Relaxed);
+    let started = Instant::now();
+    tokio::time::sleep(window).await;
+    let seconds = started.elapsed().as_secs_f64();
+    let mut latencies = take(&received);
+    let stages = observed.stages.snapshot().since(&stages_before);
+    let streamed = frames_streamed.load(std::sync::atomic::Ordering::Relaxed) - streamed_before;
+
+    shutdown.cancel();
+    let stopped = service.await.map_err(|_| BenchError::NotStarted)?;
+    stopped?;
+    drop((tracks, frames));
+    let _ = shore.close().await;
+    let _ = edge_session.close().await;
+
+    latencies.sort_unstable();
+    let frames = latencies.len() as u64;
+    let quantile = |q: f64| -> f64 {
+        if latencies.is_empty() {
+            return f64::NAN;
+        }
+        let index = ((latencies.len() as f64 - 1.0) * q).round() as usize;
+        latencies[index] as f64 / 1000.0
+    };
+    Ok(RunFigures {
+        seconds,
+        fps: frames as f64 / seconds,
+        capture_fps: stages.runs(Stage::Capture) as f64 / seconds,
+        frames_streamed: streamed,
+        stages,
+        frames,
+        latency_p50_ms: quantile(0.5),
+        latency_p99_ms: quantile(0.99),
+        latency_max_ms: quantile(1.0),
+    })
+}
+
+impl fmt::Display for RunFigures {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "  {:.1} fps through the pipeline ({} track updates in {:.1} s; capture {:.1} fps, frames streamed {:.1} fps)",
+            self.fps,
+            self.frames,
+            self.seconds,
+            self.capture_fps,
+            self.frames_streamed as f64 / self.seconds
+        )?;
+        writeln!(
+            f,
+            "  | stage | runs | mean ms per run | ms per processed frame |"
+        )?;
+        writeln!(f, "  |---|---:|---:|---:|")?;
+        for stage in Stage::ALL {
+            writeln!(
+                f,
+                "  | {} | {} | {:.3} | {:.3} |",
+                stage.name(),
+                self.stages.runs(stage),
+                self.stages.mean_ms(stage),
+                self.stages.ms_per_frame(stage, self.frames)
+            )?;
+        }
+        writeln!(
+            f,
+            "  capture -> TrackUpdate at the subscriber: p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
+            self.latency_p50_ms, self.latency_p99_ms, self.latency_max_ms
+        )
+    }
+}
+
+impl fmt::Display for BenchReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "edge pipeline benchmark: sim:{}, detect every {}, JPEG at {} fps, one core (cpu {CPU}), loopback subscriber",
+            self.scenario, self.detect_every, self.stream_max_fps
+        )?;
+        writeln!(
+            f,
+            "baseline, synthetic render alone: {:.1} fps ({:.3} ms per frame)",
+            self.render_fps, self.render_ms
+        )?;
+        writeln!(
+            f,
+            "unpaced pipeline (ratio to the render alone: {:.2}):",
+            self.unpaced.fps / self.render_fps
+        )?;
+        write!(f, "{}", self.unpaced)?;
+        writeln!(f, "paced at the camera's rate:")?;
+        write!(f, "{}", self.paced)
+    }
+}

@@ -1,0 +1,285 @@
+//! The edge service under faults, on real Zenoh sessions with the in-process MCU
+//! simulator: the MCU's cable pulled and plugged back, the camera gone and back, and
+//! the operators going quiet (the `[safety]` no-contact stop). Each step waits for
+//! the status the shore would see, under `within`.
+
+use std::path::Path;
+
+use seatrack_common::keys::{RobotId, Topic};
+use seatrack_common::wire::{
+    self, AckOutcome, CommandAck, CommandAction, DriveMode, LinkState, RobotStatus, SafetyStop,
+    StreamChange,
+};
+use seatrack_edge::config::EdgeConfig;
+use seatrack_edge::pipeline::{self, Observed};
+use seatrack_edge::robot::mcu::Mode;
+use seatrack_edge::robot::sim::SimProbe;
+use seatrack_edge::vision::source::export_scenario;
+use seatrack_edge::vision::synthetic::scenarios;
+use seatrack_tests::{SessionPair, within};
+use tokio::task::JoinHandle;
+use tokio_util::sync::CancellationToken;
+use zenoh::handlers::{FifoChannelHandler, RingChannel, RingChannelHandler};
+use zenoh::pubsub::Subscriber;
+use zenoh::sample::Sample;
+
+use crate::edge_service::{command, config};
+
+/// A running edge service and a shore-side view of it.
+struct Running {
+    robot_id: RobotId,
+    pair: SessionPair,
+    status: Subscriber<RingChannelHandler<Sample>>,
+    acks: Subscriber<FifoChannelHandler<Sample>>,
+    observed: Observed,
+    shutdown: CancellationToken,
+    service: JoinHandle<Result<(), pipeline::PipelineError>>,
+}
+
+impl Running {
+    async fn start(robot_id: &str, config: EdgeConfig) -> Running {
+        let robot_id = RobotId::new(robot_id).unwrap();
+        let pair = SessionPair::open().await;
+        let status = within(
+            "status",
+            pair.connector
+                .declare_subscriber(robot_id.key(Topic::Status).to_string())
+                .with(RingChannel::new(16)),
+        )
+        .await
+        .unwrap();
+        let acks = within(
+            "acks",
+            pair.connector
+                .declare_subscriber(robot_id.key(Topic::Ack).to_string()),
+        )
+        .await
+        .unwrap();
+        let shutdown = CancellationToken::new();
+        let (observed_tx, observed_rx) = tokio::sync::oneshot::channel();
+        let service = tokio::spawn(pipeline::run_observed(
+            config,
+            pair.listener.clone(),
+            shutdown.clone(),
+            move |observed| {
+                let _ = observed_tx.send(observed);
+            },
+        ));
+        let observed = within("the service to come up", observed_rx)
+            .await
+            .expect("the service started");
+        Running {
+            robot_id,
+            pair,
+            status,
+            acks,
+            observed,
+            shutdown,
+            service,
+        }
+    }
+
+    fn sim(&self) -> &SimProbe {
+        self.observed.sim.as_ref().expect("mcu = sim")
+    }
+
+    /// Waits for a status that satisfies `condition`.
+    async fn status_where(
+        &self,
+        what: &str,
+        condition: impl Fn(&RobotStatus) -> bool,
+    ) -> RobotStatus {
+        within(what, async {
+            loop {
+                let sample = self.status.recv_async().await.unwrap();
+                let status: RobotStatus = wire::decode(&sample.payload().to_bytes()).unwrap();
+                if condition(&status) {
+                    return status;
+                }
+            }
+        })
+        .await
+    }
+
+    /// Waits until the simulated MCU's state satisfies `condition`.
+    async fn sim_where(
+        &self,
+        what: &str,
+        condition: impl Fn(&seatrack_edge::robot::sim::SimSnapshot) -> bool,
+    ) {
+        let mut watch = self.sim().watch();
+        within(what, watch.wait_for(|snapshot| condition(snapshot)))
+            .await
+            .expect("the simulator runs");
+    }
+
+    /// Publishes a command and waits for its ack.
+    async fn command(&self, command_id: &str, action: CommandAction) -> CommandAck {
+        let commands = within(
+            "commands",
+            self.pair
+                .connector
+                .declare_publisher(self.robot_id.key(Topic::Cmd).to_string()),
+        )
+        .await
+        .unwrap();
+        within("the edge's command subscriber", async {
+            while !commands.matching_status().await.unwrap().matching() {
+                tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+            }
+        })
+        .await;
+        let command = command(&self.robot_id, command_id, action);
+        commands.put(wire::encode(&command)).await.unwrap();
+        within("the ack", async {
+            loop {
+                let ack: CommandAck =
+                    wire::decode(&self.acks.recv_async().await.unwrap().payload().to_bytes())
+                        .unwrap();
+                if ack.command_id == command_id {
+                    return ack;
+                }
+            }
+        })
+        .await
+    }
+
+    async fn stop(self) {
+        self.shutdown.cancel();
+        within("the service to stop", self.service)
+            .await
+            .unwrap()
+            .unwrap();
+    }
+}
+
+fn following(s: &RobotStatus) -> bool {
+    s.controller.engaged
+        && s.mcu.link == LinkState::Connected
+        && s.mcu.mode_in_force == Some(DriveMode::Land)
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_lost_mcu_link_stops_driving_and_reconnecting_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let edge = Running::start("sphere-81", config("sphere-81", dir.path())).await;
+    // The detector's candidate is auto-locked and followed on land.
+    edge.status_where("the robot following its auto-locked target", following)
+        .await;
+
+    edge.sim().set_plugged(false).await;
+    let lost = edge
+        .status_where("a status showing the mcu link lost", |s| {
+            s.mcu.link != LinkState::Connected
+        })
+        .await;
+    assert!(
+        !lost.controller.engaged,
+        "no driving over a lost link: {:?}",
+        lost.controller
+    );
+    assert_eq!(
+        (lost.controller.yaw_rate, lost.controller.forward_speed),
+        (0.0, 0.0)
+    );
+    // Without the Pi's frames the MCU's watchdog stops the actuators, as the firmware does.
+    edge.sim_where("the mcu watchdog to stop the robot", |s| {
+        s.telemetry.watchdog_stopped && s.telemetry.mode_in_force == Mode::Idle
+    })
+    .await;
+    let drives_while_unplugged = edge.sim().snapshot().counters.drives;
+
+    edge.sim().set_plugged(true).await;
+    // The link reconnects, the edge asks for its mode again and drives resume.
+    edge.sim_where("drives over the new link in the mode the edge wants", |s| {
+        s.connected
+            && s.counters.drives > drives_while_unplugged
+            && s.telemetry.mode_in_force == Mode::Land
+            && !s.telemetry.watchdog_stopped
+    })
+    .await;
+    edge.status_where("the robot following again", following)
+        .await;
+    edge.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_vanished_camera_is_reported_and_reopened() {
+    let dir = tempfile::tempdir().unwrap();
+    let camera = dir.path().join("camera");
+    let unplugged = dir.path().join("unplugged");
+    let scenario = scenarios::by_name("fog").unwrap();
+    export_scenario(&scenario, &camera, 20).unwrap();
+    let mut config = config("sphere-82", &dir.path().join("journal"));
+    config.source = format!("otb:{}", camera.display());
+    let edge = Running::start("sphere-82", config).await;
+    edge.status_where("the camera connected", |s| {
+        s.camera == LinkState::Connected && s.rates.capture_fps > 0.0
+    })
+    .await;
+
+    // The camera goes away (its frames can no longer be read or reopened).
+    std::fs::rename(&camera, &unplugged).unwrap();
+    edge.status_where("a status showing the camera lost", |s| {
+        s.camera == LinkState::Reconnecting
+    })
+    .await;
+    assert!(!Path::new(&camera).exists());
+
+    // It comes back: the edge reopens it by itself.
+    std::fs::rename(&unplugged, &camera).unwrap();
+    edge.status_where("the camera reconnected and delivering", |s| {
+        s.camera == LinkState::Connected && s.rates.capture_fps > 0.0
+    })
+    .await;
+    edge.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn without_operator_contact_the_robot_stops_until_the_next_command() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = config("sphere-83", dir.path());
+    config.safety.stop_after_no_contact_s = Some(3.0);
+    let edge = Running::start("sphere-83", config).await;
+
+    // Nobody has sent a command since the start: after 3 s the edge stops the robot.
+    let stopped = edge
+        .status_where("the no-contact stop", |s| s.safety_stop.is_some())
+        .await;
+    assert_eq!(stopped.safety_stop, Some(SafetyStop::NoOperatorContact));
+    assert!(!stopped.controller.engaged && !stopped.operator_stop);
+    edge.sim_where("the mcu stopped", |s| {
+        s.telemetry.stop_latched && s.telemetry.mode_in_force == Mode::Idle
+    })
+    .await;
+
+    // Any command is contact: the stop ends and the robot follows its target again.
+    let change = StreamChange {
+        max_fps: None,
+        jpeg_quality: None,
+        scale: None,
+    };
+    assert_eq!(
+        edge.command("hello-1", CommandAction::SetStream { change })
+            .await
+            .outcome,
+        AckOutcome::Accepted
+    );
+    let resumed = edge
+        .status_where("the robot following after the contact", |s| {
+            s.safety_stop.is_none() && following(s)
+        })
+        .await;
+    assert!(!resumed.operator_stop);
+    edge.sim_where("the mcu driving again", |s| {
+        !s.telemetry.stop_latched && s.telemetry.mode_in_force == Mode::Land
+    })
+    .await;
+
+    // Quiet again: stopped again.
+    edge.status_where("the no-contact stop again", |s| {
+        s.safety_stop == Some(SafetyStop::NoOperatorContact) && !s.controller.engaged
+    })
+    .await;
+    edge.stop().await;
+}
