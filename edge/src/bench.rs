@@ -2,7 +2,7 @@
 //! synthetic source, the process pinned to one core, publishing to a subscriber in
 //! the same process over loopback Zenoh.
 //!
-//! Three measurements in one command, so their ratios hold on a noisy machine:
+//! Four measurements in one command, so their ratios hold on a noisy machine:
 //! 1. **baseline**: the synthetic renderer alone (`SyntheticSource::next_frame` in a
 //!    loop), the cost of producing frames at all; rendering is part of the synthetic
 //!    source and so also inside the pipeline's capture stage.
@@ -12,6 +12,9 @@
 //! 3. **paced**: the pipeline at the scenario camera's rate (30 fps), for the
 //!    capture -> `TrackUpdate` latency a subscriber sees (unpaced, every frame waits
 //!    in the full queue, which measures the queue, not the pipeline).
+//! 4. **congested**: paced, streaming full-size JPEGs at 30 fps to a shore whose frame
+//!    subscriber has stopped (its link's receiver blocks, so that link backs up), with
+//!    the two-link priority split: the track latency under frame congestion.
 
 use std::fmt;
 use std::sync::{Arc, Mutex};
@@ -25,7 +28,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::config::{EdgeConfig, SyntheticPacing};
 use crate::pipeline::{self, PipelineError};
-use crate::stages::{Stage, StageTotals};
+use crate::stages::{CpuTimer, Stage, StageTotals};
 use crate::vision::source::{FrameSource, SourceError, SourceSpec, SyntheticSource};
 
 /// Time the pipeline runs before the measured window (model load, first frames).
@@ -53,6 +56,9 @@ pub enum BenchError {
 #[derive(Debug, Clone)]
 pub struct RunFigures {
     pub seconds: f64,
+    /// CPU seconds the whole process (every thread: pipeline, Zenoh on both sides,
+    /// the subscriber) used in the window; all of it on the one pinned core.
+    pub cpu_seconds: f64,
     /// Track updates the subscriber received per second (one per processed frame).
     pub fps: f64,
     /// Frames the capture stage produced per second (processed or dropped).
@@ -73,9 +79,13 @@ pub struct BenchReport {
     pub detect_every: u32,
     pub stream_max_fps: f32,
     pub render_fps: f64,
+    /// Wall-clock and CPU milliseconds per rendered frame.
     pub render_ms: f64,
+    pub render_cpu_ms: f64,
     pub unpaced: RunFigures,
     pub paced: RunFigures,
+    /// Paced, streaming full-size frames at 30 fps into a stalled frame link.
+    pub congested: RunFigures,
 }
 
 /// Pins every thread of this process (and so every thread they start later) to `cpu`.
@@ -114,33 +124,74 @@ pub async fn run(config: EdgeConfig, window: Duration) -> Result<BenchReport, Be
     };
     pin_process_to(CPU).map_err(BenchError::Pin)?;
 
-    let (render_fps, render_ms) = {
+    let (render_fps, render_ms, render_cpu_ms) = {
         let mut source = SyntheticSource::new(&scenario)?;
-        tokio::task::spawn_blocking(move || -> Result<(f64, f64), SourceError> {
+        tokio::task::spawn_blocking(move || -> Result<(f64, f64, f64), SourceError> {
             let started = Instant::now();
+            let cpu = CpuTimer::start();
             let mut frames = 0u64;
             while started.elapsed() < window.min(Duration::from_secs(5)) {
                 source.next_frame()?;
                 frames += 1;
             }
+            let cpu_ms = f64::from(cpu.elapsed_us()) / 1000.0;
             let seconds = started.elapsed().as_secs_f64();
-            Ok((frames as f64 / seconds, seconds * 1000.0 / frames as f64))
+            Ok((
+                frames as f64 / seconds,
+                seconds * 1000.0 / frames as f64,
+                cpu_ms / frames as f64,
+            ))
         })
         .await
         .map_err(|_| BenchError::NotStarted)??
     };
 
-    let unpaced = run_pipeline(&config, SyntheticPacing::Unpaced, window).await?;
-    let paced = run_pipeline(&config, SyntheticPacing::CameraRate, window).await?;
+    let unpaced = run_pipeline(&config, SyntheticPacing::Unpaced, window, Frames::Read).await?;
+    let paced = run_pipeline(&config, SyntheticPacing::CameraRate, window, Frames::Read).await?;
+    // Full-size, high-quality frames into a frame link that has backed up.
+    let mut heavy = config.clone();
+    heavy.stream.scale = 1.0;
+    heavy.stream.jpeg_quality = 95;
+    heavy.stream.max_fps = 30.0;
+    let congested = run_pipeline(
+        &heavy,
+        SyntheticPacing::CameraRate,
+        window,
+        Frames::StalledOnTheirOwnLink,
+    )
+    .await?;
     Ok(BenchReport {
         scenario,
         detect_every: config.detect_every,
         stream_max_fps: config.stream.max_fps,
         render_fps,
         render_ms,
+        render_cpu_ms,
         unpaced,
         paced,
+        congested,
     })
+}
+
+/// CPU seconds of the whole process so far.
+fn process_cpu_s() -> f64 {
+    let mut now = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: a valid timespec to write into; the clock id is a constant Linux provides.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut now) };
+    if rc != 0 {
+        return f64::NAN;
+    }
+    now.tv_sec as f64 + now.tv_nsec as f64 / 1e9
+}
+
+impl RunFigures {
+    /// Frames per CPU second of the process: the rate on a core of its own.
+    pub fn fps_per_cpu_second(&self) -> f64 {
+        self.frames as f64 / self.cpu_seconds
+    }
 }
 
 fn free_port() -> Result<u16, BenchError> {
@@ -166,14 +217,48 @@ struct Received {
     latencies_us: Vec<i64>,
 }
 
+/// How the shore takes the frame stream.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Frames {
+    /// One link, frames read as they come.
+    Read,
+    /// Two links split by priority (`?prio=1-5`, `?prio=6-7`, `max_links = 2`) and a
+    /// shore that stops reading frames (a one-slot FIFO never drained): the frame link
+    /// backs up, as a congested radio link does.
+    StalledOnTheirOwnLink,
+}
+
 async fn run_pipeline(
     config: &EdgeConfig,
     pacing: SyntheticPacing,
     window: Duration,
+    frames_taken: Frames,
 ) -> Result<RunFigures, BenchError> {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
-    let edge_session = open(ZenohSettings::loopback(vec![endpoint.clone()], vec![])).await?;
-    let shore = open(ZenohSettings::loopback(vec![], vec![endpoint])).await?;
+    let (edge_settings, shore_settings) = match frames_taken {
+        Frames::Read => (
+            ZenohSettings::loopback(vec![endpoint.clone()], vec![]),
+            ZenohSettings::loopback(vec![], vec![endpoint]),
+        ),
+        Frames::StalledOnTheirOwnLink => (
+            ZenohSettings {
+                max_links: Some(2),
+                ..ZenohSettings::loopback(vec![endpoint.clone()], vec![])
+            },
+            ZenohSettings {
+                max_links: Some(2),
+                ..ZenohSettings::loopback(
+                    vec![],
+                    vec![
+                        format!("{endpoint}?prio=1-5"),
+                        format!("{endpoint}?prio=6-7"),
+                    ],
+                )
+            },
+        ),
+    };
+    let edge_session = open(edge_settings).await?;
+    let shore = open(shore_settings).await?;
     let received = Arc::new(Mutex::new(Received::default()));
     let tracks = {
         let received = received.clone();
@@ -190,12 +275,18 @@ async fn run_pipeline(
             .map_err(|e| BenchError::Zenoh(e.to_string()))?
     };
     let frames_streamed = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let (stall_tx, stall_rx) = std::sync::mpsc::sync_channel::<()>(0);
     let frames = {
         let frames_streamed = frames_streamed.clone();
+        let stall = Mutex::new(stall_rx);
         shore
             .declare_subscriber(config.robot_id.key(Topic::Frame).to_string())
             .callback(move |_| {
                 frames_streamed.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                if frames_taken == Frames::StalledOnTheirOwnLink {
+                    // Blocks this link's receiver until the run ends (the sender drops).
+                    let _ = stall.lock().unwrap_or_else(|p| p.into_inner()).recv();
+                }
             })
             .await
             .map_err(|e| BenchError::Zenoh(e.to_string()))?
@@ -233,12 +324,15 @@ async fn run_pipeline(
     let stages_before = observed.stages.snapshot();
     let streamed_before = frames_streamed.load(std::sync::atomic::Ordering::Relaxed);
     let started = Instant::now();
+    let cpu_before = process_cpu_s();
     tokio::time::sleep(window).await;
     let seconds = started.elapsed().as_secs_f64();
+    let cpu_seconds = process_cpu_s() - cpu_before;
     let mut latencies = take(&received);
     let stages = observed.stages.snapshot().since(&stages_before);
     let streamed = frames_streamed.load(std::sync::atomic::Ordering::Relaxed) - streamed_before;
 
+    drop(stall_tx);
     shutdown.cancel();
     let stopped = service.await.map_err(|_| BenchError::NotStarted)?;
     stopped?;
@@ -257,6 +351,7 @@ async fn run_pipeline(
     };
     Ok(RunFigures {
         seconds,
+        cpu_seconds,
         fps: frames as f64 / seconds,
         capture_fps: stages.runs(Stage::Capture) as f64 / seconds,
         frames_streamed: streamed,
@@ -281,7 +376,14 @@ impl fmt::Display for RunFigures {
         )?;
         writeln!(
             f,
-            "  | stage | runs | mean ms per run | ms per processed frame |"
+            "  CPU: {:.2} ms per frame for the whole process, so {:.1} frames per CPU second (it had {:.0} % of the core)",
+            self.cpu_seconds * 1000.0 / self.frames as f64,
+            self.fps_per_cpu_second(),
+            100.0 * self.cpu_seconds / self.seconds
+        )?;
+        writeln!(
+            f,
+            "  | stage | runs | mean CPU ms per run | CPU ms per processed frame |"
         )?;
         writeln!(f, "  |---|---:|---:|---:|")?;
         for stage in Stage::ALL {
@@ -294,6 +396,15 @@ impl fmt::Display for RunFigures {
                 self.stages.ms_per_frame(stage, self.frames)
             )?;
         }
+        let staged: f64 = Stage::ALL
+            .iter()
+            .map(|&stage| self.stages.ms_per_frame(stage, self.frames))
+            .sum();
+        writeln!(
+            f,
+            "  the stages: {staged:.2} of the {:.2} CPU ms per frame (the rest: Zenoh on both sides, the runtime, the subscriber, the MCU link and simulator)",
+            self.cpu_seconds * 1000.0 / self.frames as f64
+        )?;
         writeln!(
             f,
             "  capture -> TrackUpdate at the subscriber: p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
@@ -311,16 +422,24 @@ impl fmt::Display for BenchReport {
         )?;
         writeln!(
             f,
-            "baseline, synthetic render alone: {:.1} fps ({:.3} ms per frame)",
-            self.render_fps, self.render_ms
+            "baseline, synthetic render alone: {:.1} fps wall clock ({:.3} ms per frame), {:.3} CPU ms per frame = {:.1} frames per CPU second",
+            self.render_fps,
+            self.render_ms,
+            self.render_cpu_ms,
+            1000.0 / self.render_cpu_ms
         )?;
         writeln!(
             f,
-            "unpaced pipeline (ratio to the render alone: {:.2}):",
-            self.unpaced.fps / self.render_fps
+            "unpaced pipeline (frames per CPU second, ratio to the render alone: {:.2}):",
+            self.unpaced.fps_per_cpu_second() * self.render_cpu_ms / 1000.0
         )?;
         write!(f, "{}", self.unpaced)?;
         writeln!(f, "paced at the camera's rate:")?;
-        write!(f, "{}", self.paced)
+        write!(f, "{}", self.paced)?;
+        writeln!(
+            f,
+            "paced, full-size JPEGs (quality 95, 30 fps) into a frame link that stopped reading, tracks on their own prio link:"
+        )?;
+        write!(f, "{}", self.congested)
     }
 }

@@ -40,7 +40,7 @@ use crate::robot::link::{LinkConfig, McuLink};
 use crate::robot::mcu::Mode;
 use crate::robot::sim::{self, SimConfig, SimConnector, SimSnapshot};
 use crate::robot::transport::{Connector, McuSpec, McuSpecError};
-use crate::stages::{Stage, StageStats};
+use crate::stages::{CpuTimer, Stage, StageStats};
 use crate::vision::candidates::{AutoLockPolicy, CandidateConfig, CandidateTracker};
 use crate::vision::detect::{DetectError, Detector, DetectorConfig};
 use crate::vision::frame::Frame;
@@ -234,11 +234,13 @@ pub async fn run_observed(
             update = tracks_rx.recv() => match update {
                 Some(mut update) => {
                     update.timings.capture_to_publish_us = u32::try_from(now_us().saturating_sub(update.captured_at_us)).unwrap_or(u32::MAX);
-                    let t = Instant::now();
+                    // CPU time of this worker thread: the journal append and the put
+                    // (which does not yield on an uncongested link).
+                    let cpu = CpuTimer::start();
                     if let Err(error) = link.send_tracks(update).await {
                         tracing::warn!(robot_id = %robot_id, %error, "track update not sent");
                     }
-                    shared.stages.record(Stage::Publish, elapsed_us(t));
+                    shared.stages.record(Stage::Publish, cpu.elapsed_us());
                 }
                 None => {
                     tracing::error!(robot_id = %robot_id, "the vision thread ended");
@@ -589,6 +591,7 @@ fn capture_loop(
             continue;
         };
         let mut started = Instant::now();
+        let mut cpu = CpuTimer::start();
         let read = match current {
             Capture::Synthetic { source, base, fps } => {
                 // Pace at the camera's rate.
@@ -599,6 +602,7 @@ fn capture_loop(
                     }
                     next_at = next_at.max(now) + Duration::from_secs_f64(1.0 / *fps);
                     started = Instant::now();
+                    cpu = CpuTimer::start();
                 }
                 if let Some(pose) = &pose {
                     let robot = pose.borrow().pose;
@@ -615,18 +619,19 @@ fn capture_loop(
         };
         let captured_at_us = now_us();
         let capture_us = elapsed_us(started);
+        let capture_cpu_us = cpu.elapsed_us();
         // Unpaced (the benchmark), the source waits for room rather than render frames
         // only to drop them; a camera never waits.
         let unpaced = pacing == SyntheticPacing::Unpaced && matches!(current, Capture::Synthetic { .. });
         match read {
             Ok(Some(frame)) if unpaced => match frames.send(Captured { frame, captured_at_us, capture_us }) {
-                Ok(()) => shared.stages.record(Stage::Capture, capture_us),
+                Ok(()) => shared.stages.record(Stage::Capture, capture_cpu_us),
                 Err(_) => return,
             },
             Ok(Some(frame)) => match frames.try_send(Captured { frame, captured_at_us, capture_us }) {
-                Ok(()) => shared.stages.record(Stage::Capture, capture_us),
+                Ok(()) => shared.stages.record(Stage::Capture, capture_cpu_us),
                 Err(std_mpsc::TrySendError::Full(_)) => {
-                    shared.stages.record(Stage::Capture, capture_us);
+                    shared.stages.record(Stage::Capture, capture_cpu_us);
                     shared.frames_dropped.fetch_add(1, Ordering::Relaxed);
                 }
                 Err(std_mpsc::TrySendError::Disconnected(_)) => return,
@@ -773,6 +778,7 @@ fn vision_loop(
         let mut detect_us = None;
         if frame_count.is_multiple_of(u64::from(ctx.detect_every)) {
             let t = Instant::now();
+            let cpu = CpuTimer::start();
             match ctx.detector.detect(&frame.color) {
                 Ok(detections) => {
                     let dt_s = last_detect_at_us.map_or(1.0 / 6.0, |at| (captured.captured_at_us - at) as f32 / 1e6).max(1e-3);
@@ -795,9 +801,8 @@ fn vision_loop(
                 }
                 Err(error) => tracing::warn!(%error, "detector failed on a frame"),
             }
-            let us = elapsed_us(t);
-            ctx.shared.stages.record(Stage::Detect, us);
-            detect_us = Some(us);
+            ctx.shared.stages.record(Stage::Detect, cpu.elapsed_us());
+            detect_us = Some(elapsed_us(t));
         }
         if locked.is_none()
             && auto_lock
@@ -814,6 +819,7 @@ fn vision_loop(
 
         // The locked tracker, every frame.
         let t = Instant::now();
+        let cpu = CpuTimer::start();
         if let Some(lock) = locked.as_mut() {
             if let Some(bbox) = lock.init_on.take() {
                 match start_tracker(frame, bbox) {
@@ -833,11 +839,11 @@ fn vision_loop(
             };
         }
         let track_us = elapsed_us(t);
-        ctx.shared.stages.record(Stage::Track, track_us);
+        ctx.shared.stages.record(Stage::Track, cpu.elapsed_us());
 
         // Controller -> MCU: only over a connected link (no stale drive is queued
         // for a reconnect), and nothing while a stop is in force.
-        let t = Instant::now();
+        let cpu = CpuTimer::start();
         let mcu_connected = ctx.mcu.status().borrow().connected;
         let hold = ctx.shared.stopped() || !mcu_connected;
         let observation = locked.as_ref().and_then(|lock| lock.last).map(|(b, state, _)| TrackObservation {
@@ -856,7 +862,7 @@ fn vision_loop(
             *current = mode;
             changed
         });
-        ctx.shared.stages.record(Stage::Control, elapsed_us(t));
+        ctx.shared.stages.record(Stage::Control, cpu.elapsed_us());
 
         // The track update.
         let mut tracks: Vec<Track> = candidates.candidates().iter().map(|c| c.to_wire(&class_names, image)).collect();
@@ -903,9 +909,9 @@ fn vision_loop(
             && last_stream_at.is_none_or(|at| at.elapsed().as_secs_f32() >= 1.0 / stream.max_fps);
         if due {
             last_stream_at = Some(Instant::now());
-            let t = Instant::now();
+            let cpu = CpuTimer::start();
             let encoded = encode_jpeg(&frame.color, stream);
-            ctx.shared.stages.record(Stage::Jpeg, elapsed_us(t));
+            ctx.shared.stages.record(Stage::Jpeg, cpu.elapsed_us());
             match encoded {
                 Ok((jpeg, size)) => {
                     rates.streamed += 1;

@@ -1,6 +1,12 @@
 //! Per-stage timing totals of a running pipeline (capture, detect, track, control,
 //! JPEG, publish): lock-free counters the pipeline's threads add to and a reader
 //! (the benchmark) snapshots and subtracts.
+//!
+//! Stages are timed in **CPU time of the thread** that runs them
+//! (`CLOCK_THREAD_CPUTIME_ID`, [`CpuTimer`]), not wall clock: on one core the capture
+//! and vision threads preempt each other, and wall clock would charge one stage for
+//! the other's work. (The per-frame `StageTimings` on the wire stay wall clock: they
+//! are what a frame waited.)
 
 use std::fmt;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -41,6 +47,36 @@ impl Stage {
             Stage::Jpeg => "jpeg",
             Stage::Publish => "publish",
         }
+    }
+}
+
+/// Measures the calling thread's CPU time from `start` to `elapsed_us`.
+#[derive(Debug, Clone, Copy)]
+pub struct CpuTimer(u64);
+
+fn thread_cpu_ns() -> u64 {
+    let mut now = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: a valid timespec to write into; the clock id is a constant Linux provides.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut now) };
+    if rc != 0 {
+        return 0;
+    }
+    (now.tv_sec as u64)
+        .saturating_mul(1_000_000_000)
+        .saturating_add(now.tv_nsec as u64)
+}
+
+impl CpuTimer {
+    pub fn start() -> CpuTimer {
+        CpuTimer(thread_cpu_ns())
+    }
+
+    /// CPU microseconds this thread spent since `start` (on the same thread).
+    pub fn elapsed_us(&self) -> u32 {
+        u32::try_from(thread_cpu_ns().saturating_sub(self.0) / 1000).unwrap_or(u32::MAX)
     }
 }
 
@@ -147,5 +183,23 @@ mod tests {
         assert_eq!(window.mean_ms(Stage::Detect), 1.5);
         assert_eq!(window.ms_per_frame(Stage::Jpeg, 10), 0.05);
         assert_eq!(window.mean_ms(Stage::Capture), 0.0);
+    }
+
+    #[test]
+    fn the_cpu_timer_counts_work_not_sleep() {
+        let timer = CpuTimer::start();
+        std::thread::sleep(std::time::Duration::from_millis(30));
+        let slept = timer.elapsed_us();
+        let timer = CpuTimer::start();
+        let mut x = 0u64;
+        let started = std::time::Instant::now();
+        while started.elapsed() < std::time::Duration::from_millis(30) {
+            x = std::hint::black_box(x.wrapping_add(1));
+        }
+        let busy = timer.elapsed_us();
+        assert!(
+            slept < busy,
+            "sleeping {slept} us of cpu vs spinning {busy} us"
+        );
     }
 }

@@ -576,11 +576,11 @@ async fn run(
             },
         }
         if !out.is_empty() {
-            if let Some(t) = transport.as_mut() {
-                if let Err(error) = t.send(&out).await {
-                    tracing::info!(%error, "mcu-sim lost its transport");
-                    transport = None;
-                }
+            if let Some(t) = transport.as_mut()
+                && let Err(error) = t.send(&out).await
+            {
+                tracing::info!(%error, "mcu-sim lost its transport");
+                transport = None;
             }
             out.clear();
         }
