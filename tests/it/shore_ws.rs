@@ -72,17 +72,14 @@ impl Client {
 }
 
 fn frame(robot_id: &RobotId, frame_seq: u64) -> Arc<Frame> {
-    Arc::new(Frame {
-        meta: FrameMeta {
-            robot_id: robot_id.clone(),
-            frame_seq,
-            captured_at_us: 1_000 + frame_seq as i64,
-            image: ImageSize { width_px: 320, height_px: 240 },
-            jpeg_quality: 70,
-        },
-        jpeg: Bytes::from(jpeg(frame_seq as u8)),
-        received_at_us: 0,
-    })
+    let meta = FrameMeta {
+        robot_id: robot_id.clone(),
+        frame_seq,
+        captured_at_us: 1_000 + frame_seq as i64,
+        image: ImageSize { width_px: 320, height_px: 240 },
+        jpeg_quality: 70,
+    };
+    Arc::new(Frame::new(meta, Bytes::from(jpeg(frame_seq as u8)), 0))
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -100,8 +97,12 @@ async fn hello_subscribe_and_bad_messages() {
     }
     client.to_session.send(WsIn::Binary(Bytes::from_static(b"x"))).unwrap();
     assert_eq!(client.next_json().await["type"], "error");
+    let before_us = seatrack_common::time::now_us();
     client.send(json!({"type": "ping"}));
-    assert_eq!(client.next_json().await["type"], "pong");
+    let pong = client.next_json().await;
+    assert_eq!(pong["type"], "pong");
+    let server_time_us = pong["server_time_us"].as_i64().expect("pong carries server_time_us");
+    assert!((before_us..=seatrack_common::time::now_us()).contains(&server_time_us), "{pong}");
 
     let r1 = RobotId::new("r1").unwrap();
     let r2 = RobotId::new("r2").unwrap();
