@@ -2,7 +2,7 @@
 //! synthetic source, the process pinned to one core, publishing to a subscriber in
 //! the same process over loopback Zenoh.
 //!
-//! Four measurements in one command, so their ratios hold on a noisy machine:
+//! Five measurements in one command, so their ratios hold on a noisy machine:
 //! 1. **baseline**: the synthetic renderer alone (`SyntheticSource::next_frame` in a
 //!    loop), the cost of producing frames at all; rendering is part of the synthetic
 //!    source and so also inside the pipeline's capture stage.
@@ -12,7 +12,10 @@
 //! 3. **paced**: the pipeline at the scenario camera's rate (30 fps), for the
 //!    capture -> `TrackUpdate` latency a subscriber sees (unpaced, every frame waits
 //!    in the full queue, which measures the queue, not the pipeline).
-//! 4. **congested**: paced, streaming full-size JPEGs at 30 fps to a shore whose frame
+//! 4. **diagnostic**: paced, with only the capture thread (the synthetic render)
+//!    moved to the other core: how much of the latency is the render preempting the
+//!    pipeline on the shared core.
+//! 5. **congested**: paced, streaming full-size JPEGs at 30 fps to a shore whose frame
 //!    subscriber has stopped (its link's receiver blocks, so that link backs up), with
 //!    the two-link priority split: the track latency under frame congestion.
 
@@ -84,12 +87,22 @@ pub struct BenchReport {
     pub render_cpu_ms: f64,
     pub unpaced: RunFigures,
     pub paced: RunFigures,
+    /// Paced, with the capture thread (the synthetic render) on the other core: a
+    /// diagnostic of how much of the latency is the render preempting the pipeline.
+    /// `None` on a machine with one CPU.
+    pub render_elsewhere: Option<RunFigures>,
     /// Paced, streaming full-size frames at 30 fps into a stalled frame link.
     pub congested: RunFigures,
 }
 
 /// Pins every thread of this process (and so every thread they start later) to `cpu`.
 pub fn pin_process_to(cpu: usize) -> std::io::Result<()> {
+    pin_threads(cpu, |_| true)
+}
+
+/// Pins the threads of this process whose name (`/proc/self/task/<tid>/comm`)
+/// `chosen` accepts to `cpu`.
+fn pin_threads(cpu: usize, chosen: impl Fn(&str) -> bool) -> std::io::Result<()> {
     // SAFETY: cpu_set_t is plain data; CPU_ZERO/CPU_SET only write inside it.
     let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
     unsafe {
@@ -97,13 +110,18 @@ pub fn pin_process_to(cpu: usize) -> std::io::Result<()> {
         libc::CPU_SET(cpu, &mut set);
     }
     for entry in std::fs::read_dir("/proc/self/task")? {
-        let Some(tid) = entry?
+        let entry = entry?;
+        let Some(tid) = entry
             .file_name()
             .to_str()
             .and_then(|s| s.parse::<libc::pid_t>().ok())
         else {
             continue;
         };
+        let name = std::fs::read_to_string(entry.path().join("comm")).unwrap_or_default();
+        if !chosen(name.trim_end()) {
+            continue;
+        }
         // SAFETY: a valid set of the right size; a thread that ended meanwhile gives ESRCH.
         let rc =
             unsafe { libc::sched_setaffinity(tid, std::mem::size_of::<libc::cpu_set_t>(), &set) };
@@ -122,6 +140,8 @@ pub async fn run(config: EdgeConfig, window: Duration) -> Result<BenchReport, Be
     let SourceSpec::Synthetic(scenario) = SourceSpec::parse(&config.source) else {
         return Err(BenchError::NotSynthetic(config.source.clone()));
     };
+    // Before pinning: afterwards the process sees one CPU.
+    let two_cpus = std::thread::available_parallelism().is_ok_and(|n| n.get() >= 2);
     pin_process_to(CPU).map_err(BenchError::Pin)?;
 
     let (render_fps, render_ms, render_cpu_ms) = {
@@ -146,18 +166,48 @@ pub async fn run(config: EdgeConfig, window: Duration) -> Result<BenchReport, Be
         .map_err(|_| BenchError::NotStarted)??
     };
 
-    let unpaced = run_pipeline(&config, SyntheticPacing::Unpaced, window, Frames::Read).await?;
-    let paced = run_pipeline(&config, SyntheticPacing::CameraRate, window, Frames::Read).await?;
+    let unpaced = run_pipeline(
+        &config,
+        SyntheticPacing::Unpaced,
+        window,
+        Frames::Read,
+        None,
+    )
+    .await?;
+    let paced = run_pipeline(
+        &config,
+        SyntheticPacing::CameraRate,
+        window,
+        Frames::Read,
+        None,
+    )
+    .await?;
     // Full-size, high-quality frames into a frame link that has backed up.
     let mut heavy = config.clone();
     heavy.stream.scale = 1.0;
     heavy.stream.jpeg_quality = 95;
     heavy.stream.max_fps = 30.0;
+    // Diagnostic: the synthetic render (the capture thread) moved to the other core.
+    let render_elsewhere = if two_cpus {
+        Some(
+            run_pipeline(
+                &config,
+                SyntheticPacing::CameraRate,
+                window,
+                Frames::Read,
+                Some(CPU + 1),
+            )
+            .await?,
+        )
+    } else {
+        None
+    };
     let congested = run_pipeline(
         &heavy,
         SyntheticPacing::CameraRate,
         window,
         Frames::StalledOnTheirOwnLink,
+        None,
     )
     .await?;
     Ok(BenchReport {
@@ -169,6 +219,7 @@ pub async fn run(config: EdgeConfig, window: Duration) -> Result<BenchReport, Be
         render_cpu_ms,
         unpaced,
         paced,
+        render_elsewhere,
         congested,
     })
 }
@@ -233,6 +284,7 @@ async fn run_pipeline(
     pacing: SyntheticPacing,
     window: Duration,
     frames_taken: Frames,
+    capture_cpu: Option<usize>,
 ) -> Result<RunFigures, BenchError> {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
     let (edge_settings, shore_settings) = match frames_taken {
@@ -310,6 +362,9 @@ async fn run_pipeline(
             _ => BenchError::NotStarted,
         });
     };
+    if let Some(cpu) = capture_cpu {
+        pin_threads(cpu, |name| name == "edge-capture").map_err(BenchError::Pin)?;
+    }
     tokio::time::sleep(WARM_UP).await;
 
     let take = |received: &Mutex<Received>| {
@@ -436,6 +491,14 @@ impl fmt::Display for BenchReport {
         write!(f, "{}", self.unpaced)?;
         writeln!(f, "paced at the camera's rate:")?;
         write!(f, "{}", self.paced)?;
+        if let Some(render_elsewhere) = &self.render_elsewhere {
+            writeln!(
+                f,
+                "diagnostic, paced with the synthetic render (the capture thread) on cpu {} instead:",
+                CPU + 1
+            )?;
+            write!(f, "{render_elsewhere}")?;
+        }
         writeln!(
             f,
             "paced, full-size JPEGs (quality 95, 30 fps) into a frame link that stopped reading, tracks on their own prio link:"
