@@ -1,6 +1,6 @@
 //! Faults of the whole system, each checked for loss and safety: the shore killed and
 //! restarted mid-run, the edge restarted, the MCU link lost, and garbage on every
-//! input (Zenoh keys, HTTP, websocket, MCU bytes, JPEG).
+//! input (Zenoh keys, HTTP, websocket, JPEG; MCU bytes are the codec's unit tests).
 //!
 //! The fleet log is compared with the edge's own journal: after backfill it holds
 //! every track sequence number the edge produced, each exactly once.
@@ -15,9 +15,7 @@ use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::ZenohSettings;
 use seatrack_common::time::now_us;
 use seatrack_common::wire;
-use seatrack_edge::robot::mcu::{self, Message};
 use seatrack_edge::robot::sim;
-use seatrack_edge::robot::transport::{Transport, channel_pair};
 use seatrack_shore::store::Store;
 use seatrack_tests::{free_port, open_session, within};
 
@@ -223,9 +221,8 @@ async fn a_lost_mcu_link_stops_the_robot_within_the_watchdog_time() {
     .await;
     assert!(edge.sim.snapshot().watchdog_fired_at.is_none());
 
-    // The cable is cut: the simulator's transport is replaced by one nobody writes to.
-    let (mut pi_end, mcu_end) = channel_pair("cut-cable");
-    edge.sim.attach(Box::new(mcu_end)).await;
+    // The cable is pulled: the Pi's transport is gone and cannot reopen.
+    edge.sim.set_plugged(false).await;
     let stopped = within("the watchdog to stop the actuators", async {
         loop {
             let snapshot = edge.sim.snapshot();
@@ -259,39 +256,9 @@ async fn a_lost_mcu_link_stops_the_robot_within_the_watchdog_time() {
         (0.0, 0.0)
     );
 
-    // Corrupt bytes on the wire are counted and skipped; a valid frame among them is taken.
-    let before = edge.sim.snapshot().counters;
-    let mut flipped = mcu::encode_to_vec(1, &Message::Heartbeat { uptime_ms: 1 });
-    flipped[2] ^= 0x5A;
-    let mut bytes = vec![0x13, 0x37, 0xFF, 0x00];
-    bytes.extend_from_slice(&flipped);
-    bytes.extend_from_slice(&[0x01, 0x02, 0x03, 0x04, 0x05, 0x06, 0x07, 0x08, 0x00]);
-    bytes.extend_from_slice(&mcu::encode_to_vec(2, &Message::Heartbeat { uptime_ms: 2 }));
-    within("corrupt bytes to the MCU", pi_end.send(&bytes))
-        .await
-        .unwrap();
-    within("the MCU to sort the bytes", async {
-        while edge.sim.snapshot().counters.heartbeats == before.heartbeats {
-            tokio::time::sleep(Duration::from_millis(5)).await;
-        }
-    })
-    .await;
-    let after = edge.sim.snapshot().counters;
-    assert_eq!(
-        after.bad_frames - before.bad_frames,
-        3,
-        "three corrupt frames counted: {after:?}"
-    );
-    assert_eq!(
-        (
-            after.frames - before.frames,
-            after.heartbeats - before.heartbeats
-        ),
-        (1, 1),
-        "the valid heartbeat taken"
-    );
-    assert_eq!(after.drives, before.drives, "nothing drove the robot");
-
+    // (Corrupt bytes on the wire are the codec's and the simulator's unit tests:
+    // edge/src/robot/sim/tests.rs, edge/src/robot/link/tests.rs, the proptests.)
+    edge.sim.set_plugged(true).await;
     edge.stop().await;
     within("the session to close", session.close())
         .await
@@ -618,7 +585,12 @@ async fn garbage_on_every_input_is_refused_and_counted_and_loses_nothing() {
         ),
     ];
     for (what, path, body, status, code) in http_cases {
-        let (got, reply) = api.send(reqwest::Method::POST, path, Some(body)).await;
+        // Each on a connection of its own: the shore answers an oversized body and
+        // closes that connection, which a pooled client could try to reuse.
+        let (got, reply) = api
+            .fresh()
+            .send(reqwest::Method::POST, path, Some(body))
+            .await;
         assert_eq!(
             (got.as_u16(), reply["error"]["code"].as_str()),
             (status, Some(code)),

@@ -374,6 +374,15 @@ impl Api {
         (status, value)
     }
 
+    /// The same login on a new connection pool.
+    pub fn fresh(&self) -> Api {
+        Api {
+            base: self.base.clone(),
+            client: reqwest::Client::new(),
+            token: self.token.clone(),
+        }
+    }
+
     pub async fn get(&self, path: &str) -> (reqwest::StatusCode, serde_json::Value) {
         self.send(reqwest::Method::GET, path, None).await
     }
