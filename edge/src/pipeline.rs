@@ -23,7 +23,7 @@ use opencv::{imgcodecs, imgproc};
 use seatrack_common::keys::RobotId;
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{
-    AckOutcome, Battery, BoxNorm, BoxPx, Command, CommandAck, CommandAction, ControllerOutput, DriveMode, FrameMeta, ImageSize,
+    AckOutcome, Battery, BoxNorm, Command, CommandAck, CommandAction, ControllerOutput, DriveMode, FrameMeta, ImageSize,
     LinkState, ModeRequest, RejectReason, RobotStatus, StageRates, StageTimings, StreamChange, StreamSettings, Track, TrackState,
     TrackUpdate, VelocityPx,
 };
@@ -43,10 +43,9 @@ use crate::robot::transport::{ChannelConnector, Connector, McuSpec, McuSpecError
 use crate::vision::candidates::{AutoLockPolicy, CandidateConfig, CandidateTracker};
 use crate::vision::detect::{DetectError, Detector, DetectorConfig};
 use crate::vision::frame::Frame;
-use crate::vision::geometry::BBox;
 use crate::vision::source::{FrameSource, SourceError, SourceSpec, SyntheticSource};
 use crate::vision::synthetic::CameraPose;
-use crate::vision::tracking::{Tracker, TrackerKind};
+use crate::vision::target_lock::TargetLock;
 
 /// Frames waiting between capture and vision; more are dropped at capture.
 const FRAME_QUEUE: usize = 2;
@@ -548,35 +547,6 @@ struct VisionContext {
     tracks_tx: mpsc::Sender<TrackUpdate>,
 }
 
-/// The locked target: a candidate's id (or a region's), and the tracker on it.
-struct Lock {
-    track_id: u32,
-    tracker: Option<Box<dyn Tracker + Send>>,
-    /// The candidate's box to (re)start the tracker on at the next frame.
-    init_on: Option<BBox>,
-    last: Option<(BoxPx, TrackState, f32)>,
-}
-
-fn to_bbox(b: BoxPx) -> BBox {
-    BBox::new(b.x, b.y, b.width, b.height)
-}
-
-fn iou(a: BoxPx, b: BoxPx) -> f32 {
-    let x0 = a.x.max(b.x);
-    let y0 = a.y.max(b.y);
-    let x1 = (a.x + a.width).min(b.x + b.width);
-    let y1 = (a.y + a.height).min(b.y + b.height);
-    let inter = (x1 - x0).max(0.0) * (y1 - y0).max(0.0);
-    let union = a.width * a.height + b.width * b.height - inter;
-    if union > 0.0 { inter / union } else { 0.0 }
-}
-
-fn start_tracker(frame: &Frame, bbox: BBox) -> Result<Box<dyn Tracker + Send>, String> {
-    let mut tracker = TrackerKind::CamShiftKalman.create().map_err(|e| e.to_string())?;
-    tracker.init(frame, bbox).map_err(|e| e.to_string())?;
-    Ok(tracker)
-}
-
 struct Rates {
     since: Instant,
     frames: u32,
@@ -596,7 +566,7 @@ fn vision_loop(
     let policy = AutoLockPolicy::default();
     let mut controller = Controller::new(ControlConfig::default());
     let started = Instant::now();
-    let mut locked: Option<Lock> = None;
+    let mut locked: Option<TargetLock> = None;
     // After an operator release, nothing is auto-locked until the next selection.
     let mut auto_lock = true;
     let mut next_region_id = REGION_ID_BASE;
@@ -613,12 +583,7 @@ fn vision_loop(
                 VisionRequest::SelectTrack(track_id, reply) => {
                     let answer = match candidates.get(track_id) {
                         Some(candidate) => {
-                            locked = Some(Lock {
-                                track_id,
-                                tracker: None,
-                                init_on: Some(to_bbox(candidate.bbox_in_image)),
-                                last: None,
-                            });
+                            locked = Some(TargetLock::on_candidate(candidate));
                             auto_lock = true;
                             tracing::info!(track_id, "operator locked a candidate");
                             Ok(())
@@ -630,7 +595,7 @@ fn vision_loop(
                 VisionRequest::SelectRegion(region, reply) => pending_region.push((region, reply)),
                 VisionRequest::Release(reply) => {
                     if let Some(lock) = locked.take() {
-                        tracing::info!(track_id = lock.track_id, "operator released the target");
+                        tracing::info!(track_id = lock.track_id(), "operator released the target");
                     }
                     auto_lock = false;
                     let _ = reply.send(Ok(()));
@@ -645,11 +610,11 @@ fn vision_loop(
         let frame = &captured.frame;
         let image = ImageSize { width_px: frame.width().max(0) as u32, height_px: frame.height().max(0) as u32 };
         for (region, reply) in pending_region.drain(..) {
-            let answer = start_tracker(frame, to_bbox(region.to_px(image)))
-                .map(|tracker| {
+            let answer = TargetLock::on_region(next_region_id, frame, region.to_px(image))
+                .map(|region_lock| {
                     let track_id = next_region_id;
                     next_region_id = next_region_id.wrapping_add(1).max(REGION_ID_BASE);
-                    locked = Some(Lock { track_id, tracker: Some(tracker), init_on: None, last: None });
+                    locked = Some(region_lock);
                     auto_lock = true;
                     tracing::info!(track_id, "operator locked a region");
                 })
@@ -667,18 +632,9 @@ fn vision_loop(
                     last_detect_at_us = Some(captured.captured_at_us);
                     candidates.update(&detections, dt_s);
                     rates.detections += 1;
-                    // Verify / re-acquire the locked target against its candidate.
-                    if let Some(lock) = locked.as_mut()
-                        && lock.track_id < REGION_ID_BASE
-                        && let Some(candidate) = candidates.get(lock.track_id)
-                        && matches!(candidate.state, TrackState::Confirmed | TrackState::Tentative)
-                    {
-                        let agrees = lock
-                            .last
-                            .is_some_and(|(b, state, _)| state != TrackState::Lost && iou(b, candidate.bbox_in_image) >= 0.3);
-                        if !agrees {
-                            lock.init_on = Some(to_bbox(candidate.bbox_in_image));
-                        }
+                    // Verify the lock against its candidate; re-acquire it after a loss.
+                    if let Some(lock) = locked.as_mut() {
+                        lock.after_detection(&candidates);
                     }
                 }
                 Err(error) => tracing::warn!(%error, "detector failed on a frame"),
@@ -690,39 +646,19 @@ fn vision_loop(
             && let Some(candidate) = policy.choose(candidates.candidates(), &class_names, None)
         {
             tracing::info!(track_id = candidate.track_id, "auto-locked a candidate");
-            locked = Some(Lock {
-                track_id: candidate.track_id,
-                tracker: None,
-                init_on: Some(to_bbox(candidate.bbox_in_image)),
-                last: None,
-            });
+            locked = Some(TargetLock::on_candidate(candidate));
         }
 
         // The locked tracker, every frame.
         let t = Instant::now();
         if let Some(lock) = locked.as_mut() {
-            if let Some(bbox) = lock.init_on.take() {
-                match start_tracker(frame, bbox) {
-                    Ok(tracker) => lock.tracker = Some(tracker),
-                    Err(error) => tracing::debug!(track_id = lock.track_id, %error, "tracker not started on the candidate"),
-                }
-            }
-            lock.last = match lock.tracker.as_mut().map(|tracker| tracker.update(frame)) {
-                Some(Ok(estimate)) => estimate
-                    .bbox_in_image
-                    .map(|b| (BoxPx { x: b.x, y: b.y, width: b.width, height: b.height }, estimate.state, estimate.confidence)),
-                Some(Err(error)) => {
-                    tracing::debug!(%error, "tracker update failed");
-                    None
-                }
-                None => candidates.get(lock.track_id).map(|c| (c.bbox_in_image, c.state, c.confidence)),
-            };
+            lock.update(frame, &candidates);
         }
         let track_us = u32::try_from(t.elapsed().as_micros()).unwrap_or(u32::MAX);
 
         // Controller -> MCU.
         let operator_stop = ctx.shared.operator_stop.load(Ordering::SeqCst);
-        let observation = locked.as_ref().and_then(|lock| lock.last).map(|(b, state, _)| TrackObservation {
+        let observation = locked.as_ref().and_then(TargetLock::last).map(|(b, state, _)| TrackObservation {
             state,
             bbox_norm: b.to_norm(image),
             depth_m: None,
@@ -741,19 +677,19 @@ fn vision_loop(
 
         // The track update.
         let mut tracks: Vec<Track> = candidates.candidates().iter().map(|c| c.to_wire(&class_names, image)).collect();
-        let locked_track_id = locked.as_ref().map(|l| l.track_id);
+        let locked_track_id = locked.as_ref().map(TargetLock::track_id);
         if let Some(lock) = &locked
-            && let Some((b, state, confidence)) = lock.last
+            && let Some((b, state, confidence)) = lock.last()
         {
             let state = if state == TrackState::Lost { TrackState::Lost } else { TrackState::Locked };
-            match tracks.iter_mut().find(|t| t.track_id == lock.track_id) {
+            match tracks.iter_mut().find(|t| t.track_id == lock.track_id()) {
                 Some(track) => {
                     track.bbox_in_image = b;
                     track.bbox_norm = b.to_norm(image);
                     track.state = state;
                 }
                 None => tracks.push(Track {
-                    track_id: lock.track_id,
+                    track_id: lock.track_id(),
                     class: "region".into(),
                     confidence,
                     bbox_in_image: b,

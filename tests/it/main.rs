@@ -13,6 +13,7 @@ mod shore_ingest;
 mod shore_store;
 mod shore_support;
 mod shore_ws;
+mod target_lock;
 mod tidy;
 mod tracking;
 mod wire_over_zenoh;

@@ -15,3 +15,4 @@ pub use geometry::BBox;
 pub mod candidates;
 pub mod dataset;
 pub mod detect;
+pub mod target_lock;

@@ -1,0 +1,173 @@
+//! The lock hand-off over the synthetic renderer with the shipped detector, as the edge
+//! pipeline runs it: the detector every 5th frame -> candidates -> `TargetLock`
+//! (CamShift+Kalman every frame), auto-locked by the default policy. When the locked
+//! target is lost (the robot turns away) the detector's candidates re-acquire it and
+//! the tracker is handed the lock back.
+
+use std::path::PathBuf;
+
+use seatrack_common::wire::{BoxPx, TrackState};
+use seatrack_edge::config::DEFAULT_DETECT_EVERY;
+use seatrack_edge::vision::candidates::{AutoLockPolicy, CandidateConfig, CandidateTracker};
+use seatrack_edge::vision::detect::{Detector, DetectorConfig, iou};
+use seatrack_edge::vision::synthetic::scenarios::{self, TARGET_INDEX};
+use seatrack_edge::vision::target_lock::{Handoff, TargetLock};
+
+/// One frame of a run: the target's ground truth and what the lock said.
+struct Step {
+    frame: u32,
+    visible: bool,
+    truth: Option<BoxPx>,
+    /// The lock's id, class name and last box with its state.
+    lock: Option<(u32, String, Option<(BoxPx, TrackState)>)>,
+    /// The lock's id is a confirmed candidate (the operator sees it as a detection).
+    lock_is_confirmed_candidate: bool,
+}
+
+impl Step {
+    /// The lock follows the target: its box overlaps the truth by IoU >= 0.5.
+    fn on_target(&self) -> bool {
+        match (&self.lock, self.truth) {
+            (Some((_, _, Some((b, state)))), Some(t)) => *state != TrackState::Lost && iou(b, &t) >= 0.5,
+            _ => false,
+        }
+    }
+}
+
+struct Run {
+    steps: Vec<Step>,
+    handoffs: Vec<(u32, Handoff)>,
+}
+
+fn run(name: &str) -> Run {
+    let model = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/seatrack-det.onnx");
+    let mut detector = Detector::open(&model, DetectorConfig::default()).expect("the shipped model loads");
+    let names = detector.class_names().to_vec();
+    let scenario = scenarios::by_name(name).expect("shipped scenario");
+    let detect_every = DEFAULT_DETECT_EVERY;
+    let dt_s = detect_every as f32 / scenario.scene.camera.fps;
+    let mut candidates = CandidateTracker::new(CandidateConfig::default());
+    let policy = AutoLockPolicy::default();
+    let mut locked: Option<TargetLock> = None;
+    let mut steps = Vec::new();
+    let mut handoffs = Vec::new();
+    for frame_index in 0..scenario.frames {
+        let (frame, truths) = scenario.render(frame_index).expect("scenario renders");
+        if frame_index % detect_every == 0 {
+            let detections = detector.detect(&frame.color).expect("detect runs");
+            candidates.update(&detections, dt_s);
+            if let Some(lock) = locked.as_mut() {
+                let handoff = lock.after_detection(&candidates);
+                if handoff != Handoff::Kept {
+                    handoffs.push((frame_index, handoff));
+                }
+            }
+        }
+        if locked.is_none()
+            && let Some(candidate) = policy.choose(candidates.candidates(), &names, None)
+        {
+            locked = Some(TargetLock::on_candidate(candidate));
+        }
+        if let Some(lock) = locked.as_mut() {
+            lock.update(&frame, &candidates);
+        }
+        let truth = &truths[TARGET_INDEX];
+        steps.push(Step {
+            frame: frame_index,
+            visible: truth.visible,
+            truth: truth.bbox_in_image.map(|b| BoxPx { x: b.x, y: b.y, width: b.width, height: b.height }),
+            lock: locked.as_ref().map(|l| {
+                let class = l.class_id().and_then(|c| names.get(c).cloned()).unwrap_or_else(|| "region".into());
+                (l.track_id(), class, l.last().map(|(b, state, _)| (b, state)))
+            }),
+            lock_is_confirmed_candidate: locked
+                .as_ref()
+                .and_then(|l| candidates.get(l.track_id()))
+                .is_some_and(|c| c.state == TrackState::Confirmed),
+        });
+    }
+    Run { steps, handoffs }
+}
+
+fn describe(run: &Run) -> String {
+    let lock_ids: Vec<(u32, u32)> = run
+        .steps
+        .iter()
+        .filter_map(|s| s.lock.as_ref().map(|l| (s.frame, l.0)))
+        .filter(|(frame, _)| frame % 10 == 0)
+        .collect();
+    let on: Vec<u32> = run.steps.iter().filter(|s| s.on_target()).map(|s| s.frame).collect();
+    format!("handoffs {:?}; lock ids every 10th frame {lock_ids:?}; on target in frames {on:?}", run.handoffs)
+}
+
+/// The first frame and the frame after the end of the longest stretch in which the
+/// target is not visible.
+fn longest_hidden(run: &Run) -> (u32, u32) {
+    let mut best = (0, 0);
+    let mut start = None;
+    for s in &run.steps {
+        match (s.visible, start) {
+            (false, None) => start = Some(s.frame),
+            (true, Some(from)) => {
+                if s.frame - from > best.1 - best.0 {
+                    best = (from, s.frame);
+                }
+                start = None;
+            }
+            _ => {}
+        }
+    }
+    assert!(best.1 > best.0, "the target is never hidden");
+    best
+}
+
+#[test]
+fn a_target_that_leaves_the_image_is_reacquired_and_the_lock_handed_back() {
+    let run = run("leave_and_return");
+    let why = describe(&run);
+    // Before the robot turns away (frame 60) the lock is on the life ring.
+    let before: Vec<&Step> = run.steps.iter().filter(|s| (30..60).contains(&s.frame)).collect();
+    assert!(before.iter().all(|s| s.on_target()), "locked on the target before it leaves: {why}");
+    let first_lock = before[0].lock.as_ref().expect("locked");
+    assert_eq!(first_lock.1, "life_ring", "{why}");
+    // It leaves the image for a while...
+    let (gone, back) = longest_hidden(&run);
+    assert!(back - gone >= 60, "out of sight for 2 s, longer than a candidate coasts: {gone}..{back}");
+    // ...longer than its candidate coasts, so the candidate is gone; once it is back,
+    // the lock takes the id of the detector's new candidate on it (the tracker may
+    // have found it again by colour first: then the candidate under its box is
+    // adopted; if not, the candidate is re-acquired and the tracker restarted on it).
+    let handed_back: Vec<&(u32, Handoff)> = run
+        .handoffs
+        .iter()
+        .filter(|(frame, h)| *frame >= gone && matches!(h, Handoff::Reacquired { .. } | Handoff::Adopted { .. }))
+        .collect();
+    assert!(!handed_back.is_empty(), "no hand-off after the target came back: {why}");
+    let after: Vec<&Step> = run.steps.iter().filter(|s| s.frame >= back + 30).collect();
+    let on = after.iter().filter(|s| s.on_target()).count();
+    assert!(on * 10 >= after.len() * 9, "on target in {on} of {} frames after its return: {why}", after.len());
+    let last = run.steps.last().expect("frames ran");
+    let (last_id, last_class, _) = last.lock.as_ref().expect("still locked at the end");
+    assert_eq!(last_class, "life_ring", "{why}");
+    assert_ne!(*last_id, first_lock.0, "the first candidate is long gone: {why}");
+    assert!(last.lock_is_confirmed_candidate, "the lock is a live candidate again, not a stale id: {why}");
+    assert!(last.on_target(), "{why}");
+}
+
+#[test]
+fn a_short_full_occlusion_keeps_the_lock_on_the_target() {
+    let run = run("occlusion");
+    let why = describe(&run);
+    let first = run.steps.iter().find_map(|s| s.lock.as_ref()).expect("auto-locked").clone();
+    assert_eq!(first.1, "person", "{why}");
+    let (gone, back) = longest_hidden(&run);
+    assert!(run.steps.iter().filter(|s| (30..60).contains(&s.frame)).all(|s| s.on_target()), "{why}");
+    assert!(back - gone >= 15, "hidden for half a second or more: {gone}..{back}");
+    let after: Vec<&Step> = run.steps.iter().filter(|s| s.frame >= back + 30).collect();
+    let on = after.iter().filter(|s| s.on_target()).count();
+    assert!(on * 10 >= after.len() * 9, "on target in {on} of {} frames after the occlusion: {why}", after.len());
+    let last = run.steps.last().expect("frames ran");
+    // Hidden for less than the candidate coasts: the same candidate, verified again.
+    assert!(last.lock_is_confirmed_candidate && last.lock.as_ref().is_some_and(|l| l.1 == "person"), "{why}");
+    assert_eq!(last.lock.as_ref().map(|l| l.0), Some(first.0), "{why}");
+}
