@@ -346,7 +346,7 @@ def main():
     ap.add_argument("--val", required=True, help="held-out dataset folder")
     ap.add_argument("--out", required=True, help="model path to write, e.g. models/seatrack-det.onnx")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--steps", type=int, default=6000)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--crop", type=int, nargs=2, default=[160, 120], metavar=("W", "H"),
