@@ -155,7 +155,7 @@ fn a_target_that_leaves_the_image_is_reacquired_and_the_lock_handed_back() {
 }
 
 #[test]
-fn a_short_full_occlusion_keeps_the_lock_on_the_target() {
+fn a_full_occlusion_by_a_boat_ends_with_the_lock_on_the_target() {
     let run = run("occlusion");
     let why = describe(&run);
     let first = run.steps.iter().find_map(|s| s.lock.as_ref()).expect("auto-locked").clone();
@@ -167,7 +167,14 @@ fn a_short_full_occlusion_keeps_the_lock_on_the_target() {
     let on = after.iter().filter(|s| s.on_target()).count();
     assert!(on * 10 >= after.len() * 9, "on target in {on} of {} frames after the occlusion: {why}", after.len());
     let last = run.steps.last().expect("frames ran");
-    // Hidden for less than the candidate coasts: the same candidate, verified again.
+    // The person is hidden about as long as a candidate coasts (10 detector runs), so
+    // whether their candidate survives depends on how soon the detector sees them at
+    // the boat's edge. Either way the lock ends on a live candidate on the person, and
+    // a new id comes only through a hand-off to the candidate that found them again.
     assert!(last.lock_is_confirmed_candidate && last.lock.as_ref().is_some_and(|l| l.1 == "person"), "{why}");
-    assert_eq!(last.lock.as_ref().map(|l| l.0), Some(first.0), "{why}");
+    let last_id = last.lock.as_ref().map(|l| l.0).expect("locked");
+    let handed_to = run.handoffs.iter().any(|(frame, h)| {
+        *frame >= gone && matches!(h, Handoff::Adopted { to, .. } | Handoff::Reacquired { to, .. } if *to == last_id)
+    });
+    assert!(last_id == first.0 || handed_to, "lock id {last_id} came from nowhere: {why}");
 }

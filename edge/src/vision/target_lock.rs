@@ -120,7 +120,7 @@ impl TargetLock {
                     Handoff::Kept
                 } else {
                     self.init_on = Some(to_bbox(own.bbox_in_image));
-                    tracing::info!(track_id = self.track_id, "lock verified against its candidate: tracker restarted");
+                    tracing::debug!(track_id = self.track_id, "tracker disagrees with the candidate: restarted on it");
                     Handoff::Restarted
                 }
             }
