@@ -13,13 +13,22 @@ use seatrack_edge::vision::detect::{Detector, DetectorConfig, iou};
 use seatrack_edge::vision::synthetic::scenarios::{self, TARGET_INDEX};
 use seatrack_edge::vision::target_lock::{Handoff, TargetLock};
 
+/// What the lock said about one frame.
+#[derive(Clone)]
+struct LockSeen {
+    track_id: u32,
+    /// The locked candidate's class name ("region" for a region).
+    class: String,
+    /// The last box with its state.
+    last: Option<(BoxPx, TrackState)>,
+}
+
 /// One frame of a run: the target's ground truth and what the lock said.
 struct Step {
     frame: u32,
     visible: bool,
     truth: Option<BoxPx>,
-    /// The lock's id, class name and last box with its state.
-    lock: Option<(u32, String, Option<(BoxPx, TrackState)>)>,
+    lock: Option<LockSeen>,
     /// The lock's id is a confirmed candidate (the operator sees it as a detection).
     lock_is_confirmed_candidate: bool,
 }
@@ -28,7 +37,7 @@ impl Step {
     /// The lock follows the target: its box overlaps the truth by IoU >= 0.5.
     fn on_target(&self) -> bool {
         match (&self.lock, self.truth) {
-            (Some((_, _, Some((b, state)))), Some(t)) => *state != TrackState::Lost && iou(b, &t) >= 0.5,
+            (Some(LockSeen { last: Some((b, state)), .. }), Some(t)) => *state != TrackState::Lost && iou(b, &t) >= 0.5,
             _ => false,
         }
     }
@@ -78,7 +87,7 @@ fn run(name: &str) -> Run {
             truth: truth.bbox_in_image.map(|b| BoxPx { x: b.x, y: b.y, width: b.width, height: b.height }),
             lock: locked.as_ref().map(|l| {
                 let class = l.class_id().and_then(|c| names.get(c).cloned()).unwrap_or_else(|| "region".into());
-                (l.track_id(), class, l.last().map(|(b, state, _)| (b, state)))
+                LockSeen { track_id: l.track_id(), class, last: l.last().map(|(b, state, _)| (b, state)) }
             }),
             lock_is_confirmed_candidate: locked
                 .as_ref()
@@ -93,7 +102,7 @@ fn describe(run: &Run) -> String {
     let lock_ids: Vec<(u32, u32)> = run
         .steps
         .iter()
-        .filter_map(|s| s.lock.as_ref().map(|l| (s.frame, l.0)))
+        .filter_map(|s| s.lock.as_ref().map(|l| (s.frame, l.track_id)))
         .filter(|(frame, _)| frame % 10 == 0)
         .collect();
     let on: Vec<u32> = run.steps.iter().filter(|s| s.on_target()).map(|s| s.frame).collect();
@@ -129,7 +138,7 @@ fn a_target_that_leaves_the_image_is_reacquired_and_the_lock_handed_back() {
     let before: Vec<&Step> = run.steps.iter().filter(|s| (30..60).contains(&s.frame)).collect();
     assert!(before.iter().all(|s| s.on_target()), "locked on the target before it leaves: {why}");
     let first_lock = before[0].lock.as_ref().expect("locked");
-    assert_eq!(first_lock.1, "life_ring", "{why}");
+    assert_eq!(first_lock.class, "life_ring", "{why}");
     // It leaves the image for a while...
     let (gone, back) = longest_hidden(&run);
     assert!(back - gone >= 60, "out of sight for 2 s, longer than a candidate coasts: {gone}..{back}");
@@ -147,9 +156,9 @@ fn a_target_that_leaves_the_image_is_reacquired_and_the_lock_handed_back() {
     let on = after.iter().filter(|s| s.on_target()).count();
     assert!(on * 10 >= after.len() * 9, "on target in {on} of {} frames after its return: {why}", after.len());
     let last = run.steps.last().expect("frames ran");
-    let (last_id, last_class, _) = last.lock.as_ref().expect("still locked at the end");
-    assert_eq!(last_class, "life_ring", "{why}");
-    assert_ne!(*last_id, first_lock.0, "the first candidate is long gone: {why}");
+    let last_lock = last.lock.as_ref().expect("still locked at the end");
+    assert_eq!(last_lock.class, "life_ring", "{why}");
+    assert_ne!(last_lock.track_id, first_lock.track_id, "the first candidate is long gone: {why}");
     assert!(last.lock_is_confirmed_candidate, "the lock is a live candidate again, not a stale id: {why}");
     assert!(last.on_target(), "{why}");
 }
@@ -159,7 +168,7 @@ fn a_full_occlusion_by_a_boat_ends_with_the_lock_on_the_target() {
     let run = run("occlusion");
     let why = describe(&run);
     let first = run.steps.iter().find_map(|s| s.lock.as_ref()).expect("auto-locked").clone();
-    assert_eq!(first.1, "person", "{why}");
+    assert_eq!(first.class, "person", "{why}");
     let (gone, back) = longest_hidden(&run);
     assert!(run.steps.iter().filter(|s| (30..60).contains(&s.frame)).all(|s| s.on_target()), "{why}");
     assert!(back - gone >= 15, "hidden for half a second or more: {gone}..{back}");
@@ -171,10 +180,10 @@ fn a_full_occlusion_by_a_boat_ends_with_the_lock_on_the_target() {
     // whether their candidate survives depends on how soon the detector sees them at
     // the boat's edge. Either way the lock ends on a live candidate on the person, and
     // a new id comes only through a hand-off to the candidate that found them again.
-    assert!(last.lock_is_confirmed_candidate && last.lock.as_ref().is_some_and(|l| l.1 == "person"), "{why}");
-    let last_id = last.lock.as_ref().map(|l| l.0).expect("locked");
+    assert!(last.lock_is_confirmed_candidate && last.lock.as_ref().is_some_and(|l| l.class == "person"), "{why}");
+    let last_id = last.lock.as_ref().map(|l| l.track_id).expect("locked");
     let handed_to = run.handoffs.iter().any(|(frame, h)| {
         *frame >= gone && matches!(h, Handoff::Adopted { to, .. } | Handoff::Reacquired { to, .. } if *to == last_id)
     });
-    assert!(last_id == first.0 || handed_to, "lock id {last_id} came from nowhere: {why}");
+    assert!(last_id == first.track_id || handed_to, "lock id {last_id} came from nowhere: {why}");
 }

@@ -237,7 +237,7 @@ fn write_file(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
 
 /// Writes the dataset; `progress` is called after each image with the count done.
 pub fn write_dataset(args: &DatasetArgs, mut progress: impl FnMut(u64)) -> Result<DatasetSummary, DatasetError> {
-    if args.width == 0 || args.height == 0 || args.width % 8 != 0 || args.height % 8 != 0 {
+    if args.width == 0 || args.height == 0 || !args.width.is_multiple_of(8) || !args.height.is_multiple_of(8) {
         return Err(DatasetError::InputSize { width: args.width, height: args.height });
     }
     for sub in ["images", "labels", "difficult"] {
@@ -363,7 +363,7 @@ mod tests {
         let labels = std::fs::read_to_string(out.join("labels/000000.txt")).unwrap();
         let meta = std::fs::read_to_string(out.join("dataset.json")).unwrap();
         assert!(meta.contains("\"life_ring\""));
-        assert_eq!(labels.lines().count() as u64 <= summary.labelled, true);
+        assert!(labels.lines().count() as u64 <= summary.labelled);
         std::fs::remove_dir_all(&out).ok();
         let bad = DatasetArgs { width: 100, ..args };
         assert!(matches!(write_dataset(&bad, |_| {}), Err(DatasetError::InputSize { .. })));

@@ -37,6 +37,11 @@ pub struct LayoutMismatch {
     pub classes: usize,
 }
 
+/// `value >= threshold`, false when either is NaN (a NaN score never passes).
+fn passes(value: f32, threshold: f32) -> bool {
+    matches!(value.partial_cmp(&threshold), Some(std::cmp::Ordering::Greater | std::cmp::Ordering::Equal))
+}
+
 impl OutputLayout {
     /// Recognises the layout from a fully known output shape.
     pub fn from_shape(shape: &[i64], classes: usize) -> Result<OutputLayout, LayoutMismatch> {
@@ -45,9 +50,9 @@ impl OutputLayout {
             return Err(mismatch());
         }
         let dims: Vec<usize> = shape.iter().map(|&d| d as usize).collect();
-        match dims.as_slice() {
-            &[1, channels, grid_h, grid_w] if channels == classes + 5 => Ok(OutputLayout::Grid { grid_w, grid_h }),
-            &[1, a, b] => {
+        match *dims.as_slice() {
+            [1, channels, grid_h, grid_w] if channels == classes + 5 => Ok(OutputLayout::Grid { grid_w, grid_h }),
+            [1, a, b] => {
                 let v5 = b == classes + 5;
                 let v8 = a == classes + 4;
                 match (v5, v8) {
@@ -117,7 +122,7 @@ pub fn decode(
                     let at = |channel: usize| output[channel * plane + gy * grid_w + gx];
                     let objectness = at(0);
                     // Cheap reject before the class loop: the score cannot exceed objectness.
-                    if !(objectness >= confidence_threshold) {
+                    if !passes(objectness, confidence_threshold) {
                         continue;
                     }
                     let (class_id, class_p) = best_class((0..classes).map(|c| at(5 + c)));
@@ -134,7 +139,7 @@ pub fn decode(
             let stride = classes + 5;
             for row in output.chunks_exact(stride).take(boxes) {
                 let objectness = row[4];
-                if !(objectness >= confidence_threshold) {
+                if !passes(objectness, confidence_threshold) {
                     continue;
                 }
                 let (class_id, class_p) = best_class(row[5..].iter().copied());

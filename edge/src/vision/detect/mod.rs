@@ -172,7 +172,8 @@ impl Detector {
             .map_err(session_err)?
             // One core for the detector: the tracker and the link need the other.
             .with_intra_threads(1)
-            .and_then(|b| b.with_inter_threads(1))
+            .map_err(|e| session_err(e.into()))?
+            .with_inter_threads(1)
             .map_err(|e| session_err(e.into()))?
             .commit_from_file(model)
             .map_err(session_err)?;
