@@ -22,6 +22,7 @@ mod system_e2e;
 mod system_faults;
 mod system_netns;
 mod system_support;
+mod target_lock;
 mod tidy;
 mod tracking;
 mod web_dashboard;
