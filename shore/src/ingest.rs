@@ -37,6 +37,8 @@ use crate::store::{EventRecord, FrameRecord, Store, StoreError, TrackRow, TrackS
 /// Most track rows waiting for the writer (about 1 minute of 50 robots at 30 Hz);
 /// beyond it rows are counted as lost and backfill recovers them.
 pub const WRITER_QUEUE: usize = 100_000;
+/// Frames waiting for the recorder task (a few seconds of every robot at 2 fps).
+pub const RECORD_QUEUE: usize = 256;
 /// The writer flushes when this many rows wait or [`WRITER_FLUSH`] has passed.
 pub const WRITER_BATCH: usize = 2_000;
 pub const WRITER_FLUSH: Duration = Duration::from_millis(50);
@@ -108,6 +110,10 @@ pub struct Ingest {
     pub options: IngestOptions,
     tracks_tx: mpsc::Sender<TrackRow>,
     tracks_rx: Mutex<Option<mpsc::Receiver<TrackRow>>>,
+    /// Frames to record, written by their own task so that disk and fleet-log
+    /// writes never hold up ingest of the next message.
+    recordings_tx: mpsc::Sender<Arc<Frame>>,
+    recordings_rx: Mutex<Option<mpsc::Receiver<Arc<Frame>>>>,
     backfill_locks: Mutex<HashMap<RobotId, Arc<tokio::sync::Mutex<()>>>>,
     recorder: Mutex<Recorder>,
 }
@@ -116,6 +122,8 @@ pub struct Ingest {
 struct Recorder {
     last_recorded: HashMap<RobotId, i64>,
     total_bytes: u64,
+    /// Frames not recorded because the recorder was behind.
+    dropped: u64,
 }
 
 impl Ingest {
@@ -128,6 +136,7 @@ impl Ingest {
         options: IngestOptions,
     ) -> Arc<Ingest> {
         let (tracks_tx, tracks_rx) = mpsc::channel(WRITER_QUEUE);
+        let (recordings_tx, recordings_rx) = mpsc::channel(RECORD_QUEUE);
         Arc::new(Ingest {
             session,
             store,
@@ -137,6 +146,8 @@ impl Ingest {
             options,
             tracks_tx,
             tracks_rx: Mutex::new(Some(tracks_rx)),
+            recordings_tx,
+            recordings_rx: Mutex::new(Some(recordings_rx)),
             backfill_locks: Mutex::new(HashMap::new()),
             recorder: Mutex::new(Recorder::default()),
         })
@@ -167,6 +178,24 @@ impl Ingest {
             .await
             .map_err(|e| BackfillError::Zenoh(e.to_string()))?;
         let receiver = self.tracks_rx.lock().unwrap_or_else(|p| p.into_inner()).take();
+        if let Some(mut recordings) = self.recordings_rx.lock().unwrap_or_else(|p| p.into_inner()).take() {
+            let ingest = self.clone();
+            let stop = shutdown.clone();
+            tracker.spawn(async move {
+                loop {
+                    let frame = tokio::select! {
+                        _ = stop.cancelled() => break,
+                        frame = recordings.recv() => frame,
+                    };
+                    let Some(frame) = frame else { break };
+                    ingest.record_logged(&frame).await;
+                }
+                // What was queued before shutdown is still recorded.
+                while let Ok(frame) = recordings.try_recv() {
+                    ingest.record_logged(&frame).await;
+                }
+            });
+        }
 
         let ingest = self.clone();
         let stop = shutdown.clone();
@@ -305,7 +334,7 @@ impl Ingest {
         self.observe_latency(Topic::Frame, meta.captured_at_us, received_at_us);
         let frame = Arc::new(Frame::new(meta, jpeg, received_at_us));
         self.fleet.update_frame(frame.clone());
-        self.maybe_record(frame).await;
+        self.queue_recording(frame);
         Ok(())
     }
 
@@ -577,18 +606,28 @@ impl Ingest {
         debug!("fleet-log writer stopped");
     }
 
-    async fn maybe_record(&self, frame: Arc<Frame>) {
+    /// Hands the frame to the recorder task if its robot is due a recording; never
+    /// waits (a recorder that is behind loses the frame, counted).
+    fn queue_recording(&self, frame: Arc<Frame>) {
         let Some(every) = self.options.record_frames_every else { return };
-        {
-            let mut recorder = self.recorder.lock().unwrap_or_else(|p| p.into_inner());
-            let last = recorder.last_recorded.get(&frame.meta.robot_id).copied();
-            let every_us = i64::try_from(every.as_micros()).unwrap_or(i64::MAX);
-            if last.is_some_and(|last| frame.meta.captured_at_us - last < every_us) {
-                return;
-            }
-            recorder.last_recorded.insert(frame.meta.robot_id.clone(), frame.meta.captured_at_us);
+        let mut recorder = self.recorder.lock().unwrap_or_else(|p| p.into_inner());
+        let last = recorder.last_recorded.get(&frame.meta.robot_id).copied();
+        let every_us = i64::try_from(every.as_micros()).unwrap_or(i64::MAX);
+        if last.is_some_and(|last| frame.meta.captured_at_us - last < every_us) {
+            return;
         }
-        if let Err(error) = self.record(&frame).await {
+        recorder.last_recorded.insert(frame.meta.robot_id.clone(), frame.meta.captured_at_us);
+        let robot_id = frame.meta.robot_id.clone();
+        if self.recordings_tx.try_send(frame).is_err() {
+            recorder.dropped += 1;
+            if recorder.dropped.is_power_of_two() {
+                warn!(%robot_id, dropped = recorder.dropped, "frame recorder is behind; frames not recorded");
+            }
+        }
+    }
+
+    async fn record_logged(&self, frame: &Frame) {
+        if let Err(error) = self.record(frame).await {
             warn!(robot_id = %frame.meta.robot_id, %error, "cannot record frame");
         }
     }
