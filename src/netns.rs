@@ -123,43 +123,18 @@ impl Netns {
     /// Limits what leaves the namespace (robot -> shore) to `rate` (a `tc` rate such
     /// as `2mbit`) with a token bucket; `None` removes the limit.
     pub fn throttle(&self, rate: Option<&str>) -> Result<(), NetnsError> {
-        let _ = run(
-            "ip",
-            &[
-                "netns",
-                "exec",
-                &self.name,
-                "tc",
-                "qdisc",
-                "del",
-                "dev",
-                &self.ns_if,
-                "root",
-            ],
-        );
+        let qdisc = |args: &[&str]| {
+            let mut all = vec!["netns", "exec", &self.name, "tc", "qdisc"];
+            all.extend_from_slice(args);
+            run("ip", &all)
+        };
+        // Nothing to delete is not an error.
+        let _ = qdisc(&["del", "dev", &self.ns_if, "root"]);
         match rate {
             None => Ok(()),
-            Some(rate) => run(
-                "ip",
-                &[
-                    "netns",
-                    "exec",
-                    &self.name,
-                    "tc",
-                    "qdisc",
-                    "add",
-                    "dev",
-                    &self.ns_if,
-                    "root",
-                    "tbf",
-                    "rate",
-                    rate,
-                    "burst",
-                    "32kbit",
-                    "latency",
-                    "400ms",
-                ],
-            ),
+            Some(rate) => {
+                qdisc(&["add", "dev", &self.ns_if, "root", "tbf", "rate", rate, "burst", "32kbit", "latency", "400ms"])
+            }
         }
     }
 

@@ -113,6 +113,17 @@ impl ZenohSettings {
         }
     }
 
+    /// Loopback settings connecting to `endpoint` over two links split by priority
+    /// (`?prio=1-5` for commands, acks, tracks and status; `?prio=6-7` for frames;
+    /// `max_links = 2`), the split `docs/edge.example.toml` documents, so frames on a
+    /// congested link do not queue in front of tracks.
+    pub fn loopback_split_by_priority(endpoint: &str) -> Self {
+        ZenohSettings {
+            max_links: Some(2),
+            ..ZenohSettings::loopback(vec![], vec![format!("{endpoint}?prio=1-5"), format!("{endpoint}?prio=6-7")])
+        }
+    }
+
     /// Settings for a Zenoh router (zenoh's own router mode, the engine of `zenohd`)
     /// on the given endpoints, without multicast scouting.
     pub fn router(listen: Vec<String>, connect: Vec<String>) -> Self {

@@ -297,16 +297,7 @@ async fn run_pipeline(
                 max_links: Some(2),
                 ..ZenohSettings::loopback(vec![endpoint.clone()], vec![])
             },
-            ZenohSettings {
-                max_links: Some(2),
-                ..ZenohSettings::loopback(
-                    vec![],
-                    vec![
-                        format!("{endpoint}?prio=1-5"),
-                        format!("{endpoint}?prio=6-7"),
-                    ],
-                )
-            },
+            ZenohSettings::loopback_split_by_priority(&endpoint),
         ),
     };
     let edge_session = open(edge_settings).await?;

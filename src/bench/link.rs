@@ -90,16 +90,7 @@ pub async fn link(
         .spawn()
         .context("cannot start the edge in its namespace")?;
     let shore_settings = if split_links {
-        ZenohSettings {
-            max_links: Some(2),
-            ..ZenohSettings::loopback(
-                vec![],
-                vec![
-                    format!("{endpoint}?prio=1-5"),
-                    format!("{endpoint}?prio=6-7"),
-                ],
-            )
-        }
+        ZenohSettings::loopback_split_by_priority(&endpoint)
     } else {
         ZenohSettings::loopback(vec![], vec![endpoint.clone()])
     };
