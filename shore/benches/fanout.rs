@@ -221,7 +221,7 @@ async fn phase(robots: u64, viewers: u64, seconds: u64) -> PhaseResult {
                     _ = tick.tick() => {}
                 }
                 let _ = tracks.put(wire::encode(&update(&robot_id, seq))).await;
-                if seq % 6 == 0 {
+                if seq.is_multiple_of(6) {
                     let meta = FrameMeta {
                         robot_id: robot_id.clone(),
                         frame_seq: seq,

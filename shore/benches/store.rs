@@ -96,7 +96,7 @@ fn cpu_report() {
     let store = runtime.block_on(Store::open_sqlite_in(dir.path())).unwrap();
     let robots: Vec<RobotId> = (0..50).map(|i| RobotId::new(format!("robot-{i:02}")).unwrap()).collect();
     let next_seq = AtomicU64::new(1);
-    let mut measure = |name: &str, total: u64, chunk: u64, batched: bool| -> f64 {
+    let measure = |name: &str, total: u64, chunk: u64, batched: bool| -> f64 {
         let batches: Vec<Vec<TrackRow>> = (0..total / chunk).map(|_| rows(&next_seq, &robots, chunk)).collect();
         let (cpu, wall) = (process_cpu_seconds(), std::time::Instant::now());
         for batch in &batches {

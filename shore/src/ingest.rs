@@ -589,12 +589,11 @@ impl Ingest {
                 }
             }
             for row in &batch {
-                if !known.contains(&row.robot_id) {
-                    if let Ok(robot_id) = RobotId::new(row.robot_id.clone())
-                        && self.store.touch_robot(&robot_id, row.received_at_us).await.is_ok()
-                    {
-                        known.insert(row.robot_id.clone());
-                    }
+                if !known.contains(&row.robot_id)
+                    && let Ok(robot_id) = RobotId::new(row.robot_id.clone())
+                    && self.store.touch_robot(&robot_id, row.received_at_us).await.is_ok()
+                {
+                    known.insert(row.robot_id.clone());
                 }
             }
             if let Err(error) = self.write_rows(&batch).await {

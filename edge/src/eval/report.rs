@@ -20,8 +20,11 @@ pub struct Report {
     pub overall: Vec<Scores>,
     pub overall_precision: Vec<Vec<f32>>,
     pub overall_success: Vec<Vec<f32>>,
-    per_sequence_curves: Vec<(Vec<Vec<f32>>, Vec<Vec<f32>>)>,
+    per_sequence_curves: Vec<SequenceCurves>,
 }
+
+/// One sequence's (precision, success) curves, one curve per tracker.
+type SequenceCurves = (Vec<Vec<f32>>, Vec<Vec<f32>>);
 
 impl Report {
     pub fn new(result: &EvalResult) -> Self {

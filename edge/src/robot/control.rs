@@ -408,13 +408,14 @@ mod tests {
         for (policy, phase_after) in [(LostPolicy::Stop, Phase::Lost), (LostPolicy::Search { yaw_rate: 0.25 }, Phase::Searching)] {
             let mut c = Controller::new(ControlConfig { lost: policy, ..ControlConfig::default() });
             let tracking = run(&mut c, 0, 30, locked(0.2, 0.05)); // target to the left
-            let coasting_track = Some(TrackObservation { state: TrackState::Coasting, ..locked(0.2, 0.05).expect("track") });
+            let coasting = TrackObservation { state: TrackState::Coasting, ..locked(0.2, 0.05).expect("track") };
+            let coasting_track = Some(coasting);
             let held = c.step(input(1000, coasting_track));
             assert_eq!(held.phase, Phase::Coasting);
             assert!((held.drive.yaw_rate - tracking.drive.yaw_rate).abs() < 0.25, "{held:?} vs {tracking:?}");
             let late = c.step(input(1000 + 800, coasting_track));
             assert_eq!(late.phase, phase_after, "{policy:?}");
-            let lost = run(&mut c, 2000, 30, Some(TrackObservation { state: TrackState::Lost, ..coasting_track.expect("track") }));
+            let lost = run(&mut c, 2000, 30, Some(TrackObservation { state: TrackState::Lost, ..coasting }));
             assert_eq!(lost.phase, phase_after);
             assert_eq!(lost.drive.forward_speed, 0.0);
             match policy {

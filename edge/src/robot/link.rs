@@ -366,11 +366,11 @@ async fn serve(
                 McuEvent::Unexpected(message) => tracing::debug!(?message, "unexpected message from the mcu"),
             }
         }
-        if !out.is_empty() {
-            if let Err(error) = transport.send(&out).await {
-                out.clear();
-                break Err(error);
-            }
+        if !out.is_empty()
+            && let Err(error) = transport.send(&out).await
+        {
+            out.clear();
+            break Err(error);
         }
         let sent = count_frames(&out);
         out.clear();

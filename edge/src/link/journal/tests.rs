@@ -30,7 +30,7 @@ fn track(seq: u64) -> JournalRecord {
 fn append_n(journal: &mut Journal, n: u64) {
     for _ in 0..n {
         let seq = journal.next_seq();
-        journal.append(seq as i64 * 1_000, if seq % 2 == 0 { ack(seq) } else { track(seq) }).unwrap();
+        journal.append(seq as i64 * 1_000, if seq.is_multiple_of(2) { ack(seq) } else { track(seq) }).unwrap();
     }
 }
 

@@ -481,10 +481,7 @@ impl<'a> Shader<'a> {
     fn sky(&self, dir: V3) -> [f32; 3] {
         let l = self.lighting;
         let elev = dir.y.max(0.0).sqrt().min(1.0);
-        let mut c = [0.0; 3];
-        for i in 0..3 {
-            c[i] = l.sky_horizon_bgr[i] + (l.sky_zenith_bgr[i] - l.sky_horizon_bgr[i]) * elev;
-        }
+        let c: [f32; 3] = std::array::from_fn(|i| l.sky_horizon_bgr[i] + (l.sky_zenith_bgr[i] - l.sky_horizon_bgr[i]) * elev);
         // Glow around the sun.
         let s = dir.dot(self.sun).max(0.0).powi(64) * 120.0 * l.glare;
         [c[0] + s * 0.8, c[1] + s * 0.95, c[2] + s]
@@ -700,11 +697,16 @@ struct Placed {
     class: ObjectClass,
     distance_m: f32,
     /// Polygons in image pixels with their (fogged) colours.
-    polygons: Vec<(Vec<(f32, f32)>, [f32; 3])>,
+    polygons: Vec<Polygon>,
 }
+
+/// A polygon's vertices in image pixels and its BGR colour.
+type Polygon = (Vec<(f32, f32)>, [f32; 3]);
 
 fn place(scene: &Scene, view: &View, frame_index: u32, object_index: usize) -> Option<Placed> {
     let obj = &scene.objects[object_index];
+    // Written so that NaN is refused too.
+    #[allow(clippy::neg_cmp_op_on_partial_ord)]
     if !(obj.size_m > 0.0) {
         return None;
     }
@@ -749,7 +751,7 @@ fn to_contour(points: &[(f32, f32)], dx: f32, dy: f32) -> Vector<Point> {
         .collect()
 }
 
-fn bounds(polygons: &[(Vec<(f32, f32)>, [f32; 3])]) -> (f32, f32, f32, f32) {
+fn bounds(polygons: &[Polygon]) -> (f32, f32, f32, f32) {
     let (mut x0, mut y0, mut x1, mut y1) = (f32::MAX, f32::MAX, f32::MIN, f32::MIN);
     for (pts, _) in polygons {
         for &(x, y) in pts {
@@ -772,6 +774,8 @@ const MAX_CANVAS: f32 = 4096.0;
 /// of the scene, in the scene's order.
 pub fn render(scene: &Scene, pose: &CameraPose, frame_index: u32) -> Result<(Frame, Vec<ObjectTruth>), RenderError> {
     let cam = &scene.camera;
+    // `!(focal > 0)` refuses NaN too.
+    #[allow(clippy::neg_cmp_op_on_partial_ord)]
     if cam.width <= 0 || cam.height <= 0 || !(cam.focal_px > 0.0) || cam.width > 8192 || cam.height > 8192 {
         return Err(RenderError::BadCamera { width: cam.width, height: cam.height, focal_px: cam.focal_px });
     }

@@ -349,7 +349,7 @@ impl CamShiftKalman {
                 found.push((area, r));
             }
         }
-        found.sort_by(|a, b| b.0.cmp(&a.0));
+        found.sort_by_key(|b| std::cmp::Reverse(b.0));
         Ok(found.into_iter().take(MAX_CANDIDATES).map(|(_, r)| r).collect())
     }
 
