@@ -221,11 +221,14 @@ impl Demo {
 
 /// Runs `seatrack demo` until Ctrl-C.
 pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
-    let temporary = match &args.data_dir {
-        Some(_) => None,
-        None => Some(tempfile::Builder::new().prefix("seatrack-demo-").tempdir().context("cannot create a temporary data directory")?),
+    // Without --data-dir the demo's files live in a temporary directory, removed when `temporary` drops.
+    let (data_dir, temporary) = match &args.data_dir {
+        Some(dir) => (dir.clone(), None),
+        None => {
+            let dir = tempfile::Builder::new().prefix("seatrack-demo-").tempdir().context("cannot create a temporary data directory")?;
+            (dir.path().to_owned(), Some(dir))
+        }
     };
-    let data_dir = args.data_dir.clone().unwrap_or_else(|| temporary.as_ref().map(|t| t.path().to_owned()).unwrap_or_default());
     let listener = TcpListener::bind(args.http).await.with_context(|| format!("cannot listen on {} (pass --http ADDR)", args.http))?;
     let options = DemoOptions { robots: args.robots, zenoh_port: args.zenoh_port, ..DemoOptions::new(&data_dir) };
     let demo = Demo::start(options, listener).await?;

@@ -24,7 +24,7 @@ use serde_json::json;
 use crate::shore_support::{SimRobot, jpeg, track_update};
 use crate::system_support::{
     Api, EdgeRun, RunningShore, Ws, assert_unique, edge_config, journal_track_seqs,
-    journal_track_seqs_live, serve_journal, wait_log_equals_journal, within_long,
+    journal_track_seqs_live, within_long,
 };
 
 /// The newest track sequence number the shore's live state has of `robot_id`.
@@ -94,16 +94,8 @@ async fn a_killed_shore_restarts_and_backfills_every_track_exactly_once() {
     // Stop the edge; its journal, still served, is read to the end.
     edge.stop().await;
     let journal = journal_track_seqs(&journal_dir, &robot_id);
-    let serving = serve_journal(&edge_session, &robot_id, &journal_dir).await;
-    within(
-        "a final backfill",
-        second.shore.state.ingest.backfill(&robot_id),
-    )
-    .await
-    .unwrap();
-    serving.cancel();
     // The fleet log holds every track the edge journaled, each once.
-    wait_log_equals_journal(&second.store, &robot_id, &journal).await;
+    second.backfill_to_journal(&edge_session, &robot_id, &journal_dir, &journal).await;
 
     let missions = second.store.missions(&robot_id).await.unwrap();
     assert_eq!(missions.len(), 2, "one mission per shore run: {missions:?}");
@@ -160,16 +152,8 @@ async fn a_restarted_edge_is_the_same_robot_on_a_new_mission_without_duplicates(
     assert!(journal.len() > first_run.len());
 
     // Whatever the second run's last moments did not deliver live comes from its journal.
-    let serving = serve_journal(&session, &robot_id, &journal_dir).await;
-    within(
-        "a final backfill",
-        shore.shore.state.ingest.backfill(&robot_id),
-    )
-    .await
-    .unwrap();
-    serving.cancel();
     // Every track of both runs stored once.
-    wait_log_equals_journal(&shore.store, &robot_id, &journal).await;
+    shore.backfill_to_journal(&session, &robot_id, &journal_dir, &journal).await;
 
     let robots = shore.store.robots().await.unwrap();
     assert_eq!(

@@ -36,7 +36,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::system_support::{
     RunningShore, assert_unique, edge_config, journal_track_seqs, journal_track_seqs_live,
-    serve_journal, wait_log_equals_journal, within_long,
+    within_long,
 };
 
 /// Set in the child: `<robot_id>|<journal dir>|<listen endpoint>`.
@@ -265,16 +265,8 @@ async fn a_wifi_cut_is_survived_and_backfilled() {
     let status = edge.stop().await;
     assert!(status.success(), "the edge process failed: {status}");
     let journal = journal_track_seqs(&journal_dir, &robot_id);
-    let serving = serve_journal(&shore.session, &robot_id, &journal_dir).await;
-    within(
-        "a final backfill",
-        shore.shore.state.ingest.backfill(&robot_id),
-    )
-    .await
-    .unwrap();
-    serving.cancel();
     // Every journaled track stored once.
-    wait_log_equals_journal(&shore.store, &robot_id, &journal).await;
+    shore.backfill_to_journal(&shore.session, &robot_id, &journal_dir, &journal).await;
     let missions = shore.store.missions(&robot_id).await.unwrap();
     assert_eq!(
         missions.len(),

@@ -102,14 +102,20 @@ impl RunningShore {
     /// Waits until the fleet log holds at least `count` track rows of `robot_id`;
     /// returns the stored sequence numbers.
     pub async fn wait_rows(&self, robot_id: &RobotId, count: usize) -> Vec<u64> {
-        within_long("track rows in the fleet log", async {
+        self.wait_seqs("track rows in the fleet log", robot_id, |seqs| seqs.len() >= count).await
+    }
+
+    /// Waits until the fleet log's track sequence numbers of `robot_id` satisfy
+    /// `expected`; returns them.
+    pub async fn wait_contains(&self, robot_id: &RobotId, expected: impl Fn(&[u64]) -> bool) -> Vec<u64> {
+        self.wait_seqs("the fleet log to close the gap", robot_id, expected).await
+    }
+
+    async fn wait_seqs(&self, what: &str, robot_id: &RobotId, done: impl Fn(&[u64]) -> bool) -> Vec<u64> {
+        within_long(what, async {
             loop {
-                let seqs = self
-                    .store
-                    .track_seqs(robot_id)
-                    .await
-                    .expect("read the fleet log");
-                if seqs.len() >= count {
+                let seqs = self.store.track_seqs(robot_id).await.expect("read the fleet log");
+                if done(&seqs) {
                     return seqs;
                 }
                 tokio::time::sleep(Duration::from_millis(50)).await;
@@ -118,27 +124,14 @@ impl RunningShore {
         .await
     }
 
-    /// Waits until the fleet log's track sequence numbers of `robot_id` satisfy
-    /// `expected`; returns them.
-    pub async fn wait_contains(
-        &self,
-        robot_id: &RobotId,
-        expected: impl Fn(&[u64]) -> bool,
-    ) -> Vec<u64> {
-        within_long("the fleet log to close the gap", async {
-            loop {
-                let seqs = self
-                    .store
-                    .track_seqs(robot_id)
-                    .await
-                    .expect("read the fleet log");
-                if expected(&seqs) {
-                    return seqs;
-                }
-                tokio::time::sleep(Duration::from_millis(50)).await;
-            }
-        })
-        .await
+    /// The end of a fault test: serves the stopped edge's journal at `journal_dir` on
+    /// `session` (as the edge would), runs one final backfill, and waits until the
+    /// fleet log holds exactly the journal's tracks `journal`, each once.
+    pub async fn backfill_to_journal(&self, session: &zenoh::Session, robot_id: &RobotId, journal_dir: &Path, journal: &[u64]) {
+        let serving = serve_journal(session, robot_id, journal_dir).await;
+        within("a final backfill", self.shore.state.ingest.backfill(robot_id)).await.unwrap();
+        serving.cancel();
+        wait_log_equals_journal(&self.store, robot_id, journal).await;
     }
 
     /// Stops the shore like a crash: the Zenoh session goes first, mid-stream
@@ -181,7 +174,7 @@ pub fn journal_track_seqs(dir: &Path, robot_id: &RobotId) -> Vec<u64> {
 
 /// Serves the (stopped) edge's journal on `session` with the edge's own queryable,
 /// as the edge does while it runs; cancel the token to stop.
-pub async fn serve_journal(
+async fn serve_journal(
     session: &zenoh::Session,
     robot_id: &RobotId,
     dir: &Path,
@@ -267,7 +260,7 @@ fn journal_key(robot_id: &RobotId) -> zenoh::key_expr::KeyExpr<'static> {
 /// Waits until the fleet log of `robot_id` holds exactly `journal` (rows still in the
 /// shore's writer batch land within its flush interval); fails on a row the journal
 /// lacks at once, and with the difference if a journaled one never arrives.
-pub async fn wait_log_equals_journal(store: &Store, robot_id: &RobotId, journal: &[u64]) {
+async fn wait_log_equals_journal(store: &Store, robot_id: &RobotId, journal: &[u64]) {
     let deadline = tokio::time::Instant::now() + seatrack_tests::STEP_TIMEOUT;
     loop {
         let stored = store
