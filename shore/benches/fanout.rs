@@ -121,7 +121,7 @@ async fn phase(robots: u64, viewers: u64, seconds: u64) -> PhaseResult {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let address = listener.local_addr().unwrap();
     let app = shore.app();
-    let server = tokio::spawn(async move { axum::serve(listener, app).await });
+    let server = tokio::spawn(async move { axum::serve(seatrack_shore::no_delay(listener), app).await });
 
     // Robots: one Zenoh session per 10 robots, each robot with a liveliness token.
     let mut sessions = Vec::new();

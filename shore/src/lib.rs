@@ -23,7 +23,8 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use seatrack_common::time::now_us;
-use tokio::net::TcpListener;
+use axum::serve::{ListenerExt, TapIo};
+use tokio::net::{TcpListener, TcpStream};
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 use tracing::{info, warn};
@@ -124,7 +125,7 @@ impl Shore {
     pub async fn serve(self, listener: TcpListener) -> std::io::Result<()> {
         let app = self.app();
         let shutdown = self.shutdown.clone();
-        axum::serve(listener, app).with_graceful_shutdown(async move { shutdown.cancelled_owned().await }).await?;
+        axum::serve(no_delay(listener), app).with_graceful_shutdown(async move { shutdown.cancelled_owned().await }).await?;
         self.stop().await;
         Ok(())
     }
@@ -177,4 +178,17 @@ async fn retention_loop(ingest: Arc<Ingest>, retention: Duration, shutdown: Canc
             Err(error) => warn!(%error, "retention failed; retried in an hour"),
         }
     }
+}
+
+/// `listener` with Nagle's algorithm off on every accepted connection. A JPEG frame
+/// spans many TCP segments; with Nagle on, its last partial segment waits for the
+/// client's delayed ACK (~40 ms on Linux), which was the whole of the frames' p99
+/// tail in `seatrack bench latency`. Every HTTP server of the shore serves through it.
+pub fn no_delay(listener: TcpListener) -> TapIo<TcpListener, fn(&mut TcpStream)> {
+    fn set(tcp: &mut TcpStream) {
+        if let Err(error) = tcp.set_nodelay(true) {
+            tracing::debug!(%error, "cannot set TCP_NODELAY on a connection");
+        }
+    }
+    listener.tap_io(set as fn(&mut TcpStream))
 }
