@@ -18,7 +18,9 @@ use futures_util::{SinkExt, StreamExt};
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::ZenohSettings;
 use seatrack_common::time::now_us;
-use seatrack_common::wire::{self, BoxPx, FrameMeta, ImageSize, StageTimings, Track, TrackState, TrackUpdate, VelocityPx};
+use seatrack_common::wire::{
+    self, BoxPx, FrameMeta, ImageSize, StageTimings, Track, TrackState, TrackUpdate, VelocityPx,
+};
 use seatrack_shore::auth::{self, Role};
 use seatrack_shore::store::Store;
 use seatrack_shore::{Shore, ShoreOptions};
@@ -27,25 +29,43 @@ use tokio_tungstenite::tungstenite::{self, client::IntoClientRequest};
 use tokio_util::sync::CancellationToken;
 
 fn env_or(name: &str, default: u64) -> u64 {
-    std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
 }
 
 fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
 }
 
 fn update(robot_id: &RobotId, seq: u64) -> TrackUpdate {
-    let image = ImageSize { width_px: 640, height_px: 480 };
+    let image = ImageSize {
+        width_px: 640,
+        height_px: 480,
+    };
     let tracks = (0..3)
         .map(|i| {
-            let bbox_in_image = BoxPx { x: 100.0 + i as f32 * 50.0, y: 200.0, width: 40.0, height: 30.0 };
+            let bbox_in_image = BoxPx {
+                x: 100.0 + i as f32 * 50.0,
+                y: 200.0,
+                width: 40.0,
+                height: 30.0,
+            };
             Track {
                 track_id: i,
                 class: "person".into(),
                 confidence: 0.8,
                 bbox_norm: bbox_in_image.to_norm(image),
                 bbox_in_image,
-                velocity: VelocityPx { x_px_s: 3.0, y_px_s: -1.0 },
+                velocity: VelocityPx {
+                    x_px_s: 3.0,
+                    y_px_s: -1.0,
+                },
                 state: TrackState::Confirmed,
             }
         })
@@ -58,7 +78,12 @@ fn update(robot_id: &RobotId, seq: u64) -> TrackUpdate {
         image,
         tracks,
         locked_track_id: None,
-        timings: StageTimings { capture_us: 800, detect_us: None, track_us: 600, capture_to_publish_us: 1000 },
+        timings: StageTimings {
+            capture_us: 800,
+            detect_us: None,
+            track_us: 600,
+            capture_to_publish_us: 1000,
+        },
     }
 }
 
@@ -103,34 +128,75 @@ fn process_cpu_seconds() -> f64 {
     let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
     let after = stat.rsplit_once(')').map(|(_, rest)| rest).unwrap_or("");
     let fields: Vec<&str> = after.split_whitespace().collect();
-    let ticks = |i: usize| fields.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    let ticks = |i: usize| {
+        fields
+            .get(i)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(0.0)
+    };
     (ticks(11) + ticks(12)) / 100.0
 }
 
 async fn phase(robots: u64, viewers: u64, seconds: u64) -> PhaseResult {
     let dir = tempfile::tempdir().unwrap();
     let store = Store::open_sqlite_in(dir.path()).await.unwrap();
-    auth::add_user(&store, "viewer", "bench-password", Role::Viewer).await.unwrap();
+    auth::add_user(&store, "viewer", "bench-password", Role::Viewer)
+        .await
+        .unwrap();
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let shore_session = zenoh::open(ZenohSettings::loopback(vec![endpoint.clone()], vec![]).to_config().unwrap()).await.unwrap();
+    let shore_session = zenoh::open(
+        ZenohSettings::loopback(vec![endpoint.clone()], vec![])
+            .to_config()
+            .unwrap(),
+    )
+    .await
+    .unwrap();
     let shutdown = CancellationToken::new();
     let mut options = ShoreOptions::default();
     options.ingest.frames_dir = dir.path().join("frames");
-    let shore = Shore::start(store.clone(), shore_session.clone(), options, shutdown.clone()).await.unwrap();
-    let login = auth::login(&store, "viewer", "bench-password", Duration::from_secs(3600)).await.unwrap().unwrap();
+    let shore = Shore::start(
+        store.clone(),
+        shore_session.clone(),
+        options,
+        shutdown.clone(),
+    )
+    .await
+    .unwrap();
+    let login = auth::login(
+        &store,
+        "viewer",
+        "bench-password",
+        Duration::from_secs(3600),
+    )
+    .await
+    .unwrap()
+    .unwrap();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let address = listener.local_addr().unwrap();
     let app = shore.app();
-    let server = tokio::spawn(async move { axum::serve(seatrack_shore::no_delay(listener), app).await });
+    let server =
+        tokio::spawn(async move { axum::serve(seatrack_shore::no_delay(listener), app).await });
 
     // Robots: one Zenoh session per 10 robots, each robot with a liveliness token.
     let mut sessions = Vec::new();
     let mut tokens = Vec::new();
     for group in 0..robots.div_ceil(10) {
-        let session = zenoh::open(ZenohSettings::loopback(vec![], vec![endpoint.clone()]).to_config().unwrap()).await.unwrap();
+        let session = zenoh::open(
+            ZenohSettings::loopback(vec![], vec![endpoint.clone()])
+                .to_config()
+                .unwrap(),
+        )
+        .await
+        .unwrap();
         for i in group * 10..((group + 1) * 10).min(robots) {
             let robot_id = RobotId::new(format!("bench-{i:02}")).unwrap();
-            tokens.push(session.liveliness().declare_token(robot_id.key(Topic::Alive).to_string()).await.unwrap());
+            tokens.push(
+                session
+                    .liveliness()
+                    .declare_token(robot_id.key(Topic::Alive).to_string())
+                    .await
+                    .unwrap(),
+            );
         }
         sessions.push(session);
     }
@@ -145,11 +211,18 @@ async fn phase(robots: u64, viewers: u64, seconds: u64) -> PhaseResult {
     let measuring = CancellationToken::new();
     let mut viewer_tasks = Vec::new();
     for _ in 0..viewers {
-        let mut request = format!("ws://{address}/api/v1/ws").into_client_request().unwrap();
-        request.headers_mut().insert("authorization", format!("Bearer {}", login.token).parse().unwrap());
+        let mut request = format!("ws://{address}/api/v1/ws")
+            .into_client_request()
+            .unwrap();
+        request.headers_mut().insert(
+            "authorization",
+            format!("Bearer {}", login.token).parse().unwrap(),
+        );
         let (mut socket, _) = tokio_tungstenite::connect_async(request).await.unwrap();
         socket
-            .send(tungstenite::Message::Text(r#"{"type":"subscribe","robots":["*"],"frames":true}"#.into()))
+            .send(tungstenite::Message::Text(
+                r#"{"type":"subscribe","robots":["*"],"frames":true}"#.into(),
+            ))
             .await
             .unwrap();
         let samples = samples.clone();
@@ -165,7 +238,8 @@ async fn phase(robots: u64, viewers: u64, seconds: u64) -> PhaseResult {
                 let now = now_us();
                 match message {
                     tungstenite::Message::Text(text) => {
-                        let value: serde_json::Value = serde_json::from_str(text.as_str()).unwrap_or_default();
+                        let value: serde_json::Value =
+                            serde_json::from_str(text.as_str()).unwrap_or_default();
                         match value["type"].as_str() {
                             Some("track") => {
                                 if let Some(captured) = value["update"]["captured_at_us"].as_i64() {
@@ -203,7 +277,10 @@ async fn phase(robots: u64, viewers: u64, seconds: u64) -> PhaseResult {
         let stop = publishing.clone();
         let jpeg = jpeg.clone();
         publishers.push(tokio::spawn(async move {
-            let tracks = session.declare_publisher(robot_id.key(Topic::Tracks).to_string()).await.unwrap();
+            let tracks = session
+                .declare_publisher(robot_id.key(Topic::Tracks).to_string())
+                .await
+                .unwrap();
             let frames = session
                 .declare_publisher(robot_id.key(Topic::Frame).to_string())
                 .congestion_control(zenoh::qos::CongestionControl::Drop)
@@ -226,10 +303,16 @@ async fn phase(robots: u64, viewers: u64, seconds: u64) -> PhaseResult {
                         robot_id: robot_id.clone(),
                         frame_seq: seq,
                         captured_at_us: now_us(),
-                        image: ImageSize { width_px: 640, height_px: 480 },
+                        image: ImageSize {
+                            width_px: 640,
+                            height_px: 480,
+                        },
                         jpeg_quality: 70,
                     };
-                    let _ = frames.put(jpeg.as_slice().to_vec()).attachment(wire::encode(&meta)).await;
+                    let _ = frames
+                        .put(jpeg.as_slice().to_vec())
+                        .attachment(wire::encode(&meta))
+                        .await;
                 }
                 seq += 1;
             }
@@ -283,7 +366,15 @@ async fn phase(robots: u64, viewers: u64, seconds: u64) -> PhaseResult {
 fn report(name: &str, robots: u64, viewers: u64, r: &PhaseResult) {
     println!(
         "{name:9} {robots:3} robots x {viewers:2} viewers: tracks p50 {:6.2} ms p99 {:6.2} ms ({} msgs) | frames p50 {:6.2} ms p99 {:6.2} ms ({} msgs) | lagged {} | fleet log {:7.0} rows/s | process CPU {:.2} cores",
-        r.tracks_p50_ms, r.tracks_p99_ms, r.track_messages, r.frames_p50_ms, r.frames_p99_ms, r.frame_messages, r.lagged, r.rows_per_s, r.cpu_cores
+        r.tracks_p50_ms,
+        r.tracks_p99_ms,
+        r.track_messages,
+        r.frames_p50_ms,
+        r.frames_p99_ms,
+        r.frame_messages,
+        r.lagged,
+        r.rows_per_s,
+        r.cpu_cores
     );
 }
 
@@ -292,7 +383,10 @@ fn main() {
     let seconds = env_or("SEATRACK_BENCH_SECONDS", 10);
     let robots = env_or("SEATRACK_BENCH_ROBOTS", 50);
     let viewers = env_or("SEATRACK_BENCH_VIEWERS", 10);
-    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().unwrap();
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .unwrap();
     runtime.block_on(async {
         let baseline = phase(1, 1, seconds).await;
         report("baseline", 1, 1, &baseline);

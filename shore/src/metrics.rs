@@ -75,8 +75,16 @@ impl Metrics {
             commands: Family::default(),
             registry: Registry::default(),
         };
-        registry.register("ingest_messages", "Zenoh messages accepted, by topic", metrics.ingest_messages.clone());
-        registry.register("malformed_payloads", "Zenoh payloads refused, by robot and topic", metrics.malformed.clone());
+        registry.register(
+            "ingest_messages",
+            "Zenoh messages accepted, by topic",
+            metrics.ingest_messages.clone(),
+        );
+        registry.register(
+            "malformed_payloads",
+            "Zenoh payloads refused, by robot and topic",
+            metrics.malformed.clone(),
+        );
         registry.register(
             "capture_to_ingest_seconds",
             "Capture timestamp (edge clock) to shore ingest",
@@ -87,20 +95,55 @@ impl Metrics {
             "Capture timestamp (edge clock) to websocket send",
             metrics.capture_to_websocket.clone(),
         );
-        registry.register("websocket_clients", "Connected websocket clients", metrics.websocket_clients.clone());
+        registry.register(
+            "websocket_clients",
+            "Connected websocket clients",
+            metrics.websocket_clients.clone(),
+        );
         registry.register(
             "websocket_frames_dropped",
             "Frames superseded in a client's latest-only slot",
             metrics.websocket_frames_dropped.clone(),
         );
-        registry.register("websocket_resyncs", "Websocket clients told they fell behind and resynchronised", metrics.websocket_resyncs.clone());
-        registry.register("db_write_seconds", "Fleet-log batch write time", metrics.db_write_seconds.clone());
-        registry.register("track_rows_inserted", "Track rows written to the fleet log", metrics.track_rows_inserted.clone());
-        registry.register("track_rows_duplicate", "Track rows already in the fleet log", metrics.track_rows_duplicate.clone());
-        registry.register("track_rows_lost", "Track rows the writer could not store", metrics.track_rows_lost.clone());
-        registry.register("backfill_entries", "Edge journal entries read by backfill", metrics.backfill_entries.clone());
-        registry.register("commands", "Operator commands by outcome", metrics.commands.clone());
-        Metrics { registry, ..metrics }
+        registry.register(
+            "websocket_resyncs",
+            "Websocket clients told they fell behind and resynchronised",
+            metrics.websocket_resyncs.clone(),
+        );
+        registry.register(
+            "db_write_seconds",
+            "Fleet-log batch write time",
+            metrics.db_write_seconds.clone(),
+        );
+        registry.register(
+            "track_rows_inserted",
+            "Track rows written to the fleet log",
+            metrics.track_rows_inserted.clone(),
+        );
+        registry.register(
+            "track_rows_duplicate",
+            "Track rows already in the fleet log",
+            metrics.track_rows_duplicate.clone(),
+        );
+        registry.register(
+            "track_rows_lost",
+            "Track rows the writer could not store",
+            metrics.track_rows_lost.clone(),
+        );
+        registry.register(
+            "backfill_entries",
+            "Edge journal entries read by backfill",
+            metrics.backfill_entries.clone(),
+        );
+        registry.register(
+            "commands",
+            "Operator commands by outcome",
+            metrics.commands.clone(),
+        );
+        Metrics {
+            registry,
+            ..metrics
+        }
     }
 
     /// The Prometheus text exposition.
@@ -112,7 +155,9 @@ impl Metrics {
     }
 
     pub fn count_command(&self, outcome: &str) {
-        self.commands.get_or_create(&vec![("outcome", outcome.to_owned())]).inc();
+        self.commands
+            .get_or_create(&vec![("outcome", outcome.to_owned())])
+            .inc();
     }
 }
 
@@ -124,8 +169,14 @@ mod tests {
     fn render_names_every_family() {
         let metrics = Metrics::new();
         metrics.count_command("accepted");
-        metrics.ingest_messages.get_or_create(&vec![("topic", "tracks".into())]).inc();
-        metrics.capture_to_ingest.get_or_create(&vec![("topic", "tracks".into())]).observe(0.002);
+        metrics
+            .ingest_messages
+            .get_or_create(&vec![("topic", "tracks".into())])
+            .inc();
+        metrics
+            .capture_to_ingest
+            .get_or_create(&vec![("topic", "tracks".into())])
+            .observe(0.002);
         let text = metrics.render();
         for name in [
             "seatrack_shore_ingest_messages_total{topic=\"tracks\"} 1",

@@ -21,11 +21,19 @@ async fn health_metrics_and_unknown_routes() {
     let shore = TestShore::start().await;
     let (status, body) = shore.call("GET", "/healthz", None, None).await;
     assert_eq!(status, StatusCode::OK);
-    assert_eq!((body["status"].as_str(), body["database"].as_str()), (Some("ok"), Some("sqlite")));
+    assert_eq!(
+        (body["status"].as_str(), body["database"].as_str()),
+        (Some("ok"), Some("sqlite"))
+    );
 
     let (status, headers, bytes) = shore.raw("GET", "/metrics", None, None, "").await;
     assert_eq!(status, StatusCode::OK);
-    assert!(headers[header::CONTENT_TYPE].to_str().unwrap().starts_with("application/openmetrics-text"));
+    assert!(
+        headers[header::CONTENT_TYPE]
+            .to_str()
+            .unwrap()
+            .starts_with("application/openmetrics-text")
+    );
     let text = String::from_utf8(bytes.to_vec()).unwrap();
     assert!(text.contains("seatrack_shore_websocket_clients"), "{text}");
 
@@ -66,8 +74,13 @@ fn check_refs(value: &Value, document: &Value) {
     match value {
         Value::Object(map) => {
             if let Some(Value::String(reference)) = map.get("$ref") {
-                let name = reference.strip_prefix("#/components/schemas/").expect("local schema ref");
-                assert!(document["components"]["schemas"].get(name).is_some(), "dangling $ref {reference}");
+                let name = reference
+                    .strip_prefix("#/components/schemas/")
+                    .expect("local schema ref");
+                assert!(
+                    document["components"]["schemas"].get(name).is_some(),
+                    "dangling $ref {reference}"
+                );
             }
             map.values().for_each(|v| check_refs(v, document));
         }
@@ -81,18 +94,32 @@ async fn openapi_document_lists_every_route_and_resolves() {
     let shore = TestShore::start().await;
     let (status, document) = shore.call("GET", "/api/v1/openapi.json", None, None).await;
     assert_eq!(status, StatusCode::OK);
-    assert!(document["openapi"].as_str().unwrap().starts_with("3."), "{document}");
+    assert!(
+        document["openapi"].as_str().unwrap().starts_with("3."),
+        "{document}"
+    );
     assert_eq!(document["info"]["title"], "seatrack shore API");
     let mut documented = BTreeSet::new();
     for (path, item) in document["paths"].as_object().unwrap() {
         for method in item.as_object().unwrap().keys() {
             let operation = &item[method];
-            assert!(operation["responses"].as_object().is_some_and(|r| !r.is_empty()), "{method} {path} has responses");
+            assert!(
+                operation["responses"]
+                    .as_object()
+                    .is_some_and(|r| !r.is_empty()),
+                "{method} {path} has responses"
+            );
             documented.insert((method.clone(), path.clone()));
         }
     }
-    let expected: BTreeSet<(String, String)> = ROUTES.iter().map(|(m, p)| (m.to_string(), p.to_string())).collect();
-    assert_eq!(documented, expected, "the OpenAPI document and the route table differ");
+    let expected: BTreeSet<(String, String)> = ROUTES
+        .iter()
+        .map(|(m, p)| (m.to_string(), p.to_string()))
+        .collect();
+    assert_eq!(
+        documented, expected,
+        "the OpenAPI document and the route table differ"
+    );
     check_refs(&document, &document);
     // Protected operations name their security schemes.
     assert!(document["components"]["securitySchemes"]["bearer"].is_object());
@@ -103,56 +130,139 @@ async fn openapi_document_lists_every_route_and_resolves() {
 async fn login_sessions_cookies_and_auth_failures() {
     let shore = TestShore::start().await;
     // Bad credentials and bad bodies.
-    let (status, body) =
-        shore.call("POST", "/api/v1/auth/login", None, Some(json!({"username": "olga", "password": "wrong-password"}))).await;
-    assert_eq!((status, body["error"]["code"].as_str()), (StatusCode::UNAUTHORIZED, Some("unauthorized")));
-    let (status, _) =
-        shore.call("POST", "/api/v1/auth/login", None, Some(json!({"username": "nobody", "password": PASSWORD}))).await;
+    let (status, body) = shore
+        .call(
+            "POST",
+            "/api/v1/auth/login",
+            None,
+            Some(json!({"username": "olga", "password": "wrong-password"})),
+        )
+        .await;
+    assert_eq!(
+        (status, body["error"]["code"].as_str()),
+        (StatusCode::UNAUTHORIZED, Some("unauthorized"))
+    );
+    let (status, _) = shore
+        .call(
+            "POST",
+            "/api/v1/auth/login",
+            None,
+            Some(json!({"username": "nobody", "password": PASSWORD})),
+        )
+        .await;
     assert_eq!(status, StatusCode::UNAUTHORIZED);
-    let (status, _, bytes) = shore.raw("POST", "/api/v1/auth/login", None, Some("{not json".into()), "application/json").await;
+    let (status, _, bytes) = shore
+        .raw(
+            "POST",
+            "/api/v1/auth/login",
+            None,
+            Some("{not json".into()),
+            "application/json",
+        )
+        .await;
     assert_eq!(status, StatusCode::BAD_REQUEST);
     let body: Value = serde_json::from_slice(&bytes).unwrap();
     assert_eq!(body["error"]["code"], "bad_request");
-    let (status, body) = shore.call("POST", "/api/v1/auth/login", None, Some(json!({"username": "olga"}))).await;
+    let (status, body) = shore
+        .call(
+            "POST",
+            "/api/v1/auth/login",
+            None,
+            Some(json!({"username": "olga"})),
+        )
+        .await;
     assert_eq!(status, StatusCode::BAD_REQUEST);
-    assert!(body["error"]["message"].as_str().unwrap().contains("password"), "{body}");
-    let (status, _) =
-        shore.call("POST", "/api/v1/auth/login", None, Some(json!({"username": "olga", "password": PASSWORD, "x": 1}))).await;
-    assert_eq!(status, StatusCode::BAD_REQUEST, "unknown fields are refused");
-    let (status, _, _) = shore.raw("POST", "/api/v1/auth/login", None, Some("{}".into()), "text/plain").await;
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("password"),
+        "{body}"
+    );
+    let (status, _) = shore
+        .call(
+            "POST",
+            "/api/v1/auth/login",
+            None,
+            Some(json!({"username": "olga", "password": PASSWORD, "x": 1})),
+        )
+        .await;
+    assert_eq!(
+        status,
+        StatusCode::BAD_REQUEST,
+        "unknown fields are refused"
+    );
+    let (status, _, _) = shore
+        .raw(
+            "POST",
+            "/api/v1/auth/login",
+            None,
+            Some("{}".into()),
+            "text/plain",
+        )
+        .await;
     assert_eq!(status, StatusCode::UNSUPPORTED_MEDIA_TYPE);
 
     // Without or with a bogus token.
     let (status, _) = shore.call("GET", "/api/v1/auth/me", None, None).await;
     assert_eq!(status, StatusCode::UNAUTHORIZED);
-    let (status, _) = shore.call("GET", "/api/v1/auth/me", Some("deadbeef"), None).await;
+    let (status, _) = shore
+        .call("GET", "/api/v1/auth/me", Some("deadbeef"), None)
+        .await;
     assert_eq!(status, StatusCode::UNAUTHORIZED);
 
     // A bearer token.
     let token = shore.token("olga").await;
-    let (status, me) = shore.call("GET", "/api/v1/auth/me", Some(&token), None).await;
+    let (status, me) = shore
+        .call("GET", "/api/v1/auth/me", Some(&token), None)
+        .await;
     assert_eq!(status, StatusCode::OK);
-    assert_eq!((me["username"].as_str(), me["role"].as_str(), me["can_command"].as_bool()), (Some("olga"), Some("operator"), Some(true)));
+    assert_eq!(
+        (
+            me["username"].as_str(),
+            me["role"].as_str(),
+            me["can_command"].as_bool()
+        ),
+        (Some("olga"), Some("operator"), Some(true))
+    );
 
     // The browser's cookie.
     let request = axum::http::Request::post("/api/v1/auth/login")
         .header(header::CONTENT_TYPE, "application/json")
-        .body(axum::body::Body::from(json!({"username": "vic", "password": PASSWORD}).to_string()))
+        .body(axum::body::Body::from(
+            json!({"username": "vic", "password": PASSWORD}).to_string(),
+        ))
         .unwrap();
     let response = shore.app.clone().oneshot(request).await.unwrap();
-    let cookie = response.headers()[header::SET_COOKIE].to_str().unwrap().to_owned();
-    assert!(cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"), "{cookie}");
+    let cookie = response.headers()[header::SET_COOKIE]
+        .to_str()
+        .unwrap()
+        .to_owned();
+    assert!(
+        cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"),
+        "{cookie}"
+    );
     let pair = cookie.split(';').next().unwrap().to_owned();
-    let request = axum::http::Request::get("/api/v1/auth/me").header(header::COOKIE, pair).body(axum::body::Body::empty()).unwrap();
+    let request = axum::http::Request::get("/api/v1/auth/me")
+        .header(header::COOKIE, pair)
+        .body(axum::body::Body::empty())
+        .unwrap();
     let response = shore.app.clone().oneshot(request).await.unwrap();
     assert_eq!(response.status(), StatusCode::OK);
     let body = response.into_body().collect().await.unwrap().to_bytes();
-    assert_eq!(serde_json::from_slice::<Value>(&body).unwrap()["role"], "viewer");
+    assert_eq!(
+        serde_json::from_slice::<Value>(&body).unwrap()["role"],
+        "viewer"
+    );
 
     // Logout ends the session.
-    let (status, _) = shore.call("POST", "/api/v1/auth/logout", Some(&token), None).await;
+    let (status, _) = shore
+        .call("POST", "/api/v1/auth/logout", Some(&token), None)
+        .await;
     assert_eq!(status, StatusCode::NO_CONTENT);
-    let (status, _) = shore.call("GET", "/api/v1/auth/me", Some(&token), None).await;
+    let (status, _) = shore
+        .call("GET", "/api/v1/auth/me", Some(&token), None)
+        .await;
     assert_eq!(status, StatusCode::UNAUTHORIZED);
     let (status, _) = shore.call("POST", "/api/v1/auth/logout", None, None).await;
     assert_eq!(status, StatusCode::UNAUTHORIZED);
@@ -165,20 +275,49 @@ async fn only_admins_manage_accounts() {
     let operator = shore.token("olga").await;
     let (status, users) = shore.call("GET", "/api/v1/users", Some(&admin), None).await;
     assert_eq!(status, StatusCode::OK);
-    let names: Vec<&str> = users.as_array().unwrap().iter().map(|u| u["username"].as_str().unwrap()).collect();
+    let names: Vec<&str> = users
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|u| u["username"].as_str().unwrap())
+        .collect();
     assert_eq!(names, ["admin", "olga", "vic"]);
-    let (status, body) = shore.call("GET", "/api/v1/users", Some(&operator), None).await;
-    assert_eq!((status, body["error"]["code"].as_str()), (StatusCode::FORBIDDEN, Some("forbidden")));
+    let (status, body) = shore
+        .call("GET", "/api/v1/users", Some(&operator), None)
+        .await;
+    assert_eq!(
+        (status, body["error"]["code"].as_str()),
+        (StatusCode::FORBIDDEN, Some("forbidden"))
+    );
     let (status, _) = shore.call("GET", "/api/v1/users", None, None).await;
     assert_eq!(status, StatusCode::UNAUTHORIZED);
 
     let new_user = json!({"username": "nina", "password": "long-enough-pw", "role": "viewer"});
-    let (status, _) = shore.call("POST", "/api/v1/users", Some(&operator), Some(new_user.clone())).await;
+    let (status, _) = shore
+        .call(
+            "POST",
+            "/api/v1/users",
+            Some(&operator),
+            Some(new_user.clone()),
+        )
+        .await;
     assert_eq!(status, StatusCode::FORBIDDEN);
-    let (status, created) = shore.call("POST", "/api/v1/users", Some(&admin), Some(new_user.clone())).await;
+    let (status, created) = shore
+        .call(
+            "POST",
+            "/api/v1/users",
+            Some(&admin),
+            Some(new_user.clone()),
+        )
+        .await;
     assert_eq!(status, StatusCode::CREATED);
-    assert_eq!((created["role"].as_str(), created["can_command"].as_bool()), (Some("viewer"), Some(false)));
-    let (status, _) = shore.call("POST", "/api/v1/users", Some(&admin), Some(new_user)).await;
+    assert_eq!(
+        (created["role"].as_str(), created["can_command"].as_bool()),
+        (Some("viewer"), Some(false))
+    );
+    let (status, _) = shore
+        .call("POST", "/api/v1/users", Some(&admin), Some(new_user))
+        .await;
     assert_eq!(status, StatusCode::CONFLICT);
     for bad in [
         json!({"username": "x", "password": "short", "role": "viewer"}),
@@ -186,7 +325,9 @@ async fn only_admins_manage_accounts() {
         json!({"username": "bad name", "password": "long-enough-pw", "role": "viewer"}),
         json!({"username": "x", "role": "viewer"}),
     ] {
-        let (status, body) = shore.call("POST", "/api/v1/users", Some(&admin), Some(bad.clone())).await;
+        let (status, body) = shore
+            .call("POST", "/api/v1/users", Some(&admin), Some(bad.clone()))
+            .await;
         assert_eq!(status, StatusCode::BAD_REQUEST, "{bad} -> {body}");
     }
 }
@@ -195,8 +336,13 @@ async fn only_admins_manage_accounts() {
 async fn robots_tracks_exports_and_frames() {
     let shore = TestShore::start().await;
     let token = shore.token("vic").await;
-    let (status, robots) = shore.call("GET", "/api/v1/robots", Some(&token), None).await;
-    assert_eq!((status, robots.as_array().map(Vec::len)), (StatusCode::OK, Some(0)));
+    let (status, robots) = shore
+        .call("GET", "/api/v1/robots", Some(&token), None)
+        .await;
+    assert_eq!(
+        (status, robots.as_array().map(Vec::len)),
+        (StatusCode::OK, Some(0))
+    );
 
     let mut robot = shore.robot("sphere-01").await;
     robot.ready(&shore).await;
@@ -206,7 +352,14 @@ async fn robots_tracks_exports_and_frames() {
     }
     let id = robot_id.clone();
     shore
-        .wait_for("five track updates", move |s| s.state.ingest.fleet.snapshot(&id).and_then(|r| r.tracks).is_some_and(|t| t.seq == 5))
+        .wait_for("five track updates", move |s| {
+            s.state
+                .ingest
+                .fleet
+                .snapshot(&id)
+                .and_then(|r| r.tracks)
+                .is_some_and(|t| t.seq == 5)
+        })
         .await;
     let store = shore.store.clone();
     let id = robot_id.clone();
@@ -217,68 +370,178 @@ async fn robots_tracks_exports_and_frames() {
     })
     .await;
 
-    let (status, robots) = shore.call("GET", "/api/v1/robots", Some(&token), None).await;
+    let (status, robots) = shore
+        .call("GET", "/api/v1/robots", Some(&token), None)
+        .await;
     assert_eq!(status, StatusCode::OK);
     assert_eq!(robots[0]["robot_id"], "sphere-01");
     assert_eq!(robots[0]["online"], true);
     assert_eq!(robots[0]["tracks"]["seq"], 5);
-    let (status, one) = shore.call("GET", "/api/v1/robots/sphere-01", Some(&token), None).await;
-    assert_eq!((status, one["mission_id"].is_string()), (StatusCode::OK, true));
-    let (status, body) = shore.call("GET", "/api/v1/robots/ghost", Some(&token), None).await;
-    assert_eq!((status, body["error"]["code"].as_str()), (StatusCode::NOT_FOUND, Some("not_found")));
-    let (status, body) = shore.call("GET", "/api/v1/robots/bad$id", Some(&token), None).await;
+    let (status, one) = shore
+        .call("GET", "/api/v1/robots/sphere-01", Some(&token), None)
+        .await;
+    assert_eq!(
+        (status, one["mission_id"].is_string()),
+        (StatusCode::OK, true)
+    );
+    let (status, body) = shore
+        .call("GET", "/api/v1/robots/ghost", Some(&token), None)
+        .await;
+    assert_eq!(
+        (status, body["error"]["code"].as_str()),
+        (StatusCode::NOT_FOUND, Some("not_found"))
+    );
+    let (status, body) = shore
+        .call("GET", "/api/v1/robots/bad$id", Some(&token), None)
+        .await;
     assert_eq!(status, StatusCode::BAD_REQUEST, "{body}");
     let (status, _) = shore.call("GET", "/api/v1/robots", None, None).await;
     assert_eq!(status, StatusCode::UNAUTHORIZED);
 
-    let (status, missions) = shore.call("GET", "/api/v1/robots/sphere-01/missions", Some(&token), None).await;
-    assert_eq!((status, missions.as_array().map(Vec::len)), (StatusCode::OK, Some(1)));
+    let (status, missions) = shore
+        .call(
+            "GET",
+            "/api/v1/robots/sphere-01/missions",
+            Some(&token),
+            None,
+        )
+        .await;
+    assert_eq!(
+        (status, missions.as_array().map(Vec::len)),
+        (StatusCode::OK, Some(1))
+    );
     assert!(missions[0]["ended_at_us"].is_null());
 
     // History by time range, paged.
     let from = crate::shore_support::track_update(&robot_id, 2, &[]).captured_at_us;
-    let (status, page) =
-        shore.call("GET", &format!("/api/v1/robots/sphere-01/tracks?from_us={from}&limit=2"), Some(&token), None).await;
+    let (status, page) = shore
+        .call(
+            "GET",
+            &format!("/api/v1/robots/sphere-01/tracks?from_us={from}&limit=2"),
+            Some(&token),
+            None,
+        )
+        .await;
     assert_eq!(status, StatusCode::OK);
-    let seqs: Vec<u64> = page["updates"].as_array().unwrap().iter().map(|u| u["seq"].as_u64().unwrap()).collect();
+    let seqs: Vec<u64> = page["updates"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|u| u["seq"].as_u64().unwrap())
+        .collect();
     assert_eq!(seqs, [2, 3]);
     assert_eq!(page["next_after_seq"], 3);
-    let (_, rest) = shore.call("GET", "/api/v1/robots/sphere-01/tracks?after_seq=3", Some(&token), None).await;
+    let (_, rest) = shore
+        .call(
+            "GET",
+            "/api/v1/robots/sphere-01/tracks?after_seq=3",
+            Some(&token),
+            None,
+        )
+        .await;
     assert_eq!(rest["updates"].as_array().unwrap().len(), 2);
     assert!(rest["next_after_seq"].is_null());
-    for bad in ["limit=0", "limit=100000", "from_us=10&to_us=5", "from_us=abc", "colour=red"] {
-        let (status, body) = shore.call("GET", &format!("/api/v1/robots/sphere-01/tracks?{bad}"), Some(&token), None).await;
+    for bad in [
+        "limit=0",
+        "limit=100000",
+        "from_us=10&to_us=5",
+        "from_us=abc",
+        "colour=red",
+    ] {
+        let (status, body) = shore
+            .call(
+                "GET",
+                &format!("/api/v1/robots/sphere-01/tracks?{bad}"),
+                Some(&token),
+                None,
+            )
+            .await;
         assert_eq!(status, StatusCode::BAD_REQUEST, "{bad}: {body}");
         assert_eq!(body["error"]["code"], "bad_request");
     }
 
     // Exports.
-    let (status, headers, csv) = shore.raw("GET", "/api/v1/robots/sphere-01/tracks/export?format=csv", Some(&token), None, "").await;
+    let (status, headers, csv) = shore
+        .raw(
+            "GET",
+            "/api/v1/robots/sphere-01/tracks/export?format=csv",
+            Some(&token),
+            None,
+            "",
+        )
+        .await;
     assert_eq!(status, StatusCode::OK);
-    assert!(headers[header::CONTENT_TYPE].to_str().unwrap().starts_with("text/csv"));
+    assert!(
+        headers[header::CONTENT_TYPE]
+            .to_str()
+            .unwrap()
+            .starts_with("text/csv")
+    );
     let csv = String::from_utf8(csv.to_vec()).unwrap();
     let lines: Vec<&str> = csv.lines().collect();
     assert_eq!(lines[0], seatrack_shore::api::robots::CSV_HEADER.trim_end());
     assert_eq!(lines.len(), 1 + 5 * 2, "a line per track (two per update)");
     assert!(lines[1].starts_with("sphere-01,1,1,"), "{}", lines[1]);
     assert_eq!(lines[1].split(',').count(), lines[0].split(',').count());
-    let (status, _, jsonl) = shore.raw("GET", "/api/v1/robots/sphere-01/tracks/export?format=jsonl", Some(&token), None, "").await;
+    let (status, _, jsonl) = shore
+        .raw(
+            "GET",
+            "/api/v1/robots/sphere-01/tracks/export?format=jsonl",
+            Some(&token),
+            None,
+            "",
+        )
+        .await;
     assert_eq!(status, StatusCode::OK);
-    let updates: Vec<wire::TrackUpdate> =
-        String::from_utf8(jsonl.to_vec()).unwrap().lines().map(|l| wire::decode(l.as_bytes()).unwrap()).collect();
-    assert_eq!(updates.iter().map(|u| u.seq).collect::<Vec<_>>(), [1, 2, 3, 4, 5]);
-    let (status, _) = shore.call("GET", "/api/v1/robots/sphere-01/tracks/export?format=xml", Some(&token), None).await;
+    let updates: Vec<wire::TrackUpdate> = String::from_utf8(jsonl.to_vec())
+        .unwrap()
+        .lines()
+        .map(|l| wire::decode(l.as_bytes()).unwrap())
+        .collect();
+    assert_eq!(
+        updates.iter().map(|u| u.seq).collect::<Vec<_>>(),
+        [1, 2, 3, 4, 5]
+    );
+    let (status, _) = shore
+        .call(
+            "GET",
+            "/api/v1/robots/sphere-01/tracks/export?format=xml",
+            Some(&token),
+            None,
+        )
+        .await;
     assert_eq!(status, StatusCode::BAD_REQUEST);
-    let (status, _) = shore.call("GET", "/api/v1/robots/sphere-01/tracks/export", Some(&token), None).await;
+    let (status, _) = shore
+        .call(
+            "GET",
+            "/api/v1/robots/sphere-01/tracks/export",
+            Some(&token),
+            None,
+        )
+        .await;
     assert_eq!(status, StatusCode::BAD_REQUEST);
 
     // Frames: none yet, then the latest as image/jpeg.
-    let (status, _) = shore.call("GET", "/api/v1/robots/sphere-01/frame", Some(&token), None).await;
+    let (status, _) = shore
+        .call("GET", "/api/v1/robots/sphere-01/frame", Some(&token), None)
+        .await;
     assert_eq!(status, StatusCode::NOT_FOUND);
     robot.put_frame(7, jpeg(7)).await;
     let id = robot_id.clone();
-    shore.wait_for("a frame", move |s| s.state.ingest.fleet.latest_frame(&id).is_some()).await;
-    let (status, headers, bytes) = shore.raw("GET", "/api/v1/robots/sphere-01/frame", Some(&token), None, "").await;
+    shore
+        .wait_for("a frame", move |s| {
+            s.state.ingest.fleet.latest_frame(&id).is_some()
+        })
+        .await;
+    let (status, headers, bytes) = shore
+        .raw(
+            "GET",
+            "/api/v1/robots/sphere-01/frame",
+            Some(&token),
+            None,
+            "",
+        )
+        .await;
     assert_eq!(status, StatusCode::OK);
     assert_eq!(headers[header::CONTENT_TYPE], "image/jpeg");
     assert_eq!(headers["x-frame-seq"], "7");
@@ -289,23 +552,59 @@ async fn robots_tracks_exports_and_frames() {
         .header(header::AUTHORIZATION, format!("Bearer {token}"))
         .body(axum::body::Body::empty())
         .unwrap();
-    let response = within("mjpeg", shore.app.clone().oneshot(request)).await.unwrap();
+    let response = within("mjpeg", shore.app.clone().oneshot(request))
+        .await
+        .unwrap();
     assert_eq!(response.status(), StatusCode::OK);
-    assert!(response.headers()[header::CONTENT_TYPE].to_str().unwrap().starts_with("multipart/x-mixed-replace; boundary="));
+    assert!(
+        response.headers()[header::CONTENT_TYPE]
+            .to_str()
+            .unwrap()
+            .starts_with("multipart/x-mixed-replace; boundary=")
+    );
     let mut body = response.into_body();
-    let part = within("first mjpeg part", body.frame()).await.unwrap().unwrap().into_data().unwrap();
+    let part = within("first mjpeg part", body.frame())
+        .await
+        .unwrap()
+        .unwrap()
+        .into_data()
+        .unwrap();
     let needle = jpeg(7);
-    assert!(part.windows(needle.len()).any(|w| w == needle.as_slice()), "the part holds the JPEG");
+    assert!(
+        part.windows(needle.len()).any(|w| w == needle.as_slice()),
+        "the part holds the JPEG"
+    );
     assert!(part.starts_with(b"--seatrackframe\r\nContent-Type: image/jpeg\r\n"));
-    let (status, _) = shore.call("GET", "/api/v1/robots/ghost/mjpeg", Some(&token), None).await;
+    let (status, _) = shore
+        .call("GET", "/api/v1/robots/ghost/mjpeg", Some(&token), None)
+        .await;
     assert_eq!(status, StatusCode::NOT_FOUND);
 
     // Recording is off by default: no recorded frames.
-    let (status, frames) = shore.call("GET", "/api/v1/robots/sphere-01/frames", Some(&token), None).await;
-    assert_eq!((status, frames.as_array().map(Vec::len)), (StatusCode::OK, Some(0)));
-    let (status, _) = shore.call("GET", "/api/v1/robots/sphere-01/frames/123", Some(&token), None).await;
+    let (status, frames) = shore
+        .call("GET", "/api/v1/robots/sphere-01/frames", Some(&token), None)
+        .await;
+    assert_eq!(
+        (status, frames.as_array().map(Vec::len)),
+        (StatusCode::OK, Some(0))
+    );
+    let (status, _) = shore
+        .call(
+            "GET",
+            "/api/v1/robots/sphere-01/frames/123",
+            Some(&token),
+            None,
+        )
+        .await;
     assert_eq!(status, StatusCode::NOT_FOUND);
-    let (status, _) = shore.call("GET", "/api/v1/robots/sphere-01/frames/notanumber", Some(&token), None).await;
+    let (status, _) = shore
+        .call(
+            "GET",
+            "/api/v1/robots/sphere-01/frames/notanumber",
+            Some(&token),
+            None,
+        )
+        .await;
     assert_eq!(status, StatusCode::BAD_REQUEST);
 }
 
@@ -325,7 +624,11 @@ async fn recorded_frames_are_capped_and_replayable() {
         let id = robot.robot_id.clone();
         shore
             .wait_for("the frame", move |s| {
-                s.state.ingest.fleet.latest_frame(&id).is_some_and(|f| f.meta.frame_seq == u64::from(frame_seq))
+                s.state
+                    .ingest
+                    .fleet
+                    .latest_frame(&id)
+                    .is_some_and(|f| f.meta.frame_seq == u64::from(frame_seq))
             })
             .await;
     }
@@ -341,18 +644,24 @@ async fn recorded_frames_are_capped_and_replayable() {
         }
     })
     .await;
-    let (status, frames) = shore.call("GET", "/api/v1/robots/rec-1/frames", Some(&token), None).await;
+    let (status, frames) = shore
+        .call("GET", "/api/v1/robots/rec-1/frames", Some(&token), None)
+        .await;
     assert_eq!(status, StatusCode::OK);
     let frames = frames.as_array().unwrap();
     assert_eq!(frames.len(), 2, "the cap keeps the newest two: {frames:?}");
     assert_eq!(frames[1]["frame_seq"], 4);
     let url = frames[1]["url"].as_str().unwrap();
     let (status, headers, bytes) = shore.raw("GET", url, Some(&token), None, "").await;
-    assert_eq!((status, headers[header::CONTENT_TYPE].to_str().unwrap()), (StatusCode::OK, "image/jpeg"));
+    assert_eq!(
+        (status, headers[header::CONTENT_TYPE].to_str().unwrap()),
+        (StatusCode::OK, "image/jpeg")
+    );
     assert_eq!(bytes.to_vec(), jpeg(4));
 }
 
-type Wiretap = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+type Wiretap =
+    zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
 const PROBE_KEY: &str = "seatrack/probe/cmd";
 
 /// Waits until `wiretap`'s subscription has reached the shore: probes from the
@@ -361,7 +670,9 @@ async fn wait_for_wiretap(shore: &TestShore, wiretap: &Wiretap) {
     within("the wiretap subscription", async {
         loop {
             shore.session.put(PROBE_KEY, "probe").await.unwrap();
-            if let Ok(Ok(_)) = tokio::time::timeout(Duration::from_millis(50), wiretap.recv_async()).await {
+            if let Ok(Ok(_)) =
+                tokio::time::timeout(Duration::from_millis(50), wiretap.recv_async()).await
+            {
                 break;
             }
         }
@@ -372,7 +683,9 @@ async fn wait_for_wiretap(shore: &TestShore, wiretap: &Wiretap) {
 /// The next command any peer published (probes skipped), under the step timeout.
 async fn next_command(wiretap: &Wiretap) -> Command {
     loop {
-        let sample = within("a command on the wire", wiretap.recv_async()).await.unwrap();
+        let sample = within("a command on the wire", wiretap.recv_async())
+            .await
+            .unwrap();
         if sample.key_expr().as_str() != PROBE_KEY {
             return wire::decode(&sample.payload().to_bytes()).unwrap();
         }
@@ -387,21 +700,47 @@ async fn commands_reach_the_robot_and_are_audited() {
     let mut robot = shore.robot("sphere-01").await;
     robot.ready(&shore).await;
     // A real Zenoh subscriber watching every robot's command key.
-    let wiretap = robot.session.declare_subscriber(Topic::Cmd.all_robots()).await.unwrap();
+    let wiretap = robot
+        .session
+        .declare_subscriber(Topic::Cmd.all_robots())
+        .await
+        .unwrap();
     wait_for_wiretap(&shore, &wiretap).await;
 
     // A viewer cannot command: 403, and nothing reaches the wire. The operator's
     // command after it is the first thing the wiretap sees.
-    for action in [json!({"type": "stop"}), json!({"type": "select_track", "track_id": 1})] {
-        let (status, body) = shore.call("POST", "/api/v1/robots/sphere-01/commands", Some(&viewer), Some(action)).await;
-        assert_eq!((status, body["error"]["code"].as_str()), (StatusCode::FORBIDDEN, Some("forbidden")));
+    for action in [
+        json!({"type": "stop"}),
+        json!({"type": "select_track", "track_id": 1}),
+    ] {
+        let (status, body) = shore
+            .call(
+                "POST",
+                "/api/v1/robots/sphere-01/commands",
+                Some(&viewer),
+                Some(action),
+            )
+            .await;
+        assert_eq!(
+            (status, body["error"]["code"].as_str()),
+            (StatusCode::FORBIDDEN, Some("forbidden"))
+        );
     }
-    let (status, result) =
-        shore.call("POST", "/api/v1/robots/sphere-01/commands", Some(&operator), Some(json!({"type": "select_track", "track_id": 3}))).await;
+    let (status, result) = shore
+        .call(
+            "POST",
+            "/api/v1/robots/sphere-01/commands",
+            Some(&operator),
+            Some(json!({"type": "select_track", "track_id": 3})),
+        )
+        .await;
     assert_eq!(status, StatusCode::OK, "{result}");
     assert_eq!(result["outcome"], "accepted");
     let first = next_command(&wiretap).await;
-    assert_eq!((first.issued_by.as_str(), &first.action), ("olga", &CommandAction::SelectTrack { track_id: 3 }));
+    assert_eq!(
+        (first.issued_by.as_str(), &first.action),
+        ("olga", &CommandAction::SelectTrack { track_id: 3 })
+    );
     assert_eq!(first.command_id, result["command_id"].as_str().unwrap());
 
     // Every action kind, accepted; a rejected ack is still an answer (200).
@@ -414,15 +753,35 @@ async fn commands_reach_the_robot_and_are_audited() {
         json!({"type": "set_stream", "change": {"max_fps": 5.0, "jpeg_quality": 60, "scale": null}}),
     ];
     for action in actions {
-        let (status, result) = shore.call("POST", "/api/v1/robots/sphere-01/commands", Some(&operator), Some(action.clone())).await;
-        assert_eq!((status, result["outcome"].as_str()), (StatusCode::OK, Some("accepted")), "{action}");
+        let (status, result) = shore
+            .call(
+                "POST",
+                "/api/v1/robots/sphere-01/commands",
+                Some(&operator),
+                Some(action.clone()),
+            )
+            .await;
+        assert_eq!(
+            (status, result["outcome"].as_str()),
+            (StatusCode::OK, Some("accepted")),
+            "{action}"
+        );
         let sent = next_command(&wiretap).await;
         assert_eq!(serde_json::to_value(&sent.action).unwrap(), action);
     }
-    let (status, result) =
-        shore.call("POST", "/api/v1/robots/sphere-01/commands", Some(&operator), Some(json!({"type": "select_track", "track_id": 100}))).await;
+    let (status, result) = shore
+        .call(
+            "POST",
+            "/api/v1/robots/sphere-01/commands",
+            Some(&operator),
+            Some(json!({"type": "select_track", "track_id": 100})),
+        )
+        .await;
     assert_eq!(status, StatusCode::OK);
-    assert_eq!((result["outcome"].as_str(), result["reason"].as_str()), (Some("rejected"), Some("unknown_track")));
+    assert_eq!(
+        (result["outcome"].as_str(), result["reason"].as_str()),
+        (Some("rejected"), Some("unknown_track"))
+    );
     next_command(&wiretap).await;
 
     // Bad input: 400 before anything is sent.
@@ -432,47 +791,141 @@ async fn commands_reach_the_robot_and_are_audited() {
         json!({"type": "fly"}),
         json!({"track_id": 3}),
     ] {
-        let (status, body) = shore.call("POST", "/api/v1/robots/sphere-01/commands", Some(&operator), Some(bad.clone())).await;
+        let (status, body) = shore
+            .call(
+                "POST",
+                "/api/v1/robots/sphere-01/commands",
+                Some(&operator),
+                Some(bad.clone()),
+            )
+            .await;
         assert_eq!(status, StatusCode::BAD_REQUEST, "{bad}: {body}");
     }
-    let (status, _, _) =
-        shore.raw("POST", "/api/v1/robots/sphere-01/commands", Some(&operator), Some("{\"type\":".into()), "application/json").await;
+    let (status, _, _) = shore
+        .raw(
+            "POST",
+            "/api/v1/robots/sphere-01/commands",
+            Some(&operator),
+            Some("{\"type\":".into()),
+            "application/json",
+        )
+        .await;
     assert_eq!(status, StatusCode::BAD_REQUEST);
-    let (status, _) = shore.call("POST", "/api/v1/robots/ghost/commands", Some(&operator), Some(json!({"type": "stop"}))).await;
+    let (status, _) = shore
+        .call(
+            "POST",
+            "/api/v1/robots/ghost/commands",
+            Some(&operator),
+            Some(json!({"type": "stop"})),
+        )
+        .await;
     assert_eq!(status, StatusCode::NOT_FOUND);
-    let (status, _) = shore.call("POST", "/api/v1/robots/sphere-01/commands", None, Some(json!({"type": "stop"}))).await;
+    let (status, _) = shore
+        .call(
+            "POST",
+            "/api/v1/robots/sphere-01/commands",
+            None,
+            Some(json!({"type": "stop"})),
+        )
+        .await;
     assert_eq!(status, StatusCode::UNAUTHORIZED);
     // The next thing on the wire is this sentinel: none of the refused commands went out.
-    let (status, _) = shore.call("POST", "/api/v1/robots/sphere-01/commands", Some(&operator), Some(json!({"type": "release"}))).await;
+    let (status, _) = shore
+        .call(
+            "POST",
+            "/api/v1/robots/sphere-01/commands",
+            Some(&operator),
+            Some(json!({"type": "release"})),
+        )
+        .await;
     assert_eq!(status, StatusCode::OK);
     assert_eq!(next_command(&wiretap).await.action, CommandAction::Release);
-    let seen = robot.commands.lock().unwrap().iter().map(|c| c.issued_by.clone()).collect::<Vec<_>>();
-    assert_eq!(seen, vec!["olga".to_owned(); 9], "the robot got exactly the operator's nine commands");
+    let seen = robot
+        .commands
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|c| c.issued_by.clone())
+        .collect::<Vec<_>>();
+    assert_eq!(
+        seen,
+        vec!["olga".to_owned(); 9],
+        "the robot got exactly the operator's nine commands"
+    );
 
     // The audit log: who, when, what, and the ack.
-    let (status, audit) = shore.call("GET", "/api/v1/commands?robot_id=sphere-01", Some(&viewer), None).await;
+    let (status, audit) = shore
+        .call(
+            "GET",
+            "/api/v1/commands?robot_id=sphere-01",
+            Some(&viewer),
+            None,
+        )
+        .await;
     assert_eq!(status, StatusCode::OK);
     let audit = audit.as_array().unwrap();
     assert_eq!(audit.len(), 9);
-    assert!(audit.iter().all(|entry| entry["issued_by"] == "olga" && entry["acked_at_us"].is_i64()));
-    let rejected = audit.iter().find(|entry| entry["outcome"] == "rejected").unwrap();
-    assert_eq!((rejected["reason"].as_str(), rejected["action"]["track_id"].as_u64()), (Some("unknown_track"), Some(100)));
-    let (status, _) = shore.call("GET", "/api/v1/commands?limit=0", Some(&viewer), None).await;
+    assert!(
+        audit
+            .iter()
+            .all(|entry| entry["issued_by"] == "olga" && entry["acked_at_us"].is_i64())
+    );
+    let rejected = audit
+        .iter()
+        .find(|entry| entry["outcome"] == "rejected")
+        .unwrap();
+    assert_eq!(
+        (
+            rejected["reason"].as_str(),
+            rejected["action"]["track_id"].as_u64()
+        ),
+        (Some("unknown_track"), Some(100))
+    );
+    let (status, _) = shore
+        .call("GET", "/api/v1/commands?limit=0", Some(&viewer), None)
+        .await;
     assert_eq!(status, StatusCode::BAD_REQUEST);
 
     // Events: the commands, the viewer's refusals, the robot coming online.
-    let (status, events) = shore.call("GET", "/api/v1/events?robot_id=sphere-01", Some(&viewer), None).await;
+    let (status, events) = shore
+        .call(
+            "GET",
+            "/api/v1/events?robot_id=sphere-01",
+            Some(&viewer),
+            None,
+        )
+        .await;
     assert_eq!(status, StatusCode::OK);
-    let kinds: BTreeSet<&str> = events.as_array().unwrap().iter().map(|e| e["kind"].as_str().unwrap()).collect();
-    assert_eq!(kinds, BTreeSet::from(["command", "command_refused", "robot_online"]));
-    let (status, _) = shore.call("GET", "/api/v1/events?robot_id=bad$", Some(&viewer), None).await;
+    let kinds: BTreeSet<&str> = events
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["kind"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        kinds,
+        BTreeSet::from(["command", "command_refused", "robot_online"])
+    );
+    let (status, _) = shore
+        .call("GET", "/api/v1/events?robot_id=bad$", Some(&viewer), None)
+        .await;
     assert_eq!(status, StatusCode::BAD_REQUEST);
 
     // Offline robots: 409, nothing sent.
     robot.go_offline().await;
     shore.wait_online(&robot.robot_id, false).await;
-    let (status, body) = shore.call("POST", "/api/v1/robots/sphere-01/commands", Some(&operator), Some(json!({"type": "stop"}))).await;
-    assert_eq!((status, body["error"]["code"].as_str()), (StatusCode::CONFLICT, Some("conflict")));
+    let (status, body) = shore
+        .call(
+            "POST",
+            "/api/v1/robots/sphere-01/commands",
+            Some(&operator),
+            Some(json!({"type": "stop"})),
+        )
+        .await;
+    assert_eq!(
+        (status, body["error"]["code"].as_str()),
+        (StatusCode::CONFLICT, Some("conflict"))
+    );
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -488,27 +941,70 @@ async fn unanswered_commands_time_out_and_commands_are_rate_limited() {
     let shore = TestShore::start_with(store, dir, Some(options)).await;
     let operator = shore.token("olga").await;
     // A robot with a liveliness token but nothing answering commands.
-    let silent = seatrack_tests::open_session(seatrack_common::session::ZenohSettings::loopback(vec![], vec![shore.endpoint.clone()])).await;
+    let silent = seatrack_tests::open_session(seatrack_common::session::ZenohSettings::loopback(
+        vec![],
+        vec![shore.endpoint.clone()],
+    ))
+    .await;
     let robot_id = RobotId::new("mute").unwrap();
-    let _token = silent.liveliness().declare_token(robot_id.key(Topic::Alive).to_string()).await.unwrap();
+    let _token = silent
+        .liveliness()
+        .declare_token(robot_id.key(Topic::Alive).to_string())
+        .await
+        .unwrap();
     shore.wait_online(&robot_id, true).await;
 
-    let (status, body) = shore.call("POST", "/api/v1/robots/mute/commands", Some(&operator), Some(json!({"type": "stop"}))).await;
-    assert_eq!((status, body["error"]["code"].as_str()), (StatusCode::GATEWAY_TIMEOUT, Some("ack_timeout")));
-    let (_, audit) = shore.call("GET", "/api/v1/commands", Some(&operator), None).await;
+    let (status, body) = shore
+        .call(
+            "POST",
+            "/api/v1/robots/mute/commands",
+            Some(&operator),
+            Some(json!({"type": "stop"})),
+        )
+        .await;
+    assert_eq!(
+        (status, body["error"]["code"].as_str()),
+        (StatusCode::GATEWAY_TIMEOUT, Some("ack_timeout"))
+    );
+    let (_, audit) = shore
+        .call("GET", "/api/v1/commands", Some(&operator), None)
+        .await;
     assert_eq!(audit[0]["outcome"], "timeout");
 
-    let (status, _) = shore.call("POST", "/api/v1/robots/mute/commands", Some(&operator), Some(json!({"type": "stop"}))).await;
+    let (status, _) = shore
+        .call(
+            "POST",
+            "/api/v1/robots/mute/commands",
+            Some(&operator),
+            Some(json!({"type": "stop"})),
+        )
+        .await;
     assert_eq!(status, StatusCode::GATEWAY_TIMEOUT);
     let (status, headers, bytes) = shore
-        .raw("POST", "/api/v1/robots/mute/commands", Some(&operator), Some(json!({"type": "stop"}).to_string()), "application/json")
+        .raw(
+            "POST",
+            "/api/v1/robots/mute/commands",
+            Some(&operator),
+            Some(json!({"type": "stop"}).to_string()),
+            "application/json",
+        )
         .await;
     assert_eq!(status, StatusCode::TOO_MANY_REQUESTS);
     assert!(headers.contains_key(header::RETRY_AFTER));
-    assert_eq!(serde_json::from_slice::<Value>(&bytes).unwrap()["error"]["code"], "too_many_requests");
+    assert_eq!(
+        serde_json::from_slice::<Value>(&bytes).unwrap()["error"]["code"],
+        "too_many_requests"
+    );
     // Buckets are per user.
     let admin = shore.token("admin").await;
-    let (status, _) = shore.call("POST", "/api/v1/robots/mute/commands", Some(&admin), Some(json!({"type": "stop"}))).await;
+    let (status, _) = shore
+        .call(
+            "POST",
+            "/api/v1/robots/mute/commands",
+            Some(&admin),
+            Some(json!({"type": "stop"})),
+        )
+        .await;
     assert_eq!(status, StatusCode::GATEWAY_TIMEOUT);
 }
 
@@ -524,16 +1020,31 @@ async fn static_files_cors_and_the_websocket_route() {
     let shore = TestShore::start_with(store, dir, Some(options)).await;
     let (status, headers, bytes) = shore.raw("GET", "/", None, None, "").await;
     assert_eq!(status, StatusCode::OK);
-    assert!(headers[header::CONTENT_TYPE].to_str().unwrap().starts_with("text/html"));
+    assert!(
+        headers[header::CONTENT_TYPE]
+            .to_str()
+            .unwrap()
+            .starts_with("text/html")
+    );
     assert_eq!(&bytes[..], b"<h1>seatrack</h1>");
     // API paths never fall through to the static files.
     let (status, body) = shore.call("GET", "/api/v2/robots", None, None).await;
-    assert_eq!((status, body["error"]["code"].as_str()), (StatusCode::NOT_FOUND, Some("not_found")));
+    assert_eq!(
+        (status, body["error"]["code"].as_str()),
+        (StatusCode::NOT_FOUND, Some("not_found"))
+    );
 
     // CORS is off: no allow-origin header for a cross-origin request.
-    let request = axum::http::Request::get("/healthz").header(header::ORIGIN, "https://evil.example").body(axum::body::Body::empty()).unwrap();
+    let request = axum::http::Request::get("/healthz")
+        .header(header::ORIGIN, "https://evil.example")
+        .body(axum::body::Body::empty())
+        .unwrap();
     let response = shore.app.clone().oneshot(request).await.unwrap();
-    assert!(!response.headers().contains_key(header::ACCESS_CONTROL_ALLOW_ORIGIN));
+    assert!(
+        !response
+            .headers()
+            .contains_key(header::ACCESS_CONTROL_ALLOW_ORIGIN)
+    );
 
     // The websocket route needs a login before the upgrade.
     let (status, _) = shore.call("GET", "/api/v1/ws", None, None).await;

@@ -5,7 +5,6 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use bytes::Bytes;
-use tokio::sync::mpsc;
 use futures_util::{SinkExt, StreamExt};
 use seatrack_common::keys::RobotId;
 use seatrack_common::wire::{FrameMeta, ImageSize};
@@ -15,6 +14,7 @@ use seatrack_shore::fleet::{Fleet, Frame, LIVE_CAPACITY};
 use seatrack_shore::metrics::Metrics;
 use seatrack_tests::within;
 use serde_json::{Value, json};
+use tokio::sync::mpsc;
 use tokio_tungstenite::tungstenite;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tokio_util::sync::CancellationToken;
@@ -32,20 +32,38 @@ struct Client {
 fn client(fleet: &Arc<Fleet>, metrics: &Arc<Metrics>) -> Client {
     let (to_session, incoming) = mpsc::unbounded_channel::<WsIn>();
     let (outgoing, from_session) = mpsc::channel::<WsOut>(1);
-    let incoming = Box::pin(futures_util::stream::unfold(incoming, |mut incoming| async move {
-        incoming.recv().await.map(|message| (message, incoming))
-    }));
-    let outgoing = Box::pin(futures_util::sink::unfold(outgoing, |outgoing, message: WsOut| async move {
-        outgoing.send(message).await.map(|()| outgoing)
-    }));
-    let user = User { username: "vic".into(), role: Role::Viewer };
-    let task = tokio::spawn(run_session(fleet.clone(), metrics.clone(), user, incoming, outgoing, CancellationToken::new()));
-    Client { to_session, from_session, task }
+    let incoming = Box::pin(futures_util::stream::unfold(
+        incoming,
+        |mut incoming| async move { incoming.recv().await.map(|message| (message, incoming)) },
+    ));
+    let outgoing = Box::pin(futures_util::sink::unfold(
+        outgoing,
+        |outgoing, message: WsOut| async move { outgoing.send(message).await.map(|()| outgoing) },
+    ));
+    let user = User {
+        username: "vic".into(),
+        role: Role::Viewer,
+    };
+    let task = tokio::spawn(run_session(
+        fleet.clone(),
+        metrics.clone(),
+        user,
+        incoming,
+        outgoing,
+        CancellationToken::new(),
+    ));
+    Client {
+        to_session,
+        from_session,
+        task,
+    }
 }
 
 impl Client {
     async fn next(&mut self) -> WsOut {
-        within("a websocket message", self.from_session.recv()).await.expect("session open")
+        within("a websocket message", self.from_session.recv())
+            .await
+            .expect("session open")
     }
 
     async fn next_json(&mut self) -> Value {
@@ -57,7 +75,9 @@ impl Client {
     }
 
     fn send(&self, message: Value) {
-        self.to_session.send(WsIn::Text(message.to_string())).unwrap();
+        self.to_session
+            .send(WsIn::Text(message.to_string()))
+            .unwrap();
     }
 
     async fn subscribe(&mut self, robots: &[&str], frames: bool) {
@@ -76,7 +96,10 @@ fn frame(robot_id: &RobotId, frame_seq: u64) -> Arc<Frame> {
         robot_id: robot_id.clone(),
         frame_seq,
         captured_at_us: 1_000 + frame_seq as i64,
-        image: ImageSize { width_px: 320, height_px: 240 },
+        image: ImageSize {
+            width_px: 320,
+            height_px: 240,
+        },
         jpeg_quality: 70,
     };
     Arc::new(Frame::new(meta, Bytes::from(jpeg(frame_seq as u8)), 0))
@@ -88,28 +111,53 @@ async fn hello_subscribe_and_bad_messages() {
     let metrics = Arc::new(Metrics::new());
     let mut client = client(&fleet, &metrics);
     let hello = client.next_json().await;
-    assert_eq!((hello["type"].as_str(), hello["username"].as_str(), hello["role"].as_str()), (Some("hello"), Some("vic"), Some("viewer")));
+    assert_eq!(
+        (
+            hello["type"].as_str(),
+            hello["username"].as_str(),
+            hello["role"].as_str()
+        ),
+        (Some("hello"), Some("vic"), Some("viewer"))
+    );
 
-    for bad in ["not json", r#"{"type":"teleport"}"#, r#"{"type":"subscribe","robots":["bad$"]}"#] {
+    for bad in [
+        "not json",
+        r#"{"type":"teleport"}"#,
+        r#"{"type":"subscribe","robots":["bad$"]}"#,
+    ] {
         client.to_session.send(WsIn::Text(bad.into())).unwrap();
         let reply = client.next_json().await;
         assert_eq!(reply["type"], "error", "{bad}");
     }
-    client.to_session.send(WsIn::Binary(Bytes::from_static(b"x"))).unwrap();
+    client
+        .to_session
+        .send(WsIn::Binary(Bytes::from_static(b"x")))
+        .unwrap();
     assert_eq!(client.next_json().await["type"], "error");
     let before_us = seatrack_common::time::now_us();
     client.send(json!({"type": "ping"}));
     let pong = client.next_json().await;
     assert_eq!(pong["type"], "pong");
-    let server_time_us = pong["server_time_us"].as_i64().expect("pong carries server_time_us");
-    assert!((before_us..=seatrack_common::time::now_us()).contains(&server_time_us), "{pong}");
+    let server_time_us = pong["server_time_us"]
+        .as_i64()
+        .expect("pong carries server_time_us");
+    assert!(
+        (before_us..=seatrack_common::time::now_us()).contains(&server_time_us),
+        "{pong}"
+    );
 
     let r1 = RobotId::new("r1").unwrap();
     let r2 = RobotId::new("r2").unwrap();
     fleet.set_presence(&r1, true, 5);
     client.send(json!({"type": "subscribe", "robots": ["r1"]}));
     let subscribed = client.next_json().await;
-    assert_eq!((subscribed["type"].as_str(), subscribed["robots"][0].as_str()), (Some("subscribed"), Some("r1")));
+    assert_eq!(
+        (
+            subscribed["type"].as_str(),
+            subscribed["robots"][0].as_str()
+        ),
+        (Some("subscribed"), Some("r1"))
+    );
     let snapshot = client.next_json().await;
     assert_eq!(snapshot["type"], "snapshot");
     assert_eq!(snapshot["robots"][0]["robot_id"], "r1");
@@ -118,7 +166,14 @@ async fn hello_subscribe_and_bad_messages() {
     fleet.update_tracks(Arc::new(track_update(&r2, 1, &[1])), 0);
     fleet.update_tracks(Arc::new(track_update(&r1, 2, &[1])), 0);
     let track = client.next_json().await;
-    assert_eq!((track["type"].as_str(), track["robot_id"].as_str(), track["update"]["seq"].as_u64()), (Some("track"), Some("r1"), Some(2)));
+    assert_eq!(
+        (
+            track["type"].as_str(),
+            track["robot_id"].as_str(),
+            track["update"]["seq"].as_u64()
+        ),
+        (Some("track"), Some("r1"), Some(2))
+    );
 
     assert_eq!(metrics.websocket_clients.get(), 1);
     client.to_session.send(WsIn::Close).unwrap();
@@ -150,7 +205,11 @@ async fn a_slow_client_gets_the_latest_frame_only() {
     }
     // At most one frame buffered and one in flight before the client read again.
     assert!(received.len() <= 3, "{received:?}");
-    assert!(metrics.websocket_frames_dropped.get() >= 7, "{}", metrics.websocket_frames_dropped.get());
+    assert!(
+        metrics.websocket_frames_dropped.get() >= 7,
+        "{}",
+        metrics.websocket_frames_dropped.get()
+    );
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -179,22 +238,32 @@ async fn a_client_that_falls_behind_is_told_and_resynchronised() {
             "lagged" => {
                 missed += message["missed"].as_u64().unwrap();
                 let snapshot = client.next_json().await;
-                assert_eq!(snapshot["type"], "snapshot", "a snapshot follows the notice");
+                assert_eq!(
+                    snapshot["type"], "snapshot",
+                    "a snapshot follows the notice"
+                );
                 snapshots += 1;
             }
             other => panic!("unexpected {other}"),
         }
     }
     assert!(snapshots >= 1 && missed > 0);
-    assert_eq!(tracks + missed, total, "every update is either delivered or counted as missed");
+    assert_eq!(
+        tracks + missed,
+        total,
+        "every update is either delivered or counted as missed"
+    );
     assert_eq!(metrics.websocket_resyncs.get(), snapshots);
 }
 
-type Socket = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+type Socket =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
 
 async fn next_json(socket: &mut Socket) -> Value {
     loop {
-        if let tungstenite::Message::Text(text) = within("a message", socket.next()).await.unwrap().unwrap() {
+        if let tungstenite::Message::Text(text) =
+            within("a message", socket.next()).await.unwrap().unwrap()
+        {
             return serde_json::from_str(text.as_str()).unwrap();
         }
     }
@@ -207,7 +276,8 @@ async fn a_real_client_sees_tracks_frames_and_events_from_zenoh() {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let address = listener.local_addr().unwrap();
     let app = shore.app.clone();
-    let server = tokio::spawn(async move { axum::serve(seatrack_shore::no_delay(listener), app).await });
+    let server =
+        tokio::spawn(async move { axum::serve(seatrack_shore::no_delay(listener), app).await });
 
     // Without a token the upgrade is refused.
     let refused = tokio_tungstenite::connect_async(format!("ws://{address}/api/v1/ws")).await;
@@ -216,11 +286,27 @@ async fn a_real_client_sees_tracks_frames_and_events_from_zenoh() {
         other => panic!("expected 401, got {other:?}"),
     }
 
-    let mut request = format!("ws://{address}/api/v1/ws").into_client_request().unwrap();
-    request.headers_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
-    let (mut socket, _) = within("websocket connect", tokio_tungstenite::connect_async(request)).await.unwrap();
+    let mut request = format!("ws://{address}/api/v1/ws")
+        .into_client_request()
+        .unwrap();
+    request
+        .headers_mut()
+        .insert("authorization", format!("Bearer {token}").parse().unwrap());
+    let (mut socket, _) = within(
+        "websocket connect",
+        tokio_tungstenite::connect_async(request),
+    )
+    .await
+    .unwrap();
     assert_eq!(next_json(&mut socket).await["type"], "hello");
-    socket.send(tungstenite::Message::Text(json!({"type": "subscribe", "robots": ["sphere-07"]}).to_string().into())).await.unwrap();
+    socket
+        .send(tungstenite::Message::Text(
+            json!({"type": "subscribe", "robots": ["sphere-07"]})
+                .to_string()
+                .into(),
+        ))
+        .await
+        .unwrap();
     assert_eq!(next_json(&mut socket).await["type"], "subscribed");
     assert_eq!(next_json(&mut socket).await["type"], "snapshot");
 
@@ -230,12 +316,18 @@ async fn a_real_client_sees_tracks_frames_and_events_from_zenoh() {
     robot.put_frame(9, jpeg(9)).await;
     let (mut track, mut frame, mut online_event) = (None, None, None);
     while track.is_none() || frame.is_none() || online_event.is_none() {
-        match within("live message", socket.next()).await.unwrap().unwrap() {
+        match within("live message", socket.next())
+            .await
+            .unwrap()
+            .unwrap()
+        {
             tungstenite::Message::Text(text) => {
                 let message: Value = serde_json::from_str(text.as_str()).unwrap();
                 match message["type"].as_str() {
                     Some("track") => track = Some(message),
-                    Some("event") if message["event"]["kind"] == "robot_online" => online_event = Some(message),
+                    Some("event") if message["event"]["kind"] == "robot_online" => {
+                        online_event = Some(message)
+                    }
                     _ => {}
                 }
             }
@@ -247,9 +339,18 @@ async fn a_real_client_sees_tracks_frames_and_events_from_zenoh() {
         }
     }
     let track = track.unwrap();
-    assert_eq!((track["robot_id"].as_str(), track["update"]["tracks"].as_array().map(Vec::len)), (Some("sphere-07"), Some(2)));
+    assert_eq!(
+        (
+            track["robot_id"].as_str(),
+            track["update"]["tracks"].as_array().map(Vec::len)
+        ),
+        (Some("sphere-07"), Some(2))
+    );
     let (header, jpeg_bytes) = frame.unwrap();
-    assert_eq!((header["frame_seq"].as_u64(), jpeg_bytes), (Some(9), jpeg(9)));
+    assert_eq!(
+        (header["frame_seq"].as_u64(), jpeg_bytes),
+        (Some(9), jpeg(9))
+    );
     assert_eq!(online_event.unwrap()["event"]["robot_id"], "sphere-07");
 
     socket.close(None).await.unwrap();

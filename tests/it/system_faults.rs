@@ -95,7 +95,9 @@ async fn a_killed_shore_restarts_and_backfills_every_track_exactly_once() {
     edge.stop().await;
     let journal = journal_track_seqs(&journal_dir, &robot_id);
     // The fleet log holds every track the edge journaled, each once.
-    second.backfill_to_journal(&edge_session, &robot_id, &journal_dir, &journal).await;
+    second
+        .backfill_to_journal(&edge_session, &robot_id, &journal_dir, &journal)
+        .await;
 
     let missions = second.store.missions(&robot_id).await.unwrap();
     assert_eq!(missions.len(), 2, "one mission per shore run: {missions:?}");
@@ -153,7 +155,9 @@ async fn a_restarted_edge_is_the_same_robot_on_a_new_mission_without_duplicates(
 
     // Whatever the second run's last moments did not deliver live comes from its journal.
     // Every track of both runs stored once.
-    shore.backfill_to_journal(&session, &robot_id, &journal_dir, &journal).await;
+    shore
+        .backfill_to_journal(&session, &robot_id, &journal_dir, &journal)
+        .await;
 
     let robots = shore.store.robots().await.unwrap();
     assert_eq!(

@@ -8,8 +8,8 @@ use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::error::{ApiError, ApiJson, ErrorBody};
 use super::AppState;
+use super::error::{ApiError, ApiJson, ErrorBody};
 use crate::auth::{self, Role, SESSION_COOKIE, User};
 
 /// The caller, authenticated by `Authorization: Bearer <token>` or the session cookie.
@@ -17,7 +17,9 @@ pub struct AuthUser(pub User);
 
 /// The session token a request carries, if any.
 pub fn request_token(headers: &HeaderMap) -> Option<String> {
-    if let Some(value) = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok())
+    if let Some(value) = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
         && let Some(token) = value.strip_prefix("Bearer ")
     {
         return Some(token.trim().to_owned());
@@ -35,7 +37,10 @@ pub fn request_token(headers: &HeaderMap) -> Option<String> {
 impl FromRequestParts<AppState> for AuthUser {
     type Rejection = ApiError;
 
-    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, Self::Rejection> {
+    async fn from_request_parts(
+        parts: &mut Parts,
+        state: &AppState,
+    ) -> Result<Self, Self::Rejection> {
         let token = request_token(&parts.headers).ok_or(ApiError::Unauthorized)?;
         match auth::authenticate(&state.ingest.store, &token).await? {
             Some(user) => Ok(AuthUser(user)),
@@ -72,7 +77,11 @@ pub struct UserView {
 
 impl From<&User> for UserView {
     fn from(user: &User) -> Self {
-        UserView { username: user.username.clone(), role: user.role.to_string(), can_command: user.role.can_command() }
+        UserView {
+            username: user.username.clone(),
+            role: user.role.to_string(),
+            can_command: user.role.can_command(),
+        }
     }
 }
 
@@ -89,14 +98,29 @@ pub struct NewUser {
 /// Log in: returns a bearer token and sets the session cookie.
 #[utoipa::path(post, path = "/api/v1/auth/login", tag = "auth", request_body = LoginRequest,
     responses((status = 200, body = LoginResponse), (status = 400, body = ErrorBody), (status = 401, body = ErrorBody)))]
-pub async fn login(State(state): State<AppState>, ApiJson(request): ApiJson<LoginRequest>) -> Result<Response, ApiError> {
-    let login = auth::login(&state.ingest.store, &request.username, &request.password, state.options.session_ttl)
-        .await?
-        .ok_or(ApiError::Unauthorized)?;
+pub async fn login(
+    State(state): State<AppState>,
+    ApiJson(request): ApiJson<LoginRequest>,
+) -> Result<Response, ApiError> {
+    let login = auth::login(
+        &state.ingest.store,
+        &request.username,
+        &request.password,
+        state.options.session_ttl,
+    )
+    .await?
+    .ok_or(ApiError::Unauthorized)?;
     tracing::info!(username = %login.user.username, role = %login.user.role, "login");
     let max_age = state.options.session_ttl.as_secs();
-    let secure = if state.options.secure_cookie { "; Secure" } else { "" };
-    let cookie = format!("{SESSION_COOKIE}={}; Path=/; HttpOnly; SameSite=Strict; Max-Age={max_age}{secure}", login.token);
+    let secure = if state.options.secure_cookie {
+        "; Secure"
+    } else {
+        ""
+    };
+    let cookie = format!(
+        "{SESSION_COOKIE}={}; Path=/; HttpOnly; SameSite=Strict; Max-Age={max_age}{secure}",
+        login.token
+    );
     let body = LoginResponse {
         token: login.token,
         username: login.user.username,
@@ -112,11 +136,16 @@ pub async fn login(State(state): State<AppState>, ApiJson(request): ApiJson<Logi
 /// Log out: ends the session and clears the cookie.
 #[utoipa::path(post, path = "/api/v1/auth/logout", tag = "auth",
     responses((status = 204), (status = 401, body = ErrorBody)), security(("bearer" = []), ("cookie" = [])))]
-pub async fn logout(State(state): State<AppState>, headers: HeaderMap, AuthUser(_user): AuthUser) -> Result<Response, ApiError> {
+pub async fn logout(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    AuthUser(_user): AuthUser,
+) -> Result<Response, ApiError> {
     if let Some(token) = request_token(&headers) {
         auth::logout(&state.ingest.store, &token).await?;
     }
-    let clear = HeaderValue::from_static("seatrack_session=; Path=/; HttpOnly; SameSite=Strict; Max-Age=0");
+    let clear =
+        HeaderValue::from_static("seatrack_session=; Path=/; HttpOnly; SameSite=Strict; Max-Age=0");
     Ok((StatusCode::NO_CONTENT, [(header::SET_COOKIE, clear)]).into_response())
 }
 
@@ -131,14 +160,20 @@ pub async fn me(AuthUser(user): AuthUser) -> axum::Json<UserView> {
 #[utoipa::path(get, path = "/api/v1/users", tag = "auth",
     responses((status = 200, body = [UserView]), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
     security(("bearer" = []), ("cookie" = [])))]
-pub async fn list_users(State(state): State<AppState>, AuthUser(user): AuthUser) -> Result<axum::Json<Vec<UserView>>, ApiError> {
+pub async fn list_users(
+    State(state): State<AppState>,
+    AuthUser(user): AuthUser,
+) -> Result<axum::Json<Vec<UserView>>, ApiError> {
     require_admin(&user)?;
     let users = state.ingest.store.users().await?;
     let views = users
         .into_iter()
         .filter_map(|row| {
             let role: Role = row.role.parse().ok()?;
-            Some(UserView::from(&User { username: row.username, role }))
+            Some(UserView::from(&User {
+                username: row.username,
+                role,
+            }))
         })
         .collect();
     Ok(axum::Json(views))
@@ -156,7 +191,13 @@ pub async fn create_user(
 ) -> Result<(StatusCode, axum::Json<UserView>), ApiError> {
     require_admin(&user)?;
     let role: Role = new_user.role.parse()?;
-    let created = auth::add_user(&state.ingest.store, &new_user.username, &new_user.password, role).await?;
+    let created = auth::add_user(
+        &state.ingest.store,
+        &new_user.username,
+        &new_user.password,
+        role,
+    )
+    .await?;
     tracing::info!(by = %user.username, username = %created.username, role = %created.role, "user created");
     Ok((StatusCode::CREATED, axum::Json(UserView::from(&created))))
 }
@@ -165,6 +206,9 @@ fn require_admin(user: &User) -> Result<(), ApiError> {
     if user.role == Role::Admin {
         Ok(())
     } else {
-        Err(ApiError::Forbidden(format!("{} ({}) is not an admin", user.username, user.role)))
+        Err(ApiError::Forbidden(format!(
+            "{} ({}) is not an admin",
+            user.username, user.role
+        )))
     }
 }

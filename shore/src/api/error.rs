@@ -97,7 +97,12 @@ impl IntoResponse for ApiError {
         if let ApiError::Internal(detail) = &self {
             tracing::error!(%detail, "request failed");
         }
-        let body = ErrorBody { error: ErrorDetail { code: self.code().to_owned(), message: self.to_string() } };
+        let body = ErrorBody {
+            error: ErrorDetail {
+                code: self.code().to_owned(),
+                message: self.to_string(),
+            },
+        };
         let mut response = (self.status(), axum::Json(body)).into_response();
         if let ApiError::TooManyRequests { retry_after } = &self {
             let seconds = retry_after.as_secs_f64().ceil().max(1.0) as u64;
@@ -141,7 +146,9 @@ impl From<StoreError> for ApiError {
 impl From<AuthError> for ApiError {
     fn from(error: AuthError) -> Self {
         match error {
-            AuthError::BadRole(_) | AuthError::BadUsername | AuthError::WeakPassword => ApiError::BadRequest(error.to_string()),
+            AuthError::BadRole(_) | AuthError::BadUsername | AuthError::WeakPassword => {
+                ApiError::BadRequest(error.to_string())
+            }
             AuthError::UserExists(_) => ApiError::Conflict(error.to_string()),
             AuthError::Hash(_) | AuthError::Store(_) => ApiError::Internal(error.to_string()),
         }

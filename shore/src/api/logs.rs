@@ -31,14 +31,27 @@ impl LogQuery {
         let limit = match self.limit {
             None => DEFAULT_LIMIT,
             Some(limit) if (1..=MAX_LIMIT).contains(&limit) => limit,
-            Some(limit) => return Err(ApiError::BadRequest(format!("limit must be within 1..{MAX_LIMIT}, not {limit}"))),
+            Some(limit) => {
+                return Err(ApiError::BadRequest(format!(
+                    "limit must be within 1..{MAX_LIMIT}, not {limit}"
+                )));
+            }
         };
         if let (Some(from), Some(to)) = (self.from_us, self.to_us)
             && from > to
         {
-            return Err(ApiError::BadRequest(format!("from_us ({from}) is after to_us ({to})")));
+            return Err(ApiError::BadRequest(format!(
+                "from_us ({from}) is after to_us ({to})"
+            )));
         }
-        Ok((robot_id, TimeRange { from_us: self.from_us, to_us: self.to_us }, limit))
+        Ok((
+            robot_id,
+            TimeRange {
+                from_us: self.from_us,
+                to_us: self.to_us,
+            },
+            limit,
+        ))
     }
 }
 
@@ -90,8 +103,14 @@ pub async fn audit_log(
     ApiQuery(query): ApiQuery<LogQuery>,
 ) -> Result<axum::Json<Vec<AuditEntry>>, ApiError> {
     let (robot_id, range, limit) = query.parts()?;
-    let records = state.ingest.store.commands(robot_id.as_ref(), range, limit).await?;
-    Ok(axum::Json(records.into_iter().map(AuditEntry::from).collect()))
+    let records = state
+        .ingest
+        .store
+        .commands(robot_id.as_ref(), range, limit)
+        .await?;
+    Ok(axum::Json(
+        records.into_iter().map(AuditEntry::from).collect(),
+    ))
 }
 
 /// A fleet event.
@@ -107,7 +126,13 @@ pub struct EventView {
 
 impl From<EventRecord> for EventView {
     fn from(r: EventRecord) -> Self {
-        EventView { event_id: r.event_id, robot_id: r.robot_id, at_us: r.at_us, kind: r.kind, detail: r.detail }
+        EventView {
+            event_id: r.event_id,
+            robot_id: r.robot_id,
+            at_us: r.at_us,
+            kind: r.kind,
+            detail: r.detail,
+        }
     }
 }
 
@@ -133,6 +158,12 @@ pub async fn events(
     ApiQuery(query): ApiQuery<LogQuery>,
 ) -> Result<axum::Json<Vec<EventView>>, ApiError> {
     let (robot_id, range, limit) = query.parts()?;
-    let records = state.ingest.store.events(robot_id.as_ref(), range, limit).await?;
-    Ok(axum::Json(records.into_iter().map(EventView::from).collect()))
+    let records = state
+        .ingest
+        .store
+        .events(robot_id.as_ref(), range, limit)
+        .await?;
+    Ok(axum::Json(
+        records.into_iter().map(EventView::from).collect(),
+    ))
 }

@@ -87,12 +87,19 @@ struct SecurityAddon;
 
 impl utoipa::Modify for SecurityAddon {
     fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
-        use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
+        use utoipa::openapi::security::{
+            ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme,
+        };
         let components = openapi.components.get_or_insert_with(Default::default);
-        components.add_security_scheme("bearer", SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()));
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
         components.add_security_scheme(
             "cookie",
-            SecurityScheme::ApiKey(ApiKey::Cookie(ApiKeyValue::new(crate::auth::SESSION_COOKIE))),
+            SecurityScheme::ApiKey(ApiKey::Cookie(ApiKeyValue::new(
+                crate::auth::SESSION_COOKIE,
+            ))),
         );
     }
 }
@@ -133,13 +140,18 @@ pub fn app(state: AppState) -> Router {
     let (router, _) = router_and_openapi();
     let mut router = router.route("/api/{*rest}", axum::routing::any(api_not_found));
     if let Some(web_dir) = &state.options.web_dir {
-        router = router.fallback_service(ServeDir::new(web_dir).append_index_html_on_directories(true));
+        router =
+            router.fallback_service(ServeDir::new(web_dir).append_index_html_on_directories(true));
     } else {
         router = router.fallback(api_not_found);
     }
     if !state.options.cors_origins.is_empty() {
-        let origins: Vec<HeaderValue> =
-            state.options.cors_origins.iter().filter_map(|origin| HeaderValue::from_str(origin).ok()).collect();
+        let origins: Vec<HeaderValue> = state
+            .options
+            .cors_origins
+            .iter()
+            .filter_map(|origin| HeaderValue::from_str(origin).ok())
+            .collect();
         router = router.layer(
             CorsLayer::new()
                 .allow_origin(origins)

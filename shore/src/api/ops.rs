@@ -23,7 +23,12 @@ pub struct Health {
 #[utoipa::path(get, path = "/healthz", tag = "ops",
     responses((status = 200, body = Health), (status = 503, body = ErrorBody)))]
 pub async fn healthz(State(state): State<AppState>) -> Result<axum::Json<Health>, ApiError> {
-    state.ingest.store.user_count().await.map_err(|e| ApiError::Unavailable(format!("fleet log unreachable: {e}")))?;
+    state
+        .ingest
+        .store
+        .user_count()
+        .await
+        .map_err(|e| ApiError::Unavailable(format!("fleet log unreachable: {e}")))?;
     let database = match state.ingest.store.backend() {
         Backend::Sqlite => "sqlite",
         Backend::Postgres => "postgres",

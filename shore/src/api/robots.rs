@@ -51,16 +51,23 @@ impl RangeQuery {
         if let (Some(from), Some(to)) = (self.from_us, self.to_us)
             && from > to
         {
-            return Err(ApiError::BadRequest(format!("from_us ({from}) is after to_us ({to})")));
+            return Err(ApiError::BadRequest(format!(
+                "from_us ({from}) is after to_us ({to})"
+            )));
         }
-        Ok(TimeRange { from_us: self.from_us, to_us: self.to_us })
+        Ok(TimeRange {
+            from_us: self.from_us,
+            to_us: self.to_us,
+        })
     }
 
     pub fn limit(&self) -> Result<u32, ApiError> {
         match self.limit {
             None => Ok(DEFAULT_LIMIT),
             Some(limit) if (1..=MAX_LIMIT).contains(&limit) => Ok(limit),
-            Some(limit) => Err(ApiError::BadRequest(format!("limit must be within 1..{MAX_LIMIT}, not {limit}"))),
+            Some(limit) => Err(ApiError::BadRequest(format!(
+                "limit must be within 1..{MAX_LIMIT}, not {limit}"
+            ))),
         }
     }
 }
@@ -103,8 +110,14 @@ impl RobotView {
             first_seen_at_us: snapshot.first_seen_at_us,
             last_seen_at_us: snapshot.last_seen_at_us,
             mission_id: snapshot.mission_id.clone(),
-            status: snapshot.status.as_ref().and_then(|s| serde_json::to_value(&**s).ok()),
-            tracks: snapshot.tracks.as_ref().and_then(|t| serde_json::to_value(&**t).ok()),
+            status: snapshot
+                .status
+                .as_ref()
+                .and_then(|s| serde_json::to_value(&**s).ok()),
+            tracks: snapshot
+                .tracks
+                .as_ref()
+                .and_then(|t| serde_json::to_value(&**t).ok()),
             frame: snapshot.frame.as_ref().map(|meta| FrameView {
                 frame_seq: meta.frame_seq,
                 captured_at_us: meta.captured_at_us,
@@ -124,20 +137,27 @@ pub async fn all_robots(state: &AppState) -> Result<Vec<RobotView>, ApiError> {
         .fleet
         .snapshots()
         .iter()
-        .map(|snapshot| (snapshot.robot_id.to_string(), RobotView::from_snapshot(snapshot)))
+        .map(|snapshot| {
+            (
+                snapshot.robot_id.to_string(),
+                RobotView::from_snapshot(snapshot),
+            )
+        })
         .collect();
     for row in state.ingest.store.robots().await? {
-        views.entry(row.robot_id.clone()).or_insert_with(|| RobotView {
-            robot_id: row.robot_id,
-            online: false,
-            first_seen_at_us: row.first_seen_at_us,
-            last_seen_at_us: row.last_seen_at_us,
-            mission_id: None,
-            status: None,
-            tracks: None,
-            frame: None,
-            malformed: BTreeMap::new(),
-        });
+        views
+            .entry(row.robot_id.clone())
+            .or_insert_with(|| RobotView {
+                robot_id: row.robot_id,
+                online: false,
+                first_seen_at_us: row.first_seen_at_us,
+                last_seen_at_us: row.last_seen_at_us,
+                mission_id: None,
+                status: None,
+                tracks: None,
+                frame: None,
+                malformed: BTreeMap::new(),
+            });
     }
     Ok(views.into_values().collect())
 }
@@ -145,7 +165,10 @@ pub async fn all_robots(state: &AppState) -> Result<Vec<RobotView>, ApiError> {
 /// Every robot: live ones and those only in the fleet log (offline).
 #[utoipa::path(get, path = "/api/v1/robots", tag = "robots",
     responses((status = 200, body = [RobotView]), (status = 401, body = ErrorBody)), security(("bearer" = []), ("cookie" = [])))]
-pub async fn list_robots(State(state): State<AppState>, AuthUser(_user): AuthUser) -> Result<axum::Json<Vec<RobotView>>, ApiError> {
+pub async fn list_robots(
+    State(state): State<AppState>,
+    AuthUser(_user): AuthUser,
+) -> Result<axum::Json<Vec<RobotView>>, ApiError> {
     Ok(axum::Json(all_robots(&state).await?))
 }
 
@@ -190,7 +213,12 @@ pub async fn missions(
     Ok(axum::Json(
         missions
             .into_iter()
-            .map(|m| MissionView { mission_id: m.mission_id, robot_id: m.robot_id, started_at_us: m.started_at_us, ended_at_us: m.ended_at_us })
+            .map(|m| MissionView {
+                mission_id: m.mission_id,
+                robot_id: m.robot_id,
+                started_at_us: m.started_at_us,
+                ended_at_us: m.ended_at_us,
+            })
             .collect(),
     ))
 }
@@ -218,10 +246,25 @@ pub async fn tracks(
 ) -> Result<axum::Json<TrackPage>, ApiError> {
     let robot_id = parse_robot_id(&robot_id)?;
     let limit = query.limit()?;
-    let rows = state.ingest.store.tracks(&robot_id, query.range()?, query.after_seq, limit).await?;
-    let next_after_seq = if rows.len() as u32 == limit { rows.last().map(|row| row.seq) } else { None };
-    let updates = rows.iter().filter_map(|row| serde_json::to_value(&row.update).ok()).collect();
-    Ok(axum::Json(TrackPage { robot_id: robot_id.to_string(), updates, next_after_seq }))
+    let rows = state
+        .ingest
+        .store
+        .tracks(&robot_id, query.range()?, query.after_seq, limit)
+        .await?;
+    let next_after_seq = if rows.len() as u32 == limit {
+        rows.last().map(|row| row.seq)
+    } else {
+        None
+    };
+    let updates = rows
+        .iter()
+        .filter_map(|row| serde_json::to_value(&row.update).ok())
+        .collect();
+    Ok(axum::Json(TrackPage {
+        robot_id: robot_id.to_string(),
+        updates,
+        next_after_seq,
+    }))
 }
 
 /// Export formats.
@@ -261,35 +304,51 @@ pub async fn export_tracks(
     ApiQuery(query): ApiQuery<ExportQuery>,
 ) -> Result<Response, ApiError> {
     let robot_id = parse_robot_id(&robot_id)?;
-    let range = RangeQuery { from_us: query.from_us, to_us: query.to_us, limit: None, after_seq: None }.range()?;
+    let range = RangeQuery {
+        from_us: query.from_us,
+        to_us: query.to_us,
+        limit: None,
+        after_seq: None,
+    }
+    .range()?;
     let format = query.format;
     let store = state.ingest.store.clone();
-    let header_chunk = (format == ExportFormat::Csv).then(|| Ok::<_, std::io::Error>(Bytes::from_static(CSV_HEADER.as_bytes())));
-    let pages = futures_util::stream::unfold(Some((store, None)), move |cursor: Option<(Store, Option<u64>)>| {
-        let robot_id = robot_id.clone();
-        async move {
-            let (store, after) = cursor?;
-            match store.tracks(&robot_id, range, after, EXPORT_PAGE).await {
-                Ok(rows) if rows.is_empty() => None,
-                Ok(rows) => {
-                    let last = rows.last().map(|row| row.seq);
-                    let mut chunk = String::new();
-                    for row in &rows {
-                        match format {
-                            ExportFormat::Csv => csv_lines(&row.update, &mut chunk),
-                            ExportFormat::Jsonl => {
-                                chunk.push_str(&String::from_utf8_lossy(&wire::encode(&row.update)));
-                                chunk.push('\n');
+    let header_chunk = (format == ExportFormat::Csv)
+        .then(|| Ok::<_, std::io::Error>(Bytes::from_static(CSV_HEADER.as_bytes())));
+    let pages = futures_util::stream::unfold(
+        Some((store, None)),
+        move |cursor: Option<(Store, Option<u64>)>| {
+            let robot_id = robot_id.clone();
+            async move {
+                let (store, after) = cursor?;
+                match store.tracks(&robot_id, range, after, EXPORT_PAGE).await {
+                    Ok(rows) if rows.is_empty() => None,
+                    Ok(rows) => {
+                        let last = rows.last().map(|row| row.seq);
+                        let mut chunk = String::new();
+                        for row in &rows {
+                            match format {
+                                ExportFormat::Csv => csv_lines(&row.update, &mut chunk),
+                                ExportFormat::Jsonl => {
+                                    chunk.push_str(&String::from_utf8_lossy(&wire::encode(
+                                        &row.update,
+                                    )));
+                                    chunk.push('\n');
+                                }
                             }
                         }
+                        let next = if rows.len() as u32 == EXPORT_PAGE {
+                            Some((store, last))
+                        } else {
+                            None
+                        };
+                        Some((Ok(Bytes::from(chunk)), next))
                     }
-                    let next = if rows.len() as u32 == EXPORT_PAGE { Some((store, last)) } else { None };
-                    Some((Ok(Bytes::from(chunk)), next))
+                    Err(error) => Some((Err(std::io::Error::other(error.to_string())), None)),
                 }
-                Err(error) => Some((Err(std::io::Error::other(error.to_string())), None)),
             }
-        }
-    });
+        },
+    );
     let body = Body::from_stream(futures_util::stream::iter(header_chunk).chain(pages));
     let (content_type, extension) = match format {
         ExportFormat::Csv => ("text/csv; charset=utf-8", "csv"),
@@ -297,9 +356,13 @@ pub async fn export_tracks(
     };
     let disposition = format!("attachment; filename=\"tracks.{extension}\"");
     let mut response = body.into_response();
-    response.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
+    response
+        .headers_mut()
+        .insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
     if let Ok(value) = HeaderValue::from_str(&disposition) {
-        response.headers_mut().insert(header::CONTENT_DISPOSITION, value);
+        response
+            .headers_mut()
+            .insert(header::CONTENT_DISPOSITION, value);
     }
     Ok(response)
 }
@@ -307,14 +370,23 @@ pub async fn export_tracks(
 /// Appends the CSV lines of one update to `out`.
 pub fn csv_lines(update: &TrackUpdate, out: &mut String) {
     use std::fmt::Write;
-    let locked = update.locked_track_id.map(|id| id.to_string()).unwrap_or_default();
-    let prefix = format!("{},{},{},{},{}", update.robot_id, update.seq, update.frame_seq, update.captured_at_us, locked);
+    let locked = update
+        .locked_track_id
+        .map(|id| id.to_string())
+        .unwrap_or_default();
+    let prefix = format!(
+        "{},{},{},{},{}",
+        update.robot_id, update.seq, update.frame_seq, update.captured_at_us, locked
+    );
     if update.tracks.is_empty() {
         let _ = writeln!(out, "{prefix},,,,,,,,,,,,,,");
         return;
     }
     for track in &update.tracks {
-        let state = serde_json::to_value(track.state).ok().and_then(|v| v.as_str().map(str::to_owned)).unwrap_or_default();
+        let state = serde_json::to_value(track.state)
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_owned))
+            .unwrap_or_default();
         let (n, p) = (&track.bbox_norm, &track.bbox_in_image);
         let _ = writeln!(
             out,
@@ -375,7 +447,11 @@ pub async fn latest_frame(
         .fleet
         .latest_frame(&robot_id)
         .ok_or_else(|| ApiError::NotFound(format!("no frame from robot {robot_id} yet")))?;
-    Ok(jpeg_response(frame.jpeg.clone(), frame.meta.captured_at_us, frame.meta.frame_seq))
+    Ok(jpeg_response(
+        frame.jpeg.clone(),
+        frame.meta.captured_at_us,
+        frame.meta.frame_seq,
+    ))
 }
 
 /// The MJPEG boundary.
@@ -423,7 +499,9 @@ pub async fn mjpeg(
     if let Ok(value) = HeaderValue::from_str(&content_type) {
         response.headers_mut().insert(header::CONTENT_TYPE, value);
     }
-    response.headers_mut().insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+    response
+        .headers_mut()
+        .insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
     Ok(response)
 }
 
@@ -448,7 +526,11 @@ pub async fn recorded_frames(
     ApiQuery(query): ApiQuery<RangeQuery>,
 ) -> Result<axum::Json<Vec<RecordedFrameView>>, ApiError> {
     let robot_id = parse_robot_id(&robot_id)?;
-    let frames = state.ingest.store.frames(&robot_id, query.range()?, query.limit()?).await?;
+    let frames = state
+        .ingest
+        .store
+        .frames(&robot_id, query.range()?, query.limit()?)
+        .await?;
     Ok(axum::Json(
         frames
             .into_iter()
@@ -475,7 +557,10 @@ pub async fn recorded_frame(
     ApiPath((robot_id, captured_at_us)): ApiPath<(String, i64)>,
 ) -> Result<Response, ApiError> {
     let robot_id = parse_robot_id(&robot_id)?;
-    let range = TimeRange { from_us: Some(captured_at_us), to_us: Some(captured_at_us) };
+    let range = TimeRange {
+        from_us: Some(captured_at_us),
+        to_us: Some(captured_at_us),
+    };
     let frame = state
         .ingest
         .store
@@ -483,10 +568,18 @@ pub async fn recorded_frame(
         .await?
         .into_iter()
         .next()
-        .ok_or_else(|| ApiError::NotFound(format!("no recorded frame of {robot_id} at {captured_at_us}")))?;
+        .ok_or_else(|| {
+            ApiError::NotFound(format!(
+                "no recorded frame of {robot_id} at {captured_at_us}"
+            ))
+        })?;
     let path = state.ingest.options.frames_dir.join(&frame.path);
     let jpeg = tokio::fs::read(&path)
         .await
         .map_err(|e| ApiError::NotFound(format!("recorded frame file is gone ({e})")))?;
-    Ok(jpeg_response(Bytes::from(jpeg), frame.captured_at_us, u64::try_from(frame.frame_seq).unwrap_or(0)))
+    Ok(jpeg_response(
+        Bytes::from(jpeg),
+        frame.captured_at_us,
+        u64::try_from(frame.frame_seq).unwrap_or(0),
+    ))
 }

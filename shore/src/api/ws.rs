@@ -79,20 +79,44 @@ fn yes() -> bool {
 #[derive(Debug, Serialize)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum ServerMessage<'a> {
-    Hello { protocol: u32, username: &'a str, role: &'a str },
-    Subscribed { robots: Vec<String>, all: bool, frames: bool },
+    Hello {
+        protocol: u32,
+        username: &'a str,
+        role: &'a str,
+    },
+    Subscribed {
+        robots: Vec<String>,
+        all: bool,
+        frames: bool,
+    },
     /// The current state of the subscribed robots (after subscribing or a resync).
-    Snapshot { robots: Vec<RobotView> },
-    Track { robot_id: &'a str, update: &'a seatrack_common::wire::TrackUpdate },
-    Status { robot_id: &'a str, status: &'a seatrack_common::wire::RobotStatus },
-    Event { event: EventView },
+    Snapshot {
+        robots: Vec<RobotView>,
+    },
+    Track {
+        robot_id: &'a str,
+        update: &'a seatrack_common::wire::TrackUpdate,
+    },
+    Status {
+        robot_id: &'a str,
+        status: &'a seatrack_common::wire::RobotStatus,
+    },
+    Event {
+        event: EventView,
+    },
     /// The client fell behind: `missed` track/status/event messages were not sent;
     /// a snapshot follows.
-    Lagged { missed: u64 },
+    Lagged {
+        missed: u64,
+    },
     /// `server_time_us` is the shore's clock when answering, so a client can
     /// estimate its offset from the shore (NTP-style, with the round trip).
-    Pong { server_time_us: i64 },
-    Error { message: String },
+    Pong {
+        server_time_us: i64,
+    },
+    Error {
+        message: String,
+    },
 }
 
 impl ServerMessage<'_> {
@@ -130,7 +154,10 @@ pub fn encode_frame(frame: &Frame) -> Bytes {
 pub fn decode_frame(message: &[u8]) -> Option<(serde_json::Value, &[u8])> {
     let length = u32::from_be_bytes(message.get(..4)?.try_into().ok()?) as usize;
     let header = message.get(4..4 + length)?;
-    Some((serde_json::from_slice(header).ok()?, message.get(4 + length..)?))
+    Some((
+        serde_json::from_slice(header).ok()?,
+        message.get(4 + length..)?,
+    ))
 }
 
 #[derive(Default)]
@@ -165,7 +192,11 @@ pub async fn run_session<I, O>(
     let mut pending_frames: BTreeMap<RobotId, Arc<Frame>> = BTreeMap::new();
     let mut last_frame_sent: Option<RobotId> = None;
     let role = user.role.to_string();
-    let hello = ServerMessage::Hello { protocol: WS_PROTOCOL, username: &user.username, role: &role };
+    let hello = ServerMessage::Hello {
+        protocol: WS_PROTOCOL,
+        username: &user.username,
+        role: &role,
+    };
     let mut open = outgoing.send(hello.to_out()).await.is_ok();
     while open {
         // Biased, in this order: tracks and events before frames, so a 60 KB JPEG
@@ -243,7 +274,11 @@ async fn send<O: Sink<WsOut> + Unpin>(outgoing: &mut O, message: &ServerMessage<
     outgoing.send(message.to_out()).await.is_ok()
 }
 
-async fn send_snapshot<O: Sink<WsOut> + Unpin>(fleet: &Fleet, subscription: &Subscription, outgoing: &mut O) -> bool {
+async fn send_snapshot<O: Sink<WsOut> + Unpin>(
+    fleet: &Fleet,
+    subscription: &Subscription,
+    outgoing: &mut O,
+) -> bool {
     let robots = fleet
         .snapshots()
         .iter()
@@ -270,13 +305,26 @@ async fn forward_live<O: Sink<WsOut> + Unpin>(
     }
     // Encoded by the first client to get here, shared by the others.
     let text = live.encoded_once(|message| match message {
-        LiveMessage::Track(update) => ServerMessage::Track { robot_id: update.robot_id.as_str(), update }.to_text(),
-        LiveMessage::Status(status) => ServerMessage::Status { robot_id: status.robot_id.as_str(), status }.to_text(),
-        LiveMessage::Event(event) => ServerMessage::Event { event: EventView::from(&**event) }.to_text(),
+        LiveMessage::Track(update) => ServerMessage::Track {
+            robot_id: update.robot_id.as_str(),
+            update,
+        }
+        .to_text(),
+        LiveMessage::Status(status) => ServerMessage::Status {
+            robot_id: status.robot_id.as_str(),
+            status,
+        }
+        .to_text(),
+        LiveMessage::Event(event) => ServerMessage::Event {
+            event: EventView::from(&**event),
+        }
+        .to_text(),
     });
     let sent = outgoing.send(WsOut::Text(text)).await.is_ok();
     if let LiveMessage::Track(update) = &live.message {
-        metrics.capture_to_websocket.observe((now_us() - update.captured_at_us).max(0) as f64 / 1e6);
+        metrics
+            .capture_to_websocket
+            .observe((now_us() - update.captured_at_us).max(0) as f64 / 1e6);
     }
     sent
 }
@@ -290,10 +338,26 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
 ) -> bool {
     let message = match serde_json::from_str::<ClientMessage>(text) {
         Ok(message) => message,
-        Err(error) => return send(outgoing, &ServerMessage::Error { message: format!("bad message: {error}") }).await,
+        Err(error) => {
+            return send(
+                outgoing,
+                &ServerMessage::Error {
+                    message: format!("bad message: {error}"),
+                },
+            )
+            .await;
+        }
     };
     match message {
-        ClientMessage::Ping => send(outgoing, &ServerMessage::Pong { server_time_us: now_us() }).await,
+        ClientMessage::Ping => {
+            send(
+                outgoing,
+                &ServerMessage::Pong {
+                    server_time_us: now_us(),
+                },
+            )
+            .await
+        }
         ClientMessage::Subscribe { robots, frames } => {
             let mut ids = Vec::new();
             for raw in robots {
@@ -303,7 +367,15 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
                 }
                 match RobotId::new(raw) {
                     Ok(robot_id) => ids.push(robot_id),
-                    Err(error) => return send(outgoing, &ServerMessage::Error { message: error.to_string() }).await,
+                    Err(error) => {
+                        return send(
+                            outgoing,
+                            &ServerMessage::Error {
+                                message: error.to_string(),
+                            },
+                        )
+                        .await;
+                    }
                 }
             }
             subscription.robots.extend(ids);
@@ -311,8 +383,20 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
             if !frames {
                 pending_frames.clear();
             }
-            let robots = subscription.robots.iter().map(ToString::to_string).collect();
-            send(outgoing, &ServerMessage::Subscribed { robots, all: subscription.all, frames }).await
+            let robots = subscription
+                .robots
+                .iter()
+                .map(ToString::to_string)
+                .collect();
+            send(
+                outgoing,
+                &ServerMessage::Subscribed {
+                    robots,
+                    all: subscription.all,
+                    frames,
+                },
+            )
+            .await
                 && send_snapshot(fleet, subscription, outgoing).await
         }
         ClientMessage::Unsubscribe { robots } => {
@@ -325,8 +409,20 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
                 }
             }
             pending_frames.retain(|robot_id, _| subscription.wants(robot_id));
-            let robots = subscription.robots.iter().map(ToString::to_string).collect();
-            send(outgoing, &ServerMessage::Subscribed { robots, all: subscription.all, frames: subscription.frames }).await
+            let robots = subscription
+                .robots
+                .iter()
+                .map(ToString::to_string)
+                .collect();
+            send(
+                outgoing,
+                &ServerMessage::Subscribed {
+                    robots,
+                    all: subscription.all,
+                    frames: subscription.frames,
+                },
+            )
+            .await
         }
     }
 }
@@ -336,7 +432,11 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
 #[utoipa::path(get, path = "/api/v1/ws", tag = "live",
     responses((status = 101, description = "switching to the websocket protocol"), (status = 401, body = ErrorBody)),
     security(("bearer" = []), ("cookie" = [])))]
-pub async fn websocket(State(state): State<AppState>, AuthUser(user): AuthUser, upgrade: WebSocketUpgrade) -> Response {
+pub async fn websocket(
+    State(state): State<AppState>,
+    AuthUser(user): AuthUser,
+    upgrade: WebSocketUpgrade,
+) -> Response {
     upgrade.on_upgrade(move |socket: WebSocket| async move {
         let (sink, stream) = socket.split();
         let incoming = stream.filter_map(|message| {
