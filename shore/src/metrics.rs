@@ -48,6 +48,12 @@ pub struct Metrics {
     pub backfill_entries: Counter,
     /// Commands by outcome (`accepted`, `rejected`, `timeout`, `forbidden`, `rate_limited`).
     pub commands: Family<Labels, Counter>,
+    /// HTTP requests refused with a 4xx, by `reason` (the error body's `code`:
+    /// `bad_request`, `payload_too_large`, `unauthorized`, ...).
+    pub http_rejected: Family<Labels, Counter>,
+    /// Websocket client messages refused, by `reason` (`json`: not a message of the
+    /// protocol, `robot_id`: a bad robot id, `binary`: a binary message).
+    pub websocket_malformed: Family<Labels, Counter>,
 }
 
 impl Default for Metrics {
@@ -73,6 +79,8 @@ impl Metrics {
             track_rows_lost: Counter::default(),
             backfill_entries: Counter::default(),
             commands: Family::default(),
+            http_rejected: Family::default(),
+            websocket_malformed: Family::default(),
             registry: Registry::default(),
         };
         registry.register(
@@ -140,6 +148,16 @@ impl Metrics {
             "Operator commands by outcome",
             metrics.commands.clone(),
         );
+        registry.register(
+            "http_rejected",
+            "HTTP requests refused with a client error, by reason (the error code)",
+            metrics.http_rejected.clone(),
+        );
+        registry.register(
+            "websocket_malformed",
+            "Websocket client messages refused, by reason",
+            metrics.websocket_malformed.clone(),
+        );
         Metrics {
             registry,
             ..metrics
@@ -157,6 +175,18 @@ impl Metrics {
     pub fn count_command(&self, outcome: &str) {
         self.commands
             .get_or_create(&vec![("outcome", outcome.to_owned())])
+            .inc();
+    }
+
+    pub fn count_http_rejected(&self, reason: &str) {
+        self.http_rejected
+            .get_or_create(&vec![("reason", reason.to_owned())])
+            .inc();
+    }
+
+    pub fn count_websocket_malformed(&self, reason: &str) {
+        self.websocket_malformed
+            .get_or_create(&vec![("reason", reason.to_owned())])
             .inc();
     }
 }
@@ -177,8 +207,12 @@ mod tests {
             .capture_to_ingest
             .get_or_create(&vec![("topic", "tracks".into())])
             .observe(0.002);
+        metrics.count_http_rejected("bad_request");
+        metrics.count_websocket_malformed("json");
         let text = metrics.render();
         for name in [
+            "seatrack_shore_http_rejected_total{reason=\"bad_request\"} 1",
+            "seatrack_shore_websocket_malformed_total{reason=\"json\"} 1",
             "seatrack_shore_ingest_messages_total{topic=\"tracks\"} 1",
             "seatrack_shore_commands_total{outcome=\"accepted\"} 1",
             "seatrack_shore_capture_to_ingest_seconds_count{topic=\"tracks\"} 1",

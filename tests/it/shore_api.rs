@@ -43,6 +43,13 @@ async fn health_metrics_and_unknown_routes() {
     // No web dir configured: other paths are JSON 404s too.
     let (status, _) = shore.call("GET", "/index.html", None, None).await;
     assert_eq!(status, StatusCode::NOT_FOUND);
+    // Both counted as refused (the fallbacks go through the same error type).
+    assert_eq!(
+        shore
+            .metric(r#"seatrack_shore_http_rejected_total{reason="not_found"}"#)
+            .await,
+        2
+    );
 }
 
 /// Every route the router serves, as OpenAPI paths with methods.
@@ -202,6 +209,40 @@ async fn login_sessions_cookies_and_auth_failures() {
         )
         .await;
     assert_eq!(status, StatusCode::UNSUPPORTED_MEDIA_TYPE);
+    let oversized = format!(
+        r#"{{"username":"olga","password":"{}"}}"#,
+        "x".repeat(3 << 20)
+    );
+    let (status, _, bytes) = shore
+        .raw(
+            "POST",
+            "/api/v1/auth/login",
+            None,
+            Some(oversized),
+            "application/json",
+        )
+        .await;
+    assert_eq!(status, StatusCode::PAYLOAD_TOO_LARGE);
+    let body: Value = serde_json::from_slice(&bytes).unwrap();
+    assert_eq!(body["error"]["code"], "payload_too_large");
+    // Each refusal is counted by its code; the good login after them is not.
+    shore.token("olga").await;
+    for (reason, count) in [
+        ("unauthorized", 2),
+        ("bad_request", 3),
+        ("unsupported_media_type", 1),
+        ("payload_too_large", 1),
+    ] {
+        assert_eq!(
+            shore
+                .metric(&format!(
+                    "seatrack_shore_http_rejected_total{{reason=\"{reason}\"}}"
+                ))
+                .await,
+            count,
+            "{reason}"
+        );
+    }
 
     // Without or with a bogus token.
     let (status, _) = shore.call("GET", "/api/v1/auth/me", None, None).await;
@@ -441,6 +482,8 @@ async fn robots_tracks_exports_and_frames() {
         .await;
     assert_eq!(rest["updates"].as_array().unwrap().len(), 2);
     assert!(rest["next_after_seq"].is_null());
+    const BAD_REQUESTS: &str = r#"seatrack_shore_http_rejected_total{reason="bad_request"}"#;
+    let refused_before = shore.metric(BAD_REQUESTS).await;
     for bad in [
         "limit=0",
         "limit=100000",
@@ -459,6 +502,11 @@ async fn robots_tracks_exports_and_frames() {
         assert_eq!(status, StatusCode::BAD_REQUEST, "{bad}: {body}");
         assert_eq!(body["error"]["code"], "bad_request");
     }
+    assert_eq!(
+        shore.metric(BAD_REQUESTS).await - refused_before,
+        5,
+        "each bad query string is counted once"
+    );
 
     // Exports.
     let (status, headers, csv) = shore

@@ -135,6 +135,14 @@ impl TestShore {
         (status, headers, bytes)
     }
 
+    /// The value of one series on `/metrics` (`name{labels}` exactly as exported),
+    /// 0 when it is not there yet.
+    pub async fn metric(&self, series: &str) -> u64 {
+        let (status, _, bytes) = self.raw("GET", "/metrics", None, None, "").await;
+        assert_eq!(status, StatusCode::OK);
+        metric_value(&String::from_utf8_lossy(&bytes), series)
+    }
+
     /// Waits until `check` holds on the live fleet state.
     pub async fn wait_for(&self, what: &str, check: impl Fn(&Shore) -> bool) {
         let shore = self.shore.as_ref().expect("running shore");
@@ -168,6 +176,14 @@ pub struct SimRobot {
     token: Option<zenoh::liveliness::LivelinessToken>,
     _queryable: zenoh::query::Queryable<()>,
     _responder: zenoh::pubsub::Subscriber<()>,
+}
+
+/// The value of `series` (`name{labels}` exactly as exported) in a Prometheus text
+/// exposition, 0 when absent.
+pub fn metric_value(text: &str, series: &str) -> u64 {
+    text.lines()
+        .find_map(|line| line.strip_prefix(series)?.strip_prefix(' ')?.trim().parse::<f64>().ok())
+        .map_or(0, |value| value as u64)
 }
 
 pub fn track_update(robot_id: &RobotId, seq: u64, track_ids: &[u32]) -> TrackUpdate {

@@ -134,6 +134,21 @@ async fn hello_subscribe_and_bad_messages() {
         .send(WsIn::Binary(Bytes::from_static(b"x")))
         .unwrap();
     assert_eq!(client.next_json().await["type"], "error");
+    // Each refusal counted by reason.
+    let malformed = |reason: &str| {
+        metrics
+            .websocket_malformed
+            .get_or_create(&vec![("reason", reason.to_owned())])
+            .get()
+    };
+    assert_eq!(
+        (
+            malformed("json"),
+            malformed("robot_id"),
+            malformed("binary")
+        ),
+        (2, 1, 1)
+    );
     let before_us = seatrack_common::time::now_us();
     client.send(json!({"type": "ping"}));
     let pong = client.next_json().await;

@@ -21,7 +21,7 @@ use seatrack_tests::{free_port, open_session, within};
 
 use serde_json::json;
 
-use crate::shore_support::{SimRobot, jpeg, track_update};
+use crate::shore_support::{SimRobot, jpeg, metric_value, track_update};
 use crate::system_support::{
     Api, EdgeRun, RunningShore, Ws, assert_unique, edge_config, journal_track_seqs,
     journal_track_seqs_live, within_long,
@@ -354,6 +354,33 @@ async fn put(session: &zenoh::Session, key: String, payload: Vec<u8>, attachment
 }
 
 /// The shore's refusal counters of `robot_id`, through REST.
+/// `seatrack_shore_http_rejected_total` for `bad_request` and `payload_too_large`, and
+/// the websocket's malformed messages of every reason.
+async fn refusals(api: &Api) -> [u64; 3] {
+    let (_, metrics) = api.get("/metrics").await;
+    let metrics = metrics.as_str().expect("metrics are text");
+    let websocket: u64 = ["json", "robot_id", "binary"]
+        .iter()
+        .map(|reason| {
+            metric_value(
+                metrics,
+                &format!("seatrack_shore_websocket_malformed_total{{reason=\"{reason}\"}}"),
+            )
+        })
+        .sum();
+    [
+        metric_value(
+            metrics,
+            r#"seatrack_shore_http_rejected_total{reason="bad_request"}"#,
+        ),
+        metric_value(
+            metrics,
+            r#"seatrack_shore_http_rejected_total{reason="payload_too_large"}"#,
+        ),
+        websocket,
+    ]
+}
+
 async fn malformed(api: &Api, robot_id: &RobotId) -> BTreeMap<String, u64> {
     let (status, body) = api.get(&format!("/api/v1/robots/{robot_id}")).await;
     assert_eq!(status, reqwest::StatusCode::OK, "{body}");
@@ -532,7 +559,9 @@ async fn garbage_on_every_input_is_refused_and_counted_and_loses_nothing() {
     )
     .await;
 
-    // HTTP: each bad body is refused with a JSON error, and the next good one is served.
+    // HTTP: each bad body is refused with a JSON error (and counted), and the next
+    // good one is served.
+    let refused_before = refusals(&api).await;
     let commands = format!("/api/v1/robots/{edge}/commands");
     let big = format!("{{\"type\":\"stop\",\"pad\":\"{}\"}}", "x".repeat(3 << 20));
     let http_cases: [(&str, &str, String, u16, &str); 5] = [
@@ -590,6 +619,14 @@ async fn garbage_on_every_input_is_refused_and_counted_and_loses_nothing() {
         json!({"type": "set_stream", "change": {"max_fps": 10.0}}),
     )
     .await;
+    let refused = refusals(&api).await;
+    let counted = |i: usize| refused[i] - refused_before[i];
+    assert_eq!(
+        [counted(0), counted(1), counted(2)],
+        [4, 1, 0],
+        "http_rejected_total{{bad_request, payload_too_large}} moved by the bad bodies, \
+         websocket_malformed_total not yet"
+    );
 
     // Websocket: each bad message gets an error reply on a connection that stays open.
     let mut ws = Ws::connect(&api).await;
@@ -613,6 +650,22 @@ async fn garbage_on_every_input_is_refused_and_counted_and_loses_nothing() {
     // /metrics shows the same counts.
     let (_, metrics) = api.get("/metrics").await;
     let metrics = metrics.as_str().expect("metrics are text");
+    for (series, count) in [
+        (
+            r#"seatrack_shore_websocket_malformed_total{reason="json"}"#,
+            3,
+        ),
+        (
+            r#"seatrack_shore_websocket_malformed_total{reason="robot_id"}"#,
+            1,
+        ),
+        (
+            r#"seatrack_shore_websocket_malformed_total{reason="binary"}"#,
+            1,
+        ),
+    ] {
+        assert_eq!(metric_value(metrics, series), count, "{series}");
+    }
     for (topic, count) in &expected {
         let line = format!(
             "seatrack_shore_malformed_payloads_total{{robot_id=\"noisy-2\",topic=\"{topic}\"}} {count}"

@@ -92,6 +92,11 @@ impl ApiError {
     }
 }
 
+/// Marks a response as a refused request (a 4xx from [`ApiError`]), with its code;
+/// `api::count_rejections` counts it in `seatrack_shore_http_rejected_total{reason}`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Rejected(pub &'static str);
+
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         if let ApiError::Internal(detail) = &self {
@@ -104,6 +109,9 @@ impl IntoResponse for ApiError {
             },
         };
         let mut response = (self.status(), axum::Json(body)).into_response();
+        if self.status().is_client_error() {
+            response.extensions_mut().insert(Rejected(self.code()));
+        }
         if let ApiError::TooManyRequests { retry_after } = &self {
             let seconds = retry_after.as_secs_f64().ceil().max(1.0) as u64;
             if let Ok(value) = HeaderValue::from_str(&seconds.to_string()) {

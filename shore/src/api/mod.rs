@@ -22,6 +22,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use axum::Router;
+use axum::extract::State;
 use axum::http::{HeaderValue, Method, header};
 use tokio_util::sync::CancellationToken;
 use tower_http::cors::CorsLayer;
@@ -145,6 +146,10 @@ pub fn app(state: AppState) -> Router {
     } else {
         router = router.fallback(api_not_found);
     }
+    router = router.layer(axum::middleware::from_fn_with_state(
+        state.clone(),
+        count_rejections,
+    ));
     if !state.options.cors_origins.is_empty() {
         let origins: Vec<HeaderValue> = state
             .options
@@ -161,6 +166,20 @@ pub fn app(state: AppState) -> Router {
         );
     }
     router.with_state(state)
+}
+
+/// Counts every request [`ApiError`] refused (marked [`error::Rejected`]) by its code,
+/// rejections of bad JSON, query strings and paths included.
+async fn count_rejections(
+    State(state): State<AppState>,
+    request: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> axum::response::Response {
+    let response = next.run(request).await;
+    if let Some(error::Rejected(code)) = response.extensions().get::<error::Rejected>() {
+        state.ingest.metrics.count_http_rejected(code);
+    }
+    response
 }
 
 async fn api_not_found(uri: axum::http::Uri) -> ApiError {

@@ -209,8 +209,11 @@ pub async fn run_session<I, O>(
                 let Some(message) = message else { break };
                 open = match message {
                     WsIn::Close => false,
-                    WsIn::Binary(_) => send(&mut outgoing, &ServerMessage::Error { message: "binary messages are not accepted".into() }).await,
-                    WsIn::Text(text) => handle_client(&text, &fleet, &mut subscription, &mut pending_frames, &mut outgoing).await,
+                    WsIn::Binary(_) => {
+                        metrics.count_websocket_malformed("binary");
+                        send(&mut outgoing, &ServerMessage::Error { message: "binary messages are not accepted".into() }).await
+                    }
+                    WsIn::Text(text) => handle_client(&text, &fleet, &metrics, &mut subscription, &mut pending_frames, &mut outgoing).await,
                 };
             }
             received = live.recv() => {
@@ -332,6 +335,7 @@ async fn forward_live<O: Sink<WsOut> + Unpin>(
 async fn handle_client<O: Sink<WsOut> + Unpin>(
     text: &str,
     fleet: &Fleet,
+    metrics: &Metrics,
     subscription: &mut Subscription,
     pending_frames: &mut BTreeMap<RobotId, Arc<Frame>>,
     outgoing: &mut O,
@@ -339,6 +343,7 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
     let message = match serde_json::from_str::<ClientMessage>(text) {
         Ok(message) => message,
         Err(error) => {
+            metrics.count_websocket_malformed("json");
             return send(
                 outgoing,
                 &ServerMessage::Error {
@@ -368,6 +373,7 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
                 match RobotId::new(raw) {
                     Ok(robot_id) => ids.push(robot_id),
                     Err(error) => {
+                        metrics.count_websocket_malformed("robot_id");
                         return send(
                             outgoing,
                             &ServerMessage::Error {
