@@ -1,16 +1,24 @@
-//! Fleet-log insert throughput on SQLite: batched multi-row transactions (what the
-//! shore's writer does) against the row-at-a-time baseline, in the same run.
+//! Fleet-log insert throughput on SQLite and on PostgreSQL: batched multi-row
+//! transactions (what the shore's writer does) against the row-at-a-time baseline,
+//! and PostgreSQL against SQLite, in the same run.
+//!
+//! PostgreSQL is the throwaway cluster of `seatrack_shore::testing` (Debian's
+//! `postgres` on a free loopback port, fsync off; or the server named by
+//! `SEATRACK_TEST_POSTGRES_URL`); without one the PostgreSQL half is skipped with
+//! the fixture's message.
 //!
 //! `cargo bench -p seatrack-shore --bench store -- --warm-up-time 1 --measurement-time 3`
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use criterion::{BatchSize, Criterion, Throughput, criterion_group};
+use criterion::{BatchSize, Criterion, Throughput};
 use seatrack_common::keys::RobotId;
 use seatrack_common::wire::{
     BoxPx, ImageSize, StageTimings, Track, TrackState, TrackUpdate, VelocityPx,
 };
 use seatrack_shore::store::{Store, TrackRow, TrackSource};
+use seatrack_shore::testing;
+use sqlx::Connection;
 
 /// A realistic update: three candidates, one locked.
 fn update(robot_id: &RobotId, seq: u64) -> TrackUpdate {
@@ -71,50 +79,98 @@ fn rows(next_seq: &AtomicU64, robots: &[RobotId], count: u64) -> Vec<TrackRow> {
         .collect()
 }
 
-fn inserts(c: &mut Criterion) {
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let store = runtime.block_on(Store::open_sqlite_in(dir.path())).unwrap();
-    let robots: Vec<RobotId> = (0..50)
-        .map(|i| RobotId::new(format!("robot-{i:02}")).unwrap())
-        .collect();
-    let next_seq = AtomicU64::new(1);
-
-    let mut group = c.benchmark_group("fleet_log_sqlite");
-    const BATCH: u64 = 2000;
-    group.throughput(Throughput::Elements(BATCH));
-    group.bench_function("batched_2000_rows", |b| {
-        b.iter_batched(
-            || rows(&next_seq, &robots, BATCH),
-            |batch| runtime.block_on(store.insert_tracks(&batch)).unwrap(),
-            BatchSize::LargeInput,
-        )
-    });
-    const SINGLE: u64 = 100;
-    group.throughput(Throughput::Elements(SINGLE));
-    group.bench_function("row_at_a_time_baseline", |b| {
-        b.iter_batched(
-            || rows(&next_seq, &robots, SINGLE),
-            |batch| {
-                runtime
-                    .block_on(store.insert_tracks_row_by_row(&batch))
-                    .unwrap()
-            },
-            BatchSize::LargeInput,
-        )
-    });
-    group.finish();
+/// The fleet logs under test: SQLite in a temp dir, and PostgreSQL when there is one.
+struct Backends {
+    runtime: tokio::runtime::Runtime,
+    _dir: tempfile::TempDir,
+    sqlite: Store,
+    postgres: Option<(Store, String)>,
 }
 
-/// This process's CPU time (user + system), seconds: unlike wall time it does not
-/// count the time other processes on a shared machine take (SQLite runs on sqlx's
-/// worker thread, inside this process).
-fn process_cpu_seconds() -> f64 {
-    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+impl Backends {
+    fn open() -> Backends {
+        let runtime = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let sqlite = runtime.block_on(Store::open_sqlite_in(dir.path())).unwrap();
+        let postgres = match testing::postgres_server() {
+            Ok(_) => {
+                let url = runtime.block_on(testing::fresh_postgres_database());
+                let store = runtime.block_on(Store::open(&url)).unwrap();
+                Some((store, url))
+            }
+            Err(message) => {
+                println!("PostgreSQL skipped: {message}");
+                None
+            }
+        };
+        Backends {
+            runtime,
+            _dir: dir,
+            sqlite,
+            postgres,
+        }
+    }
+
+    fn each(&self) -> Vec<(&'static str, &Store, Option<&str>)> {
+        let mut all = vec![("sqlite", &self.sqlite, None)];
+        if let Some((store, url)) = &self.postgres {
+            all.push(("postgres", store, Some(url.as_str())));
+        }
+        all
+    }
+}
+
+fn robots() -> Vec<RobotId> {
+    (0..50)
+        .map(|i| RobotId::new(format!("robot-{i:02}")).unwrap())
+        .collect()
+}
+
+const BATCH: u64 = 2000;
+const SINGLE: u64 = 100;
+
+fn inserts(c: &mut Criterion, backends: &Backends) {
+    let robots = robots();
+    let next_seq = AtomicU64::new(1_000_000_000);
+    for (name, store, _) in backends.each() {
+        let mut group = c.benchmark_group(format!("fleet_log_{name}"));
+        group.throughput(Throughput::Elements(BATCH));
+        group.bench_function("batched_2000_rows", |b| {
+            b.iter_batched(
+                || rows(&next_seq, &robots, BATCH),
+                |batch| {
+                    backends
+                        .runtime
+                        .block_on(store.insert_tracks(&batch))
+                        .unwrap()
+                },
+                BatchSize::LargeInput,
+            )
+        });
+        group.throughput(Throughput::Elements(SINGLE));
+        group.bench_function("row_at_a_time_baseline", |b| {
+            b.iter_batched(
+                || rows(&next_seq, &robots, SINGLE),
+                |batch| {
+                    backends
+                        .runtime
+                        .block_on(store.insert_tracks_row_by_row(&batch))
+                        .unwrap()
+                },
+                BatchSize::LargeInput,
+            )
+        });
+        group.finish();
+    }
+}
+
+/// CPU time (user + system) of `pid`, seconds, from /proc (100 Hz ticks).
+fn process_cpu_seconds(pid: &str) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
     let after = stat.rsplit_once(')').map(|(_, rest)| rest).unwrap_or("");
     let fields: Vec<&str> = after.split_whitespace().collect();
     let ticks = |i: usize| {
@@ -126,55 +182,100 @@ fn process_cpu_seconds() -> f64 {
     (ticks(11) + ticks(12)) / 100.0
 }
 
-/// Rows per wall second and per CPU second for both ways, one fixed run each.
-fn cpu_report() {
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let store = runtime.block_on(Store::open_sqlite_in(dir.path())).unwrap();
-    let robots: Vec<RobotId> = (0..50)
-        .map(|i| RobotId::new(format!("robot-{i:02}")).unwrap())
-        .collect();
-    let next_seq = AtomicU64::new(1);
-    let measure = |name: &str, total: u64, chunk: u64, batched: bool| -> f64 {
-        let batches: Vec<Vec<TrackRow>> = (0..total / chunk)
-            .map(|_| rows(&next_seq, &robots, chunk))
-            .collect();
-        let (cpu, wall) = (process_cpu_seconds(), std::time::Instant::now());
-        for batch in &batches {
-            if batched {
-                runtime.block_on(store.insert_tracks(batch)).unwrap();
-            } else {
-                runtime
-                    .block_on(store.insert_tracks_row_by_row(batch))
-                    .unwrap();
-            }
-        }
-        let (cpu, wall) = (
-            (process_cpu_seconds() - cpu).max(0.01),
-            wall.elapsed().as_secs_f64(),
-        );
-        println!(
-            "{name}: {total} rows, {:.0} rows/s wall, {:.0} rows per CPU-second",
-            total as f64 / wall,
-            total as f64 / cpu
-        );
-        total as f64 / cpu
-    };
-    let batched = measure("batched (2000-row transactions)", 60_000, 2000, true);
-    let single = measure("row-at-a-time baseline", 6_000, 100, false);
-    println!("ratio batched/baseline (CPU): x{:.1}", batched / single);
+/// CPU seconds so far of the PostgreSQL backends serving the bench's database (the
+/// server's other processes, such as the WAL writer, are not counted).
+async fn postgres_backends_cpu_seconds(url: &str) -> f64 {
+    let mut conn = sqlx::AnyConnection::connect(url).await.unwrap();
+    let pids: Vec<(String,)> = sqlx::query_as(
+        "SELECT CAST(pid AS TEXT) FROM pg_stat_activity WHERE datname = current_database() AND pid <> pg_backend_pid()",
+    )
+    .fetch_all(&mut conn)
+    .await
+    .unwrap();
+    let _ = conn.close().await;
+    pids.iter().map(|(pid,)| process_cpu_seconds(pid)).sum()
 }
 
-criterion_group!(benches, inserts);
+/// Rows per wall second and per CPU-second (this process: SQLite runs inside it;
+/// plus, for PostgreSQL, its backends' CPU) for both ways and both databases, one
+/// fixed run each.
+fn cpu_report(backends: &Backends) {
+    let robots = robots();
+    let next_seq = AtomicU64::new(1);
+    let mut batched_wall = Vec::new();
+    for (name, store, url) in backends.each() {
+        let server_cpu = || match url {
+            Some(url) => backends
+                .runtime
+                .block_on(postgres_backends_cpu_seconds(url)),
+            None => 0.0,
+        };
+        let measure = |way: &str, total: u64, chunk: u64, batched: bool| -> (f64, f64) {
+            let batches: Vec<Vec<TrackRow>> = (0..total / chunk)
+                .map(|_| rows(&next_seq, &robots, chunk))
+                .collect();
+            // Warm the pool's connections (and so their backends) first.
+            backends
+                .runtime
+                .block_on(store.insert_tracks(&rows(&next_seq, &robots, 10)))
+                .unwrap();
+            let (cpu, server, wall) = (cpu_seconds(), server_cpu(), std::time::Instant::now());
+            for batch in &batches {
+                if batched {
+                    backends
+                        .runtime
+                        .block_on(store.insert_tracks(batch))
+                        .unwrap();
+                } else {
+                    backends
+                        .runtime
+                        .block_on(store.insert_tracks_row_by_row(batch))
+                        .unwrap();
+                }
+            }
+            let wall = wall.elapsed().as_secs_f64();
+            let (cpu, server) = (cpu_seconds() - cpu, server_cpu() - server);
+            let per_cpu = total as f64 / (cpu + server).max(0.01);
+            println!(
+                "{name} {way}: {total} rows, {:.0} rows/s wall, {:.0} rows per CPU-second (bench process {cpu:.2} s{})",
+                total as f64 / wall,
+                per_cpu,
+                if url.is_some() {
+                    format!(" + PostgreSQL backends {server:.2} s")
+                } else {
+                    String::new()
+                },
+            );
+            (total as f64 / wall, per_cpu)
+        };
+        let (batched, batched_cpu) = measure("batched (2000-row transactions)", 60_000, 2000, true);
+        let (_, single_cpu) = measure("row-at-a-time baseline", 6_000, 100, false);
+        println!(
+            "{name} ratio batched/baseline (CPU): x{:.1}",
+            batched_cpu / single_cpu
+        );
+        batched_wall.push((name, batched, batched_cpu));
+    }
+    if let [(_, sqlite, sqlite_cpu), (_, postgres, postgres_cpu)] = batched_wall[..] {
+        println!(
+            "ratio postgres/sqlite, batched: x{:.2} rows/s wall, x{:.2} rows per CPU-second",
+            postgres / sqlite,
+            postgres_cpu / sqlite_cpu
+        );
+    }
+}
+
+/// This process's CPU time (user + system), seconds: unlike wall time it does not
+/// count the time other processes on a shared machine take (SQLite runs on sqlx's
+/// worker thread, inside this process).
+fn cpu_seconds() -> f64 {
+    process_cpu_seconds("self")
+}
 
 fn main() {
-    cpu_report();
-    benches();
-    criterion::Criterion::default()
-        .configure_from_args()
-        .final_summary();
+    let backends = Backends::open();
+    cpu_report(&backends);
+    let mut criterion = Criterion::default().configure_from_args();
+    inserts(&mut criterion, &backends);
+    criterion.final_summary();
 }
