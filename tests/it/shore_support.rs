@@ -14,8 +14,9 @@ use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::ZenohSettings;
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{
-    self, AckOutcome, BoxPx, Command, CommandAck, CommandAction, ImageSize, JournalEntry, JournalPage,
-    JournalQuery, JournalRecord, RejectReason, StageTimings, Track, TrackState, TrackUpdate, VelocityPx,
+    self, AckOutcome, BoxPx, Command, CommandAck, CommandAction, ImageSize, JournalEntry,
+    JournalPage, JournalQuery, JournalRecord, RejectReason, StageTimings, Track, TrackState,
+    TrackUpdate, VelocityPx,
 };
 use seatrack_shore::auth::{self, Role};
 use seatrack_shore::ingest::IngestOptions;
@@ -61,11 +62,17 @@ impl TestShore {
     /// A shore listening for Zenoh on a fresh loopback port, fleet log in SQLite.
     pub async fn start() -> TestShore {
         let dir = tempfile::tempdir().expect("temp dir");
-        let store = within("open the fleet log", Store::open_sqlite_in(dir.path())).await.expect("sqlite store");
+        let store = within("open the fleet log", Store::open_sqlite_in(dir.path()))
+            .await
+            .expect("sqlite store");
         TestShore::start_with(store, dir, None).await
     }
 
-    pub async fn start_with(store: Store, dir: tempfile::TempDir, options: Option<ShoreOptions>) -> TestShore {
+    pub async fn start_with(
+        store: Store,
+        dir: tempfile::TempDir,
+        options: Option<ShoreOptions>,
+    ) -> TestShore {
         let endpoint = format!("tcp/127.0.0.1:{}", free_port());
         let session = open_session(ZenohSettings::loopback(vec![endpoint.clone()], vec![])).await;
         TestShore::start_on(store, dir, session, endpoint, options).await
@@ -78,18 +85,38 @@ impl TestShore {
         endpoint: String,
         options: Option<ShoreOptions>,
     ) -> TestShore {
-        for (name, role) in [("admin", Role::Admin), ("olga", Role::Operator), ("vic", Role::Viewer)] {
-            if within("user lookup", store.user(name)).await.unwrap().is_none() {
-                within("add user", auth::add_user(&store, name, PASSWORD, role)).await.expect("add user");
+        for (name, role) in [
+            ("admin", Role::Admin),
+            ("olga", Role::Operator),
+            ("vic", Role::Viewer),
+        ] {
+            if within("user lookup", store.user(name))
+                .await
+                .unwrap()
+                .is_none()
+            {
+                within("add user", auth::add_user(&store, name, PASSWORD, role))
+                    .await
+                    .expect("add user");
             }
         }
         let shutdown = CancellationToken::new();
         let options = options.unwrap_or_else(|| test_options(dir.path()));
-        let shore = within("shore start", Shore::start(store.clone(), session.clone(), options, shutdown.clone()))
-            .await
-            .expect("shore starts");
+        let shore = within(
+            "shore start",
+            Shore::start(store.clone(), session.clone(), options, shutdown.clone()),
+        )
+        .await
+        .expect("shore starts");
         let app = shore.app();
-        TestShore { shore: Some(shore), app, session, endpoint, _dir: dir, store }
+        TestShore {
+            shore: Some(shore),
+            app,
+            session,
+            endpoint,
+            _dir: dir,
+            store,
+        }
     }
 
     /// A robot peer connected to this shore.
@@ -99,16 +126,36 @@ impl TestShore {
 
     pub async fn token(&self, username: &str) -> String {
         let (status, body) = self
-            .call("POST", "/api/v1/auth/login", None, Some(serde_json::json!({"username": username, "password": PASSWORD})))
+            .call(
+                "POST",
+                "/api/v1/auth/login",
+                None,
+                Some(serde_json::json!({"username": username, "password": PASSWORD})),
+            )
             .await;
         assert_eq!(status, StatusCode::OK, "{body}");
         body["token"].as_str().expect("token").to_owned()
     }
 
     /// One request through the router (no socket); the body parsed as JSON (or a string).
-    pub async fn call(&self, method: &str, uri: &str, token: Option<&str>, json: Option<Value>) -> (StatusCode, Value) {
-        let (status, _headers, bytes) = self.raw(method, uri, token, json.map(|v| v.to_string()), "application/json").await;
-        let value = serde_json::from_slice(&bytes).unwrap_or_else(|_| Value::String(String::from_utf8_lossy(&bytes).into_owned()));
+    pub async fn call(
+        &self,
+        method: &str,
+        uri: &str,
+        token: Option<&str>,
+        json: Option<Value>,
+    ) -> (StatusCode, Value) {
+        let (status, _headers, bytes) = self
+            .raw(
+                method,
+                uri,
+                token,
+                json.map(|v| v.to_string()),
+                "application/json",
+            )
+            .await;
+        let value = serde_json::from_slice(&bytes)
+            .unwrap_or_else(|_| Value::String(String::from_utf8_lossy(&bytes).into_owned()));
         (status, value)
     }
 
@@ -127,11 +174,18 @@ impl TestShore {
         if body.is_some() {
             request = request.header(header::CONTENT_TYPE, content_type);
         }
-        let request = request.body(body.map(Body::from).unwrap_or_else(Body::empty)).expect("request");
-        let response = within(uri, self.app.clone().oneshot(request)).await.expect("infallible router");
+        let request = request
+            .body(body.map(Body::from).unwrap_or_else(Body::empty))
+            .expect("request");
+        let response = within(uri, self.app.clone().oneshot(request))
+            .await
+            .expect("infallible router");
         let status = response.status();
         let headers = response.headers().clone();
-        let bytes = within("response body", response.into_body().collect()).await.expect("body").to_bytes();
+        let bytes = within("response body", response.into_body().collect())
+            .await
+            .expect("body")
+            .to_bytes();
         (status, headers, bytes)
     }
 
@@ -155,7 +209,10 @@ impl TestShore {
     }
 
     pub async fn wait_online(&self, robot_id: &RobotId, online: bool) {
-        self.wait_for("robot presence", |shore| shore.state.ingest.fleet.is_online(robot_id) == Some(online)).await;
+        self.wait_for("robot presence", |shore| {
+            shore.state.ingest.fleet.is_online(robot_id) == Some(online)
+        })
+        .await;
     }
 
     /// Stops the shore and waits for its tasks (the writer flushes).
@@ -182,23 +239,40 @@ pub struct SimRobot {
 /// exposition, 0 when absent.
 pub fn metric_value(text: &str, series: &str) -> u64 {
     text.lines()
-        .find_map(|line| line.strip_prefix(series)?.strip_prefix(' ')?.trim().parse::<f64>().ok())
+        .find_map(|line| {
+            line.strip_prefix(series)?
+                .strip_prefix(' ')?
+                .trim()
+                .parse::<f64>()
+                .ok()
+        })
         .map_or(0, |value| value as u64)
 }
 
 pub fn track_update(robot_id: &RobotId, seq: u64, track_ids: &[u32]) -> TrackUpdate {
-    let image = ImageSize { width_px: 640, height_px: 480 };
+    let image = ImageSize {
+        width_px: 640,
+        height_px: 480,
+    };
     let tracks = track_ids
         .iter()
         .map(|&track_id| {
-            let bbox_in_image = BoxPx { x: 10.0 * track_id as f32, y: 20.0, width: 32.0, height: 24.0 };
+            let bbox_in_image = BoxPx {
+                x: 10.0 * track_id as f32,
+                y: 20.0,
+                width: 32.0,
+                height: 24.0,
+            };
             Track {
                 track_id,
                 class: "person".into(),
                 confidence: 0.9,
                 bbox_norm: bbox_in_image.to_norm(image),
                 bbox_in_image,
-                velocity: VelocityPx { x_px_s: 1.5, y_px_s: -0.5 },
+                velocity: VelocityPx {
+                    x_px_s: 1.5,
+                    y_px_s: -0.5,
+                },
                 state: TrackState::Confirmed,
             }
         })
@@ -211,13 +285,22 @@ pub fn track_update(robot_id: &RobotId, seq: u64, track_ids: &[u32]) -> TrackUpd
         image,
         tracks,
         locked_track_id: None,
-        timings: StageTimings { capture_us: 800, detect_us: None, track_us: 500, capture_to_publish_us: 1500 },
+        timings: StageTimings {
+            capture_us: 800,
+            detect_us: None,
+            track_us: 500,
+            capture_to_publish_us: 1500,
+        },
     }
 }
 
 impl SimRobot {
     pub async fn connect(endpoint: &str, name: &str) -> SimRobot {
-        SimRobot::open(ZenohSettings::loopback(vec![], vec![endpoint.to_owned()]), name).await
+        SimRobot::open(
+            ZenohSettings::loopback(vec![], vec![endpoint.to_owned()]),
+            name,
+        )
+        .await
     }
 
     /// A robot peer with its own Zenoh settings (e.g. listening, for shore restarts).
@@ -233,34 +316,40 @@ impl SimRobot {
         let served_robot = robot_id.clone();
         let queryable = within(
             "journal queryable",
-            session.declare_queryable(robot_id.key(Topic::Journal).to_string()).callback(move |query| {
-                let parsed = JournalQuery::parse(query.parameters().as_str());
-                let journal = served.lock().unwrap();
-                let reply = match parsed {
-                    Ok(q) => {
-                        let entries: Vec<JournalEntry> =
-                            journal.range(q.since..).take(q.limit as usize).map(|(_, e)| e.clone()).collect();
-                        let last = entries.last().map(|e| e.seq);
-                        let more = last.is_some_and(|last| journal.range(last + 1..).next().is_some());
-                        let page = JournalPage {
-                            robot_id: served_robot.clone(),
-                            first_available_seq: journal.keys().next().copied().unwrap_or(1),
-                            dropped: 0,
-                            next_since: if more { last.map(|l| l + 1) } else { None },
-                            entries,
-                        };
-                        Ok(wire::encode(&page))
-                    }
-                    Err(message) => Err(message),
-                };
-                let key = query.key_expr().clone();
-                runtime.spawn(async move {
-                    let _ = match reply {
-                        Ok(payload) => query.reply(key, payload).await,
-                        Err(message) => query.reply_err(message).await,
+            session
+                .declare_queryable(robot_id.key(Topic::Journal).to_string())
+                .callback(move |query| {
+                    let parsed = JournalQuery::parse(query.parameters().as_str());
+                    let journal = served.lock().unwrap();
+                    let reply = match parsed {
+                        Ok(q) => {
+                            let entries: Vec<JournalEntry> = journal
+                                .range(q.since..)
+                                .take(q.limit as usize)
+                                .map(|(_, e)| e.clone())
+                                .collect();
+                            let last = entries.last().map(|e| e.seq);
+                            let more =
+                                last.is_some_and(|last| journal.range(last + 1..).next().is_some());
+                            let page = JournalPage {
+                                robot_id: served_robot.clone(),
+                                first_available_seq: journal.keys().next().copied().unwrap_or(1),
+                                dropped: 0,
+                                next_since: if more { last.map(|l| l + 1) } else { None },
+                                entries,
+                            };
+                            Ok(wire::encode(&page))
+                        }
+                        Err(message) => Err(message),
                     };
-                });
-            }),
+                    let key = query.key_expr().clone();
+                    runtime.spawn(async move {
+                        let _ = match reply {
+                            Ok(payload) => query.reply(key, payload).await,
+                            Err(message) => query.reply_err(message).await,
+                        };
+                    });
+                }),
         )
         .await
         .expect("queryable");
@@ -272,44 +361,63 @@ impl SimRobot {
         let ack_journal = journal.clone();
         let responder = within(
             "command responder",
-            session.declare_subscriber(robot_id.key(Topic::Cmd).to_string()).callback(move |sample| {
-                let Ok(command) = wire::decode::<Command>(&sample.payload().to_bytes()) else { return };
-                seen.lock().unwrap().push(command.clone());
-                let outcome = match &command.action {
-                    CommandAction::SelectTrack { track_id } if *track_id >= 100 => AckOutcome::Rejected {
-                        reason: RejectReason::UnknownTrack,
-                        detail: format!("no track #{track_id} on {}", responder_robot),
-                    },
-                    _ => AckOutcome::Accepted,
-                };
-                let seq = {
-                    let journal = ack_journal.lock().unwrap();
-                    journal.keys().next_back().copied().unwrap_or(0) + 1_000_000
-                };
-                let ack = CommandAck {
-                    robot_id: responder_robot.clone(),
-                    seq,
-                    command_id: command.command_id.clone(),
-                    acked_at_us: now_us(),
-                    outcome,
-                };
-                let session = ack_session.clone();
-                let key = responder_robot.key(Topic::Ack).to_string();
-                runtime.spawn(async move {
-                    let _ = session.put(key, wire::encode(&ack)).await;
-                });
-            }),
+            session
+                .declare_subscriber(robot_id.key(Topic::Cmd).to_string())
+                .callback(move |sample| {
+                    let Ok(command) = wire::decode::<Command>(&sample.payload().to_bytes()) else {
+                        return;
+                    };
+                    seen.lock().unwrap().push(command.clone());
+                    let outcome = match &command.action {
+                        CommandAction::SelectTrack { track_id } if *track_id >= 100 => {
+                            AckOutcome::Rejected {
+                                reason: RejectReason::UnknownTrack,
+                                detail: format!("no track #{track_id} on {}", responder_robot),
+                            }
+                        }
+                        _ => AckOutcome::Accepted,
+                    };
+                    let seq = {
+                        let journal = ack_journal.lock().unwrap();
+                        journal.keys().next_back().copied().unwrap_or(0) + 1_000_000
+                    };
+                    let ack = CommandAck {
+                        robot_id: responder_robot.clone(),
+                        seq,
+                        command_id: command.command_id.clone(),
+                        acked_at_us: now_us(),
+                        outcome,
+                    };
+                    let session = ack_session.clone();
+                    let key = responder_robot.key(Topic::Ack).to_string();
+                    runtime.spawn(async move {
+                        let _ = session.put(key, wire::encode(&ack)).await;
+                    });
+                }),
         )
         .await
         .expect("responder");
-        SimRobot { robot_id, session, journal, commands, token: None, _queryable: queryable, _responder: responder }
+        SimRobot {
+            robot_id,
+            session,
+            journal,
+            commands,
+            token: None,
+            _queryable: queryable,
+            _responder: responder,
+        }
     }
 
     /// Declares the liveliness token: the shore sees the robot online.
     pub async fn go_online(&mut self) {
-        let token = within("liveliness", self.session.liveliness().declare_token(self.robot_id.key(Topic::Alive).to_string()))
-            .await
-            .expect("token");
+        let token = within(
+            "liveliness",
+            self.session
+                .liveliness()
+                .declare_token(self.robot_id.key(Topic::Alive).to_string()),
+        )
+        .await
+        .expect("token");
         self.token = Some(token);
     }
 
@@ -322,7 +430,9 @@ impl SimRobot {
 
     pub async fn go_offline(&mut self) {
         if let Some(token) = self.token.take() {
-            within("undeclare", token.undeclare()).await.expect("undeclare");
+            within("undeclare", token.undeclare())
+                .await
+                .expect("undeclare");
         }
     }
 
@@ -335,18 +445,34 @@ impl SimRobot {
         let update = track_update(&self.robot_id, seq, track_ids);
         self.journal.lock().unwrap().insert(
             seq,
-            JournalEntry { seq, recorded_at_us: now_us(), record: JournalRecord::Track(update.clone()) },
+            JournalEntry {
+                seq,
+                recorded_at_us: now_us(),
+                record: JournalRecord::Track(update.clone()),
+            },
         );
         if publish {
-            within("put track", self.session.put(self.robot_id.key(Topic::Tracks).to_string(), wire::encode(&update)))
-                .await
-                .expect("put");
+            within(
+                "put track",
+                self.session.put(
+                    self.robot_id.key(Topic::Tracks).to_string(),
+                    wire::encode(&update),
+                ),
+            )
+            .await
+            .expect("put");
         }
         update
     }
 
     pub async fn put_raw(&self, topic: Topic, payload: Vec<u8>) {
-        within("put raw", self.session.put(self.robot_id.key(topic).to_string(), payload)).await.expect("put");
+        within(
+            "put raw",
+            self.session
+                .put(self.robot_id.key(topic).to_string(), payload),
+        )
+        .await
+        .expect("put");
     }
 
     pub async fn put_frame(&self, frame_seq: u64, jpeg: Vec<u8>) {
@@ -354,12 +480,17 @@ impl SimRobot {
             robot_id: self.robot_id.clone(),
             frame_seq,
             captured_at_us: now_us(),
-            image: ImageSize { width_px: 320, height_px: 240 },
+            image: ImageSize {
+                width_px: 320,
+                height_px: 240,
+            },
             jpeg_quality: 70,
         };
         within(
             "put frame",
-            self.session.put(self.robot_id.key(Topic::Frame).to_string(), jpeg).attachment(wire::encode(&meta)),
+            self.session
+                .put(self.robot_id.key(Topic::Frame).to_string(), jpeg)
+                .attachment(wire::encode(&meta)),
         )
         .await
         .expect("put frame");
