@@ -1097,4 +1097,25 @@ async fn static_files_cors_and_the_websocket_route() {
     // The websocket route needs a login before the upgrade.
     let (status, _) = shore.call("GET", "/api/v1/ws", None, None).await;
     assert_eq!(status, StatusCode::UNAUTHORIZED);
+    // A logged-in request that is not an upgrade gets the JSON error, counted.
+    let token = shore.token("vic").await;
+    let (status, body) = shore.call("GET", "/api/v1/ws", Some(&token), None).await;
+    assert_eq!(
+        (status, body["error"]["code"].as_str()),
+        (StatusCode::BAD_REQUEST, Some("bad_request")),
+        "{body}"
+    );
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("Connection"),
+        "{body}"
+    );
+    assert_eq!(
+        shore
+            .metric(r#"seatrack_shore_http_rejected_total{reason="bad_request"}"#)
+            .await,
+        1
+    );
 }

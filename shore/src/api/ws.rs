@@ -18,6 +18,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::sync::Arc;
 
 use axum::extract::State;
+use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::response::Response;
 use bytes::Bytes;
@@ -30,7 +31,7 @@ use tokio_util::sync::CancellationToken;
 
 use super::AppState;
 use super::auth::AuthUser;
-use super::error::ErrorBody;
+use super::error::{ApiError, ErrorBody};
 use super::logs::EventView;
 use super::robots::RobotView;
 use crate::auth::User;
@@ -436,14 +437,18 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
 /// The live websocket (see docs/shore.md for the messages). Authenticated by the
 /// session cookie or a bearer token on the upgrade request.
 #[utoipa::path(get, path = "/api/v1/ws", tag = "live",
-    responses((status = 101, description = "switching to the websocket protocol"), (status = 401, body = ErrorBody)),
+    responses((status = 101, description = "switching to the websocket protocol"),
+        (status = 400, description = "not a websocket upgrade request", body = ErrorBody),
+        (status = 401, body = ErrorBody)),
     security(("bearer" = []), ("cookie" = [])))]
 pub async fn websocket(
     State(state): State<AppState>,
     AuthUser(user): AuthUser,
-    upgrade: WebSocketUpgrade,
-) -> Response {
-    upgrade.on_upgrade(move |socket: WebSocket| async move {
+    upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
+) -> Result<Response, ApiError> {
+    // A request that is not an upgrade leaves through the one error type too.
+    let upgrade = upgrade.map_err(|rejection| ApiError::BadRequest(rejection.body_text()))?;
+    Ok(upgrade.on_upgrade(move |socket: WebSocket| async move {
         let (sink, stream) = socket.split();
         let incoming = stream.filter_map(|message| {
             std::future::ready(match message {
@@ -468,5 +473,5 @@ pub async fn websocket(
             state.shutdown.clone(),
         )
         .await;
-    })
+    }))
 }
