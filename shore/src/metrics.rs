@@ -48,6 +48,12 @@ pub struct Metrics {
     pub backfill_entries: Counter,
     /// Commands by outcome (`accepted`, `rejected`, `timeout`, `forbidden`, `rate_limited`).
     pub commands: Family<Labels, Counter>,
+    /// HTTP requests refused with a 4xx, by `reason` (the error body's `code`:
+    /// `bad_request`, `payload_too_large`, `unauthorized`, ...).
+    pub http_rejected: Family<Labels, Counter>,
+    /// Websocket client messages refused, by `reason` (`json`: not a message of the
+    /// protocol, `robot_id`: a bad robot id, `binary`: a binary message).
+    pub websocket_malformed: Family<Labels, Counter>,
 }
 
 impl Default for Metrics {
@@ -73,10 +79,20 @@ impl Metrics {
             track_rows_lost: Counter::default(),
             backfill_entries: Counter::default(),
             commands: Family::default(),
+            http_rejected: Family::default(),
+            websocket_malformed: Family::default(),
             registry: Registry::default(),
         };
-        registry.register("ingest_messages", "Zenoh messages accepted, by topic", metrics.ingest_messages.clone());
-        registry.register("malformed_payloads", "Zenoh payloads refused, by robot and topic", metrics.malformed.clone());
+        registry.register(
+            "ingest_messages",
+            "Zenoh messages accepted, by topic",
+            metrics.ingest_messages.clone(),
+        );
+        registry.register(
+            "malformed_payloads",
+            "Zenoh payloads refused, by robot and topic",
+            metrics.malformed.clone(),
+        );
         registry.register(
             "capture_to_ingest_seconds",
             "Capture timestamp (edge clock) to shore ingest",
@@ -87,20 +103,65 @@ impl Metrics {
             "Capture timestamp (edge clock) to websocket send",
             metrics.capture_to_websocket.clone(),
         );
-        registry.register("websocket_clients", "Connected websocket clients", metrics.websocket_clients.clone());
+        registry.register(
+            "websocket_clients",
+            "Connected websocket clients",
+            metrics.websocket_clients.clone(),
+        );
         registry.register(
             "websocket_frames_dropped",
             "Frames superseded in a client's latest-only slot",
             metrics.websocket_frames_dropped.clone(),
         );
-        registry.register("websocket_resyncs", "Websocket clients told they fell behind and resynchronised", metrics.websocket_resyncs.clone());
-        registry.register("db_write_seconds", "Fleet-log batch write time", metrics.db_write_seconds.clone());
-        registry.register("track_rows_inserted", "Track rows written to the fleet log", metrics.track_rows_inserted.clone());
-        registry.register("track_rows_duplicate", "Track rows already in the fleet log", metrics.track_rows_duplicate.clone());
-        registry.register("track_rows_lost", "Track rows the writer could not store", metrics.track_rows_lost.clone());
-        registry.register("backfill_entries", "Edge journal entries read by backfill", metrics.backfill_entries.clone());
-        registry.register("commands", "Operator commands by outcome", metrics.commands.clone());
-        Metrics { registry, ..metrics }
+        registry.register(
+            "websocket_resyncs",
+            "Websocket clients told they fell behind and resynchronised",
+            metrics.websocket_resyncs.clone(),
+        );
+        registry.register(
+            "db_write_seconds",
+            "Fleet-log batch write time",
+            metrics.db_write_seconds.clone(),
+        );
+        registry.register(
+            "track_rows_inserted",
+            "Track rows written to the fleet log",
+            metrics.track_rows_inserted.clone(),
+        );
+        registry.register(
+            "track_rows_duplicate",
+            "Track rows already in the fleet log",
+            metrics.track_rows_duplicate.clone(),
+        );
+        registry.register(
+            "track_rows_lost",
+            "Track rows the writer could not store",
+            metrics.track_rows_lost.clone(),
+        );
+        registry.register(
+            "backfill_entries",
+            "Edge journal entries read by backfill",
+            metrics.backfill_entries.clone(),
+        );
+        registry.register(
+            "commands",
+            "Operator commands by outcome",
+            metrics.commands.clone(),
+        );
+        registry.register(
+            "http_rejected",
+            "HTTP requests refused with a client error, by reason (the error code)",
+            metrics.http_rejected.clone(),
+        );
+        registry.register(
+            "websocket_malformed",
+            "Websocket client messages refused, by reason",
+            metrics.websocket_malformed.clone(),
+        );
+        Metrics {
+            registry,
+            ..metrics
+        }
     }
 
     /// The Prometheus text exposition.
@@ -112,7 +173,21 @@ impl Metrics {
     }
 
     pub fn count_command(&self, outcome: &str) {
-        self.commands.get_or_create(&vec![("outcome", outcome.to_owned())]).inc();
+        self.commands
+            .get_or_create(&vec![("outcome", outcome.to_owned())])
+            .inc();
+    }
+
+    pub fn count_http_rejected(&self, reason: &str) {
+        self.http_rejected
+            .get_or_create(&vec![("reason", reason.to_owned())])
+            .inc();
+    }
+
+    pub fn count_websocket_malformed(&self, reason: &str) {
+        self.websocket_malformed
+            .get_or_create(&vec![("reason", reason.to_owned())])
+            .inc();
     }
 }
 
@@ -124,10 +199,20 @@ mod tests {
     fn render_names_every_family() {
         let metrics = Metrics::new();
         metrics.count_command("accepted");
-        metrics.ingest_messages.get_or_create(&vec![("topic", "tracks".into())]).inc();
-        metrics.capture_to_ingest.get_or_create(&vec![("topic", "tracks".into())]).observe(0.002);
+        metrics
+            .ingest_messages
+            .get_or_create(&vec![("topic", "tracks".into())])
+            .inc();
+        metrics
+            .capture_to_ingest
+            .get_or_create(&vec![("topic", "tracks".into())])
+            .observe(0.002);
+        metrics.count_http_rejected("bad_request");
+        metrics.count_websocket_malformed("json");
         let text = metrics.render();
         for name in [
+            "seatrack_shore_http_rejected_total{reason=\"bad_request\"} 1",
+            "seatrack_shore_websocket_malformed_total{reason=\"json\"} 1",
             "seatrack_shore_ingest_messages_total{topic=\"tracks\"} 1",
             "seatrack_shore_commands_total{outcome=\"accepted\"} 1",
             "seatrack_shore_capture_to_ingest_seconds_count{topic=\"tracks\"} 1",

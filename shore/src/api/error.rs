@@ -92,13 +92,26 @@ impl ApiError {
     }
 }
 
+/// Marks a response as a refused request (a 4xx from [`ApiError`]), with its code;
+/// `api::count_rejections` counts it in `seatrack_shore_http_rejected_total{reason}`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Rejected(pub &'static str);
+
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         if let ApiError::Internal(detail) = &self {
             tracing::error!(%detail, "request failed");
         }
-        let body = ErrorBody { error: ErrorDetail { code: self.code().to_owned(), message: self.to_string() } };
+        let body = ErrorBody {
+            error: ErrorDetail {
+                code: self.code().to_owned(),
+                message: self.to_string(),
+            },
+        };
         let mut response = (self.status(), axum::Json(body)).into_response();
+        if self.status().is_client_error() {
+            response.extensions_mut().insert(Rejected(self.code()));
+        }
         if let ApiError::TooManyRequests { retry_after } = &self {
             let seconds = retry_after.as_secs_f64().ceil().max(1.0) as u64;
             if let Ok(value) = HeaderValue::from_str(&seconds.to_string()) {
@@ -141,7 +154,9 @@ impl From<StoreError> for ApiError {
 impl From<AuthError> for ApiError {
     fn from(error: AuthError) -> Self {
         match error {
-            AuthError::BadRole(_) | AuthError::BadUsername | AuthError::WeakPassword => ApiError::BadRequest(error.to_string()),
+            AuthError::BadRole(_) | AuthError::BadUsername | AuthError::WeakPassword => {
+                ApiError::BadRequest(error.to_string())
+            }
             AuthError::UserExists(_) => ApiError::Conflict(error.to_string()),
             AuthError::Hash(_) | AuthError::Store(_) => ApiError::Internal(error.to_string()),
         }

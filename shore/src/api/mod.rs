@@ -22,6 +22,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use axum::Router;
+use axum::extract::State;
 use axum::http::{HeaderValue, Method, header};
 use tokio_util::sync::CancellationToken;
 use tower_http::cors::CorsLayer;
@@ -87,12 +88,19 @@ struct SecurityAddon;
 
 impl utoipa::Modify for SecurityAddon {
     fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
-        use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
+        use utoipa::openapi::security::{
+            ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme,
+        };
         let components = openapi.components.get_or_insert_with(Default::default);
-        components.add_security_scheme("bearer", SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()));
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
         components.add_security_scheme(
             "cookie",
-            SecurityScheme::ApiKey(ApiKey::Cookie(ApiKeyValue::new(crate::auth::SESSION_COOKIE))),
+            SecurityScheme::ApiKey(ApiKey::Cookie(ApiKeyValue::new(
+                crate::auth::SESSION_COOKIE,
+            ))),
         );
     }
 }
@@ -133,13 +141,22 @@ pub fn app(state: AppState) -> Router {
     let (router, _) = router_and_openapi();
     let mut router = router.route("/api/{*rest}", axum::routing::any(api_not_found));
     if let Some(web_dir) = &state.options.web_dir {
-        router = router.fallback_service(ServeDir::new(web_dir).append_index_html_on_directories(true));
+        router =
+            router.fallback_service(ServeDir::new(web_dir).append_index_html_on_directories(true));
     } else {
         router = router.fallback(api_not_found);
     }
+    router = router.layer(axum::middleware::from_fn_with_state(
+        state.clone(),
+        count_rejections,
+    ));
     if !state.options.cors_origins.is_empty() {
-        let origins: Vec<HeaderValue> =
-            state.options.cors_origins.iter().filter_map(|origin| HeaderValue::from_str(origin).ok()).collect();
+        let origins: Vec<HeaderValue> = state
+            .options
+            .cors_origins
+            .iter()
+            .filter_map(|origin| HeaderValue::from_str(origin).ok())
+            .collect();
         router = router.layer(
             CorsLayer::new()
                 .allow_origin(origins)
@@ -149,6 +166,20 @@ pub fn app(state: AppState) -> Router {
         );
     }
     router.with_state(state)
+}
+
+/// Counts every request [`ApiError`] refused (marked [`error::Rejected`]) by its code,
+/// rejections of bad JSON, query strings and paths included.
+async fn count_rejections(
+    State(state): State<AppState>,
+    request: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> axum::response::Response {
+    let response = next.run(request).await;
+    if let Some(error::Rejected(code)) = response.extensions().get::<error::Rejected>() {
+        state.ingest.metrics.count_http_rejected(code);
+    }
+    response
 }
 
 async fn api_not_found(uri: axum::http::Uri) -> ApiError {

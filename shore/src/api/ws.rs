@@ -18,6 +18,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::sync::Arc;
 
 use axum::extract::State;
+use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::response::Response;
 use bytes::Bytes;
@@ -30,7 +31,7 @@ use tokio_util::sync::CancellationToken;
 
 use super::AppState;
 use super::auth::AuthUser;
-use super::error::ErrorBody;
+use super::error::{ApiError, ErrorBody};
 use super::logs::EventView;
 use super::robots::RobotView;
 use crate::auth::User;
@@ -79,20 +80,44 @@ fn yes() -> bool {
 #[derive(Debug, Serialize)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum ServerMessage<'a> {
-    Hello { protocol: u32, username: &'a str, role: &'a str },
-    Subscribed { robots: Vec<String>, all: bool, frames: bool },
+    Hello {
+        protocol: u32,
+        username: &'a str,
+        role: &'a str,
+    },
+    Subscribed {
+        robots: Vec<String>,
+        all: bool,
+        frames: bool,
+    },
     /// The current state of the subscribed robots (after subscribing or a resync).
-    Snapshot { robots: Vec<RobotView> },
-    Track { robot_id: &'a str, update: &'a seatrack_common::wire::TrackUpdate },
-    Status { robot_id: &'a str, status: &'a seatrack_common::wire::RobotStatus },
-    Event { event: EventView },
+    Snapshot {
+        robots: Vec<RobotView>,
+    },
+    Track {
+        robot_id: &'a str,
+        update: &'a seatrack_common::wire::TrackUpdate,
+    },
+    Status {
+        robot_id: &'a str,
+        status: &'a seatrack_common::wire::RobotStatus,
+    },
+    Event {
+        event: EventView,
+    },
     /// The client fell behind: `missed` track/status/event messages were not sent;
     /// a snapshot follows.
-    Lagged { missed: u64 },
+    Lagged {
+        missed: u64,
+    },
     /// `server_time_us` is the shore's clock when answering, so a client can
     /// estimate its offset from the shore (NTP-style, with the round trip).
-    Pong { server_time_us: i64 },
-    Error { message: String },
+    Pong {
+        server_time_us: i64,
+    },
+    Error {
+        message: String,
+    },
 }
 
 impl ServerMessage<'_> {
@@ -130,7 +155,10 @@ pub fn encode_frame(frame: &Frame) -> Bytes {
 pub fn decode_frame(message: &[u8]) -> Option<(serde_json::Value, &[u8])> {
     let length = u32::from_be_bytes(message.get(..4)?.try_into().ok()?) as usize;
     let header = message.get(4..4 + length)?;
-    Some((serde_json::from_slice(header).ok()?, message.get(4 + length..)?))
+    Some((
+        serde_json::from_slice(header).ok()?,
+        message.get(4 + length..)?,
+    ))
 }
 
 #[derive(Default)]
@@ -165,7 +193,11 @@ pub async fn run_session<I, O>(
     let mut pending_frames: BTreeMap<RobotId, Arc<Frame>> = BTreeMap::new();
     let mut last_frame_sent: Option<RobotId> = None;
     let role = user.role.to_string();
-    let hello = ServerMessage::Hello { protocol: WS_PROTOCOL, username: &user.username, role: &role };
+    let hello = ServerMessage::Hello {
+        protocol: WS_PROTOCOL,
+        username: &user.username,
+        role: &role,
+    };
     let mut open = outgoing.send(hello.to_out()).await.is_ok();
     while open {
         // Biased, in this order: tracks and events before frames, so a 60 KB JPEG
@@ -178,8 +210,11 @@ pub async fn run_session<I, O>(
                 let Some(message) = message else { break };
                 open = match message {
                     WsIn::Close => false,
-                    WsIn::Binary(_) => send(&mut outgoing, &ServerMessage::Error { message: "binary messages are not accepted".into() }).await,
-                    WsIn::Text(text) => handle_client(&text, &fleet, &mut subscription, &mut pending_frames, &mut outgoing).await,
+                    WsIn::Binary(_) => {
+                        metrics.count_websocket_malformed("binary");
+                        send(&mut outgoing, &ServerMessage::Error { message: "binary messages are not accepted".into() }).await
+                    }
+                    WsIn::Text(text) => handle_client(&text, &fleet, &metrics, &mut subscription, &mut pending_frames, &mut outgoing).await,
                 };
             }
             received = live.recv() => {
@@ -243,7 +278,11 @@ async fn send<O: Sink<WsOut> + Unpin>(outgoing: &mut O, message: &ServerMessage<
     outgoing.send(message.to_out()).await.is_ok()
 }
 
-async fn send_snapshot<O: Sink<WsOut> + Unpin>(fleet: &Fleet, subscription: &Subscription, outgoing: &mut O) -> bool {
+async fn send_snapshot<O: Sink<WsOut> + Unpin>(
+    fleet: &Fleet,
+    subscription: &Subscription,
+    outgoing: &mut O,
+) -> bool {
     let robots = fleet
         .snapshots()
         .iter()
@@ -270,13 +309,26 @@ async fn forward_live<O: Sink<WsOut> + Unpin>(
     }
     // Encoded by the first client to get here, shared by the others.
     let text = live.encoded_once(|message| match message {
-        LiveMessage::Track(update) => ServerMessage::Track { robot_id: update.robot_id.as_str(), update }.to_text(),
-        LiveMessage::Status(status) => ServerMessage::Status { robot_id: status.robot_id.as_str(), status }.to_text(),
-        LiveMessage::Event(event) => ServerMessage::Event { event: EventView::from(&**event) }.to_text(),
+        LiveMessage::Track(update) => ServerMessage::Track {
+            robot_id: update.robot_id.as_str(),
+            update,
+        }
+        .to_text(),
+        LiveMessage::Status(status) => ServerMessage::Status {
+            robot_id: status.robot_id.as_str(),
+            status,
+        }
+        .to_text(),
+        LiveMessage::Event(event) => ServerMessage::Event {
+            event: EventView::from(&**event),
+        }
+        .to_text(),
     });
     let sent = outgoing.send(WsOut::Text(text)).await.is_ok();
     if let LiveMessage::Track(update) = &live.message {
-        metrics.capture_to_websocket.observe((now_us() - update.captured_at_us).max(0) as f64 / 1e6);
+        metrics
+            .capture_to_websocket
+            .observe((now_us() - update.captured_at_us).max(0) as f64 / 1e6);
     }
     sent
 }
@@ -284,16 +336,34 @@ async fn forward_live<O: Sink<WsOut> + Unpin>(
 async fn handle_client<O: Sink<WsOut> + Unpin>(
     text: &str,
     fleet: &Fleet,
+    metrics: &Metrics,
     subscription: &mut Subscription,
     pending_frames: &mut BTreeMap<RobotId, Arc<Frame>>,
     outgoing: &mut O,
 ) -> bool {
     let message = match serde_json::from_str::<ClientMessage>(text) {
         Ok(message) => message,
-        Err(error) => return send(outgoing, &ServerMessage::Error { message: format!("bad message: {error}") }).await,
+        Err(error) => {
+            metrics.count_websocket_malformed("json");
+            return send(
+                outgoing,
+                &ServerMessage::Error {
+                    message: format!("bad message: {error}"),
+                },
+            )
+            .await;
+        }
     };
     match message {
-        ClientMessage::Ping => send(outgoing, &ServerMessage::Pong { server_time_us: now_us() }).await,
+        ClientMessage::Ping => {
+            send(
+                outgoing,
+                &ServerMessage::Pong {
+                    server_time_us: now_us(),
+                },
+            )
+            .await
+        }
         ClientMessage::Subscribe { robots, frames } => {
             let mut ids = Vec::new();
             for raw in robots {
@@ -303,7 +373,16 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
                 }
                 match RobotId::new(raw) {
                     Ok(robot_id) => ids.push(robot_id),
-                    Err(error) => return send(outgoing, &ServerMessage::Error { message: error.to_string() }).await,
+                    Err(error) => {
+                        metrics.count_websocket_malformed("robot_id");
+                        return send(
+                            outgoing,
+                            &ServerMessage::Error {
+                                message: error.to_string(),
+                            },
+                        )
+                        .await;
+                    }
                 }
             }
             subscription.robots.extend(ids);
@@ -311,8 +390,20 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
             if !frames {
                 pending_frames.clear();
             }
-            let robots = subscription.robots.iter().map(ToString::to_string).collect();
-            send(outgoing, &ServerMessage::Subscribed { robots, all: subscription.all, frames }).await
+            let robots = subscription
+                .robots
+                .iter()
+                .map(ToString::to_string)
+                .collect();
+            send(
+                outgoing,
+                &ServerMessage::Subscribed {
+                    robots,
+                    all: subscription.all,
+                    frames,
+                },
+            )
+            .await
                 && send_snapshot(fleet, subscription, outgoing).await
         }
         ClientMessage::Unsubscribe { robots } => {
@@ -325,8 +416,20 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
                 }
             }
             pending_frames.retain(|robot_id, _| subscription.wants(robot_id));
-            let robots = subscription.robots.iter().map(ToString::to_string).collect();
-            send(outgoing, &ServerMessage::Subscribed { robots, all: subscription.all, frames: subscription.frames }).await
+            let robots = subscription
+                .robots
+                .iter()
+                .map(ToString::to_string)
+                .collect();
+            send(
+                outgoing,
+                &ServerMessage::Subscribed {
+                    robots,
+                    all: subscription.all,
+                    frames: subscription.frames,
+                },
+            )
+            .await
         }
     }
 }
@@ -334,10 +437,18 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
 /// The live websocket (see docs/shore.md for the messages). Authenticated by the
 /// session cookie or a bearer token on the upgrade request.
 #[utoipa::path(get, path = "/api/v1/ws", tag = "live",
-    responses((status = 101, description = "switching to the websocket protocol"), (status = 401, body = ErrorBody)),
+    responses((status = 101, description = "switching to the websocket protocol"),
+        (status = 400, description = "not a websocket upgrade request", body = ErrorBody),
+        (status = 401, body = ErrorBody)),
     security(("bearer" = []), ("cookie" = [])))]
-pub async fn websocket(State(state): State<AppState>, AuthUser(user): AuthUser, upgrade: WebSocketUpgrade) -> Response {
-    upgrade.on_upgrade(move |socket: WebSocket| async move {
+pub async fn websocket(
+    State(state): State<AppState>,
+    AuthUser(user): AuthUser,
+    upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
+) -> Result<Response, ApiError> {
+    // A request that is not an upgrade leaves through the one error type too.
+    let upgrade = upgrade.map_err(|rejection| ApiError::BadRequest(rejection.body_text()))?;
+    Ok(upgrade.on_upgrade(move |socket: WebSocket| async move {
         let (sink, stream) = socket.split();
         let incoming = stream.filter_map(|message| {
             std::future::ready(match message {
@@ -362,5 +473,5 @@ pub async fn websocket(State(state): State<AppState>, AuthUser(user): AuthUser, 
             state.shutdown.clone(),
         )
         .await;
-    })
+    }))
 }
