@@ -29,13 +29,22 @@ pub const MAX_JPEG_BYTES: usize = 8 << 20;
 #[derive(Debug, thiserror::Error)]
 pub enum WireError {
     #[error("{message} payload is {len} bytes, at most {max} are accepted")]
-    TooLarge { message: &'static str, len: usize, max: usize },
+    TooLarge {
+        message: &'static str,
+        len: usize,
+        max: usize,
+    },
     #[error("{message} payload has no \"schema\" version field")]
     MissingVersion { message: &'static str },
-    #[error("{message} payload has schema version {found}, this build reads version {SCHEMA_VERSION}")]
+    #[error(
+        "{message} payload has schema version {found}, this build reads version {SCHEMA_VERSION}"
+    )]
     UnsupportedVersion { message: &'static str, found: u64 },
     #[error("{message} payload is malformed: {source}")]
-    Malformed { message: &'static str, source: serde_json::Error },
+    Malformed {
+        message: &'static str,
+        source: serde_json::Error,
+    },
     #[error("frame has no metadata attachment")]
     MissingAttachment,
     #[error("frame payload is not a whole JPEG: {reason}")]
@@ -65,22 +74,30 @@ const ENCODED_PREFIX: &[u8] = b"{\"schema\":1,";
 
 /// Encodes a message as JSON with the current schema version.
 pub fn encode<T: WireMessage>(message: &T) -> Vec<u8> {
-    serde_json::to_vec(&Versioned { schema: SCHEMA_VERSION, body: message })
-        // Wire types are structs of numbers, strings and enums with string keys:
-        // serde_json cannot fail on them.
-        .expect("wire types always serialise")
+    serde_json::to_vec(&Versioned {
+        schema: SCHEMA_VERSION,
+        body: message,
+    })
+    // Wire types are structs of numbers, strings and enums with string keys:
+    // serde_json cannot fail on them.
+    .expect("wire types always serialise")
 }
 
 /// Decodes a JSON message, checking its size and schema version first.
 pub fn decode<T: WireMessage>(bytes: &[u8]) -> Result<T, WireError> {
     let message = T::NAME;
     if bytes.len() > MAX_JSON_BYTES {
-        return Err(WireError::TooLarge { message, len: bytes.len(), max: MAX_JSON_BYTES });
+        return Err(WireError::TooLarge {
+            message,
+            len: bytes.len(),
+            max: MAX_JSON_BYTES,
+        });
     }
     // Fast path: what `encode` writes starts with the version, so the common case
     // parses once. Any other layout (other writers, other field order) is probed.
     if bytes.starts_with(ENCODED_PREFIX) {
-        return serde_json::from_slice(bytes).map_err(|source| WireError::Malformed { message, source });
+        return serde_json::from_slice(bytes)
+            .map_err(|source| WireError::Malformed { message, source });
     }
     let probe: VersionProbe =
         serde_json::from_slice(bytes).map_err(|source| WireError::Malformed { message, source })?;
@@ -134,7 +151,12 @@ impl BoxPx {
     /// The same box as fractions of `image`.
     pub fn to_norm(&self, image: ImageSize) -> BoxNorm {
         let (w, h) = (image.width_px.max(1) as f32, image.height_px.max(1) as f32);
-        BoxNorm { x: self.x / w, y: self.y / h, width: self.width / w, height: self.height / h }
+        BoxNorm {
+            x: self.x / w,
+            y: self.y / h,
+            width: self.width / w,
+            height: self.height / h,
+        }
     }
 }
 
@@ -142,7 +164,12 @@ impl BoxNorm {
     /// The same box in pixels of `image`.
     pub fn to_px(&self, image: ImageSize) -> BoxPx {
         let (w, h) = (image.width_px as f32, image.height_px as f32);
-        BoxPx { x: self.x * w, y: self.y * h, width: self.width * w, height: self.height * h }
+        BoxPx {
+            x: self.x * w,
+            y: self.y * h,
+            width: self.width * w,
+            height: self.height * h,
+        }
     }
 
     /// Whether the box has a positive, finite size and lies inside the image.
@@ -260,13 +287,21 @@ impl WireMessage for FrameMeta {
 /// end-of-image marker last, and no larger than [`MAX_JPEG_BYTES`].
 pub fn check_jpeg(jpeg: &[u8]) -> Result<(), WireError> {
     if jpeg.len() > MAX_JPEG_BYTES {
-        return Err(WireError::TooLarge { message: "JPEG", len: jpeg.len(), max: MAX_JPEG_BYTES });
+        return Err(WireError::TooLarge {
+            message: "JPEG",
+            len: jpeg.len(),
+            max: MAX_JPEG_BYTES,
+        });
     }
     if !jpeg.starts_with(&[0xFF, 0xD8]) {
-        return Err(WireError::BadJpeg { reason: "no start-of-image marker" });
+        return Err(WireError::BadJpeg {
+            reason: "no start-of-image marker",
+        });
     }
     if !jpeg.ends_with(&[0xFF, 0xD9]) {
-        return Err(WireError::BadJpeg { reason: "truncated: no end-of-image marker" });
+        return Err(WireError::BadJpeg {
+            reason: "truncated: no end-of-image marker",
+        });
     }
     Ok(())
 }
@@ -418,17 +453,25 @@ pub struct StreamChange {
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum CommandAction {
     /// Lock the candidate with this id.
-    SelectTrack { track_id: u32 },
+    SelectTrack {
+        track_id: u32,
+    },
     /// Start tracking whatever is in this region.
-    SelectRegion { bbox_norm: BoxNorm },
+    SelectRegion {
+        bbox_norm: BoxNorm,
+    },
     /// Drop the lock; the robot holds still.
     Release,
     /// Stop all actuators now, until `resume`.
     Stop,
     /// Lift an operator stop.
     Resume,
-    SetMode { mode: ModeRequest },
-    SetStream { change: StreamChange },
+    SetMode {
+        mode: ModeRequest,
+    },
+    SetStream {
+        change: StreamChange,
+    },
 }
 
 /// An operator command: published by the shore on `seatrack/<robot_id>/cmd`.
@@ -467,7 +510,10 @@ impl Command {
     /// Checks the command's own fields (what the edge can check without its state).
     pub fn validate(&self) -> Result<(), (RejectReason, String)> {
         if self.command_id.is_empty() || self.command_id.len() > 64 {
-            return Err((RejectReason::InvalidArgument, "command_id must be 1..64 bytes".into()));
+            return Err((
+                RejectReason::InvalidArgument,
+                "command_id must be 1..64 bytes".into(),
+            ));
         }
         match &self.action {
             CommandAction::SelectRegion { bbox_norm } if !bbox_norm.is_within_image() => Err((
@@ -507,7 +553,10 @@ impl StreamChange {
 #[serde(tag = "status", rename_all = "snake_case")]
 pub enum AckOutcome {
     Accepted,
-    Rejected { reason: RejectReason, detail: String },
+    Rejected {
+        reason: RejectReason,
+        detail: String,
+    },
 }
 
 /// Published by the edge on `seatrack/<robot_id>/ack` for every command it receives.
@@ -578,15 +627,22 @@ impl JournalQuery {
 
     /// Parses Zenoh selector parameters such as `since=42;limit=500` (`&` also separates).
     pub fn parse(parameters: &str) -> Result<Self, String> {
-        let mut query = JournalQuery { since: 0, limit: Self::DEFAULT_LIMIT };
+        let mut query = JournalQuery {
+            since: 0,
+            limit: Self::DEFAULT_LIMIT,
+        };
         for pair in parameters.split([';', '&']).filter(|pair| !pair.is_empty()) {
             let (name, value) = pair.split_once('=').unwrap_or((pair, ""));
             match name {
                 "since" => {
-                    query.since = value.parse().map_err(|_| format!("since={value:?} is not a sequence number"))?
+                    query.since = value
+                        .parse()
+                        .map_err(|_| format!("since={value:?} is not a sequence number"))?
                 }
                 "limit" => {
-                    let limit: u32 = value.parse().map_err(|_| format!("limit={value:?} is not a count"))?;
+                    let limit: u32 = value
+                        .parse()
+                        .map_err(|_| format!("limit={value:?} is not a count"))?;
                     if limit == 0 || limit > Self::MAX_LIMIT {
                         return Err(format!("limit must be within 1..{}", Self::MAX_LIMIT));
                     }

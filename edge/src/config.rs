@@ -26,7 +26,11 @@ pub const DEFAULT_DETECT_EVERY: u32 = 5;
 /// [`DEFAULT_MODEL`] under the working directory.
 pub fn default_model_path() -> PathBuf {
     let repo_model = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../")).join(DEFAULT_MODEL);
-    if repo_model.is_file() { repo_model } else { PathBuf::from(DEFAULT_MODEL) }
+    if repo_model.is_file() {
+        repo_model
+    } else {
+        PathBuf::from(DEFAULT_MODEL)
+    }
 }
 
 fn default_detect_every() -> u32 {
@@ -36,9 +40,15 @@ fn default_detect_every() -> u32 {
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("cannot read {path}: {source}")]
-    Read { path: PathBuf, source: std::io::Error },
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{path}: {source}")]
-    Parse { path: PathBuf, source: Box<toml::de::Error> },
+    Parse {
+        path: PathBuf,
+        source: Box<toml::de::Error>,
+    },
     #[error("{path}: {message}")]
     Invalid { path: PathBuf, message: String },
 }
@@ -107,7 +117,13 @@ pub struct ControllerSection {
 impl Default for ControllerSection {
     fn default() -> Self {
         let c = ControlConfig::default();
-        ControllerSection { kp: c.kp, ki: c.ki, kd: c.kd, standoff_m: c.standoff_m, range_kp: c.range_kp }
+        ControllerSection {
+            kp: c.kp,
+            ki: c.ki,
+            kd: c.kd,
+            standoff_m: c.standoff_m,
+            range_kp: c.range_kp,
+        }
     }
 }
 
@@ -186,13 +202,21 @@ pub struct StreamSection {
 
 impl Default for StreamSection {
     fn default() -> Self {
-        StreamSection { max_fps: DEFAULT_STREAM_MAX_FPS, jpeg_quality: DEFAULT_STREAM_JPEG_QUALITY, scale: DEFAULT_STREAM_SCALE }
+        StreamSection {
+            max_fps: DEFAULT_STREAM_MAX_FPS,
+            jpeg_quality: DEFAULT_STREAM_JPEG_QUALITY,
+            scale: DEFAULT_STREAM_SCALE,
+        }
     }
 }
 
 impl StreamSection {
     pub fn settings(&self) -> StreamSettings {
-        StreamSettings { max_fps: self.max_fps, jpeg_quality: self.jpeg_quality, scale: self.scale }
+        StreamSettings {
+            max_fps: self.max_fps,
+            jpeg_quality: self.jpeg_quality,
+            scale: self.scale,
+        }
     }
 }
 
@@ -206,22 +230,32 @@ pub struct CommandsSection {
 
 impl Default for CommandsSection {
     fn default() -> Self {
-        CommandsSection { max_age_ms: DEFAULT_COMMAND_MAX_AGE_MS }
+        CommandsSection {
+            max_age_ms: DEFAULT_COMMAND_MAX_AGE_MS,
+        }
     }
 }
 
 impl EdgeConfig {
     /// Reads and checks a config file.
     pub fn load(path: &Path) -> Result<EdgeConfig, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_owned(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
         EdgeConfig::parse(&text, path)
     }
 
     /// Parses and checks config text; `path` names it in errors.
     pub fn parse(text: &str, path: &Path) -> Result<EdgeConfig, ConfigError> {
-        let config: EdgeConfig =
-            toml::from_str(text).map_err(|source| ConfigError::Parse { path: path.to_owned(), source: Box::new(source) })?;
-        config.validate().map_err(|message| ConfigError::Invalid { path: path.to_owned(), message })?;
+        let config: EdgeConfig = toml::from_str(text).map_err(|source| ConfigError::Parse {
+            path: path.to_owned(),
+            source: Box::new(source),
+        })?;
+        config.validate().map_err(|message| ConfigError::Invalid {
+            path: path.to_owned(),
+            message,
+        })?;
         Ok(config)
     }
 
@@ -231,34 +265,56 @@ impl EdgeConfig {
         let invalid = |message: String| Err(message);
         let stream = config.stream;
         if !(stream.max_fps.is_finite() && (0.0..=60.0).contains(&stream.max_fps)) {
-            return invalid(format!("stream.max_fps = {} must be within 0..60", stream.max_fps));
+            return invalid(format!(
+                "stream.max_fps = {} must be within 0..60",
+                stream.max_fps
+            ));
         }
         if !(1..=100).contains(&stream.jpeg_quality) {
-            return invalid(format!("stream.jpeg_quality = {} must be within 1..100", stream.jpeg_quality));
+            return invalid(format!(
+                "stream.jpeg_quality = {} must be within 1..100",
+                stream.jpeg_quality
+            ));
         }
         if !(stream.scale.is_finite() && stream.scale > 0.0 && stream.scale <= 1.0) {
-            return invalid(format!("stream.scale = {} must be within (0, 1]", stream.scale));
+            return invalid(format!(
+                "stream.scale = {} must be within (0, 1]",
+                stream.scale
+            ));
         }
         if config.detect_every == 0 {
             return invalid("detect_every must be at least 1".into());
         }
         if config.journal.segment_mib == 0 || config.journal.max_mib < config.journal.segment_mib {
-            return invalid("journal.max_mib must be at least journal.segment_mib, which must be at least 1".into());
+            return invalid(
+                "journal.max_mib must be at least journal.segment_mib, which must be at least 1"
+                    .into(),
+            );
         }
         if config.journal.max_age_hours == 0 {
             return invalid("journal.max_age_hours must be at least 1".into());
         }
         let c = config.controller;
-        if ![c.kp, c.ki, c.kd, c.range_kp].iter().all(|g| g.is_finite() && *g >= 0.0) {
-            return invalid("controller gains (kp, ki, kd, range_kp) must be finite and not negative".into());
+        if ![c.kp, c.ki, c.kd, c.range_kp]
+            .iter()
+            .all(|g| g.is_finite() && *g >= 0.0)
+        {
+            return invalid(
+                "controller gains (kp, ki, kd, range_kp) must be finite and not negative".into(),
+            );
         }
         if !(c.standoff_m.is_finite() && c.standoff_m > 0.0) {
-            return invalid(format!("controller.standoff_m = {} must be above 0", c.standoff_m));
+            return invalid(format!(
+                "controller.standoff_m = {} must be above 0",
+                c.standoff_m
+            ));
         }
         if let Some(s) = config.safety.stop_after_no_contact_s
             && !(s.is_finite() && s > 0.0 && s <= 86_400.0)
         {
-            return invalid(format!("safety.stop_after_no_contact_s = {s} must be within (0, 86400]"));
+            return invalid(format!(
+                "safety.stop_after_no_contact_s = {s} must be within (0, 86400]"
+            ));
         }
         Ok(())
     }
@@ -277,37 +333,83 @@ mod tests {
         assert_eq!(config.source, "sim");
         assert_eq!(config.journal.caps().segment_bytes, 4 << 20);
         assert_eq!(config.stream.settings().jpeg_quality, 70);
-        assert_eq!(config.zenoh.connect, ["tcp/192.0.2.10:7447?prio=1-5", "tcp/192.0.2.10:7447?prio=6-7"]);
-        assert_eq!(config.controller, ControllerSection::default(), "the example shows the default gains");
-        assert_eq!(config.safety.stop_after_no_contact(), Some(Duration::from_secs(120)));
+        assert_eq!(
+            config.zenoh.connect,
+            [
+                "tcp/192.0.2.10:7447?prio=1-5",
+                "tcp/192.0.2.10:7447?prio=6-7"
+            ]
+        );
+        assert_eq!(
+            config.controller,
+            ControllerSection::default(),
+            "the example shows the default gains"
+        );
+        assert_eq!(
+            config.safety.stop_after_no_contact(),
+            Some(Duration::from_secs(120))
+        );
     }
 
     #[test]
     fn a_minimal_file_takes_the_defaults() {
-        let config = EdgeConfig::parse("robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\n", Path::new("min.toml")).unwrap();
+        let config = EdgeConfig::parse(
+            "robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\n",
+            Path::new("min.toml"),
+        )
+        .unwrap();
         assert_eq!(config.journal, JournalSection::default());
         assert_eq!(config.stream, StreamSection::default());
         assert_eq!(config.commands.max_age_ms, DEFAULT_COMMAND_MAX_AGE_MS);
         assert_eq!(config.controller.control_config(), ControlConfig::default());
-        assert_eq!(config.safety.stop_after_no_contact(), None, "the no-contact stop is off by default");
+        assert_eq!(
+            config.safety.stop_after_no_contact(),
+            None,
+            "the no-contact stop is off by default"
+        );
     }
 
     #[test]
     fn bad_files_are_clear_errors() {
         let cases = [
-            ("robot_id = \"r/1\"\nsource = \"sim\"\nmcu = \"sim\"\n", "only ASCII letters"),
-            ("robot_id = \"r1\"\nsource = \"sim\"\n", "missing field `mcu`"),
-            ("robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\ncamera = 1\n", "unknown field `camera`"),
-            ("robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\n[stream]\njpeg_quality = 0\n", "jpeg_quality = 0"),
-            ("robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\n[stream]\nscale = 2.0\n", "stream.scale = 2"),
-            ("robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\n[journal]\nmax_mib = 1\nsegment_mib = 4\n", "journal.max_mib"),
+            (
+                "robot_id = \"r/1\"\nsource = \"sim\"\nmcu = \"sim\"\n",
+                "only ASCII letters",
+            ),
+            (
+                "robot_id = \"r1\"\nsource = \"sim\"\n",
+                "missing field `mcu`",
+            ),
+            (
+                "robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\ncamera = 1\n",
+                "unknown field `camera`",
+            ),
+            (
+                "robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\n[stream]\njpeg_quality = 0\n",
+                "jpeg_quality = 0",
+            ),
+            (
+                "robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\n[stream]\nscale = 2.0\n",
+                "stream.scale = 2",
+            ),
+            (
+                "robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\n[journal]\nmax_mib = 1\nsegment_mib = 4\n",
+                "journal.max_mib",
+            ),
         ];
         for (text, expected) in cases {
-            let error = EdgeConfig::parse(text, Path::new("bad.toml")).unwrap_err().to_string();
+            let error = EdgeConfig::parse(text, Path::new("bad.toml"))
+                .unwrap_err()
+                .to_string();
             assert!(error.starts_with("bad.toml: "), "{error}");
             assert!(error.contains(expected), "expected {expected:?} in {error}");
         }
-        let missing = EdgeConfig::load(Path::new("/nonexistent/edge.toml")).unwrap_err().to_string();
-        assert!(missing.starts_with("cannot read /nonexistent/edge.toml"), "{missing}");
+        let missing = EdgeConfig::load(Path::new("/nonexistent/edge.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            missing.starts_with("cannot read /nonexistent/edge.toml"),
+            "{missing}"
+        );
     }
 }

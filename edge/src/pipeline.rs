@@ -23,9 +23,10 @@ use opencv::{imgcodecs, imgproc};
 use seatrack_common::keys::RobotId;
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{
-    AckOutcome, Battery, BoxNorm, Command, CommandAck, CommandAction, ControllerOutput, DriveMode, FrameMeta, ImageSize, LinkState,
-    ModeRequest, RejectReason, RobotStatus, SafetyStop, StageRates, StageTimings, StreamChange, StreamSettings, Track, TrackState,
-    TrackUpdate, VelocityPx,
+    AckOutcome, Battery, BoxNorm, Command, CommandAck, CommandAction, ControllerOutput, DriveMode,
+    FrameMeta, ImageSize, LinkState, ModeRequest, RejectReason, RobotStatus, SafetyStop,
+    StageRates, StageTimings, StreamChange, StreamSettings, Track, TrackState, TrackUpdate,
+    VelocityPx,
 };
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio_util::sync::CancellationToken;
@@ -134,7 +135,11 @@ pub struct Observed {
 }
 
 /// Runs the edge service on `session` until `shutdown` is cancelled.
-pub async fn run(config: EdgeConfig, session: zenoh::Session, shutdown: CancellationToken) -> Result<(), PipelineError> {
+pub async fn run(
+    config: EdgeConfig,
+    session: zenoh::Session,
+    shutdown: CancellationToken,
+) -> Result<(), PipelineError> {
     run_observed(config, session, shutdown, |_| ()).await
 }
 
@@ -150,25 +155,39 @@ pub async fn run_observed(
     let mcu_spec = McuSpec::parse(&config.mcu)?;
     let source_spec = SourceSpec::parse(&config.source);
     let detector = Detector::open(&config.model, DetectorConfig::default())?;
-    let journal = Arc::new(Mutex::new(Journal::open(&config.journal.dir, config.journal.caps())?));
+    let journal = Arc::new(Mutex::new(Journal::open(
+        &config.journal.dir,
+        config.journal.caps(),
+    )?));
 
     // The MCU: hardware through its connector, or the in-process simulator.
     let mcu_cancel = CancellationToken::new();
-    let (connector, sim_handle): (Arc<dyn Connector>, Option<sim::SimHandle>) = match mcu_spec.connector() {
-        Some(connector) => (connector, None),
-        None => {
-            // Plugged in by the link's first connect, again after every loss.
-            let handle = sim::spawn(None, SimConfig::default(), mcu_cancel.clone());
-            (Arc::new(SimConnector::new(handle.probe())), Some(handle))
-        }
-    };
+    let (connector, sim_handle): (Arc<dyn Connector>, Option<sim::SimHandle>) =
+        match mcu_spec.connector() {
+            Some(connector) => (connector, None),
+            None => {
+                // Plugged in by the link's first connect, again after every loss.
+                let handle = sim::spawn(None, SimConfig::default(), mcu_cancel.clone());
+                (Arc::new(SimConnector::new(handle.probe())), Some(handle))
+            }
+        };
     let link_cancel = CancellationToken::new();
     let (mcu, mcu_task) = McuLink::spawn(connector, LinkConfig::default(), link_cancel.clone());
 
     let link = Arc::new(EdgeLink::open(&session, robot_id.clone(), journal.clone()).await?);
-    let mut intake = CommandIntake::open(&session, robot_id.clone(), Duration::from_millis(config.commands.max_age_ms)).await?;
+    let mut intake = CommandIntake::open(
+        &session,
+        robot_id.clone(),
+        Duration::from_millis(config.commands.max_age_ms),
+    )
+    .await?;
     let server_cancel = shutdown.child_token();
-    let server = tokio::spawn(journal_server::serve(session.clone(), robot_id.clone(), journal.clone(), server_cancel.clone()));
+    let server = tokio::spawn(journal_server::serve(
+        session.clone(),
+        robot_id.clone(),
+        journal.clone(),
+        server_cancel.clone(),
+    ));
 
     let shared = Arc::new(Shared {
         operator_stop: AtomicBool::new(false),
@@ -177,9 +196,18 @@ pub async fn run_observed(
         mode_override: Mutex::new(None),
         vision: Mutex::new(VisionStatus {
             locked_track_id: None,
-            controller: ControllerOutput { yaw_rate: 0.0, forward_speed: 0.0, engaged: false },
+            controller: ControllerOutput {
+                yaw_rate: 0.0,
+                forward_speed: 0.0,
+                engaged: false,
+            },
             camera: LinkState::Reconnecting,
-            rates: StageRates { capture_fps: 0.0, detect_fps: 0.0, track_fps: 0.0, stream_fps: 0.0 },
+            rates: StageRates {
+                capture_fps: 0.0,
+                detect_fps: 0.0,
+                track_fps: 0.0,
+                stream_fps: 0.0,
+            },
         }),
         frames_dropped: AtomicU64::new(0),
         stages: Arc::new(StageStats::default()),
@@ -195,7 +223,9 @@ pub async fn run_observed(
     let capture = {
         let (shared, stop) = (shared.clone(), threads_stop.clone());
         let pacing = config.synthetic_pacing;
-        spawn_thread("capture", move || capture_loop(source_spec, pacing, pose, frames_tx, &shared, &stop))?
+        spawn_thread("capture", move || {
+            capture_loop(source_spec, pacing, pose, frames_tx, &shared, &stop)
+        })?
     };
     let vision = {
         let ctx = VisionContext {
@@ -210,10 +240,15 @@ pub async fn run_observed(
             tracks_tx,
         };
         let stop = threads_stop.clone();
-        spawn_thread("vision", move || vision_loop(ctx, frames_rx, requests_rx, &stop))?
+        spawn_thread("vision", move || {
+            vision_loop(ctx, frames_rx, requests_rx, &stop)
+        })?
     };
     tracing::info!(robot_id = %robot_id, source = %config.source, mcu = %config.mcu, "edge pipeline running");
-    observe(Observed { sim: sim_handle.as_ref().map(sim::SimHandle::probe), stages: shared.stages.clone() });
+    observe(Observed {
+        sim: sim_handle.as_ref().map(sim::SimHandle::probe),
+        stages: shared.stages.clone(),
+    });
 
     let mut status_tick = tokio::time::interval(STATUS_POLL);
     status_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -336,7 +371,9 @@ pub async fn run_observed(
     threads_stop.store(true, Ordering::SeqCst);
     drop(requests_tx);
     for (name, thread) in [("capture", capture), ("vision", vision)] {
-        let joined = tokio::task::spawn_blocking(move || thread.join().is_ok()).await.unwrap_or(false);
+        let joined = tokio::task::spawn_blocking(move || thread.join().is_ok())
+            .await
+            .unwrap_or(false);
         if !joined {
             tracing::error!(robot_id = %robot_id, thread = name, "thread panicked");
         }
@@ -355,7 +392,9 @@ pub async fn run_observed(
     let _ = server.await;
     match Arc::try_unwrap(link) {
         Ok(link) => link.close().await?,
-        Err(_) => tracing::error!(robot_id = %robot_id, "edge link still shared at shutdown; journal not flushed"),
+        Err(_) => {
+            tracing::error!(robot_id = %robot_id, "edge link still shared at shutdown; journal not flushed")
+        }
     }
     tracing::info!(robot_id = %robot_id, "edge pipeline stopped");
     result
@@ -368,7 +407,13 @@ fn elapsed_us(since: Instant) -> u32 {
 /// An operator reached the edge: the no-contact clock restarts, and a no-contact stop
 /// ends; the robot takes `restore` mode again (the override wins) unless an operator
 /// stop is in force.
-async fn operator_contact(robot_id: &RobotId, last_contact: &mut Instant, shared: &Shared, mcu: &McuLink, restore: Option<Mode>) {
+async fn operator_contact(
+    robot_id: &RobotId,
+    last_contact: &mut Instant,
+    shared: &Shared,
+    mcu: &McuLink,
+    restore: Option<Mode>,
+) {
     *last_contact = Instant::now();
     if shared.contact_stop.swap(false, Ordering::SeqCst) {
         tracing::info!(robot_id = %robot_id, "operator contact again; the no-contact stop ends");
@@ -382,11 +427,17 @@ async fn operator_contact(robot_id: &RobotId, last_contact: &mut Instant, shared
     }
 }
 
-fn spawn_thread(what: &'static str, body: impl FnOnce() + Send + 'static) -> Result<JoinHandle<()>, PipelineError> {
+fn spawn_thread(
+    what: &'static str,
+    body: impl FnOnce() + Send + 'static,
+) -> Result<JoinHandle<()>, PipelineError> {
     std::thread::Builder::new()
         .name(format!("edge-{what}"))
         .spawn(body)
-        .map_err(|e| PipelineError::Thread { what, message: e.to_string() })
+        .map_err(|e| PipelineError::Thread {
+            what,
+            message: e.to_string(),
+        })
 }
 
 fn record(link: &EdgeLink, command: &Command) {
@@ -409,15 +460,24 @@ async fn ack(link: &EdgeLink, command: &Command, outcome: AckOutcome) {
     }
 }
 
-async fn ask_vision(requests: &std_mpsc::Sender<VisionRequest>, make: impl FnOnce(Reply) -> VisionRequest) -> AckOutcome {
+async fn ask_vision(
+    requests: &std_mpsc::Sender<VisionRequest>,
+    make: impl FnOnce(Reply) -> VisionRequest,
+) -> AckOutcome {
     let (reply, answer) = oneshot::channel();
     if requests.send(make(reply)).is_err() {
-        return AckOutcome::Rejected { reason: RejectReason::Unavailable, detail: "the vision thread has stopped".into() };
+        return AckOutcome::Rejected {
+            reason: RejectReason::Unavailable,
+            detail: "the vision thread has stopped".into(),
+        };
     }
     match answer.await {
         Ok(Ok(())) => AckOutcome::Accepted,
         Ok(Err((reason, detail))) => AckOutcome::Rejected { reason, detail },
-        Err(_) => AckOutcome::Rejected { reason: RejectReason::Unavailable, detail: "the vision thread has stopped".into() },
+        Err(_) => AckOutcome::Rejected {
+            reason: RejectReason::Unavailable,
+            detail: "the vision thread has stopped".into(),
+        },
     }
 }
 
@@ -437,7 +497,10 @@ async fn handle_command(
             shared.operator_stop.store(true, Ordering::SeqCst);
             match mcu.stop().await {
                 Ok(()) => AckOutcome::Accepted,
-                Err(error) => AckOutcome::Rejected { reason: RejectReason::Unavailable, detail: error.to_string() },
+                Err(error) => AckOutcome::Rejected {
+                    reason: RejectReason::Unavailable,
+                    detail: error.to_string(),
+                },
             }
         }
         CommandAction::Resume => {
@@ -446,7 +509,10 @@ async fn handle_command(
             let mode = lock(&shared.mode_override).unwrap_or(desired_mode);
             match mcu.set_mode(mode).await {
                 Ok(()) => AckOutcome::Accepted,
-                Err(error) => AckOutcome::Rejected { reason: RejectReason::Unavailable, detail: error.to_string() },
+                Err(error) => AckOutcome::Rejected {
+                    reason: RejectReason::Unavailable,
+                    detail: error.to_string(),
+                },
             }
         }
         CommandAction::SetMode { mode } => {
@@ -462,7 +528,10 @@ async fn handle_command(
             {
                 match mcu.set_mode(mode).await {
                     Ok(()) => AckOutcome::Accepted,
-                    Err(error) => AckOutcome::Rejected { reason: RejectReason::Unavailable, detail: error.to_string() },
+                    Err(error) => AckOutcome::Rejected {
+                        reason: RejectReason::Unavailable,
+                        detail: error.to_string(),
+                    },
                 }
             } else {
                 AckOutcome::Accepted
@@ -501,17 +570,30 @@ fn build_status(robot_id: &RobotId, shared: &Shared, mcu: &McuLink) -> RobotStat
     let link = mcu.status().borrow().clone();
     let vision = *lock(&shared.vision);
     let operator_stop = shared.operator_stop.load(Ordering::SeqCst);
-    let safety_stop = shared.contact_stop.load(Ordering::SeqCst).then_some(SafetyStop::NoOperatorContact);
+    let safety_stop = shared
+        .contact_stop
+        .load(Ordering::SeqCst)
+        .then_some(SafetyStop::NoOperatorContact);
     let mut controller = vision.controller;
     if operator_stop || safety_stop.is_some() || !link.connected {
-        controller = ControllerOutput { yaw_rate: 0.0, forward_speed: 0.0, engaged: false };
+        controller = ControllerOutput {
+            yaw_rate: 0.0,
+            forward_speed: 0.0,
+            engaged: false,
+        };
     }
     RobotStatus {
         robot_id: robot_id.clone(),
         seq: 0,
         sent_at_us: now_us(),
-        mode: link.telemetry.map(|t| DriveMode::from(t.mode_in_force)).unwrap_or(DriveMode::Idle),
-        battery: link.telemetry.map(|t| Battery { voltage_v: f32::from(t.battery_mv) / 1000.0, percent: None }),
+        mode: link
+            .telemetry
+            .map(|t| DriveMode::from(t.mode_in_force))
+            .unwrap_or(DriveMode::Idle),
+        battery: link.telemetry.map(|t| Battery {
+            voltage_v: f32::from(t.battery_mv) / 1000.0,
+            percent: None,
+        }),
         rates: vision.rates,
         camera: vision.camera,
         mcu: link.to_wire(),
@@ -540,7 +622,11 @@ fn status_changed(a: &RobotStatus, b: &RobotStatus) -> bool {
 // Capture thread
 
 enum Capture {
-    Synthetic { source: Box<SyntheticSource>, base: CameraPose, fps: f64 },
+    Synthetic {
+        source: Box<SyntheticSource>,
+        base: CameraPose,
+        fps: f64,
+    },
     Device(Box<dyn FrameSource>),
 }
 
@@ -621,13 +707,22 @@ fn capture_loop(
         let capture_cpu_us = cpu.elapsed_us();
         // Unpaced (the benchmark), the source waits for room rather than render frames
         // only to drop them; a camera never waits.
-        let unpaced = pacing == SyntheticPacing::Unpaced && matches!(current, Capture::Synthetic { .. });
+        let unpaced =
+            pacing == SyntheticPacing::Unpaced && matches!(current, Capture::Synthetic { .. });
         match read {
-            Ok(Some(frame)) if unpaced => match frames.send(Captured { frame, captured_at_us, capture_us }) {
+            Ok(Some(frame)) if unpaced => match frames.send(Captured {
+                frame,
+                captured_at_us,
+                capture_us,
+            }) {
                 Ok(()) => shared.stages.record(Stage::Capture, capture_cpu_us),
                 Err(_) => return,
             },
-            Ok(Some(frame)) => match frames.try_send(Captured { frame, captured_at_us, capture_us }) {
+            Ok(Some(frame)) => match frames.try_send(Captured {
+                frame,
+                captured_at_us,
+                capture_us,
+            }) {
                 Ok(()) => shared.stages.record(Stage::Capture, capture_cpu_us),
                 Err(std_mpsc::TrySendError::Full(_)) => {
                     shared.stages.record(Stage::Capture, capture_cpu_us);
@@ -690,7 +785,13 @@ fn vision_loop(
     let mut last_detect_at_us: Option<i64> = None;
     let mut frame_count: u64 = 0;
     let mut last_stream_at: Option<Instant> = None;
-    let mut rates = Rates { since: Instant::now(), frames: 0, detections: 0, streamed: 0, captured_dropped_at: 0 };
+    let mut rates = Rates {
+        since: Instant::now(),
+        frames: 0,
+        detections: 0,
+        streamed: 0,
+        captured_dropped_at: 0,
+    };
     let mut pending_region: Vec<(BoxNorm, Reply)> = Vec::new();
 
     while !stop.load(Ordering::SeqCst) {
@@ -705,7 +806,10 @@ fn vision_loop(
                             tracing::info!(track_id, "operator locked a candidate");
                             Ok(())
                         }
-                        None => Err((RejectReason::UnknownTrack, format!("no candidate track {track_id}"))),
+                        None => Err((
+                            RejectReason::UnknownTrack,
+                            format!("no candidate track {track_id}"),
+                        )),
                     };
                     let _ = reply.send(answer);
                 }
@@ -725,7 +829,10 @@ fn vision_loop(
             Err(std_mpsc::RecvTimeoutError::Disconnected) => return,
         };
         let frame = &captured.frame;
-        let image = ImageSize { width_px: frame.width().max(0) as u32, height_px: frame.height().max(0) as u32 };
+        let image = ImageSize {
+            width_px: frame.width().max(0) as u32,
+            height_px: frame.height().max(0) as u32,
+        };
         for (region, reply) in pending_region.drain(..) {
             let answer = TargetLock::on_region(next_region_id, frame, region.to_px(image))
                 .map(|region_lock| {
@@ -735,7 +842,12 @@ fn vision_loop(
                     auto_lock = true;
                     tracing::info!(track_id, "operator locked a region");
                 })
-                .map_err(|detail| (RejectReason::InvalidArgument, format!("cannot track that region: {detail}")));
+                .map_err(|detail| {
+                    (
+                        RejectReason::InvalidArgument,
+                        format!("cannot track that region: {detail}"),
+                    )
+                });
             let _ = reply.send(answer);
         }
 
@@ -746,7 +858,9 @@ fn vision_loop(
             let cpu = CpuTimer::start();
             match ctx.detector.detect(&frame.color) {
                 Ok(detections) => {
-                    let dt_s = last_detect_at_us.map_or(1.0 / 6.0, |at| (captured.captured_at_us - at) as f32 / 1e6).max(1e-3);
+                    let dt_s = last_detect_at_us
+                        .map_or(1.0 / 6.0, |at| (captured.captured_at_us - at) as f32 / 1e6)
+                        .max(1e-3);
                     last_detect_at_us = Some(captured.captured_at_us);
                     candidates.update(&detections, dt_s);
                     rates.detections += 1;
@@ -782,13 +896,21 @@ fn vision_loop(
         let cpu = CpuTimer::start();
         let mcu_connected = ctx.mcu.status().borrow().connected;
         let hold = ctx.shared.stopped() || !mcu_connected;
-        let observation = locked.as_ref().and_then(TargetLock::last).map(|(b, state, _)| TrackObservation {
-            state,
-            bbox_norm: b.to_norm(image),
-            depth_m: None,
-        });
+        let observation = locked
+            .as_ref()
+            .and_then(TargetLock::last)
+            .map(|(b, state, _)| TrackObservation {
+                state,
+                bbox_norm: b.to_norm(image),
+                depth_m: None,
+            });
         let in_water = ctx.mcu.status().borrow().telemetry.map(|t| t.in_water);
-        let output = controller.step(ControlInput { now: started.elapsed(), track: observation, stop: hold, in_water });
+        let output = controller.step(ControlInput {
+            now: started.elapsed(),
+            track: observation,
+            stop: hold,
+            in_water,
+        });
         if !hold {
             ctx.mcu.drive(output.drive);
         }
@@ -801,12 +923,20 @@ fn vision_loop(
         ctx.shared.stages.record(Stage::Control, cpu.elapsed_us());
 
         // The track update.
-        let mut tracks: Vec<Track> = candidates.candidates().iter().map(|c| c.to_wire(&class_names, image)).collect();
+        let mut tracks: Vec<Track> = candidates
+            .candidates()
+            .iter()
+            .map(|c| c.to_wire(&class_names, image))
+            .collect();
         let locked_track_id = locked.as_ref().map(TargetLock::track_id);
         if let Some(lock) = &locked
             && let Some((b, state, confidence)) = lock.last()
         {
-            let state = if state == TrackState::Lost { TrackState::Lost } else { TrackState::Locked };
+            let state = if state == TrackState::Lost {
+                TrackState::Lost
+            } else {
+                TrackState::Locked
+            };
             match tracks.iter_mut().find(|t| t.track_id == lock.track_id()) {
                 Some(track) => {
                     track.bbox_in_image = b;
@@ -819,7 +949,10 @@ fn vision_loop(
                     confidence,
                     bbox_in_image: b,
                     bbox_norm: b.to_norm(image),
-                    velocity: VelocityPx { x_px_s: 0.0, y_px_s: 0.0 },
+                    velocity: VelocityPx {
+                        x_px_s: 0.0,
+                        y_px_s: 0.0,
+                    },
                     state,
                 }),
             }
@@ -832,9 +965,19 @@ fn vision_loop(
             image,
             tracks,
             locked_track_id,
-            timings: StageTimings { capture_us: captured.capture_us, detect_us, track_us, capture_to_publish_us: 0 },
+            timings: StageTimings {
+                capture_us: captured.capture_us,
+                detect_us,
+                track_us,
+                capture_to_publish_us: 0,
+            },
         };
-        tracing::trace!(frame_seq = frame.frame_seq, track_us, ?detect_us, "frame processed");
+        tracing::trace!(
+            frame_seq = frame.frame_seq,
+            track_us,
+            ?detect_us,
+            "frame processed"
+        );
         if ctx.tracks_tx.try_send(update).is_err() {
             tracing::warn!("track update queue full; update dropped");
         }
@@ -877,18 +1020,28 @@ fn vision_loop(
         };
         if elapsed >= 1.0 {
             let dropped = ctx.shared.frames_dropped.load(Ordering::Relaxed);
-            let captured_frames = rates.frames as u64 + dropped.saturating_sub(rates.captured_dropped_at);
+            let captured_frames =
+                rates.frames as u64 + dropped.saturating_sub(rates.captured_dropped_at);
             vision.rates = StageRates {
                 capture_fps: captured_frames as f32 / elapsed,
                 detect_fps: rates.detections as f32 / elapsed,
                 track_fps: rates.frames as f32 / elapsed,
                 stream_fps: rates.streamed as f32 / elapsed,
             };
-            rates = Rates { since: Instant::now(), frames: 0, detections: 0, streamed: 0, captured_dropped_at: dropped };
+            rates = Rates {
+                since: Instant::now(),
+                frames: 0,
+                detections: 0,
+                streamed: 0,
+                captured_dropped_at: dropped,
+            };
         }
     }
     for (_, reply) in pending_region {
-        let _ = reply.send(Err((RejectReason::Unavailable, "the edge is shutting down".into())));
+        let _ = reply.send(Err((
+            RejectReason::Unavailable,
+            "the edge is shutting down".into(),
+        )));
     }
 }
 
@@ -908,7 +1061,16 @@ fn encode_jpeg(color: &Mat, stream: StreamSettings) -> Result<(Vec<u8>, ImageSiz
         color
     };
     let mut buffer = Vector::<u8>::new();
-    let params = Vector::<i32>::from_slice(&[imgcodecs::IMWRITE_JPEG_QUALITY, i32::from(stream.jpeg_quality)]);
+    let params = Vector::<i32>::from_slice(&[
+        imgcodecs::IMWRITE_JPEG_QUALITY,
+        i32::from(stream.jpeg_quality),
+    ]);
     imgcodecs::imencode(".jpg", image, &mut buffer, &params)?;
-    Ok((buffer.to_vec(), ImageSize { width_px: image.cols().max(0) as u32, height_px: image.rows().max(0) as u32 }))
+    Ok((
+        buffer.to_vec(),
+        ImageSize {
+            width_px: image.cols().max(0) as u32,
+            height_px: image.rows().max(0) as u32,
+        },
+    ))
 }

@@ -39,7 +39,10 @@ async fn tracks_are_not_held_up_by_a_backed_up_frame_link() {
         vec![],
     )))
     .await;
-    let edge = open_session(ZenohSettings::loopback_split_by_priority(&format!("tcp/127.0.0.1:{port}"))).await;
+    let edge = open_session(ZenohSettings::loopback_split_by_priority(&format!(
+        "tcp/127.0.0.1:{port}"
+    )))
+    .await;
 
     // The shore: tracks read promptly; frames into a one-slot FIFO nobody reads until
     // the burst is over, so the frame link's receiver blocks and the link backs up.

@@ -13,9 +13,15 @@ pub fn all() -> Vec<(&'static str, &'static str)> {
     let mut rest = PROTOCOL_MD;
     while let Some(start) = rest.find("<!-- golden: ") {
         rest = &rest[start + "<!-- golden: ".len()..];
-        let Some((name, after)) = rest.split_once(" -->") else { break };
-        let Some((_, body)) = after.split_once("```json\n") else { break };
-        let Some((json, after_block)) = body.split_once("\n```") else { break };
+        let Some((name, after)) = rest.split_once(" -->") else {
+            break;
+        };
+        let Some((_, body)) = after.split_once("```json\n") else {
+            break;
+        };
+        let Some((json, after_block)) = body.split_once("\n```") else {
+            break;
+        };
         examples.push((name, json));
         rest = after_block;
     }
@@ -24,5 +30,8 @@ pub fn all() -> Vec<(&'static str, &'static str)> {
 
 /// The example called `name` (e.g. `TrackUpdate`, `Command:stop`).
 pub fn get(name: &str) -> Option<&'static str> {
-    all().into_iter().find(|(n, _)| *n == name).map(|(_, json)| json)
+    all()
+        .into_iter()
+        .find(|(n, _)| *n == name)
+        .map(|(_, json)| json)
 }

@@ -7,7 +7,12 @@ fn check_golden<T: WireMessage>(json: &str) {
     let decoded: T = decode(json.as_bytes()).unwrap_or_else(|e| panic!("{}: {e}", T::NAME));
     let reencoded: serde_json::Value = serde_json::from_slice(&encode(&decoded)).unwrap();
     let documented: serde_json::Value = serde_json::from_str(json).unwrap();
-    assert_eq!(reencoded, documented, "{} example in docs/protocol.md drifted from the code", T::NAME);
+    assert_eq!(
+        reencoded,
+        documented,
+        "{} example in docs/protocol.md drifted from the code",
+        T::NAME
+    );
 }
 
 #[test]
@@ -27,14 +32,31 @@ fn documented_examples_match_the_code() {
     }
     names.sort();
     for required in ["TrackUpdate", "FrameMeta", "RobotStatus", "JournalPage"] {
-        assert!(names.contains(&required), "docs/protocol.md lacks a {required} example");
+        assert!(
+            names.contains(&required),
+            "docs/protocol.md lacks a {required} example"
+        );
     }
     // Every command action and both ack outcomes have an example.
-    for action in ["select_track", "select_region", "release", "stop", "resume", "set_mode", "set_stream"] {
-        assert!(names.contains(&format!("Command:{action}").as_str()), "no Command:{action} example");
+    for action in [
+        "select_track",
+        "select_region",
+        "release",
+        "stop",
+        "resume",
+        "set_mode",
+        "set_stream",
+    ] {
+        assert!(
+            names.contains(&format!("Command:{action}").as_str()),
+            "no Command:{action} example"
+        );
     }
     for outcome in ["accepted", "rejected"] {
-        assert!(names.contains(&format!("CommandAck:{outcome}").as_str()), "no CommandAck:{outcome} example");
+        assert!(
+            names.contains(&format!("CommandAck:{outcome}").as_str()),
+            "no CommandAck:{outcome} example"
+        );
     }
 }
 
@@ -49,16 +71,25 @@ fn wrong_or_missing_version_is_a_typed_error() {
     let bytes = serde_json::to_vec(&status).unwrap();
     assert!(matches!(
         decode::<RobotStatus>(&bytes),
-        Err(WireError::UnsupportedVersion { message: "RobotStatus", found: 2 })
+        Err(WireError::UnsupportedVersion {
+            message: "RobotStatus",
+            found: 2
+        })
     ));
 
     status["schema"] = "1".into();
     let bytes = serde_json::to_vec(&status).unwrap();
-    assert!(matches!(decode::<RobotStatus>(&bytes), Err(WireError::MissingVersion { .. })));
+    assert!(matches!(
+        decode::<RobotStatus>(&bytes),
+        Err(WireError::MissingVersion { .. })
+    ));
 
     status.as_object_mut().unwrap().remove("schema");
     let bytes = serde_json::to_vec(&status).unwrap();
-    assert!(matches!(decode::<RobotStatus>(&bytes), Err(WireError::MissingVersion { .. })));
+    assert!(matches!(
+        decode::<RobotStatus>(&bytes),
+        Err(WireError::MissingVersion { .. })
+    ));
 }
 
 #[test]
@@ -81,7 +112,8 @@ fn malformed_payloads_are_typed_errors() {
             decode::<FrameMeta>(bytes).err(),
             decode::<JournalPage>(bytes).err(),
         ] {
-            let error = result.unwrap_or_else(|| panic!("{:?} was accepted", String::from_utf8_lossy(bytes)));
+            let error = result
+                .unwrap_or_else(|| panic!("{:?} was accepted", String::from_utf8_lossy(bytes)));
             assert!(matches!(error, WireError::Malformed { .. }), "{error}");
         }
     }
@@ -90,15 +122,23 @@ fn malformed_payloads_are_typed_errors() {
 #[test]
 fn a_mistyped_field_names_itself() {
     let json = example("TrackUpdate").replace("\"frame_seq\": 1207", "\"frame_seq\": \"x\"");
-    let error = decode::<TrackUpdate>(json.as_bytes()).unwrap_err().to_string();
-    assert!(error.contains("TrackUpdate payload is malformed"), "{error}");
+    let error = decode::<TrackUpdate>(json.as_bytes())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("TrackUpdate payload is malformed"),
+        "{error}"
+    );
     assert!(error.contains("invalid type"), "{error}");
 }
 
 #[test]
 fn oversized_payloads_are_refused_before_parsing() {
     let bytes = vec![b' '; MAX_JSON_BYTES + 1];
-    assert!(matches!(decode::<Command>(&bytes), Err(WireError::TooLarge { .. })));
+    assert!(matches!(
+        decode::<Command>(&bytes),
+        Err(WireError::TooLarge { .. })
+    ));
     let jpeg = vec![0u8; MAX_JPEG_BYTES + 1];
     assert!(matches!(check_jpeg(&jpeg), Err(WireError::TooLarge { .. })));
 }
@@ -108,10 +148,22 @@ fn frames_need_metadata_and_a_whole_jpeg() {
     let meta = example("FrameMeta").as_bytes();
     let whole = [0xFF, 0xD8, 0x01, 0x02, 0xFF, 0xD9];
     assert_eq!(decode_frame(&whole, Some(meta)).unwrap().frame_seq, 1207);
-    assert!(matches!(decode_frame(&whole, None), Err(WireError::MissingAttachment)));
-    assert!(matches!(decode_frame(&whole[..4], Some(meta)), Err(WireError::BadJpeg { .. })));
-    assert!(matches!(decode_frame(b"GIF89a", Some(meta)), Err(WireError::BadJpeg { .. })));
-    assert!(matches!(decode_frame(&whole, Some(b"{}")), Err(WireError::MissingVersion { .. })));
+    assert!(matches!(
+        decode_frame(&whole, None),
+        Err(WireError::MissingAttachment)
+    ));
+    assert!(matches!(
+        decode_frame(&whole[..4], Some(meta)),
+        Err(WireError::BadJpeg { .. })
+    ));
+    assert!(matches!(
+        decode_frame(b"GIF89a", Some(meta)),
+        Err(WireError::BadJpeg { .. })
+    ));
+    assert!(matches!(
+        decode_frame(&whole, Some(b"{}")),
+        Err(WireError::MissingVersion { .. })
+    ));
 }
 
 #[test]
@@ -119,49 +171,141 @@ fn command_validation() {
     let mut command: Command = decode(example("Command:select_region").as_bytes()).unwrap();
     assert_eq!(command.validate(), Ok(()));
     let bad_regions = [
-        BoxNorm { x: 0.9, y: 0.1, width: 0.2, height: 0.1 },
-        BoxNorm { x: -0.1, y: 0.1, width: 0.2, height: 0.1 },
-        BoxNorm { x: 0.1, y: 0.1, width: 0.0, height: 0.1 },
-        BoxNorm { x: f32::NAN, y: 0.1, width: 0.1, height: 0.1 },
+        BoxNorm {
+            x: 0.9,
+            y: 0.1,
+            width: 0.2,
+            height: 0.1,
+        },
+        BoxNorm {
+            x: -0.1,
+            y: 0.1,
+            width: 0.2,
+            height: 0.1,
+        },
+        BoxNorm {
+            x: 0.1,
+            y: 0.1,
+            width: 0.0,
+            height: 0.1,
+        },
+        BoxNorm {
+            x: f32::NAN,
+            y: 0.1,
+            width: 0.1,
+            height: 0.1,
+        },
     ];
     for bbox_norm in bad_regions {
         command.action = CommandAction::SelectRegion { bbox_norm };
-        assert_eq!(command.validate().unwrap_err().0, RejectReason::RegionOutOfBounds, "{bbox_norm:?}");
+        assert_eq!(
+            command.validate().unwrap_err().0,
+            RejectReason::RegionOutOfBounds,
+            "{bbox_norm:?}"
+        );
     }
     let bad_streams = [
-        StreamChange { max_fps: Some(-1.0), jpeg_quality: None, scale: None },
-        StreamChange { max_fps: None, jpeg_quality: Some(0), scale: None },
-        StreamChange { max_fps: None, jpeg_quality: Some(101), scale: None },
-        StreamChange { max_fps: None, jpeg_quality: None, scale: Some(1.5) },
-        StreamChange { max_fps: None, jpeg_quality: None, scale: Some(0.0) },
+        StreamChange {
+            max_fps: Some(-1.0),
+            jpeg_quality: None,
+            scale: None,
+        },
+        StreamChange {
+            max_fps: None,
+            jpeg_quality: Some(0),
+            scale: None,
+        },
+        StreamChange {
+            max_fps: None,
+            jpeg_quality: Some(101),
+            scale: None,
+        },
+        StreamChange {
+            max_fps: None,
+            jpeg_quality: None,
+            scale: Some(1.5),
+        },
+        StreamChange {
+            max_fps: None,
+            jpeg_quality: None,
+            scale: Some(0.0),
+        },
     ];
     for change in bad_streams {
         command.action = CommandAction::SetStream { change };
-        assert_eq!(command.validate().unwrap_err().0, RejectReason::InvalidArgument, "{change:?}");
+        assert_eq!(
+            command.validate().unwrap_err().0,
+            RejectReason::InvalidArgument,
+            "{change:?}"
+        );
     }
     command.action = CommandAction::Stop;
     command.command_id = String::new();
-    assert_eq!(command.validate().unwrap_err().0, RejectReason::InvalidArgument);
+    assert_eq!(
+        command.validate().unwrap_err().0,
+        RejectReason::InvalidArgument
+    );
 }
 
 #[test]
 fn journal_query_parameters() {
-    assert_eq!(JournalQuery::parse("").unwrap(), JournalQuery { since: 0, limit: 1000 });
-    assert_eq!(JournalQuery::parse("since=42;limit=5").unwrap(), JournalQuery { since: 42, limit: 5 });
-    assert_eq!(JournalQuery::parse("limit=7&since=3").unwrap(), JournalQuery { since: 3, limit: 7 });
-    let query = JournalQuery { since: 9, limit: 20 };
+    assert_eq!(
+        JournalQuery::parse("").unwrap(),
+        JournalQuery {
+            since: 0,
+            limit: 1000
+        }
+    );
+    assert_eq!(
+        JournalQuery::parse("since=42;limit=5").unwrap(),
+        JournalQuery {
+            since: 42,
+            limit: 5
+        }
+    );
+    assert_eq!(
+        JournalQuery::parse("limit=7&since=3").unwrap(),
+        JournalQuery { since: 3, limit: 7 }
+    );
+    let query = JournalQuery {
+        since: 9,
+        limit: 20,
+    };
     assert_eq!(JournalQuery::parse(&query.to_parameters()).unwrap(), query);
-    for bad in ["since=-1", "since=x", "limit=0", "limit=10001", "until=3", "since"] {
+    for bad in [
+        "since=-1",
+        "since=x",
+        "limit=0",
+        "limit=10001",
+        "until=3",
+        "since",
+    ] {
         assert!(JournalQuery::parse(bad).is_err(), "{bad:?} was accepted");
     }
 }
 
 #[test]
 fn box_spaces_convert_both_ways() {
-    let image = ImageSize { width_px: 640, height_px: 480 };
-    let bbox_in_image = BoxPx { x: 320.0, y: 120.0, width: 64.0, height: 48.0 };
+    let image = ImageSize {
+        width_px: 640,
+        height_px: 480,
+    };
+    let bbox_in_image = BoxPx {
+        x: 320.0,
+        y: 120.0,
+        width: 64.0,
+        height: 48.0,
+    };
     let bbox_norm = bbox_in_image.to_norm(image);
-    assert_eq!(bbox_norm, BoxNorm { x: 0.5, y: 0.25, width: 0.1, height: 0.1 });
+    assert_eq!(
+        bbox_norm,
+        BoxNorm {
+            x: 0.5,
+            y: 0.25,
+            width: 0.1,
+            height: 0.1
+        }
+    );
     assert_eq!(bbox_norm.to_px(image), bbox_in_image);
     assert_eq!(bbox_in_image.center(), (352.0, 144.0));
 }
@@ -170,12 +314,23 @@ fn box_spaces_convert_both_ways() {
 fn encoded_messages_take_the_fast_path_prefix() {
     let update: TrackUpdate = decode(example("TrackUpdate").as_bytes()).unwrap();
     let bytes = encode(&update);
-    assert!(bytes.starts_with(ENCODED_PREFIX), "{}", String::from_utf8_lossy(&bytes[..20]));
-    assert_eq!(ENCODED_PREFIX, format!("{{\"schema\":{SCHEMA_VERSION},").as_bytes(), "prefix follows the version");
+    assert!(
+        bytes.starts_with(ENCODED_PREFIX),
+        "{}",
+        String::from_utf8_lossy(&bytes[..20])
+    );
+    assert_eq!(
+        ENCODED_PREFIX,
+        format!("{{\"schema\":{SCHEMA_VERSION},").as_bytes(),
+        "prefix follows the version"
+    );
     // A payload in another field order still decodes through the probe.
     let mut reordered: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
     let schema = reordered.as_object_mut().unwrap().remove("schema").unwrap();
-    reordered.as_object_mut().unwrap().insert("schema".into(), schema);
+    reordered
+        .as_object_mut()
+        .unwrap()
+        .insert("schema".into(), schema);
     let text = serde_json::to_string(&reordered).unwrap();
     assert!(!text.starts_with("{\"schema\""));
     assert_eq!(decode::<TrackUpdate>(text.as_bytes()).unwrap(), update);

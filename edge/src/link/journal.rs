@@ -46,7 +46,11 @@ pub struct JournalCaps {
 
 impl Default for JournalCaps {
     fn default() -> Self {
-        JournalCaps { segment_bytes: DEFAULT_SEGMENT_BYTES, max_bytes: DEFAULT_MAX_BYTES, max_age: DEFAULT_MAX_AGE }
+        JournalCaps {
+            segment_bytes: DEFAULT_SEGMENT_BYTES,
+            max_bytes: DEFAULT_MAX_BYTES,
+            max_age: DEFAULT_MAX_AGE,
+        }
     }
 }
 
@@ -91,7 +95,10 @@ pub struct Journal {
 }
 
 fn io_error(path: &Path) -> impl FnOnce(io::Error) -> JournalError + '_ {
-    move |source| JournalError::Io { path: path.to_owned(), source }
+    move |source| JournalError::Io {
+        path: path.to_owned(),
+        source,
+    }
 }
 
 fn segment_name(first_seq: u64) -> String {
@@ -107,7 +114,11 @@ impl Journal {
         for entry in fs::read_dir(&dir).map_err(io_error(&dir))? {
             let entry = entry.map_err(io_error(&dir))?;
             let name = entry.file_name();
-            let Some(first) = name.to_str().and_then(|n| n.strip_suffix(".seg")).and_then(|n| n.parse().ok()) else {
+            let Some(first) = name
+                .to_str()
+                .and_then(|n| n.strip_suffix(".seg"))
+                .and_then(|n| n.parse().ok())
+            else {
                 continue;
             };
             firsts.push(first);
@@ -123,7 +134,10 @@ impl Journal {
             recovery.records += scan.records;
             let is_newest = index + 1 == count;
             if scan.good_bytes < scan.file_bytes && is_newest {
-                let file = OpenOptions::new().write(true).open(&path).map_err(io_error(&path))?;
+                let file = OpenOptions::new()
+                    .write(true)
+                    .open(&path)
+                    .map_err(io_error(&path))?;
                 file.set_len(scan.good_bytes).map_err(io_error(&path))?;
                 file.sync_all().map_err(io_error(&path))?;
                 recovery.truncated_bytes = scan.file_bytes - scan.good_bytes;
@@ -137,7 +151,13 @@ impl Journal {
                 newest_recorded_at_us: scan.newest_recorded_at_us,
             });
         }
-        Ok(Journal { dir, caps, segments, writer: None, recovery })
+        Ok(Journal {
+            dir,
+            caps,
+            segments,
+            writer: None,
+            recovery,
+        })
     }
 
     /// What [`Journal::open`] found and repaired.
@@ -152,7 +172,10 @@ impl Journal {
 
     /// Oldest sequence number still held (`next_seq` when empty).
     pub fn first_available_seq(&self) -> u64 {
-        self.segments.iter().find(|s| s.last_seq >= s.first_seq).map_or(self.next_seq(), |s| s.first_seq)
+        self.segments
+            .iter()
+            .find(|s| s.last_seq >= s.first_seq)
+            .map_or(self.next_seq(), |s| s.first_seq)
     }
 
     /// Entries dropped by the caps since the journal was created.
@@ -167,28 +190,55 @@ impl Journal {
 
     /// Appends `record` as the next entry and returns its sequence number. `record`'s
     /// own `seq` field (where it has one) must already equal [`Journal::next_seq`].
-    pub fn append(&mut self, recorded_at_us: i64, record: JournalRecord) -> Result<u64, JournalError> {
+    pub fn append(
+        &mut self,
+        recorded_at_us: i64,
+        record: JournalRecord,
+    ) -> Result<u64, JournalError> {
         let seq = self.next_seq();
-        let entry = JournalEntry { seq, recorded_at_us, record };
+        let entry = JournalEntry {
+            seq,
+            recorded_at_us,
+            record,
+        };
         if let Some(record_seq) = record_seq(&entry.record)
             && record_seq != seq
         {
-            return Err(JournalError::OutOfSequence { seq: record_seq, expected: seq });
+            return Err(JournalError::OutOfSequence {
+                seq: record_seq,
+                expected: seq,
+            });
         }
         let payload = serde_json::to_vec(&entry).expect("journal entries always serialise");
         let len = u32::try_from(payload.len())
             .ok()
             .filter(|len| *len <= MAX_RECORD_BYTES)
             .ok_or(JournalError::RecordTooLarge { len: payload.len() })?;
-        let needs_new_segment = self.segments.last().is_none_or(|s| s.bytes >= self.caps.segment_bytes);
+        let needs_new_segment = self
+            .segments
+            .last()
+            .is_none_or(|s| s.bytes >= self.caps.segment_bytes);
         if needs_new_segment {
             self.writer = None;
             let path = self.dir.join(segment_name(seq));
-            self.segments.push(Segment { path, first_seq: seq, last_seq: seq - 1, bytes: 0, newest_recorded_at_us: recorded_at_us });
+            self.segments.push(Segment {
+                path,
+                first_seq: seq,
+                last_seq: seq - 1,
+                bytes: 0,
+                newest_recorded_at_us: recorded_at_us,
+            });
         }
-        let segment = self.segments.last_mut().expect("a segment was just ensured");
+        let segment = self
+            .segments
+            .last_mut()
+            .expect("a segment was just ensured");
         if self.writer.is_none() {
-            let file = OpenOptions::new().create(true).append(true).open(&segment.path).map_err(io_error(&segment.path))?;
+            let file = OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&segment.path)
+                .map_err(io_error(&segment.path))?;
             self.writer = Some(file);
         }
         let writer = self.writer.as_mut().expect("writer was just opened");
@@ -225,20 +275,34 @@ impl Journal {
             }
             let oldest = self.segments.remove(0);
             fs::remove_file(&oldest.path).map_err(io_error(&oldest.path))?;
-            tracing::info!(first_seq = oldest.first_seq, last_seq = oldest.last_seq, too_big, too_old, "journal dropped its oldest segment");
+            tracing::info!(
+                first_seq = oldest.first_seq,
+                last_seq = oldest.last_seq,
+                too_big,
+                too_old,
+                "journal dropped its oldest segment"
+            );
         }
         Ok(())
     }
 
     /// Entries with `seq >= query.since`, at most `query.limit` and at most
     /// [`MAX_PAGE_BYTES`] of them, as a wire page; `next_since` says where to go on.
-    pub fn page(&self, robot_id: &RobotId, query: JournalQuery) -> Result<JournalPage, JournalError> {
+    pub fn page(
+        &self,
+        robot_id: &RobotId,
+        query: JournalQuery,
+    ) -> Result<JournalPage, JournalError> {
         let limit = query.limit as usize;
         let mut entries = Vec::new();
         let mut bytes = 0u64;
         // Set when the page is cut (by count or size) before the journal's end.
         let mut cut_at: Option<u64> = None;
-        for segment in self.segments.iter().filter(|s| s.last_seq >= query.since.max(s.first_seq)) {
+        for segment in self
+            .segments
+            .iter()
+            .filter(|s| s.last_seq >= query.since.max(s.first_seq))
+        {
             if cut_at.is_some() {
                 break;
             }
@@ -246,7 +310,8 @@ impl Journal {
                 if entry.seq < query.since {
                     return true;
                 }
-                let full = entries.len() >= limit || (!entries.is_empty() && bytes + record_bytes > MAX_PAGE_BYTES);
+                let full = entries.len() >= limit
+                    || (!entries.is_empty() && bytes + record_bytes > MAX_PAGE_BYTES);
                 if full {
                     cut_at = Some(entry.seq);
                     return false;
@@ -286,7 +351,12 @@ struct Scan {
 /// partial or corrupt one.
 fn scan_segment(path: &Path, first_seq: u64) -> Result<Scan, JournalError> {
     let file_bytes = fs::metadata(path).map_err(io_error(path))?.len();
-    let mut scan = Scan { records: 0, good_bytes: 0, file_bytes, newest_recorded_at_us: 0 };
+    let mut scan = Scan {
+        records: 0,
+        good_bytes: 0,
+        file_bytes,
+        newest_recorded_at_us: 0,
+    };
     let mut expected = first_seq;
     read_records(path, file_bytes, |entry, end, _| {
         if entry.seq != expected {
@@ -304,7 +374,11 @@ fn scan_segment(path: &Path, first_seq: u64) -> Result<Scan, JournalError> {
 /// Calls `each(entry, end_offset, payload_bytes)` for every valid record up to `limit`
 /// bytes until it returns false or a record is partial or corrupt; returns the offset
 /// reached.
-fn read_records(path: &Path, limit: u64, mut each: impl FnMut(JournalEntry, u64, u64) -> bool) -> Result<u64, JournalError> {
+fn read_records(
+    path: &Path,
+    limit: u64,
+    mut each: impl FnMut(JournalEntry, u64, u64) -> bool,
+) -> Result<u64, JournalError> {
     let file = File::open(path).map_err(io_error(path))?;
     let mut reader = BufReader::with_capacity(64 * 1024, file.take(limit));
     let mut offset = 0u64;

@@ -26,10 +26,14 @@ pub async fn serve(
     shutdown: CancellationToken,
 ) -> Result<(), JournalServerError> {
     let key = robot_id.key(Topic::Journal).to_string();
-    let queryable = session
-        .declare_queryable(key.clone())
-        .await
-        .map_err(|e| JournalServerError::Declare { key: key.clone(), message: e.to_string() })?;
+    let queryable =
+        session
+            .declare_queryable(key.clone())
+            .await
+            .map_err(|e| JournalServerError::Declare {
+                key: key.clone(),
+                message: e.to_string(),
+            })?;
     loop {
         let query = tokio::select! {
             _ = shutdown.cancelled() => return Ok(()),
@@ -44,7 +48,9 @@ pub async fn serve(
                 let journal = journal.clone();
                 let robot_id = robot_id.clone();
                 tokio::task::spawn_blocking(move || {
-                    let journal = journal.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+                    let journal = journal
+                        .lock()
+                        .unwrap_or_else(|poisoned| poisoned.into_inner());
                     journal.page(&robot_id, request).map_err(|e| e.to_string())
                 })
                 .await
@@ -53,7 +59,11 @@ pub async fn serve(
             Err(message) => Err(message),
         };
         let sent = match reply {
-            Ok(page) => query.reply(query.key_expr().clone(), wire::encode(&page)).await,
+            Ok(page) => {
+                query
+                    .reply(query.key_expr().clone(), wire::encode(&page))
+                    .await
+            }
             Err(message) => {
                 tracing::warn!(robot_id = %robot_id, %message, "journal query refused");
                 query.reply_err(message).await

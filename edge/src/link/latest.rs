@@ -21,17 +21,26 @@ struct SlotState<T> {
 
 impl<T> Default for SlotState<T> {
     fn default() -> Self {
-        SlotState { value: None, replaced: 0, closed: false }
+        SlotState {
+            value: None,
+            replaced: 0,
+            closed: false,
+        }
     }
 }
 
 impl<T> LatestSlot<T> {
     pub fn new() -> Self {
-        LatestSlot { state: Mutex::new(SlotState::default()), ready: Condvar::new() }
+        LatestSlot {
+            state: Mutex::new(SlotState::default()),
+            ready: Condvar::new(),
+        }
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, SlotState<T>> {
-        self.state.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+        self.state
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
     /// Puts `value` in the slot, replacing an untaken one. Never blocks on the consumer.
@@ -92,7 +101,12 @@ mod tests {
         let slot = Arc::new(LatestSlot::new());
         let consumer = {
             let slot = slot.clone();
-            std::thread::spawn(move || (slot.take(Duration::from_secs(10)), slot.take(Duration::from_secs(10))))
+            std::thread::spawn(move || {
+                (
+                    slot.take(Duration::from_secs(10)),
+                    slot.take(Duration::from_secs(10)),
+                )
+            })
         };
         slot.offer("frame");
         // The consumer may or may not have taken "frame" before close; either way it

@@ -12,7 +12,9 @@ use std::time::Duration;
 
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::time::now_us;
-use seatrack_common::wire::{self, Command, CommandAck, FrameMeta, JournalRecord, RobotStatus, TrackUpdate, WireMessage};
+use seatrack_common::wire::{
+    self, Command, CommandAck, FrameMeta, JournalRecord, RobotStatus, TrackUpdate, WireMessage,
+};
 use zenoh::Wait;
 use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::Publisher;
@@ -24,7 +26,11 @@ use super::latest::LatestSlot;
 #[derive(Debug, thiserror::Error)]
 pub enum LinkError {
     #[error("cannot declare {what} on {key}: {message}")]
-    Declare { what: &'static str, key: String, message: String },
+    Declare {
+        what: &'static str,
+        key: String,
+        message: String,
+    },
     #[error("cannot publish on {key}: {message}")]
     Publish { key: String, message: String },
     #[error(transparent)]
@@ -80,7 +86,11 @@ async fn publisher(
         .priority(priority)
         .congestion_control(congestion_control)
         .await
-        .map_err(|e| LinkError::Declare { what: "a publisher", key, message: e.to_string() })
+        .map_err(|e| LinkError::Declare {
+            what: "a publisher",
+            key,
+            message: e.to_string(),
+        })
 }
 
 impl EdgeLink {
@@ -90,17 +100,53 @@ impl EdgeLink {
     /// small and must not be lost); frames are low priority, dropped under congestion
     /// and latest-only, published from their own thread because a blocked `put` must
     /// never stall the async runtime or the pipeline.
-    pub async fn open(session: &zenoh::Session, robot_id: RobotId, journal: Arc<Mutex<Journal>>) -> Result<EdgeLink, LinkError> {
-        let tracks = publisher(session, &robot_id, Topic::Tracks, TRACKS_PRIORITY, CongestionControl::Block).await?;
-        let status = publisher(session, &robot_id, Topic::Status, STATUS_PRIORITY, CongestionControl::Block).await?;
-        let acks = publisher(session, &robot_id, Topic::Ack, ACK_PRIORITY, CongestionControl::Block).await?;
-        let frame_publisher = publisher(session, &robot_id, Topic::Frame, FRAME_PRIORITY, CongestionControl::Drop).await?;
+    pub async fn open(
+        session: &zenoh::Session,
+        robot_id: RobotId,
+        journal: Arc<Mutex<Journal>>,
+    ) -> Result<EdgeLink, LinkError> {
+        let tracks = publisher(
+            session,
+            &robot_id,
+            Topic::Tracks,
+            TRACKS_PRIORITY,
+            CongestionControl::Block,
+        )
+        .await?;
+        let status = publisher(
+            session,
+            &robot_id,
+            Topic::Status,
+            STATUS_PRIORITY,
+            CongestionControl::Block,
+        )
+        .await?;
+        let acks = publisher(
+            session,
+            &robot_id,
+            Topic::Ack,
+            ACK_PRIORITY,
+            CongestionControl::Block,
+        )
+        .await?;
+        let frame_publisher = publisher(
+            session,
+            &robot_id,
+            Topic::Frame,
+            FRAME_PRIORITY,
+            CongestionControl::Drop,
+        )
+        .await?;
         let alive_key = robot_id.key(Topic::Alive).to_string();
         let alive = session
             .liveliness()
             .declare_token(alive_key.clone())
             .await
-            .map_err(|e| LinkError::Declare { what: "the liveliness token", key: alive_key, message: e.to_string() })?;
+            .map_err(|e| LinkError::Declare {
+                what: "the liveliness token",
+                key: alive_key,
+                message: e.to_string(),
+            })?;
 
         let frames = Arc::new(LatestSlot::new());
         let counters = Arc::new(LinkCounters::default());
@@ -110,10 +156,26 @@ impl EdgeLink {
             let thread_robot_id = robot_id.clone();
             std::thread::Builder::new()
                 .name(format!("frames-{robot_id}"))
-                .spawn(move || stream_frames(&frame_publisher, &frames, &counters, &thread_robot_id))
-                .map_err(|e| LinkError::Declare { what: "the frame thread", key: robot_id.to_string(), message: e.to_string() })?
+                .spawn(move || {
+                    stream_frames(&frame_publisher, &frames, &counters, &thread_robot_id)
+                })
+                .map_err(|e| LinkError::Declare {
+                    what: "the frame thread",
+                    key: robot_id.to_string(),
+                    message: e.to_string(),
+                })?
         };
-        Ok(EdgeLink { robot_id, journal, tracks, status, acks, frames, frame_thread: Some(frame_thread), counters, alive: Some(alive) })
+        Ok(EdgeLink {
+            robot_id,
+            journal,
+            tracks,
+            status,
+            acks,
+            frames,
+            frame_thread: Some(frame_thread),
+            counters,
+            alive: Some(alive),
+        })
     }
 
     pub fn robot_id(&self) -> &RobotId {
@@ -130,7 +192,9 @@ impl EdgeLink {
     }
 
     fn journal(&self) -> std::sync::MutexGuard<'_, Journal> {
-        self.journal.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+        self.journal
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
     /// Stamps `message` with the journal's next sequence number, appends it, and only
@@ -153,22 +217,27 @@ impl EdgeLink {
 
     /// Journals and publishes a frame's track update; returns its sequence number.
     pub async fn send_tracks(&self, update: TrackUpdate) -> Result<u64, LinkError> {
-        self.journal_then_publish(&self.tracks, update, |u| &mut u.seq, JournalRecord::Track).await
+        self.journal_then_publish(&self.tracks, update, |u| &mut u.seq, JournalRecord::Track)
+            .await
     }
 
     /// Journals and publishes a status.
     pub async fn send_status(&self, status: RobotStatus) -> Result<u64, LinkError> {
-        self.journal_then_publish(&self.status, status, |s| &mut s.seq, JournalRecord::Status).await
+        self.journal_then_publish(&self.status, status, |s| &mut s.seq, JournalRecord::Status)
+            .await
     }
 
     /// Journals and publishes a command's ack.
     pub async fn send_ack(&self, ack: CommandAck) -> Result<u64, LinkError> {
-        self.journal_then_publish(&self.acks, ack, |a| &mut a.seq, JournalRecord::Ack).await
+        self.journal_then_publish(&self.acks, ack, |a| &mut a.seq, JournalRecord::Ack)
+            .await
     }
 
     /// Journals a command as received (before it is acted on).
     pub fn record_command(&self, command: &Command) -> Result<u64, LinkError> {
-        Ok(self.journal().append(now_us(), JournalRecord::Command(command.clone()))?)
+        Ok(self
+            .journal()
+            .append(now_us(), JournalRecord::Command(command.clone()))?)
     }
 
     /// Offers a frame to the stream; never waits. An unsent older frame is replaced.
@@ -181,7 +250,10 @@ impl EdgeLink {
         self.shutdown_frames();
         self.journal().sync()?;
         if let Some(alive) = self.alive.take() {
-            alive.undeclare().await.map_err(|e| LinkError::Publish { key: self.robot_id.key(Topic::Alive).to_string(), message: e.to_string() })?;
+            alive.undeclare().await.map_err(|e| LinkError::Publish {
+                key: self.robot_id.key(Topic::Alive).to_string(),
+                message: e.to_string(),
+            })?;
         }
         Ok(())
     }
@@ -206,11 +278,19 @@ async fn put(publisher: &Publisher<'static>, payload: Vec<u8>) -> Result<(), Lin
     publisher
         .put(payload)
         .await
-        .map_err(|e| LinkError::Publish { key: publisher.key_expr().to_string(), message: e.to_string() })
+        .map_err(|e| LinkError::Publish {
+            key: publisher.key_expr().to_string(),
+            message: e.to_string(),
+        })
 }
 
 /// The frame thread: send the newest frame whenever there is one, until closed.
-fn stream_frames(publisher: &Publisher<'static>, frames: &LatestSlot<OutgoingFrame>, counters: &LinkCounters, robot_id: &RobotId) {
+fn stream_frames(
+    publisher: &Publisher<'static>,
+    frames: &LatestSlot<OutgoingFrame>,
+    counters: &LinkCounters,
+    robot_id: &RobotId,
+) {
     loop {
         let Some(frame) = frames.take(Duration::from_millis(200)) else {
             if frames.is_closed() {
@@ -218,7 +298,11 @@ fn stream_frames(publisher: &Publisher<'static>, frames: &LatestSlot<OutgoingFra
             }
             continue;
         };
-        match publisher.put(frame.jpeg).attachment(wire::encode(&frame.meta)).wait() {
+        match publisher
+            .put(frame.jpeg)
+            .attachment(wire::encode(&frame.meta))
+            .wait()
+        {
             Ok(()) => counters.frames_sent.fetch_add(1, Ordering::Relaxed),
             Err(e) => {
                 tracing::warn!(robot_id = %robot_id, error = %e, "frame not sent");
@@ -234,7 +318,10 @@ mod tests {
 
     /// The `prio=a-b` range of a documented endpoint.
     fn prio_range(endpoint: &str) -> std::ops::RangeInclusive<u8> {
-        let range = endpoint.split("prio=").nth(1).expect("an endpoint with ?prio=");
+        let range = endpoint
+            .split("prio=")
+            .nth(1)
+            .expect("an endpoint with ?prio=");
         let (low, high) = range.split_once('-').expect("a range a-b");
         low.parse().unwrap()..=high.parse().unwrap()
     }
@@ -242,13 +329,25 @@ mod tests {
     #[test]
     fn frames_and_tracks_map_onto_different_links_of_the_documented_split() {
         let example = include_str!("../../../docs/edge.example.toml");
-        let config = crate::config::EdgeConfig::parse(example, std::path::Path::new("docs/edge.example.toml")).unwrap();
-        let [first, second] = config.zenoh.connect.as_slice() else { panic!("two endpoints: {:?}", config.zenoh.connect) };
+        let config = crate::config::EdgeConfig::parse(
+            example,
+            std::path::Path::new("docs/edge.example.toml"),
+        )
+        .unwrap();
+        let [first, second] = config.zenoh.connect.as_slice() else {
+            panic!("two endpoints: {:?}", config.zenoh.connect)
+        };
         let (fast, slow) = (prio_range(first), prio_range(second));
         assert_eq!(config.zenoh.max_links, Some(2));
         for priority in [ACK_PRIORITY, TRACKS_PRIORITY, STATUS_PRIORITY] {
-            assert!(fast.contains(&(priority as u8)), "{priority:?} on the first link {fast:?}");
+            assert!(
+                fast.contains(&(priority as u8)),
+                "{priority:?} on the first link {fast:?}"
+            );
         }
-        assert!(slow.contains(&(FRAME_PRIORITY as u8)) && !fast.contains(&(FRAME_PRIORITY as u8)), "frames on the second link");
+        assert!(
+            slow.contains(&(FRAME_PRIORITY as u8)) && !fast.contains(&(FRAME_PRIORITY as u8)),
+            "frames on the second link"
+        );
     }
 }

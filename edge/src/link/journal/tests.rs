@@ -21,7 +21,8 @@ fn ack(seq: u64) -> JournalRecord {
 }
 
 fn track(seq: u64) -> JournalRecord {
-    let mut update: wire::TrackUpdate = wire::decode(examples::get("TrackUpdate").unwrap().as_bytes()).unwrap();
+    let mut update: wire::TrackUpdate =
+        wire::decode(examples::get("TrackUpdate").unwrap().as_bytes()).unwrap();
     update.seq = seq;
     update.frame_seq = seq;
     JournalRecord::Track(update)
@@ -30,7 +31,16 @@ fn track(seq: u64) -> JournalRecord {
 fn append_n(journal: &mut Journal, n: u64) {
     for _ in 0..n {
         let seq = journal.next_seq();
-        journal.append(seq as i64 * 1_000, if seq.is_multiple_of(2) { ack(seq) } else { track(seq) }).unwrap();
+        journal
+            .append(
+                seq as i64 * 1_000,
+                if seq.is_multiple_of(2) {
+                    ack(seq)
+                } else {
+                    track(seq)
+                },
+            )
+            .unwrap();
     }
 }
 
@@ -48,10 +58,24 @@ fn sequence_numbers_continue_across_reopen() {
     drop(journal);
 
     let mut journal = Journal::open(dir.path(), JournalCaps::default()).unwrap();
-    assert_eq!(journal.recovery(), Recovery { truncated_bytes: 0, records: 5 });
+    assert_eq!(
+        journal.recovery(),
+        Recovery {
+            truncated_bytes: 0,
+            records: 5
+        }
+    );
     assert_eq!(journal.next_seq(), 6);
     append_n(&mut journal, 2);
-    let page = journal.page(&robot(), JournalQuery { since: 0, limit: 100 }).unwrap();
+    let page = journal
+        .page(
+            &robot(),
+            JournalQuery {
+                since: 0,
+                limit: 100,
+            },
+        )
+        .unwrap();
     assert_eq!(seqs(&page), (1..=7).collect::<Vec<_>>());
     assert_eq!(page.entries[1].record, ack(2));
 }
@@ -61,52 +85,124 @@ fn a_record_out_of_sequence_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let mut journal = Journal::open(dir.path(), JournalCaps::default()).unwrap();
     let error = journal.append(0, ack(7)).unwrap_err();
-    assert!(matches!(error, JournalError::OutOfSequence { seq: 7, expected: 1 }), "{error}");
+    assert!(
+        matches!(
+            error,
+            JournalError::OutOfSequence {
+                seq: 7,
+                expected: 1
+            }
+        ),
+        "{error}"
+    );
     assert_eq!(journal.next_seq(), 1, "nothing was written");
 }
 
 #[test]
 fn pages_return_exactly_the_missing_range() {
     let dir = tempfile::tempdir().unwrap();
-    let caps = JournalCaps { segment_bytes: 4096, ..JournalCaps::default() };
+    let caps = JournalCaps {
+        segment_bytes: 4096,
+        ..JournalCaps::default()
+    };
     let mut journal = Journal::open(dir.path(), caps).unwrap();
     append_n(&mut journal, 40);
-    assert!(journal.segments.len() > 3, "small segments roll: {}", journal.segments.len());
+    assert!(
+        journal.segments.len() > 3,
+        "small segments roll: {}",
+        journal.segments.len()
+    );
 
-    let page = journal.page(&robot(), JournalQuery { since: 17, limit: 10 }).unwrap();
+    let page = journal
+        .page(
+            &robot(),
+            JournalQuery {
+                since: 17,
+                limit: 10,
+            },
+        )
+        .unwrap();
     assert_eq!(seqs(&page), (17..27).collect::<Vec<_>>());
     assert_eq!(page.next_since, Some(27));
-    let rest = journal.page(&robot(), JournalQuery { since: 27, limit: 100 }).unwrap();
+    let rest = journal
+        .page(
+            &robot(),
+            JournalQuery {
+                since: 27,
+                limit: 100,
+            },
+        )
+        .unwrap();
     assert_eq!(seqs(&rest), (27..=40).collect::<Vec<_>>());
     assert_eq!(rest.next_since, None);
-    let beyond = journal.page(&robot(), JournalQuery { since: 41, limit: 100 }).unwrap();
+    let beyond = journal
+        .page(
+            &robot(),
+            JournalQuery {
+                since: 41,
+                limit: 100,
+            },
+        )
+        .unwrap();
     assert!(beyond.entries.is_empty());
 }
 
 #[test]
 fn size_cap_drops_oldest_segments_and_counts_them() {
     let dir = tempfile::tempdir().unwrap();
-    let caps = JournalCaps { segment_bytes: 4096, max_bytes: 16 * 1024, ..JournalCaps::default() };
+    let caps = JournalCaps {
+        segment_bytes: 4096,
+        max_bytes: 16 * 1024,
+        ..JournalCaps::default()
+    };
     let mut journal = Journal::open(dir.path(), caps).unwrap();
     append_n(&mut journal, 200);
-    assert!(journal.bytes() <= 16 * 1024 + 4096 + 2048, "journal is {} bytes", journal.bytes());
+    assert!(
+        journal.bytes() <= 16 * 1024 + 4096 + 2048,
+        "journal is {} bytes",
+        journal.bytes()
+    );
     let first = journal.first_available_seq();
     assert!(first > 1);
     assert_eq!(journal.dropped(), first - 1);
-    let page = journal.page(&robot(), JournalQuery { since: 0, limit: 10_000 }).unwrap();
+    let page = journal
+        .page(
+            &robot(),
+            JournalQuery {
+                since: 0,
+                limit: 10_000,
+            },
+        )
+        .unwrap();
     assert_eq!(page.first_available_seq, first);
     assert_eq!(page.dropped, first - 1);
-    assert_eq!(seqs(&page), (first..=200).collect::<Vec<_>>(), "what is kept is contiguous");
+    assert_eq!(
+        seqs(&page),
+        (first..=200).collect::<Vec<_>>(),
+        "what is kept is contiguous"
+    );
 }
 
 #[test]
 fn age_cap_drops_segments_older_than_it() {
     let dir = tempfile::tempdir().unwrap();
-    let caps = JournalCaps { segment_bytes: 2048, max_age: Duration::from_millis(10), ..JournalCaps::default() };
+    let caps = JournalCaps {
+        segment_bytes: 2048,
+        max_age: Duration::from_millis(10),
+        ..JournalCaps::default()
+    };
     let mut journal = Journal::open(dir.path(), caps).unwrap();
     append_n(&mut journal, 30); // recorded_at_us = seq ms: the early segments age out
     assert!(journal.first_available_seq() > 1);
-    let newest = journal.page(&robot(), JournalQuery { since: 0, limit: 10_000 }).unwrap();
+    let newest = journal
+        .page(
+            &robot(),
+            JournalQuery {
+                since: 0,
+                limit: 10_000,
+            },
+        )
+        .unwrap();
     assert_eq!(newest.entries.last().unwrap().seq, 30);
 }
 
@@ -120,20 +216,45 @@ fn a_crash_mid_record_is_recovered_up_to_the_last_whole_record() {
         drop(journal);
         // The crash: the 11th record's write stopped `cut` bytes in.
         let mut partial = Vec::new();
-        let payload = serde_json::to_vec(&JournalEntry { seq: 11, recorded_at_us: 11_000, record: ack(11) }).unwrap();
+        let payload = serde_json::to_vec(&JournalEntry {
+            seq: 11,
+            recorded_at_us: 11_000,
+            record: ack(11),
+        })
+        .unwrap();
         partial.extend_from_slice(&(payload.len() as u32).to_le_bytes());
         partial.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
         partial.extend_from_slice(&payload);
         partial.truncate(cut);
-        std::fs::OpenOptions::new().append(true).open(&path).unwrap().write_all(&partial).unwrap();
+        std::fs::OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .unwrap()
+            .write_all(&partial)
+            .unwrap();
 
         let mut journal = Journal::open(dir.path(), JournalCaps::default()).unwrap();
-        assert_eq!(journal.recovery(), Recovery { truncated_bytes: cut as u64, records: 10 }, "cut at {cut}");
+        assert_eq!(
+            journal.recovery(),
+            Recovery {
+                truncated_bytes: cut as u64,
+                records: 10
+            },
+            "cut at {cut}"
+        );
         assert_eq!(journal.next_seq(), 11);
         append_n(&mut journal, 1);
         drop(journal);
         let journal = Journal::open(dir.path(), JournalCaps::default()).unwrap();
-        let page = journal.page(&robot(), JournalQuery { since: 0, limit: 100 }).unwrap();
+        let page = journal
+            .page(
+                &robot(),
+                JournalQuery {
+                    since: 0,
+                    limit: 100,
+                },
+            )
+            .unwrap();
         assert_eq!(seqs(&page), (1..=11).collect::<Vec<_>>(), "cut at {cut}");
     }
 }
@@ -163,17 +284,47 @@ fn pages_stay_under_the_wire_message_cap() {
     // Track updates with many tracks: ~30 kB each, so 10 000 would be far over 1 MiB.
     for _ in 0..100 {
         let seq = journal.next_seq();
-        let JournalRecord::Track(mut update) = track(seq) else { unreachable!() };
+        let JournalRecord::Track(mut update) = track(seq) else {
+            unreachable!()
+        };
         let one = update.tracks[0].clone();
         update.tracks = vec![one; 100];
         journal.append(0, JournalRecord::Track(update)).unwrap();
     }
-    let page = journal.page(&robot(), JournalQuery { since: 1, limit: 10_000 }).unwrap();
+    let page = journal
+        .page(
+            &robot(),
+            JournalQuery {
+                since: 1,
+                limit: 10_000,
+            },
+        )
+        .unwrap();
     let encoded = wire::encode(&page);
-    assert!(encoded.len() < wire::MAX_JSON_BYTES, "page is {} bytes", encoded.len());
-    assert!(page.entries.len() > 1 && page.entries.len() < 100, "{} entries", page.entries.len());
+    assert!(
+        encoded.len() < wire::MAX_JSON_BYTES,
+        "page is {} bytes",
+        encoded.len()
+    );
+    assert!(
+        page.entries.len() > 1 && page.entries.len() < 100,
+        "{} entries",
+        page.entries.len()
+    );
     let next = page.next_since.expect("the page was cut by size");
     assert_eq!(next, page.entries.last().unwrap().seq + 1);
-    let rest = journal.page(&robot(), JournalQuery { since: next, limit: 10_000 }).unwrap();
-    assert_eq!(rest.entries.first().unwrap().seq, next, "nothing skipped at the cut");
+    let rest = journal
+        .page(
+            &robot(),
+            JournalQuery {
+                since: next,
+                limit: 10_000,
+            },
+        )
+        .unwrap();
+    assert_eq!(
+        rest.entries.first().unwrap().seq,
+        next,
+        "nothing skipped at the cut"
+    );
 }
