@@ -4,11 +4,21 @@
 //!
 //! Threads: **capture** (its own OS thread, paced at the scenario's rate for `sim`)
 //! hands frames to the **vision** thread through a bounded queue of 2 (a full queue
-//! drops the new frame: capture never waits). The vision thread runs the detector
-//! every `detect_every` frames, the candidate tracker, the locked tracker and the
-//! controller on every frame, drives the MCU (latest-wins, never waits) and encodes
-//! JPEGs at the stream rate. The async side publishes tracks, status and acks, handles
-//! commands, and runs the MCU link, the simulator and the journal queryable.
+//! drops the new frame: capture never waits). The vision thread runs the locked
+//! tracker and the controller on every frame, drives the MCU (latest-wins, never
+//! waits), sends the frame's `TrackUpdate`, then hands every `detect_every`-th frame
+//! to the **detector** thread ([`detector`]: latest-only, one pending frame, shared
+//! through an `Arc`, not copied) and encodes JPEGs at the stream rate. Detector runs
+//! come back over a channel and are folded into the candidate tracker (and the lock
+//! checked against them) between frames; the vision thread never waits for one. So
+//! a `TrackUpdate`'s candidates may come from a detection one or two frames older
+//! than the update (their boxes, in that older frame's pixels, are the candidate
+//! tracker's, which predicts only at detector runs); the locked track (CamShift+Kalman)
+//! is always this frame's. The detector thread runs at a lower scheduling priority
+//! (nice +[`DETECTOR_NICE`]): on a busy core, capture, tracking and publishing win and
+//! the detector falls behind (fewer detections), not the tracks.
+//! The async side publishes tracks, status and acks, handles commands, and runs the
+//! MCU link, the simulator and the journal queryable.
 //! **Invariant:** a `Stop` reaches the MCU before its ack is sent, and on shutdown the
 //! MCU is stopped before the journal is flushed and the liveliness token withdrawn.
 
@@ -16,6 +26,8 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, mpsc as std_mpsc};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
+
+mod detector;
 
 use opencv::core::{Mat, Size, Vector};
 use opencv::prelude::*;
@@ -35,6 +47,7 @@ use crate::config::{EdgeConfig, SyntheticPacing};
 use crate::link::commands::{CommandIntake, Intake};
 use crate::link::journal::{Journal, JournalError};
 use crate::link::journal_server;
+use crate::link::latest::LatestSlot;
 use crate::link::publisher::{EdgeLink, LinkError, OutgoingFrame};
 use crate::robot::control::{ControlConfig, ControlInput, Controller, TrackObservation};
 use crate::robot::link::{LinkConfig, McuLink};
@@ -56,6 +69,9 @@ const TRACK_QUEUE: usize = 256;
 /// How often the status is checked for changes (it is sent at 1 Hz regardless).
 const STATUS_POLL: Duration = Duration::from_millis(100);
 const STATUS_PERIOD: Duration = Duration::from_secs(1);
+/// How much nicer (lower priority) than the rest of the process the detector
+/// thread runs (`setpriority` on the thread; Linux nice values are per thread).
+pub const DETECTOR_NICE: i32 = 10;
 /// Ids of operator-selected regions (no detector candidate) start here.
 const REGION_ID_BASE: u32 = 1_000_000;
 /// A camera that fails is reopened after this long.
@@ -227,10 +243,22 @@ pub async fn run_observed(
             capture_loop(source_spec, pacing, pose, frames_tx, &shared, &stop)
         })?
     };
+    let class_names = detector.class_names().to_vec();
+    let detect_jobs = Arc::new(LatestSlot::<detector::DetectJob>::new());
+    let (detected_tx, detected_rx) = std_mpsc::channel::<detector::Detected>();
+    let detect = {
+        let (jobs, stages) = (detect_jobs.clone(), shared.stages.clone());
+        spawn_thread("detect", move || {
+            lower_priority(DETECTOR_NICE);
+            detector::run(detector, &jobs, detected_tx, &stages)
+        })?
+    };
     let vision = {
         let ctx = VisionContext {
             robot_id: robot_id.clone(),
-            detector,
+            class_names,
+            detect_jobs: detect_jobs.clone(),
+            detected: detected_rx,
             detect_every: config.detect_every.max(1),
             control: config.controller.control_config(),
             shared: shared.clone(),
@@ -241,7 +269,10 @@ pub async fn run_observed(
         };
         let stop = threads_stop.clone();
         spawn_thread("vision", move || {
-            vision_loop(ctx, frames_rx, requests_rx, &stop)
+            let jobs = ctx.detect_jobs.clone();
+            vision_loop(ctx, frames_rx, requests_rx, &stop);
+            // The detector thread ends with the vision thread.
+            jobs.close();
         })?
     };
     tracing::info!(robot_id = %robot_id, source = %config.source, mcu = %config.mcu, "edge pipeline running");
@@ -370,7 +401,7 @@ pub async fn run_observed(
     }
     threads_stop.store(true, Ordering::SeqCst);
     drop(requests_tx);
-    for (name, thread) in [("capture", capture), ("vision", vision)] {
+    for (name, thread) in [("capture", capture), ("vision", vision), ("detect", detect)] {
         let joined = tokio::task::spawn_blocking(move || thread.join().is_ok())
             .await
             .unwrap_or(false);
@@ -424,6 +455,20 @@ async fn operator_contact(
         {
             tracing::warn!(robot_id = %robot_id, %error, "mode not restored after the no-contact stop");
         }
+    }
+}
+
+/// Lowers the calling thread's scheduling priority by `nice` (a failure is logged:
+/// the thread still runs, only at the normal priority).
+fn lower_priority(nice: i32) {
+    // SAFETY: gettid has no preconditions; setpriority on our own thread id.
+    let rc = unsafe {
+        let tid = libc::gettid();
+        libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, nice)
+    };
+    if rc != 0 {
+        let error = std::io::Error::last_os_error();
+        tracing::warn!(%error, nice, "cannot lower the detector thread's priority");
     }
 }
 
@@ -749,7 +794,9 @@ fn capture_loop(
 
 struct VisionContext {
     robot_id: RobotId,
-    detector: Detector,
+    class_names: Vec<String>,
+    detect_jobs: Arc<LatestSlot<detector::DetectJob>>,
+    detected: std_mpsc::Receiver<detector::Detected>,
     detect_every: u32,
     control: ControlConfig,
     shared: Arc<Shared>,
@@ -773,7 +820,7 @@ fn vision_loop(
     requests: std_mpsc::Receiver<VisionRequest>,
     stop: &AtomicBool,
 ) {
-    let class_names = ctx.detector.class_names().to_vec();
+    let class_names = std::mem::take(&mut ctx.class_names);
     let mut candidates = CandidateTracker::new(CandidateConfig::default());
     let policy = AutoLockPolicy::default();
     let mut controller = Controller::new(ctx.control.clone());
@@ -828,13 +875,14 @@ fn vision_loop(
             Err(std_mpsc::RecvTimeoutError::Timeout) => continue,
             Err(std_mpsc::RecvTimeoutError::Disconnected) => return,
         };
-        let frame = &captured.frame;
+        // Owned here; the detector thread gets a second handle, never a copy.
+        let frame = Arc::new(captured.frame);
         let image = ImageSize {
             width_px: frame.width().max(0) as u32,
             height_px: frame.height().max(0) as u32,
         };
         for (region, reply) in pending_region.drain(..) {
-            let answer = TargetLock::on_region(next_region_id, frame, region.to_px(image))
+            let answer = TargetLock::on_region(next_region_id, &frame, region.to_px(image))
                 .map(|region_lock| {
                     let track_id = next_region_id;
                     next_region_id = next_region_id.wrapping_add(1).max(REGION_ID_BASE);
@@ -851,28 +899,35 @@ fn vision_loop(
             let _ = reply.send(answer);
         }
 
-        // Detector every Nth frame -> candidates.
+        // Detector runs that finished since the last frame -> candidates. The
+        // candidates' dt is between the detected frames' capture stamps.
         let mut detect_us = None;
-        if frame_count.is_multiple_of(u64::from(ctx.detect_every)) {
-            let t = Instant::now();
-            let cpu = CpuTimer::start();
-            match ctx.detector.detect(&frame.color) {
-                Ok(detections) => {
-                    let dt_s = last_detect_at_us
-                        .map_or(1.0 / 6.0, |at| (captured.captured_at_us - at) as f32 / 1e6)
-                        .max(1e-3);
-                    last_detect_at_us = Some(captured.captured_at_us);
-                    candidates.update(&detections, dt_s);
-                    rates.detections += 1;
-                    // Verify the lock against its candidate; re-acquire it after a loss.
-                    if let Some(lock) = locked.as_mut() {
-                        lock.after_detection(&candidates);
-                    }
+        while let Ok(detected) = ctx.detected.try_recv() {
+            rates.detections += 1;
+            detect_us = Some(detected.wall_us);
+            let detections = match detected.detections {
+                Ok(detections) => detections,
+                Err(error) => {
+                    tracing::warn!(%error, frame_seq = detected.frame_seq, "detector failed on a frame");
+                    continue;
                 }
-                Err(error) => tracing::warn!(%error, "detector failed on a frame"),
+            };
+            let cpu = CpuTimer::start();
+            let dt_s = last_detect_at_us
+                .map_or(1.0 / 6.0, |at| (detected.captured_at_us - at) as f32 / 1e6)
+                .max(1e-3);
+            last_detect_at_us = Some(detected.captured_at_us);
+            candidates.update(&detections, dt_s);
+            // Verify the lock against its candidate; re-acquire it after a loss.
+            if let Some(lock) = locked.as_mut() {
+                lock.after_detection(&candidates);
             }
-            ctx.shared.stages.record(Stage::Detect, cpu.elapsed_us());
-            detect_us = Some(elapsed_us(t));
+            ctx.shared.stages.record(Stage::Candidates, cpu.elapsed_us());
+            tracing::trace!(
+                detected_frame_seq = detected.frame_seq,
+                frame_seq = frame.frame_seq,
+                "detection applied"
+            );
         }
         if locked.is_none()
             && auto_lock
@@ -886,7 +941,7 @@ fn vision_loop(
         let t = Instant::now();
         let cpu = CpuTimer::start();
         if let Some(lock) = locked.as_mut() {
-            lock.update(frame, &candidates);
+            lock.update(&frame, &candidates);
         }
         let track_us = elapsed_us(t);
         ctx.shared.stages.record(Stage::Track, cpu.elapsed_us());
@@ -980,6 +1035,15 @@ fn vision_loop(
         );
         if ctx.tracks_tx.try_send(update).is_err() {
             tracing::warn!("track update queue full; update dropped");
+        }
+
+        // Every Nth frame to the detector, after this frame's update is on its way
+        // (on a shared core the detector thread then runs behind it, not before it).
+        if frame_count.is_multiple_of(u64::from(ctx.detect_every)) {
+            ctx.detect_jobs.offer(detector::DetectJob {
+                frame: frame.clone(),
+                captured_at_us: captured.captured_at_us,
+            });
         }
 
         // The JPEG stream, rate-limited.

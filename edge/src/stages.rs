@@ -1,5 +1,5 @@
-//! Per-stage timing totals of a running pipeline (capture, detect, track, control,
-//! JPEG, publish): lock-free counters the pipeline's threads add to and a reader
+//! Per-stage timing totals of a running pipeline (capture, detect, candidates, track,
+//! control, JPEG, publish): lock-free counters the pipeline's threads add to and a reader
 //! (the benchmark) snapshots and subtracts.
 //!
 //! Stages are timed in **CPU time of the thread** that runs them
@@ -16,8 +16,11 @@ use std::sync::atomic::{AtomicU64, Ordering};
 pub enum Stage {
     /// Reading (for `sim`: rendering) one frame.
     Capture,
-    /// The detector plus the candidate tracker's update, on the frames it runs on.
+    /// The detector, on its own thread, on the frames handed to it.
     Detect,
+    /// Folding one detector run into the candidate tracker and checking the lock
+    /// against it, on the vision thread.
+    Candidates,
     /// The locked tracker's update.
     Track,
     /// The controller's step and handing its drive to the MCU link.
@@ -29,9 +32,10 @@ pub enum Stage {
 }
 
 impl Stage {
-    pub const ALL: [Stage; 6] = [
+    pub const ALL: [Stage; 7] = [
         Stage::Capture,
         Stage::Detect,
+        Stage::Candidates,
         Stage::Track,
         Stage::Control,
         Stage::Jpeg,
@@ -42,6 +46,7 @@ impl Stage {
         match self {
             Stage::Capture => "capture",
             Stage::Detect => "detect",
+            Stage::Candidates => "candidates",
             Stage::Track => "track",
             Stage::Control => "control",
             Stage::Jpeg => "jpeg",
@@ -89,7 +94,7 @@ struct Counter {
 /// The running totals, shared by the pipeline's threads.
 #[derive(Debug, Default)]
 pub struct StageStats {
-    counters: [Counter; 6],
+    counters: [Counter; Stage::ALL.len()],
 }
 
 impl StageStats {
@@ -114,7 +119,7 @@ impl StageStats {
 
 /// Runs and total microseconds per stage, in [`Stage::ALL`] order.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct StageTotals([(u64, u64); 6]);
+pub struct StageTotals([(u64, u64); Stage::ALL.len()]);
 
 impl StageTotals {
     /// What happened between `earlier` and `self`.
