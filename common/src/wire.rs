@@ -389,6 +389,10 @@ pub struct StreamSettings {
     pub jpeg_quality: u8,
     /// Scale of the sent image relative to the captured one, (0, 1].
     pub scale: f32,
+    /// Byte-rate budget of the JPEG payloads, kbit/s (1000 bit/s); 0 is no budget.
+    /// A frame that does not fit is skipped. Absent in older messages (read as 0).
+    #[serde(default)]
+    pub max_kbps: u32,
 }
 
 /// The robot's state: published on `seatrack/<robot_id>/status` at 1 Hz and on change.
@@ -412,6 +416,10 @@ pub struct RobotStatus {
     /// `None` when there is none. Absent in older messages (read as `None`).
     #[serde(default)]
     pub safety_stop: Option<SafetyStop>,
+    /// Stream frames skipped because they did not fit `stream.max_kbps`, since the
+    /// edge started. Absent in older messages (read as 0).
+    #[serde(default)]
+    pub frames_over_budget: u64,
 }
 
 /// Why the edge stopped the robot on its own.
@@ -440,12 +448,18 @@ pub enum ModeRequest {
     Water,
 }
 
+/// The largest frame byte-rate budget a `set_stream` may ask for, kbit/s (1 Gbit/s).
+pub const MAX_STREAM_KBPS: u32 = 1_000_000;
+
 /// A change to the stream settings; absent fields keep their value.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct StreamChange {
     pub max_fps: Option<f32>,
     pub jpeg_quality: Option<u8>,
     pub scale: Option<f32>,
+    /// Absent is `None` (keep), like the other fields.
+    #[serde(default)]
+    pub max_kbps: Option<u32>,
 }
 
 /// What the operator wants.
@@ -543,6 +557,11 @@ impl StreamChange {
             && !(scale.is_finite() && scale > 0.0 && scale <= 1.0)
         {
             return invalid("scale must be within (0, 1]");
+        }
+        if let Some(kbps) = self.max_kbps
+            && kbps > MAX_STREAM_KBPS
+        {
+            return invalid("max_kbps must be within 0..1000000 (0: no budget)");
         }
         Ok(())
     }

@@ -73,6 +73,9 @@ pub struct RunFigures {
     pub latency_p50_ms: f64,
     pub latency_p99_ms: f64,
     pub latency_max_ms: f64,
+    /// The machine's load average (`/proc/loadavg`) just before and after the window.
+    pub load_before: String,
+    pub load_after: String,
 }
 
 /// What `seatrack edge --bench` prints.
@@ -224,6 +227,20 @@ pub async fn run(config: EdgeConfig, window: Duration) -> Result<BenchReport, Be
     })
 }
 
+/// The 1, 5 and 15 minute load averages (`/proc/loadavg`), or `unknown`.
+pub fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .map(|text| {
+            text.split_whitespace()
+                .take(3)
+                .collect::<Vec<_>>()
+                .join(" ")
+        })
+        .filter(|load| !load.is_empty())
+        .unwrap_or_else(|| "unknown".to_owned())
+}
+
 /// CPU seconds of the whole process so far.
 fn process_cpu_s() -> f64 {
     let mut now = libc::timespec {
@@ -369,11 +386,13 @@ async fn run_pipeline(
     take(&received);
     let stages_before = observed.stages.snapshot();
     let streamed_before = frames_streamed.load(std::sync::atomic::Ordering::Relaxed);
+    let load_before = load_average();
     let started = Instant::now();
     let cpu_before = process_cpu_s();
     tokio::time::sleep(window).await;
     let seconds = started.elapsed().as_secs_f64();
     let cpu_seconds = process_cpu_s() - cpu_before;
+    let load_after = load_average();
     let mut latencies = take(&received);
     let stages = observed.stages.snapshot().since(&stages_before);
     let streamed = frames_streamed.load(std::sync::atomic::Ordering::Relaxed) - streamed_before;
@@ -406,6 +425,8 @@ async fn run_pipeline(
         latency_p50_ms: quantile(0.5),
         latency_p99_ms: quantile(0.99),
         latency_max_ms: quantile(1.0),
+        load_before,
+        load_after,
     })
 }
 
@@ -455,6 +476,11 @@ impl fmt::Display for RunFigures {
             f,
             "  capture -> TrackUpdate at the subscriber: p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
             self.latency_p50_ms, self.latency_p99_ms, self.latency_max_ms
+        )?;
+        writeln!(
+            f,
+            "  load average (1 5 15 min) {} before the window, {} after (the machine's other work shares the core)",
+            self.load_before, self.load_after
         )
     }
 }
@@ -463,8 +489,11 @@ impl fmt::Display for BenchReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(
             f,
-            "edge pipeline benchmark: sim:{}, detect every {}, JPEG at {} fps, one core (cpu {CPU}), loopback subscriber",
-            self.scenario, self.detect_every, self.stream_max_fps
+            "edge pipeline benchmark: sim:{}, detect every {} (on its own thread at nice +{}), JPEG at {} fps, one core (cpu {CPU}), loopback subscriber",
+            self.scenario,
+            self.detect_every,
+            crate::pipeline::DETECTOR_NICE,
+            self.stream_max_fps
         )?;
         writeln!(
             f,

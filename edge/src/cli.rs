@@ -53,6 +53,9 @@ pub struct EdgeArgs {
     /// JPEG stream: sent size / captured size, (0, 1]
     #[arg(long, value_name = "FRACTION")]
     pub stream_scale: Option<f32>,
+    /// JPEG stream: byte-rate budget of the JPEG payloads, kbit/s (0: no budget)
+    #[arg(long, value_name = "KBPS")]
+    pub stream_max_kbps: Option<u32>,
     /// Where the journal lives
     #[arg(long, value_name = "DIR")]
     pub journal_dir: Option<PathBuf>,
@@ -128,6 +131,7 @@ impl EdgeArgs {
         set(&mut config.stream.max_fps, &self.stream_max_fps);
         set(&mut config.stream.jpeg_quality, &self.jpeg_quality);
         set(&mut config.stream.scale, &self.stream_scale);
+        set(&mut config.stream.max_kbps, &self.stream_max_kbps);
         set(&mut config.journal.dir, &self.journal_dir);
         set(&mut config.journal.segment_mib, &self.journal_segment_mib);
         set(&mut config.journal.max_mib, &self.journal_max_mib);
@@ -188,6 +192,8 @@ mod tests {
             "80",
             "--stream-scale",
             "0.25",
+            "--stream-max-kbps",
+            "700",
             "--journal-dir",
             "/tmp/j",
             "--journal-segment-mib",
@@ -216,8 +222,13 @@ mod tests {
         );
         let stream = config.stream.settings();
         assert_eq!(
-            (stream.max_fps, stream.jpeg_quality, stream.scale),
-            (5.0, 80, 0.25)
+            (
+                stream.max_fps,
+                stream.jpeg_quality,
+                stream.scale,
+                stream.max_kbps
+            ),
+            (5.0, 80, 0.25, 700)
         );
         assert_eq!(config.journal.dir, PathBuf::from("/tmp/j"));
         let caps = config.journal.caps();
@@ -251,7 +262,8 @@ mod tests {
             error.contains("needs --config FILE, or --robot-id, --source and --mcu"),
             "{error}"
         );
-        let cases: [(&str, &str); 6] = [
+        let cases: [(&str, &str); 7] = [
+            ("--stream-max-kbps=1000001", "stream.max_kbps = 1000001"),
             ("--jpeg-quality=0", "jpeg_quality = 0"),
             ("--stream-scale=1.5", "stream.scale = 1.5"),
             ("--kp=-1", "controller gains"),

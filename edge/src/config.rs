@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use seatrack_common::keys::RobotId;
 use seatrack_common::session::ZenohSettings;
-use seatrack_common::wire::StreamSettings;
+use seatrack_common::wire::{MAX_STREAM_KBPS, StreamSettings};
 use serde::Deserialize;
 
 use crate::link::journal::JournalCaps;
@@ -17,6 +17,8 @@ pub const DEFAULT_JOURNAL_SYNC_MS: u64 = 1000;
 pub const DEFAULT_STREAM_MAX_FPS: f32 = 10.0;
 pub const DEFAULT_STREAM_JPEG_QUALITY: u8 = 70;
 pub const DEFAULT_STREAM_SCALE: f32 = 0.5;
+/// No frame byte-rate budget unless configured (`stream.max_kbps`).
+pub const DEFAULT_STREAM_MAX_KBPS: u32 = 0;
 pub const DEFAULT_COMMAND_MAX_AGE_MS: u64 = 5000;
 pub const DEFAULT_MODEL: &str = "models/seatrack-det.onnx";
 pub const DEFAULT_DETECT_EVERY: u32 = 5;
@@ -198,6 +200,8 @@ pub struct StreamSection {
     pub max_fps: f32,
     pub jpeg_quality: u8,
     pub scale: f32,
+    /// Byte-rate budget of the JPEG payloads, kbit/s; 0 is no budget.
+    pub max_kbps: u32,
 }
 
 impl Default for StreamSection {
@@ -206,6 +210,7 @@ impl Default for StreamSection {
             max_fps: DEFAULT_STREAM_MAX_FPS,
             jpeg_quality: DEFAULT_STREAM_JPEG_QUALITY,
             scale: DEFAULT_STREAM_SCALE,
+            max_kbps: DEFAULT_STREAM_MAX_KBPS,
         }
     }
 }
@@ -216,6 +221,7 @@ impl StreamSection {
             max_fps: self.max_fps,
             jpeg_quality: self.jpeg_quality,
             scale: self.scale,
+            max_kbps: self.max_kbps,
         }
     }
 }
@@ -280,6 +286,12 @@ impl EdgeConfig {
             return invalid(format!(
                 "stream.scale = {} must be within (0, 1]",
                 stream.scale
+            ));
+        }
+        if stream.max_kbps > MAX_STREAM_KBPS {
+            return invalid(format!(
+                "stream.max_kbps = {} must be within 0..{MAX_STREAM_KBPS} (0: no budget)",
+                stream.max_kbps
             ));
         }
         if config.detect_every == 0 {

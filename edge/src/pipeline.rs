@@ -44,6 +44,7 @@ use tokio::sync::{mpsc, oneshot, watch};
 use tokio_util::sync::CancellationToken;
 
 use crate::config::{EdgeConfig, SyntheticPacing};
+use crate::link::budget::FrameBudget;
 use crate::link::commands::{CommandIntake, Intake};
 use crate::link::journal::{Journal, JournalError};
 use crate::link::journal_server;
@@ -103,6 +104,8 @@ struct Shared {
     mode_override: Mutex<Option<Mode>>,
     vision: Mutex<VisionStatus>,
     frames_dropped: AtomicU64,
+    /// Stream frames skipped because they did not fit `stream.max_kbps`.
+    frames_over_budget: AtomicU64,
     stages: Arc<StageStats>,
 }
 
@@ -226,6 +229,7 @@ pub async fn run_observed(
             },
         }),
         frames_dropped: AtomicU64::new(0),
+        frames_over_budget: AtomicU64::new(0),
         stages: Arc::new(StageStats::default()),
     });
 
@@ -609,6 +613,9 @@ fn apply_stream_change(settings: &mut StreamSettings, change: &StreamChange) {
     if let Some(scale) = change.scale {
         settings.scale = scale;
     }
+    if let Some(kbps) = change.max_kbps {
+        settings.max_kbps = kbps;
+    }
 }
 
 fn build_status(robot_id: &RobotId, shared: &Shared, mcu: &McuLink) -> RobotStatus {
@@ -647,6 +654,7 @@ fn build_status(robot_id: &RobotId, shared: &Shared, mcu: &McuLink) -> RobotStat
         stream: *lock(&shared.stream),
         operator_stop,
         safety_stop,
+        frames_over_budget: shared.frames_over_budget.load(Ordering::Relaxed),
     }
 }
 
@@ -832,6 +840,7 @@ fn vision_loop(
     let mut last_detect_at_us: Option<i64> = None;
     let mut frame_count: u64 = 0;
     let mut last_stream_at: Option<Instant> = None;
+    let mut budget = FrameBudget::new(lock(&ctx.shared.stream).max_kbps, Instant::now());
     let mut rates = Rates {
         since: Instant::now(),
         frames: 0,
@@ -922,7 +931,9 @@ fn vision_loop(
             if let Some(lock) = locked.as_mut() {
                 lock.after_detection(&candidates);
             }
-            ctx.shared.stages.record(Stage::Candidates, cpu.elapsed_us());
+            ctx.shared
+                .stages
+                .record(Stage::Candidates, cpu.elapsed_us());
             tracing::trace!(
                 detected_frame_seq = detected.frame_seq,
                 frame_seq = frame.frame_seq,
@@ -1046,16 +1057,29 @@ fn vision_loop(
             });
         }
 
-        // The JPEG stream, rate-limited.
+        // The JPEG stream, rate-limited, then within the byte-rate budget: a frame
+        // that does not fit is skipped (the next one comes at the stream's next tick).
         let stream = *lock(&ctx.shared.stream);
+        let now = Instant::now();
+        budget.set_max_kbps(stream.max_kbps, now);
         let due = stream.max_fps > 0.0
             && last_stream_at.is_none_or(|at| at.elapsed().as_secs_f32() >= 1.0 / stream.max_fps);
         if due {
-            last_stream_at = Some(Instant::now());
+            last_stream_at = Some(now);
             let cpu = CpuTimer::start();
             let encoded = encode_jpeg(&frame.color, stream);
             ctx.shared.stages.record(Stage::Jpeg, cpu.elapsed_us());
             match encoded {
+                Ok((jpeg, _)) if !budget.try_take(jpeg.len(), now) => {
+                    ctx.shared
+                        .frames_over_budget
+                        .fetch_add(1, Ordering::Relaxed);
+                    tracing::trace!(
+                        frame_seq = frame.frame_seq,
+                        bytes = jpeg.len(),
+                        "frame over the budget; skipped"
+                    );
+                }
                 Ok((jpeg, size)) => {
                     rates.streamed += 1;
                     let meta = FrameMeta {

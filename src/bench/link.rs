@@ -5,7 +5,9 @@
 //! process and connects to it. The same run measures the link unthrottled (the
 //! baseline), then with a token-bucket limit on what leaves the robot (`tc tbf`,
 //! `--rate`, default 1 Mbit/s: less than the default 10 fps JPEG stream needs), so
-//! the ratio shows what a starved WiFi link does to tracks and frames.
+//! the ratio shows what a starved WiFi link does to tracks and frames. With
+//! `--max-kbps` the edge streams under a frame byte-rate budget (`stream.max_kbps`),
+//! which keeps its JPEGs below the link's rate so tracks do not queue behind them.
 
 use std::path::Path;
 use std::time::Duration;
@@ -34,6 +36,9 @@ pub struct LinkArgs {
     /// delaying tracks") instead of one
     #[arg(long)]
     pub split_links: bool,
+    /// The edge's frame byte-rate budget, kbit/s (`--stream-max-kbps`; 0: none)
+    #[arg(long, default_value_t = 0)]
+    pub max_kbps: u32,
 }
 
 /// One measurement: tracks and frames at the websocket client and on Zenoh.
@@ -51,11 +56,15 @@ const EDGE_PORT: u16 = 7447;
 /// Runs the edge (`edge_exe edge ...`) in a namespace and measures.
 pub async fn link(
     edge_exe: &Path,
-    seconds: f64,
-    rate: &str,
-    split_links: bool,
+    args: &LinkArgs,
     data_dir: &Path,
 ) -> anyhow::Result<(LinkRun, LinkRun)> {
+    let LinkArgs {
+        seconds,
+        ref rate,
+        split_links,
+        max_kbps,
+    } = *args;
     let measure = Duration::from_secs_f64(seconds.max(1.0));
     let net = Netns::create()?;
     let endpoint = format!("tcp/{}:{EDGE_PORT}", net.ns_addr);
@@ -76,6 +85,8 @@ pub async fn link(
             "sim:fog",
             "--mcu",
             "sim",
+            "--stream-max-kbps",
+            &max_kbps.to_string(),
         ])
         .arg("--journal-dir")
         .arg(data_dir.join("journal"))
@@ -186,8 +197,15 @@ async fn one_run(
     })
 }
 
-/// The two runs as the markdown table `docs/benchmarks.md` shows.
-pub fn to_markdown(rate: &str, unthrottled: &LinkRun, throttled: &LinkRun) -> String {
+/// The two runs as the markdown table `docs/benchmarks.md` shows, with what they ran
+/// under (links, budget, load average before and after).
+pub fn to_markdown(
+    args: &LinkArgs,
+    load: (&str, &str),
+    unthrottled: &LinkRun,
+    throttled: &LinkRun,
+) -> String {
+    let rate = &args.rate;
     let row = |name: &str, run: &LinkRun| {
         format!(
             "| {name} | {:.1} | {:.1} / {:.1} ms | {:.1} / {:.1} ms | {:.1} | {:.1} / {:.1} ms |\n",
@@ -201,7 +219,22 @@ pub fn to_markdown(rate: &str, unthrottled: &LinkRun, throttled: &LinkRun) -> St
             run.frames_ws.p99_ms,
         )
     };
-    let mut out = String::from(
+    let mut out = format!(
+        "{}, frame budget {}; load average {} before, {} after\n\n",
+        if args.split_links {
+            "two links split by priority"
+        } else {
+            "one link"
+        },
+        if args.max_kbps == 0 {
+            "none".to_owned()
+        } else {
+            format!("{} kbit/s", args.max_kbps)
+        },
+        load.0,
+        load.1,
+    );
+    out.push_str(
         "| link | tracks/s at the client | tracks p50 / p99 (websocket) | tracks p50 / p99 (Zenoh) | frames/s at the client | frames p50 / p99 |\n|---|---|---|---|---|---|\n",
     );
     out += &row("veth, unthrottled (baseline)", unthrottled);

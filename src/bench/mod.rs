@@ -479,11 +479,12 @@ pub async fn run(args: BenchArgs) -> anyhow::Result<()> {
                 .prefix("seatrack-bench-")
                 .tempdir()?;
             let exe = std::env::current_exe().context("cannot find this binary to run the edge")?;
-            let (unthrottled, throttled) =
-                link::link(&exe, args.seconds, &args.rate, args.split_links, dir.path()).await?;
+            let before = seatrack_edge::bench::load_average();
+            let (unthrottled, throttled) = link::link(&exe, &args, dir.path()).await?;
+            let load = (before.as_str(), &*seatrack_edge::bench::load_average());
             print!(
                 "{}",
-                link::to_markdown(&args.rate, &unthrottled, &throttled)
+                link::to_markdown(&args, load, &unthrottled, &throttled)
             );
             Ok(())
         }

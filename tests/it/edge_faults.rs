@@ -26,9 +26,9 @@ use zenoh::sample::Sample;
 use crate::edge_service::{command, config};
 
 /// A running edge service and a shore-side view of it.
-struct Running {
-    robot_id: RobotId,
-    pair: SessionPair,
+pub(crate) struct Running {
+    pub(crate) robot_id: RobotId,
+    pub(crate) pair: SessionPair,
     status: Subscriber<RingChannelHandler<Sample>>,
     acks: Subscriber<FifoChannelHandler<Sample>>,
     observed: Observed,
@@ -37,7 +37,7 @@ struct Running {
 }
 
 impl Running {
-    async fn start(robot_id: &str, config: EdgeConfig) -> Running {
+    pub(crate) async fn start(robot_id: &str, config: EdgeConfig) -> Running {
         let robot_id = RobotId::new(robot_id).unwrap();
         let pair = SessionPair::open().await;
         let status = within(
@@ -84,7 +84,7 @@ impl Running {
     }
 
     /// Waits for a status that satisfies `condition`.
-    async fn status_where(
+    pub(crate) async fn status_where(
         &self,
         what: &str,
         condition: impl Fn(&RobotStatus) -> bool,
@@ -114,7 +114,7 @@ impl Running {
     }
 
     /// Publishes a command and waits for its ack.
-    async fn command(&self, command_id: &str, action: CommandAction) -> CommandAck {
+    pub(crate) async fn command(&self, command_id: &str, action: CommandAction) -> CommandAck {
         let commands = within(
             "commands",
             self.pair
@@ -144,7 +144,7 @@ impl Running {
         .await
     }
 
-    async fn stop(self) {
+    pub(crate) async fn stop(self) {
         self.shutdown.cancel();
         within("the service to stop", self.service)
             .await
@@ -258,6 +258,7 @@ async fn without_operator_contact_the_robot_stops_until_the_next_command() {
         max_fps: None,
         jpeg_quality: None,
         scale: None,
+        max_kbps: None,
     };
     assert_eq!(
         edge.command("hello-1", CommandAction::SetStream { change })

@@ -4,6 +4,7 @@ mod candidate_ids;
 mod demo;
 mod detector;
 mod detector_model;
+mod edge_budget;
 mod edge_faults;
 mod edge_frames;
 mod edge_link;

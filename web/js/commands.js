@@ -18,6 +18,7 @@ export function describeAction(action) {
     case "set_mode":
       return `mode ${action.mode}`;
     case "set_stream":
+      if (action.change.max_kbps !== undefined && action.change.max_fps === undefined) return `stream budget ${action.change.max_kbps} kbit/s`;
       return `stream ${action.change.max_fps} fps, q${action.change.jpeg_quality}`;
     default:
       return action.type;

@@ -169,6 +169,12 @@ export class RobotView {
     for (const button of this.root.querySelectorAll("[data-stream]")) {
       button.addEventListener("click", () => this.send({ type: "set_stream", change: STREAM_PRESETS[button.dataset.stream] }));
     }
+    // The frame byte-rate budget (docs/protocol.md `max_kbps`): frames that do not fit are skipped on the robot.
+    $("#stream-budget-form", this.root).addEventListener("submit", (event) => {
+      event.preventDefault();
+      const kbps = Number($("#stream-budget", this.root).value);
+      if (Number.isInteger(kbps) && kbps >= 0 && kbps <= 1000000) this.send({ type: "set_stream", change: { max_kbps: kbps } });
+    });
   }
 
   // --- pointer: click a box, drag a region ------------------------------------
@@ -276,7 +282,10 @@ export class RobotView {
       "st-rates": status
         ? `capture ${status.rates.capture_fps.toFixed(0)} · detect ${status.rates.detect_fps.toFixed(0)} · stream ${status.rates.stream_fps.toFixed(0)} fps`
         : "–",
-      "st-stream": status ? `≤ ${status.stream.max_fps} fps · q${status.stream.jpeg_quality} · ×${status.stream.scale}` : "–",
+      "st-stream": status
+        ? `≤ ${status.stream.max_fps} fps · q${status.stream.jpeg_quality} · ×${status.stream.scale}` +
+          (status.stream.max_kbps > 0 ? ` · ≤ ${status.stream.max_kbps} kbit/s (${status.frames_over_budget ?? 0} skipped)` : "")
+        : "–",
     };
     for (const [id, text] of Object.entries(fields)) $(`#${id}`, this.root).textContent = text;
     for (const button of this.root.querySelectorAll("[data-mode]")) button.classList.toggle("active", status?.mode === button.dataset.mode);

@@ -209,26 +209,37 @@ fn command_validation() {
             max_fps: Some(-1.0),
             jpeg_quality: None,
             scale: None,
+            max_kbps: None,
         },
         StreamChange {
             max_fps: None,
             jpeg_quality: Some(0),
             scale: None,
+            max_kbps: None,
         },
         StreamChange {
             max_fps: None,
             jpeg_quality: Some(101),
             scale: None,
+            max_kbps: None,
         },
         StreamChange {
             max_fps: None,
             jpeg_quality: None,
             scale: Some(1.5),
+            max_kbps: None,
         },
         StreamChange {
             max_fps: None,
             jpeg_quality: None,
             scale: Some(0.0),
+            max_kbps: None,
+        },
+        StreamChange {
+            max_fps: None,
+            jpeg_quality: None,
+            scale: None,
+            max_kbps: Some(MAX_STREAM_KBPS + 1),
         },
     ];
     for change in bad_streams {
@@ -334,4 +345,31 @@ fn encoded_messages_take_the_fast_path_prefix() {
     let text = serde_json::to_string(&reordered).unwrap();
     assert!(!text.starts_with("{\"schema\""));
     assert_eq!(decode::<TrackUpdate>(text.as_bytes()).unwrap(), update);
+}
+
+#[test]
+fn the_frame_budget_is_optional_on_the_wire() {
+    // A status and a set_stream from before `max_kbps`: no budget, nothing changed.
+    let old_status = example("RobotStatus")
+        .replace(", \"max_kbps\": 800", "")
+        .replace(",\n  \"frames_over_budget\": 12", "");
+    assert!(!old_status.contains("max_kbps") && !old_status.contains("frames_over_budget"));
+    let status = decode::<RobotStatus>(old_status.as_bytes()).unwrap();
+    assert_eq!((status.stream.max_kbps, status.frames_over_budget), (0, 0));
+    let old_command = r#"{"schema":1,"robot_id":"sphere-01","command_id":"c1","issued_by":"ana","issued_at_us":1,
+        "action":{"type":"set_stream","change":{"max_fps":5.0}}}"#;
+    let command = decode::<Command>(old_command.as_bytes()).unwrap();
+    let CommandAction::SetStream { change } = command.action else {
+        panic!("{command:?}")
+    };
+    assert_eq!(change.max_kbps, None);
+    for max_kbps in [0, 700, MAX_STREAM_KBPS] {
+        let change = StreamChange {
+            max_fps: None,
+            jpeg_quality: None,
+            scale: None,
+            max_kbps: Some(max_kbps),
+        };
+        assert_eq!(change.validate(), Ok(()), "{max_kbps}");
+    }
 }

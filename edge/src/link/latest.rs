@@ -1,6 +1,7 @@
 //! A latest-only slot: a producer that never waits and a consumer that only ever sees
 //! the newest value. Used for streamed frames, where a slow link must get fewer, fresh
-//! frames rather than a growing queue.
+//! frames rather than a growing queue, and for the frames handed to the detector
+//! thread (`pipeline::detector`), where a busy detector gets the newest frame.
 
 use std::sync::{Condvar, Mutex};
 use std::time::Duration;
