@@ -12,8 +12,11 @@
 use std::path::Path;
 use std::time::Duration;
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+
 use anyhow::Context;
-use seatrack_common::keys::RobotId;
+use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::ZenohSettings;
 use seatrack_shore::auth::{self, Role};
 use seatrack_shore::store::Store;
@@ -49,6 +52,42 @@ pub struct LinkRun {
     pub frames_ws: Summary,
     pub tracks_per_s: f64,
     pub frames_per_s: f64,
+    /// What crossed the link per second, payload (and attachment) bytes as the
+    /// shore's session received them, kbit/s: tracks and frames.
+    pub tracks_kbps: f64,
+    pub frames_kbps: f64,
+}
+
+/// Payload bytes received on one key expression, counted by a subscriber callback.
+struct ByteCounter {
+    bytes: Arc<AtomicU64>,
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+}
+
+impl ByteCounter {
+    async fn declare(session: &zenoh::Session, topic: Topic) -> anyhow::Result<ByteCounter> {
+        let bytes = Arc::new(AtomicU64::new(0));
+        let counted = bytes.clone();
+        let subscriber = session
+            .declare_subscriber(topic.all_robots())
+            .callback(move |sample| {
+                let attachment = sample.attachment().map_or(0, |a| a.len());
+                counted.fetch_add(
+                    (sample.payload().len() + attachment) as u64,
+                    Ordering::Relaxed,
+                );
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("cannot count the {} bytes: {e}", topic.as_str()))?;
+        Ok(ByteCounter {
+            bytes,
+            _subscriber: subscriber,
+        })
+    }
+
+    fn kbps(&self, seconds: f64) -> f64 {
+        self.bytes.load(Ordering::Relaxed) as f64 * 8.0 / 1000.0 / seconds
+    }
 }
 
 const EDGE_PORT: u16 = 7447;
@@ -184,13 +223,19 @@ async fn one_run(
     measure: Duration,
 ) -> anyhow::Result<LinkRun> {
     let (tracks_zenoh, _frames_zenoh) = zenoh_baseline(session).await?;
+    let track_bytes = ByteCounter::declare(session, Topic::Tracks).await?;
+    let frame_bytes = ByteCounter::declare(session, Topic::Frame).await?;
+    let counting = std::time::Instant::now();
     let (tracks_ws, _on_edge, frames_ws, window) =
         websocket_client(format!("{base}/api/v1/ws"), token.to_owned(), measure).await?;
+    let counted_s = counting.elapsed().as_secs_f64();
     let tracks_zenoh = tracks_zenoh.finish(window);
     let none = || anyhow::anyhow!("no samples: nothing arrived over the link");
     Ok(LinkRun {
         tracks_per_s: tracks_ws.len() as f64 / measure.as_secs_f64(),
         frames_per_s: frames_ws.len() as f64 / measure.as_secs_f64(),
+        tracks_kbps: track_bytes.kbps(counted_s),
+        frames_kbps: frame_bytes.kbps(counted_s),
         tracks_ws: Summary::of(&tracks_ws).ok_or_else(none)?,
         tracks_zenoh: Summary::of(&tracks_zenoh).ok_or_else(none)?,
         frames_ws: Summary::of(&frames_ws).ok_or_else(none)?,
@@ -208,7 +253,7 @@ pub fn to_markdown(
     let rate = &args.rate;
     let row = |name: &str, run: &LinkRun| {
         format!(
-            "| {name} | {:.1} | {:.1} / {:.1} ms | {:.1} / {:.1} ms | {:.1} | {:.1} / {:.1} ms |\n",
+            "| {name} | {:.1} | {:.1} / {:.1} ms | {:.1} / {:.1} ms | {:.1} | {:.1} / {:.1} ms | {:.0} / {:.0} |\n",
             run.tracks_per_s,
             run.tracks_ws.p50_ms,
             run.tracks_ws.p99_ms,
@@ -217,6 +262,8 @@ pub fn to_markdown(
             run.frames_per_s,
             run.frames_ws.p50_ms,
             run.frames_ws.p99_ms,
+            run.tracks_kbps,
+            run.frames_kbps,
         )
     };
     let mut out = format!(
@@ -235,7 +282,7 @@ pub fn to_markdown(
         load.1,
     );
     out.push_str(
-        "| link | tracks/s at the client | tracks p50 / p99 (websocket) | tracks p50 / p99 (Zenoh) | frames/s at the client | frames p50 / p99 |\n|---|---|---|---|---|---|\n",
+        "| link | tracks/s at the client | tracks p50 / p99 (websocket) | tracks p50 / p99 (Zenoh) | frames/s at the client | frames p50 / p99 | kbit/s received, tracks / frames |\n|---|---|---|---|---|---|---|\n",
     );
     out += &row("veth, unthrottled (baseline)", unthrottled);
     out += &row(

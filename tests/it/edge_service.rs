@@ -10,7 +10,7 @@ use seatrack_common::wire::{
     self, AckOutcome, Command, CommandAck, CommandAction, RejectReason, RobotStatus, TrackState,
     TrackUpdate, examples,
 };
-use seatrack_common::wire::{BoxNorm, DriveMode, JournalQuery, JournalRecord, LinkState};
+use seatrack_common::wire::{BoxNorm, DriveMode, JournalRecord, LinkState};
 use seatrack_edge::config::EdgeConfig;
 use seatrack_edge::link::journal::{Journal, JournalCaps};
 use seatrack_edge::pipeline;
@@ -307,27 +307,11 @@ async fn the_edge_service_publishes_and_obeys_the_operator() {
     // The journal (flushed on shutdown) holds every command once and its ack once.
     let journal = Journal::open(dir.path(), JournalCaps::default()).unwrap();
     let (mut commands_seen, mut acks_seen) = (Vec::new(), Vec::new());
-    let mut since = 0;
-    loop {
-        let page = journal
-            .page(
-                &robot_id,
-                JournalQuery {
-                    since,
-                    limit: JournalQuery::MAX_LIMIT,
-                },
-            )
-            .unwrap();
-        for entry in &page.entries {
-            match &entry.record {
-                JournalRecord::Command(c) => commands_seen.push(c.command_id.clone()),
-                JournalRecord::Ack(a) => acks_seen.push(a.command_id.clone()),
-                _ => {}
-            }
-        }
-        match page.next_since {
-            Some(next) => since = next,
-            None => break,
+    for entry in journal.entries_since(&robot_id, 0) {
+        match entry.unwrap().record {
+            JournalRecord::Command(c) => commands_seen.push(c.command_id),
+            JournalRecord::Ack(a) => acks_seen.push(a.command_id),
+            _ => {}
         }
     }
     let expected = [

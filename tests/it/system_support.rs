@@ -147,29 +147,12 @@ impl RunningShore {
 /// stopped: opening a journal repairs its tail).
 pub fn journal_track_seqs(dir: &Path, robot_id: &RobotId) -> Vec<u64> {
     let journal = Journal::open(dir, JournalCaps::default()).expect("open the edge journal");
-    let mut seqs = Vec::new();
-    let mut since = 0;
-    loop {
-        let page = journal
-            .page(
-                robot_id,
-                JournalQuery {
-                    since,
-                    limit: JournalQuery::MAX_LIMIT,
-                },
-            )
-            .expect("journal page");
-        seqs.extend(
-            page.entries
-                .iter()
-                .filter(|e| matches!(e.record, JournalRecord::Track(_)))
-                .map(|e| e.seq),
-        );
-        match page.next_since {
-            Some(next) => since = next,
-            None => return seqs,
-        }
-    }
+    journal
+        .entries_since(robot_id, 0)
+        .map(|entry| entry.expect("journal page"))
+        .filter(|e| matches!(e.record, JournalRecord::Track(_)))
+        .map(|e| e.seq)
+        .collect()
 }
 
 /// Serves the (stopped) edge's journal on `session` with the edge's own queryable,

@@ -331,6 +331,56 @@ impl Journal {
     }
 }
 
+impl Journal {
+    /// Every entry with `seq >= since`, oldest first, to the journal's end: the pages
+    /// of [`Journal::page`] read one after the other (each at most
+    /// [`JournalQuery::MAX_LIMIT`] entries and [`MAX_PAGE_BYTES`]), so a long journal is
+    /// never all in memory. An error reading a page is the last item.
+    pub fn entries_since(&self, robot_id: &RobotId, since: u64) -> EntriesSince<'_> {
+        EntriesSince {
+            journal: self,
+            robot_id: robot_id.clone(),
+            next_since: Some(since),
+            page: Vec::new().into_iter(),
+        }
+    }
+}
+
+/// The iterator of [`Journal::entries_since`].
+pub struct EntriesSince<'a> {
+    journal: &'a Journal,
+    robot_id: RobotId,
+    /// Where the next page starts; `None` once the journal's end was read.
+    next_since: Option<u64>,
+    page: std::vec::IntoIter<JournalEntry>,
+}
+
+impl Iterator for EntriesSince<'_> {
+    type Item = Result<JournalEntry, JournalError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        loop {
+            if let Some(entry) = self.page.next() {
+                return Some(Ok(entry));
+            }
+            let since = self.next_since.take()?;
+            let query = JournalQuery {
+                since,
+                limit: JournalQuery::MAX_LIMIT,
+            };
+            match self.journal.page(&self.robot_id, query) {
+                // A page cut before the end names where the next one starts; an empty
+                // page is the end whatever it says.
+                Ok(page) => {
+                    self.next_since = page.next_since.filter(|_| !page.entries.is_empty());
+                    self.page = page.entries.into_iter();
+                }
+                Err(error) => return Some(Err(error)),
+            }
+        }
+    }
+}
+
 fn record_seq(record: &JournalRecord) -> Option<u64> {
     match record {
         JournalRecord::Track(update) => Some(update.seq),

@@ -328,3 +328,33 @@ fn pages_stay_under_the_wire_message_cap() {
         "nothing skipped at the cut"
     );
 }
+
+#[test]
+fn entries_since_reads_every_page_to_the_end() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut journal = Journal::open(dir.path(), JournalCaps::default()).unwrap();
+    // More entries than one page holds (MAX_LIMIT), so the iterator must page on.
+    let total = u64::from(JournalQuery::MAX_LIMIT) + 250;
+    append_n(&mut journal, total);
+    let first_page = journal
+        .page(
+            &robot(),
+            JournalQuery {
+                since: 1,
+                limit: JournalQuery::MAX_LIMIT,
+            },
+        )
+        .unwrap();
+    assert!(
+        first_page.next_since.is_some(),
+        "the journal spans more than one page"
+    );
+    for since in [0, 1, 7, total - 3, total + 1] {
+        let seqs: Vec<u64> = journal
+            .entries_since(&robot(), since)
+            .map(|entry| entry.unwrap().seq)
+            .collect();
+        let expected: Vec<u64> = (since.max(1)..=total).collect();
+        assert_eq!(seqs, expected, "since {since}");
+    }
+}
