@@ -42,6 +42,17 @@ pub struct LinkArgs {
     /// The edge's frame byte-rate budget, kbit/s (`--stream-max-kbps`; 0: none)
     #[arg(long, default_value_t = 0)]
     pub max_kbps: u32,
+    /// The edge's stream scale (`--stream-scale`; its default is 0.5)
+    #[arg(long)]
+    pub stream_scale: Option<f32>,
+    /// The edge's JPEG quality (`--jpeg-quality`; its default is 70)
+    #[arg(long)]
+    pub jpeg_quality: Option<u8>,
+    /// How often the shore re-reads the edge's journal while it is online, seconds
+    /// (the shore's default is 30; each re-read sends the journal since the shore's
+    /// backfill cursor robot -> shore, over the same link)
+    #[arg(long, default_value_t = 30.0)]
+    pub backfill_interval_s: f64,
 }
 
 /// One measurement: tracks and frames at the websocket client and on Zenoh.
@@ -49,7 +60,8 @@ pub struct LinkArgs {
 pub struct LinkRun {
     pub tracks_ws: Summary,
     pub tracks_zenoh: Summary,
-    pub frames_ws: Summary,
+    /// `None` when no frame arrived (a budget no frame fits, or a paused stream).
+    pub frames_ws: Option<Summary>,
     pub tracks_per_s: f64,
     pub frames_per_s: f64,
     /// What crossed the link per second, payload (and attachment) bytes as the
@@ -103,6 +115,9 @@ pub async fn link(
         ref rate,
         split_links,
         max_kbps,
+        backfill_interval_s,
+        stream_scale,
+        jpeg_quality,
     } = *args;
     let measure = Duration::from_secs_f64(seconds.max(1.0));
     let net = Netns::create()?;
@@ -127,6 +142,8 @@ pub async fn link(
             "--stream-max-kbps",
             &max_kbps.to_string(),
         ])
+        .args(stream_scale.map(|scale| format!("--stream-scale={scale}")))
+        .args(jpeg_quality.map(|quality| format!("--jpeg-quality={quality}")))
         .arg("--journal-dir")
         .arg(data_dir.join("journal"))
         .args(["--listen", &endpoint, "--no-multicast-scouting"])
@@ -144,7 +161,16 @@ pub async fn link(
     } else {
         ZenohSettings::loopback(vec![], vec![endpoint.clone()])
     };
-    let result = measure_both(&net, shore_settings, &robot_id, measure, rate, data_dir).await;
+    let backfill_interval = Duration::from_secs_f64(backfill_interval_s.max(1.0));
+    let result = measure_both(
+        &net,
+        shore_settings,
+        &robot_id,
+        (measure, backfill_interval),
+        rate,
+        data_dir,
+    )
+    .await;
     // SIGTERM: the edge stops its MCU and flushes its journal.
     let _ = std::process::Command::new("kill")
         .args(["-TERM", &edge.id().to_string()])
@@ -158,7 +184,7 @@ async fn measure_both(
     net: &Netns,
     settings: ZenohSettings,
     robot_id: &RobotId,
-    measure: Duration,
+    (measure, backfill_interval): (Duration, Duration),
     rate: &str,
     data_dir: &Path,
 ) -> anyhow::Result<(LinkRun, LinkRun)> {
@@ -170,10 +196,11 @@ async fn measure_both(
         .await
         .map_err(|e| anyhow::anyhow!("cannot open the shore's session: {e}"))?;
     let shutdown = CancellationToken::new();
-    let options = ShoreOptions {
+    let mut options = ShoreOptions {
         retention: None,
         ..ShoreOptions::default()
     };
+    options.ingest.backfill_interval = backfill_interval;
     let shore = Shore::start(store, session.clone(), options, shutdown.clone()).await?;
     let fleet = shore.state.ingest.fleet.clone();
     let listener = TcpListener::bind("127.0.0.1:0").await?;
@@ -238,7 +265,7 @@ async fn one_run(
         frames_kbps: frame_bytes.kbps(counted_s),
         tracks_ws: Summary::of(&tracks_ws).ok_or_else(none)?,
         tracks_zenoh: Summary::of(&tracks_zenoh).ok_or_else(none)?,
-        frames_ws: Summary::of(&frames_ws).ok_or_else(none)?,
+        frames_ws: Summary::of(&frames_ws),
     })
 }
 
@@ -260,14 +287,14 @@ pub fn to_markdown(
             run.tracks_zenoh.p50_ms,
             run.tracks_zenoh.p99_ms,
             run.frames_per_s,
-            run.frames_ws.p50_ms,
-            run.frames_ws.p99_ms,
+            run.frames_ws.map_or(f64::NAN, |f| f.p50_ms),
+            run.frames_ws.map_or(f64::NAN, |f| f.p99_ms),
             run.tracks_kbps,
             run.frames_kbps,
         )
     };
     let mut out = format!(
-        "{}, frame budget {}; load average {} before, {} after\n\n",
+        "{}, frame budget {}, stream scale {} quality {}, shore backfill every {} s; load average {} before, {} after\n\n",
         if args.split_links {
             "two links split by priority"
         } else {
@@ -278,6 +305,11 @@ pub fn to_markdown(
         } else {
             format!("{} kbit/s", args.max_kbps)
         },
+        args.stream_scale
+            .map_or("0.5 (default)".to_owned(), |s| s.to_string()),
+        args.jpeg_quality
+            .map_or("70 (default)".to_owned(), |q| q.to_string()),
+        args.backfill_interval_s,
         load.0,
         load.1,
     );
