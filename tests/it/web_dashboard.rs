@@ -177,6 +177,10 @@ async fn the_dashboard_locks_stops_and_replays_real_robots_in_chromium() {
                     .await;
                     true
                 }
+                "stream_budget" => {
+                    until_status("a status with the dashboard's 300 kbit/s frame budget", &status, |s| s.stream.max_kbps == 300).await;
+                    true
+                }
                 "stopped" => {
                     until_status("a status with the operator stop and the controller disengaged", &status, |s| {
                         s.operator_stop && !s.controller.engaged
@@ -245,6 +249,7 @@ async fn the_dashboard_locks_stops_and_replays_real_robots_in_chromium() {
         "fault_jets",
         "rejection_shown",
         "stream_low",
+        "stream_budget",
         "stopped",
         "stop_shown",
         "viewer_start",

@@ -246,6 +246,14 @@ async function operator(browser) {
   if (low.state !== "accepted") throw new Error(`stream low not accepted: ${low.text}`);
   await confirmed("stream_low");
   await page.locator('[data-stream="low"].active').waitFor({ timeout: STEP_MS });
+  // The frame byte-rate budget: typed in, it reaches the edge and the dashboard shows it.
+  const budgets = await commandCount(page, "set_stream");
+  await page.locator("#stream-budget").fill("300");
+  await page.locator('#stream-budget-form button[type="submit"]').click();
+  const budget = await commandOutcome(page, "set_stream", budgets);
+  if (budget.state !== "accepted") throw new Error(`stream budget not accepted: ${budget.text}`);
+  await confirmed("stream_budget");
+  await page.locator("#st-stream", { hasText: "≤ 300 kbit/s" }).waitFor({ timeout: STEP_MS });
 
   // STOP from the keyboard (Space): it reaches the MCU simulator.
   const stops = await commandCount(page, "stop");
