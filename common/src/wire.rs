@@ -457,8 +457,9 @@ pub struct StreamChange {
     pub max_fps: Option<f32>,
     pub jpeg_quality: Option<u8>,
     pub scale: Option<f32>,
-    /// Absent is `None` (keep), like the other fields.
-    #[serde(default)]
+    /// Absent is `None` (keep), like the other fields; `None` is left out when
+    /// encoding, so a change without a budget is the same JSON as before the field.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_kbps: Option<u32>,
 }
 
