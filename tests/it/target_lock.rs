@@ -1,6 +1,9 @@
 //! The lock hand-off over the synthetic renderer with the shipped detector, as the edge
 //! pipeline runs it: the detector every 5th frame -> candidates -> `TargetLock`
-//! (CamShift+Kalman every frame), auto-locked by the default policy. When the locked
+//! (CamShift+Kalman every frame), auto-locked by the default policy. As in the
+//! pipeline, whose detector has its own thread, a detection is applied one frame
+//! late: the run on frame k is folded into the candidates before frame k+1 is
+//! tracked (the lag it has when the detector finishes within a frame). When the locked
 //! target is lost (the robot turns away) the detector's candidates re-acquire it and
 //! the tracker is handed the lock back.
 
@@ -60,10 +63,11 @@ fn run(name: &str) -> Run {
     let mut locked: Option<TargetLock> = None;
     let mut steps = Vec::new();
     let mut handoffs = Vec::new();
+    // The last detector run, not yet applied (it is applied before the next frame).
+    let mut pending: Option<Vec<_>> = None;
     for frame_index in 0..scenario.frames {
         let (frame, truths) = scenario.render(frame_index).expect("scenario renders");
-        if frame_index % detect_every == 0 {
-            let detections = detector.detect(&frame.color).expect("detect runs");
+        if let Some(detections) = pending.take() {
             candidates.update(&detections, dt_s);
             if let Some(lock) = locked.as_mut() {
                 let handoff = lock.after_detection(&candidates);
@@ -79,6 +83,9 @@ fn run(name: &str) -> Run {
         }
         if let Some(lock) = locked.as_mut() {
             lock.update(&frame, &candidates);
+        }
+        if frame_index % detect_every == 0 {
+            pending = Some(detector.detect(&frame.color).expect("detect runs"));
         }
         let truth = &truths[TARGET_INDEX];
         steps.push(Step {
