@@ -4,11 +4,21 @@
 //!
 //! Threads: **capture** (its own OS thread, paced at the scenario's rate for `sim`)
 //! hands frames to the **vision** thread through a bounded queue of 2 (a full queue
-//! drops the new frame: capture never waits). The vision thread runs the detector
-//! every `detect_every` frames, the candidate tracker, the locked tracker and the
-//! controller on every frame, drives the MCU (latest-wins, never waits) and encodes
-//! JPEGs at the stream rate. The async side publishes tracks, status and acks, handles
-//! commands, and runs the MCU link, the simulator and the journal queryable.
+//! drops the new frame: capture never waits). The vision thread runs the locked
+//! tracker and the controller on every frame, drives the MCU (latest-wins, never
+//! waits), sends the frame's `TrackUpdate`, then hands every `detect_every`-th frame
+//! to the **detector** thread ([`detector`]: latest-only, one pending frame, shared
+//! through an `Arc`, not copied) and encodes JPEGs at the stream rate. Detector runs
+//! come back over a channel and are folded into the candidate tracker (and the lock
+//! checked against them) between frames; the vision thread never waits for one. So
+//! a `TrackUpdate`'s candidates may come from a detection one or two frames older
+//! than the update (their boxes, in that older frame's pixels, are the candidate
+//! tracker's, which predicts only at detector runs); the locked track (CamShift+Kalman)
+//! is always this frame's. The detector thread runs at a lower scheduling priority
+//! (nice +[`DETECTOR_NICE`]): on a busy core, capture, tracking and publishing win and
+//! the detector falls behind (fewer detections), not the tracks.
+//! The async side publishes tracks, status and acks, handles commands, and runs the
+//! MCU link, the simulator and the journal queryable.
 //! **Invariant:** a `Stop` reaches the MCU before its ack is sent, and on shutdown the
 //! MCU is stopped before the journal is flushed and the liveliness token withdrawn.
 
@@ -17,23 +27,28 @@ use std::sync::{Arc, Mutex, mpsc as std_mpsc};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+mod detector;
+
 use opencv::core::{Mat, Size, Vector};
 use opencv::prelude::*;
 use opencv::{imgcodecs, imgproc};
 use seatrack_common::keys::RobotId;
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{
-    AckOutcome, Battery, BoxNorm, Command, CommandAck, CommandAction, ControllerOutput, DriveMode, FrameMeta, ImageSize, LinkState,
-    ModeRequest, RejectReason, RobotStatus, SafetyStop, StageRates, StageTimings, StreamChange, StreamSettings, Track, TrackState,
-    TrackUpdate, VelocityPx,
+    AckOutcome, Battery, BoxNorm, Command, CommandAck, CommandAction, ControllerOutput, DriveMode,
+    FrameMeta, ImageSize, LinkState, ModeRequest, RejectReason, RobotStatus, SafetyStop,
+    StageRates, StageTimings, StreamChange, StreamSettings, Track, TrackState, TrackUpdate,
+    VelocityPx,
 };
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio_util::sync::CancellationToken;
 
 use crate::config::{EdgeConfig, SyntheticPacing};
+use crate::link::budget::FrameBudget;
 use crate::link::commands::{CommandIntake, Intake};
 use crate::link::journal::{Journal, JournalError};
 use crate::link::journal_server;
+use crate::link::latest::LatestSlot;
 use crate::link::publisher::{EdgeLink, LinkError, OutgoingFrame};
 use crate::robot::control::{ControlConfig, ControlInput, Controller, TrackObservation};
 use crate::robot::link::{LinkConfig, McuLink};
@@ -55,6 +70,9 @@ const TRACK_QUEUE: usize = 256;
 /// How often the status is checked for changes (it is sent at 1 Hz regardless).
 const STATUS_POLL: Duration = Duration::from_millis(100);
 const STATUS_PERIOD: Duration = Duration::from_secs(1);
+/// How much nicer (lower priority) than the rest of the process the detector
+/// thread runs (`setpriority` on the thread; Linux nice values are per thread).
+pub const DETECTOR_NICE: i32 = 10;
 /// Ids of operator-selected regions (no detector candidate) start here.
 const REGION_ID_BASE: u32 = 1_000_000;
 /// A camera that fails is reopened after this long.
@@ -86,6 +104,8 @@ struct Shared {
     mode_override: Mutex<Option<Mode>>,
     vision: Mutex<VisionStatus>,
     frames_dropped: AtomicU64,
+    /// Stream frames skipped because they did not fit `stream.max_kbps`.
+    frames_over_budget: AtomicU64,
     stages: Arc<StageStats>,
 }
 
@@ -134,7 +154,11 @@ pub struct Observed {
 }
 
 /// Runs the edge service on `session` until `shutdown` is cancelled.
-pub async fn run(config: EdgeConfig, session: zenoh::Session, shutdown: CancellationToken) -> Result<(), PipelineError> {
+pub async fn run(
+    config: EdgeConfig,
+    session: zenoh::Session,
+    shutdown: CancellationToken,
+) -> Result<(), PipelineError> {
     run_observed(config, session, shutdown, |_| ()).await
 }
 
@@ -150,25 +174,39 @@ pub async fn run_observed(
     let mcu_spec = McuSpec::parse(&config.mcu)?;
     let source_spec = SourceSpec::parse(&config.source);
     let detector = Detector::open(&config.model, DetectorConfig::default())?;
-    let journal = Arc::new(Mutex::new(Journal::open(&config.journal.dir, config.journal.caps())?));
+    let journal = Arc::new(Mutex::new(Journal::open(
+        &config.journal.dir,
+        config.journal.caps(),
+    )?));
 
     // The MCU: hardware through its connector, or the in-process simulator.
     let mcu_cancel = CancellationToken::new();
-    let (connector, sim_handle): (Arc<dyn Connector>, Option<sim::SimHandle>) = match mcu_spec.connector() {
-        Some(connector) => (connector, None),
-        None => {
-            // Plugged in by the link's first connect, again after every loss.
-            let handle = sim::spawn(None, SimConfig::default(), mcu_cancel.clone());
-            (Arc::new(SimConnector::new(handle.probe())), Some(handle))
-        }
-    };
+    let (connector, sim_handle): (Arc<dyn Connector>, Option<sim::SimHandle>) =
+        match mcu_spec.connector() {
+            Some(connector) => (connector, None),
+            None => {
+                // Plugged in by the link's first connect, again after every loss.
+                let handle = sim::spawn(None, SimConfig::default(), mcu_cancel.clone());
+                (Arc::new(SimConnector::new(handle.probe())), Some(handle))
+            }
+        };
     let link_cancel = CancellationToken::new();
     let (mcu, mcu_task) = McuLink::spawn(connector, LinkConfig::default(), link_cancel.clone());
 
     let link = Arc::new(EdgeLink::open(&session, robot_id.clone(), journal.clone()).await?);
-    let mut intake = CommandIntake::open(&session, robot_id.clone(), Duration::from_millis(config.commands.max_age_ms)).await?;
+    let mut intake = CommandIntake::open(
+        &session,
+        robot_id.clone(),
+        Duration::from_millis(config.commands.max_age_ms),
+    )
+    .await?;
     let server_cancel = shutdown.child_token();
-    let server = tokio::spawn(journal_server::serve(session.clone(), robot_id.clone(), journal.clone(), server_cancel.clone()));
+    let server = tokio::spawn(journal_server::serve(
+        session.clone(),
+        robot_id.clone(),
+        journal.clone(),
+        server_cancel.clone(),
+    ));
 
     let shared = Arc::new(Shared {
         operator_stop: AtomicBool::new(false),
@@ -177,11 +215,21 @@ pub async fn run_observed(
         mode_override: Mutex::new(None),
         vision: Mutex::new(VisionStatus {
             locked_track_id: None,
-            controller: ControllerOutput { yaw_rate: 0.0, forward_speed: 0.0, engaged: false },
+            controller: ControllerOutput {
+                yaw_rate: 0.0,
+                forward_speed: 0.0,
+                engaged: false,
+            },
             camera: LinkState::Reconnecting,
-            rates: StageRates { capture_fps: 0.0, detect_fps: 0.0, track_fps: 0.0, stream_fps: 0.0 },
+            rates: StageRates {
+                capture_fps: 0.0,
+                detect_fps: 0.0,
+                track_fps: 0.0,
+                stream_fps: 0.0,
+            },
         }),
         frames_dropped: AtomicU64::new(0),
+        frames_over_budget: AtomicU64::new(0),
         stages: Arc::new(StageStats::default()),
     });
 
@@ -195,12 +243,26 @@ pub async fn run_observed(
     let capture = {
         let (shared, stop) = (shared.clone(), threads_stop.clone());
         let pacing = config.synthetic_pacing;
-        spawn_thread("capture", move || capture_loop(source_spec, pacing, pose, frames_tx, &shared, &stop))?
+        spawn_thread("capture", move || {
+            capture_loop(source_spec, pacing, pose, frames_tx, &shared, &stop)
+        })?
+    };
+    let class_names = detector.class_names().to_vec();
+    let detect_jobs = Arc::new(LatestSlot::<detector::DetectJob>::new());
+    let (detected_tx, detected_rx) = std_mpsc::channel::<detector::Detected>();
+    let detect = {
+        let (jobs, stages) = (detect_jobs.clone(), shared.stages.clone());
+        spawn_thread("detect", move || {
+            lower_priority(DETECTOR_NICE);
+            detector::run(detector, &jobs, detected_tx, &stages)
+        })?
     };
     let vision = {
         let ctx = VisionContext {
             robot_id: robot_id.clone(),
-            detector,
+            class_names,
+            detect_jobs: detect_jobs.clone(),
+            detected: detected_rx,
             detect_every: config.detect_every.max(1),
             control: config.controller.control_config(),
             shared: shared.clone(),
@@ -210,10 +272,18 @@ pub async fn run_observed(
             tracks_tx,
         };
         let stop = threads_stop.clone();
-        spawn_thread("vision", move || vision_loop(ctx, frames_rx, requests_rx, &stop))?
+        spawn_thread("vision", move || {
+            let jobs = ctx.detect_jobs.clone();
+            vision_loop(ctx, frames_rx, requests_rx, &stop);
+            // The detector thread ends with the vision thread.
+            jobs.close();
+        })?
     };
     tracing::info!(robot_id = %robot_id, source = %config.source, mcu = %config.mcu, "edge pipeline running");
-    observe(Observed { sim: sim_handle.as_ref().map(sim::SimHandle::probe), stages: shared.stages.clone() });
+    observe(Observed {
+        sim: sim_handle.as_ref().map(sim::SimHandle::probe),
+        stages: shared.stages.clone(),
+    });
 
     let mut status_tick = tokio::time::interval(STATUS_POLL);
     status_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -335,8 +405,10 @@ pub async fn run_observed(
     }
     threads_stop.store(true, Ordering::SeqCst);
     drop(requests_tx);
-    for (name, thread) in [("capture", capture), ("vision", vision)] {
-        let joined = tokio::task::spawn_blocking(move || thread.join().is_ok()).await.unwrap_or(false);
+    for (name, thread) in [("capture", capture), ("vision", vision), ("detect", detect)] {
+        let joined = tokio::task::spawn_blocking(move || thread.join().is_ok())
+            .await
+            .unwrap_or(false);
         if !joined {
             tracing::error!(robot_id = %robot_id, thread = name, "thread panicked");
         }
@@ -355,7 +427,9 @@ pub async fn run_observed(
     let _ = server.await;
     match Arc::try_unwrap(link) {
         Ok(link) => link.close().await?,
-        Err(_) => tracing::error!(robot_id = %robot_id, "edge link still shared at shutdown; journal not flushed"),
+        Err(_) => {
+            tracing::error!(robot_id = %robot_id, "edge link still shared at shutdown; journal not flushed")
+        }
     }
     tracing::info!(robot_id = %robot_id, "edge pipeline stopped");
     result
@@ -368,7 +442,13 @@ fn elapsed_us(since: Instant) -> u32 {
 /// An operator reached the edge: the no-contact clock restarts, and a no-contact stop
 /// ends; the robot takes `restore` mode again (the override wins) unless an operator
 /// stop is in force.
-async fn operator_contact(robot_id: &RobotId, last_contact: &mut Instant, shared: &Shared, mcu: &McuLink, restore: Option<Mode>) {
+async fn operator_contact(
+    robot_id: &RobotId,
+    last_contact: &mut Instant,
+    shared: &Shared,
+    mcu: &McuLink,
+    restore: Option<Mode>,
+) {
     *last_contact = Instant::now();
     if shared.contact_stop.swap(false, Ordering::SeqCst) {
         tracing::info!(robot_id = %robot_id, "operator contact again; the no-contact stop ends");
@@ -382,11 +462,31 @@ async fn operator_contact(robot_id: &RobotId, last_contact: &mut Instant, shared
     }
 }
 
-fn spawn_thread(what: &'static str, body: impl FnOnce() + Send + 'static) -> Result<JoinHandle<()>, PipelineError> {
+/// Lowers the calling thread's scheduling priority by `nice` (a failure is logged:
+/// the thread still runs, only at the normal priority).
+fn lower_priority(nice: i32) {
+    // SAFETY: gettid has no preconditions; setpriority on our own thread id.
+    let rc = unsafe {
+        let tid = libc::gettid();
+        libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, nice)
+    };
+    if rc != 0 {
+        let error = std::io::Error::last_os_error();
+        tracing::warn!(%error, nice, "cannot lower the detector thread's priority");
+    }
+}
+
+fn spawn_thread(
+    what: &'static str,
+    body: impl FnOnce() + Send + 'static,
+) -> Result<JoinHandle<()>, PipelineError> {
     std::thread::Builder::new()
         .name(format!("edge-{what}"))
         .spawn(body)
-        .map_err(|e| PipelineError::Thread { what, message: e.to_string() })
+        .map_err(|e| PipelineError::Thread {
+            what,
+            message: e.to_string(),
+        })
 }
 
 fn record(link: &EdgeLink, command: &Command) {
@@ -409,15 +509,24 @@ async fn ack(link: &EdgeLink, command: &Command, outcome: AckOutcome) {
     }
 }
 
-async fn ask_vision(requests: &std_mpsc::Sender<VisionRequest>, make: impl FnOnce(Reply) -> VisionRequest) -> AckOutcome {
+async fn ask_vision(
+    requests: &std_mpsc::Sender<VisionRequest>,
+    make: impl FnOnce(Reply) -> VisionRequest,
+) -> AckOutcome {
     let (reply, answer) = oneshot::channel();
     if requests.send(make(reply)).is_err() {
-        return AckOutcome::Rejected { reason: RejectReason::Unavailable, detail: "the vision thread has stopped".into() };
+        return AckOutcome::Rejected {
+            reason: RejectReason::Unavailable,
+            detail: "the vision thread has stopped".into(),
+        };
     }
     match answer.await {
         Ok(Ok(())) => AckOutcome::Accepted,
         Ok(Err((reason, detail))) => AckOutcome::Rejected { reason, detail },
-        Err(_) => AckOutcome::Rejected { reason: RejectReason::Unavailable, detail: "the vision thread has stopped".into() },
+        Err(_) => AckOutcome::Rejected {
+            reason: RejectReason::Unavailable,
+            detail: "the vision thread has stopped".into(),
+        },
     }
 }
 
@@ -437,7 +546,10 @@ async fn handle_command(
             shared.operator_stop.store(true, Ordering::SeqCst);
             match mcu.stop().await {
                 Ok(()) => AckOutcome::Accepted,
-                Err(error) => AckOutcome::Rejected { reason: RejectReason::Unavailable, detail: error.to_string() },
+                Err(error) => AckOutcome::Rejected {
+                    reason: RejectReason::Unavailable,
+                    detail: error.to_string(),
+                },
             }
         }
         CommandAction::Resume => {
@@ -446,7 +558,10 @@ async fn handle_command(
             let mode = lock(&shared.mode_override).unwrap_or(desired_mode);
             match mcu.set_mode(mode).await {
                 Ok(()) => AckOutcome::Accepted,
-                Err(error) => AckOutcome::Rejected { reason: RejectReason::Unavailable, detail: error.to_string() },
+                Err(error) => AckOutcome::Rejected {
+                    reason: RejectReason::Unavailable,
+                    detail: error.to_string(),
+                },
             }
         }
         CommandAction::SetMode { mode } => {
@@ -462,7 +577,10 @@ async fn handle_command(
             {
                 match mcu.set_mode(mode).await {
                     Ok(()) => AckOutcome::Accepted,
-                    Err(error) => AckOutcome::Rejected { reason: RejectReason::Unavailable, detail: error.to_string() },
+                    Err(error) => AckOutcome::Rejected {
+                        reason: RejectReason::Unavailable,
+                        detail: error.to_string(),
+                    },
                 }
             } else {
                 AckOutcome::Accepted
@@ -495,23 +613,39 @@ fn apply_stream_change(settings: &mut StreamSettings, change: &StreamChange) {
     if let Some(scale) = change.scale {
         settings.scale = scale;
     }
+    if let Some(kbps) = change.max_kbps {
+        settings.max_kbps = kbps;
+    }
 }
 
 fn build_status(robot_id: &RobotId, shared: &Shared, mcu: &McuLink) -> RobotStatus {
     let link = mcu.status().borrow().clone();
     let vision = *lock(&shared.vision);
     let operator_stop = shared.operator_stop.load(Ordering::SeqCst);
-    let safety_stop = shared.contact_stop.load(Ordering::SeqCst).then_some(SafetyStop::NoOperatorContact);
+    let safety_stop = shared
+        .contact_stop
+        .load(Ordering::SeqCst)
+        .then_some(SafetyStop::NoOperatorContact);
     let mut controller = vision.controller;
     if operator_stop || safety_stop.is_some() || !link.connected {
-        controller = ControllerOutput { yaw_rate: 0.0, forward_speed: 0.0, engaged: false };
+        controller = ControllerOutput {
+            yaw_rate: 0.0,
+            forward_speed: 0.0,
+            engaged: false,
+        };
     }
     RobotStatus {
         robot_id: robot_id.clone(),
         seq: 0,
         sent_at_us: now_us(),
-        mode: link.telemetry.map(|t| DriveMode::from(t.mode_in_force)).unwrap_or(DriveMode::Idle),
-        battery: link.telemetry.map(|t| Battery { voltage_v: f32::from(t.battery_mv) / 1000.0, percent: None }),
+        mode: link
+            .telemetry
+            .map(|t| DriveMode::from(t.mode_in_force))
+            .unwrap_or(DriveMode::Idle),
+        battery: link.telemetry.map(|t| Battery {
+            voltage_v: f32::from(t.battery_mv) / 1000.0,
+            percent: None,
+        }),
         rates: vision.rates,
         camera: vision.camera,
         mcu: link.to_wire(),
@@ -520,6 +654,7 @@ fn build_status(robot_id: &RobotId, shared: &Shared, mcu: &McuLink) -> RobotStat
         stream: *lock(&shared.stream),
         operator_stop,
         safety_stop,
+        frames_over_budget: shared.frames_over_budget.load(Ordering::Relaxed),
     }
 }
 
@@ -540,7 +675,11 @@ fn status_changed(a: &RobotStatus, b: &RobotStatus) -> bool {
 // Capture thread
 
 enum Capture {
-    Synthetic { source: Box<SyntheticSource>, base: CameraPose, fps: f64 },
+    Synthetic {
+        source: Box<SyntheticSource>,
+        base: CameraPose,
+        fps: f64,
+    },
     Device(Box<dyn FrameSource>),
 }
 
@@ -621,13 +760,22 @@ fn capture_loop(
         let capture_cpu_us = cpu.elapsed_us();
         // Unpaced (the benchmark), the source waits for room rather than render frames
         // only to drop them; a camera never waits.
-        let unpaced = pacing == SyntheticPacing::Unpaced && matches!(current, Capture::Synthetic { .. });
+        let unpaced =
+            pacing == SyntheticPacing::Unpaced && matches!(current, Capture::Synthetic { .. });
         match read {
-            Ok(Some(frame)) if unpaced => match frames.send(Captured { frame, captured_at_us, capture_us }) {
+            Ok(Some(frame)) if unpaced => match frames.send(Captured {
+                frame,
+                captured_at_us,
+                capture_us,
+            }) {
                 Ok(()) => shared.stages.record(Stage::Capture, capture_cpu_us),
                 Err(_) => return,
             },
-            Ok(Some(frame)) => match frames.try_send(Captured { frame, captured_at_us, capture_us }) {
+            Ok(Some(frame)) => match frames.try_send(Captured {
+                frame,
+                captured_at_us,
+                capture_us,
+            }) {
                 Ok(()) => shared.stages.record(Stage::Capture, capture_cpu_us),
                 Err(std_mpsc::TrySendError::Full(_)) => {
                     shared.stages.record(Stage::Capture, capture_cpu_us);
@@ -654,7 +802,9 @@ fn capture_loop(
 
 struct VisionContext {
     robot_id: RobotId,
-    detector: Detector,
+    class_names: Vec<String>,
+    detect_jobs: Arc<LatestSlot<detector::DetectJob>>,
+    detected: std_mpsc::Receiver<detector::Detected>,
     detect_every: u32,
     control: ControlConfig,
     shared: Arc<Shared>,
@@ -678,7 +828,7 @@ fn vision_loop(
     requests: std_mpsc::Receiver<VisionRequest>,
     stop: &AtomicBool,
 ) {
-    let class_names = ctx.detector.class_names().to_vec();
+    let class_names = std::mem::take(&mut ctx.class_names);
     let mut candidates = CandidateTracker::new(CandidateConfig::default());
     let policy = AutoLockPolicy::default();
     let mut controller = Controller::new(ctx.control.clone());
@@ -690,7 +840,14 @@ fn vision_loop(
     let mut last_detect_at_us: Option<i64> = None;
     let mut frame_count: u64 = 0;
     let mut last_stream_at: Option<Instant> = None;
-    let mut rates = Rates { since: Instant::now(), frames: 0, detections: 0, streamed: 0, captured_dropped_at: 0 };
+    let mut budget = FrameBudget::new(lock(&ctx.shared.stream).max_kbps, Instant::now());
+    let mut rates = Rates {
+        since: Instant::now(),
+        frames: 0,
+        detections: 0,
+        streamed: 0,
+        captured_dropped_at: 0,
+    };
     let mut pending_region: Vec<(BoxNorm, Reply)> = Vec::new();
 
     while !stop.load(Ordering::SeqCst) {
@@ -705,7 +862,10 @@ fn vision_loop(
                             tracing::info!(track_id, "operator locked a candidate");
                             Ok(())
                         }
-                        None => Err((RejectReason::UnknownTrack, format!("no candidate track {track_id}"))),
+                        None => Err((
+                            RejectReason::UnknownTrack,
+                            format!("no candidate track {track_id}"),
+                        )),
                     };
                     let _ = reply.send(answer);
                 }
@@ -724,10 +884,14 @@ fn vision_loop(
             Err(std_mpsc::RecvTimeoutError::Timeout) => continue,
             Err(std_mpsc::RecvTimeoutError::Disconnected) => return,
         };
-        let frame = &captured.frame;
-        let image = ImageSize { width_px: frame.width().max(0) as u32, height_px: frame.height().max(0) as u32 };
+        // Owned here; the detector thread gets a second handle, never a copy.
+        let frame = Arc::new(captured.frame);
+        let image = ImageSize {
+            width_px: frame.width().max(0) as u32,
+            height_px: frame.height().max(0) as u32,
+        };
         for (region, reply) in pending_region.drain(..) {
-            let answer = TargetLock::on_region(next_region_id, frame, region.to_px(image))
+            let answer = TargetLock::on_region(next_region_id, &frame, region.to_px(image))
                 .map(|region_lock| {
                     let track_id = next_region_id;
                     next_region_id = next_region_id.wrapping_add(1).max(REGION_ID_BASE);
@@ -735,30 +899,46 @@ fn vision_loop(
                     auto_lock = true;
                     tracing::info!(track_id, "operator locked a region");
                 })
-                .map_err(|detail| (RejectReason::InvalidArgument, format!("cannot track that region: {detail}")));
+                .map_err(|detail| {
+                    (
+                        RejectReason::InvalidArgument,
+                        format!("cannot track that region: {detail}"),
+                    )
+                });
             let _ = reply.send(answer);
         }
 
-        // Detector every Nth frame -> candidates.
+        // Detector runs that finished since the last frame -> candidates. The
+        // candidates' dt is between the detected frames' capture stamps.
         let mut detect_us = None;
-        if frame_count.is_multiple_of(u64::from(ctx.detect_every)) {
-            let t = Instant::now();
-            let cpu = CpuTimer::start();
-            match ctx.detector.detect(&frame.color) {
-                Ok(detections) => {
-                    let dt_s = last_detect_at_us.map_or(1.0 / 6.0, |at| (captured.captured_at_us - at) as f32 / 1e6).max(1e-3);
-                    last_detect_at_us = Some(captured.captured_at_us);
-                    candidates.update(&detections, dt_s);
-                    rates.detections += 1;
-                    // Verify the lock against its candidate; re-acquire it after a loss.
-                    if let Some(lock) = locked.as_mut() {
-                        lock.after_detection(&candidates);
-                    }
+        while let Ok(detected) = ctx.detected.try_recv() {
+            rates.detections += 1;
+            detect_us = Some(detected.wall_us);
+            let detections = match detected.detections {
+                Ok(detections) => detections,
+                Err(error) => {
+                    tracing::warn!(%error, frame_seq = detected.frame_seq, "detector failed on a frame");
+                    continue;
                 }
-                Err(error) => tracing::warn!(%error, "detector failed on a frame"),
+            };
+            let cpu = CpuTimer::start();
+            let dt_s = last_detect_at_us
+                .map_or(1.0 / 6.0, |at| (detected.captured_at_us - at) as f32 / 1e6)
+                .max(1e-3);
+            last_detect_at_us = Some(detected.captured_at_us);
+            candidates.update(&detections, dt_s);
+            // Verify the lock against its candidate; re-acquire it after a loss.
+            if let Some(lock) = locked.as_mut() {
+                lock.after_detection(&candidates);
             }
-            ctx.shared.stages.record(Stage::Detect, cpu.elapsed_us());
-            detect_us = Some(elapsed_us(t));
+            ctx.shared
+                .stages
+                .record(Stage::Candidates, cpu.elapsed_us());
+            tracing::trace!(
+                detected_frame_seq = detected.frame_seq,
+                frame_seq = frame.frame_seq,
+                "detection applied"
+            );
         }
         if locked.is_none()
             && auto_lock
@@ -772,7 +952,7 @@ fn vision_loop(
         let t = Instant::now();
         let cpu = CpuTimer::start();
         if let Some(lock) = locked.as_mut() {
-            lock.update(frame, &candidates);
+            lock.update(&frame, &candidates);
         }
         let track_us = elapsed_us(t);
         ctx.shared.stages.record(Stage::Track, cpu.elapsed_us());
@@ -782,13 +962,21 @@ fn vision_loop(
         let cpu = CpuTimer::start();
         let mcu_connected = ctx.mcu.status().borrow().connected;
         let hold = ctx.shared.stopped() || !mcu_connected;
-        let observation = locked.as_ref().and_then(TargetLock::last).map(|(b, state, _)| TrackObservation {
-            state,
-            bbox_norm: b.to_norm(image),
-            depth_m: None,
-        });
+        let observation = locked
+            .as_ref()
+            .and_then(TargetLock::last)
+            .map(|(b, state, _)| TrackObservation {
+                state,
+                bbox_norm: b.to_norm(image),
+                depth_m: None,
+            });
         let in_water = ctx.mcu.status().borrow().telemetry.map(|t| t.in_water);
-        let output = controller.step(ControlInput { now: started.elapsed(), track: observation, stop: hold, in_water });
+        let output = controller.step(ControlInput {
+            now: started.elapsed(),
+            track: observation,
+            stop: hold,
+            in_water,
+        });
         if !hold {
             ctx.mcu.drive(output.drive);
         }
@@ -801,12 +989,20 @@ fn vision_loop(
         ctx.shared.stages.record(Stage::Control, cpu.elapsed_us());
 
         // The track update.
-        let mut tracks: Vec<Track> = candidates.candidates().iter().map(|c| c.to_wire(&class_names, image)).collect();
+        let mut tracks: Vec<Track> = candidates
+            .candidates()
+            .iter()
+            .map(|c| c.to_wire(&class_names, image))
+            .collect();
         let locked_track_id = locked.as_ref().map(TargetLock::track_id);
         if let Some(lock) = &locked
             && let Some((b, state, confidence)) = lock.last()
         {
-            let state = if state == TrackState::Lost { TrackState::Lost } else { TrackState::Locked };
+            let state = if state == TrackState::Lost {
+                TrackState::Lost
+            } else {
+                TrackState::Locked
+            };
             match tracks.iter_mut().find(|t| t.track_id == lock.track_id()) {
                 Some(track) => {
                     track.bbox_in_image = b;
@@ -819,7 +1015,10 @@ fn vision_loop(
                     confidence,
                     bbox_in_image: b,
                     bbox_norm: b.to_norm(image),
-                    velocity: VelocityPx { x_px_s: 0.0, y_px_s: 0.0 },
+                    velocity: VelocityPx {
+                        x_px_s: 0.0,
+                        y_px_s: 0.0,
+                    },
                     state,
                 }),
             }
@@ -832,23 +1031,55 @@ fn vision_loop(
             image,
             tracks,
             locked_track_id,
-            timings: StageTimings { capture_us: captured.capture_us, detect_us, track_us, capture_to_publish_us: 0 },
+            timings: StageTimings {
+                capture_us: captured.capture_us,
+                detect_us,
+                track_us,
+                capture_to_publish_us: 0,
+            },
         };
-        tracing::trace!(frame_seq = frame.frame_seq, track_us, ?detect_us, "frame processed");
+        tracing::trace!(
+            frame_seq = frame.frame_seq,
+            track_us,
+            ?detect_us,
+            "frame processed"
+        );
         if ctx.tracks_tx.try_send(update).is_err() {
             tracing::warn!("track update queue full; update dropped");
         }
 
-        // The JPEG stream, rate-limited.
+        // Every Nth frame to the detector, after this frame's update is on its way
+        // (on a shared core the detector thread then runs behind it, not before it).
+        if frame_count.is_multiple_of(u64::from(ctx.detect_every)) {
+            ctx.detect_jobs.offer(detector::DetectJob {
+                frame: frame.clone(),
+                captured_at_us: captured.captured_at_us,
+            });
+        }
+
+        // The JPEG stream, rate-limited, then within the byte-rate budget: a frame
+        // that does not fit is skipped (the next one comes at the stream's next tick).
         let stream = *lock(&ctx.shared.stream);
+        let now = Instant::now();
+        budget.set_max_kbps(stream.max_kbps, now);
         let due = stream.max_fps > 0.0
             && last_stream_at.is_none_or(|at| at.elapsed().as_secs_f32() >= 1.0 / stream.max_fps);
         if due {
-            last_stream_at = Some(Instant::now());
+            last_stream_at = Some(now);
             let cpu = CpuTimer::start();
             let encoded = encode_jpeg(&frame.color, stream);
             ctx.shared.stages.record(Stage::Jpeg, cpu.elapsed_us());
             match encoded {
+                Ok((jpeg, _)) if !budget.try_take(jpeg.len(), now) => {
+                    ctx.shared
+                        .frames_over_budget
+                        .fetch_add(1, Ordering::Relaxed);
+                    tracing::trace!(
+                        frame_seq = frame.frame_seq,
+                        bytes = jpeg.len(),
+                        "frame over the budget; skipped"
+                    );
+                }
                 Ok((jpeg, size)) => {
                     rates.streamed += 1;
                     let meta = FrameMeta {
@@ -877,18 +1108,28 @@ fn vision_loop(
         };
         if elapsed >= 1.0 {
             let dropped = ctx.shared.frames_dropped.load(Ordering::Relaxed);
-            let captured_frames = rates.frames as u64 + dropped.saturating_sub(rates.captured_dropped_at);
+            let captured_frames =
+                rates.frames as u64 + dropped.saturating_sub(rates.captured_dropped_at);
             vision.rates = StageRates {
                 capture_fps: captured_frames as f32 / elapsed,
                 detect_fps: rates.detections as f32 / elapsed,
                 track_fps: rates.frames as f32 / elapsed,
                 stream_fps: rates.streamed as f32 / elapsed,
             };
-            rates = Rates { since: Instant::now(), frames: 0, detections: 0, streamed: 0, captured_dropped_at: dropped };
+            rates = Rates {
+                since: Instant::now(),
+                frames: 0,
+                detections: 0,
+                streamed: 0,
+                captured_dropped_at: dropped,
+            };
         }
     }
     for (_, reply) in pending_region {
-        let _ = reply.send(Err((RejectReason::Unavailable, "the edge is shutting down".into())));
+        let _ = reply.send(Err((
+            RejectReason::Unavailable,
+            "the edge is shutting down".into(),
+        )));
     }
 }
 
@@ -908,7 +1149,16 @@ fn encode_jpeg(color: &Mat, stream: StreamSettings) -> Result<(Vec<u8>, ImageSiz
         color
     };
     let mut buffer = Vector::<u8>::new();
-    let params = Vector::<i32>::from_slice(&[imgcodecs::IMWRITE_JPEG_QUALITY, i32::from(stream.jpeg_quality)]);
+    let params = Vector::<i32>::from_slice(&[
+        imgcodecs::IMWRITE_JPEG_QUALITY,
+        i32::from(stream.jpeg_quality),
+    ]);
     imgcodecs::imencode(".jpg", image, &mut buffer, &params)?;
-    Ok((buffer.to_vec(), ImageSize { width_px: image.cols().max(0) as u32, height_px: image.rows().max(0) as u32 }))
+    Ok((
+        buffer.to_vec(),
+        ImageSize {
+            width_px: image.cols().max(0) as u32,
+            height_px: image.rows().max(0) as u32,
+        },
+    ))
 }

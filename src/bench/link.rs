@@ -5,13 +5,18 @@
 //! process and connects to it. The same run measures the link unthrottled (the
 //! baseline), then with a token-bucket limit on what leaves the robot (`tc tbf`,
 //! `--rate`, default 1 Mbit/s: less than the default 10 fps JPEG stream needs), so
-//! the ratio shows what a starved WiFi link does to tracks and frames.
+//! the ratio shows what a starved WiFi link does to tracks and frames. With
+//! `--max-kbps` the edge streams under a frame byte-rate budget (`stream.max_kbps`),
+//! which keeps its JPEGs below the link's rate so tracks do not queue behind them.
 
 use std::path::Path;
 use std::time::Duration;
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+
 use anyhow::Context;
-use seatrack_common::keys::RobotId;
+use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::ZenohSettings;
 use seatrack_shore::auth::{self, Role};
 use seatrack_shore::store::Store;
@@ -34,6 +39,20 @@ pub struct LinkArgs {
     /// delaying tracks") instead of one
     #[arg(long)]
     pub split_links: bool,
+    /// The edge's frame byte-rate budget, kbit/s (`--stream-max-kbps`; 0: none)
+    #[arg(long, default_value_t = 0)]
+    pub max_kbps: u32,
+    /// The edge's stream scale (`--stream-scale`; its default is 0.5)
+    #[arg(long)]
+    pub stream_scale: Option<f32>,
+    /// The edge's JPEG quality (`--jpeg-quality`; its default is 70)
+    #[arg(long)]
+    pub jpeg_quality: Option<u8>,
+    /// How often the shore re-reads the edge's journal while it is online, seconds
+    /// (the shore's default is 30; each re-read sends the journal since the shore's
+    /// backfill cursor robot -> shore, over the same link)
+    #[arg(long, default_value_t = 30.0)]
+    pub backfill_interval_s: f64,
 }
 
 /// One measurement: tracks and frames at the websocket client and on Zenoh.
@@ -41,9 +60,46 @@ pub struct LinkArgs {
 pub struct LinkRun {
     pub tracks_ws: Summary,
     pub tracks_zenoh: Summary,
-    pub frames_ws: Summary,
+    /// `None` when no frame arrived (a budget no frame fits, or a paused stream).
+    pub frames_ws: Option<Summary>,
     pub tracks_per_s: f64,
     pub frames_per_s: f64,
+    /// What crossed the link per second, payload (and attachment) bytes as the
+    /// shore's session received them, kbit/s: tracks and frames.
+    pub tracks_kbps: f64,
+    pub frames_kbps: f64,
+}
+
+/// Payload bytes received on one key expression, counted by a subscriber callback.
+struct ByteCounter {
+    bytes: Arc<AtomicU64>,
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+}
+
+impl ByteCounter {
+    async fn declare(session: &zenoh::Session, topic: Topic) -> anyhow::Result<ByteCounter> {
+        let bytes = Arc::new(AtomicU64::new(0));
+        let counted = bytes.clone();
+        let subscriber = session
+            .declare_subscriber(topic.all_robots())
+            .callback(move |sample| {
+                let attachment = sample.attachment().map_or(0, |a| a.len());
+                counted.fetch_add(
+                    (sample.payload().len() + attachment) as u64,
+                    Ordering::Relaxed,
+                );
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("cannot count the {} bytes: {e}", topic.as_str()))?;
+        Ok(ByteCounter {
+            bytes,
+            _subscriber: subscriber,
+        })
+    }
+
+    fn kbps(&self, seconds: f64) -> f64 {
+        self.bytes.load(Ordering::Relaxed) as f64 * 8.0 / 1000.0 / seconds
+    }
 }
 
 const EDGE_PORT: u16 = 7447;
@@ -51,11 +107,18 @@ const EDGE_PORT: u16 = 7447;
 /// Runs the edge (`edge_exe edge ...`) in a namespace and measures.
 pub async fn link(
     edge_exe: &Path,
-    seconds: f64,
-    rate: &str,
-    split_links: bool,
+    args: &LinkArgs,
     data_dir: &Path,
 ) -> anyhow::Result<(LinkRun, LinkRun)> {
+    let LinkArgs {
+        seconds,
+        ref rate,
+        split_links,
+        max_kbps,
+        backfill_interval_s,
+        stream_scale,
+        jpeg_quality,
+    } = *args;
     let measure = Duration::from_secs_f64(seconds.max(1.0));
     let net = Netns::create()?;
     let endpoint = format!("tcp/{}:{EDGE_PORT}", net.ns_addr);
@@ -76,7 +139,11 @@ pub async fn link(
             "sim:fog",
             "--mcu",
             "sim",
+            "--stream-max-kbps",
+            &max_kbps.to_string(),
         ])
+        .args(stream_scale.map(|scale| format!("--stream-scale={scale}")))
+        .args(jpeg_quality.map(|quality| format!("--jpeg-quality={quality}")))
         .arg("--journal-dir")
         .arg(data_dir.join("journal"))
         .args(["--listen", &endpoint, "--no-multicast-scouting"])
@@ -94,7 +161,16 @@ pub async fn link(
     } else {
         ZenohSettings::loopback(vec![], vec![endpoint.clone()])
     };
-    let result = measure_both(&net, shore_settings, &robot_id, measure, rate, data_dir).await;
+    let backfill_interval = Duration::from_secs_f64(backfill_interval_s.max(1.0));
+    let result = measure_both(
+        &net,
+        shore_settings,
+        &robot_id,
+        (measure, backfill_interval),
+        rate,
+        data_dir,
+    )
+    .await;
     // SIGTERM: the edge stops its MCU and flushes its journal.
     let _ = std::process::Command::new("kill")
         .args(["-TERM", &edge.id().to_string()])
@@ -108,7 +184,7 @@ async fn measure_both(
     net: &Netns,
     settings: ZenohSettings,
     robot_id: &RobotId,
-    measure: Duration,
+    (measure, backfill_interval): (Duration, Duration),
     rate: &str,
     data_dir: &Path,
 ) -> anyhow::Result<(LinkRun, LinkRun)> {
@@ -120,10 +196,11 @@ async fn measure_both(
         .await
         .map_err(|e| anyhow::anyhow!("cannot open the shore's session: {e}"))?;
     let shutdown = CancellationToken::new();
-    let options = ShoreOptions {
+    let mut options = ShoreOptions {
         retention: None,
         ..ShoreOptions::default()
     };
+    options.ingest.backfill_interval = backfill_interval;
     let shore = Shore::start(store, session.clone(), options, shutdown.clone()).await?;
     let fleet = shore.state.ingest.fleet.clone();
     let listener = TcpListener::bind("127.0.0.1:0").await?;
@@ -173,36 +250,71 @@ async fn one_run(
     measure: Duration,
 ) -> anyhow::Result<LinkRun> {
     let (tracks_zenoh, _frames_zenoh) = zenoh_baseline(session).await?;
+    let track_bytes = ByteCounter::declare(session, Topic::Tracks).await?;
+    let frame_bytes = ByteCounter::declare(session, Topic::Frame).await?;
+    let counting = std::time::Instant::now();
     let (tracks_ws, _on_edge, frames_ws, window) =
         websocket_client(format!("{base}/api/v1/ws"), token.to_owned(), measure).await?;
+    let counted_s = counting.elapsed().as_secs_f64();
     let tracks_zenoh = tracks_zenoh.finish(window);
     let none = || anyhow::anyhow!("no samples: nothing arrived over the link");
     Ok(LinkRun {
         tracks_per_s: tracks_ws.len() as f64 / measure.as_secs_f64(),
         frames_per_s: frames_ws.len() as f64 / measure.as_secs_f64(),
+        tracks_kbps: track_bytes.kbps(counted_s),
+        frames_kbps: frame_bytes.kbps(counted_s),
         tracks_ws: Summary::of(&tracks_ws).ok_or_else(none)?,
         tracks_zenoh: Summary::of(&tracks_zenoh).ok_or_else(none)?,
-        frames_ws: Summary::of(&frames_ws).ok_or_else(none)?,
+        frames_ws: Summary::of(&frames_ws),
     })
 }
 
-/// The two runs as the markdown table `docs/benchmarks.md` shows.
-pub fn to_markdown(rate: &str, unthrottled: &LinkRun, throttled: &LinkRun) -> String {
+/// The two runs as the markdown table `docs/benchmarks.md` shows, with what they ran
+/// under (links, budget, load average before and after).
+pub fn to_markdown(
+    args: &LinkArgs,
+    load: (&str, &str),
+    unthrottled: &LinkRun,
+    throttled: &LinkRun,
+) -> String {
+    let rate = &args.rate;
     let row = |name: &str, run: &LinkRun| {
         format!(
-            "| {name} | {:.1} | {:.1} / {:.1} ms | {:.1} / {:.1} ms | {:.1} | {:.1} / {:.1} ms |\n",
+            "| {name} | {:.1} | {:.1} / {:.1} ms | {:.1} / {:.1} ms | {:.1} | {:.1} / {:.1} ms | {:.0} / {:.0} |\n",
             run.tracks_per_s,
             run.tracks_ws.p50_ms,
             run.tracks_ws.p99_ms,
             run.tracks_zenoh.p50_ms,
             run.tracks_zenoh.p99_ms,
             run.frames_per_s,
-            run.frames_ws.p50_ms,
-            run.frames_ws.p99_ms,
+            run.frames_ws.map_or(f64::NAN, |f| f.p50_ms),
+            run.frames_ws.map_or(f64::NAN, |f| f.p99_ms),
+            run.tracks_kbps,
+            run.frames_kbps,
         )
     };
-    let mut out = String::from(
-        "| link | tracks/s at the client | tracks p50 / p99 (websocket) | tracks p50 / p99 (Zenoh) | frames/s at the client | frames p50 / p99 |\n|---|---|---|---|---|---|\n",
+    let mut out = format!(
+        "{}, frame budget {}, stream scale {} quality {}, shore backfill every {} s; load average {} before, {} after\n\n",
+        if args.split_links {
+            "two links split by priority"
+        } else {
+            "one link"
+        },
+        if args.max_kbps == 0 {
+            "none".to_owned()
+        } else {
+            format!("{} kbit/s", args.max_kbps)
+        },
+        args.stream_scale
+            .map_or("0.5 (default)".to_owned(), |s| s.to_string()),
+        args.jpeg_quality
+            .map_or("70 (default)".to_owned(), |q| q.to_string()),
+        args.backfill_interval_s,
+        load.0,
+        load.1,
+    );
+    out.push_str(
+        "| link | tracks/s at the client | tracks p50 / p99 (websocket) | tracks p50 / p99 (Zenoh) | frames/s at the client | frames p50 / p99 | kbit/s received, tracks / frames |\n|---|---|---|---|---|---|---|\n",
     );
     out += &row("veth, unthrottled (baseline)", unthrottled);
     out += &row(

@@ -1,6 +1,7 @@
 //! A latest-only slot: a producer that never waits and a consumer that only ever sees
 //! the newest value. Used for streamed frames, where a slow link must get fewer, fresh
-//! frames rather than a growing queue.
+//! frames rather than a growing queue, and for the frames handed to the detector
+//! thread (`pipeline::detector`), where a busy detector gets the newest frame.
 
 use std::sync::{Condvar, Mutex};
 use std::time::Duration;
@@ -21,17 +22,26 @@ struct SlotState<T> {
 
 impl<T> Default for SlotState<T> {
     fn default() -> Self {
-        SlotState { value: None, replaced: 0, closed: false }
+        SlotState {
+            value: None,
+            replaced: 0,
+            closed: false,
+        }
     }
 }
 
 impl<T> LatestSlot<T> {
     pub fn new() -> Self {
-        LatestSlot { state: Mutex::new(SlotState::default()), ready: Condvar::new() }
+        LatestSlot {
+            state: Mutex::new(SlotState::default()),
+            ready: Condvar::new(),
+        }
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, SlotState<T>> {
-        self.state.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+        self.state
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
     /// Puts `value` in the slot, replacing an untaken one. Never blocks on the consumer.
@@ -92,7 +102,12 @@ mod tests {
         let slot = Arc::new(LatestSlot::new());
         let consumer = {
             let slot = slot.clone();
-            std::thread::spawn(move || (slot.take(Duration::from_secs(10)), slot.take(Duration::from_secs(10))))
+            std::thread::spawn(move || {
+                (
+                    slot.take(Duration::from_secs(10)),
+                    slot.take(Duration::from_secs(10)),
+                )
+            })
         };
         slot.offer("frame");
         // The consumer may or may not have taken "frame" before close; either way it
