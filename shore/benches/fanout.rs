@@ -33,9 +33,7 @@ use futures_util::{SinkExt, StreamExt};
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::ZenohSettings;
 use seatrack_common::time::now_us;
-use seatrack_common::wire::{
-    self, BoxPx, FrameMeta, ImageSize, StageTimings, Track, TrackState, TrackUpdate, VelocityPx,
-};
+use seatrack_common::wire::{self, FrameMeta, ImageSize, TrackUpdate};
 use seatrack_shore::auth::{self, Role};
 use seatrack_shore::store::Store;
 use seatrack_shore::{Shore, ShoreOptions};
@@ -479,50 +477,6 @@ mod fleet {
         std::process::exit(0);
     }
 
-    fn update(robot_id: &RobotId, seq: u64) -> TrackUpdate {
-        let image = ImageSize {
-            width_px: 640,
-            height_px: 480,
-        };
-        let tracks = (0..3)
-            .map(|i| {
-                let bbox_in_image = BoxPx {
-                    x: 100.0 + i as f32 * 50.0,
-                    y: 200.0,
-                    width: 40.0,
-                    height: 30.0,
-                };
-                Track {
-                    track_id: i,
-                    class: "person".into(),
-                    confidence: 0.8,
-                    bbox_norm: bbox_in_image.to_norm(image),
-                    bbox_in_image,
-                    velocity: VelocityPx {
-                        x_px_s: 3.0,
-                        y_px_s: -1.0,
-                    },
-                    state: TrackState::Confirmed,
-                }
-            })
-            .collect();
-        TrackUpdate {
-            robot_id: robot_id.clone(),
-            seq,
-            frame_seq: seq,
-            captured_at_us: now_us(),
-            image,
-            tracks,
-            locked_track_id: None,
-            timings: StageTimings {
-                capture_us: 800,
-                detect_us: None,
-                track_us: 600,
-                capture_to_publish_us: 1000,
-            },
-        }
-    }
-
     fn fake_jpeg(bytes: usize) -> Vec<u8> {
         let mut jpeg = vec![0x5Au8; bytes];
         jpeg[0] = 0xFF;
@@ -675,7 +629,11 @@ mod fleet {
                         _ = stop.cancelled() => break,
                         _ = tick.tick() => {}
                     }
-                    let _ = tracks.put(wire::encode(&update(&robot_id, seq))).await;
+                    let update = TrackUpdate {
+                        captured_at_us: now_us(),
+                        ..seatrack_shore::testing::track_update(&robot_id, seq, &[0, 1, 2])
+                    };
+                    let _ = tracks.put(wire::encode(&update)).await;
                     if recording.load(Ordering::Relaxed) {
                         published.fetch_add(1, Ordering::Relaxed);
                     }

@@ -13,68 +13,21 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use criterion::{BatchSize, Criterion, Throughput};
 use seatrack_common::keys::RobotId;
-use seatrack_common::wire::{
-    BoxPx, ImageSize, StageTimings, Track, TrackState, TrackUpdate, VelocityPx,
-};
 use seatrack_shore::store::{Store, TrackRow, TrackSource};
 use seatrack_shore::testing;
 use sqlx::Connection;
-
-/// A realistic update: three candidates, one locked.
-fn update(robot_id: &RobotId, seq: u64) -> TrackUpdate {
-    let image = ImageSize {
-        width_px: 640,
-        height_px: 480,
-    };
-    let tracks = (0..3)
-        .map(|i| {
-            let bbox_in_image = BoxPx {
-                x: 100.0 + i as f32 * 50.0,
-                y: 200.0,
-                width: 40.0,
-                height: 30.0,
-            };
-            Track {
-                track_id: i,
-                class: "person".into(),
-                confidence: 0.8,
-                bbox_norm: bbox_in_image.to_norm(image),
-                bbox_in_image,
-                velocity: VelocityPx {
-                    x_px_s: 3.0,
-                    y_px_s: -1.0,
-                },
-                state: if i == 0 {
-                    TrackState::Locked
-                } else {
-                    TrackState::Confirmed
-                },
-            }
-        })
-        .collect();
-    TrackUpdate {
-        robot_id: robot_id.clone(),
-        seq,
-        frame_seq: seq,
-        captured_at_us: 1_765_536_000_000_000 + seq as i64 * 33_333,
-        image,
-        tracks,
-        locked_track_id: Some(0),
-        timings: StageTimings {
-            capture_us: 800,
-            detect_us: Some(4000),
-            track_us: 600,
-            capture_to_publish_us: 5500,
-        },
-    }
-}
 
 fn rows(next_seq: &AtomicU64, robots: &[RobotId], count: u64) -> Vec<TrackRow> {
     let start = next_seq.fetch_add(count, Ordering::Relaxed);
     (start..start + count)
         .map(|seq| {
             let robot_id = &robots[(seq % robots.len() as u64) as usize];
-            TrackRow::from_update(&update(robot_id, seq), 0, TrackSource::Live).expect("row")
+            TrackRow::from_update(
+                &testing::track_update(robot_id, seq, &[0, 1, 2]),
+                0,
+                TrackSource::Live,
+            )
+            .expect("row")
         })
         .collect()
 }

@@ -1,5 +1,6 @@
 //! Test fixtures (feature `testing`): a throwaway PostgreSQL cluster and fresh
-//! databases in it, so the fleet log's tests run against a real server.
+//! databases in it, so the fleet log's tests run against a real server; and
+//! [`track_update`], the one sample `TrackUpdate` the shore's tests and benches share.
 //!
 //! `SEATRACK_TEST_POSTGRES_URL` (a superuser URL such as
 //! `postgres://postgres@127.0.0.1:5432`) points the tests at an existing server.
@@ -15,6 +16,8 @@ use std::process::{Child, ChildStdin, Command, Stdio};
 use std::sync::{Mutex, OnceLock};
 use std::time::Duration;
 
+use seatrack_common::keys::RobotId;
+use seatrack_common::wire::{BoxPx, ImageSize, StageTimings, Track, TrackState, TrackUpdate, VelocityPx};
 use sqlx::Connection;
 
 /// Environment variable naming an existing server to test against.
@@ -160,5 +163,52 @@ pub async fn fresh_postgres_database() -> String {
             }
             Err(error) => panic!("cannot connect to the test PostgreSQL at {base}: {error}"),
         }
+    }
+}
+
+/// A `TrackUpdate` of `robot_id` with one confirmed candidate per id in `track_ids`,
+/// captured at a fixed time plus 33 ms per `seq`.
+pub fn track_update(robot_id: &RobotId, seq: u64, track_ids: &[u32]) -> TrackUpdate {
+    let image = ImageSize {
+        width_px: 640,
+        height_px: 480,
+    };
+    let tracks = track_ids
+        .iter()
+        .map(|&track_id| {
+            let bbox_in_image = BoxPx {
+                x: 10.0 * track_id as f32,
+                y: 20.0,
+                width: 32.0,
+                height: 24.0,
+            };
+            Track {
+                track_id,
+                class: "person".into(),
+                confidence: 0.9,
+                bbox_norm: bbox_in_image.to_norm(image),
+                bbox_in_image,
+                velocity: VelocityPx {
+                    x_px_s: 1.5,
+                    y_px_s: -0.5,
+                },
+                state: TrackState::Confirmed,
+            }
+        })
+        .collect();
+    TrackUpdate {
+        robot_id: robot_id.clone(),
+        seq,
+        frame_seq: seq,
+        captured_at_us: 1_765_536_000_000_000 + seq as i64 * 33_333,
+        image,
+        tracks,
+        locked_track_id: None,
+        timings: StageTimings {
+            capture_us: 800,
+            detect_us: None,
+            track_us: 500,
+            capture_to_publish_us: 1500,
+        },
     }
 }

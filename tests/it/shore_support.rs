@@ -14,9 +14,8 @@ use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::ZenohSettings;
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{
-    self, AckOutcome, BoxPx, Command, CommandAck, CommandAction, ImageSize, JournalEntry,
-    JournalPage, JournalQuery, JournalRecord, RejectReason, StageTimings, Track, TrackState,
-    TrackUpdate, VelocityPx,
+    self, AckOutcome, Command, CommandAck, CommandAction, ImageSize, JournalEntry, JournalPage,
+    JournalQuery, JournalRecord, RejectReason, TrackUpdate,
 };
 use seatrack_shore::auth::{self, Role};
 use seatrack_shore::ingest::IngestOptions;
@@ -249,50 +248,7 @@ pub fn metric_value(text: &str, series: &str) -> u64 {
         .map_or(0, |value| value as u64)
 }
 
-pub fn track_update(robot_id: &RobotId, seq: u64, track_ids: &[u32]) -> TrackUpdate {
-    let image = ImageSize {
-        width_px: 640,
-        height_px: 480,
-    };
-    let tracks = track_ids
-        .iter()
-        .map(|&track_id| {
-            let bbox_in_image = BoxPx {
-                x: 10.0 * track_id as f32,
-                y: 20.0,
-                width: 32.0,
-                height: 24.0,
-            };
-            Track {
-                track_id,
-                class: "person".into(),
-                confidence: 0.9,
-                bbox_norm: bbox_in_image.to_norm(image),
-                bbox_in_image,
-                velocity: VelocityPx {
-                    x_px_s: 1.5,
-                    y_px_s: -0.5,
-                },
-                state: TrackState::Confirmed,
-            }
-        })
-        .collect();
-    TrackUpdate {
-        robot_id: robot_id.clone(),
-        seq,
-        frame_seq: seq,
-        captured_at_us: 1_765_536_000_000_000 + seq as i64 * 33_333,
-        image,
-        tracks,
-        locked_track_id: None,
-        timings: StageTimings {
-            capture_us: 800,
-            detect_us: None,
-            track_us: 500,
-            capture_to_publish_us: 1500,
-        },
-    }
-}
+pub use seatrack_shore::testing::track_update;
 
 impl SimRobot {
     pub async fn connect(endpoint: &str, name: &str) -> SimRobot {
