@@ -79,20 +79,6 @@ fn own_cpu_seconds() -> f64 {
     seconds(usage.ru_utime) + seconds(usage.ru_stime)
 }
 
-/// Another (running) process's CPU time from /proc, seconds (100 Hz ticks).
-fn process_cpu_seconds(pid: u32) -> f64 {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
-    let after = stat.rsplit_once(')').map(|(_, rest)| rest).unwrap_or("");
-    let fields: Vec<&str> = after.split_whitespace().collect();
-    let ticks = |i: usize| {
-        fields
-            .get(i)
-            .and_then(|v| v.parse::<f64>().ok())
-            .unwrap_or(0.0)
-    };
-    (ticks(11) + ticks(12)) / 100.0
-}
-
 fn percentile_ms(sorted: &[i64], p: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
@@ -387,13 +373,16 @@ mod shore {
         fleet_child.tell("measure");
         let rows_before = store.track_count().await.unwrap();
         let child_pid = fleet_child.child.id();
-        let (shore_cpu_before, fleet_cpu_before) =
-            (own_cpu_seconds(), process_cpu_seconds(child_pid));
+        let (shore_cpu_before, fleet_cpu_before) = (
+            own_cpu_seconds(),
+            seatrack_shore::testing::process_cpu_seconds(&child_pid.to_string()),
+        );
         let started = Instant::now();
         tokio::time::sleep(Duration::from_secs(seconds)).await;
         let elapsed = started.elapsed().as_secs_f64();
         let shore_cpu = own_cpu_seconds() - shore_cpu_before;
-        let fleet_cpu = process_cpu_seconds(child_pid) - fleet_cpu_before;
+        let fleet_cpu =
+            seatrack_shore::testing::process_cpu_seconds(&child_pid.to_string()) - fleet_cpu_before;
         let rows_after = store.track_count().await.unwrap();
         fleet_child.tell("stop");
         let result: Value =

@@ -121,20 +121,6 @@ fn inserts(c: &mut Criterion, backends: &Backends) {
     }
 }
 
-/// CPU time (user + system) of `pid`, seconds, from /proc (100 Hz ticks).
-fn process_cpu_seconds(pid: &str) -> f64 {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
-    let after = stat.rsplit_once(')').map(|(_, rest)| rest).unwrap_or("");
-    let fields: Vec<&str> = after.split_whitespace().collect();
-    let ticks = |i: usize| {
-        fields
-            .get(i)
-            .and_then(|v| v.parse::<f64>().ok())
-            .unwrap_or(0.0)
-    };
-    (ticks(11) + ticks(12)) / 100.0
-}
-
 /// CPU seconds so far of the PostgreSQL backends serving the bench's database (the
 /// server's other processes, such as the WAL writer, are not counted).
 async fn postgres_backends_cpu_seconds(url: &str) -> f64 {
@@ -146,7 +132,9 @@ async fn postgres_backends_cpu_seconds(url: &str) -> f64 {
     .await
     .unwrap();
     let _ = conn.close().await;
-    pids.iter().map(|(pid,)| process_cpu_seconds(pid)).sum()
+    pids.iter()
+        .map(|(pid,)| testing::process_cpu_seconds(pid))
+        .sum()
 }
 
 /// Rows per wall second and per CPU-second (this process: SQLite runs inside it;
@@ -222,7 +210,7 @@ fn cpu_report(backends: &Backends) {
 /// count the time other processes on a shared machine take (SQLite runs on sqlx's
 /// worker thread, inside this process).
 fn cpu_seconds() -> f64 {
-    process_cpu_seconds("self")
+    testing::process_cpu_seconds("self")
 }
 
 fn main() {

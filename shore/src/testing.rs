@@ -1,6 +1,7 @@
 //! Test fixtures (feature `testing`): a throwaway PostgreSQL cluster and fresh
 //! databases in it, so the fleet log's tests run against a real server; and
-//! [`track_update`], the one sample `TrackUpdate` the shore's tests and benches share.
+//! [`track_update`], the one sample `TrackUpdate` the shore's tests and benches share,
+//! and [`process_cpu_seconds`] for the benches' CPU accounting.
 //!
 //! `SEATRACK_TEST_POSTGRES_URL` (a superuser URL such as
 //! `postgres://postgres@127.0.0.1:5432`) points the tests at an existing server.
@@ -17,7 +18,9 @@ use std::sync::{Mutex, OnceLock};
 use std::time::Duration;
 
 use seatrack_common::keys::RobotId;
-use seatrack_common::wire::{BoxPx, ImageSize, StageTimings, Track, TrackState, TrackUpdate, VelocityPx};
+use seatrack_common::wire::{
+    BoxPx, ImageSize, StageTimings, Track, TrackState, TrackUpdate, VelocityPx,
+};
 use sqlx::Connection;
 
 /// Environment variable naming an existing server to test against.
@@ -49,7 +52,10 @@ fn missing() -> String {
 }
 
 fn is_root() -> bool {
-    Command::new("id").arg("-u").output().is_ok_and(|out| String::from_utf8_lossy(&out.stdout).trim() == "0")
+    Command::new("id")
+        .arg("-u")
+        .output()
+        .is_ok_and(|out| String::from_utf8_lossy(&out.stdout).trim() == "0")
 }
 
 fn free_port() -> Result<u16, String> {
@@ -75,25 +81,51 @@ fn start_cluster() -> Result<String, String> {
     let root = is_root();
     // As root the cluster runs as `postgres`, which must reach the directory: use
     // /tmp rather than a TMPDIR that may sit under /root.
-    let base = if root { PathBuf::from("/tmp") } else { std::env::temp_dir() };
-    let dir = base.join(format!("seatrack-pg-{}-{}", std::process::id(), free_port()?));
+    let base = if root {
+        PathBuf::from("/tmp")
+    } else {
+        std::env::temp_dir()
+    };
+    let dir = base.join(format!(
+        "seatrack-pg-{}-{}",
+        std::process::id(),
+        free_port()?
+    ));
     std::fs::create_dir_all(&dir).map_err(|e| format!("cannot create {}: {e}", dir.display()))?;
     if root {
-        let status = Command::new("chown").arg("postgres:postgres").arg(&dir).status().map_err(|e| e.to_string())?;
+        let status = Command::new("chown")
+            .arg("postgres:postgres")
+            .arg(&dir)
+            .status()
+            .map_err(|e| e.to_string())?;
         if !status.success() {
-            return Err(format!("chown postgres {} failed (is Debian's postgresql installed? run scripts/setup)", dir.display()));
+            return Err(format!(
+                "chown postgres {} failed (is Debian's postgresql installed? run scripts/setup)",
+                dir.display()
+            ));
         }
     }
     let data = dir.join("data");
     let initdb = as_postgres(root, &bin.join("initdb"))
         .arg("-D")
         .arg(&data)
-        .args(["-U", "postgres", "--auth=trust", "-E", "UTF8", "--no-sync", "--no-instructions"])
+        .args([
+            "-U",
+            "postgres",
+            "--auth=trust",
+            "-E",
+            "UTF8",
+            "--no-sync",
+            "--no-instructions",
+        ])
         .stdout(Stdio::null())
         .output()
         .map_err(|e| format!("cannot run initdb: {e}"))?;
     if !initdb.status.success() {
-        return Err(format!("initdb failed: {}", String::from_utf8_lossy(&initdb.stderr)));
+        return Err(format!(
+            "initdb failed: {}",
+            String::from_utf8_lossy(&initdb.stderr)
+        ));
     }
     let port = free_port()?;
     let script = format!(
@@ -119,13 +151,20 @@ fn start_cluster() -> Result<String, String> {
         .stderr(Stdio::null())
         .spawn()
         .map_err(|e| format!("cannot start postgres: {e}"))?;
-    let stdin = child.stdin.take().ok_or("no stdin pipe to the postgres wrapper")?;
-    let _ = KEEP.set(Cluster { _wrapper: Mutex::new((child, stdin)) });
+    let stdin = child
+        .stdin
+        .take()
+        .ok_or("no stdin pipe to the postgres wrapper")?;
+    let _ = KEEP.set(Cluster {
+        _wrapper: Mutex::new((child, stdin)),
+    });
     let deadline = std::time::Instant::now() + Duration::from_secs(30);
     while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
         if std::time::Instant::now() > deadline {
             let log = std::fs::read_to_string(dir.join("log")).unwrap_or_default();
-            return Err(format!("postgres did not listen on 127.0.0.1:{port} within 30 s: {log}"));
+            return Err(format!(
+                "postgres did not listen on 127.0.0.1:{port} within 30 s: {log}"
+            ));
         }
         std::thread::sleep(Duration::from_millis(50));
     }
@@ -152,7 +191,10 @@ pub async fn fresh_postgres_database() -> String {
         match sqlx::AnyConnection::connect(&format!("{base}/postgres")).await {
             Ok(mut conn) => {
                 let sql = format!("CREATE DATABASE {name}");
-                sqlx::query(&sql).execute(&mut conn).await.expect("create a test database");
+                sqlx::query(&sql)
+                    .execute(&mut conn)
+                    .await
+                    .expect("create a test database");
                 let _ = conn.close().await;
                 return format!("{base}/{name}");
             }
@@ -211,4 +253,19 @@ pub fn track_update(robot_id: &RobotId, seq: u64, track_ids: &[u32]) -> TrackUpd
             capture_to_publish_us: 1500,
         },
     }
+}
+
+/// CPU time (user + system) of process `pid` (a number, or `self`), seconds, from
+/// `/proc/<pid>/stat` (100 Hz ticks); 0 when the process is gone.
+pub fn process_cpu_seconds(pid: &str) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+    let after = stat.rsplit_once(')').map(|(_, rest)| rest).unwrap_or("");
+    let fields: Vec<&str> = after.split_whitespace().collect();
+    let ticks = |i: usize| {
+        fields
+            .get(i)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(0.0)
+    };
+    (ticks(11) + ticks(12)) / 100.0
 }

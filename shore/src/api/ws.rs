@@ -390,20 +390,7 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
             if !frames {
                 pending_frames.clear();
             }
-            let robots = subscription
-                .robots
-                .iter()
-                .map(ToString::to_string)
-                .collect();
-            send(
-                outgoing,
-                &ServerMessage::Subscribed {
-                    robots,
-                    all: subscription.all,
-                    frames,
-                },
-            )
-            .await
+            send_subscribed(subscription, outgoing).await
                 && send_snapshot(fleet, subscription, outgoing).await
         }
         ClientMessage::Unsubscribe { robots } => {
@@ -416,22 +403,30 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
                 }
             }
             pending_frames.retain(|robot_id, _| subscription.wants(robot_id));
-            let robots = subscription
-                .robots
-                .iter()
-                .map(ToString::to_string)
-                .collect();
-            send(
-                outgoing,
-                &ServerMessage::Subscribed {
-                    robots,
-                    all: subscription.all,
-                    frames: subscription.frames,
-                },
-            )
-            .await
+            send_subscribed(subscription, outgoing).await
         }
     }
+}
+
+/// Tells the client what it is now subscribed to.
+async fn send_subscribed<O: Sink<WsOut> + Unpin>(
+    subscription: &Subscription,
+    outgoing: &mut O,
+) -> bool {
+    let robots = subscription
+        .robots
+        .iter()
+        .map(ToString::to_string)
+        .collect();
+    send(
+        outgoing,
+        &ServerMessage::Subscribed {
+            robots,
+            all: subscription.all,
+            frames: subscription.frames,
+        },
+    )
+    .await
 }
 
 /// The live websocket (see docs/shore.md for the messages). Authenticated by the
