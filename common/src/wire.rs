@@ -634,49 +634,145 @@ impl WireMessage for JournalPage {
     const NAME: &'static str = "JournalPage";
 }
 
-/// The parameters of a journal query.
+/// The reply to a count query on
+/// `seatrack/<robot_id>/journal?since=<seq>;until=<seq>;count=1`: how many track and
+/// ack entries the journal holds in `[since, until)`, without the entries.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JournalCount {
+    pub robot_id: RobotId,
+    /// The range counted: `since` inclusive, `until` exclusive (the journal's next
+    /// sequence number when the query named none).
+    pub since: u64,
+    pub until: u64,
+    /// `Track` entries held in the range.
+    pub tracks: u64,
+    /// `Ack` entries held in the range.
+    pub acks: u64,
+    /// Oldest sequence number still held; a range starting below it lost entries.
+    pub first_available_seq: u64,
+    /// Entries dropped by the caps since the journal was created.
+    pub dropped: u64,
+}
+
+impl WireMessage for JournalCount {
+    const NAME: &'static str = "JournalCount";
+}
+
+/// The parameters of a journal page query.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct JournalQuery {
     pub since: u64,
     pub limit: u32,
 }
 
-impl JournalQuery {
-    pub const DEFAULT_LIMIT: u32 = 1000;
-    pub const MAX_LIMIT: u32 = 10_000;
+/// The parameters of a journal count query (`count=1`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct JournalCountQuery {
+    pub since: u64,
+    /// Exclusive; `None`: to the journal's end.
+    pub until: Option<u64>,
+}
 
-    /// Parses Zenoh selector parameters such as `since=42;limit=500` (`&` also separates).
+/// What a journal query asks for: a page of entries or a count.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum JournalRequest {
+    Page(JournalQuery),
+    Count(JournalCountQuery),
+}
+
+impl JournalRequest {
+    /// Parses Zenoh selector parameters: `since=42;limit=500` asks for a page,
+    /// `since=42;until=90;count=1` for a count (`&` also separates).
     pub fn parse(parameters: &str) -> Result<Self, String> {
-        let mut query = JournalQuery {
-            since: 0,
-            limit: Self::DEFAULT_LIMIT,
-        };
+        let mut since = 0;
+        let mut limit = None;
+        let mut until = None;
+        let mut count = false;
         for pair in parameters.split([';', '&']).filter(|pair| !pair.is_empty()) {
             let (name, value) = pair.split_once('=').unwrap_or((pair, ""));
             match name {
                 "since" => {
-                    query.since = value
+                    since = value
                         .parse()
                         .map_err(|_| format!("since={value:?} is not a sequence number"))?
                 }
                 "limit" => {
-                    let limit: u32 = value
+                    let parsed: u32 = value
                         .parse()
                         .map_err(|_| format!("limit={value:?} is not a count"))?;
-                    if limit == 0 || limit > Self::MAX_LIMIT {
-                        return Err(format!("limit must be within 1..{}", Self::MAX_LIMIT));
+                    if parsed == 0 || parsed > JournalQuery::MAX_LIMIT {
+                        return Err(format!(
+                            "limit must be within 1..{}",
+                            JournalQuery::MAX_LIMIT
+                        ));
                     }
-                    query.limit = limit;
+                    limit = Some(parsed);
+                }
+                "until" => {
+                    until = Some(
+                        value
+                            .parse::<u64>()
+                            .map_err(|_| format!("until={value:?} is not a sequence number"))?,
+                    )
+                }
+                "count" => {
+                    if value != "1" {
+                        return Err(format!("count={value:?}: the only count mode is count=1"));
+                    }
+                    count = true;
                 }
                 other => return Err(format!("unknown journal query parameter {other:?}")),
             }
         }
-        Ok(query)
+        if count {
+            if limit.is_some() {
+                return Err("limit does not apply to a count query (count=1)".to_owned());
+            }
+            if let Some(until) = until
+                && until <= since
+            {
+                return Err(format!(
+                    "until={until} must be greater than since={since}"
+                ));
+            }
+            return Ok(JournalRequest::Count(JournalCountQuery { since, until }));
+        }
+        if until.is_some() {
+            return Err("until is only accepted with count=1".to_owned());
+        }
+        Ok(JournalRequest::Page(JournalQuery {
+            since,
+            limit: limit.unwrap_or(JournalQuery::DEFAULT_LIMIT),
+        }))
+    }
+}
+
+impl JournalQuery {
+    pub const DEFAULT_LIMIT: u32 = 1000;
+    pub const MAX_LIMIT: u32 = 10_000;
+
+    /// Parses the parameters of a page query such as `since=42;limit=500` (see
+    /// [`JournalRequest::parse`]); a count query is refused.
+    pub fn parse(parameters: &str) -> Result<Self, String> {
+        match JournalRequest::parse(parameters)? {
+            JournalRequest::Page(query) => Ok(query),
+            JournalRequest::Count(_) => Err("count=1 asks for a JournalCount, not a page".to_owned()),
+        }
     }
 
     /// The selector parameters for this query.
     pub fn to_parameters(&self) -> String {
         format!("since={};limit={}", self.since, self.limit)
+    }
+}
+
+impl JournalCountQuery {
+    /// The selector parameters for this query.
+    pub fn to_parameters(&self) -> String {
+        match self.until {
+            Some(until) => format!("since={};until={until};count=1", self.since),
+            None => format!("since={};count=1", self.since),
+        }
     }
 }
 

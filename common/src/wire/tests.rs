@@ -27,11 +27,18 @@ fn documented_examples_match_the_code() {
             name if name.starts_with("Command:") => check_golden::<Command>(json),
             name if name.starts_with("CommandAck:") => check_golden::<CommandAck>(json),
             "JournalPage" => check_golden::<JournalPage>(json),
+            "JournalCount" => check_golden::<JournalCount>(json),
             other => panic!("docs/protocol.md has a golden example of unknown type {other}"),
         }
     }
     names.sort();
-    for required in ["TrackUpdate", "FrameMeta", "RobotStatus", "JournalPage"] {
+    for required in [
+        "TrackUpdate",
+        "FrameMeta",
+        "RobotStatus",
+        "JournalPage",
+        "JournalCount",
+    ] {
         assert!(
             names.contains(&required),
             "docs/protocol.md lacks a {required} example"
@@ -290,8 +297,51 @@ fn journal_query_parameters() {
         "limit=10001",
         "until=3",
         "since",
+        "since=1;until=5;count=1",
     ] {
         assert!(JournalQuery::parse(bad).is_err(), "{bad:?} was accepted");
+    }
+}
+
+#[test]
+fn journal_count_parameters() {
+    let count = |since, until| JournalRequest::Count(JournalCountQuery { since, until });
+    let cases: &[(&str, Result<JournalRequest, &str>)] = &[
+        ("since=5;until=9;count=1", Ok(count(5, Some(9)))),
+        ("count=1&until=9&since=5", Ok(count(5, Some(9)))),
+        ("since=5;count=1", Ok(count(5, None))),
+        ("count=1", Ok(count(0, None))),
+        (
+            "since=5;limit=7",
+            Ok(JournalRequest::Page(JournalQuery { since: 5, limit: 7 })),
+        ),
+        ("since=5;until=5;count=1", Err("until=5 must be greater than since=5")),
+        ("since=9;until=5;count=1", Err("until=5 must be greater than since=9")),
+        ("until=x;count=1", Err("until=\"x\" is not a sequence number")),
+        ("until=-1;count=1", Err("until=\"-1\" is not a sequence number")),
+        ("since=1;until=5", Err("until is only accepted with count=1")),
+        ("count=0", Err("count=\"0\": the only count mode is count=1")),
+        ("count=yes", Err("count=\"yes\": the only count mode is count=1")),
+        ("count", Err("count=\"\": the only count mode is count=1")),
+        ("count=1;limit=10", Err("limit does not apply to a count query (count=1)")),
+        ("count=1;tracks=1", Err("unknown journal query parameter \"tracks\"")),
+    ];
+    for (parameters, expected) in cases {
+        let parsed = JournalRequest::parse(parameters);
+        assert_eq!(
+            parsed.as_ref().map_err(String::as_str),
+            expected.as_ref().map_err(|e| *e),
+            "{parameters}"
+        );
+    }
+    for query in [
+        JournalCountQuery { since: 3, until: Some(40) },
+        JournalCountQuery { since: 0, until: None },
+    ] {
+        assert_eq!(
+            JournalRequest::parse(&query.to_parameters()).unwrap(),
+            JournalRequest::Count(query)
+        );
     }
 }
 

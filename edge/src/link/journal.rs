@@ -18,7 +18,9 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use seatrack_common::keys::RobotId;
-use seatrack_common::wire::{JournalEntry, JournalPage, JournalQuery, JournalRecord};
+use seatrack_common::wire::{
+    JournalCount, JournalCountQuery, JournalEntry, JournalPage, JournalQuery, JournalRecord,
+};
 
 const HEADER_BYTES: u64 = 8;
 /// Largest record accepted, in bytes (a `TrackUpdate` is a few kB).
@@ -332,6 +334,44 @@ impl Journal {
 }
 
 impl Journal {
+    /// How many track and ack entries are held in `[query.since, query.until)` (to
+    /// the journal's end without `until`): read from disk like a page, but only the
+    /// counts are returned.
+    pub fn count(
+        &self,
+        robot_id: &RobotId,
+        query: JournalCountQuery,
+    ) -> Result<JournalCount, JournalError> {
+        let until = query.until.unwrap_or_else(|| self.next_seq());
+        let mut count = JournalCount {
+            robot_id: robot_id.clone(),
+            since: query.since,
+            until,
+            tracks: 0,
+            acks: 0,
+            first_available_seq: self.first_available_seq(),
+            dropped: self.dropped(),
+        };
+        for segment in self.segments.iter().filter(|s| {
+            s.last_seq >= query.since.max(s.first_seq) && s.first_seq < until
+        }) {
+            read_records(&segment.path, segment.bytes, |entry, _, _| {
+                if entry.seq >= until {
+                    return false;
+                }
+                if entry.seq >= query.since {
+                    match entry.record {
+                        JournalRecord::Track(_) => count.tracks += 1,
+                        JournalRecord::Ack(_) => count.acks += 1,
+                        JournalRecord::Status(_) | JournalRecord::Command(_) => {}
+                    }
+                }
+                true
+            })?;
+        }
+        Ok(count)
+    }
+
     /// Every entry with `seq >= since`, oldest first, to the journal's end: the pages
     /// of [`Journal::page`] read one after the other (each at most
     /// [`JournalQuery::MAX_LIMIT`] entries and [`MAX_PAGE_BYTES`]), so a long journal is

@@ -1,10 +1,11 @@
 //! Serves the journal on `seatrack/<robot_id>/journal` as a Zenoh queryable, so the
-//! shore can backfill any range it missed (`since=<seq>;limit=<n>`).
+//! shore can backfill any range it missed (`since=<seq>;limit=<n>`) or count what a
+//! range holds (`since=<seq>;until=<seq>;count=1`).
 
 use std::sync::{Arc, Mutex};
 
 use seatrack_common::keys::{RobotId, Topic};
-use seatrack_common::wire::{self, JournalQuery};
+use seatrack_common::wire::{self, JournalRequest};
 use tokio_util::sync::CancellationToken;
 
 use super::journal::Journal;
@@ -42,7 +43,7 @@ pub async fn serve(
                 Err(_) => return Ok(()), // the session closed
             },
         };
-        let parsed = JournalQuery::parse(query.parameters().as_str());
+        let parsed = JournalRequest::parse(query.parameters().as_str());
         let reply = match parsed {
             Ok(request) => {
                 let journal = journal.clone();
@@ -51,7 +52,15 @@ pub async fn serve(
                     let journal = journal
                         .lock()
                         .unwrap_or_else(|poisoned| poisoned.into_inner());
-                    journal.page(&robot_id, request).map_err(|e| e.to_string())
+                    match request {
+                        JournalRequest::Page(page) => journal
+                            .page(&robot_id, page)
+                            .map(|page| wire::encode(&page)),
+                        JournalRequest::Count(count) => journal
+                            .count(&robot_id, count)
+                            .map(|count| wire::encode(&count)),
+                    }
+                    .map_err(|e| e.to_string())
                 })
                 .await
                 .unwrap_or_else(|e| Err(format!("journal reader failed: {e}")))
@@ -59,11 +68,7 @@ pub async fn serve(
             Err(message) => Err(message),
         };
         let sent = match reply {
-            Ok(page) => {
-                query
-                    .reply(query.key_expr().clone(), wire::encode(&page))
-                    .await
-            }
+            Ok(payload) => query.reply(query.key_expr().clone(), payload).await,
             Err(message) => {
                 tracing::warn!(robot_id = %robot_id, %message, "journal query refused");
                 query.reply_err(message).await

@@ -2,7 +2,9 @@
 
 use std::io::Write;
 
-use seatrack_common::wire::{self, AckOutcome, CommandAck, JournalQuery, JournalRecord, examples};
+use seatrack_common::wire::{
+    self, AckOutcome, CommandAck, JournalCountQuery, JournalQuery, JournalRecord, examples,
+};
 
 use super::*;
 
@@ -357,4 +359,78 @@ fn entries_since_reads_every_page_to_the_end() {
         let expected: Vec<u64> = (since.max(1)..=total).collect();
         assert_eq!(seqs, expected, "since {since}");
     }
+}
+
+#[test]
+fn count_tells_tracks_and_acks_of_a_range_apart() {
+    let dir = tempfile::tempdir().unwrap();
+    let caps = JournalCaps {
+        segment_bytes: 4096,
+        ..JournalCaps::default()
+    };
+    let mut journal = Journal::open(dir.path(), caps).unwrap();
+    // Odd seqs are tracks, even ones acks; then a status and a command, counted as
+    // neither.
+    append_n(&mut journal, 40);
+    let mut status: wire::RobotStatus =
+        wire::decode(examples::get("RobotStatus").unwrap().as_bytes()).unwrap();
+    status.seq = 41;
+    journal.append(41_000, JournalRecord::Status(status)).unwrap();
+    let command: wire::Command =
+        wire::decode(examples::get("Command:stop").unwrap().as_bytes()).unwrap();
+    journal.append(42_000, JournalRecord::Command(command)).unwrap();
+    assert!(journal.segments.len() > 3, "the ranges span segments");
+
+    // (since, until, tracks, acks, until reported)
+    let cases = [
+        (1, Some(41), 20, 20, 41),
+        (0, None, 20, 20, 43),
+        (17, Some(27), 5, 5, 27),
+        (17, Some(18), 1, 0, 18),
+        (18, Some(19), 0, 1, 19),
+        (39, Some(100), 1, 1, 100),
+        (41, None, 0, 0, 43),
+        (43, Some(50), 0, 0, 50),
+    ];
+    for (since, until, tracks, acks, until_reported) in cases {
+        let count = journal
+            .count(&robot(), JournalCountQuery { since, until })
+            .unwrap();
+        assert_eq!(
+            (count.tracks, count.acks, count.since, count.until),
+            (tracks, acks, since, until_reported),
+            "[{since}, {until:?})"
+        );
+        assert_eq!((count.first_available_seq, count.dropped), (1, 0));
+        assert_eq!(count.robot_id, robot());
+    }
+}
+
+#[test]
+fn count_reports_what_the_caps_dropped() {
+    let dir = tempfile::tempdir().unwrap();
+    let caps = JournalCaps {
+        segment_bytes: 4096,
+        max_bytes: 16 * 1024,
+        ..JournalCaps::default()
+    };
+    let mut journal = Journal::open(dir.path(), caps).unwrap();
+    append_n(&mut journal, 200);
+    let first = journal.first_available_seq();
+    assert!(first > 1);
+    let count = journal
+        .count(
+            &robot(),
+            JournalCountQuery {
+                since: 1,
+                until: Some(201),
+            },
+        )
+        .unwrap();
+    assert_eq!(count.first_available_seq, first);
+    assert_eq!(count.dropped, first - 1);
+    // Only what is still held is counted.
+    assert_eq!(count.tracks + count.acks, 201 - first);
+    let odd = (first..=200).filter(|seq| seq % 2 == 1).count() as u64;
+    assert_eq!((count.tracks, count.acks), (odd, 201 - first - odd));
 }
