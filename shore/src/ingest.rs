@@ -6,14 +6,25 @@
 //! state at once and to the fleet log through a bounded queue that the writer drains
 //! in multi-row transactions.
 //!
-//! Backfill: each robot has a journal cursor in the fleet log (every entry below it
-//! has been read). When a robot (re)appears, when the shore starts, and every
-//! `backfill_interval` while it is online, the shore pages through
+//! Backfill: each robot has a journal cursor in the fleet log (every track and ack
+//! entry below it is in the log). When a robot (re)appears, when the shore starts, and
+//! every `backfill_interval` while it is online, the shore pages through
 //! `seatrack/<robot_id>/journal?since=<cursor>` and inserts what it gets; the unique
 //! (robot_id, seq) key drops what live ingest already stored, so after any outage the
 //! log holds every journal entry exactly once.
+//!
+//! Probe: reading back what live ingest already stored would pull every entry over
+//! the robot's link again, so a run first asks the journal to count
+//! (`since=<cursor>;until=<H+1>;count=1`) up to `H`, the highest seq live ingest is
+//! known to have stored (track rows the writer wrote, acks received). If nothing in
+//! that range was dropped, its track count equals the fleet log's rows there and its
+//! ack count equals the acks received live there, every entry of the range is stored:
+//! the cursor moves to `H+1` unread. That is a proof because the edge stamps each seq
+//! and journals the entry before publishing it, so no entry below a seq seen live can
+//! be journaled later. Anything else (a gap, an error, an edge without count queries,
+//! no live seqs known yet) falls back to the paging read.
 
-use std::collections::{HashMap, HashSet};
+use std::collections::{BTreeSet, HashMap, HashSet};
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -22,7 +33,8 @@ use bytes::Bytes;
 use seatrack_common::keys::{self, RobotId, RobotKey, Topic};
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{
-    self, AckOutcome, CommandAck, JournalPage, JournalQuery, JournalRecord, RobotStatus, TrackUpdate, WireError,
+    self, AckOutcome, CommandAck, JournalCount, JournalCountQuery, JournalPage, JournalQuery, JournalRecord, RobotStatus,
+    TrackUpdate, WireError,
 };
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
@@ -98,6 +110,60 @@ pub struct BackfillReport {
     pub lost: u64,
     /// Whether any journal answered.
     pub answered: bool,
+    /// Sequence numbers the count probe proved stored, skipped unread.
+    pub proven: u64,
+}
+
+/// Which part of a journal a backfill run must read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BackfillScope {
+    /// To the journal's end (reappearance, shore start, on request): a proven range is
+    /// skipped, what follows it is read.
+    ToEnd,
+    /// The periodic run: a proven range is skipped and the run stops there, the rest
+    /// is the next run's (live ingest is receiving it now). Without a proof it reads
+    /// to the end.
+    Periodic,
+}
+
+/// What live ingest is known to have stored of one robot's journal, for the probe.
+#[derive(Debug, Default)]
+struct LiveSeqs {
+    /// Highest seq of a live track row the writer stored.
+    tracks_stored: Option<u64>,
+    /// Seqs of acks received live, at or above the cursor (pruned as it advances).
+    acks: BTreeSet<u64>,
+}
+
+impl LiveSeqs {
+    /// `H`: the highest seq live ingest stored.
+    fn high_water(&self) -> Option<u64> {
+        self.tracks_stored.max(self.acks.last().copied())
+    }
+}
+
+/// What a count probe found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Probe {
+    /// The range is proven stored.
+    Complete,
+    /// The journal holds entries the fleet log lacks (or dropped some).
+    Gap,
+    /// An error reply (an edge without count queries) or an unreadable one.
+    Unsupported,
+    /// No reply in time.
+    Unanswered,
+}
+
+impl Probe {
+    fn as_str(self) -> &'static str {
+        match self {
+            Probe::Complete => "complete",
+            Probe::Gap => "gap",
+            Probe::Unsupported => "unsupported",
+            Probe::Unanswered => "unanswered",
+        }
+    }
 }
 
 /// Everything ingest needs, shared with the API.
@@ -115,6 +181,9 @@ pub struct Ingest {
     recordings_tx: mpsc::Sender<Arc<Frame>>,
     recordings_rx: Mutex<Option<mpsc::Receiver<Arc<Frame>>>>,
     backfill_locks: Mutex<HashMap<RobotId, Arc<tokio::sync::Mutex<()>>>>,
+    /// Per robot, what live ingest stored (in memory only: a new shore run starts
+    /// with a full read).
+    live_seqs: Mutex<HashMap<RobotId, LiveSeqs>>,
     recorder: Mutex<Recorder>,
 }
 
@@ -149,6 +218,7 @@ impl Ingest {
             recordings_tx,
             recordings_rx: Mutex::new(Some(recordings_rx)),
             backfill_locks: Mutex::new(HashMap::new()),
+            live_seqs: Mutex::new(HashMap::new()),
             recorder: Mutex::new(Recorder::default()),
         })
     }
@@ -240,7 +310,7 @@ impl Ingest {
                         _ = stop.cancelled() => break,
                         _ = every.tick() => {
                             for robot_id in ingest.fleet.online_robots() {
-                                ingest.backfill_logged(&robot_id).await;
+                                ingest.backfill_logged(&robot_id, BackfillScope::Periodic).await;
                             }
                         }
                     }
@@ -342,6 +412,10 @@ impl Ingest {
         let ack = wire::decode::<CommandAck>(payload).map_err(|e| e.to_string())?;
         check_robot(robot_id, &ack.robot_id)?;
         self.fleet.update_presence_seen(robot_id, received_at_us);
+        // Only seqs the fleet log can hold count (the probe compares them with it).
+        if crate::store::to_db("seq", ack.seq).is_ok() {
+            self.live_seqs().entry(robot_id.clone()).or_default().acks.insert(ack.seq);
+        }
         if !self.commands.resolve(ack.clone()) {
             // Late (after the timeout) or another station's: the audit log still
             // records the answer to a command of ours.
@@ -387,7 +461,7 @@ impl Ingest {
                 tracker.spawn(async move {
                     tokio::select! {
                         _ = stop.cancelled() => {}
-                        _ = ingest.backfill_logged(&robot_id) => {}
+                        _ = ingest.backfill_logged(&robot_id, BackfillScope::ToEnd) => {}
                     }
                 });
             }
@@ -422,29 +496,145 @@ impl Ingest {
         self.fleet.publish_event(Arc::new(event));
     }
 
-    async fn backfill_logged(&self, robot_id: &RobotId) {
-        match self.backfill(robot_id).await {
+    async fn backfill_logged(&self, robot_id: &RobotId, scope: BackfillScope) {
+        match self.backfill_in(robot_id, scope).await {
             Ok(report) if report.entries > 0 || report.lost > 0 => {
-                info!(robot_id = %robot_id, entries = report.entries, inserted = report.inserted, lost = report.lost, "backfilled from the edge journal")
+                info!(robot_id = %robot_id, entries = report.entries, inserted = report.inserted, lost = report.lost, proven = report.proven, "backfilled from the edge journal")
             }
-            Ok(report) => debug!(robot_id = %robot_id, answered = report.answered, "backfill: nothing new"),
+            Ok(report) => {
+                debug!(robot_id = %robot_id, answered = report.answered, proven = report.proven, "backfill: nothing new")
+            }
             Err(error) => warn!(robot_id = %robot_id, %error, "backfill stopped; retried at the next interval"),
         }
     }
 
-    /// Reads `robot_id`'s journal from its cursor to the end and stores what the
-    /// fleet log lacks. Runs of one robot are serialised.
+    /// Brings `robot_id`'s fleet log up to its journal's end: skips the range the
+    /// count probe proves stored, reads the rest and stores what the log lacks.
     pub async fn backfill(&self, robot_id: &RobotId) -> Result<BackfillReport, BackfillError> {
+        self.backfill_in(robot_id, BackfillScope::ToEnd).await
+    }
+
+    /// One backfill run of `robot_id` over `scope`. Runs of one robot are serialised.
+    pub async fn backfill_in(&self, robot_id: &RobotId, scope: BackfillScope) -> Result<BackfillReport, BackfillError> {
         let lock = {
             let mut locks = self.backfill_locks.lock().unwrap_or_else(|p| p.into_inner());
             locks.entry(robot_id.clone()).or_default().clone()
         };
         let _running = lock.lock().await;
         self.store.touch_robot(robot_id, now_us()).await?;
-        let mut since = self.store.journal_cursor(robot_id).await?;
-        let mut report = BackfillReport::default();
+        let cursor = self.store.journal_cursor(robot_id).await?;
         let key = zenoh::key_expr::KeyExpr::try_from(robot_id.key(Topic::Journal).to_string())
             .map_err(|e| BackfillError::Zenoh(e.to_string()))?;
+        let mut report = BackfillReport::default();
+        let mut since = cursor;
+        if let Some((until, acks_live)) = self.probe_range(robot_id, cursor) {
+            let probe = self.probe(robot_id, &key, cursor, until, acks_live).await?;
+            self.metrics.count_backfill_probe(probe.as_str());
+            if probe == Probe::Complete {
+                self.store.advance_journal_cursor(robot_id, until).await?;
+                self.prune_live_acks(robot_id, until);
+                report.answered = true;
+                report.proven = until - cursor;
+                if scope == BackfillScope::Periodic {
+                    return Ok(report);
+                }
+                since = until;
+            }
+        }
+        let report = self.read_journal(robot_id, &key, since, report).await?;
+        let cursor = self.store.journal_cursor(robot_id).await?;
+        self.prune_live_acks(robot_id, cursor);
+        Ok(report)
+    }
+
+    /// `H` of `robot_id`: the highest journal seq live ingest is known to have stored
+    /// (a track row the writer wrote, or an ack received); `None` when none is known.
+    pub fn live_high_water(&self, robot_id: &RobotId) -> Option<u64> {
+        self.live_seqs().get(robot_id).and_then(LiveSeqs::high_water)
+    }
+
+    fn live_seqs(&self) -> std::sync::MutexGuard<'_, HashMap<RobotId, LiveSeqs>> {
+        self.live_seqs.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// The range `[cursor, H+1)` a probe would prove, and how many acks live ingest
+    /// received in it; `None` when nothing above the cursor is known stored.
+    fn probe_range(&self, robot_id: &RobotId, cursor: u64) -> Option<(u64, u64)> {
+        let live = self.live_seqs();
+        let seqs = live.get(robot_id)?;
+        let until = seqs.high_water()?.checked_add(1)?;
+        (until > cursor).then(|| (until, seqs.acks.range(cursor..until).count() as u64))
+    }
+
+    fn prune_live_acks(&self, robot_id: &RobotId, cursor: u64) {
+        if let Some(seqs) = self.live_seqs().get_mut(robot_id) {
+            seqs.acks = seqs.acks.split_off(&cursor);
+        }
+    }
+
+    /// Asks the journal to count `[since, until)` and compares the counts with the
+    /// fleet log's track rows and the acks received live there.
+    async fn probe(
+        &self,
+        robot_id: &RobotId,
+        key: &zenoh::key_expr::KeyExpr<'static>,
+        since: u64,
+        until: u64,
+        acks_live: u64,
+    ) -> Result<Probe, BackfillError> {
+        let query = JournalCountQuery { since, until: Some(until) };
+        let replies = match self
+            .session
+            .get((key.clone(), query.to_parameters()))
+            .timeout(self.options.backfill_timeout)
+            .await
+        {
+            Ok(replies) => replies,
+            Err(error) => {
+                debug!(robot_id = %robot_id, %error, "journal count query not sent");
+                return Ok(Probe::Unanswered);
+            }
+        };
+        // The first reply is the answer: the edge's queryable answers once.
+        let Ok(reply) = replies.recv_async().await else {
+            return Ok(Probe::Unanswered);
+        };
+        let count = match reply.result() {
+            Ok(sample) => match wire::decode::<JournalCount>(&sample.payload().to_bytes()) {
+                Ok(count) => count,
+                Err(error) => {
+                    debug!(robot_id = %robot_id, %error, "journal count reply unreadable");
+                    return Ok(Probe::Unsupported);
+                }
+            },
+            Err(error) => {
+                let message = String::from_utf8_lossy(&error.payload().to_bytes()).into_owned();
+                debug!(robot_id = %robot_id, message, "journal count query refused");
+                return Ok(Probe::Unsupported);
+            }
+        };
+        if count.robot_id != *robot_id || count.since != since || count.until != until {
+            debug!(robot_id = %robot_id, answered_for = %count.robot_id, count.since, count.until, "journal count of another range");
+            return Ok(Probe::Unsupported);
+        }
+        let stored = self.store.track_count_in(robot_id, since, until).await?;
+        let complete = count.first_available_seq <= since.max(1) && count.tracks == stored && count.acks == acks_live;
+        debug!(
+            robot_id = %robot_id, since, until, journal_tracks = count.tracks, stored, journal_acks = count.acks,
+            acks_live, first_available_seq = count.first_available_seq, complete, "journal count probe"
+        );
+        Ok(if complete { Probe::Complete } else { Probe::Gap })
+    }
+
+    /// Pages through the journal from `since` to its end, storing what the fleet log
+    /// lacks and advancing the cursor page by page.
+    async fn read_journal(
+        &self,
+        robot_id: &RobotId,
+        key: &zenoh::key_expr::KeyExpr<'static>,
+        mut since: u64,
+        mut report: BackfillReport,
+    ) -> Result<BackfillReport, BackfillError> {
         let mut limit = self.options.backfill_page.clamp(1, JournalQuery::MAX_LIMIT);
         loop {
             let query = JournalQuery { since, limit };
@@ -596,13 +786,31 @@ impl Ingest {
                     known.insert(row.robot_id.clone());
                 }
             }
-            if let Err(error) = self.write_rows(&batch).await {
-                self.metrics.track_rows_lost.inc_by(batch.len() as u64);
-                warn!(rows = batch.len(), %error, "cannot write track rows; backfill will recover them");
+            match self.write_rows(&batch).await {
+                Ok(_) => self.note_stored(&batch),
+                Err(error) => {
+                    self.metrics.track_rows_lost.inc_by(batch.len() as u64);
+                    warn!(rows = batch.len(), %error, "cannot write track rows; backfill will recover them");
+                }
             }
             batch.clear();
         }
         debug!("fleet-log writer stopped");
+    }
+
+    /// Raises each robot's live high-water mark to the rows the writer just stored.
+    fn note_stored(&self, rows: &[TrackRow]) {
+        let mut highest: HashMap<&str, i64> = HashMap::new();
+        for row in rows {
+            let seq = highest.entry(row.robot_id.as_str()).or_insert(row.seq);
+            *seq = (*seq).max(row.seq);
+        }
+        let mut live = self.live_seqs();
+        for (robot_id, seq) in highest {
+            let (Ok(robot_id), Ok(seq)) = (RobotId::new(robot_id), u64::try_from(seq)) else { continue };
+            let stored = &mut live.entry(robot_id).or_default().tracks_stored;
+            *stored = (*stored).max(Some(seq));
+        }
     }
 
     /// Hands the frame to the recorder task if its robot is due a recording; never

@@ -46,6 +46,11 @@ pub struct Metrics {
     pub track_rows_lost: Counter,
     /// Journal entries read by backfill.
     pub backfill_entries: Counter,
+    /// Count probes of a backfill run, by `result`: `complete` (the range was proven
+    /// stored and skipped), `gap` (it was not: read in full), `unsupported` (the edge
+    /// refused the count query or its reply was unreadable), `unanswered` (no reply in
+    /// time).
+    pub backfill_probes: Family<Labels, Counter>,
     /// Commands by outcome (`accepted`, `rejected`, `timeout`, `forbidden`, `rate_limited`).
     pub commands: Family<Labels, Counter>,
     /// HTTP requests refused with a 4xx, by `reason` (the error body's `code`:
@@ -78,6 +83,7 @@ impl Metrics {
             track_rows_duplicate: Counter::default(),
             track_rows_lost: Counter::default(),
             backfill_entries: Counter::default(),
+            backfill_probes: Family::default(),
             commands: Family::default(),
             http_rejected: Family::default(),
             websocket_malformed: Family::default(),
@@ -144,6 +150,11 @@ impl Metrics {
             metrics.backfill_entries.clone(),
         );
         registry.register(
+            "backfill_probes",
+            "Backfill count probes of an edge journal, by result",
+            metrics.backfill_probes.clone(),
+        );
+        registry.register(
             "commands",
             "Operator commands by outcome",
             metrics.commands.clone(),
@@ -178,6 +189,12 @@ impl Metrics {
             .inc();
     }
 
+    pub fn count_backfill_probe(&self, result: &str) {
+        self.backfill_probes
+            .get_or_create(&vec![("result", result.to_owned())])
+            .inc();
+    }
+
     pub fn count_http_rejected(&self, reason: &str) {
         self.http_rejected
             .get_or_create(&vec![("reason", reason.to_owned())])
@@ -209,6 +226,7 @@ mod tests {
             .observe(0.002);
         metrics.count_http_rejected("bad_request");
         metrics.count_websocket_malformed("json");
+        metrics.count_backfill_probe("complete");
         let text = metrics.render();
         for name in [
             "seatrack_shore_http_rejected_total{reason=\"bad_request\"} 1",
@@ -217,6 +235,7 @@ mod tests {
             "seatrack_shore_commands_total{outcome=\"accepted\"} 1",
             "seatrack_shore_capture_to_ingest_seconds_count{topic=\"tracks\"} 1",
             "seatrack_shore_websocket_clients 0",
+            "seatrack_shore_backfill_probes_total{result=\"complete\"} 1",
             "seatrack_shore_db_write_seconds_bucket",
         ] {
             assert!(text.contains(name), "{name} missing from\n{text}");

@@ -469,6 +469,18 @@ impl Store {
         rows.iter().map(|row| Ok(from_db(row.try_get(0)?))).collect()
     }
 
+    /// How many track rows of `robot_id` have `since <= seq < until` (backfill proves
+    /// a journal range stored by comparing this with the edge's count).
+    pub async fn track_count_in(&self, robot_id: &RobotId, since: u64, until: u64) -> Result<u64, StoreError> {
+        let row = sqlx::query("SELECT COUNT(*) FROM tracks WHERE robot_id = $1 AND seq >= $2 AND seq < $3")
+            .bind(robot_id.as_str())
+            .bind(to_db("since", since)?)
+            .bind(to_db("until", until)?)
+            .fetch_one(&self.pool)
+            .await?;
+        Ok(from_db(row.try_get(0)?))
+    }
+
     pub async fn track_count(&self) -> Result<u64, StoreError> {
         let row = sqlx::query("SELECT COUNT(*) FROM tracks").fetch_one(&self.pool).await?;
         Ok(from_db(row.try_get(0)?))

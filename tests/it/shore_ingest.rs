@@ -1,14 +1,22 @@
 //! Ingest over real Zenoh: liveliness and missions, refused payloads counted per
 //! robot, and backfill from a journal queryable speaking the documented
-//! `JournalPage` protocol, closing gaps exactly once (robot outage, shore restart).
+//! `JournalPage` protocol, closing gaps exactly once (robot outage, shore restart);
+//! the count probe against the edge's own journal and queryable skips what live
+//! ingest stored and reads in full after a missed track or ack.
 
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::ZenohSettings;
-use seatrack_common::wire;
-use seatrack_shore::store::Store;
+use seatrack_common::time::now_us;
+use seatrack_common::wire::{self, AckOutcome, CommandAck, JournalCount, JournalRecord};
+use seatrack_edge::link::journal::{Journal, JournalCaps};
+use seatrack_edge::link::journal_server;
+use seatrack_shore::ingest::{BackfillReport, BackfillScope, Ingest};
+use seatrack_shore::store::{CommandRecord, Store, TimeRange};
 use seatrack_tests::{free_port, open_session, within};
+use tokio_util::sync::CancellationToken;
 
 use crate::shore_support::{SimRobot, TestShore, jpeg, track_update};
 
@@ -197,4 +205,267 @@ async fn refused_payloads_are_counted_per_robot_and_valid_ones_kept() {
     let metrics = shore.shore.as_ref().unwrap().state.ingest.metrics.render();
     assert!(metrics.contains(r#"seatrack_shore_malformed_payloads_total{robot_id="noisy-1",topic="tracks"} 3"#), "{metrics}");
     assert!(shore.shore.as_ref().unwrap().state.ingest.fleet.latest_frame(&robot_id).is_none());
+}
+
+/// A robot with the edge's real journal and queryable (count queries included) that
+/// journals before it publishes, as the edge's link does, and may leave a message
+/// unpublished (lost on the link). No liveliness token: the test runs every backfill.
+struct JournalRobot {
+    robot_id: RobotId,
+    session: zenoh::Session,
+    journal: Arc<Mutex<Journal>>,
+    shutdown: CancellationToken,
+    _dir: tempfile::TempDir,
+}
+
+impl JournalRobot {
+    /// Connects to `shore` and returns once its first track update (seq 1, live) is in
+    /// the fleet log and the shore's session reaches its journal queryable.
+    async fn connect(shore: &TestShore, name: &str) -> JournalRobot {
+        let dir = tempfile::tempdir().unwrap();
+        let journal = Arc::new(Mutex::new(Journal::open(dir.path(), JournalCaps::default()).unwrap()));
+        let session = open_session(ZenohSettings::loopback(vec![], vec![shore.endpoint.clone()])).await;
+        let robot_id = RobotId::new(name).unwrap();
+        let shutdown = CancellationToken::new();
+        tokio::spawn(journal_server::serve(session.clone(), robot_id.clone(), journal.clone(), shutdown.clone()));
+        let robot = JournalRobot { robot_id, session, journal, shutdown, _dir: dir };
+        let first = robot.journal_track();
+        within("the first live update", async {
+            loop {
+                robot.put(Topic::Tracks, wire::encode(&first)).await;
+                if shore.store.track_seqs(&robot.robot_id).await.unwrap() == [1] {
+                    break;
+                }
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        })
+        .await;
+        let selector = format!("{}?count=1", robot.robot_id.key(Topic::Journal));
+        within("the journal queryable", async {
+            loop {
+                let replies = shore.session.get(&selector).await.unwrap();
+                if let Ok(reply) = replies.recv_async().await {
+                    wire::decode::<JournalCount>(&reply.result().unwrap().payload().to_bytes()).unwrap();
+                    break;
+                }
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        })
+        .await;
+        robot
+    }
+
+    fn journal_track(&self) -> wire::TrackUpdate {
+        let mut journal = self.journal.lock().unwrap();
+        let update = track_update(&self.robot_id, journal.next_seq(), &[1, 2]);
+        journal.append(now_us(), JournalRecord::Track(update.clone())).unwrap();
+        update
+    }
+
+    async fn put(&self, topic: Topic, payload: Vec<u8>) {
+        within("put", self.session.put(self.robot_id.key(topic).to_string(), payload)).await.unwrap();
+    }
+
+    /// Journals `n` track updates and publishes them if `publish`; returns their seqs.
+    async fn tracks(&self, n: u64, publish: bool) -> Vec<u64> {
+        let mut seqs = Vec::new();
+        for _ in 0..n {
+            let update = self.journal_track();
+            if publish {
+                self.put(Topic::Tracks, wire::encode(&update)).await;
+            }
+            seqs.push(update.seq);
+        }
+        seqs
+    }
+
+    /// Journals an ack of `command_id` and publishes it if `publish`; returns its seq.
+    async fn ack(&self, command_id: &str, publish: bool) -> u64 {
+        let ack = {
+            let mut journal = self.journal.lock().unwrap();
+            let ack = CommandAck {
+                robot_id: self.robot_id.clone(),
+                seq: journal.next_seq(),
+                command_id: command_id.to_owned(),
+                acked_at_us: now_us(),
+                outcome: AckOutcome::Accepted,
+            };
+            journal.append(now_us(), JournalRecord::Ack(ack.clone())).unwrap();
+            ack
+        };
+        if publish {
+            self.put(Topic::Ack, wire::encode(&ack)).await;
+        }
+        ack.seq
+    }
+}
+
+impl Drop for JournalRobot {
+    fn drop(&mut self) {
+        self.shutdown.cancel();
+    }
+}
+
+fn ingest(shore: &TestShore) -> Arc<Ingest> {
+    shore.shore.as_ref().unwrap().state.ingest.clone()
+}
+
+/// Waits until live ingest knows it stored everything up to `seq` for `robot_id`.
+async fn wait_for_high_water(ingest: &Ingest, robot_id: &RobotId, seq: u64) {
+    within("live ingest to store up to the seq", async {
+        while ingest.live_high_water(robot_id) != Some(seq) {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    })
+    .await;
+}
+
+async fn periodic_backfill(ingest: &Ingest, robot_id: &RobotId) -> BackfillReport {
+    within("periodic backfill", ingest.backfill_in(robot_id, BackfillScope::Periodic)).await.unwrap()
+}
+
+const PROBES: &str = "seatrack_shore_backfill_probes_total";
+const BACKFILL_ENTRIES: &str = "seatrack_shore_backfill_entries_total";
+
+async fn probes(shore: &TestShore, result: &str) -> u64 {
+    shore.metric(&format!("{PROBES}{{result=\"{result}\"}}")).await
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_periodic_backfill_skips_what_live_ingest_stored_without_reading_it() {
+    let shore = TestShore::start().await;
+    let robot = JournalRobot::connect(&shore, "probe-1").await;
+    let robot_id = robot.robot_id.clone();
+    let ingest = ingest(&shore);
+    // An ack received live between track updates, for a command of another station.
+    let mut tracks = vec![1];
+    tracks.extend(robot.tracks(29, true).await);
+    let ack_seq = robot.ack("c-elsewhere", true).await;
+    tracks.extend(robot.tracks(10, true).await);
+    assert_eq!(ack_seq, 31);
+    wait_for_seqs(&shore.store, &robot_id, &tracks).await;
+    wait_for_high_water(&ingest, &robot_id, 41).await;
+    shore.wait_for("the live ack", |_| ingest.metrics.render().contains(r#"seatrack_shore_ingest_messages_total{topic="ack"} 1"#)).await;
+    let entries_before = shore.metric(BACKFILL_ENTRIES).await;
+
+    let report = periodic_backfill(&ingest, &robot_id).await;
+    assert_eq!((report.proven, report.entries, report.pages), (42, 0, 0), "{report:?}");
+    assert_eq!(shore.store.journal_cursor(&robot_id).await.unwrap(), 42, "the cursor moved to H+1");
+    assert_eq!(shore.metric(BACKFILL_ENTRIES).await, entries_before, "no entry crossed the link");
+    assert_eq!((probes(&shore, "complete").await, probes(&shore, "gap").await), (1, 0));
+
+    // More live updates: the next run proves just those.
+    tracks.extend(robot.tracks(5, true).await);
+    wait_for_high_water(&ingest, &robot_id, 46).await;
+    let report = periodic_backfill(&ingest, &robot_id).await;
+    assert_eq!((report.proven, report.entries), (5, 0), "{report:?}");
+    assert_eq!(shore.store.journal_cursor(&robot_id).await.unwrap(), 47);
+    // Nothing new live: the run reads from the cursor, and finds the journal's end.
+    let report = periodic_backfill(&ingest, &robot_id).await;
+    assert_eq!((report.proven, report.entries, report.answered), (0, 0, true), "{report:?}");
+    assert_eq!(probes(&shore, "complete").await, 2);
+    assert_eq!(shore.metric(BACKFILL_ENTRIES).await, entries_before);
+    assert_eq!(shore.store.track_seqs(&robot_id).await.unwrap(), tracks);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn track_updates_missed_live_make_the_probe_find_a_gap_and_are_read_once() {
+    let shore = TestShore::start().await;
+    let robot = JournalRobot::connect(&shore, "probe-2").await;
+    let robot_id = robot.robot_id.clone();
+    let ingest = ingest(&shore);
+    robot.tracks(9, true).await; // 2..=10
+    let missed = robot.tracks(5, false).await; // journaled, never on the link
+    robot.tracks(5, true).await; // 16..=20
+    assert_eq!(missed, (11..=15).collect::<Vec<_>>());
+    wait_for_high_water(&ingest, &robot_id, 20).await;
+    let all: Vec<u64> = (1..=20).collect();
+    let live: Vec<u64> = all.iter().copied().filter(|seq| !missed.contains(seq)).collect();
+    wait_for_seqs(&shore.store, &robot_id, &live).await;
+    let duplicates_before = shore.metric("seatrack_shore_track_rows_duplicate_total").await;
+
+    let report = periodic_backfill(&ingest, &robot_id).await;
+    assert_eq!(probes(&shore, "gap").await, 1);
+    assert_eq!(probes(&shore, "complete").await, 0);
+    assert_eq!((report.proven, report.entries, report.inserted), (0, 20, 5), "read in full, the missing 5 new: {report:?}");
+    assert_eq!(shore.store.track_seqs(&robot_id).await.unwrap(), all, "every seq once");
+    assert_eq!(shore.metric("seatrack_shore_track_rows_duplicate_total").await - duplicates_before, 15, "the live ones were dropped by the key");
+    let rows = shore.store.tracks(&robot_id, Default::default(), None, 100).await.unwrap();
+    let backfilled: Vec<u64> = rows.iter().filter(|row| row.source == "backfill").map(|row| row.update.seq).collect();
+    assert_eq!(backfilled, missed);
+    assert_eq!(shore.store.journal_cursor(&robot_id).await.unwrap(), 21);
+
+    // Once closed, the next live range is proven again.
+    robot.tracks(3, true).await;
+    wait_for_high_water(&ingest, &robot_id, 23).await;
+    let report = periodic_backfill(&ingest, &robot_id).await;
+    assert_eq!((report.proven, report.entries), (3, 0), "{report:?}");
+    assert_eq!(probes(&shore, "complete").await, 1);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn an_ack_missed_live_makes_the_probe_find_a_gap_and_is_read() {
+    let shore = TestShore::start().await;
+    let robot = JournalRobot::connect(&shore, "probe-3").await;
+    let robot_id = robot.robot_id.clone();
+    let ingest = ingest(&shore);
+    // A command of ours whose ack never reached us live (it timed out).
+    let command = CommandRecord {
+        command_id: "c-lost-ack".into(),
+        robot_id: robot_id.to_string(),
+        issued_by: "olga".into(),
+        issued_at_us: now_us(),
+        action_type: "stop".into(),
+        action: r#"{"type":"stop"}"#.into(),
+        outcome: "timeout".into(),
+        reason: None,
+        detail: None,
+        acked_at_us: None,
+        ack_seq: None,
+    };
+    shore.store.insert_command(&command).await.unwrap();
+    robot.tracks(4, true).await; // 2..=5
+    let ack_seq = robot.ack("c-lost-ack", false).await;
+    robot.tracks(4, true).await; // 7..=10
+    assert_eq!(ack_seq, 6);
+    wait_for_high_water(&ingest, &robot_id, 10).await;
+
+    let report = periodic_backfill(&ingest, &robot_id).await;
+    assert_eq!(probes(&shore, "gap").await, 1, "the journal holds an ack live ingest never saw");
+    assert_eq!((report.proven, report.entries, report.inserted), (0, 10, 0), "{report:?}");
+    let log = shore.store.commands(Some(&robot_id), TimeRange::default(), 10).await.unwrap();
+    assert_eq!((log[0].outcome.as_str(), log[0].ack_seq), ("accepted", Some(6)), "the backfilled ack answered the command");
+    assert_eq!(shore.store.journal_cursor(&robot_id).await.unwrap(), 11);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn an_edge_without_count_queries_is_read_in_full() {
+    // SimRobot's queryable answers pages only and refuses `count=1`, as an older edge.
+    // No liveliness token, so that the only backfill is the test's.
+    let shore = TestShore::start().await;
+    let robot = shore.robot("old-edge-1").await;
+    let robot_id = robot.robot_id.clone();
+    robot.track(1, false).await;
+    within("the first live update", async {
+        loop {
+            robot.put_raw(Topic::Tracks, wire::encode(&track_update(&robot_id, 1, &[1, 2]))).await;
+            if shore.store.track_seqs(&robot_id).await.unwrap() == [1] {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+    for seq in 2..=5 {
+        robot.track(seq, true).await;
+    }
+    let ingest = ingest(&shore);
+    wait_for_high_water(&ingest, &robot_id, 5).await;
+    let report = within("backfill", ingest.backfill(&robot_id)).await.unwrap();
+    assert_eq!(probes(&shore, "unsupported").await, 1);
+    assert_eq!(probes(&shore, "complete").await, 0);
+    assert_eq!((report.proven, report.inserted), (0, 0), "{report:?}");
+    assert!(report.answered);
+    assert_eq!(shore.store.journal_cursor(&robot_id).await.unwrap(), 6);
+    assert_eq!(shore.store.track_seqs(&robot_id).await.unwrap(), (1..=5).collect::<Vec<_>>());
 }

@@ -41,6 +41,7 @@ on_both_backends!(
     track_rows_are_stored_once_per_robot_and_seq,
     track_history_pages_by_time_and_seq,
     missions_and_backfill_cursor,
+    track_rows_counted_by_seq_range,
     audit_log_keeps_the_first_answer,
     events_users_and_sessions,
     frames_index_and_retention,
@@ -111,6 +112,23 @@ async fn missions_and_backfill_cursor(store: Store) {
     store.advance_journal_cursor(&r1, 7).await.unwrap();
     assert_eq!(store.journal_cursor(&r1).await.unwrap(), 42, "the cursor never moves back");
     assert_eq!(store.journal_cursor(&RobotId::new("new").unwrap()).await.unwrap(), 0);
+}
+
+async fn track_rows_counted_by_seq_range(store: Store) {
+    let r1 = RobotId::new("r1").unwrap();
+    let r2 = RobotId::new("r2").unwrap();
+    // r1 holds 1..=20 without 7 and 13; r2 overlaps it and must not be counted.
+    let seqs = (1..=20).filter(|seq| *seq != 7 && *seq != 13);
+    within("insert", store.insert_tracks(&rows(&r1, seqs, TrackSource::Live))).await.unwrap();
+    within("insert", store.insert_tracks(&rows(&r2, 1..=30, TrackSource::Live))).await.unwrap();
+    // (since, until exclusive, rows)
+    for (since, until, expected) in [(0, 21, 18), (1, 21, 18), (1, 7, 6), (7, 8, 0), (7, 14, 5), (20, 21, 1), (21, 100, 0), (5, 5, 0)] {
+        let counted = within("count", store.track_count_in(&r1, since, until)).await.unwrap();
+        assert_eq!(counted, expected, "[{since}, {until})");
+    }
+    assert_eq!(store.track_count_in(&RobotId::new("r9").unwrap(), 0, 100).await.unwrap(), 0);
+    // Beyond what the fleet log can hold: a clear error, not a wrong count.
+    assert!(store.track_count_in(&r1, 0, u64::MAX).await.is_err());
 }
 
 fn command(command_id: &str, issued_at_us: i64) -> CommandRecord {
