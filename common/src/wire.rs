@@ -731,9 +731,7 @@ impl JournalRequest {
             if let Some(until) = until
                 && until <= since
             {
-                return Err(format!(
-                    "until={until} must be greater than since={since}"
-                ));
+                return Err(format!("until={until} must be greater than since={since}"));
             }
             return Ok(JournalRequest::Count(JournalCountQuery { since, until }));
         }
@@ -756,7 +754,9 @@ impl JournalQuery {
     pub fn parse(parameters: &str) -> Result<Self, String> {
         match JournalRequest::parse(parameters)? {
             JournalRequest::Page(query) => Ok(query),
-            JournalRequest::Count(_) => Err("count=1 asks for a JournalCount, not a page".to_owned()),
+            JournalRequest::Count(_) => {
+                Err("count=1 asks for a JournalCount, not a page".to_owned())
+            }
         }
     }
 

@@ -76,7 +76,7 @@ async fn count_queries_count_a_range_and_say_what_was_dropped() {
     for _ in 0..300 {
         let seq = journal.next_seq();
         // Every tenth entry an ack, the others tracks.
-        let record = if seq % 10 == 0 {
+        let record = if seq.is_multiple_of(10) {
             JournalRecord::Ack(CommandAck { robot_id: robot_id.clone(), seq, command_id: format!("c-{seq}"), acked_at_us: 0, outcome: AckOutcome::Accepted })
         } else {
             JournalRecord::Track(wire::TrackUpdate { robot_id: robot_id.clone(), seq, frame_seq: seq, ..example.clone() })
@@ -92,7 +92,7 @@ async fn count_queries_count_a_range_and_say_what_was_dropped() {
     let key = robot_id.key(Topic::Journal).to_string();
 
     let count_of = |since: u64, until: u64| {
-        let acks = (since.max(first)..until).filter(|seq| seq % 10 == 0).count() as u64;
+        let acks = (since.max(first)..until).filter(|seq| seq.is_multiple_of(10)).count() as u64;
         (until.saturating_sub(since.max(first)) - acks, acks)
     };
     for (since, until) in [(first, 301), (first + 5, first + 37), (first + 9, first + 10), (first + 10, first + 11), (1, 301), (295, 400)] {

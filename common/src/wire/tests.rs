@@ -315,16 +315,43 @@ fn journal_count_parameters() {
             "since=5;limit=7",
             Ok(JournalRequest::Page(JournalQuery { since: 5, limit: 7 })),
         ),
-        ("since=5;until=5;count=1", Err("until=5 must be greater than since=5")),
-        ("since=9;until=5;count=1", Err("until=5 must be greater than since=9")),
-        ("until=x;count=1", Err("until=\"x\" is not a sequence number")),
-        ("until=-1;count=1", Err("until=\"-1\" is not a sequence number")),
-        ("since=1;until=5", Err("until is only accepted with count=1")),
-        ("count=0", Err("count=\"0\": the only count mode is count=1")),
-        ("count=yes", Err("count=\"yes\": the only count mode is count=1")),
+        (
+            "since=5;until=5;count=1",
+            Err("until=5 must be greater than since=5"),
+        ),
+        (
+            "since=9;until=5;count=1",
+            Err("until=5 must be greater than since=9"),
+        ),
+        (
+            "until=x;count=1",
+            Err("until=\"x\" is not a sequence number"),
+        ),
+        (
+            "until=-1;count=1",
+            Err("until=\"-1\" is not a sequence number"),
+        ),
+        (
+            "since=1;until=5",
+            Err("until is only accepted with count=1"),
+        ),
+        (
+            "count=0",
+            Err("count=\"0\": the only count mode is count=1"),
+        ),
+        (
+            "count=yes",
+            Err("count=\"yes\": the only count mode is count=1"),
+        ),
         ("count", Err("count=\"\": the only count mode is count=1")),
-        ("count=1;limit=10", Err("limit does not apply to a count query (count=1)")),
-        ("count=1;tracks=1", Err("unknown journal query parameter \"tracks\"")),
+        (
+            "count=1;limit=10",
+            Err("limit does not apply to a count query (count=1)"),
+        ),
+        (
+            "count=1;tracks=1",
+            Err("unknown journal query parameter \"tracks\""),
+        ),
     ];
     for (parameters, expected) in cases {
         let parsed = JournalRequest::parse(parameters);
@@ -335,8 +362,14 @@ fn journal_count_parameters() {
         );
     }
     for query in [
-        JournalCountQuery { since: 3, until: Some(40) },
-        JournalCountQuery { since: 0, until: None },
+        JournalCountQuery {
+            since: 3,
+            until: Some(40),
+        },
+        JournalCountQuery {
+            since: 0,
+            until: None,
+        },
     ] {
         assert_eq!(
             JournalRequest::parse(&query.to_parameters()).unwrap(),

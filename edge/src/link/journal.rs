@@ -352,9 +352,11 @@ impl Journal {
             first_available_seq: self.first_available_seq(),
             dropped: self.dropped(),
         };
-        for segment in self.segments.iter().filter(|s| {
-            s.last_seq >= query.since.max(s.first_seq) && s.first_seq < until
-        }) {
+        for segment in self
+            .segments
+            .iter()
+            .filter(|s| s.last_seq >= query.since.max(s.first_seq) && s.first_seq < until)
+        {
             read_records(&segment.path, segment.bytes, |entry, _, _| {
                 if entry.seq >= until {
                     return false;

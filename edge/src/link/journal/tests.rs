@@ -375,10 +375,14 @@ fn count_tells_tracks_and_acks_of_a_range_apart() {
     let mut status: wire::RobotStatus =
         wire::decode(examples::get("RobotStatus").unwrap().as_bytes()).unwrap();
     status.seq = 41;
-    journal.append(41_000, JournalRecord::Status(status)).unwrap();
+    journal
+        .append(41_000, JournalRecord::Status(status))
+        .unwrap();
     let command: wire::Command =
         wire::decode(examples::get("Command:stop").unwrap().as_bytes()).unwrap();
-    journal.append(42_000, JournalRecord::Command(command)).unwrap();
+    journal
+        .append(42_000, JournalRecord::Command(command))
+        .unwrap();
     assert!(journal.segments.len() > 3, "the ranges span segments");
 
     // (since, until, tracks, acks, until reported)
