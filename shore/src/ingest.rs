@@ -563,7 +563,9 @@ impl Ingest {
         let live = self.live_seqs();
         let seqs = live.get(robot_id)?;
         let until = seqs.high_water()?.checked_add(1)?;
-        (until > cursor).then(|| (until, seqs.acks.range(cursor..until).count() as u64))
+        // Past what the fleet log can index, nothing can be proven: read instead.
+        (until > cursor && crate::store::to_db("until", until).is_ok())
+            .then(|| (until, seqs.acks.range(cursor..until).count() as u64))
     }
 
     fn prune_live_acks(&self, robot_id: &RobotId, cursor: u64) {

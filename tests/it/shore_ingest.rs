@@ -469,3 +469,25 @@ async fn an_edge_without_count_queries_is_read_in_full() {
     assert_eq!(shore.store.journal_cursor(&robot_id).await.unwrap(), 6);
     assert_eq!(shore.store.track_seqs(&robot_id).await.unwrap(), (1..=5).collect::<Vec<_>>());
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_catch_up_run_skips_the_proven_range_and_reads_only_what_follows() {
+    let shore = TestShore::start().await;
+    let robot = JournalRobot::connect(&shore, "probe-4").await;
+    let robot_id = robot.robot_id.clone();
+    let ingest = ingest(&shore);
+    robot.tracks(9, true).await; // 2..=10, stored live
+    wait_for_high_water(&ingest, &robot_id, 10).await;
+    // The link drops: the robot journals on, nothing more is stored live.
+    let missed = robot.tracks(5, false).await;
+    let entries_before = shore.metric(BACKFILL_ENTRIES).await;
+
+    // What a reappearance runs: the range up to H is proven, the rest is read.
+    let report = within("backfill", ingest.backfill(&robot_id)).await.unwrap();
+    assert_eq!((report.proven, report.entries, report.inserted), (11, 5, 5), "{report:?}");
+    assert_eq!(probes(&shore, "complete").await, 1);
+    assert_eq!(shore.metric(BACKFILL_ENTRIES).await - entries_before, 5, "only the entries after H crossed the link");
+    assert_eq!(shore.store.track_seqs(&robot_id).await.unwrap(), (1..=15).collect::<Vec<_>>());
+    assert_eq!(missed, (11..=15).collect::<Vec<_>>());
+    assert_eq!(shore.store.journal_cursor(&robot_id).await.unwrap(), 16);
+}
