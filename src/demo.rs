@@ -64,7 +64,12 @@ pub struct DemoOptions {
 
 impl DemoOptions {
     pub fn new(data_dir: impl Into<PathBuf>) -> DemoOptions {
-        DemoOptions { robots: 3, data_dir: data_dir.into(), zenoh_port: 0, record_frames_fps: 2.0 }
+        DemoOptions {
+            robots: 3,
+            data_dir: data_dir.into(),
+            zenoh_port: 0,
+            record_frames_fps: 2.0,
+        }
     }
 }
 
@@ -110,9 +115,15 @@ impl Demo {
             "--robots {} must be within 1..={MAX_ROBOTS}",
             options.robots
         );
-        std::fs::create_dir_all(&options.data_dir)
-            .with_context(|| format!("cannot create the data directory {}", options.data_dir.display()))?;
-        let http = listener.local_addr().context("the HTTP listener has no local address")?;
+        std::fs::create_dir_all(&options.data_dir).with_context(|| {
+            format!(
+                "cannot create the data directory {}",
+                options.data_dir.display()
+            )
+        })?;
+        let http = listener
+            .local_addr()
+            .context("the HTTP listener has no local address")?;
         let port = match options.zenoh_port {
             0 => free_loopback_port()?,
             port => port,
@@ -123,12 +134,17 @@ impl Demo {
         let operator = demo_user(&store, "operator", Role::Operator).await?;
         let viewer = demo_user(&store, "viewer", Role::Viewer).await?;
 
-        let session = open(ZenohSettings::loopback(vec![zenoh_endpoint.clone()], vec![]), "the shore").await?;
+        let session = open(
+            ZenohSettings::loopback(vec![zenoh_endpoint.clone()], vec![]),
+            "the shore",
+        )
+        .await?;
         let shutdown = CancellationToken::new();
         let shore_options = ShoreOptions {
             ingest: IngestOptions {
-                record_frames_every: (options.record_frames_fps > 0.0 && options.record_frames_fps.is_finite())
-                    .then(|| Duration::from_secs_f64(1.0 / options.record_frames_fps)),
+                record_frames_every: (options.record_frames_fps > 0.0
+                    && options.record_frames_fps.is_finite())
+                .then(|| Duration::from_secs_f64(1.0 / options.record_frames_fps)),
                 frames_dir: options.data_dir.join("frames"),
                 ..IngestOptions::default()
             },
@@ -138,7 +154,13 @@ impl Demo {
             },
             ..ShoreOptions::default()
         };
-        let shore = Shore::start(store, session.clone(), shore_options, shutdown.child_token()).await?;
+        let shore = Shore::start(
+            store,
+            session.clone(),
+            shore_options,
+            shutdown.child_token(),
+        )
+        .await?;
         let shore = tokio::spawn(shore.serve(listener));
 
         let mut robots = Vec::new();
@@ -146,12 +168,25 @@ impl Demo {
         let mut robot_sessions = Vec::new();
         for index in 0..options.robots {
             let id = RobotId::new(format!("sphere-{:02}", index + 1))?;
-            let config = robot_config(&id, SCENARIOS[index % SCENARIOS.len()], &options.data_dir.join("journal").join(id.as_str()))?;
-            let robot_session = open(ZenohSettings::loopback(vec![], vec![zenoh_endpoint.clone()]), id.as_str()).await?;
+            let config = robot_config(
+                &id,
+                SCENARIOS[index % SCENARIOS.len()],
+                &options.data_dir.join("journal").join(id.as_str()),
+            )?;
+            let robot_session = open(
+                ZenohSettings::loopback(vec![], vec![zenoh_endpoint.clone()]),
+                id.as_str(),
+            )
+            .await?;
             let (observed_tx, observed_rx) = tokio::sync::oneshot::channel();
-            let task = tokio::spawn(pipeline::run_observed(config, robot_session.clone(), shutdown.child_token(), move |observed| {
-                let _ = observed_tx.send(observed);
-            }));
+            let task = tokio::spawn(pipeline::run_observed(
+                config,
+                robot_session.clone(),
+                shutdown.child_token(),
+                move |observed| {
+                    let _ = observed_tx.send(observed);
+                },
+            ));
             let observed = match tokio::time::timeout(START_TIMEOUT, observed_rx).await {
                 Ok(Ok(observed)) => observed,
                 _ => {
@@ -163,8 +198,13 @@ impl Demo {
                     anyhow::bail!("robot {id} did not start: {reason}");
                 }
             };
-            let sim = observed.sim.context("a demo robot runs the MCU simulator")?;
-            robots.push(DemoRobot { id: id.clone(), sim });
+            let sim = observed
+                .sim
+                .context("a demo robot runs the MCU simulator")?;
+            robots.push(DemoRobot {
+                id: id.clone(),
+                sim,
+            });
             edges.push((id, task));
             robot_sessions.push(robot_session);
         }
@@ -214,7 +254,11 @@ impl Demo {
         for session in self.robot_sessions.into_iter().chain([self.session]) {
             let _ = session.close().await;
         }
-        anyhow::ensure!(failures.is_empty(), "the demo did not stop cleanly: {}", failures.join("; "));
+        anyhow::ensure!(
+            failures.is_empty(),
+            "the demo did not stop cleanly: {}",
+            failures.join("; ")
+        );
         Ok(())
     }
 }
@@ -225,20 +269,49 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     let (data_dir, temporary) = match &args.data_dir {
         Some(dir) => (dir.clone(), None),
         None => {
-            let dir = tempfile::Builder::new().prefix("seatrack-demo-").tempdir().context("cannot create a temporary data directory")?;
+            let dir = tempfile::Builder::new()
+                .prefix("seatrack-demo-")
+                .tempdir()
+                .context("cannot create a temporary data directory")?;
             (dir.path().to_owned(), Some(dir))
         }
     };
-    let listener = TcpListener::bind(args.http).await.with_context(|| format!("cannot listen on {} (pass --http ADDR)", args.http))?;
-    let options = DemoOptions { robots: args.robots, zenoh_port: args.zenoh_port, ..DemoOptions::new(&data_dir) };
+    let listener = TcpListener::bind(args.http)
+        .await
+        .with_context(|| format!("cannot listen on {} (pass --http ADDR)", args.http))?;
+    let options = DemoOptions {
+        robots: args.robots,
+        zenoh_port: args.zenoh_port,
+        ..DemoOptions::new(&data_dir)
+    };
     let demo = Demo::start(options, listener).await?;
-    println!("seatrack demo: {} simulated robots and the shore are running.", demo.robots.len());
+    println!(
+        "seatrack demo: {} simulated robots and the shore are running.",
+        demo.robots.len()
+    );
     println!();
     println!("  dashboard  {}", demo.url);
-    println!("  operator   user `{}`, password `{}`", demo.operator.username, demo.operator.password);
-    println!("  viewer     user `{}`, password `{}`", demo.viewer.username, demo.viewer.password);
-    println!("  zenoh      {} (multicast scouting off)", demo.zenoh_endpoint);
-    println!("  data       {}{}", data_dir.display(), if temporary.is_some() { " (removed on exit)" } else { "" });
+    println!(
+        "  operator   user `{}`, password `{}`",
+        demo.operator.username, demo.operator.password
+    );
+    println!(
+        "  viewer     user `{}`, password `{}`",
+        demo.viewer.username, demo.viewer.password
+    );
+    println!(
+        "  zenoh      {} (multicast scouting off)",
+        demo.zenoh_endpoint
+    );
+    println!(
+        "  data       {}{}",
+        data_dir.display(),
+        if temporary.is_some() {
+            " (removed on exit)"
+        } else {
+            ""
+        }
+    );
     println!();
     println!("Press Ctrl-C to stop.");
     let stop = demo.shutdown_token();
@@ -255,7 +328,10 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
 }
 
 fn robot_config(id: &RobotId, source: &str, journal: &Path) -> anyhow::Result<EdgeConfig> {
-    let text = format!("robot_id = {:?}\nsource = {source:?}\nmcu = \"sim\"\n", id.as_str());
+    let text = format!(
+        "robot_id = {:?}\nsource = {source:?}\nmcu = \"sim\"\n",
+        id.as_str()
+    );
     let mut config = EdgeConfig::parse(&text, Path::new("demo"))?;
     config.model = seatrack_edge::config::default_model_path();
     config.journal.dir = journal.to_owned();
@@ -266,16 +342,24 @@ fn robot_config(id: &RobotId, source: &str, journal: &Path) -> anyhow::Result<Ed
 /// kept `--data-dir` still logs in with what is printed).
 async fn demo_user(store: &Store, username: &str, role: Role) -> anyhow::Result<Login> {
     let password = auth::random_password();
-    auth::set_user(store, username, &password, role).await.with_context(|| format!("cannot create the demo user {username}"))?;
-    Ok(Login { username: username.to_owned(), password })
+    auth::set_user(store, username, &password, role)
+        .await
+        .with_context(|| format!("cannot create the demo user {username}"))?;
+    Ok(Login {
+        username: username.to_owned(),
+        password,
+    })
 }
 
 async fn open(settings: ZenohSettings, who: &str) -> anyhow::Result<zenoh::Session> {
     let config = settings.to_config()?;
-    zenoh::open(config).await.map_err(|e| anyhow::anyhow!("cannot open the zenoh session of {who}: {e}"))
+    zenoh::open(config)
+        .await
+        .map_err(|e| anyhow::anyhow!("cannot open the zenoh session of {who}: {e}"))
 }
 
 fn free_loopback_port() -> anyhow::Result<u16> {
-    let listener = std::net::TcpListener::bind("127.0.0.1:0").context("cannot find a free loopback port")?;
+    let listener =
+        std::net::TcpListener::bind("127.0.0.1:0").context("cannot find a free loopback port")?;
     Ok(listener.local_addr()?.port())
 }

@@ -6,7 +6,9 @@ use tracing_subscriber::EnvFilter;
 pub fn init(filter: Option<&str>) -> anyhow::Result<()> {
     let filter = match filter {
         Some(filter) => EnvFilter::try_new(filter)?,
-        None => EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info,zenoh=warn")),
+        None => {
+            EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info,zenoh=warn"))
+        }
     };
     tracing_subscriber::fmt()
         .with_env_filter(filter)

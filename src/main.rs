@@ -57,36 +57,49 @@ enum EvalWhat {
 
 /// Resolves on the first Ctrl-C or SIGTERM.
 async fn ctrl_c() {
-    let mut terminate = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+    let mut terminate =
+        tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
     tokio::select! {
         _ = tokio::signal::ctrl_c() => {}
         _ = async { match terminate.as_mut() { Some(s) => { s.recv().await; } None => std::future::pending().await } } => {}
     }
 }
 
-
-
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     seatrack::logging::init(cli.log.as_deref())?;
-    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
     runtime.block_on(async {
         match cli.command {
             Command::Demo(args) => seatrack::demo::run(args).await,
             Command::Router(args) => seatrack::router::run(args, ctrl_c()).await,
             // CPU-bound and synchronous (OpenCV): runs to completion on this thread.
-            Command::Eval(EvalArgs { what: Some(EvalWhat::Trackers(args)), .. })
-            | Command::Eval(EvalArgs { what: None, trackers: Some(args) }) => {
-                seatrack_edge::eval::cli::run(&args).map(|_| ())
-            }
-            Command::Eval(EvalArgs { what: None, trackers: None }) => {
+            Command::Eval(EvalArgs {
+                what: Some(EvalWhat::Trackers(args)),
+                ..
+            })
+            | Command::Eval(EvalArgs {
+                what: None,
+                trackers: Some(args),
+            }) => seatrack_edge::eval::cli::run(&args).map(|_| ()),
+            Command::Eval(EvalArgs {
+                what: None,
+                trackers: None,
+            }) => {
                 anyhow::bail!("seatrack eval needs --out OUTDIR (see seatrack eval --help)")
             }
             Command::McuSim(args) => seatrack_edge::robot::cli::run(args).await,
-            Command::Eval(EvalArgs { what: Some(EvalWhat::Detector(args)), .. }) => {
-                seatrack_edge::vision::detect::eval::run(&args).map(|_| ()).map_err(Into::into)
-            }
-            Command::Dataset(args) => seatrack_edge::vision::dataset::run(&args).map(|_| ()).map_err(Into::into),
+            Command::Eval(EvalArgs {
+                what: Some(EvalWhat::Detector(args)),
+                ..
+            }) => seatrack_edge::vision::detect::eval::run(&args)
+                .map(|_| ())
+                .map_err(Into::into),
+            Command::Dataset(args) => seatrack_edge::vision::dataset::run(&args)
+                .map(|_| ())
+                .map_err(Into::into),
             Command::Shore(args) => seatrack_shore::cli::main(args).await,
             Command::Edge(args) => edge(args).await,
             Command::Bench(args) => seatrack::bench::run(args).await,
@@ -97,12 +110,16 @@ fn main() -> anyhow::Result<()> {
 async fn edge(args: seatrack_edge::cli::EdgeArgs) -> anyhow::Result<()> {
     let config = args.to_config()?;
     if let Some(seconds) = args.bench {
-        let report = seatrack_edge::bench::run(config, std::time::Duration::from_secs_f32(seconds.max(1.0))).await?;
+        let report =
+            seatrack_edge::bench::run(config, std::time::Duration::from_secs_f32(seconds.max(1.0)))
+                .await?;
         println!("{report}");
         return Ok(());
     }
     let settings = config.zenoh.clone().overridden_by(&args.zenoh);
-    let session = zenoh::open(settings.to_config()?).await.map_err(|e| anyhow::anyhow!("cannot open the zenoh session: {e}"))?;
+    let session = zenoh::open(settings.to_config()?)
+        .await
+        .map_err(|e| anyhow::anyhow!("cannot open the zenoh session: {e}"))?;
     let shutdown = seatrack_edge::robot::CancellationToken::new();
     let on_signal = shutdown.clone();
     tokio::spawn(async move {
@@ -115,4 +132,3 @@ async fn edge(args: seatrack_edge::cli::EdgeArgs) -> anyhow::Result<()> {
     println!("seatrack edge: {robot_id} stopped (MCU stopped, journal flushed)");
     Ok(())
 }
-

@@ -132,9 +132,19 @@ impl Netns {
         let _ = qdisc(&["del", "dev", &self.ns_if, "root"]);
         match rate {
             None => Ok(()),
-            Some(rate) => {
-                qdisc(&["add", "dev", &self.ns_if, "root", "tbf", "rate", rate, "burst", "32kbit", "latency", "400ms"])
-            }
+            Some(rate) => qdisc(&[
+                "add",
+                "dev",
+                &self.ns_if,
+                "root",
+                "tbf",
+                "rate",
+                rate,
+                "burst",
+                "32kbit",
+                "latency",
+                "400ms",
+            ]),
         }
     }
 

@@ -36,7 +36,8 @@ struct RouterFile {
 pub fn settings(args: &RouterArgs) -> anyhow::Result<ZenohSettings> {
     let file = match &args.config {
         Some(path) => {
-            let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read {}", path.display()))?;
             toml::from_str::<RouterFile>(&text).with_context(|| format!("{}", path.display()))?
         }
         None => RouterFile::default(),
@@ -50,15 +51,24 @@ pub fn settings(args: &RouterArgs) -> anyhow::Result<ZenohSettings> {
 }
 
 /// Runs the router until `shutdown` resolves.
-pub async fn run(args: RouterArgs, shutdown: impl std::future::Future<Output = ()>) -> anyhow::Result<()> {
+pub async fn run(
+    args: RouterArgs,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> anyhow::Result<()> {
     let settings = settings(&args)?;
-    let session = zenoh::open(settings.to_config()?)
-        .await
-        .map_err(|e| anyhow::anyhow!("cannot start the zenoh router on {:?}: {e}", settings.listen))?;
+    let session = zenoh::open(settings.to_config()?).await.map_err(|e| {
+        anyhow::anyhow!(
+            "cannot start the zenoh router on {:?}: {e}",
+            settings.listen
+        )
+    })?;
     tracing::info!(listen = ?settings.listen, connect = ?settings.connect, zid = %session.zid(), "zenoh router up");
     shutdown.await;
     tracing::info!("zenoh router stopping");
-    session.close().await.map_err(|e| anyhow::anyhow!("router did not close cleanly: {e}"))?;
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow::anyhow!("router did not close cleanly: {e}"))?;
     Ok(())
 }
 
@@ -68,14 +78,21 @@ mod tests {
 
     #[test]
     fn a_router_listens_by_default_and_takes_flags() {
-        let args = RouterArgs { config: None, zenoh: ZenohArgs::default() };
+        let args = RouterArgs {
+            config: None,
+            zenoh: ZenohArgs::default(),
+        };
         let defaults = settings(&args).unwrap();
         assert_eq!(defaults.mode, Some(ZenohMode::Router));
         assert_eq!(defaults.listen, [DEFAULT_LISTEN]);
 
         let args = RouterArgs {
             config: None,
-            zenoh: ZenohArgs { listen: vec!["tcp/127.0.0.1:7500".into()], connect: vec!["tcp/127.0.0.1:7501".into()], ..ZenohArgs::default() },
+            zenoh: ZenohArgs {
+                listen: vec!["tcp/127.0.0.1:7500".into()],
+                connect: vec!["tcp/127.0.0.1:7501".into()],
+                ..ZenohArgs::default()
+            },
         };
         let flagged = settings(&args).unwrap();
         assert_eq!(flagged.listen, ["tcp/127.0.0.1:7500"]);
@@ -87,7 +104,10 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("router.toml");
         std::fs::write(&path, "[zenoh]\nlisten = 7\n").unwrap();
-        let args = RouterArgs { config: Some(path.clone()), zenoh: ZenohArgs::default() };
+        let args = RouterArgs {
+            config: Some(path.clone()),
+            zenoh: ZenohArgs::default(),
+        };
         let error = format!("{:#}", settings(&args).unwrap_err());
         assert!(error.starts_with(&path.display().to_string()), "{error}");
         assert!(error.contains("invalid type"), "{error}");

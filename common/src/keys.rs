@@ -28,7 +28,9 @@ pub enum KeyError {
     EmptyRobotId,
     #[error("robot id is {len} bytes long, at most {ROBOT_ID_MAX_LEN} are allowed")]
     RobotIdTooLong { len: usize },
-    #[error("robot id {robot_id:?} has {bad:?}: only ASCII letters, digits, '-' and '_' are allowed")]
+    #[error(
+        "robot id {robot_id:?} has {bad:?}: only ASCII letters, digits, '-' and '_' are allowed"
+    )]
     RobotIdCharacter { robot_id: String, bad: char },
     #[error("key {key:?} is not of the form seatrack/<robot_id>/<topic>")]
     Shape { key: String },
@@ -50,7 +52,9 @@ impl RobotId {
             return Err(KeyError::EmptyRobotId);
         }
         if robot_id.len() > ROBOT_ID_MAX_LEN {
-            return Err(KeyError::RobotIdTooLong { len: robot_id.len() });
+            return Err(KeyError::RobotIdTooLong {
+                len: robot_id.len(),
+            });
         }
         if let Some(bad) = robot_id
             .chars()
@@ -67,7 +71,10 @@ impl RobotId {
 
     /// The key of one of this robot's topics.
     pub fn key(&self, topic: Topic) -> RobotKey {
-        RobotKey { robot_id: self.clone(), topic }
+        RobotKey {
+            robot_id: self.clone(),
+            topic,
+        }
     }
 }
 
@@ -164,7 +171,9 @@ impl FromStr for RobotKey {
     type Err = KeyError;
 
     fn from_str(key: &str) -> Result<Self, Self::Err> {
-        let shape = || KeyError::Shape { key: key.to_owned() };
+        let shape = || KeyError::Shape {
+            key: key.to_owned(),
+        };
         let mut chunks = key.split('/');
         let (Some(PREFIX), Some(robot_id), Some(topic), None) =
             (chunks.next(), chunks.next(), chunks.next(), chunks.next())
@@ -199,8 +208,20 @@ mod tests {
         let cases: [(&str, KeyError); 4] = [
             ("", KeyError::EmptyRobotId),
             (&"r".repeat(65), KeyError::RobotIdTooLong { len: 65 }),
-            ("a/b", KeyError::RobotIdCharacter { robot_id: "a/b".into(), bad: '/' }),
-            ("fleet*", KeyError::RobotIdCharacter { robot_id: "fleet*".into(), bad: '*' }),
+            (
+                "a/b",
+                KeyError::RobotIdCharacter {
+                    robot_id: "a/b".into(),
+                    bad: '/',
+                },
+            ),
+            (
+                "fleet*",
+                KeyError::RobotIdCharacter {
+                    robot_id: "fleet*".into(),
+                    bad: '*',
+                },
+            ),
         ];
         for (raw, expected) in cases {
             assert_eq!(RobotId::new(raw), Err(expected), "{raw:?}");

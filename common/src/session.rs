@@ -76,7 +76,11 @@ pub enum SessionConfigError {
     #[error("cannot read zenoh config file {path}: {message}")]
     File { path: PathBuf, message: String },
     #[error("invalid zenoh setting {key} = {value}: {message}")]
-    Setting { key: &'static str, value: String, message: String },
+    Setting {
+        key: &'static str,
+        value: String,
+        message: String,
+    },
 }
 
 impl ZenohSettings {
@@ -120,32 +124,50 @@ impl ZenohSettings {
     pub fn loopback_split_by_priority(endpoint: &str) -> Self {
         ZenohSettings {
             max_links: Some(2),
-            ..ZenohSettings::loopback(vec![], vec![format!("{endpoint}?prio=1-5"), format!("{endpoint}?prio=6-7")])
+            ..ZenohSettings::loopback(
+                vec![],
+                vec![
+                    format!("{endpoint}?prio=1-5"),
+                    format!("{endpoint}?prio=6-7"),
+                ],
+            )
         }
     }
 
     /// Settings for a Zenoh router (zenoh's own router mode, the engine of `zenohd`)
     /// on the given endpoints, without multicast scouting.
     pub fn router(listen: Vec<String>, connect: Vec<String>) -> Self {
-        ZenohSettings { mode: Some(ZenohMode::Router), ..ZenohSettings::loopback(listen, connect) }
+        ZenohSettings {
+            mode: Some(ZenohMode::Router),
+            ..ZenohSettings::loopback(listen, connect)
+        }
     }
 
     /// Settings for a client that reaches the fleet only through `routers`.
     pub fn client(routers: Vec<String>) -> Self {
-        ZenohSettings { mode: Some(ZenohMode::Client), ..ZenohSettings::loopback(vec![], routers) }
+        ZenohSettings {
+            mode: Some(ZenohMode::Client),
+            ..ZenohSettings::loopback(vec![], routers)
+        }
     }
 
     /// Builds the zenoh configuration these settings describe.
     pub fn to_config(&self) -> Result<zenoh::Config, SessionConfigError> {
         let mut config = match &self.config_file {
-            Some(path) => zenoh::Config::from_file(path)
-                .map_err(|e| SessionConfigError::File { path: path.clone(), message: e.to_string() })?,
+            Some(path) => zenoh::Config::from_file(path).map_err(|e| SessionConfigError::File {
+                path: path.clone(),
+                message: e.to_string(),
+            })?,
             None => zenoh::Config::default(),
         };
         let mut set = |key: &'static str, value: String| {
             config
                 .insert_json5(key, &value)
-                .map_err(|e| SessionConfigError::Setting { key, value, message: e.to_string() })
+                .map_err(|e| SessionConfigError::Setting {
+                    key,
+                    value,
+                    message: e.to_string(),
+                })
         };
         if let Some(mode) = self.mode {
             set("mode", json_string(mode.as_str()))?;
@@ -206,23 +228,51 @@ mod tests {
         let config = settings.to_config().unwrap();
         let listen = config.get_json("listen/endpoints").unwrap();
         assert!(listen.contains("tcp/127.0.0.1:7451"), "{listen}");
-        assert_eq!(config.get_json("scouting/multicast/enabled").unwrap(), "false");
+        assert_eq!(
+            config.get_json("scouting/multicast/enabled").unwrap(),
+            "false"
+        );
         assert_eq!(config.get_json("mode").unwrap(), r#""peer""#);
-        let two_links = ZenohSettings { max_links: Some(2), ..settings }.to_config().unwrap();
-        assert_eq!(two_links.get_json("transport/unicast/max_links").unwrap(), "2");
+        let two_links = ZenohSettings {
+            max_links: Some(2),
+            ..settings
+        }
+        .to_config()
+        .unwrap();
+        assert_eq!(
+            two_links.get_json("transport/unicast/max_links").unwrap(),
+            "2"
+        );
     }
 
     #[test]
     fn bad_settings_are_clear_errors() {
-        let settings = ZenohSettings { listen: vec!["nonsense".into()], ..ZenohSettings::default() };
+        let settings = ZenohSettings {
+            listen: vec!["nonsense".into()],
+            ..ZenohSettings::default()
+        };
         let error = settings.to_config().unwrap_err().to_string();
-        assert!(error.starts_with("invalid zenoh setting listen/endpoints"), "{error}");
+        assert!(
+            error.starts_with("invalid zenoh setting listen/endpoints"),
+            "{error}"
+        );
 
-        let settings = ZenohSettings { config_file: Some("/nonexistent/zenoh.json5".into()), ..ZenohSettings::default() };
+        let settings = ZenohSettings {
+            config_file: Some("/nonexistent/zenoh.json5".into()),
+            ..ZenohSettings::default()
+        };
         let error = settings.to_config().unwrap_err().to_string();
-        assert!(error.starts_with("cannot read zenoh config file /nonexistent/zenoh.json5"), "{error}");
+        assert!(
+            error.starts_with("cannot read zenoh config file /nonexistent/zenoh.json5"),
+            "{error}"
+        );
 
         let unknown = toml::from_str::<ZenohSettings>("multicast = false");
-        assert!(unknown.unwrap_err().to_string().contains("unknown field `multicast`"));
+        assert!(
+            unknown
+                .unwrap_err()
+                .to_string()
+                .contains("unknown field `multicast`")
+        );
     }
 }

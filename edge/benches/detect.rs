@@ -17,23 +17,46 @@ use seatrack_edge::vision::detect::decode::{OutputLayout, decode};
 use seatrack_edge::vision::detect::{Detector, DetectorConfig, Preprocessor, nms_class_aware};
 
 fn repo(path: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join(path)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join(path)
 }
 
 /// The textbook preprocessing: every step its own Mat.
 fn baseline_preprocess(image: &Mat, w: i32, h: i32, out: &mut Vec<f32>) {
     let scale = (w as f64 / image.cols() as f64).min(h as f64 / image.rows() as f64);
-    let (rw, rh) = ((image.cols() as f64 * scale).round() as i32, (image.rows() as f64 * scale).round() as i32);
+    let (rw, rh) = (
+        (image.cols() as f64 * scale).round() as i32,
+        (image.rows() as f64 * scale).round() as i32,
+    );
     let mut resized = Mat::default();
-    imgproc::resize(image, &mut resized, Size::new(rw, rh), 0.0, 0.0, imgproc::INTER_AREA).unwrap();
+    imgproc::resize(
+        image,
+        &mut resized,
+        Size::new(rw, rh),
+        0.0,
+        0.0,
+        imgproc::INTER_AREA,
+    )
+    .unwrap();
     let mut boxed = Mat::default();
     let (px, py) = ((w - rw) / 2, (h - rh) / 2);
-    core::copy_make_border(&resized, &mut boxed, py, h - rh - py, px, w - rw - px, core::BORDER_CONSTANT, Scalar::all(114.0))
-        .unwrap();
+    core::copy_make_border(
+        &resized,
+        &mut boxed,
+        py,
+        h - rh - py,
+        px,
+        w - rw - px,
+        core::BORDER_CONSTANT,
+        Scalar::all(114.0),
+    )
+    .unwrap();
     let mut rgb = Mat::default();
     imgproc::cvt_color_def(&boxed, &mut rgb, imgproc::COLOR_BGR2RGB).unwrap();
     let mut float = Mat::default();
-    rgb.convert_to(&mut float, core::CV_32FC3, 1.0 / 255.0, 0.0).unwrap();
+    rgb.convert_to(&mut float, core::CV_32FC3, 1.0 / 255.0, 0.0)
+        .unwrap();
     let mut planes = Vector::<Mat>::new();
     core::split(&float, &mut planes).unwrap();
     out.clear();
@@ -43,8 +66,11 @@ fn baseline_preprocess(image: &Mat, w: i32, h: i32, out: &mut Vec<f32>) {
 }
 
 fn bench(c: &mut Criterion) {
-    let image = dataset::sample(dataset::DEFAULT_EVAL_SEED, 0).unwrap().image;
-    let mut detector = Detector::open(&repo("models/seatrack-det.onnx"), DetectorConfig::default()).unwrap();
+    let image = dataset::sample(dataset::DEFAULT_EVAL_SEED, 0)
+        .unwrap()
+        .image;
+    let mut detector =
+        Detector::open(&repo("models/seatrack-det.onnx"), DetectorConfig::default()).unwrap();
     let (w, h) = detector.input_size();
 
     let mut group = c.benchmark_group("detect_preprocess_640x480");
@@ -60,10 +86,18 @@ fn bench(c: &mut Criterion) {
     group.finish();
 
     let mut group = c.benchmark_group("detect_inference");
-    group.bench_function("seatrack_det", |b| b.iter(|| detector.run_raw(black_box(&input)).unwrap()));
-    let mut trivial = Detector::open(&repo("models/testdata/yolov5_3class.onnx"), DetectorConfig::default()).unwrap();
+    group.bench_function("seatrack_det", |b| {
+        b.iter(|| detector.run_raw(black_box(&input)).unwrap())
+    });
+    let mut trivial = Detector::open(
+        &repo("models/testdata/yolov5_3class.onnx"),
+        DetectorConfig::default(),
+    )
+    .unwrap();
     let tiny_input = vec![0.5f32; 3 * 32 * 32];
-    group.bench_function("baseline_trivial_model", |b| b.iter(|| trivial.run_raw(black_box(&tiny_input)).unwrap()));
+    group.bench_function("baseline_trivial_model", |b| {
+        b.iter(|| trivial.run_raw(black_box(&tiny_input)).unwrap())
+    });
     group.finish();
 
     let (shape, output) = detector.run_raw(&input).unwrap();
@@ -73,11 +107,21 @@ fn bench(c: &mut Criterion) {
     let mut decoded = Vec::new();
     group.bench_function("decode_threshold_nms", |b| {
         b.iter(|| {
-            decode(layout, black_box(&output), classes, w as usize, h as usize, 0.25, &mut decoded);
+            decode(
+                layout,
+                black_box(&output),
+                classes,
+                w as usize,
+                h as usize,
+                0.25,
+                &mut decoded,
+            );
             nms_class_aware(decoded.clone(), 0.45, 100)
         })
     });
-    group.bench_function("full_detect", |b| b.iter(|| detector.detect(black_box(&image)).unwrap()));
+    group.bench_function("full_detect", |b| {
+        b.iter(|| detector.detect(black_box(&image)).unwrap())
+    });
     group.finish();
 }
 

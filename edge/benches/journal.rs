@@ -10,7 +10,12 @@ use seatrack_common::wire::{self, JournalRecord, TrackUpdate, examples};
 use seatrack_edge::link::journal::{Journal, JournalCaps};
 
 fn track_update() -> TrackUpdate {
-    wire::decode(examples::get("TrackUpdate").expect("documented example").as_bytes()).expect("valid example")
+    wire::decode(
+        examples::get("TrackUpdate")
+            .expect("documented example")
+            .as_bytes(),
+    )
+    .expect("valid example")
 }
 
 fn bench_journal(c: &mut Criterion) {
@@ -26,12 +31,15 @@ fn bench_journal(c: &mut Criterion) {
         })
     });
 
-    let mut journal = Journal::open(dir.path().join("journal"), JournalCaps::default()).expect("journal");
+    let mut journal =
+        Journal::open(dir.path().join("journal"), JournalCaps::default()).expect("journal");
     group.bench_function("journal_append", |b| {
         b.iter(|| {
             let mut record = update.clone();
             record.seq = journal.next_seq();
-            journal.append(0, JournalRecord::Track(record)).expect("append")
+            journal
+                .append(0, JournalRecord::Track(record))
+                .expect("append")
         })
     });
     group.finish();

@@ -15,14 +15,24 @@ use seatrack_edge::robot::mcu::{self, Decoded, Decoder, Drive, Message};
 
 fn command_path(c: &mut Criterion) {
     let mut group = c.benchmark_group("mcu_command_path");
-    let drive = Drive { yaw_rate: 0.25, forward_speed: 0.5, max_yaw_rate_dps: 30.0, max_speed_mps: 0.8 };
+    let drive = Drive {
+        yaw_rate: 0.25,
+        forward_speed: 0.5,
+        max_yaw_rate_dps: 30.0,
+        max_speed_mps: 0.8,
+    };
 
     group.bench_function("baseline_copy_payload", |b| {
         let mut out = Vec::with_capacity(64);
         b.iter(|| {
             out.clear();
             let d = black_box(drive);
-            for v in [d.yaw_rate, d.forward_speed, d.max_yaw_rate_dps, d.max_speed_mps] {
+            for v in [
+                d.yaw_rate,
+                d.forward_speed,
+                d.max_yaw_rate_dps,
+                d.max_speed_mps,
+            ] {
                 out.extend_from_slice(&v.to_le_bytes());
             }
             out.push(0);
@@ -53,7 +63,12 @@ fn command_path(c: &mut Criterion) {
                 now: Duration::from_millis(frame * 33),
                 track: Some(TrackObservation {
                     state: TrackState::Locked,
-                    bbox_norm: BoxNorm { x, y: 0.45, width: 0.05, height: 0.06 },
+                    bbox_norm: BoxNorm {
+                        x,
+                        y: 0.45,
+                        width: 0.05,
+                        height: 0.06,
+                    },
                     depth_m: None,
                 }),
                 stop: false,

@@ -9,8 +9,8 @@ use std::str::FromStr;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use argon2::password_hash::{PasswordHash, PasswordHasher, PasswordVerifier, SaltString};
 use argon2::Argon2;
+use argon2::password_hash::{PasswordHash, PasswordHasher, PasswordVerifier, SaltString};
 use rand::RngCore;
 use seatrack_common::time::now_us;
 use sha2::{Digest, Sha256};
@@ -92,8 +92,14 @@ pub struct User {
 fn check_username(username: &str) -> Result<(), AuthError> {
     let valid = !username.is_empty()
         && username.len() <= 64
-        && username.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | '_'));
-    if valid { Ok(()) } else { Err(AuthError::BadUsername) }
+        && username
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | '_'));
+    if valid {
+        Ok(())
+    } else {
+        Err(AuthError::BadUsername)
+    }
 }
 
 /// An argon2id PHC hash of `password` with a fresh random salt.
@@ -107,7 +113,11 @@ pub fn hash_password(password: &str) -> Result<String, AuthError> {
 
 /// Whether `password` matches `hash`; a malformed hash never matches.
 pub fn verify_password(hash: &str, password: &str) -> bool {
-    PasswordHash::new(hash).is_ok_and(|parsed| Argon2::default().verify_password(password.as_bytes(), &parsed).is_ok())
+    PasswordHash::new(hash).is_ok_and(|parsed| {
+        Argon2::default()
+            .verify_password(password.as_bytes(), &parsed)
+            .is_ok()
+    })
 }
 
 /// A new session token: 32 random bytes, hex.
@@ -134,20 +144,36 @@ pub fn random_password() -> String {
 }
 
 /// Creates an account (hashing off the async workers).
-pub async fn add_user(store: &Store, username: &str, password: &str, role: Role) -> Result<User, AuthError> {
+pub async fn add_user(
+    store: &Store,
+    username: &str,
+    password: &str,
+    role: Role,
+) -> Result<User, AuthError> {
     let row = user_row(username, password, role).await?;
     if !store.create_user(&row).await? {
         return Err(AuthError::UserExists(username.to_owned()));
     }
-    Ok(User { username: username.to_owned(), role })
+    Ok(User {
+        username: username.to_owned(),
+        role,
+    })
 }
 
 /// Creates an account, or gives an existing one this role and password (the demo's
 /// users, reset at every start).
-pub async fn set_user(store: &Store, username: &str, password: &str, role: Role) -> Result<User, AuthError> {
+pub async fn set_user(
+    store: &Store,
+    username: &str,
+    password: &str,
+    role: Role,
+) -> Result<User, AuthError> {
     let row = user_row(username, password, role).await?;
     store.upsert_user(&row).await?;
-    Ok(User { username: username.to_owned(), role })
+    Ok(User {
+        username: username.to_owned(),
+        role,
+    })
 }
 
 async fn user_row(username: &str, password: &str, role: Role) -> Result<UserRow, AuthError> {
@@ -159,7 +185,12 @@ async fn user_row(username: &str, password: &str, role: Role) -> Result<UserRow,
     let password_hash = tokio::task::spawn_blocking(move || hash_password(&password))
         .await
         .map_err(|e| AuthError::Hash(e.to_string()))??;
-    Ok(UserRow { username: username.to_owned(), role: role.as_str().to_owned(), password_hash, created_at_us: now_us() })
+    Ok(UserRow {
+        username: username.to_owned(),
+        role: role.as_str().to_owned(),
+        password_hash,
+        created_at_us: now_us(),
+    })
 }
 
 /// A successful login.
@@ -171,28 +202,52 @@ pub struct Login {
 }
 
 /// Checks a user name and password; on success opens a session.
-pub async fn login(store: &Store, username: &str, password: &str, ttl: Duration) -> Result<Option<Login>, AuthError> {
+pub async fn login(
+    store: &Store,
+    username: &str,
+    password: &str,
+    ttl: Duration,
+) -> Result<Option<Login>, AuthError> {
     let row = store.user(username).await?;
     // Verify against something even for unknown users, so timing does not tell
     // which user names exist.
-    let hash = row.as_ref().map(|row| row.password_hash.clone()).unwrap_or_else(|| dummy_hash().to_owned());
+    let hash = row
+        .as_ref()
+        .map(|row| row.password_hash.clone())
+        .unwrap_or_else(|| dummy_hash().to_owned());
     let password = password.to_owned();
     let matches = tokio::task::spawn_blocking(move || verify_password(&hash, &password))
         .await
         .map_err(|e| AuthError::Hash(e.to_string()))?;
-    let Some(row) = row.filter(|_| matches) else { return Ok(None) };
+    let Some(row) = row.filter(|_| matches) else {
+        return Ok(None);
+    };
     let role: Role = row.role.parse()?;
     let token = new_token();
     let now = now_us();
     let expires_at_us = now.saturating_add(i64::try_from(ttl.as_micros()).unwrap_or(i64::MAX));
-    store.create_session(&token_hash(&token), &row.username, now, expires_at_us).await?;
-    Ok(Some(Login { token, user: User { username: row.username, role }, expires_at_us }))
+    store
+        .create_session(&token_hash(&token), &row.username, now, expires_at_us)
+        .await?;
+    Ok(Some(Login {
+        token,
+        user: User {
+            username: row.username,
+            role,
+        },
+        expires_at_us,
+    }))
 }
 
 /// The user a session token belongs to, if it is valid and unexpired.
 pub async fn authenticate(store: &Store, token: &str) -> Result<Option<User>, AuthError> {
-    let Some(row) = store.session_user(&token_hash(token), now_us()).await? else { return Ok(None) };
-    Ok(Some(User { role: row.role.parse()?, username: row.username }))
+    let Some(row) = store.session_user(&token_hash(token), now_us()).await? else {
+        return Ok(None);
+    };
+    Ok(Some(User {
+        role: row.role.parse()?,
+        username: row.username,
+    }))
 }
 
 pub async fn logout(store: &Store, token: &str) -> Result<(), AuthError> {
@@ -215,13 +270,19 @@ pub struct RateLimiter {
 
 impl RateLimiter {
     pub fn new(per_second: f64, burst: u32) -> RateLimiter {
-        RateLimiter { per_second: per_second.max(0.0), burst: f64::from(burst.max(1)), buckets: Mutex::new(HashMap::new()) }
+        RateLimiter {
+            per_second: per_second.max(0.0),
+            burst: f64::from(burst.max(1)),
+            buckets: Mutex::new(HashMap::new()),
+        }
     }
 
     /// Takes one token for `username` at `now`; `Err(wait)` if none is left.
     pub fn check(&self, username: &str, now: Instant) -> Result<(), Duration> {
         let mut buckets = self.buckets.lock().unwrap_or_else(|p| p.into_inner());
-        let (tokens, at) = buckets.entry(username.to_owned()).or_insert((self.burst, now));
+        let (tokens, at) = buckets
+            .entry(username.to_owned())
+            .or_insert((self.burst, now));
         let elapsed = now.saturating_duration_since(*at).as_secs_f64();
         *tokens = (*tokens + elapsed * self.per_second).min(self.burst);
         *at = now;
@@ -257,7 +318,10 @@ mod tests {
         assert_eq!(a.len(), 64);
         assert_eq!(token_hash(&a).len(), 64);
         assert_ne!(token_hash(&a), a);
-        assert_eq!(token_hash("abc"), "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad");
+        assert_eq!(
+            token_hash("abc"),
+            "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
+        );
     }
 
     #[test]
@@ -265,7 +329,13 @@ mod tests {
         assert!(!Role::Viewer.can_command());
         assert!(Role::Operator.can_command() && Role::Admin.can_command());
         assert_eq!("operator".parse::<Role>().unwrap(), Role::Operator);
-        assert!("root".parse::<Role>().unwrap_err().to_string().contains("not one of"));
+        assert!(
+            "root"
+                .parse::<Role>()
+                .unwrap_err()
+                .to_string()
+                .contains("not one of")
+        );
     }
 
     #[test]
@@ -278,6 +348,10 @@ mod tests {
         let wait = limiter.check("alice", start).unwrap_err();
         assert!(wait <= Duration::from_millis(500), "{wait:?}");
         assert!(limiter.check("bob", start).is_ok(), "buckets are per user");
-        assert!(limiter.check("alice", start + Duration::from_millis(600)).is_ok());
+        assert!(
+            limiter
+                .check("alice", start + Duration::from_millis(600))
+                .is_ok()
+        );
     }
 }

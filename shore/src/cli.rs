@@ -55,7 +55,12 @@ pub enum UserCommand {
 #[derive(Debug, Clone, clap::Args)]
 pub struct StoreArgs {
     /// Directory of the embedded fleet log (SQLite) and recorded frames
-    #[arg(long, global = true, value_name = "DIR", default_value = "seatrack-data")]
+    #[arg(
+        long,
+        global = true,
+        value_name = "DIR",
+        default_value = "seatrack-data"
+    )]
     pub data_dir: PathBuf,
     /// Fleet-log database instead of the embedded SQLite, e.g. postgres://user:pass@host/db
     #[arg(long, global = true, value_name = "URL")]
@@ -65,10 +70,14 @@ pub struct StoreArgs {
 impl StoreArgs {
     pub async fn open(&self) -> anyhow::Result<Store> {
         let store = match &self.database {
-            Some(url) => Store::open(url).await.with_context(|| "cannot open the fleet log given by --database")?,
+            Some(url) => Store::open(url)
+                .await
+                .with_context(|| "cannot open the fleet log given by --database")?,
             None => Store::open_sqlite_in(&self.data_dir)
                 .await
-                .with_context(|| format!("cannot open the fleet log in {}", self.data_dir.display()))?,
+                .with_context(|| {
+                    format!("cannot open the fleet log in {}", self.data_dir.display())
+                })?,
         };
         Ok(store)
     }
@@ -121,8 +130,9 @@ impl ServerArgs {
         let web_dir = Some(self.web_dir.clone().unwrap_or_else(default_web_dir));
         ShoreOptions {
             ingest: IngestOptions {
-                record_frames_every: (self.record_frames_fps > 0.0 && self.record_frames_fps.is_finite())
-                    .then(|| Duration::from_secs_f64(1.0 / self.record_frames_fps)),
+                record_frames_every: (self.record_frames_fps > 0.0
+                    && self.record_frames_fps.is_finite())
+                .then(|| Duration::from_secs_f64(1.0 / self.record_frames_fps)),
                 record_frames_max_bytes: self.record_frames_max_mib.saturating_mul(1 << 20),
                 frames_dir: self.store.data_dir.join("frames"),
                 ..IngestOptions::default()
@@ -136,7 +146,8 @@ impl ServerArgs {
             ack_timeout: Duration::from_millis(self.ack_timeout_ms),
             command_rate: self.command_rate,
             command_burst: self.command_burst,
-            retention: (self.retention_days > 0).then(|| Duration::from_secs(u64::from(self.retention_days) * 86_400)),
+            retention: (self.retention_days > 0)
+                .then(|| Duration::from_secs(u64::from(self.retention_days) * 86_400)),
         }
     }
 }
@@ -145,7 +156,11 @@ impl ServerArgs {
 /// the binary runs from its checkout, else `web/` under the working directory.
 pub fn default_web_dir() -> PathBuf {
     let repo_web = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../web"));
-    if repo_web.is_dir() { repo_web } else { PathBuf::from("web") }
+    if repo_web.is_dir() {
+        repo_web
+    } else {
+        PathBuf::from("web")
+    }
 }
 
 /// Runs `seatrack shore ...`.
@@ -159,16 +174,23 @@ pub async fn main(args: ShoreArgs) -> anyhow::Result<()> {
 async fn user_command(store_args: &StoreArgs, action: UserCommand) -> anyhow::Result<()> {
     let store = store_args.open().await?;
     match action {
-        UserCommand::Add { username, role, password_file } => {
+        UserCommand::Add {
+            username,
+            role,
+            password_file,
+        } => {
             let role: Role = role.parse()?;
             let (password, generated) = match password_file {
                 Some(path) => {
-                    let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+                    let text = std::fs::read_to_string(&path)
+                        .with_context(|| format!("cannot read {}", path.display()))?;
                     (text.trim_end_matches(['\n', '\r']).to_owned(), false)
                 }
                 None if !std::io::stdin().is_terminal() => {
                     let mut text = String::new();
-                    std::io::stdin().read_to_string(&mut text).context("cannot read the password from stdin")?;
+                    std::io::stdin()
+                        .read_to_string(&mut text)
+                        .context("cannot read the password from stdin")?;
                     (text.trim_end_matches(['\n', '\r']).to_owned(), false)
                 }
                 None => (auth::random_password(), true),
@@ -191,11 +213,20 @@ async fn user_command(store_args: &StoreArgs, action: UserCommand) -> anyhow::Re
 
 async fn serve(args: ServerArgs) -> anyhow::Result<()> {
     let store = args.store.open().await?;
-    if let Some(password) = crate::ensure_first_admin(&store, args.admin_password_file.as_deref()).await? {
-        eprintln!("first admin created: user `{}`, password `{password}` (shown once; add users with `seatrack shore user add`)", crate::FIRST_ADMIN);
+    if let Some(password) =
+        crate::ensure_first_admin(&store, args.admin_password_file.as_deref()).await?
+    {
+        eprintln!(
+            "first admin created: user `{}`, password `{password}` (shown once; add users with `seatrack shore user add`)",
+            crate::FIRST_ADMIN
+        );
     }
-    let config = ZenohSettings::default().overridden_by(&args.zenoh).to_config()?;
-    let session = zenoh::open(config).await.map_err(|e| anyhow::anyhow!("cannot open the zenoh session: {e}"))?;
+    let config = ZenohSettings::default()
+        .overridden_by(&args.zenoh)
+        .to_config()?;
+    let session = zenoh::open(config)
+        .await
+        .map_err(|e| anyhow::anyhow!("cannot open the zenoh session: {e}"))?;
     let listener = tokio::net::TcpListener::bind(args.http)
         .await
         .with_context(|| format!("cannot listen on {}", args.http))?;
@@ -230,33 +261,76 @@ mod tests {
         let cli = Cli::try_parse_from(["shore"]).unwrap();
         assert!(cli.shore.command.is_none());
         let server = cli.shore.server;
-        assert_eq!(server.http, crate::DEFAULT_HTTP.parse::<SocketAddr>().unwrap());
+        assert_eq!(
+            server.http,
+            crate::DEFAULT_HTTP.parse::<SocketAddr>().unwrap()
+        );
         assert_eq!(server.store.data_dir, PathBuf::from("seatrack-data"));
         assert_eq!(server.store.database, None);
         let options = server.options();
         assert_eq!(options.ingest.record_frames_every, None);
-        assert_eq!(options.ingest.frames_dir, PathBuf::from("seatrack-data/frames"));
-        assert!(options.api.cors_origins.is_empty(), "CORS is off by default");
+        assert_eq!(
+            options.ingest.frames_dir,
+            PathBuf::from("seatrack-data/frames")
+        );
+        assert!(
+            options.api.cors_origins.is_empty(),
+            "CORS is off by default"
+        );
         assert_eq!(options.retention, Some(crate::DEFAULT_RETENTION));
     }
 
     #[test]
     fn flags_and_the_user_subcommand_parse() {
         let cli = Cli::try_parse_from([
-            "shore", "--http", "0.0.0.0:9000", "--database", "postgres://u@h/db", "--record-frames-fps", "2",
-            "--retention-days", "0", "--connect", "tcp/127.0.0.1:7447", "--cors-origin", "https://ops.example",
+            "shore",
+            "--http",
+            "0.0.0.0:9000",
+            "--database",
+            "postgres://u@h/db",
+            "--record-frames-fps",
+            "2",
+            "--retention-days",
+            "0",
+            "--connect",
+            "tcp/127.0.0.1:7447",
+            "--cors-origin",
+            "https://ops.example",
         ])
         .unwrap();
         let options = cli.shore.server.options();
-        assert_eq!(options.ingest.record_frames_every, Some(Duration::from_millis(500)));
+        assert_eq!(
+            options.ingest.record_frames_every,
+            Some(Duration::from_millis(500))
+        );
         assert_eq!(options.retention, None);
         assert_eq!(cli.shore.server.zenoh.connect, ["tcp/127.0.0.1:7447"]);
         assert_eq!(options.api.cors_origins, ["https://ops.example"]);
 
-        let cli = Cli::try_parse_from(["shore", "user", "add", "bob", "--role", "viewer", "--data-dir", "/tmp/x"]).unwrap();
+        let cli = Cli::try_parse_from([
+            "shore",
+            "user",
+            "add",
+            "bob",
+            "--role",
+            "viewer",
+            "--data-dir",
+            "/tmp/x",
+        ])
+        .unwrap();
         match cli.shore.command {
-            Some(ShoreCommand::User { action: UserCommand::Add { username, role, password_file } }) => {
-                assert_eq!((username.as_str(), role.as_str(), password_file), ("bob", "viewer", None));
+            Some(ShoreCommand::User {
+                action:
+                    UserCommand::Add {
+                        username,
+                        role,
+                        password_file,
+                    },
+            }) => {
+                assert_eq!(
+                    (username.as_str(), role.as_str(), password_file),
+                    ("bob", "viewer", None)
+                );
             }
             other => panic!("{other:?}"),
         }

@@ -36,9 +36,16 @@ pub enum CommandError {
     #[error("robot {0} is offline")]
     Offline(RobotId),
     #[error("invalid command: {detail}")]
-    Invalid { reason: RejectReason, detail: String },
+    Invalid {
+        reason: RejectReason,
+        detail: String,
+    },
     #[error("robot {robot_id} did not acknowledge command {command_id} within {timeout:?}")]
-    Timeout { robot_id: RobotId, command_id: String, timeout: Duration },
+    Timeout {
+        robot_id: RobotId,
+        command_id: String,
+        timeout: Duration,
+    },
     #[error("cannot publish the command: {0}")]
     Publish(String),
     #[error(transparent)]
@@ -54,13 +61,21 @@ pub struct CommandBus {
 
 impl CommandBus {
     pub fn new(ack_timeout: Duration, limiter: RateLimiter) -> CommandBus {
-        CommandBus { pending: Mutex::new(HashMap::new()), ack_timeout, limiter }
+        CommandBus {
+            pending: Mutex::new(HashMap::new()),
+            ack_timeout,
+            limiter,
+        }
     }
 
     /// Hands an ack to the command waiting for it; `false` if none waits (late,
     /// duplicate, or another station's command).
     pub fn resolve(&self, ack: CommandAck) -> bool {
-        let waiter = self.pending.lock().unwrap_or_else(|p| p.into_inner()).remove(&ack.command_id);
+        let waiter = self
+            .pending
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .remove(&ack.command_id);
         match waiter {
             Some(waiter) => waiter.send(ack).is_ok(),
             None => false,
@@ -69,12 +84,18 @@ impl CommandBus {
 
     fn register(&self, command_id: &str) -> oneshot::Receiver<CommandAck> {
         let (sender, receiver) = oneshot::channel();
-        self.pending.lock().unwrap_or_else(|p| p.into_inner()).insert(command_id.to_owned(), sender);
+        self.pending
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(command_id.to_owned(), sender);
         receiver
     }
 
     fn forget(&self, command_id: &str) {
-        self.pending.lock().unwrap_or_else(|p| p.into_inner()).remove(command_id);
+        self.pending
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .remove(command_id);
     }
 }
 
@@ -92,7 +113,12 @@ pub fn action_type(action: &CommandAction) -> &'static str {
 }
 
 /// Sends `action` to `robot_id` on behalf of `user` and waits for the ack.
-pub async fn issue(ingest: &Ingest, user: &User, robot_id: &RobotId, action: CommandAction) -> Result<CommandAck, CommandError> {
+pub async fn issue(
+    ingest: &Ingest,
+    user: &User,
+    robot_id: &RobotId,
+    action: CommandAction,
+) -> Result<CommandAck, CommandError> {
     let bus = &ingest.commands;
     let kind = action_type(&action);
     if !user.role.can_command() {
@@ -103,10 +129,16 @@ pub async fn issue(ingest: &Ingest, user: &User, robot_id: &RobotId, action: Com
                 Some(robot_id.clone()),
                 now_us(),
                 "command_refused",
-                format!("{} ({}) may not command: {kind} not sent", user.username, user.role),
+                format!(
+                    "{} ({}) may not command: {kind} not sent",
+                    user.username, user.role
+                ),
             ))
             .await;
-        return Err(CommandError::Forbidden { username: user.username.clone(), role: user.role.to_string() });
+        return Err(CommandError::Forbidden {
+            username: user.username.clone(),
+            role: user.role.to_string(),
+        });
     }
     if let Err(retry_after) = bus.limiter.check(&user.username, Instant::now()) {
         ingest.metrics.count_command("rate_limited");
@@ -124,7 +156,9 @@ pub async fn issue(ingest: &Ingest, user: &User, robot_id: &RobotId, action: Com
         issued_at_us: now_us(),
         action,
     };
-    command.validate().map_err(|(reason, detail)| CommandError::Invalid { reason, detail })?;
+    command
+        .validate()
+        .map_err(|(reason, detail)| CommandError::Invalid { reason, detail })?;
     let action_json = serde_json::to_string(&command.action).unwrap_or_default();
     ingest
         .store
@@ -152,7 +186,17 @@ pub async fn issue(ingest: &Ingest, user: &User, robot_id: &RobotId, action: Com
         .await;
     if let Err(error) = published {
         bus.forget(&command.command_id);
-        ingest.store.complete_command(&command.command_id, "timeout", None, Some("not published"), None, None).await?;
+        ingest
+            .store
+            .complete_command(
+                &command.command_id,
+                "timeout",
+                None,
+                Some("not published"),
+                None,
+                None,
+            )
+            .await?;
         return Err(CommandError::Publish(error.to_string()));
     }
     info!(username = %user.username, robot_id = %robot_id, command_id = %command.command_id, action = kind, "command sent");
@@ -164,14 +208,24 @@ pub async fn issue(ingest: &Ingest, user: &User, robot_id: &RobotId, action: Com
             ingest.metrics.count_command("timeout");
             ingest
                 .store
-                .complete_command(&command.command_id, "timeout", None, Some("no ack within the timeout"), None, None)
+                .complete_command(
+                    &command.command_id,
+                    "timeout",
+                    None,
+                    Some("no ack within the timeout"),
+                    None,
+                    None,
+                )
                 .await?;
             ingest
                 .emit(FleetEvent::new(
                     Some(robot_id.clone()),
                     now_us(),
                     "command",
-                    format!("{} sent {kind} ({action_json}): no ack within {:?}", user.username, bus.ack_timeout),
+                    format!(
+                        "{} sent {kind} ({action_json}): no ack within {:?}",
+                        user.username, bus.ack_timeout
+                    ),
                 ))
                 .await;
             return Err(CommandError::Timeout {
@@ -185,7 +239,14 @@ pub async fn issue(ingest: &Ingest, user: &User, robot_id: &RobotId, action: Com
     let ack_seq = crate::store::to_db("seq", ack.seq).ok();
     ingest
         .store
-        .complete_command(&ack.command_id, outcome, reason.as_deref(), detail.as_deref(), Some(ack.acked_at_us), ack_seq)
+        .complete_command(
+            &ack.command_id,
+            outcome,
+            reason.as_deref(),
+            detail.as_deref(),
+            Some(ack.acked_at_us),
+            ack_seq,
+        )
         .await?;
     ingest.metrics.count_command(outcome);
     let what = match (&reason, &detail) {

@@ -40,7 +40,12 @@ pub struct Frame {
 
 impl Frame {
     pub fn new(meta: FrameMeta, jpeg: Bytes, received_at_us: i64) -> Frame {
-        Frame { meta, jpeg, received_at_us, encoded: OnceLock::new() }
+        Frame {
+            meta,
+            jpeg,
+            received_at_us,
+            encoded: OnceLock::new(),
+        }
     }
 
     /// `encode(self)`, computed once however many clients ask.
@@ -60,7 +65,10 @@ pub struct Live {
 
 impl Live {
     fn new(message: LiveMessage) -> Arc<Live> {
-        Arc::new(Live { message, encoded: OnceLock::new() })
+        Arc::new(Live {
+            message,
+            encoded: OnceLock::new(),
+        })
     }
 
     /// `encode(message)`, computed once however many clients ask.
@@ -81,8 +89,19 @@ pub struct FleetEvent {
 }
 
 impl FleetEvent {
-    pub fn new(robot_id: Option<RobotId>, at_us: i64, kind: &str, detail: impl Into<String>) -> FleetEvent {
-        FleetEvent { event_id: uuid::Uuid::new_v4().to_string(), robot_id, at_us, kind: kind.to_owned(), detail: detail.into() }
+    pub fn new(
+        robot_id: Option<RobotId>,
+        at_us: i64,
+        kind: &str,
+        detail: impl Into<String>,
+    ) -> FleetEvent {
+        FleetEvent {
+            event_id: uuid::Uuid::new_v4().to_string(),
+            robot_id,
+            at_us,
+            kind: kind.to_owned(),
+            detail: detail.into(),
+        }
     }
 }
 
@@ -183,7 +202,9 @@ impl Fleet {
     fn robots(&self) -> MutexGuard<'_, BTreeMap<RobotId, RobotEntry>> {
         // A panic while holding this lock cannot leave an entry half-written (every
         // update is a plain assignment), so a poisoned lock is still consistent.
-        self.robots.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+        self.robots
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
     pub fn subscribe_live(&self) -> broadcast::Receiver<Arc<Live>> {
@@ -196,17 +217,23 @@ impl Fleet {
 
     /// The latest frame of one robot, as a watch (for MJPEG streams).
     pub fn watch_frame(&self, robot_id: &RobotId) -> Option<watch::Receiver<Option<Arc<Frame>>>> {
-        self.robots().get(robot_id).map(|entry| entry.frame.subscribe())
+        self.robots()
+            .get(robot_id)
+            .map(|entry| entry.frame.subscribe())
     }
 
     pub fn latest_frame(&self, robot_id: &RobotId) -> Option<Arc<Frame>> {
-        self.robots().get(robot_id).and_then(|entry| entry.frame.borrow().clone())
+        self.robots()
+            .get(robot_id)
+            .and_then(|entry| entry.frame.borrow().clone())
     }
 
     /// Sets a robot online or offline; creates it on first sight.
     pub fn set_presence(&self, robot_id: &RobotId, online: bool, at_us: i64) -> PresenceChange {
         let mut robots = self.robots();
-        let entry = robots.entry(robot_id.clone()).or_insert_with(|| RobotEntry::new(at_us));
+        let entry = robots
+            .entry(robot_id.clone())
+            .or_insert_with(|| RobotEntry::new(at_us));
         entry.last_seen_at_us = entry.last_seen_at_us.max(at_us);
         let change = match (entry.online, online) {
             (false, true) => PresenceChange::CameOnline,
@@ -219,16 +246,24 @@ impl Fleet {
 
     pub fn set_mission(&self, robot_id: &RobotId, mission_id: Option<String>) -> Option<String> {
         let mut robots = self.robots();
-        robots.get_mut(robot_id).and_then(|entry| std::mem::replace(&mut entry.mission_id, mission_id))
+        robots
+            .get_mut(robot_id)
+            .and_then(|entry| std::mem::replace(&mut entry.mission_id, mission_id))
     }
 
     pub fn is_online(&self, robot_id: &RobotId) -> Option<bool> {
         self.robots().get(robot_id).map(|entry| entry.online)
     }
 
-    fn seen(&self, robot_id: &RobotId, at_us: i64) -> MutexGuard<'_, BTreeMap<RobotId, RobotEntry>> {
+    fn seen(
+        &self,
+        robot_id: &RobotId,
+        at_us: i64,
+    ) -> MutexGuard<'_, BTreeMap<RobotId, RobotEntry>> {
         let mut robots = self.robots();
-        let entry = robots.entry(robot_id.clone()).or_insert_with(|| RobotEntry::new(at_us));
+        let entry = robots
+            .entry(robot_id.clone())
+            .or_insert_with(|| RobotEntry::new(at_us));
         entry.last_seen_at_us = entry.last_seen_at_us.max(at_us);
         robots
     }
@@ -269,15 +304,25 @@ impl Fleet {
 
     /// Counts a refused payload. Returns `Some(count since the last warning)` when a
     /// warning is due (at most one per robot and topic per [`MALFORMED_WARN_INTERVAL`]).
-    pub fn count_malformed(&self, robot_id: Option<&RobotId>, topic: Option<Topic>, now: Instant) -> Option<u64> {
+    pub fn count_malformed(
+        &self,
+        robot_id: Option<&RobotId>,
+        topic: Option<Topic>,
+        now: Instant,
+    ) -> Option<u64> {
         let Some(robot_id) = robot_id else {
-            let mut count = self.unattributed_malformed.lock().unwrap_or_else(|p| p.into_inner());
+            let mut count = self
+                .unattributed_malformed
+                .lock()
+                .unwrap_or_else(|p| p.into_inner());
             *count += 1;
             return (*count == 1 || (*count).is_power_of_two()).then_some(*count);
         };
         let topic = topic.map(Topic::as_str).unwrap_or("unknown").to_owned();
         let mut robots = self.robots();
-        let entry = robots.entry(robot_id.clone()).or_insert_with(|| RobotEntry::new(seatrack_common::time::now_us()));
+        let entry = robots
+            .entry(robot_id.clone())
+            .or_insert_with(|| RobotEntry::new(seatrack_common::time::now_us()));
         *entry.malformed.entry(topic.clone()).or_insert(0) += 1;
         match entry.last_warned.get_mut(&topic) {
             Some((at, pending)) if now.duration_since(*at) < MALFORMED_WARN_INTERVAL => {
@@ -298,19 +343,31 @@ impl Fleet {
     }
 
     pub fn unattributed_malformed(&self) -> u64 {
-        *self.unattributed_malformed.lock().unwrap_or_else(|p| p.into_inner())
+        *self
+            .unattributed_malformed
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
     }
 
     pub fn snapshot(&self, robot_id: &RobotId) -> Option<RobotSnapshot> {
-        self.robots().get(robot_id).map(|entry| snapshot(robot_id, entry))
+        self.robots()
+            .get(robot_id)
+            .map(|entry| snapshot(robot_id, entry))
     }
 
     pub fn snapshots(&self) -> Vec<RobotSnapshot> {
-        self.robots().iter().map(|(robot_id, entry)| snapshot(robot_id, entry)).collect()
+        self.robots()
+            .iter()
+            .map(|(robot_id, entry)| snapshot(robot_id, entry))
+            .collect()
     }
 
     pub fn online_robots(&self) -> Vec<RobotId> {
-        self.robots().iter().filter(|(_, entry)| entry.online).map(|(robot_id, _)| robot_id.clone()).collect()
+        self.robots()
+            .iter()
+            .filter(|(_, entry)| entry.online)
+            .map(|(robot_id, _)| robot_id.clone())
+            .collect()
     }
 }
 
@@ -323,7 +380,11 @@ fn snapshot(robot_id: &RobotId, entry: &RobotEntry) -> RobotSnapshot {
         mission_id: entry.mission_id.clone(),
         status: entry.status.clone(),
         tracks: entry.tracks.clone(),
-        frame: entry.frame.borrow().as_ref().map(|frame| frame.meta.clone()),
+        frame: entry
+            .frame
+            .borrow()
+            .as_ref()
+            .map(|frame| frame.meta.clone()),
         malformed: entry.malformed.clone(),
     }
 }
@@ -336,12 +397,24 @@ mod tests {
     fn presence_reports_only_changes() {
         let fleet = Fleet::new();
         let robot_id = RobotId::new("r1").unwrap();
-        assert_eq!(fleet.set_presence(&robot_id, true, 10), PresenceChange::CameOnline);
-        assert_eq!(fleet.set_presence(&robot_id, true, 20), PresenceChange::Unchanged);
-        assert_eq!(fleet.set_presence(&robot_id, false, 30), PresenceChange::WentOffline);
+        assert_eq!(
+            fleet.set_presence(&robot_id, true, 10),
+            PresenceChange::CameOnline
+        );
+        assert_eq!(
+            fleet.set_presence(&robot_id, true, 20),
+            PresenceChange::Unchanged
+        );
+        assert_eq!(
+            fleet.set_presence(&robot_id, false, 30),
+            PresenceChange::WentOffline
+        );
         let snapshot = fleet.snapshot(&robot_id).unwrap();
         assert!(!snapshot.online);
-        assert_eq!((snapshot.first_seen_at_us, snapshot.last_seen_at_us), (10, 30));
+        assert_eq!(
+            (snapshot.first_seen_at_us, snapshot.last_seen_at_us),
+            (10, 30)
+        );
     }
 
     #[test]
@@ -349,14 +422,30 @@ mod tests {
         let fleet = Fleet::new();
         let robot_id = RobotId::new("r1").unwrap();
         let start = Instant::now();
-        assert_eq!(fleet.count_malformed(Some(&robot_id), Some(Topic::Tracks), start), Some(1));
+        assert_eq!(
+            fleet.count_malformed(Some(&robot_id), Some(Topic::Tracks), start),
+            Some(1)
+        );
         for _ in 0..5 {
-            assert_eq!(fleet.count_malformed(Some(&robot_id), Some(Topic::Tracks), start + Duration::from_secs(1)), None);
+            assert_eq!(
+                fleet.count_malformed(
+                    Some(&robot_id),
+                    Some(Topic::Tracks),
+                    start + Duration::from_secs(1)
+                ),
+                None
+            );
         }
         // Another topic warns on its own.
-        assert_eq!(fleet.count_malformed(Some(&robot_id), Some(Topic::Status), start), Some(1));
+        assert_eq!(
+            fleet.count_malformed(Some(&robot_id), Some(Topic::Status), start),
+            Some(1)
+        );
         let later = start + MALFORMED_WARN_INTERVAL + Duration::from_secs(1);
-        assert_eq!(fleet.count_malformed(Some(&robot_id), Some(Topic::Tracks), later), Some(6));
+        assert_eq!(
+            fleet.count_malformed(Some(&robot_id), Some(Topic::Tracks), later),
+            Some(6)
+        );
         let snapshot = fleet.snapshot(&robot_id).unwrap();
         assert_eq!(snapshot.malformed.get("tracks"), Some(&7));
         assert_eq!(snapshot.malformed.get("status"), Some(&1));

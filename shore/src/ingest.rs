@@ -33,8 +33,8 @@ use bytes::Bytes;
 use seatrack_common::keys::{self, RobotId, RobotKey, Topic};
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{
-    self, AckOutcome, CommandAck, JournalCount, JournalCountQuery, JournalPage, JournalQuery, JournalRecord, RobotStatus,
-    TrackUpdate, WireError,
+    self, AckOutcome, CommandAck, JournalCount, JournalCountQuery, JournalPage, JournalQuery,
+    JournalRecord, RobotStatus, TrackUpdate, WireError,
 };
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
@@ -232,9 +232,15 @@ impl Ingest {
     ) -> Result<(), BackfillError> {
         let closed = self.store.close_open_missions().await?;
         if closed > 0 {
-            info!(missions = closed, "closed missions left open by the previous shore run");
+            info!(
+                missions = closed,
+                "closed missions left open by the previous shore run"
+            );
         }
-        self.recorder.lock().unwrap_or_else(|p| p.into_inner()).total_bytes = self.store.frames_bytes().await?;
+        self.recorder
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .total_bytes = self.store.frames_bytes().await?;
         let subscriber = self
             .session
             .declare_subscriber(keys::fleet())
@@ -247,8 +253,17 @@ impl Ingest {
             .history(true)
             .await
             .map_err(|e| BackfillError::Zenoh(e.to_string()))?;
-        let receiver = self.tracks_rx.lock().unwrap_or_else(|p| p.into_inner()).take();
-        if let Some(mut recordings) = self.recordings_rx.lock().unwrap_or_else(|p| p.into_inner()).take() {
+        let receiver = self
+            .tracks_rx
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .take();
+        if let Some(mut recordings) = self
+            .recordings_rx
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .take()
+        {
             let ingest = self.clone();
             let stop = shutdown.clone();
             tracker.spawn(async move {
@@ -333,12 +348,20 @@ impl Ingest {
         let payload = sample.payload().to_bytes();
         let topic = key.topic;
         let result = match topic {
-            Topic::Tracks => self.on_tracks(&key.robot_id, &payload, received_at_us).await,
+            Topic::Tracks => {
+                self.on_tracks(&key.robot_id, &payload, received_at_us)
+                    .await
+            }
             Topic::Status => self.on_status(&key.robot_id, &payload, received_at_us),
             Topic::Frame => {
                 let attachment = sample.attachment().map(|a| a.to_bytes());
-                self.on_frame(&key.robot_id, Bytes::copy_from_slice(&payload), attachment.as_deref(), received_at_us)
-                    .await
+                self.on_frame(
+                    &key.robot_id,
+                    Bytes::copy_from_slice(&payload),
+                    attachment.as_deref(),
+                    received_at_us,
+                )
+                .await
             }
             Topic::Ack => self.on_ack(&key.robot_id, &payload, received_at_us).await,
             // Our own (or another station's) commands: the audit log has ours.
@@ -347,18 +370,26 @@ impl Ingest {
         };
         match result {
             Ok(()) => {
-                self.metrics.ingest_messages.get_or_create(&vec![("topic", topic.as_str().to_owned())]).inc();
+                self.metrics
+                    .ingest_messages
+                    .get_or_create(&vec![("topic", topic.as_str().to_owned())])
+                    .inc();
             }
             Err(reason) => self.refuse(Some(&key.robot_id), Some(topic), &reason),
         }
     }
 
     fn refuse(&self, robot_id: Option<&RobotId>, topic: Option<Topic>, reason: &str) {
-        let robot = robot_id.map(RobotId::to_string).unwrap_or_else(|| "?".to_owned());
+        let robot = robot_id
+            .map(RobotId::to_string)
+            .unwrap_or_else(|| "?".to_owned());
         let topic_name = topic.map(Topic::as_str).unwrap_or("unknown");
         self.metrics
             .malformed
-            .get_or_create(&vec![("robot_id", robot.clone()), ("topic", topic_name.to_owned())])
+            .get_or_create(&vec![
+                ("robot_id", robot.clone()),
+                ("topic", topic_name.to_owned()),
+            ])
             .inc();
         if let Some(count) = self.fleet.count_malformed(robot_id, topic, Instant::now()) {
             warn!(robot_id = %robot, topic = topic_name, count, reason, "refused payloads (warning at most every 10 s)");
@@ -367,13 +398,22 @@ impl Ingest {
 
     fn observe_latency(&self, topic: Topic, captured_at_us: i64, received_at_us: i64) {
         let seconds = (received_at_us - captured_at_us).max(0) as f64 / 1e6;
-        self.metrics.capture_to_ingest.get_or_create(&vec![("topic", topic.as_str().to_owned())]).observe(seconds);
+        self.metrics
+            .capture_to_ingest
+            .get_or_create(&vec![("topic", topic.as_str().to_owned())])
+            .observe(seconds);
     }
 
-    async fn on_tracks(&self, robot_id: &RobotId, payload: &[u8], received_at_us: i64) -> Result<(), String> {
+    async fn on_tracks(
+        &self,
+        robot_id: &RobotId,
+        payload: &[u8],
+        received_at_us: i64,
+    ) -> Result<(), String> {
         let update = wire::decode::<TrackUpdate>(payload).map_err(|e| e.to_string())?;
         check_robot(robot_id, &update.robot_id)?;
-        let row = TrackRow::from_update(&update, received_at_us, TrackSource::Live).map_err(|e| e.to_string())?;
+        let row = TrackRow::from_update(&update, received_at_us, TrackSource::Live)
+            .map_err(|e| e.to_string())?;
         trace!(robot_id = %robot_id, seq = update.seq, "track update");
         self.observe_latency(Topic::Tracks, update.captured_at_us, received_at_us);
         self.fleet.update_tracks(Arc::new(update), received_at_us);
@@ -384,7 +424,12 @@ impl Ingest {
         Ok(())
     }
 
-    fn on_status(&self, robot_id: &RobotId, payload: &[u8], received_at_us: i64) -> Result<(), String> {
+    fn on_status(
+        &self,
+        robot_id: &RobotId,
+        payload: &[u8],
+        received_at_us: i64,
+    ) -> Result<(), String> {
         let status = wire::decode::<RobotStatus>(payload).map_err(|e| e.to_string())?;
         check_robot(robot_id, &status.robot_id)?;
         self.observe_latency(Topic::Status, status.sent_at_us, received_at_us);
@@ -408,13 +453,22 @@ impl Ingest {
         Ok(())
     }
 
-    async fn on_ack(&self, robot_id: &RobotId, payload: &[u8], received_at_us: i64) -> Result<(), String> {
+    async fn on_ack(
+        &self,
+        robot_id: &RobotId,
+        payload: &[u8],
+        received_at_us: i64,
+    ) -> Result<(), String> {
         let ack = wire::decode::<CommandAck>(payload).map_err(|e| e.to_string())?;
         check_robot(robot_id, &ack.robot_id)?;
         self.fleet.update_presence_seen(robot_id, received_at_us);
         // Only seqs the fleet log can hold count (the probe compares them with it).
         if crate::store::to_db("seq", ack.seq).is_ok() {
-            self.live_seqs().entry(robot_id.clone()).or_default().acks.insert(ack.seq);
+            self.live_seqs()
+                .entry(robot_id.clone())
+                .or_default()
+                .acks
+                .insert(ack.seq);
         }
         if !self.commands.resolve(ack.clone()) {
             // Late (after the timeout) or another station's: the audit log still
@@ -453,9 +507,17 @@ impl Ingest {
                     Ok(mission_id) => {
                         self.fleet.set_mission(&robot_id, Some(mission_id));
                     }
-                    Err(error) => warn!(robot_id = %robot_id, %error, "cannot record the robot's mission"),
+                    Err(error) => {
+                        warn!(robot_id = %robot_id, %error, "cannot record the robot's mission")
+                    }
                 }
-                self.emit(FleetEvent::new(Some(robot_id.clone()), at_us, "robot_online", "liveliness token appeared")).await;
+                self.emit(FleetEvent::new(
+                    Some(robot_id.clone()),
+                    at_us,
+                    "robot_online",
+                    "liveliness token appeared",
+                ))
+                .await;
                 let ingest = self.clone();
                 let stop = shutdown.clone();
                 tracker.spawn(async move {
@@ -475,7 +537,13 @@ impl Ingest {
                 if let Err(error) = self.store.touch_robot(&robot_id, at_us).await {
                     warn!(robot_id = %robot_id, %error, "cannot record last-seen time");
                 }
-                self.emit(FleetEvent::new(Some(robot_id), at_us, "robot_offline", "liveliness token gone")).await;
+                self.emit(FleetEvent::new(
+                    Some(robot_id),
+                    at_us,
+                    "robot_offline",
+                    "liveliness token gone",
+                ))
+                .await;
             }
             PresenceChange::Unchanged => {}
         }
@@ -504,7 +572,9 @@ impl Ingest {
             Ok(report) => {
                 debug!(robot_id = %robot_id, answered = report.answered, proven = report.proven, "backfill: nothing new")
             }
-            Err(error) => warn!(robot_id = %robot_id, %error, "backfill stopped; retried at the next interval"),
+            Err(error) => {
+                warn!(robot_id = %robot_id, %error, "backfill stopped; retried at the next interval")
+            }
         }
     }
 
@@ -515,9 +585,16 @@ impl Ingest {
     }
 
     /// One backfill run of `robot_id` over `scope`. Runs of one robot are serialised.
-    pub async fn backfill_in(&self, robot_id: &RobotId, scope: BackfillScope) -> Result<BackfillReport, BackfillError> {
+    pub async fn backfill_in(
+        &self,
+        robot_id: &RobotId,
+        scope: BackfillScope,
+    ) -> Result<BackfillReport, BackfillError> {
         let lock = {
-            let mut locks = self.backfill_locks.lock().unwrap_or_else(|p| p.into_inner());
+            let mut locks = self
+                .backfill_locks
+                .lock()
+                .unwrap_or_else(|p| p.into_inner());
             locks.entry(robot_id.clone()).or_default().clone()
         };
         let _running = lock.lock().await;
@@ -550,7 +627,9 @@ impl Ingest {
     /// `H` of `robot_id`: the highest journal seq live ingest is known to have stored
     /// (a track row the writer wrote, or an ack received); `None` when none is known.
     pub fn live_high_water(&self, robot_id: &RobotId) -> Option<u64> {
-        self.live_seqs().get(robot_id).and_then(LiveSeqs::high_water)
+        self.live_seqs()
+            .get(robot_id)
+            .and_then(LiveSeqs::high_water)
     }
 
     fn live_seqs(&self) -> std::sync::MutexGuard<'_, HashMap<RobotId, LiveSeqs>> {
@@ -584,7 +663,10 @@ impl Ingest {
         until: u64,
         acks_live: u64,
     ) -> Result<Probe, BackfillError> {
-        let query = JournalCountQuery { since, until: Some(until) };
+        let query = JournalCountQuery {
+            since,
+            until: Some(until),
+        };
         let replies = match self
             .session
             .get((key.clone(), query.to_parameters()))
@@ -620,12 +702,18 @@ impl Ingest {
             return Ok(Probe::Unsupported);
         }
         let stored = self.store.track_count_in(robot_id, since, until).await?;
-        let complete = count.first_available_seq <= since.max(1) && count.tracks == stored && count.acks == acks_live;
+        let complete = count.first_available_seq <= since.max(1)
+            && count.tracks == stored
+            && count.acks == acks_live;
         debug!(
             robot_id = %robot_id, since, until, journal_tracks = count.tracks, stored, journal_acks = count.acks,
             acks_live, first_available_seq = count.first_available_seq, complete, "journal count probe"
         );
-        Ok(if complete { Probe::Complete } else { Probe::Gap })
+        Ok(if complete {
+            Probe::Complete
+        } else {
+            Probe::Gap
+        })
     }
 
     /// Pages through the journal from `since` to its end, storing what the fleet log
@@ -653,7 +741,10 @@ impl Ingest {
                 match reply.result() {
                     Ok(sample) => match wire::decode::<JournalPage>(&sample.payload().to_bytes()) {
                         Ok(decoded) if decoded.robot_id != *robot_id => {
-                            let reason = format!("journal of {} answered for {}", decoded.robot_id, robot_id);
+                            let reason = format!(
+                                "journal of {} answered for {}",
+                                decoded.robot_id, robot_id
+                            );
                             self.refuse(Some(robot_id), Some(Topic::Journal), &reason);
                             return Err(BackfillError::Reply(reason));
                         }
@@ -671,7 +762,8 @@ impl Ingest {
                         }
                     },
                     Err(error) => {
-                        let message = String::from_utf8_lossy(&error.payload().to_bytes()).into_owned();
+                        let message =
+                            String::from_utf8_lossy(&error.payload().to_bytes()).into_owned();
                         return Err(BackfillError::Reply(message));
                     }
                 }
@@ -710,15 +802,19 @@ impl Ingest {
                 }
                 last_seq = Some(last_seq.map_or(entry.seq, |last: u64| last.max(entry.seq)));
                 match &entry.record {
-                    JournalRecord::Track(update) if update.robot_id == *robot_id => {
-                        rows.push(TrackRow::from_update(update, received_at_us, TrackSource::Backfill)?)
+                    JournalRecord::Track(update) if update.robot_id == *robot_id => rows.push(
+                        TrackRow::from_update(update, received_at_us, TrackSource::Backfill)?,
+                    ),
+                    JournalRecord::Ack(ack) if ack.robot_id == *robot_id => {
+                        self.store_ack(ack).await?
                     }
-                    JournalRecord::Ack(ack) if ack.robot_id == *robot_id => self.store_ack(ack).await?,
                     _ => {}
                 }
             }
             report.entries += page.entries.len() as u64;
-            self.metrics.backfill_entries.inc_by(page.entries.len() as u64);
+            self.metrics
+                .backfill_entries
+                .inc_by(page.entries.len() as u64);
             let inserted = self.write_rows(&rows).await?;
             report.inserted += inserted;
             let next = match (page.next_since, last_seq) {
@@ -743,7 +839,14 @@ impl Ingest {
         let (outcome, reason, detail) = ack_columns(&ack.outcome);
         let seq = crate::store::to_db("seq", ack.seq)?;
         self.store
-            .complete_command(&ack.command_id, outcome, reason.as_deref(), detail.as_deref(), Some(ack.acked_at_us), Some(seq))
+            .complete_command(
+                &ack.command_id,
+                outcome,
+                reason.as_deref(),
+                detail.as_deref(),
+                Some(ack.acked_at_us),
+                Some(seq),
+            )
             .await?;
         Ok(())
     }
@@ -754,13 +857,21 @@ impl Ingest {
         }
         let started = Instant::now();
         let inserted = self.store.insert_tracks(rows).await?;
-        self.metrics.db_write_seconds.observe(started.elapsed().as_secs_f64());
+        self.metrics
+            .db_write_seconds
+            .observe(started.elapsed().as_secs_f64());
         self.metrics.track_rows_inserted.inc_by(inserted);
-        self.metrics.track_rows_duplicate.inc_by(rows.len() as u64 - inserted);
+        self.metrics
+            .track_rows_duplicate
+            .inc_by(rows.len() as u64 - inserted);
         Ok(inserted)
     }
 
-    async fn run_writer(&self, mut receiver: mpsc::Receiver<TrackRow>, shutdown: CancellationToken) {
+    async fn run_writer(
+        &self,
+        mut receiver: mpsc::Receiver<TrackRow>,
+        shutdown: CancellationToken,
+    ) {
         let mut batch = Vec::with_capacity(WRITER_BATCH);
         let mut known: HashSet<String> = HashSet::new();
         loop {
@@ -783,7 +894,11 @@ impl Ingest {
             for row in &batch {
                 if !known.contains(&row.robot_id)
                     && let Ok(robot_id) = RobotId::new(row.robot_id.clone())
-                    && self.store.touch_robot(&robot_id, row.received_at_us).await.is_ok()
+                    && self
+                        .store
+                        .touch_robot(&robot_id, row.received_at_us)
+                        .await
+                        .is_ok()
                 {
                     known.insert(row.robot_id.clone());
                 }
@@ -809,7 +924,9 @@ impl Ingest {
         }
         let mut live = self.live_seqs();
         for (robot_id, seq) in highest {
-            let (Ok(robot_id), Ok(seq)) = (RobotId::new(robot_id), u64::try_from(seq)) else { continue };
+            let (Ok(robot_id), Ok(seq)) = (RobotId::new(robot_id), u64::try_from(seq)) else {
+                continue;
+            };
             let stored = &mut live.entry(robot_id).or_default().tracks_stored;
             *stored = (*stored).max(Some(seq));
         }
@@ -818,14 +935,18 @@ impl Ingest {
     /// Hands the frame to the recorder task if its robot is due a recording; never
     /// waits (a recorder that is behind loses the frame, counted).
     fn queue_recording(&self, frame: Arc<Frame>) {
-        let Some(every) = self.options.record_frames_every else { return };
+        let Some(every) = self.options.record_frames_every else {
+            return;
+        };
         let mut recorder = self.recorder.lock().unwrap_or_else(|p| p.into_inner());
         let last = recorder.last_recorded.get(&frame.meta.robot_id).copied();
         let every_us = i64::try_from(every.as_micros()).unwrap_or(i64::MAX);
         if last.is_some_and(|last| frame.meta.captured_at_us - last < every_us) {
             return;
         }
-        recorder.last_recorded.insert(frame.meta.robot_id.clone(), frame.meta.captured_at_us);
+        recorder
+            .last_recorded
+            .insert(frame.meta.robot_id.clone(), frame.meta.captured_at_us);
         let robot_id = frame.meta.robot_id.clone();
         if self.recordings_tx.try_send(frame).is_err() {
             recorder.dropped += 1;
@@ -845,7 +966,10 @@ impl Ingest {
         let Ok(frame_seq) = i64::try_from(frame.meta.frame_seq) else {
             return Err("frame_seq out of range".into());
         };
-        let relative = format!("{}/{}-{}.jpg", frame.meta.robot_id, frame.meta.captured_at_us, frame.meta.frame_seq);
+        let relative = format!(
+            "{}/{}-{}.jpg",
+            frame.meta.robot_id, frame.meta.captured_at_us, frame.meta.frame_seq
+        );
         let path = self.options.frames_dir.join(&relative);
         let jpeg = frame.jpeg.clone();
         let write_path = path.clone();
@@ -865,8 +989,14 @@ impl Ingest {
             path: relative,
             size_bytes: frame.jpeg.len() as i64,
         };
-        self.store.touch_robot(&frame.meta.robot_id, frame.received_at_us).await.map_err(|e| e.to_string())?;
-        self.store.insert_frame(&record).await.map_err(|e| e.to_string())?;
+        self.store
+            .touch_robot(&frame.meta.robot_id, frame.received_at_us)
+            .await
+            .map_err(|e| e.to_string())?;
+        self.store
+            .insert_frame(&record)
+            .await
+            .map_err(|e| e.to_string())?;
         let over = {
             let mut recorder = self.recorder.lock().unwrap_or_else(|p| p.into_inner());
             recorder.total_bytes += frame.jpeg.len() as u64;
@@ -880,13 +1010,20 @@ impl Ingest {
 
     async fn enforce_frame_cap(&self) -> Result<(), StoreError> {
         loop {
-            let total = self.recorder.lock().unwrap_or_else(|p| p.into_inner()).total_bytes;
+            let total = self
+                .recorder
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .total_bytes;
             if total <= self.options.record_frames_max_bytes {
                 return Ok(());
             }
             let oldest = self.store.oldest_frames(64).await?;
             if oldest.is_empty() {
-                self.recorder.lock().unwrap_or_else(|p| p.into_inner()).total_bytes = 0;
+                self.recorder
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .total_bytes = 0;
                 return Ok(());
             }
             for frame in oldest {
@@ -915,7 +1052,9 @@ pub fn ack_columns(outcome: &AckOutcome) -> (&'static str, Option<String>, Optio
     match outcome {
         AckOutcome::Accepted => ("accepted", None, None),
         AckOutcome::Rejected { reason, detail } => {
-            let reason = serde_json::to_value(reason).ok().and_then(|v| v.as_str().map(str::to_owned));
+            let reason = serde_json::to_value(reason)
+                .ok()
+                .and_then(|v| v.as_str().map(str::to_owned));
             ("rejected", reason, Some(detail.clone()))
         }
     }
@@ -925,7 +1064,9 @@ fn check_robot(key_robot: &RobotId, payload_robot: &RobotId) -> Result<(), Strin
     if key_robot == payload_robot {
         Ok(())
     } else {
-        Err(format!("payload names robot {payload_robot} on {key_robot}'s key"))
+        Err(format!(
+            "payload names robot {payload_robot} on {key_robot}'s key"
+        ))
     }
 }
 

@@ -22,8 +22,8 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
-use seatrack_common::time::now_us;
 use axum::serve::{ListenerExt, TapIo};
+use seatrack_common::time::now_us;
 use tokio::net::{TcpListener, TcpStream};
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
@@ -82,7 +82,10 @@ pub enum ShoreError {
     #[error("cannot create the first admin: {0}")]
     Auth(#[from] auth::AuthError),
     #[error("cannot read {path}: {source}")]
-    ReadFile { path: PathBuf, source: std::io::Error },
+    ReadFile {
+        path: PathBuf,
+        source: std::io::Error,
+    },
 }
 
 /// A running shore: ingest started, ready to serve HTTP.
@@ -102,9 +105,18 @@ impl Shore {
     ) -> Result<Shore, ShoreError> {
         let fleet = Arc::new(Fleet::new());
         let metrics = Arc::new(Metrics::new());
-        let commands =
-            Arc::new(CommandBus::new(options.ack_timeout, RateLimiter::new(options.command_rate, options.command_burst)));
-        let ingest = Ingest::new(session, store.clone(), fleet, metrics, commands, options.ingest.clone());
+        let commands = Arc::new(CommandBus::new(
+            options.ack_timeout,
+            RateLimiter::new(options.command_rate, options.command_burst),
+        ));
+        let ingest = Ingest::new(
+            session,
+            store.clone(),
+            fleet,
+            metrics,
+            commands,
+            options.ingest.clone(),
+        );
         let tracker = TaskTracker::new();
         ingest.start(&tracker, shutdown.child_token()).await?;
         if let Some(retention) = options.retention {
@@ -112,8 +124,16 @@ impl Shore {
             let stop = shutdown.child_token();
             tracker.spawn(async move { retention_loop(ingest, retention, stop).await });
         }
-        let state = AppState { ingest, options: Arc::new(options.api), shutdown: shutdown.clone() };
-        Ok(Shore { state, tracker, shutdown })
+        let state = AppState {
+            ingest,
+            options: Arc::new(options.api),
+            shutdown: shutdown.clone(),
+        };
+        Ok(Shore {
+            state,
+            tracker,
+            shutdown,
+        })
     }
 
     /// The HTTP application.
@@ -125,7 +145,9 @@ impl Shore {
     pub async fn serve(self, listener: TcpListener) -> std::io::Result<()> {
         let app = self.app();
         let shutdown = self.shutdown.clone();
-        axum::serve(no_delay(listener), app).with_graceful_shutdown(async move { shutdown.cancelled_owned().await }).await?;
+        axum::serve(no_delay(listener), app)
+            .with_graceful_shutdown(async move { shutdown.cancelled_owned().await })
+            .await?;
         self.stop().await;
         Ok(())
     }
@@ -142,13 +164,19 @@ impl Shore {
 
 /// Creates the first admin if there are no users: with the password in
 /// `password_file`, or a random one returned so the caller can print it once.
-pub async fn ensure_first_admin(store: &Store, password_file: Option<&std::path::Path>) -> Result<Option<String>, ShoreError> {
+pub async fn ensure_first_admin(
+    store: &Store,
+    password_file: Option<&std::path::Path>,
+) -> Result<Option<String>, ShoreError> {
     if store.user_count().await? > 0 {
         return Ok(None);
     }
     let (password, generated) = match password_file {
         Some(path) => {
-            let text = std::fs::read_to_string(path).map_err(|source| ShoreError::ReadFile { path: path.to_owned(), source })?;
+            let text = std::fs::read_to_string(path).map_err(|source| ShoreError::ReadFile {
+                path: path.to_owned(),
+                source,
+            })?;
             (text.trim_end_matches(['\n', '\r']).to_owned(), false)
         }
         None => (auth::random_password(), true),
@@ -165,14 +193,22 @@ async fn retention_loop(ingest: Arc<Ingest>, retention: Duration, shutdown: Canc
             _ = shutdown.cancelled() => return,
             _ = every.tick() => {}
         }
-        let cutoff = now_us().saturating_sub(i64::try_from(retention.as_micros()).unwrap_or(i64::MAX));
+        let cutoff =
+            now_us().saturating_sub(i64::try_from(retention.as_micros()).unwrap_or(i64::MAX));
         match ingest.store.purge_before(cutoff).await {
             Ok((purged, frames)) => {
                 for frame in frames {
-                    let _ = tokio::fs::remove_file(ingest.options.frames_dir.join(&frame.path)).await;
+                    let _ =
+                        tokio::fs::remove_file(ingest.options.frames_dir.join(&frame.path)).await;
                 }
                 if purged != store::Purged::default() {
-                    info!(tracks = purged.tracks, events = purged.events, commands = purged.commands, frames = purged.frames, "retention purged old rows");
+                    info!(
+                        tracks = purged.tracks,
+                        events = purged.events,
+                        commands = purged.commands,
+                        frames = purged.frames,
+                        "retention purged old rows"
+                    );
                 }
             }
             Err(error) => warn!(%error, "retention failed; retried in an hour"),

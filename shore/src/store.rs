@@ -39,7 +39,10 @@ pub enum StoreError {
     #[error("database URL {url:?} is neither sqlite:... nor postgres://...")]
     UnsupportedUrl { url: String },
     #[error("cannot create data directory {path}: {source}")]
-    DataDir { path: String, source: std::io::Error },
+    DataDir {
+        path: String,
+        source: std::io::Error,
+    },
     #[error("{field} = {value} does not fit the fleet log's 63-bit integers")]
     OutOfRange { field: &'static str, value: u64 },
     #[error("fleet log holds a malformed {what}: {detail}")]
@@ -95,7 +98,11 @@ pub struct TrackRow {
 }
 
 impl TrackRow {
-    pub fn from_update(update: &TrackUpdate, received_at_us: i64, source: TrackSource) -> Result<Self, StoreError> {
+    pub fn from_update(
+        update: &TrackUpdate,
+        received_at_us: i64,
+        source: TrackSource,
+    ) -> Result<Self, StoreError> {
         Ok(TrackRow {
             robot_id: update.robot_id.as_str().to_owned(),
             seq: to_db("seq", update.seq)?,
@@ -128,7 +135,10 @@ pub struct TimeRange {
 
 impl TimeRange {
     fn bounds(&self) -> (i64, i64) {
-        (self.from_us.unwrap_or(i64::MIN), self.to_us.unwrap_or(i64::MAX))
+        (
+            self.from_us.unwrap_or(i64::MIN),
+            self.to_us.unwrap_or(i64::MAX),
+        )
     }
 }
 
@@ -218,8 +228,10 @@ pub struct Store {
 impl Store {
     /// Opens (creating if needed) the embedded SQLite fleet log in `data_dir`.
     pub async fn open_sqlite_in(data_dir: &Path) -> Result<Store, StoreError> {
-        std::fs::create_dir_all(data_dir)
-            .map_err(|source| StoreError::DataDir { path: data_dir.display().to_string(), source })?;
+        std::fs::create_dir_all(data_dir).map_err(|source| StoreError::DataDir {
+            path: data_dir.display().to_string(),
+            source,
+        })?;
         let path = data_dir.join(SQLITE_FILE);
         Store::open(&format!("sqlite://{}?mode=rwc", path.display())).await
     }
@@ -261,7 +273,9 @@ impl Store {
         if self.backend != Backend::Sqlite {
             return Ok(None);
         }
-        let row = sqlx::query("PRAGMA journal_mode").fetch_one(&self.pool).await?;
+        let row = sqlx::query("PRAGMA journal_mode")
+            .fetch_one(&self.pool)
+            .await?;
         Ok(Some(row.try_get::<String, _>(0)?))
     }
 
@@ -316,17 +330,27 @@ impl Store {
     }
 
     /// Moves the backfill cursor forward (never back).
-    pub async fn advance_journal_cursor(&self, robot_id: &RobotId, cursor: u64) -> Result<(), StoreError> {
-        sqlx::query("UPDATE robots SET journal_cursor = $1 WHERE robot_id = $2 AND journal_cursor < $1")
-            .bind(to_db("journal_cursor", cursor)?)
-            .bind(robot_id.as_str())
-            .execute(&self.pool)
-            .await?;
+    pub async fn advance_journal_cursor(
+        &self,
+        robot_id: &RobotId,
+        cursor: u64,
+    ) -> Result<(), StoreError> {
+        sqlx::query(
+            "UPDATE robots SET journal_cursor = $1 WHERE robot_id = $2 AND journal_cursor < $1",
+        )
+        .bind(to_db("journal_cursor", cursor)?)
+        .bind(robot_id.as_str())
+        .execute(&self.pool)
+        .await?;
         Ok(())
     }
 
     /// Opens a mission for `robot_id` (the robot must have been touched).
-    pub async fn start_mission(&self, robot_id: &RobotId, at_us: i64) -> Result<String, StoreError> {
+    pub async fn start_mission(
+        &self,
+        robot_id: &RobotId,
+        at_us: i64,
+    ) -> Result<String, StoreError> {
         let mission_id = uuid::Uuid::new_v4().to_string();
         sqlx::query("INSERT INTO missions (mission_id, robot_id, started_at_us, ended_at_us) VALUES ($1, $2, $3, NULL)")
             .bind(&mission_id)
@@ -338,11 +362,13 @@ impl Store {
     }
 
     pub async fn end_mission(&self, mission_id: &str, at_us: i64) -> Result<(), StoreError> {
-        sqlx::query("UPDATE missions SET ended_at_us = $1 WHERE mission_id = $2 AND ended_at_us IS NULL")
-            .bind(at_us)
-            .bind(mission_id)
-            .execute(&self.pool)
-            .await?;
+        sqlx::query(
+            "UPDATE missions SET ended_at_us = $1 WHERE mission_id = $2 AND ended_at_us IS NULL",
+        )
+        .bind(at_us)
+        .bind(mission_id)
+        .execute(&self.pool)
+        .await?;
         Ok(())
     }
 
@@ -466,23 +492,34 @@ impl Store {
             .bind(robot_id.as_str())
             .fetch_all(&self.pool)
             .await?;
-        rows.iter().map(|row| Ok(from_db(row.try_get(0)?))).collect()
+        rows.iter()
+            .map(|row| Ok(from_db(row.try_get(0)?)))
+            .collect()
     }
 
     /// How many track rows of `robot_id` have `since <= seq < until` (backfill proves
     /// a journal range stored by comparing this with the edge's count).
-    pub async fn track_count_in(&self, robot_id: &RobotId, since: u64, until: u64) -> Result<u64, StoreError> {
-        let row = sqlx::query("SELECT COUNT(*) FROM tracks WHERE robot_id = $1 AND seq >= $2 AND seq < $3")
-            .bind(robot_id.as_str())
-            .bind(to_db("since", since)?)
-            .bind(to_db("until", until)?)
-            .fetch_one(&self.pool)
-            .await?;
+    pub async fn track_count_in(
+        &self,
+        robot_id: &RobotId,
+        since: u64,
+        until: u64,
+    ) -> Result<u64, StoreError> {
+        let row = sqlx::query(
+            "SELECT COUNT(*) FROM tracks WHERE robot_id = $1 AND seq >= $2 AND seq < $3",
+        )
+        .bind(robot_id.as_str())
+        .bind(to_db("since", since)?)
+        .bind(to_db("until", until)?)
+        .fetch_one(&self.pool)
+        .await?;
         Ok(from_db(row.try_get(0)?))
     }
 
     pub async fn track_count(&self) -> Result<u64, StoreError> {
-        let row = sqlx::query("SELECT COUNT(*) FROM tracks").fetch_one(&self.pool).await?;
+        let row = sqlx::query("SELECT COUNT(*) FROM tracks")
+            .fetch_one(&self.pool)
+            .await?;
         Ok(from_db(row.try_get(0)?))
     }
 
@@ -503,7 +540,12 @@ impl Store {
         Ok(())
     }
 
-    pub async fn frames(&self, robot_id: &RobotId, range: TimeRange, limit: u32) -> Result<Vec<FrameRecord>, StoreError> {
+    pub async fn frames(
+        &self,
+        robot_id: &RobotId,
+        range: TimeRange,
+        limit: u32,
+    ) -> Result<Vec<FrameRecord>, StoreError> {
         let (from_us, to_us) = range.bounds();
         let rows = sqlx::query(
             "SELECT robot_id, captured_at_us, frame_seq, path, size_bytes FROM frames \
@@ -521,7 +563,9 @@ impl Store {
     /// Total bytes of recorded frames.
     pub async fn frames_bytes(&self) -> Result<u64, StoreError> {
         // SUM over BIGINT is NUMERIC in PostgreSQL, which `Any` cannot decode: sum here.
-        let rows = sqlx::query("SELECT size_bytes FROM frames").fetch_all(&self.pool).await?;
+        let rows = sqlx::query("SELECT size_bytes FROM frames")
+            .fetch_all(&self.pool)
+            .await?;
         let mut total = 0u64;
         for row in &rows {
             total += from_db(row.try_get(0)?);
@@ -541,12 +585,14 @@ impl Store {
     }
 
     pub async fn delete_frame(&self, frame: &FrameRecord) -> Result<(), StoreError> {
-        sqlx::query("DELETE FROM frames WHERE robot_id = $1 AND captured_at_us = $2 AND frame_seq = $3")
-            .bind(frame.robot_id.as_str())
-            .bind(frame.captured_at_us)
-            .bind(frame.frame_seq)
-            .execute(&self.pool)
-            .await?;
+        sqlx::query(
+            "DELETE FROM frames WHERE robot_id = $1 AND captured_at_us = $2 AND frame_seq = $3",
+        )
+        .bind(frame.robot_id.as_str())
+        .bind(frame.captured_at_us)
+        .bind(frame.frame_seq)
+        .execute(&self.pool)
+        .await?;
         Ok(())
     }
 
@@ -651,7 +697,12 @@ impl Store {
     }
 
     /// Events, newest first.
-    pub async fn events(&self, robot_id: Option<&RobotId>, range: TimeRange, limit: u32) -> Result<Vec<EventRecord>, StoreError> {
+    pub async fn events(
+        &self,
+        robot_id: Option<&RobotId>,
+        range: TimeRange,
+        limit: u32,
+    ) -> Result<Vec<EventRecord>, StoreError> {
         let (from_us, to_us) = range.bounds();
         let rows = sqlx::query(
             "SELECT event_id, robot_id, at_us, kind, detail FROM events \
@@ -685,7 +736,11 @@ impl Store {
 
     /// Creates a user or replaces an existing one's role and password hash.
     pub async fn upsert_user(&self, user: &UserRow) -> Result<(), StoreError> {
-        self.insert_user(user, "DO UPDATE SET role = excluded.role, password_hash = excluded.password_hash").await?;
+        self.insert_user(
+            user,
+            "DO UPDATE SET role = excluded.role, password_hash = excluded.password_hash",
+        )
+        .await?;
         Ok(())
     }
 
@@ -705,26 +760,38 @@ impl Store {
     }
 
     pub async fn user(&self, username: &str) -> Result<Option<UserRow>, StoreError> {
-        let row = sqlx::query("SELECT username, role, password_hash, created_at_us FROM users WHERE username = $1")
-            .bind(username)
-            .fetch_optional(&self.pool)
-            .await?;
+        let row = sqlx::query(
+            "SELECT username, role, password_hash, created_at_us FROM users WHERE username = $1",
+        )
+        .bind(username)
+        .fetch_optional(&self.pool)
+        .await?;
         row.as_ref().map(user_row).transpose()
     }
 
     pub async fn users(&self) -> Result<Vec<UserRow>, StoreError> {
-        let rows = sqlx::query("SELECT username, role, password_hash, created_at_us FROM users ORDER BY username")
-            .fetch_all(&self.pool)
-            .await?;
+        let rows = sqlx::query(
+            "SELECT username, role, password_hash, created_at_us FROM users ORDER BY username",
+        )
+        .fetch_all(&self.pool)
+        .await?;
         rows.iter().map(user_row).collect()
     }
 
     pub async fn user_count(&self) -> Result<u64, StoreError> {
-        let row = sqlx::query("SELECT COUNT(*) FROM users").fetch_one(&self.pool).await?;
+        let row = sqlx::query("SELECT COUNT(*) FROM users")
+            .fetch_one(&self.pool)
+            .await?;
         Ok(from_db(row.try_get(0)?))
     }
 
-    pub async fn create_session(&self, token_hash: &str, username: &str, now_us: i64, expires_at_us: i64) -> Result<(), StoreError> {
+    pub async fn create_session(
+        &self,
+        token_hash: &str,
+        username: &str,
+        now_us: i64,
+        expires_at_us: i64,
+    ) -> Result<(), StoreError> {
         sqlx::query("INSERT INTO sessions (token_hash, username, created_at_us, expires_at_us) VALUES ($1, $2, $3, $4)")
             .bind(token_hash)
             .bind(username)
@@ -736,7 +803,11 @@ impl Store {
     }
 
     /// The user owning an unexpired session.
-    pub async fn session_user(&self, token_hash: &str, now_us: i64) -> Result<Option<UserRow>, StoreError> {
+    pub async fn session_user(
+        &self,
+        token_hash: &str,
+        now_us: i64,
+    ) -> Result<Option<UserRow>, StoreError> {
         let row = sqlx::query(
             "SELECT users.username, users.role, users.password_hash, users.created_at_us FROM sessions \
              JOIN users ON users.username = sessions.username WHERE sessions.token_hash = $1 AND sessions.expires_at_us > $2",
@@ -749,7 +820,10 @@ impl Store {
     }
 
     pub async fn delete_session(&self, token_hash: &str) -> Result<(), StoreError> {
-        sqlx::query("DELETE FROM sessions WHERE token_hash = $1").bind(token_hash).execute(&self.pool).await?;
+        sqlx::query("DELETE FROM sessions WHERE token_hash = $1")
+            .bind(token_hash)
+            .execute(&self.pool)
+            .await?;
         Ok(())
     }
 
@@ -757,14 +831,20 @@ impl Store {
 
     /// Deletes everything recorded before `before_us` (frames: only their index rows;
     /// the caller removes the files it gets back). Users are kept.
-    pub async fn purge_before(&self, before_us: i64) -> Result<(Purged, Vec<FrameRecord>), StoreError> {
+    pub async fn purge_before(
+        &self,
+        before_us: i64,
+    ) -> Result<(Purged, Vec<FrameRecord>), StoreError> {
         let old_frames = sqlx::query(
             "SELECT robot_id, captured_at_us, frame_seq, path, size_bytes FROM frames WHERE captured_at_us < $1",
         )
         .bind(before_us)
         .fetch_all(&self.pool)
         .await?;
-        let old_frames = old_frames.iter().map(frame_record).collect::<Result<Vec<_>, _>>()?;
+        let old_frames = old_frames
+            .iter()
+            .map(frame_record)
+            .collect::<Result<Vec<_>, _>>()?;
         let mut purged = Purged::default();
         let mut tx = self.pool.begin().await?;
         purged.tracks = sqlx::query("DELETE FROM tracks WHERE captured_at_us < $1")
@@ -772,24 +852,31 @@ impl Store {
             .execute(&mut *tx)
             .await?
             .rows_affected();
-        purged.events =
-            sqlx::query("DELETE FROM events WHERE at_us < $1").bind(before_us).execute(&mut *tx).await?.rows_affected();
+        purged.events = sqlx::query("DELETE FROM events WHERE at_us < $1")
+            .bind(before_us)
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
         purged.commands = sqlx::query("DELETE FROM commands WHERE issued_at_us < $1")
             .bind(before_us)
             .execute(&mut *tx)
             .await?
             .rows_affected();
-        purged.missions = sqlx::query("DELETE FROM missions WHERE ended_at_us IS NOT NULL AND ended_at_us < $1")
-            .bind(before_us)
-            .execute(&mut *tx)
-            .await?
-            .rows_affected();
+        purged.missions =
+            sqlx::query("DELETE FROM missions WHERE ended_at_us IS NOT NULL AND ended_at_us < $1")
+                .bind(before_us)
+                .execute(&mut *tx)
+                .await?
+                .rows_affected();
         purged.frames = sqlx::query("DELETE FROM frames WHERE captured_at_us < $1")
             .bind(before_us)
             .execute(&mut *tx)
             .await?
             .rows_affected();
-        sqlx::query("DELETE FROM sessions WHERE expires_at_us < $1").bind(before_us).execute(&mut *tx).await?;
+        sqlx::query("DELETE FROM sessions WHERE expires_at_us < $1")
+            .bind(before_us)
+            .execute(&mut *tx)
+            .await?;
         tx.commit().await?;
         Ok((purged, old_frames))
     }
@@ -830,9 +917,16 @@ fn track_insert_sql(rows: usize, backend: Backend) -> String {
 
 fn stored_track(row: &AnyRow) -> Result<StoredTrack, StoreError> {
     let body: String = row.try_get(3)?;
-    let update = wire::decode::<TrackUpdate>(body.as_bytes())
-        .map_err(|e| StoreError::Corrupt { what: "track row", detail: e.to_string() })?;
-    Ok(StoredTrack { seq: from_db(row.try_get(0)?), received_at_us: row.try_get(1)?, source: row.try_get(2)?, update })
+    let update = wire::decode::<TrackUpdate>(body.as_bytes()).map_err(|e| StoreError::Corrupt {
+        what: "track row",
+        detail: e.to_string(),
+    })?;
+    Ok(StoredTrack {
+        seq: from_db(row.try_get(0)?),
+        received_at_us: row.try_get(1)?,
+        source: row.try_get(2)?,
+        update,
+    })
 }
 
 fn frame_record(row: &AnyRow) -> Result<FrameRecord, StoreError> {
@@ -862,7 +956,9 @@ impl FromStr for Backend {
         } else if url.starts_with("postgres://") || url.starts_with("postgresql://") {
             Ok(Backend::Postgres)
         } else {
-            Err(StoreError::UnsupportedUrl { url: url.to_owned() })
+            Err(StoreError::UnsupportedUrl {
+                url: url.to_owned(),
+            })
         }
     }
 }
@@ -874,16 +970,28 @@ mod tests {
     #[test]
     fn insert_sql_numbers_every_placeholder() {
         let sql = track_insert_sql(2, Backend::Postgres);
-        assert!(sql.contains("($1,$2,$3,$4,$5,$6,$7,$8,$9),($10,$11,$12,$13,$14,$15,$16,$17,$18)"), "{sql}");
+        assert!(
+            sql.contains("($1,$2,$3,$4,$5,$6,$7,$8,$9),($10,$11,$12,$13,$14,$15,$16,$17,$18)"),
+            "{sql}"
+        );
         assert!(sql.ends_with("ON CONFLICT (robot_id, seq) DO NOTHING"));
         let sql = track_insert_sql(2, Backend::Sqlite);
-        assert!(sql.contains("VALUES (?,?,?,?,?,?,?,?,?),(?,?,?,?,?,?,?,?,?) ON CONFLICT"), "{sql}");
+        assert!(
+            sql.contains("VALUES (?,?,?,?,?,?,?,?,?),(?,?,?,?,?,?,?,?,?) ON CONFLICT"),
+            "{sql}"
+        );
     }
 
     #[test]
     fn urls_pick_the_backend() {
-        assert_eq!("sqlite:///tmp/x.sqlite".parse::<Backend>().unwrap(), Backend::Sqlite);
-        assert_eq!("postgres://u@127.0.0.1/db".parse::<Backend>().unwrap(), Backend::Postgres);
+        assert_eq!(
+            "sqlite:///tmp/x.sqlite".parse::<Backend>().unwrap(),
+            Backend::Sqlite
+        );
+        assert_eq!(
+            "postgres://u@127.0.0.1/db".parse::<Backend>().unwrap(),
+            Backend::Postgres
+        );
         let error = "mysql://x".parse::<Backend>().unwrap_err().to_string();
         assert!(error.contains("neither sqlite"), "{error}");
     }
@@ -891,6 +999,9 @@ mod tests {
     #[test]
     fn sequence_numbers_beyond_63_bits_are_refused() {
         assert_eq!(to_db("seq", 5).unwrap(), 5);
-        assert!(matches!(to_db("seq", u64::MAX), Err(StoreError::OutOfRange { field: "seq", .. })));
+        assert!(matches!(
+            to_db("seq", u64::MAX),
+            Err(StoreError::OutOfRange { field: "seq", .. })
+        ));
     }
 }

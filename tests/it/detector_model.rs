@@ -40,16 +40,30 @@ fn shipped_model_matches_its_reference_output() {
         .map(|v| v.as_f64().expect("number") as f32)
         .collect();
     let png = model_path().with_file_name(reference["input_png"].as_str().expect("input_png"));
-    let image = imgcodecs::imread(png.to_str().expect("utf-8 path"), imgcodecs::IMREAD_COLOR).expect("read reference");
+    let image = imgcodecs::imread(png.to_str().expect("utf-8 path"), imgcodecs::IMREAD_COLOR)
+        .expect("read reference");
     let (w, h) = detector.input_size();
     let mut input = vec![0.0f32; 3 * (w * h) as usize];
-    let geometry = Preprocessor::new().prepare(&image, w, h, &mut input).expect("reference image prepares");
-    assert_eq!((geometry.pad_x, geometry.pad_y, geometry.scale), (0, 0, 1.0), "reference PNG is at input size");
+    let geometry = Preprocessor::new()
+        .prepare(&image, w, h, &mut input)
+        .expect("reference image prepares");
+    assert_eq!(
+        (geometry.pad_x, geometry.pad_y, geometry.scale),
+        (0, 0, 1.0),
+        "reference PNG is at input size"
+    );
     let (got_shape, got) = detector.run_raw(&input).expect("model runs");
     assert_eq!(got_shape, shape);
     assert_eq!(got.len(), expected.len());
-    let worst = got.iter().zip(&expected).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-    assert!(worst <= 1e-4, "rust output differs from the stored onnx reference by {worst}");
+    let worst = got
+        .iter()
+        .zip(&expected)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(
+        worst <= 1e-4,
+        "rust output differs from the stored onnx reference by {worst}"
+    );
 }
 
 #[test]
@@ -66,13 +80,19 @@ fn shipped_model_finds_the_targets_of_a_seeded_scene() {
         SceneObject::new(ObjectClass::Foam, at(0.0, 7.0)),
         SceneObject::new(ObjectClass::DarkBlob, at(-5.0, 16.0)),
     ];
-    let (frame, truths) = synthetic::render(&scene, &CameraPose::default(), 10).expect("scene renders");
+    let (frame, truths) =
+        synthetic::render(&scene, &CameraPose::default(), 10).expect("scene renders");
     let mut detector = open();
     let detections = detector.detect(&frame.color).expect("detect runs");
     let names = dataset::class_names();
     for truth in truths.iter().filter(|t| t.class.is_target()) {
         let b = truth.bbox_in_image.expect("every target is in view");
-        let gt = seatrack_common::wire::BoxPx { x: b.x, y: b.y, width: b.width, height: b.height };
+        let gt = seatrack_common::wire::BoxPx {
+            x: b.x,
+            y: b.y,
+            width: b.width,
+            height: b.height,
+        };
         let best = detections
             .iter()
             .filter(|d| names[d.class_id] == truth.class.name())
@@ -90,7 +110,12 @@ fn shipped_model_finds_the_targets_of_a_seeded_scene() {
     for d in detections.iter().filter(|d| d.confidence >= 0.5) {
         let on_target = truths.iter().filter(|t| t.class.is_target()).any(|t| {
             let b = t.bbox_in_image.expect("in view");
-            let gt = seatrack_common::wire::BoxPx { x: b.x, y: b.y, width: b.width, height: b.height };
+            let gt = seatrack_common::wire::BoxPx {
+                x: b.x,
+                y: b.y,
+                width: b.width,
+                height: b.height,
+            };
             iou(&d.bbox_in_image, &gt) >= 0.3
         });
         assert!(on_target, "confident false detection {d:?}");

@@ -29,18 +29,47 @@ async fn wait_until(what: &str, mut condition: impl AsyncFnMut() -> bool) {
 async fn tracks_are_journaled_then_published_with_their_sequence_number() {
     let dir = tempfile::tempdir().unwrap();
     let robot_id = RobotId::new("sphere-21").unwrap();
-    let journal = Arc::new(Mutex::new(Journal::open(dir.path(), JournalCaps::default()).unwrap()));
+    let journal = Arc::new(Mutex::new(
+        Journal::open(dir.path(), JournalCaps::default()).unwrap(),
+    ));
     let pair = SessionPair::open().await;
-    let tracks = within("subscribe", pair.connector.declare_subscriber(Topic::Tracks.all_robots())).await.unwrap();
-    let alive = within("liveliness", pair.connector.liveliness().declare_subscriber(Topic::Alive.all_robots()).history(true))
+    let tracks = within(
+        "subscribe",
+        pair.connector
+            .declare_subscriber(Topic::Tracks.all_robots()),
+    )
+    .await
+    .unwrap();
+    let alive = within(
+        "liveliness",
+        pair.connector
+            .liveliness()
+            .declare_subscriber(Topic::Alive.all_robots())
+            .history(true),
+    )
+    .await
+    .unwrap();
+    let link = EdgeLink::open(&pair.listener, robot_id.clone(), journal.clone())
         .await
         .unwrap();
-    let link = EdgeLink::open(&pair.listener, robot_id.clone(), journal.clone()).await.unwrap();
-    assert_eq!(within("robot appears", alive.recv_async()).await.unwrap().kind(), SampleKind::Put);
+    assert_eq!(
+        within("robot appears", alive.recv_async())
+            .await
+            .unwrap()
+            .kind(),
+        SampleKind::Put
+    );
 
     // Wait until the subscriber's declaration has reached the edge's session.
-    let probe = pair.listener.declare_publisher(robot_id.key(Topic::Tracks).to_string()).await.unwrap();
-    wait_until("a matching subscriber", async || probe.matching_status().await.unwrap().matching()).await;
+    let probe = pair
+        .listener
+        .declare_publisher(robot_id.key(Topic::Tracks).to_string())
+        .await
+        .unwrap();
+    wait_until("a matching subscriber", async || {
+        probe.matching_status().await.unwrap().matching()
+    })
+    .await;
 
     let mut update: TrackUpdate = example("TrackUpdate");
     update.robot_id = robot_id.clone();
@@ -55,31 +84,72 @@ async fn tracks_are_journaled_then_published_with_their_sequence_number() {
         assert_eq!(received.seq, expected_seq);
         assert_eq!(received.frame_seq, expected_seq - 1);
     }
-    let page = journal.lock().unwrap().page(&robot_id, JournalQuery { since: 0, limit: 10 }).unwrap();
-    assert_eq!(page.entries.iter().map(|e| e.seq).collect::<Vec<_>>(), [1, 2, 3]);
+    let page = journal
+        .lock()
+        .unwrap()
+        .page(
+            &robot_id,
+            JournalQuery {
+                since: 0,
+                limit: 10,
+            },
+        )
+        .unwrap();
+    assert_eq!(
+        page.entries.iter().map(|e| e.seq).collect::<Vec<_>>(),
+        [1, 2, 3]
+    );
 
     within("close", link.close()).await.unwrap();
-    assert_eq!(within("robot leaves", alive.recv_async()).await.unwrap().kind(), SampleKind::Delete);
+    assert_eq!(
+        within("robot leaves", alive.recv_async())
+            .await
+            .unwrap()
+            .kind(),
+        SampleKind::Delete
+    );
 }
 
 #[tokio::test(flavor = "multi_thread")]
 async fn frames_stream_as_jpeg_with_metadata() {
     let dir = tempfile::tempdir().unwrap();
     let robot_id = RobotId::new("sphere-22").unwrap();
-    let journal = Arc::new(Mutex::new(Journal::open(dir.path(), JournalCaps::default()).unwrap()));
+    let journal = Arc::new(Mutex::new(
+        Journal::open(dir.path(), JournalCaps::default()).unwrap(),
+    ));
     let pair = SessionPair::open().await;
-    let frames = within("subscribe", pair.connector.declare_subscriber(Topic::Frame.all_robots())).await.unwrap();
-    let link = EdgeLink::open(&pair.listener, robot_id.clone(), journal).await.unwrap();
-    let probe = pair.listener.declare_publisher(robot_id.key(Topic::Frame).to_string()).await.unwrap();
-    wait_until("a matching subscriber", async || probe.matching_status().await.unwrap().matching()).await;
+    let frames = within(
+        "subscribe",
+        pair.connector.declare_subscriber(Topic::Frame.all_robots()),
+    )
+    .await
+    .unwrap();
+    let link = EdgeLink::open(&pair.listener, robot_id.clone(), journal)
+        .await
+        .unwrap();
+    let probe = pair
+        .listener
+        .declare_publisher(robot_id.key(Topic::Frame).to_string())
+        .await
+        .unwrap();
+    wait_until("a matching subscriber", async || {
+        probe.matching_status().await.unwrap().matching()
+    })
+    .await;
 
     let mut meta: FrameMeta = example("FrameMeta");
     meta.robot_id = robot_id.clone();
     let jpeg = [&[0xFF, 0xD8][..], &[1, 2, 3][..], &[0xFF, 0xD9][..]].concat();
-    link.offer_frame(OutgoingFrame { meta: meta.clone(), jpeg: jpeg.clone() });
+    link.offer_frame(OutgoingFrame {
+        meta: meta.clone(),
+        jpeg: jpeg.clone(),
+    });
     let sample = within("a frame", frames.recv_async()).await.unwrap();
     let attachment = sample.attachment().map(|a| a.to_bytes());
-    assert_eq!(wire::decode_frame(&sample.payload().to_bytes(), attachment.as_deref()).unwrap(), meta);
+    assert_eq!(
+        wire::decode_frame(&sample.payload().to_bytes(), attachment.as_deref()).unwrap(),
+        meta
+    );
     assert_eq!(&sample.payload().to_bytes()[..], &jpeg[..]);
     within("close", link.close()).await.unwrap();
 }
@@ -88,21 +158,44 @@ async fn frames_stream_as_jpeg_with_metadata() {
 async fn command_intake_separates_good_stale_and_malformed_commands() {
     let robot_id = RobotId::new("sphere-23").unwrap();
     let pair = SessionPair::open().await;
-    let mut intake = CommandIntake::open(&pair.listener, robot_id.clone(), DEFAULT_MAX_COMMAND_AGE).await.unwrap();
-    let shore = within("publisher", pair.connector.declare_publisher(robot_id.key(Topic::Cmd).to_string())).await.unwrap();
-    wait_until("the edge's subscriber", async || shore.matching_status().await.unwrap().matching()).await;
+    let mut intake = CommandIntake::open(&pair.listener, robot_id.clone(), DEFAULT_MAX_COMMAND_AGE)
+        .await
+        .unwrap();
+    let shore = within(
+        "publisher",
+        pair.connector
+            .declare_publisher(robot_id.key(Topic::Cmd).to_string()),
+    )
+    .await
+    .unwrap();
+    wait_until("the edge's subscriber", async || {
+        shore.matching_status().await.unwrap().matching()
+    })
+    .await;
 
     let mut command: Command = example("Command:select_track");
     command.robot_id = robot_id.clone();
     command.issued_at_us = seatrack_common::time::now_us();
     let mut stale = command.clone();
     stale.issued_at_us -= 60_000_000;
-    within("put", shore.put(b"{\"schema\":1,\"robot_id\":7}".to_vec())).await.unwrap();
-    within("put", shore.put(wire::encode(&stale))).await.unwrap();
-    within("put", shore.put(wire::encode(&command))).await.unwrap();
+    within("put", shore.put(b"{\"schema\":1,\"robot_id\":7}".to_vec()))
+        .await
+        .unwrap();
+    within("put", shore.put(wire::encode(&stale)))
+        .await
+        .unwrap();
+    within("put", shore.put(wire::encode(&command)))
+        .await
+        .unwrap();
 
-    assert!(matches!(within("intake 1", intake.next()).await, Some(Intake::Malformed(_))));
-    assert!(matches!(within("intake 2", intake.next()).await, Some(Intake::Rejected { .. })));
+    assert!(matches!(
+        within("intake 1", intake.next()).await,
+        Some(Intake::Malformed(_))
+    ));
+    assert!(matches!(
+        within("intake 2", intake.next()).await,
+        Some(Intake::Rejected { .. })
+    ));
     match within("intake 3", intake.next()).await {
         Some(Intake::Command(received)) => assert_eq!(received, command),
         other => panic!("expected the command, got {other:?}"),

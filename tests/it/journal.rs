@@ -5,7 +5,8 @@ use std::sync::{Arc, Mutex};
 
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::wire::{
-    self, AckOutcome, CommandAck, JournalCount, JournalCountQuery, JournalPage, JournalQuery, JournalRecord, examples,
+    self, AckOutcome, CommandAck, JournalCount, JournalCountQuery, JournalPage, JournalQuery,
+    JournalRecord, examples,
 };
 use seatrack_edge::link::journal::{Journal, JournalCaps};
 use seatrack_edge::link::journal_server;
@@ -16,7 +17,10 @@ async fn query(session: &zenoh::Session, selector: &str) -> Result<JournalPage, 
     reply::<JournalPage>(session, selector).await
 }
 
-async fn reply<T: wire::WireMessage>(session: &zenoh::Session, selector: &str) -> Result<T, String> {
+async fn reply<T: wire::WireMessage>(
+    session: &zenoh::Session,
+    selector: &str,
+) -> Result<T, String> {
     within("a journal reply", async {
         loop {
             let replies = session.get(selector).await.unwrap();
@@ -40,25 +44,53 @@ async fn backfill_after_a_gap_returns_exactly_the_missing_entries() {
     let mut journal = Journal::open(dir.path(), JournalCaps::default()).unwrap();
     for _ in 0..50 {
         let seq = journal.next_seq();
-        let ack = CommandAck { robot_id: robot_id.clone(), seq, command_id: format!("c-{seq}"), acked_at_us: 0, outcome: AckOutcome::Accepted };
+        let ack = CommandAck {
+            robot_id: robot_id.clone(),
+            seq,
+            command_id: format!("c-{seq}"),
+            acked_at_us: 0,
+            outcome: AckOutcome::Accepted,
+        };
         journal.append(0, JournalRecord::Ack(ack)).unwrap();
     }
     let journal = Arc::new(Mutex::new(journal));
     let pair = SessionPair::open().await;
     let shutdown = CancellationToken::new();
-    let server = tokio::spawn(journal_server::serve(pair.listener.clone(), robot_id.clone(), journal, shutdown.clone()));
+    let server = tokio::spawn(journal_server::serve(
+        pair.listener.clone(),
+        robot_id.clone(),
+        journal,
+        shutdown.clone(),
+    ));
 
     // The shore saw up to seq 19 and then lost the link: it asks from 20.
     let key = robot_id.key(Topic::Journal).to_string();
-    let selector = format!("{key}?{}", JournalQuery { since: 20, limit: 25 }.to_parameters());
+    let selector = format!(
+        "{key}?{}",
+        JournalQuery {
+            since: 20,
+            limit: 25
+        }
+        .to_parameters()
+    );
     let page = query(&pair.connector, &selector).await.unwrap();
-    assert_eq!(page.entries.iter().map(|e| e.seq).collect::<Vec<_>>(), (20..45).collect::<Vec<_>>());
+    assert_eq!(
+        page.entries.iter().map(|e| e.seq).collect::<Vec<_>>(),
+        (20..45).collect::<Vec<_>>()
+    );
     assert_eq!(page.next_since, Some(45));
-    let rest = query(&pair.connector, &format!("{key}?since=45")).await.unwrap();
-    assert_eq!(rest.entries.iter().map(|e| e.seq).collect::<Vec<_>>(), (45..=50).collect::<Vec<_>>());
+    let rest = query(&pair.connector, &format!("{key}?since=45"))
+        .await
+        .unwrap();
+    assert_eq!(
+        rest.entries.iter().map(|e| e.seq).collect::<Vec<_>>(),
+        (45..=50).collect::<Vec<_>>()
+    );
     assert_eq!(rest.next_since, None);
 
-    let refused = query(&pair.connector, &format!("{key}?since=banana")).await.unwrap_err();
+    let refused = query(&pair.connector, &format!("{key}?since=banana"))
+        .await
+        .unwrap_err();
     assert!(refused.contains("since=\"banana\""), "{refused}");
 
     shutdown.cancel();
@@ -70,16 +102,32 @@ async fn count_queries_count_a_range_and_say_what_was_dropped() {
     let dir = tempfile::tempdir().unwrap();
     let robot_id = RobotId::new("sphere-12").unwrap();
     // Small caps: the oldest segments are dropped while 300 entries are appended.
-    let caps = JournalCaps { segment_bytes: 8 * 1024, max_bytes: 32 * 1024, ..JournalCaps::default() };
+    let caps = JournalCaps {
+        segment_bytes: 8 * 1024,
+        max_bytes: 32 * 1024,
+        ..JournalCaps::default()
+    };
     let mut journal = Journal::open(dir.path(), caps).unwrap();
-    let example: wire::TrackUpdate = wire::decode(examples::get("TrackUpdate").unwrap().as_bytes()).unwrap();
+    let example: wire::TrackUpdate =
+        wire::decode(examples::get("TrackUpdate").unwrap().as_bytes()).unwrap();
     for _ in 0..300 {
         let seq = journal.next_seq();
         // Every tenth entry an ack, the others tracks.
         let record = if seq.is_multiple_of(10) {
-            JournalRecord::Ack(CommandAck { robot_id: robot_id.clone(), seq, command_id: format!("c-{seq}"), acked_at_us: 0, outcome: AckOutcome::Accepted })
+            JournalRecord::Ack(CommandAck {
+                robot_id: robot_id.clone(),
+                seq,
+                command_id: format!("c-{seq}"),
+                acked_at_us: 0,
+                outcome: AckOutcome::Accepted,
+            })
         } else {
-            JournalRecord::Track(wire::TrackUpdate { robot_id: robot_id.clone(), seq, frame_seq: seq, ..example.clone() })
+            JournalRecord::Track(wire::TrackUpdate {
+                robot_id: robot_id.clone(),
+                seq,
+                frame_seq: seq,
+                ..example.clone()
+            })
         };
         journal.append(0, record).unwrap();
     }
@@ -88,39 +136,91 @@ async fn count_queries_count_a_range_and_say_what_was_dropped() {
     let journal = Arc::new(Mutex::new(journal));
     let pair = SessionPair::open().await;
     let shutdown = CancellationToken::new();
-    let server = tokio::spawn(journal_server::serve(pair.listener.clone(), robot_id.clone(), journal, shutdown.clone()));
+    let server = tokio::spawn(journal_server::serve(
+        pair.listener.clone(),
+        robot_id.clone(),
+        journal,
+        shutdown.clone(),
+    ));
     let key = robot_id.key(Topic::Journal).to_string();
 
     let count_of = |since: u64, until: u64| {
-        let acks = (since.max(first)..until).filter(|seq| seq.is_multiple_of(10)).count() as u64;
+        let acks = (since.max(first)..until)
+            .filter(|seq| seq.is_multiple_of(10))
+            .count() as u64;
         (until.saturating_sub(since.max(first)) - acks, acks)
     };
-    for (since, until) in [(first, 301), (first + 5, first + 37), (first + 9, first + 10), (first + 10, first + 11), (1, 301), (295, 400)] {
-        let selector = format!("{key}?{}", JournalCountQuery { since, until: Some(until) }.to_parameters());
+    for (since, until) in [
+        (first, 301),
+        (first + 5, first + 37),
+        (first + 9, first + 10),
+        (first + 10, first + 11),
+        (1, 301),
+        (295, 400),
+    ] {
+        let selector = format!(
+            "{key}?{}",
+            JournalCountQuery {
+                since,
+                until: Some(until)
+            }
+            .to_parameters()
+        );
         let count: JournalCount = reply(&pair.connector, &selector).await.unwrap();
         let end = until.min(301);
-        assert_eq!((count.tracks, count.acks), count_of(since, end), "[{since}, {until})");
-        assert_eq!((count.robot_id.as_str(), count.since, count.until), (robot_id.as_str(), since, until));
-        assert_eq!((count.first_available_seq, count.dropped), (first, first - 1));
+        assert_eq!(
+            (count.tracks, count.acks),
+            count_of(since, end),
+            "[{since}, {until})"
+        );
+        assert_eq!(
+            (count.robot_id.as_str(), count.since, count.until),
+            (robot_id.as_str(), since, until)
+        );
+        assert_eq!(
+            (count.first_available_seq, count.dropped),
+            (first, first - 1)
+        );
     }
     // Without `until` the count runs to the end.
-    let to_end: JournalCount = reply(&pair.connector, &format!("{key}?since={first};count=1")).await.unwrap();
-    assert_eq!((to_end.until, (to_end.tracks, to_end.acks)), (301, count_of(first, 301)));
+    let to_end: JournalCount = reply(&pair.connector, &format!("{key}?since={first};count=1"))
+        .await
+        .unwrap();
+    assert_eq!(
+        (to_end.until, (to_end.tracks, to_end.acks)),
+        (301, count_of(first, 301))
+    );
     assert!(to_end.tracks > 0 && to_end.acks > 0);
 
     for (parameters, refusal) in [
-        ("since=10;until=10;count=1", "until=10 must be greater than since=10"),
-        ("since=10;until=x;count=1", "until=\"x\" is not a sequence number"),
+        (
+            "since=10;until=10;count=1",
+            "until=10 must be greater than since=10",
+        ),
+        (
+            "since=10;until=x;count=1",
+            "until=\"x\" is not a sequence number",
+        ),
         ("since=10;until=20", "until is only accepted with count=1"),
-        ("since=10;count=2", "count=\"2\": the only count mode is count=1"),
+        (
+            "since=10;count=2",
+            "count=\"2\": the only count mode is count=1",
+        ),
         ("count=1;limit=5", "limit does not apply to a count query"),
     ] {
-        let refused = reply::<JournalCount>(&pair.connector, &format!("{key}?{parameters}")).await.unwrap_err();
+        let refused = reply::<JournalCount>(&pair.connector, &format!("{key}?{parameters}"))
+            .await
+            .unwrap_err();
         assert!(refused.contains(refusal), "{parameters}: {refused}");
     }
     // Page queries are unchanged.
-    let page = query(&pair.connector, &format!("{key}?since=295;limit=3")).await.unwrap();
-    assert_eq!(page.entries.iter().map(|e| e.seq).collect::<Vec<_>>(), vec![295, 296, 297]);
+    let page = query(&pair.connector, &format!("{key}?since=295;limit=3"))
+        .await
+        .unwrap();
+    assert_eq!(
+        page.entries.iter().map(|e| e.seq).collect::<Vec<_>>(),
+        vec![295, 296, 297]
+    );
 
     shutdown.cancel();
     within("the server to stop", server).await.unwrap().unwrap();

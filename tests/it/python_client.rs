@@ -9,7 +9,10 @@ use std::time::Duration;
 use seatrack_common::keys::RobotId;
 use seatrack_common::session::ZenohSettings;
 use seatrack_common::time::now_us;
-use seatrack_common::wire::{self, AckOutcome, CommandAck, CommandAction, FrameMeta, RejectReason, RobotStatus, TrackUpdate, examples};
+use seatrack_common::wire::{
+    self, AckOutcome, CommandAck, CommandAction, FrameMeta, RejectReason, RobotStatus, TrackUpdate,
+    examples,
+};
 use seatrack_edge::link::commands::{CommandIntake, DEFAULT_MAX_COMMAND_AGE, Intake};
 use seatrack_edge::link::journal::{Journal, JournalCaps};
 use seatrack_edge::link::journal_server;
@@ -18,7 +21,10 @@ use seatrack_tests::{free_port, open_session, within};
 use tokio_util::sync::CancellationToken;
 
 fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ sits in the repo root").to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("tests/ sits in the repo root")
+        .to_path_buf()
 }
 
 fn example<T: wire::WireMessage>(name: &str) -> T {
@@ -28,16 +34,33 @@ fn example<T: wire::WireMessage>(name: &str) -> T {
 #[tokio::test(flavor = "multi_thread")]
 async fn the_python_client_reads_everything_and_commands_the_edge() {
     let python = repo_root().join(".deps/pyclient/bin/python");
-    assert!(python.exists(), "{} is missing: run scripts/setup", python.display());
+    assert!(
+        python.exists(),
+        "{} is missing: run scripts/setup",
+        python.display()
+    );
     let robot_id = RobotId::new("sphere-41").unwrap();
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let dir = tempfile::tempdir().unwrap();
-    let journal = Arc::new(Mutex::new(Journal::open(dir.path(), JournalCaps::default()).unwrap()));
+    let journal = Arc::new(Mutex::new(
+        Journal::open(dir.path(), JournalCaps::default()).unwrap(),
+    ));
     let edge = open_session(ZenohSettings::loopback(vec![endpoint.clone()], vec![])).await;
-    let link = Arc::new(EdgeLink::open(&edge, robot_id.clone(), journal.clone()).await.unwrap());
-    let mut intake = CommandIntake::open(&edge, robot_id.clone(), DEFAULT_MAX_COMMAND_AGE).await.unwrap();
+    let link = Arc::new(
+        EdgeLink::open(&edge, robot_id.clone(), journal.clone())
+            .await
+            .unwrap(),
+    );
+    let mut intake = CommandIntake::open(&edge, robot_id.clone(), DEFAULT_MAX_COMMAND_AGE)
+        .await
+        .unwrap();
     let shutdown = CancellationToken::new();
-    let server = tokio::spawn(journal_server::serve(edge.clone(), robot_id.clone(), journal, shutdown.clone()));
+    let server = tokio::spawn(journal_server::serve(
+        edge.clone(),
+        robot_id.clone(),
+        journal,
+        shutdown.clone(),
+    ));
 
     // The robot: tracks and frames at ~30 Hz, status at 5 Hz, until the test ends.
     let mut update: TrackUpdate = example("TrackUpdate");
@@ -58,7 +81,10 @@ async fn the_python_client_reads_everything_and_commands_the_edge() {
                 update.captured_at_us = now_us();
                 link.send_tracks(update.clone()).await.unwrap();
                 meta.frame_seq = frame_seq;
-                link.offer_frame(OutgoingFrame { meta: meta.clone(), jpeg: vec![0xFF, 0xD8, 0, 0xFF, 0xD9] });
+                link.offer_frame(OutgoingFrame {
+                    meta: meta.clone(),
+                    jpeg: vec![0xFF, 0xD8, 0, 0xFF, 0xD9],
+                });
                 if frame_seq % 6 == 0 {
                     status.sent_at_us = now_us();
                     link.send_status(status.clone()).await.unwrap();
@@ -74,13 +100,26 @@ async fn the_python_client_reads_everything_and_commands_the_edge() {
             let mut seen = Vec::new();
             loop {
                 let intake = tokio::select! { _ = shutdown.cancelled() => break, intake = intake.next() => intake };
-                let Some(Intake::Command(command)) = intake else { continue };
+                let Some(Intake::Command(command)) = intake else {
+                    continue;
+                };
                 link.record_command(&command).unwrap();
                 let outcome = match command.action {
-                    CommandAction::SelectTrack { track_id } if track_ids.contains(&track_id) => AckOutcome::Accepted,
-                    _ => AckOutcome::Rejected { reason: RejectReason::UnknownTrack, detail: "no such track".into() },
+                    CommandAction::SelectTrack { track_id } if track_ids.contains(&track_id) => {
+                        AckOutcome::Accepted
+                    }
+                    _ => AckOutcome::Rejected {
+                        reason: RejectReason::UnknownTrack,
+                        detail: "no such track".into(),
+                    },
                 };
-                let ack = CommandAck { robot_id: command.robot_id.clone(), seq: 0, command_id: command.command_id.clone(), acked_at_us: now_us(), outcome };
+                let ack = CommandAck {
+                    robot_id: command.robot_id.clone(),
+                    seq: 0,
+                    command_id: command.command_id.clone(),
+                    acked_at_us: now_us(),
+                    outcome,
+                };
                 link.send_ack(ack).await.unwrap();
                 seen.push(command);
             }
@@ -94,7 +133,15 @@ async fn the_python_client_reads_everything_and_commands_the_edge() {
         tokio::task::spawn_blocking(move || {
             std::process::Command::new(python)
                 .arg(script)
-                .args(["--connect", &endpoint, "--robot", "sphere-41", "--timeout", "8", "selftest"])
+                .args([
+                    "--connect",
+                    &endpoint,
+                    "--robot",
+                    "sphere-41",
+                    "--timeout",
+                    "8",
+                    "selftest",
+                ])
                 .output()
                 .expect("run the python client")
         }),
@@ -103,19 +150,30 @@ async fn the_python_client_reads_everything_and_commands_the_edge() {
     .unwrap();
     let stdout = String::from_utf8_lossy(&output.stdout);
     let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(output.status.success(), "python client failed: {stderr}\n{stdout}");
-    let summary: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap_or_else(|e| panic!("{e}: {stdout}"));
+    assert!(
+        output.status.success(),
+        "python client failed: {stderr}\n{stdout}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(stdout.trim()).unwrap_or_else(|e| panic!("{e}: {stdout}"));
     assert_eq!(summary["robot_id"], "sphere-41");
     assert_eq!(summary["tracks"], 2);
     assert_eq!(summary["frame_bytes"], 5);
     assert_eq!(summary["status_mode"], "water");
     assert_eq!(summary["ack"], "accepted");
-    assert_eq!(summary["journal_kinds"], serde_json::json!(["ack", "command", "status", "track"]));
+    assert_eq!(
+        summary["journal_kinds"],
+        serde_json::json!(["ack", "command", "status", "track"])
+    );
 
     shutdown.cancel();
     within("robot loop", robot).await.unwrap();
     let received = within("command loop", commands).await.unwrap();
-    assert_eq!(received.len(), 1, "the edge got exactly the python client's command");
+    assert_eq!(
+        received.len(),
+        1,
+        "the edge got exactly the python client's command"
+    );
     assert_eq!(received[0].issued_by, "python-client");
     within("journal server", server).await.unwrap().unwrap();
 }

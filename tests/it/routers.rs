@@ -23,19 +23,50 @@ fn endpoint() -> String {
 async fn edge_to_shore(edge_router: &str, shore_router: &str) {
     let robot_id = RobotId::new("sphere-31").unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let journal = Arc::new(Mutex::new(Journal::open(dir.path(), JournalCaps::default()).unwrap()));
+    let journal = Arc::new(Mutex::new(
+        Journal::open(dir.path(), JournalCaps::default()).unwrap(),
+    ));
 
     let shore = open_session(ZenohSettings::client(vec![shore_router.to_owned()])).await;
-    let tracks = within("subscribe", shore.declare_subscriber(Topic::Tracks.all_robots())).await.unwrap();
-    let alive = within("liveliness", shore.liveliness().declare_subscriber(Topic::Alive.all_robots()).history(true)).await.unwrap();
+    let tracks = within(
+        "subscribe",
+        shore.declare_subscriber(Topic::Tracks.all_robots()),
+    )
+    .await
+    .unwrap();
+    let alive = within(
+        "liveliness",
+        shore
+            .liveliness()
+            .declare_subscriber(Topic::Alive.all_robots())
+            .history(true),
+    )
+    .await
+    .unwrap();
 
     let edge = open_session(ZenohSettings::client(vec![edge_router.to_owned()])).await;
-    let link = EdgeLink::open(&edge, robot_id.clone(), journal.clone()).await.unwrap();
+    let link = EdgeLink::open(&edge, robot_id.clone(), journal.clone())
+        .await
+        .unwrap();
     let shutdown = CancellationToken::new();
-    let server = tokio::spawn(journal_server::serve(edge.clone(), robot_id.clone(), journal, shutdown.clone()));
-    assert_eq!(within("the robot's liveliness across routers", alive.recv_async()).await.unwrap().kind(), SampleKind::Put);
+    let server = tokio::spawn(journal_server::serve(
+        edge.clone(),
+        robot_id.clone(),
+        journal,
+        shutdown.clone(),
+    ));
+    assert_eq!(
+        within("the robot's liveliness across routers", alive.recv_async())
+            .await
+            .unwrap()
+            .kind(),
+        SampleKind::Put
+    );
 
-    let probe = edge.declare_publisher(robot_id.key(Topic::Tracks).to_string()).await.unwrap();
+    let probe = edge
+        .declare_publisher(robot_id.key(Topic::Tracks).to_string())
+        .await
+        .unwrap();
     within("the shore's subscription to reach the edge", async {
         while !probe.matching_status().await.unwrap().matching() {
             tokio::time::sleep(Duration::from_millis(10)).await;
@@ -43,34 +74,63 @@ async fn edge_to_shore(edge_router: &str, shore_router: &str) {
     })
     .await;
 
-    let mut update: TrackUpdate = wire::decode(examples::get("TrackUpdate").unwrap().as_bytes()).unwrap();
+    let mut update: TrackUpdate =
+        wire::decode(examples::get("TrackUpdate").unwrap().as_bytes()).unwrap();
     update.robot_id = robot_id.clone();
     for frame_seq in 0..5 {
         update.frame_seq = frame_seq;
         link.send_tracks(update.clone()).await.unwrap();
     }
     for seq in 1..=5 {
-        let sample = within("a track update across routers", tracks.recv_async()).await.unwrap();
-        assert_eq!(wire::decode::<TrackUpdate>(&sample.payload().to_bytes()).unwrap().seq, seq);
+        let sample = within("a track update across routers", tracks.recv_async())
+            .await
+            .unwrap();
+        assert_eq!(
+            wire::decode::<TrackUpdate>(&sample.payload().to_bytes())
+                .unwrap()
+                .seq,
+            seq
+        );
     }
 
-    let selector = format!("{}?{}", robot_id.key(Topic::Journal), JournalQuery { since: 3, limit: 100 }.to_parameters());
+    let selector = format!(
+        "{}?{}",
+        robot_id.key(Topic::Journal),
+        JournalQuery {
+            since: 3,
+            limit: 100
+        }
+        .to_parameters()
+    );
     let page = within("a journal page across routers", async {
         loop {
             let replies = shore.get(selector.as_str()).await.unwrap();
             if let Ok(reply) = replies.recv_async().await {
-                break wire::decode::<JournalPage>(&reply.result().unwrap().payload().to_bytes()).unwrap();
+                break wire::decode::<JournalPage>(&reply.result().unwrap().payload().to_bytes())
+                    .unwrap();
             }
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
     })
     .await;
-    assert_eq!(page.entries.iter().map(|e| e.seq).collect::<Vec<_>>(), [3, 4, 5]);
+    assert_eq!(
+        page.entries.iter().map(|e| e.seq).collect::<Vec<_>>(),
+        [3, 4, 5]
+    );
 
     shutdown.cancel();
-    within("journal server stops", server).await.unwrap().unwrap();
+    within("journal server stops", server)
+        .await
+        .unwrap()
+        .unwrap();
     within("close", link.close()).await.unwrap();
-    assert_eq!(within("the robot leaves", alive.recv_async()).await.unwrap().kind(), SampleKind::Delete);
+    assert_eq!(
+        within("the robot leaves", alive.recv_async())
+            .await
+            .unwrap()
+            .kind(),
+        SampleKind::Delete
+    );
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -85,6 +145,10 @@ async fn edge_and_shore_through_two_linked_routers() {
     let robot_site = endpoint();
     let shore_site = endpoint();
     let _robot_router = open_session(ZenohSettings::router(vec![robot_site.clone()], vec![])).await;
-    let _shore_router = open_session(ZenohSettings::router(vec![shore_site.clone()], vec![robot_site.clone()])).await;
+    let _shore_router = open_session(ZenohSettings::router(
+        vec![shore_site.clone()],
+        vec![robot_site.clone()],
+    ))
+    .await;
     edge_to_shore(&robot_site, &shore_site).await;
 }

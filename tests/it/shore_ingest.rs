@@ -28,7 +28,10 @@ async fn wait_for_seqs(store: &Store, robot_id: &RobotId, expected: &[u64]) {
             if seqs == expected {
                 return;
             }
-            assert!(seqs.len() <= expected.len(), "more rows than journal entries: {seqs:?}");
+            assert!(
+                seqs.len() <= expected.len(),
+                "more rows than journal entries: {seqs:?}"
+            );
             tokio::time::sleep(Duration::from_millis(10)).await;
         }
     })
@@ -61,12 +64,24 @@ async fn backfill_closes_a_robot_outage_exactly_once() {
 
     // Backfilling again finds nothing new: every entry is stored once.
     let ingest = shore.shore.as_ref().unwrap().state.ingest.clone();
-    let report = within("backfill", ingest.backfill(&robot_id)).await.unwrap();
+    let report = within("backfill", ingest.backfill(&robot_id))
+        .await
+        .unwrap();
     assert!(report.answered);
     assert_eq!(report.inserted, 0, "{report:?}");
-    assert_eq!(shore.store.track_seqs(&robot_id).await.unwrap(), (1..=50).collect::<Vec<_>>());
-    let rows = shore.store.tracks(&robot_id, Default::default(), None, 1000).await.unwrap();
-    assert!(rows.iter().any(|row| row.source == "backfill"), "the gap came from the journal");
+    assert_eq!(
+        shore.store.track_seqs(&robot_id).await.unwrap(),
+        (1..=50).collect::<Vec<_>>()
+    );
+    let rows = shore
+        .store
+        .tracks(&robot_id, Default::default(), None, 1000)
+        .await
+        .unwrap();
+    assert!(
+        rows.iter().any(|row| row.source == "backfill"),
+        "the gap came from the journal"
+    );
     assert_eq!(rows[15].update, track_update(&robot_id, 16, &[1, 2]));
     assert_eq!(shore.store.journal_cursor(&robot_id).await.unwrap(), 51);
 
@@ -91,8 +106,14 @@ async fn backfill_pages_through_a_long_journal() {
     let robot_id = robot.robot_id.clone();
     wait_for_seqs(&shore.store, &robot_id, &(1..=1234).collect::<Vec<_>>()).await;
     let ingest = shore.shore.as_ref().unwrap().state.ingest.clone();
-    let report = within("backfill", ingest.backfill(&robot_id)).await.unwrap();
-    assert_eq!((report.entries, report.inserted), (0, 0), "the cursor is past the end: {report:?}");
+    let report = within("backfill", ingest.backfill(&robot_id))
+        .await
+        .unwrap();
+    assert_eq!(
+        (report.entries, report.inserted),
+        (0, 0),
+        "the cursor is past the end: {report:?}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -105,21 +126,34 @@ async fn journal_pages_over_the_size_cap_are_fetched_in_smaller_pages() {
         robot.track_with(seq, &crowd, false).await;
     }
     robot.ready(&shore).await;
-    wait_for_seqs(&shore.store, &robot.robot_id, &(1..=300).collect::<Vec<_>>()).await;
+    wait_for_seqs(
+        &shore.store,
+        &robot.robot_id,
+        &(1..=300).collect::<Vec<_>>(),
+    )
+    .await;
 }
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_restarted_shore_backfills_what_it_missed() {
     // The robot listens; each shore run connects to it.
     let robot_endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let mut robot = SimRobot::open(ZenohSettings::loopback(vec![robot_endpoint.clone()], vec![]), "sphere-09").await;
+    let mut robot = SimRobot::open(
+        ZenohSettings::loopback(vec![robot_endpoint.clone()], vec![]),
+        "sphere-09",
+    )
+    .await;
     let robot_id = robot.robot_id.clone();
     robot.go_online().await;
     let dir = tempfile::tempdir().unwrap();
     let data_dir = dir.path().to_owned();
 
     let store = Store::open_sqlite_in(&data_dir).await.unwrap();
-    let session = open_session(ZenohSettings::loopback(vec![], vec![robot_endpoint.clone()])).await;
+    let session = open_session(ZenohSettings::loopback(
+        vec![],
+        vec![robot_endpoint.clone()],
+    ))
+    .await;
     let mut first = TestShore::start_on(store, dir, session, robot_endpoint.clone(), None).await;
     first.wait_online(&robot_id, true).await;
     // Wait until the robot's session routes to the shore's subscription: the first
@@ -148,12 +182,20 @@ async fn a_restarted_shore_backfills_what_it_missed() {
 
     let dir = tempfile::TempDir::new().unwrap();
     let store = Store::open_sqlite_in(&data_dir).await.unwrap();
-    let session = open_session(ZenohSettings::loopback(vec![], vec![robot_endpoint.clone()])).await;
+    let session = open_session(ZenohSettings::loopback(
+        vec![],
+        vec![robot_endpoint.clone()],
+    ))
+    .await;
     let second = TestShore::start_on(store, dir, session, robot_endpoint, None).await;
     second.wait_online(&robot_id, true).await;
     wait_for_seqs(&second.store, &robot_id, &(1..=60).collect::<Vec<_>>()).await;
     let missions = second.store.missions(&robot_id).await.unwrap();
-    assert_eq!(missions.len(), 2, "the restart closed the first run's mission and opened one");
+    assert_eq!(
+        missions.len(),
+        2,
+        "the restart closed the first run's mission and opened one"
+    );
     assert!(missions[0].ended_at_us.is_some());
 }
 
@@ -164,7 +206,9 @@ async fn refused_payloads_are_counted_per_robot_and_valid_ones_kept() {
     robot.ready(&shore).await;
     let robot_id = robot.robot_id.clone();
     robot.put_raw(Topic::Tracks, b"not json".to_vec()).await;
-    robot.put_raw(Topic::Tracks, br#"{"schema": 99}"#.to_vec()).await;
+    robot
+        .put_raw(Topic::Tracks, br#"{"schema": 99}"#.to_vec())
+        .await;
     // Another robot's update on this robot's key.
     let other = track_update(&RobotId::new("other").unwrap(), 1, &[]);
     robot.put_raw(Topic::Tracks, wire::encode(&other)).await;
@@ -177,14 +221,27 @@ async fn refused_payloads_are_counted_per_robot_and_valid_ones_kept() {
         robot_id: robot_id.clone(),
         frame_seq: 2,
         captured_at_us: 0,
-        image: wire::ImageSize { width_px: 1, height_px: 1 },
+        image: wire::ImageSize {
+            width_px: 1,
+            height_px: 1,
+        },
         jpeg_quality: 50,
     };
-    within("put", robot.session.put(robot_id.key(Topic::Frame).to_string(), truncated).attachment(wire::encode(&meta)))
+    within(
+        "put",
+        robot
+            .session
+            .put(robot_id.key(Topic::Frame).to_string(), truncated)
+            .attachment(wire::encode(&meta)),
+    )
+    .await
+    .unwrap();
+    within("put", robot.session.put("seatrack/noisy-1/video", "x"))
         .await
         .unwrap();
-    within("put", robot.session.put("seatrack/noisy-1/video", "x")).await.unwrap();
-    within("put", robot.session.put("seatrack/bad.robot/tracks", "x")).await.unwrap();
+    within("put", robot.session.put("seatrack/bad.robot/tracks", "x"))
+        .await
+        .unwrap();
     // A valid update after the garbage.
     robot.track(1, true).await;
     wait_for_seqs(&shore.store, &robot_id, &[1]).await;
@@ -197,14 +254,38 @@ async fn refused_payloads_are_counted_per_robot_and_valid_ones_kept() {
             malformed.values().sum::<u64>() == 7 && fleet.unattributed_malformed() == 1
         })
         .await;
-    let malformed = shore.shore.as_ref().unwrap().state.ingest.fleet.snapshot(&robot_id).unwrap().malformed;
+    let malformed = shore
+        .shore
+        .as_ref()
+        .unwrap()
+        .state
+        .ingest
+        .fleet
+        .snapshot(&robot_id)
+        .unwrap()
+        .malformed;
     assert_eq!(malformed.get("tracks"), Some(&3));
     assert_eq!(malformed.get("status"), Some(&1));
     assert_eq!(malformed.get("frame"), Some(&2));
     assert_eq!(malformed.get("unknown"), Some(&1));
     let metrics = shore.shore.as_ref().unwrap().state.ingest.metrics.render();
-    assert!(metrics.contains(r#"seatrack_shore_malformed_payloads_total{robot_id="noisy-1",topic="tracks"} 3"#), "{metrics}");
-    assert!(shore.shore.as_ref().unwrap().state.ingest.fleet.latest_frame(&robot_id).is_none());
+    assert!(
+        metrics.contains(
+            r#"seatrack_shore_malformed_payloads_total{robot_id="noisy-1",topic="tracks"} 3"#
+        ),
+        "{metrics}"
+    );
+    assert!(
+        shore
+            .shore
+            .as_ref()
+            .unwrap()
+            .state
+            .ingest
+            .fleet
+            .latest_frame(&robot_id)
+            .is_none()
+    );
 }
 
 /// A robot with the edge's real journal and queryable (count queries included) that
@@ -223,12 +304,29 @@ impl JournalRobot {
     /// the fleet log and the shore's session reaches its journal queryable.
     async fn connect(shore: &TestShore, name: &str) -> JournalRobot {
         let dir = tempfile::tempdir().unwrap();
-        let journal = Arc::new(Mutex::new(Journal::open(dir.path(), JournalCaps::default()).unwrap()));
-        let session = open_session(ZenohSettings::loopback(vec![], vec![shore.endpoint.clone()])).await;
+        let journal = Arc::new(Mutex::new(
+            Journal::open(dir.path(), JournalCaps::default()).unwrap(),
+        ));
+        let session = open_session(ZenohSettings::loopback(
+            vec![],
+            vec![shore.endpoint.clone()],
+        ))
+        .await;
         let robot_id = RobotId::new(name).unwrap();
         let shutdown = CancellationToken::new();
-        tokio::spawn(journal_server::serve(session.clone(), robot_id.clone(), journal.clone(), shutdown.clone()));
-        let robot = JournalRobot { robot_id, session, journal, shutdown, _dir: dir };
+        tokio::spawn(journal_server::serve(
+            session.clone(),
+            robot_id.clone(),
+            journal.clone(),
+            shutdown.clone(),
+        ));
+        let robot = JournalRobot {
+            robot_id,
+            session,
+            journal,
+            shutdown,
+            _dir: dir,
+        };
         let first = robot.journal_track();
         within("the first live update", async {
             loop {
@@ -245,7 +343,8 @@ impl JournalRobot {
             loop {
                 let replies = shore.session.get(&selector).await.unwrap();
                 if let Ok(reply) = replies.recv_async().await {
-                    wire::decode::<JournalCount>(&reply.result().unwrap().payload().to_bytes()).unwrap();
+                    wire::decode::<JournalCount>(&reply.result().unwrap().payload().to_bytes())
+                        .unwrap();
                     break;
                 }
                 tokio::time::sleep(Duration::from_millis(20)).await;
@@ -258,12 +357,20 @@ impl JournalRobot {
     fn journal_track(&self) -> wire::TrackUpdate {
         let mut journal = self.journal.lock().unwrap();
         let update = track_update(&self.robot_id, journal.next_seq(), &[1, 2]);
-        journal.append(now_us(), JournalRecord::Track(update.clone())).unwrap();
+        journal
+            .append(now_us(), JournalRecord::Track(update.clone()))
+            .unwrap();
         update
     }
 
     async fn put(&self, topic: Topic, payload: Vec<u8>) {
-        within("put", self.session.put(self.robot_id.key(topic).to_string(), payload)).await.unwrap();
+        within(
+            "put",
+            self.session
+                .put(self.robot_id.key(topic).to_string(), payload),
+        )
+        .await
+        .unwrap();
     }
 
     /// Journals `n` track updates and publishes them if `publish`; returns their seqs.
@@ -290,7 +397,9 @@ impl JournalRobot {
                 acked_at_us: now_us(),
                 outcome: AckOutcome::Accepted,
             };
-            journal.append(now_us(), JournalRecord::Ack(ack.clone())).unwrap();
+            journal
+                .append(now_us(), JournalRecord::Ack(ack.clone()))
+                .unwrap();
             ack
         };
         if publish {
@@ -321,14 +430,21 @@ async fn wait_for_high_water(ingest: &Ingest, robot_id: &RobotId, seq: u64) {
 }
 
 async fn periodic_backfill(ingest: &Ingest, robot_id: &RobotId) -> BackfillReport {
-    within("periodic backfill", ingest.backfill_in(robot_id, BackfillScope::Periodic)).await.unwrap()
+    within(
+        "periodic backfill",
+        ingest.backfill_in(robot_id, BackfillScope::Periodic),
+    )
+    .await
+    .unwrap()
 }
 
 const PROBES: &str = "seatrack_shore_backfill_probes_total";
 const BACKFILL_ENTRIES: &str = "seatrack_shore_backfill_entries_total";
 
 async fn probes(shore: &TestShore, result: &str) -> u64 {
-    shore.metric(&format!("{PROBES}{{result=\"{result}\"}}")).await
+    shore
+        .metric(&format!("{PROBES}{{result=\"{result}\"}}"))
+        .await
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -345,14 +461,39 @@ async fn a_periodic_backfill_skips_what_live_ingest_stored_without_reading_it() 
     assert_eq!(ack_seq, 31);
     wait_for_seqs(&shore.store, &robot_id, &tracks).await;
     wait_for_high_water(&ingest, &robot_id, 41).await;
-    shore.wait_for("the live ack", |_| ingest.metrics.render().contains(r#"seatrack_shore_ingest_messages_total{topic="ack"} 1"#)).await;
+    shore
+        .wait_for("the live ack", |_| {
+            ingest
+                .metrics
+                .render()
+                .contains(r#"seatrack_shore_ingest_messages_total{topic="ack"} 1"#)
+        })
+        .await;
     let entries_before = shore.metric(BACKFILL_ENTRIES).await;
 
     let report = periodic_backfill(&ingest, &robot_id).await;
-    assert_eq!((report.proven, report.entries, report.pages), (42, 0, 0), "{report:?}");
-    assert_eq!(shore.store.journal_cursor(&robot_id).await.unwrap(), 42, "the cursor moved to H+1");
-    assert_eq!(shore.metric(BACKFILL_ENTRIES).await, entries_before, "no entry crossed the link");
-    assert_eq!((probes(&shore, "complete").await, probes(&shore, "gap").await), (1, 0));
+    assert_eq!(
+        (report.proven, report.entries, report.pages),
+        (42, 0, 0),
+        "{report:?}"
+    );
+    assert_eq!(
+        shore.store.journal_cursor(&robot_id).await.unwrap(),
+        42,
+        "the cursor moved to H+1"
+    );
+    assert_eq!(
+        shore.metric(BACKFILL_ENTRIES).await,
+        entries_before,
+        "no entry crossed the link"
+    );
+    assert_eq!(
+        (
+            probes(&shore, "complete").await,
+            probes(&shore, "gap").await
+        ),
+        (1, 0)
+    );
 
     // More live updates: the next run proves just those.
     tracks.extend(robot.tracks(5, true).await);
@@ -362,7 +503,11 @@ async fn a_periodic_backfill_skips_what_live_ingest_stored_without_reading_it() 
     assert_eq!(shore.store.journal_cursor(&robot_id).await.unwrap(), 47);
     // Nothing new live: the run reads from the cursor, and finds the journal's end.
     let report = periodic_backfill(&ingest, &robot_id).await;
-    assert_eq!((report.proven, report.entries, report.answered), (0, 0, true), "{report:?}");
+    assert_eq!(
+        (report.proven, report.entries, report.answered),
+        (0, 0, true),
+        "{report:?}"
+    );
     assert_eq!(probes(&shore, "complete").await, 2);
     assert_eq!(shore.metric(BACKFILL_ENTRIES).await, entries_before);
     assert_eq!(shore.store.track_seqs(&robot_id).await.unwrap(), tracks);
@@ -380,18 +525,47 @@ async fn track_updates_missed_live_make_the_probe_find_a_gap_and_are_read_once()
     assert_eq!(missed, (11..=15).collect::<Vec<_>>());
     wait_for_high_water(&ingest, &robot_id, 20).await;
     let all: Vec<u64> = (1..=20).collect();
-    let live: Vec<u64> = all.iter().copied().filter(|seq| !missed.contains(seq)).collect();
+    let live: Vec<u64> = all
+        .iter()
+        .copied()
+        .filter(|seq| !missed.contains(seq))
+        .collect();
     wait_for_seqs(&shore.store, &robot_id, &live).await;
-    let duplicates_before = shore.metric("seatrack_shore_track_rows_duplicate_total").await;
+    let duplicates_before = shore
+        .metric("seatrack_shore_track_rows_duplicate_total")
+        .await;
 
     let report = periodic_backfill(&ingest, &robot_id).await;
     assert_eq!(probes(&shore, "gap").await, 1);
     assert_eq!(probes(&shore, "complete").await, 0);
-    assert_eq!((report.proven, report.entries, report.inserted), (0, 20, 5), "read in full, the missing 5 new: {report:?}");
-    assert_eq!(shore.store.track_seqs(&robot_id).await.unwrap(), all, "every seq once");
-    assert_eq!(shore.metric("seatrack_shore_track_rows_duplicate_total").await - duplicates_before, 15, "the live ones were dropped by the key");
-    let rows = shore.store.tracks(&robot_id, Default::default(), None, 100).await.unwrap();
-    let backfilled: Vec<u64> = rows.iter().filter(|row| row.source == "backfill").map(|row| row.update.seq).collect();
+    assert_eq!(
+        (report.proven, report.entries, report.inserted),
+        (0, 20, 5),
+        "read in full, the missing 5 new: {report:?}"
+    );
+    assert_eq!(
+        shore.store.track_seqs(&robot_id).await.unwrap(),
+        all,
+        "every seq once"
+    );
+    assert_eq!(
+        shore
+            .metric("seatrack_shore_track_rows_duplicate_total")
+            .await
+            - duplicates_before,
+        15,
+        "the live ones were dropped by the key"
+    );
+    let rows = shore
+        .store
+        .tracks(&robot_id, Default::default(), None, 100)
+        .await
+        .unwrap();
+    let backfilled: Vec<u64> = rows
+        .iter()
+        .filter(|row| row.source == "backfill")
+        .map(|row| row.update.seq)
+        .collect();
     assert_eq!(backfilled, missed);
     assert_eq!(shore.store.journal_cursor(&robot_id).await.unwrap(), 21);
 
@@ -431,10 +605,26 @@ async fn an_ack_missed_live_makes_the_probe_find_a_gap_and_is_read() {
     wait_for_high_water(&ingest, &robot_id, 10).await;
 
     let report = periodic_backfill(&ingest, &robot_id).await;
-    assert_eq!(probes(&shore, "gap").await, 1, "the journal holds an ack live ingest never saw");
-    assert_eq!((report.proven, report.entries, report.inserted), (0, 10, 0), "{report:?}");
-    let log = shore.store.commands(Some(&robot_id), TimeRange::default(), 10).await.unwrap();
-    assert_eq!((log[0].outcome.as_str(), log[0].ack_seq), ("accepted", Some(6)), "the backfilled ack answered the command");
+    assert_eq!(
+        probes(&shore, "gap").await,
+        1,
+        "the journal holds an ack live ingest never saw"
+    );
+    assert_eq!(
+        (report.proven, report.entries, report.inserted),
+        (0, 10, 0),
+        "{report:?}"
+    );
+    let log = shore
+        .store
+        .commands(Some(&robot_id), TimeRange::default(), 10)
+        .await
+        .unwrap();
+    assert_eq!(
+        (log[0].outcome.as_str(), log[0].ack_seq),
+        ("accepted", Some(6)),
+        "the backfilled ack answered the command"
+    );
     assert_eq!(shore.store.journal_cursor(&robot_id).await.unwrap(), 11);
 }
 
@@ -448,7 +638,12 @@ async fn an_edge_without_count_queries_is_read_in_full() {
     robot.track(1, false).await;
     within("the first live update", async {
         loop {
-            robot.put_raw(Topic::Tracks, wire::encode(&track_update(&robot_id, 1, &[1, 2]))).await;
+            robot
+                .put_raw(
+                    Topic::Tracks,
+                    wire::encode(&track_update(&robot_id, 1, &[1, 2])),
+                )
+                .await;
             if shore.store.track_seqs(&robot_id).await.unwrap() == [1] {
                 break;
             }
@@ -461,13 +656,18 @@ async fn an_edge_without_count_queries_is_read_in_full() {
     }
     let ingest = ingest(&shore);
     wait_for_high_water(&ingest, &robot_id, 5).await;
-    let report = within("backfill", ingest.backfill(&robot_id)).await.unwrap();
+    let report = within("backfill", ingest.backfill(&robot_id))
+        .await
+        .unwrap();
     assert_eq!(probes(&shore, "unsupported").await, 1);
     assert_eq!(probes(&shore, "complete").await, 0);
     assert_eq!((report.proven, report.inserted), (0, 0), "{report:?}");
     assert!(report.answered);
     assert_eq!(shore.store.journal_cursor(&robot_id).await.unwrap(), 6);
-    assert_eq!(shore.store.track_seqs(&robot_id).await.unwrap(), (1..=5).collect::<Vec<_>>());
+    assert_eq!(
+        shore.store.track_seqs(&robot_id).await.unwrap(),
+        (1..=5).collect::<Vec<_>>()
+    );
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -483,11 +683,24 @@ async fn a_catch_up_run_skips_the_proven_range_and_reads_only_what_follows() {
     let entries_before = shore.metric(BACKFILL_ENTRIES).await;
 
     // What a reappearance runs: the range up to H is proven, the rest is read.
-    let report = within("backfill", ingest.backfill(&robot_id)).await.unwrap();
-    assert_eq!((report.proven, report.entries, report.inserted), (11, 5, 5), "{report:?}");
+    let report = within("backfill", ingest.backfill(&robot_id))
+        .await
+        .unwrap();
+    assert_eq!(
+        (report.proven, report.entries, report.inserted),
+        (11, 5, 5),
+        "{report:?}"
+    );
     assert_eq!(probes(&shore, "complete").await, 1);
-    assert_eq!(shore.metric(BACKFILL_ENTRIES).await - entries_before, 5, "only the entries after H crossed the link");
-    assert_eq!(shore.store.track_seqs(&robot_id).await.unwrap(), (1..=15).collect::<Vec<_>>());
+    assert_eq!(
+        shore.metric(BACKFILL_ENTRIES).await - entries_before,
+        5,
+        "only the entries after H crossed the link"
+    );
+    assert_eq!(
+        shore.store.track_seqs(&robot_id).await.unwrap(),
+        (1..=15).collect::<Vec<_>>()
+    );
     assert_eq!(missed, (11..=15).collect::<Vec<_>>());
     assert_eq!(shore.store.journal_cursor(&robot_id).await.unwrap(), 16);
 }

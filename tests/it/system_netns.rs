@@ -266,7 +266,9 @@ async fn a_wifi_cut_is_survived_and_backfilled() {
     assert!(status.success(), "the edge process failed: {status}");
     let journal = journal_track_seqs(&journal_dir, &robot_id);
     // Every journaled track stored once.
-    shore.backfill_to_journal(&shore.session, &robot_id, &journal_dir, &journal).await;
+    shore
+        .backfill_to_journal(&shore.session, &robot_id, &journal_dir, &journal)
+        .await;
     let missions = shore.store.missions(&robot_id).await.unwrap();
     assert_eq!(
         missions.len(),

@@ -102,19 +102,36 @@ impl RunningShore {
     /// Waits until the fleet log holds at least `count` track rows of `robot_id`;
     /// returns the stored sequence numbers.
     pub async fn wait_rows(&self, robot_id: &RobotId, count: usize) -> Vec<u64> {
-        self.wait_seqs("track rows in the fleet log", robot_id, |seqs| seqs.len() >= count).await
+        self.wait_seqs("track rows in the fleet log", robot_id, |seqs| {
+            seqs.len() >= count
+        })
+        .await
     }
 
     /// Waits until the fleet log's track sequence numbers of `robot_id` satisfy
     /// `expected`; returns them.
-    pub async fn wait_contains(&self, robot_id: &RobotId, expected: impl Fn(&[u64]) -> bool) -> Vec<u64> {
-        self.wait_seqs("the fleet log to close the gap", robot_id, expected).await
+    pub async fn wait_contains(
+        &self,
+        robot_id: &RobotId,
+        expected: impl Fn(&[u64]) -> bool,
+    ) -> Vec<u64> {
+        self.wait_seqs("the fleet log to close the gap", robot_id, expected)
+            .await
     }
 
-    async fn wait_seqs(&self, what: &str, robot_id: &RobotId, done: impl Fn(&[u64]) -> bool) -> Vec<u64> {
+    async fn wait_seqs(
+        &self,
+        what: &str,
+        robot_id: &RobotId,
+        done: impl Fn(&[u64]) -> bool,
+    ) -> Vec<u64> {
         within_long(what, async {
             loop {
-                let seqs = self.store.track_seqs(robot_id).await.expect("read the fleet log");
+                let seqs = self
+                    .store
+                    .track_seqs(robot_id)
+                    .await
+                    .expect("read the fleet log");
                 if done(&seqs) {
                     return seqs;
                 }
@@ -127,9 +144,20 @@ impl RunningShore {
     /// The end of a fault test: serves the stopped edge's journal at `journal_dir` on
     /// `session` (as the edge would), runs one final backfill, and waits until the
     /// fleet log holds exactly the journal's tracks `journal`, each once.
-    pub async fn backfill_to_journal(&self, session: &zenoh::Session, robot_id: &RobotId, journal_dir: &Path, journal: &[u64]) {
+    pub async fn backfill_to_journal(
+        &self,
+        session: &zenoh::Session,
+        robot_id: &RobotId,
+        journal_dir: &Path,
+        journal: &[u64],
+    ) {
         let serving = serve_journal(session, robot_id, journal_dir).await;
-        within("a final backfill", self.shore.state.ingest.backfill(robot_id)).await.unwrap();
+        within(
+            "a final backfill",
+            self.shore.state.ingest.backfill(robot_id),
+        )
+        .await
+        .unwrap();
         serving.cancel();
         wait_log_equals_journal(&self.store, robot_id, journal).await;
     }

@@ -40,7 +40,13 @@ impl Step {
     /// The lock follows the target: its box overlaps the truth by IoU >= 0.5.
     fn on_target(&self) -> bool {
         match (&self.lock, self.truth) {
-            (Some(LockSeen { last: Some((b, state)), .. }), Some(t)) => *state != TrackState::Lost && iou(b, &t) >= 0.5,
+            (
+                Some(LockSeen {
+                    last: Some((b, state)),
+                    ..
+                }),
+                Some(t),
+            ) => *state != TrackState::Lost && iou(b, &t) >= 0.5,
             _ => false,
         }
     }
@@ -53,7 +59,8 @@ struct Run {
 
 fn run(name: &str) -> Run {
     let model = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/seatrack-det.onnx");
-    let mut detector = Detector::open(&model, DetectorConfig::default()).expect("the shipped model loads");
+    let mut detector =
+        Detector::open(&model, DetectorConfig::default()).expect("the shipped model loads");
     let names = detector.class_names().to_vec();
     let scenario = scenarios::by_name(name).expect("shipped scenario");
     let detect_every = DEFAULT_DETECT_EVERY;
@@ -91,10 +98,22 @@ fn run(name: &str) -> Run {
         steps.push(Step {
             frame: frame_index,
             visible: truth.visible,
-            truth: truth.bbox_in_image.map(|b| BoxPx { x: b.x, y: b.y, width: b.width, height: b.height }),
+            truth: truth.bbox_in_image.map(|b| BoxPx {
+                x: b.x,
+                y: b.y,
+                width: b.width,
+                height: b.height,
+            }),
             lock: locked.as_ref().map(|l| {
-                let class = l.class_id().and_then(|c| names.get(c).cloned()).unwrap_or_else(|| "region".into());
-                LockSeen { track_id: l.track_id(), class, last: l.last().map(|(b, state, _)| (b, state)) }
+                let class = l
+                    .class_id()
+                    .and_then(|c| names.get(c).cloned())
+                    .unwrap_or_else(|| "region".into());
+                LockSeen {
+                    track_id: l.track_id(),
+                    class,
+                    last: l.last().map(|(b, state, _)| (b, state)),
+                }
             }),
             lock_is_confirmed_candidate: locked
                 .as_ref()
@@ -112,8 +131,16 @@ fn describe(run: &Run) -> String {
         .filter_map(|s| s.lock.as_ref().map(|l| (s.frame, l.track_id)))
         .filter(|(frame, _)| frame % 10 == 0)
         .collect();
-    let on: Vec<u32> = run.steps.iter().filter(|s| s.on_target()).map(|s| s.frame).collect();
-    format!("handoffs {:?}; lock ids every 10th frame {lock_ids:?}; on target in frames {on:?}", run.handoffs)
+    let on: Vec<u32> = run
+        .steps
+        .iter()
+        .filter(|s| s.on_target())
+        .map(|s| s.frame)
+        .collect();
+    format!(
+        "handoffs {:?}; lock ids every 10th frame {lock_ids:?}; on target in frames {on:?}",
+        run.handoffs
+    )
 }
 
 /// The first frame and the frame after the end of the longest stretch in which the
@@ -142,13 +169,23 @@ fn a_target_that_leaves_the_image_is_reacquired_and_the_lock_handed_back() {
     let run = run("leave_and_return");
     let why = describe(&run);
     // Before the robot turns away (frame 60) the lock is on the life ring.
-    let before: Vec<&Step> = run.steps.iter().filter(|s| (30..60).contains(&s.frame)).collect();
-    assert!(before.iter().all(|s| s.on_target()), "locked on the target before it leaves: {why}");
+    let before: Vec<&Step> = run
+        .steps
+        .iter()
+        .filter(|s| (30..60).contains(&s.frame))
+        .collect();
+    assert!(
+        before.iter().all(|s| s.on_target()),
+        "locked on the target before it leaves: {why}"
+    );
     let first_lock = before[0].lock.as_ref().expect("locked");
     assert_eq!(first_lock.class, "life_ring", "{why}");
     // It leaves the image for a while...
     let (gone, back) = longest_hidden(&run);
-    assert!(back - gone >= 60, "out of sight for 2 s, longer than a candidate coasts: {gone}..{back}");
+    assert!(
+        back - gone >= 60,
+        "out of sight for 2 s, longer than a candidate coasts: {gone}..{back}"
+    );
     // ...longer than its candidate coasts, so the candidate is gone; once it is back,
     // the lock takes the id of the detector's new candidate on it (the tracker may
     // have found it again by colour first: then the candidate under its box is
@@ -156,17 +193,32 @@ fn a_target_that_leaves_the_image_is_reacquired_and_the_lock_handed_back() {
     let handed_back: Vec<&(u32, Handoff)> = run
         .handoffs
         .iter()
-        .filter(|(frame, h)| *frame >= gone && matches!(h, Handoff::Reacquired { .. } | Handoff::Adopted { .. }))
+        .filter(|(frame, h)| {
+            *frame >= gone && matches!(h, Handoff::Reacquired { .. } | Handoff::Adopted { .. })
+        })
         .collect();
-    assert!(!handed_back.is_empty(), "no hand-off after the target came back: {why}");
+    assert!(
+        !handed_back.is_empty(),
+        "no hand-off after the target came back: {why}"
+    );
     let after: Vec<&Step> = run.steps.iter().filter(|s| s.frame >= back + 30).collect();
     let on = after.iter().filter(|s| s.on_target()).count();
-    assert!(on * 10 >= after.len() * 9, "on target in {on} of {} frames after its return: {why}", after.len());
+    assert!(
+        on * 10 >= after.len() * 9,
+        "on target in {on} of {} frames after its return: {why}",
+        after.len()
+    );
     let last = run.steps.last().expect("frames ran");
     let last_lock = last.lock.as_ref().expect("still locked at the end");
     assert_eq!(last_lock.class, "life_ring", "{why}");
-    assert_ne!(last_lock.track_id, first_lock.track_id, "the first candidate is long gone: {why}");
-    assert!(last.lock_is_confirmed_candidate, "the lock is a live candidate again, not a stale id: {why}");
+    assert_ne!(
+        last_lock.track_id, first_lock.track_id,
+        "the first candidate is long gone: {why}"
+    );
+    assert!(
+        last.lock_is_confirmed_candidate,
+        "the lock is a live candidate again, not a stale id: {why}"
+    );
     assert!(last.on_target(), "{why}");
 }
 
@@ -174,23 +226,47 @@ fn a_target_that_leaves_the_image_is_reacquired_and_the_lock_handed_back() {
 fn a_full_occlusion_by_a_boat_ends_with_the_lock_on_the_target() {
     let run = run("occlusion");
     let why = describe(&run);
-    let first = run.steps.iter().find_map(|s| s.lock.as_ref()).expect("auto-locked").clone();
+    let first = run
+        .steps
+        .iter()
+        .find_map(|s| s.lock.as_ref())
+        .expect("auto-locked")
+        .clone();
     assert_eq!(first.class, "person", "{why}");
     let (gone, back) = longest_hidden(&run);
-    assert!(run.steps.iter().filter(|s| (30..60).contains(&s.frame)).all(|s| s.on_target()), "{why}");
-    assert!(back - gone >= 15, "hidden for half a second or more: {gone}..{back}");
+    assert!(
+        run.steps
+            .iter()
+            .filter(|s| (30..60).contains(&s.frame))
+            .all(|s| s.on_target()),
+        "{why}"
+    );
+    assert!(
+        back - gone >= 15,
+        "hidden for half a second or more: {gone}..{back}"
+    );
     let after: Vec<&Step> = run.steps.iter().filter(|s| s.frame >= back + 30).collect();
     let on = after.iter().filter(|s| s.on_target()).count();
-    assert!(on * 10 >= after.len() * 9, "on target in {on} of {} frames after the occlusion: {why}", after.len());
+    assert!(
+        on * 10 >= after.len() * 9,
+        "on target in {on} of {} frames after the occlusion: {why}",
+        after.len()
+    );
     let last = run.steps.last().expect("frames ran");
     // The person is hidden about as long as a candidate coasts (10 detector runs), so
     // whether their candidate survives depends on how soon the detector sees them at
     // the boat's edge. Either way the lock ends on a live candidate on the person, and
     // a new id comes only through a hand-off to the candidate that found them again.
-    assert!(last.lock_is_confirmed_candidate && last.lock.as_ref().is_some_and(|l| l.class == "person"), "{why}");
+    assert!(
+        last.lock_is_confirmed_candidate && last.lock.as_ref().is_some_and(|l| l.class == "person"),
+        "{why}"
+    );
     let last_id = last.lock.as_ref().map(|l| l.track_id).expect("locked");
     let handed_to = run.handoffs.iter().any(|(frame, h)| {
         *frame >= gone && matches!(h, Handoff::Adopted { to, .. } | Handoff::Reacquired { to, .. } if *to == last_id)
     });
-    assert!(last_id == first.track_id || handed_to, "lock id {last_id} came from nowhere: {why}");
+    assert!(
+        last_id == first.track_id || handed_to,
+        "lock id {last_id} came from nowhere: {why}"
+    );
 }

@@ -7,7 +7,9 @@ use std::time::Duration;
 
 use seatrack_edge::eval::metrics::PRECISION_THRESHOLDS;
 use seatrack_edge::eval::{EvalSequence, Report, TrackerSpec, evaluate};
-use seatrack_edge::vision::source::{OtbError, OtbSequence, SourceError, SourceSpec, export_scenario};
+use seatrack_edge::vision::source::{
+    OtbError, OtbSequence, SourceError, SourceSpec, export_scenario,
+};
 use seatrack_edge::vision::synthetic::scenarios;
 use seatrack_edge::vision::tracking::TrackerKind;
 
@@ -45,25 +47,49 @@ fn an_exported_scenario_evaluates_through_the_otb_reader() {
     assert_eq!((frame.width(), frame.height()), (640, 480));
     assert!(frame.depth.is_some());
 
-    let trackers = [TrackerSpec::of(TrackerKind::CamShiftKalman), TrackerSpec::of(TrackerKind::Kcf)];
+    let trackers = [
+        TrackerSpec::of(TrackerKind::CamShiftKalman),
+        TrackerSpec::of(TrackerKind::Kcf),
+    ];
     let mut frames_seen = 0;
-    let result = evaluate(&[EvalSequence::Otb(seq)], &trackers, |_| frames_seen += 1).expect("evaluation runs");
+    let result = evaluate(&[EvalSequence::Otb(seq)], &trackers, |_| frames_seen += 1)
+        .expect("evaluation runs");
     assert_eq!(frames_seen, 40, "one progress tick per frame");
     let report = Report::new(&result);
     let summary = report.summary_json();
     for tracker in ["camshift-kalman", "kcf"] {
         let overall = &summary["overall"][tracker];
-        let p = overall["precision_20"].as_f64().expect("precision_20 is a number");
-        assert!(p >= 0.9, "{tracker}: precision@20 {p} on 40 frames of fog read back from JPEG");
-        assert!(overall["success_auc"].as_f64().is_some() && overall["ms_per_frame"].as_f64().is_some());
-        assert_eq!(summary["sequences"]["fog"][tracker]["precision_20"], overall["precision_20"]);
+        let p = overall["precision_20"]
+            .as_f64()
+            .expect("precision_20 is a number");
+        assert!(
+            p >= 0.9,
+            "{tracker}: precision@20 {p} on 40 frames of fog read back from JPEG"
+        );
+        assert!(
+            overall["success_auc"].as_f64().is_some() && overall["ms_per_frame"].as_f64().is_some()
+        );
+        assert_eq!(
+            summary["sequences"]["fog"][tracker]["precision_20"],
+            overall["precision_20"]
+        );
     }
     assert_eq!(report.overall_precision[0].len(), PRECISION_THRESHOLDS);
 
     let out = tmp.0.join("report");
     let written = report.write(&out).expect("report written");
-    for f in ["summary.json", "table.md", "precision.png", "precision.svg", "success.png", "success.svg"] {
-        assert!(written.contains(&out.join(f)) && out.join(f).is_file(), "{f} missing");
+    for f in [
+        "summary.json",
+        "table.md",
+        "precision.png",
+        "precision.svg",
+        "success.png",
+        "success.svg",
+    ] {
+        assert!(
+            written.contains(&out.join(f)) && out.join(f).is_file(),
+            "{f} missing"
+        );
     }
 }
 
@@ -74,12 +100,22 @@ fn malformed_otb_folders_are_clear_errors() {
     export(&good, "dusk", 3);
 
     let missing = tmp.0.join("missing");
-    assert!(matches!(OtbSequence::open(&missing), Err(OtbError::NotADirectory { .. })));
+    assert!(matches!(
+        OtbSequence::open(&missing),
+        Err(OtbError::NotADirectory { .. })
+    ));
 
     let no_img = tmp.0.join("no_img");
     std::fs::create_dir_all(&no_img).unwrap();
-    std::fs::copy(good.join("groundtruth_rect.txt"), no_img.join("groundtruth_rect.txt")).unwrap();
-    assert!(matches!(OtbSequence::open(&no_img), Err(OtbError::NoImages { .. })));
+    std::fs::copy(
+        good.join("groundtruth_rect.txt"),
+        no_img.join("groundtruth_rect.txt"),
+    )
+    .unwrap();
+    assert!(matches!(
+        OtbSequence::open(&no_img),
+        Err(OtbError::NoImages { .. })
+    ));
 
     let copy = |name: &str| {
         let dir = tmp.0.join(name);
@@ -91,40 +127,75 @@ fn malformed_otb_folders_are_clear_errors() {
         dir
     };
     let no_gt = copy("no_gt");
-    assert!(matches!(OtbSequence::open(&no_gt), Err(OtbError::NoGroundTruth { .. })));
+    assert!(matches!(
+        OtbSequence::open(&no_gt),
+        Err(OtbError::NoGroundTruth { .. })
+    ));
 
     let bad_line = copy("bad_line");
-    std::fs::write(bad_line.join("groundtruth_rect.txt"), "1,2,3,4\n1,2,three,4\n1,2,3,4\n").unwrap();
+    std::fs::write(
+        bad_line.join("groundtruth_rect.txt"),
+        "1,2,3,4\n1,2,three,4\n1,2,3,4\n",
+    )
+    .unwrap();
     let err = OtbSequence::open(&bad_line).unwrap_err();
     assert!(matches!(err, OtbError::BadLine { line: 2, .. }), "{err}");
 
     let short = copy("short");
     std::fs::write(short.join("groundtruth_rect.txt"), "1 2 3 4\n1 2 3 4\n").unwrap();
     let err = OtbSequence::open(&short).unwrap_err();
-    assert!(matches!(err, OtbError::CountMismatch { images: 3, boxes: 2, .. }), "{err}");
+    assert!(
+        matches!(
+            err,
+            OtbError::CountMismatch {
+                images: 3,
+                boxes: 2,
+                ..
+            }
+        ),
+        "{err}"
+    );
 
     let hidden = copy("hidden");
-    std::fs::write(hidden.join("groundtruth_rect.txt"), "NaN,NaN,NaN,NaN\n1,2,3,4\n1,2,3,4\n").unwrap();
-    assert!(matches!(OtbSequence::open(&hidden), Err(OtbError::NoInitialBox { .. })));
+    std::fs::write(
+        hidden.join("groundtruth_rect.txt"),
+        "NaN,NaN,NaN,NaN\n1,2,3,4\n1,2,3,4\n",
+    )
+    .unwrap();
+    assert!(matches!(
+        OtbSequence::open(&hidden),
+        Err(OtbError::NoInitialBox { .. })
+    ));
 
     let broken = copy("broken");
-    std::fs::copy(good.join("groundtruth_rect.txt"), broken.join("groundtruth_rect.txt")).unwrap();
+    std::fs::copy(
+        good.join("groundtruth_rect.txt"),
+        broken.join("groundtruth_rect.txt"),
+    )
+    .unwrap();
     std::fs::write(broken.join("img").join("0002.jpg"), b"not a jpeg").unwrap();
     let seq = OtbSequence::open(&broken).expect("the listing is fine");
     assert!(seq.frame(0).is_ok());
     let err = seq.frame(1).unwrap_err();
-    assert!(matches!(err, SourceError::Otb(OtbError::BadImage { .. })), "{err}");
+    assert!(
+        matches!(err, SourceError::Otb(OtbError::BadImage { .. })),
+        "{err}"
+    );
 }
 
 #[test]
 fn unopenable_sources_are_clear_errors_not_hangs() {
     let tmp = TempDir::new("sources");
     let timeout = Duration::from_secs(5);
-    let err = SourceSpec::parse("/no/such/clip.mp4").open(timeout).unwrap_err();
+    let err = SourceSpec::parse("/no/such/clip.mp4")
+        .open(timeout)
+        .unwrap_err();
     assert!(matches!(err, SourceError::NotFound { .. }), "{err}");
     let err = SourceSpec::parse("/dev/video97").open(timeout).unwrap_err();
     assert!(matches!(err, SourceError::NotFound { .. }), "{err}");
-    let err = SourceSpec::parse("depth:/dev/video98").open(timeout).unwrap_err();
+    let err = SourceSpec::parse("depth:/dev/video98")
+        .open(timeout)
+        .unwrap_err();
     assert!(matches!(err, SourceError::NotFound { .. }), "{err}");
 
     let garbage = tmp.0.join("clip.mp4");
@@ -133,11 +204,20 @@ fn unopenable_sources_are_clear_errors_not_hangs() {
     assert!(matches!(err, SourceError::UnreadableVideo { .. }), "{err}");
 
     // A pipeline naming an element that does not exist: an error within the timeout.
-    let err = SourceSpec::parse("nosuchgstelement ! appsink").open(timeout).unwrap_err();
+    let err = SourceSpec::parse("nosuchgstelement ! appsink")
+        .open(timeout)
+        .unwrap_err();
     assert!(
-        matches!(err, SourceError::CannotOpen { .. } | SourceError::OpenTimeout { .. } | SourceError::OpenCv(_)),
+        matches!(
+            err,
+            SourceError::CannotOpen { .. }
+                | SourceError::OpenTimeout { .. }
+                | SourceError::OpenCv(_)
+        ),
         "{err}"
     );
-    let err = SourceSpec::parse("sim:no_such_scenario").open(timeout).unwrap_err();
+    let err = SourceSpec::parse("sim:no_such_scenario")
+        .open(timeout)
+        .unwrap_err();
     assert!(matches!(err, SourceError::UnknownScenario(_)), "{err}");
 }

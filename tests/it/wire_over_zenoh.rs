@@ -2,8 +2,8 @@
 
 use seatrack_common::keys::{RobotId, RobotKey, Topic};
 use seatrack_common::wire::{
-    self, Command, CommandAck, FrameMeta, JournalPage, JournalQuery, RobotStatus, TrackUpdate, WireMessage,
-    examples,
+    self, Command, CommandAck, FrameMeta, JournalPage, JournalQuery, RobotStatus, TrackUpdate,
+    WireMessage, examples,
 };
 use seatrack_tests::{SessionPair, within};
 use zenoh::sample::SampleKind;
@@ -15,14 +15,20 @@ fn example<T: WireMessage>(name: &str) -> T {
 /// Waits until `publisher` sees a matching subscriber, so the first put is not lost.
 async fn wait_for_match(publisher: &zenoh::pubsub::Publisher<'_>) {
     within("a matching subscriber", async {
-        while !publisher.matching_status().await.expect("matching status").matching() {
+        while !publisher
+            .matching_status()
+            .await
+            .expect("matching status")
+            .matching()
+        {
             tokio::time::sleep(std::time::Duration::from_millis(10)).await;
         }
     })
     .await;
 }
 
-type FleetSubscriber = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+type FleetSubscriber =
+    zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
 
 /// Publishes `message` on `topic` of its robot from one session and decodes it from
 /// the fleet-wide subscription on the other. The subscriber lives for the whole test:
@@ -36,9 +42,16 @@ async fn round_trip<T: WireMessage + PartialEq + std::fmt::Debug>(
     message: T,
 ) {
     let key = robot_id.key(topic).to_string();
-    let publisher = within("declare publisher", pair.listener.declare_publisher(key.clone())).await.unwrap();
+    let publisher = within(
+        "declare publisher",
+        pair.listener.declare_publisher(key.clone()),
+    )
+    .await
+    .unwrap();
     wait_for_match(&publisher).await;
-    within("put", publisher.put(wire::encode(&message))).await.unwrap();
+    within("put", publisher.put(wire::encode(&message)))
+        .await
+        .unwrap();
     let sample = within("the sample", fleet.recv_async()).await.unwrap();
     let parsed: RobotKey = sample.key_expr().as_str().parse().unwrap();
     assert_eq!(parsed, robot_id.key(topic));
@@ -49,32 +62,101 @@ async fn round_trip<T: WireMessage + PartialEq + std::fmt::Debug>(
 #[tokio::test(flavor = "multi_thread")]
 async fn json_messages_round_trip_over_zenoh() {
     let pair = SessionPair::open().await;
-    let fleet = within("subscribe", pair.connector.declare_subscriber(seatrack_common::keys::fleet())).await.unwrap();
+    let fleet = within(
+        "subscribe",
+        pair.connector
+            .declare_subscriber(seatrack_common::keys::fleet()),
+    )
+    .await
+    .unwrap();
     let robot_id = RobotId::new("sphere-01").unwrap();
-    round_trip(&pair, &fleet, &robot_id, Topic::Tracks, example::<TrackUpdate>("TrackUpdate")).await;
-    round_trip(&pair, &fleet, &robot_id, Topic::Status, example::<RobotStatus>("RobotStatus")).await;
-    for action in ["select_track", "select_region", "release", "stop", "resume", "set_mode", "set_stream"] {
-        round_trip(&pair, &fleet, &robot_id, Topic::Cmd, example::<Command>(&format!("Command:{action}"))).await;
+    round_trip(
+        &pair,
+        &fleet,
+        &robot_id,
+        Topic::Tracks,
+        example::<TrackUpdate>("TrackUpdate"),
+    )
+    .await;
+    round_trip(
+        &pair,
+        &fleet,
+        &robot_id,
+        Topic::Status,
+        example::<RobotStatus>("RobotStatus"),
+    )
+    .await;
+    for action in [
+        "select_track",
+        "select_region",
+        "release",
+        "stop",
+        "resume",
+        "set_mode",
+        "set_stream",
+    ] {
+        round_trip(
+            &pair,
+            &fleet,
+            &robot_id,
+            Topic::Cmd,
+            example::<Command>(&format!("Command:{action}")),
+        )
+        .await;
     }
-    round_trip(&pair, &fleet, &robot_id, Topic::Ack, example::<CommandAck>("CommandAck:accepted")).await;
-    round_trip(&pair, &fleet, &robot_id, Topic::Ack, example::<CommandAck>("CommandAck:rejected")).await;
+    round_trip(
+        &pair,
+        &fleet,
+        &robot_id,
+        Topic::Ack,
+        example::<CommandAck>("CommandAck:accepted"),
+    )
+    .await;
+    round_trip(
+        &pair,
+        &fleet,
+        &robot_id,
+        Topic::Ack,
+        example::<CommandAck>("CommandAck:rejected"),
+    )
+    .await;
 }
 
 #[tokio::test(flavor = "multi_thread")]
 async fn frames_travel_as_raw_jpeg_with_a_json_attachment() {
     let pair = SessionPair::open().await;
     let robot_id = RobotId::new("sphere-02").unwrap();
-    let subscriber = within("subscribe", pair.connector.declare_subscriber(Topic::Frame.all_robots())).await.unwrap();
-    let publisher = within("publisher", pair.listener.declare_publisher(robot_id.key(Topic::Frame).to_string())).await.unwrap();
+    let subscriber = within(
+        "subscribe",
+        pair.connector.declare_subscriber(Topic::Frame.all_robots()),
+    )
+    .await
+    .unwrap();
+    let publisher = within(
+        "publisher",
+        pair.listener
+            .declare_publisher(robot_id.key(Topic::Frame).to_string()),
+    )
+    .await
+    .unwrap();
     wait_for_match(&publisher).await;
 
     let meta: FrameMeta = example("FrameMeta");
     let jpeg: Vec<u8> = [&[0xFF, 0xD8][..], &[7u8; 5000][..], &[0xFF, 0xD9][..]].concat();
-    within("put frame", publisher.put(jpeg.clone()).attachment(wire::encode(&meta))).await.unwrap();
+    within(
+        "put frame",
+        publisher.put(jpeg.clone()).attachment(wire::encode(&meta)),
+    )
+    .await
+    .unwrap();
 
     let sample = within("the frame", subscriber.recv_async()).await.unwrap();
     let payload = sample.payload().to_bytes();
-    assert_eq!(&payload[..], &jpeg[..], "the payload is the JPEG itself, byte for byte");
+    assert_eq!(
+        &payload[..],
+        &jpeg[..],
+        "the payload is the JPEG itself, byte for byte"
+    );
     let attachment = sample.attachment().map(|a| a.to_bytes());
     let decoded = wire::decode_frame(&payload, attachment.as_deref()).unwrap();
     assert_eq!(decoded, meta);
@@ -85,18 +167,36 @@ async fn journal_pages_answer_queries() {
     let pair = SessionPair::open().await;
     let robot_id = RobotId::new("sphere-03").unwrap();
     let key = robot_id.key(Topic::Journal).to_string();
-    let queryable = within("queryable", pair.listener.declare_queryable(key.clone())).await.unwrap();
+    let queryable = within("queryable", pair.listener.declare_queryable(key.clone()))
+        .await
+        .unwrap();
     let page: JournalPage = example("JournalPage");
 
     let answer = page.clone();
     let server = tokio::spawn(async move {
         let query = queryable.recv_async().await.unwrap();
         let asked = JournalQuery::parse(query.parameters().as_str()).unwrap();
-        assert_eq!(asked, JournalQuery { since: 88241, limit: 500 });
-        query.reply(query.key_expr().clone(), wire::encode(&answer)).await.unwrap();
+        assert_eq!(
+            asked,
+            JournalQuery {
+                since: 88241,
+                limit: 500
+            }
+        );
+        query
+            .reply(query.key_expr().clone(), wire::encode(&answer))
+            .await
+            .unwrap();
     });
 
-    let selector = format!("{key}?{}", JournalQuery { since: 88241, limit: 500 }.to_parameters());
+    let selector = format!(
+        "{key}?{}",
+        JournalQuery {
+            since: 88241,
+            limit: 500
+        }
+        .to_parameters()
+    );
     // The queryable is declared before the get, but its declaration may still be
     // travelling to the other peer: ask until it answers.
     let reply_page = within("a journal reply", async {
@@ -120,15 +220,33 @@ async fn liveliness_tokens_mark_a_robot_alive_and_gone() {
     let robot_id = RobotId::new("sphere-04").unwrap();
     let alive = within(
         "liveliness subscriber",
-        pair.connector.liveliness().declare_subscriber(Topic::Alive.all_robots()).history(true),
+        pair.connector
+            .liveliness()
+            .declare_subscriber(Topic::Alive.all_robots())
+            .history(true),
     )
     .await
     .unwrap();
-    let token = within("token", pair.listener.liveliness().declare_token(robot_id.key(Topic::Alive).to_string())).await.unwrap();
+    let token = within(
+        "token",
+        pair.listener
+            .liveliness()
+            .declare_token(robot_id.key(Topic::Alive).to_string()),
+    )
+    .await
+    .unwrap();
 
     let appeared = within("robot appears", alive.recv_async()).await.unwrap();
     assert_eq!(appeared.kind(), SampleKind::Put);
-    assert_eq!(appeared.key_expr().as_str().parse::<RobotKey>().unwrap().robot_id, robot_id);
+    assert_eq!(
+        appeared
+            .key_expr()
+            .as_str()
+            .parse::<RobotKey>()
+            .unwrap()
+            .robot_id,
+        robot_id
+    );
 
     within("undeclare", token.undeclare()).await.unwrap();
     let gone = within("robot leaves", alive.recv_async()).await.unwrap();

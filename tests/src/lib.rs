@@ -22,7 +22,10 @@ pub async fn within<F: IntoFuture>(what: &str, future: F) -> F::Output {
 /// A loopback TCP port nobody listens on right now.
 pub fn free_port() -> u16 {
     let listener = TcpListener::bind("127.0.0.1:0").expect("bind an ephemeral loopback port");
-    listener.local_addr().expect("local address of a bound socket").port()
+    listener
+        .local_addr()
+        .expect("local address of a bound socket")
+        .port()
 }
 
 /// Two Zenoh peers on loopback, the second connected to the first, no scouting.
@@ -37,7 +40,11 @@ impl SessionPair {
         let endpoint = format!("tcp/127.0.0.1:{}", free_port());
         let listener = open_session(ZenohSettings::loopback(vec![endpoint.clone()], vec![])).await;
         let connector = open_session(ZenohSettings::loopback(vec![], vec![endpoint.clone()])).await;
-        SessionPair { listener, connector, endpoint }
+        SessionPair {
+            listener,
+            connector,
+            endpoint,
+        }
     }
 }
 

@@ -32,7 +32,11 @@ pub struct TrackerEvalArgs {
     #[arg(long, value_name = "DIR", num_args = 1..)]
     pub otb: Vec<PathBuf>,
     /// Trackers to compare
-    #[arg(long, value_delimiter = ',', default_value = "camshift,camshift-kalman,kcf,csrt")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "camshift,camshift-kalman,kcf,csrt"
+    )]
     pub trackers: Vec<TrackerKind>,
     /// Only these synthetic scenarios (default: all)
     #[arg(long, value_delimiter = ',', value_name = "NAME")]
@@ -51,14 +55,18 @@ pub struct TrackerEvalArgs {
 impl TrackerEvalArgs {
     fn sequences(&self) -> anyhow::Result<Vec<EvalSequence>> {
         let mut out = Vec::new();
-        let synthetic = self.suite.contains(&Suite::Synthetic) || (self.suite.is_empty() && self.otb.is_empty());
+        let synthetic = self.suite.contains(&Suite::Synthetic)
+            || (self.suite.is_empty() && self.otb.is_empty());
         if synthetic {
             if self.scenarios.is_empty() {
                 out.extend(scenarios::suite().into_iter().map(EvalSequence::Synthetic));
             } else {
                 for name in &self.scenarios {
                     let s = scenarios::by_name(name).with_context(|| {
-                        format!("unknown scenario {name:?}; known: {}", scenarios::NAMES.join(", "))
+                        format!(
+                            "unknown scenario {name:?}; known: {}",
+                            scenarios::NAMES.join(", ")
+                        )
                     })?;
                     out.push(EvalSequence::Synthetic(s));
                 }
@@ -79,30 +87,85 @@ pub fn ablation_variants() -> Vec<TrackerSpec> {
     let all = Parts::default();
     let variants: [(&str, Parts); 8] = [
         ("camshift-kalman (all parts)", all),
-        ("- kalman seed", Parts { kalman_seed: false, ..all }),
-        ("- background weighting", Parts { background_weighting: false, ..all }),
-        ("- growth bound", Parts { growth_bound: false, ..all }),
-        ("- occlusion + coasting", Parts { occlusion: false, ..all }),
-        ("- re-acquisition", Parts { reacquisition: false, ..all }),
-        ("- depth", Parts { depth: false, ..all }),
-        ("- region search", Parts { region_search: false, ..all }),
+        (
+            "- kalman seed",
+            Parts {
+                kalman_seed: false,
+                ..all
+            },
+        ),
+        (
+            "- background weighting",
+            Parts {
+                background_weighting: false,
+                ..all
+            },
+        ),
+        (
+            "- growth bound",
+            Parts {
+                growth_bound: false,
+                ..all
+            },
+        ),
+        (
+            "- occlusion + coasting",
+            Parts {
+                occlusion: false,
+                ..all
+            },
+        ),
+        (
+            "- re-acquisition",
+            Parts {
+                reacquisition: false,
+                ..all
+            },
+        ),
+        (
+            "- depth",
+            Parts {
+                depth: false,
+                ..all
+            },
+        ),
+        (
+            "- region search",
+            Parts {
+                region_search: false,
+                ..all
+            },
+        ),
     ];
     variants
         .into_iter()
-        .map(|(label, parts)| TrackerSpec::camshift_kalman(label, Config { parts, ..Config::default() }))
+        .map(|(label, parts)| {
+            TrackerSpec::camshift_kalman(
+                label,
+                Config {
+                    parts,
+                    ..Config::default()
+                },
+            )
+        })
         .collect()
 }
 
 fn progress(total: u64) -> ProgressBar {
     let bar = ProgressBar::new(total);
-    if let Ok(style) = ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames  {msg}")
-    {
+    if let Ok(style) = ProgressStyle::with_template(
+        "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} frames  {msg}",
+    ) {
         bar.set_style(style);
     }
     bar
 }
 
-fn run_one(sequences: &[EvalSequence], trackers: &[TrackerSpec], what: &str) -> anyhow::Result<Report> {
+fn run_one(
+    sequences: &[EvalSequence],
+    trackers: &[TrackerSpec],
+    what: &str,
+) -> anyhow::Result<Report> {
     let total: u64 = sequences.iter().map(|s| u64::from(s.len())).sum();
     let bar = progress(total);
     bar.set_message(what.to_string());
@@ -122,15 +185,21 @@ pub fn run(args: &TrackerEvalArgs) -> anyhow::Result<Report> {
     let trackers: Vec<TrackerSpec> = args.trackers.iter().map(|&k| TrackerSpec::of(k)).collect();
     anyhow::ensure!(!trackers.is_empty(), "no trackers to evaluate");
     let report = run_one(&sequences, &trackers, "trackers")?;
-    let written = report.write(&args.out).with_context(|| format!("writing the report into {}", args.out.display()))?;
+    let written = report
+        .write(&args.out)
+        .with_context(|| format!("writing the report into {}", args.out.display()))?;
     if args.ablation {
         let ablation = run_one(&sequences, &ablation_variants(), "ablation")?;
         let md = args.out.join("ablation.md");
-        std::fs::write(&md, ablation.markdown_overall()).with_context(|| md.display().to_string())?;
+        std::fs::write(&md, ablation.markdown_overall())
+            .with_context(|| md.display().to_string())?;
         let json = args.out.join("ablation.json");
         let text = serde_json::to_string_pretty(&ablation.summary_json()).unwrap_or_default();
         std::fs::write(&json, text + "\n").with_context(|| json.display().to_string())?;
-        println!("ablation of camshift-kalman:\n\n{}", ablation.markdown_overall());
+        println!(
+            "ablation of camshift-kalman:\n\n{}",
+            ablation.markdown_overall()
+        );
     }
     println!("{}", report.markdown());
     println!(

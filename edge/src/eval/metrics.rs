@@ -99,7 +99,11 @@ pub fn median(values: &[f64]) -> f64 {
     let mut v = values.to_vec();
     v.sort_by(|a, b| a.total_cmp(b));
     let n = v.len();
-    if n % 2 == 1 { v[n / 2] } else { (v[n / 2 - 1] + v[n / 2]) / 2.0 }
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        (v[n / 2 - 1] + v[n / 2]) / 2.0
+    }
 }
 
 /// The numbers of one table cell: one tracker on one sequence, or overall.
@@ -117,7 +121,12 @@ pub struct Scores {
 impl Scores {
     pub fn of(record: &TrackRecord) -> Self {
         let precision = precision_curve(&record.center_errors);
-        let finite: Vec<f32> = record.center_errors.iter().copied().filter(|e| e.is_finite()).collect();
+        let finite: Vec<f32> = record
+            .center_errors
+            .iter()
+            .copied()
+            .filter(|e| e.is_finite())
+            .collect();
         Self {
             precision_20: precision[PRECISION_AT_PX],
             success_auc: auc(&success_curve(&record.ious)),
@@ -135,8 +144,12 @@ impl Scores {
 
 /// Averages per-sequence curves (OTB's overall plots weight every sequence equally).
 pub fn mean_curve(curves: &[Vec<f32>]) -> Vec<f32> {
-    let Some(first) = curves.first() else { return Vec::new() };
-    (0..first.len()).map(|i| curves.iter().map(|c| c[i]).sum::<f32>() / curves.len() as f32).collect()
+    let Some(first) = curves.first() else {
+        return Vec::new();
+    };
+    (0..first.len())
+        .map(|i| curves.iter().map(|c| c[i]).sum::<f32>() / curves.len() as f32)
+        .collect()
 }
 
 #[cfg(test)]
@@ -172,6 +185,9 @@ mod tests {
         assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
         assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), 2.5);
         assert_eq!(median(&[]), 0.0);
-        assert_eq!(mean_curve(&[vec![0.0, 1.0], vec![1.0, 1.0]]), vec![0.5, 1.0]);
+        assert_eq!(
+            mean_curve(&[vec![0.0, 1.0], vec![1.0, 1.0]]),
+            vec![0.5, 1.0]
+        );
     }
 }

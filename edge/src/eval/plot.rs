@@ -33,7 +33,10 @@ pub enum PlotError {
     #[error("drawing the plot failed: {0}")]
     Draw(String),
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{path}: OpenCV could not write the PNG: {reason}")]
     Png { path: PathBuf, reason: String },
 }
@@ -120,8 +123,12 @@ fn draw<DB: DrawingBackend>(
     for (i, (score, curve)) in order.iter().enumerate() {
         let colour = COLOURS[i % COLOURS.len()];
         let n = curve.values.len().max(2) - 1;
-        let points: Vec<(f32, f32)> =
-            curve.values.iter().enumerate().map(|(k, &v)| (k as f32 * x_max / n as f32, v)).collect();
+        let points: Vec<(f32, f32)> = curve
+            .values
+            .iter()
+            .enumerate()
+            .map(|(k, &v)| (k as f32 * x_max / n as f32, v))
+            .collect();
         let label = match kind {
             PlotKind::Precision => format!("{} [{score:.3}]", curve.label),
             PlotKind::Success => format!("{} [{score:.3}]", curve.label),
@@ -130,7 +137,9 @@ fn draw<DB: DrawingBackend>(
             .draw_series(LineSeries::new(points, colour.stroke_width(3)))
             .map_err(|e| e.to_string())?
             .label(label)
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 24, y)], colour.stroke_width(3)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 24, y)], colour.stroke_width(3))
+            });
     }
     let position = match kind {
         PlotKind::Precision => SeriesLabelPosition::LowerRight,
@@ -170,17 +179,34 @@ pub fn write_plot(
     }
     let svg_path = dir.join(format!("{stem}.svg"));
     let mut svg = String::new();
-    draw(SVGBackend::with_string(&mut svg, (WIDTH, HEIGHT)).into_drawing_area(), kind, title, curves)
-        .map_err(PlotError::Draw)?;
-    std::fs::write(&svg_path, svg).map_err(|source| PlotError::Io { path: svg_path.clone(), source })?;
+    draw(
+        SVGBackend::with_string(&mut svg, (WIDTH, HEIGHT)).into_drawing_area(),
+        kind,
+        title,
+        curves,
+    )
+    .map_err(PlotError::Draw)?;
+    std::fs::write(&svg_path, svg).map_err(|source| PlotError::Io {
+        path: svg_path.clone(),
+        source,
+    })?;
 
     let png_path = dir.join(format!("{stem}.png"));
     let mut rgb = vec![0u8; (WIDTH * HEIGHT * 3) as usize];
-    draw(BitMapBackend::with_buffer(&mut rgb, (WIDTH, HEIGHT)).into_drawing_area(), kind, title, curves)
-        .map_err(PlotError::Draw)?;
-    let png_err = |reason: String| PlotError::Png { path: png_path.clone(), reason };
+    draw(
+        BitMapBackend::with_buffer(&mut rgb, (WIDTH, HEIGHT)).into_drawing_area(),
+        kind,
+        title,
+        curves,
+    )
+    .map_err(PlotError::Draw)?;
+    let png_err = |reason: String| PlotError::Png {
+        path: png_path.clone(),
+        reason,
+    };
     let write_png = || -> opencv::Result<bool> {
-        let mut mat = Mat::new_rows_cols_with_default(HEIGHT as i32, WIDTH as i32, CV_8UC3, 0.0.into())?;
+        let mut mat =
+            Mat::new_rows_cols_with_default(HEIGHT as i32, WIDTH as i32, CV_8UC3, 0.0.into())?;
         mat.data_bytes_mut()?.copy_from_slice(&rgb);
         let mut bgr = Mat::default();
         imgproc::cvt_color(&mat, &mut bgr, imgproc::COLOR_RGB2BGR, 0)?;
@@ -203,15 +229,25 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("seatrack-plot-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let curves = vec![
-            Curve { label: "a".into(), values: (0..PRECISION_THRESHOLDS).map(|i| i as f32 / 50.0).collect() },
-            Curve { label: "b".into(), values: vec![0.5; PRECISION_THRESHOLDS] },
+            Curve {
+                label: "a".into(),
+                values: (0..PRECISION_THRESHOLDS).map(|i| i as f32 / 50.0).collect(),
+            },
+            Curve {
+                label: "b".into(),
+                values: vec![0.5; PRECISION_THRESHOLDS],
+            },
         ];
-        let [svg, png] = write_plot(&dir, "precision", PlotKind::Precision, "test", &curves).unwrap();
+        let [svg, png] =
+            write_plot(&dir, "precision", PlotKind::Precision, "test", &curves).unwrap();
         let text = std::fs::read_to_string(&svg).unwrap();
         assert!(text.contains("<svg") && text.contains("a [0.400]") && text.contains("b [0.500]"));
         let img = imgcodecs::imread(&png, imgcodecs::IMREAD_COLOR).unwrap();
         assert_eq!((img.cols(), img.rows()), (WIDTH as i32, HEIGHT as i32));
-        let bad = vec![Curve { label: "short".into(), values: vec![0.0; 3] }];
+        let bad = vec![Curve {
+            label: "short".into(),
+            values: vec![0.0; 3],
+        }];
         assert!(write_plot(&dir, "bad", PlotKind::Success, "t", &bad).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
     }

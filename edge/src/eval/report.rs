@@ -36,7 +36,11 @@ impl Report {
         let mut success_curves: Vec<Vec<Vec<f32>>> = vec![Vec::new(); n];
         for seq in &result.sequences {
             let scores = seq.records.iter().map(Scores::of).collect();
-            let p: Vec<Vec<f32>> = seq.records.iter().map(|r| precision_curve(&r.center_errors)).collect();
+            let p: Vec<Vec<f32>> = seq
+                .records
+                .iter()
+                .map(|r| precision_curve(&r.center_errors))
+                .collect();
             let s: Vec<Vec<f32>> = seq.records.iter().map(|r| success_curve(&r.ious)).collect();
             for k in 0..n {
                 all[k].extend(&seq.records[k]);
@@ -46,13 +50,17 @@ impl Report {
             sequences.push((seq.name.clone(), scores));
             per_sequence_curves.push((p, s));
         }
-        let overall_precision: Vec<Vec<f32>> = precision_curves.iter().map(|c| mean_curve(c)).collect();
+        let overall_precision: Vec<Vec<f32>> =
+            precision_curves.iter().map(|c| mean_curve(c)).collect();
         let overall_success: Vec<Vec<f32>> = success_curves.iter().map(|c| mean_curve(c)).collect();
         let overall = (0..n)
             .map(|k| {
                 let mut s = Scores::of(&all[k]);
                 // OTB's overall numbers read the sequence-averaged curves.
-                s.precision_20 = overall_precision[k].get(super::metrics::PRECISION_AT_PX).copied().unwrap_or(0.0);
+                s.precision_20 = overall_precision[k]
+                    .get(super::metrics::PRECISION_AT_PX)
+                    .copied()
+                    .unwrap_or(0.0);
                 s.success_auc = super::metrics::auc(&overall_success[k]);
                 s
             })
@@ -72,8 +80,11 @@ impl Report {
             let f = 10f64.powi(digits);
             (v * f).round() / f
         };
-        let mean =
-            if s.mean_center_error.is_finite() { json!(round(f64::from(s.mean_center_error), 2)) } else { Value::Null };
+        let mean = if s.mean_center_error.is_finite() {
+            json!(round(f64::from(s.mean_center_error), 2))
+        } else {
+            Value::Null
+        };
         json!({
             "precision_20": round(f64::from(s.precision_20), 4),
             "success_auc": round(f64::from(s.success_auc), 4),
@@ -108,7 +119,11 @@ impl Report {
         );
         let row = |out: &mut String, seq: &str, tracker: &str, s: &Scores, bold: bool| {
             let b = if bold { "**" } else { "" };
-            let mean = if s.mean_center_error.is_finite() { format!("{:.1}", s.mean_center_error) } else { "-".into() };
+            let mean = if s.mean_center_error.is_finite() {
+                format!("{:.1}", s.mean_center_error)
+            } else {
+                "-".into()
+            };
             out.push_str(&format!(
                 "| {b}{seq}{b} | {b}{tracker}{b} | {b}{:.3}{b} | {b}{:.3}{b} | {mean} | {} | {:.3} |\n",
                 s.precision_20, s.success_auc, s.frames_lost, s.ms_per_frame
@@ -131,7 +146,11 @@ impl Report {
             "| tracker | precision@20px | success AUC | mean centre error (px) | frames lost | median ms/frame |\n|---|---:|---:|---:|---:|---:|\n",
         );
         for (t, s) in self.trackers.iter().zip(&self.overall) {
-            let mean = if s.mean_center_error.is_finite() { format!("{:.1}", s.mean_center_error) } else { "-".into() };
+            let mean = if s.mean_center_error.is_finite() {
+                format!("{:.1}", s.mean_center_error)
+            } else {
+                "-".into()
+            };
             out.push_str(&format!(
                 "| {t} | {:.3} | {:.3} | {mean} | {} | {:.3} |\n",
                 s.precision_20, s.success_auc, s.frames_lost, s.ms_per_frame
@@ -158,7 +177,14 @@ impl Report {
         written.push(table);
 
         let curves = |values: &[Vec<f32>]| -> Vec<Curve> {
-            self.trackers.iter().zip(values).map(|(t, v)| Curve { label: t.clone(), values: v.clone() }).collect()
+            self.trackers
+                .iter()
+                .zip(values)
+                .map(|(t, v)| Curve {
+                    label: t.clone(),
+                    values: v.clone(),
+                })
+                .collect()
         };
         let n = self.sequences.len();
         written.extend(write_plot(
@@ -178,8 +204,16 @@ impl Report {
         let seq_dir = out.join("sequences");
         std::fs::create_dir_all(&seq_dir).map_err(io(&seq_dir))?;
         for ((name, _), (p, s)) in self.sequences.iter().zip(&self.per_sequence_curves) {
-            let safe: String =
-                name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '_' || c == '-' { c } else { '_' }).collect();
+            let safe: String = name
+                .chars()
+                .map(|c| {
+                    if c.is_ascii_alphanumeric() || c == '_' || c == '-' {
+                        c
+                    } else {
+                        '_'
+                    }
+                })
+                .collect();
             written.extend(write_plot(
                 &seq_dir,
                 &format!("{safe}_precision"),
@@ -203,7 +237,10 @@ impl Report {
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error(transparent)]
     Plot(#[from] PlotError),
 }

@@ -16,10 +16,18 @@ use crate::vision::tracking::{TrackError, Tracker, TrackerKind};
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
     #[error("sequence {sequence}: {source}")]
-    Source { sequence: String, source: SourceError },
+    Source {
+        sequence: String,
+        source: SourceError,
+    },
     #[error("sequence {sequence}: {source}")]
-    Render { sequence: String, source: RenderError },
-    #[error("sequence {sequence}: the target is not visible in frame 0, nothing to initialise from")]
+    Render {
+        sequence: String,
+        source: RenderError,
+    },
+    #[error(
+        "sequence {sequence}: the target is not visible in frame 0, nothing to initialise from"
+    )]
     NoInitialBox { sequence: String },
     #[error("creating tracker {tracker}: {source}")]
     Tracker { tracker: String, source: TrackError },
@@ -66,14 +74,20 @@ impl EvalSequence {
     pub fn load(&self, index: u32) -> Result<(Frame, Option<BBox>), EvalError> {
         match self {
             EvalSequence::Synthetic(s) => {
-                let (frame, truths) =
-                    s.render(index).map_err(|source| EvalError::Render { sequence: self.name(), source })?;
+                let (frame, truths) = s.render(index).map_err(|source| EvalError::Render {
+                    sequence: self.name(),
+                    source,
+                })?;
                 let t = &truths[TARGET_INDEX];
                 Ok((frame, if t.visible { t.bbox_in_image } else { None }))
             }
             EvalSequence::Otb(o) => {
-                let frame =
-                    o.frame(index as usize).map_err(|source| EvalError::Source { sequence: self.name(), source })?;
+                let frame = o
+                    .frame(index as usize)
+                    .map_err(|source| EvalError::Source {
+                        sequence: self.name(),
+                        source,
+                    })?;
                 Ok((frame, o.truth.get(index as usize).copied().flatten()))
             }
         }
@@ -90,21 +104,28 @@ pub struct TrackerSpec {
 
 impl std::fmt::Debug for TrackerSpec {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("TrackerSpec").field("label", &self.label).finish()
+        f.debug_struct("TrackerSpec")
+            .field("label", &self.label)
+            .finish()
     }
 }
 
 impl TrackerSpec {
     /// One of the shipped trackers.
     pub fn of(kind: TrackerKind) -> Self {
-        Self { label: kind.name().to_string(), make: Box::new(move || kind.create()) }
+        Self {
+            label: kind.name().to_string(),
+            make: Box::new(move || kind.create()),
+        }
     }
 
     /// `camshift-kalman` with a custom configuration (the ablation's variants).
     pub fn camshift_kalman(label: &str, config: camshift_kalman::Config) -> Self {
         Self {
             label: label.to_string(),
-            make: Box::new(move || Ok(Box::new(CamShiftKalman::new(config)) as Box<dyn Tracker + Send>)),
+            make: Box::new(move || {
+                Ok(Box::new(CamShiftKalman::new(config)) as Box<dyn Tracker + Send>)
+            }),
         }
     }
 }
@@ -134,10 +155,15 @@ pub fn evaluate(
     for seq in sequences {
         let name = seq.name();
         let (first, truth) = seq.load(0)?;
-        let init_box = truth.ok_or_else(|| EvalError::NoInitialBox { sequence: name.clone() })?;
+        let init_box = truth.ok_or_else(|| EvalError::NoInitialBox {
+            sequence: name.clone(),
+        })?;
         let mut running: Vec<Option<Box<dyn Tracker + Send>>> = Vec::new();
         for spec in trackers {
-            let mut t = (spec.make)().map_err(|source| EvalError::Tracker { tracker: spec.label.clone(), source })?;
+            let mut t = (spec.make)().map_err(|source| EvalError::Tracker {
+                tracker: spec.label.clone(),
+                source,
+            })?;
             match t.init(&first, init_box) {
                 Ok(()) => running.push(Some(t)),
                 Err(error) => {
@@ -176,5 +202,8 @@ pub fn evaluate(
         }
         results.push(SequenceResult { name, records });
     }
-    Ok(EvalResult { trackers: trackers.iter().map(|t| t.label.clone()).collect(), sequences: results })
+    Ok(EvalResult {
+        trackers: trackers.iter().map(|t| t.label.clone()).collect(),
+        sequences: results,
+    })
 }

@@ -22,7 +22,10 @@ pub struct McuSimArgs {
 
 /// Runs `seatrack mcu-sim`.
 pub async fn run(args: McuSimArgs) -> anyhow::Result<()> {
-    let config = sim::SimConfig { watchdog: std::time::Duration::from_millis(args.watchdog_ms), ..sim::SimConfig::default() };
+    let config = sim::SimConfig {
+        watchdog: std::time::Duration::from_millis(args.watchdog_ms),
+        ..sim::SimConfig::default()
+    };
     if args.closed_loop {
         let scenario = closed_loop::Scenario {
             duration: std::time::Duration::from_secs(args.seconds),
@@ -38,7 +41,10 @@ pub async fn run(args: McuSimArgs) -> anyhow::Result<()> {
         );
         return Ok(());
     }
-    anyhow::ensure!(args.pty, "choose --pty (serve the MCU protocol) or --closed-loop (run the scenario)");
+    anyhow::ensure!(
+        args.pty,
+        "choose --pty (serve the MCU protocol) or --closed-loop (run the scenario)"
+    );
     let cancel = crate::robot::CancellationToken::new();
     let on_signal = cancel.clone();
     tokio::spawn(async move {

@@ -27,14 +27,23 @@ pub struct PinholeCamera {
 
 impl Default for PinholeCamera {
     fn default() -> PinholeCamera {
-        PinholeCamera { horizontal_fov_deg: 69.0, image: ImageSize { width_px: 640, height_px: 480 }, mount_height_m: 0.3 }
+        PinholeCamera {
+            horizontal_fov_deg: 69.0,
+            image: ImageSize {
+                width_px: 640,
+                height_px: 480,
+            },
+            mount_height_m: 0.3,
+        }
     }
 }
 
 impl PinholeCamera {
     /// Focal length in pixels (square pixels).
     pub fn focal_px(&self) -> f64 {
-        f64::from(self.image.width_px) / 2.0 / (f64::from(self.horizontal_fov_deg).to_radians() / 2.0).tan()
+        f64::from(self.image.width_px)
+            / 2.0
+            / (f64::from(self.horizontal_fov_deg).to_radians() / 2.0).tan()
     }
 
     pub fn vertical_fov_deg(&self) -> f32 {
@@ -43,7 +52,14 @@ impl PinholeCamera {
 
     /// Where a target of `width_m` x `height_m` standing at `(x_m, y_m)` appears, as a
     /// box in normalised image coordinates; `None` behind the camera or outside the image.
-    pub fn project(&self, pose: Pose, x_m: f64, y_m: f64, width_m: f64, height_m: f64) -> Option<BoxNorm> {
+    pub fn project(
+        &self,
+        pose: Pose,
+        x_m: f64,
+        y_m: f64,
+        width_m: f64,
+        height_m: f64,
+    ) -> Option<BoxNorm> {
         let (dx, dy) = (x_m - pose.x_m, y_m - pose.y_m);
         let (sin, cos) = pose.heading_rad.sin_cos();
         let depth = dx * sin + dy * cos; // along the heading
@@ -52,7 +68,10 @@ impl PinholeCamera {
             return None;
         }
         let f = self.focal_px();
-        let (w, h) = (f64::from(self.image.width_px), f64::from(self.image.height_px));
+        let (w, h) = (
+            f64::from(self.image.width_px),
+            f64::from(self.image.height_px),
+        );
         let cx = w / 2.0 + f * right / depth;
         let box_w = f * width_m / depth;
         let top = h / 2.0 - f * (height_m - f64::from(self.mount_height_m)) / depth;
@@ -64,7 +83,12 @@ impl PinholeCamera {
         let x1 = (cx + box_w / 2.0).min(w);
         let y0 = top.max(0.0);
         let y1 = bottom.min(h);
-        Some(BoxNorm { x: (x0 / w) as f32, y: (y0 / h) as f32, width: ((x1 - x0) / w) as f32, height: ((y1 - y0) / h) as f32 })
+        Some(BoxNorm {
+            x: (x0 / w) as f32,
+            y: (y0 / h) as f32,
+            width: ((x1 - x0) / w) as f32,
+            height: ((y1 - y0) / h) as f32,
+        })
     }
 }
 
@@ -267,7 +291,9 @@ pub fn run(scenario: &Scenario) -> ClosedLoopReport {
                     pending_mode = None;
                     report.mode_acks += 1;
                 }
-                McuEvent::Nack { seq, .. } if pending_mode.is_some_and(|(s, _, _)| s == seq) => pending_mode = None,
+                McuEvent::Nack { seq, .. } if pending_mode.is_some_and(|(s, _, _)| s == seq) => {
+                    pending_mode = None
+                }
                 _ => {}
             }
         }
@@ -276,30 +302,60 @@ pub fn run(scenario: &Scenario) -> ClosedLoopReport {
         let t_s = now.as_secs_f64();
         let (tx, ty) = scenario.target.position(t_s);
         let pose = sim.pose();
-        let truth = scenario.camera.project(pose, tx, ty, scenario.target.width_m, scenario.target.height_m);
-        let hidden = scenario.occlusions.iter().any(|&(start, length)| now >= start && now < start + length);
+        let truth = scenario.camera.project(
+            pose,
+            tx,
+            ty,
+            scenario.target.width_m,
+            scenario.target.height_m,
+        );
+        let hidden = scenario
+            .occlusions
+            .iter()
+            .any(|&(start, length)| now >= start && now < start + length);
         let track = match truth {
             Some(b) if !hidden => {
                 let mut seen = b;
-                seen.x = (seen.x + noise.normal(scenario.centre_noise)).clamp(0.0, 1.0 - seen.width);
+                seen.x =
+                    (seen.x + noise.normal(scenario.centre_noise)).clamp(0.0, 1.0 - seen.width);
                 if let Some((previous, at)) = last_box {
                     let dt = (now - at).as_secs_f32().max(1e-3);
                     last_velocity = (seen.x - previous.x) / dt;
                 }
                 last_box = Some((seen, now));
-                Some(TrackObservation { state: TrackState::Locked, bbox_norm: seen, depth_m: None })
+                Some(TrackObservation {
+                    state: TrackState::Locked,
+                    bbox_norm: seen,
+                    depth_m: None,
+                })
             }
             _ => match last_box {
                 Some((b, at)) if now - at < scenario.lost_after => {
                     let mut predicted = b;
-                    predicted.x = (b.x + last_velocity * (now - at).as_secs_f32()).clamp(0.0, 1.0 - b.width);
-                    Some(TrackObservation { state: TrackState::Coasting, bbox_norm: predicted, depth_m: None })
+                    predicted.x =
+                        (b.x + last_velocity * (now - at).as_secs_f32()).clamp(0.0, 1.0 - b.width);
+                    Some(TrackObservation {
+                        state: TrackState::Coasting,
+                        bbox_norm: predicted,
+                        depth_m: None,
+                    })
                 }
-                Some(_) => Some(TrackObservation { state: TrackState::Lost, bbox_norm: BoxNorm { x: 0.0, y: 0.0, width: 0.0, height: 0.0 }, depth_m: None }),
+                Some(_) => Some(TrackObservation {
+                    state: TrackState::Lost,
+                    bbox_norm: BoxNorm {
+                        x: 0.0,
+                        y: 0.0,
+                        width: 0.0,
+                        height: 0.0,
+                    },
+                    depth_m: None,
+                }),
                 None => None,
             },
         };
-        if report.acquired_at_frame.is_none() && track.is_some_and(|t| t.state == TrackState::Locked) {
+        if report.acquired_at_frame.is_none()
+            && track.is_some_and(|t| t.state == TrackState::Locked)
+        {
             report.acquired_at_frame = Some(frame);
         }
         if track.is_some_and(|t| t.state == TrackState::Coasting) {
@@ -316,7 +372,12 @@ pub fn run(scenario: &Scenario) -> ClosedLoopReport {
         }
 
         // The controller, and its commands on the wire.
-        let out = controller.step(ControlInput { now, track, stop: false, in_water });
+        let out = controller.step(ControlInput {
+            now,
+            track,
+            stop: false,
+            in_water,
+        });
         let retry = pending_mode.is_none_or(|(_, _, sent)| now - sent > Duration::from_millis(150));
         if out.mode != mode_in_force && retry {
             let seq = pi.encode(&Message::SetMode(out.mode), &mut to_mcu);
@@ -325,7 +386,12 @@ pub fn run(scenario: &Scenario) -> ClosedLoopReport {
         pi.encode(&Message::Drive(out.drive), &mut to_mcu);
         report.drive_frames += 1;
         if next_heartbeat <= now {
-            pi.encode(&Message::Heartbeat { uptime_ms: now.as_millis() as u32 }, &mut to_mcu);
+            pi.encode(
+                &Message::Heartbeat {
+                    uptime_ms: now.as_millis() as u32,
+                },
+                &mut to_mcu,
+            );
             next_heartbeat += Duration::from_millis(100);
         }
         sim.receive(&to_mcu, now, &mut to_pi);
@@ -351,19 +417,31 @@ mod tests {
     #[test]
     fn camera_projects_ahead_to_the_centre_and_right_to_the_right() {
         let camera = PinholeCamera::default();
-        let pose = Pose { x_m: 0.0, y_m: 0.0, heading_rad: 0.0 };
+        let pose = Pose {
+            x_m: 0.0,
+            y_m: 0.0,
+            heading_rad: 0.0,
+        };
         let ahead = camera.project(pose, 0.0, 10.0, 0.6, 0.6).expect("visible");
         assert!((ahead.x + ahead.width / 2.0 - 0.5).abs() < 1e-4);
         let right = camera.project(pose, 2.0, 10.0, 0.6, 0.6).expect("visible");
         assert!(right.x + right.width / 2.0 > 0.6);
         assert_eq!(camera.project(pose, 0.0, -5.0, 0.6, 0.6), None, "behind");
         // Turned right by 90 degrees, a target due east is dead ahead.
-        let east = Pose { heading_rad: std::f64::consts::FRAC_PI_2, ..pose };
+        let east = Pose {
+            heading_rad: std::f64::consts::FRAC_PI_2,
+            ..pose
+        };
         let b = camera.project(east, 10.0, 0.0, 0.6, 0.6).expect("visible");
         assert!((b.x + b.width / 2.0 - 0.5).abs() < 1e-4);
         // Box height shrinks with distance as the pinhole model says.
         let near = camera.project(pose, 0.0, 5.0, 0.6, 0.6).expect("visible");
-        assert!((near.height / ahead.height - 2.0).abs() < 0.05, "{} vs {}", near.height, ahead.height);
+        assert!(
+            (near.height / ahead.height - 2.0).abs() < 0.05,
+            "{} vs {}",
+            near.height,
+            ahead.height
+        );
     }
 
     /// The target: once acquired, the target stays within +/-10 % of the
@@ -374,20 +452,42 @@ mod tests {
         let scenario = Scenario::default();
         let report = run(&scenario);
         let fraction = report.centred_fraction();
-        println!("closed loop: centred in {:.1} % of frames after acquisition: {report:#?}", fraction * 100.0);
-        assert!(fraction >= 0.90, "centred in {:.1} % of frames: {report:#?}", fraction * 100.0);
+        println!(
+            "closed loop: centred in {:.1} % of frames after acquisition: {report:#?}",
+            fraction * 100.0
+        );
+        assert!(
+            fraction >= 0.90,
+            "centred in {:.1} % of frames: {report:#?}",
+            fraction * 100.0
+        );
         assert!(report.acquired_at_frame == Some(0), "{report:#?}");
-        assert!(report.entered_water_at_s.is_some(), "reached the water: {report:#?}");
+        assert!(
+            report.entered_water_at_s.is_some(),
+            "reached the water: {report:#?}"
+        );
         assert_eq!(report.final_mode, Mode::Water, "{report:#?}");
-        assert_eq!(report.mode_acks, 2, "land, then water, each acked once: {report:#?}");
-        assert!(report.frames_coasting >= 20, "the waves made it coast: {report:#?}");
-        assert!((report.final_range_m - f64::from(scenario.control.standoff_m)).abs() < 1.0, "{report:#?}");
+        assert_eq!(
+            report.mode_acks, 2,
+            "land, then water, each acked once: {report:#?}"
+        );
+        assert!(
+            report.frames_coasting >= 20,
+            "the waves made it coast: {report:#?}"
+        );
+        assert!(
+            (report.final_range_m - f64::from(scenario.control.standoff_m)).abs() < 1.0,
+            "{report:#?}"
+        );
         assert_eq!(report.mcu_bad_frames, 0);
     }
 
     #[test]
     fn closed_loop_is_deterministic() {
-        let scenario = Scenario { duration: Duration::from_secs(10), ..Scenario::default() };
+        let scenario = Scenario {
+            duration: Duration::from_secs(10),
+            ..Scenario::default()
+        };
         assert_eq!(run(&scenario), run(&scenario));
     }
 }

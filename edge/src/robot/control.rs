@@ -89,8 +89,14 @@ impl Default for ControlConfig {
             align_window: 0.25,
             coast_hold: Duration::from_millis(700),
             lost: LostPolicy::Search { yaw_rate: 0.25 },
-            land: DriveLimits { max_yaw_rate_dps: 60.0, max_speed_mps: 0.3 },
-            water: DriveLimits { max_yaw_rate_dps: 30.0, max_speed_mps: 0.8 },
+            land: DriveLimits {
+                max_yaw_rate_dps: 60.0,
+                max_speed_mps: 0.3,
+            },
+            water: DriveLimits {
+                max_yaw_rate_dps: 30.0,
+                max_speed_mps: 0.8,
+            },
         }
     }
 }
@@ -163,7 +169,11 @@ pub struct Controller {
 
 /// Range from the box height under a pinhole model: `H * f / h`, where `f` is the
 /// focal length in units of the image height (`0.5 / tan(vfov / 2)`).
-pub fn range_from_box_height(box_height_norm: f32, target_height_m: f32, vertical_fov_deg: f32) -> Option<f32> {
+pub fn range_from_box_height(
+    box_height_norm: f32,
+    target_height_m: f32,
+    vertical_fov_deg: f32,
+) -> Option<f32> {
     let focal = 0.5 / (vertical_fov_deg.to_radians() / 2.0).tan();
     let range = target_height_m * focal / box_height_norm;
     (box_height_norm > 1e-4 && range.is_finite() && range > 0.0).then_some(range)
@@ -209,7 +219,11 @@ impl Controller {
             Some(false) => Mode::Land,
             None => Mode::Idle,
         };
-        let limits = if mode == Mode::Water { self.config.water } else { self.config.land };
+        let limits = if mode == Mode::Water {
+            self.config.water
+        } else {
+            self.config.land
+        };
         let output = |yaw: f32, forward: f32, phase, engaged, range_m, offset_x| ControlOutput {
             drive: Drive {
                 yaw_rate: yaw,
@@ -229,12 +243,18 @@ impl Controller {
             self.reset_pid();
             self.yaw = 0.0;
             self.forward = 0.0;
-            let phase = if input.stop { Phase::Stopped } else { Phase::Idle };
+            let phase = if input.stop {
+                Phase::Stopped
+            } else {
+                Phase::Idle
+            };
             return output(0.0, 0.0, phase, false, None, None);
         }
 
         let (yaw_target, forward_target, phase, engaged, range_m, offset_x) = match input.track {
-            Some(track) if track.state == TrackState::Locked && track.bbox_norm.is_within_image() => {
+            Some(track)
+                if track.state == TrackState::Locked && track.bbox_norm.is_within_image() =>
+            {
                 let b = track.bbox_norm;
                 let offset = b.x + b.width / 2.0 - 0.5;
                 self.last_seen_at = Some(input.now);
@@ -255,11 +275,18 @@ impl Controller {
                     _ => 0.0,
                 };
                 self.last_offset = Some(offset);
-                let yaw = (self.config.kp * error + self.integral + self.config.kd * derivative).clamp(-1.0, 1.0);
+                let yaw = (self.config.kp * error + self.integral + self.config.kd * derivative)
+                    .clamp(-1.0, 1.0);
                 let range = track
                     .depth_m
                     .filter(|d| d.is_finite() && *d > 0.0)
-                    .or_else(|| range_from_box_height(b.height, self.config.target_height_m, self.config.vertical_fov_deg));
+                    .or_else(|| {
+                        range_from_box_height(
+                            b.height,
+                            self.config.target_height_m,
+                            self.config.vertical_fov_deg,
+                        )
+                    });
                 let forward = match range {
                     Some(range) => {
                         let align = (1.0 - offset.abs() / self.config.align_window).max(0.0);
@@ -271,9 +298,13 @@ impl Controller {
                 };
                 (yaw, forward, Phase::Tracking, true, range, Some(offset))
             }
-            Some(track) if track.state == TrackState::Coasting || track.state == TrackState::Locked => {
+            Some(track)
+                if track.state == TrackState::Coasting || track.state == TrackState::Locked =>
+            {
                 // Coasting (or a locked box outside the image): keep the last command briefly.
-                let held = self.last_seen_at.is_some_and(|seen| input.now.saturating_sub(seen) <= self.config.coast_hold);
+                let held = self
+                    .last_seen_at
+                    .is_some_and(|seen| input.now.saturating_sub(seen) <= self.config.coast_hold);
                 if held {
                     (self.yaw, self.forward, Phase::Coasting, true, None, None)
                 } else {
@@ -289,7 +320,11 @@ impl Controller {
             }
         };
         self.yaw = slew(self.yaw, yaw_target, self.config.yaw_slew_per_s * dt);
-        self.forward = slew(self.forward, forward_target, self.config.forward_slew_per_s * dt);
+        self.forward = slew(
+            self.forward,
+            forward_target,
+            self.config.forward_slew_per_s * dt,
+        );
         if phase == Phase::Lost || phase == Phase::Idle {
             // Stopping is never rate limited.
             self.yaw = 0.0;
@@ -302,9 +337,14 @@ impl Controller {
         self.reset_pid();
         match self.config.lost {
             LostPolicy::Stop => (0.0, 0.0, Phase::Lost, false, None, None),
-            LostPolicy::Search { yaw_rate } => {
-                (yaw_rate.clamp(0.0, 1.0) * self.last_seen_side, 0.0, Phase::Searching, false, None, None)
-            }
+            LostPolicy::Search { yaw_rate } => (
+                yaw_rate.clamp(0.0, 1.0) * self.last_seen_side,
+                0.0,
+                Phase::Searching,
+                false,
+                None,
+                None,
+            ),
         }
     }
 }
@@ -316,17 +356,32 @@ mod tests {
     fn locked(center_x: f32, height: f32) -> Option<TrackObservation> {
         Some(TrackObservation {
             state: TrackState::Locked,
-            bbox_norm: BoxNorm { x: center_x - 0.05, y: 0.5 - height / 2.0, width: 0.1, height },
+            bbox_norm: BoxNorm {
+                x: center_x - 0.05,
+                y: 0.5 - height / 2.0,
+                width: 0.1,
+                height,
+            },
             depth_m: None,
         })
     }
 
     fn input(ms: u64, track: Option<TrackObservation>) -> ControlInput {
-        ControlInput { now: Duration::from_millis(ms), track, stop: false, in_water: Some(true) }
+        ControlInput {
+            now: Duration::from_millis(ms),
+            track,
+            stop: false,
+            in_water: Some(true),
+        }
     }
 
     /// Runs `frames` frames at 30 fps from `start_ms` with the same track.
-    fn run(c: &mut Controller, start_ms: u64, frames: u64, track: Option<TrackObservation>) -> ControlOutput {
+    fn run(
+        c: &mut Controller,
+        start_ms: u64,
+        frames: u64,
+        track: Option<TrackObservation>,
+    ) -> ControlOutput {
         let mut out = None;
         for i in 0..frames {
             out = Some(c.step(input(start_ms + i * 33, track)));
@@ -362,11 +417,24 @@ mod tests {
             ("far but far off-centre: turn first", 0.85, far, 1.0, 0.0),
         ];
         for (name, x, h, yaw_sign, fwd_sign) in cases {
-            let mut c = Controller::new(ControlConfig { ki: 0.0, ..config.clone() });
+            let mut c = Controller::new(ControlConfig {
+                ki: 0.0,
+                ..config.clone()
+            });
             let out = run(&mut c, 0, 15, locked(x, h));
             let sign = |v: f32| if v.abs() < 0.02 { 0.0 } else { v.signum() };
-            assert_eq!(sign(out.drive.yaw_rate), yaw_sign, "{name}: yaw {}", out.drive.yaw_rate);
-            assert_eq!(sign(out.drive.forward_speed), fwd_sign, "{name}: forward {}", out.drive.forward_speed);
+            assert_eq!(
+                sign(out.drive.yaw_rate),
+                yaw_sign,
+                "{name}: yaw {}",
+                out.drive.yaw_rate
+            );
+            assert_eq!(
+                sign(out.drive.forward_speed),
+                fwd_sign,
+                "{name}: forward {}",
+                out.drive.forward_speed
+            );
             assert_eq!(out.phase, Phase::Tracking, "{name}");
             assert!(out.drive.is_valid(), "{name}: {:?}", out.drive);
         }
@@ -388,40 +456,79 @@ mod tests {
         c.step(input(0, locked(0.5, 0.1)));
         let out = c.step(input(33, locked(0.95, 0.1)));
         let max_step = ControlConfig::default().yaw_slew_per_s * 0.033;
-        assert!(out.drive.yaw_rate > 0.0 && out.drive.yaw_rate <= max_step + 1e-4, "{}", out.drive.yaw_rate);
+        assert!(
+            out.drive.yaw_rate > 0.0 && out.drive.yaw_rate <= max_step + 1e-4,
+            "{}",
+            out.drive.yaw_rate
+        );
     }
 
     #[test]
     fn stop_always_wins_at_once() {
         let mut c = Controller::new(ControlConfig::default());
         let moving = run(&mut c, 0, 30, locked(0.6, 0.02));
-        assert!(moving.drive.yaw_rate > 0.2 && moving.drive.forward_speed > 0.2, "{:?}", moving.drive);
-        let out = c.step(ControlInput { stop: true, ..input(1000, locked(0.6, 0.02)) });
+        assert!(
+            moving.drive.yaw_rate > 0.2 && moving.drive.forward_speed > 0.2,
+            "{:?}",
+            moving.drive
+        );
+        let out = c.step(ControlInput {
+            stop: true,
+            ..input(1000, locked(0.6, 0.02))
+        });
         assert_eq!((out.drive.yaw_rate, out.drive.forward_speed), (0.0, 0.0));
         assert_eq!(out.phase, Phase::Stopped);
-        assert_eq!(out.mode, Mode::Idle, "a stop must not re-arm the MCU with SetMode");
+        assert_eq!(
+            out.mode,
+            Mode::Idle,
+            "a stop must not re-arm the MCU with SetMode"
+        );
         assert!(!out.engaged);
     }
 
     #[test]
     fn coasting_holds_briefly_then_the_lost_policy_applies() {
-        for (policy, phase_after) in [(LostPolicy::Stop, Phase::Lost), (LostPolicy::Search { yaw_rate: 0.25 }, Phase::Searching)] {
-            let mut c = Controller::new(ControlConfig { lost: policy, ..ControlConfig::default() });
+        for (policy, phase_after) in [
+            (LostPolicy::Stop, Phase::Lost),
+            (LostPolicy::Search { yaw_rate: 0.25 }, Phase::Searching),
+        ] {
+            let mut c = Controller::new(ControlConfig {
+                lost: policy,
+                ..ControlConfig::default()
+            });
             let tracking = run(&mut c, 0, 30, locked(0.2, 0.05)); // target to the left
-            let coasting = TrackObservation { state: TrackState::Coasting, ..locked(0.2, 0.05).expect("track") };
+            let coasting = TrackObservation {
+                state: TrackState::Coasting,
+                ..locked(0.2, 0.05).expect("track")
+            };
             let coasting_track = Some(coasting);
             let held = c.step(input(1000, coasting_track));
             assert_eq!(held.phase, Phase::Coasting);
-            assert!((held.drive.yaw_rate - tracking.drive.yaw_rate).abs() < 0.25, "{held:?} vs {tracking:?}");
+            assert!(
+                (held.drive.yaw_rate - tracking.drive.yaw_rate).abs() < 0.25,
+                "{held:?} vs {tracking:?}"
+            );
             let late = c.step(input(1000 + 800, coasting_track));
             assert_eq!(late.phase, phase_after, "{policy:?}");
-            let lost = run(&mut c, 2000, 30, Some(TrackObservation { state: TrackState::Lost, ..coasting }));
+            let lost = run(
+                &mut c,
+                2000,
+                30,
+                Some(TrackObservation {
+                    state: TrackState::Lost,
+                    ..coasting
+                }),
+            );
             assert_eq!(lost.phase, phase_after);
             assert_eq!(lost.drive.forward_speed, 0.0);
             match policy {
                 LostPolicy::Stop => assert_eq!(lost.drive.yaw_rate, 0.0),
                 // Searches toward the side it was last seen on (left).
-                LostPolicy::Search { yaw_rate } => assert!((lost.drive.yaw_rate + yaw_rate).abs() < 1e-4, "{:?}", lost.drive),
+                LostPolicy::Search { yaw_rate } => assert!(
+                    (lost.drive.yaw_rate + yaw_rate).abs() < 1e-4,
+                    "{:?}",
+                    lost.drive
+                ),
             }
         }
     }
@@ -429,23 +536,50 @@ mod tests {
     #[test]
     fn mode_follows_the_float_switch() {
         let mut c = Controller::new(ControlConfig::default());
-        let land = c.step(ControlInput { in_water: Some(false), ..input(0, locked(0.5, 0.1)) });
+        let land = c.step(ControlInput {
+            in_water: Some(false),
+            ..input(0, locked(0.5, 0.1))
+        });
         assert_eq!(land.mode, Mode::Land);
-        assert_eq!(land.drive.max_yaw_rate_dps, ControlConfig::default().land.max_yaw_rate_dps);
-        let water = c.step(ControlInput { in_water: Some(true), ..input(33, locked(0.5, 0.1)) });
+        assert_eq!(
+            land.drive.max_yaw_rate_dps,
+            ControlConfig::default().land.max_yaw_rate_dps
+        );
+        let water = c.step(ControlInput {
+            in_water: Some(true),
+            ..input(33, locked(0.5, 0.1))
+        });
         assert_eq!(water.mode, Mode::Water);
-        assert_eq!(water.drive.max_speed_mps, ControlConfig::default().water.max_speed_mps);
-        let unknown = c.step(ControlInput { in_water: None, ..input(66, locked(0.9, 0.1)) });
-        assert_eq!((unknown.mode, unknown.drive.yaw_rate), (Mode::Idle, 0.0), "no telemetry, no motion");
+        assert_eq!(
+            water.drive.max_speed_mps,
+            ControlConfig::default().water.max_speed_mps
+        );
+        let unknown = c.step(ControlInput {
+            in_water: None,
+            ..input(66, locked(0.9, 0.1))
+        });
+        assert_eq!(
+            (unknown.mode, unknown.drive.yaw_rate),
+            (Mode::Idle, 0.0),
+            "no telemetry, no motion"
+        );
     }
 
     #[test]
     fn garbage_boxes_never_produce_an_invalid_drive() {
         let mut c = Controller::new(ControlConfig::default());
-        for (i, v) in [f32::NAN, f32::INFINITY, -3.0, 0.0, 1e30].into_iter().enumerate() {
+        for (i, v) in [f32::NAN, f32::INFINITY, -3.0, 0.0, 1e30]
+            .into_iter()
+            .enumerate()
+        {
             let track = TrackObservation {
                 state: TrackState::Locked,
-                bbox_norm: BoxNorm { x: v, y: v, width: v, height: v },
+                bbox_norm: BoxNorm {
+                    x: v,
+                    y: v,
+                    width: v,
+                    height: v,
+                },
                 depth_m: Some(v),
             };
             let out = c.step(input(i as u64 * 33, Some(track)));

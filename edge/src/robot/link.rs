@@ -14,16 +14,27 @@ use tokio::task::JoinHandle;
 use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 
-use super::mcu::{self, Decoded, Decoder, DecoderStats, Drive, FrameError, Message, Mode, NackReason, Telemetry};
+use super::mcu::{
+    self, Decoded, Decoder, DecoderStats, Drive, FrameError, Message, Mode, NackReason, Telemetry,
+};
 use super::transport::{Connector, Transport, TransportError};
 
 /// Something the MCU said.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum McuEvent {
-    Ack { seq: u16, message_type: u8 },
-    Nack { seq: u16, message_type: u8, reason: NackReason },
+    Ack {
+        seq: u16,
+        message_type: u8,
+    },
+    Nack {
+        seq: u16,
+        message_type: u8,
+        reason: NackReason,
+    },
     Telemetry(Telemetry),
-    Heartbeat { uptime_ms: u32 },
+    Heartbeat {
+        uptime_ms: u32,
+    },
     /// A frame that failed to decode (counted, skipped).
     Bad(FrameError),
     /// A valid frame the Pi does not expect from an MCU (a command echoed back).
@@ -59,7 +70,15 @@ impl PiEndpoint {
                 Decoded::Bad(error) => McuEvent::Bad(error),
                 Decoded::Frame(frame) => match frame.message {
                     Message::Ack { seq, message_type } => McuEvent::Ack { seq, message_type },
-                    Message::Nack { seq, message_type, reason } => McuEvent::Nack { seq, message_type, reason },
+                    Message::Nack {
+                        seq,
+                        message_type,
+                        reason,
+                    } => McuEvent::Nack {
+                        seq,
+                        message_type,
+                        reason,
+                    },
                     Message::Telemetry(t) => McuEvent::Telemetry(t),
                     Message::Heartbeat { uptime_ms } => McuEvent::Heartbeat { uptime_ms },
                     other => McuEvent::Unexpected(other),
@@ -136,7 +155,11 @@ impl LinkStatus {
     pub fn to_wire(&self) -> seatrack_common::wire::McuStatus {
         use seatrack_common::wire::LinkState;
         seatrack_common::wire::McuStatus {
-            link: if self.connected { LinkState::Connected } else { LinkState::Reconnecting },
+            link: if self.connected {
+                LinkState::Connected
+            } else {
+                LinkState::Reconnecting
+            },
             mode_in_force: self.telemetry.map(|t| t.mode_in_force.into()),
             in_water: self.telemetry.map(|t| t.in_water),
             faults: self.telemetry.map(|t| t.faults.names()).unwrap_or_default(),
@@ -160,13 +183,34 @@ pub struct McuLink {
 impl McuLink {
     /// Starts the link task: connects through `connector` (retrying), then keeps the
     /// MCU's watchdog fed until `cancel` fires, when it sends `Stop` and ends.
-    pub fn spawn(connector: Arc<dyn Connector>, config: LinkConfig, cancel: CancellationToken) -> (McuLink, JoinHandle<()>) {
+    pub fn spawn(
+        connector: Arc<dyn Connector>,
+        config: LinkConfig,
+        cancel: CancellationToken,
+    ) -> (McuLink, JoinHandle<()>) {
         let (requests_tx, requests_rx) = mpsc::channel(16);
         let (drive_tx, drive_rx) = watch::channel(None);
-        let status = LinkStatus { device: connector.device(), ..LinkStatus::default() };
+        let status = LinkStatus {
+            device: connector.device(),
+            ..LinkStatus::default()
+        };
         let (status_tx, status_rx) = watch::channel(status);
-        let task = tokio::spawn(run(connector, config, cancel, requests_rx, drive_rx, status_tx));
-        (McuLink { requests: requests_tx, drive: Arc::new(drive_tx), status: status_rx }, task)
+        let task = tokio::spawn(run(
+            connector,
+            config,
+            cancel,
+            requests_rx,
+            drive_rx,
+            status_tx,
+        ));
+        (
+            McuLink {
+                requests: requests_tx,
+                drive: Arc::new(drive_tx),
+                status: status_rx,
+            },
+            task,
+        )
     }
 
     /// Sets the drive command: latest wins, sent at once, never waits.
@@ -176,7 +220,10 @@ impl McuLink {
 
     async fn request(&self, message: Message) -> Result<(), LinkError> {
         let (reply, answer) = oneshot::channel();
-        self.requests.send(Request { message, reply }).await.map_err(|_| LinkError::Closed)?;
+        self.requests
+            .send(Request { message, reply })
+            .await
+            .map_err(|_| LinkError::Closed)?;
         answer.await.map_err(|_| LinkError::Closed)?
     }
 
@@ -266,7 +313,15 @@ async fn run(
             s.device = device.clone();
             s.reconnects = connections - 1;
         });
-        let ended = serve(transport, &config, &cancel, &mut requests, &mut drive, &status).await;
+        let ended = serve(
+            transport,
+            &config,
+            &cancel,
+            &mut requests,
+            &mut drive,
+            &status,
+        )
+        .await;
         status.send_modify(|s| s.connected = false);
         match ended {
             Ok(()) => return,
@@ -355,7 +410,12 @@ async fn serve(
                         };
                         let _ = p.reply.send(result);
                     }
-                    if let McuEvent::Nack { seq, message_type, reason } = event {
+                    if let McuEvent::Nack {
+                        seq,
+                        message_type,
+                        reason,
+                    } = event
+                    {
                         nacks += 1;
                         tracing::warn!(seq, message_type, ?reason, "mcu refused a frame");
                     }
@@ -363,7 +423,9 @@ async fn serve(
                 McuEvent::Telemetry(t) => telemetry = Some(t),
                 McuEvent::Heartbeat { .. } => {}
                 McuEvent::Bad(error) => tracing::debug!(%error, "corrupt frame from the mcu"),
-                McuEvent::Unexpected(message) => tracing::debug!(?message, "unexpected message from the mcu"),
+                McuEvent::Unexpected(message) => {
+                    tracing::debug!(?message, "unexpected message from the mcu")
+                }
             }
         }
         if !out.is_empty()
@@ -381,7 +443,9 @@ async fn serve(
             s.nacks += nacks;
             s.decoder = pi.decoder_stats();
             if let Some(t) = telemetry {
-                if s.telemetry.map(|old| old.watchdog_stopped) != Some(t.watchdog_stopped) && t.watchdog_stopped {
+                if s.telemetry.map(|old| old.watchdog_stopped) != Some(t.watchdog_stopped)
+                    && t.watchdog_stopped
+                {
                     tracing::warn!("mcu reports its watchdog stopped the actuators");
                 }
                 s.telemetry = Some(t);

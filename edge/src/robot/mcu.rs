@@ -35,7 +35,11 @@ pub fn crc16_ccitt_false(bytes: &[u8]) -> u16 {
     for &byte in bytes {
         crc ^= u16::from(byte) << 8;
         for _ in 0..8 {
-            crc = if crc & 0x8000 != 0 { (crc << 1) ^ 0x1021 } else { crc << 1 };
+            crc = if crc & 0x8000 != 0 {
+                (crc << 1) ^ 0x1021
+            } else {
+                crc << 1
+            };
         }
     }
     crc
@@ -213,7 +217,12 @@ pub struct Drive {
 impl Drive {
     /// No motion, with the given limits.
     pub fn still(max_yaw_rate_dps: f32, max_speed_mps: f32) -> Drive {
-        Drive { yaw_rate: 0.0, forward_speed: 0.0, max_yaw_rate_dps, max_speed_mps }
+        Drive {
+            yaw_rate: 0.0,
+            forward_speed: 0.0,
+            max_yaw_rate_dps,
+            max_speed_mps,
+        }
     }
 
     /// Whether every field is finite and inside its range (what the MCU checks).
@@ -242,11 +251,22 @@ impl Faults {
 
     /// Names of the set bits (unknown bits as `bit<N>`), as `wire::McuStatus` reports them.
     pub fn names(self) -> Vec<String> {
-        const NAMES: [&str; 7] =
-            ["servo", "jet_1", "jet_2", "jet_3", "jet_4", "undervoltage", "overcurrent"];
+        const NAMES: [&str; 7] = [
+            "servo",
+            "jet_1",
+            "jet_2",
+            "jet_3",
+            "jet_4",
+            "undervoltage",
+            "overcurrent",
+        ];
         (0..16)
             .filter(|bit| self.0 & (1 << bit) != 0)
-            .map(|bit| NAMES.get(bit).map_or_else(|| format!("bit{bit}"), |n| (*n).to_string()))
+            .map(|bit| {
+                NAMES
+                    .get(bit)
+                    .map_or_else(|| format!("bit{bit}"), |n| (*n).to_string())
+            })
             .collect()
     }
 }
@@ -280,12 +300,21 @@ pub struct Telemetry {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Message {
     /// Both ways: the Pi sends one every 100 ms; the MCU answers each with its own.
-    Heartbeat { uptime_ms: u32 },
+    Heartbeat {
+        uptime_ms: u32,
+    },
     Drive(Drive),
     SetMode(Mode),
     Stop,
-    Ack { seq: u16, message_type: u8 },
-    Nack { seq: u16, message_type: u8, reason: NackReason },
+    Ack {
+        seq: u16,
+        message_type: u8,
+    },
+    Nack {
+        seq: u16,
+        message_type: u8,
+        reason: NackReason,
+    },
     Telemetry(Telemetry),
 }
 
@@ -339,13 +368,26 @@ pub enum FrameError {
     /// The frame is intact but speaks another protocol version; `seq` and type let the
     /// MCU `Nack` it.
     #[error("frame has protocol version {version}, this build speaks {PROTOCOL_VERSION}")]
-    Version { version: u8, seq: u16, message_type: u8 },
+    Version {
+        version: u8,
+        seq: u16,
+        message_type: u8,
+    },
     #[error("unknown message type {message_type:#04x}")]
     UnknownType { seq: u16, message_type: u8 },
     #[error("{message_type:?} payload is {actual} bytes, expected {expected}")]
-    BadLength { seq: u16, message_type: MessageType, expected: usize, actual: usize },
+    BadLength {
+        seq: u16,
+        message_type: MessageType,
+        expected: usize,
+        actual: usize,
+    },
     #[error("{field} has an out-of-range value")]
-    BadField { seq: u16, message_type: MessageType, field: &'static str },
+    BadField {
+        seq: u16,
+        message_type: MessageType,
+        field: &'static str,
+    },
 }
 
 impl FrameError {
@@ -353,21 +395,25 @@ impl FrameError {
     /// name a sequence number (CRC-valid). `None` for line noise, which gets no answer.
     pub fn nack(&self) -> Option<Message> {
         let (seq, message_type, reason) = match *self {
-            FrameError::Version { seq, message_type, .. } => {
-                (seq, message_type, NackReason::UnsupportedVersion)
-            }
+            FrameError::Version {
+                seq, message_type, ..
+            } => (seq, message_type, NackReason::UnsupportedVersion),
             FrameError::UnknownType { seq, message_type } => {
                 (seq, message_type, NackReason::UnknownType)
             }
-            FrameError::BadLength { seq, message_type, .. } => {
-                (seq, message_type as u8, NackReason::BadLength)
-            }
-            FrameError::BadField { seq, message_type, .. } => {
-                (seq, message_type as u8, NackReason::OutOfRange)
-            }
+            FrameError::BadLength {
+                seq, message_type, ..
+            } => (seq, message_type as u8, NackReason::BadLength),
+            FrameError::BadField {
+                seq, message_type, ..
+            } => (seq, message_type as u8, NackReason::OutOfRange),
             _ => return None,
         };
-        Some(Message::Nack { seq, message_type, reason })
+        Some(Message::Nack {
+            seq,
+            message_type,
+            reason,
+        })
     }
 }
 
@@ -393,7 +439,11 @@ fn encode_payload(message: &Message, out: &mut Vec<u8>) {
             out.extend_from_slice(&seq.to_le_bytes());
             out.push(message_type);
         }
-        Message::Nack { seq, message_type, reason } => {
+        Message::Nack {
+            seq,
+            message_type,
+            reason,
+        } => {
             out.extend_from_slice(&seq.to_le_bytes());
             out.push(message_type);
             out.push(reason.code());
@@ -495,26 +545,45 @@ pub fn parse_with(encoded: &[u8], scratch: &mut Vec<u8>) -> Result<Frame, FrameE
     if found != computed {
         return Err(FrameError::Crc { found, computed });
     }
-    let (version, type_code, seq, declared) = (body[0], body[1], u16_at(body, 2), usize::from(body[4]));
+    let (version, type_code, seq, declared) =
+        (body[0], body[1], u16_at(body, 2), usize::from(body[4]));
     let payload = &body[HEADER_LEN..];
     if declared != payload.len() {
-        return Err(FrameError::LengthMismatch { declared, actual: payload.len() });
+        return Err(FrameError::LengthMismatch {
+            declared,
+            actual: payload.len(),
+        });
     }
     if version != PROTOCOL_VERSION {
-        return Err(FrameError::Version { version, seq, message_type: type_code });
+        return Err(FrameError::Version {
+            version,
+            seq,
+            message_type: type_code,
+        });
     }
-    let message_type = MessageType::from_code(type_code)
-        .ok_or(FrameError::UnknownType { seq, message_type: type_code })?;
+    let message_type = MessageType::from_code(type_code).ok_or(FrameError::UnknownType {
+        seq,
+        message_type: type_code,
+    })?;
     let expected = payload_len(message_type);
     if payload.len() != expected {
-        return Err(FrameError::BadLength { seq, message_type, expected, actual: payload.len() });
+        return Err(FrameError::BadLength {
+            seq,
+            message_type,
+            expected,
+            actual: payload.len(),
+        });
     }
-    let bad = |field| FrameError::BadField { seq, message_type, field };
+    let bad = |field| FrameError::BadField {
+        seq,
+        message_type,
+        field,
+    };
     let p = payload;
     let message = match message_type {
-        MessageType::Heartbeat => {
-            Message::Heartbeat { uptime_ms: u32::from_le_bytes([p[0], p[1], p[2], p[3]]) }
-        }
+        MessageType::Heartbeat => Message::Heartbeat {
+            uptime_ms: u32::from_le_bytes([p[0], p[1], p[2], p[3]]),
+        },
         MessageType::Drive => {
             let drive = Drive {
                 yaw_rate: f32_at(p, 0),
@@ -529,7 +598,10 @@ pub fn parse_with(encoded: &[u8], scratch: &mut Vec<u8>) -> Result<Frame, FrameE
         }
         MessageType::SetMode => Message::SetMode(Mode::from_code(p[0]).ok_or(bad("mode"))?),
         MessageType::Stop => Message::Stop,
-        MessageType::Ack => Message::Ack { seq: u16_at(p, 0), message_type: p[2] },
+        MessageType::Ack => Message::Ack {
+            seq: u16_at(p, 0),
+            message_type: p[2],
+        },
         MessageType::Nack => Message::Nack {
             seq: u16_at(p, 0),
             message_type: p[2],
@@ -625,7 +697,10 @@ impl Decoder {
                 continue;
             }
             // Take up to the next delimiter (inclusive), or everything.
-            let take = rest.iter().position(|&b| b == DELIMITER).map_or(rest.len(), |at| at + 1);
+            let take = rest
+                .iter()
+                .position(|&b| b == DELIMITER)
+                .map_or(rest.len(), |at| at + 1);
             let (chunk, after) = rest.split_at(take);
             self.buf.extend_from_slice(chunk);
             rest = after;

@@ -19,7 +19,9 @@ use tokio::task::JoinHandle;
 use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 
-use super::mcu::{self, Decoded, Decoder, Drive, Faults, Frame, Message, MessageType, Mode, NackReason, Telemetry};
+use super::mcu::{
+    self, Decoded, Decoder, Drive, Faults, Frame, Message, MessageType, Mode, NackReason, Telemetry,
+};
 use super::transport::{BoxFuture, Connector, Transport, TransportError, channel_pair};
 
 /// Default watchdog: actuators stop after this long without a valid frame.
@@ -63,8 +65,16 @@ pub struct SimConfig {
 
 /// Land: the walking gait turns quickly but is slow; water: the jets are faster
 /// ahead but turn slowly and respond sluggishly.
-pub const DEFAULT_LAND: ModeLimits = ModeLimits { max_yaw_rate_dps: 60.0, max_speed_mps: 0.3, response_s: 0.1 };
-pub const DEFAULT_WATER: ModeLimits = ModeLimits { max_yaw_rate_dps: 30.0, max_speed_mps: 0.8, response_s: 0.3 };
+pub const DEFAULT_LAND: ModeLimits = ModeLimits {
+    max_yaw_rate_dps: 60.0,
+    max_speed_mps: 0.3,
+    response_s: 0.1,
+};
+pub const DEFAULT_WATER: ModeLimits = ModeLimits {
+    max_yaw_rate_dps: 30.0,
+    max_speed_mps: 0.8,
+    response_s: 0.3,
+};
 
 impl Default for SimConfig {
     fn default() -> SimConfig {
@@ -73,7 +83,11 @@ impl Default for SimConfig {
             land: DEFAULT_LAND,
             water: DEFAULT_WATER,
             shoreline_y_m: 4.0,
-            start: Pose { x_m: 0.0, y_m: 0.0, heading_rad: 0.0 },
+            start: Pose {
+                x_m: 0.0,
+                y_m: 0.0,
+                heading_rad: 0.0,
+            },
             battery_mv: 11_800,
             faults: Faults::default(),
         }
@@ -171,7 +185,8 @@ impl SimMcu {
     /// When the watchdog fires unless a valid frame arrives first (`None` before the
     /// first frame, or while it is already stopped).
     pub fn watchdog_deadline(&self) -> Option<Duration> {
-        self.watchdog_armed.then(|| self.last_valid_at + self.config.watchdog)
+        self.watchdog_armed
+            .then(|| self.last_valid_at + self.config.watchdog)
     }
 
     pub fn set_faults(&mut self, faults: Faults) {
@@ -222,7 +237,10 @@ impl SimMcu {
         self.counters.frames += 1;
         self.last_valid_at = self.now;
         self.watchdog_armed = true;
-        let ack = Message::Ack { seq: frame.seq, message_type: frame.message.message_type() as u8 };
+        let ack = Message::Ack {
+            seq: frame.seq,
+            message_type: frame.message.message_type() as u8,
+        };
         match frame.message {
             Message::Heartbeat { .. } => {
                 self.counters.heartbeats += 1;
@@ -237,7 +255,9 @@ impl SimMcu {
                 let blocked = match mode {
                     Mode::Land => self.faults.0 & Faults::SERVO != 0,
                     Mode::Water => {
-                        self.faults.0 & (Faults::JET_1 | Faults::JET_2 | Faults::JET_3 | Faults::JET_4) != 0
+                        self.faults.0
+                            & (Faults::JET_1 | Faults::JET_2 | Faults::JET_3 | Faults::JET_4)
+                            != 0
                     }
                     Mode::Idle => false,
                 };
@@ -294,13 +314,19 @@ impl SimMcu {
             let dt = (step_end - self.now).as_secs_f32();
             self.integrate(dt);
             self.now = step_end;
-            if self.watchdog_deadline().is_some_and(|deadline| self.now >= deadline) {
+            if self
+                .watchdog_deadline()
+                .is_some_and(|deadline| self.now >= deadline)
+            {
                 self.watchdog_armed = false;
                 self.watchdog_stopped = true;
                 self.watchdog_trips = self.watchdog_trips.wrapping_add(1);
                 self.watchdog_fired_at = Some(self.now);
                 self.stop_actuators();
-                tracing::info!(at_ms = self.now.as_millis() as u64, "mcu-sim watchdog stopped the actuators");
+                tracing::info!(
+                    at_ms = self.now.as_millis() as u64,
+                    "mcu-sim watchdog stopped the actuators"
+                );
                 let telemetry = self.telemetry();
                 self.send(Message::Telemetry(telemetry), out);
             }
@@ -321,7 +347,10 @@ impl SimMcu {
                 if (mode == Mode::Water) != self.in_water() {
                     max_speed *= 0.1;
                 }
-                (self.drive.yaw_rate * max_yaw, self.drive.forward_speed * max_speed)
+                (
+                    self.drive.yaw_rate * max_yaw,
+                    self.drive.forward_speed * max_speed,
+                )
             }
         };
         let alpha = (dt / limits.response_s.max(1e-3)).min(1.0);
@@ -451,7 +480,10 @@ impl Connector for SimConnector {
             if !self.probe.plugged() {
                 return Err(TransportError::Open {
                     device: self.device(),
-                    source: std::io::Error::new(std::io::ErrorKind::NotFound, "the simulated mcu is unplugged"),
+                    source: std::io::Error::new(
+                        std::io::ErrorKind::NotFound,
+                        "the simulated mcu is unplugged",
+                    ),
                 });
             }
             let (pi_end, mcu_end) = channel_pair("sim");
@@ -493,15 +525,34 @@ impl SimHandle {
 /// Runs the simulator over `transport` until `cancel` fires. Telemetry goes out every
 /// 100 ms while a transport is attached; physics and the watchdog run regardless
 /// (the MCU keeps running when the Pi goes away).
-pub fn spawn(transport: Option<Box<dyn Transport>>, config: SimConfig, cancel: CancellationToken) -> SimHandle {
+pub fn spawn(
+    transport: Option<Box<dyn Transport>>,
+    config: SimConfig,
+    cancel: CancellationToken,
+) -> SimHandle {
     let started = Instant::now();
     let core = SimMcu::new(config);
     let initial = snapshot_of(&core, started, transport.is_some());
     let (snapshot_tx, snapshot_rx) = watch::channel(initial);
     let (control_tx, control_rx) = mpsc::channel(8);
     let plugged = Arc::new(AtomicBool::new(true));
-    let task = tokio::spawn(run(core, transport, started, snapshot_tx, control_rx, plugged.clone(), cancel));
-    SimHandle { probe: SimProbe { snapshot: snapshot_rx, control: control_tx, plugged }, task }
+    let task = tokio::spawn(run(
+        core,
+        transport,
+        started,
+        snapshot_tx,
+        control_rx,
+        plugged.clone(),
+        cancel,
+    ));
+    SimHandle {
+        probe: SimProbe {
+            snapshot: snapshot_rx,
+            control: control_tx,
+            plugged,
+        },
+        task,
+    }
 }
 
 fn snapshot_of(core: &SimMcu, started: Instant, connected: bool) -> SimSnapshot {
@@ -516,7 +567,10 @@ fn snapshot_of(core: &SimMcu, started: Instant, connected: bool) -> SimSnapshot 
     }
 }
 
-async fn recv_or_pending(transport: &mut Option<Box<dyn Transport>>, buf: &mut [u8]) -> Result<usize, super::transport::TransportError> {
+async fn recv_or_pending(
+    transport: &mut Option<Box<dyn Transport>>,
+    buf: &mut [u8],
+) -> Result<usize, super::transport::TransportError> {
     match transport {
         Some(t) => t.recv(buf).await,
         None => std::future::pending().await,
@@ -600,17 +654,30 @@ pub struct PtySim {
 }
 
 /// Opens a pty pair and runs the simulator on its master end.
-pub fn spawn_on_pty(config: SimConfig, cancel: CancellationToken) -> Result<PtySim, super::transport::TransportError> {
+pub fn spawn_on_pty(
+    config: SimConfig,
+    cancel: CancellationToken,
+) -> Result<PtySim, super::transport::TransportError> {
     use tokio_serial::SerialPort;
-    let open_error = |e: tokio_serial::Error| super::transport::TransportError::Open { device: "pty".into(), source: e.into() };
-    let (master, slave) = tokio_serial::SerialStream::pair().map_err(open_error)?;
-    let device = slave.name().map(std::path::PathBuf::from).ok_or_else(|| super::transport::TransportError::Open {
+    let open_error = |e: tokio_serial::Error| super::transport::TransportError::Open {
         device: "pty".into(),
-        source: std::io::Error::other("the pty slave has no name"),
+        source: e.into(),
+    };
+    let (master, slave) = tokio_serial::SerialStream::pair().map_err(open_error)?;
+    let device = slave.name().map(std::path::PathBuf::from).ok_or_else(|| {
+        super::transport::TransportError::Open {
+            device: "pty".into(),
+            source: std::io::Error::other("the pty slave has no name"),
+        }
     })?;
-    let transport = super::transport::StreamTransport::new(master, format!("pty-master:{}", device.display()));
+    let transport =
+        super::transport::StreamTransport::new(master, format!("pty-master:{}", device.display()));
     let handle = spawn(Some(Box::new(transport)), config, cancel);
-    Ok(PtySim { device, handle, _slave: slave })
+    Ok(PtySim {
+        device,
+        handle,
+        _slave: slave,
+    })
 }
 
 /// Serves the simulator on a pty until `cancel` fires: calls `ready` with the device

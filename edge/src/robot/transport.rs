@@ -60,7 +60,10 @@ pub struct StreamTransport<S> {
 
 impl<S: AsyncRead + AsyncWrite + Unpin + Send> StreamTransport<S> {
     pub fn new(stream: S, device: impl Into<String>) -> StreamTransport<S> {
-        StreamTransport { stream, device: device.into() }
+        StreamTransport {
+            stream,
+            device: device.into(),
+        }
     }
 
     pub fn into_inner(self) -> S {
@@ -70,18 +73,29 @@ impl<S: AsyncRead + AsyncWrite + Unpin + Send> StreamTransport<S> {
 
 fn io_error(device: &str, source: io::Error) -> TransportError {
     match source.kind() {
-        io::ErrorKind::BrokenPipe | io::ErrorKind::UnexpectedEof | io::ErrorKind::ConnectionReset => {
-            TransportError::Closed { device: device.to_string() }
-        }
-        _ => TransportError::Io { device: device.to_string(), source },
+        io::ErrorKind::BrokenPipe
+        | io::ErrorKind::UnexpectedEof
+        | io::ErrorKind::ConnectionReset => TransportError::Closed {
+            device: device.to_string(),
+        },
+        _ => TransportError::Io {
+            device: device.to_string(),
+            source,
+        },
     }
 }
 
 impl<S: AsyncRead + AsyncWrite + Unpin + Send> Transport for StreamTransport<S> {
     fn send<'a>(&'a mut self, bytes: &'a [u8]) -> BoxFuture<'a, Result<(), TransportError>> {
         Box::pin(async move {
-            self.stream.write_all(bytes).await.map_err(|e| io_error(&self.device, e))?;
-            self.stream.flush().await.map_err(|e| io_error(&self.device, e))
+            self.stream
+                .write_all(bytes)
+                .await
+                .map_err(|e| io_error(&self.device, e))?;
+            self.stream
+                .flush()
+                .await
+                .map_err(|e| io_error(&self.device, e))
         })
     }
 
@@ -89,7 +103,9 @@ impl<S: AsyncRead + AsyncWrite + Unpin + Send> Transport for StreamTransport<S> 
         Box::pin(async move {
             // AsyncReadExt::read is cancel-safe: no bytes are taken unless it returns.
             match self.stream.read(buf).await {
-                Ok(0) => Err(TransportError::Closed { device: self.device.clone() }),
+                Ok(0) => Err(TransportError::Closed {
+                    device: self.device.clone(),
+                }),
                 Ok(n) => Ok(n),
                 Err(e) => Err(io_error(&self.device, e)),
             }
@@ -108,7 +124,10 @@ pub const CHANNEL_CAPACITY: usize = 4096;
 /// through a tokio duplex pipe; dropping one end closes the other.
 pub fn channel_pair(name: &str) -> (StreamTransport<DuplexStream>, StreamTransport<DuplexStream>) {
     let (pi, mcu) = tokio::io::duplex(CHANNEL_CAPACITY);
-    (StreamTransport::new(pi, format!("channel:{name}/pi")), StreamTransport::new(mcu, format!("channel:{name}/mcu")))
+    (
+        StreamTransport::new(pi, format!("channel:{name}/pi")),
+        StreamTransport::new(mcu, format!("channel:{name}/mcu")),
+    )
 }
 
 /// A connector that hands out transports sent to it: each `connect` waits for the next
@@ -123,7 +142,13 @@ impl ChannelConnector {
     /// The connector and the sender that supplies its transports.
     pub fn new(name: &str) -> (ChannelConnector, mpsc::Sender<Box<dyn Transport>>) {
         let (tx, rx) = mpsc::channel(4);
-        (ChannelConnector { next: tokio::sync::Mutex::new(rx), name: format!("channel:{name}") }, tx)
+        (
+            ChannelConnector {
+                next: tokio::sync::Mutex::new(rx),
+                name: format!("channel:{name}"),
+            },
+            tx,
+        )
     }
 }
 
@@ -159,7 +184,10 @@ pub struct SerialConnector {
 
 impl SerialConnector {
     pub fn new(path: impl Into<PathBuf>, baud: u32) -> SerialConnector {
-        SerialConnector { path: path.into(), baud }
+        SerialConnector {
+            path: path.into(),
+            baud,
+        }
     }
 
     /// Opens the device now.
@@ -172,7 +200,10 @@ impl SerialConnector {
             .stop_bits(tokio_serial::StopBits::One)
             .flow_control(tokio_serial::FlowControl::None)
             .open_native_async()
-            .map_err(|e| TransportError::Open { device: device.clone(), source: e.into() })?;
+            .map_err(|e| TransportError::Open {
+                device: device.clone(),
+                source: e.into(),
+            })?;
         Ok(StreamTransport::new(stream, device))
     }
 }
@@ -210,10 +241,18 @@ impl Connector for I2cConnector {
         Box::pin(async move {
             let device = self.device();
             let (bus, address) = (self.bus.clone(), self.address);
-            let opened = tokio::task::spawn_blocking(move || i2cdev::linux::LinuxI2CDevice::new(bus, address))
-                .await
-                .map_err(|e| TransportError::Open { device: device.clone(), source: io::Error::other(e) })?
-                .map_err(|e| TransportError::Open { device: device.clone(), source: io::Error::other(e) })?;
+            let opened = tokio::task::spawn_blocking(move || {
+                i2cdev::linux::LinuxI2CDevice::new(bus, address)
+            })
+            .await
+            .map_err(|e| TransportError::Open {
+                device: device.clone(),
+                source: io::Error::other(e),
+            })?
+            .map_err(|e| TransportError::Open {
+                device: device.clone(),
+                source: io::Error::other(e),
+            })?;
             Ok(Box::new(I2cTransport {
                 device_handle: Arc::new(Mutex::new(opened)),
                 pending: None,
@@ -244,11 +283,15 @@ pub struct I2cTransport {
 
 fn i2c_blocking<T: Send + 'static>(
     handle: &Arc<Mutex<i2cdev::linux::LinuxI2CDevice>>,
-    op: impl FnOnce(&mut i2cdev::linux::LinuxI2CDevice) -> Result<T, i2cdev::linux::LinuxI2CError> + Send + 'static,
+    op: impl FnOnce(&mut i2cdev::linux::LinuxI2CDevice) -> Result<T, i2cdev::linux::LinuxI2CError>
+    + Send
+    + 'static,
 ) -> JoinHandle<Result<T, io::Error>> {
     let handle = Arc::clone(handle);
     tokio::task::spawn_blocking(move || {
-        let mut dev = handle.lock().map_err(|_| io::Error::other("i2c device lock poisoned"))?;
+        let mut dev = handle
+            .lock()
+            .map_err(|_| io::Error::other("i2c device lock poisoned"))?;
         op(&mut dev).map_err(io::Error::other)
     })
 }
@@ -260,8 +303,14 @@ impl Transport for I2cTransport {
             let owned = bytes.to_vec();
             i2c_blocking(&self.device_handle, move |dev| dev.write(&owned))
                 .await
-                .map_err(|e| TransportError::Io { device: self.device.clone(), source: io::Error::other(e) })?
-                .map_err(|e| TransportError::Io { device: self.device.clone(), source: e })
+                .map_err(|e| TransportError::Io {
+                    device: self.device.clone(),
+                    source: io::Error::other(e),
+                })?
+                .map_err(|e| TransportError::Io {
+                    device: self.device.clone(),
+                    source: e,
+                })
         })
     }
 
@@ -282,12 +331,20 @@ impl Transport for I2cTransport {
                         dev.read(&mut chunk).map(|()| chunk)
                     }));
                 }
-                let Some(pending) = self.pending.as_mut() else { continue };
+                let Some(pending) = self.pending.as_mut() else {
+                    continue;
+                };
                 let joined = pending.await;
                 self.pending = None;
                 let chunk = joined
-                    .map_err(|e| TransportError::Io { device: self.device.clone(), source: io::Error::other(e) })?
-                    .map_err(|e| TransportError::Io { device: self.device.clone(), source: e })?;
+                    .map_err(|e| TransportError::Io {
+                        device: self.device.clone(),
+                        source: io::Error::other(e),
+                    })?
+                    .map_err(|e| TransportError::Io {
+                        device: self.device.clone(),
+                        source: e,
+                    })?;
                 // An all-padding chunk is the MCU saying nothing: poll again.
                 if chunk.iter().any(|&b| b != 0) {
                     self.leftover.extend_from_slice(&chunk);
@@ -317,7 +374,9 @@ pub enum McuSpec {
 
 /// Why an MCU transport spec was refused.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("mcu transport {spec:?}: {reason} (expected `sim`, `serial:<device>[@baud]` or `i2c:<bus>@<address>`)")]
+#[error(
+    "mcu transport {spec:?}: {reason} (expected `sim`, `serial:<device>[@baud]` or `i2c:<bus>@<address>`)"
+)]
 pub struct McuSpecError {
     pub spec: String,
     pub reason: &'static str,
@@ -325,13 +384,20 @@ pub struct McuSpecError {
 
 impl McuSpec {
     pub fn parse(spec: &str) -> Result<McuSpec, McuSpecError> {
-        let error = |reason| McuSpecError { spec: spec.to_string(), reason };
+        let error = |reason| McuSpecError {
+            spec: spec.to_string(),
+            reason,
+        };
         if spec == "sim" {
             return Ok(McuSpec::Sim);
         }
         if let Some(rest) = spec.strip_prefix("serial:") {
             let (path, baud) = match rest.rsplit_once('@') {
-                Some((path, baud)) => (path, baud.parse::<u32>().map_err(|_| error("baud is not a number"))?),
+                Some((path, baud)) => (
+                    path,
+                    baud.parse::<u32>()
+                        .map_err(|_| error("baud is not a number"))?,
+                ),
                 None => (rest, DEFAULT_BAUD),
             };
             if path.is_empty() {
@@ -340,11 +406,17 @@ impl McuSpec {
             if baud == 0 {
                 return Err(error("baud must be positive"));
             }
-            return Ok(McuSpec::Serial { path: path.into(), baud });
+            return Ok(McuSpec::Serial {
+                path: path.into(),
+                baud,
+            });
         }
         if let Some(rest) = spec.strip_prefix("i2c:") {
             let (bus, address) = rest.rsplit_once('@').ok_or(error("no @address"))?;
-            let address = match address.strip_prefix("0x").or_else(|| address.strip_prefix("0X")) {
+            let address = match address
+                .strip_prefix("0x")
+                .or_else(|| address.strip_prefix("0X"))
+            {
                 Some(hex) => u16::from_str_radix(hex, 16),
                 None => address.parse::<u16>(),
             }
@@ -355,7 +427,10 @@ impl McuSpec {
             if !(0x08..=0x77).contains(&address) {
                 return Err(error("7-bit address must be 0x08..0x77"));
             }
-            return Ok(McuSpec::I2c { bus: bus.into(), address });
+            return Ok(McuSpec::I2c {
+                bus: bus.into(),
+                address,
+            });
         }
         Err(error("unknown transport"))
     }
@@ -365,7 +440,10 @@ impl McuSpec {
     pub fn connector(&self) -> Option<std::sync::Arc<dyn Connector>> {
         match self {
             McuSpec::Sim => None,
-            McuSpec::Serial { path, baud } => Some(std::sync::Arc::new(SerialConnector::new(path.clone(), *baud))),
+            McuSpec::Serial { path, baud } => Some(std::sync::Arc::new(SerialConnector::new(
+                path.clone(),
+                *baud,
+            ))),
             McuSpec::I2c { bus, address } => Some(std::sync::Arc::new(I2cConnector {
                 bus: bus.clone(),
                 address: *address,
@@ -383,10 +461,34 @@ mod tests {
     fn mcu_spec_table() {
         let ok = [
             ("sim", McuSpec::Sim),
-            ("serial:/dev/ttyACM0", McuSpec::Serial { path: "/dev/ttyACM0".into(), baud: DEFAULT_BAUD }),
-            ("serial:/dev/ttyUSB0@57600", McuSpec::Serial { path: "/dev/ttyUSB0".into(), baud: 57_600 }),
-            ("i2c:/dev/i2c-1@0x42", McuSpec::I2c { bus: "/dev/i2c-1".into(), address: 0x42 }),
-            ("i2c:/dev/i2c-1@66", McuSpec::I2c { bus: "/dev/i2c-1".into(), address: 66 }),
+            (
+                "serial:/dev/ttyACM0",
+                McuSpec::Serial {
+                    path: "/dev/ttyACM0".into(),
+                    baud: DEFAULT_BAUD,
+                },
+            ),
+            (
+                "serial:/dev/ttyUSB0@57600",
+                McuSpec::Serial {
+                    path: "/dev/ttyUSB0".into(),
+                    baud: 57_600,
+                },
+            ),
+            (
+                "i2c:/dev/i2c-1@0x42",
+                McuSpec::I2c {
+                    bus: "/dev/i2c-1".into(),
+                    address: 0x42,
+                },
+            ),
+            (
+                "i2c:/dev/i2c-1@66",
+                McuSpec::I2c {
+                    bus: "/dev/i2c-1".into(),
+                    address: 66,
+                },
+            ),
         ];
         for (spec, expected) in ok {
             assert_eq!(McuSpec::parse(spec), Ok(expected), "{spec}");
@@ -403,10 +505,17 @@ mod tests {
             ("i2c:@0x42", "no bus device"),
         ];
         for (spec, reason) in bad {
-            assert_eq!(McuSpec::parse(spec).map_err(|e| e.reason), Err(reason), "{spec}");
+            assert_eq!(
+                McuSpec::parse(spec).map_err(|e| e.reason),
+                Err(reason),
+                "{spec}"
+            );
         }
         assert!(McuSpec::Sim.connector().is_none());
-        let serial = McuSpec::parse("serial:/dev/ttyACM0").expect("valid").connector().expect("hardware");
+        let serial = McuSpec::parse("serial:/dev/ttyACM0")
+            .expect("valid")
+            .connector()
+            .expect("hardware");
         assert_eq!(serial.device(), "/dev/ttyACM0");
     }
 
@@ -418,14 +527,19 @@ mod tests {
         let n = mcu.recv(&mut buf).await.expect("recv");
         assert_eq!(&buf[..n], b"\x01\x02\x00");
         drop(pi);
-        assert!(matches!(mcu.recv(&mut buf).await, Err(TransportError::Closed { .. })));
+        assert!(matches!(
+            mcu.recv(&mut buf).await,
+            Err(TransportError::Closed { .. })
+        ));
     }
 
     #[tokio::test]
     async fn serial_open_of_a_missing_device_is_a_typed_error() {
         let connector = SerialConnector::new("/dev/seatrack-no-such-tty", DEFAULT_BAUD);
         match connector.connect().await {
-            Err(TransportError::Open { device, .. }) => assert_eq!(device, "/dev/seatrack-no-such-tty"),
+            Err(TransportError::Open { device, .. }) => {
+                assert_eq!(device, "/dev/seatrack-no-such-tty")
+            }
             Err(other) => panic!("expected an open error, got {other}"),
             Ok(_) => panic!("a missing device opened"),
         }
@@ -433,8 +547,15 @@ mod tests {
 
     #[tokio::test]
     async fn i2c_open_of_a_missing_bus_is_a_typed_error() {
-        let connector = I2cConnector { bus: "/dev/i2c-seatrack-none".into(), address: 0x42, poll_interval: DEFAULT_I2C_POLL };
+        let connector = I2cConnector {
+            bus: "/dev/i2c-seatrack-none".into(),
+            address: 0x42,
+            poll_interval: DEFAULT_I2C_POLL,
+        };
         assert_eq!(connector.device(), "i2c:/dev/i2c-seatrack-none@0x42");
-        assert!(matches!(connector.connect().await, Err(TransportError::Open { .. })));
+        assert!(matches!(
+            connector.connect().await,
+            Err(TransportError::Open { .. })
+        ));
     }
 }

@@ -100,7 +100,10 @@ impl Candidate {
     pub fn to_wire(&self, class_names: &[String], image: ImageSize) -> wire::Track {
         wire::Track {
             track_id: self.track_id,
-            class: class_names.get(self.class_id).cloned().unwrap_or_else(|| "unknown".to_owned()),
+            class: class_names
+                .get(self.class_id)
+                .cloned()
+                .unwrap_or_else(|| "unknown".to_owned()),
             confidence: self.confidence,
             bbox_in_image: self.bbox_in_image,
             bbox_norm: self.bbox_in_image.to_norm(image),
@@ -125,7 +128,11 @@ impl BoxKalman {
     fn new(b: &BoxPx, config: &CandidateConfig) -> BoxKalman {
         let (cx, cy) = b.center();
         let x = State::from_column_slice(&[cx, cy, b.width, b.height, 0.0, 0.0, 0.0, 0.0]);
-        let (pos, size, speed) = (config.centre_noise_px, config.size_noise_px, config.initial_speed_px_s);
+        let (pos, size, speed) = (
+            config.centre_noise_px,
+            config.size_noise_px,
+            config.initial_speed_px_s,
+        );
         let p = Cov::from_diagonal(&State::from_column_slice(&[
             pos * pos,
             pos * pos,
@@ -144,7 +151,11 @@ impl BoxKalman {
         let mut q = Cov::zeros();
         for axis in 0..4 {
             f[(axis, axis + 4)] = dt_s;
-            let accel = if axis < 2 { config.centre_accel_px_s2 } else { config.size_accel_px_s2 };
+            let accel = if axis < 2 {
+                config.centre_accel_px_s2
+            } else {
+                config.size_accel_px_s2
+            };
             let a2 = accel * accel;
             // Discrete white-noise acceleration: position dt^4/4, cross dt^3/2, rate dt^2.
             q[(axis, axis)] = a2 * dt_s.powi(4) / 4.0;
@@ -181,11 +192,19 @@ impl BoxKalman {
 
     fn bbox(&self) -> BoxPx {
         let (w, h) = (self.x[2].max(1.0), self.x[3].max(1.0));
-        BoxPx { x: self.x[0] - w / 2.0, y: self.x[1] - h / 2.0, width: w, height: h }
+        BoxPx {
+            x: self.x[0] - w / 2.0,
+            y: self.x[1] - h / 2.0,
+            width: w,
+            height: h,
+        }
     }
 
     fn velocity(&self) -> VelocityPx {
-        VelocityPx { x_px_s: self.x[4], y_px_s: self.x[5] }
+        VelocityPx {
+            x_px_s: self.x[4],
+            y_px_s: self.x[5],
+        }
     }
 }
 
@@ -209,7 +228,12 @@ pub struct CandidateTracker {
 
 impl CandidateTracker {
     pub fn new(config: CandidateConfig) -> CandidateTracker {
-        CandidateTracker { config, slots: Vec::new(), next_track_id: 1, snapshot: Vec::new() }
+        CandidateTracker {
+            config,
+            slots: Vec::new(),
+            next_track_id: 1,
+            snapshot: Vec::new(),
+        }
     }
 
     pub fn config(&self) -> &CandidateConfig {
@@ -220,7 +244,11 @@ impl CandidateTracker {
     /// detections; returns all candidates (including those lost in this update,
     /// reported once), ordered by track id.
     pub fn update(&mut self, detections: &[Detection], dt_s: f32) -> &[Candidate] {
-        let dt_s = if dt_s.is_finite() && dt_s > 0.0 { dt_s } else { 0.0 };
+        let dt_s = if dt_s.is_finite() && dt_s > 0.0 {
+            dt_s
+        } else {
+            0.0
+        };
         // Candidates reported lost last time are gone now.
         self.slots.retain(|s| s.candidate.state != TrackState::Lost);
         for slot in &mut self.slots {
@@ -230,7 +258,11 @@ impl CandidateTracker {
             .iter()
             .filter(|d| {
                 let b = d.bbox_in_image;
-                [b.x, b.y, b.width, b.height, d.confidence].iter().all(|v| v.is_finite()) && b.width > 0.0 && b.height > 0.0
+                [b.x, b.y, b.width, b.height, d.confidence]
+                    .iter()
+                    .all(|v| v.is_finite())
+                    && b.width > 0.0
+                    && b.height > 0.0
             })
             .collect();
 
@@ -242,21 +274,28 @@ impl CandidateTracker {
             .map(|(p, slot)| {
                 let v = slot.filter.velocity();
                 let motion = v.x_px_s.hypot(v.y_px_s) * dt_s;
-                let reach = self.config.jump_sizes * p.width.max(p.height) + self.config.jump_motions * motion;
+                let reach = self.config.jump_sizes * p.width.max(p.height)
+                    + self.config.jump_motions * motion;
                 detections
                     .iter()
                     .map(|d| {
                         let overlap = iou(p, &d.bbox_in_image);
                         let same_class = d.class_id == slot.candidate.class_id;
                         if overlap >= self.config.min_iou {
-                            let switch = if same_class { 0.0 } else { self.config.class_switch_cost };
+                            let switch = if same_class {
+                                0.0
+                            } else {
+                                self.config.class_switch_cost
+                            };
                             f64::from(1.0 - overlap + switch)
                         } else {
                             let ((px, py), (dx, dy)) = (p.center(), d.bbox_in_image.center());
                             let distance = (dx - px).hypot(dy - py);
                             // Above every overlapping pair's cost (at most 1 + switch).
                             if same_class && distance <= reach {
-                                f64::from(1.0 + self.config.class_switch_cost + distance / reach.max(1.0))
+                                f64::from(
+                                    1.0 + self.config.class_switch_cost + distance / reach.max(1.0),
+                                )
                             } else {
                                 big
                             }
@@ -292,7 +331,9 @@ impl CandidateTracker {
             }
         }
         // Tentative candidates that missed are dropped silently (never offered).
-        self.slots.retain(|s| !(s.candidate.state == TrackState::Lost && s.candidate.hits < self.config.confirm_hits));
+        self.slots.retain(|s| {
+            !(s.candidate.state == TrackState::Lost && s.candidate.hits < self.config.confirm_hits)
+        });
         for (j, d) in detections.iter().enumerate() {
             if !detection_used[j] {
                 self.spawn(d);
@@ -303,7 +344,8 @@ impl CandidateTracker {
             slot.candidate.velocity = slot.filter.velocity();
         }
         self.snapshot.clear();
-        self.snapshot.extend(self.slots.iter().map(|s| s.candidate.clone()));
+        self.snapshot
+            .extend(self.slots.iter().map(|s| s.candidate.clone()));
         self.snapshot.sort_by_key(|c| c.track_id);
         &self.snapshot
     }
@@ -327,22 +369,30 @@ impl CandidateTracker {
         }
         let alpha = config.confidence_smoothing.clamp(0.0, 1.0);
         for (class_id, vote) in slot.class_votes.iter_mut().enumerate() {
-            let seen = if class_id == d.class_id { d.confidence } else { 0.0 };
+            let seen = if class_id == d.class_id {
+                d.confidence
+            } else {
+                0.0
+            };
             *vote = (1.0 - alpha) * *vote + alpha * seen;
         }
-        let (best_class, _) = slot
-            .class_votes
-            .iter()
-            .copied()
-            .enumerate()
-            .fold((d.class_id, f32::MIN), |best, (i, v)| if v > best.1 { (i, v) } else { best });
+        let (best_class, _) = slot.class_votes.iter().copied().enumerate().fold(
+            (d.class_id, f32::MIN),
+            |best, (i, v)| {
+                if v > best.1 { (i, v) } else { best }
+            },
+        );
         let c = &mut slot.candidate;
         c.class_id = best_class;
         c.confidence = (1.0 - alpha) * c.confidence + alpha * d.confidence;
         c.hits += 1;
         c.misses = 0;
         let previous = c.state;
-        c.state = if c.hits >= config.confirm_hits { TrackState::Confirmed } else { TrackState::Tentative };
+        c.state = if c.hits >= config.confirm_hits {
+            TrackState::Confirmed
+        } else {
+            TrackState::Tentative
+        };
         if previous != c.state {
             tracing::info!(track_id = c.track_id, from = ?previous, to = ?c.state, "candidate state");
         }
@@ -354,7 +404,11 @@ impl CandidateTracker {
         let mut class_votes = vec![0.0; d.class_id + 1];
         class_votes[d.class_id] = d.confidence;
         let filter = BoxKalman::new(&d.bbox_in_image, &self.config);
-        let state = if self.config.confirm_hits <= 1 { TrackState::Confirmed } else { TrackState::Tentative };
+        let state = if self.config.confirm_hits <= 1 {
+            TrackState::Confirmed
+        } else {
+            TrackState::Tentative
+        };
         let candidate = Candidate {
             track_id,
             class_id: d.class_id,
@@ -366,7 +420,11 @@ impl CandidateTracker {
             misses: 0,
         };
         tracing::trace!(track_id, class_id = d.class_id, "candidate spawned");
-        self.slots.push(Slot { candidate, filter, class_votes });
+        self.slots.push(Slot {
+            candidate,
+            filter,
+            class_votes,
+        });
     }
 }
 
@@ -383,8 +441,13 @@ impl Default for AutoLockPolicy {
     fn default() -> AutoLockPolicy {
         // A person in the water first, then what marks one (life ring), then vessels
         // and markers; debris last.
-        let class_priority = ["person", "life_ring", "boat", "buoy", "debris"].map(str::to_owned).to_vec();
-        AutoLockPolicy { class_priority, min_confidence: 0.5 }
+        let class_priority = ["person", "life_ring", "boat", "buoy", "debris"]
+            .map(str::to_owned)
+            .to_vec();
+        AutoLockPolicy {
+            class_priority,
+            min_confidence: 0.5,
+        }
     }
 }
 
@@ -392,11 +455,17 @@ impl AutoLockPolicy {
     /// Picks the candidate to lock among confirmed ones: keeps `current` while it is
     /// still confirmed or coasting (no flapping between equals); otherwise the
     /// highest-priority class, then the highest confidence, then the oldest id.
-    pub fn choose<'a>(&self, candidates: &'a [Candidate], class_names: &[String], current: Option<u32>) -> Option<&'a Candidate> {
+    pub fn choose<'a>(
+        &self,
+        candidates: &'a [Candidate],
+        class_names: &[String],
+        current: Option<u32>,
+    ) -> Option<&'a Candidate> {
         if let Some(current) = current {
-            let alive = candidates
-                .iter()
-                .find(|c| c.track_id == current && matches!(c.state, TrackState::Confirmed | TrackState::Coasting));
+            let alive = candidates.iter().find(|c| {
+                c.track_id == current
+                    && matches!(c.state, TrackState::Confirmed | TrackState::Coasting)
+            });
             if alive.is_some() {
                 return alive;
             }
@@ -410,7 +479,9 @@ impl AutoLockPolicy {
             .filter(|c| c.state == TrackState::Confirmed && c.confidence >= self.min_confidence)
             .filter_map(|c| rank(c).map(|r| (r, c)))
             .min_by(|(ra, a), (rb, b)| {
-                ra.cmp(rb).then(b.confidence.total_cmp(&a.confidence)).then(a.track_id.cmp(&b.track_id))
+                ra.cmp(rb)
+                    .then(b.confidence.total_cmp(&a.confidence))
+                    .then(a.track_id.cmp(&b.track_id))
             })
             .map(|(_, c)| c)
     }
@@ -427,7 +498,9 @@ pub fn hungarian(cost: &[Vec<f64>]) -> Vec<Option<usize>> {
     }
     if rows > cols {
         // Solve the transpose (rows <= cols is required below) and invert it.
-        let transposed: Vec<Vec<f64>> = (0..cols).map(|j| (0..rows).map(|i| cost[i][j]).collect()).collect();
+        let transposed: Vec<Vec<f64>> = (0..cols)
+            .map(|j| (0..rows).map(|i| cost[i][j]).collect())
+            .collect();
         let by_col = hungarian(&transposed);
         let mut by_row = vec![None; rows];
         for (j, i) in by_col.into_iter().enumerate() {
@@ -505,7 +578,16 @@ mod tests {
     use super::*;
 
     fn det(class_id: usize, confidence: f32, x: f32, y: f32, w: f32, h: f32) -> Detection {
-        Detection { class_id, confidence, bbox_in_image: BoxPx { x, y, width: w, height: h } }
+        Detection {
+            class_id,
+            confidence,
+            bbox_in_image: BoxPx {
+                x,
+                y,
+                width: w,
+                height: h,
+            },
+        }
     }
 
     fn brute_force(cost: &[Vec<f64>]) -> f64 {
@@ -534,13 +616,19 @@ mod tests {
         // Seeded pseudo-random square and rectangular cases against brute force.
         let mut seed = 12345u64;
         let mut next = || {
-            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((seed >> 33) % 1000) as f64 / 10.0
         };
         for (n, m) in [(3, 3), (4, 4), (3, 5), (5, 5), (2, 6)] {
             let cost: Vec<Vec<f64>> = (0..n).map(|_| (0..m).map(|_| next()).collect()).collect();
             let a = hungarian(&cost);
-            let total: f64 = a.iter().enumerate().map(|(i, j)| cost[i][j.expect("every row assigned")]).sum();
+            let total: f64 = a
+                .iter()
+                .enumerate()
+                .map(|(i, j)| cost[i][j.expect("every row assigned")])
+                .sum();
             assert!((total - brute_force(&cost)).abs() < 1e-9, "{n}x{m}");
         }
         // More rows than columns: one row is left out, the cheapest pairs are kept.
@@ -552,13 +640,33 @@ mod tests {
     #[test]
     fn kalman_predicts_constant_velocity() {
         let config = CandidateConfig::default();
-        let mut kf = BoxKalman::new(&BoxPx { x: 0.0, y: 0.0, width: 10.0, height: 10.0 }, &config);
+        let mut kf = BoxKalman::new(
+            &BoxPx {
+                x: 0.0,
+                y: 0.0,
+                width: 10.0,
+                height: 10.0,
+            },
+            &config,
+        );
         // Feed a box moving +30 px/s in x, 10 Hz.
         for k in 1..=20 {
             kf.predict(0.1, &config);
-            kf.update(&BoxPx { x: 3.0 * k as f32, y: 0.0, width: 10.0, height: 10.0 }, &config);
+            kf.update(
+                &BoxPx {
+                    x: 3.0 * k as f32,
+                    y: 0.0,
+                    width: 10.0,
+                    height: 10.0,
+                },
+                &config,
+            );
         }
-        assert!((kf.velocity().x_px_s - 30.0).abs() < 1.0, "{:?}", kf.velocity());
+        assert!(
+            (kf.velocity().x_px_s - 30.0).abs() < 1.0,
+            "{:?}",
+            kf.velocity()
+        );
         kf.predict(0.5, &config);
         let (cx, _) = kf.bbox().center();
         assert!((cx - (60.0 + 15.0 + 5.0)).abs() < 1.0, "cx {cx}");
@@ -566,11 +674,22 @@ mod tests {
 
     #[test]
     fn lifecycle_tentative_confirmed_coasting_lost() {
-        let config = CandidateConfig { confirm_hits: 3, max_coast_updates: 2, ..CandidateConfig::default() };
+        let config = CandidateConfig {
+            confirm_hits: 3,
+            max_coast_updates: 2,
+            ..CandidateConfig::default()
+        };
         let mut tracker = CandidateTracker::new(config);
         let d = [det(0, 0.9, 100.0, 100.0, 20.0, 20.0)];
         let states: Vec<TrackState> = (0..3).map(|_| tracker.update(&d, 0.1)[0].state).collect();
-        assert_eq!(states, vec![TrackState::Tentative, TrackState::Tentative, TrackState::Confirmed]);
+        assert_eq!(
+            states,
+            vec![
+                TrackState::Tentative,
+                TrackState::Tentative,
+                TrackState::Confirmed
+            ]
+        );
         assert_eq!(tracker.update(&[], 0.1)[0].state, TrackState::Coasting);
         assert_eq!(tracker.update(&[], 0.1)[0].state, TrackState::Coasting);
         assert_eq!(tracker.update(&[], 0.1)[0].state, TrackState::Lost);
@@ -594,7 +713,11 @@ mod tests {
             let a = det(0, 0.9, 50.0 + 8.0 * t, 200.0, 30.0, 30.0);
             let b = det(0, 0.8, 400.0 - 6.0 * t, 210.0, 30.0, 30.0);
             let occluded = (18..22).contains(&k);
-            let detections: Vec<Detection> = if occluded { vec![a.clone()] } else { vec![a.clone(), b.clone()] };
+            let detections: Vec<Detection> = if occluded {
+                vec![a.clone()]
+            } else {
+                vec![a.clone(), b.clone()]
+            };
             let candidates = tracker.update(&detections, 0.1);
             let nearest = |target: &Detection| {
                 candidates
@@ -614,19 +737,33 @@ mod tests {
             if let Some((id, state)) = nearest(&b) {
                 if occluded {
                     if id != ids_a[k] {
-                        assert_eq!(state, TrackState::Coasting, "update {k}: B coasts while hidden");
+                        assert_eq!(
+                            state,
+                            TrackState::Coasting,
+                            "update {k}: B coasts while hidden"
+                        );
                     }
                 } else {
                     ids_b.push(id);
                 }
             }
         }
-        assert!(ids_a.iter().all(|&id| id == ids_a[0]), "A keeps its id: {ids_a:?}");
-        assert!(ids_b.iter().all(|&id| id == ids_b[0]), "B keeps its id: {ids_b:?}");
+        assert!(
+            ids_a.iter().all(|&id| id == ids_a[0]),
+            "A keeps its id: {ids_a:?}"
+        );
+        assert!(
+            ids_b.iter().all(|&id| id == ids_b[0]),
+            "B keeps its id: {ids_b:?}"
+        );
         assert_ne!(ids_a[0], ids_b[0]);
         let final_b = tracker.get(ids_b[0]).expect("B alive");
         assert_eq!(final_b.state, TrackState::Confirmed);
-        assert!((final_b.velocity.x_px_s + 60.0).abs() < 5.0, "{:?}", final_b.velocity);
+        assert!(
+            (final_b.velocity.x_px_s + 60.0).abs() < 5.0,
+            "{:?}",
+            final_b.velocity
+        );
     }
 
     #[test]
@@ -646,44 +783,87 @@ mod tests {
             let ring = det(1, 0.8, x + 200.0, 220.0, 40.0, 40.0);
             let buoy = det(2, 0.9, 560.0, 300.0, 30.0, 30.0);
             let candidates = tracker.update(&[ring.clone(), buoy], 1.0 / 6.0);
-            let ring_now = candidates.iter().filter(|c| c.class_id == 1 && c.state != TrackState::Lost).collect::<Vec<_>>();
-            assert_eq!(ring_now.len(), 1, "update {k}: one ring candidate, not a new one per jump: {candidates:?}");
+            let ring_now = candidates
+                .iter()
+                .filter(|c| c.class_id == 1 && c.state != TrackState::Lost)
+                .collect::<Vec<_>>();
+            assert_eq!(
+                ring_now.len(),
+                1,
+                "update {k}: one ring candidate, not a new one per jump: {candidates:?}"
+            );
             ring_ids.push(ring_now[0].track_id);
         }
-        assert!(ring_ids.iter().all(|&id| id == ring_ids[0]), "the ring keeps its id: {ring_ids:?}");
-        assert_eq!(tracker.get(ring_ids[0]).unwrap().state, TrackState::Confirmed);
-        let buoys = tracker.candidates().iter().filter(|c| c.class_id == 2).count();
+        assert!(
+            ring_ids.iter().all(|&id| id == ring_ids[0]),
+            "the ring keeps its id: {ring_ids:?}"
+        );
+        assert_eq!(
+            tracker.get(ring_ids[0]).unwrap().state,
+            TrackState::Confirmed
+        );
+        let buoys = tracker
+            .candidates()
+            .iter()
+            .filter(|c| c.class_id == 2)
+            .count();
         assert_eq!(buoys, 1, "the buoy is never taken for the ring");
     }
 
     #[test]
     fn auto_lock_prefers_class_priority_then_confidence_and_sticks() {
-        let names: Vec<String> = ["person", "life_ring", "buoy", "boat", "debris"].map(str::to_owned).to_vec();
+        let names: Vec<String> = ["person", "life_ring", "buoy", "boat", "debris"]
+            .map(str::to_owned)
+            .to_vec();
         let mk = |track_id: u32, class_id: usize, confidence: f32, state: TrackState| Candidate {
             track_id,
             class_id,
             confidence,
-            bbox_in_image: BoxPx { x: 0.0, y: 0.0, width: 1.0, height: 1.0 },
-            velocity: VelocityPx { x_px_s: 0.0, y_px_s: 0.0 },
+            bbox_in_image: BoxPx {
+                x: 0.0,
+                y: 0.0,
+                width: 1.0,
+                height: 1.0,
+            },
+            velocity: VelocityPx {
+                x_px_s: 0.0,
+                y_px_s: 0.0,
+            },
             state,
             hits: 5,
             misses: 0,
         };
         let policy = AutoLockPolicy::default();
         let candidates = vec![
-            mk(1, 2, 0.99, TrackState::Confirmed),  // buoy
-            mk(2, 0, 0.70, TrackState::Confirmed),  // person
-            mk(3, 0, 0.90, TrackState::Confirmed),  // person, more confident
-            mk(4, 0, 0.95, TrackState::Tentative),  // not yet offered
-            mk(5, 0, 0.40, TrackState::Confirmed),  // below min confidence
+            mk(1, 2, 0.99, TrackState::Confirmed), // buoy
+            mk(2, 0, 0.70, TrackState::Confirmed), // person
+            mk(3, 0, 0.90, TrackState::Confirmed), // person, more confident
+            mk(4, 0, 0.95, TrackState::Tentative), // not yet offered
+            mk(5, 0, 0.40, TrackState::Confirmed), // below min confidence
         ];
-        assert_eq!(policy.choose(&candidates, &names, None).map(|c| c.track_id), Some(3));
+        assert_eq!(
+            policy.choose(&candidates, &names, None).map(|c| c.track_id),
+            Some(3)
+        );
         // The current lock is kept while alive, even if a better one appears.
-        assert_eq!(policy.choose(&candidates, &names, Some(1)).map(|c| c.track_id), Some(1));
+        assert_eq!(
+            policy
+                .choose(&candidates, &names, Some(1))
+                .map(|c| c.track_id),
+            Some(1)
+        );
         // A lock that is gone is replaced.
-        assert_eq!(policy.choose(&candidates, &names, Some(42)).map(|c| c.track_id), Some(3));
+        assert_eq!(
+            policy
+                .choose(&candidates, &names, Some(42))
+                .map(|c| c.track_id),
+            Some(3)
+        );
         let only_debris = vec![mk(9, 4, 0.9, TrackState::Confirmed)];
-        let strict = AutoLockPolicy { class_priority: vec!["person".into()], ..AutoLockPolicy::default() };
+        let strict = AutoLockPolicy {
+            class_priority: vec!["person".into()],
+            ..AutoLockPolicy::default()
+        };
         assert!(strict.choose(&only_debris, &names, None).is_none());
     }
 }

@@ -16,7 +16,8 @@ use seatrack_common::wire::BoxPx;
 
 use super::detect::{Letterbox, PrepareError, letterbox_bgr};
 use super::synthetic::{
-    self, Camera, CameraPose, Lighting, ObjectClass, Path as ScenePath, RenderError, Scene, SceneObject, SeaState,
+    self, Camera, CameraPose, Lighting, ObjectClass, Path as ScenePath, RenderError, Scene,
+    SceneObject, SeaState,
 };
 
 /// An object is labelled (and must be found) when at least this fraction of it is
@@ -34,7 +35,10 @@ pub const DEFAULT_EVAL_SEED: u64 = 1_000_000;
 
 /// The detector's classes, in class-index order: the renderer's target classes.
 pub fn class_names() -> Vec<String> {
-    ObjectClass::TARGETS.iter().map(|c| c.name().to_owned()).collect()
+    ObjectClass::TARGETS
+        .iter()
+        .map(|c| c.name().to_owned())
+        .collect()
 }
 
 /// One ground-truth target in a sample.
@@ -66,7 +70,10 @@ pub enum DatasetError {
     #[error("opencv: {0}")]
     OpenCv(#[from] opencv::Error),
     #[error("writing {path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("could not encode {0} as PNG")]
     Encode(PathBuf),
     #[error("input size {width}x{height} must be positive multiples of 8")]
@@ -116,9 +123,15 @@ pub fn random_scene(seed: u64, index: u64) -> (Scene, CameraPose, u32) {
     scene.lighting = if weather < 0.55 {
         Lighting::day()
     } else if weather < 0.78 {
-        Lighting { fog_visibility_m: Some(rng.range(25.0, 70.0)), ..Lighting::fog() }
+        Lighting {
+            fog_visibility_m: Some(rng.range(25.0, 70.0)),
+            ..Lighting::fog()
+        }
     } else {
-        Lighting { brightness: rng.range(0.4, 0.7), ..Lighting::dusk() }
+        Lighting {
+            brightness: rng.range(0.4, 0.7),
+            ..Lighting::dusk()
+        }
     };
     scene.lighting.sun_azimuth_deg += rng.range(-60.0, 60.0);
     scene.lighting.glare *= rng.range(0.3, 1.3);
@@ -127,7 +140,10 @@ pub fn random_scene(seed: u64, index: u64) -> (Scene, CameraPose, u32) {
         wavelength_m: rng.range(2.0, 5.0),
         direction_deg: rng.range(0.0, 360.0),
     };
-    scene.camera = Camera { noise_sigma: rng.range(1.5, 5.0), ..Camera::default() };
+    scene.camera = Camera {
+        noise_sigma: rng.range(1.5, 5.0),
+        ..Camera::default()
+    };
     let pose = CameraPose {
         height_m: rng.range(0.6, 2.0),
         yaw_deg: rng.range(-180.0, 180.0),
@@ -139,9 +155,12 @@ pub fn random_scene(seed: u64, index: u64) -> (Scene, CameraPose, u32) {
         let distance = rng.range(near, far);
         let bearing = (pose.yaw_deg + rng.range(-30.0, 30.0)).to_radians();
         let size = class.nominal_size_m() * rng.range(0.8, 1.25);
-        SceneObject::new(class, ScenePath::fixed(distance * bearing.sin(), distance * bearing.cos()))
-            .with_size(size)
-            .with_bob(rng.range(0.0, 0.12))
+        SceneObject::new(
+            class,
+            ScenePath::fixed(distance * bearing.sin(), distance * bearing.cos()),
+        )
+        .with_size(size)
+        .with_bob(rng.range(0.0, 0.12))
     };
     let targets = 1 + rng.below(4);
     for _ in 0..targets {
@@ -169,15 +188,24 @@ pub fn sample(seed: u64, index: u64) -> Result<Sample, DatasetError> {
         .filter_map(|t| {
             let b = t.bbox_in_image?;
             let class_id = ObjectClass::TARGETS.iter().position(|&c| c == t.class)?;
-            let difficult = t.visible_fraction < MIN_LABELLED_VISIBLE || b.width.min(b.height) < MIN_LABELLED_SIDE_PX;
+            let difficult = t.visible_fraction < MIN_LABELLED_VISIBLE
+                || b.width.min(b.height) < MIN_LABELLED_SIDE_PX;
             Some(LabelledBox {
                 class_id,
-                bbox_in_image: BoxPx { x: b.x, y: b.y, width: b.width, height: b.height },
+                bbox_in_image: BoxPx {
+                    x: b.x,
+                    y: b.y,
+                    width: b.width,
+                    height: b.height,
+                },
                 difficult,
             })
         })
         .collect();
-    Ok(Sample { image: frame.color, objects })
+    Ok(Sample {
+        image: frame.color,
+        objects,
+    })
 }
 
 /// YOLO label lines (`class cx cy w h`, fractions of the letterboxed input) of the
@@ -195,7 +223,11 @@ pub fn yolo_lines(objects: &[LabelledBox], geometry: &Letterbox) -> (String, Str
             b.width / w,
             b.height / h
         );
-        if o.difficult { difficult.push_str(&line) } else { labels.push_str(&line) }
+        if o.difficult {
+            difficult.push_str(&line)
+        } else {
+            labels.push_str(&line)
+        }
     }
     (labels, difficult)
 }
@@ -230,22 +262,43 @@ pub struct DatasetSummary {
 }
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
-    let io = |source| DatasetError::Io { path: path.to_path_buf(), source };
+    let io = |source| DatasetError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
     let mut file = std::fs::File::create(path).map_err(io)?;
     file.write_all(bytes).map_err(io)
 }
 
 /// Writes the dataset; `progress` is called after each image with the count done.
-pub fn write_dataset(args: &DatasetArgs, mut progress: impl FnMut(u64)) -> Result<DatasetSummary, DatasetError> {
-    if args.width == 0 || args.height == 0 || !args.width.is_multiple_of(8) || !args.height.is_multiple_of(8) {
-        return Err(DatasetError::InputSize { width: args.width, height: args.height });
+pub fn write_dataset(
+    args: &DatasetArgs,
+    mut progress: impl FnMut(u64),
+) -> Result<DatasetSummary, DatasetError> {
+    if args.width == 0
+        || args.height == 0
+        || !args.width.is_multiple_of(8)
+        || !args.height.is_multiple_of(8)
+    {
+        return Err(DatasetError::InputSize {
+            width: args.width,
+            height: args.height,
+        });
     }
     for sub in ["images", "labels", "difficult"] {
         let dir = args.out.join(sub);
-        std::fs::create_dir_all(&dir).map_err(|source| DatasetError::Io { path: dir.clone(), source })?;
+        std::fs::create_dir_all(&dir).map_err(|source| DatasetError::Io {
+            path: dir.clone(),
+            source,
+        })?;
     }
     let names = class_names();
-    let mut summary = DatasetSummary { images: 0, labelled: 0, difficult: 0, per_class: vec![0; names.len()] };
+    let mut summary = DatasetSummary {
+        images: 0,
+        labelled: 0,
+        difficult: 0,
+        per_class: vec![0; names.len()],
+    };
     let png_params: Vector<i32> = Vector::from_slice(&[imgcodecs::IMWRITE_PNG_COMPRESSION, 1]);
     for index in 0..args.count {
         let s = sample(args.seed, index)?;
@@ -258,8 +311,14 @@ pub fn write_dataset(args: &DatasetArgs, mut progress: impl FnMut(u64)) -> Resul
         }
         write_file(&image_path, png.as_slice())?;
         let (labels, difficult) = yolo_lines(&s.objects, &geometry);
-        write_file(&args.out.join("labels").join(format!("{stem}.txt")), labels.as_bytes())?;
-        write_file(&args.out.join("difficult").join(format!("{stem}.txt")), difficult.as_bytes())?;
+        write_file(
+            &args.out.join("labels").join(format!("{stem}.txt")),
+            labels.as_bytes(),
+        )?;
+        write_file(
+            &args.out.join("difficult").join(format!("{stem}.txt")),
+            difficult.as_bytes(),
+        )?;
         for o in &s.objects {
             if o.difficult {
                 summary.difficult += 1;
@@ -271,7 +330,10 @@ pub fn write_dataset(args: &DatasetArgs, mut progress: impl FnMut(u64)) -> Resul
         summary.images += 1;
         progress(summary.images);
     }
-    write_file(&args.out.join("classes.names"), (names.join("\n") + "\n").as_bytes())?;
+    write_file(
+        &args.out.join("classes.names"),
+        (names.join("\n") + "\n").as_bytes(),
+    )?;
     let meta = serde_json::json!({
         "source": "seatrack synthetic renderer (edge::vision::synthetic) via `seatrack dataset`",
         "seed": args.seed,
@@ -296,14 +358,20 @@ pub fn write_dataset(args: &DatasetArgs, mut progress: impl FnMut(u64)) -> Resul
 pub fn run(args: &DatasetArgs) -> Result<DatasetSummary, DatasetError> {
     let bar = indicatif::ProgressBar::new(args.count);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{prefix} [{bar:40}] {pos}/{len} images, {per_sec}, eta {eta}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        indicatif::ProgressStyle::with_template(
+            "{prefix} [{bar:40}] {pos}/{len} images, {per_sec}, eta {eta}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     bar.set_prefix("rendering");
     let summary = write_dataset(args, |done| bar.set_position(done))?;
     bar.finish_and_clear();
     let names = class_names();
-    let per_class: Vec<String> = names.iter().zip(&summary.per_class).map(|(n, c)| format!("{n} {c}")).collect();
+    let per_class: Vec<String> = names
+        .iter()
+        .zip(&summary.per_class)
+        .map(|(n, c)| format!("{n} {c}"))
+        .collect();
     println!(
         "wrote {} images to {} ({}x{}, seed {}): {} labelled targets ({}), {} difficult",
         summary.images,
@@ -329,7 +397,13 @@ mod tests {
         let a = sample(7, 3).unwrap();
         let b = sample(7, 3).unwrap();
         assert_eq!(a.objects, b.objects);
-        let diff = opencv::core::norm2(&a.image, &b.image, opencv::core::NORM_L1, &opencv::core::no_array()).unwrap();
+        let diff = opencv::core::norm2(
+            &a.image,
+            &b.image,
+            opencv::core::NORM_L1,
+            &opencv::core::no_array(),
+        )
+        .unwrap();
         assert_eq!(diff, 0.0);
         let other = random_scene(8, 3);
         assert_ne!(random_scene(7, 3).0, other.0);
@@ -345,20 +419,37 @@ mod tests {
             let (labels, _) = yolo_lines(&s.objects, &g);
             for line in labels.lines() {
                 let v: Vec<f32> = line.split(' ').map(|x| x.parse().unwrap()).collect();
-                assert!(v[0] < 5.0 && v[1..].iter().all(|x| (0.0..=1.0).contains(x)), "{line}");
+                assert!(
+                    v[0] < 5.0 && v[1..].iter().all(|x| (0.0..=1.0).contains(x)),
+                    "{line}"
+                );
                 labelled += 1;
             }
         }
-        assert!(labelled >= 12, "only {labelled} labelled targets in 12 images");
+        assert!(
+            labelled >= 12,
+            "only {labelled} labelled targets in 12 images"
+        );
     }
 
     #[test]
     fn writes_a_yolo_dataset() {
-        let out = std::env::temp_dir().join(format!("seatrack-dataset-test-{}", std::process::id()));
-        let args = DatasetArgs { out: out.clone(), count: 3, seed: 5, width: 160, height: 120 };
+        let out =
+            std::env::temp_dir().join(format!("seatrack-dataset-test-{}", std::process::id()));
+        let args = DatasetArgs {
+            out: out.clone(),
+            count: 3,
+            seed: 5,
+            width: 160,
+            height: 120,
+        };
         let summary = write_dataset(&args, |_| {}).unwrap();
         assert_eq!(summary.images, 3);
-        let image = imgcodecs::imread(out.join("images/000002.png").to_str().unwrap(), imgcodecs::IMREAD_COLOR).unwrap();
+        let image = imgcodecs::imread(
+            out.join("images/000002.png").to_str().unwrap(),
+            imgcodecs::IMREAD_COLOR,
+        )
+        .unwrap();
         assert_eq!((image.cols(), image.rows()), (160, 120));
         let labels = std::fs::read_to_string(out.join("labels/000000.txt")).unwrap();
         let meta = std::fs::read_to_string(out.join("dataset.json")).unwrap();
@@ -366,6 +457,9 @@ mod tests {
         assert!(labels.lines().count() as u64 <= summary.labelled);
         std::fs::remove_dir_all(&out).ok();
         let bad = DatasetArgs { width: 100, ..args };
-        assert!(matches!(write_dataset(&bad, |_| {}), Err(DatasetError::InputSize { .. })));
+        assert!(matches!(
+            write_dataset(&bad, |_| {}),
+            Err(DatasetError::InputSize { .. })
+        ));
     }
 }

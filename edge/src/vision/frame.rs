@@ -10,8 +10,15 @@ pub enum FrameError {
     ColorType { found: i32 },
     #[error("depth image must be 16-bit millimetres (CV_16UC1), got OpenCV type {found}")]
     DepthType { found: i32 },
-    #[error("depth image is {depth_width}x{depth_height}, colour is {width}x{height}: they must be aligned")]
-    DepthSize { width: i32, height: i32, depth_width: i32, depth_height: i32 },
+    #[error(
+        "depth image is {depth_width}x{depth_height}, colour is {width}x{height}: they must be aligned"
+    )]
+    DepthSize {
+        width: i32,
+        height: i32,
+        depth_width: i32,
+        depth_height: i32,
+    },
     #[error("colour image is empty")]
     Empty,
 }
@@ -34,7 +41,12 @@ pub struct Frame {
 
 impl Frame {
     /// Builds a frame, checking the image types and that depth is aligned with colour.
-    pub fn new(color: Mat, depth: Option<Mat>, frame_seq: u64, captured_at_us: u64) -> Result<Self, FrameError> {
+    pub fn new(
+        color: Mat,
+        depth: Option<Mat>,
+        frame_seq: u64,
+        captured_at_us: u64,
+    ) -> Result<Self, FrameError> {
         if color.empty() {
             return Err(FrameError::Empty);
         }
@@ -54,7 +66,12 @@ impl Frame {
                 });
             }
         }
-        Ok(Self { color, depth, frame_seq, captured_at_us })
+        Ok(Self {
+            color,
+            depth,
+            frame_seq,
+            captured_at_us,
+        })
     }
 
     pub fn width(&self) -> i32 {
@@ -79,9 +96,18 @@ mod tests {
         assert_eq!((frame.width(), frame.height(), frame.frame_seq), (6, 4, 3));
 
         let gray = Mat::new_rows_cols_with_default(4, 6, CV_8UC1, Scalar::all(0.0)).unwrap();
-        assert!(matches!(Frame::new(gray, None, 0, 0), Err(FrameError::ColorType { .. })));
+        assert!(matches!(
+            Frame::new(gray, None, 0, 0),
+            Err(FrameError::ColorType { .. })
+        ));
         let small = Mat::new_rows_cols_with_default(2, 6, CV_16UC1, Scalar::all(0.0)).unwrap();
-        assert!(matches!(Frame::new(color, Some(small), 0, 0), Err(FrameError::DepthSize { .. })));
-        assert!(matches!(Frame::new(Mat::default(), None, 0, 0), Err(FrameError::Empty)));
+        assert!(matches!(
+            Frame::new(color, Some(small), 0, 0),
+            Err(FrameError::DepthSize { .. })
+        ));
+        assert!(matches!(
+            Frame::new(Mat::default(), None, 0, 0),
+            Err(FrameError::Empty)
+        ));
     }
 }

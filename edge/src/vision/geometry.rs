@@ -15,12 +15,22 @@ pub struct BBox {
 
 impl BBox {
     pub fn new(x: f32, y: f32, width: f32, height: f32) -> Self {
-        Self { x, y, width, height }
+        Self {
+            x,
+            y,
+            width,
+            height,
+        }
     }
 
     /// A box of the given size centred on `(cx, cy)`.
     pub fn from_center(cx: f32, cy: f32, width: f32, height: f32) -> Self {
-        Self { x: cx - width / 2.0, y: cy - height / 2.0, width, height }
+        Self {
+            x: cx - width / 2.0,
+            y: cy - height / 2.0,
+            width,
+            height,
+        }
     }
 
     pub fn center(&self) -> (f32, f32) {
@@ -33,7 +43,11 @@ impl BBox {
 
     /// Whether every field is finite and the size positive.
     pub fn is_valid(&self) -> bool {
-        [self.x, self.y, self.width, self.height].iter().all(|v| v.is_finite()) && self.width > 0.0 && self.height > 0.0
+        [self.x, self.y, self.width, self.height]
+            .iter()
+            .all(|v| v.is_finite())
+            && self.width > 0.0
+            && self.height > 0.0
     }
 
     /// Intersection over union; 0 for disjoint or invalid boxes.
@@ -94,7 +108,12 @@ impl From<Rect> for BBox {
 
 impl From<BBox> for BoxPx {
     fn from(b: BBox) -> Self {
-        BoxPx { x: b.x, y: b.y, width: b.width, height: b.height }
+        BoxPx {
+            x: b.x,
+            y: b.y,
+            width: b.width,
+            height: b.height,
+        }
     }
 }
 
@@ -122,7 +141,10 @@ mod tests {
     #[test]
     fn clipping_to_the_image() {
         let b = BBox::new(-5.0, 470.0, 20.0, 20.0);
-        assert_eq!(b.clip(640.0, 480.0), Some(BBox::new(0.0, 470.0, 15.0, 10.0)));
+        assert_eq!(
+            b.clip(640.0, 480.0),
+            Some(BBox::new(0.0, 470.0, 15.0, 10.0))
+        );
         assert_eq!(BBox::new(700.0, 0.0, 5.0, 5.0).clip(640.0, 480.0), None);
         assert_eq!(b.to_rect_clipped(640, 480), Some(Rect::new(0, 470, 15, 10)));
     }

@@ -85,9 +85,20 @@ impl TargetLock {
     }
 
     /// A lock on an operator's region of `frame`, tracked from this frame on.
-    pub fn on_region(track_id: u32, frame: &Frame, region: BoxPx) -> Result<TargetLock, TrackError> {
+    pub fn on_region(
+        track_id: u32,
+        frame: &Frame,
+        region: BoxPx,
+    ) -> Result<TargetLock, TrackError> {
         let tracker = start_tracker(frame, to_bbox(region))?;
-        Ok(TargetLock { track_id, class_id: None, tracker: Some(tracker), init_on: None, last: None, last_seen: Some(region) })
+        Ok(TargetLock {
+            track_id,
+            class_id: None,
+            tracker: Some(tracker),
+            init_on: None,
+            last: None,
+            last_seen: Some(region),
+        })
     }
 
     /// The candidate id (or region id) the lock is on.
@@ -109,8 +120,13 @@ impl TargetLock {
     /// Checks the lock against the candidates of the detector run just made (see the
     /// module doc for the rules).
     pub fn after_detection(&mut self, candidates: &CandidateTracker) -> Handoff {
-        let Some(class_id) = self.class_id else { return Handoff::Kept };
-        let tracked = self.last.filter(|(_, state, _)| *state != TrackState::Lost).map(|(b, _, _)| b);
+        let Some(class_id) = self.class_id else {
+            return Handoff::Kept;
+        };
+        let tracked = self
+            .last
+            .filter(|(_, state, _)| *state != TrackState::Lost)
+            .map(|(b, _, _)| b);
         match candidates.get(self.track_id) {
             Some(own) if matches!(own.state, TrackState::Confirmed | TrackState::Tentative) => {
                 self.class_id = Some(own.class_id);
@@ -120,27 +136,38 @@ impl TargetLock {
                     Handoff::Kept
                 } else {
                     self.init_on = Some(to_bbox(own.bbox_in_image));
-                    tracing::debug!(track_id = self.track_id, "tracker disagrees with the candidate: restarted on it");
+                    tracing::debug!(
+                        track_id = self.track_id,
+                        "tracker disagrees with the candidate: restarted on it"
+                    );
                     Handoff::Restarted
                 }
             }
             Some(own) if own.state == TrackState::Coasting => Handoff::Kept,
             _ => {
                 let from = self.track_id;
-                let same_class = candidates
-                    .candidates()
-                    .iter()
-                    .filter(|c| c.state == TrackState::Confirmed && c.class_id == class_id && c.track_id != from);
+                let same_class = candidates.candidates().iter().filter(|c| {
+                    c.state == TrackState::Confirmed && c.class_id == class_id && c.track_id != from
+                });
                 if let Some(b) = tracked {
                     let under = same_class
                         .filter(|c| iou(&b, &c.bbox_in_image) >= VERIFY_IOU)
-                        .max_by(|x, y| iou(&b, &x.bbox_in_image).total_cmp(&iou(&b, &y.bbox_in_image)));
+                        .max_by(|x, y| {
+                            iou(&b, &x.bbox_in_image).total_cmp(&iou(&b, &y.bbox_in_image))
+                        });
                     return match under {
                         Some(c) => {
                             self.track_id = c.track_id;
                             self.last_seen = Some(c.bbox_in_image);
-                            tracing::info!(from, to = c.track_id, "lock adopted the candidate under its tracker");
-                            Handoff::Adopted { from, to: c.track_id }
+                            tracing::info!(
+                                from,
+                                to = c.track_id,
+                                "lock adopted the candidate under its tracker"
+                            );
+                            Handoff::Adopted {
+                                from,
+                                to: c.track_id,
+                            }
                         }
                         None => Handoff::Kept,
                     };
@@ -154,14 +181,25 @@ impl TargetLock {
                 };
                 let chosen = same_class
                     .filter(|c| c.confidence >= REACQUIRE_MIN_CONFIDENCE)
-                    .min_by(|x, y| distance(x).total_cmp(&distance(y)).then(x.track_id.cmp(&y.track_id)));
+                    .min_by(|x, y| {
+                        distance(x)
+                            .total_cmp(&distance(y))
+                            .then(x.track_id.cmp(&y.track_id))
+                    });
                 match chosen {
                     Some(c) => {
                         self.track_id = c.track_id;
                         self.last_seen = Some(c.bbox_in_image);
                         self.init_on = Some(to_bbox(c.bbox_in_image));
-                        tracing::info!(from, to = c.track_id, "lost target re-acquired from a candidate");
-                        Handoff::Reacquired { from, to: c.track_id }
+                        tracing::info!(
+                            from,
+                            to = c.track_id,
+                            "lost target re-acquired from a candidate"
+                        );
+                        Handoff::Reacquired {
+                            from,
+                            to: c.track_id,
+                        }
                     }
                     None => Handoff::Kept,
                 }
@@ -176,18 +214,31 @@ impl TargetLock {
         if let Some(bbox) = self.init_on.take() {
             match start_tracker(frame, bbox) {
                 Ok(tracker) => self.tracker = Some(tracker),
-                Err(error) => tracing::debug!(track_id = self.track_id, %error, "tracker not started on the candidate"),
+                Err(error) => {
+                    tracing::debug!(track_id = self.track_id, %error, "tracker not started on the candidate")
+                }
             }
         }
         self.last = match self.tracker.as_mut().map(|tracker| tracker.update(frame)) {
-            Some(Ok(estimate)) => estimate
-                .bbox_in_image
-                .map(|b| (BoxPx { x: b.x, y: b.y, width: b.width, height: b.height }, estimate.state, estimate.confidence)),
+            Some(Ok(estimate)) => estimate.bbox_in_image.map(|b| {
+                (
+                    BoxPx {
+                        x: b.x,
+                        y: b.y,
+                        width: b.width,
+                        height: b.height,
+                    },
+                    estimate.state,
+                    estimate.confidence,
+                )
+            }),
             Some(Err(error)) => {
                 tracing::debug!(%error, "tracker update failed");
                 None
             }
-            None => candidates.get(self.track_id).map(|c| (c.bbox_in_image, c.state, c.confidence)),
+            None => candidates
+                .get(self.track_id)
+                .map(|c| (c.bbox_in_image, c.state, c.confidence)),
         };
         if let Some((b, TrackState::Locked, _)) = self.last {
             self.last_seen = Some(b);
@@ -202,7 +253,16 @@ mod tests {
     use crate::vision::detect::Detection;
 
     fn det(class_id: usize, x: f32, y: f32) -> Detection {
-        Detection { class_id, confidence: 0.9, bbox_in_image: BoxPx { x, y, width: 20.0, height: 20.0 } }
+        Detection {
+            class_id,
+            confidence: 0.9,
+            bbox_in_image: BoxPx {
+                x,
+                y,
+                width: 20.0,
+                height: 20.0,
+            },
+        }
     }
 
     /// A tracker fed `detections` for `updates` detector runs.
@@ -228,7 +288,10 @@ mod tests {
 
     #[test]
     fn a_lost_lock_reacquires_the_nearest_confirmed_candidate_of_its_class() {
-        let config = CandidateConfig { max_coast_updates: 2, ..CandidateConfig::default() };
+        let config = CandidateConfig {
+            max_coast_updates: 2,
+            ..CandidateConfig::default()
+        };
         let mut candidates = CandidateTracker::new(config);
         fed(&mut candidates, &[det(1, 100.0, 100.0)], 3);
         let mut lock = TargetLock::on_candidate(&candidates.candidates()[0]);
@@ -241,15 +304,35 @@ mod tests {
         assert!(candidates.get(1).is_none());
         // Three things appear: another class near where it was, the same class far
         // away and the same class near; only confirmed candidates count.
-        let back = [det(0, 105.0, 100.0), det(1, 400.0, 300.0), det(1, 130.0, 110.0)];
+        let back = [
+            det(0, 105.0, 100.0),
+            det(1, 400.0, 300.0),
+            det(1, 130.0, 110.0),
+        ];
         fed(&mut candidates, &back, 2);
-        assert_eq!(lock.after_detection(&candidates), Handoff::Kept, "still tentative");
+        assert_eq!(
+            lock.after_detection(&candidates),
+            Handoff::Kept,
+            "still tentative"
+        );
         fed(&mut candidates, &back, 1);
-        let near = candidates.candidates().iter().find(|c| c.bbox_in_image.x < 200.0 && c.class_id == 1).unwrap().track_id;
-        assert_eq!(lock.after_detection(&candidates), Handoff::Reacquired { from: 1, to: near });
+        let near = candidates
+            .candidates()
+            .iter()
+            .find(|c| c.bbox_in_image.x < 200.0 && c.class_id == 1)
+            .unwrap()
+            .track_id;
+        assert_eq!(
+            lock.after_detection(&candidates),
+            Handoff::Reacquired { from: 1, to: near }
+        );
         assert_eq!(lock.track_id(), near);
         // Now its own candidate again: verified against it like any lock.
         fed(&mut candidates, &back, 1);
-        assert_eq!(lock.after_detection(&candidates), Handoff::Restarted, "no frame tracked yet");
+        assert_eq!(
+            lock.after_detection(&candidates),
+            Handoff::Restarted,
+            "no frame tracked yet"
+        );
     }
 }

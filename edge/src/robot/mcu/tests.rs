@@ -6,7 +6,9 @@ use proptest::prelude::*;
 use super::*;
 
 fn hex(s: &str) -> Vec<u8> {
-    s.split_whitespace().map(|b| u8::from_str_radix(b, 16).expect("hex byte in a test vector")).collect()
+    s.split_whitespace()
+        .map(|b| u8::from_str_radix(b, 16).expect("hex byte in a test vector"))
+        .collect()
 }
 
 fn telemetry_vector() -> Telemetry {
@@ -40,23 +42,47 @@ fn vectors() -> Vec<(&'static str, u16, Message, &'static str, &'static str)> {
         (
             "drive",
             1,
-            Message::Drive(Drive { yaw_rate: 0.5, forward_speed: -0.25, max_yaw_rate_dps: 90.0, max_speed_mps: 0.5 }),
+            Message::Drive(Drive {
+                yaw_rate: 0.5,
+                forward_speed: -0.25,
+                max_yaw_rate_dps: 90.0,
+                max_speed_mps: 0.5,
+            }),
             "01 02 01 00 10 00 00 00 3f 00 00 80 be 00 00 b4 42 00 00 00 3f 70 00",
             "04 01 02 01 02 10 01 01 02 3f 01 03 80 be 01 03 b4 42 01 01 03 3f 70 01 00",
         ),
-        ("set_mode water", 0x0102, Message::SetMode(Mode::Water), "01 03 02 01 01 02 49 6c", "09 01 03 02 01 01 02 49 6c 00"),
-        ("stop", 3, Message::Stop, "01 04 03 00 00 fc 28", "04 01 04 03 01 03 fc 28 00"),
+        (
+            "set_mode water",
+            0x0102,
+            Message::SetMode(Mode::Water),
+            "01 03 02 01 01 02 49 6c",
+            "09 01 03 02 01 01 02 49 6c 00",
+        ),
+        (
+            "stop",
+            3,
+            Message::Stop,
+            "01 04 03 00 00 fc 28",
+            "04 01 04 03 01 03 fc 28 00",
+        ),
         (
             "ack",
             7,
-            Message::Ack { seq: 0x0102, message_type: MessageType::SetMode as u8 },
+            Message::Ack {
+                seq: 0x0102,
+                message_type: MessageType::SetMode as u8,
+            },
             "01 05 07 00 03 02 01 03 e5 31",
             "04 01 05 07 07 03 02 01 03 e5 31 00",
         ),
         (
             "nack",
             8,
-            Message::Nack { seq: 5, message_type: MessageType::Drive as u8, reason: NackReason::OutOfRange },
+            Message::Nack {
+                seq: 5,
+                message_type: MessageType::Drive as u8,
+                reason: NackReason::OutOfRange,
+            },
             "01 06 08 00 04 05 00 02 03 75 83",
             "04 01 06 08 03 04 05 05 02 03 75 83 00",
         ),
@@ -84,7 +110,13 @@ fn spec_vectors() {
         assert_eq!(raw, hex(raw_hex), "{name}: decoded frame bytes");
         let wire = encode_to_vec(seq, &message);
         assert_eq!(wire, hex(wire_hex), "{name}: wire bytes");
-        assert_eq!(check(&wire), Check::Complete { encoded_len: wire.len() - 1 }, "{name}: check");
+        assert_eq!(
+            check(&wire),
+            Check::Complete {
+                encoded_len: wire.len() - 1
+            },
+            "{name}: check"
+        );
         let frame = parse(&wire[..wire.len() - 1]).unwrap_or_else(|e| panic!("{name}: {e}"));
         assert_eq!(frame, Frame { seq, message }, "{name}: parse");
     }
@@ -100,7 +132,13 @@ fn check_says_incomplete_until_the_delimiter() {
     decoder.push(&wire[..4]);
     assert_eq!(decoder.next_frame(), Decoded::Incomplete);
     decoder.push(&wire[4..]);
-    assert_eq!(decoder.next_frame(), Decoded::Frame(Frame { seq: 3, message: Message::Stop }));
+    assert_eq!(
+        decoder.next_frame(),
+        Decoded::Frame(Frame {
+            seq: 3,
+            message: Message::Stop
+        })
+    );
     assert_eq!(decoder.next_frame(), Decoded::Incomplete);
 }
 
@@ -129,13 +167,22 @@ fn corrupted_frames_are_counted_and_skipped_to_the_next_delimiter() {
             }
         }
     }
-    assert_eq!(frames, vec![Frame { seq: 1, message: Message::Heartbeat { uptime_ms: 5 } }]);
+    assert_eq!(
+        frames,
+        vec![Frame {
+            seq: 1,
+            message: Message::Heartbeat { uptime_ms: 5 }
+        }]
+    );
     assert_eq!(bad.len(), 2, "noise and the flipped frame: {bad:?}");
     assert!(matches!(bad[1], FrameError::Crc { .. }), "{bad:?}");
     let stats = decoder.stats();
     assert_eq!(stats.frames, 1);
     assert_eq!(stats.bad_frames, 3, "noise, flipped and over-long");
-    assert_eq!(stats.bytes_skipped as usize, 3 + flipped.len() + MAX_ENCODED_FRAME + 41);
+    assert_eq!(
+        stats.bytes_skipped as usize,
+        3 + flipped.len() + MAX_ENCODED_FRAME + 41
+    );
     assert!(decoder.buffered() == 0);
 }
 
@@ -152,20 +199,46 @@ fn intact_but_invalid_frames_get_the_right_error_and_nack() {
         cobs_encode(&raw, &mut wire);
         wire
     };
-    let nan_drive: Vec<u8> = [f32::NAN, 0.0, 90.0, 0.5].iter().flat_map(|v| v.to_le_bytes()).collect();
-    let fast_drive: Vec<u8> = [1.5f32, 0.0, 90.0, 0.5].iter().flat_map(|v| v.to_le_bytes()).collect();
+    let nan_drive: Vec<u8> = [f32::NAN, 0.0, 90.0, 0.5]
+        .iter()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
+    let fast_drive: Vec<u8> = [1.5f32, 0.0, 90.0, 0.5]
+        .iter()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
     let cases: Vec<(&str, Vec<u8>, NackReason)> = vec![
-        ("version 2", frame_of(2, 0x04, &[]), NackReason::UnsupportedVersion),
+        (
+            "version 2",
+            frame_of(2, 0x04, &[]),
+            NackReason::UnsupportedVersion,
+        ),
         ("type 0x7f", frame_of(1, 0x7F, &[]), NackReason::UnknownType),
-        ("stop with a payload", frame_of(1, 0x04, &[1]), NackReason::BadLength),
+        (
+            "stop with a payload",
+            frame_of(1, 0x04, &[1]),
+            NackReason::BadLength,
+        ),
         ("mode 9", frame_of(1, 0x03, &[9]), NackReason::OutOfRange),
-        ("drive NaN", frame_of(1, 0x02, &nan_drive), NackReason::OutOfRange),
-        ("drive 1.5", frame_of(1, 0x02, &fast_drive), NackReason::OutOfRange),
+        (
+            "drive NaN",
+            frame_of(1, 0x02, &nan_drive),
+            NackReason::OutOfRange,
+        ),
+        (
+            "drive 1.5",
+            frame_of(1, 0x02, &fast_drive),
+            NackReason::OutOfRange,
+        ),
     ];
     for (name, wire, reason) in cases {
         let error = parse(&wire).expect_err(name);
         match error.nack() {
-            Some(Message::Nack { seq: 0x2A, reason: got, .. }) => assert_eq!(got, reason, "{name}"),
+            Some(Message::Nack {
+                seq: 0x2A,
+                reason: got,
+                ..
+            }) => assert_eq!(got, reason, "{name}"),
             other => panic!("{name}: expected a nack, got {other:?} for {error}"),
         }
     }
@@ -182,37 +255,49 @@ fn arb_message() -> impl Strategy<Value = Message> {
     let limit = 0.001f32..1000.0;
     prop_oneof![
         any::<u32>().prop_map(|uptime_ms| Message::Heartbeat { uptime_ms }),
-        (unit.clone(), unit, limit.clone(), limit).prop_map(|(y, f, my, ms)| Message::Drive(Drive {
-            yaw_rate: y,
-            forward_speed: f,
-            max_yaw_rate_dps: my,
-            max_speed_mps: ms
-        })),
+        (unit.clone(), unit, limit.clone(), limit).prop_map(|(y, f, my, ms)| Message::Drive(
+            Drive {
+                yaw_rate: y,
+                forward_speed: f,
+                max_yaw_rate_dps: my,
+                max_speed_mps: ms
+            }
+        )),
         arb_mode().prop_map(Message::SetMode),
         Just(Message::Stop),
-        (any::<u16>(), any::<u8>()).prop_map(|(seq, message_type)| Message::Ack { seq, message_type }),
+        (any::<u16>(), any::<u8>())
+            .prop_map(|(seq, message_type)| Message::Ack { seq, message_type }),
         (any::<u16>(), any::<u8>(), 1u8..=255).prop_map(|(seq, message_type, r)| Message::Nack {
             seq,
             message_type,
             reason: NackReason::from_code(r)
         }),
-        (any::<(u32, u16, bool, bool, bool)>(), arb_mode(), any::<(u16, f32, f32, u16, u16)>()).prop_map(
-            |((uptime_ms, battery_mv, in_water, watchdog_stopped, stop_latched), mode_in_force, (faults, y, f, trips, rx))| {
-                Message::Telemetry(Telemetry {
-                    uptime_ms,
-                    battery_mv,
-                    in_water,
-                    watchdog_stopped,
-                    stop_latched,
+        (
+            any::<(u32, u16, bool, bool, bool)>(),
+            arb_mode(),
+            any::<(u16, f32, f32, u16, u16)>()
+        )
+            .prop_map(
+                |(
+                    (uptime_ms, battery_mv, in_water, watchdog_stopped, stop_latched),
                     mode_in_force,
-                    faults: Faults(faults),
-                    yaw_rate_dps: y,
-                    forward_speed_mps: f,
-                    watchdog_trips: trips,
-                    rx_errors: rx,
-                })
-            }
-        ),
+                    (faults, y, f, trips, rx),
+                )| {
+                    Message::Telemetry(Telemetry {
+                        uptime_ms,
+                        battery_mv,
+                        in_water,
+                        watchdog_stopped,
+                        stop_latched,
+                        mode_in_force,
+                        faults: Faults(faults),
+                        yaw_rate_dps: y,
+                        forward_speed_mps: f,
+                        watchdog_trips: trips,
+                        rx_errors: rx,
+                    })
+                }
+            ),
     ]
 }
 
@@ -222,8 +307,15 @@ fn same(a: &Message, b: &Message) -> bool {
         (Message::Telemetry(x), Message::Telemetry(y)) => {
             x.yaw_rate_dps.to_bits() == y.yaw_rate_dps.to_bits()
                 && x.forward_speed_mps.to_bits() == y.forward_speed_mps.to_bits()
-                && Telemetry { yaw_rate_dps: 0.0, forward_speed_mps: 0.0, ..*x }
-                    == Telemetry { yaw_rate_dps: 0.0, forward_speed_mps: 0.0, ..*y }
+                && Telemetry {
+                    yaw_rate_dps: 0.0,
+                    forward_speed_mps: 0.0,
+                    ..*x
+                } == Telemetry {
+                    yaw_rate_dps: 0.0,
+                    forward_speed_mps: 0.0,
+                    ..*y
+                }
         }
         _ => a == b,
     }

@@ -7,7 +7,9 @@ use tokio::time::{Instant, timeout};
 use tokio_util::sync::CancellationToken;
 
 use super::*;
-use crate::robot::mcu::{self, Decoded, Decoder, Drive, Faults, Frame, Message, MessageType, Mode, NackReason};
+use crate::robot::mcu::{
+    self, Decoded, Decoder, Drive, Faults, Frame, Message, MessageType, Mode, NackReason,
+};
 use crate::robot::transport::{StreamTransport, Transport, channel_pair};
 
 const LIMIT: Duration = Duration::from_secs(10);
@@ -24,7 +26,10 @@ impl Pi {
         let seq = self.seq;
         self.seq = self.seq.wrapping_add(1);
         let wire = mcu::encode_to_vec(seq, &message);
-        timeout(LIMIT, self.transport.send(&wire)).await.expect("send in time").expect("send");
+        timeout(LIMIT, self.transport.send(&wire))
+            .await
+            .expect("send in time")
+            .expect("send");
         seq
     }
 
@@ -38,7 +43,11 @@ impl Pi {
                     Decoded::Frame(_) => continue,
                     Decoded::Bad(error) => panic!("simulator sent a bad frame: {error}"),
                     Decoded::Incomplete => {
-                        let n = self.transport.recv(&mut buf).await.expect("recv from the simulator");
+                        let n = self
+                            .transport
+                            .recv(&mut buf)
+                            .await
+                            .expect("recv from the simulator");
                         self.decoder.push(&buf[..n]);
                     }
                 }
@@ -62,26 +71,56 @@ fn start(config: SimConfig) -> (Pi, SimHandle, CancellationToken) {
     let (pi, mcu_end) = channel_pair("sim-test");
     let cancel = CancellationToken::new();
     let sim = spawn(Some(Box::new(mcu_end)), config, cancel.clone());
-    (Pi { transport: pi, decoder: Decoder::new(), seq: 0 }, sim, cancel)
+    (
+        Pi {
+            transport: pi,
+            decoder: Decoder::new(),
+            seq: 0,
+        },
+        sim,
+        cancel,
+    )
 }
 
 fn forward(speed: f32) -> Message {
-    Message::Drive(Drive { yaw_rate: 0.0, forward_speed: speed, max_yaw_rate_dps: 90.0, max_speed_mps: 1.0 })
+    Message::Drive(Drive {
+        yaw_rate: 0.0,
+        forward_speed: speed,
+        max_yaw_rate_dps: 90.0,
+        max_speed_mps: 1.0,
+    })
 }
 
 #[tokio::test(start_paused = true)]
 async fn watchdog_stops_the_robot_500_ms_after_the_last_valid_frame() {
     let (mut pi, sim, cancel) = start(SimConfig::default());
     let seq = pi.send(Message::SetMode(Mode::Land)).await;
-    assert_eq!(pi.reply_to(seq).await, Message::Ack { seq, message_type: MessageType::SetMode as u8 });
+    assert_eq!(
+        pi.reply_to(seq).await,
+        Message::Ack {
+            seq,
+            message_type: MessageType::SetMode as u8
+        }
+    );
     pi.send(forward(1.0)).await;
     let last_sent = Instant::now();
     // Line noise does not feed the watchdog.
-    timeout(LIMIT, pi.transport.send(&[0x13, 0x37, 0x00])).await.expect("in time").expect("noise sent");
+    timeout(LIMIT, pi.transport.send(&[0x13, 0x37, 0x00]))
+        .await
+        .expect("in time")
+        .expect("noise sent");
 
     let mut state = sim.watch();
-    let moving = timeout(LIMIT, state.wait_for(|s| s.telemetry.forward_speed_mps > 0.1)).await.expect("moves in time");
-    assert!(moving.expect("sim running").watchdog_fired_at.is_none(), "watchdog fired while driving");
+    let moving = timeout(
+        LIMIT,
+        state.wait_for(|s| s.telemetry.forward_speed_mps > 0.1),
+    )
+    .await
+    .expect("moves in time");
+    assert!(
+        moving.expect("sim running").watchdog_fired_at.is_none(),
+        "watchdog fired while driving"
+    );
     let stopped = timeout(LIMIT, state.wait_for(|s| s.watchdog_fired_at.is_some()))
         .await
         .expect("watchdog fires in time")
@@ -89,13 +128,19 @@ async fn watchdog_stops_the_robot_500_ms_after_the_last_valid_frame() {
         .clone();
 
     let fired_at = stopped.watchdog_fired_at.expect("fired");
-    let last_valid = stopped.last_valid_frame_at.expect("a valid frame was received");
+    let last_valid = stopped
+        .last_valid_frame_at
+        .expect("a valid frame was received");
     let silence = fired_at - last_valid;
     assert!(
         (Duration::from_millis(450)..=Duration::from_millis(550)).contains(&silence),
         "watchdog fired after {silence:?} of silence"
     );
-    assert!(fired_at - last_sent <= Duration::from_millis(550), "{:?}", fired_at - last_sent);
+    assert!(
+        fired_at - last_sent <= Duration::from_millis(550),
+        "{:?}",
+        fired_at - last_sent
+    );
     assert_eq!(stopped.telemetry.mode_in_force, Mode::Idle);
     assert_eq!(stopped.telemetry.forward_speed_mps, 0.0);
     assert_eq!(stopped.drive.forward_speed, 0.0);
@@ -107,14 +152,21 @@ async fn watchdog_stops_the_robot_500_ms_after_the_last_valid_frame() {
     let report = pi
         .next_matching(|f| matches!(f.message, Message::Telemetry(t) if t.watchdog_stopped))
         .await;
-    let Message::Telemetry(telemetry) = report.message else { unreachable!("matched telemetry") };
+    let Message::Telemetry(telemetry) = report.message else {
+        unreachable!("matched telemetry")
+    };
     assert_eq!(telemetry.mode_in_force, Mode::Idle);
 
     // A new SetMode is acked and clears the report.
     let seq = pi.send(Message::SetMode(Mode::Land)).await;
     assert!(matches!(pi.reply_to(seq).await, Message::Ack { .. }));
-    let cleared = timeout(LIMIT, state.wait_for(|s| !s.telemetry.watchdog_stopped)).await.expect("cleared in time");
-    assert_eq!(cleared.expect("sim running").telemetry.mode_in_force, Mode::Land);
+    let cleared = timeout(LIMIT, state.wait_for(|s| !s.telemetry.watchdog_stopped))
+        .await
+        .expect("cleared in time");
+    assert_eq!(
+        cleared.expect("sim running").telemetry.mode_in_force,
+        Mode::Land
+    );
     cancel.cancel();
 }
 
@@ -129,13 +181,18 @@ async fn heartbeats_keep_the_watchdog_from_firing() {
     while Instant::now() < until {
         tokio::time::sleep(Duration::from_millis(100)).await; // the Pi's 10 Hz heartbeat period (virtual time)
         pi.send(Message::Heartbeat { uptime_ms: beats }).await;
-        pi.next_matching(|f| matches!(f.message, Message::Heartbeat { .. })).await;
+        pi.next_matching(|f| matches!(f.message, Message::Heartbeat { .. }))
+            .await;
         beats += 1;
     }
     let snapshot = sim.snapshot();
     assert!(snapshot.watchdog_fired_at.is_none());
     assert!(snapshot.pose.y_m > 0.3, "moved north: {:?}", snapshot.pose);
-    assert!(snapshot.counters.heartbeats >= 29, "{:?}", snapshot.counters);
+    assert!(
+        snapshot.counters.heartbeats >= 29,
+        "{:?}",
+        snapshot.counters
+    );
     cancel.cancel();
 }
 
@@ -143,8 +200,16 @@ async fn heartbeats_keep_the_watchdog_from_firing() {
 async fn mode_change_is_acked_and_refused_with_a_reason_when_a_fault_blocks_it() {
     let (mut pi, sim, cancel) = start(SimConfig::default());
     let seq = pi.send(Message::SetMode(Mode::Water)).await;
-    assert_eq!(pi.reply_to(seq).await, Message::Ack { seq, message_type: MessageType::SetMode as u8 });
-    let telemetry = pi.next_matching(|f| matches!(f.message, Message::Telemetry(_))).await;
+    assert_eq!(
+        pi.reply_to(seq).await,
+        Message::Ack {
+            seq,
+            message_type: MessageType::SetMode as u8
+        }
+    );
+    let telemetry = pi
+        .next_matching(|f| matches!(f.message, Message::Telemetry(_)))
+        .await;
     assert!(matches!(telemetry.message, Message::Telemetry(t) if t.mode_in_force == Mode::Water));
 
     sim.set_faults(Faults(Faults::JET_3)).await;
@@ -153,16 +218,34 @@ async fn mode_change_is_acked_and_refused_with_a_reason_when_a_fault_blocks_it()
     let seq = pi.send(Message::SetMode(Mode::Water)).await;
     assert_eq!(
         pi.reply_to(seq).await,
-        Message::Nack { seq, message_type: MessageType::SetMode as u8, reason: NackReason::Refused }
+        Message::Nack {
+            seq,
+            message_type: MessageType::SetMode as u8,
+            reason: NackReason::Refused
+        }
     );
     // A drive out of range is refused too, naming its sequence number.
-    let bad = Drive { yaw_rate: 0.0, forward_speed: 0.0, max_yaw_rate_dps: -1.0, max_speed_mps: 1.0 };
+    let bad = Drive {
+        yaw_rate: 0.0,
+        forward_speed: 0.0,
+        max_yaw_rate_dps: -1.0,
+        max_speed_mps: 1.0,
+    };
     let mut raw = Vec::new();
     mcu::encode(pi.seq, &Message::Drive(bad), &mut raw);
     let seq = pi.seq;
     pi.seq += 1;
-    timeout(LIMIT, pi.transport.send(&raw)).await.expect("in time").expect("sent");
-    assert!(matches!(pi.reply_to(seq).await, Message::Nack { reason: NackReason::OutOfRange, .. }));
+    timeout(LIMIT, pi.transport.send(&raw))
+        .await
+        .expect("in time")
+        .expect("sent");
+    assert!(matches!(
+        pi.reply_to(seq).await,
+        Message::Nack {
+            reason: NackReason::OutOfRange,
+            ..
+        }
+    ));
     cancel.cancel();
 }
 
@@ -173,10 +256,20 @@ async fn stop_is_acked_latches_and_zeroes_the_drive() {
     pi.reply_to(seq).await;
     pi.send(forward(1.0)).await;
     let seq = pi.send(Message::Stop).await;
-    assert_eq!(pi.reply_to(seq).await, Message::Ack { seq, message_type: MessageType::Stop as u8 });
+    assert_eq!(
+        pi.reply_to(seq).await,
+        Message::Ack {
+            seq,
+            message_type: MessageType::Stop as u8
+        }
+    );
     pi.send(forward(1.0)).await; // ignored until the next SetMode
-    let telemetry = pi.next_matching(|f| matches!(f.message, Message::Telemetry(_))).await;
-    let Message::Telemetry(t) = telemetry.message else { unreachable!("matched telemetry") };
+    let telemetry = pi
+        .next_matching(|f| matches!(f.message, Message::Telemetry(_)))
+        .await;
+    let Message::Telemetry(t) = telemetry.message else {
+        unreachable!("matched telemetry")
+    };
     assert!(t.stop_latched);
     assert_eq!(t.mode_in_force, Mode::Idle);
     assert_eq!(sim.snapshot().telemetry.forward_speed_mps, 0.0);
@@ -198,7 +291,10 @@ fn float_switch_and_both_modes_kinematics() {
         sim.receive(&wire, t, &mut out);
     };
     // Heartbeats at 10 Hz for `span`, as the Pi sends them.
-    let run_for = |sim: &mut SimMcu, t: &mut Duration, span: Duration, feed: &mut dyn FnMut(&mut SimMcu, Message, Duration)| {
+    let run_for = |sim: &mut SimMcu,
+                   t: &mut Duration,
+                   span: Duration,
+                   feed: &mut dyn FnMut(&mut SimMcu, Message, Duration)| {
         let end = *t + span;
         while *t < end {
             *t += Duration::from_millis(100);
@@ -206,14 +302,26 @@ fn float_switch_and_both_modes_kinematics() {
         }
     };
     let drive = |yaw_rate: f32, forward_speed: f32| {
-        Message::Drive(Drive { yaw_rate, forward_speed, max_yaw_rate_dps: 1000.0, max_speed_mps: 10.0 })
+        Message::Drive(Drive {
+            yaw_rate,
+            forward_speed,
+            max_yaw_rate_dps: 1000.0,
+            max_speed_mps: 10.0,
+        })
     };
     feed(&mut sim, Message::SetMode(Mode::Land), t);
     feed(&mut sim, drive(1.0, 0.0), t);
     run_for(&mut sim, &mut t, Duration::from_secs(2), &mut feed);
     let land_yaw = sim.telemetry().yaw_rate_dps;
-    assert!((land_yaw - config.land.max_yaw_rate_dps).abs() < 0.5, "land yaw {land_yaw}");
-    sim.set_pose(Pose { x_m: 0.0, y_m: 0.0, heading_rad: 0.0 });
+    assert!(
+        (land_yaw - config.land.max_yaw_rate_dps).abs() < 0.5,
+        "land yaw {land_yaw}"
+    );
+    sim.set_pose(Pose {
+        x_m: 0.0,
+        y_m: 0.0,
+        heading_rad: 0.0,
+    });
     feed(&mut sim, drive(0.0, 1.0), t);
     assert!(!sim.in_water());
     let mut crossed = false;
@@ -225,20 +333,32 @@ fn float_switch_and_both_modes_kinematics() {
     }
     assert!(crossed, "reached the water: {:?}", sim.pose());
     assert!(sim.telemetry().in_water);
-    assert!((land_speed - config.land.max_speed_mps).abs() < 0.01, "land speed {land_speed}");
+    assert!(
+        (land_speed - config.land.max_speed_mps).abs() < 0.01,
+        "land speed {land_speed}"
+    );
     feed(&mut sim, Message::SetMode(Mode::Water), t);
     run_for(&mut sim, &mut t, Duration::from_secs(3), &mut feed);
     let water_speed = sim.telemetry().forward_speed_mps;
-    assert!((water_speed - config.water.max_speed_mps).abs() < 0.02, "water speed {water_speed}");
+    assert!(
+        (water_speed - config.water.max_speed_mps).abs() < 0.02,
+        "water speed {water_speed}"
+    );
     feed(&mut sim, drive(-1.0, 0.0), t);
     run_for(&mut sim, &mut t, Duration::from_secs(3), &mut feed);
     let water_yaw = sim.telemetry().yaw_rate_dps;
-    assert!((water_yaw + config.water.max_yaw_rate_dps).abs() < 0.5, "water yaw {water_yaw}");
+    assert!(
+        (water_yaw + config.water.max_yaw_rate_dps).abs() < 0.5,
+        "water yaw {water_yaw}"
+    );
     assert!(sim.pose().y_m > config.shoreline_y_m);
     // Time only: the watchdog stops everything 500 ms after the last frame.
     let mut out = Vec::new();
     sim.advance(t + Duration::from_secs(1), &mut out);
     assert_eq!(sim.watchdog_fired_at(), Some(t + DEFAULT_WATCHDOG));
     assert_eq!(sim.mode(), Mode::Idle);
-    assert!(!out.is_empty(), "the watchdog stop is reported in telemetry");
+    assert!(
+        !out.is_empty(),
+        "the watchdog stop is reported in telemetry"
+    );
 }

@@ -39,19 +39,27 @@ pub struct LayoutMismatch {
 
 /// `value >= threshold`, false when either is NaN (a NaN score never passes).
 fn passes(value: f32, threshold: f32) -> bool {
-    matches!(value.partial_cmp(&threshold), Some(std::cmp::Ordering::Greater | std::cmp::Ordering::Equal))
+    matches!(
+        value.partial_cmp(&threshold),
+        Some(std::cmp::Ordering::Greater | std::cmp::Ordering::Equal)
+    )
 }
 
 impl OutputLayout {
     /// Recognises the layout from a fully known output shape.
     pub fn from_shape(shape: &[i64], classes: usize) -> Result<OutputLayout, LayoutMismatch> {
-        let mismatch = || LayoutMismatch { shape: shape.to_vec(), classes };
+        let mismatch = || LayoutMismatch {
+            shape: shape.to_vec(),
+            classes,
+        };
         if classes == 0 || shape.iter().any(|&d| d <= 0) || shape.first() != Some(&1) {
             return Err(mismatch());
         }
         let dims: Vec<usize> = shape.iter().map(|&d| d as usize).collect();
         match *dims.as_slice() {
-            [1, channels, grid_h, grid_w] if channels == classes + 5 => Ok(OutputLayout::Grid { grid_w, grid_h }),
+            [1, channels, grid_h, grid_w] if channels == classes + 5 => {
+                Ok(OutputLayout::Grid { grid_w, grid_h })
+            }
             [1, a, b] => {
                 let v5 = b == classes + 5;
                 let v8 = a == classes + 4;
@@ -110,7 +118,12 @@ pub fn decode(
             out.push(Detection {
                 class_id,
                 confidence: confidence.min(1.0),
-                bbox_in_image: BoxPx { x: cx - w / 2.0, y: cy - h / 2.0, width: w, height: h },
+                bbox_in_image: BoxPx {
+                    x: cx - w / 2.0,
+                    y: cy - h / 2.0,
+                    width: w,
+                    height: h,
+                },
             });
         }
     };
@@ -169,7 +182,11 @@ fn best_class(scores: impl Iterator<Item = f32>) -> (usize, f32) {
             best = (i, s);
         }
     }
-    if best.1.is_finite() { best } else { (best.0, 0.0) }
+    if best.1.is_finite() {
+        best
+    } else {
+        (best.0, 0.0)
+    }
 }
 
 #[cfg(test)]
@@ -179,14 +196,29 @@ mod tests {
     const CLASSES: usize = 3;
 
     fn close(a: &BoxPx, b: [f32; 4]) -> bool {
-        [a.x, a.y, a.width, a.height].iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-4)
+        [a.x, a.y, a.width, a.height]
+            .iter()
+            .zip(b)
+            .all(|(x, y)| (x - y).abs() < 1e-4)
     }
 
     #[test]
     fn recognises_each_layout_from_its_shape() {
         let cases: &[(&[i64], Result<OutputLayout, ()>)] = &[
-            (&[1, 8, 20, 20], Ok(OutputLayout::Grid { grid_w: 20, grid_h: 20 })),
-            (&[1, 8, 15, 20], Ok(OutputLayout::Grid { grid_w: 20, grid_h: 15 })),
+            (
+                &[1, 8, 20, 20],
+                Ok(OutputLayout::Grid {
+                    grid_w: 20,
+                    grid_h: 20,
+                }),
+            ),
+            (
+                &[1, 8, 15, 20],
+                Ok(OutputLayout::Grid {
+                    grid_w: 20,
+                    grid_h: 15,
+                }),
+            ),
             (&[1, 25200, 8], Ok(OutputLayout::YoloV5 { boxes: 25200 })),
             (&[1, 7, 8400], Ok(OutputLayout::YoloV8 { boxes: 8400 })),
             // N equal to 4 + C and the last dim 5 + C: the larger dimension is the box count.
@@ -206,9 +238,14 @@ mod tests {
 
     #[test]
     fn mismatch_error_names_the_layouts_and_the_fix() {
-        let err = OutputLayout::from_shape(&[1, 100, 85], CLASSES).unwrap_err().to_string();
+        let err = OutputLayout::from_shape(&[1, 100, 85], CLASSES)
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("[1, 100, 85]"), "{err}");
-        assert!(err.contains("YOLOv5 [1, N, 8]") && err.contains("YOLOv8 [1, 7, N]"), "{err}");
+        assert!(
+            err.contains("YOLOv5 [1, N, 8]") && err.contains("YOLOv8 [1, 7, N]"),
+            "{err}"
+        );
         assert!(err.contains("class-names file"), "{err}");
     }
 
@@ -217,8 +254,19 @@ mod tests {
         // 2x2 grid over a 64x32 input; one confident cell at (gx 1, gy 0), class 2.
         let (gw, gh) = (2, 2);
         let mut t = vec![0.0f32; (CLASSES + 5) * gw * gh];
-        let set = |t: &mut Vec<f32>, c: usize, gy: usize, gx: usize, v: f32| t[c * gw * gh + gy * gw + gx] = v;
-        for (c, v) in [(0, 0.9), (1, 0.5), (2, 0.25), (3, 0.25), (4, 0.5), (5, 0.1), (6, 0.1), (7, 0.8)] {
+        let set = |t: &mut Vec<f32>, c: usize, gy: usize, gx: usize, v: f32| {
+            t[c * gw * gh + gy * gw + gx] = v
+        };
+        for (c, v) in [
+            (0, 0.9),
+            (1, 0.5),
+            (2, 0.25),
+            (3, 0.25),
+            (4, 0.5),
+            (5, 0.1),
+            (6, 0.1),
+            (7, 0.8),
+        ] {
             set(&mut t, c, 0, 1, v);
         }
         // A second cell below the threshold after multiplying by its class probability.
@@ -233,7 +281,11 @@ mod tests {
         assert_eq!(d.class_id, 2);
         assert!((d.confidence - 0.72).abs() < 1e-6);
         // centre x = (1 + 0.5) / 2 * 64 = 48, y = (0 + 0.25) / 2 * 32 = 4; size 16 x 16.
-        assert!(close(&d.bbox_in_image, [40.0, -4.0, 16.0, 16.0]), "{:?}", d.bbox_in_image);
+        assert!(
+            close(&d.bbox_in_image, [40.0, -4.0, 16.0, 16.0]),
+            "{:?}",
+            d.bbox_in_image
+        );
     }
 
     #[test]
@@ -260,7 +312,15 @@ mod tests {
         let n = 4;
         let mut t = vec![0.0f32; (CLASSES + 4) * n];
         let mut set = |c: usize, i: usize, v: f32| t[c * n + i] = v;
-        for (c, v) in [(0, 200.0), (1, 100.0), (2, 40.0), (3, 20.0), (4, 0.05), (5, 0.05), (6, 0.95)] {
+        for (c, v) in [
+            (0, 200.0),
+            (1, 100.0),
+            (2, 40.0),
+            (3, 20.0),
+            (4, 0.05),
+            (5, 0.05),
+            (6, 0.95),
+        ] {
             set(c, 2, v);
         }
         for (c, v) in [(0, 10.0), (1, 10.0), (2, 5.0), (3, 5.0), (4, 0.1)] {

@@ -53,9 +53,17 @@ pub enum EvalError {
     #[error(transparent)]
     Dataset(#[from] DatasetError),
     #[error("writing {path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
-    #[error("the model's classes {model:?} are not the synthetic set's {data:?}; evaluate it on its own data")]
-    Classes { model: Vec<String>, data: Vec<String> },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error(
+        "the model's classes {model:?} are not the synthetic set's {data:?}; evaluate it on its own data"
+    )]
+    Classes {
+        model: Vec<String>,
+        data: Vec<String>,
+    },
 }
 
 /// Scores of one class.
@@ -130,7 +138,10 @@ impl DetectorReport {
 /// on how busy the machine is. ONNX Runtime with one intra-op thread runs the model
 /// on the calling thread, so this covers inference too.
 pub fn thread_cpu_ns() -> Option<u64> {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
     // SAFETY: clock_gettime writes one timespec through a valid, exclusive pointer.
     let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
     if rc != 0 {
@@ -149,7 +160,11 @@ fn median(values: &mut [f64]) -> f64 {
     }
     values.sort_by(f64::total_cmp);
     let mid = values.len() / 2;
-    if values.len() % 2 == 1 { values[mid] } else { (values[mid - 1] + values[mid]) / 2.0 }
+    if values.len() % 2 == 1 {
+        values[mid]
+    } else {
+        (values[mid - 1] + values[mid]) / 2.0
+    }
 }
 
 /// One detection after matching: its class, confidence and whether it found a target.
@@ -178,14 +193,23 @@ pub fn match_image(detections: &[Detection], truth: &[LabelledBox], out: &mut Ve
         }
         if let Some((j, _)) = best {
             taken[j] = true;
-            out.push(Scored { class_id: d.class_id, confidence: d.confidence, hit: true });
-        } else if truth
-            .iter()
-            .any(|t| t.difficult && t.class_id == d.class_id && iou(&d.bbox_in_image, &t.bbox_in_image) >= MATCH_IOU)
-        {
+            out.push(Scored {
+                class_id: d.class_id,
+                confidence: d.confidence,
+                hit: true,
+            });
+        } else if truth.iter().any(|t| {
+            t.difficult
+                && t.class_id == d.class_id
+                && iou(&d.bbox_in_image, &t.bbox_in_image) >= MATCH_IOU
+        }) {
             // On a difficult target: neither a hit nor a false alarm.
         } else {
-            out.push(Scored { class_id: d.class_id, confidence: d.confidence, hit: false });
+            out.push(Scored {
+                class_id: d.class_id,
+                confidence: d.confidence,
+                hit: false,
+            });
         }
     }
 }
@@ -201,8 +225,15 @@ pub fn average_precision(scored: &[Scored], ground_truth: usize) -> f64 {
     let (mut tp, mut fp) = (0usize, 0usize);
     let mut points: Vec<(f64, f64)> = Vec::with_capacity(sorted.len()); // (recall, precision)
     for s in sorted {
-        if s.hit { tp += 1 } else { fp += 1 }
-        points.push((tp as f64 / ground_truth as f64, tp as f64 / (tp + fp) as f64));
+        if s.hit {
+            tp += 1
+        } else {
+            fp += 1
+        }
+        points.push((
+            tp as f64 / ground_truth as f64,
+            tp as f64 / (tp + fp) as f64,
+        ));
     }
     // Precision envelope from the right, then the area under the recall steps.
     let mut ap = 0.0;
@@ -221,7 +252,10 @@ pub fn average_precision(scored: &[Scored], ground_truth: usize) -> f64 {
 }
 
 /// Runs the evaluation: renders the held-out set, detects, scores.
-pub fn evaluate(args: &EvalDetectorArgs, mut progress: impl FnMut(u64)) -> Result<DetectorReport, EvalError> {
+pub fn evaluate(
+    args: &EvalDetectorArgs,
+    mut progress: impl FnMut(u64),
+) -> Result<DetectorReport, EvalError> {
     let config = DetectorConfig {
         confidence_threshold: CURVE_MIN_CONFIDENCE,
         max_detections: 300,
@@ -232,7 +266,10 @@ pub fn evaluate(args: &EvalDetectorArgs, mut progress: impl FnMut(u64)) -> Resul
     let names = detector.class_names().to_vec();
     let data_names = dataset::class_names();
     if names != data_names {
-        return Err(EvalError::Classes { model: names, data: data_names });
+        return Err(EvalError::Classes {
+            model: names,
+            data: data_names,
+        });
     }
     let mut scored = Vec::new();
     let mut ground_truth = vec![0usize; names.len()];
@@ -261,25 +298,60 @@ pub fn evaluate(args: &EvalDetectorArgs, mut progress: impl FnMut(u64)) -> Resul
     let mut aps = Vec::new();
     let (mut hits_all, mut kept_all) = (0usize, 0usize);
     for (class_id, name) in names.iter().enumerate() {
-        let mine: Vec<Scored> = scored.iter().copied().filter(|s| s.class_id == class_id).collect();
+        let mine: Vec<Scored> = scored
+            .iter()
+            .copied()
+            .filter(|s| s.class_id == class_id)
+            .collect();
         let ap50 = average_precision(&mine, ground_truth[class_id]);
-        let kept: Vec<&Scored> = mine.iter().filter(|s| s.confidence >= args.confidence).collect();
+        let kept: Vec<&Scored> = mine
+            .iter()
+            .filter(|s| s.confidence >= args.confidence)
+            .collect();
         let hits = kept.iter().filter(|s| s.hit).count();
         hits_all += hits;
         kept_all += kept.len();
-        let precision = if kept.is_empty() { 1.0 } else { hits as f64 / kept.len() as f64 };
-        let recall = if ground_truth[class_id] == 0 { f64::NAN } else { hits as f64 / ground_truth[class_id] as f64 };
+        let precision = if kept.is_empty() {
+            1.0
+        } else {
+            hits as f64 / kept.len() as f64
+        };
+        let recall = if ground_truth[class_id] == 0 {
+            f64::NAN
+        } else {
+            hits as f64 / ground_truth[class_id] as f64
+        };
         if !ap50.is_nan() {
             aps.push(ap50);
         }
-        per_class.insert(name.clone(), ClassScore { ap50, precision, recall, ground_truth: ground_truth[class_id] });
+        per_class.insert(
+            name.clone(),
+            ClassScore {
+                ap50,
+                precision,
+                recall,
+                ground_truth: ground_truth[class_id],
+            },
+        );
     }
     let all_truth: usize = ground_truth.iter().sum();
     Ok(DetectorReport {
-        map50: if aps.is_empty() { 0.0 } else { aps.iter().sum::<f64>() / aps.len() as f64 },
+        map50: if aps.is_empty() {
+            0.0
+        } else {
+            aps.iter().sum::<f64>() / aps.len() as f64
+        },
         per_class,
-        precision: if kept_all == 0 { 1.0 } else { hits_all as f64 / kept_all as f64 },
-        recall: if all_truth == 0 { 0.0 } else { hits_all as f64 / all_truth as f64 },
+        precision: if kept_all == 0 {
+            1.0
+        } else {
+            hits_all as f64 / kept_all as f64
+        },
+        recall: if all_truth == 0 {
+            0.0
+        } else {
+            hits_all as f64 / all_truth as f64
+        },
         confidence: args.confidence,
         images: args.count,
         seed: args.seed,
@@ -287,7 +359,11 @@ pub fn evaluate(args: &EvalDetectorArgs, mut progress: impl FnMut(u64)) -> Resul
         preprocess_ms: median(&mut pre),
         inference_ms: median(&mut inf),
         postprocess_ms: median(&mut post),
-        cpu_ms_per_image: if cpu.is_empty() { None } else { Some(median(&mut cpu)) },
+        cpu_ms_per_image: if cpu.is_empty() {
+            None
+        } else {
+            Some(median(&mut cpu))
+        },
         input: detector.input_size(),
         model: args.model.clone(),
     })
@@ -298,20 +374,31 @@ pub fn evaluate(args: &EvalDetectorArgs, mut progress: impl FnMut(u64)) -> Resul
 pub fn run(args: &EvalDetectorArgs) -> Result<DetectorReport, EvalError> {
     let bar = indicatif::ProgressBar::new(args.count);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{prefix} [{bar:40}] {pos}/{len} images, {per_sec}, eta {eta}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        indicatif::ProgressStyle::with_template(
+            "{prefix} [{bar:40}] {pos}/{len} images, {per_sec}, eta {eta}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     bar.set_prefix("evaluating");
     let report = evaluate(args, |done| bar.set_position(done))?;
     bar.finish_and_clear();
-    std::fs::create_dir_all(&args.out).map_err(|source| EvalError::Io { path: args.out.clone(), source })?;
+    std::fs::create_dir_all(&args.out).map_err(|source| EvalError::Io {
+        path: args.out.clone(),
+        source,
+    })?;
     let path = args.out.join("detector.json");
     let text = serde_json::to_string_pretty(&report.to_json()).unwrap_or_default() + "\n";
-    std::fs::write(&path, text).map_err(|source| EvalError::Io { path: path.clone(), source })?;
+    std::fs::write(&path, text).map_err(|source| EvalError::Io {
+        path: path.clone(),
+        source,
+    })?;
     println!("| class | AP@0.5 | precision | recall | targets |");
     println!("|---|---|---|---|---|");
     for (name, s) in &report.per_class {
-        println!("| {name} | {:.3} | {:.3} | {:.3} | {} |", s.ap50, s.precision, s.recall, s.ground_truth);
+        println!(
+            "| {name} | {:.3} | {:.3} | {:.3} | {} |",
+            s.ap50, s.precision, s.recall, s.ground_truth
+        );
     }
     println!(
         "| **all** | **{:.3}** (mAP) | {:.3} | {:.3} | |",
@@ -343,7 +430,12 @@ mod tests {
     use super::*;
 
     fn b(x: f32) -> BoxPx {
-        BoxPx { x, y: 0.0, width: 10.0, height: 10.0 }
+        BoxPx {
+            x,
+            y: 0.0,
+            width: 10.0,
+            height: 10.0,
+        }
     }
 
     #[test]
@@ -362,7 +454,11 @@ mod tests {
     fn ap_of_hand_ranked_detections() {
         // Ranked hit, miss, hit against 2 targets: P/R points (1, .5) (.5, .5) (.67, 1).
         // Envelope: 1 up to recall .5, then .67 up to 1 -> AP = .5 + .5 * 2/3.
-        let s = |confidence, hit| Scored { class_id: 0, confidence, hit };
+        let s = |confidence, hit| Scored {
+            class_id: 0,
+            confidence,
+            hit,
+        };
         let ap = average_precision(&[s(0.9, true), s(0.8, false), s(0.7, true)], 2);
         assert!((ap - (0.5 + 0.5 * 2.0 / 3.0)).abs() < 1e-9, "{ap}");
         assert_eq!(average_precision(&[s(0.9, true)], 1), 1.0);
@@ -373,12 +469,33 @@ mod tests {
     #[test]
     fn matching_takes_each_target_once_and_ignores_difficult() {
         let truth = vec![
-            LabelledBox { class_id: 0, bbox_in_image: b(0.0), difficult: false },
-            LabelledBox { class_id: 0, bbox_in_image: b(100.0), difficult: true },
+            LabelledBox {
+                class_id: 0,
+                bbox_in_image: b(0.0),
+                difficult: false,
+            },
+            LabelledBox {
+                class_id: 0,
+                bbox_in_image: b(100.0),
+                difficult: true,
+            },
         ];
-        let d = |x: f32, confidence: f32, class_id: usize| Detection { class_id, confidence, bbox_in_image: b(x) };
+        let d = |x: f32, confidence: f32, class_id: usize| Detection {
+            class_id,
+            confidence,
+            bbox_in_image: b(x),
+        };
         let mut out = Vec::new();
-        match_image(&[d(1.0, 0.6, 0), d(0.0, 0.9, 0), d(100.0, 0.8, 0), d(0.0, 0.7, 1)], &truth, &mut out);
+        match_image(
+            &[
+                d(1.0, 0.6, 0),
+                d(0.0, 0.9, 0),
+                d(100.0, 0.8, 0),
+                d(0.0, 0.7, 1),
+            ],
+            &truth,
+            &mut out,
+        );
         let summary: Vec<(f32, bool)> = out.iter().map(|s| (s.confidence, s.hit)).collect();
         // 0.9 takes the target, 0.6 is a duplicate (miss), the difficult one is skipped,
         // the class-1 box on a class-0 target is a miss.

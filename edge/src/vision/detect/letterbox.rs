@@ -2,7 +2,7 @@
 //! NCHW float input: one resize into a reused buffer, then one pass that swaps to RGB,
 //! scales to 0..1 and writes the three planes. No per-frame allocation.
 
-use opencv::core::{Mat, Size, Vec3b, CV_8UC3};
+use opencv::core::{CV_8UC3, Mat, Size, Vec3b};
 use opencv::imgproc;
 use opencv::prelude::*;
 use seatrack_common::wire::BoxPx;
@@ -28,7 +28,8 @@ pub struct Letterbox {
 impl Letterbox {
     /// The fit of an `image_w` x `image_h` image into an `input_w` x `input_h` input.
     pub fn new(image_w: u32, image_h: u32, input_w: u32, input_h: u32) -> Letterbox {
-        let scale = (input_w as f32 / image_w.max(1) as f32).min(input_h as f32 / image_h.max(1) as f32);
+        let scale =
+            (input_w as f32 / image_w.max(1) as f32).min(input_h as f32 / image_h.max(1) as f32);
         let resized_w = ((image_w as f32 * scale).round() as u32).clamp(1, input_w);
         let resized_h = ((image_h as f32 * scale).round() as u32).clamp(1, input_h);
         Letterbox {
@@ -52,7 +53,12 @@ impl Letterbox {
         let y0 = ((b.y - self.pad_y as f32) / sy).clamp(0.0, self.image_h as f32);
         let x1 = ((b.x + b.width - self.pad_x as f32) / sx).clamp(0.0, self.image_w as f32);
         let y1 = ((b.y + b.height - self.pad_y as f32) / sy).clamp(0.0, self.image_h as f32);
-        BoxPx { x: x0, y: y0, width: x1 - x0, height: y1 - y0 }
+        BoxPx {
+            x: x0,
+            y: y0,
+            width: x1 - x0,
+            height: y1 - y0,
+        }
     }
 
     /// A box in image pixels mapped to input pixels (for labels and tests).
@@ -83,7 +89,11 @@ pub enum PrepareError {
 
 /// The letterboxed BGR image itself (resized as [`Preprocessor::prepare`] does, bars
 /// of grey 114): what a dataset stores, so training sees exactly what the detector is fed.
-pub fn letterbox_bgr(image: &Mat, input_w: u32, input_h: u32) -> Result<(Mat, Letterbox), PrepareError> {
+pub fn letterbox_bgr(
+    image: &Mat,
+    input_w: u32,
+    input_h: u32,
+) -> Result<(Mat, Letterbox), PrepareError> {
     if image.empty() || image.cols() <= 0 || image.rows() <= 0 {
         return Err(PrepareError::Empty);
     }
@@ -106,7 +116,10 @@ pub fn letterbox_bgr(image: &Mat, input_w: u32, input_h: u32) -> Result<(Mat, Le
         resized
     };
     let mut out = Mat::default();
-    let (right, bottom) = (input_w - g.resized_w - g.pad_x, input_h - g.resized_h - g.pad_y);
+    let (right, bottom) = (
+        input_w - g.resized_w - g.pad_x,
+        input_h - g.resized_h - g.pad_y,
+    );
     opencv::core::copy_make_border(
         &source,
         &mut out,
@@ -135,10 +148,19 @@ impl Preprocessor {
 
     /// Letterboxes the BGR `image` into `input` (NCHW, RGB, 0..1, `input_w` x
     /// `input_h`), returning the geometry for mapping boxes back.
-    pub fn prepare(&mut self, image: &Mat, input_w: u32, input_h: u32, input: &mut [f32]) -> Result<Letterbox, PrepareError> {
+    pub fn prepare(
+        &mut self,
+        image: &Mat,
+        input_w: u32,
+        input_h: u32,
+        input: &mut [f32],
+    ) -> Result<Letterbox, PrepareError> {
         let needed = 3 * input_w as usize * input_h as usize;
         if input.len() != needed {
-            return Err(PrepareError::BufferSize { found: input.len(), needed });
+            return Err(PrepareError::BufferSize {
+                found: input.len(),
+                needed,
+            });
         }
         if image.empty() || image.cols() <= 0 || image.rows() <= 0 {
             return Err(PrepareError::Empty);
@@ -151,20 +173,21 @@ impl Preprocessor {
             input.fill(PAD_VALUE);
             self.last = Some(geometry);
         }
-        let source: &Mat = if geometry.resized_w == geometry.image_w && geometry.resized_h == geometry.image_h {
-            image
-        } else {
-            // INTER_AREA: averages when shrinking, which keeps small targets visible.
-            imgproc::resize(
-                image,
-                &mut self.resized,
-                Size::new(geometry.resized_w as i32, geometry.resized_h as i32),
-                0.0,
-                0.0,
-                imgproc::INTER_AREA,
-            )?;
-            &self.resized
-        };
+        let source: &Mat =
+            if geometry.resized_w == geometry.image_w && geometry.resized_h == geometry.image_h {
+                image
+            } else {
+                // INTER_AREA: averages when shrinking, which keeps small targets visible.
+                imgproc::resize(
+                    image,
+                    &mut self.resized,
+                    Size::new(geometry.resized_w as i32, geometry.resized_h as i32),
+                    0.0,
+                    0.0,
+                    imgproc::INTER_AREA,
+                )?;
+                &self.resized
+            };
         let plane = input_w as usize * input_h as usize;
         let (r_plane, rest) = input.split_at_mut(plane);
         let (g_plane, b_plane) = rest.split_at_mut(plane);
@@ -173,7 +196,11 @@ impl Preprocessor {
             let row: &[Vec3b] = source.at_row::<Vec3b>(y as i32)?;
             let start = (y + geometry.pad_y as usize) * input_w as usize + geometry.pad_x as usize;
             let end = start + geometry.resized_w as usize;
-            let (r, g, b) = (&mut r_plane[start..end], &mut g_plane[start..end], &mut b_plane[start..end]);
+            let (r, g, b) = (
+                &mut r_plane[start..end],
+                &mut g_plane[start..end],
+                &mut b_plane[start..end],
+            );
             for (i, px) in row.iter().take(geometry.resized_w as usize).enumerate() {
                 b[i] = px[0] as f32 * INV;
                 g[i] = px[1] as f32 * INV;
@@ -186,20 +213,33 @@ impl Preprocessor {
 
 #[cfg(test)]
 mod tests {
-    use opencv::core::{Scalar, CV_8UC1};
+    use opencv::core::{CV_8UC1, Scalar};
 
     use super::*;
 
     #[test]
     fn geometry_of_a_wide_image() {
         let g = Letterbox::new(640, 480, 160, 160);
-        assert_eq!((g.resized_w, g.resized_h, g.pad_x, g.pad_y), (160, 120, 0, 20));
-        let b = BoxPx { x: 100.0, y: 200.0, width: 40.0, height: 20.0 };
+        assert_eq!(
+            (g.resized_w, g.resized_h, g.pad_x, g.pad_y),
+            (160, 120, 0, 20)
+        );
+        let b = BoxPx {
+            x: 100.0,
+            y: 200.0,
+            width: 40.0,
+            height: 20.0,
+        };
         let back = g.to_image(&g.to_input(&b));
         assert!((back.x - b.x).abs() < 1e-3 && (back.y - b.y).abs() < 1e-3);
         assert!((back.width - b.width).abs() < 1e-3 && (back.height - b.height).abs() < 1e-3);
         // A box hanging over the bars is clipped to the image.
-        let clipped = g.to_image(&BoxPx { x: -10.0, y: 0.0, width: 20.0, height: 30.0 });
+        let clipped = g.to_image(&BoxPx {
+            x: -10.0,
+            y: 0.0,
+            width: 20.0,
+            height: 30.0,
+        });
         assert_eq!((clipped.x, clipped.y), (0.0, 0.0));
         assert!((clipped.width - 40.0).abs() < 1e-3 && (clipped.height - 40.0).abs() < 1e-3);
     }
@@ -211,12 +251,18 @@ mod tests {
         for y in 0..2 {
             for x in 0..4 {
                 let px = image.at_2d_mut::<Vec3b>(y, x).unwrap();
-                *px = if x < 2 { Vec3b::from([255, 0, 0]) } else { Vec3b::from([0, 0, 255]) };
+                *px = if x < 2 {
+                    Vec3b::from([255, 0, 0])
+                } else {
+                    Vec3b::from([0, 0, 255])
+                };
             }
         }
         let (w, h) = (4u32, 4u32);
         let mut input = vec![0.0; 3 * 16];
-        let g = Preprocessor::new().prepare(&image, w, h, &mut input).unwrap();
+        let g = Preprocessor::new()
+            .prepare(&image, w, h, &mut input)
+            .unwrap();
         assert_eq!((g.pad_x, g.pad_y, g.resized_w, g.resized_h), (0, 1, 4, 2));
         let at = |c: usize, y: usize, x: usize| input[c * 16 + y * 4 + x];
         assert_eq!(at(0, 0, 0), PAD_VALUE); // bar row
@@ -232,28 +278,46 @@ mod tests {
         let mut image = Mat::new_rows_cols_with_default(30, 40, CV_8UC3, Scalar::all(0.0)).unwrap();
         for y in 0..30 {
             for x in 0..40 {
-                *image.at_2d_mut::<Vec3b>(y, x).unwrap() = Vec3b::from([(x * 6) as u8, (y * 8) as u8, 77]);
+                *image.at_2d_mut::<Vec3b>(y, x).unwrap() =
+                    Vec3b::from([(x * 6) as u8, (y * 8) as u8, 77]);
             }
         }
         let (boxed, g) = letterbox_bgr(&image, 20, 20).unwrap();
         assert_eq!((boxed.cols(), boxed.rows(), g.pad_y), (20, 20, 2));
         let mut direct = vec![0.0; 3 * 400];
-        Preprocessor::new().prepare(&image, 20, 20, &mut direct).unwrap();
+        Preprocessor::new()
+            .prepare(&image, 20, 20, &mut direct)
+            .unwrap();
         let mut from_boxed = vec![0.0; 3 * 400];
-        Preprocessor::new().prepare(&boxed, 20, 20, &mut from_boxed).unwrap();
-        let worst = direct.iter().zip(&from_boxed).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-        assert!(worst < 1e-6, "letterboxed image differs from the model input by {worst}");
+        Preprocessor::new()
+            .prepare(&boxed, 20, 20, &mut from_boxed)
+            .unwrap();
+        let worst = direct
+            .iter()
+            .zip(&from_boxed)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            worst < 1e-6,
+            "letterboxed image differs from the model input by {worst}"
+        );
     }
 
     #[test]
     fn refuses_bad_images() {
         let mut input = vec![0.0; 3 * 16];
         let mut pre = Preprocessor::new();
-        assert!(matches!(pre.prepare(&Mat::default(), 4, 4, &mut input), Err(PrepareError::Empty)));
+        assert!(matches!(
+            pre.prepare(&Mat::default(), 4, 4, &mut input),
+            Err(PrepareError::Empty)
+        ));
         let grey = Mat::new_rows_cols_with_default(4, 4, CV_8UC1, Scalar::all(0.0)).unwrap();
         let err = pre.prepare(&grey, 4, 4, &mut input).unwrap_err();
         assert!(matches!(err, PrepareError::WrongType { .. }), "{err}");
         let ok = Mat::new_rows_cols_with_default(4, 4, CV_8UC3, Scalar::all(0.0)).unwrap();
-        assert!(matches!(pre.prepare(&ok, 8, 8, &mut input), Err(PrepareError::BufferSize { .. })));
+        assert!(matches!(
+            pre.prepare(&ok, 8, 8, &mut input),
+            Err(PrepareError::BufferSize { .. })
+        ));
     }
 }

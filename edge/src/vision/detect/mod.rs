@@ -77,11 +77,18 @@ pub enum DetectError {
     ModelMissing(PathBuf),
     #[error("model {path} could not be loaded by onnx runtime: {source}")]
     Session { path: PathBuf, source: ort::Error },
-    #[error("class-names file {path} could not be read: {source}; give one class name per line (--classes)")]
-    ClassNamesUnreadable { path: PathBuf, source: std::io::Error },
+    #[error(
+        "class-names file {path} could not be read: {source}; give one class name per line (--classes)"
+    )]
+    ClassNamesUnreadable {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("class-names file {0} lists no classes; give one class name per line")]
     ClassNamesEmpty(PathBuf),
-    #[error("model has {found} inputs and {outputs} outputs; seatrack reads models with one image input and one output")]
+    #[error(
+        "model has {found} inputs and {outputs} outputs; seatrack reads models with one image input and one output"
+    )]
     Arity { found: usize, outputs: usize },
     #[error(
         "model input has shape {shape:?} of {ty}; seatrack feeds one float32 image [1, 3, H, W] (RGB, 0..1, letterboxed)"
@@ -112,8 +119,11 @@ pub struct DetectTimings {
 
 /// Reads class names: one per line, blank lines and `#` comments skipped.
 pub fn read_class_names(path: &Path) -> Result<Vec<String>, DetectError> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|source| DetectError::ClassNamesUnreadable { path: path.to_path_buf(), source })?;
+    let text =
+        std::fs::read_to_string(path).map_err(|source| DetectError::ClassNamesUnreadable {
+            path: path.to_path_buf(),
+            source,
+        })?;
     let names: Vec<String> = text
         .lines()
         .map(str::trim)
@@ -161,13 +171,19 @@ impl Detector {
     /// Loads `model` (and its class names) into an ONNX Runtime session on one
     /// intra-op thread, checking its input and output shapes.
     pub fn open(model: &Path, config: DetectorConfig) -> Result<Detector, DetectError> {
-        let names_path = config.class_names.clone().unwrap_or_else(|| default_class_names_path(model));
+        let names_path = config
+            .class_names
+            .clone()
+            .unwrap_or_else(|| default_class_names_path(model));
         if !model.is_file() {
             return Err(DetectError::ModelMissing(model.to_path_buf()));
         }
         let class_names = read_class_names(&names_path)?;
         let env = runtime::environment()?;
-        let session_err = |source: ort::Error| DetectError::Session { path: model.to_path_buf(), source };
+        let session_err = |source: ort::Error| DetectError::Session {
+            path: model.to_path_buf(),
+            source,
+        };
         let session = Session::builder(&env)
             .map_err(session_err)?
             // One core for the detector: the tracker and the link need the other.
@@ -178,20 +194,40 @@ impl Detector {
             .commit_from_file(model)
             .map_err(session_err)?;
         if session.inputs().len() != 1 || session.outputs().len() != 1 {
-            return Err(DetectError::Arity { found: session.inputs().len(), outputs: session.outputs().len() });
+            return Err(DetectError::Arity {
+                found: session.inputs().len(),
+                outputs: session.outputs().len(),
+            });
         }
         let input_type = session.inputs()[0].dtype();
-        let shape: Vec<i64> = input_type.tensor_shape().map(|s| s.to_vec()).unwrap_or_default();
+        let shape: Vec<i64> = input_type
+            .tensor_shape()
+            .map(|s| s.to_vec())
+            .unwrap_or_default();
         let is_f32 = input_type.tensor_type() == Some(ort::value::TensorElementType::Float32);
-        let input_err = || DetectError::InputShape { shape: shape.clone(), ty: format!("{input_type:?}") };
+        let input_err = || DetectError::InputShape {
+            shape: shape.clone(),
+            ty: format!("{input_type:?}"),
+        };
         if !is_f32 || shape.len() != 4 || !(shape[0] == 1 || shape[0] == -1) || shape[1] != 3 {
             return Err(input_err());
         }
-        let dim = |d: i64, dynamic: u32| if d > 0 { Ok(d as u32) } else if d == -1 { Ok(dynamic) } else { Err(input_err()) };
+        let dim = |d: i64, dynamic: u32| {
+            if d > 0 {
+                Ok(d as u32)
+            } else if d == -1 {
+                Ok(dynamic)
+            } else {
+                Err(input_err())
+            }
+        };
         let input_h = dim(shape[2], config.dynamic_input.1)?;
         let input_w = dim(shape[3], config.dynamic_input.0)?;
-        let out_shape: Vec<i64> =
-            session.outputs()[0].dtype().tensor_shape().map(|s| s.to_vec()).unwrap_or_default();
+        let out_shape: Vec<i64> = session.outputs()[0]
+            .dtype()
+            .tensor_shape()
+            .map(|s| s.to_vec())
+            .unwrap_or_default();
         // A fully static output shape is checked now; a dynamic one at the first run.
         let declared_layout = if !out_shape.is_empty() && out_shape.iter().all(|&d| d > 0) {
             Some(OutputLayout::from_shape(&out_shape, class_names.len())?)
@@ -227,7 +263,10 @@ impl Detector {
 
     /// The name of `class_id`, or `"unknown"` for an index the model should not produce.
     pub fn class_name(&self, class_id: usize) -> &str {
-        self.class_names.get(class_id).map(String::as_str).unwrap_or("unknown")
+        self.class_names
+            .get(class_id)
+            .map(String::as_str)
+            .unwrap_or("unknown")
     }
 
     /// Model input width and height, in pixels.
@@ -257,28 +296,57 @@ impl Detector {
     /// Detects objects in a BGR image; boxes in its pixels, most confident first.
     pub fn detect(&mut self, image: &Mat) -> Result<Vec<Detection>, DetectError> {
         let t0 = Instant::now();
-        let geometry = self.preprocessor.prepare(image, self.input_w, self.input_h, &mut self.input)?;
+        let geometry =
+            self.preprocessor
+                .prepare(image, self.input_w, self.input_h, &mut self.input)?;
         let t1 = Instant::now();
         let (input_w, input_h) = (self.input_w as usize, self.input_h as usize);
         let classes = self.class_names.len();
         let threshold = self.config.confidence_threshold;
-        let tensor = TensorRef::from_array_view(([1usize, 3, input_h, input_w], &self.input[..])).map_err(DetectError::Run)?;
-        let outputs = self.session.run(ort::inputs![tensor]).map_err(DetectError::Run)?;
+        let tensor = TensorRef::from_array_view(([1usize, 3, input_h, input_w], &self.input[..]))
+            .map_err(DetectError::Run)?;
+        let outputs = self
+            .session
+            .run(ort::inputs![tensor])
+            .map_err(DetectError::Run)?;
         let t2 = Instant::now();
-        let (shape, data) = outputs[0].try_extract_tensor::<f32>().map_err(DetectError::OutputType)?;
+        let (shape, data) = outputs[0]
+            .try_extract_tensor::<f32>()
+            .map_err(DetectError::OutputType)?;
         let layout = OutputLayout::from_shape(shape, classes)?;
-        decode::decode(layout, data, classes, input_w, input_h, threshold, &mut self.decoded);
+        decode::decode(
+            layout,
+            data,
+            classes,
+            input_w,
+            input_h,
+            threshold,
+            &mut self.decoded,
+        );
         drop(outputs);
         let mut detections = std::mem::take(&mut self.decoded);
         for d in &mut detections {
             d.bbox_in_image = geometry.to_image(&d.bbox_in_image);
         }
         detections.retain(|d| d.bbox_in_image.width > 0.0 && d.bbox_in_image.height > 0.0);
-        let kept = nms_class_aware(detections, self.config.iou_threshold, self.config.max_detections);
+        let kept = nms_class_aware(
+            detections,
+            self.config.iou_threshold,
+            self.config.max_detections,
+        );
         let t3 = Instant::now();
-        let us = |a: Instant, b: Instant| b.duration_since(a).as_micros().min(u32::MAX as u128) as u32;
-        self.timings = DetectTimings { preprocess_us: us(t0, t1), inference_us: us(t1, t2), postprocess_us: us(t2, t3) };
-        tracing::trace!(detections = kept.len(), inference_us = self.timings.inference_us, "detect");
+        let us =
+            |a: Instant, b: Instant| b.duration_since(a).as_micros().min(u32::MAX as u128) as u32;
+        self.timings = DetectTimings {
+            preprocess_us: us(t0, t1),
+            inference_us: us(t1, t2),
+            postprocess_us: us(t2, t3),
+        };
+        tracing::trace!(
+            detections = kept.len(),
+            inference_us = self.timings.inference_us,
+            "detect"
+        );
         Ok(kept)
     }
 
@@ -288,11 +356,20 @@ impl Detector {
         let (input_w, input_h) = (self.input_w as usize, self.input_h as usize);
         let needed = 3 * input_w * input_h;
         if input.len() != needed {
-            return Err(DetectError::InputSize { found: input.len(), needed });
+            return Err(DetectError::InputSize {
+                found: input.len(),
+                needed,
+            });
         }
-        let tensor = TensorRef::from_array_view(([1usize, 3, input_h, input_w], input)).map_err(DetectError::Run)?;
-        let outputs = self.session.run(ort::inputs![tensor]).map_err(DetectError::Run)?;
-        let (shape, data) = outputs[0].try_extract_tensor::<f32>().map_err(DetectError::OutputType)?;
+        let tensor = TensorRef::from_array_view(([1usize, 3, input_h, input_w], input))
+            .map_err(DetectError::Run)?;
+        let outputs = self
+            .session
+            .run(ort::inputs![tensor])
+            .map_err(DetectError::Run)?;
+        let (shape, data) = outputs[0]
+            .try_extract_tensor::<f32>()
+            .map_err(DetectError::OutputType)?;
         Ok((shape.to_vec(), data.to_vec()))
     }
 }

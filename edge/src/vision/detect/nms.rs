@@ -12,13 +12,21 @@ pub fn iou(a: &BoxPx, b: &BoxPx) -> f32 {
     let y1 = (a.y + a.height).min(b.y + b.height);
     let inter = (x1 - x0).max(0.0) * (y1 - y0).max(0.0);
     let union = a.width.max(0.0) * a.height.max(0.0) + b.width.max(0.0) * b.height.max(0.0) - inter;
-    if union > 0.0 && inter.is_finite() { inter / union } else { 0.0 }
+    if union > 0.0 && inter.is_finite() {
+        inter / union
+    } else {
+        0.0
+    }
 }
 
 /// Keeps, per class, the most confident of every group of boxes overlapping by more
 /// than `iou_threshold`; boxes of different classes never suppress each other.
 /// Returns the kept detections sorted by confidence, highest first, at most `max_kept`.
-pub fn nms_class_aware(mut detections: Vec<Detection>, iou_threshold: f32, max_kept: usize) -> Vec<Detection> {
+pub fn nms_class_aware(
+    mut detections: Vec<Detection>,
+    iou_threshold: f32,
+    max_kept: usize,
+) -> Vec<Detection> {
     // NaN confidences are refused by the decoder; total_cmp keeps this panic-free anyway.
     detections.sort_by(|a, b| b.confidence.total_cmp(&a.confidence));
     let mut kept: Vec<Detection> = Vec::with_capacity(detections.len().min(max_kept));
@@ -27,7 +35,8 @@ pub fn nms_class_aware(mut detections: Vec<Detection>, iou_threshold: f32, max_k
             break;
         }
         let suppressed = kept.iter().any(|k| {
-            k.class_id == candidate.class_id && iou(&k.bbox_in_image, &candidate.bbox_in_image) > iou_threshold
+            k.class_id == candidate.class_id
+                && iou(&k.bbox_in_image, &candidate.bbox_in_image) > iou_threshold
         });
         if !suppressed {
             kept.push(candidate);
@@ -41,27 +50,56 @@ mod tests {
     use super::*;
 
     fn det(class_id: usize, confidence: f32, x: f32, y: f32, size: f32) -> Detection {
-        Detection { class_id, confidence, bbox_in_image: BoxPx { x, y, width: size, height: size } }
+        Detection {
+            class_id,
+            confidence,
+            bbox_in_image: BoxPx {
+                x,
+                y,
+                width: size,
+                height: size,
+            },
+        }
     }
 
     #[test]
     fn iou_of_known_boxes() {
-        let a = BoxPx { x: 0.0, y: 0.0, width: 10.0, height: 10.0 };
-        let b = BoxPx { x: 5.0, y: 0.0, width: 10.0, height: 10.0 };
+        let a = BoxPx {
+            x: 0.0,
+            y: 0.0,
+            width: 10.0,
+            height: 10.0,
+        };
+        let b = BoxPx {
+            x: 5.0,
+            y: 0.0,
+            width: 10.0,
+            height: 10.0,
+        };
         assert!((iou(&a, &b) - 50.0 / 150.0).abs() < 1e-6);
         assert_eq!(iou(&a, &a), 1.0);
-        let far = BoxPx { x: 100.0, y: 100.0, width: 1.0, height: 1.0 };
+        let far = BoxPx {
+            x: 100.0,
+            y: 100.0,
+            width: 1.0,
+            height: 1.0,
+        };
         assert_eq!(iou(&a, &far), 0.0);
-        let empty = BoxPx { x: 0.0, y: 0.0, width: 0.0, height: 0.0 };
+        let empty = BoxPx {
+            x: 0.0,
+            y: 0.0,
+            width: 0.0,
+            height: 0.0,
+        };
         assert_eq!(iou(&empty, &empty), 0.0);
     }
 
     #[test]
     fn suppresses_overlaps_within_a_class_only() {
         let detections = vec![
-            det(0, 0.6, 1.0, 1.0, 10.0),  // overlaps the 0.9 person: suppressed
+            det(0, 0.6, 1.0, 1.0, 10.0), // overlaps the 0.9 person: suppressed
             det(0, 0.9, 0.0, 0.0, 10.0),
-            det(1, 0.8, 0.0, 0.0, 10.0),  // same place, other class: kept
+            det(1, 0.8, 0.0, 0.0, 10.0), // same place, other class: kept
             det(0, 0.5, 50.0, 50.0, 10.0), // elsewhere: kept
         ];
         let kept = nms_class_aware(detections, 0.5, 100);
@@ -71,7 +109,9 @@ mod tests {
 
     #[test]
     fn keeps_at_most_max_kept() {
-        let detections = (0..10).map(|i| det(0, i as f32 / 10.0, i as f32 * 20.0, 0.0, 10.0)).collect();
+        let detections = (0..10)
+            .map(|i| det(0, i as f32 / 10.0, i as f32 * 20.0, 0.0, 10.0))
+            .collect();
         let kept = nms_class_aware(detections, 0.5, 3);
         assert_eq!(kept.len(), 3);
         assert_eq!(kept[0].confidence, 0.9);

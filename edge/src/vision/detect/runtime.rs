@@ -21,7 +21,10 @@ pub enum RuntimeError {
     )]
     Missing { path: PathBuf, origin: &'static str },
     #[error("onnx runtime library at {path} could not be loaded: {source}; rerun scripts/setup")]
-    Load { path: PathBuf, source: ort::LoadDynamicError },
+    Load {
+        path: PathBuf,
+        source: ort::LoadDynamicError,
+    },
     #[error("onnx runtime environment could not be created: {0}")]
     Environment(#[from] ort::Error),
 }
@@ -36,7 +39,10 @@ static ENVIRONMENT: Mutex<Option<Environment>> = Mutex::new(None);
 pub fn dylib_path() -> (PathBuf, &'static str) {
     match std::env::var_os("ORT_DYLIB_PATH") {
         Some(p) if !p.is_empty() => (PathBuf::from(p), "ORT_DYLIB_PATH"),
-        _ => match option_env!("ORT_DYLIB_PATH").map(PathBuf::from).filter(|p| p.is_file()) {
+        _ => match option_env!("ORT_DYLIB_PATH")
+            .map(PathBuf::from)
+            .filter(|p| p.is_file())
+        {
             Some(built_with) => (built_with, "the checkout seatrack was built in"),
             None => (PathBuf::from(DEFAULT_DYLIB), "the default path"),
         },
@@ -55,15 +61,23 @@ pub fn environment() -> Result<Environment, RuntimeError> {
 /// still refuse a path that does not exist.
 pub fn environment_from(path: &Path, origin: &'static str) -> Result<Environment, RuntimeError> {
     if !path.is_file() {
-        return Err(RuntimeError::Missing { path: path.to_path_buf(), origin });
+        return Err(RuntimeError::Missing {
+            path: path.to_path_buf(),
+            origin,
+        });
     }
     // A poisoned lock only means another thread panicked mid-initialisation; the
     // Option inside is still either None or a whole environment.
-    let mut slot = ENVIRONMENT.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    let mut slot = ENVIRONMENT
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
     if let Some(env) = slot.as_ref() {
         return Ok(env.clone());
     }
-    let builder = ort::init_from(path).map_err(|source| RuntimeError::Load { path: path.to_path_buf(), source })?;
+    let builder = ort::init_from(path).map_err(|source| RuntimeError::Load {
+        path: path.to_path_buf(),
+        source,
+    })?;
     let env = builder.with_name("seatrack").build()?;
     *slot = Some(env.clone());
     Ok(env)
@@ -75,15 +89,23 @@ mod tests {
 
     #[test]
     fn missing_library_is_a_clear_error_naming_setup() {
-        let err = environment_from(Path::new("/nonexistent/libonnxruntime.so"), "a test").unwrap_err();
+        let err =
+            environment_from(Path::new("/nonexistent/libonnxruntime.so"), "a test").unwrap_err();
         let message = err.to_string();
         assert!(matches!(err, RuntimeError::Missing { .. }));
-        assert!(message.contains("scripts/setup") && message.contains("/nonexistent/libonnxruntime.so"), "{message}");
+        assert!(
+            message.contains("scripts/setup") && message.contains("/nonexistent/libonnxruntime.so"),
+            "{message}"
+        );
     }
 
     #[test]
     fn installed_library_loads() {
         let env = environment();
-        assert!(env.is_ok(), "{}", env.err().map(|e| e.to_string()).unwrap_or_default());
+        assert!(
+            env.is_ok(),
+            "{}",
+            env.err().map(|e| e.to_string()).unwrap_or_default()
+        );
     }
 }

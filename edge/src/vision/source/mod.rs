@@ -33,11 +33,17 @@ pub enum SourceError {
     #[error("{path}: no such file or device")]
     NotFound { path: PathBuf },
     #[error("cannot open {source_name}: {hint}")]
-    CannotOpen { source_name: String, hint: &'static str },
+    CannotOpen {
+        source_name: String,
+        hint: &'static str,
+    },
     #[error(
         "opening {source_name} did not finish within {timeout_ms} ms (a GStreamer element missing? see scripts/setup)"
     )]
-    OpenTimeout { source_name: String, timeout_ms: u128 },
+    OpenTimeout {
+        source_name: String,
+        timeout_ms: u128,
+    },
     #[error("{path}: not a readable video (no frame could be decoded)")]
     UnreadableVideo { path: PathBuf },
     #[error("{source_name} stopped delivering frames (unplugged?)")]
@@ -45,7 +51,12 @@ pub enum SourceError {
     #[error(
         "{source_name} delivered a {width}x{height} depth frame of {bytes} bytes, expected Z16 (2 bytes per pixel)"
     )]
-    BadDepthFormat { source_name: String, width: i32, height: i32, bytes: usize },
+    BadDepthFormat {
+        source_name: String,
+        width: i32,
+        height: i32,
+        bytes: usize,
+    },
     #[error("unknown synthetic scenario {0:?}; known: {known}", known = scenarios::NAMES.join(", "))]
     UnknownScenario(String),
     #[error("end of stream")]
@@ -171,14 +182,17 @@ fn open_with_watchdog(
             hint: "no OpenCV backend could open it",
         }),
         Ok(Err(e)) => Err(SourceError::OpenCv(e)),
-        Err(_) => {
-            Err(SourceError::OpenTimeout { source_name: source_name.to_string(), timeout_ms: timeout.as_millis() })
-        }
+        Err(_) => Err(SourceError::OpenTimeout {
+            source_name: source_name.to_string(),
+            timeout_ms: timeout.as_millis(),
+        }),
     }
 }
 
 fn unix_now_us() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64)
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_micros() as u64)
 }
 
 /// Converts whatever a capture delivered into 8-bit BGR.
@@ -216,55 +230,85 @@ pub struct CaptureSource {
 
 impl std::fmt::Debug for CaptureSource {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("CaptureSource").field("name", &self.name).field("next_seq", &self.next_seq).finish()
+        f.debug_struct("CaptureSource")
+            .field("name", &self.name)
+            .field("next_seq", &self.next_seq)
+            .finish()
     }
 }
 
 impl CaptureSource {
-    fn finish(name: String, mut cap: VideoCapture, clock: Clock, live: bool) -> Result<Self, SourceError> {
+    fn finish(
+        name: String,
+        mut cap: VideoCapture,
+        clock: Clock,
+        live: bool,
+    ) -> Result<Self, SourceError> {
         let mut first = Mat::default();
         let got = cap.read(&mut first)?;
         if !got || first.empty() {
             return Err(match clock {
-                Clock::Stream => SourceError::UnreadableVideo { path: PathBuf::from(&name) },
-                Clock::Wall => SourceError::CannotOpen { source_name: name, hint: "it opened but delivered no frame" },
+                Clock::Stream => SourceError::UnreadableVideo {
+                    path: PathBuf::from(&name),
+                },
+                Clock::Wall => SourceError::CannotOpen {
+                    source_name: name,
+                    hint: "it opened but delivered no frame",
+                },
             });
         }
-        Ok(Self { name, cap, clock, next_seq: 0, pending: Some(first), live })
+        Ok(Self {
+            name,
+            cap,
+            clock,
+            next_seq: 0,
+            pending: Some(first),
+            live,
+        })
     }
 
     /// A camera by V4L2 index.
     pub fn camera(index: i32, timeout: Duration) -> Result<Self, SourceError> {
         let name = format!("camera {index}");
-        let cap = open_with_watchdog(&name, timeout, move || VideoCapture::new(index, videoio::CAP_V4L2))?;
+        let cap = open_with_watchdog(&name, timeout, move || {
+            VideoCapture::new(index, videoio::CAP_V4L2)
+        })?;
         Self::finish(name, cap, Clock::Wall, true)
     }
 
     /// A V4L2 device node such as `/dev/video0`.
     pub fn device(path: &Path, timeout: Duration) -> Result<Self, SourceError> {
         if !path.exists() {
-            return Err(SourceError::NotFound { path: path.to_path_buf() });
+            return Err(SourceError::NotFound {
+                path: path.to_path_buf(),
+            });
         }
         let name = path.display().to_string();
         let p = name.clone();
-        let cap = open_with_watchdog(&name, timeout, move || VideoCapture::from_file(&p, videoio::CAP_V4L2))?;
+        let cap = open_with_watchdog(&name, timeout, move || {
+            VideoCapture::from_file(&p, videoio::CAP_V4L2)
+        })?;
         Self::finish(name, cap, Clock::Wall, true)
     }
 
     /// A video file (any container FFmpeg decodes).
     pub fn file(path: &Path, timeout: Duration) -> Result<Self, SourceError> {
         if !path.is_file() {
-            return Err(SourceError::NotFound { path: path.to_path_buf() });
+            return Err(SourceError::NotFound {
+                path: path.to_path_buf(),
+            });
         }
         let name = path.display().to_string();
         let p = name.clone();
-        let cap =
-            open_with_watchdog(&name, timeout, move || VideoCapture::from_file(&p, videoio::CAP_ANY)).map_err(|e| {
-                match e {
-                    SourceError::CannotOpen { .. } => SourceError::UnreadableVideo { path: path.to_path_buf() },
-                    other => other,
-                }
-            })?;
+        let cap = open_with_watchdog(&name, timeout, move || {
+            VideoCapture::from_file(&p, videoio::CAP_ANY)
+        })
+        .map_err(|e| match e {
+            SourceError::CannotOpen { .. } => SourceError::UnreadableVideo {
+                path: path.to_path_buf(),
+            },
+            other => other,
+        })?;
         Self::finish(name, cap, Clock::Stream, false)
     }
 
@@ -272,7 +316,9 @@ impl CaptureSource {
     pub fn url(url: &str, timeout: Duration) -> Result<Self, SourceError> {
         let name = url.to_string();
         let u = name.clone();
-        let cap = open_with_watchdog(&name, timeout, move || VideoCapture::from_file(&u, videoio::CAP_FFMPEG))?;
+        let cap = open_with_watchdog(&name, timeout, move || {
+            VideoCapture::from_file(&u, videoio::CAP_FFMPEG)
+        })?;
         Self::finish(name, cap, Clock::Wall, true)
     }
 
@@ -280,7 +326,9 @@ impl CaptureSource {
     pub fn pipeline(pipeline: &str, timeout: Duration) -> Result<Self, SourceError> {
         let name = format!("GStreamer pipeline {pipeline:?}");
         let p = pipeline.to_string();
-        let cap = open_with_watchdog(&name, timeout, move || VideoCapture::from_file(&p, videoio::CAP_GSTREAMER))?;
+        let cap = open_with_watchdog(&name, timeout, move || {
+            VideoCapture::from_file(&p, videoio::CAP_GSTREAMER)
+        })?;
         Self::finish(name, cap, Clock::Wall, true)
     }
 }
@@ -298,7 +346,9 @@ impl FrameSource for CaptureSource {
                 let got = self.cap.read(&mut m)?;
                 if !got || m.empty() {
                     if self.live {
-                        return Err(SourceError::Disconnected { source_name: self.name.clone() });
+                        return Err(SourceError::Disconnected {
+                            source_name: self.name.clone(),
+                        });
                     }
                     return Ok(None);
                 }
@@ -328,33 +378,48 @@ pub struct DepthDevice {
 
 impl std::fmt::Debug for DepthDevice {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("DepthDevice").field("name", &self.name).finish()
+        f.debug_struct("DepthDevice")
+            .field("name", &self.name)
+            .finish()
     }
 }
 
 impl DepthDevice {
     pub fn open(path: &Path, timeout: Duration) -> Result<Self, SourceError> {
         if !path.exists() {
-            return Err(SourceError::NotFound { path: path.to_path_buf() });
+            return Err(SourceError::NotFound {
+                path: path.to_path_buf(),
+            });
         }
         let name = path.display().to_string();
         let p = name.clone();
         let cap = open_with_watchdog(&name, timeout, move || {
             let mut cap = VideoCapture::from_file(&p, videoio::CAP_V4L2)?;
-            cap.set(videoio::CAP_PROP_FOURCC, f64::from(videoio::VideoWriter::fourcc('Z', '1', '6', ' ')?))?;
+            cap.set(
+                videoio::CAP_PROP_FOURCC,
+                f64::from(videoio::VideoWriter::fourcc('Z', '1', '6', ' ')?),
+            )?;
             cap.set(videoio::CAP_PROP_CONVERT_RGB, 0.0)?;
             Ok(cap)
         })?;
         let width = cap.get(videoio::CAP_PROP_FRAME_WIDTH)? as i32;
         let height = cap.get(videoio::CAP_PROP_FRAME_HEIGHT)? as i32;
-        Ok(Self { name, cap, width, height, next_seq: 0 })
+        Ok(Self {
+            name,
+            cap,
+            width,
+            height,
+            next_seq: 0,
+        })
     }
 
     /// Reads one raw Z16 frame as `CV_16UC1` millimetres.
     pub fn read_depth(&mut self) -> Result<Mat, SourceError> {
         let mut raw = Mat::default();
         if !self.cap.read(&mut raw)? || raw.empty() {
-            return Err(SourceError::Disconnected { source_name: self.name.clone() });
+            return Err(SourceError::Disconnected {
+                source_name: self.name.clone(),
+            });
         }
         let bytes = raw.data_bytes()?;
         let expected = (self.width.max(0) as usize) * (self.height.max(0) as usize) * 2;
@@ -369,7 +434,8 @@ impl DepthDevice {
                 bytes: bytes.len(),
             });
         }
-        let mut depth = Mat::new_rows_cols_with_default(self.height, self.width, CV_16UC1, 0.0.into())?;
+        let mut depth =
+            Mat::new_rows_cols_with_default(self.height, self.width, CV_16UC1, 0.0.into())?;
         let out = depth.data_bytes_mut()?;
         out.copy_from_slice(bytes);
         Ok(depth)
@@ -405,8 +471,13 @@ pub struct SyntheticSource {
 
 impl SyntheticSource {
     pub fn new(name: &str) -> Result<Self, SourceError> {
-        let scenario = scenarios::by_name(name).ok_or_else(|| SourceError::UnknownScenario(name.to_string()))?;
-        Ok(Self { scenario, next: 0, pose: None })
+        let scenario = scenarios::by_name(name)
+            .ok_or_else(|| SourceError::UnknownScenario(name.to_string()))?;
+        Ok(Self {
+            scenario,
+            next: 0,
+            pose: None,
+        })
     }
 
     /// Renders the following frames from `pose` instead of the scenario's path.
@@ -426,7 +497,8 @@ impl FrameSource for SyntheticSource {
         let pose = self.pose.unwrap_or_else(|| self.scenario.pose(scene_frame));
         let (mut frame, _) = super::synthetic::render(&self.scenario.scene, &pose, scene_frame)?;
         frame.frame_seq = u64::from(index);
-        frame.captured_at_us = u64::from(index) * 1_000_000 / self.scenario.scene.camera.fps.max(1.0) as u64;
+        frame.captured_at_us =
+            u64::from(index) * 1_000_000 / self.scenario.scene.camera.fps.max(1.0) as u64;
         self.next += 1;
         Ok(Some(frame))
     }
@@ -439,14 +511,38 @@ mod tests {
     #[test]
     fn specs_parse_from_the_command_line() {
         assert_eq!(SourceSpec::parse("0"), SourceSpec::CameraIndex(0));
-        assert_eq!(SourceSpec::parse("/dev/video2"), SourceSpec::Device("/dev/video2".into()));
-        assert_eq!(SourceSpec::parse("depth:/dev/video4"), SourceSpec::DepthDevice("/dev/video4".into()));
-        assert_eq!(SourceSpec::parse("rtsp://cam/1"), SourceSpec::Url("rtsp://cam/1".into()));
-        assert_eq!(SourceSpec::parse("videotestsrc ! appsink"), SourceSpec::Pipeline("videotestsrc ! appsink".into()));
-        assert_eq!(SourceSpec::parse("sim"), SourceSpec::Synthetic("fast_motion".into()));
-        assert_eq!(SourceSpec::parse("sim:fog"), SourceSpec::Synthetic("fog".into()));
-        assert_eq!(SourceSpec::parse("otb:/data/Boat"), SourceSpec::Otb("/data/Boat".into()));
-        assert_eq!(SourceSpec::parse("clip.mp4"), SourceSpec::File("clip.mp4".into()));
+        assert_eq!(
+            SourceSpec::parse("/dev/video2"),
+            SourceSpec::Device("/dev/video2".into())
+        );
+        assert_eq!(
+            SourceSpec::parse("depth:/dev/video4"),
+            SourceSpec::DepthDevice("/dev/video4".into())
+        );
+        assert_eq!(
+            SourceSpec::parse("rtsp://cam/1"),
+            SourceSpec::Url("rtsp://cam/1".into())
+        );
+        assert_eq!(
+            SourceSpec::parse("videotestsrc ! appsink"),
+            SourceSpec::Pipeline("videotestsrc ! appsink".into())
+        );
+        assert_eq!(
+            SourceSpec::parse("sim"),
+            SourceSpec::Synthetic("fast_motion".into())
+        );
+        assert_eq!(
+            SourceSpec::parse("sim:fog"),
+            SourceSpec::Synthetic("fog".into())
+        );
+        assert_eq!(
+            SourceSpec::parse("otb:/data/Boat"),
+            SourceSpec::Otb("/data/Boat".into())
+        );
+        assert_eq!(
+            SourceSpec::parse("clip.mp4"),
+            SourceSpec::File("clip.mp4".into())
+        );
     }
 
     #[test]
@@ -456,24 +552,33 @@ mod tests {
         let path = dir.join("clip.avi");
         let mut source = SyntheticSource::new("fog").unwrap();
         let fourcc = videoio::VideoWriter::fourcc('M', 'J', 'P', 'G').unwrap();
-        let mut writer = videoio::VideoWriter::new_def(&path, fourcc, 30.0, opencv::core::Size::new(640, 480)).unwrap();
+        let mut writer =
+            videoio::VideoWriter::new_def(&path, fourcc, 30.0, opencv::core::Size::new(640, 480))
+                .unwrap();
         assert!(writer.is_opened().unwrap());
         for _ in 0..5 {
             let f = source.next_frame().unwrap().unwrap();
             writer.write(&f.color).unwrap();
         }
         writer.release().unwrap();
-        let mut video = SourceSpec::File(path.clone()).open(DEFAULT_OPEN_TIMEOUT).unwrap();
+        let mut video = SourceSpec::File(path.clone())
+            .open(DEFAULT_OPEN_TIMEOUT)
+            .unwrap();
         let mut count = 0;
         while let Some(frame) = video.next_frame().unwrap() {
-            assert_eq!((frame.width(), frame.height(), frame.frame_seq), (640, 480, count));
+            assert_eq!(
+                (frame.width(), frame.height(), frame.frame_seq),
+                (640, 480, count)
+            );
             count += 1;
         }
         assert_eq!(count, 5);
 
         let garbage = dir.join("garbage.mp4");
         std::fs::write(&garbage, b"this is not a video at all, just some bytes").unwrap();
-        let err = SourceSpec::File(garbage).open(DEFAULT_OPEN_TIMEOUT).unwrap_err();
+        let err = SourceSpec::File(garbage)
+            .open(DEFAULT_OPEN_TIMEOUT)
+            .unwrap_err();
         assert!(matches!(err, SourceError::UnreadableVideo { .. }), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
@@ -484,9 +589,15 @@ mod tests {
         let a = s.next_frame().unwrap().unwrap();
         assert_eq!((a.width(), a.height(), a.frame_seq), (640, 480, 0));
         assert!(a.depth.is_some());
-        s.set_pose(CameraPose { yaw_deg: 30.0, ..CameraPose::default() });
+        s.set_pose(CameraPose {
+            yaw_deg: 30.0,
+            ..CameraPose::default()
+        });
         let b = s.next_frame().unwrap().unwrap();
         assert_eq!(b.frame_seq, 1);
-        assert!(matches!(SyntheticSource::new("nope"), Err(SourceError::UnknownScenario(_))));
+        assert!(matches!(
+            SyntheticSource::new("nope"),
+            Err(SourceError::UnknownScenario(_))
+        ));
     }
 }

@@ -29,17 +29,31 @@ pub enum OtbError {
     #[error("{dir}: no groundtruth_rect.txt")]
     NoGroundTruth { dir: PathBuf },
     #[error("{path}:{line}: expected four numbers x,y,w,h, got {text:?}")]
-    BadLine { path: PathBuf, line: usize, text: String },
+    BadLine {
+        path: PathBuf,
+        line: usize,
+        text: String,
+    },
     #[error("{dir}: groundtruth_rect.txt has {boxes} boxes but img/ has {images} frames")]
-    CountMismatch { dir: PathBuf, images: usize, boxes: usize },
+    CountMismatch {
+        dir: PathBuf,
+        images: usize,
+        boxes: usize,
+    },
     #[error("{dir}: the target is not visible in the first frame, so a tracker cannot start")]
     NoInitialBox { dir: PathBuf },
     #[error("{path}: cannot be read as an image")]
     BadImage { path: PathBuf },
-    #[error("{path}: depth images must be 16-bit single-channel PNGs the size of the colour frames")]
+    #[error(
+        "{path}: depth images must be 16-bit single-channel PNGs the size of the colour frames"
+    )]
     BadDepth { path: PathBuf },
     #[error("{dir}: depth/ has {depth} frames but img/ has {images}")]
-    DepthCountMismatch { dir: PathBuf, images: usize, depth: usize },
+    DepthCountMismatch {
+        dir: PathBuf,
+        images: usize,
+        depth: usize,
+    },
 }
 
 /// An opened OTB sequence: the list of frames and the ground truth.
@@ -54,7 +68,9 @@ pub struct OtbSequence {
 }
 
 fn image_files(dir: &Path, extensions: &[&str]) -> Vec<PathBuf> {
-    let Ok(entries) = std::fs::read_dir(dir) else { return Vec::new() };
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return Vec::new();
+    };
     let mut files: Vec<PathBuf> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
@@ -75,7 +91,11 @@ pub fn parse_ground_truth(path: &Path, text: &str) -> Result<Vec<Option<BBox>>, 
         if line.is_empty() {
             continue;
         }
-        let bad = || OtbError::BadLine { path: path.to_path_buf(), line: i + 1, text: raw.chars().take(80).collect() };
+        let bad = || OtbError::BadLine {
+            path: path.to_path_buf(),
+            line: i + 1,
+            text: raw.chars().take(80).collect(),
+        };
         let values: Vec<f32> = line
             .split(|c: char| c == ',' || c.is_whitespace())
             .filter(|t| !t.is_empty())
@@ -100,20 +120,32 @@ impl OtbSequence {
     /// Opens and checks a sequence folder (images are read lazily, frame by frame).
     pub fn open(dir: &Path) -> Result<Self, OtbError> {
         if !dir.is_dir() {
-            return Err(OtbError::NotADirectory { dir: dir.to_path_buf() });
+            return Err(OtbError::NotADirectory {
+                dir: dir.to_path_buf(),
+            });
         }
         let images = image_files(&dir.join("img"), &["jpg", "jpeg", "png"]);
         if images.is_empty() {
-            return Err(OtbError::NoImages { dir: dir.to_path_buf() });
+            return Err(OtbError::NoImages {
+                dir: dir.to_path_buf(),
+            });
         }
         let gt_path = dir.join("groundtruth_rect.txt");
-        let text = std::fs::read_to_string(&gt_path).map_err(|_| OtbError::NoGroundTruth { dir: dir.to_path_buf() })?;
+        let text = std::fs::read_to_string(&gt_path).map_err(|_| OtbError::NoGroundTruth {
+            dir: dir.to_path_buf(),
+        })?;
         let truth = parse_ground_truth(&gt_path, &text)?;
         if truth.len() != images.len() {
-            return Err(OtbError::CountMismatch { dir: dir.to_path_buf(), images: images.len(), boxes: truth.len() });
+            return Err(OtbError::CountMismatch {
+                dir: dir.to_path_buf(),
+                images: images.len(),
+                boxes: truth.len(),
+            });
         }
         if truth[0].is_none() {
-            return Err(OtbError::NoInitialBox { dir: dir.to_path_buf() });
+            return Err(OtbError::NoInitialBox {
+                dir: dir.to_path_buf(),
+            });
         }
         let depth_dir = dir.join("depth");
         let depth = if depth_dir.is_dir() {
@@ -129,8 +161,17 @@ impl OtbSequence {
         } else {
             None
         };
-        let name = dir.file_name().map_or_else(|| dir.display().to_string(), |n| n.to_string_lossy().into_owned());
-        Ok(Self { name, dir: dir.to_path_buf(), images, depth, truth })
+        let name = dir.file_name().map_or_else(
+            || dir.display().to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        );
+        Ok(Self {
+            name,
+            dir: dir.to_path_buf(),
+            images,
+            depth,
+            truth,
+        })
     }
 
     pub fn len(&self) -> usize {
@@ -183,7 +224,10 @@ impl OtbSequence {
 pub fn export_scenario(scenario: &Scenario, dir: &Path, frames: u32) -> Result<(), SourceError> {
     let io = |path: &Path| {
         let path = path.to_path_buf();
-        move |e: std::io::Error| SourceError::Io { path, reason: e.to_string() }
+        move |e: std::io::Error| SourceError::Io {
+            path,
+            reason: e.to_string(),
+        }
     };
     let img = dir.join("img");
     let depth = dir.join("depth");
@@ -194,18 +238,31 @@ pub fn export_scenario(scenario: &Scenario, dir: &Path, frames: u32) -> Result<(
         let (frame, truths) = scenario.render(f)?;
         let name = format!("{:04}", f + 1);
         let jpg = img.join(format!("{name}.jpg"));
-        if !imgcodecs::imwrite(&jpg, &frame.color, &Vector::from_slice(&[imgcodecs::IMWRITE_JPEG_QUALITY, 95]))? {
-            return Err(SourceError::Io { path: jpg, reason: "imwrite refused".into() });
+        if !imgcodecs::imwrite(
+            &jpg,
+            &frame.color,
+            &Vector::from_slice(&[imgcodecs::IMWRITE_JPEG_QUALITY, 95]),
+        )? {
+            return Err(SourceError::Io {
+                path: jpg,
+                reason: "imwrite refused".into(),
+            });
         }
         if let Some(d) = &frame.depth {
             let png = depth.join(format!("{name}.png"));
             if !imgcodecs::imwrite(&png, d, &Vector::new())? {
-                return Err(SourceError::Io { path: png, reason: "imwrite refused".into() });
+                return Err(SourceError::Io {
+                    path: png,
+                    reason: "imwrite refused".into(),
+                });
             }
         }
         let t = &truths[TARGET_INDEX];
         match (t.visible, t.bbox_in_image) {
-            (true, Some(b)) => truth.push_str(&format!("{:.2},{:.2},{:.2},{:.2}\n", b.x, b.y, b.width, b.height)),
+            (true, Some(b)) => truth.push_str(&format!(
+                "{:.2},{:.2},{:.2},{:.2}\n",
+                b.x, b.y, b.width, b.height
+            )),
             _ => truth.push_str("NaN,NaN,NaN,NaN\n"),
         }
     }
@@ -223,7 +280,10 @@ pub struct OtbSource {
 
 impl OtbSource {
     pub fn open(dir: &Path) -> Result<Self, SourceError> {
-        Ok(Self { sequence: OtbSequence::open(dir)?, next: 0 })
+        Ok(Self {
+            sequence: OtbSequence::open(dir)?,
+            next: 0,
+        })
     }
 }
 
@@ -249,7 +309,11 @@ mod tests {
     #[test]
     fn ground_truth_in_every_separator() {
         let p = Path::new("gt.txt");
-        let boxes = parse_ground_truth(p, "1,2,3,4\n5\t6\t7\t8\n 9 10  11 12 \n\nNaN,NaN,NaN,NaN\n0,0,0,0\n").unwrap();
+        let boxes = parse_ground_truth(
+            p,
+            "1,2,3,4\n5\t6\t7\t8\n 9 10  11 12 \n\nNaN,NaN,NaN,NaN\n0,0,0,0\n",
+        )
+        .unwrap();
         assert_eq!(boxes.len(), 5);
         assert_eq!(boxes[0], Some(BBox::new(1.0, 2.0, 3.0, 4.0)));
         assert_eq!(boxes[1], Some(BBox::new(5.0, 6.0, 7.0, 8.0)));
@@ -261,7 +325,12 @@ mod tests {
     #[test]
     fn malformed_ground_truth_names_the_line() {
         let p = Path::new("gt.txt");
-        for text in ["1,2,3\n", "1,2,3,4\na,b,c,d\n", "1,2,3,4,5\n", "1,2,inf,4\n"] {
+        for text in [
+            "1,2,3\n",
+            "1,2,3,4\na,b,c,d\n",
+            "1,2,3,4,5\n",
+            "1,2,inf,4\n",
+        ] {
             let err = parse_ground_truth(p, text).unwrap_err();
             assert!(matches!(err, OtbError::BadLine { .. }), "{text:?}: {err}");
         }

@@ -21,7 +21,9 @@
 
 pub mod scenarios;
 
-use opencv::core::{self, CV_8UC1, CV_8UC3, CV_16SC3, CV_16UC1, Mat, Point, Rect, Scalar, Size, Vector};
+use opencv::core::{
+    self, CV_8UC1, CV_8UC3, CV_16SC3, CV_16UC1, Mat, Point, Rect, Scalar, Size, Vector,
+};
 use opencv::imgproc;
 use opencv::prelude::*;
 
@@ -58,11 +60,20 @@ pub enum ObjectClass {
 
 impl ObjectClass {
     /// The target classes, in the detector's class-index order.
-    pub const TARGETS: [ObjectClass; 5] =
-        [ObjectClass::Person, ObjectClass::LifeRing, ObjectClass::Buoy, ObjectClass::Boat, ObjectClass::Debris];
+    pub const TARGETS: [ObjectClass; 5] = [
+        ObjectClass::Person,
+        ObjectClass::LifeRing,
+        ObjectClass::Buoy,
+        ObjectClass::Boat,
+        ObjectClass::Debris,
+    ];
     /// The distractor classes.
-    pub const DISTRACTORS: [ObjectClass; 4] =
-        [ObjectClass::Foam, ObjectClass::Glare, ObjectClass::WaveCrest, ObjectClass::DarkBlob];
+    pub const DISTRACTORS: [ObjectClass; 4] = [
+        ObjectClass::Foam,
+        ObjectClass::Glare,
+        ObjectClass::WaveCrest,
+        ObjectClass::DarkBlob,
+    ];
 
     /// The class name used on the wire and in datasets (`life_ring`, `wave_crest`, ...).
     pub fn name(self) -> &'static str {
@@ -118,19 +129,26 @@ pub struct Path {
 impl Path {
     /// An object that stays at one place.
     pub fn fixed(x_m: f32, z_m: f32) -> Self {
-        Self { keys: vec![PathKey { frame: 0, x_m, z_m }] }
+        Self {
+            keys: vec![PathKey { frame: 0, x_m, z_m }],
+        }
     }
 
     /// Keys from `(frame, x_m, z_m)` triples; they need not be sorted.
     pub fn keys(keys: &[(u32, f32, f32)]) -> Self {
-        let mut keys: Vec<PathKey> = keys.iter().map(|&(frame, x_m, z_m)| PathKey { frame, x_m, z_m }).collect();
+        let mut keys: Vec<PathKey> = keys
+            .iter()
+            .map(|&(frame, x_m, z_m)| PathKey { frame, x_m, z_m })
+            .collect();
         keys.sort_by_key(|k| k.frame);
         Self { keys }
     }
 
     /// The position `(x_m, z_m)` at a frame.
     pub fn at(&self, frame: f32) -> (f32, f32) {
-        let Some(first) = self.keys.first() else { return (0.0, 0.0) };
+        let Some(first) = self.keys.first() else {
+            return (0.0, 0.0);
+        };
         if frame <= first.frame as f32 {
             return (first.x_m, first.z_m);
         }
@@ -161,7 +179,12 @@ pub struct SceneObject {
 impl SceneObject {
     /// An object of the class's nominal size at a fixed place, bobbing a little.
     pub fn new(class: ObjectClass, path: Path) -> Self {
-        Self { class, size_m: class.nominal_size_m(), path, bob_m: 0.05 }
+        Self {
+            class,
+            size_m: class.nominal_size_m(),
+            path,
+            bob_m: 0.05,
+        }
     }
 
     pub fn with_size(mut self, size_m: f32) -> Self {
@@ -252,7 +275,11 @@ pub struct SeaState {
 
 impl Default for SeaState {
     fn default() -> Self {
-        Self { roughness: 1.0, wavelength_m: 3.0, direction_deg: 60.0 }
+        Self {
+            roughness: 1.0,
+            wavelength_m: 3.0,
+            direction_deg: 60.0,
+        }
     }
 }
 
@@ -323,7 +350,14 @@ pub struct CameraPose {
 impl Default for CameraPose {
     /// A camera 1.2 m above the water looking north, 9 degrees down.
     fn default() -> Self {
-        Self { x_m: 0.0, z_m: 0.0, height_m: 1.2, yaw_deg: 0.0, pitch_deg: -9.0, roll_deg: 0.0 }
+        Self {
+            x_m: 0.0,
+            z_m: 0.0,
+            height_m: 1.2,
+            yaw_deg: 0.0,
+            pitch_deg: -9.0,
+            roll_deg: 0.0,
+        }
     }
 }
 
@@ -350,7 +384,11 @@ pub struct ObjectTruth {
 #[derive(Debug, thiserror::Error)]
 pub enum RenderError {
     #[error("camera must have a positive size and focal length, got {width}x{height} f={focal_px}")]
-    BadCamera { width: i32, height: i32, focal_px: f32 },
+    BadCamera {
+        width: i32,
+        height: i32,
+        focal_px: f32,
+    },
     #[error("opencv failed while rendering: {0}")]
     OpenCv(#[from] opencv::Error),
     #[error(transparent)]
@@ -406,8 +444,16 @@ struct View {
 
 impl View {
     fn new(camera: &Camera, pose: &CameraPose) -> Self {
-        let (yaw, pitch, roll) = (pose.yaw_deg.to_radians(), pose.pitch_deg.to_radians(), pose.roll_deg.to_radians());
-        let forward = V3::new(yaw.sin() * pitch.cos(), pitch.sin(), yaw.cos() * pitch.cos());
+        let (yaw, pitch, roll) = (
+            pose.yaw_deg.to_radians(),
+            pose.pitch_deg.to_radians(),
+            pose.roll_deg.to_radians(),
+        );
+        let forward = V3::new(
+            yaw.sin() * pitch.cos(),
+            pitch.sin(),
+            yaw.cos() * pitch.cos(),
+        );
         let right0 = V3::new(yaw.cos(), 0.0, -yaw.sin());
         // up = forward x right0
         let up0 = V3::new(
@@ -444,7 +490,9 @@ impl View {
 
     /// The (unnormalised, forward component 1) ray through an image position.
     fn ray(&self, px: f32, py: f32) -> V3 {
-        self.forward.add(self.right.mul((px - self.cx) / self.f)).sub(self.up.mul((py - self.cy) / self.f))
+        self.forward
+            .add(self.right.mul((px - self.cx) / self.f))
+            .sub(self.up.mul((py - self.cy) / self.f))
     }
 }
 
@@ -453,7 +501,12 @@ impl View {
 
 /// Directional wave components: (relative direction degrees, relative wavelength,
 /// relative amplitude). Deep-water dispersion sets their speeds.
-const WAVES: [(f32, f32, f32); 4] = [(0.0, 1.0, 1.0), (35.0, 0.61, 0.55), (-50.0, 0.37, 0.4), (80.0, 0.23, 0.3)];
+const WAVES: [(f32, f32, f32); 4] = [
+    (0.0, 1.0, 1.0),
+    (35.0, 0.61, 0.55),
+    (-50.0, 0.37, 0.4),
+    (80.0, 0.23, 0.3),
+];
 
 struct Shader<'a> {
     lighting: &'a Lighting,
@@ -466,22 +519,37 @@ struct Shader<'a> {
 impl<'a> Shader<'a> {
     fn new(scene: &'a Scene, time_s: f32) -> Self {
         let l = &scene.lighting;
-        let (az, el) = (l.sun_azimuth_deg.to_radians(), l.sun_elevation_deg.to_radians());
+        let (az, el) = (
+            l.sun_azimuth_deg.to_radians(),
+            l.sun_elevation_deg.to_radians(),
+        );
         let sun = V3::new(az.sin() * el.cos(), el.sin(), az.cos() * el.cos());
         let mut waves = [(0.0, 0.0, 0.0, 0.0); 4];
         for (slot, &(dir, rel_len, rel_amp)) in waves.iter_mut().zip(WAVES.iter()) {
             let theta = (scene.sea.direction_deg + dir).to_radians();
             let k = std::f32::consts::TAU / (scene.sea.wavelength_m.max(0.1) * rel_len);
             let omega = (9.81 * k).sqrt();
-            *slot = (k * theta.sin(), k * theta.cos(), omega, 0.12 * scene.sea.roughness * rel_amp);
+            *slot = (
+                k * theta.sin(),
+                k * theta.cos(),
+                omega,
+                0.12 * scene.sea.roughness * rel_amp,
+            );
         }
-        Self { lighting: l, sun, waves, time_s }
+        Self {
+            lighting: l,
+            sun,
+            waves,
+            time_s,
+        }
     }
 
     fn sky(&self, dir: V3) -> [f32; 3] {
         let l = self.lighting;
         let elev = dir.y.max(0.0).sqrt().min(1.0);
-        let c: [f32; 3] = std::array::from_fn(|i| l.sky_horizon_bgr[i] + (l.sky_zenith_bgr[i] - l.sky_horizon_bgr[i]) * elev);
+        let c: [f32; 3] = std::array::from_fn(|i| {
+            l.sky_horizon_bgr[i] + (l.sky_zenith_bgr[i] - l.sky_horizon_bgr[i]) * elev
+        });
         // Glow around the sun.
         let s = dir.dot(self.sun).max(0.0).powi(64) * 120.0 * l.glare;
         [c[0] + s * 0.8, c[1] + s * 0.95, c[2] + s]
@@ -558,15 +626,33 @@ fn render_background(scene: &Scene, view: &View, time_s: f32) -> Result<(Mat, Ma
                 for k in 0..3 {
                     cbytes[i * 3 + k] = c[k].clamp(0.0, 255.0) as u8;
                 }
-                dvals[i] = if d > 0.0 { (d * 1000.0).min(65535.0) as u16 } else { 0 };
+                dvals[i] = if d > 0.0 {
+                    (d * 1000.0).min(65535.0) as u16
+                } else {
+                    0
+                };
             }
         }
     }
     let size = Size::new(cam.width, cam.height);
     let mut color_full = Mat::default();
-    imgproc::resize(&color, &mut color_full, size, 0.0, 0.0, imgproc::INTER_LINEAR)?;
+    imgproc::resize(
+        &color,
+        &mut color_full,
+        size,
+        0.0,
+        0.0,
+        imgproc::INTER_LINEAR,
+    )?;
     let mut depth_full = Mat::default();
-    imgproc::resize(&depth, &mut depth_full, size, 0.0, 0.0, imgproc::INTER_NEAREST)?;
+    imgproc::resize(
+        &depth,
+        &mut depth_full,
+        size,
+        0.0,
+        0.0,
+        imgproc::INTER_NEAREST,
+    )?;
     Ok((color_full, depth_full))
 }
 
@@ -580,7 +666,15 @@ struct Part {
     bgr: [f32; 3],
 }
 
-fn ellipse_points(cu: f32, cv: f32, ru: f32, rv: f32, from: f32, to: f32, n: usize) -> Vec<(f32, f32)> {
+fn ellipse_points(
+    cu: f32,
+    cv: f32,
+    ru: f32,
+    rv: f32,
+    from: f32,
+    to: f32,
+    n: usize,
+) -> Vec<(f32, f32)> {
     (0..=n)
         .map(|i| {
             let a = from + (to - from) * i as f32 / n as f32;
@@ -595,7 +689,10 @@ fn rect_points(u0: f32, v0: f32, u1: f32, v1: f32) -> Vec<(f32, f32)> {
 
 /// Whether the class lies flat on the water (drawn on the sea plane).
 fn is_flat(class: ObjectClass) -> bool {
-    matches!(class, ObjectClass::Foam | ObjectClass::Glare | ObjectClass::DarkBlob)
+    matches!(
+        class,
+        ObjectClass::Foam | ObjectClass::Glare | ObjectClass::DarkBlob
+    )
 }
 
 /// The shape of an object of width `w` metres, in object coordinates.
@@ -615,33 +712,71 @@ fn parts(class: ObjectClass, w: f32) -> Vec<Part> {
                     let mut inner_pts = ellipse_points(0.0, rv, ru * inner, rv * inner, a0, a1, 6);
                     inner_pts.reverse();
                     pts.extend(inner_pts);
-                    let bgr = if k % 2 == 0 { [20.0, 95.0, 250.0] } else { [235.0, 235.0, 235.0] };
+                    let bgr = if k % 2 == 0 {
+                        [20.0, 95.0, 250.0]
+                    } else {
+                        [235.0, 235.0, 235.0]
+                    };
                     Part { points: pts, bgr }
                 })
                 .collect()
         }
         ObjectClass::Person => vec![
             // shoulders in a red life jacket, then the head
-            Part { points: ellipse_points(0.0, 0.08 * s, 0.25 * s, 0.13 * s, 0.0, TAU, 20), bgr: [40.0, 40.0, 200.0] },
-            Part { points: ellipse_points(0.0, 0.3 * s, 0.1 * s, 0.12 * s, 0.0, TAU, 16), bgr: [120.0, 155.0, 205.0] },
-            Part { points: ellipse_points(0.0, 0.36 * s, 0.1 * s, 0.06 * s, 0.0, PI, 8), bgr: [30.0, 40.0, 60.0] },
+            Part {
+                points: ellipse_points(0.0, 0.08 * s, 0.25 * s, 0.13 * s, 0.0, TAU, 20),
+                bgr: [40.0, 40.0, 200.0],
+            },
+            Part {
+                points: ellipse_points(0.0, 0.3 * s, 0.1 * s, 0.12 * s, 0.0, TAU, 16),
+                bgr: [120.0, 155.0, 205.0],
+            },
+            Part {
+                points: ellipse_points(0.0, 0.36 * s, 0.1 * s, 0.06 * s, 0.0, PI, 8),
+                bgr: [30.0, 40.0, 60.0],
+            },
         ],
         ObjectClass::Buoy => vec![
             Part {
-                points: vec![(-0.3 * s, 0.0), (0.3 * s, 0.0), (0.18 * s, 0.6 * s), (-0.18 * s, 0.6 * s)],
+                points: vec![
+                    (-0.3 * s, 0.0),
+                    (0.3 * s, 0.0),
+                    (0.18 * s, 0.6 * s),
+                    (-0.18 * s, 0.6 * s),
+                ],
                 bgr: [10.0, 215.0, 245.0],
             },
-            Part { points: rect_points(-0.03 * s, 0.6 * s, 0.03 * s, 0.8 * s), bgr: [40.0, 40.0, 40.0] },
-            Part { points: ellipse_points(0.0, 0.86 * s, 0.08 * s, 0.08 * s, 0.0, TAU, 12), bgr: [10.0, 200.0, 235.0] },
+            Part {
+                points: rect_points(-0.03 * s, 0.6 * s, 0.03 * s, 0.8 * s),
+                bgr: [40.0, 40.0, 40.0],
+            },
+            Part {
+                points: ellipse_points(0.0, 0.86 * s, 0.08 * s, 0.08 * s, 0.0, TAU, 12),
+                bgr: [10.0, 200.0, 235.0],
+            },
         ],
         ObjectClass::Boat => vec![
             Part {
-                points: vec![(-2.0 * s, 0.8 * s), (2.0 * s, 0.8 * s), (1.6 * s, 0.0), (-1.8 * s, 0.0)],
+                points: vec![
+                    (-2.0 * s, 0.8 * s),
+                    (2.0 * s, 0.8 * s),
+                    (1.6 * s, 0.0),
+                    (-1.8 * s, 0.0),
+                ],
                 bgr: [240.0, 240.0, 236.0],
             },
-            Part { points: rect_points(-1.9 * s, 0.0, 1.7 * s, 0.15 * s), bgr: [60.0, 30.0, 20.0] },
-            Part { points: rect_points(-0.9 * s, 0.8 * s, 0.6 * s, 1.5 * s), bgr: [150.0, 120.0, 110.0] },
-            Part { points: rect_points(-0.7 * s, 1.1 * s, 0.4 * s, 1.35 * s), bgr: [60.0, 50.0, 40.0] },
+            Part {
+                points: rect_points(-1.9 * s, 0.0, 1.7 * s, 0.15 * s),
+                bgr: [60.0, 30.0, 20.0],
+            },
+            Part {
+                points: rect_points(-0.9 * s, 0.8 * s, 0.6 * s, 1.5 * s),
+                bgr: [150.0, 120.0, 110.0],
+            },
+            Part {
+                points: rect_points(-0.7 * s, 1.1 * s, 0.4 * s, 1.35 * s),
+                bgr: [60.0, 50.0, 40.0],
+            },
         ],
         ObjectClass::Debris => vec![Part {
             points: vec![
@@ -660,7 +795,10 @@ fn parts(class: ObjectClass, w: f32) -> Vec<Part> {
             let mut face: Vec<(f32, f32)> = (0..=n)
                 .map(|i| {
                     let u = -w / 2.0 + w * i as f32 / n as f32;
-                    (u, 0.45 * s * (1.0 - (2.0 * u / w).powi(2)).max(0.0).sqrt() + 0.05 * s)
+                    (
+                        u,
+                        0.45 * s * (1.0 - (2.0 * u / w).powi(2)).max(0.0).sqrt() + 0.05 * s,
+                    )
                 })
                 .collect();
             let foam: Vec<(f32, f32)> = face
@@ -670,7 +808,16 @@ fn parts(class: ObjectClass, w: f32) -> Vec<Part> {
                 .collect();
             face.push((w / 2.0, -0.05 * s));
             face.push((-w / 2.0, -0.05 * s));
-            vec![Part { points: face, bgr: [105.0, 75.0, 30.0] }, Part { points: foam, bgr: [225.0, 230.0, 230.0] }]
+            vec![
+                Part {
+                    points: face,
+                    bgr: [105.0, 75.0, 30.0],
+                },
+                Part {
+                    points: foam,
+                    bgr: [225.0, 230.0, 230.0],
+                },
+            ]
         }
         ObjectClass::Foam => vec![Part {
             points: (0..14)
@@ -683,10 +830,16 @@ fn parts(class: ObjectClass, w: f32) -> Vec<Part> {
             bgr: [215.0, 220.0, 220.0],
         }],
         ObjectClass::Glare => {
-            vec![Part { points: ellipse_points(0.0, 0.0, 0.4 * s, 0.25 * s, 0.0, TAU, 16), bgr: [235.0, 250.0, 255.0] }]
+            vec![Part {
+                points: ellipse_points(0.0, 0.0, 0.4 * s, 0.25 * s, 0.0, TAU, 16),
+                bgr: [235.0, 250.0, 255.0],
+            }]
         }
         ObjectClass::DarkBlob => {
-            vec![Part { points: ellipse_points(0.0, 0.0, 0.4 * s, 0.3 * s, 0.0, TAU, 16), bgr: [35.0, 35.0, 30.0] }]
+            vec![Part {
+                points: ellipse_points(0.0, 0.0, 0.4 * s, 0.3 * s, 0.0, TAU, 16),
+                bgr: [35.0, 35.0, 30.0],
+            }]
         }
     }
 }
@@ -721,7 +874,8 @@ fn place(scene: &Scene, view: &View, frame_index: u32, object_index: usize) -> O
         let mut pts = Vec::with_capacity(part.points.len());
         for &(u, v) in &part.points {
             let p = if flat {
-                base.add(view.right_flat.mul(u)).add(view.forward_flat.mul(v))
+                base.add(view.right_flat.mul(u))
+                    .add(view.forward_flat.mul(v))
             } else {
                 base.add(view.right_flat.mul(u)).add(V3::new(0.0, v, 0.0))
             };
@@ -730,7 +884,12 @@ fn place(scene: &Scene, view: &View, frame_index: u32, object_index: usize) -> O
         }
         polygons.push((pts, fogged(&scene.lighting, part.bgr, distance_m, false)));
     }
-    Some(Placed { object_index, class: obj.class, distance_m, polygons })
+    Some(Placed {
+        object_index,
+        class: obj.class,
+        distance_m,
+        polygons,
+    })
 }
 
 /// Bobbing angular frequency, radians per second (a 2.5 s swell).
@@ -747,7 +906,12 @@ fn to_contour(points: &[(f32, f32)], dx: f32, dy: f32) -> Vector<Point> {
     let (dx, dy) = (dx + 0.5, dy + 0.5);
     points
         .iter()
-        .map(|&(x, y)| Point::new(((x - dx) * scale).round() as i32, ((y - dy) * scale).round() as i32))
+        .map(|&(x, y)| {
+            Point::new(
+                ((x - dx) * scale).round() as i32,
+                ((y - dy) * scale).round() as i32,
+            )
+        })
         .collect()
 }
 
@@ -772,34 +936,65 @@ const MAX_CANVAS: f32 = 4096.0;
 /// Returns the frame (BGR colour and depth in millimetres, `frame_seq` = the index,
 /// `captured_at_us` from the camera's frame rate) and one [`ObjectTruth`] per object
 /// of the scene, in the scene's order.
-pub fn render(scene: &Scene, pose: &CameraPose, frame_index: u32) -> Result<(Frame, Vec<ObjectTruth>), RenderError> {
+pub fn render(
+    scene: &Scene,
+    pose: &CameraPose,
+    frame_index: u32,
+) -> Result<(Frame, Vec<ObjectTruth>), RenderError> {
     let cam = &scene.camera;
     // `!(focal > 0)` refuses NaN too.
     #[allow(clippy::neg_cmp_op_on_partial_ord)]
-    if cam.width <= 0 || cam.height <= 0 || !(cam.focal_px > 0.0) || cam.width > 8192 || cam.height > 8192 {
-        return Err(RenderError::BadCamera { width: cam.width, height: cam.height, focal_px: cam.focal_px });
+    if cam.width <= 0
+        || cam.height <= 0
+        || !(cam.focal_px > 0.0)
+        || cam.width > 8192
+        || cam.height > 8192
+    {
+        return Err(RenderError::BadCamera {
+            width: cam.width,
+            height: cam.height,
+            focal_px: cam.focal_px,
+        });
     }
     let view = View::new(cam, pose);
     let time_s = frame_index as f32 / cam.fps.max(1.0);
     let (mut color, mut depth) = render_background(scene, &view, time_s)?;
 
-    let mut placed: Vec<Placed> =
-        (0..scene.objects.len()).filter_map(|i| place(scene, &view, frame_index, i)).collect();
+    let mut placed: Vec<Placed> = (0..scene.objects.len())
+        .filter_map(|i| place(scene, &view, frame_index, i))
+        .collect();
     // Flat objects lie on the water: everything standing is in front of them.
     placed.sort_by(|a, b| {
         let key = |p: &Placed| (!is_flat(p.class), -p.distance_m);
-        key(a).partial_cmp(&key(b)).unwrap_or(std::cmp::Ordering::Equal)
+        key(a)
+            .partial_cmp(&key(b))
+            .unwrap_or(std::cmp::Ordering::Equal)
     });
 
     // Colour and depth, far to near.
     for p in &placed {
         let depth_mm = Scalar::all(f64::from((p.distance_m * 1000.0).min(65535.0)));
         for (pts, bgr) in &p.polygons {
-            let contours: Vector<Vector<Point>> = std::iter::once(to_contour(pts, 0.0, 0.0)).collect();
+            let contours: Vector<Vector<Point>> =
+                std::iter::once(to_contour(pts, 0.0, 0.0)).collect();
             let colour = Scalar::new(f64::from(bgr[0]), f64::from(bgr[1]), f64::from(bgr[2]), 0.0);
-            imgproc::fill_poly(&mut color, &contours, colour, imgproc::LINE_AA, SHIFT, Point::new(0, 0))?;
+            imgproc::fill_poly(
+                &mut color,
+                &contours,
+                colour,
+                imgproc::LINE_AA,
+                SHIFT,
+                Point::new(0, 0),
+            )?;
             if !is_flat(p.class) {
-                imgproc::fill_poly(&mut depth, &contours, depth_mm, imgproc::LINE_8, SHIFT, Point::new(0, 0))?;
+                imgproc::fill_poly(
+                    &mut depth,
+                    &contours,
+                    depth_mm,
+                    imgproc::LINE_8,
+                    SHIFT,
+                    Point::new(0, 0),
+                )?;
             }
         }
     }
@@ -815,7 +1010,8 @@ pub fn render(scene: &Scene, pose: &CameraPose, frame_index: u32) -> Result<(Fra
             distance_m: f32::INFINITY,
         })
         .collect();
-    let mut covered = Mat::new_rows_cols_with_default(cam.height, cam.width, CV_8UC1, Scalar::all(0.0))?;
+    let mut covered =
+        Mat::new_rows_cols_with_default(cam.height, cam.width, CV_8UC1, Scalar::all(0.0))?;
     let image_rect = Rect::new(0, 0, cam.width, cam.height);
     for p in placed.iter().rev() {
         let truth = &mut truths[p.object_index];
@@ -830,7 +1026,8 @@ pub fn render(scene: &Scene, pose: &CameraPose, frame_index: u32) -> Result<(Fra
         let canvas_size = Size::new((x1.ceil() - ox) as i32 + 1, (y1.ceil() - oy) as i32 + 1);
         let mut silhouette = Mat::new_size_with_default(canvas_size, CV_8UC1, Scalar::all(0.0))?;
         for (pts, _) in &p.polygons {
-            let contours: Vector<Vector<Point>> = std::iter::once(to_contour(pts, ox, oy)).collect();
+            let contours: Vector<Vector<Point>> =
+                std::iter::once(to_contour(pts, ox, oy)).collect();
             imgproc::fill_poly(
                 &mut silhouette,
                 &contours,
@@ -841,7 +1038,8 @@ pub fn render(scene: &Scene, pose: &CameraPose, frame_index: u32) -> Result<(Fra
             )?;
         }
         let total = core::count_non_zero(&silhouette)?;
-        let canvas_in_image = Rect::new(ox as i32, oy as i32, canvas_size.width, canvas_size.height) & image_rect;
+        let canvas_in_image =
+            Rect::new(ox as i32, oy as i32, canvas_size.width, canvas_size.height) & image_rect;
         if total == 0 || canvas_in_image.width <= 0 || canvas_in_image.height <= 0 {
             continue;
         }
@@ -880,7 +1078,8 @@ fn add_noise(scene: &Scene, frame_index: u32, color: &mut Mat) -> Result<(), Ren
     }
     let state = splitmix64(scene.seed ^ splitmix64(u64::from(frame_index) + 1)) | 1;
     let mut rng = core::RNG::new(state)?;
-    let mut noise = Mat::new_rows_cols_with_default(color.rows(), color.cols(), CV_16SC3, Scalar::all(0.0))?;
+    let mut noise =
+        Mat::new_rows_cols_with_default(color.rows(), color.cols(), CV_16SC3, Scalar::all(0.0))?;
     rng.fill(
         &mut noise,
         core::RNG_NORMAL,

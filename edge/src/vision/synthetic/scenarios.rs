@@ -7,7 +7,8 @@
 //! its ground-truth box in frame 0.
 
 use super::{
-    CameraPose, Lighting, ObjectClass, ObjectTruth, Path, RenderError, Scene, SceneObject, render, splitmix64,
+    CameraPose, Lighting, ObjectClass, ObjectTruth, Path, RenderError, Scene, SceneObject, render,
+    splitmix64,
 };
 use crate::vision::frame::Frame;
 
@@ -20,7 +21,13 @@ pub enum CameraPath {
     /// A camera that does not move.
     Fixed(CameraPose),
     /// The robot rocking on the waves: sinusoidal roll, pitch and yaw about `base`.
-    Rocking { base: CameraPose, roll_deg: f32, pitch_deg: f32, yaw_deg: f32, period_s: f32 },
+    Rocking {
+        base: CameraPose,
+        roll_deg: f32,
+        pitch_deg: f32,
+        yaw_deg: f32,
+        period_s: f32,
+    },
     /// Poses at key frames, interpolated linearly (the robot turning or moving).
     Keys(Vec<(u32, CameraPose)>),
 }
@@ -30,7 +37,13 @@ impl CameraPath {
     pub fn at(&self, frame: u32, fps: f32) -> CameraPose {
         match self {
             CameraPath::Fixed(pose) => *pose,
-            CameraPath::Rocking { base, roll_deg, pitch_deg, yaw_deg, period_s } => {
+            CameraPath::Rocking {
+                base,
+                roll_deg,
+                pitch_deg,
+                yaw_deg,
+                period_s,
+            } => {
                 let w = std::f32::consts::TAU * frame as f32 / fps.max(1.0) / period_s.max(0.1);
                 CameraPose {
                     roll_deg: base.roll_deg + roll_deg * w.sin(),
@@ -41,7 +54,9 @@ impl CameraPath {
                 }
             }
             CameraPath::Keys(keys) => {
-                let Some(&(first_frame, first)) = keys.first() else { return CameraPose::default() };
+                let Some(&(first_frame, first)) = keys.first() else {
+                    return CameraPose::default();
+                };
                 if frame <= first_frame {
                     return first;
                 }
@@ -99,8 +114,16 @@ impl Scenario {
 }
 
 /// The names of the shipped scenarios, in suite order.
-pub const NAMES: [&str; 8] =
-    ["fast_motion", "distractor_crossing", "occlusion", "scale_change", "rocking", "fog", "dusk", "leave_and_return"];
+pub const NAMES: [&str; 8] = [
+    "fast_motion",
+    "distractor_crossing",
+    "occlusion",
+    "scale_change",
+    "rocking",
+    "fog",
+    "dusk",
+    "leave_and_return",
+];
 
 /// Every shipped scenario, in [`NAMES`] order.
 pub fn suite() -> Vec<Scenario> {
@@ -153,7 +176,12 @@ pub fn by_name(name: &str) -> Option<Scenario> {
             scene.objects.push(
                 SceneObject::new(
                     ObjectClass::LifeRing,
-                    Path::keys(&[(0, 5.5, 11.0), (130, -5.0, 11.0), (160, -5.0, 11.5), (300, 6.0, 11.0)]),
+                    Path::keys(&[
+                        (0, 5.5, 11.0),
+                        (130, -5.0, 11.0),
+                        (160, -5.0, 11.5),
+                        (300, 6.0, 11.0),
+                    ]),
                 )
                 .with_size(0.7),
             );
@@ -170,14 +198,24 @@ pub fn by_name(name: &str) -> Option<Scenario> {
             // A person drifting; a wave crest hides their lower half, then a boat passes
             // in front and hides them completely for about a second.
             let mut scene = Scene::new(303);
-            scene.objects.push(SceneObject::new(ObjectClass::Person, Path::keys(&[(0, -1.5, 12.0), (300, 1.5, 12.0)])));
+            scene.objects.push(SceneObject::new(
+                ObjectClass::Person,
+                Path::keys(&[(0, -1.5, 12.0), (300, 1.5, 12.0)]),
+            ));
             scene.objects.push(
-                SceneObject::new(ObjectClass::WaveCrest, Path::keys(&[(0, -9.0, 9.0), (130, 6.0, 9.0)]))
-                    .with_size(2.5)
-                    .with_bob(0.0),
+                SceneObject::new(
+                    ObjectClass::WaveCrest,
+                    Path::keys(&[(0, -9.0, 9.0), (130, 6.0, 9.0)]),
+                )
+                .with_size(2.5)
+                .with_bob(0.0),
             );
             scene.objects.push(
-                SceneObject::new(ObjectClass::Boat, Path::keys(&[(0, -14.0, 8.0), (300, 10.0, 8.0)])).with_bob(0.02),
+                SceneObject::new(
+                    ObjectClass::Boat,
+                    Path::keys(&[(0, -14.0, 8.0), (300, 10.0, 8.0)]),
+                )
+                .with_bob(0.02),
             );
             scatter(&mut scene, 5, 7.0, 30.0);
             Scenario {
@@ -200,7 +238,10 @@ pub fn by_name(name: &str) -> Option<Scenario> {
                 name: "scale_change",
                 description: "a buoy approaches from 25 m to 4 m and recedes",
                 scene,
-                camera: CameraPath::Fixed(CameraPose { pitch_deg: -11.0, ..pose }),
+                camera: CameraPath::Fixed(CameraPose {
+                    pitch_deg: -11.0,
+                    ..pose
+                }),
                 frames: n,
             }
         }
@@ -208,15 +249,22 @@ pub fn by_name(name: &str) -> Option<Scenario> {
             // The robot rolls, pitches and yaws on the swell; the scene swings around.
             let mut scene = Scene::new(505);
             scene.sea.roughness = 1.4;
-            scene
-                .objects
-                .push(SceneObject::new(ObjectClass::LifeRing, Path::keys(&[(0, 1.0, 10.0), (300, -1.0, 11.0)])));
+            scene.objects.push(SceneObject::new(
+                ObjectClass::LifeRing,
+                Path::keys(&[(0, 1.0, 10.0), (300, -1.0, 11.0)]),
+            ));
             scatter(&mut scene, 6, 6.0, 30.0);
             Scenario {
                 name: "rocking",
                 description: "camera roll 10 deg, pitch 5 deg, yaw 6 deg from the robot rocking",
                 scene,
-                camera: CameraPath::Rocking { base: pose, roll_deg: 10.0, pitch_deg: 5.0, yaw_deg: 6.0, period_s: 2.4 },
+                camera: CameraPath::Rocking {
+                    base: pose,
+                    roll_deg: 10.0,
+                    pitch_deg: 5.0,
+                    yaw_deg: 6.0,
+                    period_s: 2.4,
+                },
                 frames: n,
             }
         }
@@ -225,7 +273,12 @@ pub fn by_name(name: &str) -> Option<Scenario> {
             scene.lighting = Lighting::fog();
             scene.objects.push(SceneObject::new(
                 ObjectClass::LifeRing,
-                Path::keys(&[(0, -3.0, 14.0), (100, 0.0, 12.0), (200, 2.5, 15.0), (300, -1.0, 13.0)]),
+                Path::keys(&[
+                    (0, -3.0, 14.0),
+                    (100, 0.0, 12.0),
+                    (200, 2.5, 15.0),
+                    (300, -1.0, 13.0),
+                ]),
             ));
             scatter(&mut scene, 6, 7.0, 30.0);
             Scenario {
@@ -241,7 +294,12 @@ pub fn by_name(name: &str) -> Option<Scenario> {
             scene.lighting = Lighting::dusk();
             scene.objects.push(SceneObject::new(
                 ObjectClass::Person,
-                Path::keys(&[(0, 2.5, 9.0), (120, -1.5, 10.0), (220, 1.5, 8.0), (300, -2.0, 9.0)]),
+                Path::keys(&[
+                    (0, 2.5, 9.0),
+                    (120, -1.5, 10.0),
+                    (220, 1.5, 8.0),
+                    (300, -2.0, 9.0),
+                ]),
             ));
             scatter(&mut scene, 6, 6.0, 30.0);
             Scenario {
@@ -255,15 +313,29 @@ pub fn by_name(name: &str) -> Option<Scenario> {
         "leave_and_return" => {
             // The robot turns away (the ring leaves the image) and back.
             let mut scene = Scene::new(808);
-            scene.objects.push(SceneObject::new(ObjectClass::LifeRing, Path::fixed(0.5, 11.0)));
-            scene.objects.push(SceneObject::new(ObjectClass::Buoy, Path::fixed(9.0, 16.0)));
+            scene.objects.push(SceneObject::new(
+                ObjectClass::LifeRing,
+                Path::fixed(0.5, 11.0),
+            ));
+            scene
+                .objects
+                .push(SceneObject::new(ObjectClass::Buoy, Path::fixed(9.0, 16.0)));
             scatter(&mut scene, 8, 6.0, 30.0);
-            let turned = CameraPose { yaw_deg: 50.0, ..pose };
+            let turned = CameraPose {
+                yaw_deg: 50.0,
+                ..pose
+            };
             Scenario {
                 name: "leave_and_return",
                 description: "the robot turns 50 deg away (the target leaves the image for 2 s) and back",
                 scene,
-                camera: CameraPath::Keys(vec![(0, pose), (60, pose), (110, turned), (170, turned), (220, pose)]),
+                camera: CameraPath::Keys(vec![
+                    (0, pose),
+                    (60, pose),
+                    (110, turned),
+                    (170, turned),
+                    (220, pose),
+                ]),
                 frames: n,
             }
         }
@@ -287,9 +359,12 @@ fn scatter(scene: &mut Scene, count: usize, near_m: f32, far_m: f32) {
         let drift = (next() - 0.5) * 3.0;
         let size = class.nominal_size_m() * (0.6 + 0.8 * next());
         scene.objects.push(
-            SceneObject::new(class, Path::keys(&[(0, x, z), (SCENARIO_FRAMES, x + drift, z)]))
-                .with_size(size)
-                .with_bob(0.0),
+            SceneObject::new(
+                class,
+                Path::keys(&[(0, x, z), (SCENARIO_FRAMES, x + drift, z)]),
+            )
+            .with_size(size)
+            .with_bob(0.0),
         );
     }
 }
@@ -306,7 +381,11 @@ mod tests {
         assert_eq!(suite.len(), NAMES.len());
         for s in &suite {
             assert!(s.frames >= 300, "{}", s.name);
-            assert!(s.scene.objects[TARGET_INDEX].class.is_target(), "{}", s.name);
+            assert!(
+                s.scene.objects[TARGET_INDEX].class.is_target(),
+                "{}",
+                s.name
+            );
         }
         assert!(by_name("no_such_scenario").is_none());
     }
@@ -325,10 +404,15 @@ mod tests {
                 let a = with.color.at_2d::<Vec3b>(y, x).unwrap();
                 let b = bare.color.at_2d::<Vec3b>(y, x).unwrap();
                 if (0..3).any(|k| a[k].abs_diff(b[k]) > 25) {
-                    let b = truth.bbox_in_image.unwrap_or_else(|| panic!("{} frame {frame}: drawn, no box", s.name));
+                    let b = truth
+                        .bbox_in_image
+                        .unwrap_or_else(|| panic!("{} frame {frame}: drawn, no box", s.name));
                     let (fx, fy) = (x as f32 + 0.5, y as f32 + 0.5);
                     assert!(
-                        fx >= b.x - 2.0 && fx <= b.x + b.width + 2.0 && fy >= b.y - 2.0 && fy <= b.y + b.height + 2.0,
+                        fx >= b.x - 2.0
+                            && fx <= b.x + b.width + 2.0
+                            && fy >= b.y - 2.0
+                            && fy <= b.y + b.height + 2.0,
                         "{} frame {frame}: target pixel ({x},{y}) outside {b:?}",
                         s.name
                     );
@@ -337,7 +421,11 @@ mod tests {
             }
         }
         if truth.visible {
-            assert!(changed_in > 20, "{} frame {frame}: visible target drew {changed_in} px", s.name);
+            assert!(
+                changed_in > 20,
+                "{} frame {frame}: visible target drew {changed_in} px",
+                s.name
+            );
         }
         (truth.visible, truth.visible_fraction)
     }
@@ -346,7 +434,11 @@ mod tests {
     fn every_scenario_draws_its_target_where_the_box_says() {
         for s in suite() {
             let (visible, _) = check_target_drawn_in_box(&s, 0);
-            assert!(visible, "{}: target must be visible in frame 0 to initialise", s.name);
+            assert!(
+                visible,
+                "{}: target must be visible in frame 0 to initialise",
+                s.name
+            );
             for frame in [77, 151, 299] {
                 check_target_drawn_in_box(&s, frame);
             }
@@ -357,14 +449,26 @@ mod tests {
     fn visibility_flags_follow_the_script() {
         let flags = |name: &str, frames: &[u32]| -> Vec<bool> {
             let s = by_name(name).unwrap();
-            frames.iter().map(|&f| s.render(f).unwrap().1[TARGET_INDEX].visible).collect()
+            frames
+                .iter()
+                .map(|&f| s.render(f).unwrap().1[TARGET_INDEX].visible)
+                .collect()
         };
         // The boat hides the person completely mid-sequence.
         let occ = by_name("occlusion").unwrap();
-        let hidden = (150..260).step_by(5).filter(|&f| !occ.render(f).unwrap().1[TARGET_INDEX].visible).count();
-        assert!(hidden >= 4, "occlusion: only {hidden} sampled frames hidden");
+        let hidden = (150..260)
+            .step_by(5)
+            .filter(|&f| !occ.render(f).unwrap().1[TARGET_INDEX].visible)
+            .count();
+        assert!(
+            hidden >= 4,
+            "occlusion: only {hidden} sampled frames hidden"
+        );
         // Turned away: out of the image, then back.
-        assert_eq!(flags("leave_and_return", &[30, 140, 260]), vec![true, false, true]);
+        assert_eq!(
+            flags("leave_and_return", &[30, 140, 260]),
+            vec![true, false, true]
+        );
         let (_, truths) = by_name("leave_and_return").unwrap().render(140).unwrap();
         assert_eq!(truths[TARGET_INDEX].bbox_in_image, None);
     }
@@ -377,7 +481,16 @@ mod tests {
         assert_eq!(path.at(0, 30.0), a);
         assert!((path.at(15, 30.0).yaw_deg - 20.0).abs() < 1e-5);
         assert_eq!(path.at(99, 30.0), b);
-        let rocking = CameraPath::Rocking { base: a, roll_deg: 10.0, pitch_deg: 0.0, yaw_deg: 0.0, period_s: 2.0 };
-        assert!((rocking.at(15, 30.0).roll_deg - 10.0).abs() < 1e-3, "quarter period is the peak");
+        let rocking = CameraPath::Rocking {
+            base: a,
+            roll_deg: 10.0,
+            pitch_deg: 0.0,
+            yaw_deg: 0.0,
+            period_s: 2.0,
+        };
+        assert!(
+            (rocking.at(15, 30.0).roll_deg - 10.0).abs() < 1e-3,
+            "quarter period is the peak"
+        );
     }
 }

@@ -28,7 +28,12 @@ pub struct PlainCamShift {
 
 impl PlainCamShift {
     pub fn new() -> Self {
-        Self { hist: Mat::default(), window: Rect::default(), frame_size: None, buffers: Buffers::new() }
+        Self {
+            hist: Mat::default(),
+            window: Rect::default(),
+            frame_size: None,
+            buffers: Buffers::new(),
+        }
     }
 }
 
@@ -39,7 +44,11 @@ impl Default for PlainCamShift {
 }
 
 pub(crate) fn criteria() -> opencv::Result<TermCriteria> {
-    TermCriteria::new((TermCriteria_Type::COUNT as i32) | (TermCriteria_Type::EPS as i32), 10, 1.0)
+    TermCriteria::new(
+        (TermCriteria_Type::COUNT as i32) | (TermCriteria_Type::EPS as i32),
+        10,
+        1.0,
+    )
 }
 
 impl Tracker for PlainCamShift {
@@ -55,7 +64,15 @@ impl Tracker for PlainCamShift {
         if core::sum_elems(&hist)?[0] <= 0.0 {
             return Err(TrackError::NoColour);
         }
-        core::normalize(&hist, &mut self.hist, 0.0, 255.0, core::NORM_MINMAX, -1, &core::no_array())?;
+        core::normalize(
+            &hist,
+            &mut self.hist,
+            0.0,
+            255.0,
+            core::NORM_MINMAX,
+            -1,
+            &core::no_array(),
+        )?;
         self.window = rect;
         self.frame_size = Some((frame.width(), frame.height()));
         Ok(())
@@ -71,7 +88,8 @@ impl Tracker for PlainCamShift {
                 init_height: h,
             });
         }
-        self.buffers.load(&frame.color, Rect::new(0, 0, w, h), S_MIN, V_MIN)?;
+        self.buffers
+            .load(&frame.color, Rect::new(0, 0, w, h), S_MIN, V_MIN)?;
         self.buffers.back_project(&self.hist, &[0], &RANGES)?;
         video::cam_shift(&self.buffers.backproj, &mut self.window, criteria()?)?;
         if self.window.area() <= 1 {
@@ -80,7 +98,15 @@ impl Tracker for PlainCamShift {
             self.window = Rect::new(x - r, y - r, 2 * r, 2 * r) & Rect::new(0, 0, w, h);
             return Ok(Estimate::lost());
         }
-        let mass = core::mean(&Mat::roi(&self.buffers.backproj, self.window)?, &core::no_array())?[0] / 255.0;
-        Ok(Estimate { bbox_in_image: Some(self.window.into()), state: TrackState::Locked, confidence: mass as f32 })
+        let mass = core::mean(
+            &Mat::roi(&self.buffers.backproj, self.window)?,
+            &core::no_array(),
+        )?[0]
+            / 255.0;
+        Ok(Estimate {
+            bbox_in_image: Some(self.window.into()),
+            state: TrackState::Locked,
+            confidence: mass as f32,
+        })
     }
 }

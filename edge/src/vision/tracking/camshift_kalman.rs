@@ -198,7 +198,10 @@ impl CamShiftKalman {
     fn build_model(&mut self, frame: &Frame, rect: Rect) -> Result<Model, TrackError> {
         let cfg = self.config;
         let (w, h) = self.frame_size;
-        let bg = BBox::from(rect).scaled(cfg.background_scale).to_rect_clipped(w, h).unwrap_or(rect);
+        let bg = BBox::from(rect)
+            .scaled(cfg.background_scale)
+            .to_rect_clipped(w, h)
+            .unwrap_or(rect);
         let core_rect = inner(rect, cfg.inner_fraction);
         // A pale target (fog, dusk) would be masked away entirely by fixed bounds:
         // lower them to half the saturation and value of its most colourful quarter.
@@ -209,13 +212,19 @@ impl CamShiftKalman {
         let s_min = cfg.s_min.min(0.5 * s_med).max(12.0);
         let v_min = cfg.v_min.min(0.5 * v_med).max(12.0);
         self.buffers.load(&frame.color, bg, s_min, v_min)?;
-        let target = self.buffers.histogram(local(core_rect), &CHANNELS, &[HUE_BINS, SAT_BINS], &RANGES)?;
+        let target =
+            self.buffers
+                .histogram(local(core_rect), &CHANNELS, &[HUE_BINS, SAT_BINS], &RANGES)?;
         let target_sum = core::sum_elems(&target)?[0];
         if target_sum <= 0.0 {
             return Err(TrackError::NoColour);
         }
-        let whole = self.buffers.histogram(local(bg), &CHANNELS, &[HUE_BINS, SAT_BINS], &RANGES)?;
-        let box_hist = self.buffers.histogram(local(rect), &CHANNELS, &[HUE_BINS, SAT_BINS], &RANGES)?;
+        let whole = self
+            .buffers
+            .histogram(local(bg), &CHANNELS, &[HUE_BINS, SAT_BINS], &RANGES)?;
+        let box_hist =
+            self.buffers
+                .histogram(local(rect), &CHANNELS, &[HUE_BINS, SAT_BINS], &RANGES)?;
         let mut background = Mat::default();
         core::subtract(&whole, &box_hist, &mut background, &core::no_array(), -1)?;
         let bg_sum = core::sum_elems(&background)?[0];
@@ -233,7 +242,13 @@ impl CamShiftKalman {
             let mut denom = Mat::default();
             core::add(&q, &b, &mut denom, &core::no_array(), -1)?;
             let mut denom_eps = Mat::default();
-            core::add(&denom, &Scalar::all(1e-9), &mut denom_eps, &core::no_array(), -1)?;
+            core::add(
+                &denom,
+                &Scalar::all(1e-9),
+                &mut denom_eps,
+                &core::no_array(),
+                -1,
+            )?;
             let mut posterior = Mat::default();
             core::divide2(&q, &denom_eps, &mut posterior, 1.0, -1)?;
             // (posterior - 0.5) * 2, clipped at 0
@@ -246,10 +261,22 @@ impl CamShiftKalman {
             weighted = q;
         }
         let mut lookup = Mat::default();
-        core::normalize(&weighted, &mut lookup, 0.0, 255.0, core::NORM_MINMAX, -1, &core::no_array())?;
+        core::normalize(
+            &weighted,
+            &mut lookup,
+            0.0,
+            255.0,
+            core::NORM_MINMAX,
+            -1,
+            &core::no_array(),
+        )?;
         // Reference mass over the inner box.
         self.buffers.back_project(&lookup, &CHANNELS, &RANGES)?;
-        let mass = core::mean(&Mat::roi(&self.buffers.backproj, local(core_rect))?, &core::no_array())?[0] / 255.0;
+        let mass = core::mean(
+            &Mat::roi(&self.buffers.backproj, local(core_rect))?,
+            &core::no_array(),
+        )?[0]
+            / 255.0;
         if mass <= 0.0 {
             return Err(TrackError::NoColour);
         }
@@ -267,14 +294,28 @@ impl CamShiftKalman {
         imgproc::threshold(&lookup, &mut bins, 0.0, 1.0, imgproc::THRESH_BINARY)?;
         let mut own = Mat::default();
         core::multiply(&target, &bins, &mut own, 1.0, CV_32F)?;
-        Ok(Model { lookup, target: own, bins, s_min, v_min, mass })
+        Ok(Model {
+            lookup,
+            target: own,
+            bins,
+            s_min,
+            v_min,
+            mass,
+        })
     }
 
     fn predicted_box(&self) -> BBox {
-        let Some(kf) = &self.kalman else { return BBox::default() };
+        let Some(kf) = &self.kalman else {
+            return BBox::default();
+        };
         let (cx, cy) = kf.center();
         let (w, h) = kf.size();
-        BBox::from_center(cx as f32, cy as f32, (w as f32).max(4.0), (h as f32).max(4.0))
+        BBox::from_center(
+            cx as f32,
+            cy as f32,
+            (w as f32).max(4.0),
+            (h as f32).max(4.0),
+        )
     }
 
     /// The region to search this frame.
@@ -294,7 +335,13 @@ impl CamShiftKalman {
         match region.to_rect_clipped(w, h) {
             // A region squeezed against the border (the prediction left the image)
             // cannot hold the target when it comes back: search everything.
-            Some(r) if r.width >= 8 && r.height >= 8 && BBox::from(r).area() >= 0.25 * region.area() => r,
+            Some(r)
+                if r.width >= 8
+                    && r.height >= 8
+                    && BBox::from(r).area() >= 0.25 * region.area() =>
+            {
+                r
+            }
             _ => full,
         }
     }
@@ -302,7 +349,9 @@ impl CamShiftKalman {
     /// Depth (mm) of what is in `rect` (the [`DEPTH_PERCENTILE`]th percentile of its
     /// valid pixels), if the frame has depth.
     fn target_depth(frame: &Frame, rect: Rect) -> Result<Option<f32>, TrackError> {
-        let Some(depth) = &frame.depth else { return Ok(None) };
+        let Some(depth) = &frame.depth else {
+            return Ok(None);
+        };
         let roi = Mat::roi(depth, rect)?;
         let mut values: Vec<u16> = Vec::with_capacity((rect.width * rect.height) as usize);
         for y in 0..roi.rows() {
@@ -324,10 +373,21 @@ impl CamShiftKalman {
         let model = self.model.as_ref().ok_or(TrackError::NotInitialised)?;
         let k = |v: f32| ((v / 2.0).round() as i32).max(3);
         let mut density = Mat::default();
-        imgproc::blur_def(bp, &mut density, core::Size::new(k(predicted.width), k(predicted.height)))?;
+        imgproc::blur_def(
+            bp,
+            &mut density,
+            core::Size::new(k(predicted.width), k(predicted.height)),
+        )?;
         let mut binary = Mat::default();
-        imgproc::threshold(&density, &mut binary, 0.3 * model.mass * 255.0, 255.0, imgproc::THRESH_BINARY)?;
-        let (mut labels, mut stats, mut centroids) = (Mat::default(), Mat::default(), Mat::default());
+        imgproc::threshold(
+            &density,
+            &mut binary,
+            0.3 * model.mass * 255.0,
+            255.0,
+            imgproc::THRESH_BINARY,
+        )?;
+        let (mut labels, mut stats, mut centroids) =
+            (Mat::default(), Mat::default(), Mat::default());
         let n = imgproc::connected_components_with_stats(
             &binary,
             &mut labels,
@@ -350,11 +410,20 @@ impl CamShiftKalman {
             }
         }
         found.sort_by_key(|b| std::cmp::Reverse(b.0));
-        Ok(found.into_iter().take(MAX_CANDIDATES).map(|(_, r)| r).collect())
+        Ok(found
+            .into_iter()
+            .take(MAX_CANDIDATES)
+            .map(|(_, r)| r)
+            .collect())
     }
 
     /// Runs CamShift from `seed` (region coordinates) and scores the result.
-    fn measure(&self, seed: Rect, predicted: &BBox, frame: &Frame) -> Result<Option<Candidate>, TrackError> {
+    fn measure(
+        &self,
+        seed: Rect,
+        predicted: &BBox,
+        frame: &Frame,
+    ) -> Result<Option<Candidate>, TrackError> {
         let cfg = self.config;
         let region = self.buffers.region;
         let bp = &self.buffers.backproj;
@@ -364,7 +433,10 @@ impl CamShiftKalman {
             return Ok(None);
         }
         let (raw_cx, raw_cy) = BBox::from(window).center();
-        let (mut w, mut h) = (window.width as f32 * self.size_scale.0, window.height as f32 * self.size_scale.1);
+        let (mut w, mut h) = (
+            window.width as f32 * self.size_scale.0,
+            window.height as f32 * self.size_scale.1,
+        );
         let mut merged = false;
         let mut center = (raw_cx, raw_cy);
         if cfg.parts.growth_bound && self.state == TrackState::Locked {
@@ -387,11 +459,16 @@ impl CamShiftKalman {
             }
         }
         let local = BBox::from_center(center.0, center.1, w, h);
-        let Some(local_rect) = local.to_rect_clipped(bp.cols(), bp.rows()) else { return Ok(None) };
+        let Some(local_rect) = local.to_rect_clipped(bp.cols(), bp.rows()) else {
+            return Ok(None);
+        };
         let core_rect = inner(local_rect, cfg.inner_fraction);
         let model = self.model.as_ref().ok_or(TrackError::NotInitialised)?;
-        let mass = core::mean(&Mat::roi(bp, core_rect)?, &core::no_array())?[0] / 255.0 / model.mass;
-        let hist = self.buffers.histogram(core_rect, &CHANNELS, &[HUE_BINS, SAT_BINS], &RANGES)?;
+        let mass =
+            core::mean(&Mat::roi(bp, core_rect)?, &core::no_array())?[0] / 255.0 / model.mass;
+        let hist = self
+            .buffers
+            .histogram(core_rect, &CHANNELS, &[HUE_BINS, SAT_BINS], &RANGES)?;
         let mut own = Mat::default();
         core::multiply(&hist, &model.bins, &mut own, 1.0, CV_32F)?;
         // Bhattacharyya over the target's colours, times the share of the window's
@@ -400,9 +477,24 @@ impl CamShiftKalman {
         let coverage = if all_px > 0.0 { own_px / all_px } else { 0.0 };
         let similarity = similarity(&own, &model.target)? * coverage.sqrt();
         let global = BBox::new(local.x + region.x as f32, local.y + region.y as f32, w, h);
-        let core_global = Rect::new(core_rect.x + region.x, core_rect.y + region.y, core_rect.width, core_rect.height);
-        let depth_mm = if cfg.parts.depth { Self::target_depth(frame, core_global)? } else { None };
-        Ok(Some(Candidate { bbox: global, mass, similarity, merged, depth_mm }))
+        let core_global = Rect::new(
+            core_rect.x + region.x,
+            core_rect.y + region.y,
+            core_rect.width,
+            core_rect.height,
+        );
+        let depth_mm = if cfg.parts.depth {
+            Self::target_depth(frame, core_global)?
+        } else {
+            None
+        };
+        Ok(Some(Candidate {
+            bbox: global,
+            mass,
+            similarity,
+            merged,
+            depth_mm,
+        }))
     }
 }
 
@@ -439,7 +531,12 @@ fn upper_quartile_sv(hsv: &impl MatTraitConst) -> Result<(f64, f64), TrackError>
 
 fn measurement(b: &BBox) -> Measurement {
     let (cx, cy) = b.center();
-    Measurement::new(f64::from(cx), f64::from(cy), f64::from(b.width), f64::from(b.height))
+    Measurement::new(
+        f64::from(cx),
+        f64::from(cy),
+        f64::from(b.width),
+        f64::from(b.height),
+    )
 }
 
 impl Tracker for CamShiftKalman {
@@ -464,7 +561,9 @@ impl Tracker for CamShiftKalman {
     fn update(&mut self, frame: &Frame) -> Result<Estimate, TrackError> {
         let cfg = self.config;
         let (fw, fh) = self.frame_size;
-        let Some(model) = &self.model else { return Err(TrackError::NotInitialised) };
+        let Some(model) = &self.model else {
+            return Err(TrackError::NotInitialised);
+        };
         if (frame.width(), frame.height()) != (fw, fh) {
             return Err(TrackError::FrameSize {
                 width: frame.width(),
@@ -492,16 +591,26 @@ impl Tracker for CamShiftKalman {
         {
             let model = self.model.as_ref().ok_or(TrackError::NotInitialised)?;
             self.buffers.load(&frame.color, region, s_min, v_min)?;
-            self.buffers.back_project(&model.lookup, &CHANNELS, &RANGES)?;
+            self.buffers
+                .back_project(&model.lookup, &CHANNELS, &RANGES)?;
         }
 
         let to_local = |b: &BBox| {
-            BBox::new(b.x - region.x as f32, b.y - region.y as f32, b.width, b.height)
-                .to_rect_clipped(region.width, region.height)
+            BBox::new(
+                b.x - region.x as f32,
+                b.y - region.y as f32,
+                b.width,
+                b.height,
+            )
+            .to_rect_clipped(region.width, region.height)
         };
         let mut accepted: Option<Candidate> = None;
         if self.state == TrackState::Locked || !cfg.parts.occlusion {
-            let seed_box = if cfg.parts.kalman_seed { predicted } else { BBox::from(self.last_window) };
+            let seed_box = if cfg.parts.kalman_seed {
+                predicted
+            } else {
+                BBox::from(self.last_window)
+            };
             if let Some(seed) = to_local(&seed_box)
                 && let Some(c) = self.measure(seed, &predicted, frame)?
             {
@@ -530,9 +639,14 @@ impl Tracker for CamShiftKalman {
             let kf = self.kalman.as_ref().ok_or(TrackError::NotInitialised)?;
             let mut best: Option<(f64, Candidate)> = None;
             for seed in self.blobs(&predicted)? {
-                let Some(c) = self.measure(seed, &predicted, frame)? else { continue };
+                let Some(c) = self.measure(seed, &predicted, frame)? else {
+                    continue;
+                };
                 let size_ratio = (c.bbox.area() / predicted.area().max(1.0)).sqrt();
-                if c.similarity < cfg.reacquire_similarity || c.mass < 0.5 || !(0.5..=2.0).contains(&size_ratio) {
+                if c.similarity < cfg.reacquire_similarity
+                    || c.mass < 0.5
+                    || !(0.5..=2.0).contains(&size_ratio)
+                {
                     continue;
                 }
                 if let (Some(d), Some(t)) = (c.depth_mm, self.depth_mm)
@@ -574,12 +688,18 @@ impl Tracker for CamShiftKalman {
                 // start again from what was found.
                 self.depth_mm = match (c.depth_mm, self.depth_mm) {
                     (Some(d), _) if self.state == TrackState::Lost => Some(d),
-                    (Some(d), Some(t)) if (d - t).abs() <= t * cfg.depth_margin => Some(0.7 * t + 0.3 * d),
+                    (Some(d), Some(t)) if (d - t).abs() <= t * cfg.depth_margin => {
+                        Some(0.7 * t + 0.3 * d)
+                    }
                     (Some(d), None) => Some(d),
                     (_, t) => t,
                 };
                 if self.state != TrackState::Locked {
-                    tracing::debug!(state = "locked", frame_seq = frame.frame_seq, "target re-acquired");
+                    tracing::debug!(
+                        state = "locked",
+                        frame_seq = frame.frame_seq,
+                        "target re-acquired"
+                    );
                 }
                 self.state = TrackState::Locked;
                 self.coasting_since_us = None;
@@ -588,15 +708,24 @@ impl Tracker for CamShiftKalman {
                 }
                 let bbox = self.predicted_box();
                 let confidence = (c.similarity * c.mass.min(1.0)) as f32;
-                Ok(Estimate { bbox_in_image: Some(bbox), state: TrackState::Locked, confidence })
+                Ok(Estimate {
+                    bbox_in_image: Some(bbox),
+                    state: TrackState::Locked,
+                    confidence,
+                })
             }
             None => {
                 let since = *self.coasting_since_us.get_or_insert(now);
                 if self.state == TrackState::Locked {
-                    tracing::debug!(state = "coasting", frame_seq = frame.frame_seq, "target not measured, coasting");
+                    tracing::debug!(
+                        state = "coasting",
+                        frame_seq = frame.frame_seq,
+                        "target not measured, coasting"
+                    );
                     self.state = TrackState::Coasting;
                 }
-                if self.state == TrackState::Lost || now.saturating_sub(since) >= cfg.lost_after_us {
+                if self.state == TrackState::Lost || now.saturating_sub(since) >= cfg.lost_after_us
+                {
                     if self.state != TrackState::Lost {
                         tracing::debug!(state = "lost", frame_seq = frame.frame_seq, "target lost");
                     }

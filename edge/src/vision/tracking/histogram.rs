@@ -25,7 +25,12 @@ pub struct Buffers {
 
 impl Buffers {
     pub fn new() -> Self {
-        Self { images: Vector::new(), mask: Mat::default(), backproj: Mat::default(), region: Rect::default() }
+        Self {
+            images: Vector::new(),
+            mask: Mat::default(),
+            backproj: Mat::default(),
+            region: Rect::default(),
+        }
     }
 
     /// Converts `region` of a BGR image to HSV and computes the mask of pixels with
@@ -33,7 +38,11 @@ impl Buffers {
     /// and dark pixels carry no reliable hue).
     pub fn load(&mut self, bgr: &Mat, region: Rect, s_min: f64, v_min: f64) -> opencv::Result<()> {
         let roi = Mat::roi(bgr, region)?;
-        let mut hsv = if self.images.is_empty() { Mat::default() } else { self.images.get(0)? };
+        let mut hsv = if self.images.is_empty() {
+            Mat::default()
+        } else {
+            self.images.get(0)?
+        };
         imgproc::cvt_color(&roi, &mut hsv, imgproc::COLOR_BGR2HSV, 0)?;
         if self.images.is_empty() {
             self.images.push(hsv);
@@ -57,7 +66,12 @@ impl Buffers {
     }
 
     /// Back-projects `hist` (over `channels`) into `self.backproj`, masked.
-    pub fn back_project(&mut self, hist: &Mat, channels: &[i32], ranges: &[f32]) -> opencv::Result<()> {
+    pub fn back_project(
+        &mut self,
+        hist: &Mat,
+        channels: &[i32],
+        ranges: &[f32],
+    ) -> opencv::Result<()> {
         let mut bp = Mat::default();
         imgproc::calc_back_project(
             &self.images,
@@ -72,7 +86,13 @@ impl Buffers {
     }
 
     /// A histogram of the pixels of `local` (region coordinates) under the mask.
-    pub fn histogram(&self, local: Rect, channels: &[i32], bins: &[i32], ranges: &[f32]) -> opencv::Result<Mat> {
+    pub fn histogram(
+        &self,
+        local: Rect,
+        channels: &[i32],
+        bins: &[i32],
+        ranges: &[f32],
+    ) -> opencv::Result<Mat> {
         let hsv = self.images.get(0)?;
         let roi = Mat::roi(&hsv, local)?;
         let mask = Mat::roi(&self.mask, local)?;
@@ -114,7 +134,12 @@ pub fn similarity(a: &Mat, b: &Mat) -> opencv::Result<f64> {
 pub fn inner(rect: Rect, fraction: f32) -> Rect {
     let w = ((rect.width as f32 * fraction).round() as i32).max(1);
     let h = ((rect.height as f32 * fraction).round() as i32).max(1);
-    Rect::new(rect.x + (rect.width - w) / 2, rect.y + (rect.height - h) / 2, w, h)
+    Rect::new(
+        rect.x + (rect.width - w) / 2,
+        rect.y + (rect.height - h) / 2,
+        w,
+        h,
+    )
 }
 
 #[cfg(test)]
@@ -125,28 +150,77 @@ mod tests {
     #[test]
     fn back_projection_lights_up_the_model_colour_and_masks_grey() {
         // left half orange, right half grey
-        let mut img = Mat::new_rows_cols_with_default(20, 40, CV_8UC3, Scalar::new(128.0, 128.0, 128.0, 0.0)).unwrap();
-        imgproc::rectangle(&mut img, Rect::new(0, 0, 20, 20), Scalar::new(20.0, 95.0, 250.0, 0.0), -1, 8, 0).unwrap();
+        let mut img =
+            Mat::new_rows_cols_with_default(20, 40, CV_8UC3, Scalar::new(128.0, 128.0, 128.0, 0.0))
+                .unwrap();
+        imgproc::rectangle(
+            &mut img,
+            Rect::new(0, 0, 20, 20),
+            Scalar::new(20.0, 95.0, 250.0, 0.0),
+            -1,
+            8,
+            0,
+        )
+        .unwrap();
         let mut b = Buffers::new();
         b.load(&img, Rect::new(0, 0, 40, 20), 40.0, 30.0).unwrap();
-        let mut hist =
-            b.histogram(Rect::new(2, 2, 10, 10), &[0, 1], &[HUE_BINS, SAT_BINS], &[0.0, 180.0, 0.0, 256.0]).unwrap();
+        let mut hist = b
+            .histogram(
+                Rect::new(2, 2, 10, 10),
+                &[0, 1],
+                &[HUE_BINS, SAT_BINS],
+                &[0.0, 180.0, 0.0, 256.0],
+            )
+            .unwrap();
         let mut norm = Mat::default();
-        core::normalize(&hist, &mut norm, 0.0, 255.0, core::NORM_MINMAX, -1, &core::no_array()).unwrap();
+        core::normalize(
+            &hist,
+            &mut norm,
+            0.0,
+            255.0,
+            core::NORM_MINMAX,
+            -1,
+            &core::no_array(),
+        )
+        .unwrap();
         hist = norm;
-        b.back_project(&hist, &[0, 1], &[0.0, 180.0, 0.0, 256.0]).unwrap();
+        b.back_project(&hist, &[0, 1], &[0.0, 180.0, 0.0, 256.0])
+            .unwrap();
         assert_eq!(*b.backproj.at_2d::<u8>(10, 5).unwrap(), 255);
-        assert_eq!(*b.backproj.at_2d::<u8>(10, 30).unwrap(), 0, "grey is masked");
-        let other =
-            b.histogram(Rect::new(25, 2, 10, 10), &[0, 1], &[HUE_BINS, SAT_BINS], &[0.0, 180.0, 0.0, 256.0]).unwrap();
-        assert_eq!(similarity(&hist, &other).unwrap(), 0.0, "an all-masked histogram is empty");
-        let same =
-            b.histogram(Rect::new(5, 5, 10, 10), &[0, 1], &[HUE_BINS, SAT_BINS], &[0.0, 180.0, 0.0, 256.0]).unwrap();
+        assert_eq!(
+            *b.backproj.at_2d::<u8>(10, 30).unwrap(),
+            0,
+            "grey is masked"
+        );
+        let other = b
+            .histogram(
+                Rect::new(25, 2, 10, 10),
+                &[0, 1],
+                &[HUE_BINS, SAT_BINS],
+                &[0.0, 180.0, 0.0, 256.0],
+            )
+            .unwrap();
+        assert_eq!(
+            similarity(&hist, &other).unwrap(),
+            0.0,
+            "an all-masked histogram is empty"
+        );
+        let same = b
+            .histogram(
+                Rect::new(5, 5, 10, 10),
+                &[0, 1],
+                &[HUE_BINS, SAT_BINS],
+                &[0.0, 180.0, 0.0, 256.0],
+            )
+            .unwrap();
         assert!(similarity(&hist, &same).unwrap() > 0.99);
     }
 
     #[test]
     fn inner_region_is_centred() {
-        assert_eq!(inner(Rect::new(10, 10, 100, 50), 0.5), Rect::new(35, 22, 50, 25));
+        assert_eq!(
+            inner(Rect::new(10, 10, 100, 50), 0.5),
+            Rect::new(35, 22, 50, 25)
+        );
     }
 }

@@ -45,7 +45,13 @@ pub struct KalmanNoise {
 
 impl Default for KalmanNoise {
     fn default() -> Self {
-        Self { accel_px: 2.0, size_px: 1.0, center_px: 2.0, meas_size_px: 5.0, initial_velocity_px: 10.0 }
+        Self {
+            accel_px: 2.0,
+            size_px: 1.0,
+            center_px: 2.0,
+            meas_size_px: 5.0,
+            initial_velocity_px: 10.0,
+        }
     }
 }
 
@@ -175,7 +181,13 @@ mod tests {
     use super::*;
 
     fn noise() -> KalmanNoise {
-        KalmanNoise { accel_px: 2.0, size_px: 1.0, center_px: 2.0, meas_size_px: 4.0, initial_velocity_px: 3.0 }
+        KalmanNoise {
+            accel_px: 2.0,
+            size_px: 1.0,
+            center_px: 2.0,
+            meas_size_px: 4.0,
+            initial_velocity_px: 3.0,
+        }
     }
 
     #[test]

@@ -39,7 +39,11 @@ pub struct Estimate {
 
 impl Estimate {
     pub fn lost() -> Self {
-        Self { bbox_in_image: None, state: TrackState::Lost, confidence: 0.0 }
+        Self {
+            bbox_in_image: None,
+            state: TrackState::Lost,
+            confidence: 0.0,
+        }
     }
 }
 
@@ -51,7 +55,12 @@ pub enum TrackError {
     #[error("initial box {bbox:?} is empty or outside the {width}x{height} image")]
     BadBox { bbox: BBox, width: i32, height: i32 },
     #[error("frame is {width}x{height}, the tracker was initialised on {init_width}x{init_height}")]
-    FrameSize { width: i32, height: i32, init_width: i32, init_height: i32 },
+    FrameSize {
+        width: i32,
+        height: i32,
+        init_width: i32,
+        init_height: i32,
+    },
     #[error("initial box holds no usable colour (all pixels too dark or too grey)")]
     NoColour,
     #[error("opencv failed in the tracker: {0}")]
@@ -78,8 +87,12 @@ pub enum TrackerKind {
 }
 
 impl TrackerKind {
-    pub const ALL: [TrackerKind; 4] =
-        [TrackerKind::CamShift, TrackerKind::CamShiftKalman, TrackerKind::Kcf, TrackerKind::Csrt];
+    pub const ALL: [TrackerKind; 4] = [
+        TrackerKind::CamShift,
+        TrackerKind::CamShiftKalman,
+        TrackerKind::Kcf,
+        TrackerKind::Csrt,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -94,7 +107,9 @@ impl TrackerKind {
     pub fn create(self) -> Result<Box<dyn Tracker + Send>, TrackError> {
         Ok(match self {
             TrackerKind::CamShift => Box::new(camshift::PlainCamShift::new()),
-            TrackerKind::CamShiftKalman => Box::new(camshift_kalman::CamShiftKalman::new(Default::default())),
+            TrackerKind::CamShiftKalman => {
+                Box::new(camshift_kalman::CamShiftKalman::new(Default::default()))
+            }
             TrackerKind::Kcf => Box::new(reference::OpenCvTracker::kcf()?),
             TrackerKind::Csrt => Box::new(reference::OpenCvTracker::csrt()?),
         })
@@ -115,14 +130,23 @@ pub struct UnknownTracker(pub String);
 impl FromStr for TrackerKind {
     type Err = UnknownTracker;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        TrackerKind::ALL.into_iter().find(|k| k.name() == s).ok_or_else(|| UnknownTracker(s.to_string()))
+        TrackerKind::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| UnknownTracker(s.to_string()))
     }
 }
 
 /// Checks an initial box against the frame and returns it as an integer rectangle.
 pub(crate) fn init_rect(frame: &Frame, bbox: BBox) -> Result<opencv::core::Rect, TrackError> {
-    let bad = || TrackError::BadBox { bbox, width: frame.width(), height: frame.height() };
-    let rect = bbox.to_rect_clipped(frame.width(), frame.height()).ok_or_else(bad)?;
+    let bad = || TrackError::BadBox {
+        bbox,
+        width: frame.width(),
+        height: frame.height(),
+    };
+    let rect = bbox
+        .to_rect_clipped(frame.width(), frame.height())
+        .ok_or_else(bad)?;
     if rect.width < 2 || rect.height < 2 {
         return Err(bad());
     }

@@ -25,7 +25,10 @@ pub struct OpenCvTracker {
 
 impl std::fmt::Debug for OpenCvTracker {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("OpenCvTracker").field("name", &self.name).field("initialised", &self.initialised).finish()
+        f.debug_struct("OpenCvTracker")
+            .field("name", &self.name)
+            .field("initialised", &self.initialised)
+            .finish()
     }
 }
 
@@ -33,13 +36,21 @@ impl OpenCvTracker {
     /// Kernelized correlation filters with OpenCV's default parameters.
     pub fn kcf() -> Result<Self, TrackError> {
         let inner = Inner::Kcf(TrackerKCF::create(TrackerKCF_Params::default()?)?);
-        Ok(Self { name: "kcf", inner, initialised: false })
+        Ok(Self {
+            name: "kcf",
+            inner,
+            initialised: false,
+        })
     }
 
     /// Discriminative correlation filter with channel and spatial reliability.
     pub fn csrt() -> Result<Self, TrackError> {
         let inner = Inner::Csrt(TrackerCSRT::create(&TrackerCSRT_Params::default()?)?);
-        Ok(Self { name: "csrt", inner, initialised: false })
+        Ok(Self {
+            name: "csrt",
+            inner,
+            initialised: false,
+        })
     }
 }
 
@@ -75,6 +86,10 @@ impl Tracker for OpenCvTracker {
         if !found || rect.width <= 0 || rect.height <= 0 {
             return Ok(Estimate::lost());
         }
-        Ok(Estimate { bbox_in_image: Some(rect.into()), state: TrackState::Locked, confidence: 1.0 })
+        Ok(Estimate {
+            bbox_in_image: Some(rect.into()),
+            state: TrackState::Locked,
+            confidence: 1.0,
+        })
     }
 }

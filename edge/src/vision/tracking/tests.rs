@@ -7,13 +7,18 @@ use crate::vision::synthetic::scenarios::{self, TARGET_INDEX};
 /// Runs a tracker over the first `frames` frames of a scenario; returns the fraction
 /// of visible frames whose centre error is within 20 px.
 pub(crate) fn precision_20(kind: TrackerKind, scenario: &str, frames: u32) -> f32 {
-    precision_20_on(kind, &scenarios::by_name(scenario).unwrap().truncated(frames))
+    precision_20_on(
+        kind,
+        &scenarios::by_name(scenario).unwrap().truncated(frames),
+    )
 }
 
 fn precision_20_on(kind: TrackerKind, s: &scenarios::Scenario) -> f32 {
     let mut tracker = kind.create().unwrap();
     let (first, truths) = s.render(0).unwrap();
-    tracker.init(&first, truths[TARGET_INDEX].bbox_in_image.unwrap()).unwrap();
+    tracker
+        .init(&first, truths[TARGET_INDEX].bbox_in_image.unwrap())
+        .unwrap();
     let (mut hits, mut scored) = (0, 0);
     for f in 1..s.frames {
         let (frame, truths) = s.render(f).unwrap();
@@ -34,7 +39,11 @@ fn precision_20_on(kind: TrackerKind, s: &scenarios::Scenario) -> f32 {
 
 #[test]
 fn every_tracker_follows_a_drifting_ring() {
-    for kind in [TrackerKind::CamShiftKalman, TrackerKind::Kcf, TrackerKind::Csrt] {
+    for kind in [
+        TrackerKind::CamShiftKalman,
+        TrackerKind::Kcf,
+        TrackerKind::Csrt,
+    ] {
         let p = precision_20(kind, "distractor_crossing", 40);
         assert!(p >= 0.9, "{kind}: precision@20 {p} on the first 40 frames");
     }
@@ -54,7 +63,10 @@ fn plain_camshift_follows_a_ring_on_a_grey_sea() {
         sky_zenith_bgr: [170.0, 170.0, 170.0],
         ..Lighting::day()
     };
-    scene.objects.push(SceneObject::new(ObjectClass::LifeRing, Path::keys(&[(0, -2.0, 9.0), (60, 2.0, 10.0)])));
+    scene.objects.push(SceneObject::new(
+        ObjectClass::LifeRing,
+        Path::keys(&[(0, -2.0, 9.0), (60, 2.0, 10.0)]),
+    ));
     let s = scenarios::Scenario {
         name: "grey_sea",
         description: "a life ring on a colourless sea",
@@ -85,9 +97,15 @@ fn misuse_is_an_error() {
     let (frame, _) = s.render(0).unwrap();
     for kind in TrackerKind::ALL {
         let mut t = kind.create().unwrap();
-        assert!(matches!(t.update(&frame), Err(TrackError::NotInitialised)), "{kind}");
+        assert!(
+            matches!(t.update(&frame), Err(TrackError::NotInitialised)),
+            "{kind}"
+        );
         let outside = BBox::new(700.0, 10.0, 20.0, 20.0);
-        assert!(matches!(t.init(&frame, outside), Err(TrackError::BadBox { .. })), "{kind}");
+        assert!(
+            matches!(t.init(&frame, outside), Err(TrackError::BadBox { .. })),
+            "{kind}"
+        );
     }
     // A grey box has no colour for the CamShift trackers.
     let grey = opencv::core::Mat::new_rows_cols_with_default(
@@ -99,14 +117,25 @@ fn misuse_is_an_error() {
     .unwrap();
     let grey = Frame::new(grey, None, 0, 0).unwrap();
     let b = BBox::new(10.0, 10.0, 40.0, 40.0);
-    assert!(matches!(TrackerKind::CamShift.create().unwrap().init(&grey, b), Err(TrackError::NoColour)));
-    assert!(matches!(TrackerKind::CamShiftKalman.create().unwrap().init(&grey, b), Err(TrackError::NoColour)));
+    assert!(matches!(
+        TrackerKind::CamShift.create().unwrap().init(&grey, b),
+        Err(TrackError::NoColour)
+    ));
+    assert!(matches!(
+        TrackerKind::CamShiftKalman.create().unwrap().init(&grey, b),
+        Err(TrackError::NoColour)
+    ));
     // A frame of another size after init.
     let mut t = TrackerKind::CamShiftKalman.create().unwrap();
     t.init(&frame, BBox::new(100.0, 200.0, 40.0, 30.0)).unwrap();
-    let small = opencv::core::Mat::new_rows_cols_with_default(240, 320, opencv::core::CV_8UC3, 0.0.into()).unwrap();
+    let small =
+        opencv::core::Mat::new_rows_cols_with_default(240, 320, opencv::core::CV_8UC3, 0.0.into())
+            .unwrap();
     let small = Frame::new(small, None, 1, 1).unwrap();
-    assert!(matches!(t.update(&small), Err(TrackError::FrameSize { .. })));
+    assert!(matches!(
+        t.update(&small),
+        Err(TrackError::FrameSize { .. })
+    ));
 }
 
 #[test]
