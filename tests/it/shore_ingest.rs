@@ -38,6 +38,25 @@ async fn wait_for_seqs(store: &Store, robot_id: &RobotId, expected: &[u64]) {
     .await;
 }
 
+/// Publishes track update 1 with `publish` until the fleet log holds it: the first
+/// live update may go out before the shore's subscriber is matched.
+async fn first_update_stored<F, Fut>(store: &Store, robot_id: &RobotId, mut publish: F)
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = ()>,
+{
+    within("the first live update", async {
+        loop {
+            publish().await;
+            if store.track_seqs(robot_id).await.unwrap() == [1] {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+}
+
 #[tokio::test(flavor = "multi_thread")]
 async fn backfill_closes_a_robot_outage_exactly_once() {
     let shore = TestShore::start().await;
@@ -158,14 +177,8 @@ async fn a_restarted_shore_backfills_what_it_missed() {
     first.wait_online(&robot_id, true).await;
     // Wait until the robot's session routes to the shore's subscription: the first
     // live update arrives.
-    within("first live update", async {
-        loop {
-            robot.track(1, true).await;
-            if first.store.track_seqs(&robot_id).await.unwrap() == [1] {
-                break;
-            }
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
+    first_update_stored(&first.store, &robot_id, || async {
+        robot.track(1, true).await;
     })
     .await;
     for seq in 2..=20 {
@@ -328,14 +341,8 @@ impl JournalRobot {
             _dir: dir,
         };
         let first = robot.journal_track();
-        within("the first live update", async {
-            loop {
-                robot.put(Topic::Tracks, wire::encode(&first)).await;
-                if shore.store.track_seqs(&robot.robot_id).await.unwrap() == [1] {
-                    break;
-                }
-                tokio::time::sleep(Duration::from_millis(20)).await;
-            }
+        first_update_stored(&shore.store, &robot.robot_id, || {
+            robot.put(Topic::Tracks, wire::encode(&first))
         })
         .await;
         let selector = format!("{}?count=1", robot.robot_id.key(Topic::Journal));
@@ -636,19 +643,11 @@ async fn an_edge_without_count_queries_is_read_in_full() {
     let robot = shore.robot("old-edge-1").await;
     let robot_id = robot.robot_id.clone();
     robot.track(1, false).await;
-    within("the first live update", async {
-        loop {
-            robot
-                .put_raw(
-                    Topic::Tracks,
-                    wire::encode(&track_update(&robot_id, 1, &[1, 2])),
-                )
-                .await;
-            if shore.store.track_seqs(&robot_id).await.unwrap() == [1] {
-                break;
-            }
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
+    first_update_stored(&shore.store, &robot_id, || {
+        robot.put_raw(
+            Topic::Tracks,
+            wire::encode(&track_update(&robot_id, 1, &[1, 2])),
+        )
     })
     .await;
     for seq in 2..=5 {
