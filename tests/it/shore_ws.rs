@@ -124,6 +124,9 @@ async fn hello_subscribe_and_bad_messages() {
         "not json",
         r#"{"type":"teleport"}"#,
         r#"{"type":"subscribe","robots":["bad$"]}"#,
+        // One bad id refuses the whole message: "*" is not applied either.
+        r#"{"type":"subscribe","robots":["*","bad$"]}"#,
+        r#"{"type":"unsubscribe","robots":["r1","bad$"]}"#,
     ] {
         client.to_session.send(WsIn::Text(bad.into())).unwrap();
         let reply = client.next_json().await;
@@ -147,7 +150,7 @@ async fn hello_subscribe_and_bad_messages() {
             malformed("robot_id"),
             malformed("binary")
         ),
-        (2, 1, 1)
+        (2, 3, 1)
     );
     let before_us = seatrack_common::time::now_us();
     client.send(json!({"type": "ping"}));
@@ -177,7 +180,7 @@ async fn hello_subscribe_and_bad_messages() {
     assert_eq!(snapshot["type"], "snapshot");
     assert_eq!(snapshot["robots"][0]["robot_id"], "r1");
 
-    // Only subscribed robots' tracks arrive.
+    // Only subscribed robots' tracks arrive (the refused "*" above subscribed nothing).
     fleet.update_tracks(Arc::new(track_update(&r2, 1, &[1])), 0);
     fleet.update_tracks(Arc::new(track_update(&r1, 2, &[1])), 0);
     let track = client.next_json().await;

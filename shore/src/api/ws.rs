@@ -23,7 +23,7 @@ use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::response::Response;
 use bytes::Bytes;
 use futures_util::{Sink, SinkExt, Stream, StreamExt};
-use seatrack_common::keys::RobotId;
+use seatrack_common::keys::{KeyError, RobotId};
 use seatrack_common::time::now_us;
 use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast::error::{RecvError, TryRecvError};
@@ -365,26 +365,11 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
             .await
         }
         ClientMessage::Subscribe { robots, frames } => {
-            let mut ids = Vec::new();
-            for raw in robots {
-                if raw == "*" {
-                    subscription.all = true;
-                    continue;
-                }
-                match RobotId::new(raw) {
-                    Ok(robot_id) => ids.push(robot_id),
-                    Err(error) => {
-                        metrics.count_websocket_malformed("robot_id");
-                        return send(
-                            outgoing,
-                            &ServerMessage::Error {
-                                message: error.to_string(),
-                            },
-                        )
-                        .await;
-                    }
-                }
-            }
+            let (all, ids) = match parse_robots(robots) {
+                Ok(parsed) => parsed,
+                Err(error) => return refuse_robot_id(metrics, &error, outgoing).await,
+            };
+            subscription.all |= all;
             subscription.robots.extend(ids);
             subscription.frames = frames;
             if !frames {
@@ -394,18 +379,52 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
                 && send_snapshot(fleet, subscription, outgoing).await
         }
         ClientMessage::Unsubscribe { robots } => {
-            for raw in robots {
-                if raw == "*" {
-                    subscription.all = false;
-                    subscription.robots.clear();
-                } else if let Ok(robot_id) = RobotId::new(raw) {
-                    subscription.robots.remove(&robot_id);
-                }
+            let (all, ids) = match parse_robots(robots) {
+                Ok(parsed) => parsed,
+                Err(error) => return refuse_robot_id(metrics, &error, outgoing).await,
+            };
+            if all {
+                subscription.all = false;
+                subscription.robots.clear();
+            }
+            for robot_id in &ids {
+                subscription.robots.remove(robot_id);
             }
             pending_frames.retain(|robot_id, _| subscription.wants(robot_id));
             send_subscribed(subscription, outgoing).await
         }
     }
+}
+
+/// A subscribe/unsubscribe list: `"*"` (every robot) and robot ids. One bad id
+/// refuses the whole message, so nothing of it is applied.
+fn parse_robots(robots: Vec<String>) -> Result<(bool, Vec<RobotId>), KeyError> {
+    let mut all = false;
+    let mut ids = Vec::new();
+    for raw in robots {
+        if raw == "*" {
+            all = true;
+        } else {
+            ids.push(RobotId::new(raw)?);
+        }
+    }
+    Ok((all, ids))
+}
+
+/// Counts a message naming an invalid robot id and tells the client why.
+async fn refuse_robot_id<O: Sink<WsOut> + Unpin>(
+    metrics: &Metrics,
+    error: &KeyError,
+    outgoing: &mut O,
+) -> bool {
+    metrics.count_websocket_malformed("robot_id");
+    send(
+        outgoing,
+        &ServerMessage::Error {
+            message: error.to_string(),
+        },
+    )
+    .await
 }
 
 /// Tells the client what it is now subscribed to.
