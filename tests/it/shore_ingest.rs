@@ -670,6 +670,43 @@ async fn an_edge_without_count_queries_is_read_in_full() {
 }
 
 #[tokio::test(flavor = "multi_thread")]
+async fn an_edge_that_does_not_answer_the_count_is_read_in_full() {
+    // The queryable drops count queries without a reply; pages are still answered.
+    let shore = TestShore::start().await;
+    let robot = shore.robot("silent-count-1").await;
+    robot
+        .ignore_count_queries
+        .store(true, std::sync::atomic::Ordering::SeqCst);
+    let robot_id = robot.robot_id.clone();
+    robot.track(1, false).await;
+    first_update_stored(&shore.store, &robot_id, || {
+        robot.put_raw(
+            Topic::Tracks,
+            wire::encode(&track_update(&robot_id, 1, &[1, 2])),
+        )
+    })
+    .await;
+    for seq in 2..=5 {
+        robot.track(seq, true).await;
+    }
+    // Journaled, never published: only the full read can find it.
+    robot.track(6, false).await;
+    let ingest = ingest(&shore);
+    wait_for_high_water(&ingest, &robot_id, 5).await;
+    let report = within("backfill", ingest.backfill(&robot_id))
+        .await
+        .unwrap();
+    assert_eq!(probes(&shore, "unanswered").await, 1);
+    assert_eq!(probes(&shore, "complete").await, 0);
+    assert_eq!((report.proven, report.inserted), (0, 1), "{report:?}");
+    assert_eq!(shore.store.journal_cursor(&robot_id).await.unwrap(), 7);
+    assert_eq!(
+        shore.store.track_seqs(&robot_id).await.unwrap(),
+        (1..=6).collect::<Vec<_>>()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread")]
 async fn a_catch_up_run_skips_the_proven_range_and_reads_only_what_follows() {
     let shore = TestShore::start().await;
     let robot = JournalRobot::connect(&shore, "probe-4").await;

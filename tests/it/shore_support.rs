@@ -4,6 +4,7 @@
 //! queryable answering `JournalPage`s).
 
 use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -229,6 +230,9 @@ pub struct SimRobot {
     pub session: zenoh::Session,
     pub journal: Arc<Mutex<BTreeMap<u64, JournalEntry>>>,
     pub commands: Arc<Mutex<Vec<Command>>>,
+    /// Set: count queries get no reply at all (the query is dropped unanswered, as
+    /// by an edge too busy or a link too lossy to answer), rather than an error.
+    pub ignore_count_queries: Arc<AtomicBool>,
     token: Option<zenoh::liveliness::LivelinessToken>,
     _queryable: zenoh::query::Queryable<()>,
     _responder: zenoh::pubsub::Subscriber<()>,
@@ -270,11 +274,18 @@ impl SimRobot {
         let runtime = tokio::runtime::Handle::current();
         let served = journal.clone();
         let served_robot = robot_id.clone();
+        let ignore_count_queries = Arc::new(AtomicBool::new(false));
+        let ignore_counts = ignore_count_queries.clone();
         let queryable = within(
             "journal queryable",
             session
                 .declare_queryable(robot_id.key(Topic::Journal).to_string())
                 .callback(move |query| {
+                    if ignore_counts.load(Ordering::SeqCst)
+                        && query.parameters().as_str().contains("count=")
+                    {
+                        return; // dropped: the querier gets the end of replies, none
+                    }
                     let parsed = JournalQuery::parse(query.parameters().as_str());
                     let journal = served.lock().unwrap();
                     let reply = match parsed {
@@ -358,6 +369,7 @@ impl SimRobot {
             session,
             journal,
             commands,
+            ignore_count_queries,
             token: None,
             _queryable: queryable,
             _responder: responder,
