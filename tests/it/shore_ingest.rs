@@ -635,6 +635,26 @@ async fn an_ack_missed_live_makes_the_probe_find_a_gap_and_is_read() {
     assert_eq!(shore.store.journal_cursor(&robot_id).await.unwrap(), 11);
 }
 
+/// Journals and publishes track updates 1..=5 of `robot` and waits until live ingest
+/// has stored them (`H` = 5).
+async fn tracks_1_to_5_stored_live(shore: &TestShore, robot: &SimRobot) -> Arc<Ingest> {
+    let robot_id = &robot.robot_id;
+    robot.track(1, false).await;
+    first_update_stored(&shore.store, robot_id, || {
+        robot.put_raw(
+            Topic::Tracks,
+            wire::encode(&track_update(robot_id, 1, &[1, 2])),
+        )
+    })
+    .await;
+    for seq in 2..=5 {
+        robot.track(seq, true).await;
+    }
+    let ingest = ingest(shore);
+    wait_for_high_water(&ingest, robot_id, 5).await;
+    ingest
+}
+
 #[tokio::test(flavor = "multi_thread")]
 async fn an_edge_without_count_queries_is_read_in_full() {
     // SimRobot's queryable answers pages only and refuses `count=1`, as an older edge.
@@ -642,19 +662,7 @@ async fn an_edge_without_count_queries_is_read_in_full() {
     let shore = TestShore::start().await;
     let robot = shore.robot("old-edge-1").await;
     let robot_id = robot.robot_id.clone();
-    robot.track(1, false).await;
-    first_update_stored(&shore.store, &robot_id, || {
-        robot.put_raw(
-            Topic::Tracks,
-            wire::encode(&track_update(&robot_id, 1, &[1, 2])),
-        )
-    })
-    .await;
-    for seq in 2..=5 {
-        robot.track(seq, true).await;
-    }
-    let ingest = ingest(&shore);
-    wait_for_high_water(&ingest, &robot_id, 5).await;
+    let ingest = tracks_1_to_5_stored_live(&shore, &robot).await;
     let report = within("backfill", ingest.backfill(&robot_id))
         .await
         .unwrap();
@@ -678,21 +686,9 @@ async fn an_edge_that_does_not_answer_the_count_is_read_in_full() {
         .ignore_count_queries
         .store(true, std::sync::atomic::Ordering::SeqCst);
     let robot_id = robot.robot_id.clone();
-    robot.track(1, false).await;
-    first_update_stored(&shore.store, &robot_id, || {
-        robot.put_raw(
-            Topic::Tracks,
-            wire::encode(&track_update(&robot_id, 1, &[1, 2])),
-        )
-    })
-    .await;
-    for seq in 2..=5 {
-        robot.track(seq, true).await;
-    }
+    let ingest = tracks_1_to_5_stored_live(&shore, &robot).await;
     // Journaled, never published: only the full read can find it.
     robot.track(6, false).await;
-    let ingest = ingest(&shore);
-    wait_for_high_water(&ingest, &robot_id, 5).await;
     let report = within("backfill", ingest.backfill(&robot_id))
         .await
         .unwrap();
