@@ -667,33 +667,22 @@ impl Ingest {
             since,
             until: Some(until),
         };
-        let replies = match self
-            .session
-            .get((key.clone(), query.to_parameters()))
-            .timeout(self.options.backfill_timeout)
-            .await
-        {
-            Ok(replies) => replies,
+        let payload = match self.ask_journal(key, query.to_parameters()).await {
+            Ok(Some(Ok(payload))) => payload,
+            Ok(Some(Err(message))) => {
+                debug!(robot_id = %robot_id, message, "journal count query refused");
+                return Ok(Probe::Unsupported);
+            }
+            Ok(None) => return Ok(Probe::Unanswered),
             Err(error) => {
                 debug!(robot_id = %robot_id, %error, "journal count query not sent");
                 return Ok(Probe::Unanswered);
             }
         };
-        // The first reply is the answer: the edge's queryable answers once.
-        let Ok(reply) = replies.recv_async().await else {
-            return Ok(Probe::Unanswered);
-        };
-        let count = match reply.result() {
-            Ok(sample) => match wire::decode::<JournalCount>(&sample.payload().to_bytes()) {
-                Ok(count) => count,
-                Err(error) => {
-                    debug!(robot_id = %robot_id, %error, "journal count reply unreadable");
-                    return Ok(Probe::Unsupported);
-                }
-            },
+        let count = match wire::decode::<JournalCount>(&payload.to_bytes()) {
+            Ok(count) => count,
             Err(error) => {
-                let message = String::from_utf8_lossy(&error.payload().to_bytes()).into_owned();
-                debug!(robot_id = %robot_id, message, "journal count query refused");
+                debug!(robot_id = %robot_id, %error, "journal count reply unreadable");
                 return Ok(Probe::Unsupported);
             }
         };
@@ -716,6 +705,29 @@ impl Ingest {
         })
     }
 
+    /// Sends one query to a robot's journal queryable and returns its first reply
+    /// (the edge's queryable answers once): the payload, or an error reply's
+    /// message; `None` when no reply came before the timeout.
+    async fn ask_journal(
+        &self,
+        key: &zenoh::key_expr::KeyExpr<'static>,
+        parameters: String,
+    ) -> Result<Option<Result<zenoh::bytes::ZBytes, String>>, BackfillError> {
+        let replies = self
+            .session
+            .get((key.clone(), parameters))
+            .timeout(self.options.backfill_timeout)
+            .await
+            .map_err(|e| BackfillError::Zenoh(e.to_string()))?;
+        let Ok(reply) = replies.recv_async().await else {
+            return Ok(None);
+        };
+        Ok(Some(match reply.result() {
+            Ok(sample) => Ok(sample.payload().clone()),
+            Err(error) => Err(String::from_utf8_lossy(&error.payload().to_bytes()).into_owned()),
+        }))
+    }
+
     /// Pages through the journal from `since` to its end, storing what the fleet log
     /// lacks and advancing the cursor page by page.
     async fn read_journal(
@@ -728,45 +740,31 @@ impl Ingest {
         let mut limit = self.options.backfill_page.clamp(1, JournalQuery::MAX_LIMIT);
         loop {
             let query = JournalQuery { since, limit };
-            let replies = self
-                .session
-                .get((key.clone(), query.to_parameters()))
-                .timeout(self.options.backfill_timeout)
-                .await
-                .map_err(|e| BackfillError::Zenoh(e.to_string()))?;
             let mut page = None;
             let mut shrink = false;
-            // The first reply is the page: the edge's queryable answers once.
-            if let Ok(reply) = replies.recv_async().await {
-                match reply.result() {
-                    Ok(sample) => match wire::decode::<JournalPage>(&sample.payload().to_bytes()) {
-                        Ok(decoded) if decoded.robot_id != *robot_id => {
-                            let reason = format!(
-                                "journal of {} answered for {}",
-                                decoded.robot_id, robot_id
-                            );
-                            self.refuse(Some(robot_id), Some(Topic::Journal), &reason);
-                            return Err(BackfillError::Reply(reason));
-                        }
-                        Ok(decoded) => page = Some(decoded),
-                        // A page over the JSON size cap: ask for fewer entries.
-                        Err(WireError::TooLarge { .. }) if limit > 1 => {
-                            limit = (limit / 4).max(1);
-                            debug!(robot_id = %robot_id, limit, "journal page too large; asking for fewer entries");
-                            shrink = true;
-                        }
-                        Err(error) => {
-                            let reason = error.to_string();
-                            self.refuse(Some(robot_id), Some(Topic::Journal), &reason);
-                            return Err(BackfillError::Reply(reason));
-                        }
-                    },
-                    Err(error) => {
-                        let message =
-                            String::from_utf8_lossy(&error.payload().to_bytes()).into_owned();
-                        return Err(BackfillError::Reply(message));
+            match self.ask_journal(key, query.to_parameters()).await? {
+                Some(Ok(payload)) => match wire::decode::<JournalPage>(&payload.to_bytes()) {
+                    Ok(decoded) if decoded.robot_id != *robot_id => {
+                        let reason =
+                            format!("journal of {} answered for {}", decoded.robot_id, robot_id);
+                        self.refuse(Some(robot_id), Some(Topic::Journal), &reason);
+                        return Err(BackfillError::Reply(reason));
                     }
-                }
+                    Ok(decoded) => page = Some(decoded),
+                    // A page over the JSON size cap: ask for fewer entries.
+                    Err(WireError::TooLarge { .. }) if limit > 1 => {
+                        limit = (limit / 4).max(1);
+                        debug!(robot_id = %robot_id, limit, "journal page too large; asking for fewer entries");
+                        shrink = true;
+                    }
+                    Err(error) => {
+                        let reason = error.to_string();
+                        self.refuse(Some(robot_id), Some(Topic::Journal), &reason);
+                        return Err(BackfillError::Reply(reason));
+                    }
+                },
+                Some(Err(message)) => return Err(BackfillError::Reply(message)),
+                None => {}
             }
             if shrink {
                 continue;
