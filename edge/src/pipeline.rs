@@ -435,7 +435,7 @@ pub async fn run_observed(
     result
 }
 
-fn elapsed_us(since: Instant) -> u32 {
+pub(crate) fn elapsed_us(since: Instant) -> u32 {
     u32::try_from(since.elapsed().as_micros()).unwrap_or(u32::MAX)
 }
 

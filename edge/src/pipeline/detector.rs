@@ -63,7 +63,7 @@ pub(super) fn run(
             frame_seq: job.frame.frame_seq,
             captured_at_us: job.captured_at_us,
             detections,
-            wall_us: u32::try_from(started.elapsed().as_micros()).unwrap_or(u32::MAX),
+            wall_us: super::elapsed_us(started),
         };
         // Release the frame before handing the result over.
         drop(job);
