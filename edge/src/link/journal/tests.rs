@@ -30,6 +30,14 @@ fn track(seq: u64) -> JournalRecord {
     JournalRecord::Track(update)
 }
 
+/// 4 KiB segments, so a few dozen entries span several.
+fn small_segments() -> JournalCaps {
+    JournalCaps {
+        segment_bytes: 4096,
+        ..JournalCaps::default()
+    }
+}
+
 fn append_n(journal: &mut Journal, n: u64) {
     for _ in 0..n {
         let seq = journal.next_seq();
@@ -103,10 +111,7 @@ fn a_record_out_of_sequence_is_refused() {
 #[test]
 fn pages_return_exactly_the_missing_range() {
     let dir = tempfile::tempdir().unwrap();
-    let caps = JournalCaps {
-        segment_bytes: 4096,
-        ..JournalCaps::default()
-    };
+    let caps = small_segments();
     let mut journal = Journal::open(dir.path(), caps).unwrap();
     append_n(&mut journal, 40);
     assert!(
@@ -153,9 +158,8 @@ fn pages_return_exactly_the_missing_range() {
 fn size_cap_drops_oldest_segments_and_counts_them() {
     let dir = tempfile::tempdir().unwrap();
     let caps = JournalCaps {
-        segment_bytes: 4096,
         max_bytes: 16 * 1024,
-        ..JournalCaps::default()
+        ..small_segments()
     };
     let mut journal = Journal::open(dir.path(), caps).unwrap();
     append_n(&mut journal, 200);
@@ -364,10 +368,7 @@ fn entries_since_reads_every_page_to_the_end() {
 #[test]
 fn count_tells_tracks_and_acks_of_a_range_apart() {
     let dir = tempfile::tempdir().unwrap();
-    let caps = JournalCaps {
-        segment_bytes: 4096,
-        ..JournalCaps::default()
-    };
+    let caps = small_segments();
     let mut journal = Journal::open(dir.path(), caps).unwrap();
     // Odd seqs are tracks, even ones acks; then a status and a command, counted as
     // neither.
@@ -414,9 +415,8 @@ fn count_tells_tracks_and_acks_of_a_range_apart() {
 fn count_reports_what_the_caps_dropped() {
     let dir = tempfile::tempdir().unwrap();
     let caps = JournalCaps {
-        segment_bytes: 4096,
         max_bytes: 16 * 1024,
-        ..JournalCaps::default()
+        ..small_segments()
     };
     let mut journal = Journal::open(dir.path(), caps).unwrap();
     append_n(&mut journal, 200);
