@@ -84,13 +84,14 @@ pub struct EdgeConfig {
     pub safety: SafetySection,
     #[serde(default)]
     pub zenoh: ZenohSettings,
-    /// How a synthetic source is paced. Not in the file: only the benchmark
+    /// How a synthetic (or recorded) source is paced. Not in the file: only the benchmark
     /// (`seatrack edge --bench`) runs the synthetic sea unpaced.
     #[serde(skip)]
     pub synthetic_pacing: SyntheticPacing,
 }
 
-/// How fast a synthetic source delivers frames.
+/// How fast a synthetic source delivers frames (recorded videos and OTB folders are
+/// paced at their frame rate too unless unpaced).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum SyntheticPacing {
     /// At the scenario camera's frame rate, like a real camera.

@@ -37,8 +37,7 @@ use seatrack_common::time::now_us;
 use seatrack_common::wire::{
     AckOutcome, Battery, BoxNorm, Command, CommandAck, CommandAction, ControllerOutput, DriveMode,
     FrameMeta, ImageSize, LinkState, ModeRequest, RejectReason, RobotStatus, SafetyStop,
-    StageRates, StageTimings, StreamChange, StreamSettings, Track, TrackState, TrackUpdate,
-    VelocityPx,
+    StageRates, StageTimings, StreamChange, StreamSettings, TrackUpdate,
 };
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio_util::sync::CancellationToken;
@@ -50,18 +49,17 @@ use crate::link::journal::{Journal, JournalError};
 use crate::link::journal_server;
 use crate::link::latest::LatestSlot;
 use crate::link::publisher::{EdgeLink, LinkError, OutgoingFrame};
-use crate::robot::control::{ControlConfig, ControlInput, Controller, TrackObservation};
+use crate::robot::control::{ControlConfig, ControlInput, Controller};
 use crate::robot::link::{LinkConfig, McuLink};
 use crate::robot::mcu::Mode;
 use crate::robot::sim::{self, SimConfig, SimConnector, SimSnapshot};
 use crate::robot::transport::{Connector, McuSpec, McuSpecError};
 use crate::stages::{CpuTimer, Stage, StageStats};
-use crate::vision::candidates::{AutoLockPolicy, CandidateConfig, CandidateTracker};
+use crate::vision::core::{DetectorRun, VisionConfig, VisionCore, image_size};
 use crate::vision::detect::{DetectError, Detector, DetectorConfig};
 use crate::vision::frame::Frame;
 use crate::vision::source::{FrameSource, SourceError, SourceSpec, SyntheticSource};
 use crate::vision::synthetic::CameraPose;
-use crate::vision::target_lock::TargetLock;
 
 /// Frames waiting between capture and vision; more are dropped at capture.
 const FRAME_QUEUE: usize = 2;
@@ -73,8 +71,6 @@ const STATUS_PERIOD: Duration = Duration::from_secs(1);
 /// How much nicer (lower priority) than the rest of the process the detector
 /// thread runs (`setpriority` on the thread; Linux nice values are per thread).
 pub const DETECTOR_NICE: i32 = 10;
-/// Ids of operator-selected regions (no detector candidate) start here.
-const REGION_ID_BASE: u32 = 1_000_000;
 /// A camera that fails is reopened after this long.
 const CAMERA_RETRY: Duration = Duration::from_secs(1);
 const OPEN_TIMEOUT: Duration = Duration::from_secs(5);
@@ -728,20 +724,25 @@ fn capture_loop(
             }
             continue;
         };
-        let mut started = Instant::now();
-        let mut cpu = CpuTimer::start();
+        // Pace a synthetic scene or a recorded video at its frame rate, as a camera
+        // would deliver it (a live camera paces itself).
+        let period = match current {
+            Capture::Synthetic { fps, .. } => Some(Duration::from_secs_f64(1.0 / *fps)),
+            Capture::Device(source) => source.frame_period(),
+        };
+        if pacing == SyntheticPacing::CameraRate
+            && let Some(period) = period
+        {
+            let now = Instant::now();
+            if next_at > now {
+                std::thread::sleep(next_at - now);
+            }
+            next_at = next_at.max(now) + period;
+        }
+        let started = Instant::now();
+        let cpu = CpuTimer::start();
         let read = match current {
-            Capture::Synthetic { source, base, fps } => {
-                // Pace at the camera's rate.
-                if pacing == SyntheticPacing::CameraRate {
-                    let now = Instant::now();
-                    if next_at > now {
-                        std::thread::sleep(next_at - now);
-                    }
-                    next_at = next_at.max(now) + Duration::from_secs_f64(1.0 / *fps);
-                    started = Instant::now();
-                    cpu = CpuTimer::start();
-                }
+            Capture::Synthetic { source, base, .. } => {
                 if let Some(pose) = &pose {
                     let robot = pose.borrow().pose;
                     source.set_pose(CameraPose {
@@ -828,16 +829,12 @@ fn vision_loop(
     requests: std_mpsc::Receiver<VisionRequest>,
     stop: &AtomicBool,
 ) {
-    let class_names = std::mem::take(&mut ctx.class_names);
-    let mut candidates = CandidateTracker::new(CandidateConfig::default());
-    let policy = AutoLockPolicy::default();
+    let mut core = VisionCore::new(
+        std::mem::take(&mut ctx.class_names),
+        VisionConfig::default(),
+    );
     let mut controller = Controller::new(ctx.control.clone());
     let started = Instant::now();
-    let mut locked: Option<TargetLock> = None;
-    // After an operator release, nothing is auto-locked until the next selection.
-    let mut auto_lock = true;
-    let mut next_region_id = REGION_ID_BASE;
-    let mut last_detect_at_us: Option<i64> = None;
     let mut frame_count: u64 = 0;
     let mut last_stream_at: Option<Instant> = None;
     let mut budget = FrameBudget::new(lock(&ctx.shared.stream).max_kbps, Instant::now());
@@ -855,26 +852,14 @@ fn vision_loop(
         while let Ok(request) = requests.try_recv() {
             match request {
                 VisionRequest::SelectTrack(track_id, reply) => {
-                    let answer = match candidates.get(track_id) {
-                        Some(candidate) => {
-                            locked = Some(TargetLock::on_candidate(candidate));
-                            auto_lock = true;
-                            tracing::info!(track_id, "operator locked a candidate");
-                            Ok(())
-                        }
-                        None => Err((
-                            RejectReason::UnknownTrack,
-                            format!("no candidate track {track_id}"),
-                        )),
-                    };
+                    let answer = core
+                        .select_track(track_id)
+                        .map_err(|error| (RejectReason::UnknownTrack, error.to_string()));
                     let _ = reply.send(answer);
                 }
                 VisionRequest::SelectRegion(region, reply) => pending_region.push((region, reply)),
                 VisionRequest::Release(reply) => {
-                    if let Some(lock) = locked.take() {
-                        tracing::info!(track_id = lock.track_id(), "operator released the target");
-                    }
-                    auto_lock = false;
+                    core.release();
                     let _ = reply.send(Ok(()));
                 }
             }
@@ -886,30 +871,17 @@ fn vision_loop(
         };
         // Owned here; the detector thread gets a second handle, never a copy.
         let frame = Arc::new(captured.frame);
-        let image = ImageSize {
-            width_px: frame.width().max(0) as u32,
-            height_px: frame.height().max(0) as u32,
-        };
+        let image = image_size(&frame);
         for (region, reply) in pending_region.drain(..) {
-            let answer = TargetLock::on_region(next_region_id, &frame, region.to_px(image))
-                .map(|region_lock| {
-                    let track_id = next_region_id;
-                    next_region_id = next_region_id.wrapping_add(1).max(REGION_ID_BASE);
-                    locked = Some(region_lock);
-                    auto_lock = true;
-                    tracing::info!(track_id, "operator locked a region");
-                })
-                .map_err(|detail| {
-                    (
-                        RejectReason::InvalidArgument,
-                        format!("cannot track that region: {detail}"),
-                    )
-                });
+            let answer = core
+                .select_region(&frame, region)
+                .map(drop)
+                .map_err(|error| (RejectReason::InvalidArgument, error.to_string()));
             let _ = reply.send(answer);
         }
 
-        // Detector runs that finished since the last frame -> candidates. The
-        // candidates' dt is between the detected frames' capture stamps.
+        // Detector runs that finished since the last frame -> candidates, and the
+        // lock checked against them.
         let mut detect_us = None;
         while let Ok(detected) = ctx.detected.try_recv() {
             rates.detections += 1;
@@ -922,15 +894,11 @@ fn vision_loop(
                 }
             };
             let cpu = CpuTimer::start();
-            let dt_s = last_detect_at_us
-                .map_or(1.0 / 6.0, |at| (detected.captured_at_us - at) as f32 / 1e6)
-                .max(1e-3);
-            last_detect_at_us = Some(detected.captured_at_us);
-            candidates.update(&detections, dt_s);
-            // Verify the lock against its candidate; re-acquire it after a loss.
-            if let Some(lock) = locked.as_mut() {
-                lock.after_detection(&candidates);
-            }
+            core.apply_detections(&DetectorRun {
+                frame_seq: detected.frame_seq,
+                captured_at_us: detected.captured_at_us,
+                detections,
+            });
             ctx.shared
                 .stages
                 .record(Stage::Candidates, cpu.elapsed_us());
@@ -940,20 +908,11 @@ fn vision_loop(
                 "detection applied"
             );
         }
-        if locked.is_none()
-            && auto_lock
-            && let Some(candidate) = policy.choose(candidates.candidates(), &class_names, None)
-        {
-            tracing::info!(track_id = candidate.track_id, "auto-locked a candidate");
-            locked = Some(TargetLock::on_candidate(candidate));
-        }
 
         // The locked tracker, every frame.
         let t = Instant::now();
         let cpu = CpuTimer::start();
-        if let Some(lock) = locked.as_mut() {
-            lock.update(&frame, &candidates);
-        }
+        let perception = core.track(&frame);
         let track_us = elapsed_us(t);
         ctx.shared.stages.record(Stage::Track, cpu.elapsed_us());
 
@@ -962,18 +921,10 @@ fn vision_loop(
         let cpu = CpuTimer::start();
         let mcu_connected = ctx.mcu.status().borrow().connected;
         let hold = ctx.shared.stopped() || !mcu_connected;
-        let observation = locked
-            .as_ref()
-            .and_then(TargetLock::last)
-            .map(|(b, state, _)| TrackObservation {
-                state,
-                bbox_norm: b.to_norm(image),
-                depth_m: None,
-            });
         let in_water = ctx.mcu.status().borrow().telemetry.map(|t| t.in_water);
         let output = controller.step(ControlInput {
             now: started.elapsed(),
-            track: observation,
+            track: perception.observation,
             stop: hold,
             in_water,
         });
@@ -989,47 +940,14 @@ fn vision_loop(
         ctx.shared.stages.record(Stage::Control, cpu.elapsed_us());
 
         // The track update.
-        let mut tracks: Vec<Track> = candidates
-            .candidates()
-            .iter()
-            .map(|c| c.to_wire(&class_names, image))
-            .collect();
-        let locked_track_id = locked.as_ref().map(TargetLock::track_id);
-        if let Some(lock) = &locked
-            && let Some((b, state, confidence)) = lock.last()
-        {
-            let state = if state == TrackState::Lost {
-                TrackState::Lost
-            } else {
-                TrackState::Locked
-            };
-            match tracks.iter_mut().find(|t| t.track_id == lock.track_id()) {
-                Some(track) => {
-                    track.bbox_in_image = b;
-                    track.bbox_norm = b.to_norm(image);
-                    track.state = state;
-                }
-                None => tracks.push(Track {
-                    track_id: lock.track_id(),
-                    class: "region".into(),
-                    confidence,
-                    bbox_in_image: b,
-                    bbox_norm: b.to_norm(image),
-                    velocity: VelocityPx {
-                        x_px_s: 0.0,
-                        y_px_s: 0.0,
-                    },
-                    state,
-                }),
-            }
-        }
+        let locked_track_id = perception.locked_track_id;
         let update = TrackUpdate {
             robot_id: ctx.robot_id.clone(),
             seq: 0,
             frame_seq: frame.frame_seq,
             captured_at_us: captured.captured_at_us,
             image,
-            tracks,
+            tracks: perception.tracks,
             locked_track_id,
             timings: StageTimings {
                 capture_us: captured.capture_us,

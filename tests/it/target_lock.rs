@@ -1,5 +1,5 @@
-//! The lock hand-off over the synthetic renderer with the shipped detector, as the edge
-//! pipeline runs it: the detector every 5th frame -> candidates -> `TargetLock`
+//! The lock hand-off over the synthetic renderer with the shipped detector, through the
+//! edge's own `VisionCore`: the detector every 5th frame -> candidates -> `TargetLock`
 //! (CamShift+Kalman every frame), auto-locked by the default policy. As in the
 //! pipeline, whose detector has its own thread, a detection is applied one frame
 //! late: the run on frame k is folded into the candidates before frame k+1 is
@@ -11,10 +11,10 @@ use std::path::PathBuf;
 
 use seatrack_common::wire::{BoxPx, TrackState};
 use seatrack_edge::config::DEFAULT_DETECT_EVERY;
-use seatrack_edge::vision::candidates::{AutoLockPolicy, CandidateConfig, CandidateTracker};
+use seatrack_edge::vision::core::{DetectorRun, VisionConfig, VisionCore};
 use seatrack_edge::vision::detect::{Detector, DetectorConfig, iou};
 use seatrack_edge::vision::synthetic::scenarios::{self, TARGET_INDEX};
-use seatrack_edge::vision::target_lock::{Handoff, TargetLock};
+use seatrack_edge::vision::target_lock::Handoff;
 
 /// What the lock said about one frame.
 #[derive(Clone)]
@@ -64,37 +64,29 @@ fn run(name: &str) -> Run {
     let names = detector.class_names().to_vec();
     let scenario = scenarios::by_name(name).expect("shipped scenario");
     let detect_every = DEFAULT_DETECT_EVERY;
-    let dt_s = detect_every as f32 / scenario.scene.camera.fps;
-    let mut candidates = CandidateTracker::new(CandidateConfig::default());
-    let policy = AutoLockPolicy::default();
-    let mut locked: Option<TargetLock> = None;
+    let mut core = VisionCore::new(names.clone(), VisionConfig::default());
     let mut steps = Vec::new();
     let mut handoffs = Vec::new();
     // The last detector run, not yet applied (it is applied before the next frame).
-    let mut pending: Option<Vec<_>> = None;
+    let mut pending: Option<DetectorRun> = None;
     for frame_index in 0..scenario.frames {
         let (frame, truths) = scenario.render(frame_index).expect("scenario renders");
-        if let Some(detections) = pending.take() {
-            candidates.update(&detections, dt_s);
-            if let Some(lock) = locked.as_mut() {
-                let handoff = lock.after_detection(&candidates);
-                if handoff != Handoff::Kept {
-                    handoffs.push((frame_index, handoff));
-                }
-            }
-        }
-        if locked.is_none()
-            && let Some(candidate) = policy.choose(candidates.candidates(), &names, None)
+        if let Some(detected) = pending.take()
+            && let Some(handoff) = core.apply_detections(&detected)
+            && handoff != Handoff::Kept
         {
-            locked = Some(TargetLock::on_candidate(candidate));
+            handoffs.push((frame_index, handoff));
         }
-        if let Some(lock) = locked.as_mut() {
-            lock.update(&frame, &candidates);
-        }
+        core.track(&frame);
         if frame_index % detect_every == 0 {
-            pending = Some(detector.detect(&frame.color).expect("detect runs"));
+            pending = Some(DetectorRun {
+                frame_seq: frame.frame_seq,
+                captured_at_us: frame.captured_at_us as i64,
+                detections: detector.detect(&frame.color).expect("detect runs"),
+            });
         }
         let truth = &truths[TARGET_INDEX];
+        let locked = core.target_lock();
         steps.push(Step {
             frame: frame_index,
             visible: truth.visible,
@@ -104,7 +96,7 @@ fn run(name: &str) -> Run {
                 width: b.width,
                 height: b.height,
             }),
-            lock: locked.as_ref().map(|l| {
+            lock: locked.map(|l| {
                 let class = l
                     .class_id()
                     .and_then(|c| names.get(c).cloned())
@@ -116,8 +108,7 @@ fn run(name: &str) -> Run {
                 }
             }),
             lock_is_confirmed_candidate: locked
-                .as_ref()
-                .and_then(|l| candidates.get(l.track_id()))
+                .and_then(|l| core.candidates().get(l.track_id()))
                 .is_some_and(|c| c.state == TrackState::Confirmed),
         });
     }

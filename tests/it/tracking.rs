@@ -221,3 +221,57 @@ fn unopenable_sources_are_clear_errors_not_hangs() {
         .unwrap_err();
     assert!(matches!(err, SourceError::UnknownScenario(_)), "{err}");
 }
+
+/// The robot's lock as `seatrack eval --trackers lock` runs it, on a scenario read back
+/// from an OTB folder with the synthetic-sea model: the operator's box picks the
+/// detector's candidate under it and the lock follows the target; a box on empty sea
+/// matches no candidate and becomes a region lock.
+#[test]
+fn the_lock_tracker_picks_the_candidate_under_the_operators_box_and_follows_it() {
+    use seatrack_edge::eval::lock::{FirstLock, LockSettings, LockTracker};
+    use seatrack_edge::vision::core::REGION_ID_BASE;
+    use seatrack_edge::vision::detect::DetectorConfig;
+    use seatrack_edge::vision::geometry::BBox;
+    use seatrack_edge::vision::tracking::Tracker;
+
+    let tmp = TempDir::new("otb-lock");
+    let dir = tmp.0.join("fast_motion");
+    export(&dir, "fast_motion", 60);
+    let seq = OtbSequence::open(&dir).expect("a valid OTB folder");
+    let settings = LockSettings {
+        model: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/seatrack-det.onnx"),
+        detector: DetectorConfig::default(),
+        detect_every: 5,
+    };
+    let mut lock = LockTracker::open(&settings).expect("the synthetic-sea model loads");
+    let first = seq.frame(0).expect("frame 1");
+    let truth = seq.truth[0].expect("the target is visible in frame 1");
+    lock.init(&first, truth).expect("the lock starts");
+    assert!(
+        matches!(lock.first_lock(), Some(FirstLock::Candidate(_))),
+        "{:?}",
+        lock.first_lock()
+    );
+    let mut on_target = 0;
+    for index in 1..seq.len() {
+        let frame = seq.frame(index).expect("frame");
+        let estimate = lock.update(&frame).expect("update");
+        if let (Some(b), Some(t)) = (estimate.bbox_in_image, seq.truth[index]) {
+            on_target += usize::from(b.center_distance(&t) <= 20.0);
+        }
+    }
+    assert!(
+        on_target * 10 >= (seq.len() - 1) * 9,
+        "within 20 px of the target in {on_target} of {} frames",
+        seq.len() - 1
+    );
+
+    let mut region = LockTracker::open(&settings).expect("the model loads");
+    let sea = BBox::new(20.0, 400.0, 40.0, 30.0);
+    assert!(
+        sea.iou(&truth) == 0.0,
+        "the sea box is away from the target"
+    );
+    region.init(&first, sea).expect("a region lock starts");
+    assert_eq!(region.first_lock(), Some(FirstLock::Region(REGION_ID_BASE)));
+}

@@ -8,6 +8,7 @@ use std::time::Instant;
 use anyhow::Context as _;
 use indicatif::{ProgressBar, ProgressStyle};
 
+use super::lock;
 use super::report::Report;
 use super::run::{EvalSequence, TrackerSpec, evaluate};
 use crate::vision::source::OtbSequence;
@@ -31,13 +32,21 @@ pub struct TrackerEvalArgs {
     /// OTB-format sequence folders (img/0001.jpg..., groundtruth_rect.txt)
     #[arg(long, value_name = "DIR", num_args = 1..)]
     pub otb: Vec<PathBuf>,
-    /// Trackers to compare
+    /// Trackers to compare: camshift, camshift-kalman, kcf, csrt, and lock (the robot's
+    /// whole lock: detector, candidates, target lock)
     #[arg(
         long,
         value_delimiter = ',',
         default_value = "camshift,camshift-kalman,kcf,csrt"
     )]
-    pub trackers: Vec<TrackerKind>,
+    pub trackers: Vec<EvalTracker>,
+    /// The lock's detector model (default: the one the edge runs on that kind of
+    /// source: the synthetic-sea model on synthetic scenes, the real-world one on video)
+    #[arg(long, value_name = "PATH")]
+    pub model: Option<PathBuf>,
+    /// The lock runs the detector on every Nth frame, as the edge's `detect_every`
+    #[arg(long, value_name = "N", default_value_t = crate::config::DEFAULT_DETECT_EVERY)]
+    pub detect_every: u32,
     /// Only these synthetic scenarios (default: all)
     #[arg(long, value_delimiter = ',', value_name = "NAME")]
     pub scenarios: Vec<String>,
@@ -52,7 +61,42 @@ pub struct TrackerEvalArgs {
     pub out: PathBuf,
 }
 
+/// A tracker `seatrack eval` runs: a single-target tracker, or the robot's lock.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EvalTracker {
+    Single(TrackerKind),
+    Lock,
+}
+
+impl std::str::FromStr for EvalTracker {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        if s == lock::NAME {
+            return Ok(EvalTracker::Lock);
+        }
+        s.parse().map(EvalTracker::Single).map_err(|_| {
+            format!("unknown tracker {s:?}; known: camshift, camshift-kalman, kcf, csrt, lock")
+        })
+    }
+}
+
 impl TrackerEvalArgs {
+    /// The trackers to run, in the order given.
+    fn tracker_specs(&self) -> Vec<TrackerSpec> {
+        self.trackers
+            .iter()
+            .map(|tracker| match *tracker {
+                EvalTracker::Single(kind) => TrackerSpec::of(kind),
+                EvalTracker::Lock => {
+                    let (model, detect_every) = (self.model.clone(), self.detect_every);
+                    TrackerSpec::lock(move |seq| {
+                        lock::settings_for(seq, model.as_deref(), detect_every)
+                    })
+                }
+            })
+            .collect()
+    }
+
     fn sequences(&self) -> anyhow::Result<Vec<EvalSequence>> {
         let mut out = Vec::new();
         let synthetic = self.suite.contains(&Suite::Synthetic)
@@ -182,7 +226,7 @@ pub fn run(args: &TrackerEvalArgs) -> anyhow::Result<Report> {
     let started = Instant::now();
     let sequences = args.sequences()?;
     anyhow::ensure!(!sequences.is_empty(), "no sequences to evaluate");
-    let trackers: Vec<TrackerSpec> = args.trackers.iter().map(|&k| TrackerSpec::of(k)).collect();
+    let trackers = args.tracker_specs();
     anyhow::ensure!(!trackers.is_empty(), "no trackers to evaluate");
     let report = run_one(&sequences, &trackers, "trackers")?;
     let written = report

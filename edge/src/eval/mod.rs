@@ -3,6 +3,7 @@
 //! and the plots. `seatrack eval` is [`cli::run`].
 
 pub mod cli;
+pub mod lock;
 pub mod metrics;
 pub mod plot;
 pub mod report;

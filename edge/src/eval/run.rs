@@ -3,6 +3,7 @@
 
 use std::time::Instant;
 
+use super::lock::{LockSettings, LockTracker};
 use super::metrics::TrackRecord;
 use crate::vision::frame::Frame;
 use crate::vision::geometry::BBox;
@@ -94,7 +95,9 @@ impl EvalSequence {
     }
 }
 
-type Factory = Box<dyn Fn() -> Result<Box<dyn Tracker + Send>, TrackError>>;
+/// Makes a fresh tracker for a sequence (the lock chooses its detector by the kind of
+/// sequence; the single-target trackers ignore it).
+type Factory = Box<dyn Fn(&EvalSequence) -> Result<Box<dyn Tracker + Send>, TrackError>>;
 
 /// A tracker to evaluate: its label in the tables and how to make a fresh one.
 pub struct TrackerSpec {
@@ -115,7 +118,17 @@ impl TrackerSpec {
     pub fn of(kind: TrackerKind) -> Self {
         Self {
             label: kind.name().to_string(),
-            make: Box::new(move || kind.create()),
+            make: Box::new(move |_| kind.create()),
+        }
+    }
+
+    /// The robot's whole lock (`lock`), its detector chosen per sequence.
+    pub fn lock(choose: impl Fn(&EvalSequence) -> LockSettings + 'static) -> Self {
+        Self {
+            label: super::lock::NAME.to_string(),
+            make: Box::new(move |seq| {
+                Ok(Box::new(LockTracker::open(&choose(seq))?) as Box<dyn Tracker + Send>)
+            }),
         }
     }
 
@@ -123,7 +136,7 @@ impl TrackerSpec {
     pub fn camshift_kalman(label: &str, config: camshift_kalman::Config) -> Self {
         Self {
             label: label.to_string(),
-            make: Box::new(move || {
+            make: Box::new(move |_| {
                 Ok(Box::new(CamShiftKalman::new(config)) as Box<dyn Tracker + Send>)
             }),
         }
@@ -160,7 +173,7 @@ pub fn evaluate(
         })?;
         let mut running: Vec<Option<Box<dyn Tracker + Send>>> = Vec::new();
         for spec in trackers {
-            let mut t = (spec.make)().map_err(|source| EvalError::Tracker {
+            let mut t = (spec.make)(seq).map_err(|source| EvalError::Tracker {
                 tracker: spec.label.clone(),
                 source,
             })?;

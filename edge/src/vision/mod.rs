@@ -13,6 +13,7 @@ pub use frame::{Frame, FrameError};
 pub use geometry::BBox;
 
 pub mod candidates;
+pub mod core;
 pub mod dataset;
 pub mod detect;
 pub mod target_lock;

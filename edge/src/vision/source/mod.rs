@@ -79,6 +79,12 @@ pub trait FrameSource: Send + std::fmt::Debug {
     fn describe(&self) -> String;
     /// The next frame; `Ok(None)` at the end of a finite stream (file, folder).
     fn next_frame(&mut self) -> Result<Option<Frame>, SourceError>;
+    /// The nominal time between frames of a recorded source (a file, a folder), which
+    /// the edge paces it at as a camera would deliver it; `None` for a live source,
+    /// which paces itself.
+    fn frame_period(&self) -> Option<Duration> {
+        None
+    }
 }
 
 /// A source as the command line names it.
@@ -362,6 +368,20 @@ impl FrameSource for CaptureSource {
         let frame = Frame::new(to_bgr(mat)?, None, self.next_seq, captured_at_us)?;
         self.next_seq += 1;
         Ok(Some(frame))
+    }
+
+    fn frame_period(&self) -> Option<Duration> {
+        if self.live {
+            return None;
+        }
+        // A file that declares no rate plays at 30 fps.
+        let fps = self
+            .cap
+            .get(videoio::CAP_PROP_FPS)
+            .ok()
+            .filter(|fps| fps.is_finite() && (1.0..=240.0).contains(fps))
+            .unwrap_or(30.0);
+        Some(Duration::from_secs_f64(1.0 / fps))
     }
 }
 

@@ -300,6 +300,10 @@ impl super::FrameSource for OtbSource {
         self.next += 1;
         Ok(Some(frame))
     }
+
+    fn frame_period(&self) -> Option<std::time::Duration> {
+        Some(std::time::Duration::from_micros(OTB_FRAME_PERIOD_US))
+    }
 }
 
 #[cfg(test)]

@@ -65,6 +65,9 @@ pub enum TrackError {
     NoColour,
     #[error("opencv failed in the tracker: {0}")]
     OpenCv(#[from] opencv::Error),
+    /// The detector of a tracker built on one (`seatrack eval --trackers lock`).
+    #[error("the detector failed: {0}")]
+    Detector(Box<crate::vision::detect::DetectError>),
 }
 
 /// A single-target tracker.

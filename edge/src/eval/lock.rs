@@ -1,0 +1,182 @@
+//! `seatrack eval --trackers lock`: the robot's whole lock as one tracker, so it is
+//! scored on recorded video like any other. It runs what the edge runs
+//! ([`VisionCore`]: the detector every `detect_every`-th frame, candidates, the target
+//! lock followed by camshift-kalman between detections, re-acquisition), with the
+//! detector run in line instead of on its own thread: a frame's detections are applied
+//! before the next frame is tracked, as the pipeline applies them a frame late.
+//!
+//! The first frame's ground-truth box is the operator's lock, chosen as the dashboard
+//! would: the candidate under it (the detector's box with the highest IoU, at least
+//! [`SELECT_MIN_IOU`]), else a region lock on the box itself.
+//!
+//! Time: `update` includes the detector on the frames it runs on, so the mean time
+//! per frame counts the detector at its real rate (the median does not).
+
+use std::path::{Path, PathBuf};
+
+use seatrack_common::wire::BoxPx;
+
+use super::run::EvalSequence;
+use crate::vision::core::{DetectorRun, VisionConfig, VisionCore, image_size};
+use crate::vision::detect::{Detector, DetectorConfig};
+use crate::vision::frame::Frame;
+use crate::vision::geometry::BBox;
+use crate::vision::tracking::{Estimate, TrackError, TrackState, Tracker};
+
+/// IoU a detection needs with the operator's box to be the candidate clicked.
+pub const SELECT_MIN_IOU: f32 = 0.3;
+
+/// The tracker name `--trackers` takes.
+pub const NAME: &str = "lock";
+
+/// How the lock is run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LockSettings {
+    pub model: PathBuf,
+    pub detector: DetectorConfig,
+    /// The detector runs on every Nth frame (the edge's `detect_every`).
+    pub detect_every: u32,
+}
+
+/// The lock's settings for `seq`: `model` when given, else the model the edge runs
+/// on that kind of source.
+pub fn settings_for(seq: &EvalSequence, model: Option<&Path>, detect_every: u32) -> LockSettings {
+    let model = match (model, seq) {
+        (Some(model), _) => model.to_path_buf(),
+        (None, EvalSequence::Synthetic(_)) => crate::config::default_model_path(),
+        (None, EvalSequence::Otb(_)) => crate::config::default_model_path(),
+    };
+    LockSettings {
+        model,
+        detector: DetectorConfig::default(),
+        detect_every,
+    }
+}
+
+/// How the operator's first lock was made.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FirstLock {
+    /// A candidate under the box (its track id).
+    Candidate(u32),
+    /// No candidate matched: a region lock on the box.
+    Region(u32),
+}
+
+/// The robot's lock as a [`Tracker`].
+pub struct LockTracker {
+    detector: Detector,
+    core: VisionCore,
+    detect_every: u64,
+    frames: u64,
+    pending: Option<DetectorRun>,
+    first_lock: Option<FirstLock>,
+}
+
+impl LockTracker {
+    pub fn open(settings: &LockSettings) -> Result<LockTracker, TrackError> {
+        let detector = Detector::open(&settings.model, settings.detector.clone())
+            .map_err(|error| TrackError::Detector(Box::new(error)))?;
+        let core = VisionCore::new(detector.class_names().to_vec(), VisionConfig::default());
+        Ok(LockTracker {
+            detector,
+            core,
+            detect_every: u64::from(settings.detect_every.max(1)),
+            frames: 0,
+            pending: None,
+            first_lock: None,
+        })
+    }
+
+    /// How the operator's lock was made at `init` (`None` before it).
+    pub fn first_lock(&self) -> Option<FirstLock> {
+        self.first_lock
+    }
+
+    fn detect(&mut self, frame: &Frame) -> Result<DetectorRun, TrackError> {
+        let detections = self
+            .detector
+            .detect(&frame.color)
+            .map_err(|error| TrackError::Detector(Box::new(error)))?;
+        Ok(DetectorRun {
+            frame_seq: frame.frame_seq,
+            captured_at_us: i64::try_from(frame.captured_at_us).unwrap_or(i64::MAX),
+            detections,
+        })
+    }
+}
+
+fn to_px(b: BBox) -> BoxPx {
+    BoxPx {
+        x: b.x,
+        y: b.y,
+        width: b.width,
+        height: b.height,
+    }
+}
+
+impl Tracker for LockTracker {
+    fn name(&self) -> &'static str {
+        NAME
+    }
+
+    fn init(&mut self, frame: &Frame, bbox: BBox) -> Result<(), TrackError> {
+        // What the operator's screen shows on the first frame: the detector's boxes.
+        let run = self.detect(frame)?;
+        self.core.apply_detections(&run);
+        let target = to_px(bbox);
+        let under = self
+            .core
+            .candidates()
+            .candidates()
+            .iter()
+            .map(|c| (crate::vision::detect::iou(&c.bbox_in_image, &target), c))
+            .filter(|(iou, _)| *iou >= SELECT_MIN_IOU)
+            .max_by(|(a, _), (b, _)| a.total_cmp(b))
+            .map(|(_, c)| c.track_id);
+        self.first_lock = Some(match under {
+            Some(track_id) => {
+                self.core
+                    .select_track(track_id)
+                    .map_err(|_| TrackError::NotInitialised)?;
+                FirstLock::Candidate(track_id)
+            }
+            None => {
+                let region = target.to_norm(image_size(frame));
+                let id = self
+                    .core
+                    .select_region(frame, region)
+                    .map_err(|e| match e {
+                        crate::vision::core::SelectError::Region(error) => error,
+                        crate::vision::core::SelectError::UnknownTrack(_) => {
+                            TrackError::NotInitialised
+                        }
+                    })?;
+                FirstLock::Region(id)
+            }
+        });
+        self.frames = 1;
+        Ok(())
+    }
+
+    fn update(&mut self, frame: &Frame) -> Result<Estimate, TrackError> {
+        if self.first_lock.is_none() {
+            return Err(TrackError::NotInitialised);
+        }
+        if let Some(run) = self.pending.take() {
+            self.core.apply_detections(&run);
+        }
+        let perception = self.core.track(frame);
+        if self.frames.is_multiple_of(self.detect_every) {
+            self.pending = Some(self.detect(frame)?);
+        }
+        self.frames += 1;
+        Ok(match perception.locked {
+            Some((b, state, confidence)) if state != TrackState::Lost => Estimate {
+                bbox_in_image: Some(BBox::new(b.x, b.y, b.width, b.height)),
+                state,
+                confidence,
+            },
+            _ => Estimate::lost(),
+        })
+    }
+}
