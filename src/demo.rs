@@ -333,7 +333,7 @@ fn robot_config(id: &RobotId, source: &str, journal: &Path) -> anyhow::Result<Ed
         id.as_str()
     );
     let mut config = EdgeConfig::parse(&text, Path::new("demo"))?;
-    config.model = seatrack_edge::config::default_model_path();
+    config.model = Some(seatrack_edge::config::default_model_path());
     config.journal.dir = journal.to_owned();
     Ok(config)
 }

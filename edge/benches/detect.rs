@@ -1,7 +1,9 @@
 //! Detector hot paths, each against a baseline in the same run: letterboxing straight
 //! into the NCHW tensor vs the usual OpenCV chain (resize, border, cvtColor,
 //! convertTo, split, copy), the shipped model's inference vs an ONNX Runtime call on a
-//! trivial model (the fixed cost of a run), and decoding + NMS of the model's output.
+//! trivial model (the fixed cost of a run), decoding + NMS of the model's output, and
+//! the whole `detect` of the real-footage model (YOLOX-Nano, 416x416) against the
+//! synthetic-sea model's on the same frame.
 //!
 //!     cargo bench -p seatrack-edge --bench detect -- --warm-up-time 1 --measurement-time 3
 
@@ -120,6 +122,19 @@ fn bench(c: &mut Criterion) {
         })
     });
     group.bench_function("full_detect", |b| {
+        b.iter(|| detector.detect(black_box(&image)).unwrap())
+    });
+    group.finish();
+
+    // The two shipped models on the same 640x480 frame: seatrack-det is the baseline.
+    let mut yolox =
+        Detector::open(&repo("models/yolox-nano.onnx"), DetectorConfig::default()).unwrap();
+    let mut group = c.benchmark_group("detect_models_640x480");
+    group.sample_size(30);
+    group.bench_function("yolox_nano_full_detect", |b| {
+        b.iter(|| yolox.detect(black_box(&image)).unwrap())
+    });
+    group.bench_function("baseline_seatrack_det_full_detect", |b| {
         b.iter(|| detector.detect(black_box(&image)).unwrap())
     });
     group.finish();

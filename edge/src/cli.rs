@@ -23,7 +23,8 @@ pub struct EdgeArgs {
     /// MCU transport: sim, serial:<device>[@baud], i2c:<bus>@<address>
     #[arg(long, value_name = "SPEC")]
     pub mcu: Option<String>,
-    /// The detector's ONNX model
+    /// The detector's ONNX model for every source (default: chosen by the source,
+    /// see [detector] in the config)
     #[arg(long, value_name = "FILE")]
     pub model: Option<PathBuf>,
     /// Run the detector on every Nth frame (tracking runs on every frame)
@@ -121,7 +122,9 @@ impl EdgeArgs {
         }
         set(&mut config.source, &self.source);
         set(&mut config.mcu, &self.mcu);
-        set(&mut config.model, &self.model);
+        if self.model.is_some() {
+            config.model = self.model.clone();
+        }
         set(&mut config.detect_every, &self.detect_every);
         set(&mut config.controller.kp, &self.kp);
         set(&mut config.controller.ki, &self.ki);

@@ -1,6 +1,7 @@
 //! The edge's TOML configuration (`seatrack edge --config FILE`); the documented
 //! example is `docs/edge.example.toml`, parsed by a test so the two cannot drift.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -11,6 +12,10 @@ use serde::Deserialize;
 
 use crate::link::journal::JournalCaps;
 use crate::robot::control::ControlConfig;
+use crate::vision::detect::{
+    self, DetectError, Detector, DetectorConfig, NmsMode, OtherClasses, Placement,
+};
+use crate::vision::source::SourceSpec;
 
 pub const DEFAULT_JOURNAL_DIR: &str = "/var/lib/seatrack/journal";
 pub const DEFAULT_JOURNAL_SYNC_MS: u64 = 1000;
@@ -20,19 +25,31 @@ pub const DEFAULT_STREAM_SCALE: f32 = 0.5;
 /// No frame byte-rate budget unless configured (`stream.max_kbps`).
 pub const DEFAULT_STREAM_MAX_KBPS: u32 = 0;
 pub const DEFAULT_COMMAND_MAX_AGE_MS: u64 = 5000;
+/// The model for the synthetic sea: trained on it (`[detector] sea_model`).
 pub const DEFAULT_MODEL: &str = "models/seatrack-det.onnx";
+/// The model for real footage: YOLOX-Nano, trained on COCO (`[detector] real_model`).
+pub const DEFAULT_REAL_MODEL: &str = "models/yolox-nano.onnx";
 pub const DEFAULT_DETECT_EVERY: u32 = 5;
 
-/// The model when none is configured: the shipped one in the checkout the binary was
-/// built in, while it is there (so the binary runs from any directory), else
-/// [`DEFAULT_MODEL`] under the working directory.
-pub fn default_model_path() -> PathBuf {
-    let repo_model = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../")).join(DEFAULT_MODEL);
+/// `relative` (a shipped model) in the checkout the binary was built in, while it is
+/// there (so the binary runs from any directory), else under the working directory.
+pub fn shipped_model_path(relative: &str) -> PathBuf {
+    let repo_model = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../")).join(relative);
     if repo_model.is_file() {
         repo_model
     } else {
-        PathBuf::from(DEFAULT_MODEL)
+        PathBuf::from(relative)
     }
+}
+
+/// The synthetic-sea model, [`DEFAULT_MODEL`], as [`shipped_model_path`] finds it.
+pub fn default_model_path() -> PathBuf {
+    shipped_model_path(DEFAULT_MODEL)
+}
+
+/// The real-footage model, [`DEFAULT_REAL_MODEL`], as [`shipped_model_path`] finds it.
+pub fn default_real_model_path() -> PathBuf {
+    shipped_model_path(DEFAULT_REAL_MODEL)
 }
 
 fn default_detect_every() -> u32 {
@@ -66,12 +83,16 @@ pub struct EdgeConfig {
     pub source: String,
     /// MCU transport: `sim`, `serial:<device>[@baud]` or `i2c:<bus device>@<address>`.
     pub mcu: String,
-    /// The detector's ONNX model (class names beside it as `<model>.names`).
-    #[serde(default = "default_model_path")]
-    pub model: PathBuf,
+    /// The detector's ONNX model for every source (class names beside it as
+    /// `<model>.names`, its sidecar as `<model>.toml`); absent, the model is chosen by
+    /// the source ([`EdgeConfig::detector_choice`]).
+    #[serde(default)]
+    pub model: Option<PathBuf>,
     /// Run the detector on every Nth frame (tracking runs on every frame).
     #[serde(default = "default_detect_every")]
     pub detect_every: u32,
+    #[serde(default)]
+    pub detector: DetectorSection,
     #[serde(default)]
     pub journal: JournalSection,
     #[serde(default)]
@@ -139,6 +160,111 @@ impl ControllerSection {
             range_kp: self.range_kp,
             ..ControlConfig::default()
         }
+    }
+}
+
+/// `[detector]`: which model runs for which source, and how its output is filtered.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DetectorSection {
+    /// The model for the synthetic sea (`sim`, `sim:NAME`): its life rings, buoys and
+    /// debris are not COCO classes.
+    pub sea_model: PathBuf,
+    /// The model for real footage: a camera, a device, a file, a URL, a GStreamer
+    /// pipeline or an OTB folder.
+    pub real_model: PathBuf,
+    /// Minimum score (objectness x class) a detection needs.
+    pub confidence_threshold: f32,
+    /// IoU above which NMS suppresses the weaker of two boxes.
+    pub iou_threshold: f32,
+    /// Whether boxes of different classes suppress each other.
+    pub nms: NmsMode,
+    pub max_detections: usize,
+    /// Classes the class map does not name: kept as `other:<name>` or dropped;
+    /// absent: as the model's sidecar says (kept when it says nothing).
+    pub other_classes: Option<OtherClasses>,
+    /// Where the frame sits in the input; absent: as the model's sidecar says.
+    pub letterbox: Option<Placement>,
+    /// Model class -> seatrack class, replacing the sidecar's map; absent: the sidecar's.
+    pub class_map: Option<BTreeMap<String, String>>,
+}
+
+impl Default for DetectorSection {
+    fn default() -> Self {
+        DetectorSection {
+            sea_model: default_model_path(),
+            real_model: default_real_model_path(),
+            confidence_threshold: detect::DEFAULT_CONFIDENCE_THRESHOLD,
+            iou_threshold: detect::DEFAULT_IOU_THRESHOLD,
+            nms: NmsMode::PerClass,
+            max_detections: detect::DEFAULT_MAX_DETECTIONS,
+            other_classes: None,
+            letterbox: None,
+            class_map: None,
+        }
+    }
+}
+
+impl DetectorSection {
+    /// The [`DetectorConfig`] this section describes.
+    pub fn detector_config(&self) -> DetectorConfig {
+        DetectorConfig {
+            confidence_threshold: self.confidence_threshold,
+            iou_threshold: self.iou_threshold,
+            max_detections: self.max_detections,
+            letterbox: self.letterbox,
+            class_map: self.class_map.clone(),
+            other_classes: self.other_classes,
+            nms: self.nms,
+            ..DetectorConfig::default()
+        }
+    }
+}
+
+/// Why a model was chosen for a source.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ModelReason {
+    /// `model` in the file or `--model` on the command line.
+    Configured,
+    /// The synthetic sea: the model trained on it.
+    SyntheticSource,
+    /// Real footage of this kind (`camera`, `file`, `otb`, ...): the COCO model.
+    RealSource(&'static str),
+}
+
+impl std::fmt::Display for ModelReason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ModelReason::Configured => write!(f, "configured (model / --model)"),
+            ModelReason::SyntheticSource => write!(
+                f,
+                "synthetic sea source: the model trained on it (life rings, buoys and debris are not coco classes)"
+            ),
+            ModelReason::RealSource(kind) => write!(
+                f,
+                "real {kind} source: the coco-trained model (detector.real_model)"
+            ),
+        }
+    }
+}
+
+/// The model the edge runs for its source, how, and why.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DetectorChoice {
+    pub model: PathBuf,
+    pub config: DetectorConfig,
+    pub reason: ModelReason,
+}
+
+impl DetectorChoice {
+    /// Logs the choice (one info line: model, reason) and loads the model.
+    pub fn open(self) -> Result<Detector, DetectError> {
+        tracing::info!(
+            model = %self.model.display(),
+            reason = %self.reason,
+            "detector model chosen"
+        );
+        Detector::open(&self.model, self.config)
     }
 }
 
@@ -243,6 +369,36 @@ impl Default for CommandsSection {
 }
 
 impl EdgeConfig {
+    /// The detector for `source`: the configured `model` if any, else the synthetic-sea
+    /// model for a synthetic source and the COCO model for real footage.
+    pub fn detector_choice(&self, source: &SourceSpec) -> DetectorChoice {
+        let config = self.detector.detector_config();
+        let (model, reason) = match (&self.model, source) {
+            (Some(model), _) => (model.clone(), ModelReason::Configured),
+            (None, SourceSpec::Synthetic(_)) => (
+                self.detector.sea_model.clone(),
+                ModelReason::SyntheticSource,
+            ),
+            (None, real) => (
+                self.detector.real_model.clone(),
+                ModelReason::RealSource(match real {
+                    SourceSpec::CameraIndex(_) | SourceSpec::Device(_) => "camera",
+                    SourceSpec::DepthDevice(_) => "depth camera",
+                    SourceSpec::File(_) => "video file",
+                    SourceSpec::Url(_) => "url",
+                    SourceSpec::Pipeline(_) => "gstreamer",
+                    SourceSpec::Otb(_) => "otb folder",
+                    SourceSpec::Synthetic(_) => "synthetic",
+                }),
+            ),
+        };
+        DetectorChoice {
+            model,
+            config,
+            reason,
+        }
+    }
+
     /// Reads and checks a config file.
     pub fn load(path: &Path) -> Result<EdgeConfig, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
@@ -296,6 +452,23 @@ impl EdgeConfig {
         }
         if config.detect_every == 0 {
             return invalid("detect_every must be at least 1".into());
+        }
+        let d = &config.detector;
+        if !(d.confidence_threshold.is_finite() && (0.0..=1.0).contains(&d.confidence_threshold))
+        {
+            return invalid(format!(
+                "detector.confidence_threshold = {} must be within 0..1",
+                d.confidence_threshold
+            ));
+        }
+        if !(d.iou_threshold.is_finite() && d.iou_threshold > 0.0 && d.iou_threshold <= 1.0) {
+            return invalid(format!(
+                "detector.iou_threshold = {} must be within (0, 1]",
+                d.iou_threshold
+            ));
+        }
+        if d.max_detections == 0 {
+            return invalid("detector.max_detections must be at least 1".into());
         }
         if config.journal.segment_mib == 0 || config.journal.max_mib < config.journal.segment_mib {
             return invalid(
@@ -361,6 +534,92 @@ mod tests {
             config.safety.stop_after_no_contact(),
             Some(Duration::from_secs(120))
         );
+        assert_eq!(config.model, None, "the example lets the source choose");
+        let d = &config.detector;
+        assert_eq!(d.sea_model, PathBuf::from(DEFAULT_MODEL));
+        assert_eq!(d.real_model, PathBuf::from(DEFAULT_REAL_MODEL));
+        assert_eq!(
+            (
+                d.confidence_threshold,
+                d.iou_threshold,
+                d.nms,
+                d.max_detections
+            ),
+            (
+                detect::DEFAULT_CONFIDENCE_THRESHOLD,
+                detect::DEFAULT_IOU_THRESHOLD,
+                NmsMode::PerClass,
+                detect::DEFAULT_MAX_DETECTIONS
+            ),
+            "the example shows the default filtering"
+        );
+        assert_eq!(d.other_classes, Some(OtherClasses::Keep));
+        assert_eq!(d.letterbox, None);
+        assert_eq!(d.class_map, None);
+    }
+
+    #[test]
+    fn the_model_follows_the_source_unless_configured() {
+        let config = EdgeConfig::parse(
+            "robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\n",
+            Path::new("min.toml"),
+        )
+        .unwrap();
+        let sea = default_model_path();
+        let real = default_real_model_path();
+        let cases = [
+            ("sim", &sea, ModelReason::SyntheticSource),
+            ("sim:fog", &sea, ModelReason::SyntheticSource),
+            ("0", &real, ModelReason::RealSource("camera")),
+            ("/dev/video2", &real, ModelReason::RealSource("camera")),
+            ("depth:/dev/video4", &real, ModelReason::RealSource("depth camera")),
+            ("harbour.mp4", &real, ModelReason::RealSource("video file")),
+            ("rtsp://127.0.0.1/cam", &real, ModelReason::RealSource("url")),
+            ("gst:videotestsrc ! appsink", &real, ModelReason::RealSource("gstreamer")),
+            ("otb:/data/Human3", &real, ModelReason::RealSource("otb folder")),
+        ];
+        for (source, model, reason) in cases {
+            let choice = config.detector_choice(&SourceSpec::parse(source));
+            assert_eq!((&choice.model, choice.reason), (model, reason), "{source}");
+            assert_eq!(choice.config, config.detector.detector_config());
+        }
+        assert!(real.ends_with(DEFAULT_REAL_MODEL) && sea.ends_with(DEFAULT_MODEL));
+        assert!(
+            ModelReason::SyntheticSource.to_string().contains("synthetic sea")
+                && ModelReason::RealSource("camera").to_string().contains("real camera source")
+        );
+
+        // `model` (or --model) wins for every source.
+        let mut configured = config.clone();
+        configured.model = Some(PathBuf::from("my.onnx"));
+        for source in ["sim", "0", "clip.mp4"] {
+            let choice = configured.detector_choice(&SourceSpec::parse(source));
+            assert_eq!(
+                (choice.model, choice.reason),
+                (PathBuf::from("my.onnx"), ModelReason::Configured)
+            );
+        }
+    }
+
+    #[test]
+    fn the_detector_section_overrides_the_sidecar() {
+        let config = EdgeConfig::parse(
+            "robot_id = \"r1\"\nsource = \"0\"\nmcu = \"sim\"\n[detector]\n\
+             real_model = \"m/real.onnx\"\nconfidence_threshold = 0.1\nnms = \"all-classes\"\n\
+             other_classes = \"drop\"\nletterbox = \"centre\"\n\
+             class_map = { person = \"person\", surfboard = \"debris\" }\n",
+            Path::new("d.toml"),
+        )
+        .unwrap();
+        let choice = config.detector_choice(&SourceSpec::parse("0"));
+        assert_eq!(choice.model, PathBuf::from("m/real.onnx"));
+        let c = choice.config;
+        assert_eq!(c.confidence_threshold, 0.1);
+        assert_eq!(c.nms, NmsMode::AllClasses);
+        assert_eq!(c.other_classes, Some(OtherClasses::Drop));
+        assert_eq!(c.letterbox, Some(Placement::Centre));
+        let map = c.class_map.expect("a class map");
+        assert_eq!(map.get("surfboard").map(String::as_str), Some("debris"));
     }
 
     #[test]
@@ -407,6 +666,22 @@ mod tests {
             (
                 "robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\n[journal]\nmax_mib = 1\nsegment_mib = 4\n",
                 "journal.max_mib",
+            ),
+            (
+                "robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\n[detector]\nconfidence_threshold = 1.5\n",
+                "detector.confidence_threshold = 1.5",
+            ),
+            (
+                "robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\n[detector]\niou_threshold = 0\n",
+                "detector.iou_threshold = 0",
+            ),
+            (
+                "robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\n[detector]\nnms = \"none\"\n",
+                "unknown variant `none`",
+            ),
+            (
+                "robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\n[detector]\nmodel = \"x.onnx\"\n",
+                "unknown field `model`",
             ),
         ];
         for (text, expected) in cases {

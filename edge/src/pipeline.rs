@@ -57,7 +57,7 @@ use crate::robot::sim::{self, SimConfig, SimConnector, SimSnapshot};
 use crate::robot::transport::{Connector, McuSpec, McuSpecError};
 use crate::stages::{CpuTimer, Stage, StageStats};
 use crate::vision::candidates::{AutoLockPolicy, CandidateConfig, CandidateTracker};
-use crate::vision::detect::{DetectError, Detector, DetectorConfig};
+use crate::vision::detect::DetectError;
 use crate::vision::frame::Frame;
 use crate::vision::source::{FrameSource, SourceError, SourceSpec, SyntheticSource};
 use crate::vision::synthetic::CameraPose;
@@ -173,7 +173,7 @@ pub async fn run_observed(
     let robot_id = config.robot_id.clone();
     let mcu_spec = McuSpec::parse(&config.mcu)?;
     let source_spec = SourceSpec::parse(&config.source);
-    let detector = Detector::open(&config.model, DetectorConfig::default())?;
+    let detector = config.detector_choice(&source_spec).open()?;
     let journal = Arc::new(Mutex::new(Journal::open(
         &config.journal.dir,
         config.journal.caps(),

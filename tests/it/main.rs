@@ -28,3 +28,4 @@ mod tidy;
 mod tracking;
 mod web_dashboard;
 mod wire_over_zenoh;
+mod yolox_model;

@@ -1,5 +1,7 @@
-//! Turning a detector's output tensor into boxes: seatrack's own grid layout and the
-//! standard YOLOv5 and YOLOv8 ONNX layouts, told apart by the output's shape.
+//! Turning a detector's output tensor into boxes: seatrack's own grid layout, the
+//! standard YOLOv5 and YOLOv8 ONNX layouts, told apart by the output's shape, and
+//! YOLOX's raw grid output, which has YOLOv5's shape and so is only ever read when
+//! the model's sidecar declares it (`layout = "yolox"`).
 //!
 //! Boxes come out in the model's input pixels (the letterboxed image); the caller
 //! maps them back to the captured image.
@@ -21,6 +23,72 @@ pub enum OutputLayout {
     /// Ultralytics YOLOv8/YOLO11 export: `[1, 4 + C, N]`, columns of centre x, centre y,
     /// width, height (input pixels), then per-class scores; no objectness.
     YoloV8 { boxes: usize },
+    /// YOLOX's raw head: `[1, N, 5 + C]`, one row per anchor point of the stride 8,
+    /// 16 and 32 grids in turn (each row-major), holding the centre's offset from the
+    /// cell (x, y, in cells), log width and log height (in cells), objectness and the
+    /// class scores (both already sigmoid); score = obj * class. Same shape as
+    /// [`OutputLayout::YoloV5`]: declared, never guessed.
+    Yolox { boxes: usize },
+}
+
+/// YOLOX's strides (P3-P5), in output order.
+pub const YOLOX_STRIDES: [usize; 3] = [8, 16, 32];
+
+/// The number of anchor points YOLOX has for an `input_w` x `input_h` input.
+pub fn yolox_anchor_count(input_w: usize, input_h: usize) -> usize {
+    YOLOX_STRIDES
+        .iter()
+        .map(|s| (input_w / s) * (input_h / s))
+        .sum()
+}
+
+/// A layout as a model's sidecar names it (`layout = "..."`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LayoutKind {
+    SeatrackGrid,
+    Yolov5,
+    Yolov8,
+    Yolox,
+}
+
+impl LayoutKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            LayoutKind::SeatrackGrid => "seatrack-grid",
+            LayoutKind::Yolov5 => "yolov5",
+            LayoutKind::Yolov8 => "yolov8",
+            LayoutKind::Yolox => "yolox",
+        }
+    }
+
+    /// The shape this layout has for `classes` classes and an `input_w` x `input_h`
+    /// input, in words (for errors).
+    fn expected(self, classes: usize, input_w: usize, input_h: usize) -> String {
+        match self {
+            LayoutKind::SeatrackGrid => format!("[1, {}, H/8, W/8]", classes + 5),
+            LayoutKind::Yolov5 => format!("[1, N, {}]", classes + 5),
+            LayoutKind::Yolov8 => format!("[1, {}, N]", classes + 4),
+            LayoutKind::Yolox => format!(
+                "[1, {}, {}] (the 8/16/32 grids of a {input_w}x{input_h} input)",
+                yolox_anchor_count(input_w, input_h),
+                classes + 5
+            ),
+        }
+    }
+}
+
+/// An output shape that does not fit the layout the model's sidecar declares.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "model output has shape {shape:?}, but its sidecar declares layout {layout:?}, which is {expected} for {classes} classes; \
+     check the sidecar's layout and that the class-names file lists exactly the model's classes"
+)]
+pub struct DeclaredLayoutMismatch {
+    pub layout: &'static str,
+    pub shape: Vec<i64>,
+    pub classes: usize,
+    pub expected: String,
 }
 
 /// An output shape that matches none of the supported layouts.
@@ -76,11 +144,50 @@ impl OutputLayout {
         }
     }
 
+    /// Reads a fully known output shape as the layout a sidecar declares, checking it fits.
+    pub fn declared(
+        kind: LayoutKind,
+        shape: &[i64],
+        classes: usize,
+        input_w: usize,
+        input_h: usize,
+    ) -> Result<OutputLayout, DeclaredLayoutMismatch> {
+        let mismatch = || DeclaredLayoutMismatch {
+            layout: kind.name(),
+            shape: shape.to_vec(),
+            classes,
+            expected: kind.expected(classes, input_w, input_h),
+        };
+        if classes == 0 || shape.iter().any(|&d| d <= 0) {
+            return Err(mismatch());
+        }
+        let dims: Vec<usize> = shape.iter().map(|&d| d as usize).collect();
+        match (kind, dims.as_slice()) {
+            (LayoutKind::SeatrackGrid, &[1, channels, grid_h, grid_w]) if channels == classes + 5 => {
+                Ok(OutputLayout::Grid { grid_w, grid_h })
+            }
+            (LayoutKind::Yolov5, &[1, boxes, row]) if row == classes + 5 => {
+                Ok(OutputLayout::YoloV5 { boxes })
+            }
+            (LayoutKind::Yolov8, &[1, channels, boxes]) if channels == classes + 4 => {
+                Ok(OutputLayout::YoloV8 { boxes })
+            }
+            (LayoutKind::Yolox, &[1, boxes, row])
+                if row == classes + 5 && boxes == yolox_anchor_count(input_w, input_h) =>
+            {
+                Ok(OutputLayout::Yolox { boxes })
+            }
+            _ => Err(mismatch()),
+        }
+    }
+
     /// Number of `f32` values an output of this layout holds.
     pub fn len(&self, classes: usize) -> usize {
         match *self {
             OutputLayout::Grid { grid_w, grid_h } => (classes + 5) * grid_w * grid_h,
-            OutputLayout::YoloV5 { boxes } => boxes * (classes + 5),
+            OutputLayout::YoloV5 { boxes } | OutputLayout::Yolox { boxes } => {
+                boxes * (classes + 5)
+            }
             OutputLayout::YoloV8 { boxes } => boxes * (classes + 4),
         }
     }
@@ -90,6 +197,7 @@ impl OutputLayout {
             OutputLayout::Grid { .. } => "seatrack-grid",
             OutputLayout::YoloV5 { .. } => "yolov5",
             OutputLayout::YoloV8 { .. } => "yolov8",
+            OutputLayout::Yolox { .. } => "yolox",
         }
     }
 }
@@ -159,6 +267,34 @@ pub fn decode(
                 let confidence = objectness * class_p;
                 if confidence >= confidence_threshold {
                     push(row[0], row[1], row[2], row[3], class_id, confidence);
+                }
+            }
+        }
+        OutputLayout::Yolox { boxes } => {
+            if boxes != yolox_anchor_count(input_w, input_h) {
+                return;
+            }
+            let stride_row = classes + 5;
+            let mut rows = output.chunks_exact(stride_row);
+            for stride in YOLOX_STRIDES {
+                let (grid_w, grid_h) = (input_w / stride, input_h / stride);
+                let s = stride as f32;
+                for gy in 0..grid_h {
+                    for gx in 0..grid_w {
+                        let Some(row) = rows.next() else { return };
+                        let objectness = row[4];
+                        if !passes(objectness, confidence_threshold) {
+                            continue;
+                        }
+                        let (class_id, class_p) = best_class(row[5..].iter().copied());
+                        let confidence = objectness * class_p;
+                        if confidence >= confidence_threshold {
+                            let cx = (row[0] + gx as f32) * s;
+                            let cy = (row[1] + gy as f32) * s;
+                            let (w, h) = (row[2].exp() * s, row[3].exp() * s);
+                            push(cx, cy, w, h, class_id, confidence);
+                        }
+                    }
                 }
             }
         }
@@ -333,6 +469,83 @@ mod tests {
         assert_eq!(out[0].class_id, 2);
         assert!((out[0].confidence - 0.95).abs() < 1e-6);
         assert!(close(&out[0].bbox_in_image, [180.0, 90.0, 40.0, 20.0]));
+    }
+
+    #[test]
+    fn decodes_yolox_grids_of_each_stride() {
+        // A 32x16 input: stride 8 is a 4x2 grid, 16 a 2x1, 32 none (0 rows): 10 rows.
+        let (w, h) = (32, 16);
+        assert_eq!(yolox_anchor_count(w, h), 8 + 2);
+        let mut t = vec![0.0f32; 10 * (CLASSES + 5)];
+        let mut row = |i: usize, v: [f32; 8]| {
+            t[i * (CLASSES + 5)..(i + 1) * (CLASSES + 5)].copy_from_slice(&v)
+        };
+        // Stride 8, cell (gx 2, gy 1) = row 1 * 4 + 2: offset (0.5, 0.25), size e^0 = 1
+        // cell by e^ln2 = 2 cells; objectness 0.9, class 1 at 0.8 -> 0.72.
+        row(6, [0.5, 0.25, 0.0, 2f32.ln(), 0.9, 0.1, 0.8, 0.1]);
+        // Stride 16, cell (gx 1, gy 0) = row 8 + 1: centre (1.0 + 1) * 16 = 32... a box
+        // of e^1 cells; class 2.
+        row(9, [1.0, 0.5, 1.0, 0.0, 0.6, 0.0, 0.0, 1.0]);
+        // Objectness too low, a NaN row and an overflowing size: all skipped.
+        row(0, [0.5, 0.5, 0.0, 0.0, 0.2, 1.0, 0.0, 0.0]);
+        row(1, [f32::NAN, 0.5, 0.0, 0.0, 0.9, 1.0, 0.0, 0.0]);
+        row(2, [0.5, 0.5, 200.0, 0.0, 0.9, 1.0, 0.0, 0.0]);
+        let layout =
+            OutputLayout::declared(LayoutKind::Yolox, &[1, 10, 8], CLASSES, w, h).unwrap();
+        assert_eq!(layout, OutputLayout::Yolox { boxes: 10 });
+        let mut out = Vec::new();
+        decode(layout, &t, CLASSES, w, h, 0.25, &mut out);
+        assert_eq!(out.len(), 2, "{out:?}");
+        assert_eq!(out[0].class_id, 1);
+        assert!((out[0].confidence - 0.72).abs() < 1e-6);
+        // cx = (0.5 + 2) * 8 = 20, cy = (0.25 + 1) * 8 = 10, w = 8, h = 16.
+        assert!(
+            close(&out[0].bbox_in_image, [16.0, 2.0, 8.0, 16.0]),
+            "{:?}",
+            out[0].bbox_in_image
+        );
+        assert_eq!(out[1].class_id, 2);
+        // cx = (1 + 1) * 16 = 32, cy = (0.5 + 0) * 16 = 8, w = e * 16, h = 16.
+        let e16 = std::f32::consts::E * 16.0;
+        assert!(
+            close(&out[1].bbox_in_image, [32.0 - e16 / 2.0, 0.0, e16, 16.0]),
+            "{:?}",
+            out[1].bbox_in_image
+        );
+    }
+
+    #[test]
+    fn a_declared_layout_must_fit_the_shape() {
+        let ok = |kind, shape: &[i64]| OutputLayout::declared(kind, shape, CLASSES, 416, 416);
+        assert_eq!(
+            ok(LayoutKind::Yolox, &[1, 3549, 8]),
+            Ok(OutputLayout::Yolox { boxes: 3549 })
+        );
+        // The same shape declared as YOLOv5 is read as YOLOv5: the sidecar decides.
+        assert_eq!(
+            ok(LayoutKind::Yolov5, &[1, 3549, 8]),
+            Ok(OutputLayout::YoloV5 { boxes: 3549 })
+        );
+        assert_eq!(
+            ok(LayoutKind::Yolov8, &[1, 7, 3549]),
+            Ok(OutputLayout::YoloV8 { boxes: 3549 })
+        );
+        assert_eq!(
+            ok(LayoutKind::SeatrackGrid, &[1, 8, 30, 40]),
+            Ok(OutputLayout::Grid {
+                grid_w: 40,
+                grid_h: 30
+            })
+        );
+        // A YOLOX output for another input size, a YOLOv8 shape declared as YOLOX,
+        // the wrong class count: refused, naming what was expected.
+        let err = ok(LayoutKind::Yolox, &[1, 8400, 8]).unwrap_err();
+        assert!(
+            err.to_string().contains("[1, 3549, 8]") && err.to_string().contains("\"yolox\""),
+            "{err}"
+        );
+        assert!(ok(LayoutKind::Yolox, &[1, 7, 3549]).is_err());
+        assert!(ok(LayoutKind::Yolov5, &[1, 3549, 85]).is_err());
     }
 
     #[test]

@@ -1,6 +1,7 @@
 //! `seatrack eval detector`: AP@0.5 per class and their mean over a held-out seeded
 //! synthetic set, precision and recall at the operating threshold, and per-image
-//! latency split into pre-processing, inference and post-processing.
+//! latency split into pre-processing, inference and post-processing; with `--otb`,
+//! the recall of the labelled target on real footage instead (`otb_eval`).
 //!
 //! Matching is VOC-style: detections sorted by confidence, each takes the unmatched
 //! ground truth of its class with the highest IoU >= 0.5; AP is the area under the
@@ -10,11 +11,18 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-use super::{DEFAULT_CONFIDENCE_THRESHOLD, DetectError, Detection, Detector, DetectorConfig, iou};
+use super::otb_eval::{self, OtbEvalError, RealEvalPlan, RealReport};
+use super::{
+    DEFAULT_CONFIDENCE_THRESHOLD, DetectError, Detection, Detector, DetectorConfig, NmsMode,
+    Placement, iou,
+};
 use crate::vision::dataset::{self, DatasetError, LabelledBox};
 
-/// Default model, relative to the working directory (the repository root).
+/// Default model on the synthetic set, relative to the working directory (the
+/// repository root).
 pub const DEFAULT_MODEL: &str = "models/seatrack-det.onnx";
+/// Default model on real footage (`--otb`).
+pub const DEFAULT_REAL_MODEL: &str = "models/yolox-nano.onnx";
 /// Default number of held-out images.
 pub const DEFAULT_EVAL_IMAGES: u64 = 500;
 /// IoU a detection needs with a ground-truth box to count as found.
@@ -28,12 +36,31 @@ pub struct EvalDetectorArgs {
     /// Folder to write detector.json into
     #[arg(long, value_name = "OUTDIR")]
     pub out: PathBuf,
-    /// ONNX model to evaluate
-    #[arg(long, default_value = DEFAULT_MODEL)]
-    pub model: PathBuf,
-    /// Class-names file (default: <model>.names)
+    /// ONNX model to evaluate (default: models/seatrack-det.onnx on the synthetic set,
+    /// models/yolox-nano.onnx with --otb)
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Class-names file (default: the sidecar's, else <model>.names)
     #[arg(long)]
     pub classes: Option<PathBuf>,
+    /// Real footage instead of the synthetic set: OTB-format sequence folders
+    #[arg(long, value_name = "DIR", num_args = 1..)]
+    pub otb: Vec<PathBuf>,
+    /// With --otb: the class of every sequence's target (default: from --targets)
+    #[arg(long, value_name = "NAME")]
+    pub class: Option<String>,
+    /// With --otb: the file naming each sequence's target class(es)
+    #[arg(long, value_name = "FILE", default_value = otb_eval::DEFAULT_TARGETS)]
+    pub targets: PathBuf,
+    /// With --otb: score every Nth frame (frames 1, N+1, 2N+1, ...)
+    #[arg(long, value_name = "N", default_value_t = otb_eval::DEFAULT_EVERY)]
+    pub every: usize,
+    /// Letterbox placement, overriding the model's sidecar (centre, top-left)
+    #[arg(long, value_enum)]
+    pub letterbox: Option<PlacementArg>,
+    /// NMS across classes instead of per class
+    #[arg(long)]
+    pub nms_all_classes: bool,
     /// Number of held-out synthetic images
     #[arg(long, default_value_t = DEFAULT_EVAL_IMAGES)]
     pub count: u64,
@@ -45,9 +72,47 @@ pub struct EvalDetectorArgs {
     pub confidence: f32,
 }
 
+/// `--letterbox` on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PlacementArg {
+    Centre,
+    TopLeft,
+}
+
+impl EvalDetectorArgs {
+    fn model(&self) -> PathBuf {
+        self.model.clone().unwrap_or_else(|| {
+            PathBuf::from(if self.otb.is_empty() {
+                DEFAULT_MODEL
+            } else {
+                DEFAULT_REAL_MODEL
+            })
+        })
+    }
+
+    fn detector_config(&self, confidence_threshold: f32) -> DetectorConfig {
+        DetectorConfig {
+            confidence_threshold,
+            class_names: self.classes.clone(),
+            letterbox: self.letterbox.map(|p| match p {
+                PlacementArg::Centre => Placement::Centre,
+                PlacementArg::TopLeft => Placement::TopLeft,
+            }),
+            nms: if self.nms_all_classes {
+                NmsMode::AllClasses
+            } else {
+                NmsMode::PerClass
+            },
+            ..DetectorConfig::default()
+        }
+    }
+}
+
 /// Why an evaluation could not run.
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
+    #[error(transparent)]
+    Real(Box<OtbEvalError>),
     #[error(transparent)]
     Detect(#[from] DetectError),
     #[error(transparent)]
@@ -257,12 +322,11 @@ pub fn evaluate(
     mut progress: impl FnMut(u64),
 ) -> Result<DetectorReport, EvalError> {
     let config = DetectorConfig {
-        confidence_threshold: CURVE_MIN_CONFIDENCE,
         max_detections: 300,
-        class_names: args.classes.clone(),
-        ..DetectorConfig::default()
+        ..args.detector_config(CURVE_MIN_CONFIDENCE)
     };
-    let mut detector = Detector::open(&args.model, config)?;
+    let model = args.model();
+    let mut detector = Detector::open(&model, config)?;
     let names = detector.class_names().to_vec();
     let data_names = dataset::class_names();
     if names != data_names {
@@ -365,13 +429,69 @@ pub fn evaluate(
             Some(median(&mut cpu))
         },
         input: detector.input_size(),
-        model: args.model.clone(),
+        model,
     })
 }
 
-/// `seatrack eval detector`: evaluates with a progress bar, writes
-/// `OUTDIR/detector.json` and prints a table.
-pub fn run(args: &EvalDetectorArgs) -> Result<DetectorReport, EvalError> {
+/// What `seatrack eval detector` measured.
+#[derive(Debug, Clone, PartialEq)]
+pub enum EvalReport {
+    Synthetic(DetectorReport),
+    Real(RealReport),
+}
+
+/// `seatrack eval detector`: the synthetic set, or with `--otb` real footage.
+pub fn run(args: &EvalDetectorArgs) -> Result<EvalReport, EvalError> {
+    if args.otb.is_empty() {
+        run_synthetic(args).map(EvalReport::Synthetic)
+    } else {
+        run_real(args).map(EvalReport::Real)
+    }
+}
+
+/// `seatrack eval detector --otb DIR...`: recall of the labelled targets with a
+/// progress bar, `OUTDIR/detector-real.json` and a table.
+pub fn run_real(args: &EvalDetectorArgs) -> Result<RealReport, EvalError> {
+    let plan = RealEvalPlan {
+        model: args.model(),
+        config: args.detector_config(args.confidence),
+        sequences: args.otb.clone(),
+        class: args.class.clone(),
+        targets_file: args.targets.clone(),
+        every: args.every,
+        confidence: args.confidence,
+    };
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{prefix} [{bar:40}] {pos}/{len} frames, {per_sec}, eta {eta}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_prefix("detecting");
+    let report = otb_eval::evaluate_real(&plan, |done, total| {
+        bar.set_length(total);
+        bar.set_position(done);
+    })?;
+    bar.finish_and_clear();
+    std::fs::create_dir_all(&args.out).map_err(|source| EvalError::Io {
+        path: args.out.clone(),
+        source,
+    })?;
+    let path = args.out.join("detector-real.json");
+    let text = serde_json::to_string_pretty(&report.to_json()).unwrap_or_default() + "\n";
+    std::fs::write(&path, text).map_err(|source| EvalError::Io {
+        path: path.clone(),
+        source,
+    })?;
+    otb_eval::print_report(&report);
+    println!("wrote {}", path.display());
+    Ok(report)
+}
+
+/// `seatrack eval detector` on the synthetic set: evaluates with a progress bar,
+/// writes `OUTDIR/detector.json` and prints a table.
+pub fn run_synthetic(args: &EvalDetectorArgs) -> Result<DetectorReport, EvalError> {
     let bar = indicatif::ProgressBar::new(args.count);
     bar.set_style(
         indicatif::ProgressStyle::with_template(

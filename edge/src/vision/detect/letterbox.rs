@@ -1,6 +1,7 @@
 //! Letterbox resize and normalisation from a BGR `Mat` straight into the model's
-//! NCHW float input: one resize into a reused buffer, then one pass that swaps to RGB,
-//! scales to 0..1 and writes the three planes. No per-frame allocation.
+//! NCHW float input: one resize into a reused buffer, then one pass that orders the
+//! channels (RGB or BGR), scales them (0..1 or 0..255) and writes the three planes.
+//! No per-frame allocation. What a model expects is its [`InputFormat`].
 
 use opencv::core::{CV_8UC3, Mat, Size, Vec3b};
 use opencv::imgproc;
@@ -9,9 +10,101 @@ use seatrack_common::wire::BoxPx;
 
 /// Grey (114/255) fills the letterbox bars, as the YOLO exports expect.
 pub const PAD_VALUE: f32 = 114.0 / 255.0;
+/// The bars' grey as an 8-bit value.
+pub const PAD_BYTE: u8 = 114;
+
+/// The order of the colour planes a model reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ColourOrder {
+    /// Red, green, blue (Ultralytics exports, seatrack-det).
+    #[default]
+    Rgb,
+    /// Blue, green, red: OpenCV's own order (YOLOX).
+    Bgr,
+}
+
+/// The range an 8-bit pixel value is scaled to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+pub enum PixelRange {
+    /// value / 255.
+    #[default]
+    #[serde(rename = "0-1")]
+    Unit,
+    /// The value itself, no normalisation (YOLOX).
+    #[serde(rename = "0-255")]
+    Byte,
+}
+
+/// Where the resized image sits in the input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Placement {
+    /// Centred, bars split between both sides (Ultralytics' letterbox).
+    #[default]
+    Centre,
+    /// In the top-left corner, bars only right and below (YOLOX's `preproc`).
+    TopLeft,
+}
+
+/// The resize filter.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Resize {
+    /// `INTER_AREA`: averages when shrinking, which keeps small targets visible.
+    #[default]
+    Area,
+    /// `INTER_LINEAR`: what YOLOX's `preproc` uses, so what it was evaluated with.
+    Linear,
+}
+
+impl Resize {
+    fn opencv(self) -> i32 {
+        match self {
+            Resize::Area => imgproc::INTER_AREA,
+            Resize::Linear => imgproc::INTER_LINEAR,
+        }
+    }
+}
+
+/// What a model's input expects, besides its size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct InputFormat {
+    pub colour_order: ColourOrder,
+    pub pixel_range: PixelRange,
+    pub placement: Placement,
+    /// Grey level (0-255) of the bars.
+    pub pad_value: u8,
+    pub resize: Resize,
+}
+
+impl InputFormat {
+    /// RGB, 0..1, centred, grey 114 bars, `INTER_AREA`: seatrack-det and the
+    /// Ultralytics exports.
+    pub const YOLO: InputFormat = InputFormat {
+        colour_order: ColourOrder::Rgb,
+        pixel_range: PixelRange::Unit,
+        placement: Placement::Centre,
+        pad_value: PAD_BYTE,
+        resize: Resize::Area,
+    };
+
+    /// The value an 8-bit channel value becomes in the tensor.
+    pub fn scale(&self) -> f32 {
+        match self.pixel_range {
+            PixelRange::Unit => 1.0 / 255.0,
+            PixelRange::Byte => 1.0,
+        }
+    }
+
+    /// The bars' value in the tensor.
+    pub fn pad(&self) -> f32 {
+        f32::from(self.pad_value) * self.scale()
+    }
+}
 
 /// How an image was fitted into the model input: scaled by `scale` (aspect kept) and
-/// centred with `pad_x`/`pad_y` pixels of bars, all in input pixels.
+/// placed with `pad_x`/`pad_y` pixels of bars before it, all in input pixels.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Letterbox {
     pub image_w: u32,
@@ -26,8 +119,20 @@ pub struct Letterbox {
 }
 
 impl Letterbox {
-    /// The fit of an `image_w` x `image_h` image into an `input_w` x `input_h` input.
+    /// The centred fit of an `image_w` x `image_h` image into an `input_w` x `input_h` input.
     pub fn new(image_w: u32, image_h: u32, input_w: u32, input_h: u32) -> Letterbox {
+        Letterbox::placed(image_w, image_h, input_w, input_h, Placement::Centre)
+    }
+
+    /// The fit of an `image_w` x `image_h` image into an `input_w` x `input_h` input,
+    /// placed as `placement` says.
+    pub fn placed(
+        image_w: u32,
+        image_h: u32,
+        input_w: u32,
+        input_h: u32,
+        placement: Placement,
+    ) -> Letterbox {
         let scale =
             (input_w as f32 / image_w.max(1) as f32).min(input_h as f32 / image_h.max(1) as f32);
         let resized_w = ((image_w as f32 * scale).round() as u32).clamp(1, input_w);
@@ -40,8 +145,14 @@ impl Letterbox {
             scale,
             resized_w,
             resized_h,
-            pad_x: (input_w - resized_w) / 2,
-            pad_y: (input_h - resized_h) / 2,
+            pad_x: match placement {
+                Placement::Centre => (input_w - resized_w) / 2,
+                Placement::TopLeft => 0,
+            },
+            pad_y: match placement {
+                Placement::Centre => (input_h - resized_h) / 2,
+                Placement::TopLeft => 0,
+            },
         }
     }
 
@@ -138,7 +249,7 @@ pub fn letterbox_bgr(
 #[derive(Default)]
 pub struct Preprocessor {
     resized: Mat,
-    last: Option<Letterbox>,
+    last: Option<(Letterbox, InputFormat)>,
 }
 
 impl Preprocessor {
@@ -146,11 +257,24 @@ impl Preprocessor {
         Preprocessor::default()
     }
 
-    /// Letterboxes the BGR `image` into `input` (NCHW, RGB, 0..1, `input_w` x
-    /// `input_h`), returning the geometry for mapping boxes back.
+    /// Letterboxes the BGR `image` into `input` (NCHW, RGB, 0..1, centred, `input_w`
+    /// x `input_h`: [`InputFormat::YOLO`]), returning the geometry for mapping boxes back.
     pub fn prepare(
         &mut self,
         image: &Mat,
+        input_w: u32,
+        input_h: u32,
+        input: &mut [f32],
+    ) -> Result<Letterbox, PrepareError> {
+        self.prepare_as(image, &InputFormat::YOLO, input_w, input_h, input)
+    }
+
+    /// Letterboxes the BGR `image` into `input` (NCHW, `input_w` x `input_h`) in the
+    /// model's `format`, returning the geometry for mapping boxes back.
+    pub fn prepare_as(
+        &mut self,
+        image: &Mat,
+        format: &InputFormat,
         input_w: u32,
         input_h: u32,
         input: &mut [f32],
@@ -168,30 +292,39 @@ impl Preprocessor {
         if image.typ() != CV_8UC3 {
             return Err(PrepareError::WrongType { found: image.typ() });
         }
-        let geometry = Letterbox::new(image.cols() as u32, image.rows() as u32, input_w, input_h);
-        if self.last != Some(geometry) {
-            input.fill(PAD_VALUE);
-            self.last = Some(geometry);
+        let geometry = Letterbox::placed(
+            image.cols() as u32,
+            image.rows() as u32,
+            input_w,
+            input_h,
+            format.placement,
+        );
+        if self.last != Some((geometry, *format)) {
+            input.fill(format.pad());
+            self.last = Some((geometry, *format));
         }
         let source: &Mat =
             if geometry.resized_w == geometry.image_w && geometry.resized_h == geometry.image_h {
                 image
             } else {
-                // INTER_AREA: averages when shrinking, which keeps small targets visible.
                 imgproc::resize(
                     image,
                     &mut self.resized,
                     Size::new(geometry.resized_w as i32, geometry.resized_h as i32),
                     0.0,
                     0.0,
-                    imgproc::INTER_AREA,
+                    format.resize.opencv(),
                 )?;
                 &self.resized
             };
         let plane = input_w as usize * input_h as usize;
-        let (r_plane, rest) = input.split_at_mut(plane);
-        let (g_plane, b_plane) = rest.split_at_mut(plane);
-        const INV: f32 = 1.0 / 255.0;
+        let (first, rest) = input.split_at_mut(plane);
+        let (g_plane, last) = rest.split_at_mut(plane);
+        let (r_plane, b_plane) = match format.colour_order {
+            ColourOrder::Rgb => (first, last),
+            ColourOrder::Bgr => (last, first),
+        };
+        let scale = format.scale();
         for y in 0..geometry.resized_h as usize {
             let row: &[Vec3b] = source.at_row::<Vec3b>(y as i32)?;
             let start = (y + geometry.pad_y as usize) * input_w as usize + geometry.pad_x as usize;
@@ -202,9 +335,9 @@ impl Preprocessor {
                 &mut b_plane[start..end],
             );
             for (i, px) in row.iter().take(geometry.resized_w as usize).enumerate() {
-                b[i] = px[0] as f32 * INV;
-                g[i] = px[1] as f32 * INV;
-                r[i] = px[2] as f32 * INV;
+                b[i] = px[0] as f32 * scale;
+                g[i] = px[1] as f32 * scale;
+                r[i] = px[2] as f32 * scale;
             }
         }
         Ok(geometry)
@@ -271,6 +404,56 @@ mod tests {
         assert_eq!(at(0, 2, 3), 1.0); // red plane, right pixel
         assert_eq!(at(1, 2, 3), 0.0);
         assert_eq!(at(1, 3, 2), PAD_VALUE); // bar row below
+    }
+
+    #[test]
+    fn yolox_format_is_bgr_bytes_placed_top_left() {
+        // A 4x2 image, left half blue (BGR 255,0,0), right half red, into 4x4: YOLOX's
+        // top-left placement puts both bar rows below it.
+        let mut image = Mat::new_rows_cols_with_default(2, 4, CV_8UC3, Scalar::all(0.0)).unwrap();
+        for y in 0..2 {
+            for x in 0..4 {
+                *image.at_2d_mut::<Vec3b>(y, x).unwrap() = if x < 2 {
+                    Vec3b::from([255, 0, 0])
+                } else {
+                    Vec3b::from([0, 0, 255])
+                };
+            }
+        }
+        let format = InputFormat {
+            colour_order: ColourOrder::Bgr,
+            pixel_range: PixelRange::Byte,
+            placement: Placement::TopLeft,
+            pad_value: 114,
+            resize: Resize::Linear,
+        };
+        let mut input = vec![0.0; 3 * 16];
+        let g = Preprocessor::new()
+            .prepare_as(&image, &format, 4, 4, &mut input)
+            .unwrap();
+        assert_eq!((g.pad_x, g.pad_y, g.resized_w, g.resized_h), (0, 0, 4, 2));
+        let at = |c: usize, y: usize, x: usize| input[c * 16 + y * 4 + x];
+        assert_eq!(at(0, 0, 0), 255.0, "plane 0 is blue");
+        assert_eq!(at(2, 0, 0), 0.0);
+        assert_eq!(at(2, 1, 3), 255.0, "plane 2 is red");
+        assert_eq!(at(0, 1, 3), 0.0);
+        for c in 0..3 {
+            assert_eq!(at(c, 2, 0), 114.0, "bars below, unscaled grey");
+            assert_eq!(at(c, 3, 3), 114.0);
+        }
+        // Boxes map back without a vertical offset.
+        let b = g.to_image(&BoxPx {
+            x: 1.0,
+            y: 0.5,
+            width: 2.0,
+            height: 1.0,
+        });
+        assert_eq!((b.x, b.y, b.width, b.height), (1.0, 0.5, 2.0, 1.0));
+        let wide = Letterbox::placed(640, 480, 416, 416, Placement::TopLeft);
+        assert_eq!(
+            (wide.resized_w, wide.resized_h, wide.pad_x, wide.pad_y),
+            (416, 312, 0, 0)
+        );
     }
 
     #[test]

@@ -1,16 +1,23 @@
 //! The object detector: an ONNX model run with ONNX Runtime (`ort`, one intra-op
-//! thread), fed a letterboxed frame, its output decoded (seatrack's grid layout, or a
-//! standard YOLOv5/YOLOv8 export, told apart by the output shape) and filtered by a
-//! confidence threshold and class-aware NMS, boxes in image pixels.
+//! thread), fed a letterboxed frame in the format its sidecar declares, its output
+//! decoded (seatrack's grid layout, a standard YOLOv5/YOLOv8 export told apart by the
+//! output shape, or YOLOX's raw head, which only a sidecar can declare), its classes
+//! mapped to seatrack's, and filtered by a confidence threshold and NMS, boxes in
+//! image pixels.
 //!
-//! Frames in, detections out: no I/O beyond loading the model and its class names.
+//! Frames in, detections out: no I/O beyond loading the model, its sidecar and its
+//! class names.
 
+pub mod classes;
 pub mod decode;
 pub mod eval;
 pub mod letterbox;
 pub mod nms;
+pub mod otb_eval;
 pub mod runtime;
+pub mod sidecar;
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -19,10 +26,12 @@ use ort::session::Session;
 use ort::value::TensorRef;
 use seatrack_common::wire::BoxPx;
 
-pub use decode::{LayoutMismatch, OutputLayout};
-pub use letterbox::{Letterbox, PrepareError, Preprocessor, letterbox_bgr};
-pub use nms::{iou, nms_class_aware};
+pub use classes::{ClassMapError, ClassMapping, OtherClasses};
+pub use decode::{DeclaredLayoutMismatch, LayoutKind, LayoutMismatch, OutputLayout};
+pub use letterbox::{InputFormat, Letterbox, Placement, PrepareError, Preprocessor, letterbox_bgr};
+pub use nms::{NmsMode, iou, nms, nms_class_aware};
 pub use runtime::RuntimeError;
+pub use sidecar::{Sidecar, SidecarError};
 
 /// Default minimum score (objectness x class probability) a detection needs.
 pub const DEFAULT_CONFIDENCE_THRESHOLD: f32 = 0.25;
@@ -52,8 +61,17 @@ pub struct DetectorConfig {
     pub max_detections: usize,
     /// Class names, one per line; `None` reads `<model>.names` beside the model.
     pub class_names: Option<PathBuf>,
-    /// Input width and height for a model with dynamic input dimensions.
+    /// Input width and height for a model with dynamic input dimensions (the
+    /// sidecar's `input.size` wins).
     pub dynamic_input: (u32, u32),
+    /// Where the image sits in the input; `None`: as the sidecar says (else centred).
+    pub letterbox: Option<Placement>,
+    /// Model class -> seatrack class; `None`: the sidecar's map (else the identity).
+    pub class_map: Option<BTreeMap<String, String>>,
+    /// Classes the map does not name; `None`: as the sidecar says (else kept).
+    pub other_classes: Option<OtherClasses>,
+    /// Whether boxes of different classes suppress each other.
+    pub nms: NmsMode,
 }
 
 impl Default for DetectorConfig {
@@ -64,6 +82,10 @@ impl Default for DetectorConfig {
             max_detections: DEFAULT_MAX_DETECTIONS,
             class_names: None,
             dynamic_input: (DEFAULT_DYNAMIC_INPUT, DEFAULT_DYNAMIC_INPUT),
+            letterbox: None,
+            class_map: None,
+            other_classes: None,
+            nms: NmsMode::PerClass,
         }
     }
 }
@@ -91,11 +113,26 @@ pub enum DetectError {
     )]
     Arity { found: usize, outputs: usize },
     #[error(
-        "model input has shape {shape:?} of {ty}; seatrack feeds one float32 image [1, 3, H, W] (RGB, 0..1, letterboxed)"
+        "model input has shape {shape:?} of {ty}; seatrack feeds one float32 image [1, 3, H, W] (letterboxed)"
     )]
     InputShape { shape: Vec<i64>, ty: String },
+    #[error(
+        "model input is {model_w}x{model_h} but its sidecar says input.size = [{sidecar_w}, {sidecar_h}]"
+    )]
+    SidecarSize {
+        model_w: u32,
+        model_h: u32,
+        sidecar_w: u32,
+        sidecar_h: u32,
+    },
+    #[error(transparent)]
+    Sidecar(#[from] SidecarError),
+    #[error(transparent)]
+    ClassMap(#[from] ClassMapError),
     #[error(transparent)]
     OutputShape(#[from] LayoutMismatch),
+    #[error(transparent)]
+    DeclaredLayout(#[from] DeclaredLayoutMismatch),
     #[error("model output is not a float32 tensor: {0}")]
     OutputType(ort::Error),
     #[error("input buffer holds {found} values, the model takes {needed}")]
@@ -145,13 +182,19 @@ pub fn default_class_names_path(model: &Path) -> PathBuf {
 pub struct Detector {
     session: Session,
     model_path: PathBuf,
-    class_names: Vec<String>,
+    /// The model's own classes (its names file).
+    model_classes: Vec<String>,
+    /// From the model's classes to the reported ones.
+    mapping: ClassMapping,
     input_w: u32,
     input_h: u32,
     input: Vec<f32>,
+    format: InputFormat,
     preprocessor: Preprocessor,
     config: DetectorConfig,
     decoded: Vec<Detection>,
+    /// The layout the sidecar declares (`None`: read from the shape).
+    declared_kind: Option<LayoutKind>,
     declared_layout: Option<OutputLayout>,
     timings: DetectTimings,
 }
@@ -160,25 +203,49 @@ impl std::fmt::Debug for Detector {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Detector")
             .field("model_path", &self.model_path)
-            .field("classes", &self.class_names)
+            .field("classes", &self.mapping.names())
             .field("input", &(self.input_w, self.input_h))
+            .field("format", &self.format)
             .field("layout", &self.declared_layout)
             .finish_non_exhaustive()
     }
 }
 
 impl Detector {
-    /// Loads `model` (and its class names) into an ONNX Runtime session on one
-    /// intra-op thread, checking its input and output shapes.
+    /// Loads `model` (with its sidecar `<model>.toml` when there is one, and its
+    /// class names) into an ONNX Runtime session on one intra-op thread, checking its
+    /// input and output shapes and its class map.
     pub fn open(model: &Path, config: DetectorConfig) -> Result<Detector, DetectError> {
-        let names_path = config
-            .class_names
-            .clone()
-            .unwrap_or_else(|| default_class_names_path(model));
         if !model.is_file() {
             return Err(DetectError::ModelMissing(model.to_path_buf()));
         }
+        let sidecar = Sidecar::beside(model)?;
+        let names_path = config
+            .class_names
+            .clone()
+            .or_else(|| sidecar.as_ref().and_then(|s| s.class_names_path(model)))
+            .unwrap_or_else(|| default_class_names_path(model));
         let class_names = read_class_names(&names_path)?;
+        let empty_map = BTreeMap::new();
+        let class_map = config
+            .class_map
+            .as_ref()
+            .or(sidecar.as_ref().map(|s| &s.class_map))
+            .unwrap_or(&empty_map);
+        let other = config
+            .other_classes
+            .or(sidecar.as_ref().and_then(|s| s.other_classes))
+            .unwrap_or_default();
+        let mapping = ClassMapping::new(&class_names, class_map, other)?;
+        let mut format = sidecar
+            .as_ref()
+            .map(|s| s.input.format())
+            .unwrap_or(InputFormat::YOLO);
+        if let Some(placement) = config.letterbox {
+            format.placement = placement;
+        }
+        let sidecar_size = sidecar.as_ref().and_then(|s| s.input.size);
+        let declared_kind = sidecar.as_ref().map(|s| s.layout);
         let env = runtime::environment()?;
         let session_err = |source: ort::Error| DetectError::Session {
             path: model.to_path_buf(),
@@ -221,8 +288,21 @@ impl Detector {
                 Err(input_err())
             }
         };
-        let input_h = dim(shape[2], config.dynamic_input.1)?;
-        let input_w = dim(shape[3], config.dynamic_input.0)?;
+        let (dynamic_w, dynamic_h) = sidecar_size
+            .map(|[w, h]| (w, h))
+            .unwrap_or(config.dynamic_input);
+        let input_h = dim(shape[2], dynamic_h)?;
+        let input_w = dim(shape[3], dynamic_w)?;
+        if let Some([sidecar_w, sidecar_h]) = sidecar_size
+            && (sidecar_w, sidecar_h) != (input_w, input_h)
+        {
+            return Err(DetectError::SidecarSize {
+                model_w: input_w,
+                model_h: input_h,
+                sidecar_w,
+                sidecar_h,
+            });
+        }
         let out_shape: Vec<i64> = session.outputs()[0]
             .dtype()
             .tensor_shape()
@@ -230,40 +310,68 @@ impl Detector {
             .unwrap_or_default();
         // A fully static output shape is checked now; a dynamic one at the first run.
         let declared_layout = if !out_shape.is_empty() && out_shape.iter().all(|&d| d > 0) {
-            Some(OutputLayout::from_shape(&out_shape, class_names.len())?)
+            Some(layout_of(
+                declared_kind,
+                &out_shape,
+                class_names.len(),
+                (input_w, input_h),
+            )?)
         } else {
             None
         };
         tracing::info!(
             model = %model.display(),
             classes = class_names.len(),
+            reported_classes = mapping.names().len(),
             input_w,
             input_h,
             layout = declared_layout.map(|l| l.name()).unwrap_or("dynamic"),
+            declared = declared_kind.is_some(),
             "detector loaded"
         );
         Ok(Detector {
             session,
             model_path: model.to_path_buf(),
-            class_names,
+            model_classes: class_names,
+            mapping,
             input_w,
             input_h,
-            input: vec![letterbox::PAD_VALUE; 3 * input_w as usize * input_h as usize],
+            input: vec![format.pad(); 3 * input_w as usize * input_h as usize],
+            format,
             preprocessor: Preprocessor::new(),
             config,
             decoded: Vec::new(),
+            declared_kind,
             declared_layout,
             timings: DetectTimings::default(),
         })
     }
 
+    /// The classes detections are reported in (after the class map), indexed by
+    /// [`Detection::class_id`].
     pub fn class_names(&self) -> &[String] {
-        &self.class_names
+        self.mapping.names()
+    }
+
+    /// The model's own classes, as its class-names file lists them.
+    pub fn model_class_names(&self) -> &[String] {
+        &self.model_classes
+    }
+
+    /// The model file this detector runs.
+    pub fn model_path(&self) -> &Path {
+        &self.model_path
+    }
+
+    /// What the model's input expects.
+    pub fn input_format(&self) -> InputFormat {
+        self.format
     }
 
     /// The name of `class_id`, or `"unknown"` for an index the model should not produce.
     pub fn class_name(&self, class_id: usize) -> &str {
-        self.class_names
+        self.mapping
+            .names()
             .get(class_id)
             .map(String::as_str)
             .unwrap_or("unknown")
@@ -296,12 +404,16 @@ impl Detector {
     /// Detects objects in a BGR image; boxes in its pixels, most confident first.
     pub fn detect(&mut self, image: &Mat) -> Result<Vec<Detection>, DetectError> {
         let t0 = Instant::now();
-        let geometry =
-            self.preprocessor
-                .prepare(image, self.input_w, self.input_h, &mut self.input)?;
+        let geometry = self.preprocessor.prepare_as(
+            image,
+            &self.format,
+            self.input_w,
+            self.input_h,
+            &mut self.input,
+        )?;
         let t1 = Instant::now();
         let (input_w, input_h) = (self.input_w as usize, self.input_h as usize);
-        let classes = self.class_names.len();
+        let classes = self.model_classes.len();
         let threshold = self.config.confidence_threshold;
         let tensor = TensorRef::from_array_view(([1usize, 3, input_h, input_w], &self.input[..]))
             .map_err(DetectError::Run)?;
@@ -313,7 +425,12 @@ impl Detector {
         let (shape, data) = outputs[0]
             .try_extract_tensor::<f32>()
             .map_err(DetectError::OutputType)?;
-        let layout = OutputLayout::from_shape(shape, classes)?;
+        let layout = layout_of(
+            self.declared_kind,
+            shape,
+            classes,
+            (self.input_w, self.input_h),
+        )?;
         decode::decode(
             layout,
             data,
@@ -325,12 +442,18 @@ impl Detector {
         );
         drop(outputs);
         let mut detections = std::mem::take(&mut self.decoded);
-        for d in &mut detections {
-            d.bbox_in_image = geometry.to_image(&d.bbox_in_image);
-        }
-        detections.retain(|d| d.bbox_in_image.width > 0.0 && d.bbox_in_image.height > 0.0);
-        let kept = nms_class_aware(
+        let mapping = &self.mapping;
+        detections.retain_mut(|d| match mapping.map(d.class_id) {
+            Some(reported) => {
+                d.class_id = reported;
+                d.bbox_in_image = geometry.to_image(&d.bbox_in_image);
+                d.bbox_in_image.width > 0.0 && d.bbox_in_image.height > 0.0
+            }
+            None => false,
+        });
+        let kept = nms(
             detections,
+            self.config.nms,
             self.config.iou_threshold,
             self.config.max_detections,
         );
@@ -348,6 +471,20 @@ impl Detector {
             "detect"
         );
         Ok(kept)
+    }
+
+    /// Letterboxes `image` into a fresh input tensor as [`Detector::detect`] would (for
+    /// checking the preprocessing against a reference).
+    pub fn prepare_input(&self, image: &Mat) -> Result<(Vec<f32>, Letterbox), DetectError> {
+        let mut input = vec![0.0; 3 * self.input_w as usize * self.input_h as usize];
+        let geometry = Preprocessor::new().prepare_as(
+            image,
+            &self.format,
+            self.input_w,
+            self.input_h,
+            &mut input,
+        )?;
+        Ok((input, geometry))
     }
 
     /// Runs the model on a ready input tensor (NCHW, `3 * H * W` values) and returns
@@ -372,4 +509,20 @@ impl Detector {
             .map_err(DetectError::OutputType)?;
         Ok((shape.to_vec(), data.to_vec()))
     }
+}
+
+/// The output layout: the one the sidecar declares (checked against the shape), else
+/// the one the shape says.
+fn layout_of(
+    declared: Option<LayoutKind>,
+    shape: &[i64],
+    classes: usize,
+    (input_w, input_h): (u32, u32),
+) -> Result<OutputLayout, DetectError> {
+    Ok(match declared {
+        Some(kind) => {
+            OutputLayout::declared(kind, shape, classes, input_w as usize, input_h as usize)?
+        }
+        None => OutputLayout::from_shape(shape, classes)?,
+    })
 }

@@ -1,8 +1,31 @@
-//! Box overlap and class-aware non-maximum suppression over detections in one image.
+//! Box overlap and non-maximum suppression (per class, or across classes) over
+//! detections in one image.
 
 use seatrack_common::wire::BoxPx;
+use serde::Deserialize;
 
 use super::Detection;
+
+/// Which boxes may suppress each other.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum NmsMode {
+    /// Only boxes of the same class (a person on a boat keeps both boxes).
+    #[default]
+    PerClass,
+    /// Any two boxes (one box per object, whatever the classes say).
+    AllClasses,
+}
+
+/// [`nms_class_aware`], or its class-agnostic form for [`NmsMode::AllClasses`].
+pub fn nms(
+    detections: Vec<Detection>,
+    mode: NmsMode,
+    iou_threshold: f32,
+    max_kept: usize,
+) -> Vec<Detection> {
+    suppress(detections, mode == NmsMode::PerClass, iou_threshold, max_kept)
+}
 
 /// Intersection over union of two boxes; 0 when either has no area.
 pub fn iou(a: &BoxPx, b: &BoxPx) -> f32 {
@@ -23,7 +46,16 @@ pub fn iou(a: &BoxPx, b: &BoxPx) -> f32 {
 /// than `iou_threshold`; boxes of different classes never suppress each other.
 /// Returns the kept detections sorted by confidence, highest first, at most `max_kept`.
 pub fn nms_class_aware(
+    detections: Vec<Detection>,
+    iou_threshold: f32,
+    max_kept: usize,
+) -> Vec<Detection> {
+    suppress(detections, true, iou_threshold, max_kept)
+}
+
+fn suppress(
     mut detections: Vec<Detection>,
+    per_class: bool,
     iou_threshold: f32,
     max_kept: usize,
 ) -> Vec<Detection> {
@@ -35,7 +67,7 @@ pub fn nms_class_aware(
             break;
         }
         let suppressed = kept.iter().any(|k| {
-            k.class_id == candidate.class_id
+            (!per_class || k.class_id == candidate.class_id)
                 && iou(&k.bbox_in_image, &candidate.bbox_in_image) > iou_threshold
         });
         if !suppressed {
@@ -105,6 +137,19 @@ mod tests {
         let kept = nms_class_aware(detections, 0.5, 100);
         let summary: Vec<(usize, f32)> = kept.iter().map(|d| (d.class_id, d.confidence)).collect();
         assert_eq!(summary, vec![(0, 0.9), (1, 0.8), (0, 0.5)]);
+    }
+
+    #[test]
+    fn across_classes_the_stronger_box_wins() {
+        let detections = vec![
+            det(0, 0.9, 0.0, 0.0, 10.0),
+            det(1, 0.8, 0.0, 0.0, 10.0),   // same place, other class: suppressed
+            det(1, 0.5, 50.0, 50.0, 10.0), // elsewhere: kept
+        ];
+        let kept = nms(detections.clone(), NmsMode::AllClasses, 0.5, 100);
+        let summary: Vec<(usize, f32)> = kept.iter().map(|d| (d.class_id, d.confidence)).collect();
+        assert_eq!(summary, vec![(0, 0.9), (1, 0.5)]);
+        assert_eq!(nms(detections, NmsMode::PerClass, 0.5, 100).len(), 3);
     }
 
     #[test]
