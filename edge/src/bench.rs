@@ -82,6 +82,8 @@ pub struct RunFigures {
 #[derive(Debug, Clone)]
 pub struct BenchReport {
     pub scenario: String,
+    /// The detector model the pipeline ran.
+    pub model: String,
     pub detect_every: u32,
     pub stream_max_fps: f32,
     pub render_fps: f64,
@@ -215,6 +217,11 @@ pub async fn run(config: EdgeConfig, window: Duration) -> Result<BenchReport, Be
     .await?;
     Ok(BenchReport {
         scenario,
+        model: config
+            .detector_choice(&SourceSpec::parse(&config.source))
+            .model
+            .display()
+            .to_string(),
         detect_every: config.detect_every,
         stream_max_fps: config.stream.max_fps,
         render_fps,
@@ -463,6 +470,12 @@ impl fmt::Display for RunFigures {
                 self.stages.ms_per_frame(stage, self.frames)
             )?;
         }
+        writeln!(
+            f,
+            "  detector: {:.1} runs per second, {:.2} CPU ms per run",
+            self.stages.runs(Stage::Detect) as f64 / self.seconds,
+            self.stages.mean_ms(Stage::Detect)
+        )?;
         let staged: f64 = Stage::ALL
             .iter()
             .map(|&stage| self.stages.ms_per_frame(stage, self.frames))
@@ -489,8 +502,9 @@ impl fmt::Display for BenchReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(
             f,
-            "edge pipeline benchmark: sim:{}, detect every {} (on its own thread at nice +{}), JPEG at {} fps, one core (cpu {CPU}), loopback subscriber",
+            "edge pipeline benchmark: sim:{}, detector {} every {} frames (on its own thread at nice +{}), JPEG at {} fps, one core (cpu {CPU}), loopback subscriber",
             self.scenario,
+            self.model,
             self.detect_every,
             crate::pipeline::DETECTOR_NICE,
             self.stream_max_fps

@@ -228,9 +228,9 @@ fn unopenable_sources_are_clear_errors_not_hangs() {
 /// matches no candidate and becomes a region lock.
 #[test]
 fn the_lock_tracker_picks_the_candidate_under_the_operators_box_and_follows_it() {
+    use seatrack_edge::config::DetectorSection;
     use seatrack_edge::eval::lock::{FirstLock, LockSettings, LockTracker};
     use seatrack_edge::vision::core::REGION_ID_BASE;
-    use seatrack_edge::vision::detect::DetectorConfig;
     use seatrack_edge::vision::geometry::BBox;
     use seatrack_edge::vision::tracking::Tracker;
 
@@ -238,9 +238,11 @@ fn the_lock_tracker_picks_the_candidate_under_the_operators_box_and_follows_it()
     let dir = tmp.0.join("fast_motion");
     export(&dir, "fast_motion", 60);
     let seq = OtbSequence::open(&dir).expect("a valid OTB folder");
+    // The synthetic-sea model: these are synthetic frames, though read from an OTB folder.
+    let sea_model = seatrack_edge::config::default_model_path();
     let settings = LockSettings {
-        model: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/seatrack-det.onnx"),
-        detector: DetectorConfig::default(),
+        detector: DetectorSection::default()
+            .choice(Some(&sea_model), &SourceSpec::Otb(dir.clone())),
         detect_every: 5,
     };
     let mut lock = LockTracker::open(&settings).expect("the synthetic-sea model loads");

@@ -12,15 +12,17 @@
 //! Time: `update` includes the detector on the frames it runs on, so the mean time
 //! per frame counts the detector at its real rate (the median does not).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use seatrack_common::wire::BoxPx;
 
 use super::run::EvalSequence;
+use crate::config::{DetectorChoice, DetectorSection};
 use crate::vision::core::{DetectorRun, VisionConfig, VisionCore, image_size};
-use crate::vision::detect::{Detector, DetectorConfig};
+use crate::vision::detect::Detector;
 use crate::vision::frame::Frame;
 use crate::vision::geometry::BBox;
+use crate::vision::source::SourceSpec;
 use crate::vision::tracking::{Estimate, TrackError, TrackState, Tracker};
 
 /// IoU a detection needs with the operator's box to be the candidate clicked.
@@ -32,23 +34,22 @@ pub const NAME: &str = "lock";
 /// How the lock is run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LockSettings {
-    pub model: PathBuf,
-    pub detector: DetectorConfig,
+    /// The detector and why it was chosen.
+    pub detector: DetectorChoice,
     /// The detector runs on every Nth frame (the edge's `detect_every`).
     pub detect_every: u32,
 }
 
-/// The lock's settings for `seq`: `model` when given, else the model the edge runs
-/// on that kind of source.
+/// The lock's settings for `seq`: the edge's default `[detector]` section, so the
+/// model is the one the edge runs on that kind of source (the synthetic-sea model on
+/// a synthetic scene, the real-footage model on an OTB folder) unless `model` is given.
 pub fn settings_for(seq: &EvalSequence, model: Option<&Path>, detect_every: u32) -> LockSettings {
-    let model = match (model, seq) {
-        (Some(model), _) => model.to_path_buf(),
-        (None, EvalSequence::Synthetic(_)) => crate::config::default_model_path(),
-        (None, EvalSequence::Otb(_)) => crate::config::default_model_path(),
+    let source = match seq {
+        EvalSequence::Synthetic(s) => SourceSpec::Synthetic(s.name.to_string()),
+        EvalSequence::Otb(o) => SourceSpec::Otb(o.dir.clone()),
     };
     LockSettings {
-        model,
-        detector: DetectorConfig::default(),
+        detector: DetectorSection::default().choice(model, &source),
         detect_every,
     }
 }
@@ -74,7 +75,10 @@ pub struct LockTracker {
 
 impl LockTracker {
     pub fn open(settings: &LockSettings) -> Result<LockTracker, TrackError> {
-        let detector = Detector::open(&settings.model, settings.detector.clone())
+        let detector = settings
+            .detector
+            .clone()
+            .open()
             .map_err(|error| TrackError::Detector(Box::new(error)))?;
         let core = VisionCore::new(detector.class_names().to_vec(), VisionConfig::default());
         Ok(LockTracker {

@@ -3,7 +3,6 @@
 
 use opencv::core::{CV_8UC3, Mat, Rect, Scalar};
 use opencv::imgproc;
-use opencv::prelude::*;
 
 use super::*;
 
