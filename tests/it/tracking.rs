@@ -46,6 +46,23 @@ fn an_exported_scenario_evaluates_through_the_otb_reader() {
     let frame = seq.frame(3).expect("frame 4");
     assert_eq!((frame.width(), frame.height()), (640, 480));
     assert!(frame.depth.is_some());
+    // The file is 1-based (OTB); read back, the boxes are the rendered 0-based ones.
+    let (_, truths) = scenarios::by_name("fog")
+        .expect("shipped scenario")
+        .render(3)
+        .expect("render frame 3");
+    let drawn = truths[scenarios::TARGET_INDEX]
+        .bbox_in_image
+        .expect("fog's target is in view");
+    let read = seq.truth[3].expect("a box on frame 3");
+    for (a, b) in [
+        (read.x, drawn.x),
+        (read.y, drawn.y),
+        (read.width, drawn.width),
+        (read.height, drawn.height),
+    ] {
+        assert!((a - b).abs() < 0.01, "read {read:?}, drawn {drawn:?}");
+    }
 
     let trackers = [
         TrackerSpec::of(TrackerKind::CamShiftKalman),

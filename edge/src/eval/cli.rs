@@ -47,9 +47,18 @@ pub struct TrackerEvalArgs {
     /// Also run the ablation of camshift-kalman's parts (writes ablation.md/.json)
     #[arg(long)]
     pub ablation: bool,
-    /// Directory for summary.json, table.md and the plots
+    /// Directory for summary.json, table.md and the plots (with both the synthetic
+    /// suite and OTB folders: one report each, in OUTDIR/synthetic and OUTDIR/otb)
     #[arg(long, value_name = "OUTDIR")]
     pub out: PathBuf,
+    /// Fail (exit non-zero) when any evaluated tracker's overall precision@20 on a
+    /// set is below this (the CI floor)
+    #[arg(long, value_name = "P")]
+    pub min_precision: Option<f32>,
+    /// Fail (exit non-zero) when any evaluated tracker's overall success AUC on a set
+    /// is below this
+    #[arg(long, value_name = "AUC")]
+    pub min_auc: Option<f32>,
 }
 
 impl TrackerEvalArgs {
@@ -73,6 +82,12 @@ impl TrackerEvalArgs {
             }
         }
         for dir in &self.otb {
+            // `--otb ../shared/otb/*` also names the folder's README: a plain file is
+            // not a sequence, and is skipped with a word (a missing path still fails).
+            if dir.is_file() {
+                eprintln!("skipping {}: a file, not a sequence folder", dir.display());
+                continue;
+            }
             out.push(EvalSequence::Otb(OtbSequence::open(dir)?));
         }
         if let Some(n) = self.max_frames {
@@ -85,7 +100,7 @@ impl TrackerEvalArgs {
 /// The ablation's variants: everything on, then each part off in turn.
 pub fn ablation_variants() -> Vec<TrackerSpec> {
     let all = Parts::default();
-    let variants: [(&str, Parts); 8] = [
+    let variants: [(&str, Parts); 11] = [
         ("camshift-kalman (all parts)", all),
         (
             "- kalman seed",
@@ -136,6 +151,27 @@ pub fn ablation_variants() -> Vec<TrackerSpec> {
                 ..all
             },
         ),
+        (
+            "- correlation filter",
+            Parts {
+                correlation: false,
+                ..all
+            },
+        ),
+        (
+            "- feature selection",
+            Parts {
+                feature_selection: false,
+                ..all
+            },
+        ),
+        (
+            "- confident updates",
+            Parts {
+                confident_updates: false,
+                ..all
+            },
+        ),
     ];
     variants
         .into_iter()
@@ -177,38 +213,90 @@ fn run_one(
     Ok(Report::new(&result))
 }
 
-/// Runs `seatrack eval` and returns the report it wrote.
-pub fn run(args: &TrackerEvalArgs) -> anyhow::Result<Report> {
+/// The sets an evaluation reports apart: the synthetic suite and real (OTB) footage.
+fn sets(sequences: Vec<EvalSequence>) -> Vec<(&'static str, Vec<EvalSequence>)> {
+    let (synthetic, otb): (Vec<_>, Vec<_>) = sequences
+        .into_iter()
+        .partition(|s| matches!(s, EvalSequence::Synthetic(_)));
+    [("synthetic", synthetic), ("otb", otb)]
+        .into_iter()
+        .filter(|(_, s)| !s.is_empty())
+        .collect()
+}
+
+/// The trackers (and sets) whose overall scores are under the floors, as lines.
+fn under_floor(args: &TrackerEvalArgs, set: &str, report: &Report) -> Vec<String> {
+    let mut failures = Vec::new();
+    for (t, s) in report.trackers.iter().zip(&report.overall) {
+        if let Some(p) = args.min_precision
+            && s.precision_20 < p
+        {
+            failures.push(format!(
+                "{set}: {t} precision@20 {:.3} is below the floor {p:.3}",
+                s.precision_20
+            ));
+        }
+        if let Some(a) = args.min_auc
+            && s.success_auc < a
+        {
+            failures.push(format!(
+                "{set}: {t} success AUC {:.3} is below the floor {a:.3}",
+                s.success_auc
+            ));
+        }
+    }
+    failures
+}
+
+/// Runs `seatrack eval` and returns the reports it wrote, one per set (the
+/// synthetic suite, OTB folders). Fails after writing them when a floor
+/// (`--min-precision`, `--min-auc`) is not met.
+pub fn run(args: &TrackerEvalArgs) -> anyhow::Result<Vec<Report>> {
     let started = Instant::now();
     let sequences = args.sequences()?;
     anyhow::ensure!(!sequences.is_empty(), "no sequences to evaluate");
-    let trackers: Vec<TrackerSpec> = args.trackers.iter().map(|&k| TrackerSpec::of(k)).collect();
-    anyhow::ensure!(!trackers.is_empty(), "no trackers to evaluate");
-    let report = run_one(&sequences, &trackers, "trackers")?;
-    let written = report
-        .write(&args.out)
-        .with_context(|| format!("writing the report into {}", args.out.display()))?;
-    if args.ablation {
-        let ablation = run_one(&sequences, &ablation_variants(), "ablation")?;
-        let md = args.out.join("ablation.md");
-        std::fs::write(&md, ablation.markdown_overall())
-            .with_context(|| md.display().to_string())?;
-        let json = args.out.join("ablation.json");
-        let text = serde_json::to_string_pretty(&ablation.summary_json()).unwrap_or_default();
-        std::fs::write(&json, text + "\n").with_context(|| json.display().to_string())?;
+    anyhow::ensure!(!args.trackers.is_empty(), "no trackers to evaluate");
+    let sets = sets(sequences);
+    let split = sets.len() > 1;
+    let mut reports = Vec::new();
+    let mut failures = Vec::new();
+    for (set, sequences) in &sets {
+        let out = if split {
+            args.out.join(set)
+        } else {
+            args.out.clone()
+        };
+        let trackers: Vec<TrackerSpec> =
+            args.trackers.iter().map(|&k| TrackerSpec::of(k)).collect();
+        let report = run_one(sequences, &trackers, set)?;
+        let written = report
+            .write(&out)
+            .with_context(|| format!("writing the report into {}", out.display()))?;
+        if args.ablation {
+            let ablation = run_one(sequences, &ablation_variants(), &format!("{set} ablation"))?;
+            let md = out.join("ablation.md");
+            std::fs::write(&md, ablation.markdown_overall())
+                .with_context(|| md.display().to_string())?;
+            let json = out.join("ablation.json");
+            let text = serde_json::to_string_pretty(&ablation.summary_json()).unwrap_or_default();
+            std::fs::write(&json, text + "\n").with_context(|| json.display().to_string())?;
+            println!(
+                "ablation of camshift-kalman ({set}):\n\n{}",
+                ablation.markdown_overall()
+            );
+        }
+        println!("{set}:\n\n{}", report.markdown());
         println!(
-            "ablation of camshift-kalman:\n\n{}",
-            ablation.markdown_overall()
+            "{set}: evaluated {} trackers on {} sequences; wrote {} files into {}",
+            trackers.len(),
+            sequences.len(),
+            written.len(),
+            out.display()
         );
+        failures.extend(under_floor(args, set, &report));
+        reports.push(report);
     }
-    println!("{}", report.markdown());
-    println!(
-        "evaluated {} trackers on {} sequences in {:.1} s; wrote {} files into {}",
-        trackers.len(),
-        sequences.len(),
-        started.elapsed().as_secs_f64(),
-        written.len(),
-        args.out.display()
-    );
-    Ok(report)
+    println!("done in {:.1} s", started.elapsed().as_secs_f64());
+    anyhow::ensure!(failures.is_empty(), "{}", failures.join("; "));
+    Ok(reports)
 }

@@ -2,7 +2,8 @@
 //! threshold, read at 20 px), success (fraction whose IoU exceeds a threshold, with
 //! its area under the curve), mean centre error, frames lost and time per frame.
 //!
-//! Scoring rules (see `docs/tracking.md`): a frame where the target is not visible
+//! Scoring rules (see `docs/tracking.md`): every frame is scored, the initial one
+//! included (OTB one-pass evaluation); a frame where the target is not visible
 //! is left out of precision and success, as the OTB toolkit leaves out frames
 //! without a valid annotation; a frame where the tracker gives no box (lost, or an
 //! OpenCV tracker's failure) counts as a miss: infinite centre error, IoU 0.
@@ -33,6 +34,16 @@ impl TrackRecord {
     /// Scores one frame: `truth` is `None` when the target is not visible.
     pub fn add(&mut self, estimate: Option<BBox>, truth: Option<BBox>, update_ms: f64) {
         self.update_ms.push(update_ms);
+        self.score(estimate, truth);
+    }
+
+    /// Scores the initial frame (OTB one-pass scores it too: the tracker's answer
+    /// there is the box it was given, or none when it could not start); untimed.
+    pub fn add_initial(&mut self, estimate: Option<BBox>, truth: Option<BBox>) {
+        self.score(estimate, truth);
+    }
+
+    fn score(&mut self, estimate: Option<BBox>, truth: Option<BBox>) {
         if estimate.is_none() {
             self.frames_lost += 1;
         }

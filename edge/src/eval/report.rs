@@ -15,9 +15,13 @@ pub struct Report {
     pub trackers: Vec<String>,
     /// Per sequence: its name and each tracker's scores.
     pub sequences: Vec<(String, Vec<Scores>)>,
-    /// Each tracker over all sequences: curves averaged over sequences (OTB), the
-    /// frame counts summed, the median time over all frames.
+    /// Each tracker over all sequences, pooled over every frame of them (a long
+    /// sequence weighs by its length), the median time over all frames.
     pub overall: Vec<Scores>,
+    /// Each tracker's (precision@20, success AUC) read from the per-sequence curves
+    /// averaged over sequences (the OTB toolkit's overall plot, every sequence
+    /// weighing the same).
+    pub sequence_mean: Vec<(f32, f32)>,
     pub overall_precision: Vec<Vec<f32>>,
     pub overall_success: Vec<Vec<f32>>,
     per_sequence_curves: Vec<SequenceCurves>,
@@ -50,25 +54,29 @@ impl Report {
             sequences.push((seq.name.clone(), scores));
             per_sequence_curves.push((p, s));
         }
-        let overall_precision: Vec<Vec<f32>> =
-            precision_curves.iter().map(|c| mean_curve(c)).collect();
-        let overall_success: Vec<Vec<f32>> = success_curves.iter().map(|c| mean_curve(c)).collect();
-        let overall = (0..n)
+        let sequence_mean = (0..n)
             .map(|k| {
-                let mut s = Scores::of(&all[k]);
-                // OTB's overall numbers read the sequence-averaged curves.
-                s.precision_20 = overall_precision[k]
-                    .get(super::metrics::PRECISION_AT_PX)
-                    .copied()
-                    .unwrap_or(0.0);
-                s.success_auc = super::metrics::auc(&overall_success[k]);
-                s
+                let p = mean_curve(&precision_curves[k]);
+                let s = mean_curve(&success_curves[k]);
+                (
+                    p.get(super::metrics::PRECISION_AT_PX)
+                        .copied()
+                        .unwrap_or(0.0),
+                    super::metrics::auc(&s),
+                )
             })
             .collect();
+        let overall_precision: Vec<Vec<f32>> = all
+            .iter()
+            .map(|r| precision_curve(&r.center_errors))
+            .collect();
+        let overall_success: Vec<Vec<f32>> = all.iter().map(|r| success_curve(&r.ious)).collect();
+        let overall = all.iter().map(Scores::of).collect();
         Self {
             trackers: result.trackers.clone(),
             sequences,
             overall,
+            sequence_mean,
             overall_precision,
             overall_success,
             per_sequence_curves,
@@ -98,8 +106,11 @@ impl Report {
     /// `{"overall": {tracker: {...}}, "sequences": {sequence: {tracker: {...}}}}`.
     pub fn summary_json(&self) -> Value {
         let mut overall = Map::new();
-        for (t, s) in self.trackers.iter().zip(&self.overall) {
-            overall.insert(t.clone(), Self::scores_json(s));
+        for ((t, s), (p, a)) in self.trackers.iter().zip(&self.overall).zip(&self.sequence_mean) {
+            let mut v = Self::scores_json(s);
+            v["sequence_mean_precision_20"] = json!((f64::from(*p) * 1e4).round() / 1e4);
+            v["sequence_mean_success_auc"] = json!((f64::from(*a) * 1e4).round() / 1e4);
+            overall.insert(t.clone(), v);
         }
         let mut sequences = Map::new();
         for (name, scores) in &self.sequences {

@@ -174,6 +174,9 @@ pub fn evaluate(
             }
         }
         let mut records = vec![TrackRecord::default(); trackers.len()];
+        for (record, t) in records.iter_mut().zip(&running) {
+            record.add_initial(t.is_some().then_some(init_box), truth);
+        }
         on_frame(&name);
         for index in 1..seq.len() {
             let (frame, truth) = seq.load(index)?;

@@ -1,5 +1,5 @@
 //! OTB-format sequence folders: `img/0001.jpg...`, `groundtruth_rect.txt` with one
-//! `x,y,w,h` per frame (comma-, tab- or space-separated, 1-based frames, top-left
+//! `x,y,w,h` per frame (comma-, tab- or space-separated, 1-based frames and pixels, top-left
 //! corner in pixels) and optionally `depth/0001.png...` (16-bit millimetres).
 //!
 //! A line of `NaN`s or a box with zero width or height marks a frame where the target
@@ -83,7 +83,9 @@ fn image_files(dir: &Path, extensions: &[&str]) -> Vec<PathBuf> {
     files
 }
 
-/// Parses `groundtruth_rect.txt`: four numbers per non-empty line.
+/// Parses `groundtruth_rect.txt`: four numbers per non-empty line. OTB's boxes are
+/// 1-based (MATLAB: the top-left pixel is (1, 1)); the returned boxes are 0-based
+/// image pixels like every other box in seatrack, so `x` and `y` lose one.
 pub fn parse_ground_truth(path: &Path, text: &str) -> Result<Vec<Option<BBox>>, OtbError> {
     let mut boxes = Vec::new();
     for (i, raw) in text.lines().enumerate() {
@@ -104,7 +106,7 @@ pub fn parse_ground_truth(path: &Path, text: &str) -> Result<Vec<Option<BBox>>, 
         if values.len() != 4 {
             return Err(bad());
         }
-        let b = BBox::new(values[0], values[1], values[2], values[3]);
+        let b = BBox::new(values[0] - 1.0, values[1] - 1.0, values[2], values[3]);
         if values.iter().any(|v| v.is_nan()) || b.width <= 0.0 || b.height <= 0.0 {
             boxes.push(None);
         } else if !b.is_valid() {
@@ -259,9 +261,13 @@ pub fn export_scenario(scenario: &Scenario, dir: &Path, frames: u32) -> Result<(
         }
         let t = &truths[TARGET_INDEX];
         match (t.visible, t.bbox_in_image) {
+            // OTB boxes are 1-based
             (true, Some(b)) => truth.push_str(&format!(
                 "{:.2},{:.2},{:.2},{:.2}\n",
-                b.x, b.y, b.width, b.height
+                b.x + 1.0,
+                b.y + 1.0,
+                b.width,
+                b.height
             )),
             _ => truth.push_str("NaN,NaN,NaN,NaN\n"),
         }
@@ -315,9 +321,10 @@ mod tests {
         )
         .unwrap();
         assert_eq!(boxes.len(), 5);
-        assert_eq!(boxes[0], Some(BBox::new(1.0, 2.0, 3.0, 4.0)));
-        assert_eq!(boxes[1], Some(BBox::new(5.0, 6.0, 7.0, 8.0)));
-        assert_eq!(boxes[2], Some(BBox::new(9.0, 10.0, 11.0, 12.0)));
+        // 1-based in the file, 0-based in seatrack
+        assert_eq!(boxes[0], Some(BBox::new(0.0, 1.0, 3.0, 4.0)));
+        assert_eq!(boxes[1], Some(BBox::new(4.0, 5.0, 7.0, 8.0)));
+        assert_eq!(boxes[2], Some(BBox::new(8.0, 9.0, 11.0, 12.0)));
         assert_eq!(boxes[3], None);
         assert_eq!(boxes[4], None);
     }

@@ -23,19 +23,20 @@ use opencv::prelude::*;
 use opencv::video;
 
 use super::camshift::criteria;
-use super::histogram::{Buffers, HUE_BINS, SAT_BINS, inner, similarity};
+use super::correlation::{CfConfig, CfResult, CorrelationFilter};
+use super::histogram::{
+    Buffers, ColourSpace, HUE_BINS, SAT_BINS, inner, similarity, variance_ratio,
+};
 use super::kalman::{BoxKalman, KalmanNoise, Measurement};
 use super::{Estimate, TrackError, TrackState, Tracker, init_rect};
 use crate::vision::frame::Frame;
 use crate::vision::geometry::BBox;
 
-const CHANNELS: [i32; 2] = [0, 1];
 /// Colour blobs tried per frame while re-acquiring.
 const MAX_CANDIDATES: usize = 6;
 /// Depth of the target: this percentile of the valid depths in its inner box (the
 /// target stands in front of the sea, so its pixels are the nearer ones).
 const DEPTH_PERCENTILE: usize = 30;
-const RANGES: [f32; 4] = [0.0, 180.0, 0.0, 256.0];
 
 /// Which parts of the tracker are on. All on is `camshift-kalman`; the ablation in
 /// `docs/tracking.md` turns them off one at a time.
@@ -55,6 +56,14 @@ pub struct Parts {
     pub depth: bool,
     /// Process only a region around the prediction (off: the whole frame).
     pub region_search: bool,
+    /// The second, shape-aware cue: a correlation filter on gradient cells, its
+    /// peak measured into the Kalman filter before CamShift runs.
+    pub correlation: bool,
+    /// Choose the colour feature per target (off: hue-saturation for every target).
+    pub feature_selection: bool,
+    /// Learn the correlation filter only on confident frames (off: every frame
+    /// with a box, as KCF does).
+    pub confident_updates: bool,
 }
 
 impl Default for Parts {
@@ -67,6 +76,9 @@ impl Default for Parts {
             reacquisition: true,
             depth: true,
             region_search: true,
+            correlation: true,
+            feature_selection: true,
+            confident_updates: true,
         }
     }
 }
@@ -111,6 +123,20 @@ pub struct Config {
     /// Each coasting frame multiplies the velocity by this (a blind prediction
     /// should not run away).
     pub coast_damping: f64,
+    /// The correlation filter's own parameters.
+    pub cf: CfConfig,
+    /// A correlation peak is a measurement when its peak-to-sidelobe ratio is at
+    /// least this while locked, `cf_reacquire_psr` while coasting.
+    pub cf_min_psr: f32,
+    pub cf_reacquire_psr: f32,
+    /// The filter learns the frame when its peak is at least this clear.
+    pub cf_learn_psr: f32,
+    /// At this ratio the peak's noise is the configured centre noise; a weaker
+    /// peak is noisier by the square of the ratio.
+    pub cf_noise_psr: f32,
+    /// When the correlation filter has placed the centre, CamShift's centre counts
+    /// this many times its configured noise (its size as configured).
+    pub colour_center_scale: f64,
 }
 
 impl Default for Config {
@@ -133,6 +159,12 @@ impl Default for Config {
             gate: 13.8,
             depth_margin: 0.07,
             coast_damping: 0.8,
+            cf: CfConfig::default(),
+            cf_min_psr: 4.0,
+            cf_reacquire_psr: 7.0,
+            cf_learn_psr: 6.0,
+            cf_noise_psr: 8.0,
+            colour_center_scale: 4.0,
         }
     }
 }
@@ -140,6 +172,8 @@ impl Default for Config {
 /// The colour model built at init.
 #[derive(Debug)]
 struct Model {
+    /// The colour feature chosen for this target.
+    space: ColourSpace,
     /// Back-projection table: P(target | colour) scaled to 0..255 (float hist).
     lookup: Mat,
     /// The target's own histogram restricted to its own colours (bins the lookup
@@ -172,6 +206,7 @@ pub struct CamShiftKalman {
     /// height): CamShift's size is biased by the target's shape; this removes the bias.
     size_scale: (f32, f32),
     buffers: Buffers,
+    cf: Option<CorrelationFilter>,
 }
 
 impl CamShiftKalman {
@@ -188,6 +223,7 @@ impl CamShiftKalman {
             depth_mm: None,
             size_scale: (1.0, 1.0),
             buffers: Buffers::new(),
+            cf: None,
         }
     }
 
@@ -211,23 +247,43 @@ impl CamShiftKalman {
         let (s_med, v_med) = upper_quartile_sv(&Mat::roi(&hsv, local(core_rect))?)?;
         let s_min = cfg.s_min.min(0.5 * s_med).max(12.0);
         let v_min = cfg.v_min.min(0.5 * v_med).max(12.0);
-        self.buffers.load(&frame.color, bg, s_min, v_min)?;
-        let target =
-            self.buffers
-                .histogram(local(core_rect), &CHANNELS, &[HUE_BINS, SAT_BINS], &RANGES)?;
+        // Feature selection: the colour space whose target and background histograms
+        // separate best (variance ratio of their log-likelihood ratio), pixels the
+        // hue mask drops counted in a bin of their own (a pale target on a pale sea
+        // is all "masked" and so not separated by hue).
+        let spaces: &[ColourSpace] = if cfg.parts.feature_selection {
+            &ColourSpace::ALL
+        } else {
+            &[ColourSpace::HueSat]
+        };
+        let areas = (
+            f64::from(core_rect.area()),
+            f64::from(bg.area() - rect.area()),
+        );
+        let mut best: Option<(f64, ColourSpace)> = None;
+        for &space in spaces {
+            self.buffers.load_in(&frame.color, bg, space, s_min, v_min)?;
+            let (target, background) =
+                self.target_and_background(space, local(core_rect), local(rect), local(bg))?;
+            let p = with_masked_bin(&target, areas.0)?;
+            let q = with_masked_bin(&background, areas.1)?;
+            let vr = variance_ratio(&p, &q);
+            tracing::trace!(space = space.name(), variance_ratio = vr, "colour feature");
+            if best.is_none_or(|(b, _)| vr > b) {
+                best = Some((vr, space));
+            }
+        }
+        let space = best.map_or(ColourSpace::HueSat, |(_, s)| s);
+        self.buffers.load_in(&frame.color, bg, space, s_min, v_min)?;
+        let (target, background) =
+            self.target_and_background(space, local(core_rect), local(rect), local(bg))?;
         let target_sum = core::sum_elems(&target)?[0];
         if target_sum <= 0.0 {
             return Err(TrackError::NoColour);
         }
-        let whole = self
-            .buffers
-            .histogram(local(bg), &CHANNELS, &[HUE_BINS, SAT_BINS], &RANGES)?;
-        let box_hist =
-            self.buffers
-                .histogram(local(rect), &CHANNELS, &[HUE_BINS, SAT_BINS], &RANGES)?;
-        let mut background = Mat::default();
-        core::subtract(&whole, &box_hist, &mut background, &core::no_array(), -1)?;
         let bg_sum = core::sum_elems(&background)?[0];
+        let channels = space.channels();
+        let ranges = space.ranges();
 
         // Background-weighted model: the target's histogram times P(target | colour)
         // = q / (q + b) (both normalised to unit mass). Colours the background holds
@@ -271,7 +327,7 @@ impl CamShiftKalman {
             &core::no_array(),
         )?;
         // Reference mass over the inner box.
-        self.buffers.back_project(&lookup, &CHANNELS, &RANGES)?;
+        self.buffers.back_project(&lookup, &channels, &ranges)?;
         let mass = core::mean(
             &Mat::roi(&self.buffers.backproj, local(core_rect))?,
             &core::no_array(),
@@ -295,6 +351,7 @@ impl CamShiftKalman {
         let mut own = Mat::default();
         core::multiply(&target, &bins, &mut own, 1.0, CV_32F)?;
         Ok(Model {
+            space,
             lookup,
             target: own,
             bins,
@@ -302,6 +359,30 @@ impl CamShiftKalman {
             v_min,
             mass,
         })
+    }
+
+    /// The target's histogram over `core` and the background's over the ring
+    /// between `rect` and `bg` (all region coordinates of the loaded buffers).
+    fn target_and_background(
+        &self,
+        space: ColourSpace,
+        core: Rect,
+        rect: Rect,
+        bg: Rect,
+    ) -> Result<(Mat, Mat), TrackError> {
+        let (ch, r) = (space.channels(), space.ranges());
+        let bins = [HUE_BINS, SAT_BINS];
+        let target = self.buffers.histogram(core, &ch, &bins, &r)?;
+        let whole = self.buffers.histogram(bg, &ch, &bins, &r)?;
+        let box_hist = self.buffers.histogram(rect, &ch, &bins, &r)?;
+        let mut background = Mat::default();
+        core::subtract(&whole, &box_hist, &mut background, &core::no_array(), -1)?;
+        Ok((target, background))
+    }
+
+    /// The colour feature chosen at init (`None` before init).
+    pub fn colour_space(&self) -> Option<ColourSpace> {
+        self.model.as_ref().map(|m| m.space)
     }
 
     fn predicted_box(&self) -> BBox {
@@ -466,9 +547,12 @@ impl CamShiftKalman {
         let model = self.model.as_ref().ok_or(TrackError::NotInitialised)?;
         let mass =
             core::mean(&Mat::roi(bp, core_rect)?, &core::no_array())?[0] / 255.0 / model.mass;
-        let hist = self
-            .buffers
-            .histogram(core_rect, &CHANNELS, &[HUE_BINS, SAT_BINS], &RANGES)?;
+        let hist = self.buffers.histogram(
+            core_rect,
+            &model.space.channels(),
+            &[HUE_BINS, SAT_BINS],
+            &model.space.ranges(),
+        )?;
         let mut own = Mat::default();
         core::multiply(&hist, &model.bins, &mut own, 1.0, CV_32F)?;
         // Bhattacharyya over the target's colours, times the share of the window's
@@ -507,6 +591,18 @@ struct Candidate {
     similarity: f64,
     merged: bool,
     depth_mm: Option<f32>,
+}
+
+/// A histogram's bins with one more: the pixels of `area` it does not hold (the
+/// hue mask dropped them).
+fn with_masked_bin(hist: &Mat, area: f64) -> Result<Vec<f32>, TrackError> {
+    let mut v: Vec<f32> = Vec::with_capacity(hist.total() + 1);
+    for r in 0..hist.rows() {
+        v.extend_from_slice(hist.at_row::<f32>(r)?);
+    }
+    let held: f64 = v.iter().map(|&x| f64::from(x)).sum();
+    v.push((area - held).max(0.0) as f32);
+    Ok(v)
 }
 
 /// The 75th percentiles of saturation and value of an HSV region.
@@ -555,6 +651,11 @@ impl Tracker for CamShiftKalman {
         self.coasting_since_us = None;
         self.last_window = rect;
         self.depth_mm = Self::target_depth(frame, inner(rect, self.config.inner_fraction))?;
+        self.cf = if self.config.parts.correlation {
+            Some(CorrelationFilter::new(self.config.cf, &frame.color, &clipped)?)
+        } else {
+            None
+        };
         Ok(())
     }
 
@@ -587,12 +688,44 @@ impl Tracker for CamShiftKalman {
         }
         let predicted = self.predicted_box();
 
+        // The shape cue first: the correlation peak near the prediction corrects the
+        // centre, and CamShift then starts from the corrected window.
+        let mut cf_hit: Option<CfResult> = None;
+        if let Some(cf) = &self.cf {
+            let r = cf.detect(
+                &frame.color,
+                predicted.center(),
+                (predicted.width, predicted.height),
+            )?;
+            let kf = self.kalman.as_mut().ok_or(TrackError::NotInitialised)?;
+            let d2 = kf.center_gate(f64::from(r.center.0), f64::from(r.center.1));
+            let min_psr = if self.state == TrackState::Locked {
+                cfg.cf_min_psr
+            } else {
+                cfg.cf_reacquire_psr
+            };
+            if r.psr >= min_psr && d2 <= 16.0 * cfg.gate && self.state != TrackState::Lost {
+                let scale = (cfg.cf_noise_psr / r.psr).powi(2).clamp(0.25, 16.0);
+                kf.update_center(f64::from(r.center.0), f64::from(r.center.1), f64::from(scale));
+                cf_hit = Some(r);
+            }
+        }
+        let predicted = if cf_hit.is_some() {
+            self.predicted_box()
+        } else {
+            predicted
+        };
+
         let region = self.search_region(&predicted);
         {
             let model = self.model.as_ref().ok_or(TrackError::NotInitialised)?;
-            self.buffers.load(&frame.color, region, s_min, v_min)?;
             self.buffers
-                .back_project(&model.lookup, &CHANNELS, &RANGES)?;
+                .load_in(&frame.color, region, model.space, s_min, v_min)?;
+            self.buffers.back_project(
+                &model.lookup,
+                &model.space.channels(),
+                &model.space.ranges(),
+            )?;
         }
 
         let to_local = |b: &BBox| {
@@ -605,7 +738,7 @@ impl Tracker for CamShiftKalman {
             .to_rect_clipped(region.width, region.height)
         };
         let mut accepted: Option<Candidate> = None;
-        if self.state == TrackState::Locked || !cfg.parts.occlusion {
+        if self.state == TrackState::Locked || !cfg.parts.occlusion || cf_hit.is_some() {
             let seed_box = if cfg.parts.kalman_seed {
                 predicted
             } else {
@@ -669,77 +802,104 @@ impl Tracker for CamShiftKalman {
             accepted = best.map(|(_, c)| c);
         }
 
-        match accepted {
-            Some(c) => {
-                let kf = self.kalman.as_mut().ok_or(TrackError::NotInitialised)?;
-                let (cx, cy) = c.bbox.center();
-                let far = kf.center_gate(f64::from(cx), f64::from(cy)) > cfg.gate;
-                if self.state == TrackState::Locked || !far {
-                    if far {
-                        // manoeuvre: let the velocity catch up
-                        kf.inflate_velocity(4.0);
-                    }
-                    kf.update(measurement(&c.bbox), 1.0);
+        if let Some(c) = &accepted {
+            let kf = self.kalman.as_mut().ok_or(TrackError::NotInitialised)?;
+            let (cx, cy) = c.bbox.center();
+            let far = kf.center_gate(f64::from(cx), f64::from(cy)) > cfg.gate;
+            if self.state == TrackState::Locked || !far || cf_hit.is_some() {
+                if far {
+                    // manoeuvre: let the velocity catch up
+                    kf.inflate_velocity(4.0);
+                }
+                let center_scale = if cf_hit.is_some() {
+                    cfg.colour_center_scale
                 } else {
-                    *kf = BoxKalman::new(measurement(&c.bbox), cfg.noise);
-                }
-                // Follow the target's depth slowly, and only with consistent readings
-                // (an occluder's depth must not become the target's); after a loss,
-                // start again from what was found.
-                self.depth_mm = match (c.depth_mm, self.depth_mm) {
-                    (Some(d), _) if self.state == TrackState::Lost => Some(d),
-                    (Some(d), Some(t)) if (d - t).abs() <= t * cfg.depth_margin => {
-                        Some(0.7 * t + 0.3 * d)
-                    }
-                    (Some(d), None) => Some(d),
-                    (_, t) => t,
+                    1.0
                 };
-                if self.state != TrackState::Locked {
-                    tracing::debug!(
-                        state = "locked",
-                        frame_seq = frame.frame_seq,
-                        "target re-acquired"
-                    );
-                }
-                self.state = TrackState::Locked;
-                self.coasting_since_us = None;
-                if let Some(r) = c.bbox.to_rect_clipped(fw, fh) {
-                    self.last_window = r;
-                }
-                let bbox = self.predicted_box();
-                let confidence = (c.similarity * c.mass.min(1.0)) as f32;
-                Ok(Estimate {
-                    bbox_in_image: Some(bbox),
-                    state: TrackState::Locked,
-                    confidence,
-                })
+                kf.update_scaled(measurement(&c.bbox), center_scale, 1.0);
+            } else {
+                *kf = BoxKalman::new(measurement(&c.bbox), cfg.noise);
             }
-            None => {
-                let since = *self.coasting_since_us.get_or_insert(now);
-                if self.state == TrackState::Locked {
-                    tracing::debug!(
-                        state = "coasting",
-                        frame_seq = frame.frame_seq,
-                        "target not measured, coasting"
-                    );
-                    self.state = TrackState::Coasting;
+            // Follow the target's depth slowly, and only with consistent readings
+            // (an occluder's depth must not become the target's); after a loss,
+            // start again from what was found.
+            self.depth_mm = match (c.depth_mm, self.depth_mm) {
+                (Some(d), _) if self.state == TrackState::Lost => Some(d),
+                (Some(d), Some(t)) if (d - t).abs() <= t * cfg.depth_margin => {
+                    Some(0.7 * t + 0.3 * d)
                 }
-                if self.state == TrackState::Lost || now.saturating_sub(since) >= cfg.lost_after_us
-                {
-                    if self.state != TrackState::Lost {
-                        tracing::debug!(state = "lost", frame_seq = frame.frame_seq, "target lost");
-                    }
-                    self.state = TrackState::Lost;
-                    return Ok(Estimate::lost());
-                }
-                let frames = now.saturating_sub(since) as f32 / cfg.frame_period_us.max(1) as f32;
-                let bbox = self.predicted_box();
-                Ok(Estimate {
-                    bbox_in_image: Some(bbox),
-                    state: TrackState::Coasting,
-                    confidence: 0.5 * (-frames / 30.0).exp(),
-                })
+                (Some(d), None) => Some(d),
+                (_, t) => t,
+            };
+            if let Some(r) = c.bbox.to_rect_clipped(fw, fh) {
+                self.last_window = r;
             }
+        }
+        // Appearance updates: the correlation filter learns this frame only when
+        // it is sure of it (a clear peak, or a strong colour match), so an occluder
+        // does not become the target.
+        let colour_strong = accepted.as_ref().is_some_and(|c| {
+            c.similarity >= cfg.reacquire_similarity + 0.05 && c.mass >= 0.5
+        });
+        let confident = cf_hit.is_some_and(|r| r.psr >= cfg.cf_learn_psr)
+            || (cf_hit.is_none() && colour_strong);
+        let measured = accepted.is_some() || cf_hit.is_some();
+        if (confident && measured) || !cfg.parts.confident_updates {
+            let bbox = self.predicted_box();
+            if let Some(cf) = &mut self.cf {
+                cf.learn(
+                    &frame.color,
+                    bbox.center(),
+                    (bbox.width, bbox.height),
+                    cfg.cf.learning_rate,
+                )?;
+            }
+        }
+
+        if measured {
+            if self.state != TrackState::Locked {
+                tracing::debug!(
+                    state = "locked",
+                    frame_seq = frame.frame_seq,
+                    "target re-acquired"
+                );
+            }
+            self.state = TrackState::Locked;
+            self.coasting_since_us = None;
+            let bbox = self.predicted_box();
+            let colour = accepted.map_or(0.0, |c| c.similarity * c.mass.min(1.0));
+            let shape = cf_hit.map_or(0.0, |r| f64::from(r.psr / (2.0 * cfg.cf_noise_psr)));
+            let confidence = colour.max(shape).min(1.0) as f32;
+            Ok(Estimate {
+                bbox_in_image: Some(bbox),
+                state: TrackState::Locked,
+                confidence,
+            })
+        } else {
+            let since = *self.coasting_since_us.get_or_insert(now);
+            if self.state == TrackState::Locked {
+                tracing::debug!(
+                    state = "coasting",
+                    frame_seq = frame.frame_seq,
+                    "target not measured, coasting"
+                );
+                self.state = TrackState::Coasting;
+            }
+            if self.state == TrackState::Lost || now.saturating_sub(since) >= cfg.lost_after_us
+            {
+                if self.state != TrackState::Lost {
+                    tracing::debug!(state = "lost", frame_seq = frame.frame_seq, "target lost");
+                }
+                self.state = TrackState::Lost;
+                return Ok(Estimate::lost());
+            }
+            let frames = now.saturating_sub(since) as f32 / cfg.frame_period_us.max(1) as f32;
+            let bbox = self.predicted_box();
+            Ok(Estimate {
+                bbox_in_image: Some(bbox),
+                state: TrackState::Coasting,
+                confidence: 0.5 * (-frames / 30.0).exp(),
+            })
         }
     }
 }

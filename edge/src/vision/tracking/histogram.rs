@@ -11,6 +11,109 @@ pub const HUE_BINS: i32 = 16;
 /// Saturation bins of the 2-D model.
 pub const SAT_BINS: i32 = 16;
 
+/// The colour features a 2-D model can be built over. `camshift-kalman` picks one
+/// per target at initialisation ([`variance_ratio`]): hue is only meaningful for
+/// coloured targets; a pale or dark one (most people and boats) is told from its
+/// surroundings by lightness and saturation, or by Lab's opponent colours.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ColourSpace {
+    /// HSV hue and saturation, pixels below the saturation/value bounds masked.
+    HueSat,
+    /// HSV saturation and value (brightness): for pale and dark targets.
+    SatVal,
+    /// CIE Lab's a (green-red) and b (blue-yellow), 8-bit.
+    LabAb,
+    /// CIE Lab's lightness and b.
+    LabLb,
+}
+
+impl ColourSpace {
+    pub const ALL: [ColourSpace; 4] = [
+        ColourSpace::HueSat,
+        ColourSpace::SatVal,
+        ColourSpace::LabAb,
+        ColourSpace::LabLb,
+    ];
+
+    /// The two channels of the converted image the model uses.
+    pub fn channels(self) -> [i32; 2] {
+        match self {
+            ColourSpace::HueSat => [0, 1],
+            ColourSpace::SatVal => [1, 2],
+            ColourSpace::LabAb => [1, 2],
+            ColourSpace::LabLb => [0, 2],
+        }
+    }
+
+    /// Their value ranges (OpenCV 8-bit hue is 0..180).
+    pub fn ranges(self) -> [f32; 4] {
+        match self {
+            ColourSpace::HueSat => [0.0, 180.0, 0.0, 256.0],
+            _ => [0.0, 256.0, 0.0, 256.0],
+        }
+    }
+
+    fn conversion(self) -> i32 {
+        match self {
+            ColourSpace::HueSat | ColourSpace::SatVal => imgproc::COLOR_BGR2HSV,
+            ColourSpace::LabAb | ColourSpace::LabLb => imgproc::COLOR_BGR2Lab,
+        }
+    }
+
+    /// Whether grey and dark pixels are masked (only hue needs it).
+    pub fn masked(self) -> bool {
+        self == ColourSpace::HueSat
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            ColourSpace::HueSat => "hue-saturation",
+            ColourSpace::SatVal => "saturation-value",
+            ColourSpace::LabAb => "lab-ab",
+            ColourSpace::LabLb => "lab-lb",
+        }
+    }
+}
+
+/// How well a feature separates target from background (Collins, Liu and
+/// Leordeanu, PAMI 2005): with `L = log(p/q)` the log-likelihood ratio of the
+/// target's and the background's histograms, `var(L; (p+q)/2) / (var(L; p) +
+/// var(L; q))`. Large when the target's colours are rare around it and compact in
+/// both; 0 when either histogram is empty. `p` and `q` are counts (any scale).
+pub fn variance_ratio(p: &[f32], q: &[f32]) -> f64 {
+    const DELTA: f64 = 1e-3;
+    let (sp, sq): (f64, f64) = (
+        p.iter().map(|&v| f64::from(v)).sum(),
+        q.iter().map(|&v| f64::from(v)).sum(),
+    );
+    if sp <= 0.0 || sq <= 0.0 || p.len() != q.len() {
+        return 0.0;
+    }
+    let pn: Vec<f64> = p.iter().map(|&v| f64::from(v) / sp).collect();
+    let qn: Vec<f64> = q.iter().map(|&v| f64::from(v) / sq).collect();
+    let l: Vec<f64> = pn
+        .iter()
+        .zip(&qn)
+        .map(|(a, b)| (a.max(DELTA) / b.max(DELTA)).ln())
+        .collect();
+    let var = |w: &dyn Fn(usize) -> f64| {
+        let (mut m, mut m2) = (0.0, 0.0);
+        for (i, li) in l.iter().enumerate() {
+            m += w(i) * li;
+            m2 += w(i) * li * li;
+        }
+        (m2 - m * m).max(0.0)
+    };
+    let within = var(&|i| pn[i]) + var(&|i| qn[i]);
+    let between = var(&|i| 0.5 * (pn[i] + qn[i]));
+    if within <= 1e-12 {
+        // identical, single-bin histograms separate nothing; disjoint single bins
+        // separate perfectly
+        return if between > 0.0 { between / 1e-12 } else { 0.0 };
+    }
+    between / within
+}
+
 /// Reused per-frame buffers: the HSV image of the searched region (inside the
 /// `Vector` that `calc_hist`/`calc_back_project` take, so it is never cloned), its
 /// colour mask and the back-projection.
@@ -37,13 +140,31 @@ impl Buffers {
     /// saturation >= `s_min` and value >= `v_min` (grey water, white foam and glare,
     /// and dark pixels carry no reliable hue).
     pub fn load(&mut self, bgr: &Mat, region: Rect, s_min: f64, v_min: f64) -> opencv::Result<()> {
+        self.load_in(bgr, region, ColourSpace::HueSat, s_min, v_min)
+    }
+
+    /// As [`Self::load`] in any colour space; the saturation/value mask applies to
+    /// [`ColourSpace::HueSat`] only (every pixel counts in the others).
+    pub fn load_in(
+        &mut self,
+        bgr: &Mat,
+        region: Rect,
+        space: ColourSpace,
+        s_min: f64,
+        v_min: f64,
+    ) -> opencv::Result<()> {
+        let (s_min, v_min) = if space.masked() {
+            (s_min, v_min)
+        } else {
+            (0.0, 0.0)
+        };
         let roi = Mat::roi(bgr, region)?;
         let mut hsv = if self.images.is_empty() {
             Mat::default()
         } else {
             self.images.get(0)?
         };
-        imgproc::cvt_color(&roi, &mut hsv, imgproc::COLOR_BGR2HSV, 0)?;
+        imgproc::cvt_color(&roi, &mut hsv, space.conversion(), 0)?;
         if self.images.is_empty() {
             self.images.push(hsv);
         } else {
@@ -53,7 +174,7 @@ impl Buffers {
         core::in_range(
             &hsv,
             &Scalar::new(0.0, s_min, v_min, 0.0),
-            &Scalar::new(180.0, 256.0, 256.0, 0.0),
+            &Scalar::new(256.0, 256.0, 256.0, 0.0),
             &mut self.mask,
         )?;
         self.region = region;
@@ -214,6 +335,19 @@ mod tests {
             )
             .unwrap();
         assert!(similarity(&hist, &same).unwrap() > 0.99);
+    }
+
+    #[test]
+    fn variance_ratio_prefers_the_feature_that_separates() {
+        // target in bins 0-1, background in bins 2-3: separable
+        let apart = variance_ratio(&[5.0, 5.0, 0.0, 0.0], &[0.0, 0.0, 5.0, 5.0]);
+        // both spread over the same bins: nothing to separate
+        let same = variance_ratio(&[5.0, 5.0, 5.0, 5.0], &[5.0, 5.0, 5.0, 5.0]);
+        // overlapping
+        let half = variance_ratio(&[5.0, 5.0, 5.0, 0.0], &[0.0, 5.0, 5.0, 5.0]);
+        assert!(apart > half && half > same, "{apart} {half} {same}");
+        assert_eq!(same, 0.0);
+        assert_eq!(variance_ratio(&[0.0; 4], &[1.0; 4]), 0.0);
     }
 
     #[test]

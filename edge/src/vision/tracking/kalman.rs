@@ -105,12 +105,6 @@ impl BoxKalman {
         h
     }
 
-    fn measurement_noise(&self, scale: f64) -> M4 {
-        let c = self.noise.center_px.powi(2) * scale;
-        let s = self.noise.meas_size_px.powi(2) * scale;
-        M4::from_diagonal(&Measurement::from_column_slice(&[c, c, s, s]))
-    }
-
     /// Advances the state by `dt` frames.
     pub fn predict(&mut self, dt: f64) {
         let f = Self::transition(dt);
@@ -134,12 +128,37 @@ impl BoxKalman {
     /// Corrects the state with a measurement whose noise is `noise_scale` times the
     /// configured one (1 for a clean CamShift result, more for a doubtful one).
     pub fn update(&mut self, z: Measurement, noise_scale: f64) {
+        self.update_scaled(z, noise_scale, noise_scale);
+    }
+
+    /// As [`Self::update`], with separate noise scales for the centre and the size
+    /// (a colour window's centre is worth less when a sharper cue has placed it).
+    pub fn update_scaled(&mut self, z: Measurement, center_scale: f64, size_scale: f64) {
         let h = Self::observation();
-        let r = self.measurement_noise(noise_scale);
+        let c = self.noise.center_px.powi(2) * center_scale;
+        let s = self.noise.meas_size_px.powi(2) * size_scale;
+        let r = M4::from_diagonal(&Measurement::from_column_slice(&[c, c, s, s]));
         let s = h * self.p * h.transpose() + r;
         let Some(s_inv) = s.try_inverse() else { return };
         let k = self.p * h.transpose() * s_inv;
         self.x += k * (z - h * self.x);
+        let i_kh = M6::identity() - k * h;
+        self.p = i_kh * self.p * i_kh.transpose() + k * r * k.transpose();
+    }
+
+    /// Corrects the state with a measured centre only (a second cue that sees where
+    /// the target is but not its size), its noise `noise_scale` times the configured
+    /// centre noise.
+    pub fn update_center(&mut self, cx: f64, cy: f64, noise_scale: f64) {
+        let mut h = SMatrix::<f64, 2, 6>::zeros();
+        h[(0, 0)] = 1.0;
+        h[(1, 1)] = 1.0;
+        let c = self.noise.center_px.powi(2) * noise_scale;
+        let r = SMatrix::<f64, 2, 2>::from_diagonal(&SVector::<f64, 2>::new(c, c));
+        let s = h * self.p * h.transpose() + r;
+        let Some(s_inv) = s.try_inverse() else { return };
+        let k = self.p * h.transpose() * s_inv;
+        self.x += k * (SVector::<f64, 2>::new(cx, cy) - h * self.x);
         let i_kh = M6::identity() - k * h;
         self.p = i_kh * self.p * i_kh.transpose() + k * r * k.transpose();
     }
@@ -226,6 +245,20 @@ mod tests {
         assert!((kf.p[(0, 0)] - 14.0 * 4.0 / 18.0).abs() < 1e-9);
         // Joseph form keeps the covariance symmetric
         assert!((kf.p - kf.p.transpose()).abs().max() < 1e-12);
+    }
+
+    #[test]
+    fn a_centre_only_update_moves_the_centre_and_keeps_the_size() {
+        let mut kf = BoxKalman::new(Measurement::new(100.0, 50.0, 20.0, 10.0), noise());
+        kf.predict(1.0);
+        let before = kf.clone();
+        kf.update_center(104.0, 50.0, 1.0);
+        // same gain on the centre as the full update: S = 14 + 4, K = 14/18
+        assert!((kf.x[0] - (100.0 + 4.0 * 14.0 / 18.0)).abs() < 1e-9);
+        assert_eq!(kf.x[4], before.x[4]);
+        assert_eq!(kf.x[5], before.x[5]);
+        assert!(kf.p[(0, 0)] < before.p[(0, 0)]);
+        assert_eq!(kf.p[(4, 4)], before.p[(4, 4)]);
     }
 
     #[test]

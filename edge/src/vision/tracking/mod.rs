@@ -14,6 +14,7 @@
 
 pub mod camshift;
 pub mod camshift_kalman;
+pub mod correlation;
 pub mod histogram;
 pub mod kalman;
 pub mod reference;

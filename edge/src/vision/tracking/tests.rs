@@ -145,3 +145,101 @@ fn names_round_trip() {
     }
     assert!("meanshift".parse::<TrackerKind>().is_err());
 }
+
+/// A light-grey box (a pale hull) on a blue, striped sea at `x`.
+fn pale_hull_at(x: i32, seq: u64) -> Frame {
+    use opencv::core::{CV_8UC3, Mat, Point, Rect, Scalar};
+    use opencv::imgproc;
+    let mut img =
+        Mat::new_rows_cols_with_default(240, 320, CV_8UC3, Scalar::new(140.0, 90.0, 40.0, 0.0))
+            .unwrap();
+    for y in (0..240).step_by(6) {
+        imgproc::line(
+            &mut img,
+            Point::new(0, y),
+            Point::new(319, y + 3),
+            Scalar::new(165.0, 115.0, 55.0, 0.0),
+            2,
+            8,
+            0,
+        )
+        .unwrap();
+    }
+    imgproc::rectangle(
+        &mut img,
+        Rect::new(x, 100, 40, 24),
+        Scalar::new(205.0, 208.0, 210.0, 0.0),
+        -1,
+        8,
+        0,
+    )
+    .unwrap();
+    // a dark cabin: the hull has some structure
+    imgproc::rectangle(
+        &mut img,
+        Rect::new(x + 10, 104, 12, 8),
+        Scalar::new(60.0, 60.0, 62.0, 0.0),
+        -1,
+        8,
+        0,
+    )
+    .unwrap();
+    Frame::new(img, None, seq, seq * 33_333).unwrap()
+}
+
+#[test]
+fn a_pale_target_is_modelled_without_hue_and_followed() {
+    use super::camshift_kalman::{CamShiftKalman, Config, Parts};
+    use super::histogram::ColourSpace;
+    let start = BBox::new(100.0, 100.0, 40.0, 24.0);
+    // Hue alone cannot start on it: the hull has no saturation to speak of.
+    let mut hue_only = CamShiftKalman::new(Config {
+        parts: Parts {
+            feature_selection: false,
+            correlation: false,
+            ..Parts::default()
+        },
+        ..Config::default()
+    });
+    assert!(matches!(
+        hue_only.init(&pale_hull_at(100, 0), start),
+        Err(TrackError::NoColour)
+    ));
+    // Feature selection picks a space that tells the hull from the sea, and the
+    // colour model alone (no correlation filter) follows it.
+    let mut t = CamShiftKalman::new(Config {
+        parts: Parts {
+            correlation: false,
+            ..Parts::default()
+        },
+        ..Config::default()
+    });
+    t.init(&pale_hull_at(100, 0), start).unwrap();
+    let space = t.colour_space().unwrap();
+    assert_ne!(space, ColourSpace::HueSat, "{space:?}");
+    for i in 1..25 {
+        let x = 100 + 4 * i;
+        let e = t.update(&pale_hull_at(x, i as u64)).unwrap();
+        let b = e.bbox_in_image.expect("a box while the hull is in view");
+        let (cx, cy) = b.center();
+        assert!(
+            (cx - (x as f32 + 20.0)).abs() < 6.0 && (cy - 112.0).abs() < 6.0,
+            "frame {i}: {b:?} for the hull at x={x}"
+        );
+    }
+}
+
+#[test]
+fn the_whole_tracker_stays_locked_on_the_pale_hull() {
+    use super::camshift_kalman::CamShiftKalman;
+    let mut t = CamShiftKalman::new(Default::default());
+    t.init(&pale_hull_at(100, 0), BBox::new(100.0, 100.0, 40.0, 24.0))
+        .unwrap();
+    for i in 1..25 {
+        let x = 100 + 4 * i;
+        let e = t.update(&pale_hull_at(x, i as u64)).unwrap();
+        assert_eq!(e.state, TrackState::Locked, "frame {i}");
+        let (cx, _) = e.bbox_in_image.unwrap().center();
+        assert!((cx - (x as f32 + 20.0)).abs() < 6.0, "frame {i}: {cx}");
+    }
+}
