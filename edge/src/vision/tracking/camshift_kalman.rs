@@ -34,6 +34,8 @@ use crate::vision::geometry::BBox;
 
 /// Colour blobs tried per frame while re-acquiring.
 const MAX_CANDIDATES: usize = 6;
+/// A look-alike seen near the target is remembered this many frames.
+const DISTRACTOR_MEMORY_FRAMES: u32 = 15;
 /// Depth of the target: this percentile of the valid depths in its inner box (the
 /// target stands in front of the sea, so its pixels are the nearer ones).
 const DEPTH_PERCENTILE: usize = 30;
@@ -207,6 +209,8 @@ pub struct CamShiftKalman {
     size_scale: (f32, f32),
     buffers: Buffers,
     cf: Option<CorrelationFilter>,
+    /// Frames since a look-alike was last seen near the target.
+    distractor_age: u32,
 }
 
 impl CamShiftKalman {
@@ -224,6 +228,7 @@ impl CamShiftKalman {
             size_scale: (1.0, 1.0),
             buffers: Buffers::new(),
             cf: None,
+            distractor_age: u32::MAX,
         }
     }
 
@@ -380,6 +385,44 @@ impl CamShiftKalman {
         Ok((target, background))
     }
 
+    /// Whether a look-alike was seen near the target within the last half second.
+    fn distractor_near(&self) -> bool {
+        self.distractor_age <= DISTRACTOR_MEMORY_FRAMES
+    }
+
+    /// Whether the loaded region holds a blob of the target's colour, at least a
+    /// third of its size, apart from the predicted box.
+    fn look_alike_near(&self, predicted: &BBox) -> Result<bool, TrackError> {
+        let region = self.buffers.region;
+        let (pcx, pcy) = predicted.center();
+        let reach = 0.75 * predicted.width.max(predicted.height);
+        let min_area = (predicted.area() / 3.0) as i32;
+        Ok(self.blob_areas(predicted)?.into_iter().any(|(area, r)| {
+            let (cx, cy) = BBox::from(r).center();
+            let d = (cx + region.x as f32 - pcx).hypot(cy + region.y as f32 - pcy);
+            area >= min_area && d > reach
+        }))
+    }
+
+    /// Back-projection mass (relative to the initial one) of the inner box of a
+    /// target of `size` centred at `center` (image pixels), from the loaded region.
+    fn colour_support(&self, center: (f32, f32), size: &BBox) -> Result<f64, TrackError> {
+        let model = self.model.as_ref().ok_or(TrackError::NotInitialised)?;
+        let region = self.buffers.region;
+        let bp = &self.buffers.backproj;
+        let local = BBox::from_center(
+            center.0 - region.x as f32,
+            center.1 - region.y as f32,
+            size.width,
+            size.height,
+        );
+        let Some(rect) = local.to_rect_clipped(bp.cols(), bp.rows()) else {
+            return Ok(0.0);
+        };
+        let core_rect = inner(rect, self.config.inner_fraction);
+        Ok(core::mean(&Mat::roi(bp, core_rect)?, &core::no_array())?[0] / 255.0 / model.mass)
+    }
+
     /// The colour feature chosen at init (`None` before init).
     pub fn colour_space(&self) -> Option<ColourSpace> {
         self.model.as_ref().map(|m| m.space)
@@ -450,6 +493,15 @@ impl CamShiftKalman {
     /// colour blobs of the back-projection (smoothed over half the target's size, so
     /// a target split by white stripes or glare is one blob), sized like the prediction.
     fn blobs(&self, predicted: &BBox) -> Result<Vec<Rect>, TrackError> {
+        Ok(self
+            .blob_areas(predicted)?
+            .into_iter()
+            .map(|(_, r)| r)
+            .collect())
+    }
+
+    /// As [`Self::blobs`], with each blob's area in pixels.
+    fn blob_areas(&self, predicted: &BBox) -> Result<Vec<(i32, Rect)>, TrackError> {
         let bp = &self.buffers.backproj;
         let model = self.model.as_ref().ok_or(TrackError::NotInitialised)?;
         let k = |v: f32| ((v / 2.0).round() as i32).max(3);
@@ -491,11 +543,8 @@ impl CamShiftKalman {
             }
         }
         found.sort_by_key(|b| std::cmp::Reverse(b.0));
-        Ok(found
-            .into_iter()
-            .take(MAX_CANDIDATES)
-            .map(|(_, r)| r)
-            .collect())
+        found.truncate(MAX_CANDIDATES);
+        Ok(found)
     }
 
     /// Runs CamShift from `seed` (region coordinates) and scores the result.
@@ -651,6 +700,7 @@ impl Tracker for CamShiftKalman {
         self.coasting_since_us = None;
         self.last_window = rect;
         self.depth_mm = Self::target_depth(frame, inner(rect, self.config.inner_fraction))?;
+        self.distractor_age = u32::MAX;
         self.cf = if self.config.parts.correlation {
             Some(CorrelationFilter::new(self.config.cf, &frame.color, &clipped)?)
         } else {
@@ -691,7 +741,12 @@ impl Tracker for CamShiftKalman {
         // The shape cue first: the correlation peak near the prediction corrects the
         // centre, and CamShift then starts from the corrected window.
         let mut cf_hit: Option<CfResult> = None;
-        if let Some(cf) = &self.cf {
+        let mut cf_psr = -1.0f32;
+        let mut prior: Option<BoxKalman> = None;
+        let (pcx, pcy) = predicted.center();
+        // Off the image the filter would be matching the repeated border.
+        let in_view = (0.0..fw as f32).contains(&pcx) && (0.0..fh as f32).contains(&pcy);
+        if let Some(cf) = self.cf.as_ref().filter(|_| in_view) {
             let r = cf.detect(
                 &frame.color,
                 predicted.center(),
@@ -699,6 +754,7 @@ impl Tracker for CamShiftKalman {
             )?;
             let kf = self.kalman.as_mut().ok_or(TrackError::NotInitialised)?;
             let d2 = kf.center_gate(f64::from(r.center.0), f64::from(r.center.1));
+            cf_psr = r.psr;
             let min_psr = if self.state == TrackState::Locked {
                 cfg.cf_min_psr
             } else {
@@ -706,6 +762,7 @@ impl Tracker for CamShiftKalman {
             };
             if r.psr >= min_psr && d2 <= 16.0 * cfg.gate && self.state != TrackState::Lost {
                 let scale = (cfg.cf_noise_psr / r.psr).powi(2).clamp(0.25, 16.0);
+                prior = Some(kf.clone());
                 kf.update_center(f64::from(r.center.0), f64::from(r.center.1), f64::from(scale));
                 cf_hit = Some(r);
             }
@@ -737,7 +794,21 @@ impl Tracker for CamShiftKalman {
             )
             .to_rect_clipped(region.width, region.height)
         };
+        // Distractor awareness (after DAT): a look-alike blob of the target's colour
+        // near it, apart from it, makes a merged colour window a warning that the
+        // correlation filter may be matching the look-alike too.
+        if self.state == TrackState::Locked && cfg.parts.correlation {
+            let seen = self.look_alike_near(&predicted)?;
+            self.distractor_age = if seen {
+                0
+            } else {
+                self.distractor_age.saturating_add(1)
+            };
+        }
         let mut accepted: Option<Candidate> = None;
+        // The colour window says a look-alike overlaps the target, or something
+        // nearer covers it: the correlation peak cannot be trusted either.
+        let mut colour_veto = false;
         if self.state == TrackState::Locked || !cfg.parts.occlusion || cf_hit.is_some() {
             let seed_box = if cfg.parts.kalman_seed {
                 predicted
@@ -763,6 +834,8 @@ impl Tracker for CamShiftKalman {
                     && !c.merged
                     && !gated
                     && !occluded_by_depth;
+                colour_veto = cfg.parts.occlusion
+                    && ((c.merged && self.distractor_near()) || occluded_by_depth);
                 if good || !cfg.parts.occlusion {
                     accepted = Some(c);
                 }
@@ -802,6 +875,22 @@ impl Tracker for CamShiftKalman {
             accepted = best.map(|(_, c)| c);
         }
 
+        // The correlation peak is a measurement only where the colour model agrees
+        // that the target is there (its back-projection mass at the peak's box):
+        // a filter that has matched the sea after the target left, or an occluder,
+        // must not carry the filter away.
+        let mut support = -1.0;
+        let mut cf_agrees = false;
+        if let Some(r) = cf_hit {
+            support = self.colour_support(r.center, &predicted)?;
+            cf_agrees = !colour_veto;
+            if cfg.parts.occlusion && !cf_agrees {
+                cf_hit = None;
+                if let Some(p) = prior.take() {
+                    self.kalman = Some(p);
+                }
+            }
+        }
         if let Some(c) = &accepted {
             let kf = self.kalman.as_mut().ok_or(TrackError::NotInitialised)?;
             let (cx, cy) = c.bbox.center();
@@ -841,9 +930,19 @@ impl Tracker for CamShiftKalman {
         let colour_strong = accepted.as_ref().is_some_and(|c| {
             c.similarity >= cfg.reacquire_similarity + 0.05 && c.mass >= 0.5
         });
-        let confident = cf_hit.is_some_and(|r| r.psr >= cfg.cf_learn_psr)
+        let confident = cf_hit.is_some_and(|r| r.psr >= cfg.cf_learn_psr && cf_agrees)
             || (cf_hit.is_none() && colour_strong);
         let measured = accepted.is_some() || cf_hit.is_some();
+        tracing::trace!(
+            frame_seq = frame.frame_seq,
+            psr = cf_psr,
+            support,
+            cf = cf_hit.is_some(),
+            colour = accepted.is_some(),
+            similarity = accepted.map_or(-1.0, |c| c.similarity),
+            mass = accepted.map_or(-1.0, |c| c.mass),
+            "measured"
+        );
         if (confident && measured) || !cfg.parts.confident_updates {
             let bbox = self.predicted_box();
             if let Some(cf) = &mut self.cf {
