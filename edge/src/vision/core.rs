@@ -120,7 +120,7 @@ impl VisionCore {
         self.candidates.update(&run.detections, dt_s);
         self.locked
             .as_mut()
-            .map(|lock| lock.after_detection(&self.candidates))
+            .map(|lock| lock.after_detection(&self.candidates, Some(run.captured_at_us)))
     }
 
     /// The operator locks candidate `track_id`; its tracker starts at the next frame.
@@ -129,7 +129,7 @@ impl VisionCore {
             .candidates
             .get(track_id)
             .ok_or(SelectError::UnknownTrack(track_id))?;
-        self.locked = Some(TargetLock::on_candidate(candidate));
+        self.locked = Some(TargetLock::on_candidate(candidate, self.last_detect_at_us));
         self.auto_lock = true;
         tracing::info!(track_id, "operator locked a candidate");
         Ok(())
@@ -170,7 +170,7 @@ impl VisionCore {
                     .choose(self.candidates.candidates(), &self.class_names, None)
         {
             tracing::info!(track_id = candidate.track_id, "auto-locked a candidate");
-            self.locked = Some(TargetLock::on_candidate(candidate));
+            self.locked = Some(TargetLock::on_candidate(candidate, self.last_detect_at_us));
         }
         if let Some(lock) = self.locked.as_mut() {
             lock.update(frame, &self.candidates);

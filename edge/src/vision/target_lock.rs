@@ -5,10 +5,17 @@
 //! The hand-off, after each detector run ([`TargetLock::after_detection`]), for a lock
 //! on a candidate:
 //!
+//! - the tracker measured the target this frame (`locked`) and a matched candidate of
+//!   the lock's class covers its box (IoU >= [`VERIFY_IOU`]): verified; if that is not
+//!   the lock's own candidate (the candidate tracker swapped ids between look-alikes),
+//!   the lock takes its id ([`Handoff::Adopted`]) and the tracker carries on;
 //! - its candidate was matched (`confirmed` or `tentative`) and the tracker agrees (not
 //!   lost, IoU >= [`VERIFY_IOU`]): verified, nothing to do;
 //! - its candidate was matched but the tracker is lost or elsewhere: the tracker
-//!   restarts on the candidate's box ([`Handoff::Restarted`]);
+//!   restarts on the candidate's box ([`Handoff::Restarted`]), except that a tracker
+//!   that measured the target this frame is not moved farther than its box's smaller
+//!   side ([`RESTART_GATE_SIZES`]): such a candidate has taken another object's
+//!   detection;
 //! - its candidate is coasting: the tracker carries on alone;
 //! - its candidate is gone (lost, removed: the target was out of sight longer than the
 //!   candidate tracker coasts): while the tracker still follows something, a confirmed
@@ -20,7 +27,7 @@
 //!
 //! A lock on an operator's region has no candidate: its tracker alone follows it.
 
-use seatrack_common::wire::{BoxPx, TrackState};
+use seatrack_common::wire::{BoxPx, TrackState, VelocityPx};
 
 use super::candidates::{Candidate, CandidateTracker};
 use super::detect::iou;
@@ -30,6 +37,10 @@ use super::tracking::{TrackError, Tracker, TrackerKind};
 
 /// IoU of the tracker's box with its candidate's for the two to agree.
 pub const VERIFY_IOU: f32 = 0.3;
+/// A measuring tracker is restarted on its own candidate only when the candidate's
+/// centre is within this many of the tracker box's smaller side; farther, the
+/// candidate is taken to be on another object (a crossing look-alike's detection).
+pub const RESTART_GATE_SIZES: f32 = 1.0;
 /// Smoothed confidence a candidate needs to be re-acquired after a loss.
 pub const REACQUIRE_MIN_CONFIDENCE: f32 = 0.5;
 
@@ -54,11 +65,48 @@ pub struct TargetLock {
     /// The candidate's class (`None` for an operator's region).
     class_id: Option<usize>,
     tracker: Option<Box<dyn Tracker + Send>>,
-    /// The box to (re)start the tracker on at the next frame.
-    init_on: Option<BBox>,
+    /// The candidate to (re)start the tracker on at the next frame.
+    init_on: Option<Restart>,
     last: Option<(BoxPx, TrackState, f32)>,
     /// Where the target was last seen (verified or measured), for re-acquisition.
     last_seen: Option<BoxPx>,
+}
+
+/// A candidate's box to start the tracker on, from the detector run at `detected_at_us`
+/// (capture time of the detected frame): moved along the candidate's velocity to the
+/// frame the tracker starts on, which comes a frame or more later.
+#[derive(Debug, Clone, Copy)]
+struct Restart {
+    bbox: BoxPx,
+    velocity: VelocityPx,
+    detected_at_us: Option<i64>,
+}
+
+/// The longest a restart box is moved along its velocity: past it the motion is a guess.
+const MAX_RESTART_PREDICTION_S: f32 = 0.5;
+
+impl Restart {
+    fn of(candidate: &Candidate, detected_at_us: Option<i64>) -> Restart {
+        Restart {
+            bbox: candidate.bbox_in_image,
+            velocity: candidate.velocity,
+            detected_at_us,
+        }
+    }
+
+    /// The box in the frame captured at `at_us`.
+    fn at(&self, at_us: i64) -> BBox {
+        let dt_s = self.detected_at_us.map_or(0.0, |from| {
+            ((at_us - from) as f32 / 1e6).clamp(0.0, MAX_RESTART_PREDICTION_S)
+        });
+        let b = self.bbox;
+        BBox::new(
+            b.x + self.velocity.x_px_s * dt_s,
+            b.y + self.velocity.y_px_s * dt_s,
+            b.width,
+            b.height,
+        )
+    }
 }
 
 fn to_bbox(b: BoxPx) -> BBox {
@@ -72,13 +120,14 @@ fn start_tracker(frame: &Frame, bbox: BBox) -> Result<Box<dyn Tracker + Send>, T
 }
 
 impl TargetLock {
-    /// A lock on a candidate; the tracker starts on its box at the next frame.
-    pub fn on_candidate(candidate: &Candidate) -> TargetLock {
+    /// A lock on a candidate from the detector run at `detected_at_us`; the tracker
+    /// starts on its box, moved along its velocity, at the next frame.
+    pub fn on_candidate(candidate: &Candidate, detected_at_us: Option<i64>) -> TargetLock {
         TargetLock {
             track_id: candidate.track_id,
             class_id: Some(candidate.class_id),
             tracker: None,
-            init_on: Some(to_bbox(candidate.bbox_in_image)),
+            init_on: Some(Restart::of(candidate, detected_at_us)),
             last: None,
             last_seen: Some(candidate.bbox_in_image),
         }
@@ -119,7 +168,12 @@ impl TargetLock {
 
     /// Checks the lock against the candidates of the detector run just made (see the
     /// module doc for the rules).
-    pub fn after_detection(&mut self, candidates: &CandidateTracker) -> Handoff {
+    /// `detected_at_us` is the capture time of the frame the detector ran on.
+    pub fn after_detection(
+        &mut self,
+        candidates: &CandidateTracker,
+        detected_at_us: Option<i64>,
+    ) -> Handoff {
         let Some(class_id) = self.class_id else {
             return Handoff::Kept;
         };
@@ -127,15 +181,65 @@ impl TargetLock {
             .last
             .filter(|(_, state, _)| *state != TrackState::Lost)
             .map(|(b, _, _)| b);
+        // The tracker measured the target this frame: the candidate of the lock's class
+        // that covers its box best is the target, whatever id the candidate tracker gave
+        // it. Among look-alikes crossing (players of one team) the candidates' ids can
+        // swap between detector runs; the tracker's appearance model does not.
+        let measured = self
+            .last
+            .filter(|(_, state, _)| *state == TrackState::Locked)
+            .map(|(b, _, _)| b);
+        if let Some(b) = measured
+            && let Some(under) = candidates
+                .candidates()
+                .iter()
+                .filter(|c| {
+                    c.class_id == class_id
+                        && matches!(c.state, TrackState::Confirmed | TrackState::Tentative)
+                })
+                .map(|c| (iou(&b, &c.bbox_in_image), c))
+                .filter(|(overlap, _)| *overlap >= VERIFY_IOU)
+                .max_by(|(x, _), (y, _)| x.total_cmp(y))
+                .map(|(_, c)| c)
+        {
+            self.last_seen = Some(under.bbox_in_image);
+            if under.track_id == self.track_id {
+                return Handoff::Kept;
+            }
+            let from = self.track_id;
+            self.track_id = under.track_id;
+            tracing::debug!(
+                from,
+                to = under.track_id,
+                "lock follows its tracker onto the candidate under it"
+            );
+            return Handoff::Adopted {
+                from,
+                to: under.track_id,
+            };
+        }
         match candidates.get(self.track_id) {
             Some(own) if matches!(own.state, TrackState::Confirmed | TrackState::Tentative) => {
-                self.class_id = Some(own.class_id);
-                self.last_seen = Some(own.bbox_in_image);
                 let agrees = tracked.is_some_and(|b| iou(&b, &own.bbox_in_image) >= VERIFY_IOU);
-                if agrees {
+                // A tracker that measured the target this frame is not pulled across the
+                // image by its candidate: a candidate far from it took another object's
+                // detection (no candidate covers the tracker's box, see above).
+                let far_from_measured = measured.is_some_and(|b| {
+                    let ((bx, by), (cx, cy)) = (b.center(), own.bbox_in_image.center());
+                    (bx - cx).hypot(by - cy) > RESTART_GATE_SIZES * b.width.min(b.height)
+                });
+                if agrees || far_from_measured {
+                    if far_from_measured {
+                        tracing::debug!(
+                            track_id = self.track_id,
+                            "candidate far from the measuring tracker: tracker kept"
+                        );
+                    }
                     Handoff::Kept
                 } else {
-                    self.init_on = Some(to_bbox(own.bbox_in_image));
+                    self.class_id = Some(own.class_id);
+                    self.last_seen = Some(own.bbox_in_image);
+                    self.init_on = Some(Restart::of(own, detected_at_us));
                     tracing::debug!(
                         track_id = self.track_id,
                         "tracker disagrees with the candidate: restarted on it"
@@ -190,7 +294,7 @@ impl TargetLock {
                     Some(c) => {
                         self.track_id = c.track_id;
                         self.last_seen = Some(c.bbox_in_image);
-                        self.init_on = Some(to_bbox(c.bbox_in_image));
+                        self.init_on = Some(Restart::of(c, detected_at_us));
                         tracing::info!(
                             from,
                             to = c.track_id,
@@ -211,8 +315,9 @@ impl TargetLock {
     /// it, then updates it. Without a tracker (it could not start) the lock reports
     /// its candidate's box.
     pub fn update(&mut self, frame: &Frame, candidates: &CandidateTracker) {
-        if let Some(bbox) = self.init_on.take() {
-            match start_tracker(frame, bbox) {
+        if let Some(restart) = self.init_on.take() {
+            let at_us = i64::try_from(frame.captured_at_us).unwrap_or(i64::MAX);
+            match start_tracker(frame, restart.at(at_us)) {
                 Ok(tracker) => self.tracker = Some(tracker),
                 Err(error) => {
                     tracing::debug!(track_id = self.track_id, %error, "tracker not started on the candidate")
@@ -276,13 +381,13 @@ mod tests {
     fn a_lock_without_an_agreeing_tracker_restarts_on_its_candidate() {
         let mut candidates = CandidateTracker::new(CandidateConfig::default());
         fed(&mut candidates, &[det(1, 100.0, 100.0)], 3);
-        let mut lock = TargetLock::on_candidate(&candidates.candidates()[0]);
+        let mut lock = TargetLock::on_candidate(&candidates.candidates()[0], None);
         // No frame seen yet: the tracker has no box, so the candidate's box restarts it.
         fed(&mut candidates, &[det(1, 102.0, 100.0)], 1);
-        assert_eq!(lock.after_detection(&candidates), Handoff::Restarted);
+        assert_eq!(lock.after_detection(&candidates, None), Handoff::Restarted);
         // Coasting: the tracker is left alone.
         fed(&mut candidates, &[], 1);
-        assert_eq!(lock.after_detection(&candidates), Handoff::Kept);
+        assert_eq!(lock.after_detection(&candidates, None), Handoff::Kept);
         assert_eq!(lock.track_id(), 1);
     }
 
@@ -294,12 +399,12 @@ mod tests {
         };
         let mut candidates = CandidateTracker::new(config);
         fed(&mut candidates, &[det(1, 100.0, 100.0)], 3);
-        let mut lock = TargetLock::on_candidate(&candidates.candidates()[0]);
+        let mut lock = TargetLock::on_candidate(&candidates.candidates()[0], None);
         assert_eq!(lock.class_id(), Some(1));
         // The target leaves: its candidate coasts, is lost and removed; nothing to take yet.
         for _ in 0..4 {
             fed(&mut candidates, &[], 1);
-            assert_eq!(lock.after_detection(&candidates), Handoff::Kept);
+            assert_eq!(lock.after_detection(&candidates, None), Handoff::Kept);
         }
         assert!(candidates.get(1).is_none());
         // Three things appear: another class near where it was, the same class far
@@ -311,7 +416,7 @@ mod tests {
         ];
         fed(&mut candidates, &back, 2);
         assert_eq!(
-            lock.after_detection(&candidates),
+            lock.after_detection(&candidates, None),
             Handoff::Kept,
             "still tentative"
         );
@@ -323,14 +428,14 @@ mod tests {
             .unwrap()
             .track_id;
         assert_eq!(
-            lock.after_detection(&candidates),
+            lock.after_detection(&candidates, None),
             Handoff::Reacquired { from: 1, to: near }
         );
         assert_eq!(lock.track_id(), near);
         // Now its own candidate again: verified against it like any lock.
         fed(&mut candidates, &back, 1);
         assert_eq!(
-            lock.after_detection(&candidates),
+            lock.after_detection(&candidates, None),
             Handoff::Restarted,
             "no frame tracked yet"
         );
