@@ -13,7 +13,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use seatrack_common::keys::RobotId;
-use seatrack_common::session::ZenohSettings;
+use seatrack_common::session::{AccessControl, ZenohSettings};
 use seatrack_edge::config::EdgeConfig;
 use seatrack_edge::pipeline;
 use seatrack_edge::robot::sim::SimProbe;
@@ -24,6 +24,8 @@ use seatrack_shore::{Shore, ShoreOptions};
 use tokio::net::TcpListener;
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
+
+use crate::fleet;
 
 /// The synthetic scenarios the demo's robots watch, in turn.
 const SCENARIOS: [&str; 3] = ["sim:fog", "sim:dusk", "sim:rocking"];
@@ -44,10 +46,15 @@ pub struct DemoArgs {
     /// directory removed on exit)
     #[arg(long, value_name = "DIR")]
     pub data_dir: Option<PathBuf>,
-    /// Loopback TCP port the Zenoh sessions meet on (0: any free port); a separate
-    /// `seatrack edge --connect tcp/127.0.0.1:PORT --no-multicast-scouting` can join
+    /// Loopback port the Zenoh sessions meet on (0: any free port); a separate
+    /// `seatrack edge --identity DATA/fleet/robots/ID --connect tls/127.0.0.1:PORT
+    /// --no-multicast-scouting` of an enrolled robot can join
     #[arg(long, value_name = "PORT", default_value_t = 0)]
     pub zenoh_port: u16,
+    /// Plain Zenoh on tcp/ without TLS, authentication or access control (anyone
+    /// who reaches the port can command the robots)
+    #[arg(long)]
+    pub insecure: bool,
 }
 
 /// What [`Demo::start`] needs beyond the HTTP listener.
@@ -60,6 +67,9 @@ pub struct DemoOptions {
     pub zenoh_port: u16,
     /// Recorded JPEGs per second per robot, for mission replay.
     pub record_frames_fps: f64,
+    /// Plain Zenoh instead of mutual TLS and access control (for fixtures that attach
+    /// plain sessions of their own).
+    pub insecure: bool,
 }
 
 impl DemoOptions {
@@ -69,6 +79,7 @@ impl DemoOptions {
             data_dir: data_dir.into(),
             zenoh_port: 0,
             record_frames_fps: 2.0,
+            insecure: false,
         }
     }
 }
@@ -93,8 +104,10 @@ pub struct Demo {
     /// The dashboard, e.g. `http://127.0.0.1:8080/`.
     pub url: String,
     pub http: SocketAddr,
-    /// Where the Zenoh sessions meet (`tcp/127.0.0.1:PORT`).
+    /// Where the Zenoh sessions meet (`tls/127.0.0.1:PORT`, `tcp/` when insecure).
     pub zenoh_endpoint: String,
+    /// The fleet's keys (`DATA/fleet`, see `crate::fleet`); `None` when insecure.
+    pub fleet_dir: Option<PathBuf>,
     pub operator: Login,
     pub viewer: Login,
     pub robots: Vec<DemoRobot>,
@@ -128,17 +141,50 @@ impl Demo {
             0 => free_loopback_port()?,
             port => port,
         };
-        let zenoh_endpoint = format!("tcp/127.0.0.1:{port}");
+        let robot_ids = (0..options.robots)
+            .map(|index| RobotId::new(format!("sphere-{:02}", index + 1)))
+            .collect::<Result<Vec<_>, _>>()?;
+        let (zenoh_endpoint, fleet_dir, enrolled) = if options.insecure {
+            tracing::warn!(
+                "demo: zenoh is INSECURE (--insecure): plain tcp, no authentication, no access control"
+            );
+            (format!("tcp/127.0.0.1:{port}"), None, None)
+        } else {
+            let fleet_dir = options.data_dir.join("fleet");
+            let enrolled = enrol_demo_fleet(&fleet_dir, &robot_ids)?;
+            (
+                format!("tls/127.0.0.1:{port}"),
+                Some(fleet_dir),
+                Some(enrolled),
+            )
+        };
+        let robot_settings = |id: &RobotId| match &fleet_dir {
+            Some(fleet) => ZenohSettings::enrolled(
+                fleet.join(fleet::ROBOTS_DIR).join(id.as_str()),
+                vec![],
+                vec![zenoh_endpoint.clone()],
+            ),
+            None => ZenohSettings::loopback(vec![], vec![zenoh_endpoint.clone()]),
+        };
+        let shore_settings = match (&fleet_dir, &enrolled) {
+            (Some(fleet), Some(enrolled)) => ZenohSettings {
+                access_control: Some(AccessControl {
+                    robots: enrolled.clone(),
+                }),
+                ..ZenohSettings::enrolled(
+                    fleet.join(fleet::SHORE_DIR),
+                    vec![zenoh_endpoint.clone()],
+                    vec![],
+                )
+            },
+            _ => ZenohSettings::loopback(vec![zenoh_endpoint.clone()], vec![]),
+        };
 
         let store = Store::open_sqlite_in(&options.data_dir).await?;
         let operator = demo_user(&store, "operator", Role::Operator).await?;
         let viewer = demo_user(&store, "viewer", Role::Viewer).await?;
 
-        let session = open(
-            ZenohSettings::loopback(vec![zenoh_endpoint.clone()], vec![]),
-            "the shore",
-        )
-        .await?;
+        let session = open(shore_settings, "the shore").await?;
         let shutdown = CancellationToken::new();
         let shore_options = ShoreOptions {
             ingest: IngestOptions {
@@ -146,6 +192,7 @@ impl Demo {
                     && options.record_frames_fps.is_finite())
                 .then(|| Duration::from_secs_f64(1.0 / options.record_frames_fps)),
                 frames_dir: options.data_dir.join("frames"),
+                enrolled: enrolled.map(|robots| robots.into_iter().collect()),
                 ..IngestOptions::default()
             },
             api: seatrack_shore::api::ApiOptions {
@@ -166,18 +213,13 @@ impl Demo {
         let mut robots = Vec::new();
         let mut edges = Vec::new();
         let mut robot_sessions = Vec::new();
-        for index in 0..options.robots {
-            let id = RobotId::new(format!("sphere-{:02}", index + 1))?;
+        for (index, id) in robot_ids.into_iter().enumerate() {
             let config = robot_config(
                 &id,
                 SCENARIOS[index % SCENARIOS.len()],
                 &options.data_dir.join("journal").join(id.as_str()),
             )?;
-            let robot_session = open(
-                ZenohSettings::loopback(vec![], vec![zenoh_endpoint.clone()]),
-                id.as_str(),
-            )
-            .await?;
+            let robot_session = open(robot_settings(&id), id.as_str()).await?;
             let (observed_tx, observed_rx) = tokio::sync::oneshot::channel();
             let task = tokio::spawn(pipeline::run_observed(
                 config,
@@ -212,6 +254,7 @@ impl Demo {
             url: format!("http://{http}/"),
             http,
             zenoh_endpoint,
+            fleet_dir,
             operator,
             viewer,
             robots,
@@ -282,6 +325,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     let options = DemoOptions {
         robots: args.robots,
         zenoh_port: args.zenoh_port,
+        insecure: args.insecure,
         ..DemoOptions::new(&data_dir)
     };
     let demo = Demo::start(options, listener).await?;
@@ -299,10 +343,17 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         "  viewer     user `{}`, password `{}`",
         demo.viewer.username, demo.viewer.password
     );
-    println!(
-        "  zenoh      {} (multicast scouting off)",
-        demo.zenoh_endpoint
-    );
+    match &demo.fleet_dir {
+        Some(fleet) => println!(
+            "  zenoh      {} (mutual TLS, access control; fleet keys in {})",
+            demo.zenoh_endpoint,
+            fleet.display()
+        ),
+        None => println!(
+            "  zenoh      {} (INSECURE: no TLS, no access control)",
+            demo.zenoh_endpoint
+        ),
+    }
     println!(
         "  data       {}{}",
         data_dir.display(),
@@ -325,6 +376,22 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     println!("seatrack demo stopped.");
     drop(temporary);
     Ok(())
+}
+
+/// The demo's fleet in `fleet_dir`: a CA made on first use, every robot enrolled
+/// once (a kept `--data-dir` keeps its keys); returns the enrolled robots.
+fn enrol_demo_fleet(fleet_dir: &Path, robots: &[RobotId]) -> anyhow::Result<Vec<RobotId>> {
+    if !fleet::is_initialised(fleet_dir) {
+        fleet::init(fleet_dir, &[])?;
+    }
+    let shore = fleet_dir.join(fleet::SHORE_DIR);
+    let enrolled = fleet::enrolled(&shore)?;
+    for robot_id in robots {
+        if !enrolled.contains(robot_id) {
+            fleet::enroll(fleet_dir, robot_id, &[])?;
+        }
+    }
+    Ok(fleet::enrolled(&shore)?)
 }
 
 fn robot_config(id: &RobotId, source: &str, journal: &Path) -> anyhow::Result<EdgeConfig> {

@@ -4,6 +4,7 @@
 
 pub mod bench;
 pub mod demo;
+pub mod fleet;
 pub mod logging;
 pub mod netns;
 pub mod router;

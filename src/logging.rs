@@ -1,5 +1,6 @@
 //! Structured logging to stderr, set up once at start-up.
 
+use seatrack_common::session::{Security, ZenohSettings};
 use tracing_subscriber::EnvFilter;
 
 /// Installs the global subscriber: `filter` if given, else `RUST_LOG`, else `info`.
@@ -15,4 +16,22 @@ pub fn init(filter: Option<&str>) -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .try_init()
         .map_err(|e| anyhow::anyhow!("cannot install the log subscriber: {e}"))
+}
+
+/// Checks that `settings` say how the node is secured (an identity or `--insecure`)
+/// and says which, loudly when insecure.
+pub fn security(settings: &ZenohSettings) -> anyhow::Result<Security> {
+    let security = settings.security()?;
+    match &security {
+        Security::Enrolled(dir) => {
+            tracing::info!(identity = %dir.display(), "zenoh: mutual TLS with the fleet's certificates")
+        }
+        Security::Insecure => tracing::warn!(
+            listen = ?settings.listen,
+            connect = ?settings.connect,
+            "zenoh is INSECURE (--insecure): no TLS, no authentication, no access control; \
+             anyone who reaches these endpoints can command robots and speak for them"
+        ),
+    }
+    Ok(security)
 }

@@ -34,6 +34,8 @@ enum Command {
     Edge(seatrack_edge::cli::EdgeArgs),
     /// Benchmark a whole system in one process: capture -> websocket, command -> MCU latency
     Bench(seatrack::bench::BenchArgs),
+    /// The fleet's keys: `fleet init` (a CA and the shore's identity), `fleet enroll ROBOT_ID`
+    Fleet(seatrack::fleet::FleetArgs),
 }
 
 /// `seatrack eval [--suite synthetic] [--otb DIR...] [--trackers ...] --out OUTDIR`, or an
@@ -103,6 +105,7 @@ fn main() -> anyhow::Result<()> {
             Command::Shore(args) => seatrack_shore::cli::main(args).await,
             Command::Edge(args) => edge(args).await,
             Command::Bench(args) => seatrack::bench::run(args).await,
+            Command::Fleet(args) => seatrack::fleet::run(&args).map_err(Into::into),
         }
     })
 }
@@ -117,6 +120,7 @@ async fn edge(args: seatrack_edge::cli::EdgeArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     let settings = config.zenoh.clone().overridden_by(&args.zenoh);
+    seatrack::logging::security(&settings)?;
     let session = zenoh::open(settings.to_config()?)
         .await
         .map_err(|e| anyhow::anyhow!("cannot open the zenoh session: {e}"))?;

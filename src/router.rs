@@ -11,8 +11,10 @@ use anyhow::Context;
 use seatrack_common::session::{ZenohArgs, ZenohMode, ZenohSettings};
 use serde::Deserialize;
 
-/// Where a router listens unless told otherwise.
+/// Where a router listens unless told otherwise (plain with `--insecure`, mutual TLS
+/// with `--identity`).
 pub const DEFAULT_LISTEN: &str = "tcp/0.0.0.0:7447";
+pub const DEFAULT_TLS_LISTEN: &str = "tls/0.0.0.0:7447";
 
 /// Flags of `seatrack router`.
 #[derive(Debug, Clone, clap::Args)]
@@ -45,7 +47,11 @@ pub fn settings(args: &RouterArgs) -> anyhow::Result<ZenohSettings> {
     let mut settings = file.zenoh.overridden_by(&args.zenoh);
     settings.mode = Some(ZenohMode::Router);
     if settings.listen.is_empty() {
-        settings.listen = vec![DEFAULT_LISTEN.to_owned()];
+        let listen = match settings.identity {
+            Some(_) => DEFAULT_TLS_LISTEN,
+            None => DEFAULT_LISTEN,
+        };
+        settings.listen = vec![listen.to_owned()];
     }
     Ok(settings)
 }
@@ -56,6 +62,7 @@ pub async fn run(
     shutdown: impl std::future::Future<Output = ()>,
 ) -> anyhow::Result<()> {
     let settings = settings(&args)?;
+    crate::logging::security(&settings)?;
     let session = zenoh::open(settings.to_config()?).await.map_err(|e| {
         anyhow::anyhow!(
             "cannot start the zenoh router on {:?}: {e}",

@@ -193,16 +193,19 @@ pub async fn run_observed(
     let link_cancel = CancellationToken::new();
     let (mcu, mcu_task) = McuLink::spawn(connector, LinkConfig::default(), link_cancel.clone());
 
-    let link = Arc::new(EdgeLink::open(&session, robot_id.clone(), journal.clone()).await?);
+    // The journal answers and commands are heard before the liveliness token (in
+    // `EdgeLink::open`) tells the shore the robot is there.
+    let queryable = journal_server::declare(&session, &robot_id).await?;
     let mut intake = CommandIntake::open(
         &session,
         robot_id.clone(),
         Duration::from_millis(config.commands.max_age_ms),
     )
     .await?;
+    let link = Arc::new(EdgeLink::open(&session, robot_id.clone(), journal.clone()).await?);
     let server_cancel = shutdown.child_token();
-    let server = tokio::spawn(journal_server::serve(
-        session.clone(),
+    let server = tokio::spawn(journal_server::serve_declared(
+        queryable,
         robot_id.clone(),
         journal.clone(),
         server_cancel.clone(),

@@ -14,6 +14,7 @@ use argon2::password_hash::{PasswordHash, PasswordHasher, PasswordVerifier, Salt
 use rand::RngCore;
 use seatrack_common::time::now_us;
 use sha2::{Digest, Sha256};
+use tokio_util::sync::CancellationToken;
 
 use crate::store::{Store, StoreError, UserRow};
 
@@ -161,7 +162,8 @@ pub async fn add_user(
 }
 
 /// Creates an account, or gives an existing one this role and password (the demo's
-/// users, reset at every start).
+/// users, reset at every start). Every session of the account ends: a new password
+/// locks out whoever logged in with the old one.
 pub async fn set_user(
     store: &Store,
     username: &str,
@@ -170,6 +172,7 @@ pub async fn set_user(
 ) -> Result<User, AuthError> {
     let row = user_row(username, password, role).await?;
     store.upsert_user(&row).await?;
+    store.delete_user_sessions(username).await?;
     Ok(User {
         username: username.to_owned(),
         role,
@@ -201,6 +204,16 @@ pub struct Login {
     pub expires_at_us: i64,
 }
 
+/// What a login attempt found.
+#[derive(Debug, Clone)]
+pub enum LoginOutcome {
+    LoggedIn(Login),
+    /// The account exists; the password is not its.
+    WrongPassword,
+    /// No such account (the password was still checked against a dummy hash).
+    UnknownUser,
+}
+
 /// Checks a user name and password; on success opens a session.
 pub async fn login(
     store: &Store,
@@ -208,7 +221,25 @@ pub async fn login(
     password: &str,
     ttl: Duration,
 ) -> Result<Option<Login>, AuthError> {
-    let row = store.user(username).await?;
+    Ok(match try_login(store, username, password, ttl).await? {
+        LoginOutcome::LoggedIn(login) => Some(login),
+        LoginOutcome::WrongPassword | LoginOutcome::UnknownUser => None,
+    })
+}
+
+/// [`login`], telling a wrong password of an existing account from an unknown one
+/// (for the login limits; the client is told neither).
+pub async fn try_login(
+    store: &Store,
+    username: &str,
+    password: &str,
+    ttl: Duration,
+) -> Result<LoginOutcome, AuthError> {
+    let row = if check_username(username).is_ok() {
+        store.user(username).await?
+    } else {
+        None
+    };
     // Verify against something even for unknown users, so timing does not tell
     // which user names exist.
     let hash = row
@@ -219,8 +250,10 @@ pub async fn login(
     let matches = tokio::task::spawn_blocking(move || verify_password(&hash, &password))
         .await
         .map_err(|e| AuthError::Hash(e.to_string()))?;
-    let Some(row) = row.filter(|_| matches) else {
-        return Ok(None);
+    let row = match row {
+        None => return Ok(LoginOutcome::UnknownUser),
+        Some(_) if !matches => return Ok(LoginOutcome::WrongPassword),
+        Some(row) => row,
     };
     let role: Role = row.role.parse()?;
     let token = new_token();
@@ -229,7 +262,7 @@ pub async fn login(
     store
         .create_session(&token_hash(&token), &row.username, now, expires_at_us)
         .await?;
-    Ok(Some(Login {
+    Ok(LoginOutcome::LoggedIn(Login {
         token,
         user: User {
             username: row.username,
@@ -258,6 +291,94 @@ pub async fn logout(store: &Store, token: &str) -> Result<(), AuthError> {
 fn dummy_hash() -> &'static str {
     static DUMMY: std::sync::OnceLock<String> = std::sync::OnceLock::new();
     DUMMY.get_or_init(|| hash_password(&random_password()).unwrap_or_default())
+}
+
+/// Live connections (websockets) by the session they were opened with, so ending
+/// a session closes them at once.
+#[derive(Debug, Default)]
+pub struct LiveSessions {
+    next_id: std::sync::atomic::AtomicU64,
+    open: Mutex<Vec<LiveEntry>>,
+}
+
+#[derive(Debug)]
+struct LiveEntry {
+    id: u64,
+    token_hash: String,
+    username: String,
+    closed: CancellationToken,
+}
+
+/// A registered connection; dropping it unregisters.
+pub struct LiveSession<'a> {
+    sessions: &'a LiveSessions,
+    id: u64,
+    /// Cancelled when the session ends (or the parent token is).
+    pub closed: CancellationToken,
+}
+
+impl LiveSessions {
+    /// Registers a connection of `token`'s session (of `username`), closed when that
+    /// session ends, as a child of `parent` (the shore's shutdown).
+    pub fn register(
+        &self,
+        token: &str,
+        username: &str,
+        parent: &CancellationToken,
+    ) -> LiveSession<'_> {
+        let closed = parent.child_token();
+        let id = self
+            .next_id
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        self.lock().push(LiveEntry {
+            id,
+            token_hash: token_hash(token),
+            username: username.to_owned(),
+            closed: closed.clone(),
+        });
+        LiveSession {
+            sessions: self,
+            id,
+            closed,
+        }
+    }
+
+    /// Closes the connections of the session `token`.
+    pub fn revoke_token(&self, token: &str) {
+        let hash = token_hash(token);
+        self.revoke(|entry| entry.token_hash == hash);
+    }
+
+    /// Closes every connection of `username`.
+    pub fn revoke_user(&self, username: &str) {
+        self.revoke(|entry| entry.username == username);
+    }
+
+    /// Connections open now.
+    pub fn len(&self) -> usize {
+        self.lock().len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn revoke(&self, matches: impl Fn(&LiveEntry) -> bool) {
+        for entry in self.lock().iter().filter(|entry| matches(entry)) {
+            entry.closed.cancel();
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Vec<LiveEntry>> {
+        self.open.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+impl Drop for LiveSession<'_> {
+    fn drop(&mut self) {
+        let id = self.id;
+        self.sessions.lock().retain(|entry| entry.id != id);
+    }
 }
 
 /// Per-user token buckets for commands.
@@ -336,6 +457,24 @@ mod tests {
                 .to_string()
                 .contains("not one of")
         );
+    }
+
+    #[test]
+    fn ending_a_session_closes_its_connections_only() {
+        let sessions = LiveSessions::default();
+        let shutdown = CancellationToken::new();
+        let a = sessions.register("token-a", "olga", &shutdown);
+        let b = sessions.register("token-b", "olga", &shutdown);
+        let c = sessions.register("token-c", "ivan", &shutdown);
+        sessions.revoke_token("token-a");
+        assert!(a.closed.is_cancelled());
+        assert!(!b.closed.is_cancelled() && !c.closed.is_cancelled());
+        sessions.revoke_user("olga");
+        assert!(b.closed.is_cancelled() && !c.closed.is_cancelled());
+        drop((a, b));
+        assert_eq!(sessions.len(), 1);
+        shutdown.cancel();
+        assert!(c.closed.is_cancelled());
     }
 
     #[test]

@@ -2,13 +2,17 @@
 //! the store, the Zenoh session and the listener from flags, then hands over to
 //! [`crate::Shore`]).
 
+use std::collections::BTreeSet;
 use std::io::{IsTerminal, Read};
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use seatrack_common::session::{ZenohArgs, ZenohSettings};
+use seatrack_common::keys::RobotId;
+use seatrack_common::session::{
+    AccessControl, ENROLLED_ROBOTS_FILE, Security, ZenohArgs, ZenohSettings, parse_enrolled,
+};
 use tokio_util::sync::CancellationToken;
 
 use crate::api::ApiOptions;
@@ -163,6 +167,45 @@ pub fn default_web_dir() -> PathBuf {
     }
 }
 
+/// Where an enrolled shore listens unless told otherwise: mutual TLS on every
+/// interface (only the fleet's certificates get a link).
+pub const DEFAULT_TLS_LISTEN: &str = "tls/0.0.0.0:7447";
+/// Where an insecure shore listens unless told otherwise: loopback only.
+pub const DEFAULT_INSECURE_LISTEN: &str = "tcp/127.0.0.1:7447";
+
+/// The shore's Zenoh settings from its flags, and the robots it accepts: enrolled
+/// (`--identity DIR`: mutual TLS, access control generated from `DIR/robots.txt`), or
+/// `--insecure` (plain, loopback unless `--listen`, every robot id accepted, warned
+/// loudly). Neither is an error.
+pub fn zenoh_settings(
+    args: &ZenohArgs,
+) -> anyhow::Result<(ZenohSettings, Option<BTreeSet<RobotId>>)> {
+    let mut settings = ZenohSettings::default().overridden_by(args);
+    match settings.security()? {
+        Security::Enrolled(dir) => {
+            let path = dir.join(ENROLLED_ROBOTS_FILE);
+            let text = std::fs::read_to_string(&path)
+                .with_context(|| format!("cannot read the enrolled robots {}", path.display()))?;
+            let robots = parse_enrolled(&text).with_context(|| format!("{}", path.display()))?;
+            if settings.listen.is_empty() {
+                settings.listen = vec![DEFAULT_TLS_LISTEN.to_owned()];
+            }
+            tracing::info!(identity = %dir.display(), robots = robots.len(), listen = ?settings.listen, "zenoh: mutual TLS, access control for the enrolled robots");
+            settings.access_control = Some(AccessControl {
+                robots: robots.clone(),
+            });
+            Ok((settings, Some(robots.into_iter().collect())))
+        }
+        Security::Insecure => {
+            if settings.listen.is_empty() {
+                settings.listen = vec![DEFAULT_INSECURE_LISTEN.to_owned()];
+            }
+            tracing::warn!(listen = ?settings.listen, "zenoh is INSECURE (--insecure): no TLS, no authentication, no access control; anyone who reaches these endpoints can command every robot and speak for it");
+            Ok((settings, None))
+        }
+    }
+}
+
 /// Runs `seatrack shore ...`.
 pub async fn main(args: ShoreArgs) -> anyhow::Result<()> {
     match args.command {
@@ -221,9 +264,10 @@ async fn serve(args: ServerArgs) -> anyhow::Result<()> {
             crate::FIRST_ADMIN
         );
     }
-    let config = ZenohSettings::default()
-        .overridden_by(&args.zenoh)
-        .to_config()?;
+    let (settings, enrolled) = zenoh_settings(&args.zenoh)?;
+    let config = settings.to_config()?;
+    let mut options = args.options();
+    options.ingest.enrolled = enrolled;
     let session = zenoh::open(config)
         .await
         .map_err(|e| anyhow::anyhow!("cannot open the zenoh session: {e}"))?;
@@ -231,7 +275,7 @@ async fn serve(args: ServerArgs) -> anyhow::Result<()> {
         .await
         .with_context(|| format!("cannot listen on {}", args.http))?;
     let shutdown = CancellationToken::new();
-    let shore = Shore::start(store, session.clone(), args.options(), shutdown.clone()).await?;
+    let shore = Shore::start(store, session.clone(), options, shutdown.clone()).await?;
     let stop = shutdown.clone();
     tokio::spawn(async move {
         let _ = tokio::signal::ctrl_c().await;

@@ -52,9 +52,10 @@ pub enum CommandError {
     Store(#[from] StoreError),
 }
 
-/// Commands in flight, waiting for their acks.
+/// Commands in flight, waiting for their acks, by `(robot_id, command_id)`: an ack
+/// completes a command only when it comes from the robot the command was sent to.
 pub struct CommandBus {
-    pending: Mutex<HashMap<String, oneshot::Sender<CommandAck>>>,
+    pending: Mutex<HashMap<(RobotId, String), oneshot::Sender<CommandAck>>>,
     pub ack_timeout: Duration,
     pub limiter: RateLimiter,
 }
@@ -68,34 +69,35 @@ impl CommandBus {
         }
     }
 
-    /// Hands an ack to the command waiting for it; `false` if none waits (late,
-    /// duplicate, or another station's command).
-    pub fn resolve(&self, ack: CommandAck) -> bool {
+    /// Hands an ack that arrived on `robot_id`'s key to `robot_id`'s command waiting
+    /// for it; `false` if none waits (late, duplicate, another station's command, or
+    /// another robot's).
+    pub fn resolve(&self, robot_id: &RobotId, ack: CommandAck) -> bool {
         let waiter = self
             .pending
             .lock()
             .unwrap_or_else(|p| p.into_inner())
-            .remove(&ack.command_id);
+            .remove(&(robot_id.clone(), ack.command_id.clone()));
         match waiter {
             Some(waiter) => waiter.send(ack).is_ok(),
             None => false,
         }
     }
 
-    fn register(&self, command_id: &str) -> oneshot::Receiver<CommandAck> {
+    fn register(&self, robot_id: &RobotId, command_id: &str) -> oneshot::Receiver<CommandAck> {
         let (sender, receiver) = oneshot::channel();
         self.pending
             .lock()
             .unwrap_or_else(|p| p.into_inner())
-            .insert(command_id.to_owned(), sender);
+            .insert((robot_id.clone(), command_id.to_owned()), sender);
         receiver
     }
 
-    fn forget(&self, command_id: &str) {
+    fn forget(&self, robot_id: &RobotId, command_id: &str) {
         self.pending
             .lock()
             .unwrap_or_else(|p| p.into_inner())
-            .remove(command_id);
+            .remove(&(robot_id.clone(), command_id.to_owned()));
     }
 }
 
@@ -177,7 +179,7 @@ pub async fn issue(
         })
         .await?;
 
-    let waiter = bus.register(&command.command_id);
+    let waiter = bus.register(robot_id, &command.command_id);
     let published = ingest
         .session
         .put(robot_id.key(Topic::Cmd).to_string(), wire::encode(&command))
@@ -185,10 +187,11 @@ pub async fn issue(
         .priority(Priority::InteractiveHigh)
         .await;
     if let Err(error) = published {
-        bus.forget(&command.command_id);
+        bus.forget(robot_id, &command.command_id);
         ingest
             .store
             .complete_command(
+                robot_id.as_str(),
                 &command.command_id,
                 "timeout",
                 None,
@@ -204,11 +207,12 @@ pub async fn issue(
     let ack = match tokio::time::timeout(bus.ack_timeout, waiter).await {
         Ok(Ok(ack)) => ack,
         _ => {
-            bus.forget(&command.command_id);
+            bus.forget(robot_id, &command.command_id);
             ingest.metrics.count_command("timeout");
             ingest
                 .store
                 .complete_command(
+                    robot_id.as_str(),
                     &command.command_id,
                     "timeout",
                     None,
@@ -240,6 +244,7 @@ pub async fn issue(
     ingest
         .store
         .complete_command(
+            robot_id.as_str(),
             &ack.command_id,
             outcome,
             reason.as_deref(),

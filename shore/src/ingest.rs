@@ -55,6 +55,12 @@ pub const RECORD_QUEUE: usize = 256;
 pub const WRITER_BATCH: usize = 2_000;
 pub const WRITER_FLUSH: Duration = Duration::from_millis(50);
 
+/// First wait before a robot's arrival backfill is retried when its journal did not
+/// answer; it doubles up to [`BACKFILL_RETRY_MAX`], [`BACKFILL_RETRIES`] runs in all.
+pub const BACKFILL_RETRY_FIRST: Duration = Duration::from_secs(1);
+pub const BACKFILL_RETRY_MAX: Duration = Duration::from_secs(8);
+pub const BACKFILL_RETRIES: u32 = 6;
+
 /// How ingest behaves.
 #[derive(Debug, Clone)]
 pub struct IngestOptions {
@@ -71,6 +77,10 @@ pub struct IngestOptions {
     pub record_frames_max_bytes: u64,
     /// Where recorded frames are written.
     pub frames_dir: PathBuf,
+    /// The robots this shore accepts (its enrolment); messages and liveliness tokens
+    /// of any other robot are refused, counted (`zenoh_refused{reason="unknown_robot"}`)
+    /// and never stored. `None` (an insecure shore) accepts every robot id.
+    pub enrolled: Option<BTreeSet<RobotId>>,
 }
 
 impl Default for IngestOptions {
@@ -84,6 +94,7 @@ impl Default for IngestOptions {
             record_frames_every: None,
             record_frames_max_bytes: 1 << 30,
             frames_dir: PathBuf::from("frames"),
+            enrolled: None,
         }
     }
 }
@@ -345,6 +356,10 @@ impl Ingest {
                 return;
             }
         };
+        if !self.is_enrolled(&key.robot_id) {
+            self.refuse_unknown(&key.robot_id, key.topic);
+            return;
+        }
         let payload = sample.payload().to_bytes();
         let topic = key.topic;
         let result = match topic {
@@ -379,7 +394,28 @@ impl Ingest {
         }
     }
 
+    /// Whether `robot_id` is one this shore accepts.
+    pub fn is_enrolled(&self, robot_id: &RobotId) -> bool {
+        self.options
+            .enrolled
+            .as_ref()
+            .is_none_or(|enrolled| enrolled.contains(robot_id))
+    }
+
+    /// Counts a message of a robot that is not enrolled: no per-robot state or metric
+    /// series, so made-up ids cannot grow the shore.
+    fn refuse_unknown(&self, robot_id: &RobotId, topic: Topic) {
+        self.metrics.count_zenoh_refused("unknown_robot");
+        if let Some(count) = self
+            .fleet
+            .count_malformed(None, Some(topic), Instant::now())
+        {
+            warn!(robot_id = %robot_id, topic = topic.as_str(), count, "refused a message of a robot that is not enrolled (warning at doubling counts)");
+        }
+    }
+
     fn refuse(&self, robot_id: Option<&RobotId>, topic: Option<Topic>, reason: &str) {
+        let robot_id = robot_id.filter(|robot_id| self.is_enrolled(robot_id));
         let robot = robot_id
             .map(RobotId::to_string)
             .unwrap_or_else(|| "?".to_owned());
@@ -470,9 +506,9 @@ impl Ingest {
                 .acks
                 .insert(ack.seq);
         }
-        if !self.commands.resolve(ack.clone()) {
+        if !self.commands.resolve(robot_id, ack.clone()) {
             // Late (after the timeout) or another station's: the audit log still
-            // records the answer to a command of ours.
+            // records the answer to a command of ours (of this robot only).
             if let Err(error) = self.store_ack(&ack).await {
                 warn!(robot_id = %robot_id, command_id = %ack.command_id, %error, "cannot record a late ack");
             }
@@ -494,6 +530,10 @@ impl Ingest {
             }
         };
         let robot_id = key.robot_id;
+        if !self.is_enrolled(&robot_id) {
+            self.refuse_unknown(&robot_id, Topic::Alive);
+            return;
+        }
         let at_us = now_us();
         let online = sample.kind() == SampleKind::Put;
         match self.fleet.set_presence(&robot_id, online, at_us) {
@@ -523,7 +563,7 @@ impl Ingest {
                 tracker.spawn(async move {
                     tokio::select! {
                         _ = stop.cancelled() => {}
-                        _ = ingest.backfill_logged(&robot_id, BackfillScope::ToEnd) => {}
+                        _ = ingest.backfill_on_arrival(&robot_id) => {}
                     }
                 });
             }
@@ -564,13 +604,45 @@ impl Ingest {
         self.fleet.publish_event(Arc::new(event));
     }
 
+    /// The backfill when a robot appears: a run whose journal did not answer (the
+    /// robot's queryable not reachable yet) is retried after [`BACKFILL_RETRY_FIRST`],
+    /// doubling up to [`BACKFILL_RETRY_MAX`], while the robot stays online, at most
+    /// [`BACKFILL_RETRIES`] times (then the periodic run takes over).
+    async fn backfill_on_arrival(&self, robot_id: &RobotId) {
+        let mut delay = BACKFILL_RETRY_FIRST;
+        for attempt in 1..=BACKFILL_RETRIES {
+            let result = self.backfill_in(robot_id, BackfillScope::ToEnd).await;
+            match result {
+                Ok(report) if !report.answered && attempt < BACKFILL_RETRIES => {
+                    if self.fleet.is_online(robot_id) != Some(true) {
+                        return;
+                    }
+                    info!(robot_id = %robot_id, attempt, retry_in_ms = delay.as_millis() as u64, "backfill: the robot's journal did not answer; retrying");
+                    tokio::time::sleep(delay).await;
+                    delay = (delay * 2).min(BACKFILL_RETRY_MAX);
+                }
+                result => {
+                    Self::log_backfill(robot_id, result);
+                    return;
+                }
+            }
+        }
+    }
+
     async fn backfill_logged(&self, robot_id: &RobotId, scope: BackfillScope) {
-        match self.backfill_in(robot_id, scope).await {
+        Self::log_backfill(robot_id, self.backfill_in(robot_id, scope).await);
+    }
+
+    fn log_backfill(robot_id: &RobotId, result: Result<BackfillReport, BackfillError>) {
+        match result {
             Ok(report) if report.entries > 0 || report.lost > 0 => {
                 info!(robot_id = %robot_id, entries = report.entries, inserted = report.inserted, lost = report.lost, proven = report.proven, "backfilled from the edge journal")
             }
+            Ok(report) if !report.answered => {
+                info!(robot_id = %robot_id, "backfill: the robot's journal did not answer; the periodic run retries")
+            }
             Ok(report) => {
-                debug!(robot_id = %robot_id, answered = report.answered, proven = report.proven, "backfill: nothing new")
+                debug!(robot_id = %robot_id, proven = report.proven, "backfill: nothing new")
             }
             Err(error) => {
                 warn!(robot_id = %robot_id, %error, "backfill stopped; retried at the next interval")
@@ -838,6 +910,7 @@ impl Ingest {
         let seq = crate::store::to_db("seq", ack.seq)?;
         self.store
             .complete_command(
+                ack.robot_id.as_str(),
                 &ack.command_id,
                 outcome,
                 reason.as_deref(),

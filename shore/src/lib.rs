@@ -13,6 +13,7 @@ pub mod cli;
 pub mod commands;
 pub mod fleet;
 pub mod ingest;
+pub mod login_guard;
 pub mod metrics;
 pub mod store;
 #[cfg(any(test, feature = "testing"))]
@@ -128,6 +129,8 @@ impl Shore {
             ingest,
             options: Arc::new(options.api),
             shutdown: shutdown.clone(),
+            live_sessions: Arc::default(),
+            login_guard: Arc::default(),
         };
         Ok(Shore {
             state,
@@ -145,9 +148,12 @@ impl Shore {
     pub async fn serve(self, listener: TcpListener) -> std::io::Result<()> {
         let app = self.app();
         let shutdown = self.shutdown.clone();
-        axum::serve(no_delay(listener), app)
-            .with_graceful_shutdown(async move { shutdown.cancelled_owned().await })
-            .await?;
+        axum::serve(
+            no_delay(listener),
+            app.into_make_service_with_connect_info::<std::net::SocketAddr>(),
+        )
+        .with_graceful_shutdown(async move { shutdown.cancelled_owned().await })
+        .await?;
         self.stop().await;
         Ok(())
     }

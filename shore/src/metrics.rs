@@ -59,6 +59,15 @@ pub struct Metrics {
     /// Websocket client messages refused, by `reason` (`json`: not a message of the
     /// protocol, `robot_id`: a bad robot id, `binary`: a binary message).
     pub websocket_malformed: Family<Labels, Counter>,
+    /// Zenoh messages refused before any state or storage saw them, by `reason`
+    /// (`unknown_robot`: not an enrolled robot; `seq_conflict`: a seq already stored
+    /// with other content; `unmatched_ack`: an ack no command of this robot waits
+    /// for). No robot label: made-up robot ids cannot grow the series.
+    pub zenoh_refused: Family<Labels, Counter>,
+    /// Login attempts by `result`: `ok`, `wrong_credentials`, or refused before any
+    /// check: `address` (too many failures from it), `account` (too many waiting for
+    /// a backing-off account), `busy` (the hashing pool stayed full).
+    pub logins: Family<Labels, Counter>,
 }
 
 impl Default for Metrics {
@@ -87,6 +96,8 @@ impl Metrics {
             commands: Family::default(),
             http_rejected: Family::default(),
             websocket_malformed: Family::default(),
+            zenoh_refused: Family::default(),
+            logins: Family::default(),
             registry: Registry::default(),
         };
         registry.register(
@@ -169,6 +180,12 @@ impl Metrics {
             "Websocket client messages refused, by reason",
             metrics.websocket_malformed.clone(),
         );
+        registry.register("logins", "Login attempts by result", metrics.logins.clone());
+        registry.register(
+            "zenoh_refused",
+            "Zenoh messages refused before ingest, by reason",
+            metrics.zenoh_refused.clone(),
+        );
         Metrics {
             registry,
             ..metrics
@@ -181,6 +198,18 @@ impl Metrics {
         // Writing into a String cannot fail.
         let _ = encode(&mut text, &self.registry);
         text
+    }
+
+    pub fn count_login(&self, result: &str) {
+        self.logins
+            .get_or_create(&vec![("result", result.to_owned())])
+            .inc();
+    }
+
+    pub fn count_zenoh_refused(&self, reason: &str) {
+        self.zenoh_refused
+            .get_or_create(&vec![("reason", reason.to_owned())])
+            .inc();
     }
 
     pub fn count_command(&self, outcome: &str) {

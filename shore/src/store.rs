@@ -621,8 +621,12 @@ impl Store {
 
     /// Records a command's outcome; a `pending` or `timeout` entry may still get its
     /// ack (late, or from backfill), an answered one keeps its first answer.
+    /// Records the answer to `robot_id`'s command `command_id`; `false` when there is
+    /// no such command of that robot still waiting (another robot's ack never
+    /// completes it).
     pub async fn complete_command(
         &self,
+        robot_id: &str,
         command_id: &str,
         outcome: &str,
         reason: Option<&str>,
@@ -632,7 +636,7 @@ impl Store {
     ) -> Result<bool, StoreError> {
         let done = sqlx::query(
             "UPDATE commands SET outcome = $1, reason = $2, detail = $3, acked_at_us = $4, ack_seq = $5 \
-             WHERE command_id = $6 AND outcome IN ('pending', 'timeout')",
+             WHERE command_id = $6 AND robot_id = $7 AND outcome IN ('pending', 'timeout')",
         )
         .bind(outcome)
         .bind(reason.map(str::to_owned))
@@ -640,6 +644,7 @@ impl Store {
         .bind(acked_at_us)
         .bind(ack_seq)
         .bind(command_id)
+        .bind(robot_id)
         .execute(&self.pool)
         .await?;
         Ok(done.rows_affected() > 0)
@@ -817,6 +822,15 @@ impl Store {
         .fetch_optional(&self.pool)
         .await?;
         row.as_ref().map(user_row).transpose()
+    }
+
+    /// Ends every session of `username` (its password changed); how many there were.
+    pub async fn delete_user_sessions(&self, username: &str) -> Result<u64, StoreError> {
+        let done = sqlx::query("DELETE FROM sessions WHERE username = $1")
+            .bind(username)
+            .execute(&self.pool)
+            .await?;
+        Ok(done.rows_affected())
     }
 
     pub async fn delete_session(&self, token_hash: &str) -> Result<(), StoreError> {

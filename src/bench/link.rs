@@ -146,7 +146,14 @@ pub async fn link(
         .args(jpeg_quality.map(|quality| format!("--jpeg-quality={quality}")))
         .arg("--journal-dir")
         .arg(data_dir.join("journal"))
-        .args(["--listen", &endpoint, "--no-multicast-scouting"])
+        // The namespace's own veth pair, nothing else on it: plain links keep the
+        // figures comparable with the earlier runs.
+        .args([
+            "--listen",
+            &endpoint,
+            "--no-multicast-scouting",
+            "--insecure",
+        ])
         .args(if split_links {
             vec!["--zenoh-config".into(), zenoh_file.into_os_string()]
         } else {

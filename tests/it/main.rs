@@ -1,5 +1,6 @@
 //! seatrack's integration tests, one binary: edge, shore and Zenoh in one process.
 
+mod attacks;
 mod candidate_ids;
 mod demo;
 mod detector;
@@ -15,6 +16,7 @@ mod python_client;
 mod routers;
 mod shore_api;
 mod shore_ingest;
+mod shore_security;
 mod shore_store;
 mod shore_support;
 mod shore_ws;

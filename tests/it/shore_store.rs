@@ -266,15 +266,23 @@ fn command(command_id: &str, issued_at_us: i64) -> CommandRecord {
 async fn audit_log_keeps_the_first_answer(store: Store) {
     store.insert_command(&command("c1", 10)).await.unwrap();
     store.insert_command(&command("c2", 20)).await.unwrap();
+    // Another robot's ack never completes r1's command.
+    assert!(
+        !store
+            .complete_command("r2", "c1", "accepted", None, None, Some(11), Some(5))
+            .await
+            .unwrap()
+    );
     assert!(
         store
-            .complete_command("c1", "accepted", None, None, Some(11), Some(5))
+            .complete_command("r1", "c1", "accepted", None, None, Some(11), Some(5))
             .await
             .unwrap()
     );
     assert!(
         !store
             .complete_command(
+                "r1",
                 "c1",
                 "rejected",
                 Some("stale_command"),
@@ -288,13 +296,14 @@ async fn audit_log_keeps_the_first_answer(store: Store) {
     // A timeout may still get its (late or backfilled) ack.
     assert!(
         store
-            .complete_command("c2", "timeout", None, Some("no ack"), None, None)
+            .complete_command("r1", "c2", "timeout", None, Some("no ack"), None, None)
             .await
             .unwrap()
     );
     assert!(
         store
             .complete_command(
+                "r1",
                 "c2",
                 "rejected",
                 Some("unavailable"),

@@ -413,9 +413,12 @@ async fn wait_malformed(
 async fn garbage_on_every_input_is_refused_and_counted_and_loses_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    // Insecure on purpose: plain sessions of the test's own play the noisy robots
+    // (what the enrolled fleet refuses is tests/it/attacks.rs).
     let options = DemoOptions {
         robots: 1,
         record_frames_fps: 0.0,
+        insecure: true,
         ..DemoOptions::new(dir.path())
     };
     let demo = within_long("the demo to start", Demo::start(options, listener))

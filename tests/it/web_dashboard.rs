@@ -118,6 +118,7 @@ async fn the_dashboard_locks_stops_and_replays_real_robots_in_chromium() {
         data_dir: data.path().to_owned(),
         zenoh_port: 0,
         record_frames_fps: 5.0,
+        insecure: false,
     };
     let demo = within("the demo system to start", Demo::start(options, listener))
         .await

@@ -1,6 +1,12 @@
 //! Command intake: what arrives on `seatrack/<robot_id>/cmd`, decoded and checked
 //! before the pipeline acts on it.
+//!
+//! Defence in depth behind the shore's access control: every string field is
+//! bounded, a command id already seen (accepted or not) is refused as a replay (a
+//! bounded set of recent ids, [`RECENT_IDS`]), and what a refused command leaves in
+//! the journal is bounded too (its ack carries the reason).
 
+use std::collections::{HashSet, VecDeque};
 use std::time::Duration;
 
 use seatrack_common::keys::{RobotId, Topic};
@@ -16,6 +22,46 @@ pub const DEFAULT_MAX_COMMAND_AGE: Duration = Duration::from_secs(5);
 
 /// Clock skew tolerated for a command stamped in the future.
 const MAX_FUTURE_SKEW: Duration = Duration::from_secs(5);
+
+/// Longest `issued_by` accepted, in bytes (the shore's user names are shorter).
+pub const MAX_ISSUED_BY_LEN: usize = 64;
+
+/// Command ids remembered for replay detection. At the shore's default rate limit
+/// (5 per second per user) this is minutes of commands, far longer than the
+/// command age limit, so a replay inside the age window is always caught.
+pub const RECENT_IDS: usize = 4096;
+
+/// The most recent command ids, oldest forgotten first.
+#[derive(Debug, Default)]
+pub struct RecentIds {
+    order: VecDeque<String>,
+    seen: HashSet<String>,
+}
+
+impl RecentIds {
+    /// Remembers `command_id`; `false` if it was already there (a replay).
+    pub fn insert(&mut self, command_id: &str) -> bool {
+        if self.seen.contains(command_id) {
+            return false;
+        }
+        if self.order.len() == RECENT_IDS
+            && let Some(oldest) = self.order.pop_front()
+        {
+            self.seen.remove(&oldest);
+        }
+        self.order.push_back(command_id.to_owned());
+        self.seen.insert(command_id.to_owned());
+        true
+    }
+
+    pub fn len(&self) -> usize {
+        self.order.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.order.is_empty()
+    }
+}
 
 /// One thing that arrived on the command key.
 #[derive(Debug)]
@@ -40,6 +86,15 @@ pub fn check(
     max_age: Duration,
 ) -> Result<(), (RejectReason, String)> {
     command.validate()?;
+    if command.issued_by.len() > MAX_ISSUED_BY_LEN {
+        return Err((
+            RejectReason::InvalidArgument,
+            format!(
+                "issued_by is {} bytes, at most {MAX_ISSUED_BY_LEN} are allowed",
+                command.issued_by.len()
+            ),
+        ));
+    }
     if &command.robot_id != robot_id {
         return Err((
             RejectReason::StaleCommand,
@@ -75,12 +130,54 @@ pub fn classify(payload: &[u8], robot_id: &RobotId, now_us: i64, max_age: Durati
         Err(error) => Intake::Malformed(error),
         Ok(command) => match check(&command, robot_id, now_us, max_age) {
             Ok(()) => Intake::Command(command),
-            Err((reason, detail)) => Intake::Rejected {
-                command,
-                reason,
-                detail,
-            },
+            Err((reason, detail)) => rejected(command, reason, detail),
         },
+    }
+}
+
+/// A refused command, cut to what the journal should keep of it: its id, its action
+/// (bounded by the wire checks) and at most [`MAX_ISSUED_BY_LEN`] bytes of `issued_by`,
+/// so refused payloads cannot fill the journal and evict history.
+fn rejected(mut command: Command, reason: RejectReason, detail: String) -> Intake {
+    if command.issued_by.len() > MAX_ISSUED_BY_LEN {
+        let mut end = MAX_ISSUED_BY_LEN;
+        while !command.issued_by.is_char_boundary(end) {
+            end -= 1;
+        }
+        command.issued_by.truncate(end);
+    }
+    Intake::Rejected {
+        command,
+        reason,
+        detail,
+    }
+}
+
+/// [`classify`], then a replay check against `recent`: a command id already seen is
+/// refused whatever else the command says.
+pub fn classify_once(
+    payload: &[u8],
+    robot_id: &RobotId,
+    now_us: i64,
+    max_age: Duration,
+    recent: &mut RecentIds,
+) -> Intake {
+    match classify(payload, robot_id, now_us, max_age) {
+        Intake::Command(command) if !recent.insert(&command.command_id) => rejected(
+            command,
+            RejectReason::InvalidArgument,
+            "command id already seen: a replay".to_owned(),
+        ),
+        Intake::Rejected {
+            command,
+            reason,
+            detail,
+        } if !recent.insert(&command.command_id) => rejected(
+            command,
+            reason,
+            format!("{detail}; command id already seen"),
+        ),
+        other => other,
     }
 }
 
@@ -90,6 +187,8 @@ pub struct CommandIntake {
     robot_id: RobotId,
     max_age: Duration,
     malformed: u64,
+    recent: RecentIds,
+    replays: u64,
 }
 
 impl CommandIntake {
@@ -113,21 +212,33 @@ impl CommandIntake {
             robot_id,
             max_age,
             malformed: 0,
+            recent: RecentIds::default(),
+            replays: 0,
         })
     }
 
     /// The next intake, or `None` once the session is closed.
     pub async fn next(&mut self) -> Option<Intake> {
         let sample = self.subscriber.recv_async().await.ok()?;
-        let intake = classify(
+        let intake = classify_once(
             &sample.payload().to_bytes(),
             &self.robot_id,
             seatrack_common::time::now_us(),
             self.max_age,
+            &mut self.recent,
         );
-        if let Intake::Malformed(error) = &intake {
-            self.malformed += 1;
-            tracing::warn!(robot_id = %self.robot_id, malformed = self.malformed, %error, "malformed command dropped");
+        match &intake {
+            Intake::Malformed(error) => {
+                self.malformed += 1;
+                tracing::warn!(robot_id = %self.robot_id, malformed = self.malformed, %error, "malformed command dropped");
+            }
+            Intake::Rejected {
+                command, detail, ..
+            } if detail.contains("already seen") => {
+                self.replays += 1;
+                tracing::warn!(robot_id = %self.robot_id, command_id = %command.command_id, replays = self.replays, "replayed command refused");
+            }
+            _ => {}
         }
         Some(intake)
     }
@@ -135,6 +246,11 @@ impl CommandIntake {
     /// Payloads on the command key that were not commands.
     pub fn malformed(&self) -> u64 {
         self.malformed
+    }
+
+    /// Commands refused because their id was already seen.
+    pub fn replays(&self) -> u64 {
+        self.replays
     }
 }
 
@@ -188,5 +304,49 @@ mod tests {
                 (other, expected) => panic!("expected {expected:?}, got {other:?}"),
             }
         }
+    }
+
+    #[test]
+    fn a_replayed_command_is_refused_and_a_long_issued_by_is_cut() {
+        let now = 1_765_536_004_000_000;
+        let age = DEFAULT_MAX_COMMAND_AGE;
+        let mut recent = RecentIds::default();
+        let stop = stop_at(now - 100_000);
+        assert!(matches!(
+            classify_once(&stop, &robot(), now, age, &mut recent),
+            Intake::Command(_)
+        ));
+        match classify_once(&stop, &robot(), now, age, &mut recent) {
+            Intake::Rejected { reason, detail, .. } => {
+                assert_eq!(reason, RejectReason::InvalidArgument);
+                assert!(detail.contains("already seen"), "{detail}");
+            }
+            other => panic!("a replay was not refused: {other:?}"),
+        }
+
+        let mut long: Command = wire::decode(&stop).unwrap();
+        long.command_id = "long-one".into();
+        long.issued_by = "é".repeat(450_000);
+        match classify_once(&wire::encode(&long), &robot(), now, age, &mut recent) {
+            Intake::Rejected {
+                command, reason, ..
+            } => {
+                assert_eq!(reason, RejectReason::InvalidArgument);
+                assert!(command.issued_by.len() <= MAX_ISSUED_BY_LEN);
+            }
+            other => panic!("a 900 KB issued_by was not refused: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn recent_ids_are_bounded() {
+        let mut recent = RecentIds::default();
+        for index in 0..RECENT_IDS + 10 {
+            assert!(recent.insert(&format!("id-{index}")));
+        }
+        assert_eq!(recent.len(), RECENT_IDS);
+        // The oldest were forgotten, the newest are still refused.
+        assert!(recent.insert("id-0"));
+        assert!(!recent.insert(&format!("id-{}", RECENT_IDS + 9)));
     }
 }

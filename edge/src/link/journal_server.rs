@@ -8,12 +8,35 @@ use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::wire::{self, JournalRequest};
 use tokio_util::sync::CancellationToken;
 
+use zenoh::handlers::FifoChannelHandler;
+use zenoh::query::{Query, Queryable};
+
 use super::journal::Journal;
+use super::publisher::LinkError;
 
 #[derive(Debug, thiserror::Error)]
 pub enum JournalServerError {
     #[error("cannot declare the journal queryable on {key}: {message}")]
     Declare { key: String, message: String },
+}
+
+/// The journal queryable, declared. The edge declares it before its liveliness token
+/// (`EdgeLink::open`), so the shore's first backfill after the robot appears always
+/// finds an answer; queries that arrive before [`serve_declared`] runs wait in its
+/// queue.
+pub async fn declare(
+    session: &zenoh::Session,
+    robot_id: &RobotId,
+) -> Result<Queryable<FifoChannelHandler<Query>>, LinkError> {
+    let key = robot_id.key(Topic::Journal).to_string();
+    session
+        .declare_queryable(key.clone())
+        .await
+        .map_err(|e| LinkError::Declare {
+            what: "the journal queryable",
+            key,
+            message: e.to_string(),
+        })
 }
 
 /// Answers journal queries until `shutdown` is cancelled.
@@ -26,21 +49,33 @@ pub async fn serve(
     journal: Arc<Mutex<Journal>>,
     shutdown: CancellationToken,
 ) -> Result<(), JournalServerError> {
-    let key = robot_id.key(Topic::Journal).to_string();
-    let queryable =
-        session
-            .declare_queryable(key.clone())
-            .await
-            .map_err(|e| JournalServerError::Declare {
-                key: key.clone(),
-                message: e.to_string(),
-            })?;
+    let queryable = declare(&session, &robot_id)
+        .await
+        .map_err(|error| match error {
+            LinkError::Declare { key, message, .. } => JournalServerError::Declare { key, message },
+            other => JournalServerError::Declare {
+                key: robot_id.key(Topic::Journal).to_string(),
+                message: other.to_string(),
+            },
+        })?;
+    serve_declared(queryable, robot_id, journal, shutdown).await;
+    Ok(())
+}
+
+/// Answers the queries of a [`declare`]d queryable until `shutdown` is cancelled or
+/// the session closes.
+pub async fn serve_declared(
+    queryable: Queryable<FifoChannelHandler<Query>>,
+    robot_id: RobotId,
+    journal: Arc<Mutex<Journal>>,
+    shutdown: CancellationToken,
+) {
     loop {
         let query = tokio::select! {
-            _ = shutdown.cancelled() => return Ok(()),
+            _ = shutdown.cancelled() => return,
             query = queryable.recv_async() => match query {
                 Ok(query) => query,
-                Err(_) => return Ok(()), // the session closed
+                Err(_) => return, // the session closed
             },
         };
         let parsed = JournalRequest::parse(query.parameters().as_str());

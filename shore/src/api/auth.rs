@@ -10,7 +10,23 @@ use utoipa::ToSchema;
 
 use super::AppState;
 use super::error::{ApiError, ApiJson, ErrorBody};
-use crate::auth::{self, Role, SESSION_COOKIE, User};
+use crate::auth::{self, LoginOutcome, Role, SESSION_COOKIE, User};
+
+/// The client's IP address, when the shore serves a socket (none in `oneshot` tests).
+pub struct ClientAddress(pub Option<std::net::IpAddr>);
+
+impl<S: Send + Sync> FromRequestParts<S> for ClientAddress {
+    type Rejection = std::convert::Infallible;
+
+    async fn from_request_parts(parts: &mut Parts, _state: &S) -> Result<Self, Self::Rejection> {
+        Ok(ClientAddress(
+            parts
+                .extensions
+                .get::<axum::extract::ConnectInfo<std::net::SocketAddr>>()
+                .map(|info| info.0.ip()),
+        ))
+    }
+}
 
 /// The caller, authenticated by `Authorization: Bearer <token>` or the session cookie.
 pub struct AuthUser(pub User);
@@ -100,16 +116,36 @@ pub struct NewUser {
     responses((status = 200, body = LoginResponse), (status = 400, body = ErrorBody), (status = 401, body = ErrorBody)))]
 pub async fn login(
     State(state): State<AppState>,
+    ClientAddress(address): ClientAddress,
     ApiJson(request): ApiJson<LoginRequest>,
 ) -> Result<Response, ApiError> {
-    let login = auth::login(
+    let pass = match state.login_guard.admit(address, &request.username).await {
+        Ok(pass) => pass,
+        Err(refused) => {
+            state.ingest.metrics.count_login(refused.reason());
+            tracing::warn!(username = %request.username, address = ?address, %refused, "login refused before checking");
+            return Err(ApiError::LoginRefused(refused));
+        }
+    };
+    let outcome = auth::try_login(
         &state.ingest.store,
         &request.username,
         &request.password,
         state.options.session_ttl,
     )
-    .await?
-    .ok_or(ApiError::Unauthorized)?;
+    .await;
+    drop(pass);
+    let login = match outcome? {
+        LoginOutcome::LoggedIn(login) => login,
+        failed => {
+            let account =
+                matches!(failed, LoginOutcome::WrongPassword).then_some(request.username.as_str());
+            state.login_guard.failed(address, account);
+            state.ingest.metrics.count_login("wrong_credentials");
+            return Err(ApiError::Unauthorized);
+        }
+    };
+    state.ingest.metrics.count_login("ok");
     tracing::info!(username = %login.user.username, role = %login.user.role, "login");
     let max_age = state.options.session_ttl.as_secs();
     let secure = if state.options.secure_cookie {
@@ -143,6 +179,7 @@ pub async fn logout(
 ) -> Result<Response, ApiError> {
     if let Some(token) = request_token(&headers) {
         auth::logout(&state.ingest.store, &token).await?;
+        state.live_sessions.revoke_token(&token);
     }
     let clear =
         HeaderValue::from_static("seatrack_session=; Path=/; HttpOnly; SameSite=Strict; Max-Age=0");

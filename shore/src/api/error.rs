@@ -34,6 +34,8 @@ pub enum ApiError {
     #[error("too many commands; retry in {} ms", retry_after.as_millis())]
     TooManyRequests { retry_after: Duration },
     #[error("{0}")]
+    LoginRefused(crate::login_guard::LoginRefused),
+    #[error("{0}")]
     AckTimeout(String),
     #[error("{0}")]
     Unavailable(String),
@@ -69,6 +71,10 @@ impl ApiError {
             ApiError::NotFound(_) => StatusCode::NOT_FOUND,
             ApiError::Conflict(_) => StatusCode::CONFLICT,
             ApiError::TooManyRequests { .. } => StatusCode::TOO_MANY_REQUESTS,
+            ApiError::LoginRefused(crate::login_guard::LoginRefused::Busy) => {
+                StatusCode::SERVICE_UNAVAILABLE
+            }
+            ApiError::LoginRefused(_) => StatusCode::TOO_MANY_REQUESTS,
             ApiError::AckTimeout(_) => StatusCode::GATEWAY_TIMEOUT,
             ApiError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
@@ -85,6 +91,8 @@ impl ApiError {
             ApiError::NotFound(_) => "not_found",
             ApiError::Conflict(_) => "conflict",
             ApiError::TooManyRequests { .. } => "too_many_requests",
+            ApiError::LoginRefused(crate::login_guard::LoginRefused::Busy) => "unavailable",
+            ApiError::LoginRefused(_) => "too_many_requests",
             ApiError::AckTimeout(_) => "ack_timeout",
             ApiError::Unavailable(_) => "unavailable",
             ApiError::Internal(_) => "internal",
@@ -112,7 +120,18 @@ impl IntoResponse for ApiError {
         if self.status().is_client_error() {
             response.extensions_mut().insert(Rejected(self.code()));
         }
-        if let ApiError::TooManyRequests { retry_after } = &self {
+        let retry_after = match &self {
+            ApiError::TooManyRequests { retry_after }
+            | ApiError::LoginRefused(
+                crate::login_guard::LoginRefused::Address { retry_after }
+                | crate::login_guard::LoginRefused::Account { retry_after },
+            ) => Some(*retry_after),
+            ApiError::LoginRefused(crate::login_guard::LoginRefused::Busy) => {
+                Some(Duration::from_secs(1))
+            }
+            _ => None,
+        };
+        if let Some(retry_after) = retry_after {
             let seconds = retry_after.as_secs_f64().ceil().max(1.0) as u64;
             if let Ok(value) = HeaderValue::from_str(&seconds.to_string()) {
                 response.headers_mut().insert(header::RETRY_AFTER, value);

@@ -66,6 +66,10 @@ pub struct AppState {
     pub options: Arc<ApiOptions>,
     /// Cancelled at shutdown: ends websocket sessions and MJPEG streams.
     pub shutdown: CancellationToken,
+    /// Open websockets by session: logout closes them.
+    pub live_sessions: Arc<crate::auth::LiveSessions>,
+    /// Login limits and the password-hashing pool.
+    pub login_guard: Arc<crate::login_guard::LoginGuard>,
 }
 
 #[derive(OpenApi)]
@@ -150,6 +154,7 @@ pub fn app(state: AppState) -> Router {
         state.clone(),
         count_rejections,
     ));
+    router = router.layer(axum::middleware::from_fn(security_headers));
     if !state.options.cors_origins.is_empty() {
         let origins: Vec<HeaderValue> = state
             .options
@@ -166,6 +171,44 @@ pub fn app(state: AppState) -> Router {
         );
     }
     router.with_state(state)
+}
+
+/// The dashboard's content security policy: its own scripts, styles and API only
+/// (frames are drawn from `blob:` URLs), never framed by another site.
+pub const CONTENT_SECURITY_POLICY: &str = "default-src 'self'; img-src 'self' blob: data:; \
+     connect-src 'self' ws: wss:; object-src 'none'; base-uri 'none'; form-action 'self'; \
+     frame-ancestors 'none'";
+
+/// Security headers on every response; API answers are never cached (they carry
+/// fleet state and, for logins, session tokens) unless a handler said otherwise.
+async fn security_headers(
+    request: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> axum::response::Response {
+    let api = request.uri().path().starts_with("/api/");
+    let mut response = next.run(request).await;
+    let headers = response.headers_mut();
+    for (name, value) in [
+        (
+            header::CONTENT_SECURITY_POLICY,
+            HeaderValue::from_static(CONTENT_SECURITY_POLICY),
+        ),
+        (header::X_FRAME_OPTIONS, HeaderValue::from_static("DENY")),
+        (
+            header::X_CONTENT_TYPE_OPTIONS,
+            HeaderValue::from_static("nosniff"),
+        ),
+        (
+            header::REFERRER_POLICY,
+            HeaderValue::from_static("no-referrer"),
+        ),
+    ] {
+        headers.insert(name, value);
+    }
+    if api && !headers.contains_key(header::CACHE_CONTROL) {
+        headers.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+    }
+    response
 }
 
 /// Counts every request [`ApiError`] refused (marked [`error::Rejected`]) by its code,

@@ -61,6 +61,17 @@ impl RangeQuery {
         })
     }
 
+    /// `after_seq`, refused (400) beyond what the fleet log can index (`i64::MAX`).
+    pub fn after_seq(&self) -> Result<Option<u64>, ApiError> {
+        match self.after_seq {
+            Some(seq) if i64::try_from(seq).is_err() => Err(ApiError::BadRequest(format!(
+                "after_seq must be within 0..={}, not {seq}",
+                i64::MAX
+            ))),
+            seq => Ok(seq),
+        }
+    }
+
     pub fn limit(&self) -> Result<u32, ApiError> {
         match self.limit {
             None => Ok(DEFAULT_LIMIT),
@@ -249,7 +260,7 @@ pub async fn tracks(
     let rows = state
         .ingest
         .store
-        .tracks(&robot_id, query.range()?, query.after_seq, limit)
+        .tracks(&robot_id, query.range()?, query.after_seq()?, limit)
         .await?;
     let next_after_seq = if rows.len() as u32 == limit {
         rows.last().map(|row| row.seq)
@@ -409,11 +420,19 @@ pub fn csv_lines(update: &TrackUpdate, out: &mut String) {
     }
 }
 
-fn csv_field(value: &str) -> String {
+/// One CSV cell. A cell a spreadsheet would run as a formula (it starts with `=`,
+/// `+`, `-`, `@`, a tab or a carriage return) gets a leading `'`, as OWASP's CSV
+/// injection advice says, so a class name like `=HYPERLINK(...)` stays text.
+pub fn csv_field(value: &str) -> String {
+    let value = if value.starts_with(['=', '+', '-', '@', '\t', '\r']) {
+        format!("'{value}")
+    } else {
+        value.to_owned()
+    };
     if value.contains([',', '"', '\n', '\r']) {
         format!("\"{}\"", value.replace('"', "\"\""))
     } else {
-        value.to_owned()
+        value
     }
 }
 

@@ -40,6 +40,10 @@ use crate::metrics::Metrics;
 
 /// Version of the websocket message set.
 pub const WS_PROTOCOL: u32 = 1;
+/// Largest message (and frame) a client may send; anything larger closes the socket.
+pub const MAX_CLIENT_MESSAGE_BYTES: usize = 64 * 1024;
+/// Most robot ids one connection may subscribe to by name (`"*"` is one).
+pub const MAX_SUBSCRIPTIONS: usize = 256;
 
 /// A message from the client, as the session sees it.
 #[derive(Debug, Clone, PartialEq)]
@@ -369,8 +373,22 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
                 Ok(parsed) => parsed,
                 Err(error) => return refuse_robot_id(metrics, &error, outgoing).await,
             };
+            let mut robots = subscription.robots.clone();
+            robots.extend(ids);
+            if robots.len() > MAX_SUBSCRIPTIONS {
+                metrics.count_websocket_malformed("subscriptions");
+                return send(
+                    outgoing,
+                    &ServerMessage::Error {
+                        message: format!(
+                            "at most {MAX_SUBSCRIPTIONS} robots per connection (\"*\" subscribes to all)"
+                        ),
+                    },
+                )
+                .await;
+            }
             subscription.all |= all;
-            subscription.robots.extend(ids);
+            subscription.robots = robots;
             subscription.frames = frames;
             if !frames {
                 pending_frames.clear();
@@ -427,6 +445,30 @@ async fn refuse_robot_id<O: Sink<WsOut> + Unpin>(
     .await
 }
 
+/// A browser's websocket carries the page's `Origin`: it must be this shore's own
+/// (the `Host` it was asked by) or one of `--cors-origin`, so another site open in the
+/// operator's browser cannot ride the session cookie (cross-site websocket
+/// hijacking). Clients that send no `Origin` (not browsers) pass.
+pub fn check_origin(headers: &axum::http::HeaderMap, allowed: &[String]) -> Result<(), ApiError> {
+    let Some(origin) = headers.get(axum::http::header::ORIGIN) else {
+        return Ok(());
+    };
+    let origin = origin.to_str().unwrap_or_default();
+    let host = headers
+        .get(axum::http::header::HOST)
+        .and_then(|host| host.to_str().ok())
+        .unwrap_or_default();
+    let own = !host.is_empty()
+        && (origin == format!("http://{host}") || origin == format!("https://{host}"));
+    if own || allowed.iter().any(|allowed| allowed == origin) {
+        Ok(())
+    } else {
+        Err(ApiError::Forbidden(format!(
+            "websocket origin {origin:?} is not this shore's"
+        )))
+    }
+}
+
 /// Tells the client what it is now subscribed to.
 async fn send_subscribed<O: Sink<WsOut> + Unpin>(
     subscription: &Subscription,
@@ -458,10 +500,17 @@ async fn send_subscribed<O: Sink<WsOut> + Unpin>(
 pub async fn websocket(
     State(state): State<AppState>,
     AuthUser(user): AuthUser,
+    headers: axum::http::HeaderMap,
     upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
     // A request that is not an upgrade leaves through the one error type too.
     let upgrade = upgrade.map_err(|rejection| ApiError::BadRequest(rejection.body_text()))?;
+    check_origin(&headers, &state.options.cors_origins)?;
+    // AuthUser found a token in these headers.
+    let token = super::auth::request_token(&headers).unwrap_or_default();
+    let upgrade = upgrade
+        .max_message_size(MAX_CLIENT_MESSAGE_BYTES)
+        .max_frame_size(MAX_CLIENT_MESSAGE_BYTES);
     Ok(upgrade.on_upgrade(move |socket: WebSocket| async move {
         let (sink, stream) = socket.split();
         let incoming = stream.filter_map(|message| {
@@ -478,13 +527,17 @@ pub async fn websocket(
                 WsOut::Binary(bytes) => Message::Binary(bytes),
             }))
         });
+        // Logout (or the shore's shutdown) ends the session.
+        let live = state
+            .live_sessions
+            .register(&token, &user.username, &state.shutdown);
         run_session(
             state.ingest.fleet.clone(),
             state.ingest.metrics.clone(),
             user,
             Box::pin(incoming),
             Box::pin(outgoing),
-            state.shutdown.clone(),
+            live.closed.clone(),
         )
         .await;
     }))

@@ -1,0 +1,413 @@
+//! The shore's defences in depth (issue 16): what a peer that reached Zenoh anyway,
+//! or a browser on another site, or a password guesser can and cannot do. Real Zenoh
+//! sessions on loopback, a real shore, a real HTTP listener where sockets matter.
+
+use std::collections::BTreeSet;
+use std::net::SocketAddr;
+use std::time::{Duration, Instant};
+
+use axum::http::StatusCode;
+use futures_util::{SinkExt, StreamExt};
+use seatrack_common::keys::{RobotId, Topic};
+use seatrack_common::session::ZenohSettings;
+use seatrack_common::time::now_us;
+use seatrack_common::wire::{self, AckOutcome, Command, CommandAck};
+use seatrack_shore::ShoreOptions;
+use seatrack_shore::ingest::IngestOptions;
+use seatrack_shore::store::Store;
+use seatrack_tests::{open_session, within};
+use serde_json::json;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+use tokio_tungstenite::tungstenite::{self, Message};
+
+use crate::shore_support::{PASSWORD, TestShore, test_options};
+
+async fn shore_with(options: impl FnOnce(&mut ShoreOptions)) -> TestShore {
+    let dir = tempfile::tempdir().unwrap();
+    let store = within("open the fleet log", Store::open_sqlite_in(dir.path()))
+        .await
+        .unwrap();
+    let mut shore_options = test_options(dir.path());
+    options(&mut shore_options);
+    TestShore::start_with(store, dir, Some(shore_options)).await
+}
+
+/// Serves `shore`'s app on a real loopback socket (client addresses known).
+async fn serve(shore: &TestShore) -> SocketAddr {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let address = listener.local_addr().unwrap();
+    let app = shore.app.clone();
+    tokio::spawn(async move {
+        axum::serve(
+            listener,
+            app.into_make_service_with_connect_info::<SocketAddr>(),
+        )
+        .await
+    });
+    address
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn robots_that_are_not_enrolled_are_refused_counted_and_never_stored() {
+    let enrolled = RobotId::new("sphere-01").unwrap();
+    let shore = shore_with(|options| {
+        options.ingest = IngestOptions {
+            enrolled: Some(BTreeSet::from([enrolled.clone()])),
+            ..options.ingest.clone()
+        };
+    })
+    .await;
+    let mut ghost = shore.robot("ghost-01").await;
+    ghost.go_online().await;
+    ghost.track(1, true).await;
+    ghost.put_raw(Topic::Status, b"{}".to_vec()).await;
+    let mut real = shore.robot(enrolled.as_str()).await;
+    real.ready(&shore).await;
+    real.track(1, true).await;
+
+    let refused = "seatrack_shore_zenoh_refused_total{reason=\"unknown_robot\"}";
+    within("the ghost's three messages counted", async {
+        while shore.metric(refused).await < 3 {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+    let (status, robots) = shore
+        .call(
+            "GET",
+            "/api/v1/robots",
+            Some(&shore.token("vic").await),
+            None,
+        )
+        .await;
+    assert_eq!(status, StatusCode::OK);
+    let ids: Vec<&str> = robots
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|robot| robot["robot_id"].as_str())
+        .collect();
+    assert_eq!(ids, ["sphere-01"], "{robots}");
+    let (_, _, metrics) = shore.raw("GET", "/metrics", None, None, "").await;
+    assert!(
+        !String::from_utf8_lossy(&metrics).contains("ghost-01"),
+        "an unknown robot got its own metric series"
+    );
+    assert!(
+        shore
+            .shore
+            .as_ref()
+            .unwrap()
+            .state
+            .ingest
+            .fleet
+            .is_online(&RobotId::new("ghost-01").unwrap())
+            .is_none()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn an_ack_on_another_robots_key_completes_nothing() {
+    let shore = shore_with(|options| options.ack_timeout = Duration::from_millis(800)).await;
+    let operator = shore.token("olga").await;
+    // The commanded robot is alive but never answers.
+    let mute_id = RobotId::new("mute").unwrap();
+    let mute = open_session(ZenohSettings::loopback(
+        vec![],
+        vec![shore.endpoint.clone()],
+    ))
+    .await;
+    let _token = within(
+        "the mute robot's token",
+        mute.liveliness()
+            .declare_token(mute_id.key(Topic::Alive).to_string()),
+    )
+    .await
+    .unwrap();
+    shore.wait_online(&mute_id, true).await;
+    let mut liar = shore.robot("liar").await;
+    liar.ready(&shore).await;
+
+    // The liar answers every command sent to the mute robot, on its own key.
+    let (commands_tx, mut commands_rx) = tokio::sync::mpsc::unbounded_channel();
+    let _watch = within(
+        "a watch on the mute robot's commands",
+        shore
+            .session
+            .declare_subscriber(mute_id.key(Topic::Cmd).to_string())
+            .callback(move |sample| {
+                if let Ok(command) = wire::decode::<Command>(&sample.payload().to_bytes()) {
+                    let _ = commands_tx.send(command);
+                }
+            }),
+    )
+    .await
+    .unwrap();
+    let liar_session = liar.session.clone();
+    let liar_id = liar.robot_id.clone();
+    let forger = tokio::spawn(async move {
+        let command = commands_rx.recv().await.unwrap();
+        for robot_id in [liar_id.clone(), command.robot_id.clone()] {
+            let ack = CommandAck {
+                robot_id,
+                seq: 7,
+                command_id: command.command_id.clone(),
+                acked_at_us: now_us(),
+                outcome: AckOutcome::Accepted,
+            };
+            liar_session
+                .put(liar_id.key(Topic::Ack).to_string(), wire::encode(&ack))
+                .await
+                .unwrap();
+        }
+        command.command_id
+    });
+    let (status, body) = shore
+        .call(
+            "POST",
+            "/api/v1/robots/mute/commands",
+            Some(&operator),
+            Some(json!({"type": "stop"})),
+        )
+        .await;
+    assert_eq!(status, StatusCode::GATEWAY_TIMEOUT, "{body}");
+    let command_id = within("the forger", forger).await.unwrap();
+    let (_, audit) = shore
+        .call("GET", "/api/v1/commands", Some(&operator), None)
+        .await;
+    let row = audit
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|row| row["command_id"] == command_id.as_str())
+        .unwrap();
+    assert_eq!(row["outcome"], "timeout", "{row}");
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn http_answers_carry_security_headers_and_bad_params_are_400() {
+    let shore = TestShore::start().await;
+    let viewer = shore.token("vic").await;
+    for (uri, token) in [
+        ("/api/v1/auth/me", None),
+        ("/api/v1/robots", Some(viewer.as_str())),
+        ("/healthz", None),
+    ] {
+        let (_, headers, _) = shore.raw("GET", uri, token, None, "").await;
+        for (name, value) in [
+            ("x-frame-options", "DENY"),
+            ("x-content-type-options", "nosniff"),
+            ("referrer-policy", "no-referrer"),
+        ] {
+            assert_eq!(
+                headers.get(name).map(|v| v.to_str().unwrap()),
+                Some(value),
+                "{uri} {name}"
+            );
+        }
+        let csp = headers["content-security-policy"].to_str().unwrap();
+        assert!(csp.contains("frame-ancestors 'none'"), "{uri}: {csp}");
+        if uri.starts_with("/api/") {
+            assert_eq!(headers["cache-control"], "no-store", "{uri}");
+        }
+    }
+    let (status, body) = shore
+        .call(
+            "GET",
+            "/api/v1/robots/sphere-01/tracks?after_seq=9223372036854775808",
+            Some(&viewer),
+            None,
+        )
+        .await;
+    assert_eq!(status, StatusCode::BAD_REQUEST, "{body}");
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("after_seq")
+    );
+}
+
+#[test]
+fn csv_cells_that_a_spreadsheet_would_run_are_escaped() {
+    use seatrack_shore::api::robots::csv_field;
+    for (cell, expected) in [
+        ("boat", "boat"),
+        (
+            "=HYPERLINK(\"http://x\")",
+            "\"'=HYPERLINK(\"\"http://x\"\")\"",
+        ),
+        ("+1", "'+1"),
+        ("-2", "'-2"),
+        ("@SUM(A1)", "'@SUM(A1)"),
+        ("a,b", "\"a,b\""),
+    ] {
+        assert_eq!(csv_field(cell), expected, "{cell}");
+    }
+}
+
+async fn ws_request(
+    address: SocketAddr,
+    token: &str,
+    origin: Option<&str>,
+) -> tungstenite::handshake::client::Request {
+    let mut request = format!("ws://{address}/api/v1/ws")
+        .into_client_request()
+        .unwrap();
+    let headers = request.headers_mut();
+    headers.insert("authorization", format!("Bearer {token}").parse().unwrap());
+    if let Some(origin) = origin {
+        headers.insert("origin", origin.parse().unwrap());
+    }
+    request
+}
+
+/// The next text message, skipping frames and pings; `None` once the socket ends.
+async fn next_text<S>(socket: &mut S) -> Option<serde_json::Value>
+where
+    S: futures_util::Stream<Item = Result<Message, tungstenite::Error>> + Unpin,
+{
+    loop {
+        match within("a websocket message", socket.next()).await {
+            Some(Ok(Message::Text(text))) => return serde_json::from_str(&text).ok(),
+            Some(Ok(Message::Close(_))) | Some(Err(_)) | None => return None,
+            Some(Ok(_)) => {}
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn websockets_check_origin_bound_messages_and_close_on_logout() {
+    let shore = TestShore::start().await;
+    let address = serve(&shore).await;
+    let token = shore.token("vic").await;
+
+    // Another site's page in the operator's browser: refused at the handshake.
+    let refused = tokio_tungstenite::connect_async(
+        ws_request(address, &token, Some("http://evil.example")).await,
+    )
+    .await;
+    match refused {
+        Err(tungstenite::Error::Http(response)) => {
+            assert_eq!(response.status(), StatusCode::FORBIDDEN)
+        }
+        other => panic!("a foreign origin was let in: {:?}", other.map(|_| ())),
+    }
+    // The shore's own origin passes.
+    let own = format!("http://{address}");
+    let (mut socket, _) = within(
+        "the websocket",
+        tokio_tungstenite::connect_async(ws_request(address, &token, Some(&own)).await),
+    )
+    .await
+    .unwrap();
+    assert_eq!(next_text(&mut socket).await.unwrap()["type"], "hello");
+
+    // Too many robots in one subscription: an error, nothing subscribed.
+    let many: Vec<String> = (0..300).map(|index| format!("r{index}")).collect();
+    socket
+        .send(Message::text(
+            json!({"type": "subscribe", "robots": many}).to_string(),
+        ))
+        .await
+        .unwrap();
+    let answer = next_text(&mut socket).await.unwrap();
+    assert_eq!(answer["type"], "error", "{answer}");
+    assert!(
+        answer["message"].as_str().unwrap().contains("at most"),
+        "{answer}"
+    );
+
+    // Logout ends the session's socket.
+    let (status, _) = shore
+        .call("POST", "/api/v1/auth/logout", Some(&token), None)
+        .await;
+    assert_eq!(status, StatusCode::NO_CONTENT);
+    assert!(
+        next_text(&mut socket).await.is_none(),
+        "the socket outlived its session"
+    );
+
+    // A message over 64 KiB closes the socket.
+    let token = shore.token("vic").await;
+    let (mut socket, _) = within(
+        "the websocket",
+        tokio_tungstenite::connect_async(ws_request(address, &token, None).await),
+    )
+    .await
+    .unwrap();
+    assert_eq!(next_text(&mut socket).await.unwrap()["type"], "hello");
+    let _ = socket.send(Message::text("x".repeat(100 * 1024))).await;
+    assert!(
+        next_text(&mut socket).await.is_none(),
+        "a 100 KiB message was taken"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn password_guessing_is_refused_and_the_owner_still_logs_in() {
+    let shore = TestShore::start().await;
+    let address = serve(&shore).await;
+    let url = format!("http://{address}/api/v1/auth/login");
+    let attacker = reqwest::Client::new();
+    let guesses = (0..64).map(|index| {
+        let attacker = attacker.clone();
+        let url = url.clone();
+        async move {
+            attacker
+                .post(&url)
+                .json(&json!({"username": "olga", "password": format!("guess-{index}")}))
+                .send()
+                .await
+                .map(|response| response.status())
+        }
+    });
+    let statuses = within(
+        "64 concurrent guesses",
+        futures_util::future::join_all(guesses),
+    )
+    .await;
+    let mut counted = std::collections::BTreeMap::<u16, u32>::new();
+    for status in statuses {
+        *counted.entry(status.unwrap().as_u16()).or_default() += 1;
+    }
+    eprintln!("64 concurrent wrong logins: {counted:?}");
+    assert_eq!(counted.get(&200), None);
+    assert!(
+        counted.get(&429).copied().unwrap_or(0) + counted.get(&503).copied().unwrap_or(0) > 0,
+        "no guess was refused: {counted:?}"
+    );
+    // The guesser's address is now refused before any password check.
+    let again = attacker
+        .post(&url)
+        .json(&json!({"username": "olga", "password": PASSWORD}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(again.status(), StatusCode::TOO_MANY_REQUESTS);
+    assert!(again.headers().contains_key("retry-after"));
+
+    // The account's owner, from another loopback address, gets in.
+    let owner = reqwest::Client::builder()
+        .local_address(Some("127.0.0.2".parse().unwrap()))
+        .build()
+        .unwrap();
+    let started = Instant::now();
+    let response = within(
+        "the owner's login",
+        owner
+            .post(&url)
+            .json(&json!({"username": "olga", "password": PASSWORD}))
+            .send(),
+    )
+    .await
+    .unwrap();
+    eprintln!("the owner logged in after {:?}", started.elapsed());
+    assert_eq!(response.status(), StatusCode::OK);
+    assert!(
+        shore
+            .metric("seatrack_shore_logins_total{result=\"address\"}")
+            .await
+            > 0
+    );
+}
