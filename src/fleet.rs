@@ -364,7 +364,7 @@ mod tests {
         let bad = enroll(
             &fleet,
             &RobotId::new("sphere-02").unwrap(),
-            &["bad name!".into()],
+            &["bäd.example".into()],
         );
         assert!(
             bad.unwrap_err()

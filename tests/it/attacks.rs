@@ -68,7 +68,7 @@ fn forgeries(victim: &RobotId) -> Vec<(Topic, Vec<u8>)> {
     let mut status: RobotStatus = example("RobotStatus");
     status.robot_id = victim.clone();
     status.seq = 1_000_000_001;
-    let mut ack: CommandAck = example("CommandAck");
+    let mut ack: CommandAck = example("CommandAck:accepted");
     ack.robot_id = victim.clone();
     ack.command_id = "forged-ack".into();
     let mut stop: Command = example("Command:stop");
@@ -283,15 +283,18 @@ async fn the_secured_demo_refuses_unauthenticated_peers_and_robots_speaking_for_
     );
     let cmd_key = victim.key(Topic::Cmd).to_string();
     let victim_keys = format!("seatrack/{victim}/");
-    assert!(
-        !overheard
-            .0
-            .lock()
-            .unwrap()
-            .iter()
-            .any(|(key, _)| key.starts_with(&victim_keys)),
-        "the rogue overheard {victim}'s keys"
-    );
+    // (Its own forgeries reach its own subscriber locally: not overheard.)
+    let heard: Vec<String> = overheard
+        .0
+        .lock()
+        .unwrap()
+        .iter()
+        .filter(|(key, payload)| {
+            key.starts_with(&victim_keys) && !forged.iter().any(|(_, forged)| forged == payload)
+        })
+        .map(|(key, _)| key.clone())
+        .collect();
+    assert!(heard.is_empty(), "the rogue overheard {heard:?}");
 
     // 5. A replay of that command, even from the shore's own session: the robot
     //    refuses a command id it has seen.
