@@ -348,8 +348,8 @@ mod tests {
         assert_eq!(
             config.zenoh.connect,
             [
-                "tcp/192.0.2.10:7447?prio=1-5",
-                "tcp/192.0.2.10:7447?prio=6-7"
+                "tls/192.0.2.10:7447?prio=1-5",
+                "tls/192.0.2.10:7447?prio=6-7"
             ]
         );
         assert_eq!(

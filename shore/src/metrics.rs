@@ -57,7 +57,8 @@ pub struct Metrics {
     /// `bad_request`, `payload_too_large`, `unauthorized`, ...).
     pub http_rejected: Family<Labels, Counter>,
     /// Websocket client messages refused, by `reason` (`json`: not a message of the
-    /// protocol, `robot_id`: a bad robot id, `binary`: a binary message).
+    /// protocol, `robot_id`: a bad robot id, `binary`: a binary message, `too_large`:
+    /// over 64 KiB, which also closes the socket, `subscriptions`: over 256 robots).
     pub websocket_malformed: Family<Labels, Counter>,
     /// Zenoh messages refused before any state or storage saw them, by `reason`
     /// (`unknown_robot`: not an enrolled robot; `seq_conflict`: a seq already stored

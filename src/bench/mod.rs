@@ -57,6 +57,10 @@ pub struct LatencyArgs {
     /// all, commands go to the first
     #[arg(long, default_value_t = 1)]
     pub robots: usize,
+    /// Run the demo on plain Zenoh (no TLS, no access control): the baseline of the
+    /// security's cost
+    #[arg(long)]
+    pub insecure: bool,
 }
 
 /// Latency figures of one series, milliseconds.
@@ -163,6 +167,16 @@ pub async fn latency(
     robots: usize,
     data_dir: &std::path::Path,
 ) -> anyhow::Result<LatencyReport> {
+    latency_with(seconds, robots, data_dir, false).await
+}
+
+/// [`latency`], on plain Zenoh when `insecure` (the demo is enrolled by default).
+pub async fn latency_with(
+    seconds: f64,
+    robots: usize,
+    data_dir: &std::path::Path,
+    insecure: bool,
+) -> anyhow::Result<LatencyReport> {
     let measure = Duration::from_secs_f64(seconds.max(0.5));
     let listener = TcpListener::bind("127.0.0.1:0")
         .await
@@ -170,6 +184,7 @@ pub async fn latency(
     let options = DemoOptions {
         robots,
         record_frames_fps: 0.0,
+        insecure,
         ..DemoOptions::new(data_dir)
     };
     let demo = Demo::start(options, listener).await?;
@@ -470,7 +485,7 @@ pub async fn run(args: BenchArgs) -> anyhow::Result<()> {
             let dir = tempfile::Builder::new()
                 .prefix("seatrack-bench-")
                 .tempdir()?;
-            let report = latency(args.seconds, args.robots, dir.path()).await?;
+            let report = latency_with(args.seconds, args.robots, dir.path(), args.insecure).await?;
             print!("{}", report.to_markdown());
             Ok(())
         }

@@ -631,13 +631,16 @@ async fn garbage_on_every_input_is_refused_and_counted_and_loses_nothing() {
          websocket_malformed_total not yet"
     );
 
-    // Websocket: each bad message gets an error reply on a connection that stays open.
+    // Websocket: a message over the 64 KiB cap closes its connection (counted)...
+    let mut oversized = Ws::connect(&api).await;
+    oversized.send("x".repeat(1 << 20)).await;
+    oversized.expect_closed().await;
+    // ...and each other bad message gets an error reply on a connection that stays open.
     let mut ws = Ws::connect(&api).await;
     for bad in [
         "not json".to_owned(),
         r#"{"type":"teleport"}"#.to_owned(),
         r#"{"type":"subscribe","robots":["bad$"]}"#.to_owned(),
-        "x".repeat(1 << 20),
     ] {
         ws.send(bad).await;
         assert_eq!(ws.next_json_of("error").await["type"], "error");
@@ -656,7 +659,11 @@ async fn garbage_on_every_input_is_refused_and_counted_and_loses_nothing() {
     for (series, count) in [
         (
             r#"seatrack_shore_websocket_malformed_total{reason="json"}"#,
-            3,
+            2,
+        ),
+        (
+            r#"seatrack_shore_websocket_malformed_total{reason="too_large"}"#,
+            1,
         ),
         (
             r#"seatrack_shore_websocket_malformed_total{reason="robot_id"}"#,

@@ -542,6 +542,19 @@ impl Ws {
     pub async fn close(mut self) {
         let _ = within("the websocket to close", self.socket.close(None)).await;
     }
+
+    /// Waits until the server ends the connection (text, frames and pings before that
+    /// are skipped); panics if it stays open past the step timeout.
+    pub async fn expect_closed(mut self) {
+        use futures_util::StreamExt;
+        use tokio_tungstenite::tungstenite::Message;
+        loop {
+            match within("the server to close the websocket", self.socket.next()).await {
+                None | Some(Err(_)) | Some(Ok(Message::Close(_))) => return,
+                Some(Ok(_)) => {}
+            }
+        }
+    }
 }
 
 /// An edge service running in this process.

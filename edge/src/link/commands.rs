@@ -153,8 +153,9 @@ fn rejected(mut command: Command, reason: RejectReason, detail: String) -> Intak
     }
 }
 
-/// [`classify`], then a replay check against `recent`: a command id already seen is
-/// refused whatever else the command says.
+/// [`classify`], then a replay check against `recent`: a command that passed every
+/// other check is refused when its id was already acted on. (A refused command's id
+/// is not remembered: refused again, it changes nothing.)
 pub fn classify_once(
     payload: &[u8],
     robot_id: &RobotId,
@@ -167,15 +168,6 @@ pub fn classify_once(
             command,
             RejectReason::InvalidArgument,
             "command id already seen: a replay".to_owned(),
-        ),
-        Intake::Rejected {
-            command,
-            reason,
-            detail,
-        } if !recent.insert(&command.command_id) => rejected(
-            command,
-            reason,
-            format!("{detail}; command id already seen"),
         ),
         other => other,
     }

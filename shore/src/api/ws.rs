@@ -513,11 +513,19 @@ pub async fn websocket(
         .max_frame_size(MAX_CLIENT_MESSAGE_BYTES);
     Ok(upgrade.on_upgrade(move |socket: WebSocket| async move {
         let (sink, stream) = socket.split();
-        let incoming = stream.filter_map(|message| {
+        let metrics = state.ingest.metrics.clone();
+        let incoming = stream.filter_map(move |message| {
             std::future::ready(match message {
                 Ok(Message::Text(text)) => Some(WsIn::Text(text.as_str().to_owned())),
                 Ok(Message::Binary(bytes)) => Some(WsIn::Binary(bytes)),
-                Ok(Message::Close(_)) | Err(_) => Some(WsIn::Close),
+                Err(error) => {
+                    // tungstenite's capacity error: over MAX_CLIENT_MESSAGE_BYTES.
+                    if error.to_string().contains("too long") {
+                        metrics.count_websocket_malformed("too_large");
+                    }
+                    Some(WsIn::Close)
+                }
+                Ok(Message::Close(_)) => Some(WsIn::Close),
                 Ok(Message::Ping(_) | Message::Pong(_)) => None,
             })
         });
