@@ -342,7 +342,10 @@ mod tests {
             std::os::unix::fs::PermissionsExt::mode(&mode) & 0o777,
             0o600
         );
-        assert_eq!(enrolled(&fleet.join(SHORE_DIR)).unwrap(), [robot.clone()]);
+        assert_eq!(
+            enrolled(&fleet.join(SHORE_DIR)).unwrap(),
+            std::slice::from_ref(&robot)
+        );
 
         // Refusals: a second init, a second enrolment, the shore's name, no CA.
         assert!(matches!(

@@ -624,6 +624,8 @@ impl Store {
     /// Records the answer to `robot_id`'s command `command_id`; `false` when there is
     /// no such command of that robot still waiting (another robot's ack never
     /// completes it).
+    // The row's key (robot, command) and its five answer columns, as the SQL has them.
+    #[allow(clippy::too_many_arguments)]
     pub async fn complete_command(
         &self,
         robot_id: &str,

@@ -24,9 +24,12 @@ fn example<T: wire::WireMessage>(name: &str) -> T {
     wire::decode(examples::get(name).unwrap().as_bytes()).unwrap()
 }
 
+/// A key and a payload, as a subscriber got them.
+type KeyedPayload = (String, Vec<u8>);
+
 /// Everything the shore's own session sees under `seatrack/**`.
 #[derive(Clone, Default)]
-struct Seen(Arc<Mutex<Vec<(String, Vec<u8>)>>>);
+struct Seen(Arc<Mutex<Vec<KeyedPayload>>>);
 
 impl Seen {
     fn push(&self, sample: &Sample) {
