@@ -123,6 +123,7 @@ impl Demo {
     /// Starts the shore on `listener` and `options.robots` simulated robots, and waits
     /// until every robot runs (its simulator is up and its Zenoh keys declared).
     pub async fn start(options: DemoOptions, listener: TcpListener) -> anyhow::Result<Demo> {
+        seatrack_shore::login_guard::return_large_allocations();
         anyhow::ensure!(
             (1..=MAX_ROBOTS).contains(&options.robots),
             "--robots {} must be within 1..={MAX_ROBOTS}",

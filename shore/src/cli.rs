@@ -255,6 +255,7 @@ async fn user_command(store_args: &StoreArgs, action: UserCommand) -> anyhow::Re
 }
 
 async fn serve(args: ServerArgs) -> anyhow::Result<()> {
+    crate::login_guard::return_large_allocations();
     let store = args.store.open().await?;
     if let Some(password) =
         crate::ensure_first_admin(&store, args.admin_password_file.as_deref()).await?

@@ -38,7 +38,7 @@ pub const ACCOUNT_FAILURE_EVERY: Duration = Duration::from_secs(6);
 pub const ACCOUNT_BACKOFF: Duration = Duration::from_millis(250);
 pub const ACCOUNT_QUEUE: usize = 4;
 pub const HASH_WORKERS: usize = 2;
-pub const HASH_QUEUE_WAIT: Duration = Duration::from_secs(1);
+pub const HASH_QUEUE_WAIT: Duration = Duration::from_millis(1500);
 /// Most addresses and accounts remembered at once.
 pub const MAX_TRACKED: usize = 10_000;
 
@@ -254,6 +254,19 @@ impl LoginGuard {
             + lock(&self.backing_off).len()
             + lock(&self.address_failures).len()
             + self.account_failures.len()
+    }
+}
+
+/// Makes every allocation of 1 MiB or more its own mapping, returned to the OS when
+/// freed. glibc otherwise raises its mmap threshold to the largest block freed (up to
+/// 32 MiB), after which each 19 MiB argon2 buffer is carved from a malloc arena and
+/// kept there: a burst of logins left the shore hundreds of MiB larger for good.
+/// Called once at the shore's start-up (it is process-wide).
+pub fn return_large_allocations() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets an allocator parameter; 1 MiB is a valid threshold.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 20);
     }
 }
 
