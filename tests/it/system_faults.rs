@@ -413,9 +413,12 @@ async fn wait_malformed(
 async fn garbage_on_every_input_is_refused_and_counted_and_loses_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    // Insecure on purpose: plain sessions of the test's own play the noisy robots
+    // (what the enrolled fleet refuses is tests/it/attacks.rs).
     let options = DemoOptions {
         robots: 1,
         record_frames_fps: 0.0,
+        insecure: true,
         ..DemoOptions::new(dir.path())
     };
     let demo = within_long("the demo to start", Demo::start(options, listener))
@@ -628,13 +631,16 @@ async fn garbage_on_every_input_is_refused_and_counted_and_loses_nothing() {
          websocket_malformed_total not yet"
     );
 
-    // Websocket: each bad message gets an error reply on a connection that stays open.
+    // Websocket: a message over the 64 KiB cap closes its connection (counted)...
+    let mut oversized = Ws::connect(&api).await;
+    oversized.send("x".repeat(1 << 20)).await;
+    oversized.expect_closed().await;
+    // ...and each other bad message gets an error reply on a connection that stays open.
     let mut ws = Ws::connect(&api).await;
     for bad in [
         "not json".to_owned(),
         r#"{"type":"teleport"}"#.to_owned(),
         r#"{"type":"subscribe","robots":["bad$"]}"#.to_owned(),
-        "x".repeat(1 << 20),
     ] {
         ws.send(bad).await;
         assert_eq!(ws.next_json_of("error").await["type"], "error");
@@ -653,7 +659,11 @@ async fn garbage_on_every_input_is_refused_and_counted_and_loses_nothing() {
     for (series, count) in [
         (
             r#"seatrack_shore_websocket_malformed_total{reason="json"}"#,
-            3,
+            2,
+        ),
+        (
+            r#"seatrack_shore_websocket_malformed_total{reason="too_large"}"#,
+            1,
         ),
         (
             r#"seatrack_shore_websocket_malformed_total{reason="robot_id"}"#,
