@@ -357,6 +357,25 @@ pub struct StageRates {
     pub stream_fps: f32,
 }
 
+/// The MCU link as one state, as the edge's supervision sees it
+/// (`docs/mcu-protocol.md`, "Link health on the Pi").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum McuHealth {
+    /// Valid frames arrive from the MCU.
+    Connected,
+    /// The device is open and the MCU not heard yet (at most the silence timeout).
+    Connecting,
+    /// No valid frame from the MCU for the silence timeout (300 ms): the edge sends
+    /// no motion and keeps trying to restore contact.
+    Unresponsive,
+    /// The MCU restarted (its uptime went backwards); no motion until the wanted
+    /// mode is back in force.
+    Rebooted,
+    /// No device open.
+    Disconnected,
+}
+
 /// The MCU link and what the MCU last said.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct McuStatus {
@@ -367,6 +386,32 @@ pub struct McuStatus {
     pub in_water: Option<bool>,
     /// Actuator faults the MCU reports, by name.
     pub faults: Vec<String>,
+    /// The link's health. Absent in older messages (read as `None`: unknown).
+    #[serde(default)]
+    pub health: Option<McuHealth>,
+    /// The mode the edge wants in force; `None` when it wants the MCU stopped (or in
+    /// older messages).
+    #[serde(default)]
+    pub mode_wanted: Option<DriveMode>,
+    /// The MCU is known to be in the wanted state (mode, no stop latched); `None` in
+    /// older messages.
+    #[serde(default)]
+    pub reconciled: Option<bool>,
+    /// The MCU reports a latched Stop (released only by an accepted SetMode).
+    #[serde(default)]
+    pub stop_latched: Option<bool>,
+    /// The MCU reports its watchdog stopped the actuators.
+    #[serde(default)]
+    pub watchdog_stopped: Option<bool>,
+    /// Failed attempts to put the MCU in the wanted state, since the edge started.
+    #[serde(default)]
+    pub mode_failures: u64,
+    /// Why the last attempt failed, until one succeeds.
+    #[serde(default)]
+    pub last_mode_error: Option<String>,
+    /// Times the MCU was seen to restart, since the edge started.
+    #[serde(default)]
+    pub reboots: u64,
 }
 
 /// What the controller last asked the MCU for.

@@ -292,9 +292,6 @@ pub async fn run_observed(
     let sync_every = Duration::from_millis(config.journal.sync_interval_ms);
     let mut result = Ok(());
     let mut mode_open = true;
-    let mut mcu_status = mcu.status();
-    let mut mcu_connected = mcu_status.borrow().connected;
-    let mut mcu_open = true;
     let no_contact_limit = config.safety.stop_after_no_contact();
     let mut last_contact = Instant::now();
     loop {
@@ -319,32 +316,14 @@ pub async fn run_observed(
             },
             changed = mode_rx.changed(), if mode_open => match changed {
                 Ok(()) => {
+                    // The link reconciles the MCU to it (and keeps doing so after a
+                    // reboot, a reconnect or a refusal); a stop in force wins.
                     let mode = *mode_rx.borrow_and_update();
-                    if !shared.stopped()
-                        && let Err(error) = mcu.set_mode(mode).await
-                    {
-                        tracing::warn!(robot_id = %robot_id, ?mode, %error, "mode change refused");
+                    if !shared.stopped() {
+                        mcu.want_mode(mode);
                     }
                 }
                 Err(_) => mode_open = false,
-            },
-            changed = mcu_status.changed(), if mcu_open => {
-                if changed.is_err() {
-                    mcu_open = false; // the link task ended
-                    continue;
-                }
-                let connected = mcu_status.borrow_and_update().connected;
-                if connected && !mcu_connected {
-                    // The MCU may have stopped (its watchdog) while the link was down:
-                    // ask again for the mode the pipeline wants.
-                    let mode = lock(&shared.mode_override).unwrap_or(*mode_rx.borrow());
-                    if !shared.stopped()
-                        && let Err(error) = mcu.set_mode(mode).await
-                    {
-                        tracing::warn!(robot_id = %robot_id, ?mode, %error, "mode not restored after the mcu reconnected");
-                    }
-                }
-                mcu_connected = connected;
             },
             intake = intake.next() => match intake {
                 Some(Intake::Command(command)) => {
@@ -627,7 +606,8 @@ fn build_status(robot_id: &RobotId, shared: &Shared, mcu: &McuLink) -> RobotStat
         .load(Ordering::SeqCst)
         .then_some(SafetyStop::NoOperatorContact);
     let mut controller = vision.controller;
-    if operator_stop || safety_stop.is_some() || !link.connected {
+    // Nothing reaches the actuators unless the link lets Drives out.
+    if operator_stop || safety_stop.is_some() || !link.drive_allowed {
         controller = ControllerOutput {
             yaw_rate: 0.0,
             forward_speed: 0.0,

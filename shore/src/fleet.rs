@@ -83,7 +83,8 @@ pub struct FleetEvent {
     pub event_id: String,
     pub robot_id: Option<RobotId>,
     pub at_us: i64,
-    /// `robot_online`, `robot_offline`, `command`, `ack`, `journal_gap`, `backfill`.
+    /// `robot_online`, `robot_offline`, `command`, `ack`, `journal_gap`, `backfill`,
+    /// `mcu_health`, `mcu_reboot`, `mcu_mode_refused` (from status changes).
     pub kind: String,
     pub detail: String,
 }
@@ -278,14 +279,16 @@ impl Fleet {
         let _ = self.live.send(Live::new(LiveMessage::Track(update)));
     }
 
-    pub fn update_status(&self, status: Arc<RobotStatus>, at_us: i64) {
-        {
+    /// Stores the robot's latest status and sends it live; returns the one it replaced.
+    pub fn update_status(&self, status: Arc<RobotStatus>, at_us: i64) -> Option<Arc<RobotStatus>> {
+        let previous = {
             let mut robots = self.seen(&status.robot_id, at_us);
-            if let Some(entry) = robots.get_mut(&status.robot_id) {
-                entry.status = Some(status.clone());
-            }
-        }
+            robots
+                .get_mut(&status.robot_id)
+                .and_then(|entry| entry.status.replace(status.clone()))
+        };
         let _ = self.live.send(Live::new(LiveMessage::Status(status)));
+        previous
     }
 
     pub fn update_frame(&self, frame: Arc<Frame>) {

@@ -352,7 +352,10 @@ impl Ingest {
                 self.on_tracks(&key.robot_id, &payload, received_at_us)
                     .await
             }
-            Topic::Status => self.on_status(&key.robot_id, &payload, received_at_us),
+            Topic::Status => {
+                self.on_status(&key.robot_id, &payload, received_at_us)
+                    .await
+            }
             Topic::Frame => {
                 let attachment = sample.attachment().map(|a| a.to_bytes());
                 self.on_frame(
@@ -424,7 +427,7 @@ impl Ingest {
         Ok(())
     }
 
-    fn on_status(
+    async fn on_status(
         &self,
         robot_id: &RobotId,
         payload: &[u8],
@@ -433,7 +436,18 @@ impl Ingest {
         let status = wire::decode::<RobotStatus>(payload).map_err(|e| e.to_string())?;
         check_robot(robot_id, &status.robot_id)?;
         self.observe_latency(Topic::Status, status.sent_at_us, received_at_us);
-        self.fleet.update_status(Arc::new(status), received_at_us);
+        self.metrics.observe_mcu(robot_id, &status.mcu);
+        let status = Arc::new(status);
+        let previous = self.fleet.update_status(status.clone(), received_at_us);
+        for (kind, detail) in mcu_events(previous.as_deref().map(|p| &p.mcu), &status.mcu) {
+            self.emit(FleetEvent::new(
+                Some(robot_id.clone()),
+                received_at_us,
+                kind,
+                detail,
+            ))
+            .await;
+        }
         Ok(())
     }
 
@@ -1058,6 +1072,65 @@ pub fn ack_columns(outcome: &AckOutcome) -> (&'static str, Option<String>, Optio
     }
 }
 
+/// The fleet events a change of the MCU link's state is worth (`mcu_health`,
+/// `mcu_reboot`, `mcu_mode_refused`), from the previous status to `now`. The first
+/// status of a robot raises an event only if its link is not healthy.
+pub fn mcu_events(
+    previous: Option<&seatrack_common::wire::McuStatus>,
+    now: &seatrack_common::wire::McuStatus,
+) -> Vec<(&'static str, String)> {
+    use seatrack_common::wire::McuHealth;
+    fn name(health: Option<McuHealth>) -> &'static str {
+        match health {
+            Some(McuHealth::Connected) => "connected",
+            Some(McuHealth::Connecting) => "connecting",
+            Some(McuHealth::Unresponsive) => "unresponsive",
+            Some(McuHealth::Rebooted) => "rebooted",
+            Some(McuHealth::Disconnected) => "disconnected",
+            None => "unknown",
+        }
+    }
+    let mut events = Vec::new();
+    let was = previous.and_then(|p| p.health);
+    let changed = match previous {
+        Some(_) => was != now.health,
+        None => now.health.is_some_and(|h| h != McuHealth::Connected),
+    };
+    if changed {
+        let detail = match now.health {
+            Some(McuHealth::Unresponsive) => {
+                "mcu link unresponsive: no valid frame from the mcu within the silence timeout; motion stopped".to_owned()
+            }
+            Some(McuHealth::Rebooted) => {
+                "mcu rebooted: motion held until the wanted mode is back in force".to_owned()
+            }
+            health => format!("mcu link {}", name(health)),
+        };
+        events.push(("mcu_health", format!("{detail} (was {})", name(was))));
+    }
+    if previous.is_some_and(|p| now.reboots > p.reboots) {
+        events.push((
+            "mcu_reboot",
+            format!("the mcu restarted ({} since the edge started)", now.reboots),
+        ));
+    }
+    if let Some(error) = &now.last_mode_error
+        && previous.is_none_or(|p| p.last_mode_error.is_none())
+    {
+        let wanted = now
+            .mode_wanted
+            .map_or("stopped".to_owned(), |m| format!("{m:?}").to_lowercase());
+        events.push((
+            "mcu_mode_refused",
+            format!(
+                "the mcu did not take {wanted}: {error}; retrying with back-off ({} failures so far)",
+                now.mode_failures
+            ),
+        ));
+    }
+    events
+}
+
 fn check_robot(key_robot: &RobotId, payload_robot: &RobotId) -> Result<(), String> {
     if key_robot == payload_robot {
         Ok(())
@@ -1074,5 +1147,79 @@ fn robot_of_key(key: &str) -> Option<RobotId> {
     match (chunks.next(), chunks.next()) {
         (Some(keys::PREFIX), Some(robot)) => RobotId::new(robot).ok(),
         _ => None,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::mcu_events;
+    use seatrack_common::wire::McuStatus;
+
+    fn mcu(fields: serde_json::Value) -> McuStatus {
+        let mut base = serde_json::json!({
+            "link": "connected", "mode_in_force": "land", "in_water": false, "faults": [],
+            "health": "connected", "mode_wanted": "land", "reconciled": true,
+            "mode_failures": 0, "reboots": 0
+        });
+        for (key, value) in fields.as_object().expect("an object") {
+            base[key] = value.clone();
+        }
+        serde_json::from_value(base).expect("an mcu status")
+    }
+
+    #[test]
+    fn mcu_status_changes_become_events() {
+        let healthy = mcu(serde_json::json!({}));
+        let kinds = |previous: Option<&McuStatus>, now: &McuStatus| {
+            mcu_events(previous, now)
+                .into_iter()
+                .map(|(kind, _)| kind)
+                .collect::<Vec<_>>()
+        };
+        assert!(kinds(None, &healthy).is_empty(), "a healthy first status");
+        assert!(
+            kinds(Some(&healthy), &healthy).is_empty(),
+            "nothing changed"
+        );
+        let silent = mcu(serde_json::json!({ "health": "unresponsive" }));
+        let events = mcu_events(Some(&healthy), &silent);
+        assert_eq!(events.len(), 1);
+        assert_eq!(events[0].0, "mcu_health");
+        assert!(
+            events[0].1.contains("unresponsive") && events[0].1.contains("(was connected)"),
+            "{events:?}"
+        );
+        assert_eq!(
+            kinds(None, &silent),
+            vec!["mcu_health"],
+            "an unhealthy first status"
+        );
+        let rebooted = mcu(serde_json::json!({ "health": "rebooted", "reboots": 1 }));
+        assert_eq!(
+            kinds(Some(&healthy), &rebooted),
+            vec!["mcu_health", "mcu_reboot"]
+        );
+        let refused = mcu(serde_json::json!({
+            "mode_wanted": "water", "reconciled": false, "mode_failures": 1,
+            "last_mode_error": "the mcu refused the request: Refused"
+        }));
+        let events = mcu_events(Some(&healthy), &refused);
+        assert_eq!(events.len(), 1, "{events:?}");
+        assert_eq!(events[0].0, "mcu_mode_refused");
+        assert!(events[0].1.contains("did not take water"), "{events:?}");
+        let still_refused = mcu(serde_json::json!({
+            "mode_wanted": "water", "reconciled": false, "mode_failures": 2,
+            "last_mode_error": "the mcu refused the request: Refused"
+        }));
+        assert!(
+            kinds(Some(&refused), &still_refused).is_empty(),
+            "one event per run of failures, not per failure"
+        );
+        // An older edge (no health field) raises nothing.
+        let old: McuStatus = serde_json::from_value(serde_json::json!({
+            "link": "connected", "mode_in_force": "land", "in_water": false, "faults": []
+        }))
+        .expect("an old mcu status");
+        assert!(kinds(None, &old).is_empty() && kinds(Some(&old), &old).is_empty());
     }
 }

@@ -59,7 +59,24 @@ pub struct Metrics {
     /// Websocket client messages refused, by `reason` (`json`: not a message of the
     /// protocol, `robot_id`: a bad robot id, `binary`: a binary message).
     pub websocket_malformed: Family<Labels, Counter>,
+    /// Each robot's MCU link health from its last status: 1 for the `state` it is in,
+    /// 0 for the others.
+    pub mcu_health: Family<Labels, Gauge>,
+    /// Each robot's failed MCU mode attempts and MCU restarts, as its edge counts them
+    /// since it started (from the last status).
+    pub mcu_mode_failures: Family<Labels, Gauge>,
+    pub mcu_reboots: Family<Labels, Gauge>,
 }
+
+/// The states `seatrack_shore_mcu_health` has a series for (`unknown`: an older edge).
+pub const MCU_HEALTH_STATES: [&str; 6] = [
+    "connected",
+    "connecting",
+    "unresponsive",
+    "rebooted",
+    "disconnected",
+    "unknown",
+];
 
 impl Default for Metrics {
     fn default() -> Self {
@@ -87,6 +104,9 @@ impl Metrics {
             commands: Family::default(),
             http_rejected: Family::default(),
             websocket_malformed: Family::default(),
+            mcu_health: Family::default(),
+            mcu_mode_failures: Family::default(),
+            mcu_reboots: Family::default(),
             registry: Registry::default(),
         };
         registry.register(
@@ -169,6 +189,21 @@ impl Metrics {
             "Websocket client messages refused, by reason",
             metrics.websocket_malformed.clone(),
         );
+        registry.register(
+            "mcu_health",
+            "Each robot's MCU link health from its last status (1 for the state it is in)",
+            metrics.mcu_health.clone(),
+        );
+        registry.register(
+            "mcu_mode_failures",
+            "Failed MCU mode attempts, as the robot's edge counts them since it started",
+            metrics.mcu_mode_failures.clone(),
+        );
+        registry.register(
+            "mcu_reboots",
+            "MCU restarts the robot's edge has seen since it started",
+            metrics.mcu_reboots.clone(),
+        );
         Metrics {
             registry,
             ..metrics
@@ -201,6 +236,39 @@ impl Metrics {
             .inc();
     }
 
+    /// Sets the per-robot MCU gauges from a status.
+    pub fn observe_mcu(
+        &self,
+        robot_id: &seatrack_common::keys::RobotId,
+        mcu: &seatrack_common::wire::McuStatus,
+    ) {
+        use seatrack_common::wire::McuHealth;
+        let state = match mcu.health {
+            Some(McuHealth::Connected) => "connected",
+            Some(McuHealth::Connecting) => "connecting",
+            Some(McuHealth::Unresponsive) => "unresponsive",
+            Some(McuHealth::Rebooted) => "rebooted",
+            Some(McuHealth::Disconnected) => "disconnected",
+            None => "unknown",
+        };
+        let robot = robot_id.to_string();
+        for name in MCU_HEALTH_STATES {
+            self.mcu_health
+                .get_or_create(&vec![
+                    ("robot_id", robot.clone()),
+                    ("state", name.to_owned()),
+                ])
+                .set(i64::from(name == state));
+        }
+        let robot_label = vec![("robot_id", robot)];
+        self.mcu_mode_failures
+            .get_or_create(&robot_label)
+            .set(i64::try_from(mcu.mode_failures).unwrap_or(i64::MAX));
+        self.mcu_reboots
+            .get_or_create(&robot_label)
+            .set(i64::try_from(mcu.reboots).unwrap_or(i64::MAX));
+    }
+
     pub fn count_websocket_malformed(&self, reason: &str) {
         self.websocket_malformed
             .get_or_create(&vec![("reason", reason.to_owned())])
@@ -227,6 +295,13 @@ mod tests {
         metrics.count_http_rejected("bad_request");
         metrics.count_websocket_malformed("json");
         metrics.count_backfill_probe("complete");
+        let mcu: seatrack_common::wire::McuStatus = serde_json::from_value(serde_json::json!({
+            "link": "connected", "mode_in_force": "idle", "in_water": false, "faults": [],
+            "health": "unresponsive", "mode_failures": 4, "reboots": 1
+        }))
+        .expect("an mcu status");
+        let robot = seatrack_common::keys::RobotId::new("sphere-01").expect("robot id");
+        metrics.observe_mcu(&robot, &mcu);
         let text = metrics.render();
         for name in [
             "seatrack_shore_http_rejected_total{reason=\"bad_request\"} 1",
@@ -237,6 +312,10 @@ mod tests {
             "seatrack_shore_websocket_clients 0",
             "seatrack_shore_backfill_probes_total{result=\"complete\"} 1",
             "seatrack_shore_db_write_seconds_bucket",
+            "seatrack_shore_mcu_health{robot_id=\"sphere-01\",state=\"unresponsive\"} 1",
+            "seatrack_shore_mcu_health{robot_id=\"sphere-01\",state=\"connected\"} 0",
+            "seatrack_shore_mcu_mode_failures{robot_id=\"sphere-01\"} 4",
+            "seatrack_shore_mcu_reboots{robot_id=\"sphere-01\"} 1",
         ] {
             assert!(text.contains(name), "{name} missing from\n{text}");
         }

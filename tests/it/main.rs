@@ -11,6 +11,7 @@ mod edge_link;
 mod edge_service;
 mod journal;
 mod mcu_pty;
+mod mcu_supervision;
 mod python_client;
 mod routers;
 mod shore_api;

@@ -14,6 +14,7 @@ use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{self, Command, CommandAction, RobotStatus, TrackUpdate};
 use seatrack_edge::robot::mcu::Faults;
+use seatrack_edge::robot::sim::Fault;
 use seatrack_shore::store::Store;
 use seatrack_tests::within;
 use serde_json::Value;
@@ -238,6 +239,29 @@ async fn the_dashboard_locks_stops_and_replays_real_robots_in_chromium() {
                     .expect("the MCU simulator runs");
                     true
                 }
+                "mcu_silent" => {
+                    robot.sim.inject(Fault::Silent, true).await;
+                    let mut sim = robot.sim.watch();
+                    within(
+                        "the MCU simulator to fall silent",
+                        sim.wait_for(|sim| sim.silent),
+                    )
+                    .await
+                    .expect("the MCU simulator runs");
+                    until_status("a status showing the MCU unresponsive", &status, |s| {
+                        s.mcu.health == Some(wire::McuHealth::Unresponsive)
+                    })
+                    .await;
+                    true
+                }
+                "mcu_answering" => {
+                    robot.sim.inject(Fault::Silent, false).await;
+                    until_status("a status showing the MCU connected again", &status, |s| {
+                        s.mcu.health == Some(wire::McuHealth::Connected)
+                    })
+                    .await;
+                    true
+                }
                 "stream_low" => {
                     until_status(
                         "a status with the Low stream preset (5 fps, quality 40)",
@@ -354,7 +378,11 @@ async fn the_dashboard_locks_stops_and_replays_real_robots_in_chromium() {
         "region_locked",
         "highlight_moved",
         "fault_jets",
+        "mcu_mismatch_shown",
         "rejection_shown",
+        "mcu_silent",
+        "mcu_silence_shown",
+        "mcu_answering",
         "stream_low",
         "stream_budget",
         "stopped",

@@ -233,11 +233,26 @@ async function operator(browser) {
   await page.locator('[data-mode="water"]').click();
   const water = await commandOutcome(page, "set_mode", modes);
   if (water.state !== "rejected" || !water.text.includes("unavailable")) throw new Error(`water with a jet fault was not rejected as unavailable: ${water.text}`);
+  // The edge keeps asking for water (with back-off) and the robot view says the MCU is not in it.
+  const mismatch = page.locator("#robot-mcu-alert", { hasText: "not in water" });
+  await mismatch.waitFor({ state: "visible", timeout: STEP_MS });
+  report("mcu_mismatch_shown", { text: await mismatch.innerText() });
   await confirmed("rejection_shown", { text: water.text }); // the test clears the fault
   const autos = await commandCount(page, "set_mode");
   await page.locator('[data-mode="auto"]').click();
   const auto = await commandOutcome(page, "set_mode", autos);
   if (auto.state !== "accepted") throw new Error(`mode auto not accepted: ${auto.text}`);
+  await page.locator("#robot-mcu-alert").waitFor({ state: "hidden", timeout: STEP_MS });
+
+  // A silent MCU (the test silences the simulator): the robot view raises the alarm.
+  await confirmed("mcu_silent");
+  const silencedAt = Date.now();
+  const silent = page.locator("#robot-mcu-alert.alarm", { hasText: "NOT ANSWERING" });
+  await silent.waitFor({ state: "visible", timeout: STEP_MS });
+  report("mcu_silence_shown", { shown_after_ms: Date.now() - silencedAt, text: await silent.innerText() });
+  await confirmed("mcu_answering"); // the test lets it speak again
+  await page.locator("#robot-mcu-alert").waitFor({ state: "hidden", timeout: STEP_MS });
+  await page.locator('#events li[data-kind="mcu_health"]').first().waitFor({ state: "attached", timeout: STEP_MS });
 
   // Stream quality: the Low preset reaches the edge, and the dashboard shows it in force.
   const streams = await commandCount(page, "set_stream");

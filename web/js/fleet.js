@@ -5,6 +5,7 @@
 
 import { $, ago, el } from "./dom.js";
 import { formatMs } from "./latency.js";
+import { mcuAlert, mcuAlertLevel } from "./mcu.js";
 
 const REDRAW_MS = 250;
 const COLUMNS = ["link", "mode", "battery", "fps", "latency", "locked", "seen"];
@@ -87,7 +88,13 @@ export class FleetView {
     row.tr.classList.toggle("online", robot.online);
     row.tr.classList.toggle("offline", !robot.online);
     const stopped = Boolean(status?.operator_stop);
-    set("link", robot.online ? (stopped ? "online · STOPPED" : "online") : "offline", robot.online ? (stopped ? "stopped" : "ok") : "off");
+    const alert = status ? mcuAlert(status.mcu) : null;
+    if (alert) {
+      const text = `online${stopped ? " · STOPPED" : ""} · ${alert}`;
+      set("link", text, `mcu-alert ${mcuAlertLevel(status.mcu)}`);
+    } else {
+      set("link", robot.online ? (stopped ? "online · STOPPED" : "online") : "offline", robot.online ? (stopped ? "stopped" : "ok") : "off");
+    }
     set("mode", status ? status.mode : "–");
     const percent = battery?.percent;
     set(

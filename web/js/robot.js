@@ -6,6 +6,7 @@ import { wallMs } from "./clock.js";
 import { $, ago, el } from "./dom.js";
 import { drawLatencyPlot, formatMs } from "./latency.js";
 import { LiveSocket } from "./live.js";
+import { mcuAlert, mcuAlertLevel } from "./mcu.js";
 import { boxAt, drawScene } from "./overlay.js";
 import { LatestFrameDecoder } from "./video.js";
 
@@ -265,6 +266,11 @@ export class RobotView {
     online.textContent = robot.online ? "online" : "offline";
     online.className = `badge ${robot.online ? "online" : "offline"}`;
     $("#robot-stopped", this.root).hidden = !status?.operator_stop;
+    const alert = robot.online && status ? mcuAlert(status.mcu) : null;
+    const banner = $("#robot-mcu-alert", this.root);
+    banner.hidden = !alert;
+    if (banner.textContent !== (alert ?? "")) banner.textContent = alert ?? "";
+    banner.className = `mcu-alert ${alert ? mcuAlertLevel(status.mcu) : ""}`;
     this.root.classList.toggle("stopped", Boolean(status?.operator_stop));
     const locked = robot.lockedTrack();
     const battery = status?.battery;
@@ -274,7 +280,13 @@ export class RobotView {
       "st-water": status?.mcu.in_water === null || !status ? "–" : status.mcu.in_water ? "in water" : "on land",
       "st-battery": battery ? `${battery.percent === null ? "" : `${Math.round(battery.percent)} % · `}${battery.voltage_v.toFixed(1)} V` : "–",
       "st-camera": status?.camera ?? "–",
-      "st-mcu": status ? `${status.mcu.link}${status.mcu.faults.length ? ` · faults: ${status.mcu.faults.join(", ")}` : ""}` : "–",
+      "st-mcu": status
+        ? `${status.mcu.health ?? status.mcu.link}` +
+          (status.mcu.faults.length ? ` · faults: ${status.mcu.faults.join(", ")}` : "") +
+          (status.mcu.stop_latched ? " · stop latched" : "") +
+          (status.mcu.mode_failures ? ` · ${status.mcu.mode_failures} failed mode tries` : "") +
+          (status.mcu.reboots ? ` · ${status.mcu.reboots} reboots` : "")
+        : "–",
       "st-controller": status
         ? `${status.controller.engaged ? "engaged" : "not engaged"} · yaw ${status.controller.yaw_rate.toFixed(2)} · fwd ${status.controller.forward_speed.toFixed(2)}`
         : "–",

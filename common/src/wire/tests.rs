@@ -456,3 +456,33 @@ fn the_frame_budget_is_optional_on_the_wire() {
         assert_eq!(change.validate(), Ok(()), "{max_kbps}");
     }
 }
+
+#[test]
+fn the_mcu_health_fields_are_optional_on_the_wire() {
+    // A status from before the MCU link supervision: health unknown, no counts.
+    let mut status: serde_json::Value = serde_json::from_str(example("RobotStatus")).unwrap();
+    let mcu = status["mcu"].as_object_mut().unwrap();
+    mcu.retain(|key, _| ["link", "mode_in_force", "in_water", "faults"].contains(&key.as_str()));
+    let old = decode::<RobotStatus>(&serde_json::to_vec(&status).unwrap()).unwrap();
+    assert_eq!(old.mcu.health, None);
+    assert_eq!(old.mcu.reconciled, None);
+    assert_eq!((old.mcu.mode_failures, old.mcu.reboots), (0, 0));
+    // Every health state has its documented name, and a new one is refused clearly.
+    for (health, name) in [
+        (McuHealth::Connected, "connected"),
+        (McuHealth::Connecting, "connecting"),
+        (McuHealth::Unresponsive, "unresponsive"),
+        (McuHealth::Rebooted, "rebooted"),
+        (McuHealth::Disconnected, "disconnected"),
+    ] {
+        assert_eq!(serde_json::to_value(health).unwrap(), name);
+        assert!(
+            example("RobotStatus").contains("\"health\": \"connected\"")
+                && crate::wire::examples::PROTOCOL_MD.contains(&format!("`{name}`")),
+            "{name} is documented"
+        );
+    }
+    let mut status: serde_json::Value = serde_json::from_str(example("RobotStatus")).unwrap();
+    status["mcu"]["health"] = "asleep".into();
+    assert!(decode::<RobotStatus>(&serde_json::to_vec(&status).unwrap()).is_err());
+}

@@ -18,12 +18,19 @@ pub struct McuSimArgs {
     /// Length of the closed-loop scenario, seconds of virtual time
     #[arg(long, default_value_t = 60, value_name = "S")]
     pub seconds: u64,
+    /// Inject a fault, KIND[=ARG][@START][+DURATION], repeatable: silent (send nothing),
+    /// reboot, refuse=idle|land|water (Nack refused), flag=NAME[,NAME] (report fault bits:
+    /// servo, jet_1..jet_4, undervoltage, overcurrent, bit<N>). Times from the simulator's
+    /// start, e.g. --fault silent@5s+8s --fault reboot@20s --fault refuse=water@30s+3s
+    #[arg(long = "fault", value_name = "FAULT")]
+    pub faults: Vec<sim::ScheduledFault>,
 }
 
 /// Runs `seatrack mcu-sim`.
 pub async fn run(args: McuSimArgs) -> anyhow::Result<()> {
     let config = sim::SimConfig {
         watchdog: std::time::Duration::from_millis(args.watchdog_ms),
+        schedule: args.faults.clone(),
         ..sim::SimConfig::default()
     };
     if args.closed_loop {
@@ -55,14 +62,19 @@ pub async fn run(args: McuSimArgs) -> anyhow::Result<()> {
     let last = sim::serve_pty(config, cancel, |device| {
         println!("{}", device.display());
         println!("mcu-sim: serving the MCU protocol on {0}; point the edge at it with mcu = \"serial:{0}\". Ctrl-C stops.", device.display());
+        for fault in &args.faults {
+            println!("mcu-sim: fault {fault:?}");
+        }
     })
     .await?;
     println!(
-        "mcu-sim: stopped. frames {} (drives {}, heartbeats {}, bad {}), watchdog trips {}, final pose x {:.2} m y {:.2} m heading {:.0} deg",
+        "mcu-sim: stopped. frames {} (drives {}, discarded in idle {}, heartbeats {}, bad {}), reboots {}, watchdog trips {}, final pose x {:.2} m y {:.2} m heading {:.0} deg",
         last.counters.frames,
         last.counters.drives,
+        last.counters.drives_discarded,
         last.counters.heartbeats,
         last.counters.bad_frames,
+        last.counters.reboots,
         last.telemetry.watchdog_trips,
         last.pose.x_m,
         last.pose.y_m,

@@ -249,21 +249,31 @@ impl Faults {
     pub const UNDERVOLTAGE: u16 = 1 << 5;
     pub const OVERCURRENT: u16 = 1 << 6;
 
+    const NAMES: [&'static str; 7] = [
+        "servo",
+        "jet_1",
+        "jet_2",
+        "jet_3",
+        "jet_4",
+        "undervoltage",
+        "overcurrent",
+    ];
+
+    /// The one bit `name` stands for ([`Faults::names`] spells them), `None` if unknown.
+    pub fn from_name(name: &str) -> Option<Faults> {
+        if let Some(at) = Self::NAMES.iter().position(|n| *n == name) {
+            return Some(Faults(1 << at));
+        }
+        let bit: u32 = name.strip_prefix("bit")?.parse().ok()?;
+        (bit < 16).then(|| Faults(1 << bit))
+    }
+
     /// Names of the set bits (unknown bits as `bit<N>`), as `wire::McuStatus` reports them.
     pub fn names(self) -> Vec<String> {
-        const NAMES: [&str; 7] = [
-            "servo",
-            "jet_1",
-            "jet_2",
-            "jet_3",
-            "jet_4",
-            "undervoltage",
-            "overcurrent",
-        ];
         (0..16)
             .filter(|bit| self.0 & (1 << bit) != 0)
             .map(|bit| {
-                NAMES
+                Self::NAMES
                     .get(bit)
                     .map_or_else(|| format!("bit{bit}"), |n| (*n).to_string())
             })
@@ -332,6 +342,29 @@ impl Message {
     }
 }
 
+impl MessageType {
+    /// Whether the Pi sends this type (the MCU sends the others, except Heartbeat,
+    /// which both send). An MCU answers a Pi-bound type with Nack `unknown_type`.
+    pub fn sent_by_pi(self) -> bool {
+        matches!(
+            self,
+            MessageType::Heartbeat | MessageType::Drive | MessageType::SetMode | MessageType::Stop
+        )
+    }
+}
+
+/// Which message types a decoder takes as known (spec check 6).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Accept {
+    /// Every type of the protocol (the Pi's decoder: it reports a command echoed back
+    /// as unexpected rather than refusing it).
+    #[default]
+    All,
+    /// Only the types the Pi sends (the MCU's decoder): Ack, Nack and Telemetry are
+    /// `unknown_type`, before their length or fields are looked at.
+    FromPi,
+}
+
 /// Payload length of each message type, bytes.
 pub fn payload_len(message_type: MessageType) -> usize {
     match message_type {
@@ -391,6 +424,20 @@ pub enum FrameError {
 }
 
 impl FrameError {
+    /// Whether the frame is corrupt (checks 1-4 of the spec: COBS, too short or too
+    /// long, CRC, length field): its `seq` cannot be trusted, it gets no answer, and
+    /// only these count in the MCU's `Telemetry.rx_errors`.
+    pub fn is_corrupt(&self) -> bool {
+        matches!(
+            self,
+            FrameError::Cobs
+                | FrameError::TooShort { .. }
+                | FrameError::TooLong
+                | FrameError::Crc { .. }
+                | FrameError::LengthMismatch { .. }
+        )
+    }
+
     /// The Nack an MCU answers this error with, when the frame was intact enough to
     /// name a sequence number (CRC-valid). `None` for line noise, which gets no answer.
     pub fn nack(&self) -> Option<Message> {
@@ -531,6 +578,15 @@ pub fn parse(encoded: &[u8]) -> Result<Frame, FrameError> {
 
 /// [`parse`] reusing `scratch` for the decoded bytes (no allocation once warm).
 pub fn parse_with(encoded: &[u8], scratch: &mut Vec<u8>) -> Result<Frame, FrameError> {
+    parse_accepting(encoded, scratch, Accept::All)
+}
+
+/// [`parse_with`], taking only the types `accept` names as known.
+pub fn parse_accepting(
+    encoded: &[u8],
+    scratch: &mut Vec<u8>,
+    accept: Accept,
+) -> Result<Frame, FrameError> {
     if encoded.len() > MAX_ENCODED_FRAME {
         return Err(FrameError::TooLong);
     }
@@ -561,10 +617,12 @@ pub fn parse_with(encoded: &[u8], scratch: &mut Vec<u8>) -> Result<Frame, FrameE
             message_type: type_code,
         });
     }
-    let message_type = MessageType::from_code(type_code).ok_or(FrameError::UnknownType {
-        seq,
-        message_type: type_code,
-    })?;
+    let message_type = MessageType::from_code(type_code)
+        .filter(|t| accept == Accept::All || t.sent_by_pi())
+        .ok_or(FrameError::UnknownType {
+            seq,
+            message_type: type_code,
+        })?;
     let expected = payload_len(message_type);
     if payload.len() != expected {
         return Err(FrameError::BadLength {
@@ -636,6 +694,9 @@ pub struct DecoderStats {
     pub frames: u64,
     /// Frames refused (bad COBS, CRC, length, version, type, field, or too long).
     pub bad_frames: u64,
+    /// Of `bad_frames`, the corrupt ones ([`FrameError::is_corrupt`], and over-long
+    /// runs): what an MCU reports as `rx_errors`. The rest were intact and Nacked.
+    pub corrupt_frames: u64,
     /// Bytes thrown away with refused frames.
     pub bytes_skipped: u64,
 }
@@ -660,6 +721,7 @@ pub struct Decoder {
     /// Bytes at the end of `buf` after its last delimiter.
     tail_len: usize,
     stats: DecoderStats,
+    accept: Accept,
 }
 
 impl fmt::Debug for Decoder {
@@ -675,6 +737,15 @@ impl fmt::Debug for Decoder {
 impl Decoder {
     pub fn new() -> Decoder {
         Decoder::default()
+    }
+
+    /// A decoder that takes only the types `accept` names as known (the MCU's:
+    /// [`Accept::FromPi`]).
+    pub fn accepting(accept: Accept) -> Decoder {
+        Decoder {
+            accept,
+            ..Decoder::default()
+        }
     }
 
     /// Appends received bytes. The buffer never holds more than one maximal frame:
@@ -711,6 +782,7 @@ impl Decoder {
                 if self.tail_len > MAX_ENCODED_FRAME {
                     // No frame is this long: drop the run up to the next delimiter.
                     self.stats.bad_frames += 1;
+                    self.stats.corrupt_frames += 1;
                     self.stats.bytes_skipped += self.tail_len as u64;
                     self.buf.truncate(self.buf.len() - self.tail_len);
                     self.tail_len = 0;
@@ -732,7 +804,7 @@ impl Decoder {
                 self.buf.drain(..1);
                 continue;
             }
-            let result = parse_with(&self.buf[..encoded_len], &mut self.scratch);
+            let result = parse_accepting(&self.buf[..encoded_len], &mut self.scratch, self.accept);
             self.buf.drain(..=encoded_len);
             return match result {
                 Ok(frame) => {
@@ -741,6 +813,7 @@ impl Decoder {
                 }
                 Err(error) => {
                     self.stats.bad_frames += 1;
+                    self.stats.corrupt_frames += u64::from(error.is_corrupt());
                     self.stats.bytes_skipped += encoded_len as u64 + 1;
                     Decoded::Bad(error)
                 }

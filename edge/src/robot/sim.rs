@@ -20,7 +20,8 @@ use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 
 use super::mcu::{
-    self, Decoded, Decoder, Drive, Faults, Frame, Message, MessageType, Mode, NackReason, Telemetry,
+    self, Accept, Decoded, Decoder, Drive, Faults, Frame, Message, MessageType, Mode, NackReason,
+    Telemetry,
 };
 use super::transport::{BoxFuture, Connector, Transport, TransportError, channel_pair};
 
@@ -61,6 +62,142 @@ pub struct SimConfig {
     pub battery_mv: u16,
     /// Actuator faults present from the start.
     pub faults: Faults,
+    /// Faults injected at set times (`seatrack mcu-sim --fault`), virtual time since start.
+    pub schedule: Vec<ScheduledFault>,
+}
+
+/// A fault the simulator can be told to show, to exercise the Pi's supervision.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Fault {
+    /// The MCU sends nothing (no Telemetry, Acks or Heartbeats), as with a broken TX
+    /// line, but still obeys what it receives.
+    Silent,
+    /// The MCU reboots: mode idle, uptime 0, no flags, counters zero, watchdog unarmed.
+    Reboot,
+    /// SetMode to this mode is answered Nack `refused`.
+    Refuse(Mode),
+    /// Telemetry reports these fault bits (a jet fault also refuses water, a servo
+    /// fault land, as real faults do).
+    Flag(Faults),
+}
+
+/// A [`Fault`] from `at` (virtual time since start), for `lasting` or for good.
+/// A reboot happens once, at `at`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ScheduledFault {
+    pub fault: Fault,
+    pub at: Duration,
+    pub lasting: Option<Duration>,
+}
+
+impl ScheduledFault {
+    fn active_at(&self, now: Duration) -> bool {
+        now >= self.at && self.lasting.is_none_or(|d| now < self.at + d)
+    }
+}
+
+/// Why a `--fault` argument was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "bad fault {spec:?}: {reason} (expected KIND[=ARG][@START][+DURATION], e.g. silent@5s+8s, reboot@20s, refuse=water@0s+3s, flag=jet_2@10s)"
+)]
+pub struct FaultSpecError {
+    pub spec: String,
+    pub reason: String,
+}
+
+fn parse_duration(text: &str) -> Option<Duration> {
+    let (number, scale) = if let Some(ms) = text.strip_suffix("ms") {
+        (ms, 1e-3)
+    } else if let Some(s) = text.strip_suffix('s') {
+        (s, 1.0)
+    } else {
+        (text, 1.0)
+    };
+    let value: f64 = number.parse().ok()?;
+    (value.is_finite() && value >= 0.0 && value * scale < 1e9)
+        .then(|| Duration::from_secs_f64(value * scale))
+}
+
+impl std::str::FromStr for ScheduledFault {
+    type Err = FaultSpecError;
+
+    /// `KIND[=ARG][@START][+DURATION]`: `silent`, `reboot`, `refuse=idle|land|water`,
+    /// `flag=NAME[,NAME...]` (fault names as Telemetry reports them: `servo`, `jet_1`..
+    /// `jet_4`, `undervoltage`, `overcurrent`, `bit<N>`); times like `5s`, `1.5s`, `300ms`.
+    fn from_str(spec: &str) -> Result<ScheduledFault, FaultSpecError> {
+        let error = |reason: &str| FaultSpecError {
+            spec: spec.to_owned(),
+            reason: reason.to_owned(),
+        };
+        let (head, lasting) = match spec.split_once('+') {
+            Some((head, d)) => (
+                head,
+                Some(parse_duration(d).ok_or_else(|| error("the duration is not a time"))?),
+            ),
+            None => (spec, None),
+        };
+        let (kind, at) = match head.split_once('@') {
+            Some((kind, at)) => (
+                kind,
+                parse_duration(at).ok_or_else(|| error("the start is not a time"))?,
+            ),
+            None => (head, Duration::ZERO),
+        };
+        let (name, arg) = match kind.split_once('=') {
+            Some((name, arg)) => (name, Some(arg)),
+            None => (kind, None),
+        };
+        let fault = match (name, arg) {
+            ("silent", None) => Fault::Silent,
+            ("reboot", None) => {
+                if lasting.is_some() {
+                    return Err(error("a reboot has no duration"));
+                }
+                Fault::Reboot
+            }
+            ("refuse", Some(mode)) => Fault::Refuse(match mode {
+                "idle" => Mode::Idle,
+                "land" => Mode::Land,
+                "water" => Mode::Water,
+                _ => return Err(error("the mode is not idle, land or water")),
+            }),
+            ("flag", Some(names)) => {
+                let mut bits = 0u16;
+                for name in names.split(',') {
+                    bits |= Faults::from_name(name)
+                        .ok_or_else(|| error("unknown fault flag name"))?
+                        .0;
+                }
+                Fault::Flag(Faults(bits))
+            }
+            ("silent" | "reboot", Some(_)) => return Err(error("this fault takes no argument")),
+            ("refuse" | "flag", None) => return Err(error("this fault needs =ARG")),
+            _ => return Err(error("unknown fault kind")),
+        };
+        Ok(ScheduledFault { fault, at, lasting })
+    }
+}
+
+/// Faults in force now (from the schedule or set by hand).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct Injected {
+    silent: bool,
+    /// Bit `mode as u8` set: SetMode to that mode is refused.
+    refused: u8,
+    flags: u16,
+}
+
+impl Injected {
+    fn with(mut self, fault: Fault) -> Injected {
+        match fault {
+            Fault::Silent => self.silent = true,
+            Fault::Reboot => {}
+            Fault::Refuse(mode) => self.refused |= 1 << mode as u8,
+            Fault::Flag(faults) => self.flags |= faults.0,
+        }
+        self
+    }
 }
 
 /// Land: the walking gait turns quickly but is slow; water: the jets are faster
@@ -90,6 +227,7 @@ impl Default for SimConfig {
             },
             battery_mv: 11_800,
             faults: Faults::default(),
+            schedule: Vec::new(),
         }
     }
 }
@@ -102,7 +240,12 @@ pub struct SimCounters {
     pub heartbeats: u64,
     pub acks_sent: u64,
     pub nacks_sent: u64,
+    /// Frames refused: corrupt ones (Telemetry's `rx_errors`) and intact ones Nacked.
     pub bad_frames: u64,
+    /// Drives received in mode idle (or while stopped), discarded by the spec.
+    pub drives_discarded: u64,
+    /// Reboots (injected) since the simulator started.
+    pub reboots: u64,
 }
 
 /// The simulated MCU and robot; time is virtual, since the simulator started.
@@ -123,14 +266,22 @@ pub struct SimMcu {
     yaw_rate_dps: f32,
     speed_mps: f32,
     now: Duration,
+    /// Virtual time of the last boot: `uptime_ms` counts from here.
+    booted_at: Duration,
     counters: SimCounters,
     faults: Faults,
+    /// Faults set by hand ([`SimMcu::inject`]).
+    manual: Injected,
+    /// Faults in force: `manual` and the schedule's active ones.
+    injected: Injected,
+    /// Which scheduled faults were active at the last step.
+    schedule_active: Vec<bool>,
 }
 
 impl SimMcu {
     pub fn new(config: SimConfig) -> SimMcu {
         SimMcu {
-            decoder: Decoder::new(),
+            decoder: Decoder::accepting(Accept::FromPi),
             seq_out: 0,
             mode: Mode::Idle,
             drive: Drive::still(config.land.max_yaw_rate_dps, config.land.max_speed_mps),
@@ -144,10 +295,95 @@ impl SimMcu {
             yaw_rate_dps: 0.0,
             speed_mps: 0.0,
             now: Duration::ZERO,
+            booted_at: Duration::ZERO,
             counters: SimCounters::default(),
             faults: config.faults,
+            manual: Injected::default(),
+            injected: Injected::default(),
+            schedule_active: vec![false; config.schedule.len()],
             config,
         }
+    }
+
+    /// Turns a fault on or off by hand (a reboot happens at once when turned on).
+    pub fn inject(&mut self, fault: Fault, on: bool) {
+        if fault == Fault::Reboot {
+            if on {
+                self.reboot();
+            }
+            return;
+        }
+        let mut manual = Injected::default();
+        // Rebuild the manual set from what it holds, with `fault` switched.
+        let held = [
+            (self.manual.silent, Fault::Silent),
+            (self.manual.refused & 1 != 0, Fault::Refuse(Mode::Idle)),
+            (self.manual.refused & 2 != 0, Fault::Refuse(Mode::Land)),
+            (self.manual.refused & 4 != 0, Fault::Refuse(Mode::Water)),
+        ];
+        for (present, f) in held {
+            if present && f != fault {
+                manual = manual.with(f);
+            }
+        }
+        let flags = match fault {
+            Fault::Flag(faults) if on => self.manual.flags | faults.0,
+            Fault::Flag(faults) => self.manual.flags & !faults.0,
+            _ => self.manual.flags,
+        };
+        manual.flags = flags;
+        if on && !matches!(fault, Fault::Flag(_)) {
+            manual = manual.with(fault);
+        }
+        self.manual = manual;
+        self.refresh_injected();
+    }
+
+    fn refresh_injected(&mut self) {
+        let mut injected = self.manual;
+        for (scheduled, active) in self.config.schedule.iter().zip(&self.schedule_active) {
+            if *active {
+                injected = injected.with(scheduled.fault);
+            }
+        }
+        if injected.silent != self.injected.silent {
+            tracing::info!(silent = injected.silent, "mcu-sim fault: silence");
+        }
+        self.injected = injected;
+    }
+
+    /// Applies the schedule's faults that start or end by `self.now`.
+    fn apply_schedule(&mut self) {
+        let mut changed = false;
+        for i in 0..self.config.schedule.len() {
+            let scheduled = self.config.schedule[i];
+            let active = scheduled.active_at(self.now);
+            if active != self.schedule_active[i] {
+                self.schedule_active[i] = active;
+                changed = true;
+                if active && scheduled.fault == Fault::Reboot {
+                    self.reboot();
+                }
+            }
+        }
+        if changed {
+            self.refresh_injected();
+        }
+    }
+
+    /// What a power cycle of the MCU does: mode idle, actuators stopped, uptime from
+    /// zero, no flags, watchdog unarmed, counters and sequence numbers from zero.
+    pub fn reboot(&mut self) {
+        tracing::info!(at_ms = self.now.as_millis() as u64, "mcu-sim rebooted");
+        self.decoder = Decoder::accepting(Accept::FromPi);
+        self.seq_out = 0;
+        self.stop_actuators();
+        self.watchdog_armed = false;
+        self.watchdog_stopped = false;
+        self.stop_latched = false;
+        self.watchdog_trips = 0;
+        self.booted_at = self.now;
+        self.counters.reboots += 1;
     }
 
     pub fn pose(&self) -> Pose {
@@ -193,6 +429,22 @@ impl SimMcu {
         self.faults = faults;
     }
 
+    /// Faults as Telemetry reports them: the hardware's and the injected flags.
+    pub fn faults(&self) -> Faults {
+        Faults(self.faults.0 | self.injected.flags)
+    }
+
+    /// Whether the MCU is sending nothing (an injected silence).
+    pub fn silent(&self) -> bool {
+        self.injected.silent
+    }
+
+    /// The motion the actuators produce now (lagging the command), degrees per second
+    /// and metres per second. Telemetry reports the command, not this.
+    pub fn actual_motion(&self) -> (f32, f32) {
+        (self.yaw_rate_dps, self.speed_mps)
+    }
+
     pub fn set_pose(&mut self, pose: Pose) {
         self.pose = pose;
     }
@@ -205,6 +457,9 @@ impl SimMcu {
     }
 
     fn send(&mut self, message: Message, out: &mut Vec<u8>) {
+        if self.injected.silent {
+            return;
+        }
         mcu::encode(self.seq_out, &message, out);
         self.seq_out = self.seq_out.wrapping_add(1);
         match message {
@@ -222,6 +477,7 @@ impl SimMcu {
             match self.decoder.next_frame() {
                 Decoded::Incomplete => break,
                 Decoded::Bad(error) => {
+                    // Counted here; only corrupt ones count in Telemetry's rx_errors.
                     self.counters.bad_frames += 1;
                     tracing::debug!(%error, "mcu-sim refused a frame");
                     if let Some(nack) = error.nack() {
@@ -244,23 +500,31 @@ impl SimMcu {
         match frame.message {
             Message::Heartbeat { .. } => {
                 self.counters.heartbeats += 1;
-                let uptime_ms = self.now.as_millis() as u32;
+                let uptime_ms = self.uptime_ms();
                 self.send(Message::Heartbeat { uptime_ms }, out);
             }
             Message::Drive(drive) => {
                 self.counters.drives += 1;
-                self.drive = drive;
+                // In idle (which a latched Stop and the watchdog imply) a Drive is
+                // discarded: re-arming starts from a still robot, never from a Drive
+                // sent before the stop.
+                if self.mode == Mode::Idle {
+                    self.counters.drives_discarded += 1;
+                } else {
+                    self.drive = drive;
+                }
             }
             Message::SetMode(mode) => {
-                let blocked = match mode {
-                    Mode::Land => self.faults.0 & Faults::SERVO != 0,
-                    Mode::Water => {
-                        self.faults.0
-                            & (Faults::JET_1 | Faults::JET_2 | Faults::JET_3 | Faults::JET_4)
-                            != 0
-                    }
-                    Mode::Idle => false,
-                };
+                let faults = self.faults().0;
+                let blocked = self.injected.refused & (1 << mode as u8) != 0
+                    || match mode {
+                        Mode::Land => faults & Faults::SERVO != 0,
+                        Mode::Water => {
+                            faults & (Faults::JET_1 | Faults::JET_2 | Faults::JET_3 | Faults::JET_4)
+                                != 0
+                        }
+                        Mode::Idle => false,
+                    };
                 if blocked {
                     let nack = Message::Nack {
                         seq: frame.seq,
@@ -283,7 +547,8 @@ impl SimMcu {
                 self.stop_latched = true;
                 self.send(ack, out);
             }
-            // Messages only the MCU sends: refuse them.
+            // Messages only the MCU sends: the decoder (Accept::FromPi) refuses them
+            // as unknown types before their length is checked, so none gets here.
             Message::Ack { .. } | Message::Nack { .. } | Message::Telemetry(_) => {
                 let nack = Message::Nack {
                     seq: frame.seq,
@@ -306,6 +571,7 @@ impl SimMcu {
     /// fires it stops at exactly its deadline and a telemetry frame reporting it is
     /// appended to `out`.
     pub fn advance(&mut self, now: Duration, out: &mut Vec<u8>) {
+        self.apply_schedule();
         while self.now < now {
             let mut step_end = (self.now + PHYSICS_STEP).min(now);
             if let Some(deadline) = self.watchdog_deadline() {
@@ -314,6 +580,7 @@ impl SimMcu {
             let dt = (step_end - self.now).as_secs_f32();
             self.integrate(dt);
             self.now = step_end;
+            self.apply_schedule();
             if self
                 .watchdog_deadline()
                 .is_some_and(|deadline| self.now >= deadline)
@@ -363,20 +630,40 @@ impl SimMcu {
         self.pose.y_m += distance * heading.cos();
     }
 
+    /// Milliseconds since the last boot (wraps, as the firmware's counter does).
+    pub fn uptime_ms(&self) -> u32 {
+        (self.now - self.booted_at).as_millis() as u32
+    }
+
+    /// The command the actuators are given now, per the spec: the stored Drive scaled
+    /// by the lower of its limits and the mode's, zero in idle. Not measured motion.
+    fn commanded(&self) -> (f32, f32) {
+        if self.mode == Mode::Idle {
+            return (0.0, 0.0);
+        }
+        let limits = self.limits();
+        (
+            self.drive.yaw_rate * self.drive.max_yaw_rate_dps.min(limits.max_yaw_rate_dps),
+            self.drive.forward_speed * self.drive.max_speed_mps.min(limits.max_speed_mps),
+        )
+    }
+
     /// What the MCU reports now.
     pub fn telemetry(&self) -> Telemetry {
+        let (yaw_rate_dps, forward_speed_mps) = self.commanded();
         Telemetry {
-            uptime_ms: self.now.as_millis() as u32,
+            uptime_ms: self.uptime_ms(),
             battery_mv: self.config.battery_mv,
             in_water: self.in_water(),
             watchdog_stopped: self.watchdog_stopped,
             stop_latched: self.stop_latched,
             mode_in_force: self.mode,
-            faults: self.faults,
-            yaw_rate_dps: self.yaw_rate_dps,
-            forward_speed_mps: self.speed_mps,
+            faults: self.faults(),
+            yaw_rate_dps,
+            forward_speed_mps,
             watchdog_trips: self.watchdog_trips,
-            rx_errors: self.decoder.stats().bad_frames as u16,
+            // Corrupt frames only (checks 1-4); Nacked frames are not receive errors.
+            rx_errors: self.decoder.stats().corrupt_frames as u16,
         }
     }
 
@@ -397,6 +684,12 @@ pub struct SimSnapshot {
     pub telemetry: Telemetry,
     pub drive: Drive,
     pub counters: SimCounters,
+    /// The motion the actuators produce (lagging the commanded rates Telemetry reports),
+    /// degrees per second and metres per second.
+    pub actual_yaw_rate_dps: f32,
+    pub actual_speed_mps: f32,
+    /// The MCU is sending nothing (an injected silence).
+    pub silent: bool,
     /// When the watchdog last fired and when the last valid frame before it came, on tokio's clock.
     pub watchdog_fired_at: Option<Instant>,
     pub last_valid_frame_at: Option<Instant>,
@@ -410,6 +703,7 @@ enum SimControl {
     Detach,
     SetFaults(Faults),
     SetPose(Pose),
+    Inject(Fault, bool),
 }
 
 /// A view of a running simulator and its controls; cheap to clone, so a test or the
@@ -445,6 +739,12 @@ impl SimProbe {
 
     pub async fn set_pose(&self, pose: Pose) {
         let _ = self.control.send(SimControl::SetPose(pose)).await;
+    }
+
+    /// Turns an injected fault on or off ([`SimMcu::inject`]); `Fault::Reboot` with
+    /// `true` reboots the MCU at once.
+    pub async fn inject(&self, fault: Fault, on: bool) {
+        let _ = self.control.send(SimControl::Inject(fault, on)).await;
     }
 
     /// Pulls the cable (`false`: the attached transport is dropped, so the Pi sees the
@@ -556,11 +856,15 @@ pub fn spawn(
 }
 
 fn snapshot_of(core: &SimMcu, started: Instant, connected: bool) -> SimSnapshot {
+    let (actual_yaw_rate_dps, actual_speed_mps) = core.actual_motion();
     SimSnapshot {
         pose: core.pose(),
         telemetry: core.telemetry(),
         drive: core.drive(),
         counters: core.counters(),
+        actual_yaw_rate_dps,
+        actual_speed_mps,
+        silent: core.silent(),
         watchdog_fired_at: core.watchdog_fired_at().map(|at| started + at),
         last_valid_frame_at: (core.counters().frames > 0).then(|| started + core.last_valid_at()),
         connected,
@@ -626,6 +930,10 @@ async fn run(
                 }
                 Some(SimControl::SetFaults(faults)) => core.set_faults(faults),
                 Some(SimControl::SetPose(pose)) => core.set_pose(pose),
+                Some(SimControl::Inject(fault, on)) => {
+                    core.advance(started.elapsed(), &mut out);
+                    core.inject(fault, on);
+                }
                 None => control_open = false,
             },
         }
@@ -701,9 +1009,12 @@ pub async fn serve_pty(
                 }
                 let now = watch.borrow_and_update().clone();
                 let (a, b) = (&last.telemetry, &now.telemetry);
-                if a.mode_in_force != b.mode_in_force || a.in_water != b.in_water || a.watchdog_stopped != b.watchdog_stopped || a.stop_latched != b.stop_latched {
+                if a.mode_in_force != b.mode_in_force || a.in_water != b.in_water || a.watchdog_stopped != b.watchdog_stopped || a.stop_latched != b.stop_latched || a.faults != b.faults || last.silent != now.silent || last.counters.reboots != now.counters.reboots {
                     tracing::info!(
                         mode = ?b.mode_in_force,
+                        faults = ?b.faults.names(),
+                        silent = now.silent,
+                        reboots = now.counters.reboots,
                         in_water = b.in_water,
                         watchdog_stopped = b.watchdog_stopped,
                         stop_latched = b.stop_latched,

@@ -179,6 +179,7 @@ fn corrupted_frames_are_counted_and_skipped_to_the_next_delimiter() {
     let stats = decoder.stats();
     assert_eq!(stats.frames, 1);
     assert_eq!(stats.bad_frames, 3, "noise, flipped and over-long");
+    assert_eq!(stats.corrupt_frames, 3, "all three are corrupt");
     assert_eq!(
         stats.bytes_skipped as usize,
         3 + flipped.len() + MAX_ENCODED_FRAME + 41
@@ -244,6 +245,167 @@ fn intact_but_invalid_frames_get_the_right_error_and_nack() {
     }
     // Line noise names no sequence number: no nack.
     assert_eq!(parse(&[0x02, 0x11]).expect_err("short").nack(), None);
+}
+
+/// Decodes a hex-written frame (before COBS) the way a receiver does.
+fn decode_raw(raw_hex: &str, accept: Accept) -> (Vec<Decoded>, DecoderStats) {
+    let mut wire = Vec::new();
+    cobs_encode(&hex(raw_hex), &mut wire);
+    wire.push(DELIMITER);
+    let mut decoder = Decoder::accepting(accept);
+    decoder.push(&wire);
+    let mut out = Vec::new();
+    loop {
+        match decoder.next_frame() {
+            Decoded::Incomplete => break,
+            other => out.push(other),
+        }
+    }
+    (out, decoder.stats())
+}
+
+/// Spec, "Receiving a frame": `rx_errors` counts corrupt frames (checks 1-4) only; a
+/// Nacked frame was intact. The issue's Stop with a 1-byte payload is Nacked
+/// `bad_length` and is not corrupt.
+#[test]
+fn spec_only_corrupt_frames_count_as_receive_errors() {
+    let (decoded, stats) = decode_raw("01 04 08 01 01 01 55 53", Accept::FromPi);
+    let [Decoded::Bad(error)] = decoded[..] else {
+        panic!("{decoded:?}")
+    };
+    assert!(!error.is_corrupt(), "{error}");
+    assert_eq!(
+        error.nack(),
+        Some(Message::Nack {
+            seq: 0x0108,
+            message_type: 0x04,
+            reason: NackReason::BadLength
+        })
+    );
+    assert_eq!((stats.bad_frames, stats.corrupt_frames), (1, 0));
+    // The Nack's own bytes, as the issue quotes them (the MCU's seq 0x5e).
+    let nack = error.nack().expect("a nack");
+    let mut raw = Vec::new();
+    encode_raw(0x5e, &nack, &mut raw);
+    assert_eq!(raw, hex("01 06 5e 00 04 08 01 04 02 f6 7c"));
+    // A flipped bit is corrupt and counted as such.
+    let (decoded, stats) = decode_raw("01 04 08 01 01 01 55 54", Accept::FromPi);
+    assert!(matches!(
+        decoded[..],
+        [Decoded::Bad(FrameError::Crc { .. })]
+    ));
+    assert_eq!((stats.bad_frames, stats.corrupt_frames), (1, 1));
+}
+
+/// Spec, check 6: an MCU takes Ack, Nack and Telemetry as unknown types, before their
+/// length is checked (the issue's Ack with 2 bytes gets reason 1, not 2).
+#[test]
+fn spec_mcu_only_types_are_unknown_to_the_mcu_before_their_length() {
+    let ack_with_two_bytes = "01 05 06 01 02 01 02 8c cc";
+    let (decoded, _) = decode_raw(ack_with_two_bytes, Accept::FromPi);
+    let [Decoded::Bad(error)] = decoded[..] else {
+        panic!("{decoded:?}")
+    };
+    assert_eq!(
+        error.nack(),
+        Some(Message::Nack {
+            seq: 0x0106,
+            message_type: 0x05,
+            reason: NackReason::UnknownType
+        })
+    );
+    // The Pi's decoder knows Acks: for it the length is what is wrong.
+    let (decoded, _) = decode_raw(ack_with_two_bytes, Accept::All);
+    assert!(
+        matches!(decoded[..], [Decoded::Bad(FrameError::BadLength { .. })]),
+        "{decoded:?}"
+    );
+    // A well-formed Telemetry sent to the MCU is unknown too.
+    let mut raw = Vec::new();
+    encode_raw(3, &Message::Telemetry(telemetry_vector()), &mut raw);
+    let mut wire = Vec::new();
+    cobs_encode(&raw, &mut wire);
+    assert!(matches!(
+        parse_accepting(&wire, &mut Vec::new(), Accept::FromPi),
+        Err(FrameError::UnknownType {
+            seq: 3,
+            message_type: 0x07
+        })
+    ));
+}
+
+/// Spec, "Empty frames": a bare delimiter is ignored; a block decoding to zero bytes
+/// (`01 00`) is corrupt and counted.
+#[test]
+fn spec_empty_and_zero_length_frames() {
+    let mut decoder = Decoder::accepting(Accept::FromPi);
+    decoder.push(&[0x00, 0x00]);
+    assert_eq!(decoder.next_frame(), Decoded::Incomplete);
+    assert_eq!(decoder.stats(), DecoderStats::default());
+    decoder.push(&[0x01, 0x00]);
+    assert_eq!(
+        decoder.next_frame(),
+        Decoded::Bad(FrameError::TooShort { len: 0 })
+    );
+    assert_eq!(decoder.stats().corrupt_frames, 1);
+}
+
+/// Spec, "The CRC and a wrong length field": the CRC covers all decoded bytes but the
+/// last two whatever `length` says, and is checked first; a right CRC with a wrong
+/// length is corrupt by check 4.
+#[test]
+fn spec_the_crc_covers_the_bytes_present_not_the_length_field() {
+    // Stop (no payload) claiming a 1-byte payload, CRC over the 5 bytes present.
+    let mut raw = hex("01 04 09 00 01");
+    let crc = crc16_ccitt_false(&raw);
+    raw.extend_from_slice(&crc.to_le_bytes());
+    let mut wire = Vec::new();
+    cobs_encode(&raw, &mut wire);
+    let error = parse(&wire).expect_err("length mismatch");
+    assert_eq!(
+        error,
+        FrameError::LengthMismatch {
+            declared: 1,
+            actual: 0
+        }
+    );
+    assert!(error.is_corrupt() && error.nack().is_none());
+    // The same bytes with a CRC computed as if `length` were right (over 6 bytes,
+    // reading past the header) fail the CRC check instead.
+    let mut raw = hex("01 04 09 00 01");
+    let crc = crc16_ccitt_false(&hex("01 04 09 00 01 00"));
+    raw.extend_from_slice(&crc.to_le_bytes());
+    let mut wire = Vec::new();
+    cobs_encode(&raw, &mut wire);
+    assert!(matches!(parse(&wire), Err(FrameError::Crc { .. })));
+}
+
+/// Spec, Telemetry `battery_mv`: any u16 is a report, refused by nobody; 0 means no
+/// measurement.
+#[test]
+fn spec_battery_mv_takes_its_whole_range() {
+    for battery_mv in [0, 9_000, 12_600, u16::MAX] {
+        let telemetry = Telemetry {
+            battery_mv,
+            ..telemetry_vector()
+        };
+        let wire = encode_to_vec(1, &Message::Telemetry(telemetry));
+        let frame = parse(&wire[..wire.len() - 1]).expect("any battery_mv decodes");
+        assert_eq!(frame.message, Message::Telemetry(telemetry));
+    }
+}
+
+#[test]
+fn fault_names_round_trip() {
+    for bit in 0..16 {
+        let faults = Faults(1 << bit);
+        let names = faults.names();
+        assert_eq!(names.len(), 1);
+        assert_eq!(Faults::from_name(&names[0]), Some(faults), "{names:?}");
+    }
+    for bad in ["", "jet_5", "bit16", "bitx", "Servo"] {
+        assert_eq!(Faults::from_name(bad), None, "{bad}");
+    }
 }
 
 fn arb_mode() -> impl Strategy<Value = Mode> {

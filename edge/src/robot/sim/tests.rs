@@ -362,3 +362,391 @@ fn float_switch_and_both_modes_kinematics() {
         "the watchdog stop is reported in telemetry"
     );
 }
+
+// ---------------------------------------------------------------------------
+// The spec's settled details (docs/mcu-protocol.md), one test each
+
+impl Pi {
+    async fn send_raw(&mut self, raw_hex: &str) {
+        let raw: Vec<u8> = raw_hex
+            .split_whitespace()
+            .map(|b| u8::from_str_radix(b, 16).expect("hex"))
+            .collect();
+        let mut wire = Vec::new();
+        mcu::cobs_encode(&raw, &mut wire);
+        wire.push(mcu::DELIMITER);
+        timeout(LIMIT, self.transport.send(&wire))
+            .await
+            .expect("send in time")
+            .expect("send");
+    }
+
+    async fn telemetry(&mut self) -> Telemetry {
+        let frame = self
+            .next_matching(|f| matches!(f.message, Message::Telemetry(_)))
+            .await;
+        let Message::Telemetry(t) = frame.message else {
+            unreachable!("matched telemetry")
+        };
+        t
+    }
+}
+
+#[tokio::test(start_paused = true)]
+async fn spec_nacked_frames_are_not_receive_errors_and_mcu_types_are_unknown() {
+    let (mut pi, _sim, cancel) = start(SimConfig::default());
+    // The Stop with a 1-byte payload: Nacked bad_length, rx_errors unchanged.
+    pi.send_raw("01 04 08 01 01 01 55 53").await;
+    assert_eq!(
+        pi.reply_to(0x0108).await,
+        Message::Nack {
+            seq: 0x0108,
+            message_type: MessageType::Stop as u8,
+            reason: NackReason::BadLength
+        }
+    );
+    // The Ack with 2 bytes: a type only the MCU sends, so unknown_type.
+    pi.send_raw("01 05 06 01 02 01 02 8c cc").await;
+    assert_eq!(
+        pi.reply_to(0x0106).await,
+        Message::Nack {
+            seq: 0x0106,
+            message_type: MessageType::Ack as u8,
+            reason: NackReason::UnknownType
+        }
+    );
+    assert_eq!(
+        pi.telemetry().await.rx_errors,
+        0,
+        "nacked frames are intact"
+    );
+    // Line noise is a receive error.
+    timeout(LIMIT, pi.transport.send(&[0x13, 0x37, 0x00]))
+        .await
+        .expect("in time")
+        .expect("noise sent");
+    let rx_errors = loop {
+        let t = pi.telemetry().await;
+        if t.rx_errors > 0 {
+            break t.rx_errors;
+        }
+    };
+    assert_eq!(rx_errors, 1);
+    cancel.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn spec_boot_state_and_sequence_numbers() {
+    let (mut pi, sim, cancel) = start(SimConfig::default());
+    // The MCU's first frame: seq 0, mode idle, no flags, nothing counted.
+    let first = pi.next_matching(|_| true).await;
+    assert_eq!(first.seq, 0);
+    let Message::Telemetry(t) = first.message else {
+        panic!("the first frame is the first telemetry: {first:?}")
+    };
+    assert_eq!(t.mode_in_force, Mode::Idle);
+    assert!(!t.in_water && !t.watchdog_stopped && !t.stop_latched);
+    assert_eq!((t.watchdog_trips, t.rx_errors, t.uptime_ms), (0, 0, 0));
+    // A second of no frames from the Pi (virtual time): the unarmed watchdog stays quiet.
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    assert_eq!(
+        sim.snapshot().watchdog_fired_at,
+        None,
+        "the watchdog is unarmed until a valid frame"
+    );
+    // A duplicate (the same frame twice, same seq) is handled again: two acks.
+    let wire = mcu::encode_to_vec(40, &Message::SetMode(Mode::Land));
+    for _ in 0..2 {
+        timeout(LIMIT, pi.transport.send(&wire))
+            .await
+            .expect("in time")
+            .expect("sent");
+        assert_eq!(
+            pi.reply_to(40).await,
+            Message::Ack {
+                seq: 40,
+                message_type: MessageType::SetMode as u8
+            }
+        );
+    }
+    assert_eq!(sim.snapshot().counters.acks_sent, 2);
+    cancel.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn spec_a_drive_sent_during_a_latched_stop_never_takes_effect() {
+    let (mut pi, sim, cancel) = start(SimConfig::default());
+    let seq = pi.send(Message::SetMode(Mode::Land)).await;
+    pi.reply_to(seq).await;
+    pi.send(forward(1.0)).await;
+    let seq = pi.send(Message::Stop).await;
+    pi.reply_to(seq).await;
+    pi.send(forward(1.0)).await; // during the latched stop: discarded
+    let seq = pi.send(Message::SetMode(Mode::Land)).await; // re-arm
+    assert!(matches!(pi.reply_to(seq).await, Message::Ack { .. }));
+    let t = pi.telemetry().await;
+    assert_eq!(t.mode_in_force, Mode::Land);
+    assert!(!t.stop_latched);
+    assert_eq!(t.forward_speed_mps, 0.0, "still until the next drive");
+    let snapshot = sim.snapshot();
+    assert_eq!(snapshot.drive.forward_speed, 0.0);
+    assert_eq!(snapshot.counters.drives_discarded, 1);
+    // The next drive moves it.
+    pi.send(forward(0.5)).await;
+    let t = loop {
+        let t = pi.telemetry().await;
+        if t.forward_speed_mps > 0.0 {
+            break t;
+        }
+    };
+    assert_eq!(
+        t.forward_speed_mps,
+        0.5 * SimConfig::default().land.max_speed_mps
+    );
+    cancel.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn spec_the_watchdog_trips_again_after_a_new_silence_while_stopped() {
+    let (mut pi, sim, cancel) = start(SimConfig::default());
+    let seq = pi.send(Message::SetMode(Mode::Land)).await;
+    pi.reply_to(seq).await;
+    let mut state = sim.watch();
+    timeout(LIMIT, state.wait_for(|s| s.telemetry.watchdog_trips == 1))
+        .await
+        .expect("first trip in time")
+        .expect("sim running");
+    // Heartbeats (no SetMode): still stopped, the watchdog armed again.
+    for beat in 0..3 {
+        pi.send(Message::Heartbeat { uptime_ms: beat }).await;
+        pi.next_matching(|f| matches!(f.message, Message::Heartbeat { .. }))
+            .await;
+    }
+    let retripped = timeout(LIMIT, state.wait_for(|s| s.telemetry.watchdog_trips == 2))
+        .await
+        .expect("second trip in time")
+        .expect("sim running")
+        .clone();
+    assert!(retripped.telemetry.watchdog_stopped);
+    assert_eq!(retripped.telemetry.mode_in_force, Mode::Idle);
+    let report = pi
+        .next_matching(|f| matches!(f.message, Message::Telemetry(t) if t.watchdog_trips == 2))
+        .await;
+    assert!(matches!(report.message, Message::Telemetry(t) if t.watchdog_stopped));
+    cancel.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn spec_telemetry_reports_the_commanded_rates_not_the_motion() {
+    let (mut pi, sim, cancel) = start(SimConfig::default());
+    let seq = pi.send(Message::SetMode(Mode::Land)).await;
+    pi.reply_to(seq).await;
+    pi.send(Message::Drive(Drive {
+        yaw_rate: 0.5,
+        forward_speed: 1.0,
+        max_yaw_rate_dps: 90.0,
+        max_speed_mps: 1.0,
+    }))
+    .await;
+    let land = SimConfig::default().land;
+    let t = loop {
+        let t = pi.telemetry().await;
+        if t.forward_speed_mps != 0.0 {
+            break t;
+        }
+    };
+    assert_eq!(t.yaw_rate_dps, 0.5 * land.max_yaw_rate_dps);
+    assert_eq!(t.forward_speed_mps, land.max_speed_mps);
+    let mut state = sim.watch();
+    timeout(
+        LIMIT,
+        state.wait_for(|s| s.actual_speed_mps > 0.9 * land.max_speed_mps),
+    )
+    .await
+    .expect("up to speed")
+    .expect("sim running");
+    // SetMode idle while moving: the command is zero at once; the robot slows down.
+    let seq = pi.send(Message::SetMode(Mode::Idle)).await;
+    pi.reply_to(seq).await;
+    let t = pi.telemetry().await;
+    assert_eq!(t.mode_in_force, Mode::Idle);
+    assert_eq!((t.yaw_rate_dps, t.forward_speed_mps), (0.0, 0.0));
+    let snapshot = sim.snapshot();
+    assert!(
+        snapshot.actual_speed_mps > 0.0,
+        "the motion lags the command: {snapshot:?}"
+    );
+    cancel.cancel();
+}
+
+// ---------------------------------------------------------------------------
+// Fault injection
+
+#[tokio::test(start_paused = true)]
+async fn injected_faults_silence_reboot_refusal_and_flags() {
+    let (mut pi, sim, cancel) = start(SimConfig::default());
+    let seq = pi.send(Message::SetMode(Mode::Land)).await;
+    pi.reply_to(seq).await;
+    pi.telemetry().await;
+
+    // Silent: nothing at all comes, though heartbeats keep the MCU's watchdog fed.
+    sim.inject(Fault::Silent, true).await;
+    let mut state = sim.watch();
+    timeout(LIMIT, state.wait_for(|s| s.silent))
+        .await
+        .expect("silent in time")
+        .expect("sim running");
+    let mut buf = [0u8; 256];
+    let heard = async {
+        let mut heard = 0usize;
+        let until = Instant::now() + Duration::from_secs(1);
+        while Instant::now() < until {
+            pi.send(Message::Heartbeat { uptime_ms: 0 }).await;
+            // Virtual time: 100 ms of nothing from the MCU, or bytes from it.
+            if let Ok(Ok(n)) =
+                timeout(Duration::from_millis(100), pi.transport.recv(&mut buf)).await
+            {
+                heard += n;
+            }
+        }
+        heard
+    }
+    .await;
+    assert_eq!(heard, 0, "a silent mcu sends nothing");
+    assert!(sim.snapshot().silent);
+    assert_eq!(
+        sim.snapshot().telemetry.mode_in_force,
+        Mode::Land,
+        "it still obeys"
+    );
+    sim.inject(Fault::Silent, false).await;
+    pi.telemetry().await;
+
+    // Reboot: boot state, uptime and seq from zero (the MCU had been up for seconds).
+    assert!(pi.telemetry().await.uptime_ms > 1000);
+    sim.inject(Fault::Reboot, true).await;
+    let after = pi
+        .next_matching(|f| matches!(f.message, Message::Telemetry(t) if t.uptime_ms <= 100))
+        .await;
+    assert_eq!(after.seq, 0, "a rebooted mcu numbers its frames from 0");
+    assert!(matches!(after.message, Message::Telemetry(t) if t.mode_in_force == Mode::Idle));
+    assert_eq!(sim.snapshot().counters.reboots, 1);
+
+    // Refuse a mode; report a fault flag (which refuses water too).
+    sim.inject(Fault::Refuse(Mode::Land), true).await;
+    let seq = pi.send(Message::SetMode(Mode::Land)).await;
+    assert!(matches!(
+        pi.reply_to(seq).await,
+        Message::Nack {
+            reason: NackReason::Refused,
+            ..
+        }
+    ));
+    sim.inject(Fault::Refuse(Mode::Land), false).await;
+    let seq = pi.send(Message::SetMode(Mode::Land)).await;
+    assert!(matches!(pi.reply_to(seq).await, Message::Ack { .. }));
+    sim.inject(Fault::Flag(Faults(Faults::JET_2)), true).await;
+    let t = loop {
+        let t = pi.telemetry().await;
+        if t.faults.0 != 0 {
+            break t;
+        }
+    };
+    assert_eq!(t.faults.names(), vec!["jet_2".to_owned()]);
+    let seq = pi.send(Message::SetMode(Mode::Water)).await;
+    assert!(matches!(
+        pi.reply_to(seq).await,
+        Message::Nack {
+            reason: NackReason::Refused,
+            ..
+        }
+    ));
+    cancel.cancel();
+}
+
+#[test]
+fn a_fault_schedule_applies_in_virtual_time() {
+    let config = SimConfig {
+        schedule: vec![
+            "silent@1s+2s".parse().expect("silent"),
+            "reboot@4s".parse().expect("reboot"),
+        ],
+        ..SimConfig::default()
+    };
+    let mut sim = SimMcu::new(config);
+    let mut out = Vec::new();
+    sim.advance(Duration::from_millis(999), &mut out);
+    assert!(!sim.silent());
+    sim.advance(Duration::from_millis(1000), &mut out);
+    assert!(sim.silent());
+    out.clear();
+    sim.send_telemetry(&mut out);
+    assert!(out.is_empty(), "nothing sent while silent");
+    sim.advance(Duration::from_secs(3), &mut out);
+    assert!(!sim.silent());
+    sim.advance(Duration::from_millis(4500), &mut out);
+    assert_eq!(sim.counters().reboots, 1);
+    assert_eq!(sim.uptime_ms(), 500);
+}
+
+#[test]
+fn fault_specs_parse_or_say_why_not() {
+    let cases: Vec<(&str, Option<ScheduledFault>)> = vec![
+        (
+            "silent@5s+8s",
+            Some(ScheduledFault {
+                fault: Fault::Silent,
+                at: Duration::from_secs(5),
+                lasting: Some(Duration::from_secs(8)),
+            }),
+        ),
+        (
+            "reboot@1.5s",
+            Some(ScheduledFault {
+                fault: Fault::Reboot,
+                at: Duration::from_millis(1500),
+                lasting: None,
+            }),
+        ),
+        (
+            "refuse=water+300ms",
+            Some(ScheduledFault {
+                fault: Fault::Refuse(Mode::Water),
+                at: Duration::ZERO,
+                lasting: Some(Duration::from_millis(300)),
+            }),
+        ),
+        (
+            "flag=jet_2,undervoltage@10",
+            Some(ScheduledFault {
+                fault: Fault::Flag(Faults(Faults::JET_2 | Faults::UNDERVOLTAGE)),
+                at: Duration::from_secs(10),
+                lasting: None,
+            }),
+        ),
+        ("", None),
+        ("hang", None),
+        ("silent=1", None),
+        ("refuse", None),
+        ("refuse=air", None),
+        ("flag=jet_9", None),
+        ("reboot@2s+1s", None),
+        ("silent@-1s", None),
+        ("silent@soon", None),
+        ("silent@1e99s", None),
+    ];
+    for (spec, expected) in cases {
+        let parsed = spec.parse::<ScheduledFault>();
+        match expected {
+            Some(fault) => assert_eq!(parsed, Ok(fault), "{spec}"),
+            None => {
+                let error = parsed.expect_err(spec);
+                let message = error.to_string();
+                assert!(
+                    message.starts_with("bad fault") && message.contains("expected KIND"),
+                    "{spec}: {message}"
+                );
+            }
+        }
+    }
+}
