@@ -43,7 +43,11 @@ async fn serial_link_over_a_pty_drives_the_simulator_and_stops_on_shutdown() {
     let mut state = pty.handle.watch();
     let moving = within(
         "the robot to move",
-        state.wait_for(|s| s.telemetry.forward_speed_mps > 0.1 && s.telemetry.yaw_rate_dps > 5.0),
+        // The motion itself (Telemetry reports the command at once), with a heartbeat
+        // through by then.
+        state.wait_for(|s| {
+            s.actual_speed_mps > 0.1 && s.actual_yaw_rate_dps > 5.0 && s.counters.heartbeats >= 1
+        }),
     )
     .await
     .expect("simulator running")
