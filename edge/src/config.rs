@@ -454,8 +454,7 @@ impl EdgeConfig {
             return invalid("detect_every must be at least 1".into());
         }
         let d = &config.detector;
-        if !(d.confidence_threshold.is_finite() && (0.0..=1.0).contains(&d.confidence_threshold))
-        {
+        if !(d.confidence_threshold.is_finite() && (0.0..=1.0).contains(&d.confidence_threshold)) {
             return invalid(format!(
                 "detector.confidence_threshold = {} must be within 0..1",
                 d.confidence_threshold
@@ -572,11 +571,27 @@ mod tests {
             ("sim:fog", &sea, ModelReason::SyntheticSource),
             ("0", &real, ModelReason::RealSource("camera")),
             ("/dev/video2", &real, ModelReason::RealSource("camera")),
-            ("depth:/dev/video4", &real, ModelReason::RealSource("depth camera")),
+            (
+                "depth:/dev/video4",
+                &real,
+                ModelReason::RealSource("depth camera"),
+            ),
             ("harbour.mp4", &real, ModelReason::RealSource("video file")),
-            ("rtsp://127.0.0.1/cam", &real, ModelReason::RealSource("url")),
-            ("gst:videotestsrc ! appsink", &real, ModelReason::RealSource("gstreamer")),
-            ("otb:/data/Human3", &real, ModelReason::RealSource("otb folder")),
+            (
+                "rtsp://127.0.0.1/cam",
+                &real,
+                ModelReason::RealSource("url"),
+            ),
+            (
+                "gst:videotestsrc ! appsink",
+                &real,
+                ModelReason::RealSource("gstreamer"),
+            ),
+            (
+                "otb:/data/Human3",
+                &real,
+                ModelReason::RealSource("otb folder"),
+            ),
         ];
         for (source, model, reason) in cases {
             let choice = config.detector_choice(&SourceSpec::parse(source));
@@ -585,8 +600,12 @@ mod tests {
         }
         assert!(real.ends_with(DEFAULT_REAL_MODEL) && sea.ends_with(DEFAULT_MODEL));
         assert!(
-            ModelReason::SyntheticSource.to_string().contains("synthetic sea")
-                && ModelReason::RealSource("camera").to_string().contains("real camera source")
+            ModelReason::SyntheticSource
+                .to_string()
+                .contains("synthetic sea")
+                && ModelReason::RealSource("camera")
+                    .to_string()
+                    .contains("real camera source")
         );
 
         // `model` (or --model) wins for every source.

@@ -76,13 +76,15 @@ impl ClassMapping {
                 (None, OtherClasses::Keep) => Some(format!("{OTHER_PREFIX}{model_name}")),
                 (None, OtherClasses::Drop) => None,
             };
-            to_output.push(reported.map(|name| match names.iter().position(|n| *n == name) {
-                Some(id) => id,
-                None => {
-                    names.push(name);
-                    names.len() - 1
-                }
-            }));
+            to_output.push(
+                reported.map(|name| match names.iter().position(|n| *n == name) {
+                    Some(id) => id,
+                    None => {
+                        names.push(name);
+                        names.len() - 1
+                    }
+                }),
+            );
         }
         // Not empty: the map names at least one model class, and each gets a name.
         Ok(ClassMapping { to_output, names })
@@ -166,12 +168,11 @@ mod tests {
     #[test]
     fn bad_maps_are_clear_errors() {
         let coco = names(&COCO_HEAD);
-        let err = ClassMapping::new(&coco, &map(&[("persn", "person")]), OtherClasses::Keep)
-            .unwrap_err();
+        let err =
+            ClassMapping::new(&coco, &map(&[("persn", "person")]), OtherClasses::Keep).unwrap_err();
         assert_eq!(err, ClassMapError::UnknownClass("persn".into()));
         assert!(err.to_string().contains("not one of the model's classes"));
-        let err =
-            ClassMapping::new(&coco, &map(&[("boat", " ")]), OtherClasses::Keep).unwrap_err();
+        let err = ClassMapping::new(&coco, &map(&[("boat", " ")]), OtherClasses::Keep).unwrap_err();
         assert_eq!(err, ClassMapError::EmptyTarget("boat".into()));
     }
 }

@@ -163,7 +163,9 @@ impl OutputLayout {
         }
         let dims: Vec<usize> = shape.iter().map(|&d| d as usize).collect();
         match (kind, dims.as_slice()) {
-            (LayoutKind::SeatrackGrid, &[1, channels, grid_h, grid_w]) if channels == classes + 5 => {
+            (LayoutKind::SeatrackGrid, &[1, channels, grid_h, grid_w])
+                if channels == classes + 5 =>
+            {
                 Ok(OutputLayout::Grid { grid_w, grid_h })
             }
             (LayoutKind::Yolov5, &[1, boxes, row]) if row == classes + 5 => {
@@ -185,9 +187,7 @@ impl OutputLayout {
     pub fn len(&self, classes: usize) -> usize {
         match *self {
             OutputLayout::Grid { grid_w, grid_h } => (classes + 5) * grid_w * grid_h,
-            OutputLayout::YoloV5 { boxes } | OutputLayout::Yolox { boxes } => {
-                boxes * (classes + 5)
-            }
+            OutputLayout::YoloV5 { boxes } | OutputLayout::Yolox { boxes } => boxes * (classes + 5),
             OutputLayout::YoloV8 { boxes } => boxes * (classes + 4),
         }
     }
@@ -490,8 +490,7 @@ mod tests {
         row(0, [0.5, 0.5, 0.0, 0.0, 0.2, 1.0, 0.0, 0.0]);
         row(1, [f32::NAN, 0.5, 0.0, 0.0, 0.9, 1.0, 0.0, 0.0]);
         row(2, [0.5, 0.5, 200.0, 0.0, 0.9, 1.0, 0.0, 0.0]);
-        let layout =
-            OutputLayout::declared(LayoutKind::Yolox, &[1, 10, 8], CLASSES, w, h).unwrap();
+        let layout = OutputLayout::declared(LayoutKind::Yolox, &[1, 10, 8], CLASSES, w, h).unwrap();
         assert_eq!(layout, OutputLayout::Yolox { boxes: 10 });
         let mut out = Vec::new();
         decode(layout, &t, CLASSES, w, h, 0.25, &mut out);

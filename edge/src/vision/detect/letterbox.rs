@@ -99,7 +99,10 @@ impl InputFormat {
 
     /// The bars' value in the tensor.
     pub fn pad(&self) -> f32 {
-        f32::from(self.pad_value) * self.scale()
+        match self.pixel_range {
+            PixelRange::Unit => f32::from(self.pad_value) / 255.0,
+            PixelRange::Byte => f32::from(self.pad_value),
+        }
     }
 }
 

@@ -24,7 +24,12 @@ pub fn nms(
     iou_threshold: f32,
     max_kept: usize,
 ) -> Vec<Detection> {
-    suppress(detections, mode == NmsMode::PerClass, iou_threshold, max_kept)
+    suppress(
+        detections,
+        mode == NmsMode::PerClass,
+        iou_threshold,
+        max_kept,
+    )
 }
 
 /// Intersection over union of two boxes; 0 when either has no area.
@@ -143,7 +148,7 @@ mod tests {
     fn across_classes_the_stronger_box_wins() {
         let detections = vec![
             det(0, 0.9, 0.0, 0.0, 10.0),
-            det(1, 0.8, 0.0, 0.0, 10.0),   // same place, other class: suppressed
+            det(1, 0.8, 0.0, 0.0, 10.0), // same place, other class: suppressed
             det(1, 0.5, 50.0, 50.0, 10.0), // elsewhere: kept
         ];
         let kept = nms(detections.clone(), NmsMode::AllClasses, 0.5, 100);

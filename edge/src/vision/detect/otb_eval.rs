@@ -52,7 +52,9 @@ pub enum OtbEvalError {
         path: PathBuf,
         source: Box<toml::de::Error>,
     },
-    #[error("targets file {path}: {sequence}: give either classes = [...] (not empty) or skip = \"why\"")]
+    #[error(
+        "targets file {path}: {sequence}: give either classes = [...] (not empty) or skip = \"why\""
+    )]
     TargetsEntry { path: PathBuf, sequence: String },
     #[error(
         "sequence {sequence} is not in the targets file {path}; add it there or give --class NAME"
@@ -319,14 +321,13 @@ pub fn evaluate_real(
                 let ids = classes
                     .iter()
                     .map(|c| {
-                        names
-                            .iter()
-                            .position(|n| n == c)
-                            .ok_or_else(|| OtbEvalError::UnknownClass {
+                        names.iter().position(|n| n == c).ok_or_else(|| {
+                            OtbEvalError::UnknownClass {
                                 sequence: sequence.name.clone(),
                                 class: c.clone(),
                                 known: names.join(", "),
-                            })
+                            }
+                        })
                     })
                     .collect::<Result<Vec<usize>, _>>()?;
                 work.push((sequence, classes, ids));
@@ -366,9 +367,7 @@ pub fn evaluate_real(
                 cpu.push(b.saturating_sub(a) as f64 / 1e6);
             }
             let t = detector.last_timings();
-            wall.push(
-                f64::from(t.preprocess_us + t.inference_us + t.postprocess_us) / 1000.0,
-            );
+            wall.push(f64::from(t.preprocess_us + t.inference_us + t.postprocess_us) / 1000.0);
             let of_class = |c: usize| ids.contains(&c);
             let found = |threshold: f32, any: bool| {
                 best_iou(&detections, &truth, threshold, |c| any || of_class(c)) >= MATCH_IOU
@@ -401,7 +400,9 @@ pub fn evaluate_real(
 
 /// Prints the report as a table.
 pub fn print_report(report: &RealReport) {
-    println!("| sequence | target classes | frames | recall (class) | recall (any class) | any class, IoU >= {LOOSE_IOU} |");
+    println!(
+        "| sequence | target classes | frames | recall (class) | recall (any class) | any class, IoU >= {LOOSE_IOU} |"
+    );
     println!("|---|---|---:|---:|---:|---:|");
     for s in &report.sequences {
         println!(
@@ -435,7 +436,10 @@ pub fn print_report(report: &RealReport) {
             format!("{t}: {:.3}/{:.3}", ratio(f, n), ratio(a, n))
         })
         .collect();
-    println!("pooled recall (class/any class) by threshold: {}", sweep.join(", "));
+    println!(
+        "pooled recall (class/any class) by threshold: {}",
+        sweep.join(", ")
+    );
     if let (Some(median), Some(p90)) = (report.cpu_ms_median, report.cpu_ms_p90) {
         println!(
             "detector CPU time per frame on the calling thread: median {median:.2} ms, p90 {p90:.2} ms (wall clock median {:.2} ms)",
@@ -483,11 +487,16 @@ mod tests {
         let cases = [
             ("[A]\n", "give either classes"),
             ("[A]\nclasses = []\n", "give either classes"),
-            ("[A]\nclasses = [\"person\"]\nskip = \"x\"\n", "give either classes"),
+            (
+                "[A]\nclasses = [\"person\"]\nskip = \"x\"\n",
+                "give either classes",
+            ),
             ("[A]\nclass = \"person\"\n", "unknown field `class`"),
         ];
         for (text, expected) in cases {
-            let err = parse_targets(text, Path::new("t.toml")).unwrap_err().to_string();
+            let err = parse_targets(text, Path::new("t.toml"))
+                .unwrap_err()
+                .to_string();
             assert!(err.contains(expected), "expected {expected:?} in {err}");
         }
     }
@@ -518,6 +527,63 @@ mod tests {
         // Lower threshold: the class-0 box at 0.2 overlaps 9/11.
         assert!((best_iou(&detections, &truth, 0.1, |c| c == 0) - 9.0 / 11.0).abs() < 1e-6);
         assert_eq!(best_iou(&[], &truth, 0.0, |_| true), 0.0);
+    }
+
+    /// The shipped YOLOX on the real sequences of `../shared/otb` (every 10th frame),
+    /// as `seatrack eval detector --otb` runs it: the four whole-person sequences are
+    /// scored, the two face/head ones skipped, and the person is found far more often
+    /// than the synthetic-sea model finds it (never). Prints the table.
+    #[test]
+    #[ignore = "needs ../shared/otb (the real OTB sequences, kept out of the repository)"]
+    fn yolox_finds_the_people_of_the_shared_otb_sequences() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        // `../shared` beside the clone (CI, the main checkout); a worktree further down
+        // finds it beside an ancestor.
+        let otb = root
+            .canonicalize()
+            .expect("repository root")
+            .ancestors()
+            .skip(1)
+            .map(|a| a.join("shared/otb"))
+            .find(|p| p.is_dir())
+            .expect("../shared/otb beside the repository");
+        let sequences: Vec<PathBuf> = [
+            "Basketball",
+            "Couple",
+            "Human3",
+            "MotorRolling",
+            "Surfer",
+            "Girl",
+        ]
+        .iter()
+        .map(|n| otb.join(n))
+        .collect();
+        assert!(
+            sequences.iter().all(|s| s.is_dir()),
+            "{} holds the six sequences",
+            otb.display()
+        );
+        let plan = RealEvalPlan {
+            model: root.join(super::super::eval::DEFAULT_REAL_MODEL),
+            config: DetectorConfig::default(),
+            sequences,
+            class: None,
+            targets_file: root.join(DEFAULT_TARGETS),
+            every: DEFAULT_EVERY,
+            confidence: super::super::DEFAULT_CONFIDENCE_THRESHOLD,
+        };
+        let report = evaluate_real(&plan, |_, _| ()).expect("evaluation runs");
+        print_report(&report);
+        assert_eq!(report.sequences.len(), 4);
+        assert_eq!(report.skipped.len(), 2);
+        assert!(report.frames() >= 100, "{} sampled frames", report.frames());
+        let (recall, any_class, loose) = report.pooled();
+        assert!(any_class >= recall);
+        // Measured 0.395 / 0.798 (2026-12-16). Found at IoU >= 0.3 in most frames: the
+        // person is seen; what IoU >= 0.5
+        // misses is mostly box convention (Basketball's torso-only box).
+        assert!(loose >= 0.7, "any class at IoU >= 0.3: {loose}");
+        assert!(recall >= 0.35, "recall at IoU >= 0.5: {recall}");
     }
 
     #[test]

@@ -47,7 +47,9 @@ pub enum SidecarError {
         path: PathBuf,
         source: Box<toml::de::Error>,
     },
-    #[error("model sidecar {path}: input size {width}x{height} must be positive multiples of 8 up to 4096")]
+    #[error(
+        "model sidecar {path}: input size {width}x{height} must be positive multiples of 8 up to 4096"
+    )]
     Size {
         path: PathBuf,
         width: u32,
@@ -179,7 +181,10 @@ mod tests {
             }
         );
         assert_eq!(s.other_classes, Some(OtherClasses::Keep));
-        assert_eq!(s.class_map.get("person").map(String::as_str), Some("person"));
+        assert_eq!(
+            s.class_map.get("person").map(String::as_str),
+            Some("person")
+        );
         assert_eq!(s.class_map.get("boat").map(String::as_str), Some("boat"));
         assert_eq!(
             s.class_names_path(Path::new("models/yolox-nano.onnx")),
@@ -200,7 +205,10 @@ mod tests {
         let cases = [
             ("", "missing field `layout`"),
             ("layout = \"yolov9\"\n", "unknown variant `yolov9`"),
-            ("layout = \"yolox\"\nstrides = [8]\n", "unknown field `strides`"),
+            (
+                "layout = \"yolox\"\nstrides = [8]\n",
+                "unknown field `strides`",
+            ),
             (
                 "layout = \"yolox\"\n[input]\ncolour_order = \"rgba\"\n",
                 "unknown variant `rgba`",
@@ -213,7 +221,10 @@ mod tests {
                 "layout = \"yolox\"\n[input]\npixel_range = \"0-65535\"\n",
                 "unknown variant `0-65535`",
             ),
-            ("layout = \"yolox\"\n[input]\npad_value = 300\n", "pad_value"),
+            (
+                "layout = \"yolox\"\n[input]\npad_value = 300\n",
+                "pad_value",
+            ),
             (
                 "layout = \"yolox\"\n[input]\nsize = [416, 100]\n",
                 "input size 416x100",
