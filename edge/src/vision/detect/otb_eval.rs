@@ -579,11 +579,29 @@ mod tests {
         assert!(report.frames() >= 100, "{} sampled frames", report.frames());
         let (recall, any_class, loose) = report.pooled();
         assert!(any_class >= recall);
-        // Measured 0.395 / 0.798 (2026-12-16). Found at IoU >= 0.3 in most frames: the
-        // person is seen; what IoU >= 0.5
-        // misses is mostly box convention (Basketball's torso-only box).
+        // Measured 0.395 / 0.798 (2026-12-16). Found at IoU >= 0.3 in most frames:
+        // the person is seen; what IoU >= 0.5 misses is mostly box convention
+        // (Basketball's fixed torso-only box against a head-to-feet person box).
         assert!(loose >= 0.7, "any class at IoU >= 0.3: {loose}");
         assert!(recall >= 0.35, "recall at IoU >= 0.5: {recall}");
+
+        // The synthetic-sea model on the same frames, in the same run (its own
+        // `person` class for every sequence): the baseline of the cost, and of why it
+        // does not run on real footage.
+        let sea = RealEvalPlan {
+            model: root.join(super::super::eval::DEFAULT_MODEL),
+            class: Some("person".into()),
+            // The four scored above (a class for all would score the faces too).
+            sequences: plan.sequences[..4].to_vec(),
+            ..plan
+        };
+        let sea_report = evaluate_real(&sea, |_, _| ()).expect("evaluation runs");
+        print_report(&sea_report);
+        let (sea_recall, sea_any, _) = sea_report.pooled();
+        assert!(
+            sea_any < any_class / 4.0,
+            "seatrack-det {sea_recall}/{sea_any} against yolox {recall}/{any_class}"
+        );
     }
 
     #[test]
