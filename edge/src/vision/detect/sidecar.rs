@@ -127,7 +127,7 @@ impl Sidecar {
             source: Box::new(source),
         })?;
         if let Some([width, height]) = sidecar.input.size {
-            let fits = |d: u32| d > 0 && d % 8 == 0 && d <= 4096;
+            let fits = |d: u32| d > 0 && d.is_multiple_of(8) && d <= 4096;
             if !fits(width) || !fits(height) {
                 return Err(SidecarError::Size {
                     path: path.to_path_buf(),
