@@ -51,7 +51,8 @@ struct EvalArgs {
 enum EvalWhat {
     /// Evaluate trackers (what `seatrack eval` does without a subcommand)
     Trackers(TrackerEvalArgs),
-    /// Score the detector (AP@0.5 per class, mAP, precision/recall, ms) on a held-out synthetic set
+    /// Score the detector (AP@0.5 per class, mAP, precision/recall, ms) on a held-out synthetic set,
+    /// or with --otb its recall of labelled targets on real footage
     Detector(seatrack_edge::vision::detect::eval::EvalDetectorArgs),
 }
 

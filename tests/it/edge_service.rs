@@ -23,7 +23,8 @@ pub(crate) fn config(robot_id: &str, journal: &std::path::Path) -> EdgeConfig {
     let text =
         format!("robot_id = {robot_id:?}\nsource = \"sim:fog\"\ndetect_every = 2\nmcu = \"sim\"\n");
     let mut config = EdgeConfig::parse(&text, std::path::Path::new("test.toml")).unwrap();
-    config.model = Some(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/seatrack-det.onnx"));
+    config.model =
+        Some(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/seatrack-det.onnx"));
     config.journal.dir = journal.to_owned();
     config
 }

@@ -39,7 +39,8 @@ pub fn edge_config(robot_id: &RobotId, journal_dir: &Path) -> EdgeConfig {
     );
     let mut config =
         EdgeConfig::parse(&text, Path::new("system-test.toml")).expect("valid test edge config");
-    config.model = Some(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/seatrack-det.onnx"));
+    config.model =
+        Some(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/seatrack-det.onnx"));
     config.journal.dir = journal_dir.to_owned();
     config
 }

@@ -107,7 +107,11 @@ fn compare(
             g.1,
             w.1
         );
-        let worst = g.2.iter().zip(w.2).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+        let worst =
+            g.2.iter()
+                .zip(w.2)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
         assert!(
             worst <= box_tolerance_px,
             "{} box {:?} vs reference {:?} ({worst} px)",
@@ -140,10 +144,7 @@ fn the_sidecar_declares_yolox_and_its_input() {
     assert_eq!(names[0], "person");
     assert_eq!(names[8], "boat");
     assert_eq!(names[3], "other:motorcycle");
-    assert_eq!(
-        names.iter().filter(|n| !n.starts_with("other:")).count(),
-        2
-    );
+    assert_eq!(names.iter().filter(|n| !n.starts_with("other:")).count(), 2);
 }
 
 #[test]
@@ -179,8 +180,10 @@ fn shipped_yolox_matches_its_reference_output() {
         .map(|v| v.as_i64().expect("dimension"))
         .collect();
     assert_eq!(shape, want_shape);
-    let raw = std::fs::read(beside(reference["output_file"].as_str().expect("output_file")))
-        .expect("reference output");
+    let raw = std::fs::read(beside(
+        reference["output_file"].as_str().expect("output_file"),
+    ))
+    .expect("reference output");
     let want: Vec<f32> = raw
         .chunks_exact(4)
         .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
@@ -202,7 +205,13 @@ fn yolox_decoding_and_nms_give_the_reference_detections() {
     let mut detector = open_as_reference();
     let image = read_png(&beside("yolox-nano.ref.png"));
     let detections = detector.detect(&image).expect("detect runs");
-    compare(&detector, &detections, &expected("box_in_input"), 0.01, 1e-4);
+    compare(
+        &detector,
+        &detections,
+        &expected("box_in_input"),
+        0.01,
+        1e-4,
+    );
 }
 
 #[test]
@@ -212,7 +221,12 @@ fn top_left_letterbox_is_yoloxs_preproc() {
     let source = read_png(&beside("yolox-nano.ref.source.png"));
     let (input, geometry) = detector.prepare_input(&source).expect("prepares");
     assert_eq!(
-        (geometry.resized_w, geometry.resized_h, geometry.pad_x, geometry.pad_y),
+        (
+            geometry.resized_w,
+            geometry.resized_h,
+            geometry.pad_x,
+            geometry.pad_y
+        ),
         (416, 312, 0, 0)
     );
     let boxed = read_png(&beside("yolox-nano.ref.png"));
@@ -231,7 +245,13 @@ fn top_left_letterbox_is_yoloxs_preproc() {
         "letterbox differs from YOLOX's preproc: worst {worst}, mean {mean} grey levels"
     );
     let detections = detector.detect(&source).expect("detect runs");
-    compare(&detector, &detections, &expected("box_in_source"), 1.0, 0.01);
+    compare(
+        &detector,
+        &detections,
+        &expected("box_in_source"),
+        1.0,
+        0.01,
+    );
 }
 
 #[test]
