@@ -529,6 +529,81 @@ mod tests {
         assert_eq!(best_iou(&[], &truth, 0.0, |_| true), 0.0);
     }
 
+    /// The shipped YOLOX on the real sequences of `../shared/otb` (every 10th frame),
+    /// as `seatrack eval detector --otb` runs it: the four whole-person sequences are
+    /// scored, the two face/head ones skipped, and the person is found far more often
+    /// than the synthetic-sea model finds it (never). Prints the table.
+    #[test]
+    #[ignore = "needs ../shared/otb (the real OTB sequences, kept out of the repository)"]
+    fn yolox_finds_the_people_of_the_shared_otb_sequences() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        // `../shared` beside the clone (CI, the main checkout); a worktree further down
+        // finds it beside an ancestor.
+        let otb = root
+            .canonicalize()
+            .expect("repository root")
+            .ancestors()
+            .skip(1)
+            .map(|a| a.join("shared/otb"))
+            .find(|p| p.is_dir())
+            .expect("../shared/otb beside the repository");
+        let sequences: Vec<PathBuf> = [
+            "Basketball",
+            "Couple",
+            "Human3",
+            "MotorRolling",
+            "Surfer",
+            "Girl",
+        ]
+        .iter()
+        .map(|n| otb.join(n))
+        .collect();
+        assert!(
+            sequences.iter().all(|s| s.is_dir()),
+            "{} holds the six sequences",
+            otb.display()
+        );
+        let plan = RealEvalPlan {
+            model: root.join(super::super::eval::DEFAULT_REAL_MODEL),
+            config: DetectorConfig::default(),
+            sequences,
+            class: None,
+            targets_file: root.join(DEFAULT_TARGETS),
+            every: DEFAULT_EVERY,
+            confidence: super::super::DEFAULT_CONFIDENCE_THRESHOLD,
+        };
+        let report = evaluate_real(&plan, |_, _| ()).expect("evaluation runs");
+        print_report(&report);
+        assert_eq!(report.sequences.len(), 4);
+        assert_eq!(report.skipped.len(), 2);
+        assert!(report.frames() >= 100, "{} sampled frames", report.frames());
+        let (recall, any_class, loose) = report.pooled();
+        assert!(any_class >= recall);
+        // Measured 0.395 / 0.798 (2026-12-16). Found at IoU >= 0.3 in most frames:
+        // the person is seen; what IoU >= 0.5 misses is mostly box convention
+        // (Basketball's fixed torso-only box against a head-to-feet person box).
+        assert!(loose >= 0.7, "any class at IoU >= 0.3: {loose}");
+        assert!(recall >= 0.35, "recall at IoU >= 0.5: {recall}");
+
+        // The synthetic-sea model on the same frames, in the same run (its own
+        // `person` class for every sequence): the baseline of the cost, and of why it
+        // does not run on real footage.
+        let sea = RealEvalPlan {
+            model: root.join(super::super::eval::DEFAULT_MODEL),
+            class: Some("person".into()),
+            // The four scored above (a class for all would score the faces too).
+            sequences: plan.sequences[..4].to_vec(),
+            ..plan
+        };
+        let sea_report = evaluate_real(&sea, |_, _| ()).expect("evaluation runs");
+        print_report(&sea_report);
+        let (sea_recall, sea_any, _) = sea_report.pooled();
+        assert!(
+            sea_any < any_class / 4.0,
+            "seatrack-det {sea_recall}/{sea_any} against yolox {recall}/{any_class}"
+        );
+    }
+
     #[test]
     fn otb_boxes_are_one_based() {
         let b = truth_box(&crate::vision::geometry::BBox::new(1.0, 11.0, 5.0, 6.0));
