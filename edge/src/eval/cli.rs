@@ -300,3 +300,50 @@ pub fn run(args: &TrackerEvalArgs) -> anyhow::Result<Vec<Report>> {
     anyhow::ensure!(failures.is_empty(), "{}", failures.join("; "));
     Ok(reports)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::metrics::TrackRecord;
+    use crate::eval::run::{EvalResult, SequenceResult};
+    use crate::vision::geometry::BBox;
+
+    fn args(min_precision: Option<f32>, min_auc: Option<f32>) -> TrackerEvalArgs {
+        TrackerEvalArgs {
+            suite: Vec::new(),
+            otb: Vec::new(),
+            trackers: vec![TrackerKind::CamShiftKalman],
+            scenarios: Vec::new(),
+            max_frames: None,
+            ablation: false,
+            out: PathBuf::from("unused"),
+            min_precision,
+            min_auc,
+        }
+    }
+
+    #[test]
+    fn floors_name_what_is_under_them() {
+        // one frame on the target, one 30 px off: precision@20 0.5
+        let t = BBox::new(0.0, 0.0, 10.0, 10.0);
+        let mut r = TrackRecord::default();
+        r.add(Some(t), Some(t), 1.0);
+        r.add(Some(BBox::new(30.0, 0.0, 10.0, 10.0)), Some(t), 1.0);
+        let report = Report::new(&EvalResult {
+            trackers: vec!["camshift-kalman".into()],
+            sequences: vec![SequenceResult {
+                name: "s".into(),
+                records: vec![r],
+            }],
+        });
+        assert!(under_floor(&args(None, None), "otb", &report).is_empty());
+        assert!(under_floor(&args(Some(0.5), Some(0.4)), "otb", &report).is_empty());
+        let failures = under_floor(&args(Some(0.6), Some(0.6)), "otb", &report);
+        assert_eq!(failures.len(), 2, "{failures:?}");
+        assert!(
+            failures[0]
+                .starts_with("otb: camshift-kalman precision@20 0.500 is below the floor 0.600"),
+            "{failures:?}"
+        );
+    }
+}

@@ -106,7 +106,12 @@ impl Report {
     /// `{"overall": {tracker: {...}}, "sequences": {sequence: {tracker: {...}}}}`.
     pub fn summary_json(&self) -> Value {
         let mut overall = Map::new();
-        for ((t, s), (p, a)) in self.trackers.iter().zip(&self.overall).zip(&self.sequence_mean) {
+        for ((t, s), (p, a)) in self
+            .trackers
+            .iter()
+            .zip(&self.overall)
+            .zip(&self.sequence_mean)
+        {
             let mut v = Self::scores_json(s);
             v["sequence_mean_precision_20"] = json!((f64::from(*p) * 1e4).round() / 1e4);
             v["sequence_mean_success_auc"] = json!((f64::from(*a) * 1e4).round() / 1e4);

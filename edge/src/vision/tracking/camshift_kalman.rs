@@ -267,7 +267,8 @@ impl CamShiftKalman {
         );
         let mut best: Option<(f64, ColourSpace)> = None;
         for &space in spaces {
-            self.buffers.load_in(&frame.color, bg, space, s_min, v_min)?;
+            self.buffers
+                .load_in(&frame.color, bg, space, s_min, v_min)?;
             let (target, background) =
                 self.target_and_background(space, local(core_rect), local(rect), local(bg))?;
             let p = with_masked_bin(&target, areas.0)?;
@@ -279,7 +280,8 @@ impl CamShiftKalman {
             }
         }
         let space = best.map_or(ColourSpace::HueSat, |(_, s)| s);
-        self.buffers.load_in(&frame.color, bg, space, s_min, v_min)?;
+        self.buffers
+            .load_in(&frame.color, bg, space, s_min, v_min)?;
         let (target, background) =
             self.target_and_background(space, local(core_rect), local(rect), local(bg))?;
         let target_sum = core::sum_elems(&target)?[0];
@@ -702,7 +704,11 @@ impl Tracker for CamShiftKalman {
         self.depth_mm = Self::target_depth(frame, inner(rect, self.config.inner_fraction))?;
         self.distractor_age = u32::MAX;
         self.cf = if self.config.parts.correlation {
-            Some(CorrelationFilter::new(self.config.cf, &frame.color, &clipped)?)
+            Some(CorrelationFilter::new(
+                self.config.cf,
+                &frame.color,
+                &clipped,
+            )?)
         } else {
             None
         };
@@ -763,7 +769,11 @@ impl Tracker for CamShiftKalman {
             if r.psr >= min_psr && d2 <= 16.0 * cfg.gate && self.state != TrackState::Lost {
                 let scale = (cfg.cf_noise_psr / r.psr).powi(2).clamp(0.25, 16.0);
                 prior = Some(kf.clone());
-                kf.update_center(f64::from(r.center.0), f64::from(r.center.1), f64::from(scale));
+                kf.update_center(
+                    f64::from(r.center.0),
+                    f64::from(r.center.1),
+                    f64::from(scale),
+                );
                 cf_hit = Some(r);
             }
         }
@@ -927,9 +937,9 @@ impl Tracker for CamShiftKalman {
         // Appearance updates: the correlation filter learns this frame only when
         // it is sure of it (a clear peak, or a strong colour match), so an occluder
         // does not become the target.
-        let colour_strong = accepted.as_ref().is_some_and(|c| {
-            c.similarity >= cfg.reacquire_similarity + 0.05 && c.mass >= 0.5
-        });
+        let colour_strong = accepted
+            .as_ref()
+            .is_some_and(|c| c.similarity >= cfg.reacquire_similarity + 0.05 && c.mass >= 0.5);
         let confident = cf_hit.is_some_and(|r| r.psr >= cfg.cf_learn_psr && cf_agrees)
             || (cf_hit.is_none() && colour_strong);
         let measured = accepted.is_some() || cf_hit.is_some();
@@ -984,8 +994,7 @@ impl Tracker for CamShiftKalman {
                 );
                 self.state = TrackState::Coasting;
             }
-            if self.state == TrackState::Lost || now.saturating_sub(since) >= cfg.lost_after_us
-            {
+            if self.state == TrackState::Lost || now.saturating_sub(since) >= cfg.lost_after_us {
                 if self.state != TrackState::Lost {
                     tracing::debug!(state = "lost", frame_seq = frame.frame_seq, "target lost");
                 }

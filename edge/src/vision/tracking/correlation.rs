@@ -133,12 +133,7 @@ impl CorrelationFilter {
 
     /// The windowed feature channels' spectra of the window of `size` (image pixels)
     /// centred at `center`.
-    fn spectra(
-        &self,
-        bgr: &Mat,
-        center: (f32, f32),
-        size: (f32, f32),
-    ) -> opencv::Result<Vec<Mat>> {
+    fn spectra(&self, bgr: &Mat, center: (f32, f32), size: (f32, f32)) -> opencv::Result<Vec<Mat>> {
         let features = features(bgr, center, size, self.template, self.config.cell_px)?;
         let mut out = Vec::with_capacity(features.len());
         for f in features {
@@ -244,7 +239,15 @@ impl CorrelationFilter {
             *old = mixed;
         }
         let mut mixed = Mat::default();
-        core::add_weighted(&self.denominator, 1.0 - rate, &den, rate, 0.0, &mut mixed, -1)?;
+        core::add_weighted(
+            &self.denominator,
+            1.0 - rate,
+            &den,
+            rate,
+            0.0,
+            &mut mixed,
+            -1,
+        )?;
         self.denominator = mixed;
         Ok(())
     }
@@ -345,8 +348,28 @@ pub fn features(
     let mut grey_f = Mat::default();
     resized.convert_to(&mut grey_f, CV_32F, 1.0 / 255.0, 0.0)?;
     let (mut gx, mut gy) = (Mat::default(), Mat::default());
-    imgproc::sobel(&grey_f, &mut gx, CV_32F, 1, 0, 1, 1.0, 0.0, core::BORDER_REPLICATE)?;
-    imgproc::sobel(&grey_f, &mut gy, CV_32F, 0, 1, 1, 1.0, 0.0, core::BORDER_REPLICATE)?;
+    imgproc::sobel(
+        &grey_f,
+        &mut gx,
+        CV_32F,
+        1,
+        0,
+        1,
+        1.0,
+        0.0,
+        core::BORDER_REPLICATE,
+    )?;
+    imgproc::sobel(
+        &grey_f,
+        &mut gy,
+        CV_32F,
+        0,
+        1,
+        1,
+        1.0,
+        0.0,
+        core::BORDER_REPLICATE,
+    )?;
     let (mut mag, mut ang) = (Mat::default(), Mat::default());
     core::cart_to_polar(&gx, &gy, &mut mag, &mut ang, false)?;
 
@@ -428,11 +451,20 @@ mod tests {
 
     /// A textured scene: a few rectangles and a disc on a gradient, deterministic.
     fn scene(offset: (i32, i32)) -> Mat {
-        let mut img =
-            Mat::new_rows_cols_with_default(200, 240, CV_8UC3, Scalar::new(90.0, 100.0, 110.0, 0.0))
-                .unwrap();
+        let mut img = Mat::new_rows_cols_with_default(
+            200,
+            240,
+            CV_8UC3,
+            Scalar::new(90.0, 100.0, 110.0, 0.0),
+        )
+        .unwrap();
         for y in 0..200 {
-            for (x, px) in img.at_row_mut::<core::Vec3b>(y).unwrap().iter_mut().enumerate() {
+            for (x, px) in img
+                .at_row_mut::<core::Vec3b>(y)
+                .unwrap()
+                .iter_mut()
+                .enumerate()
+            {
                 let v = (60 + (x as i32 / 3 + y) % 40) as u8;
                 *px = core::Vec3b::from([v, v, v]);
             }
@@ -476,8 +508,7 @@ mod tests {
         assert!((found.center.1 - 92.0).abs() < 2.0, "{found:?}");
         assert!(found.psr > 5.0, "{found:?}");
         // Nothing like the target (a flat image): no clear peak.
-        let flat =
-            Mat::new_rows_cols_with_default(200, 240, CV_8UC3, Scalar::all(128.0)).unwrap();
+        let flat = Mat::new_rows_cols_with_default(200, 240, CV_8UC3, Scalar::all(128.0)).unwrap();
         let none = cf.detect(&flat, bbox.center(), (40.0, 40.0)).unwrap();
         assert!(none.psr < found.psr / 2.0, "{none:?} vs {found:?}");
     }
