@@ -271,8 +271,8 @@ impl CamShiftKalman {
                 .load_in(&frame.color, bg, space, s_min, v_min)?;
             let (target, background) =
                 self.target_and_background(space, local(core_rect), local(rect), local(bg))?;
-            // A space that masks most of the target would model what is left of it.
-            if core::sum_elems(&target)?[0] < 0.5 * areas.0 && spaces.len() > 1 {
+            // A space that masks (nearly) all of the target has nothing to model.
+            if core::sum_elems(&target)?[0] < 0.1 * areas.0 && spaces.len() > 1 {
                 continue;
             }
             let p = with_masked_bin(&target, areas.0)?;
