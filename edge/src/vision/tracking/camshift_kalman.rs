@@ -1,10 +1,13 @@
 //! Ours (`camshift-kalman`): CamShift seeded by a Kalman prediction, with a
-//! background-weighted hue-saturation model, a bound on window growth, occlusion
-//! detection, coasting, re-acquisition and loss. `docs/tracking.md` explains each
-//! part and measures what it buys (the switches in [`Parts`] drive that ablation).
+//! background-weighted colour model over a colour space chosen per target, a
+//! correlation filter as a second, shape-aware cue measured into the same Kalman
+//! filter, distractor awareness, a bound on window growth, occlusion detection,
+//! coasting, re-acquisition and loss. `docs/tracking.md` explains each part and
+//! measures what it buys (the switches in [`Parts`] drive that ablation).
 //!
 //! One update:
-//! 1. predict the box with the Kalman filter ([`super::kalman`]);
+//! 1. predict the box with the Kalman filter ([`super::kalman`]), and correct its
+//!    centre with the correlation peak there ([`super::correlation`]);
 //! 2. convert only a search region around the prediction to HSV and back-project the
 //!    model there (the whole frame when lost or when the prediction left the image);
 //! 3. run `cv::CamShift` from the predicted window (locked) or from the best colour
@@ -14,8 +17,11 @@
 //! 5. check the window: back-projection mass against the initial one, Bhattacharyya
 //!    similarity of its histogram to the model, the Kalman gate on its centre, and,
 //!    when the frame has depth, whether something nearer than the target covers it;
-//! 6. accepted: Kalman update, `Locked`. Refused: coast on the prediction
-//!    (`Coasting`), and after `lost_after_us` report `Lost`.
+//! 6. the correlation peak is withdrawn when the colour window merged with a
+//!    look-alike seen near the target, or something nearer covers it;
+//! 7. accepted (either cue): Kalman update, `Locked`, and on a confident frame the
+//!    correlation filter learns. Refused: coast on the prediction (`Coasting`), and
+//!    after `lost_after_us` report `Lost`.
 
 use opencv::core::{self, CV_32F, Mat, Rect, Scalar};
 use opencv::imgproc;
