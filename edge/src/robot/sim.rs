@@ -703,7 +703,8 @@ enum SimControl {
     Detach,
     SetFaults(Faults),
     SetPose(Pose),
-    Inject(Fault, bool),
+    /// Answered once applied, so what the caller sends next meets the fault.
+    Inject(Fault, bool, tokio::sync::oneshot::Sender<()>),
 }
 
 /// A view of a running simulator and its controls; cheap to clone, so a test or the
@@ -744,7 +745,16 @@ impl SimProbe {
     /// Turns an injected fault on or off ([`SimMcu::inject`]); `Fault::Reboot` with
     /// `true` reboots the MCU at once.
     pub async fn inject(&self, fault: Fault, on: bool) {
-        let _ = self.control.send(SimControl::Inject(fault, on)).await;
+        let (applied, done) = tokio::sync::oneshot::channel();
+        if self
+            .control
+            .send(SimControl::Inject(fault, on, applied))
+            .await
+            .is_ok()
+        {
+            // The simulator applies it between frames; an ended simulator drops it.
+            let _ = done.await;
+        }
     }
 
     /// Pulls the cable (`false`: the attached transport is dropped, so the Pi sees the
@@ -930,9 +940,10 @@ async fn run(
                 }
                 Some(SimControl::SetFaults(faults)) => core.set_faults(faults),
                 Some(SimControl::SetPose(pose)) => core.set_pose(pose),
-                Some(SimControl::Inject(fault, on)) => {
+                Some(SimControl::Inject(fault, on, applied)) => {
                     core.advance(started.elapsed(), &mut out);
                     core.inject(fault, on);
+                    let _ = applied.send(());
                 }
                 None => control_open = false,
             },
