@@ -125,7 +125,11 @@ pub struct Scores {
     /// Mean centre error over the scored frames the tracker gave a box for, px.
     pub mean_center_error: f32,
     pub frames_lost: u32,
+    /// Median time of one `update`, ms.
     pub ms_per_frame: f64,
+    /// Mean time of one `update`, ms: for the lock, which runs its detector on every
+    /// Nth frame, the cost at the detector's real rate (the median skips it).
+    pub mean_ms_per_frame: f64,
     pub frames_scored: usize,
 }
 
@@ -148,6 +152,11 @@ impl Scores {
             },
             frames_lost: record.frames_lost,
             ms_per_frame: median(&record.update_ms),
+            mean_ms_per_frame: if record.update_ms.is_empty() {
+                0.0
+            } else {
+                record.update_ms.iter().sum::<f64>() / record.update_ms.len() as f64
+            },
             frames_scored: record.center_errors.len(),
         }
     }
@@ -182,6 +191,7 @@ mod tests {
         assert!((s.precision_20 - 0.5).abs() < 1e-6);
         assert!((s.mean_center_error - 35.0 / 3.0).abs() < 1e-4);
         assert_eq!(s.ms_per_frame, 3.0);
+        assert_eq!(s.mean_ms_per_frame, 3.0);
         let success = success_curve(&r.ious);
         // IoU > 0 at threshold 0: frames 1 and 4 (the far box has IoU exactly 0)
         assert_eq!(success[0], 0.5);
