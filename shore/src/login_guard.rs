@@ -153,20 +153,7 @@ impl LoginGuard {
         username: &str,
     ) -> Result<LoginPass, LoginRefused> {
         let now = Instant::now();
-        if let Some(address) = address.map(address_key) {
-            let mut blocked = lock(&self.blocked);
-            match blocked.get(&address) {
-                Some(until) if *until > now => {
-                    return Err(LoginRefused::Address {
-                        retry_after: *until - now,
-                    });
-                }
-                Some(_) => {
-                    blocked.remove(&address);
-                }
-                None => {}
-            }
-        }
+        self.check_address(address)?;
         let slot = {
             let mut backing_off = lock(&self.backing_off);
             match backing_off.get(username) {
@@ -201,10 +188,32 @@ impl LoginGuard {
             .await
             .map_err(|_| LoginRefused::Busy)?
             .map_err(|_| LoginRefused::Busy)?;
+        // Again at the password check: guesses sent at once all pass the first check
+        // before any of them has failed, and the failures meanwhile may block them.
+        self.check_address(address)?;
         Ok(LoginPass {
             _hashing: hashing,
             _account: account,
         })
+    }
+
+    /// Refuses an address blocked by its failures (forgets an expired block).
+    fn check_address(&self, address: Option<IpAddr>) -> Result<(), LoginRefused> {
+        let Some(address) = address.map(address_key) else {
+            return Ok(());
+        };
+        let now = Instant::now();
+        let mut blocked = lock(&self.blocked);
+        match blocked.get(&address) {
+            Some(until) if *until > now => Err(LoginRefused::Address {
+                retry_after: *until - now,
+            }),
+            Some(_) => {
+                blocked.remove(&address);
+                Ok(())
+            }
+            None => Ok(()),
+        }
     }
 
     /// Records a failed login from `address`, of `account` when that account exists:
