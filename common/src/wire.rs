@@ -376,6 +376,19 @@ pub enum McuHealth {
     Disconnected,
 }
 
+impl McuHealth {
+    /// The state's name as the wire spells it (`snake_case`), for events and metrics.
+    pub fn name(self) -> &'static str {
+        match self {
+            McuHealth::Connected => "connected",
+            McuHealth::Connecting => "connecting",
+            McuHealth::Unresponsive => "unresponsive",
+            McuHealth::Rebooted => "rebooted",
+            McuHealth::Disconnected => "disconnected",
+        }
+    }
+}
+
 /// The MCU link and what the MCU last said.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct McuStatus {

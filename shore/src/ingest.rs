@@ -1154,14 +1154,7 @@ pub fn mcu_events(
 ) -> Vec<(&'static str, String)> {
     use seatrack_common::wire::McuHealth;
     fn name(health: Option<McuHealth>) -> &'static str {
-        match health {
-            Some(McuHealth::Connected) => "connected",
-            Some(McuHealth::Connecting) => "connecting",
-            Some(McuHealth::Unresponsive) => "unresponsive",
-            Some(McuHealth::Rebooted) => "rebooted",
-            Some(McuHealth::Disconnected) => "disconnected",
-            None => "unknown",
-        }
+        health.map_or("unknown", McuHealth::name)
     }
     let mut events = Vec::new();
     let was = previous.and_then(|p| p.health);

@@ -273,14 +273,7 @@ impl Metrics {
         mcu: &seatrack_common::wire::McuStatus,
     ) {
         use seatrack_common::wire::McuHealth;
-        let state = match mcu.health {
-            Some(McuHealth::Connected) => "connected",
-            Some(McuHealth::Connecting) => "connecting",
-            Some(McuHealth::Unresponsive) => "unresponsive",
-            Some(McuHealth::Rebooted) => "rebooted",
-            Some(McuHealth::Disconnected) => "disconnected",
-            None => "unknown",
-        };
+        let state = mcu.health.map_or("unknown", McuHealth::name);
         let robot = robot_id.to_string();
         for name in MCU_HEALTH_STATES {
             self.mcu_health

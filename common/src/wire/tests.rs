@@ -476,6 +476,11 @@ fn the_mcu_health_fields_are_optional_on_the_wire() {
         (McuHealth::Disconnected, "disconnected"),
     ] {
         assert_eq!(serde_json::to_value(health).unwrap(), name);
+        assert_eq!(
+            health.name(),
+            name,
+            "events and metrics spell it as the wire"
+        );
         assert!(
             example("RobotStatus").contains("\"health\": \"connected\"")
                 && crate::wire::examples::PROTOCOL_MD.contains(&format!("`{name}`")),
