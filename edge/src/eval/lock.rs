@@ -109,15 +109,6 @@ impl LockTracker {
     }
 }
 
-fn to_px(b: BBox) -> BoxPx {
-    BoxPx {
-        x: b.x,
-        y: b.y,
-        width: b.width,
-        height: b.height,
-    }
-}
-
 impl Tracker for LockTracker {
     fn name(&self) -> &'static str {
         NAME
@@ -127,7 +118,7 @@ impl Tracker for LockTracker {
         // What the operator's screen shows on the first frame: the detector's boxes.
         let run = self.detect(frame)?;
         self.core.apply_detections(&run);
-        let target = to_px(bbox);
+        let target = BoxPx::from(bbox);
         let under = self
             .core
             .candidates()
@@ -176,7 +167,7 @@ impl Tracker for LockTracker {
         self.frames += 1;
         Ok(match perception.locked {
             Some((b, state, confidence)) if state != TrackState::Lost => Estimate {
-                bbox_in_image: Some(BBox::new(b.x, b.y, b.width, b.height)),
+                bbox_in_image: Some(BBox::from(b)),
                 state,
                 confidence,
             },

@@ -109,10 +109,6 @@ impl Restart {
     }
 }
 
-fn to_bbox(b: BoxPx) -> BBox {
-    BBox::new(b.x, b.y, b.width, b.height)
-}
-
 fn start_tracker(frame: &Frame, bbox: BBox) -> Result<Box<dyn Tracker + Send>, TrackError> {
     let mut tracker = TrackerKind::CamShiftKalman.create()?;
     tracker.init(frame, bbox)?;
@@ -139,7 +135,7 @@ impl TargetLock {
         frame: &Frame,
         region: BoxPx,
     ) -> Result<TargetLock, TrackError> {
-        let tracker = start_tracker(frame, to_bbox(region))?;
+        let tracker = start_tracker(frame, BBox::from(region))?;
         Ok(TargetLock {
             track_id,
             class_id: None,

@@ -259,13 +259,7 @@ pub fn decode(
         OutputLayout::YoloV5 { boxes } => {
             let stride = classes + 5;
             for row in output.chunks_exact(stride).take(boxes) {
-                let objectness = row[4];
-                if !passes(objectness, confidence_threshold) {
-                    continue;
-                }
-                let (class_id, class_p) = best_class(row[5..].iter().copied());
-                let confidence = objectness * class_p;
-                if confidence >= confidence_threshold {
+                if let Some((class_id, confidence)) = row_score(row, confidence_threshold) {
                     push(row[0], row[1], row[2], row[3], class_id, confidence);
                 }
             }
@@ -282,13 +276,7 @@ pub fn decode(
                 for gy in 0..grid_h {
                     for gx in 0..grid_w {
                         let Some(row) = rows.next() else { return };
-                        let objectness = row[4];
-                        if !passes(objectness, confidence_threshold) {
-                            continue;
-                        }
-                        let (class_id, class_p) = best_class(row[5..].iter().copied());
-                        let confidence = objectness * class_p;
-                        if confidence >= confidence_threshold {
+                        if let Some((class_id, confidence)) = row_score(row, confidence_threshold) {
                             let cx = (row[0] + gx as f32) * s;
                             let cy = (row[1] + gy as f32) * s;
                             let (w, h) = (row[2].exp() * s, row[3].exp() * s);
@@ -308,6 +296,19 @@ pub fn decode(
             }
         }
     }
+}
+
+/// A `[x, y, w, h, objectness, classes...]` row's best class and score (objectness x
+/// class score) when it reaches `threshold`; rows whose objectness alone falls short
+/// are rejected before the class loop.
+fn row_score(row: &[f32], threshold: f32) -> Option<(usize, f32)> {
+    let objectness = row[4];
+    if !passes(objectness, threshold) {
+        return None;
+    }
+    let (class_id, class_p) = best_class(row[5..].iter().copied());
+    let confidence = objectness * class_p;
+    (confidence >= threshold).then_some((class_id, confidence))
 }
 
 /// The index and value of the largest finite score (0, NaN-free 0.0 when none is finite).
