@@ -185,6 +185,7 @@ impl Demo {
         let operator = demo_user(&store, "operator", Role::Operator).await?;
         let viewer = demo_user(&store, "viewer", Role::Viewer).await?;
 
+        let zenoh_access_control = shore_settings.access_control.is_some();
         let session = open(shore_settings, "the shore").await?;
         let shutdown = CancellationToken::new();
         let shore_options = ShoreOptions {
@@ -200,6 +201,7 @@ impl Demo {
                 web_dir: Some(seatrack_shore::cli::default_web_dir()),
                 ..seatrack_shore::api::ApiOptions::default()
             },
+            zenoh_access_control,
             ..ShoreOptions::default()
         };
         let shore = Shore::start(

@@ -1,7 +1,7 @@
 //! Structured logging to stderr, set up once at start-up.
 
 use seatrack_common::session::{Security, ZenohSettings};
-use tracing_subscriber::EnvFilter;
+use tracing_subscriber::{EnvFilter, Layer};
 
 /// Installs the global subscriber: `filter` if given, else `RUST_LOG`, else `info`.
 pub fn init(filter: Option<&str>) -> anyhow::Result<()> {
@@ -11,9 +11,17 @@ pub fn init(filter: Option<&str>) -> anyhow::Result<()> {
             EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info,zenoh=warn"))
         }
     };
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
+    let log = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
+        .with_filter(filter);
+    let subscriber = tracing_subscriber::registry().with(log);
+    // The shore's `/metrics` counts zenoh's refused TLS handshakes from its events,
+    // whatever the log filter says (the layer filters for itself).
+    #[cfg(feature = "shore")]
+    let subscriber = subscriber.with(seatrack_shore::zenoh_refusals::tls_refusal_layer());
+    subscriber
         .try_init()
         .map_err(|e| anyhow::anyhow!("cannot install the log subscriber: {e}"))
 }

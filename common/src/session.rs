@@ -456,6 +456,9 @@ impl ZenohSettings {
         }
         if let Some(access_control) = &self.access_control {
             set("access_control", access_control.to_json().to_string())?;
+            // Read-only, for the drops zenoh's `stats` count (the shore's
+            // `zenoh_refusals`); the access control above denies it to every remote.
+            set("adminspace/enabled", "true".into())?;
         }
         Ok(config)
     }

@@ -152,6 +152,8 @@ impl ServerArgs {
             command_burst: self.command_burst,
             retention: (self.retention_days > 0)
                 .then(|| Duration::from_secs(u64::from(self.retention_days) * 86_400)),
+            // Set from the zenoh settings, once they are known (`serve`).
+            zenoh_access_control: false,
         }
     }
 }
@@ -268,6 +270,7 @@ async fn serve(args: ServerArgs) -> anyhow::Result<()> {
     let (settings, enrolled) = zenoh_settings(&args.zenoh)?;
     let config = settings.to_config()?;
     let mut options = args.options();
+    options.zenoh_access_control = settings.access_control.is_some();
     options.ingest.enrolled = enrolled;
     let session = zenoh::open(config)
         .await

@@ -21,6 +21,7 @@ pub mod role;
 pub mod store;
 #[cfg(any(test, feature = "testing"))]
 pub mod testing;
+pub mod zenoh_refusals;
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -61,6 +62,9 @@ pub struct ShoreOptions {
     pub command_burst: u32,
     /// Fleet-log rows older than this are deleted; `None` keeps everything.
     pub retention: Option<Duration>,
+    /// The session enforces zenoh's access control (and so has its admin space open):
+    /// its drops are counted in `/metrics` ([`zenoh_refusals`]).
+    pub zenoh_access_control: bool,
 }
 
 impl Default for ShoreOptions {
@@ -72,6 +76,7 @@ impl Default for ShoreOptions {
             command_rate: 5.0,
             command_burst: 10,
             retention: Some(DEFAULT_RETENTION),
+            zenoh_access_control: false,
         }
     }
 }
@@ -123,6 +128,13 @@ impl Shore {
             RateLimiter::new(options.command_rate, options.command_burst),
         ));
         let frames_dir = options.ingest.frames_dir.clone();
+        let tracker = TaskTracker::new();
+        tracker.spawn(zenoh_refusals::watch(
+            session.clone(),
+            metrics.clone(),
+            options.zenoh_access_control,
+            shutdown.child_token(),
+        ));
         let ingest = Ingest::new(
             session,
             store.clone(),
@@ -132,7 +144,6 @@ impl Shore {
             events,
             options.ingest.clone(),
         );
-        let tracker = TaskTracker::new();
         ingest.start(&tracker, shutdown.child_token()).await?;
         if let Some(retention) = options.retention {
             let store = store.clone();

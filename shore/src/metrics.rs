@@ -63,7 +63,9 @@ pub struct Metrics {
     /// Zenoh messages refused before any state or storage saw them, by `reason`
     /// (`unknown_robot`: not an enrolled robot; `seq_conflict`: a seq already stored
     /// with other content; `unmatched_ack`: an ack no command of this robot waits
-    /// for). No robot label: made-up robot ids cannot grow the series.
+    /// for; zenoh's own, see `crate::zenoh_refusals`: `tls_handshake`, a TLS
+    /// handshake refused, and `access_control`, a message its access control dropped).
+    /// No robot label: made-up robot ids cannot grow the series.
     pub zenoh_refused: Family<Labels, Counter>,
     /// Login attempts by `result`: `ok`, `wrong_credentials`, or refused before any
     /// check: `address` (too many failures from it), `account` (too many waiting for
@@ -243,9 +245,14 @@ impl Metrics {
     }
 
     pub fn count_zenoh_refused(&self, reason: &str) {
+        self.count_zenoh_refused_by(reason, 1);
+    }
+
+    /// Adds `count` refusals (0 still makes the series appear).
+    pub fn count_zenoh_refused_by(&self, reason: &str, count: u64) {
         self.zenoh_refused
             .get_or_create(&vec![("reason", reason.to_owned())])
-            .inc();
+            .inc_by(count);
     }
 
     pub fn count_command(&self, outcome: &str) {

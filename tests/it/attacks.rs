@@ -15,10 +15,21 @@ use seatrack::fleet;
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::ZenohSettings;
 use seatrack_common::wire::{self, Command, CommandAck, RobotStatus, TrackUpdate, examples};
-use seatrack_tests::{wait_until_long, within, within_long};
+use seatrack_tests::{count_zenoh_tls_refusals, wait_until_long, within, within_long};
 use zenoh::sample::Sample;
 
+use crate::shore_support::metric_value;
 use crate::system_support::Api;
+
+/// The shore's `/metrics` series of what zenoh itself refused.
+const TLS_REFUSED: &str = "seatrack_shore_zenoh_refused_total{reason=\"tls_handshake\"}";
+const ACCESS_DENIED: &str = "seatrack_shore_zenoh_refused_total{reason=\"access_control\"}";
+
+async fn metric(api: &Api, series: &str) -> u64 {
+    let (status, text) = api.get("/metrics").await;
+    assert_eq!(status, reqwest::StatusCode::OK);
+    metric_value(text.as_str().expect("metrics are text"), series)
+}
 
 fn example<T: wire::WireMessage>(name: &str) -> T {
     wire::decode(examples::get(name).unwrap().as_bytes()).unwrap()
@@ -119,6 +130,7 @@ async fn peers(session: &zenoh::Session) -> usize {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn the_secured_demo_refuses_unauthenticated_peers_and_robots_speaking_for_others() {
+    count_zenoh_tls_refusals();
     let dir = tempfile::tempdir().unwrap();
     // A second enrolled robot, the attacker with real credentials of its own.
     let fleet_dir = dir.path().join("fleet");
@@ -144,6 +156,9 @@ async fn the_secured_demo_refuses_unauthenticated_peers_and_robots_speaking_for_
     assert!(demo.zenoh_endpoint.starts_with("tls/127.0.0.1:"));
     let port = demo.zenoh_endpoint.rsplit(':').next().unwrap().to_owned();
     let api = Api::login(&demo.url, &demo.operator.username, &demo.operator.password).await;
+    // (The TLS count is the process's, which other tests share: compared, not equal.)
+    let tls_refused_before = metric(&api, TLS_REFUSED).await;
+    let denied_before = metric(&api, ACCESS_DENIED).await;
 
     let seen = Seen::default();
     let watcher = seen.clone();
@@ -192,6 +207,11 @@ async fn the_secured_demo_refuses_unauthenticated_peers_and_robots_speaking_for_
         );
         assert_eq!(peers(session).await, 0, "{who} got a link to the shore");
     }
+    // Both were refused in the TLS handshake, and the shore counts that.
+    wait_until_long("the refused handshakes in /metrics", async || {
+        metric(&api, TLS_REFUSED).await >= tls_refused_before + 2
+    })
+    .await;
 
     // 3. An enrolled robot speaking for another: its link is up, every forgery is
     //    refused by the shore's access control.
@@ -262,6 +282,12 @@ async fn the_secured_demo_refuses_unauthenticated_peers_and_robots_speaking_for_
             "the shore took a forged {topic:?} for {victim}"
         );
     }
+    // Each forged put was dropped by zenoh's access control on arrival, and counted
+    // (the journal query never leaves the rogue: it is told of no journal to ask).
+    wait_until_long("the access control's drops in /metrics", async || {
+        metric(&api, ACCESS_DENIED).await >= denied_before + forged.len() as u64
+    })
+    .await;
 
     // 4. A real command: the victim obeys it (its first ack is this command's, so no
     //    forged command was obeyed before it), and the rogue overhears nothing of it.

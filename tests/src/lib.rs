@@ -7,6 +7,20 @@ use std::time::Duration;
 
 use seatrack_common::session::ZenohSettings;
 
+/// Installs, once for the test binary, the tracing layer that counts zenoh's refused
+/// TLS handshakes for the shore's `/metrics` (`seatrack`'s logging installs it in the
+/// binaries), and nothing else: tests log nothing.
+pub fn count_zenoh_tls_refusals() {
+    static INSTALLED: std::sync::Once = std::sync::Once::new();
+    INSTALLED.call_once(|| {
+        use tracing_subscriber::layer::SubscriberExt;
+        let subscriber = tracing_subscriber::registry()
+            .with(seatrack_shore::zenoh_refusals::tls_refusal_layer());
+        tracing::subscriber::set_global_default(subscriber)
+            .expect("no other global subscriber in the test binary");
+    });
+}
+
 /// The longest any single await in a test may take.
 pub const STEP_TIMEOUT: Duration = Duration::from_secs(10);
 
