@@ -6,14 +6,14 @@
 //! How long tracks take under this load is measured by `seatrack edge --bench`, not
 //! asserted here.
 
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::ZenohSettings;
 use seatrack_common::wire::{self, FrameMeta, TrackUpdate, examples};
-use seatrack_edge::link::journal::{Journal, JournalCaps};
+use seatrack_edge::link::journal::{Journal, JournalCaps, SharedJournal};
 use seatrack_edge::link::publisher::{EdgeLink, OutgoingFrame};
 use seatrack_tests::{ANY_PORT, open_listening, open_session, wait_until, within};
 use zenoh::handlers::FifoChannel;
@@ -58,9 +58,7 @@ async fn tracks_are_not_held_up_by_a_backed_up_frame_link() {
     )
     .await
     .unwrap();
-    let journal = Arc::new(Mutex::new(
-        Journal::open(dir.path(), JournalCaps::default()).unwrap(),
-    ));
+    let journal = SharedJournal::new(Journal::open(dir.path(), JournalCaps::default()).unwrap());
     let link = Arc::new(
         EdgeLink::open(&edge, robot_id.clone(), journal)
             .await

@@ -1,12 +1,10 @@
 //! The edge's Zenoh link on real sessions: journal-then-publish, frames with their
 //! metadata, liveliness, and command intake.
 
-use std::sync::{Arc, Mutex};
-
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::wire::{self, Command, FrameMeta, JournalQuery, TrackUpdate, examples};
 use seatrack_edge::link::commands::{CommandIntake, DEFAULT_MAX_COMMAND_AGE, Intake};
-use seatrack_edge::link::journal::{Journal, JournalCaps};
+use seatrack_edge::link::journal::{Journal, JournalCaps, SharedJournal};
 use seatrack_edge::link::publisher::{EdgeLink, OutgoingFrame};
 use seatrack_tests::{SessionPair, wait_until, within};
 use zenoh::sample::SampleKind;
@@ -19,9 +17,7 @@ fn example<T: wire::WireMessage>(name: &str) -> T {
 async fn tracks_are_journaled_then_published_with_their_sequence_number() {
     let dir = tempfile::tempdir().unwrap();
     let robot_id = RobotId::new("sphere-21").unwrap();
-    let journal = Arc::new(Mutex::new(
-        Journal::open(dir.path(), JournalCaps::default()).unwrap(),
-    ));
+    let journal = SharedJournal::new(Journal::open(dir.path(), JournalCaps::default()).unwrap());
     let pair = SessionPair::open().await;
     let tracks = within(
         "subscribe",
@@ -75,8 +71,6 @@ async fn tracks_are_journaled_then_published_with_their_sequence_number() {
         assert_eq!(received.frame_seq, expected_seq - 1);
     }
     let page = journal
-        .lock()
-        .unwrap()
         .page(
             &robot_id,
             JournalQuery {
@@ -104,9 +98,7 @@ async fn tracks_are_journaled_then_published_with_their_sequence_number() {
 async fn frames_stream_as_jpeg_with_metadata() {
     let dir = tempfile::tempdir().unwrap();
     let robot_id = RobotId::new("sphere-22").unwrap();
-    let journal = Arc::new(Mutex::new(
-        Journal::open(dir.path(), JournalCaps::default()).unwrap(),
-    ));
+    let journal = SharedJournal::new(Journal::open(dir.path(), JournalCaps::default()).unwrap());
     let pair = SessionPair::open().await;
     let frames = within(
         "subscribe",

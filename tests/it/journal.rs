@@ -1,14 +1,12 @@
 //! The edge journal over Zenoh: backfill returns exactly the missing sequence numbers,
 //! count queries count a range (dropped entries included) and bad ones are refused.
 
-use std::sync::{Arc, Mutex};
-
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::wire::{
     self, AckOutcome, CommandAck, JournalCount, JournalCountQuery, JournalPage, JournalQuery,
     JournalRecord, examples,
 };
-use seatrack_edge::link::journal::{Journal, JournalCaps};
+use seatrack_edge::link::journal::{Journal, JournalCaps, SharedJournal};
 use seatrack_edge::link::journal_server;
 use seatrack_tests::{SessionPair, wait_until, within};
 use tokio_util::sync::CancellationToken;
@@ -49,7 +47,7 @@ async fn backfill_after_a_gap_returns_exactly_the_missing_entries() {
         };
         journal.append(0, JournalRecord::Ack(ack)).unwrap();
     }
-    let journal = Arc::new(Mutex::new(journal));
+    let journal = SharedJournal::new(journal);
     let pair = SessionPair::open().await;
     let shutdown = CancellationToken::new();
     let server = tokio::spawn(journal_server::serve(
@@ -129,7 +127,7 @@ async fn count_queries_count_a_range_and_say_what_was_dropped() {
     }
     let first = journal.first_available_seq();
     assert!(first > 1, "the caps dropped the oldest entries");
-    let journal = Arc::new(Mutex::new(journal));
+    let journal = SharedJournal::new(journal);
     let pair = SessionPair::open().await;
     let shutdown = CancellationToken::new();
     let server = tokio::spawn(journal_server::serve(

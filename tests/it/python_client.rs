@@ -3,7 +3,7 @@
 //! and sends it a command: the wire format is language-neutral and documented truly.
 
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::Duration;
 
 use seatrack_common::keys::RobotId;
@@ -14,7 +14,7 @@ use seatrack_common::wire::{
     examples,
 };
 use seatrack_edge::link::commands::{CommandIntake, DEFAULT_MAX_COMMAND_AGE, Intake};
-use seatrack_edge::link::journal::{Journal, JournalCaps};
+use seatrack_edge::link::journal::{Journal, JournalCaps, SharedJournal};
 use seatrack_edge::link::journal_server;
 use seatrack_edge::link::publisher::{EdgeLink, OutgoingFrame};
 use seatrack_tests::{ANY_PORT, open_listening, within};
@@ -41,9 +41,7 @@ async fn the_python_client_reads_everything_and_commands_the_edge() {
     );
     let robot_id = RobotId::new("sphere-41").unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let journal = Arc::new(Mutex::new(
-        Journal::open(dir.path(), JournalCaps::default()).unwrap(),
-    ));
+    let journal = SharedJournal::new(Journal::open(dir.path(), JournalCaps::default()).unwrap());
     let (edge, endpoint) =
         open_listening(ZenohSettings::loopback(vec![ANY_PORT.to_owned()], vec![])).await;
     let link = Arc::new(

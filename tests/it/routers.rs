@@ -1,12 +1,10 @@
 //! The fleet topology beyond one WiFi cell: edges and the shore as clients of Zenoh
 //! routers, one router and two linked ones (robot site and shore site).
 
-use std::sync::{Arc, Mutex};
-
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::ZenohSettings;
 use seatrack_common::wire::{self, JournalPage, JournalQuery, TrackUpdate, examples};
-use seatrack_edge::link::journal::{Journal, JournalCaps};
+use seatrack_edge::link::journal::{Journal, JournalCaps, SharedJournal};
 use seatrack_edge::link::journal_server;
 use seatrack_edge::link::publisher::EdgeLink;
 use seatrack_tests::{ANY_PORT, open_listening, open_session, wait_until, within};
@@ -18,9 +16,7 @@ use zenoh::sample::SampleKind;
 async fn edge_to_shore(edge_router: &str, shore_router: &str) {
     let robot_id = RobotId::new("sphere-31").unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let journal = Arc::new(Mutex::new(
-        Journal::open(dir.path(), JournalCaps::default()).unwrap(),
-    ));
+    let journal = SharedJournal::new(Journal::open(dir.path(), JournalCaps::default()).unwrap());
 
     let shore = open_session(ZenohSettings::client(vec![shore_router.to_owned()])).await;
     let tracks = within(

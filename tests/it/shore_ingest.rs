@@ -4,13 +4,13 @@
 //! the count probe against the edge's own journal and queryable skips what live
 //! ingest stored and reads in full after a missed track or ack.
 
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::ZenohSettings;
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{self, AckOutcome, CommandAck, JournalCount, JournalRecord};
-use seatrack_edge::link::journal::{Journal, JournalCaps};
+use seatrack_edge::link::journal::{Journal, JournalCaps, SharedJournal};
 use seatrack_edge::link::journal_server;
 use seatrack_shore::ingest::{BackfillReport, BackfillScope, Ingest};
 use seatrack_shore::store::{CommandAnswer, CommandRecord, Store, TimeRange, TrackSource};
@@ -289,7 +289,7 @@ async fn refused_payloads_are_counted_per_robot_and_valid_ones_kept() {
 struct JournalRobot {
     robot_id: RobotId,
     session: zenoh::Session,
-    journal: Arc<Mutex<Journal>>,
+    journal: SharedJournal,
     shutdown: CancellationToken,
     _dir: tempfile::TempDir,
 }
@@ -299,9 +299,8 @@ impl JournalRobot {
     /// the fleet log and the shore's session reaches its journal queryable.
     async fn connect(shore: &TestShore, name: &str) -> JournalRobot {
         let dir = tempfile::tempdir().unwrap();
-        let journal = Arc::new(Mutex::new(
-            Journal::open(dir.path(), JournalCaps::default()).unwrap(),
-        ));
+        let journal =
+            SharedJournal::new(Journal::open(dir.path(), JournalCaps::default()).unwrap());
         let session = open_session(ZenohSettings::loopback(
             vec![],
             vec![shore.endpoint.clone()],
@@ -341,12 +340,15 @@ impl JournalRobot {
     }
 
     fn journal_track(&self) -> wire::TrackUpdate {
-        let mut journal = self.journal.lock().unwrap();
-        let update = track_update(&self.robot_id, journal.next_seq(), &[1, 2]);
-        journal
-            .append(now_us(), JournalRecord::Track(update.clone()))
+        let mut update = None;
+        self.journal
+            .append_next(now_us(), |seq| {
+                let track = track_update(&self.robot_id, seq, &[1, 2]);
+                update = Some(track.clone());
+                JournalRecord::Track(track)
+            })
             .unwrap();
-        update
+        update.expect("the record was made")
     }
 
     async fn put(&self, topic: Topic, payload: Vec<u8>) {
@@ -374,20 +376,19 @@ impl JournalRobot {
 
     /// Journals an ack of `command_id` and publishes it if `publish`; returns its seq.
     async fn ack(&self, command_id: &str, publish: bool) -> u64 {
-        let ack = {
-            let mut journal = self.journal.lock().unwrap();
-            let ack = CommandAck {
-                robot_id: self.robot_id.clone(),
-                seq: journal.next_seq(),
-                command_id: command_id.to_owned(),
-                acked_at_us: now_us(),
-                outcome: AckOutcome::Accepted,
-            };
-            journal
-                .append(now_us(), JournalRecord::Ack(ack.clone()))
-                .unwrap();
-            ack
+        let mut ack = CommandAck {
+            robot_id: self.robot_id.clone(),
+            seq: 0,
+            command_id: command_id.to_owned(),
+            acked_at_us: now_us(),
+            outcome: AckOutcome::Accepted,
         };
+        self.journal
+            .append_next(now_us(), |seq| {
+                ack.seq = seq;
+                JournalRecord::Ack(ack.clone())
+            })
+            .unwrap();
         if publish {
             self.put(Topic::Ack, wire::encode(&ack)).await;
         }

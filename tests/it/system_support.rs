@@ -4,7 +4,6 @@
 //! (the edge journal's track sequence numbers against the fleet log's).
 
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
 
 use seatrack_common::keys::RobotId;
 use seatrack_common::session::ZenohSettings;
@@ -12,7 +11,7 @@ use seatrack_common::wire::{
     self, JournalCount, JournalCountQuery, JournalPage, JournalQuery, JournalRecord, WireMessage,
 };
 use seatrack_edge::config::EdgeConfig;
-use seatrack_edge::link::journal::{Journal, JournalCaps};
+use seatrack_edge::link::journal::{Journal, JournalCaps, SharedJournal};
 use seatrack_edge::link::journal_server;
 use seatrack_shore::store::Store;
 use seatrack_tests::{open_session, wait_until, wait_until_long, within, within_long};
@@ -124,9 +123,9 @@ async fn serve_journal(
     robot_id: &RobotId,
     dir: &Path,
 ) -> CancellationToken {
-    let journal = Arc::new(Mutex::new(
+    let journal = SharedJournal::new(
         Journal::open(dir, JournalCaps::default()).expect("open the edge journal"),
-    ));
+    );
     let stop = CancellationToken::new();
     let serving = tokio::spawn(journal_server::serve(
         session.clone(),

@@ -11,6 +11,13 @@
 //! open, every segment is scanned and the newest one is truncated after its last whole
 //! record whose CRC matches; nothing before that point is lost. Sequence numbers are
 //! contiguous from 1 across restarts, so `dropped = first_available_seq - 1`.
+//!
+//! Sharing: [`Journal`] is one owner's. The edge's tasks share it as a
+//! [`SharedJournal`] (`shared`): appends take its lock only for the write into the
+//! page cache; reads (pages, counts) take a [`JournalSnapshot`] of the segment list
+//! under the lock and read the files without it; fsync runs on its own thread with
+//! duplicated file handles. So neither a backfill's page reads nor an fsync ever
+//! holds up publishing.
 
 use std::fs::{self, File, OpenOptions};
 use std::io::{self, BufReader, Read, Write};
@@ -21,6 +28,9 @@ use seatrack_common::keys::RobotId;
 use seatrack_common::wire::{
     JournalCount, JournalCountQuery, JournalEntry, JournalPage, JournalQuery, JournalRecord,
 };
+
+mod shared;
+pub use shared::{JournalSyncer, SharedJournal};
 
 const HEADER_BYTES: u64 = 8;
 /// Largest record accepted, in bytes (a `TrackUpdate` is a few kB).
@@ -64,6 +74,16 @@ pub enum JournalError {
     RecordTooLarge { len: usize },
     #[error("journal entry seq {seq} is not the next sequence number {expected}")]
     OutOfSequence { seq: u64, expected: u64 },
+    #[error("cannot start the journal's sync thread: {0}")]
+    SyncThread(io::Error),
+}
+
+impl JournalError {
+    /// A segment file that was listed is gone: the caps dropped it while a reader
+    /// without the writer's lock was on its way to it.
+    fn is_vanished_segment(&self) -> bool {
+        matches!(self, JournalError::Io { source, .. } if source.kind() == io::ErrorKind::NotFound)
+    }
 }
 
 /// One segment file and the range of sequence numbers it holds.
@@ -86,14 +106,43 @@ pub struct Recovery {
     pub records: u64,
 }
 
-/// An open journal. Not shared between threads by itself: wrap it in a mutex.
+/// An open journal, one owner's: the edge shares it as a [`SharedJournal`].
 #[derive(Debug)]
 pub struct Journal {
     dir: PathBuf,
     caps: JournalCaps,
     segments: Vec<Segment>,
+    /// The newest segment, open for appending.
     writer: Option<File>,
+    /// Segments rolled over since the last sync, still to be forced to disk.
+    rolled: Vec<(PathBuf, File)>,
     recovery: Recovery,
+}
+
+/// The segment list of a journal at one instant: enough to read every entry written
+/// before it from the files, without the writer (appends only add after its end; a
+/// segment the caps drop meanwhile is either still open here or gone, see
+/// [`SharedJournal::page`]).
+#[derive(Debug, Clone)]
+pub struct JournalSnapshot {
+    segments: Vec<Segment>,
+}
+
+/// The files of a journal to force to disk, taken from it so the fsync itself runs
+/// without it (duplicated handles: syncing one syncs the file).
+#[derive(Debug)]
+pub struct PendingSync {
+    files: Vec<(PathBuf, File)>,
+}
+
+impl PendingSync {
+    /// Forces the files' written data to stable storage (blocking).
+    pub fn run(self) -> Result<(), JournalError> {
+        for (path, file) in &self.files {
+            file.sync_data().map_err(io_error(path))?;
+        }
+        Ok(())
+    }
 }
 
 fn io_error(path: &Path) -> impl FnOnce(io::Error) -> JournalError + '_ {
@@ -158,6 +207,7 @@ impl Journal {
             caps,
             segments,
             writer: None,
+            rolled: Vec::new(),
             recovery,
         })
     }
@@ -169,20 +219,24 @@ impl Journal {
 
     /// The sequence number the next entry must carry.
     pub fn next_seq(&self) -> u64 {
-        self.segments.last().map_or(1, |s| s.last_seq + 1)
+        next_seq(&self.segments)
     }
 
     /// Oldest sequence number still held (`next_seq` when empty).
     pub fn first_available_seq(&self) -> u64 {
-        self.segments
-            .iter()
-            .find(|s| s.last_seq >= s.first_seq)
-            .map_or(self.next_seq(), |s| s.first_seq)
+        first_available_seq(&self.segments)
     }
 
     /// Entries dropped by the caps since the journal was created.
     pub fn dropped(&self) -> u64 {
         self.first_available_seq() - 1
+    }
+
+    /// The segment list as it is now, to read from without this journal.
+    pub fn snapshot(&self) -> JournalSnapshot {
+        JournalSnapshot {
+            segments: self.segments.clone(),
+        }
     }
 
     /// Total bytes on disk.
@@ -221,7 +275,9 @@ impl Journal {
             .last()
             .is_none_or(|s| s.bytes >= self.caps.segment_bytes);
         if needs_new_segment {
-            self.writer = None;
+            if let (Some(file), Some(segment)) = (self.writer.take(), self.segments.last()) {
+                self.rolled.push((segment.path.clone(), file));
+            }
             let path = self.dir.join(segment_name(seq));
             self.segments.push(Segment {
                 path,
@@ -259,10 +315,19 @@ impl Journal {
 
     /// Forces written entries to stable storage.
     pub fn sync(&mut self) -> Result<(), JournalError> {
-        if let (Some(writer), Some(segment)) = (self.writer.as_mut(), self.segments.last()) {
-            writer.sync_data().map_err(io_error(&segment.path))?;
+        self.pending_sync()?.run()
+    }
+
+    /// What [`Journal::sync`] would force to disk, to be run without the journal:
+    /// the segments rolled over since the last sync and a duplicate of the writer's
+    /// handle. Cheap (no I/O but a `dup`).
+    pub fn pending_sync(&mut self) -> Result<PendingSync, JournalError> {
+        let mut files = std::mem::take(&mut self.rolled);
+        if let (Some(writer), Some(segment)) = (self.writer.as_ref(), self.segments.last()) {
+            let file = writer.try_clone().map_err(io_error(&segment.path))?;
+            files.push((segment.path.clone(), file));
         }
-        Ok(())
+        Ok(PendingSync { files })
     }
 
     fn enforce_caps(&mut self, now_us: i64) -> Result<(), JournalError> {
@@ -295,41 +360,7 @@ impl Journal {
         robot_id: &RobotId,
         query: JournalQuery,
     ) -> Result<JournalPage, JournalError> {
-        let limit = query.limit as usize;
-        let mut entries = Vec::new();
-        let mut bytes = 0u64;
-        // Set when the page is cut (by count or size) before the journal's end.
-        let mut cut_at: Option<u64> = None;
-        for segment in self
-            .segments
-            .iter()
-            .filter(|s| s.last_seq >= query.since.max(s.first_seq))
-        {
-            if cut_at.is_some() {
-                break;
-            }
-            read_records(&segment.path, segment.bytes, |entry, _, record_bytes| {
-                if entry.seq < query.since {
-                    return true;
-                }
-                let full = entries.len() >= limit
-                    || (!entries.is_empty() && bytes + record_bytes > MAX_PAGE_BYTES);
-                if full {
-                    cut_at = Some(entry.seq);
-                    return false;
-                }
-                bytes += record_bytes;
-                entries.push(entry);
-                true
-            })?;
-        }
-        Ok(JournalPage {
-            robot_id: robot_id.clone(),
-            entries,
-            first_available_seq: self.first_available_seq(),
-            dropped: self.dropped(),
-            next_since: cut_at,
-        })
+        read_page(&self.segments, robot_id, query)
     }
 }
 
@@ -342,36 +373,7 @@ impl Journal {
         robot_id: &RobotId,
         query: JournalCountQuery,
     ) -> Result<JournalCount, JournalError> {
-        let until = query.until.unwrap_or_else(|| self.next_seq());
-        let mut count = JournalCount {
-            robot_id: robot_id.clone(),
-            since: query.since,
-            until,
-            tracks: 0,
-            acks: 0,
-            first_available_seq: self.first_available_seq(),
-            dropped: self.dropped(),
-        };
-        for segment in self
-            .segments
-            .iter()
-            .filter(|s| s.last_seq >= query.since.max(s.first_seq) && s.first_seq < until)
-        {
-            read_records(&segment.path, segment.bytes, |entry, _, _| {
-                if entry.seq >= until {
-                    return false;
-                }
-                if entry.seq >= query.since {
-                    match entry.record {
-                        JournalRecord::Track(_) => count.tracks += 1,
-                        JournalRecord::Ack(_) => count.acks += 1,
-                        JournalRecord::Status(_) | JournalRecord::Command(_) => {}
-                    }
-                }
-                true
-            })?;
-        }
-        Ok(count)
+        read_count(&self.segments, robot_id, query)
     }
 
     /// Every entry with `seq >= since`, oldest first, to the journal's end: the pages
@@ -379,22 +381,60 @@ impl Journal {
     /// [`JournalQuery::MAX_LIMIT`] entries and [`MAX_PAGE_BYTES`]), so a long journal is
     /// never all in memory. An error reading a page is the last item.
     pub fn entries_since(&self, robot_id: &RobotId, since: u64) -> EntriesSince<'_> {
+        let robot_id = robot_id.clone();
+        EntriesSince::new(since, move |query| self.page(&robot_id, query))
+    }
+}
+
+impl JournalSnapshot {
+    /// The sequence number the next entry took when the snapshot was made.
+    pub fn next_seq(&self) -> u64 {
+        next_seq(&self.segments)
+    }
+
+    /// Oldest sequence number held when the snapshot was made.
+    pub fn first_available_seq(&self) -> u64 {
+        first_available_seq(&self.segments)
+    }
+
+    /// [`Journal::page`] as of the snapshot.
+    pub fn page(
+        &self,
+        robot_id: &RobotId,
+        query: JournalQuery,
+    ) -> Result<JournalPage, JournalError> {
+        read_page(&self.segments, robot_id, query)
+    }
+
+    /// [`Journal::count`] as of the snapshot.
+    pub fn count(
+        &self,
+        robot_id: &RobotId,
+        query: JournalCountQuery,
+    ) -> Result<JournalCount, JournalError> {
+        read_count(&self.segments, robot_id, query)
+    }
+}
+
+/// The iterator of [`Journal::entries_since`] and [`SharedJournal::entries_since`].
+pub struct EntriesSince<'a> {
+    read_page: Box<dyn FnMut(JournalQuery) -> Result<JournalPage, JournalError> + 'a>,
+    /// Where the next page starts; `None` once the journal's end was read.
+    next_since: Option<u64>,
+    page: std::vec::IntoIter<JournalEntry>,
+}
+
+impl<'a> EntriesSince<'a> {
+    fn new(
+        since: u64,
+        read_page: impl FnMut(JournalQuery) -> Result<JournalPage, JournalError> + 'a,
+    ) -> Self {
         EntriesSince {
-            journal: self,
-            robot_id: robot_id.clone(),
+            read_page: Box::new(read_page),
             next_since: Some(since),
             page: Vec::new().into_iter(),
         }
     }
-}
-
-/// The iterator of [`Journal::entries_since`].
-pub struct EntriesSince<'a> {
-    journal: &'a Journal,
-    robot_id: RobotId,
-    /// Where the next page starts; `None` once the journal's end was read.
-    next_since: Option<u64>,
-    page: std::vec::IntoIter<JournalEntry>,
 }
 
 impl Iterator for EntriesSince<'_> {
@@ -410,7 +450,7 @@ impl Iterator for EntriesSince<'_> {
                 since,
                 limit: JournalQuery::MAX_LIMIT,
             };
-            match self.journal.page(&self.robot_id, query) {
+            match (self.read_page)(query) {
                 // A page cut before the end names where the next one starts; an empty
                 // page is the end whatever it says.
                 Ok(page) => {
@@ -421,6 +461,98 @@ impl Iterator for EntriesSince<'_> {
             }
         }
     }
+}
+
+fn next_seq(segments: &[Segment]) -> u64 {
+    segments.last().map_or(1, |s| s.last_seq + 1)
+}
+
+fn first_available_seq(segments: &[Segment]) -> u64 {
+    segments
+        .iter()
+        .find(|s| s.last_seq >= s.first_seq)
+        .map_or(next_seq(segments), |s| s.first_seq)
+}
+
+/// The page of `query` from `segments` (see [`Journal::page`]).
+fn read_page(
+    segments: &[Segment],
+    robot_id: &RobotId,
+    query: JournalQuery,
+) -> Result<JournalPage, JournalError> {
+    let limit = query.limit as usize;
+    let mut entries = Vec::new();
+    let mut bytes = 0u64;
+    // Set when the page is cut (by count or size) before the journal's end.
+    let mut cut_at: Option<u64> = None;
+    for segment in segments
+        .iter()
+        .filter(|s| s.last_seq >= query.since.max(s.first_seq))
+    {
+        if cut_at.is_some() {
+            break;
+        }
+        read_records(&segment.path, segment.bytes, |entry, _, record_bytes| {
+            if entry.seq < query.since {
+                return true;
+            }
+            let full = entries.len() >= limit
+                || (!entries.is_empty() && bytes + record_bytes > MAX_PAGE_BYTES);
+            if full {
+                cut_at = Some(entry.seq);
+                return false;
+            }
+            bytes += record_bytes;
+            entries.push(entry);
+            true
+        })?;
+    }
+    let first_available_seq = first_available_seq(segments);
+    Ok(JournalPage {
+        robot_id: robot_id.clone(),
+        entries,
+        first_available_seq,
+        dropped: first_available_seq - 1,
+        next_since: cut_at,
+    })
+}
+
+/// The count of `query` over `segments` (see [`Journal::count`]).
+fn read_count(
+    segments: &[Segment],
+    robot_id: &RobotId,
+    query: JournalCountQuery,
+) -> Result<JournalCount, JournalError> {
+    let until = query.until.unwrap_or_else(|| next_seq(segments));
+    let first_available_seq = first_available_seq(segments);
+    let mut count = JournalCount {
+        robot_id: robot_id.clone(),
+        since: query.since,
+        until,
+        tracks: 0,
+        acks: 0,
+        first_available_seq,
+        dropped: first_available_seq - 1,
+    };
+    for segment in segments
+        .iter()
+        .filter(|s| s.last_seq >= query.since.max(s.first_seq) && s.first_seq < until)
+    {
+        read_records(&segment.path, segment.bytes, |entry, _, _| {
+            if entry.seq >= until {
+                return false;
+            }
+            if entry.seq >= query.since {
+                match entry.record {
+                    JournalRecord::Track(_) => count.tracks += 1,
+                    JournalRecord::Ack(_) => count.acks += 1,
+                    JournalRecord::Status(_) | JournalRecord::Command(_) => {}
+                }
+            }
+            true
+        })?;
+    }
+    Ok(count)
 }
 
 fn record_seq(record: &JournalRecord) -> Option<u64> {

@@ -1,17 +1,19 @@
 //! Serves the journal on `seatrack/<robot_id>/journal` as a Zenoh queryable, so the
 //! shore can backfill any range it missed (`since=<seq>;limit=<n>`) or count what a
 //! range holds (`since=<seq>;until=<seq>;count=1`).
-
-use std::sync::{Arc, Mutex};
+//!
+//! Answers are read from a snapshot of the journal's segments ([`SharedJournal`]), so
+//! a backfill paging the journal never holds the lock the publisher appends under.
 
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::wire::{self, JournalRequest};
+
 use tokio_util::sync::CancellationToken;
 
 use zenoh::handlers::FifoChannelHandler;
 use zenoh::query::{Query, Queryable};
 
-use super::journal::Journal;
+use super::journal::{JournalError, SharedJournal};
 use super::publisher::LinkError;
 
 #[derive(Debug, thiserror::Error)]
@@ -46,7 +48,7 @@ pub async fn declare(
 pub async fn serve(
     session: zenoh::Session,
     robot_id: RobotId,
-    journal: Arc<Mutex<Journal>>,
+    journal: SharedJournal,
     shutdown: CancellationToken,
 ) -> Result<(), JournalServerError> {
     let queryable = declare(&session, &robot_id)
@@ -67,7 +69,7 @@ pub async fn serve(
 pub async fn serve_declared(
     queryable: Queryable<FifoChannelHandler<Query>>,
     robot_id: RobotId,
-    journal: Arc<Mutex<Journal>>,
+    journal: SharedJournal,
     shutdown: CancellationToken,
 ) {
     loop {
@@ -84,18 +86,7 @@ pub async fn serve_declared(
                 let journal = journal.clone();
                 let robot_id = robot_id.clone();
                 tokio::task::spawn_blocking(move || {
-                    let journal = journal
-                        .lock()
-                        .unwrap_or_else(|poisoned| poisoned.into_inner());
-                    match request {
-                        JournalRequest::Page(page) => journal
-                            .page(&robot_id, page)
-                            .map(|page| wire::encode(&page)),
-                        JournalRequest::Count(count) => journal
-                            .count(&robot_id, count)
-                            .map(|count| wire::encode(&count)),
-                    }
-                    .map_err(|e| e.to_string())
+                    answer(&journal, &robot_id, request).map_err(|e| e.to_string())
                 })
                 .await
                 .unwrap_or_else(|e| Err(format!("journal reader failed: {e}")))
@@ -112,5 +103,22 @@ pub async fn serve_declared(
         if let Err(e) = sent {
             tracing::warn!(robot_id = %robot_id, error = %e, "journal reply not sent");
         }
+    }
+}
+
+/// The encoded reply to one request: a [`wire::JournalPage`] or a
+/// [`wire::JournalCount`]. Blocking (it reads the segment files), but without the
+/// journal's writer lock. What the queryable answers, and what a test robot that
+/// answers only some requests (as an older edge) answers with.
+pub fn answer(
+    journal: &SharedJournal,
+    robot_id: &RobotId,
+    request: JournalRequest,
+) -> Result<Vec<u8>, JournalError> {
+    match request {
+        JournalRequest::Page(page) => journal.page(robot_id, page).map(|page| wire::encode(&page)),
+        JournalRequest::Count(count) => journal
+            .count(robot_id, count)
+            .map(|count| wire::encode(&count)),
     }
 }

@@ -3,10 +3,12 @@
 //!
 //! Every message that goes into the fleet log is stamped with the journal's next
 //! sequence number, appended to the journal, and only then published, so whatever the
-//! shore misses live it can backfill by `seq`.
+//! shore misses live it can backfill by `seq`. The append is the only journal work on
+//! this path: reads and fsync happen elsewhere, without the writer's lock
+//! ([`SharedJournal`]).
 
+use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -20,7 +22,7 @@ use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::Publisher;
 use zenoh::qos::{CongestionControl, Priority};
 
-use super::journal::{Journal, JournalError};
+use super::journal::{JournalError, SharedJournal};
 use super::latest::LatestSlot;
 use crate::warn_limit::WarnLimit;
 
@@ -64,7 +66,7 @@ pub struct LinkCounters {
 /// The edge's open link to the fleet.
 pub struct EdgeLink {
     robot_id: RobotId,
-    journal: Arc<Mutex<Journal>>,
+    journal: SharedJournal,
     tracks: Publisher<'static>,
     status: Publisher<'static>,
     acks: Publisher<'static>,
@@ -104,7 +106,7 @@ impl EdgeLink {
     pub async fn open(
         session: &zenoh::Session,
         robot_id: RobotId,
-        journal: Arc<Mutex<Journal>>,
+        journal: SharedJournal,
     ) -> Result<EdgeLink, LinkError> {
         let tracks = publisher(
             session,
@@ -192,12 +194,6 @@ impl EdgeLink {
         self.frames.replaced()
     }
 
-    fn journal(&self) -> std::sync::MutexGuard<'_, Journal> {
-        self.journal
-            .lock()
-            .unwrap_or_else(|poisoned| poisoned.into_inner())
-    }
-
     /// Stamps `message` with the journal's next sequence number, appends it, and only
     /// then publishes it: whatever the shore misses live, it can backfill by `seq`.
     async fn journal_then_publish<T: WireMessage + Clone>(
@@ -207,11 +203,10 @@ impl EdgeLink {
         seq_of: fn(&mut T) -> &mut u64,
         record: fn(T) -> JournalRecord,
     ) -> Result<u64, LinkError> {
-        let seq = {
-            let mut journal = self.journal();
-            *seq_of(&mut message) = journal.next_seq();
-            journal.append(now_us(), record(message.clone()))?
-        };
+        let seq = self.journal.append_next(now_us(), |seq| {
+            *seq_of(&mut message) = seq;
+            record(message.clone())
+        })?;
         put(publisher, wire::encode(&message)).await?;
         Ok(seq)
     }
@@ -237,7 +232,7 @@ impl EdgeLink {
     /// Journals a command as received (before it is acted on).
     pub fn record_command(&self, command: &Command) -> Result<u64, LinkError> {
         Ok(self
-            .journal()
+            .journal
             .append(now_us(), JournalRecord::Command(command.clone()))?)
     }
 
@@ -247,9 +242,10 @@ impl EdgeLink {
     }
 
     /// Stops the frame thread, flushes the journal and withdraws the liveliness token.
+    /// The flush is the one fsync on the async runtime: nothing is published any more.
     pub async fn close(mut self) -> Result<(), LinkError> {
         self.shutdown_frames();
-        self.journal().sync()?;
+        self.journal.sync()?;
         if let Some(alive) = self.alive.take() {
             alive.undeclare().await.map_err(|e| LinkError::Publish {
                 key: self.robot_id.key(Topic::Alive).to_string(),

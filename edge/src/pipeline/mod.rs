@@ -48,7 +48,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::config::EdgeConfig;
 use crate::link::commands::{CommandIntake, Intake};
-use crate::link::journal::{Journal, JournalError};
+use crate::link::journal::{JournalError, SharedJournal};
 use crate::link::journal_server;
 use crate::link::latest::LatestSlot;
 use crate::link::publisher::{EdgeLink, LinkError};
@@ -168,10 +168,10 @@ pub async fn run_observed(
     let mcu_spec = McuSpec::parse(&config.mcu)?;
     let source_spec = SourceSpec::parse(&config.source);
     let detector = config.detector_choice(&source_spec).open()?;
-    let journal = Arc::new(Mutex::new(Journal::open(
-        &config.journal.dir,
-        config.journal.caps(),
-    )?));
+    let journal = SharedJournal::open(&config.journal.dir, config.journal.caps())?;
+    // fsync on the journal's own thread, never in this loop or under the append lock.
+    let journal_syncer =
+        journal.spawn_syncer(Duration::from_millis(config.journal.sync_interval_ms))?;
 
     // The MCU: hardware through its connector, or the in-process simulator.
     let mcu_cancel = CancellationToken::new();
@@ -285,8 +285,6 @@ pub async fn run_observed(
     let mut status_tick = tokio::time::interval(STATUS_POLL);
     status_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut last_status: Option<(RobotStatus, Instant)> = None;
-    let mut last_sync = Instant::now();
-    let sync_every = Duration::from_millis(config.journal.sync_interval_ms);
     let mut result = Ok(());
     let mut mode_open = true;
     let no_contact_limit = config.safety.stop_after_no_contact();
@@ -366,12 +364,6 @@ pub async fn run_observed(
                     }
                     last_status = Some((status, Instant::now()));
                 }
-                if last_sync.elapsed() >= sync_every {
-                    last_sync = Instant::now();
-                    if let Err(error) = lock(&journal).sync() {
-                        tracing::warn!(robot_id = %robot_id, %error, "journal sync failed");
-                    }
-                }
             }
         }
     }
@@ -404,6 +396,7 @@ pub async fn run_observed(
     }
     server_cancel.cancel();
     let _ = server.await;
+    journal_syncer.stop();
     match Arc::try_unwrap(link) {
         Ok(link) => link.close().await?,
         Err(_) => {
