@@ -128,6 +128,11 @@ async fn backfill_pages_through_a_long_journal() {
 async fn journal_pages_over_the_size_cap_are_fetched_in_smaller_pages() {
     let shore = TestShore::start().await;
     let mut robot = shore.robot("crowded-1").await;
+    // Pages as an edge answered before they were capped by size, so the shore's own
+    // fallback (fewer entries a page) is what keeps them under the wire's cap.
+    robot
+        .uncapped_pages
+        .store(true, std::sync::atomic::Ordering::SeqCst);
     // 40 candidates per frame: 200 entries would be ~2 MB, over the 1 MiB JSON cap.
     let crowd: Vec<u32> = (0..40).collect();
     for seq in 1..=300 {

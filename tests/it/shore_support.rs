@@ -2,9 +2,8 @@
 //! temp-dir SQLite, a fresh PostgreSQL database, or the fleet log of a whole-system
 //! test), and a real Zenoh peer that plays a robot by the documented protocol
 //! (liveliness token, tracks with journal sequence numbers, acks, and a journal
-//! queryable answering `JournalPage`s).
+//! queryable answering `JournalPage`s from the edge's own journal and paging code).
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -17,9 +16,11 @@ use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::ZenohSettings;
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{
-    self, AckOutcome, Command, CommandAck, CommandAction, ImageSize, JournalEntry, JournalPage,
-    JournalQuery, JournalRecord, RejectReason, TrackUpdate,
+    self, AckOutcome, Command, CommandAck, CommandAction, ImageSize, JournalPage, JournalQuery,
+    JournalRecord, JournalRequest, RejectReason, TrackUpdate,
 };
+use seatrack_edge::link::journal::{self, JournalCaps, SharedJournal};
+use seatrack_edge::link::journal_server;
 use seatrack_shore::auth::{self, Role};
 use seatrack_shore::ingest::IngestOptions;
 use seatrack_shore::store::Store;
@@ -275,18 +276,26 @@ impl TestShore {
 }
 
 /// A robot by the protocol: a real Zenoh peer with liveliness, an ack responder and
-/// a journal queryable over its in-memory journal.
+/// a journal queryable over the edge's real journal (in a temp dir), answered by the
+/// edge's own page function, so this fake and the robot cannot drift apart. Unlike
+/// today's edge it answers pages only (as an older edge): count queries are refused,
+/// or dropped unanswered with `ignore_count_queries`.
 pub struct SimRobot {
     pub robot_id: RobotId,
     pub session: zenoh::Session,
-    pub journal: Arc<Mutex<BTreeMap<u64, JournalEntry>>>,
+    pub journal: SharedJournal,
     pub commands: Arc<Mutex<Vec<Command>>>,
     /// Set: count queries get no reply at all (the query is dropped unanswered, as
     /// by an edge too busy or a link too lossy to answer), rather than an error.
     pub ignore_count_queries: Arc<AtomicBool>,
+    /// Set: pages are not cut at the edge's 768 KiB ([`journal::MAX_PAGE_BYTES`]) but
+    /// only at `limit` entries, as an edge answered before pages were capped by size
+    /// (so a page can be over the wire's 1 MiB cap, and the shore must ask for less).
+    pub uncapped_pages: Arc<AtomicBool>,
     token: Option<zenoh::liveliness::LivelinessToken>,
     _queryable: zenoh::query::Queryable<()>,
     _responder: zenoh::pubsub::Subscriber<()>,
+    _journal_dir: tempfile::TempDir,
 }
 
 /// The value of `series` (`name{labels}` exactly as exported) in a Prometheus text
@@ -329,7 +338,9 @@ impl SimRobot {
 
     async fn on_session(session: zenoh::Session, name: &str) -> SimRobot {
         let robot_id = RobotId::new(name).expect("robot id");
-        let journal: Arc<Mutex<BTreeMap<u64, JournalEntry>>> = Arc::default();
+        let journal_dir = tempfile::tempdir().expect("a journal dir");
+        let journal = SharedJournal::open(journal_dir.path(), JournalCaps::default())
+            .expect("the robot's journal");
         let commands: Arc<Mutex<Vec<Command>>> = Arc::default();
 
         // Zenoh runs callbacks on its own threads: replies go to the test's runtime.
@@ -338,6 +349,8 @@ impl SimRobot {
         let served_robot = robot_id.clone();
         let ignore_count_queries = Arc::new(AtomicBool::new(false));
         let ignore_counts = ignore_count_queries.clone();
+        let uncapped_pages = Arc::new(AtomicBool::new(false));
+        let uncapped = uncapped_pages.clone();
         let queryable = within(
             "journal queryable",
             session
@@ -348,29 +361,15 @@ impl SimRobot {
                     {
                         return; // dropped: the querier gets the end of replies, none
                     }
-                    let parsed = JournalQuery::parse(query.parameters().as_str());
-                    let journal = served.lock().unwrap();
-                    let reply = match parsed {
-                        Ok(q) => {
-                            let entries: Vec<JournalEntry> = journal
-                                .range(q.since..)
-                                .take(q.limit as usize)
-                                .map(|(_, e)| e.clone())
-                                .collect();
-                            let last = entries.last().map(|e| e.seq);
-                            let more =
-                                last.is_some_and(|last| journal.range(last + 1..).next().is_some());
-                            let page = JournalPage {
-                                robot_id: served_robot.clone(),
-                                first_available_seq: journal.keys().next().copied().unwrap_or(1),
-                                dropped: 0,
-                                next_since: if more { last.map(|l| l + 1) } else { None },
-                                entries,
-                            };
-                            Ok(wire::encode(&page))
+                    // Pages only: `JournalQuery::parse` refuses a count query.
+                    let reply = JournalQuery::parse(query.parameters().as_str()).and_then(|q| {
+                        if uncapped.load(Ordering::SeqCst) {
+                            uncapped_page(&served, &served_robot, q).map(|page| wire::encode(&page))
+                        } else {
+                            journal_server::answer(&served, &served_robot, JournalRequest::Page(q))
                         }
-                        Err(message) => Err(message),
-                    };
+                        .map_err(|error| error.to_string())
+                    });
                     let key = query.key_expr().clone();
                     runtime.spawn(async move {
                         let _ = match reply {
@@ -406,10 +405,8 @@ impl SimRobot {
                         }
                         _ => AckOutcome::Accepted,
                     };
-                    let seq = {
-                        let journal = ack_journal.lock().unwrap();
-                        journal.keys().next_back().copied().unwrap_or(0) + 1_000_000
-                    };
+                    // Acks are not journaled here: a seq far past the journal's.
+                    let seq = ack_journal.next_seq() - 1 + 1_000_000;
                     let ack = CommandAck {
                         robot_id: responder_robot.clone(),
                         seq,
@@ -432,9 +429,11 @@ impl SimRobot {
             journal,
             commands,
             ignore_count_queries,
+            uncapped_pages,
             token: None,
             _queryable: queryable,
             _responder: responder,
+            _journal_dir: journal_dir,
         }
     }
 
@@ -466,21 +465,26 @@ impl SimRobot {
         }
     }
 
-    /// Appends a track update to the journal and, if `publish`, puts it live.
+    /// Journals track update `seq` (the journal's next seq; one it already holds is
+    /// only published again) and, if `publish`, puts it live.
     pub async fn track(&self, seq: u64, publish: bool) -> TrackUpdate {
         self.track_with(seq, &[1, 2], publish).await
     }
 
     pub async fn track_with(&self, seq: u64, track_ids: &[u32], publish: bool) -> TrackUpdate {
         let update = track_update(&self.robot_id, seq, track_ids);
-        self.journal.lock().unwrap().insert(
-            seq,
-            JournalEntry {
-                seq,
-                recorded_at_us: now_us(),
-                record: JournalRecord::Track(update.clone()),
-            },
+        let next_seq = self.journal.next_seq();
+        assert!(
+            seq <= next_seq,
+            "{} journals contiguously: track {seq} after {}",
+            self.robot_id,
+            next_seq - 1
         );
+        if seq == next_seq {
+            self.journal
+                .append(now_us(), JournalRecord::Track(update.clone()))
+                .expect("journal append");
+        }
         if publish {
             within(
                 "put track",
@@ -525,6 +529,25 @@ impl SimRobot {
         .await
         .expect("put frame");
     }
+}
+
+/// The edge's own pages of `query`, joined up to `query.limit` entries: a page as an
+/// edge answered before pages were capped by size.
+fn uncapped_page(
+    journal: &SharedJournal,
+    robot_id: &RobotId,
+    query: JournalQuery,
+) -> Result<JournalPage, journal::JournalError> {
+    let mut page = journal.page(robot_id, query)?;
+    while let Some(since) = page.next_since
+        && page.entries.len() < query.limit as usize
+    {
+        let limit = query.limit - page.entries.len() as u32;
+        let rest = journal.page(robot_id, JournalQuery { since, limit })?;
+        page.entries.extend(rest.entries);
+        page.next_since = rest.next_since;
+    }
+    Ok(page)
 }
 
 /// A tiny but whole JPEG (start and end markers around some bytes).
