@@ -138,14 +138,14 @@ impl Demo {
         let http = listener
             .local_addr()
             .context("the HTTP listener has no local address")?;
-        let port = match options.zenoh_port {
-            0 => free_loopback_port()?,
-            port => port,
-        };
+        // The shore's session binds the port itself (port 0: zenoh picks a free one)
+        // and the robots connect to the port read back from it, so no port is probed,
+        // let go and bound again (a race with anything else binding meanwhile).
+        let port = options.zenoh_port;
         let robot_ids = (0..options.robots)
             .map(|index| RobotId::new(format!("sphere-{:02}", index + 1)))
             .collect::<Result<Vec<_>, _>>()?;
-        let (zenoh_endpoint, fleet_dir, enrolled) = if options.insecure {
+        let (listen_endpoint, fleet_dir, enrolled) = if options.insecure {
             tracing::warn!(
                 "demo: zenoh is INSECURE (--insecure): plain tcp, no authentication, no access control"
             );
@@ -159,6 +159,25 @@ impl Demo {
                 Some(enrolled),
             )
         };
+        let shore_settings = match (&fleet_dir, &enrolled) {
+            (Some(fleet), Some(enrolled)) => ZenohSettings {
+                access_control: Some(AccessControl {
+                    robots: enrolled.clone(),
+                }),
+                ..ZenohSettings::enrolled(
+                    fleet.join(fleet::SHORE_DIR),
+                    vec![listen_endpoint.clone()],
+                    vec![],
+                )
+            },
+            _ => ZenohSettings::loopback(vec![listen_endpoint.clone()], vec![]),
+        };
+
+        let store = Store::open_sqlite_in(&options.data_dir).await?;
+        let operator = demo_user(&store, "operator", Role::Operator).await?;
+        let viewer = demo_user(&store, "viewer", Role::Viewer).await?;
+
+        let (session, zenoh_endpoint) = open_listening(shore_settings, &listen_endpoint).await?;
         let robot_settings = |id: &RobotId| match &fleet_dir {
             Some(fleet) => ZenohSettings::enrolled(
                 fleet.join(fleet::ROBOTS_DIR).join(id.as_str()),
@@ -167,25 +186,6 @@ impl Demo {
             ),
             None => ZenohSettings::loopback(vec![], vec![zenoh_endpoint.clone()]),
         };
-        let shore_settings = match (&fleet_dir, &enrolled) {
-            (Some(fleet), Some(enrolled)) => ZenohSettings {
-                access_control: Some(AccessControl {
-                    robots: enrolled.clone(),
-                }),
-                ..ZenohSettings::enrolled(
-                    fleet.join(fleet::SHORE_DIR),
-                    vec![zenoh_endpoint.clone()],
-                    vec![],
-                )
-            },
-            _ => ZenohSettings::loopback(vec![zenoh_endpoint.clone()], vec![]),
-        };
-
-        let store = Store::open_sqlite_in(&options.data_dir).await?;
-        let operator = demo_user(&store, "operator", Role::Operator).await?;
-        let viewer = demo_user(&store, "viewer", Role::Viewer).await?;
-
-        let session = open(shore_settings, "the shore").await?;
         let shutdown = CancellationToken::new();
         let shore_options = ShoreOptions {
             ingest: IngestOptions {
@@ -426,8 +426,62 @@ async fn open(settings: ZenohSettings, who: &str) -> anyhow::Result<zenoh::Sessi
         .map_err(|e| anyhow::anyhow!("cannot open the zenoh session of {who}: {e}"))
 }
 
-fn free_loopback_port() -> anyhow::Result<u16> {
-    let listener =
-        std::net::TcpListener::bind("127.0.0.1:0").context("cannot find a free loopback port")?;
-    Ok(listener.local_addr()?.port())
+/// Opens the shore's session, which listens on `listen` (`tls/127.0.0.1:0` or
+/// `tcp/...`: port 0 is any free port, bound by zenoh), and returns it with the
+/// endpoint it actually listens on, read back from the session's admin space
+/// (`@/<zid>/<mode>` lists its locators; `SessionInfo::locators` is behind zenoh's
+/// `unstable` feature). Robots may not query the admin space: the access control
+/// denies them everything but their own keys.
+async fn open_listening(
+    settings: ZenohSettings,
+    listen: &str,
+) -> anyhow::Result<(zenoh::Session, String)> {
+    let mut config = settings.to_config()?;
+    config
+        .insert_json5("adminspace/enabled", "true")
+        .map_err(|e| anyhow::anyhow!("cannot enable the shore's zenoh admin space: {e}"))?;
+    let session = zenoh::open(config)
+        .await
+        .map_err(|e| anyhow::anyhow!("cannot open the zenoh session of the shore: {e}"))?;
+    let endpoint = listening_endpoint(&session, listen)
+        .await
+        .with_context(|| {
+            format!("the shore's zenoh session does not report listening on {listen}")
+        })?;
+    Ok((session, endpoint))
+}
+
+/// The locator of `session` that `listen` (`scheme/host:port`, port 0 for any)
+/// became, from its admin space.
+async fn listening_endpoint(session: &zenoh::Session, listen: &str) -> anyhow::Result<String> {
+    let (prefix, port) = listen
+        .rsplit_once(':')
+        .context("a listen endpoint ends in :PORT")?;
+    let prefix = format!("{prefix}:");
+    let replies =
+        tokio::time::timeout(START_TIMEOUT, session.get(format!("@/{}/*", session.zid())))
+            .await
+            .context("the admin space query timed out")?
+            .map_err(|e| anyhow::anyhow!("cannot query the admin space: {e}"))?;
+    while let Ok(Ok(reply)) = tokio::time::timeout(START_TIMEOUT, replies.recv_async()).await {
+        let Ok(sample) = reply.result() else { continue };
+        let Ok(json) = serde_json::from_slice::<serde_json::Value>(&sample.payload().to_bytes())
+        else {
+            continue;
+        };
+        let locators = json["locators"].as_array().into_iter().flatten();
+        if let Some(endpoint) = locators
+            .filter_map(serde_json::Value::as_str)
+            // A locator may carry metadata after `?`; the endpoint is what precedes it.
+            .map(|locator| locator.split('?').next().unwrap_or(locator))
+            .find(|locator| {
+                locator
+                    .strip_prefix(&prefix)
+                    .is_some_and(|bound| port == "0" || bound == port)
+            })
+        {
+            return Ok(endpoint.to_owned());
+        }
+    }
+    anyhow::bail!("no locator {prefix}{port} in the admin space")
 }
