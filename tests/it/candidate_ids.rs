@@ -4,9 +4,8 @@
 
 use std::path::PathBuf;
 
-use seatrack_common::wire::BoxPx;
 use seatrack_edge::vision::candidates::{CandidateConfig, CandidateState, CandidateTracker};
-use seatrack_edge::vision::detect::{Detector, DetectorConfig, iou};
+use seatrack_edge::vision::detect::{Detector, DetectorConfig};
 use seatrack_edge::vision::synthetic::scenarios;
 
 const DETECT_EVERY: u32 = 5;
@@ -32,12 +31,6 @@ fn target_ids(scenario_name: &str) -> Vec<u32> {
         else {
             continue;
         };
-        let truth = BoxPx {
-            x: truth.x,
-            y: truth.y,
-            width: truth.width,
-            height: truth.height,
-        };
         let best = current
             .iter()
             .filter(|c| {
@@ -46,7 +39,7 @@ fn target_ids(scenario_name: &str) -> Vec<u32> {
                     CandidateState::Confirmed | CandidateState::Coasting
                 )
             })
-            .map(|c| (iou(&c.bbox_in_image, &truth), c.track_id))
+            .map(|c| (c.bbox_in_image.iou(&truth), c.track_id))
             .filter(|(overlap, _)| *overlap >= 0.3)
             .max_by(|a, b| a.0.total_cmp(&b.0));
         if let Some((_, track_id)) = best {

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use opencv::imgcodecs;
 use seatrack_edge::vision::dataset;
-use seatrack_edge::vision::detect::{Detector, DetectorConfig, Preprocessor, iou};
+use seatrack_edge::vision::detect::{Detector, DetectorConfig, Preprocessor};
 use seatrack_edge::vision::synthetic::{self, CameraPose, ObjectClass, Path, Scene, SceneObject};
 
 fn model_path() -> PathBuf {
@@ -86,17 +86,11 @@ fn shipped_model_finds_the_targets_of_a_seeded_scene() {
     let detections = detector.detect(&frame.color).expect("detect runs");
     let names = dataset::class_names();
     for truth in truths.iter().filter(|t| t.class.is_target()) {
-        let b = truth.bbox_in_image.expect("every target is in view");
-        let gt = seatrack_common::wire::BoxPx {
-            x: b.x,
-            y: b.y,
-            width: b.width,
-            height: b.height,
-        };
+        let gt = truth.bbox_in_image.expect("every target is in view");
         let best = detections
             .iter()
             .filter(|d| names[d.class_id] == truth.class.name())
-            .map(|d| (iou(&d.bbox_in_image, &gt), d.confidence))
+            .map(|d| (d.bbox_in_image.iou(&gt), d.confidence))
             .fold((0.0f32, 0.0f32), |a, b| if b.0 > a.0 { b } else { a });
         assert!(
             best.0 >= 0.5 && best.1 >= 0.25,
@@ -109,14 +103,8 @@ fn shipped_model_finds_the_targets_of_a_seeded_scene() {
     // Nothing confident where there is no target (the distractors included).
     for d in detections.iter().filter(|d| d.confidence >= 0.5) {
         let on_target = truths.iter().filter(|t| t.class.is_target()).any(|t| {
-            let b = t.bbox_in_image.expect("in view");
-            let gt = seatrack_common::wire::BoxPx {
-                x: b.x,
-                y: b.y,
-                width: b.width,
-                height: b.height,
-            };
-            iou(&d.bbox_in_image, &gt) >= 0.3
+            let gt = t.bbox_in_image.expect("in view");
+            d.bbox_in_image.iou(&gt) >= 0.3
         });
         assert!(on_target, "confident false detection {d:?}");
     }

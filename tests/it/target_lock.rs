@@ -9,11 +9,12 @@
 
 use std::path::PathBuf;
 
-use seatrack_common::wire::{BoxPx, TrackState};
+use seatrack_common::wire::TrackState;
 use seatrack_edge::config::DEFAULT_DETECT_EVERY;
+use seatrack_edge::vision::BBox;
 use seatrack_edge::vision::candidates::CandidateState;
 use seatrack_edge::vision::core::{DetectorRun, VisionConfig, VisionCore};
-use seatrack_edge::vision::detect::{Detector, DetectorConfig, iou};
+use seatrack_edge::vision::detect::{Detector, DetectorConfig};
 use seatrack_edge::vision::synthetic::scenarios::{self, TARGET_INDEX};
 use seatrack_edge::vision::target_lock::Handoff;
 
@@ -24,14 +25,14 @@ struct LockSeen {
     /// The locked candidate's class name ("region" for a region).
     class: String,
     /// The last box with its state.
-    last: Option<(BoxPx, TrackState)>,
+    last: Option<(BBox, TrackState)>,
 }
 
 /// One frame of a run: the target's ground truth and what the lock said.
 struct Step {
     frame: u32,
     visible: bool,
-    truth: Option<BoxPx>,
+    truth: Option<BBox>,
     lock: Option<LockSeen>,
     /// The lock's id is a confirmed candidate (the operator sees it as a detection).
     lock_is_confirmed_candidate: bool,
@@ -47,7 +48,7 @@ impl Step {
                     ..
                 }),
                 Some(t),
-            ) => *state != TrackState::Lost && iou(b, &t) >= 0.5,
+            ) => *state != TrackState::Lost && b.iou(&t) >= 0.5,
             _ => false,
         }
     }
@@ -91,12 +92,7 @@ fn run(name: &str) -> Run {
         steps.push(Step {
             frame: frame_index,
             visible: truth.visible,
-            truth: truth.bbox_in_image.map(|b| BoxPx {
-                x: b.x,
-                y: b.y,
-                width: b.width,
-                height: b.height,
-            }),
+            truth: truth.bbox_in_image,
             lock: locked.map(|l| {
                 let class = l
                     .class_id()

@@ -118,13 +118,12 @@ impl Tracker for LockTracker {
         // What the operator's screen shows on the first frame: the detector's boxes.
         let run = self.detect(frame)?;
         self.core.apply_detections(&run);
-        let target = BoxPx::from(bbox);
         let under = self
             .core
             .candidates()
             .candidates()
             .iter()
-            .map(|c| (crate::vision::detect::iou(&c.bbox_in_image, &target), c))
+            .map(|c| (c.bbox_in_image.iou(&bbox), c))
             .filter(|(iou, _)| *iou >= SELECT_MIN_IOU)
             .max_by(|(a, _), (b, _)| a.total_cmp(b))
             .map(|(_, c)| c.track_id);
@@ -136,7 +135,7 @@ impl Tracker for LockTracker {
                 FirstLock::Candidate(track_id)
             }
             None => {
-                let region = target.to_norm(image_size(frame));
+                let region = BoxPx::from(bbox).to_norm(image_size(frame));
                 let id = self
                     .core
                     .select_region(frame, region)
@@ -167,7 +166,7 @@ impl Tracker for LockTracker {
         self.frames += 1;
         Ok(match perception.locked {
             Some((b, state, confidence)) if state != TrackState::Lost => Estimate {
-                bbox_in_image: Some(BBox::from(b)),
+                bbox_in_image: Some(b),
                 // Measured by the lock's tracker, or a box it did not measure (coasting,
                 // or its candidate's while no tracker runs); the score reads only boxes.
                 state: if state == TrackState::Locked {

@@ -13,6 +13,7 @@ use seatrack_common::wire::{BoxNorm, BoxPx, ImageSize, Track, TrackState, Veloci
 use super::candidates::{AutoLockPolicy, CandidateConfig, CandidateTracker};
 use super::detect::Detection;
 use super::frame::Frame;
+use super::geometry::BBox;
 use super::target_lock::{Handoff, TargetLock};
 use super::tracking::TrackError;
 use crate::robot::control::TrackObservation;
@@ -53,7 +54,7 @@ pub struct Perception {
     /// its tracker has no box).
     pub observation: Option<TrackObservation>,
     /// The locked target's box, state and confidence this frame.
-    pub locked: Option<(BoxPx, TrackState, f32)>,
+    pub locked: Option<(BBox, TrackState, f32)>,
 }
 
 /// How the core is set up.
@@ -140,7 +141,7 @@ impl VisionCore {
     pub fn select_region(&mut self, frame: &Frame, region: BoxNorm) -> Result<u32, SelectError> {
         let image = image_size(frame);
         let track_id = self.next_region_id;
-        let lock = TargetLock::on_region(track_id, frame, region.to_px(image))?;
+        let lock = TargetLock::on_region(track_id, frame, BBox::from(region.to_px(image)))?;
         self.next_region_id = self.next_region_id.wrapping_add(1).max(REGION_ID_BASE);
         self.locked = Some(lock);
         self.auto_lock = true;
@@ -186,6 +187,7 @@ impl VisionCore {
         if let Some(lock) = &self.locked
             && let Some((b, state, confidence)) = locked
         {
+            let b = BoxPx::from(b);
             // On the wire the locked target is `locked` while its tracker has it.
             let state = if state == TrackState::Lost {
                 TrackState::Lost
@@ -217,7 +219,7 @@ impl VisionCore {
             locked_track_id: self.locked_track_id(),
             observation: locked.map(|(b, state, _)| TrackObservation {
                 state,
-                bbox_norm: b.to_norm(image),
+                bbox_norm: BoxPx::from(b).to_norm(image),
                 depth_m: None,
             }),
             locked,

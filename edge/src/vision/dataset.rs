@@ -12,9 +12,9 @@ use std::path::{Path, PathBuf};
 
 use opencv::core::{Mat, Vector};
 use opencv::imgcodecs;
-use seatrack_common::wire::BoxPx;
 
 use super::detect::{Letterbox, PrepareError, letterbox_bgr};
+use super::geometry::BBox;
 use super::synthetic::{
     self, Camera, CameraPose, Lighting, ObjectClass, Path as ScenePath, RenderError, Scene,
     SceneObject, SeaState,
@@ -47,7 +47,7 @@ pub struct LabelledBox {
     /// Index into [`class_names`].
     pub class_id: usize,
     /// Image pixels of the rendered frame.
-    pub bbox_in_image: BoxPx,
+    pub bbox_in_image: BBox,
     /// Too occluded or too small to be required (see [`MIN_LABELLED_VISIBLE`]).
     pub difficult: bool,
 }
@@ -192,12 +192,7 @@ pub fn sample(seed: u64, index: u64) -> Result<Sample, DatasetError> {
                 || b.width.min(b.height) < MIN_LABELLED_SIDE_PX;
             Some(LabelledBox {
                 class_id,
-                bbox_in_image: BoxPx {
-                    x: b.x,
-                    y: b.y,
-                    width: b.width,
-                    height: b.height,
-                },
+                bbox_in_image: b,
                 difficult,
             })
         })

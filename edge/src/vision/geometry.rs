@@ -130,12 +130,38 @@ mod tests {
     #[test]
     fn iou_of_hand_computed_boxes() {
         let a = BBox::new(0.0, 0.0, 10.0, 10.0);
-        let b = BBox::new(5.0, 0.0, 10.0, 10.0);
-        // intersection 50, union 150
-        assert!((a.iou(&b) - 1.0 / 3.0).abs() < 1e-6);
-        assert_eq!(a.iou(&BBox::new(20.0, 20.0, 5.0, 5.0)), 0.0);
-        assert_eq!(a.iou(&BBox::new(f32::NAN, 0.0, 5.0, 5.0)), 0.0);
-        assert!((a.iou(&a) - 1.0).abs() < 1e-6);
+        let cases = [
+            // intersection 50, union 150
+            ("half overlap", BBox::new(5.0, 0.0, 10.0, 10.0), 1.0 / 3.0),
+            ("same box", a, 1.0),
+            // intersection 25, union 100
+            ("inside", BBox::new(2.0, 2.0, 5.0, 5.0), 0.25),
+            ("disjoint", BBox::new(20.0, 20.0, 5.0, 5.0), 0.0),
+            ("far", BBox::new(100.0, 100.0, 1.0, 1.0), 0.0),
+            ("touching edge", BBox::new(10.0, 0.0, 10.0, 10.0), 0.0),
+            ("zero area", BBox::new(2.0, 2.0, 0.0, 0.0), 0.0),
+            ("zero width", BBox::new(2.0, 2.0, 0.0, 5.0), 0.0),
+            ("negative width", BBox::new(5.0, 0.0, -3.0, 10.0), 0.0),
+            ("negative height", BBox::new(0.0, 5.0, 10.0, -3.0), 0.0),
+            ("nan x", BBox::new(f32::NAN, 0.0, 5.0, 5.0), 0.0),
+            ("nan width", BBox::new(0.0, 0.0, f32::NAN, 5.0), 0.0),
+            (
+                "infinite width",
+                BBox::new(0.0, 0.0, f32::INFINITY, 5.0),
+                0.0,
+            ),
+        ];
+        for (name, b, expected) in cases {
+            assert!((a.iou(&b) - expected).abs() < 1e-6, "{name}: {}", a.iou(&b));
+            assert_eq!(
+                a.iou(&b).to_bits(),
+                b.iou(&a).to_bits(),
+                "{name}: symmetric"
+            );
+        }
+        assert_eq!(a.iou(&a), 1.0);
+        let empty = BBox::new(0.0, 0.0, 0.0, 0.0);
+        assert_eq!(empty.iou(&empty), 0.0);
     }
 
     #[test]

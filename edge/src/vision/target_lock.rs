@@ -27,10 +27,9 @@
 //!
 //! A lock on an operator's region has no candidate: its tracker alone follows it.
 
-use seatrack_common::wire::{BoxPx, TrackState, VelocityPx};
+use seatrack_common::wire::{TrackState, VelocityPx};
 
 use super::candidates::{Candidate, CandidateState, CandidateTracker};
-use super::detect::iou;
 use super::frame::Frame;
 use super::geometry::BBox;
 use super::tracking::{TrackError, Tracker, TrackerKind};
@@ -67,9 +66,9 @@ pub struct TargetLock {
     tracker: Option<Box<dyn Tracker + Send>>,
     /// The candidate to (re)start the tracker on at the next frame.
     init_on: Option<Restart>,
-    last: Option<(BoxPx, TrackState, f32)>,
+    last: Option<(BBox, TrackState, f32)>,
     /// Where the target was last seen (verified or measured), for re-acquisition.
-    last_seen: Option<BoxPx>,
+    last_seen: Option<BBox>,
 }
 
 /// A candidate's box to start the tracker on, from the detector run at `detected_at_us`
@@ -77,7 +76,7 @@ pub struct TargetLock {
 /// frame the tracker starts on, which comes a frame or more later.
 #[derive(Debug, Clone, Copy)]
 struct Restart {
-    bbox: BoxPx,
+    bbox: BBox,
     velocity: VelocityPx,
     detected_at_us: Option<i64>,
 }
@@ -130,12 +129,8 @@ impl TargetLock {
     }
 
     /// A lock on an operator's region of `frame`, tracked from this frame on.
-    pub fn on_region(
-        track_id: u32,
-        frame: &Frame,
-        region: BoxPx,
-    ) -> Result<TargetLock, TrackError> {
-        let tracker = start_tracker(frame, BBox::from(region))?;
+    pub fn on_region(track_id: u32, frame: &Frame, region: BBox) -> Result<TargetLock, TrackError> {
+        let tracker = start_tracker(frame, region)?;
         Ok(TargetLock {
             track_id,
             class_id: None,
@@ -159,7 +154,7 @@ impl TargetLock {
     /// The last frame's box, state and confidence (`None` before the first frame and
     /// while the tracker has no estimate). The state is the wire's: the tracker's
     /// `TrackerState`, or its candidate's `CandidateState` while no tracker runs.
-    pub fn last(&self) -> Option<(BoxPx, TrackState, f32)> {
+    pub fn last(&self) -> Option<(BBox, TrackState, f32)> {
         self.last
     }
 
@@ -197,7 +192,7 @@ impl TargetLock {
                             CandidateState::Confirmed | CandidateState::Tentative
                         )
                 })
-                .map(|c| (iou(&b, &c.bbox_in_image), c))
+                .map(|c| (b.iou(&c.bbox_in_image), c))
                 .filter(|(overlap, _)| *overlap >= VERIFY_IOU)
                 .max_by(|(x, _), (y, _)| x.total_cmp(y))
                 .map(|(_, c)| c)
@@ -225,7 +220,7 @@ impl TargetLock {
                     CandidateState::Confirmed | CandidateState::Tentative
                 ) =>
             {
-                let agrees = tracked.is_some_and(|b| iou(&b, &own.bbox_in_image) >= VERIFY_IOU);
+                let agrees = tracked.is_some_and(|b| b.iou(&own.bbox_in_image) >= VERIFY_IOU);
                 // A tracker that measured the target this frame is not pulled across the
                 // image by its candidate: a candidate far from it took another object's
                 // detection (no candidate covers the tracker's box, see above).
@@ -262,10 +257,8 @@ impl TargetLock {
                 });
                 if let Some(b) = tracked {
                     let under = same_class
-                        .filter(|c| iou(&b, &c.bbox_in_image) >= VERIFY_IOU)
-                        .max_by(|x, y| {
-                            iou(&b, &x.bbox_in_image).total_cmp(&iou(&b, &y.bbox_in_image))
-                        });
+                        .filter(|c| b.iou(&c.bbox_in_image) >= VERIFY_IOU)
+                        .max_by(|x, y| b.iou(&x.bbox_in_image).total_cmp(&b.iou(&y.bbox_in_image)));
                     return match under {
                         Some(c) => {
                             self.track_id = c.track_id;
@@ -332,18 +325,9 @@ impl TargetLock {
             }
         }
         self.last = match self.tracker.as_mut().map(|tracker| tracker.update(frame)) {
-            Some(Ok(estimate)) => estimate.bbox_in_image.map(|b| {
-                (
-                    BoxPx {
-                        x: b.x,
-                        y: b.y,
-                        width: b.width,
-                        height: b.height,
-                    },
-                    estimate.state.into(),
-                    estimate.confidence,
-                )
-            }),
+            Some(Ok(estimate)) => estimate
+                .bbox_in_image
+                .map(|b| (b, estimate.state.into(), estimate.confidence)),
             Some(Err(error)) => {
                 tracing::debug!(%error, "tracker update failed");
                 None
@@ -368,12 +352,7 @@ mod tests {
         Detection {
             class_id,
             confidence: 0.9,
-            bbox_in_image: BoxPx {
-                x,
-                y,
-                width: 20.0,
-                height: 20.0,
-            },
+            bbox_in_image: BBox::new(x, y, 20.0, 20.0),
         }
     }
 

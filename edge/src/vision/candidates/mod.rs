@@ -17,7 +17,8 @@
 
 use seatrack_common::wire::{self, BoxPx, ImageSize, TrackState, VelocityPx};
 
-use super::detect::{Detection, iou};
+use super::detect::Detection;
+use super::geometry::BBox;
 use super::kalman::{CandidateKalman, CandidateNoise};
 
 mod assignment;
@@ -103,7 +104,7 @@ pub struct Candidate {
     /// Smoothed detector confidence, 0..1.
     pub confidence: f32,
     /// The filtered box (the prediction while coasting), image pixels.
-    pub bbox_in_image: BoxPx,
+    pub bbox_in_image: BBox,
     pub velocity: VelocityPx,
     pub state: CandidateState,
     /// Matched updates in total, and missed updates in a row.
@@ -121,8 +122,8 @@ impl Candidate {
                 .cloned()
                 .unwrap_or_else(|| "unknown".to_owned()),
             confidence: self.confidence,
-            bbox_in_image: self.bbox_in_image,
-            bbox_norm: self.bbox_in_image.to_norm(image),
+            bbox_in_image: BoxPx::from(self.bbox_in_image),
+            bbox_norm: BoxPx::from(self.bbox_in_image).to_norm(image),
             velocity: self.velocity,
             state: self.state.into(),
         }
@@ -178,17 +179,10 @@ impl CandidateTracker {
         }
         let detections: Vec<&Detection> = detections
             .iter()
-            .filter(|d| {
-                let b = d.bbox_in_image;
-                [b.x, b.y, b.width, b.height, d.confidence]
-                    .iter()
-                    .all(|v| v.is_finite())
-                    && b.width > 0.0
-                    && b.height > 0.0
-            })
+            .filter(|d| d.bbox_in_image.is_valid() && d.confidence.is_finite())
             .collect();
 
-        let predicted: Vec<BoxPx> = self.slots.iter().map(|s| s.filter.bbox()).collect();
+        let predicted: Vec<BBox> = self.slots.iter().map(|s| s.filter.bbox()).collect();
         let big = 1e6_f64;
         let cost: Vec<Vec<f64>> = predicted
             .iter()
@@ -201,7 +195,7 @@ impl CandidateTracker {
                 detections
                     .iter()
                     .map(|d| {
-                        let overlap = iou(p, &d.bbox_in_image);
+                        let overlap = p.iou(&d.bbox_in_image);
                         let same_class = d.class_id == slot.candidate.class_id;
                         if overlap >= self.config.min_iou {
                             let switch = if same_class {

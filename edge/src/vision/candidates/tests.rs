@@ -7,12 +7,7 @@ fn det(class_id: usize, confidence: f32, x: f32, y: f32, w: f32, h: f32) -> Dete
     Detection {
         class_id,
         confidence,
-        bbox_in_image: BoxPx {
-            x,
-            y,
-            width: w,
-            height: h,
-        },
+        bbox_in_image: BBox::new(x, y, w, h),
     }
 }
 
@@ -163,12 +158,7 @@ fn auto_lock_prefers_class_priority_then_confidence_and_sticks() {
         track_id,
         class_id,
         confidence,
-        bbox_in_image: BoxPx {
-            x: 0.0,
-            y: 0.0,
-            width: 1.0,
-            height: 1.0,
-        },
+        bbox_in_image: BBox::new(0.0, 0.0, 1.0, 1.0),
         velocity: VelocityPx {
             x_px_s: 0.0,
             y_px_s: 0.0,

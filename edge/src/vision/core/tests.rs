@@ -40,12 +40,7 @@ fn detection(class_id: usize, (x, y): (i32, i32)) -> Detection {
     Detection {
         class_id,
         confidence: 0.9,
-        bbox_in_image: BoxPx {
-            x: x as f32,
-            y: y as f32,
-            width: SIDE as f32,
-            height: SIDE as f32,
-        },
+        bbox_in_image: BBox::new(x as f32, y as f32, SIDE as f32, SIDE as f32),
     }
 }
 
@@ -80,7 +75,7 @@ fn play(
     out
 }
 
-fn centre_error(b: &BoxPx, (x, y): (i32, i32)) -> f32 {
+fn centre_error(b: &BBox, (x, y): (i32, i32)) -> f32 {
     let (cx, cy) = b.center();
     let half = SIDE as f32 / 2.0;
     (cx - (x as f32 + half)).hypot(cy - (y as f32 + half))
@@ -117,7 +112,11 @@ fn a_confirmed_candidate_is_auto_locked_and_followed_between_detector_runs() {
             .expect("the locked candidate is among the tracks");
         assert_eq!(wire.state, TrackState::Locked);
         assert_eq!(wire.class, "person");
-        assert_eq!(wire.bbox_in_image, b, "the wire carries this frame's box");
+        assert_eq!(
+            wire.bbox_in_image,
+            BoxPx::from(b),
+            "the wire carries this frame's box"
+        );
     }
 }
 

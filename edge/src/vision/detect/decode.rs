@@ -6,9 +6,8 @@
 //! Boxes come out in the model's input pixels (the letterboxed image); the caller
 //! maps them back to the captured image.
 
-use seatrack_common::wire::BoxPx;
-
 use super::Detection;
+use crate::vision::geometry::BBox;
 
 /// How a model lays out its single output tensor. `C` is the number of classes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -226,7 +225,7 @@ pub fn decode(
             out.push(Detection {
                 class_id,
                 confidence: confidence.min(1.0),
-                bbox_in_image: BoxPx {
+                bbox_in_image: BBox {
                     x: cx - w / 2.0,
                     y: cy - h / 2.0,
                     width: w,
@@ -332,7 +331,7 @@ mod tests {
 
     const CLASSES: usize = 3;
 
-    fn close(a: &BoxPx, b: [f32; 4]) -> bool {
+    fn close(a: &BBox, b: [f32; 4]) -> bool {
         [a.x, a.y, a.width, a.height]
             .iter()
             .zip(b)

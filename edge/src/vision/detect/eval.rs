@@ -14,7 +14,7 @@ use std::path::PathBuf;
 use super::otb_eval::{self, OtbEvalError, RealEvalPlan, RealReport};
 use super::{
     DEFAULT_CONFIDENCE_THRESHOLD, DetectError, Detection, Detector, DetectorConfig, NmsMode,
-    Placement, iou,
+    Placement,
 };
 use crate::vision::dataset::{self, DatasetError, LabelledBox};
 
@@ -251,7 +251,7 @@ pub fn match_image(detections: &[Detection], truth: &[LabelledBox], out: &mut Ve
             if t.class_id != d.class_id || t.difficult || taken[j] {
                 continue;
             }
-            let overlap = iou(&d.bbox_in_image, &t.bbox_in_image);
+            let overlap = d.bbox_in_image.iou(&t.bbox_in_image);
             if overlap >= MATCH_IOU && best.is_none_or(|(_, o)| overlap > o) {
                 best = Some((j, overlap));
             }
@@ -266,7 +266,7 @@ pub fn match_image(detections: &[Detection], truth: &[LabelledBox], out: &mut Ve
         } else if truth.iter().any(|t| {
             t.difficult
                 && t.class_id == d.class_id
-                && iou(&d.bbox_in_image, &t.bbox_in_image) >= MATCH_IOU
+                && d.bbox_in_image.iou(&t.bbox_in_image) >= MATCH_IOU
         }) {
             // On a difficult target: neither a hit nor a false alarm.
         } else {
@@ -545,17 +545,11 @@ pub fn run_synthetic(args: &EvalDetectorArgs) -> Result<DetectorReport, EvalErro
 
 #[cfg(test)]
 mod tests {
-    use seatrack_common::wire::BoxPx;
-
     use super::*;
+    use crate::vision::geometry::BBox;
 
-    fn b(x: f32) -> BoxPx {
-        BoxPx {
-            x,
-            y: 0.0,
-            width: 10.0,
-            height: 10.0,
-        }
+    fn b(x: f32) -> BBox {
+        BBox::new(x, 0.0, 10.0, 10.0)
     }
 
     #[test]

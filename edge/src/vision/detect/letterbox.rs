@@ -6,7 +6,8 @@
 use opencv::core::{CV_8UC3, Mat, Size, Vec3b};
 use opencv::imgproc;
 use opencv::prelude::*;
-use seatrack_common::wire::BoxPx;
+
+use crate::vision::geometry::BBox;
 
 /// Grey (114/255) fills the letterbox bars, as the YOLO exports expect.
 pub const PAD_VALUE: f32 = 114.0 / 255.0;
@@ -160,14 +161,14 @@ impl Letterbox {
     }
 
     /// A box in input pixels mapped to image pixels, clipped to the image.
-    pub fn to_image(&self, b: &BoxPx) -> BoxPx {
+    pub fn to_image(&self, b: &BBox) -> BBox {
         let sx = self.resized_w as f32 / self.image_w.max(1) as f32;
         let sy = self.resized_h as f32 / self.image_h.max(1) as f32;
         let x0 = ((b.x - self.pad_x as f32) / sx).clamp(0.0, self.image_w as f32);
         let y0 = ((b.y - self.pad_y as f32) / sy).clamp(0.0, self.image_h as f32);
         let x1 = ((b.x + b.width - self.pad_x as f32) / sx).clamp(0.0, self.image_w as f32);
         let y1 = ((b.y + b.height - self.pad_y as f32) / sy).clamp(0.0, self.image_h as f32);
-        BoxPx {
+        BBox {
             x: x0,
             y: y0,
             width: x1 - x0,
@@ -176,10 +177,10 @@ impl Letterbox {
     }
 
     /// A box in image pixels mapped to input pixels (for labels and tests).
-    pub fn to_input(&self, b: &BoxPx) -> BoxPx {
+    pub fn to_input(&self, b: &BBox) -> BBox {
         let sx = self.resized_w as f32 / self.image_w.max(1) as f32;
         let sy = self.resized_h as f32 / self.image_h.max(1) as f32;
-        BoxPx {
+        BBox {
             x: b.x * sx + self.pad_x as f32,
             y: b.y * sy + self.pad_y as f32,
             width: b.width * sx,
@@ -360,7 +361,7 @@ mod tests {
             (g.resized_w, g.resized_h, g.pad_x, g.pad_y),
             (160, 120, 0, 20)
         );
-        let b = BoxPx {
+        let b = BBox {
             x: 100.0,
             y: 200.0,
             width: 40.0,
@@ -370,7 +371,7 @@ mod tests {
         assert!((back.x - b.x).abs() < 1e-3 && (back.y - b.y).abs() < 1e-3);
         assert!((back.width - b.width).abs() < 1e-3 && (back.height - b.height).abs() < 1e-3);
         // A box hanging over the bars is clipped to the image.
-        let clipped = g.to_image(&BoxPx {
+        let clipped = g.to_image(&BBox {
             x: -10.0,
             y: 0.0,
             width: 20.0,
@@ -445,7 +446,7 @@ mod tests {
             assert_eq!(at(c, 3, 3), 114.0);
         }
         // Boxes map back without a vertical offset.
-        let b = g.to_image(&BoxPx {
+        let b = g.to_image(&BBox {
             x: 1.0,
             y: 0.5,
             width: 2.0,

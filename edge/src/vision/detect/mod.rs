@@ -24,12 +24,13 @@ use std::time::Instant;
 use opencv::core::Mat;
 use ort::session::Session;
 use ort::value::TensorRef;
-use seatrack_common::wire::BoxPx;
+
+use crate::vision::geometry::BBox;
 
 pub use classes::{ClassMapError, ClassMapping, OtherClasses};
 pub use decode::{DeclaredLayoutMismatch, LayoutKind, LayoutMismatch, OutputLayout};
 pub use letterbox::{InputFormat, Letterbox, Placement, PrepareError, Preprocessor, letterbox_bgr};
-pub use nms::{NmsMode, iou, nms, nms_class_aware};
+pub use nms::{NmsMode, nms, nms_class_aware};
 pub use runtime::RuntimeError;
 pub use sidecar::{Sidecar, SidecarError};
 
@@ -50,7 +51,7 @@ pub struct Detection {
     /// 0..1: objectness x class probability (or the class score for YOLOv8).
     pub confidence: f32,
     /// Image pixels, origin top-left (input pixels inside the decoder).
-    pub bbox_in_image: BoxPx,
+    pub bbox_in_image: BBox,
 }
 
 /// How to run a model.

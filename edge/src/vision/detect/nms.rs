@@ -1,7 +1,6 @@
-//! Box overlap and non-maximum suppression (per class, or across classes) over
-//! detections in one image.
+//! Non-maximum suppression (per class, or across classes) over detections in one
+//! image; overlap is [`crate::vision::geometry::BBox::iou`].
 
-use seatrack_common::wire::BoxPx;
 use serde::Deserialize;
 
 use super::Detection;
@@ -32,21 +31,6 @@ pub fn nms(
     )
 }
 
-/// Intersection over union of two boxes; 0 when either has no area.
-pub fn iou(a: &BoxPx, b: &BoxPx) -> f32 {
-    let x0 = a.x.max(b.x);
-    let y0 = a.y.max(b.y);
-    let x1 = (a.x + a.width).min(b.x + b.width);
-    let y1 = (a.y + a.height).min(b.y + b.height);
-    let inter = (x1 - x0).max(0.0) * (y1 - y0).max(0.0);
-    let union = a.width.max(0.0) * a.height.max(0.0) + b.width.max(0.0) * b.height.max(0.0) - inter;
-    if union > 0.0 && inter.is_finite() {
-        inter / union
-    } else {
-        0.0
-    }
-}
-
 /// Keeps, per class, the most confident of every group of boxes overlapping by more
 /// than `iou_threshold`; boxes of different classes never suppress each other.
 /// Returns the kept detections sorted by confidence, highest first, at most `max_kept`.
@@ -73,7 +57,7 @@ fn suppress(
         }
         let suppressed = kept.iter().any(|k| {
             (!per_class || k.class_id == candidate.class_id)
-                && iou(&k.bbox_in_image, &candidate.bbox_in_image) > iou_threshold
+                && k.bbox_in_image.iou(&candidate.bbox_in_image) > iou_threshold
         });
         if !suppressed {
             kept.push(candidate);
@@ -85,50 +69,14 @@ fn suppress(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::vision::geometry::BBox;
 
     fn det(class_id: usize, confidence: f32, x: f32, y: f32, size: f32) -> Detection {
         Detection {
             class_id,
             confidence,
-            bbox_in_image: BoxPx {
-                x,
-                y,
-                width: size,
-                height: size,
-            },
+            bbox_in_image: BBox::new(x, y, size, size),
         }
-    }
-
-    #[test]
-    fn iou_of_known_boxes() {
-        let a = BoxPx {
-            x: 0.0,
-            y: 0.0,
-            width: 10.0,
-            height: 10.0,
-        };
-        let b = BoxPx {
-            x: 5.0,
-            y: 0.0,
-            width: 10.0,
-            height: 10.0,
-        };
-        assert!((iou(&a, &b) - 50.0 / 150.0).abs() < 1e-6);
-        assert_eq!(iou(&a, &a), 1.0);
-        let far = BoxPx {
-            x: 100.0,
-            y: 100.0,
-            width: 1.0,
-            height: 1.0,
-        };
-        assert_eq!(iou(&a, &far), 0.0);
-        let empty = BoxPx {
-            x: 0.0,
-            y: 0.0,
-            width: 0.0,
-            height: 0.0,
-        };
-        assert_eq!(iou(&empty, &empty), 0.0);
     }
 
     #[test]

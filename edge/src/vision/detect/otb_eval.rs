@@ -14,11 +14,11 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use seatrack_common::wire::BoxPx;
 use serde::Deserialize;
 
 use super::eval::{EvalError, MATCH_IOU, thread_cpu_ns};
-use super::{DetectError, Detection, Detector, DetectorConfig, iou};
+use super::{DetectError, Detection, Detector, DetectorConfig};
+use crate::vision::geometry::BBox;
 use crate::vision::source::{OtbError, OtbSequence, SourceError};
 
 /// Default sampling: every 10th frame (frames 1, 11, 21, ... of each sequence).
@@ -228,27 +228,22 @@ impl RealReport {
 }
 
 /// An OTB box (1-based pixels) in 0-based image pixels, as detections are.
-fn truth_box(b: &crate::vision::geometry::BBox) -> BoxPx {
-    BoxPx {
-        x: b.x - 1.0,
-        y: b.y - 1.0,
-        width: b.width,
-        height: b.height,
-    }
+fn truth_box(b: &BBox) -> BBox {
+    BBox::new(b.x - 1.0, b.y - 1.0, b.width, b.height)
 }
 
 /// Best IoU with `truth` among `detections` at or above `threshold`, over the
 /// detections whose class passes `wanted`.
 pub fn best_iou(
     detections: &[Detection],
-    truth: &BoxPx,
+    truth: &BBox,
     threshold: f32,
     wanted: impl Fn(usize) -> bool,
 ) -> f32 {
     detections
         .iter()
         .filter(|d| d.confidence >= threshold && wanted(d.class_id))
-        .map(|d| iou(&d.bbox_in_image, truth))
+        .map(|d| d.bbox_in_image.iou(truth))
         .fold(0.0, f32::max)
 }
 
@@ -506,19 +501,9 @@ mod tests {
         let det = |class_id, confidence, x: f32| Detection {
             class_id,
             confidence,
-            bbox_in_image: BoxPx {
-                x,
-                y: 0.0,
-                width: 10.0,
-                height: 10.0,
-            },
+            bbox_in_image: BBox::new(x, 0.0, 10.0, 10.0),
         };
-        let truth = BoxPx {
-            x: 0.0,
-            y: 0.0,
-            width: 10.0,
-            height: 10.0,
-        };
+        let truth = BBox::new(0.0, 0.0, 10.0, 10.0);
         let detections = [det(0, 0.9, 5.0), det(1, 0.3, 0.0), det(0, 0.2, 1.0)];
         // Class 0 at >= 0.25: only the shifted box (IoU 1/3).
         assert!((best_iou(&detections, &truth, 0.25, |c| c == 0) - 1.0 / 3.0).abs() < 1e-6);
@@ -606,7 +591,7 @@ mod tests {
 
     #[test]
     fn otb_boxes_are_one_based() {
-        let b = truth_box(&crate::vision::geometry::BBox::new(1.0, 11.0, 5.0, 6.0));
+        let b = truth_box(&BBox::new(1.0, 11.0, 5.0, 6.0));
         assert_eq!((b.x, b.y, b.width, b.height), (0.0, 10.0, 5.0, 6.0));
     }
 }

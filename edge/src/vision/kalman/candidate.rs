@@ -3,7 +3,9 @@
 //! detector runs.
 
 use nalgebra::{SMatrix, SVector};
-use seatrack_common::wire::{BoxPx, VelocityPx};
+use seatrack_common::wire::VelocityPx;
+
+use crate::vision::geometry::BBox;
 
 /// The noise figures of a [`CandidateKalman`]: standard deviations in image pixels
 /// (per second squared for the accelerations); `CandidateConfig::noise`.
@@ -45,7 +47,7 @@ pub struct CandidateKalman {
 }
 
 impl CandidateKalman {
-    pub fn new(b: &BoxPx, noise: &CandidateNoise) -> CandidateKalman {
+    pub fn new(b: &BBox, noise: &CandidateNoise) -> CandidateKalman {
         let (cx, cy) = b.center();
         let x = State::from_column_slice(&[cx, cy, b.width, b.height, 0.0, 0.0, 0.0, 0.0]);
         let (pos, size, speed) = (
@@ -90,7 +92,7 @@ impl CandidateKalman {
         self.x[3] = self.x[3].max(1.0);
     }
 
-    pub fn update(&mut self, b: &BoxPx, noise: &CandidateNoise) {
+    pub fn update(&mut self, b: &BBox, noise: &CandidateNoise) {
         let (cx, cy) = b.center();
         let z = SVector::<f32, 4>::new(cx, cy, b.width, b.height);
         let mut h = SMatrix::<f32, 4, 8>::zeros();
@@ -110,9 +112,9 @@ impl CandidateKalman {
         self.p = (self.p + self.p.transpose()) * 0.5;
     }
 
-    pub fn bbox(&self) -> BoxPx {
+    pub fn bbox(&self) -> BBox {
         let (w, h) = (self.x[2].max(1.0), self.x[3].max(1.0));
-        BoxPx {
+        BBox {
             x: self.x[0] - w / 2.0,
             y: self.x[1] - h / 2.0,
             width: w,
@@ -135,27 +137,11 @@ mod tests {
     #[test]
     fn kalman_predicts_constant_velocity() {
         let noise = CandidateNoise::default();
-        let mut kf = CandidateKalman::new(
-            &BoxPx {
-                x: 0.0,
-                y: 0.0,
-                width: 10.0,
-                height: 10.0,
-            },
-            &noise,
-        );
+        let mut kf = CandidateKalman::new(&BBox::new(0.0, 0.0, 10.0, 10.0), &noise);
         // Feed a box moving +30 px/s in x, 10 Hz.
         for k in 1..=20 {
             kf.predict(0.1, &noise);
-            kf.update(
-                &BoxPx {
-                    x: 3.0 * k as f32,
-                    y: 0.0,
-                    width: 10.0,
-                    height: 10.0,
-                },
-                &noise,
-            );
+            kf.update(&BBox::new(3.0 * k as f32, 0.0, 10.0, 10.0), &noise);
         }
         assert!(
             (kf.velocity().x_px_s - 30.0).abs() < 1.0,
