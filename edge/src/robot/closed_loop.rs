@@ -278,20 +278,24 @@ pub fn run(scenario: &Scenario) -> ClosedLoopReport {
         to_pi.clear();
         for event in events.drain(..) {
             match event {
-                McuEvent::Telemetry(t) => {
+                McuEvent::Received(Message::Telemetry(t)) => {
                     if t.in_water && report.entered_water_at_s.is_none() {
                         report.entered_water_at_s = Some(now.as_secs_f64());
                     }
                     in_water = Some(t.in_water);
                     mode_in_force = t.mode_in_force;
                 }
-                McuEvent::Ack { seq, .. } if pending_mode.is_some_and(|(s, _, _)| s == seq) => {
+                McuEvent::Received(Message::Ack { seq, .. })
+                    if pending_mode.is_some_and(|(s, _, _)| s == seq) =>
+                {
                     // An acked mode is in force (the next telemetry will say so too).
                     mode_in_force = pending_mode.map_or(mode_in_force, |(_, mode, _)| mode);
                     pending_mode = None;
                     report.mode_acks += 1;
                 }
-                McuEvent::Nack { seq, .. } if pending_mode.is_some_and(|(s, _, _)| s == seq) => {
+                McuEvent::Received(Message::Nack { seq, .. })
+                    if pending_mode.is_some_and(|(s, _, _)| s == seq) =>
+                {
                     pending_mode = None
                 }
                 _ => {}

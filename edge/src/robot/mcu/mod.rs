@@ -287,6 +287,15 @@ impl MessageType {
             MessageType::Heartbeat | MessageType::Drive | MessageType::SetMode | MessageType::Stop
         )
     }
+
+    /// Whether the MCU sends this type (Heartbeat goes both ways); the Pi takes any
+    /// other from an MCU as unexpected (a command echoed back).
+    pub fn sent_by_mcu(self) -> bool {
+        matches!(
+            self,
+            MessageType::Heartbeat | MessageType::Ack | MessageType::Nack | MessageType::Telemetry
+        )
+    }
 }
 
 /// Which message types a decoder takes as known (spec check 6).

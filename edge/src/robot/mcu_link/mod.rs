@@ -33,19 +33,9 @@ pub use supervisor::{Flow, Health, Supervisor, Wanted};
 /// Something the MCU said.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum McuEvent {
-    Ack {
-        seq: u16,
-        message_type: u8,
-    },
-    Nack {
-        seq: u16,
-        message_type: u8,
-        reason: NackReason,
-    },
-    Telemetry(Telemetry),
-    Heartbeat {
-        uptime_ms: u32,
-    },
+    /// A valid frame of a type the MCU sends ([`mcu::MessageType::sent_by_mcu`]:
+    /// `Ack`, `Nack`, `Telemetry`, `Heartbeat`).
+    Received(Message),
     /// A frame that failed to decode (counted, skipped).
     Bad(FrameError),
     /// A valid frame the Pi does not expect from an MCU (a command echoed back).
@@ -79,21 +69,10 @@ impl PiEndpoint {
             let event = match self.decoder.next_frame() {
                 Decoded::Incomplete => return,
                 Decoded::Bad(error) => McuEvent::Bad(error),
-                Decoded::Frame(frame) => match frame.message {
-                    Message::Ack { seq, message_type } => McuEvent::Ack { seq, message_type },
-                    Message::Nack {
-                        seq,
-                        message_type,
-                        reason,
-                    } => McuEvent::Nack {
-                        seq,
-                        message_type,
-                        reason,
-                    },
-                    Message::Telemetry(t) => McuEvent::Telemetry(t),
-                    Message::Heartbeat { uptime_ms } => McuEvent::Heartbeat { uptime_ms },
-                    other => McuEvent::Unexpected(other),
-                },
+                Decoded::Frame(frame) if frame.message.message_type().sent_by_mcu() => {
+                    McuEvent::Received(frame.message)
+                }
+                Decoded::Frame(frame) => McuEvent::Unexpected(frame.message),
             };
             events.push(event);
         }

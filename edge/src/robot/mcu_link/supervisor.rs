@@ -302,7 +302,7 @@ impl Supervisor {
             self.retry_now(now);
         }
         match *event {
-            McuEvent::Telemetry(t) => {
+            McuEvent::Received(Message::Telemetry(t)) => {
                 let rebooted = self.check_uptime(t.uptime_ms, now);
                 let before = self.known;
                 self.known = Some(Known::of(&t));
@@ -310,7 +310,7 @@ impl Supervisor {
                     tracing::warn!("mcu reports its watchdog stopped the actuators");
                 }
             }
-            McuEvent::Heartbeat { uptime_ms } => {
+            McuEvent::Received(Message::Heartbeat { uptime_ms }) => {
                 if self.check_uptime(uptime_ms, now) {
                     // The spec's boot state, until Telemetry says more.
                     self.known = Some(Known {
@@ -320,7 +320,7 @@ impl Supervisor {
                     });
                 }
             }
-            McuEvent::Ack { seq, message_type } => {
+            McuEvent::Received(Message::Ack { seq, message_type }) => {
                 if let Some(attempt) = self.attempt.as_ref()
                     && attempt.seqs.contains(&seq)
                     && message_type == attempt.target.message_type() as u8
@@ -345,12 +345,13 @@ impl Supervisor {
                     self.answer(target, Ok(()));
                 }
             }
-            McuEvent::Nack { seq, reason, .. } => {
+            McuEvent::Received(Message::Nack { seq, reason, .. }) => {
                 if self.attempt.as_ref().is_some_and(|a| a.seqs.contains(&seq)) {
                     self.fail(McuLinkError::Nack(reason), now);
                 }
             }
-            McuEvent::Bad(_) | McuEvent::Unexpected(_) => {}
+            // Drive, SetMode and Stop come as `Unexpected`, never `Received`.
+            McuEvent::Received(_) | McuEvent::Bad(_) | McuEvent::Unexpected(_) => {}
         }
     }
 

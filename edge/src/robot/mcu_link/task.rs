@@ -190,16 +190,16 @@ async fn serve(
         for event in events.drain(..) {
             supervisor.on_event(&event, now);
             match event {
-                McuEvent::Nack {
+                McuEvent::Received(Message::Nack {
                     seq,
                     message_type,
                     reason,
-                } => {
+                }) => {
                     nacks += 1;
                     tracing::warn!(seq, message_type, ?reason, "mcu refused a frame");
                 }
-                McuEvent::Telemetry(t) => telemetry = Some(t),
-                McuEvent::Ack { .. } | McuEvent::Heartbeat { .. } => {}
+                McuEvent::Received(Message::Telemetry(t)) => telemetry = Some(t),
+                McuEvent::Received(_) => {}
                 McuEvent::Bad(error) => tracing::debug!(%error, "corrupt frame from the mcu"),
                 McuEvent::Unexpected(message) => {
                     tracing::debug!(?message, "unexpected message from the mcu")

@@ -193,13 +193,40 @@ fn pi_endpoint_numbers_frames_and_decodes_replies() {
     assert_eq!(events.len(), 2, "{events:?}");
     assert_eq!(
         events[0],
-        McuEvent::Ack {
+        McuEvent::Received(Message::Ack {
             seq: 1,
             message_type: 4
-        }
+        })
     );
     assert!(matches!(events[1], McuEvent::Bad(_)));
     assert_eq!(pi.decoder_stats().bad_frames, 1);
+
+    // Every type the MCU sends is received as it is; a command echoed back is not.
+    let messages = [
+        Message::Heartbeat { uptime_ms: 7 },
+        Message::Nack {
+            seq: 2,
+            message_type: 3,
+            reason: NackReason::Refused,
+        },
+        Message::Stop,
+        Message::SetMode(Mode::Water),
+    ];
+    let mut reply = Vec::new();
+    for message in &messages {
+        mcu::encode(10, message, &mut reply);
+    }
+    events.clear();
+    pi.receive(&reply, &mut events);
+    assert_eq!(
+        events,
+        [
+            McuEvent::Received(messages[0]),
+            McuEvent::Received(messages[1]),
+            McuEvent::Unexpected(messages[2]),
+            McuEvent::Unexpected(messages[3]),
+        ]
+    );
 }
 
 // ---------------------------------------------------------------------------
@@ -478,7 +505,7 @@ fn supervisor_resends_fails_and_backs_off_without_an_ack() {
     let mut t = t0;
     while t < t0 + Duration::from_millis(1500) {
         // The MCU is alive (heartbeats) but ignores SetMode.
-        supervisor.on_event(&McuEvent::Heartbeat { uptime_ms }, t);
+        supervisor.on_event(&McuEvent::Received(Message::Heartbeat { uptime_ms }), t);
         out.clear();
         assert_eq!(supervisor.poll(t, &mut pi, &mut out), Flow::Continue);
         if count_frames(&out) > 0 {
