@@ -579,20 +579,49 @@ pub enum RejectReason {
     Unavailable,
 }
 
+/// A refused command: why (the code clients act on) and a detail for people; what
+/// [`AckOutcome::Rejected`] carries on the wire. Displays as its detail.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{detail}")]
+pub struct Rejection {
+    pub reason: RejectReason,
+    pub detail: String,
+}
+
+impl Rejection {
+    pub fn new(reason: RejectReason, detail: impl Into<String>) -> Rejection {
+        Rejection {
+            reason,
+            detail: detail.into(),
+        }
+    }
+}
+
+impl From<Rejection> for AckOutcome {
+    fn from(rejection: Rejection) -> AckOutcome {
+        AckOutcome::Rejected {
+            reason: rejection.reason,
+            detail: rejection.detail,
+        }
+    }
+}
+
 impl Command {
     /// Checks the command's own fields (what the edge can check without its state).
-    pub fn validate(&self) -> Result<(), (RejectReason, String)> {
+    pub fn validate(&self) -> Result<(), Rejection> {
         if self.command_id.is_empty() || self.command_id.len() > 64 {
-            return Err((
+            return Err(Rejection::new(
                 RejectReason::InvalidArgument,
-                "command_id must be 1..64 bytes".into(),
+                "command_id must be 1..64 bytes",
             ));
         }
         match &self.action {
-            CommandAction::SelectRegion { bbox_norm } if !bbox_norm.is_within_image() => Err((
-                RejectReason::RegionOutOfBounds,
-                "region must have a positive size and lie within 0..1".into(),
-            )),
+            CommandAction::SelectRegion { bbox_norm } if !bbox_norm.is_within_image() => {
+                Err(Rejection::new(
+                    RejectReason::RegionOutOfBounds,
+                    "region must have a positive size and lie within 0..1",
+                ))
+            }
             CommandAction::SetStream { change } => change.validate(),
             _ => Ok(()),
         }
@@ -600,8 +629,8 @@ impl Command {
 }
 
 impl StreamChange {
-    fn validate(&self) -> Result<(), (RejectReason, String)> {
-        let invalid = |detail: &str| Err((RejectReason::InvalidArgument, detail.to_owned()));
+    fn validate(&self) -> Result<(), Rejection> {
+        let invalid = |detail: &str| Err(Rejection::new(RejectReason::InvalidArgument, detail));
         if let Some(fps) = self.max_fps
             && !(fps.is_finite() && (0.0..=60.0).contains(&fps))
         {

@@ -175,7 +175,10 @@ impl Commands {
         };
         command
             .validate()
-            .map_err(|(reason, detail)| CommandError::Invalid { reason, detail })?;
+            .map_err(|rejection| CommandError::Invalid {
+                reason: rejection.reason,
+                detail: rejection.detail,
+            })?;
         let action_json = serde_json::to_string(&command.action).unwrap_or_default();
         self.store
             .insert_command(&CommandRecord {

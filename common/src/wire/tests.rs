@@ -174,6 +174,21 @@ fn frames_need_metadata_and_a_whole_jpeg() {
 }
 
 #[test]
+fn a_rejection_shows_its_detail_and_acks_as_reason_and_detail() {
+    let rejection = Rejection::new(RejectReason::StaleCommand, "issued 6000 ms ago");
+    assert_eq!(rejection.to_string(), "issued 6000 ms ago");
+    let outcome = AckOutcome::from(rejection);
+    assert_eq!(
+        serde_json::to_value(&outcome).unwrap(),
+        serde_json::json!({
+            "status": "rejected",
+            "reason": "stale_command",
+            "detail": "issued 6000 ms ago",
+        })
+    );
+}
+
+#[test]
 fn command_validation() {
     let mut command: Command = decode(example("Command:select_region").as_bytes()).unwrap();
     assert_eq!(command.validate(), Ok(()));
@@ -206,7 +221,7 @@ fn command_validation() {
     for bbox_norm in bad_regions {
         command.action = CommandAction::SelectRegion { bbox_norm };
         assert_eq!(
-            command.validate().unwrap_err().0,
+            command.validate().unwrap_err().reason,
             RejectReason::RegionOutOfBounds,
             "{bbox_norm:?}"
         );
@@ -252,7 +267,7 @@ fn command_validation() {
     for change in bad_streams {
         command.action = CommandAction::SetStream { change };
         assert_eq!(
-            command.validate().unwrap_err().0,
+            command.validate().unwrap_err().reason,
             RejectReason::InvalidArgument,
             "{change:?}"
         );
@@ -260,7 +275,7 @@ fn command_validation() {
     command.action = CommandAction::Stop;
     command.command_id = String::new();
     assert_eq!(
-        command.validate().unwrap_err().0,
+        command.validate().unwrap_err().reason,
         RejectReason::InvalidArgument
     );
 }

@@ -10,7 +10,7 @@ use std::collections::{HashSet, VecDeque};
 use std::time::Duration;
 
 use seatrack_common::keys::{RobotId, Topic};
-use seatrack_common::wire::{self, Command, RejectReason, WireError};
+use seatrack_common::wire::{self, Command, RejectReason, Rejection, WireError};
 use zenoh::handlers::FifoChannelHandler;
 use zenoh::pubsub::Subscriber;
 use zenoh::sample::Sample;
@@ -71,8 +71,7 @@ pub enum Intake {
     /// A parsed command that must be refused (ack it rejected).
     Rejected {
         command: Command,
-        reason: RejectReason,
-        detail: String,
+        rejection: Rejection,
     },
     /// Not a command at all: nothing to ack, only count it.
     Malformed(WireError),
@@ -84,10 +83,10 @@ pub fn check(
     robot_id: &RobotId,
     now_us: i64,
     max_age: Duration,
-) -> Result<(), (RejectReason, String)> {
+) -> Result<(), Rejection> {
     command.validate()?;
     if command.issued_by.len() > MAX_ISSUED_BY_LEN {
-        return Err((
+        return Err(Rejection::new(
             RejectReason::InvalidArgument,
             format!(
                 "issued_by is {} bytes, at most {MAX_ISSUED_BY_LEN} are allowed",
@@ -96,14 +95,14 @@ pub fn check(
         ));
     }
     if &command.robot_id != robot_id {
-        return Err((
+        return Err(Rejection::new(
             RejectReason::StaleCommand,
             format!("command is for {}, this is {robot_id}", command.robot_id),
         ));
     }
     let age_us = now_us.saturating_sub(command.issued_at_us);
     if age_us > i64::try_from(max_age.as_micros()).unwrap_or(i64::MAX) {
-        return Err((
+        return Err(Rejection::new(
             RejectReason::StaleCommand,
             format!(
                 "issued {} ms ago, the limit is {} ms",
@@ -113,7 +112,7 @@ pub fn check(
         ));
     }
     if -age_us > i64::try_from(MAX_FUTURE_SKEW.as_micros()).unwrap_or(i64::MAX) {
-        return Err((
+        return Err(Rejection::new(
             RejectReason::StaleCommand,
             format!(
                 "issued {} ms in the future: check the clocks",
@@ -130,7 +129,7 @@ pub fn classify(payload: &[u8], robot_id: &RobotId, now_us: i64, max_age: Durati
         Err(error) => Intake::Malformed(error),
         Ok(command) => match check(&command, robot_id, now_us, max_age) {
             Ok(()) => Intake::Command(command),
-            Err((reason, detail)) => rejected(command, reason, detail),
+            Err(rejection) => rejected(command, rejection),
         },
     }
 }
@@ -138,7 +137,7 @@ pub fn classify(payload: &[u8], robot_id: &RobotId, now_us: i64, max_age: Durati
 /// A refused command, cut to what the journal should keep of it: its id, its action
 /// (bounded by the wire checks) and at most [`MAX_ISSUED_BY_LEN`] bytes of `issued_by`,
 /// so refused payloads cannot fill the journal and evict history.
-fn rejected(mut command: Command, reason: RejectReason, detail: String) -> Intake {
+fn rejected(mut command: Command, rejection: Rejection) -> Intake {
     if command.issued_by.len() > MAX_ISSUED_BY_LEN {
         let mut end = MAX_ISSUED_BY_LEN;
         while !command.issued_by.is_char_boundary(end) {
@@ -146,11 +145,7 @@ fn rejected(mut command: Command, reason: RejectReason, detail: String) -> Intak
         }
         command.issued_by.truncate(end);
     }
-    Intake::Rejected {
-        command,
-        reason,
-        detail,
-    }
+    Intake::Rejected { command, rejection }
 }
 
 /// [`classify`], then a replay check against `recent`: a command that passed every
@@ -166,8 +161,10 @@ pub fn classify_once(
     match classify(payload, robot_id, now_us, max_age) {
         Intake::Command(command) if !recent.insert(&command.command_id) => rejected(
             command,
-            RejectReason::InvalidArgument,
-            "command id already seen: a replay".to_owned(),
+            Rejection::new(
+                RejectReason::InvalidArgument,
+                "command id already seen: a replay",
+            ),
         ),
         other => other,
     }
@@ -224,9 +221,9 @@ impl CommandIntake {
                 self.malformed += 1;
                 tracing::warn!(robot_id = %self.robot_id, malformed = self.malformed, %error, "malformed command dropped");
             }
-            Intake::Rejected {
-                command, detail, ..
-            } if detail.contains("already seen") => {
+            Intake::Rejected { command, rejection }
+                if rejection.detail.contains("already seen") =>
+            {
                 self.replays += 1;
                 tracing::warn!(robot_id = %self.robot_id, command_id = %command.command_id, replays = self.replays, "replayed command refused");
             }
@@ -291,7 +288,9 @@ mod tests {
         ];
         for (payload, robot_id, expected) in cases {
             match (classify(&payload, &robot_id, now, age), expected) {
-                (Intake::Rejected { reason, .. }, Some(expected)) => assert_eq!(reason, expected),
+                (Intake::Rejected { rejection, .. }, Some(expected)) => {
+                    assert_eq!(rejection.reason, expected)
+                }
                 (Intake::Malformed(_), None) => {}
                 (other, expected) => panic!("expected {expected:?}, got {other:?}"),
             }
@@ -309,9 +308,9 @@ mod tests {
             Intake::Command(_)
         ));
         match classify_once(&stop, &robot(), now, age, &mut recent) {
-            Intake::Rejected { reason, detail, .. } => {
-                assert_eq!(reason, RejectReason::InvalidArgument);
-                assert!(detail.contains("already seen"), "{detail}");
+            Intake::Rejected { rejection, .. } => {
+                assert_eq!(rejection.reason, RejectReason::InvalidArgument);
+                assert!(rejection.detail.contains("already seen"), "{rejection}");
             }
             other => panic!("a replay was not refused: {other:?}"),
         }
@@ -320,10 +319,8 @@ mod tests {
         long.command_id = "long-one".into();
         long.issued_by = "é".repeat(450_000);
         match classify_once(&wire::encode(&long), &robot(), now, age, &mut recent) {
-            Intake::Rejected {
-                command, reason, ..
-            } => {
-                assert_eq!(reason, RejectReason::InvalidArgument);
+            Intake::Rejected { command, rejection } => {
+                assert_eq!(rejection.reason, RejectReason::InvalidArgument);
                 assert!(command.issued_by.len() <= MAX_ISSUED_BY_LEN);
             }
             other => panic!("a 900 KB issued_by was not refused: {other:?}"),

@@ -75,7 +75,7 @@ pub(super) async fn ask_vision(
     }
     match answer.await {
         Ok(Ok(())) => AckOutcome::Accepted,
-        Ok(Err((reason, detail))) => AckOutcome::Rejected { reason, detail },
+        Ok(Err(rejection)) => rejection.into(),
         Err(_) => AckOutcome::Rejected {
             reason: RejectReason::Unavailable,
             detail: "the vision thread has stopped".into(),

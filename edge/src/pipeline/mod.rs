@@ -40,7 +40,7 @@ use vision::{VisionContext, vision_loop};
 
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{
-    AckOutcome, BoxNorm, CommandAction, ControllerOutput, LinkState, RejectReason, RobotStatus,
+    BoxNorm, CommandAction, ControllerOutput, LinkState, RejectReason, Rejection, RobotStatus,
     StageRates, StreamSettings, TrackUpdate,
 };
 use tokio::sync::{mpsc, oneshot, watch};
@@ -122,7 +122,7 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
-type Reply = oneshot::Sender<Result<(), (RejectReason, String)>>;
+type Reply = oneshot::Sender<Result<(), Rejection>>;
 
 /// Requests the vision thread handles between frames.
 enum VisionRequest {
@@ -333,14 +333,14 @@ pub async fn run_observed(
                     operator_contact(&robot_id, &mut last_contact, &shared, &mcu, restore).await;
                     handle_command(command, &link, &mcu, &shared, &requests_tx, desired_mode).await;
                 }
-                Some(Intake::Rejected { command, reason, detail }) => {
+                Some(Intake::Rejected { command, rejection }) => {
                     // A stale command (old, or for another robot) is no sign of an operator now.
-                    if reason != RejectReason::StaleCommand {
+                    if rejection.reason != RejectReason::StaleCommand {
                         let desired_mode = *mode_rx.borrow();
                         operator_contact(&robot_id, &mut last_contact, &shared, &mcu, Some(desired_mode)).await;
                     }
                     record(&link, &command);
-                    ack(&link, &command, AckOutcome::Rejected { reason, detail }).await;
+                    ack(&link, &command, rejection.into()).await;
                 }
                 Some(Intake::Malformed(_)) => {}
                 None => break, // the session closed

@@ -12,8 +12,8 @@ use opencv::prelude::*;
 use opencv::{imgcodecs, imgproc};
 use seatrack_common::keys::RobotId;
 use seatrack_common::wire::{
-    BoxNorm, ControllerOutput, FrameMeta, ImageSize, RejectReason, StageRates, StageTimings,
-    StreamSettings, TrackUpdate,
+    BoxNorm, ControllerOutput, FrameMeta, ImageSize, RejectReason, Rejection, StageRates,
+    StageTimings, StreamSettings, TrackUpdate,
 };
 use tokio::sync::{mpsc, watch};
 
@@ -80,9 +80,9 @@ pub(super) fn vision_loop(
         while let Ok(request) = requests.try_recv() {
             match request {
                 VisionRequest::SelectTrack(track_id, reply) => {
-                    let answer = core
-                        .select_track(track_id)
-                        .map_err(|error| (RejectReason::UnknownTrack, error.to_string()));
+                    let answer = core.select_track(track_id).map_err(|error| {
+                        Rejection::new(RejectReason::UnknownTrack, error.to_string())
+                    });
                     let _ = reply.send(answer);
                 }
                 VisionRequest::SelectRegion(region, reply) => pending_region.push((region, reply)),
@@ -104,7 +104,7 @@ pub(super) fn vision_loop(
             let answer = core
                 .select_region(&frame, region)
                 .map(drop)
-                .map_err(|error| (RejectReason::InvalidArgument, error.to_string()));
+                .map_err(|error| Rejection::new(RejectReason::InvalidArgument, error.to_string()));
             let _ = reply.send(answer);
         }
 
@@ -280,9 +280,9 @@ pub(super) fn vision_loop(
         }
     }
     for (_, reply) in pending_region {
-        let _ = reply.send(Err((
+        let _ = reply.send(Err(Rejection::new(
             RejectReason::Unavailable,
-            "the edge is shutting down".into(),
+            "the edge is shutting down",
         )));
     }
 }
