@@ -171,6 +171,7 @@ impl Demo {
             (Some(fleet), Some(enrolled)) => ZenohSettings {
                 access_control: Some(AccessControl {
                     robots: enrolled.clone(),
+                    routers: Vec::new(),
                 }),
                 ..ZenohSettings::enrolled(
                     fleet.join(fleet::SHORE_DIR),

@@ -4,11 +4,18 @@
 //! same flags and TOML section as every seatrack session. Robots and the shore connect
 //! to routers as clients or peers; routers at the robot site and at the shore link to
 //! each other. See `docs/deployment.md`.
+//!
+//! Enrolled (`--identity DIR` from `seatrack fleet enroll-router`), a router speaks
+//! mutual TLS and enforces the fleet's access control itself, generated from the
+//! `robots.txt` and `routers.txt` in its identity directory
+//! (`seatrack_common::session::AccessControl`): a robot connected to it speaks only
+//! for itself and hears only its own commands and journal queries, whatever reaches
+//! the shore.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
-use seatrack_common::session::{ZenohArgs, ZenohMode, ZenohSettings};
+use seatrack_common::session::{AccessControl, Security, ZenohArgs, ZenohMode, ZenohSettings};
 use serde::Deserialize;
 
 /// Where a router listens unless told otherwise (plain with `--insecure`, mutual TLS
@@ -34,7 +41,9 @@ struct RouterFile {
 }
 
 /// The router's settings: the file's `[zenoh]` section, the flags on top, router mode,
-/// and [`DEFAULT_LISTEN`] when nothing says where to listen.
+/// [`DEFAULT_TLS_LISTEN`] (enrolled) or [`DEFAULT_LISTEN`] (insecure) when nothing says
+/// where to listen, and, enrolled, the access control from its identity directory (an
+/// error when that directory holds no enrolment, e.g. a robot's identity).
 pub fn settings(args: &RouterArgs) -> anyhow::Result<ZenohSettings> {
     let file = match &args.config {
         Some(path) => {
@@ -52,6 +61,16 @@ pub fn settings(args: &RouterArgs) -> anyhow::Result<ZenohSettings> {
             None => DEFAULT_LISTEN,
         };
         settings.listen = vec![listen.to_owned()];
+    }
+    if let Ok(Security::Enrolled(dir)) = settings.security() {
+        let access_control = AccessControl::load(&dir).with_context(|| {
+            format!(
+                "{} is not a router's identity (make one with `seatrack fleet enroll-router NAME --dir FLEET`)",
+                dir.display()
+            )
+        })?;
+        tracing::info!(identity = %dir.display(), robots = access_control.robots.len(), routers = access_control.routers.len(), "zenoh router: access control for the enrolled robots and routers");
+        settings.access_control = Some(access_control);
     }
     Ok(settings)
 }
@@ -104,6 +123,43 @@ mod tests {
         let flagged = settings(&args).unwrap();
         assert_eq!(flagged.listen, ["tcp/127.0.0.1:7500"]);
         assert_eq!(flagged.connect, ["tcp/127.0.0.1:7501"]);
+    }
+
+    #[test]
+    fn an_enrolled_router_enforces_the_access_control_of_its_identity() {
+        let dir = tempfile::tempdir().unwrap();
+        let identity = dir.path().join("router");
+        std::fs::create_dir_all(&identity).unwrap();
+        std::fs::write(
+            identity.join(seatrack_common::session::ENROLLED_ROBOTS_FILE),
+            "sphere-01\n",
+        )
+        .unwrap();
+        let args = RouterArgs {
+            config: None,
+            zenoh: ZenohArgs {
+                identity: Some(identity.clone()),
+                ..ZenohArgs::default()
+            },
+        };
+        let enrolled = settings(&args).unwrap();
+        assert_eq!(enrolled.listen, [DEFAULT_TLS_LISTEN]);
+        let access_control = enrolled.access_control.unwrap();
+        assert_eq!(access_control.robots[0].as_str(), "sphere-01");
+        assert!(access_control.routers.is_empty());
+
+        // A robot's identity (no lists) is refused, saying how to make a router's.
+        let robot = dir.path().join("robot");
+        std::fs::create_dir_all(&robot).unwrap();
+        let args = RouterArgs {
+            config: None,
+            zenoh: ZenohArgs {
+                identity: Some(robot),
+                ..ZenohArgs::default()
+            },
+        };
+        let error = format!("{:#}", settings(&args).unwrap_err());
+        assert!(error.contains("fleet enroll-router"), "{error}");
     }
 
     #[test]

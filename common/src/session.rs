@@ -11,8 +11,8 @@
 //! id or [`SHORE_COMMON_NAME`]) or explicitly *insecure* (`--insecure`, plain TCP, no
 //! authentication). [`ZenohSettings::security`] refuses a node that is neither, so the
 //! binaries cannot start open by accident; in-process test fixtures
-//! ([`ZenohSettings::loopback`]) say `insecure` themselves. The shore's access control
-//! ([`AccessControl`]) is generated from the enrolled robots.
+//! ([`ZenohSettings::loopback`]) say `insecure` themselves. The access control of the
+//! shore and of every router ([`AccessControl`]) is generated from the enrolment.
 
 use std::path::{Path, PathBuf};
 
@@ -26,8 +26,11 @@ pub const SHORE_COMMON_NAME: &str = "shore";
 pub const IDENTITY_CA_FILE: &str = "ca.crt";
 pub const IDENTITY_CERTIFICATE_FILE: &str = "node.crt";
 pub const IDENTITY_KEY_FILE: &str = "node.key";
-/// In the shore's identity directory: the enrolled robot ids, one a line.
+/// In the shore's and each router's identity directory: the enrolled robot ids, one a
+/// line.
 pub const ENROLLED_ROBOTS_FILE: &str = "robots.txt";
+/// Beside it: the common names of the fleet's routers, one a line.
+pub const ENROLLED_ROUTERS_FILE: &str = "routers.txt";
 
 /// What kind of Zenoh node to be.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, clap::ValueEnum)]
@@ -100,7 +103,8 @@ pub struct ZenohSettings {
     /// Plain Zenoh, no TLS or access control (must be said; see the module docs).
     #[serde(default)]
     pub insecure: bool,
-    /// The access control to enforce on this node (the shore's, from its enrolment).
+    /// The access control to enforce on this node (the shore's or a router's, from its
+    /// enrolment).
     #[serde(skip)]
     pub access_control: Option<AccessControl>,
 }
@@ -133,38 +137,126 @@ impl IdentityFiles {
     }
 }
 
-/// Zenoh access control for the shore (or a router in front of it), from the fleet's
-/// enrolment. Remote nodes are told apart by their certificate's common name; anything
-/// not allowed below is denied, in both directions:
+/// Zenoh access control for the shore and for the fleet's routers, from the fleet's
+/// enrolment (`robots.txt` and `routers.txt` in the node's identity directory, see
+/// [`AccessControl::load`]). Zenoh enforces it on every link of the node, telling
+/// remote nodes apart by their certificate's common name; anything not allowed below
+/// is denied, in both directions (zenoh 1.10: a message's key must be *included* in a
+/// rule's key expression, so a wildcard declaration needs a rule as wide as itself):
 ///
 /// - robot `R` may put only `seatrack/R/{tracks,frame,status,ack}`, declare only its
 ///   liveliness token `seatrack/R/alive`, subscribe only to `seatrack/R/cmd`, declare
-///   and answer only the queryable `seatrack/R/journal`;
-/// - towards `R` go only puts on `seatrack/R/cmd`, queries of `seatrack/R/journal` and
-///   this node's own declarations (its subscribers and liveliness subscriber);
-/// - the shore's common name may do everything under `seatrack/**` (a router passes
-///   the shore's commands and queries on).
-#[derive(Debug, Clone, PartialEq, Eq)]
+///   and answer only the queryable `seatrack/R/journal`; it may not query anything;
+/// - towards `R` go only puts on `seatrack/R/cmd`, queries of `seatrack/R/journal`, and
+///   subscriber and liveliness-subscriber declarations (the shore subscribes to
+///   `seatrack/**`), except subscribers on a robot's `seatrack/*/cmd` (so a router
+///   does not tell one robot that another is listening; its own never goes back to it);
+/// - the shore's common name and every router of the fleet may do everything under
+///   `seatrack/**`, both ways. A router carries every robot's traffic and the shore's
+///   commands and queries, so it is trusted with all of it: a stolen router key speaks
+///   for the whole fleet (revoke it, `seatrack fleet revoke`). A robot is never a
+///   router: enrolment keeps the two sets of names apart.
+///
+/// On a router this is what keeps robots apart: robot `A`'s link carries nothing of
+/// robot `B` in either direction, and only the shore (or another router, on its
+/// behalf) commands robots and reads their journals.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
 pub struct AccessControl {
     pub robots: Vec<RobotId>,
+    /// The common names of the fleet's routers (checked like robot ids: they share
+    /// the certificates' name space).
+    pub routers: Vec<RobotId>,
 }
 
 /// What a robot publishes (everything else under its prefix is the shore's).
 const ROBOT_PUTS: [Topic; 4] = [Topic::Tracks, Topic::Frame, Topic::Status, Topic::Ack];
+/// Every message type zenoh's access control knows.
+const ALL_MESSAGES: [&str; 9] = [
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "declare_queryable",
+    "reply",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+];
+/// Ids of the rules and subjects every policy shares (robot ids cannot hold `@`, so
+/// these cannot clash with a robot's own).
+const FLEET_WIDE_RULE: &str = "@fleet-wide";
+const ROUTERS_SUBJECT: &str = "@routers";
+const NO_PEER_CMD_SUBSCRIBERS_RULE: &str = "@robots/no-other-cmd-subscribers";
+
+/// Why an identity directory's enrolment could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum EnrolmentError {
+    #[error(
+        "{0} has no {ENROLLED_ROBOTS_FILE}: it is not the shore's identity (`seatrack fleet \
+         init`) nor a router's (`seatrack fleet enroll-router`)"
+    )]
+    NotEnrolled(PathBuf),
+    #[error("cannot read {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: {source}")]
+    Parse {
+        path: PathBuf,
+        source: crate::keys::KeyError,
+    },
+}
 
 impl AccessControl {
+    /// The access control of the node whose identity directory is `dir`: the robots
+    /// in `dir/robots.txt` (required) and the routers in `dir/routers.txt` (absent:
+    /// none, as in a fleet made before routers were enrolled).
+    pub fn load(dir: &Path) -> Result<AccessControl, EnrolmentError> {
+        let read = |file: &str, required: bool| -> Result<Vec<RobotId>, EnrolmentError> {
+            let path = dir.join(file);
+            let text = match std::fs::read_to_string(&path) {
+                Ok(text) => text,
+                Err(error) if error.kind() == std::io::ErrorKind::NotFound => {
+                    return match required {
+                        true => Err(EnrolmentError::NotEnrolled(dir.to_owned())),
+                        false => Ok(Vec::new()),
+                    };
+                }
+                Err(source) => return Err(EnrolmentError::Read { path, source }),
+            };
+            parse_enrolled(&text).map_err(|source| EnrolmentError::Parse { path, source })
+        };
+        Ok(AccessControl {
+            robots: read(ENROLLED_ROBOTS_FILE, true)?,
+            routers: read(ENROLLED_ROUTERS_FILE, false)?,
+        })
+    }
+
     /// The `access_control` section of zenoh's configuration.
     pub fn to_json(&self) -> serde_json::Value {
         use serde_json::json;
         let key = |robot_id: &RobotId, topic: Topic| robot_id.key(topic).to_string();
-        let mut rules = vec![json!({
-            "id": "shore", "permission": "allow", "flows": ["ingress", "egress"],
-            "messages": ["put", "delete", "declare_subscriber", "query", "declare_queryable",
-                         "reply", "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
-            "key_exprs": [keys::fleet()],
-        })];
+        let mut rules = vec![
+            json!({
+                "id": FLEET_WIDE_RULE, "permission": "allow", "flows": ["ingress", "egress"],
+                "messages": ALL_MESSAGES, "key_exprs": [keys::fleet()],
+            }),
+            json!({
+                "id": NO_PEER_CMD_SUBSCRIBERS_RULE, "permission": "deny", "flows": ["egress"],
+                "messages": ["declare_subscriber"], "key_exprs": [Topic::Cmd.all_robots()],
+            }),
+        ];
         let mut subjects = vec![json!({"id": "shore", "cert_common_names": [SHORE_COMMON_NAME]})];
-        let mut policies = vec![json!({"id": "shore", "rules": ["shore"], "subjects": ["shore"]})];
+        let mut trusted = vec!["shore"];
+        if !self.routers.is_empty() {
+            let names: Vec<&str> = self.routers.iter().map(RobotId::as_str).collect();
+            subjects.push(json!({"id": ROUTERS_SUBJECT, "cert_common_names": names}));
+            trusted.push(ROUTERS_SUBJECT);
+        }
+        let mut policies = vec![json!({
+            "id": "@trusted", "rules": [FLEET_WIDE_RULE], "subjects": trusted,
+        })];
         for robot_id in &self.robots {
             let id = |what: &str| format!("{robot_id}/{what}");
             let puts: Vec<String> = ROBOT_PUTS.iter().map(|t| key(robot_id, *t)).collect();
@@ -219,6 +311,7 @@ impl AccessControl {
                     "messages": messages, "key_exprs": key_exprs,
                 }));
             }
+            ids.push(NO_PEER_CMD_SUBSCRIBERS_RULE.to_owned());
             subjects
                 .push(json!({"id": robot_id.as_str(), "cert_common_names": [robot_id.as_str()]}));
             policies.push(
@@ -515,6 +608,93 @@ mod tests {
         assert_eq!(
             two_links.get_json("transport/unicast/max_links").unwrap(),
             "2"
+        );
+    }
+
+    #[test]
+    fn access_control_trusts_the_shore_and_routers_and_confines_robots() {
+        let robot = RobotId::new("sphere-01").unwrap();
+        let router = RobotId::new("router-boat").unwrap();
+        let json = AccessControl {
+            robots: vec![robot.clone()],
+            routers: vec![router.clone()],
+        }
+        .to_json();
+        let subject = |id: &str| {
+            json["subjects"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|subject| subject["id"] == id)
+                .cloned()
+        };
+        assert_eq!(
+            subject(ROUTERS_SUBJECT).unwrap()["cert_common_names"],
+            serde_json::json!(["router-boat"])
+        );
+        assert_eq!(
+            subject("sphere-01").unwrap()["cert_common_names"],
+            serde_json::json!(["sphere-01"])
+        );
+        let policy = |id: &str| {
+            json["policies"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|policy| policy["id"] == id)
+                .cloned()
+                .unwrap()
+        };
+        assert_eq!(
+            policy("@trusted")["subjects"],
+            serde_json::json!(["shore", ROUTERS_SUBJECT])
+        );
+        assert_eq!(
+            policy("@trusted")["rules"],
+            serde_json::json!([FLEET_WIDE_RULE])
+        );
+        let robot_rules = policy("sphere-01")["rules"].clone();
+        assert!(
+            robot_rules
+                .as_array()
+                .unwrap()
+                .contains(&serde_json::json!(NO_PEER_CMD_SUBSCRIBERS_RULE)),
+            "{robot_rules}"
+        );
+        assert_eq!(json["default_permission"], "deny");
+
+        // No routers enrolled: no router subject (zenoh would match an empty list to
+        // nothing anyway), only the shore is trusted.
+        let shore_only = AccessControl {
+            robots: vec![robot],
+            routers: vec![],
+        }
+        .to_json();
+        assert!(
+            !shore_only["subjects"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .any(|subject| subject["id"] == ROUTERS_SUBJECT)
+        );
+        assert_eq!(
+            shore_only["policies"][0]["subjects"],
+            serde_json::json!(["shore"])
+        );
+        // The whole section is accepted by zenoh's configuration.
+        let settings = ZenohSettings {
+            access_control: Some(AccessControl {
+                robots: vec![RobotId::new("sphere-02").unwrap()],
+                routers: vec![router],
+            }),
+            ..ZenohSettings::loopback(vec![], vec![])
+        };
+        let config = settings.to_config().unwrap();
+        assert_eq!(
+            config
+                .get_json("access_control/default_permission")
+                .unwrap(),
+            r#""deny""#
         );
     }
 

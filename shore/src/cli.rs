@@ -10,9 +10,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use seatrack_common::keys::RobotId;
-use seatrack_common::session::{
-    AccessControl, ENROLLED_ROBOTS_FILE, Security, ZenohArgs, ZenohSettings, parse_enrolled,
-};
+use seatrack_common::session::{AccessControl, Security, ZenohArgs, ZenohMode, ZenohSettings};
 use tokio_util::sync::CancellationToken;
 
 use crate::api::ApiOptions;
@@ -174,7 +172,8 @@ pub const DEFAULT_TLS_LISTEN: &str = "tls/0.0.0.0:7447";
 pub const DEFAULT_INSECURE_LISTEN: &str = "tcp/127.0.0.1:7447";
 
 /// The shore's Zenoh settings from its flags, and the robots it accepts: enrolled
-/// (`--identity DIR`: mutual TLS, access control generated from `DIR/robots.txt`), or
+/// (`--identity DIR`: mutual TLS, access control generated from `DIR/robots.txt` and
+/// `DIR/routers.txt`), or
 /// `--insecure` (plain, loopback unless `--listen`, every robot id accepted, warned
 /// loudly). Neither is an error.
 pub fn zenoh_settings(
@@ -183,18 +182,15 @@ pub fn zenoh_settings(
     let mut settings = ZenohSettings::default().overridden_by(args);
     match settings.security()? {
         Security::Enrolled(dir) => {
-            let path = dir.join(ENROLLED_ROBOTS_FILE);
-            let text = std::fs::read_to_string(&path)
-                .with_context(|| format!("cannot read the enrolled robots {}", path.display()))?;
-            let robots = parse_enrolled(&text).with_context(|| format!("{}", path.display()))?;
-            if settings.listen.is_empty() {
+            let access_control = AccessControl::load(&dir)?;
+            // A client (of a router) listens nowhere.
+            if settings.listen.is_empty() && settings.mode != Some(ZenohMode::Client) {
                 settings.listen = vec![DEFAULT_TLS_LISTEN.to_owned()];
             }
-            tracing::info!(identity = %dir.display(), robots = robots.len(), listen = ?settings.listen, "zenoh: mutual TLS, access control for the enrolled robots");
-            settings.access_control = Some(AccessControl {
-                robots: robots.clone(),
-            });
-            Ok((settings, Some(robots.into_iter().collect())))
+            tracing::info!(identity = %dir.display(), robots = access_control.robots.len(), routers = access_control.routers.len(), listen = ?settings.listen, "zenoh: mutual TLS, access control for the enrolled robots and routers");
+            let robots = access_control.robots.iter().cloned().collect();
+            settings.access_control = Some(access_control);
+            Ok((settings, Some(robots)))
         }
         Security::Insecure => {
             if settings.listen.is_empty() {
