@@ -22,7 +22,8 @@ enum Command {
     #[cfg(feature = "shore")]
     /// Run a whole seatrack system in one process on loopback and show what flows
     Demo(seatrack::demo::DemoArgs),
-    /// Run a Zenoh router linking robot sites and the shore (zenoh's router mode)
+    /// Run a Zenoh router linking robot sites and the shore (zenoh's router mode; enrolled,
+    /// it enforces the fleet's access control)
     Router(seatrack::router::RouterArgs),
     /// Evaluate trackers on the synthetic suite and OTB folders: plots, table, summary.json
     Eval(EvalArgs),
@@ -39,7 +40,8 @@ enum Command {
     /// Benchmark a whole system in one process: capture -> websocket, command -> MCU latency
     Bench(seatrack::bench::BenchArgs),
     #[cfg(feature = "shore")]
-    /// The fleet's keys: `fleet init` (a CA and the shore's identity), `fleet enroll ROBOT_ID`
+    /// The fleet's keys: `fleet init` (a CA and the shore's identity), `fleet enroll ROBOT_ID`,
+    /// `fleet enroll-router NAME`, `fleet revoke NAME`
     Fleet(seatrack::fleet::FleetArgs),
 }
 
