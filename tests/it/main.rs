@@ -15,6 +15,7 @@ mod mcu_pty;
 mod mcu_supervision;
 mod pi_emulated;
 mod python_client;
+mod router_security;
 mod routers;
 mod shore_api;
 mod shore_ingest;

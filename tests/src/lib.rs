@@ -106,6 +106,8 @@ pub async fn wait_until_for<R: Ready>(
 
 /// A loopback endpoint on a port the OS picks when the session binds it.
 pub const ANY_PORT: &str = "tcp/127.0.0.1:0";
+/// [`ANY_PORT`] for an enrolled node (mutual TLS).
+pub const ANY_TLS_PORT: &str = "tls/127.0.0.1:0";
 
 /// Opens a session from `settings`, which listen on [`ANY_PORT`], and returns it with
 /// the endpoint it listens on, read back from its admin space. No port is reserved,
@@ -122,7 +124,7 @@ pub async fn open_listening(settings: ZenohSettings) -> (zenoh::Session, String)
     (session, endpoint)
 }
 
-/// The loopback TCP endpoint `session` listens on, from its admin space
+/// The loopback TCP or TLS endpoint `session` listens on, from its admin space
 /// (`@/<zid>/<mode>`: `{"locators": [...], ...}`).
 async fn listening_endpoint(session: &zenoh::Session) -> String {
     let replies = within(
@@ -140,12 +142,14 @@ async fn listening_endpoint(session: &zenoh::Session) -> String {
         let locators = json["locators"].as_array().into_iter().flatten();
         if let Some(endpoint) = locators
             .filter_map(serde_json::Value::as_str)
-            .find(|locator| locator.starts_with("tcp/127.0.0.1:"))
+            .find(|locator| {
+                locator.starts_with("tcp/127.0.0.1:") || locator.starts_with("tls/127.0.0.1:")
+            })
         {
             return endpoint.to_owned();
         }
     }
-    panic!("the session lists no loopback TCP locator in its admin space")
+    panic!("the session lists no loopback TCP or TLS locator in its admin space")
 }
 
 /// Two Zenoh peers on loopback, the second connected to the first, no scouting.
