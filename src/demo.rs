@@ -13,7 +13,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use seatrack_common::keys::RobotId;
-use seatrack_common::session::{AccessControl, ZenohSettings};
+use seatrack_common::session::{AccessControl, ZenohSettings, open_listening};
 use seatrack_edge::config::EdgeConfig;
 use seatrack_edge::pipeline;
 use seatrack_edge::robot::sim::SimProbe;
@@ -167,11 +167,11 @@ impl Demo {
                 }),
                 ..ZenohSettings::enrolled(
                     fleet.join(fleet::SHORE_DIR),
-                    vec![listen_endpoint.clone()],
+                    vec![listen_endpoint],
                     vec![],
                 )
             },
-            _ => ZenohSettings::loopback(vec![listen_endpoint.clone()], vec![]),
+            _ => ZenohSettings::loopback(vec![listen_endpoint], vec![]),
         };
 
         let store = Store::open_sqlite_in(&options.data_dir).await?;
@@ -179,7 +179,10 @@ impl Demo {
         let viewer = demo_user(&store, "viewer", Role::Viewer).await?;
 
         let zenoh_access_control = shore_settings.access_control.is_some();
-        let (session, zenoh_endpoint) = open_listening(shore_settings, &listen_endpoint).await?;
+        // (Port 0: zenoh binds a free port, read back from the session.)
+        let (session, zenoh_endpoint) = open_listening(&shore_settings)
+            .await
+            .context("cannot open the shore's zenoh session")?;
         let robot_settings = |id: &RobotId| match &fleet_dir {
             Some(fleet) => ZenohSettings::enrolled(
                 fleet.join(fleet::ROBOTS_DIR).join(id.as_str()),
@@ -427,64 +430,4 @@ async fn open(settings: ZenohSettings, who: &str) -> anyhow::Result<zenoh::Sessi
     zenoh::open(config)
         .await
         .map_err(|e| anyhow::anyhow!("cannot open the zenoh session of {who}: {e}"))
-}
-
-/// Opens the shore's session, which listens on `listen` (`tls/127.0.0.1:0` or
-/// `tcp/...`: port 0 is any free port, bound by zenoh), and returns it with the
-/// endpoint it actually listens on, read back from the session's admin space
-/// (`@/<zid>/<mode>` lists its locators; `SessionInfo::locators` is behind zenoh's
-/// `unstable` feature). Robots may not query the admin space: the access control
-/// denies them everything but their own keys.
-async fn open_listening(
-    settings: ZenohSettings,
-    listen: &str,
-) -> anyhow::Result<(zenoh::Session, String)> {
-    let mut config = settings.to_config()?;
-    config
-        .insert_json5("adminspace/enabled", "true")
-        .map_err(|e| anyhow::anyhow!("cannot enable the shore's zenoh admin space: {e}"))?;
-    let session = zenoh::open(config)
-        .await
-        .map_err(|e| anyhow::anyhow!("cannot open the zenoh session of the shore: {e}"))?;
-    let endpoint = listening_endpoint(&session, listen)
-        .await
-        .with_context(|| {
-            format!("the shore's zenoh session does not report listening on {listen}")
-        })?;
-    Ok((session, endpoint))
-}
-
-/// The locator of `session` that `listen` (`scheme/host:port`, port 0 for any)
-/// became, from its admin space.
-async fn listening_endpoint(session: &zenoh::Session, listen: &str) -> anyhow::Result<String> {
-    let (prefix, port) = listen
-        .rsplit_once(':')
-        .context("a listen endpoint ends in :PORT")?;
-    let prefix = format!("{prefix}:");
-    let replies =
-        tokio::time::timeout(START_TIMEOUT, session.get(format!("@/{}/*", session.zid())))
-            .await
-            .context("the admin space query timed out")?
-            .map_err(|e| anyhow::anyhow!("cannot query the admin space: {e}"))?;
-    while let Ok(Ok(reply)) = tokio::time::timeout(START_TIMEOUT, replies.recv_async()).await {
-        let Ok(sample) = reply.result() else { continue };
-        let Ok(json) = serde_json::from_slice::<serde_json::Value>(&sample.payload().to_bytes())
-        else {
-            continue;
-        };
-        let locators = json["locators"].as_array().into_iter().flatten();
-        if let Some(endpoint) = locators
-            .filter_map(serde_json::Value::as_str)
-            // A locator may carry metadata after `?`; the endpoint is what precedes it.
-            .map(|locator| locator.split('?').next().unwrap_or(locator))
-            .find(|locator| {
-                locator
-                    .strip_prefix(&prefix)
-                    .is_some_and(|bound| port == "0" || bound == port)
-            })
-        {
-            return Ok(endpoint.to_owned());
-        }
-    }
-    anyhow::bail!("no locator {prefix}{port} in the admin space")
 }

@@ -20,6 +20,9 @@ use serde::Deserialize;
 
 use crate::keys::{self, RobotId, Topic};
 
+mod listening;
+pub use listening::{ListenError, open_listening};
+
 /// The common name of the shore's certificate (never a robot id: `fleet enroll` refuses it).
 pub const SHORE_COMMON_NAME: &str = "shore";
 /// Files of an identity directory, as `seatrack fleet enroll` writes them.

@@ -24,7 +24,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use seatrack_common::keys::Topic;
-use seatrack_common::session::ZenohSettings;
+use seatrack_common::session::{ZenohSettings, open_listening};
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{self, TrackUpdate};
 use tokio_util::sync::CancellationToken;
@@ -269,15 +269,6 @@ impl RunFigures {
     }
 }
 
-fn free_port() -> Result<u16, BenchError> {
-    let listener =
-        std::net::TcpListener::bind("127.0.0.1:0").map_err(|e| BenchError::Zenoh(e.to_string()))?;
-    Ok(listener
-        .local_addr()
-        .map_err(|e| BenchError::Zenoh(e.to_string()))?
-        .port())
-}
-
 async fn open(settings: ZenohSettings) -> Result<zenoh::Session, BenchError> {
     let config = settings
         .to_config()
@@ -310,21 +301,22 @@ async fn run_pipeline(
     frames_taken: Frames,
     capture_cpu: Option<usize>,
 ) -> Result<RunFigures, BenchError> {
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
-    let (edge_settings, shore_settings) = match frames_taken {
-        Frames::Read => (
-            ZenohSettings::loopback(vec![endpoint.clone()], vec![]),
-            ZenohSettings::loopback(vec![], vec![endpoint]),
-        ),
-        Frames::StalledOnTheirOwnLink => (
-            ZenohSettings {
-                max_links: Some(2),
-                ..ZenohSettings::loopback(vec![endpoint.clone()], vec![])
-            },
-            ZenohSettings::loopback_split_by_priority(&endpoint),
-        ),
+    // The edge listens on a port zenoh picks; the shore connects to the one it got.
+    let any_port = vec!["tcp/127.0.0.1:0".to_owned()];
+    let edge_settings = match frames_taken {
+        Frames::Read => ZenohSettings::loopback(any_port, vec![]),
+        Frames::StalledOnTheirOwnLink => ZenohSettings {
+            max_links: Some(2),
+            ..ZenohSettings::loopback(any_port, vec![])
+        },
     };
-    let edge_session = open(edge_settings).await?;
+    let (edge_session, endpoint) = open_listening(&edge_settings)
+        .await
+        .map_err(|e| BenchError::Zenoh(e.to_string()))?;
+    let shore_settings = match frames_taken {
+        Frames::Read => ZenohSettings::loopback(vec![], vec![endpoint]),
+        Frames::StalledOnTheirOwnLink => ZenohSettings::loopback_split_by_priority(&endpoint),
+    };
     let shore = open(shore_settings).await?;
     let received = Arc::new(Mutex::new(Received::default()));
     let tracks = {

@@ -31,7 +31,7 @@ use std::time::{Duration, Instant};
 
 use futures_util::{SinkExt, StreamExt};
 use seatrack_common::keys::{RobotId, Topic};
-use seatrack_common::session::ZenohSettings;
+use seatrack_common::session::{ZenohSettings, open_listening};
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{self, FrameMeta, ImageSize, TrackUpdate};
 use seatrack_shore::auth::{self, Role};
@@ -57,14 +57,6 @@ fn env_or(name: &str, default: u64) -> u64 {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(default)
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
 }
 
 /// This process's CPU time (user + system), seconds.
@@ -319,12 +311,10 @@ mod shore {
         auth::add_user(&store, "viewer", "bench-password", Role::Viewer)
             .await
             .unwrap();
-        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-        let shore_session = zenoh::open(
-            ZenohSettings::loopback(vec![endpoint.clone()], vec![])
-                .to_config()
-                .unwrap(),
-        )
+        let (shore_session, endpoint) = open_listening(&ZenohSettings::loopback(
+            vec!["tcp/127.0.0.1:0".to_owned()],
+            vec![],
+        ))
         .await
         .unwrap();
         let shutdown = CancellationToken::new();

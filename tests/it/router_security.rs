@@ -381,7 +381,8 @@ async fn a_revoked_robot_gets_nothing_through_once_the_shore_restarts() {
     )
     .await;
     thief.go_online().await;
-    for seq in 2..=4 {
+    // (A new SimRobot journals from seq 1: 1 is already stored, 2-4 would be new.)
+    for seq in 1..=4 {
         thief.track(seq, true).await;
     }
     let mut robot = SimRobot::open(

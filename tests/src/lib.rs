@@ -123,47 +123,17 @@ pub const ANY_PORT: &str = "tcp/127.0.0.1:0";
 /// [`ANY_PORT`] for an enrolled node (mutual TLS).
 pub const ANY_TLS_PORT: &str = "tls/127.0.0.1:0";
 
-/// Opens a session from `settings`, which listen on [`ANY_PORT`], and returns it with
-/// the endpoint it listens on, read back from its admin space. No port is reserved,
-/// let go and bound again, so tests running in parallel cannot race for one.
+/// Opens a session from `settings`, which listen on [`ANY_PORT`] (or
+/// [`ANY_TLS_PORT`]), and returns it with the endpoint it listens on
+/// (`seatrack_common::session::open_listening`: no port is reserved, let go and bound
+/// again, so tests running in parallel cannot race for one).
 pub async fn open_listening(settings: ZenohSettings) -> (zenoh::Session, String) {
-    let mut config = settings.to_config().expect("valid loopback zenoh settings");
-    config
-        .insert_json5("adminspace/enabled", "true")
-        .expect("the admin space setting");
-    let session = within("a zenoh session to open", zenoh::open(config))
-        .await
-        .expect("zenoh session opens on loopback");
-    let endpoint = listening_endpoint(&session).await;
-    (session, endpoint)
-}
-
-/// The loopback TCP or TLS endpoint `session` listens on, from its admin space
-/// (`@/<zid>/<mode>`: `{"locators": [...], ...}`).
-async fn listening_endpoint(session: &zenoh::Session) -> String {
-    let replies = within(
-        "the session's admin space",
-        session.get(format!("@/{}/*", session.zid())),
+    within(
+        "a listening zenoh session to open",
+        seatrack_common::session::open_listening(&settings),
     )
     .await
-    .expect("an admin space query");
-    while let Ok(reply) = within("an admin space reply", replies.recv_async()).await {
-        let Ok(sample) = reply.result() else { continue };
-        let Ok(json) = serde_json::from_slice::<serde_json::Value>(&sample.payload().to_bytes())
-        else {
-            continue;
-        };
-        let locators = json["locators"].as_array().into_iter().flatten();
-        if let Some(endpoint) = locators
-            .filter_map(serde_json::Value::as_str)
-            .find(|locator| {
-                locator.starts_with("tcp/127.0.0.1:") || locator.starts_with("tls/127.0.0.1:")
-            })
-        {
-            return endpoint.to_owned();
-        }
-    }
-    panic!("the session lists no loopback TCP or TLS locator in its admin space")
+    .expect("a zenoh session listening on loopback")
 }
 
 /// Two Zenoh peers on loopback, the second connected to the first, no scouting.
