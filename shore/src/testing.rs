@@ -8,7 +8,9 @@
 //! Otherwise the first test that asks starts one cluster per test process with
 //! Debian's `initdb` and `postgres` (as the `postgres` user through `runuser` when
 //! running as root, since PostgreSQL refuses to run as root) in a temporary
-//! directory, on a free loopback port, with fsync off. A shell wrapper owns the
+//! directory, listening only on a Unix socket in that directory (no TCP port to
+//! probe for, which would race with anything else binding meanwhile), with fsync
+//! off. A shell wrapper owns the
 //! server and reads the test process's pipe: when the process exits, the pipe
 //! closes, the wrapper stops the server and deletes the directory.
 
@@ -58,9 +60,16 @@ fn is_root() -> bool {
         .is_ok_and(|out| String::from_utf8_lossy(&out.stdout).trim() == "0")
 }
 
-fn free_port() -> Result<u16, String> {
-    let listener = std::net::TcpListener::bind("127.0.0.1:0").map_err(|e| e.to_string())?;
-    Ok(listener.local_addr().map_err(|e| e.to_string())?.port())
+/// The port in the socket's name (`.s.PGSQL.<port>`): no TCP port is bound.
+const SOCKET_PORT: u16 = 5432;
+
+/// The URL of database `name` on the server at `server` (a base URL, with the
+/// socket directory as its `?host=` query for the fixture's own cluster).
+fn database_url(server: &str, name: &str) -> String {
+    match server.split_once('?') {
+        Some((base, query)) => format!("{base}/{name}?{query}"),
+        None => format!("{server}/{name}"),
+    }
 }
 
 fn as_postgres(root: bool, program: &Path) -> Command {
@@ -89,7 +98,7 @@ fn start_cluster() -> Result<String, String> {
     let dir = base.join(format!(
         "seatrack-pg-{}-{}",
         std::process::id(),
-        free_port()?
+        uuid::Uuid::new_v4().simple()
     ));
     std::fs::create_dir_all(&dir).map_err(|e| format!("cannot create {}: {e}", dir.display()))?;
     if root {
@@ -127,9 +136,9 @@ fn start_cluster() -> Result<String, String> {
             String::from_utf8_lossy(&initdb.stderr)
         ));
     }
-    let port = free_port()?;
+    let port = SOCKET_PORT;
     let script = format!(
-        "{postgres} -D {data} -p {port} -k {dir} -c listen_addresses=127.0.0.1 -c fsync=off -c synchronous_commit=off \
+        "{postgres} -D {data} -p {port} -k {dir} -c listen_addresses= -c fsync=off -c synchronous_commit=off \
          -c full_page_writes=off -c max_connections=200 >{dir}/log 2>&1 & pid=$!; \
          read _; kill -INT $pid; wait $pid; rm -rf {dir}",
         postgres = bin.join("postgres").display(),
@@ -158,17 +167,22 @@ fn start_cluster() -> Result<String, String> {
     let _ = KEEP.set(Cluster {
         _wrapper: Mutex::new((child, stdin)),
     });
+    let socket = dir.join(format!(".s.PGSQL.{port}"));
     let deadline = std::time::Instant::now() + Duration::from_secs(30);
-    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+    while std::os::unix::net::UnixStream::connect(&socket).is_err() {
         if std::time::Instant::now() > deadline {
             let log = std::fs::read_to_string(dir.join("log")).unwrap_or_default();
             return Err(format!(
-                "postgres did not listen on 127.0.0.1:{port} within 30 s: {log}"
+                "postgres did not listen on {} within 30 s: {log}",
+                socket.display()
             ));
         }
         std::thread::sleep(Duration::from_millis(50));
     }
-    Ok(format!("postgres://postgres@127.0.0.1:{port}"))
+    Ok(format!(
+        "postgres://postgres@localhost:{port}?host={}",
+        dir.display()
+    ))
 }
 
 /// The superuser URL of the test server (started on first use).
@@ -188,7 +202,7 @@ pub async fn fresh_postgres_database() -> String {
     let name = format!("seatrack_test_{}", uuid::Uuid::new_v4().simple());
     let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
     loop {
-        match sqlx::AnyConnection::connect(&format!("{base}/postgres")).await {
+        match sqlx::AnyConnection::connect(&database_url(&base, "postgres")).await {
             Ok(mut conn) => {
                 let sql = format!("CREATE DATABASE {name}");
                 sqlx::query(&sql)
@@ -196,7 +210,7 @@ pub async fn fresh_postgres_database() -> String {
                     .await
                     .expect("create a test database");
                 let _ = conn.close().await;
-                return format!("{base}/{name}");
+                return database_url(&base, &name);
             }
             // "the database system is starting up": retry until the deadline.
             Err(error) if tokio::time::Instant::now() < deadline => {
