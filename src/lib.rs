@@ -7,7 +7,9 @@ pub mod bench;
 #[cfg(feature = "shore")]
 pub mod demo;
 #[cfg(feature = "shore")]
-pub mod fleet;
+/// `seatrack fleet`: the fleet's keys and enrolment (in the shore's library, so its
+/// benches can enrol a fleet too).
+pub use seatrack_shore::enrolment as fleet;
 pub mod logging;
 #[cfg(feature = "shore")]
 pub mod netns;

@@ -21,7 +21,10 @@
 //! `cargo bench -p seatrack-shore --bench fanout` (full: 50 robots x 10 viewers,
 //! 10 s per phase); `SEATRACK_BENCH_SECONDS=3 SEATRACK_BENCH_ROBOTS=10` for a short
 //! run; `SEATRACK_BENCH_SWEEP=1` for the knee (4 s phases, `SEATRACK_BENCH_SECONDS`
-//! overrides, capped at 3 minutes in all).
+//! overrides, capped at 3 minutes in all); `SEATRACK_BENCH_SECURITY=1` for what
+//! security costs: the load phase alternated twice between plain zenoh and the
+//! fleet as it ships (mutual TLS with one certificate per robot, the shore's access
+//! control and its drop counters, enrolment checks), one session per robot in both.
 
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Child, ChildStdin, Command, Stdio};
@@ -31,10 +34,11 @@ use std::time::{Duration, Instant};
 
 use futures_util::{SinkExt, StreamExt};
 use seatrack_common::keys::{RobotId, Topic};
-use seatrack_common::session::{ZenohSettings, open_listening};
+use seatrack_common::session::{AccessControl, ZenohSettings, open_listening};
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{self, FrameMeta, ImageSize, TrackUpdate};
 use seatrack_shore::auth::{self, Role};
+use seatrack_shore::enrolment;
 use seatrack_shore::store::Store;
 use seatrack_shore::{Shore, ShoreOptions};
 use serde_json::{Value, json};
@@ -57,6 +61,11 @@ fn env_or(name: &str, default: u64) -> u64 {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(default)
+}
+
+/// The id of simulated robot `i`.
+fn robot_id(i: u64) -> RobotId {
+    RobotId::new(format!("bench-{i:03}")).unwrap()
 }
 
 /// This process's CPU time (user + system), seconds.
@@ -91,6 +100,8 @@ fn main() {
         .unwrap();
     if env_or("SEATRACK_BENCH_SWEEP", 0) == 1 {
         runtime.block_on(sweep());
+    } else if env_or("SEATRACK_BENCH_SECURITY", 0) == 1 {
+        runtime.block_on(security());
     } else {
         runtime.block_on(baseline_and_load());
     }
@@ -100,9 +111,9 @@ async fn baseline_and_load() {
     let seconds = env_or("SEATRACK_BENCH_SECONDS", 10);
     let robots = env_or("SEATRACK_BENCH_ROBOTS", 50);
     let viewers = env_or("SEATRACK_BENCH_VIEWERS", 10);
-    let baseline = shore::phase(1, 1, seconds).await;
+    let baseline = shore::phase(1, 1, seconds, Zenoh::Plain).await;
     baseline.report("baseline");
-    let loaded = shore::phase(robots, viewers, seconds).await;
+    let loaded = shore::phase(robots, viewers, seconds, Zenoh::Plain).await;
     loaded.report("load");
     println!(
         "ratio load/baseline: tracks p99 x{:.2}, frames p99 x{:.2}, shore CPU x{:.1} (target: load tracks p99 <= 50 ms, shore <= 1 core)",
@@ -129,7 +140,7 @@ async fn sweep() {
             break;
         }
         let phase_started = Instant::now();
-        let result = shore::phase(robots, viewers, seconds).await;
+        let result = shore::phase(robots, viewers, seconds, Zenoh::Plain).await;
         longest_phase = longest_phase.max(phase_started.elapsed());
         result.report("sweep");
         let over = result.tracks_p99_ms > P99_LIMIT_MS;
@@ -184,6 +195,46 @@ async fn sweep() {
             started.elapsed().as_secs_f64()
         ),
     }
+}
+
+/// How the fleet and the shore speak zenoh in a phase.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Zenoh {
+    /// Plain TCP, 10 simulated robots per session (the other modes' fleet).
+    Plain,
+    /// Plain TCP, one session per robot: the baseline for [`Zenoh::Enrolled`].
+    PlainPerRobot,
+    /// As shipped: each robot enrolled with its own certificate and session, the
+    /// shore enforcing the access control generated from the enrolment.
+    Enrolled,
+}
+
+/// The load phase, plain and enrolled alternated twice in one run: what security
+/// costs the shore at fleet scale.
+async fn security() {
+    let seconds = env_or("SEATRACK_BENCH_SECONDS", 10);
+    let robots = env_or("SEATRACK_BENCH_ROBOTS", 50);
+    let viewers = env_or("SEATRACK_BENCH_VIEWERS", 10);
+    let mut plain = Vec::new();
+    let mut enrolled = Vec::new();
+    for _ in 0..2 {
+        let result = shore::phase(robots, viewers, seconds, Zenoh::PlainPerRobot).await;
+        result.report("plain");
+        plain.push(result);
+        let result = shore::phase(robots, viewers, seconds, Zenoh::Enrolled).await;
+        result.report("enrolled");
+        enrolled.push(result);
+    }
+    let mean = |rows: &[PhaseResult], value: fn(&PhaseResult) -> f64| {
+        rows.iter().map(value).sum::<f64>() / rows.len() as f64
+    };
+    let ratio = |value: fn(&PhaseResult) -> f64| mean(&enrolled, value) / mean(&plain, value);
+    println!(
+        "ratio enrolled/plain (means of 2): tracks p99 x{:.2}, frames p99 x{:.2}, shore CPU x{:.2} (target: <= x1.10)",
+        ratio(|r| r.tracks_p99_ms),
+        ratio(|r| r.frames_p99_ms),
+        ratio(|r| r.shore_cores),
+    );
 }
 
 /// One phase's figures.
@@ -246,9 +297,24 @@ mod shore {
             token: &str,
             robots: u64,
             viewers: u64,
+            zenoh: Zenoh,
+            fleet_dir: &std::path::Path,
         ) -> FleetChild {
+            let robots_per_session = if zenoh == Zenoh::Plain { 10 } else { 1 };
             let mut child = Command::new(std::env::current_exe().expect("the bench's own path"))
                 .env(ROLE_ENV, "fleet")
+                .env(
+                    "SEATRACK_FANOUT_PER_SESSION",
+                    robots_per_session.to_string(),
+                )
+                .env(
+                    "SEATRACK_FANOUT_FLEET",
+                    if zenoh == Zenoh::Enrolled {
+                        fleet_dir.as_os_str()
+                    } else {
+                        "".as_ref()
+                    },
+                )
                 .env("SEATRACK_FANOUT_ENDPOINT", endpoint)
                 .env("SEATRACK_FANOUT_WS", ws_url)
                 .env("SEATRACK_FANOUT_TOKEN", token)
@@ -305,20 +371,32 @@ mod shore {
         }
     }
 
-    pub async fn phase(robots: u64, viewers: u64, seconds: u64) -> PhaseResult {
+    pub async fn phase(robots: u64, viewers: u64, seconds: u64, zenoh: Zenoh) -> PhaseResult {
         let dir = tempfile::tempdir().unwrap();
         let store = Store::open_sqlite_in(dir.path()).await.unwrap();
         auth::add_user(&store, "viewer", "bench-password", Role::Viewer)
             .await
             .unwrap();
-        let (shore_session, endpoint) = open_listening(&ZenohSettings::loopback(
-            vec!["tcp/127.0.0.1:0".to_owned()],
-            vec![],
-        ))
-        .await
-        .unwrap();
-        let shutdown = CancellationToken::new();
+        let fleet_dir = dir.path().join("fleet");
         let mut options = ShoreOptions::default();
+        let shore_settings = if zenoh == Zenoh::Enrolled {
+            enrolment::init(&fleet_dir, &[]).unwrap();
+            for i in 0..robots {
+                enrolment::enroll(&fleet_dir, &robot_id(i), &[]).unwrap();
+            }
+            let shore_identity = fleet_dir.join(enrolment::SHORE_DIR);
+            let access_control = AccessControl::load(&shore_identity).unwrap();
+            options.zenoh_access_control = true;
+            options.ingest.enrolled = Some(access_control.robots.iter().cloned().collect());
+            ZenohSettings {
+                access_control: Some(access_control),
+                ..ZenohSettings::enrolled(shore_identity, vec!["tls/127.0.0.1:0".into()], vec![])
+            }
+        } else {
+            ZenohSettings::loopback(vec!["tcp/127.0.0.1:0".to_owned()], vec![])
+        };
+        let (shore_session, endpoint) = open_listening(&shore_settings).await.unwrap();
+        let shutdown = CancellationToken::new();
         options.ingest.frames_dir = dir.path().join("frames");
         let shore = Shore::start(
             store.clone(),
@@ -356,6 +434,8 @@ mod shore {
             &login.token,
             robots,
             viewers,
+            zenoh,
+            &fleet_dir,
         );
         fleet_child.expect("ready", Duration::from_secs(60)).await;
         let fleet = shore.state.fleet.clone();
@@ -430,6 +510,12 @@ mod fleet {
         let endpoint = env("SEATRACK_FANOUT_ENDPOINT");
         let ws_url = env("SEATRACK_FANOUT_WS");
         let token = env("SEATRACK_FANOUT_TOKEN");
+        let per_session: u64 = env("SEATRACK_FANOUT_PER_SESSION")
+            .parse()
+            .expect("robots per session");
+        let fleet_dir = Some(env("SEATRACK_FANOUT_FLEET"))
+            .filter(|dir| !dir.is_empty())
+            .map(std::path::PathBuf::from);
         // Commands from the parent; EOF means the parent is gone: exit at once.
         let (sender, commands) = mpsc::unbounded_channel::<String>();
         std::thread::spawn(move || {
@@ -445,7 +531,18 @@ mod fleet {
             .enable_all()
             .build()
             .unwrap();
-        runtime.block_on(run(robots, viewers, endpoint, ws_url, token, commands));
+        runtime.block_on(run(
+            Robots {
+                count: robots,
+                per_session,
+                fleet_dir,
+            },
+            viewers,
+            endpoint,
+            ws_url,
+            token,
+            commands,
+        ));
     }
 
     fn say(line: &str) {
@@ -479,27 +576,41 @@ mod fleet {
         lagged: u64,
     }
 
+    /// The simulated robots: how many, grouped how many to a zenoh session, and
+    /// (enrolled) the fleet directory with each one's identity.
+    pub struct Robots {
+        pub count: u64,
+        pub per_session: u64,
+        pub fleet_dir: Option<std::path::PathBuf>,
+    }
+
     async fn run(
-        robots: u64,
+        robots: Robots,
         viewers: u64,
         endpoint: String,
         ws_url: String,
         token: String,
         mut commands: mpsc::UnboundedReceiver<String>,
     ) {
-        // Robots: one Zenoh session per 10 robots, each robot with a liveliness token.
+        // Robots: one Zenoh session per `per_session` robots (enrolled: per robot, as
+        // its own certificate), each robot with a liveliness token.
+        let per_session = robots.per_session;
         let mut sessions = Vec::new();
         let mut tokens = Vec::new();
-        for group in 0..robots.div_ceil(10) {
-            let session = zenoh::open(
-                ZenohSettings::loopback(vec![], vec![endpoint.clone()])
-                    .to_config()
-                    .unwrap(),
-            )
-            .await
-            .unwrap();
-            for i in group * 10..((group + 1) * 10).min(robots) {
-                let robot_id = RobotId::new(format!("bench-{i:03}")).unwrap();
+        for group in 0..robots.count.div_ceil(per_session) {
+            let settings = match &robots.fleet_dir {
+                Some(fleet_dir) => ZenohSettings::enrolled(
+                    fleet_dir
+                        .join(enrolment::ROBOTS_DIR)
+                        .join(robot_id(group).as_str()),
+                    vec![],
+                    vec![endpoint.clone()],
+                ),
+                None => ZenohSettings::loopback(vec![], vec![endpoint.clone()]),
+            };
+            let session = zenoh::open(settings.to_config().unwrap()).await.unwrap();
+            for i in group * per_session..((group + 1) * per_session).min(robots.count) {
+                let robot_id = robot_id(i);
                 tokens.push(
                     session
                         .liveliness()
@@ -586,9 +697,10 @@ mod fleet {
         let published = Arc::new(AtomicU64::new(0));
         let jpeg = Arc::new(fake_jpeg(FRAME_BYTES));
         let mut publishers = Vec::new();
-        for i in 0..robots {
-            let session = sessions[(i / 10) as usize].clone();
-            let robot_id = RobotId::new(format!("bench-{i:03}")).unwrap();
+        let robot_count = robots.count;
+        for i in 0..robot_count {
+            let session = sessions[(i / per_session) as usize].clone();
+            let robot_id = robot_id(i);
             let stop = publishing.clone();
             let jpeg = jpeg.clone();
             let recording = recording.clone();
@@ -606,7 +718,7 @@ mod fleet {
                     .unwrap();
                 // Spread robots over the 33 ms period.
                 let period_us = 1_000_000 / TRACK_HZ;
-                tokio::time::sleep(Duration::from_micros(period_us * i / robots.max(1))).await;
+                tokio::time::sleep(Duration::from_micros(period_us * i / robot_count.max(1))).await;
                 let mut tick = tokio::time::interval(Duration::from_micros(period_us));
                 tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
                 let mut seq = 1u64;

@@ -11,6 +11,7 @@ pub mod api;
 pub mod auth;
 pub mod cli;
 pub mod commands;
+pub mod enrolment;
 pub mod events;
 pub mod fleet;
 pub mod http;
