@@ -415,18 +415,12 @@ mod shore {
         .await
         .unwrap()
         .unwrap();
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let address = listener.local_addr().unwrap();
-        let app = shore.app();
-        let server = tokio::spawn(async move {
-            seatrack_shore::http::serve(
-                listener,
-                app,
-                seatrack_shore::http::HEADER_READ_TIMEOUT,
-                std::future::pending(),
-            )
-            .await
-        });
+        let (address, server) = seatrack_shore::testing::serve_on_loopback(
+            shore.app(),
+            seatrack_shore::http::HEADER_READ_TIMEOUT,
+        )
+        .await
+        .unwrap();
 
         let mut fleet_child = FleetChild::spawn(
             &endpoint,

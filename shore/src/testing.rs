@@ -25,6 +25,27 @@ use seatrack_common::wire::{
 };
 use sqlx::Connection;
 
+/// Serves `app` through the shore's accept loop ([`crate::http::serve`]) on a loopback
+/// port the OS picks, in a task of its own: the address, and the task (abort it to
+/// stop serving).
+pub async fn serve_on_loopback(
+    app: axum::Router,
+    header_read_timeout: Duration,
+) -> std::io::Result<(
+    std::net::SocketAddr,
+    tokio::task::JoinHandle<std::io::Result<()>>,
+)> {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let address = listener.local_addr()?;
+    let server = tokio::spawn(crate::http::serve(
+        listener,
+        app,
+        header_read_timeout,
+        std::future::pending(),
+    ));
+    Ok((address, server))
+}
+
 /// Environment variable naming an existing server to test against.
 pub const POSTGRES_URL_ENV: &str = "SEATRACK_TEST_POSTGRES_URL";
 

@@ -39,13 +39,10 @@ async fn serve(shore: &TestShore) -> SocketAddr {
 
 /// [`serve`] through the shore's accept loop with this header-read timeout.
 async fn serve_with(shore: &TestShore, header_read_timeout: Duration) -> SocketAddr {
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let address = listener.local_addr().unwrap();
-    let app = shore.app.clone();
-    tokio::spawn(async move {
-        seatrack_shore::http::serve(listener, app, header_read_timeout, std::future::pending())
+    let (address, _server) =
+        seatrack_shore::testing::serve_on_loopback(shore.app.clone(), header_read_timeout)
             .await
-    });
+            .unwrap();
     address
 }
 

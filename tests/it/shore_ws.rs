@@ -290,18 +290,12 @@ async fn next_json(socket: &mut Socket) -> Value {
 async fn a_real_client_sees_tracks_frames_and_events_from_zenoh() {
     let shore = TestShore::start().await;
     let token = shore.token("vic").await;
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let address = listener.local_addr().unwrap();
-    let app = shore.app.clone();
-    let server = tokio::spawn(async move {
-        seatrack_shore::http::serve(
-            listener,
-            app,
-            seatrack_shore::http::HEADER_READ_TIMEOUT,
-            std::future::pending(),
-        )
-        .await
-    });
+    let (address, server) = seatrack_shore::testing::serve_on_loopback(
+        shore.app.clone(),
+        seatrack_shore::http::HEADER_READ_TIMEOUT,
+    )
+    .await
+    .unwrap();
 
     // Without a token the upgrade is refused.
     let refused = tokio_tungstenite::connect_async(format!("ws://{address}/api/v1/ws")).await;
