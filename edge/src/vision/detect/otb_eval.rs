@@ -227,11 +227,6 @@ impl RealReport {
     }
 }
 
-/// An OTB box (1-based pixels) in 0-based image pixels, as detections are.
-fn truth_box(b: &BBox) -> BBox {
-    BBox::new(b.x - 1.0, b.y - 1.0, b.width, b.height)
-}
-
 /// Best IoU with `truth` among `detections` at or above `threshold`, over the
 /// detections whose class passes `wanted`.
 pub fn best_iou(
@@ -351,7 +346,8 @@ pub fn evaluate_real(
         };
         for index in (0..sequence.len()).step_by(plan.every) {
             done += 1;
-            let Some(truth) = sequence.truth[index].as_ref().map(truth_box) else {
+            // (The reader has already made OTB's 1-based boxes 0-based, as detections are.)
+            let Some(truth) = sequence.truth[index] else {
                 progress(done, total);
                 continue;
             };
@@ -587,11 +583,5 @@ mod tests {
             sea_any < any_class / 4.0,
             "seatrack-det {sea_recall}/{sea_any} against yolox {recall}/{any_class}"
         );
-    }
-
-    #[test]
-    fn otb_boxes_are_one_based() {
-        let b = truth_box(&BBox::new(1.0, 11.0, 5.0, 6.0));
-        assert_eq!((b.x, b.y, b.width, b.height), (0.0, 10.0, 5.0, 6.0));
     }
 }
