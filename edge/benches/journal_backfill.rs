@@ -58,7 +58,8 @@ enum Locking {
     },
     Shared {
         journal: SharedJournal,
-        link: EdgeLink,
+        // Boxed: the link is much larger than the other variant.
+        link: Box<EdgeLink>,
     },
 }
 
@@ -222,7 +223,10 @@ async fn open_locking(
         let link = EdgeLink::open(session, robot_id.clone(), journal.clone())
             .await
             .expect("edge link");
-        Locking::Shared { journal, link }
+        Locking::Shared {
+            journal,
+            link: Box::new(link),
+        }
     } else {
         let tracks = session
             .declare_publisher(robot_id.key(Topic::Tracks).to_string())

@@ -31,18 +31,34 @@ async fn metric(api: &Api, series: &str) -> u64 {
     metric_value(text.as_str().expect("metrics are text"), series)
 }
 
-fn example<T: wire::WireMessage>(name: &str) -> T {
+pub(crate) fn example<T: wire::WireMessage>(name: &str) -> T {
     wire::decode(examples::get(name).unwrap().as_bytes()).unwrap()
 }
 
 /// A key and a payload, as a subscriber got them.
 type KeyedPayload = (String, Vec<u8>);
 
-/// Everything the shore's own session sees under `seatrack/**`.
+/// Everything a session's subscriber on `seatrack/**` got (here, mostly the shore's
+/// own session): key and payload.
 #[derive(Clone, Default)]
-struct Seen(Arc<Mutex<Vec<KeyedPayload>>>);
+pub(crate) struct Seen(pub(crate) Arc<Mutex<Vec<KeyedPayload>>>);
 
 impl Seen {
+    /// A subscriber of `session` on everything, recording into a new `Seen`.
+    pub(crate) async fn watch(session: &zenoh::Session) -> (Seen, zenoh::pubsub::Subscriber<()>) {
+        let seen = Seen::default();
+        let sink = seen.clone();
+        let subscriber = within(
+            "a subscriber on everything",
+            session
+                .declare_subscriber("seatrack/**")
+                .callback(move |sample| sink.push(&sample)),
+        )
+        .await
+        .unwrap();
+        (seen, subscriber)
+    }
+
     fn push(&self, sample: &Sample) {
         self.0.lock().unwrap().push((
             sample.key_expr().as_str().to_owned(),
@@ -50,7 +66,7 @@ impl Seen {
         ));
     }
 
-    fn contains_payload(&self, payload: &[u8]) -> bool {
+    pub(crate) fn contains_payload(&self, payload: &[u8]) -> bool {
         self.0.lock().unwrap().iter().any(|(_, p)| p == payload)
     }
 
@@ -104,7 +120,7 @@ async fn put_all(session: &zenoh::Session, victim: &RobotId, forged: &[(Topic, V
 }
 
 /// How many journal replies `session` gets for a read of `victim`'s whole journal.
-async fn journal_replies(session: &zenoh::Session, victim: &RobotId) -> usize {
+pub(crate) async fn journal_replies(session: &zenoh::Session, victim: &RobotId) -> usize {
     let replies = within(
         "a journal query",
         session

@@ -9,19 +9,17 @@
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
-use std::time::Duration;
 
 use axum::http::StatusCode;
 use seatrack::fleet;
 use seatrack::router::RouterArgs;
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::{ZenohArgs, ZenohMode, ZenohSettings};
-use seatrack_common::wire::{self, Command, CommandAck, RobotStatus, TrackUpdate, examples};
+use seatrack_common::wire::{self, Command, CommandAck, RobotStatus, TrackUpdate};
 use seatrack_shore::store::Store;
 use seatrack_tests::{ANY_TLS_PORT, open_listening, open_session, wait_until, within};
-use zenoh::sample::Sample;
 
+use crate::attacks::{Seen, example, journal_replies};
 use crate::shore_support::{SimRobot, TestShore, test_options, track_update};
 
 /// A fleet directory with the CA and the shore's identity.
@@ -80,61 +78,6 @@ fn robot_client(identity: PathBuf, endpoint: &str) -> ZenohSettings {
         mode: Some(ZenohMode::Client),
         ..ZenohSettings::enrolled(identity, vec![], vec![endpoint.to_owned()])
     }
-}
-
-fn example<T: wire::WireMessage>(name: &str) -> T {
-    wire::decode(examples::get(name).unwrap().as_bytes()).unwrap()
-}
-
-/// Everything a session's subscriber on `seatrack/**` got: key and payload.
-#[derive(Clone, Default)]
-struct Seen(Arc<Mutex<Vec<(String, Vec<u8>)>>>);
-
-impl Seen {
-    async fn watch(session: &zenoh::Session) -> (Seen, zenoh::pubsub::Subscriber<()>) {
-        let seen = Seen::default();
-        let sink = seen.clone();
-        let subscriber = within(
-            "a subscriber on everything",
-            session
-                .declare_subscriber("seatrack/**")
-                .callback(move |sample: Sample| {
-                    sink.0.lock().unwrap().push((
-                        sample.key_expr().as_str().to_owned(),
-                        sample.payload().to_bytes().into_owned(),
-                    ));
-                }),
-        )
-        .await
-        .unwrap();
-        (seen, subscriber)
-    }
-
-    fn contains(&self, payload: &[u8]) -> bool {
-        self.0.lock().unwrap().iter().any(|(_, p)| p == payload)
-    }
-}
-
-/// How many journal replies `session` gets for a read of `robot_id`'s journal.
-async fn journal_replies(session: &zenoh::Session, robot_id: &RobotId) -> usize {
-    let replies = within(
-        "a journal query",
-        session
-            .get(format!(
-                "{}?since=1;limit=100",
-                robot_id.key(Topic::Journal)
-            ))
-            .timeout(Duration::from_secs(2)),
-    )
-    .await
-    .unwrap();
-    let mut count = 0;
-    while let Ok(reply) = within("a journal reply", replies.recv_async()).await {
-        if reply.result().is_ok() {
-            count += 1;
-        }
-    }
-    count
 }
 
 async fn stored_seqs(shore: &TestShore, robot_id: &RobotId) -> Vec<u64> {
@@ -244,7 +187,7 @@ async fn an_enrolled_router_carries_the_fleet_and_keeps_robots_apart() {
     .await;
     for (topic, payload) in &forged {
         assert!(
-            !at_shore.contains(payload),
+            !at_shore.contains_payload(payload),
             "the router passed a forged {topic:?} for {victim} to the shore"
         );
     }
