@@ -3,7 +3,9 @@
 //!
 //! - a **header-read timeout**: a client that does not send a whole request head
 //!   within [`HEADER_READ_TIMEOUT`] is disconnected, so half-sent requests cannot
-//!   hold connections (and their memory) for ever (slowloris);
+//!   hold connections (and their memory) for ever (slowloris); hyper starts it
+//!   whenever it waits for a request head, so it is the idle timeout of a silent or
+//!   kept-alive connection too;
 //! - `TCP_NODELAY` on every connection: a JPEG frame spans many TCP segments, and
 //!   with Nagle on, its last partial segment waits for the client's delayed ACK
 //!   (~40 ms on Linux), which was the whole of the frames' p99 tail in

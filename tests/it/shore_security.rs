@@ -410,6 +410,52 @@ async fn password_guessing_is_refused_and_the_owner_still_logs_in() {
 
 /// Slowloris: connections that send half a request head and stall are closed after
 /// the header-read timeout, while a whole request on a new connection is answered.
+/// The header-read timeout is the idle timeout too: hyper starts it whenever it
+/// waits for a request head, so a connection that sends nothing, or goes quiet after
+/// an answer on keep-alive, is closed after it.
+#[tokio::test(flavor = "multi_thread")]
+async fn idle_connections_are_closed_after_the_header_read_timeout() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let shore = TestShore::start().await;
+    let address = serve_with(&shore, Duration::from_secs(1)).await;
+    let mut silent = tokio::net::TcpStream::connect(address).await.unwrap();
+    let mut kept_alive = tokio::net::TcpStream::connect(address).await.unwrap();
+    kept_alive
+        .write_all(b"GET /api/v1/robots HTTP/1.1\r\nHost: shore\r\n\r\n")
+        .await
+        .unwrap();
+    let mut answered = Vec::new();
+    let mut buffer = [0u8; 4096];
+    while !String::from_utf8_lossy(&answered).contains("\r\n\r\n") {
+        let n = within("the keep-alive answer", kept_alive.read(&mut buffer))
+            .await
+            .unwrap();
+        assert!(n > 0, "closed before answering");
+        answered.extend_from_slice(&buffer[..n]);
+    }
+    assert!(
+        String::from_utf8_lossy(&answered).starts_with("HTTP/1.1 401"),
+        "{}",
+        String::from_utf8_lossy(&answered)
+    );
+    for (what, tcp) in [("silent", &mut silent), ("kept alive", &mut kept_alive)] {
+        let mut rest = Vec::new();
+        // Closed by the server (EOF or reset) within the step timeout, not kept open.
+        let read = within(
+            "the shore to close an idle connection",
+            tcp.read_to_end(&mut rest),
+        )
+        .await;
+        if let Ok(n) = read {
+            assert!(
+                !String::from_utf8_lossy(&rest[..n]).contains("HTTP/1.1 200"),
+                "{what}: {}",
+                String::from_utf8_lossy(&rest)
+            );
+        }
+    }
+}
+
 #[tokio::test(flavor = "multi_thread")]
 async fn half_sent_requests_are_disconnected_after_the_header_read_timeout() {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
