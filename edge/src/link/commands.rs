@@ -73,6 +73,12 @@ pub enum Intake {
         command: Command,
         rejection: Rejection,
     },
+    /// A command whose id was already acted on: refused (ack it rejected), and no
+    /// sign of an operator (a replay must not hold off the no-contact stop).
+    Replayed {
+        command: Command,
+        rejection: Rejection,
+    },
     /// Not a command at all: nothing to ack, only count it.
     Malformed(WireError),
 }
@@ -159,13 +165,13 @@ pub fn classify_once(
     recent: &mut RecentIds,
 ) -> Intake {
     match classify(payload, robot_id, now_us, max_age) {
-        Intake::Command(command) if !recent.insert(&command.command_id) => rejected(
+        Intake::Command(command) if !recent.insert(&command.command_id) => Intake::Replayed {
             command,
-            Rejection::new(
+            rejection: Rejection::new(
                 RejectReason::InvalidArgument,
                 "command id already seen: a replay",
             ),
-        ),
+        },
         other => other,
     }
 }
@@ -221,9 +227,7 @@ impl CommandIntake {
                 self.malformed += 1;
                 tracing::warn!(robot_id = %self.robot_id, malformed = self.malformed, %error, "malformed command dropped");
             }
-            Intake::Rejected { command, rejection }
-                if rejection.detail.contains("already seen") =>
-            {
+            Intake::Replayed { command, .. } => {
                 self.replays += 1;
                 tracing::warn!(robot_id = %self.robot_id, command_id = %command.command_id, replays = self.replays, "replayed command refused");
             }
@@ -308,7 +312,7 @@ mod tests {
             Intake::Command(_)
         ));
         match classify_once(&stop, &robot(), now, age, &mut recent) {
-            Intake::Rejected { rejection, .. } => {
+            Intake::Replayed { rejection, .. } => {
                 assert_eq!(rejection.reason, RejectReason::InvalidArgument);
                 assert!(rejection.detail.contains("already seen"), "{rejection}");
             }

@@ -340,6 +340,10 @@ pub async fn run_observed(
                     record(&link, &command);
                     ack(&link, &command, rejection.into()).await;
                 }
+                Some(Intake::Replayed { command, rejection }) => {
+                    record(&link, &command);
+                    ack(&link, &command, rejection.into()).await;
+                }
                 Some(Intake::Malformed(_)) => {}
                 None => break, // the session closed
             },
