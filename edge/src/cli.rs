@@ -2,6 +2,12 @@
 //! (a flag given wins over the file; the file wins over the defaults). The layers are
 //! merged as typed values: a flag's text is never written into TOML and parsed again,
 //! so any value the shell can pass arrives as given.
+//!
+//! Not a layered-config crate (figment): there are two layers, one TOML file and one
+//! clap struct whose flags are `Option`s of the config's own types, so the merge is
+//! one assignment per flag. Figment would need every flag serialisable under its
+//! dotted config path, and its extraction errors name the key but not the line and
+//! column that `toml`'s own errors point at in the user's file.
 
 use std::path::PathBuf;
 
