@@ -31,7 +31,7 @@ async fn metric(api: &Api, series: &str) -> u64 {
     metric_value(text.as_str().expect("metrics are text"), series)
 }
 
-pub(crate) fn example<T: wire::WireMessage>(name: &str) -> T {
+fn example<T: wire::WireMessage>(name: &str) -> T {
     wire::decode(examples::get(name).unwrap().as_bytes()).unwrap()
 }
 
@@ -86,7 +86,7 @@ impl Seen {
 }
 
 /// The forged messages an attacker sends "as" `victim`.
-fn forgeries(victim: &RobotId) -> Vec<(Topic, Vec<u8>)> {
+pub(crate) fn forgeries(victim: &RobotId) -> Vec<(Topic, Vec<u8>)> {
     let mut track: TrackUpdate = example("TrackUpdate");
     track.robot_id = victim.clone();
     track.seq = 1_000_000_000;
@@ -108,7 +108,11 @@ fn forgeries(victim: &RobotId) -> Vec<(Topic, Vec<u8>)> {
     ]
 }
 
-async fn put_all(session: &zenoh::Session, victim: &RobotId, forged: &[(Topic, Vec<u8>)]) {
+pub(crate) async fn put_all(
+    session: &zenoh::Session,
+    victim: &RobotId,
+    forged: &[(Topic, Vec<u8>)],
+) {
     for (topic, payload) in forged {
         within(
             "a forged put",

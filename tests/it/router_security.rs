@@ -13,14 +13,13 @@ use std::path::{Path, PathBuf};
 use axum::http::StatusCode;
 use seatrack::fleet;
 use seatrack::router::RouterArgs;
-use seatrack_common::keys::{RobotId, Topic};
+use seatrack_common::keys::RobotId;
 use seatrack_common::session::{ZenohArgs, ZenohMode, ZenohSettings};
-use seatrack_common::wire::{self, Command, CommandAck, RobotStatus, TrackUpdate};
 use seatrack_shore::store::Store;
 use seatrack_tests::{ANY_TLS_PORT, open_listening, open_session, wait_until, within};
 
-use crate::attacks::{Seen, example, journal_replies};
-use crate::shore_support::{SimRobot, TestShore, test_options, track_update};
+use crate::attacks::{Seen, forgeries, journal_replies, put_all};
+use crate::shore_support::{SimRobot, TestShore, test_options};
 
 /// A fleet directory with the CA and the shore's identity.
 fn new_fleet(dir: &Path) -> PathBuf {
@@ -146,33 +145,8 @@ async fn an_enrolled_router_carries_the_fleet_and_keeps_robots_apart() {
         SimRobot::open(robot_client(rogue_identity, &router_endpoint), "rogue-52").await;
     attacker.ready(&shore).await;
     let (overheard, _eavesdrop) = Seen::watch(&attacker.session).await;
-    let track: TrackUpdate = track_update(&victim, 1_000_000_000, &[7]);
-    let mut status_message: RobotStatus = example("RobotStatus");
-    status_message.robot_id = victim.clone();
-    status_message.seq = 1_000_000_001;
-    let mut ack: CommandAck = example("CommandAck:accepted");
-    ack.robot_id = victim.clone();
-    ack.command_id = "forged-ack".into();
-    let mut stop: Command = example("Command:stop");
-    stop.robot_id = victim.clone();
-    stop.command_id = "forged-stop".into();
-    stop.issued_at_us = seatrack_common::time::now_us();
-    let forged = [
-        (Topic::Tracks, wire::encode(&track)),
-        (Topic::Status, wire::encode(&status_message)),
-        (Topic::Ack, wire::encode(&ack)),
-        (Topic::Cmd, wire::encode(&stop)),
-    ];
-    for (topic, payload) in &forged {
-        within(
-            "a forged put",
-            attacker
-                .session
-                .put(victim.key(*topic).to_string(), payload.clone()),
-        )
-        .await
-        .unwrap();
-    }
+    let forged = forgeries(&victim);
+    put_all(&attacker.session, &victim, &forged).await;
     assert_eq!(
         journal_replies(&attacker.session, &victim).await,
         0,
