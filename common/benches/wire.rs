@@ -8,12 +8,7 @@ use seatrack_common::wire::{self, TrackUpdate, examples};
 use std::hint::black_box;
 
 fn track_update() -> TrackUpdate {
-    wire::decode(
-        examples::get("TrackUpdate")
-            .expect("documented example")
-            .as_bytes(),
-    )
-    .expect("valid example")
+    examples::decoded("TrackUpdate")
 }
 
 fn bench_wire(c: &mut Criterion) {

@@ -12,17 +12,12 @@ use std::io::Write;
 use criterion::{Criterion, criterion_group, criterion_main};
 use seatrack_common::keys::RobotId;
 use seatrack_common::wire::{
-    self, JournalCountQuery, JournalQuery, JournalRecord, TrackUpdate, examples,
+    JournalCountQuery, JournalQuery, JournalRecord, TrackUpdate, examples,
 };
 use seatrack_edge::link::journal::{Journal, JournalCaps};
 
 fn track_update() -> TrackUpdate {
-    wire::decode(
-        examples::get("TrackUpdate")
-            .expect("documented example")
-            .as_bytes(),
-    )
-    .expect("valid example")
+    examples::decoded("TrackUpdate")
 }
 
 fn bench_journal(c: &mut Criterion) {

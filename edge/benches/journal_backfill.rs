@@ -42,12 +42,7 @@ const PAGE_LIMIT: u32 = 200;
 const PUBLISH_EVERY: Duration = Duration::from_millis(5);
 
 fn track_update() -> TrackUpdate {
-    wire::decode(
-        examples::get("TrackUpdate")
-            .expect("documented example")
-            .as_bytes(),
-    )
-    .expect("valid example")
+    examples::decoded("TrackUpdate")
 }
 
 /// One way of sharing the journal between the publisher and the backfill.

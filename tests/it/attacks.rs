@@ -31,10 +31,6 @@ async fn metric(api: &Api, series: &str) -> u64 {
     metric_value(text.as_str().expect("metrics are text"), series)
 }
 
-fn example<T: wire::WireMessage>(name: &str) -> T {
-    wire::decode(examples::get(name).unwrap().as_bytes()).unwrap()
-}
-
 /// A key and a payload, as a subscriber got them.
 type KeyedPayload = (String, Vec<u8>);
 
@@ -87,16 +83,16 @@ impl Seen {
 
 /// The forged messages an attacker sends "as" `victim`.
 pub(crate) fn forgeries(victim: &RobotId) -> Vec<(Topic, Vec<u8>)> {
-    let mut track: TrackUpdate = example("TrackUpdate");
+    let mut track: TrackUpdate = examples::decoded("TrackUpdate");
     track.robot_id = victim.clone();
     track.seq = 1_000_000_000;
-    let mut status: RobotStatus = example("RobotStatus");
+    let mut status: RobotStatus = examples::decoded("RobotStatus");
     status.robot_id = victim.clone();
     status.seq = 1_000_000_001;
-    let mut ack: CommandAck = example("CommandAck:accepted");
+    let mut ack: CommandAck = examples::decoded("CommandAck:accepted");
     ack.robot_id = victim.clone();
     ack.command_id = "forged-ack".into();
-    let mut stop: Command = example("Command:stop");
+    let mut stop: Command = examples::decoded("Command:stop");
     stop.robot_id = victim.clone();
     stop.command_id = "forged-stop".into();
     stop.issued_at_us = seatrack_common::time::now_us();
@@ -247,7 +243,7 @@ async fn the_secured_demo_refuses_unauthenticated_peers_and_robots_speaking_for_
     .unwrap();
     // Its own track first: the link is up and the shore's declarations have reached it.
     let own_track = |seq: u64| {
-        let mut own: TrackUpdate = example("TrackUpdate");
+        let mut own: TrackUpdate = examples::decoded("TrackUpdate");
         own.robot_id = rogue.clone();
         own.seq = seq;
         wire::encode(&own)

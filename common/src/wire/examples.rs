@@ -28,6 +28,15 @@ pub fn all() -> Vec<(&'static str, &'static str)> {
     examples
 }
 
+/// The example called `name`, decoded as a `T`: for tests and benches, so it panics,
+/// naming the example, when there is none of that name or it is not a `T` (the
+/// examples are built in: that is a bug in the caller, not bad input).
+pub fn decoded<T: super::WireMessage>(name: &str) -> T {
+    let json = get(name).unwrap_or_else(|| panic!("no example {name} in docs/protocol.md"));
+    super::decode(json.as_bytes())
+        .unwrap_or_else(|error| panic!("example {name} is not a {}: {error}", T::NAME))
+}
+
 /// The example called `name` (e.g. `TrackUpdate`, `Command:stop`).
 pub fn get(name: &str) -> Option<&'static str> {
     all()

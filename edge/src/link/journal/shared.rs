@@ -231,8 +231,7 @@ mod tests {
     }
 
     fn track(seq: u64) -> JournalRecord {
-        let mut update: wire::TrackUpdate =
-            wire::decode(examples::get("TrackUpdate").unwrap().as_bytes()).unwrap();
+        let mut update: wire::TrackUpdate = examples::decoded("TrackUpdate");
         update.seq = seq;
         JournalRecord::Track(update)
     }
