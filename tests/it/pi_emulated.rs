@@ -20,6 +20,11 @@ use serde_json::json;
 
 use crate::system_support::{Api, Live, Ws};
 
+/// The Raspberry Pi 4's processor. qemu's default (`max`) adds SVE and SME, which no
+/// Pi has and ONNX Runtime has kernels for (docs/deployment-pi.md: one CI run of the
+/// edge test died under `max` with a segmentation fault inside qemu).
+const PI4_CPU: &str = "cortex-a72";
+
 /// Emulation is 5-20x slower than this machine: start-up (model load, first frames)
 /// and every step get this long.
 const EMULATED_STEP: Duration = Duration::from_secs(180);
@@ -95,6 +100,8 @@ impl Arm64 {
     fn command(&self, args: &[&str]) -> tokio::process::Command {
         let mut command = tokio::process::Command::new(&self.qemu);
         command
+            .arg("-cpu")
+            .arg(PI4_CPU)
             .arg("-L")
             .arg(&self.sysroot)
             .arg(&self.binary)
@@ -175,7 +182,7 @@ async fn the_arm64_edge_under_emulation_reports_to_the_shore_and_obeys_it() {
     // Retarget: the operator selects a confirmed candidate; the robot accepts it and
     // locks it, and its controller drives the MCU toward it.
     let (_, body) = api.command(&robot_id, json!({"type": "release"})).await;
-    assert!(delivered(&body), "release: {body}");
+    assert!(delivered(&body), "release: {body} ({})", running(&mut edge));
     let track_id = emulated("a candidate the arm64 robot accepts", async {
         loop {
             let update = ws.next_track(&robot_id).await;
@@ -227,7 +234,7 @@ async fn the_arm64_edge_under_emulation_reports_to_the_shore_and_obeys_it() {
     // Stop: acked only once the MCU simulator has it, which then reports the latched
     // stop in its own telemetry.
     let (_, body) = api.command(&robot_id, json!({"type": "stop"})).await;
-    assert!(delivered(&body), "stop: {body}");
+    assert!(delivered(&body), "stop: {body} ({})", running(&mut edge));
     emulated(
         "the arm64 MCU simulator to report the stop latched",
         async {
@@ -246,6 +253,16 @@ async fn the_arm64_edge_under_emulation_reports_to_the_shore_and_obeys_it() {
     edge.start_kill().expect("stop the emulated edge");
     let _ = emulated("the emulated edge to exit", edge.wait()).await;
     emulated("the demo to stop", demo.stop()).await.unwrap();
+}
+
+/// Whether the emulated edge still runs, for a failure's message: a robot that died
+/// (a crash under emulation) reads as an ack timeout otherwise.
+fn running(edge: &mut tokio::process::Child) -> String {
+    match edge.try_wait() {
+        Ok(None) => "the emulated edge is running".to_owned(),
+        Ok(Some(status)) => format!("the emulated edge exited: {status}"),
+        Err(e) => format!("the emulated edge's state is unknown: {e}"),
+    }
 }
 
 /// `seatrack eval`'s summary.json.
