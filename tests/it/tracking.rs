@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use seatrack_edge::eval::metrics::PRECISION_THRESHOLDS;
 use seatrack_edge::eval::{EvalSequence, Report, TrackerSpec, evaluate};
+use seatrack_edge::vision::source::otb::parse_ground_truth;
 use seatrack_edge::vision::source::{
     OtbError, OtbSequence, SourceError, SourceSpec, export_scenario,
 };
@@ -64,6 +65,7 @@ fn an_exported_scenario_evaluates_through_the_otb_reader() {
         assert!((a - b).abs() < 0.01, "read {read:?}, drawn {drawn:?}");
     }
 
+    let initial_truth = seq.truth[0].expect("a box on the initial frame");
     let trackers = [
         TrackerSpec::of(TrackerKind::CamShiftKalman),
         TrackerSpec::of(TrackerKind::Kcf),
@@ -106,6 +108,20 @@ fn an_exported_scenario_evaluates_through_the_otb_reader() {
         assert!(
             written.contains(&out.join(f)) && out.join(f).is_file(),
             "{f} missing"
+        );
+    }
+    // The results files: every frame's box, in the ground truth's own format, so the
+    // reader reads them back; the initial frame's box is the one the tracker was given.
+    for tracker in ["camshift-kalman", "kcf"] {
+        let path = out.join("results/fog").join(format!("{tracker}.txt"));
+        assert!(written.contains(&path), "{} not written", path.display());
+        let text = std::fs::read_to_string(&path).expect("a results file");
+        let boxes = parse_ground_truth(&path, &text).expect("results read as ground truth");
+        assert_eq!(boxes.len(), 40, "{tracker}: one line per frame");
+        let first = boxes[0].expect("a box on the initial frame");
+        assert!(
+            first.iou(&initial_truth) > 0.99,
+            "{tracker}: {first:?} vs {initial_truth:?}"
         );
     }
 }

@@ -28,6 +28,8 @@ pub struct TrackRecord {
     pub frames_lost: u32,
     /// Time of each `update`, milliseconds.
     pub update_ms: Vec<f64>,
+    /// The tracker's box on every frame, the initial one first (`None`: no box).
+    pub boxes: Vec<Option<BBox>>,
 }
 
 impl TrackRecord {
@@ -44,6 +46,7 @@ impl TrackRecord {
     }
 
     fn score(&mut self, estimate: Option<BBox>, truth: Option<BBox>) {
+        self.boxes.push(estimate);
         if estimate.is_none() {
             self.frames_lost += 1;
         }
@@ -66,6 +69,7 @@ impl TrackRecord {
         self.ious.extend_from_slice(&other.ious);
         self.frames_lost += other.frames_lost;
         self.update_ms.extend_from_slice(&other.update_ms);
+        self.boxes.extend_from_slice(&other.boxes);
     }
 }
 

@@ -9,6 +9,22 @@ use super::metrics::{Scores, TrackRecord, mean_curve, precision_curve, success_c
 #[cfg(feature = "plots")]
 use super::plot::{Curve, PlotError, PlotKind, write_plot};
 use super::run::EvalResult;
+use crate::vision::geometry::BBox;
+use crate::vision::source::otb::format_box;
+
+/// A sequence or tracker name as a file name: anything but letters, digits, `-`
+/// and `_` becomes `_` (an OTB folder's name is the user's).
+fn file_name(name: &str) -> String {
+    name.chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
+}
 
 /// The scores of one evaluation, ready to write.
 #[derive(Debug, Clone)]
@@ -25,6 +41,8 @@ pub struct Report {
     pub sequence_mean: Vec<(f32, f32)>,
     pub overall_precision: Vec<Vec<f32>>,
     pub overall_success: Vec<Vec<f32>>,
+    /// Per sequence (in `sequences`' order), each tracker's box on every frame.
+    pub boxes: Vec<Vec<Vec<Option<BBox>>>>,
     /// Read by the per-sequence plots only.
     #[cfg_attr(not(feature = "plots"), allow(dead_code))]
     per_sequence_curves: Vec<SequenceCurves>,
@@ -83,6 +101,11 @@ impl Report {
             overall_precision,
             overall_success,
             per_sequence_curves,
+            boxes: result
+                .sequences
+                .iter()
+                .map(|seq| seq.records.iter().map(|r| r.boxes.clone()).collect())
+                .collect(),
         }
     }
 
@@ -196,7 +219,32 @@ impl Report {
         std::fs::write(&table, self.markdown()).map_err(io(&table))?;
         written.push(table);
 
+        written.extend(self.write_results(out)?);
         written.extend(self.write_plots(out)?);
+        Ok(written)
+    }
+
+    /// Every tracker's boxes on every frame, as the OTB toolkit's results files:
+    /// `results/<sequence>/<tracker>.txt`, one `x,y,w,h` line per frame (1-based,
+    /// `0,0,0,0` where it gave no box), readable by the ground-truth reader.
+    fn write_results(&self, out: &Path) -> Result<Vec<PathBuf>, ReportError> {
+        let mut written = Vec::new();
+        for ((sequence, _), per_tracker) in self.sequences.iter().zip(&self.boxes) {
+            let dir = out.join("results").join(file_name(sequence));
+            std::fs::create_dir_all(&dir).map_err(|source| ReportError::Io {
+                path: dir.clone(),
+                source,
+            })?;
+            for (tracker, boxes) in self.trackers.iter().zip(per_tracker) {
+                let path = dir.join(format!("{}.txt", file_name(tracker)));
+                let text: String = boxes.iter().map(|b| format_box(*b) + "\n").collect();
+                std::fs::write(&path, text).map_err(|source| ReportError::Io {
+                    path: path.clone(),
+                    source,
+                })?;
+                written.push(path);
+            }
+        }
         Ok(written)
     }
 

@@ -118,6 +118,22 @@ pub fn parse_ground_truth(path: &Path, text: &str) -> Result<Vec<Option<BBox>>, 
     Ok(boxes)
 }
 
+/// One line of an OTB results file, the inverse of [`parse_ground_truth`]: `x,y,w,h`
+/// 1-based, and `0,0,0,0` (no width, which the parser reads as no box) for a frame
+/// without one.
+pub fn format_box(bbox: Option<BBox>) -> String {
+    match bbox.filter(BBox::is_valid) {
+        Some(b) => format!(
+            "{:.2},{:.2},{:.2},{:.2}",
+            b.x + 1.0,
+            b.y + 1.0,
+            b.width,
+            b.height
+        ),
+        None => "0,0,0,0".to_owned(),
+    }
+}
+
 impl OtbSequence {
     /// Opens and checks a sequence folder (images are read lazily, frame by frame).
     pub fn open(dir: &Path) -> Result<Self, OtbError> {
@@ -331,6 +347,21 @@ mod tests {
         assert_eq!(boxes[2], Some(BBox::new(8.0, 9.0, 11.0, 12.0)));
         assert_eq!(boxes[3], None);
         assert_eq!(boxes[4], None);
+    }
+
+    #[test]
+    fn results_lines_read_back_as_the_boxes_written() {
+        let boxes = [
+            Some(BBox::new(0.0, 0.0, 3.0, 4.0)),
+            None,
+            Some(BBox::new(10.25, 20.5, 30.75, 40.0)),
+            Some(BBox::new(5.0, 5.0, 0.0, 4.0)),
+        ];
+        let text: String = boxes.iter().map(|b| format_box(*b) + "\n").collect();
+        assert!(text.starts_with("1.00,1.00,3.00,4.00\n0,0,0,0\n"), "{text}");
+        let read = parse_ground_truth(Path::new("results.txt"), &text).unwrap();
+        // the empty box is written as none and read back as none
+        assert_eq!(read, vec![boxes[0], None, boxes[2], None]);
     }
 
     #[test]
