@@ -243,3 +243,96 @@ fn the_whole_tracker_stays_locked_on_the_pale_hull() {
         assert!((cx - (x as f32 + 20.0)).abs() < 6.0, "frame {i}: {cx}");
     }
 }
+
+/// A grey, cluttered scene with a red marker standing in it, seen by a camera that
+/// has moved so that everything appears `offset` pixels further right and down.
+fn marker_seen_from(offset: (i32, i32), seq: u64) -> Frame {
+    use opencv::core::{CV_8UC3, Mat, Rect, Scalar};
+    use opencv::imgproc;
+    let (dx, dy) = offset;
+    let mut img = Mat::new_rows_cols_with_default(480, 640, CV_8UC3, Scalar::all(70.0)).unwrap();
+    let mut state: u64 = 0x5eed;
+    let mut next = |n: u64| {
+        state = state
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        ((state >> 33) % n) as i32
+    };
+    for _ in 0..300 {
+        let r = Rect::new(
+            next(760) - 60 + dx,
+            next(600) - 60 + dy,
+            next(60) + 4,
+            next(60) + 4,
+        );
+        let g = f64::from(next(256));
+        imgproc::rectangle(&mut img, r, Scalar::all(g), -1, 8, 0).unwrap();
+    }
+    let red = Scalar::new(30.0, 30.0, 200.0, 0.0);
+    imgproc::rectangle(
+        &mut img,
+        Rect::new(300 + dx, 220 + dy, 32, 32),
+        red,
+        -1,
+        8,
+        0,
+    )
+    .unwrap();
+    let white = Scalar::all(240.0);
+    imgproc::rectangle(
+        &mut img,
+        Rect::new(314 + dx, 224 + dy, 4, 24),
+        white,
+        -1,
+        8,
+        0,
+    )
+    .unwrap();
+    Frame::new(img, None, seq, seq * 33_333).unwrap()
+}
+
+#[test]
+fn a_jumping_camera_is_followed_only_with_its_motion_measured() {
+    use super::camshift_kalman::{CamShiftKalman, Config, Parts};
+    // A hand-held camera's jumps: each farther than the correlation filter's window
+    // reaches from the last position.
+    let offsets = [
+        (0, 0),
+        (56, 0),
+        (56, 0),
+        (56, 40),
+        (-10, 40),
+        (-10, 40),
+        (40, -20),
+    ];
+    let hits = |camera_motion: bool| {
+        let mut t = CamShiftKalman::new(Config {
+            parts: Parts {
+                camera_motion,
+                ..Parts::default()
+            },
+            ..Config::default()
+        });
+        t.init(
+            &marker_seen_from((0, 0), 0),
+            BBox::new(300.0, 220.0, 32.0, 32.0),
+        )
+        .unwrap();
+        let mut hits = 0;
+        for (i, &(dx, dy)) in offsets.iter().enumerate().skip(1) {
+            let e = t.update(&marker_seen_from((dx, dy), i as u64)).unwrap();
+            let truth = BBox::new(300.0 + dx as f32, 220.0 + dy as f32, 32.0, 32.0);
+            if e.bbox_in_image
+                .is_some_and(|b| b.center_distance(&truth) <= 8.0)
+            {
+                hits += 1;
+            }
+        }
+        hits
+    };
+    assert_eq!(hits(true), offsets.len() - 1, "every jump followed");
+    assert!(
+        hits(false) < offsets.len() - 1,
+        "without it, a jump is missed"
+    );
+}
