@@ -1,6 +1,5 @@
 //! One tracker `update` on a 640x480 synthetic frame, for every shipped tracker, so
-//! their costs read as ratios against plain CamShift from one run, and the camera
-//! motion `camshift-kalman` measures every frame, on its own
+//! their costs read as ratios against plain CamShift from one run
 //! (`docs/benchmarks.md`, section Tracking).
 
 use std::hint::black_box;
@@ -10,9 +9,6 @@ use criterion::{Criterion, criterion_group, criterion_main};
 use seatrack_edge::vision::frame::Frame;
 use seatrack_edge::vision::synthetic::scenarios::{self, TARGET_INDEX};
 use seatrack_edge::vision::tracking::TrackerKind;
-use seatrack_edge::vision::tracking::camera_motion::{
-    CameraMotion, DEFAULT_MIN_RESPONSE, DEFAULT_WIDTH,
-};
 
 /// Frames rendered once up front; each timed `update` takes the next one in order.
 const FRAMES: u32 = 60;
@@ -53,20 +49,6 @@ fn bench_updates(c: &mut Criterion) {
             });
         });
     }
-    // The camera's shift between consecutive frames: part of camshift-kalman's
-    // update, timed alone in the same group.
-    group.bench_function("camera_motion", |b| {
-        let mut motion = CameraMotion::new(DEFAULT_WIDTH, DEFAULT_MIN_RESPONSE);
-        let mut next = 0;
-        b.iter(|| {
-            next = (next + 1) % frames.len();
-            black_box(
-                motion
-                    .shift(&frames[next].color, Some(init_box))
-                    .expect("shift"),
-            )
-        });
-    });
     group.finish();
 }
 

@@ -176,13 +176,6 @@ impl TrackerKalman {
         }
     }
 
-    /// Moves the centre by `(dx, dy)` px, velocity unchanged: the camera moved and
-    /// took the whole image, target included, with it.
-    pub fn shift(&mut self, dx: f64, dy: f64) {
-        self.x[0] += dx;
-        self.x[1] += dy;
-    }
-
     /// Multiplies the velocity by `factor` (damping while coasting blind).
     pub fn damp_velocity(&mut self, factor: f64) {
         self.x[2] *= factor;

@@ -1,14 +1,12 @@
 //! Ours (`camshift-kalman`): CamShift seeded by a Kalman prediction, with a
 //! background-weighted colour model over a colour space chosen per target, a
 //! correlation filter as a second, shape-aware cue measured into the same Kalman
-//! filter, the camera's motion as a second hypothesis, distractor awareness, a
-//! bound on window growth, occlusion detection, coasting, re-acquisition and loss. `docs/tracking.md` explains each part and
+//! filter, distractor awareness, a bound on window growth, occlusion detection,
+//! coasting, re-acquisition and loss. `docs/tracking.md` explains each part and
 //! measures what it buys (the switches in [`Parts`] drive that ablation).
 //!
 //! One update:
-//! 1. predict the box with the Kalman filter ([`super::kalman`]); when the image
-//!    moved as a whole ([`super::camera_motion`]), the correlation filter chooses
-//!    between the prediction and the prediction moved with the image; correct the
+//! 1. predict the box with the Kalman filter ([`super::kalman`]), and correct its
 //!    centre with the correlation peak there ([`super::correlation`]);
 //! 2. convert only a search region around the prediction to HSV and back-project the
 //!    model there (the whole frame when lost or when the prediction left the image);
@@ -27,7 +25,6 @@
 
 use opencv::core::{Mat, Rect};
 
-use super::camera_motion::{self, CameraMotion};
 use super::correlation::{CfConfig, CfResult, CorrelationFilter};
 use super::histogram::{Buffers, ColourSpace, inner};
 use super::{Estimate, TrackError, Tracker, TrackerKind, TrackerState, init_rect};
@@ -74,10 +71,6 @@ pub struct Parts {
     /// Learn the correlation filter only on confident frames (off: every frame
     /// with a box, as KCF does).
     pub confident_updates: bool,
-    /// Measure the image's dominant motion (the camera's, mostly) and let the
-    /// correlation filter choose between the prediction and the prediction moved
-    /// by it (off: image motion is all the target's).
-    pub camera_motion: bool,
 }
 
 impl Default for Parts {
@@ -93,7 +86,6 @@ impl Default for Parts {
             correlation: true,
             feature_selection: true,
             confident_updates: true,
-            camera_motion: true,
         }
     }
 }
@@ -152,9 +144,6 @@ pub struct Config {
     /// When the correlation filter has placed the centre, CamShift's centre counts
     /// this many times its configured noise (its size as configured).
     pub colour_center_scale: f64,
-    /// The camera's shift is tried as a second hypothesis when it moved the image
-    /// by at least this fraction of the target's smaller side.
-    pub min_camera_shift: f32,
 }
 
 impl Default for Config {
@@ -183,7 +172,6 @@ impl Default for Config {
             cf_learn_psr: 6.0,
             cf_noise_psr: 8.0,
             colour_center_scale: 4.0,
-            min_camera_shift: 0.25,
         }
     }
 }
@@ -228,7 +216,6 @@ pub struct CamShiftKalman {
     cf: Option<CorrelationFilter>,
     /// Frames since a look-alike was last seen near the target.
     distractor_age: u32,
-    motion: Option<CameraMotion>,
 }
 
 impl CamShiftKalman {
@@ -247,7 +234,6 @@ impl CamShiftKalman {
             buffers: Buffers::new(),
             cf: None,
             distractor_age: u32::MAX,
-            motion: None,
         }
     }
 
@@ -288,16 +274,6 @@ impl Tracker for CamShiftKalman {
         self.last_window = rect;
         self.depth_mm = Self::target_depth(frame, inner(rect, self.config.inner_fraction))?;
         self.distractor_age = u32::MAX;
-        self.motion = if self.config.parts.camera_motion {
-            let mut motion = CameraMotion::new(
-                camera_motion::DEFAULT_WIDTH,
-                camera_motion::DEFAULT_MIN_RESPONSE,
-            );
-            motion.reset(&frame.color)?;
-            Some(motion)
-        } else {
-            None
-        };
         self.cf = if self.config.parts.correlation {
             Some(CorrelationFilter::new(
                 self.config.cf,
@@ -332,39 +308,12 @@ impl Tracker for CamShiftKalman {
             1.0
         };
         self.last_us = now;
-        let shift = match &mut self.motion {
-            Some(motion) => motion.shift(&frame.color)?,
-            None => None,
-        };
         let kf = self.kalman.as_mut().ok_or(TrackError::NotInitialised)?;
         kf.predict(dt);
         if self.state != TrackerState::Locked {
             kf.damp_velocity(cfg.coast_damping.powf(dt));
         }
-        let mut predicted = self.predicted_box();
-
-        // The image's dominant motion is the camera's, or a large thing crossing a
-        // sea without texture: a second hypothesis of where the target went, not a
-        // fact. When it moved the image by a good part of the target's size, the
-        // correlation filter judges: the target is where its peak is clearer.
-        let mut cf_first: Option<CfResult> = None;
-        let size = (predicted.width, predicted.height);
-        if let (Some(s), Some(cf)) = (shift, self.cf.as_ref())
-            && s.dx.hypot(s.dy) >= cfg.min_camera_shift * size.0.min(size.1)
-        {
-            let (pcx, pcy) = predicted.center();
-            let moved = (pcx + s.dx, pcy + s.dy);
-            let here = cf.detect(&frame.color, (pcx, pcy), size)?;
-            let there = cf.detect(&frame.color, moved, size)?;
-            if there.psr > here.psr {
-                let kf = self.kalman.as_mut().ok_or(TrackError::NotInitialised)?;
-                kf.shift(f64::from(s.dx), f64::from(s.dy));
-                predicted = self.predicted_box();
-                cf_first = Some(there);
-            } else {
-                cf_first = Some(here);
-            }
-        }
+        let predicted = self.predicted_box();
 
         // The shape cue first: the correlation peak near the prediction corrects the
         // centre, and CamShift then starts from the corrected window.
@@ -375,14 +324,11 @@ impl Tracker for CamShiftKalman {
         // Off the image the filter would be matching the repeated border.
         let in_view = (0.0..fw as f32).contains(&pcx) && (0.0..fh as f32).contains(&pcy);
         if let Some(cf) = self.cf.as_ref().filter(|_| in_view) {
-            let r = match cf_first {
-                Some(r) => r,
-                None => cf.detect(
-                    &frame.color,
-                    predicted.center(),
-                    (predicted.width, predicted.height),
-                )?,
-            };
+            let r = cf.detect(
+                &frame.color,
+                predicted.center(),
+                (predicted.width, predicted.height),
+            )?;
             let kf = self.kalman.as_mut().ok_or(TrackError::NotInitialised)?;
             let d2 = kf.center_gate(f64::from(r.center.0), f64::from(r.center.1));
             cf_psr = r.psr;
