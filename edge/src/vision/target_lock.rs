@@ -15,7 +15,9 @@
 //!   restarts on the candidate's box ([`Handoff::Restarted`]), except that a tracker
 //!   that measured the target this frame is not moved farther than its box's smaller
 //!   side ([`RESTART_GATE_SIZES`]): such a candidate has taken another object's
-//!   detection;
+//!   detection; but after [`MAX_UNVERIFIED_RUNS`] such runs in a row with no
+//!   detection of the lock's class on the tracker's box, it is the tracker that has
+//!   drifted onto something else, and it restarts on the candidate;
 //! - its candidate is coasting: the tracker carries on alone;
 //! - its candidate is gone (lost, removed: the target was out of sight longer than the
 //!   candidate tracker coasts): while the tracker still follows something, a confirmed
@@ -42,6 +44,12 @@ pub const VERIFY_IOU: f32 = 0.3;
 pub const RESTART_GATE_SIZES: f32 = 1.0;
 /// Smoothed confidence a candidate needs to be re-acquired after a loss.
 pub const REACQUIRE_MIN_CONFIDENCE: f32 = 0.5;
+/// A measuring tracker kept away from its own candidate (the gate above) is trusted
+/// for this many detector runs in a row without a detection of the lock's class on
+/// its box; then it is taken to have drifted onto something else (a car beside the
+/// walker) and restarts on the candidate. One run is a detector miss; several in a
+/// row, while the candidate is seen elsewhere, are not.
+pub const MAX_UNVERIFIED_RUNS: u32 = 3;
 
 /// What a detector run did to the lock.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -69,6 +77,9 @@ pub struct TargetLock {
     last: Option<(BBox, TrackState, f32)>,
     /// Where the target was last seen (verified or measured), for re-acquisition.
     last_seen: Option<BBox>,
+    /// Detector runs in a row in which the measuring tracker was kept away from its
+    /// own, matched candidate with no detection of the lock's class on its box.
+    unverified_runs: u32,
 }
 
 /// A candidate's box to start the tracker on, from the detector run at `detected_at_us`
@@ -125,6 +136,7 @@ impl TargetLock {
             init_on: Some(Restart::of(candidate, detected_at_us)),
             last: None,
             last_seen: Some(candidate.bbox_in_image),
+            unverified_runs: 0,
         }
     }
 
@@ -138,6 +150,7 @@ impl TargetLock {
             init_on: None,
             last: None,
             last_seen: Some(region),
+            unverified_runs: 0,
         })
     }
 
@@ -198,6 +211,7 @@ impl TargetLock {
                 .map(|(_, c)| c)
         {
             self.last_seen = Some(under.bbox_in_image);
+            self.unverified_runs = 0;
             if under.track_id == self.track_id {
                 return Handoff::Kept;
             }
@@ -213,7 +227,13 @@ impl TargetLock {
                 to: under.track_id,
             };
         }
-        match candidates.get(self.track_id) {
+        // The lock's class is the one the operator chose: a candidate the candidate
+        // tracker has since matched to a detection of another class (its id wandered
+        // onto a car beside the walker) is no longer the lock's.
+        match candidates
+            .get(self.track_id)
+            .filter(|own| own.class_id == class_id)
+        {
             Some(own)
                 if matches!(
                     own.state,
@@ -228,7 +248,14 @@ impl TargetLock {
                     let ((bx, by), (cx, cy)) = (b.center(), own.bbox_in_image.center());
                     (bx - cx).hypot(by - cy) > RESTART_GATE_SIZES * b.width.min(b.height)
                 });
-                if agrees || far_from_measured {
+                if far_from_measured && !agrees {
+                    self.unverified_runs += 1;
+                }
+                let drifted = self.unverified_runs >= MAX_UNVERIFIED_RUNS;
+                if agrees {
+                    self.unverified_runs = 0;
+                }
+                if agrees || (far_from_measured && !drifted) {
                     if far_from_measured {
                         tracing::debug!(
                             track_id = self.track_id,
@@ -237,7 +264,7 @@ impl TargetLock {
                     }
                     Handoff::Kept
                 } else {
-                    self.class_id = Some(own.class_id);
+                    self.unverified_runs = 0;
                     self.last_seen = Some(own.bbox_in_image);
                     self.init_on = Some(Restart::of(own, detected_at_us));
                     tracing::debug!(
@@ -257,24 +284,34 @@ impl TargetLock {
                 });
                 if let Some(b) = tracked {
                     let under = same_class
+                        .clone()
                         .filter(|c| b.iou(&c.bbox_in_image) >= VERIFY_IOU)
                         .max_by(|x, y| b.iou(&x.bbox_in_image).total_cmp(&b.iou(&y.bbox_in_image)));
-                    return match under {
-                        Some(c) => {
-                            self.track_id = c.track_id;
-                            self.last_seen = Some(c.bbox_in_image);
-                            tracing::info!(
-                                from,
-                                to = c.track_id,
-                                "lock adopted the candidate under its tracker"
-                            );
-                            Handoff::Adopted {
-                                from,
-                                to: c.track_id,
+                    if under.is_none() {
+                        self.unverified_runs += 1;
+                    }
+                    // A tracker that no detection of the lock's class has covered for
+                    // several runs is following something else: re-acquire below.
+                    let drifted = under.is_none() && self.unverified_runs >= MAX_UNVERIFIED_RUNS;
+                    if !drifted {
+                        return match under {
+                            Some(c) => {
+                                self.track_id = c.track_id;
+                                self.last_seen = Some(c.bbox_in_image);
+                                self.unverified_runs = 0;
+                                tracing::info!(
+                                    from,
+                                    to = c.track_id,
+                                    "lock adopted the candidate under its tracker"
+                                );
+                                Handoff::Adopted {
+                                    from,
+                                    to: c.track_id,
+                                }
                             }
-                        }
-                        None => Handoff::Kept,
-                    };
+                            None => Handoff::Kept,
+                        };
+                    }
                 }
                 let distance = |c: &Candidate| {
                     let (cx, cy) = c.bbox_in_image.center();
@@ -295,6 +332,7 @@ impl TargetLock {
                         self.track_id = c.track_id;
                         self.last_seen = Some(c.bbox_in_image);
                         self.init_on = Some(Restart::of(c, detected_at_us));
+                        self.unverified_runs = 0;
                         tracing::info!(
                             from,
                             to = c.track_id,
@@ -375,6 +413,48 @@ mod tests {
         fed(&mut candidates, &[], 1);
         assert_eq!(lock.after_detection(&candidates, None), Handoff::Kept);
         assert_eq!(lock.track_id(), 1);
+    }
+
+    #[test]
+    fn a_measuring_tracker_no_detection_confirms_is_restarted_after_a_few_runs() {
+        let mut candidates = CandidateTracker::new(CandidateConfig::default());
+        fed(&mut candidates, &[det(1, 100.0, 100.0)], 3);
+        let mut lock = TargetLock::on_candidate(&candidates.candidates()[0], None);
+        // The tracker measures something far from its candidate, which the detector
+        // keeps seeing where it was: a crossing look-alike's detection, for a run or
+        // two (the tracker is kept), then the tracker's own drift (restarted).
+        let elsewhere = BBox::new(300.0, 300.0, 20.0, 20.0);
+        for run in 1..=MAX_UNVERIFIED_RUNS {
+            lock.last = Some((elsewhere, TrackState::Locked, 0.9));
+            fed(&mut candidates, &[det(1, 100.0, 100.0)], 1);
+            let handoff = lock.after_detection(&candidates, None);
+            if run < MAX_UNVERIFIED_RUNS {
+                assert_eq!(handoff, Handoff::Kept, "run {run}");
+            } else {
+                assert_eq!(handoff, Handoff::Restarted, "run {run}");
+            }
+        }
+        assert_eq!(lock.track_id(), 1);
+    }
+
+    #[test]
+    fn a_candidate_reclassed_as_something_else_is_not_the_lock_any_more() {
+        let mut candidates = CandidateTracker::new(CandidateConfig::default());
+        fed(&mut candidates, &[det(1, 100.0, 100.0)], 3);
+        let mut lock = TargetLock::on_candidate(&candidates.candidates()[0], None);
+        // The candidate's id wanders onto a detection of another class (a car beside
+        // the walker) until it votes that class.
+        for _ in 0..20 {
+            if candidates.get(1).is_some_and(|c| c.class_id == 2) {
+                break;
+            }
+            fed(&mut candidates, &[det(2, 100.0, 100.0)], 1);
+        }
+        assert_eq!(candidates.get(1).map(|c| c.class_id), Some(2));
+        // Without a tracker box, the lock's own candidate would restart it; a
+        // candidate of another class does not, and the lock keeps the operator's class.
+        assert_eq!(lock.after_detection(&candidates, None), Handoff::Kept);
+        assert_eq!(lock.class_id(), Some(1));
     }
 
     #[test]
