@@ -10,7 +10,13 @@ use super::metrics::{Scores, TrackRecord, mean_curve, precision_curve, success_c
 use super::plot::{Curve, PlotError, PlotKind, write_plot};
 use super::run::EvalResult;
 use crate::vision::geometry::BBox;
-use crate::vision::source::otb::format_box;
+use crate::vision::source::otb::format_results;
+
+/// The error for an I/O failure on `path`, for `map_err`.
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError {
+    let path = path.to_path_buf();
+    move |source| ReportError::Io { path, source }
+}
 
 /// A sequence or tracker name as a file name: anything but letters, digits, `-`
 /// and `_` becomes `_` (an OTB folder's name is the user's).
@@ -205,10 +211,6 @@ impl Report {
     /// Writes `summary.json`, `table.md`, `precision.{png,svg}`, `success.{png,svg}`
     /// and per-sequence plots under `sequences/`; returns the files written.
     pub fn write(&self, out: &Path) -> Result<Vec<PathBuf>, ReportError> {
-        let io = |path: &Path| {
-            let path = path.to_path_buf();
-            move |source| ReportError::Io { path, source }
-        };
         std::fs::create_dir_all(out).map_err(io(out))?;
         let mut written = Vec::new();
         let summary = out.join("summary.json");
@@ -231,17 +233,10 @@ impl Report {
         let mut written = Vec::new();
         for ((sequence, _), per_tracker) in self.sequences.iter().zip(&self.boxes) {
             let dir = out.join("results").join(file_name(sequence));
-            std::fs::create_dir_all(&dir).map_err(|source| ReportError::Io {
-                path: dir.clone(),
-                source,
-            })?;
+            std::fs::create_dir_all(&dir).map_err(io(&dir))?;
             for (tracker, boxes) in self.trackers.iter().zip(per_tracker) {
                 let path = dir.join(format!("{}.txt", file_name(tracker)));
-                let text: String = boxes.iter().map(|b| format_box(*b) + "\n").collect();
-                std::fs::write(&path, text).map_err(|source| ReportError::Io {
-                    path: path.clone(),
-                    source,
-                })?;
+                std::fs::write(&path, format_results(boxes)).map_err(io(&path))?;
                 written.push(path);
             }
         }
@@ -251,10 +246,6 @@ impl Report {
     /// The precision and success plots, overall and per sequence (`plots` feature).
     #[cfg(feature = "plots")]
     fn write_plots(&self, out: &Path) -> Result<Vec<PathBuf>, ReportError> {
-        let io = |path: &Path| {
-            let path = path.to_path_buf();
-            move |source| ReportError::Io { path, source }
-        };
         let mut written = Vec::new();
         let curves = |values: &[Vec<f32>]| -> Vec<Curve> {
             self.trackers
@@ -284,16 +275,7 @@ impl Report {
         let seq_dir = out.join("sequences");
         std::fs::create_dir_all(&seq_dir).map_err(io(&seq_dir))?;
         for ((name, _), (p, s)) in self.sequences.iter().zip(&self.per_sequence_curves) {
-            let safe: String = name
-                .chars()
-                .map(|c| {
-                    if c.is_ascii_alphanumeric() || c == '_' || c == '-' {
-                        c
-                    } else {
-                        '_'
-                    }
-                })
-                .collect();
+            let safe = file_name(name);
             written.extend(write_plot(
                 &seq_dir,
                 &format!("{safe}_precision"),

@@ -118,20 +118,23 @@ pub fn parse_ground_truth(path: &Path, text: &str) -> Result<Vec<Option<BBox>>, 
     Ok(boxes)
 }
 
-/// One line of an OTB results file, the inverse of [`parse_ground_truth`]: `x,y,w,h`
-/// 1-based, and `0,0,0,0` (no width, which the parser reads as no box) for a frame
-/// without one.
-pub fn format_box(bbox: Option<BBox>) -> String {
-    match bbox.filter(BBox::is_valid) {
-        Some(b) => format!(
-            "{:.2},{:.2},{:.2},{:.2}",
-            b.x + 1.0,
-            b.y + 1.0,
-            b.width,
-            b.height
-        ),
-        None => "0,0,0,0".to_owned(),
-    }
+/// An OTB results file, the inverse of [`parse_ground_truth`]: one line per frame,
+/// `x,y,w,h` 1-based, and `0,0,0,0` (no width, which the parser reads as no box)
+/// for a frame without one.
+pub fn format_results(boxes: &[Option<BBox>]) -> String {
+    boxes
+        .iter()
+        .map(|bbox| match bbox.filter(|b| b.is_valid()) {
+            Some(b) => format!(
+                "{:.2},{:.2},{:.2},{:.2}\n",
+                b.x + 1.0,
+                b.y + 1.0,
+                b.width,
+                b.height
+            ),
+            None => "0,0,0,0\n".to_owned(),
+        })
+        .collect()
 }
 
 impl OtbSequence {
@@ -357,7 +360,7 @@ mod tests {
             Some(BBox::new(10.25, 20.5, 30.75, 40.0)),
             Some(BBox::new(5.0, 5.0, 0.0, 4.0)),
         ];
-        let text: String = boxes.iter().map(|b| format_box(*b) + "\n").collect();
+        let text = format_results(&boxes);
         assert!(text.starts_with("1.00,1.00,3.00,4.00\n0,0,0,0\n"), "{text}");
         let read = parse_ground_truth(Path::new("results.txt"), &text).unwrap();
         // the empty box is written as none and read back as none
