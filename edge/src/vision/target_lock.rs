@@ -171,6 +171,13 @@ impl TargetLock {
         self.last
     }
 
+    /// Counts a detector run in which no detection of the lock's class covered the
+    /// measuring tracker; true once [`MAX_UNVERIFIED_RUNS`] have come in a row.
+    fn drifted_after_unverified_run(&mut self) -> bool {
+        self.unverified_runs += 1;
+        self.unverified_runs >= MAX_UNVERIFIED_RUNS
+    }
+
     /// Checks the lock against the candidates of the detector run just made (see the
     /// module doc for the rules).
     /// `detected_at_us` is the capture time of the frame the detector ran on.
@@ -248,14 +255,14 @@ impl TargetLock {
                     let ((bx, by), (cx, cy)) = (b.center(), own.bbox_in_image.center());
                     (bx - cx).hypot(by - cy) > RESTART_GATE_SIZES * b.width.min(b.height)
                 });
-                if far_from_measured && !agrees {
-                    self.unverified_runs += 1;
-                }
-                let drifted = self.unverified_runs >= MAX_UNVERIFIED_RUNS;
-                if agrees {
+                let kept = if agrees {
                     self.unverified_runs = 0;
-                }
-                if agrees || (far_from_measured && !drifted) {
+                    true
+                } else {
+                    // ... unless that has gone on too long: then the tracker drifted.
+                    far_from_measured && !self.drifted_after_unverified_run()
+                };
+                if kept {
                     if far_from_measured {
                         tracing::debug!(
                             track_id = self.track_id,
@@ -287,30 +294,24 @@ impl TargetLock {
                         .clone()
                         .filter(|c| b.iou(&c.bbox_in_image) >= VERIFY_IOU)
                         .max_by(|x, y| b.iou(&x.bbox_in_image).total_cmp(&b.iou(&y.bbox_in_image)));
-                    if under.is_none() {
-                        self.unverified_runs += 1;
+                    if let Some(c) = under {
+                        self.track_id = c.track_id;
+                        self.last_seen = Some(c.bbox_in_image);
+                        self.unverified_runs = 0;
+                        tracing::info!(
+                            from,
+                            to = c.track_id,
+                            "lock adopted the candidate under its tracker"
+                        );
+                        return Handoff::Adopted {
+                            from,
+                            to: c.track_id,
+                        };
                     }
                     // A tracker that no detection of the lock's class has covered for
                     // several runs is following something else: re-acquire below.
-                    let drifted = under.is_none() && self.unverified_runs >= MAX_UNVERIFIED_RUNS;
-                    if !drifted {
-                        return match under {
-                            Some(c) => {
-                                self.track_id = c.track_id;
-                                self.last_seen = Some(c.bbox_in_image);
-                                self.unverified_runs = 0;
-                                tracing::info!(
-                                    from,
-                                    to = c.track_id,
-                                    "lock adopted the candidate under its tracker"
-                                );
-                                Handoff::Adopted {
-                                    from,
-                                    to: c.track_id,
-                                }
-                            }
-                            None => Handoff::Kept,
-                        };
+                    if !self.drifted_after_unverified_run() {
+                        return Handoff::Kept;
                     }
                 }
                 let distance = |c: &Candidate| {
