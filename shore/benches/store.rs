@@ -1,6 +1,7 @@
 //! Fleet-log insert throughput on SQLite and on PostgreSQL: batched multi-row
 //! transactions (what the shore's writer does) against the row-at-a-time baseline,
-//! and PostgreSQL against SQLite, in the same run.
+//! and PostgreSQL against SQLite, in the same run; and what telling a duplicate from
+//! a conflict costs on a batch that is all stored already.
 //!
 //! PostgreSQL is the throwaway cluster of `seatrack_shore::testing` (Debian's
 //! `postgres` on a free loopback port, fsync off; or the server named by
@@ -121,6 +122,41 @@ fn inserts(c: &mut Criterion, backends: &Backends) {
     }
 }
 
+/// A batch whose rows are all stored already (backfill re-reading what live ingest
+/// stored): the insert alone, against what `TrackLog` does with it (the insert, then
+/// the comparison with the stored rows that tells a duplicate from a conflict).
+fn overlap(c: &mut Criterion, backends: &Backends) {
+    let robots = robots();
+    let next_seq = AtomicU64::new(2_000_000_000);
+    for (name, store, _) in backends.each() {
+        let stored = rows(&next_seq, &robots, BATCH);
+        backends
+            .runtime
+            .block_on(store.insert_tracks(&stored))
+            .unwrap();
+        let mut group = c.benchmark_group(format!("fleet_log_{name}_overlap"));
+        group.throughput(Throughput::Elements(BATCH));
+        group.bench_function("insert_only_baseline", |b| {
+            b.iter(|| {
+                backends
+                    .runtime
+                    .block_on(store.insert_tracks(&stored))
+                    .unwrap()
+            })
+        });
+        group.bench_function("insert_and_conflict_check", |b| {
+            b.iter(|| {
+                backends.runtime.block_on(async {
+                    let inserted = store.insert_tracks(&stored).await.unwrap();
+                    let conflicts = store.conflicting_tracks(&stored).await.unwrap();
+                    (inserted, conflicts.len())
+                })
+            })
+        });
+        group.finish();
+    }
+}
+
 /// CPU seconds so far of the PostgreSQL backends serving the bench's database (the
 /// server's other processes, such as the WAL writer, are not counted).
 async fn postgres_backends_cpu_seconds(url: &str) -> f64 {
@@ -218,5 +254,6 @@ fn main() {
     cpu_report(&backends);
     let mut criterion = Criterion::default().configure_from_args();
     inserts(&mut criterion, &backends);
+    overlap(&mut criterion, &backends);
     criterion.final_summary();
 }

@@ -94,7 +94,8 @@ impl Commands {
 
     /// An ack that arrived live on `robot_id`'s key: handed to `robot_id`'s command
     /// waiting for it, or else (late, after the timeout, or another station's)
-    /// recorded in the audit log if it answers a command of ours of this robot.
+    /// recorded in the audit log if it answers a command of ours of this robot. An
+    /// ack that answers none is counted (`zenoh_refused{reason="unmatched_ack"}`).
     pub async fn on_ack(&self, robot_id: &RobotId, ack: CommandAck) {
         let waiter = self
             .pending
@@ -109,8 +110,13 @@ impl Commands {
             },
             None => ack,
         };
-        if let Err(error) = self.store.record_ack(&ack).await {
-            warn!(robot_id = %robot_id, command_id = %ack.command_id, %error, "cannot record a late ack");
+        match self.store.record_ack(&ack).await {
+            Ok(true) => {}
+            // No command of this robot awaits it: forged, or an answer repeated.
+            Ok(false) => self.metrics.count_zenoh_refused("unmatched_ack"),
+            Err(error) => {
+                warn!(robot_id = %robot_id, command_id = %ack.command_id, %error, "cannot record a late ack")
+            }
         }
     }
 

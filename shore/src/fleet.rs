@@ -84,6 +84,7 @@ pub struct FleetEvent {
     pub robot_id: Option<RobotId>,
     pub at_us: i64,
     /// `robot_online`, `robot_offline`, `command`, `ack`, `journal_gap`, `backfill`,
+    /// `seq_conflict` (`ingest::writer::TrackLog`),
     /// `mcu_health`, `mcu_reboot`, `mcu_mode_refused` (from status changes).
     pub kind: String,
     pub detail: String,

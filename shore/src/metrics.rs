@@ -40,7 +40,8 @@ pub struct Metrics {
     /// Time of one fleet-log batch write, seconds.
     pub db_write_seconds: Histogram,
     pub track_rows_inserted: Counter,
-    /// Track rows already present (live and backfill overlap), skipped.
+    /// Track rows already stored with the same content (live and backfill overlap),
+    /// skipped; other content under a stored seq is `zenoh_refused{reason="seq_conflict"}`.
     pub track_rows_duplicate: Counter,
     /// Track updates the writer could not keep (queue full or write failed).
     pub track_rows_lost: Counter,

@@ -14,7 +14,7 @@ use seatrack_common::time::now_us;
 use seatrack_common::wire::{self, AckOutcome, Command, CommandAck};
 use seatrack_shore::ShoreOptions;
 use seatrack_shore::ingest::IngestOptions;
-use seatrack_shore::store::Store;
+use seatrack_shore::store::{Store, TimeRange};
 use seatrack_tests::{open_session, wait_until, within};
 use serde_json::json;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
@@ -178,6 +178,90 @@ async fn an_ack_on_another_robots_key_completes_nothing() {
         .find(|row| row["command_id"] == command_id.as_str())
         .unwrap();
     assert_eq!(row["outcome"], "timeout", "{row}");
+    // Its ack on its own key answered no command of its own: counted.
+    wait_until("the liar's ack counted as unmatched", async || {
+        shore
+            .metric("seatrack_shore_zenoh_refused_total{reason=\"unmatched_ack\"}")
+            .await
+            >= 1
+    })
+    .await;
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_seq_stored_with_other_content_is_a_counted_conflict_and_an_event() {
+    let shore = TestShore::start().await;
+    let viewer = shore.token("vic").await;
+    let mut robot = shore.robot("sphere-01").await;
+    robot.ready(&shore).await;
+    const CONFLICT: &str = "seatrack_shore_zenoh_refused_total{reason=\"seq_conflict\"}";
+    const DUPLICATE: &str = "seatrack_shore_track_rows_duplicate_total";
+    let stored = async |count: usize| {
+        wait_until("the track rows stored", async || {
+            shore.store.track_seqs(&robot.robot_id).await.unwrap().len() >= count
+        })
+        .await
+    };
+
+    // The same update twice (live and again) is a duplicate, not a conflict.
+    robot.track(1, true).await;
+    stored(1).await;
+    robot.track(1, true).await;
+    wait_until("the repeat counted as a duplicate", async || {
+        shore.metric(DUPLICATE).await >= 1
+    })
+    .await;
+    assert_eq!(shore.metric(CONFLICT).await, 0);
+
+    // A forger's update 3 arrives before the robot's own.
+    let forged = wire::TrackUpdate {
+        locked_track_id: None,
+        tracks: Vec::new(),
+        ..seatrack_shore::testing::track_update(&robot.robot_id, 3, &[])
+    };
+    robot.put_raw(Topic::Tracks, wire::encode(&forged)).await;
+    stored(2).await;
+    robot.track(2, true).await;
+    let real = robot.track(3, true).await;
+    wait_until(
+        "the robot's own update 3 counted as a conflict",
+        async || shore.metric(CONFLICT).await >= 1,
+    )
+    .await;
+
+    let (status, events) = shore
+        .call(
+            "GET",
+            "/api/v1/events?robot_id=sphere-01",
+            Some(&viewer),
+            None,
+        )
+        .await;
+    assert_eq!(status, StatusCode::OK);
+    let conflicts: Vec<&serde_json::Value> = events
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|event| event["kind"] == "seq_conflict")
+        .collect();
+    assert_eq!(conflicts.len(), 1, "{events}");
+    assert!(
+        conflicts[0]["detail"]
+            .as_str()
+            .unwrap()
+            .contains("seq 3..=3"),
+        "{}",
+        conflicts[0]
+    );
+    // The first stored stays (the shore cannot tell which is true; the robot's
+    // journal still holds its own).
+    let kept = shore
+        .store
+        .tracks(&robot.robot_id, TimeRange::default(), Some(2), 1)
+        .await
+        .unwrap();
+    assert_eq!(kept[0].update, forged);
+    assert_ne!(kept[0].update, real);
 }
 
 #[tokio::test(flavor = "multi_thread")]

@@ -43,6 +43,7 @@ macro_rules! on_both_backends {
 
 on_both_backends!(
     track_rows_are_stored_once_per_robot_and_seq,
+    a_stored_seq_with_other_content_is_a_conflict,
     track_history_pages_by_time_and_seq,
     missions_and_backfill_cursor,
     track_rows_counted_by_seq_range,
@@ -112,6 +113,48 @@ async fn track_rows_are_stored_once_per_robot_and_seq(store: Store) {
             .await
             .unwrap(),
         0
+    );
+}
+
+async fn a_stored_seq_with_other_content_is_a_conflict(store: Store) {
+    let r1 = RobotId::new("r1").unwrap();
+    let r2 = RobotId::new("r2").unwrap();
+    within(
+        "insert",
+        store.insert_tracks(&rows(&r1, 1..=600, TrackSource::Live)),
+    )
+    .await
+    .unwrap();
+    // The same rows again (from backfill: another source, the same content).
+    let again = rows(&r1, 1..=600, TrackSource::Backfill);
+    assert_eq!(
+        within("same content", store.conflicting_tracks(&again))
+            .await
+            .unwrap(),
+        []
+    );
+    // Other content under stored seqs (across two chunks), beside new rows and rows
+    // of another robot with the same seqs.
+    let mut batch: Vec<TrackRow> = [3, 499, 501]
+        .into_iter()
+        .map(|seq| {
+            TrackRow::from_update(&track_update(&r1, seq, &[9]), 5, TrackSource::Live).unwrap()
+        })
+        .collect();
+    batch.extend(rows(&r1, 601..=602, TrackSource::Live));
+    batch.extend(rows(&r2, 3..=3, TrackSource::Live));
+    batch.extend(rows(&r1, 4..=4, TrackSource::Live));
+    let mut conflicts = within("conflicts", store.conflicting_tracks(&batch))
+        .await
+        .unwrap();
+    conflicts.sort();
+    assert_eq!(
+        conflicts,
+        [
+            ("r1".to_owned(), 3),
+            ("r1".to_owned(), 499),
+            ("r1".to_owned(), 501)
+        ]
     );
 }
 

@@ -118,7 +118,8 @@ pub struct EventView {
     pub event_id: String,
     pub robot_id: Option<String>,
     pub at_us: i64,
-    /// `robot_online`, `robot_offline`, `command`, `command_refused`, `journal_gap`.
+    /// `robot_online`, `robot_offline`, `command`, `command_refused`, `journal_gap`,
+    /// `seq_conflict`, `mcu_health`, `mcu_reboot`, `mcu_mode_refused` (docs/shore.md).
     pub kind: String,
     pub detail: String,
 }

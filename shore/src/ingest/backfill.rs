@@ -34,7 +34,7 @@ use tracing::{debug, info, warn};
 use super::live_seqs::LiveSeqs;
 use super::options::IngestOptions;
 use super::refusal::{Refusal, Refusals};
-use super::writer::write_rows;
+use super::writer::TrackLog;
 use crate::events::Events;
 use crate::fleet::{Fleet, FleetEvent};
 use crate::metrics::Metrics;
@@ -130,6 +130,7 @@ pub struct BackfillParts {
     pub events: Events,
     pub refusals: Arc<Refusals>,
     pub live: Arc<LiveSeqs>,
+    pub log: Arc<TrackLog>,
 }
 
 /// Backfill: the runs of every robot (serialised per robot) and the probe.
@@ -406,7 +407,7 @@ impl Backfill {
                 .metrics
                 .backfill_entries
                 .inc_by(page.entries.len() as u64);
-            let inserted = write_rows(&self.parts.store, &self.parts.metrics, &rows).await?;
+            let inserted = self.parts.log.write(&rows).await?;
             report.inserted += inserted;
             let next = match (page.next_since, last_seq) {
                 (Some(next), _) => Some(next),

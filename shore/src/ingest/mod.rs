@@ -45,7 +45,7 @@ use self::dispatch::Dispatch;
 use self::live_seqs::LiveSeqs;
 use self::recorder::Recorder;
 use self::refusal::Refusals;
-use self::writer::Writer;
+use self::writer::{TrackLog, Writer};
 use crate::commands::Commands;
 use crate::events::Events;
 use crate::fleet::{Fleet, Frame};
@@ -69,6 +69,7 @@ pub struct Ingest {
     backfill: Arc<Backfill>,
     recorder: Arc<Recorder>,
     live: Arc<LiveSeqs>,
+    log: Arc<TrackLog>,
     metrics: Arc<Metrics>,
     /// Taken by [`Ingest::start`].
     queues: Mutex<Option<Queues>>,
@@ -93,6 +94,11 @@ impl Ingest {
         let (recorder, recordings) = Recorder::new(store.clone(), &options);
         let recorder = Arc::new(recorder);
         let live = Arc::new(LiveSeqs::default());
+        let log = Arc::new(TrackLog::new(
+            store.clone(),
+            metrics.clone(),
+            events.clone(),
+        ));
         let refusals = Arc::new(Refusals::new(
             metrics.clone(),
             fleet.clone(),
@@ -107,6 +113,7 @@ impl Ingest {
                 events: events.clone(),
                 refusals: refusals.clone(),
                 live: live.clone(),
+                log: log.clone(),
             },
             &options,
         ));
@@ -129,6 +136,7 @@ impl Ingest {
             backfill,
             recorder,
             live,
+            log,
             metrics,
             queues: Mutex::new(Some(Queues { tracks, recordings })),
         })
@@ -202,6 +210,7 @@ impl Ingest {
         let writer = Writer {
             store: self.store.clone(),
             metrics: self.metrics.clone(),
+            log: self.log.clone(),
             live: self.live.clone(),
         };
         let stop = shutdown.clone();

@@ -1,17 +1,21 @@
 //! The batching fleet-log writer: live track rows through a bounded queue, written
 //! in multi-row transactions (at [`WRITER_BATCH`] rows or every [`WRITER_FLUSH`]);
-//! a full queue loses the row, counted, and backfill recovers it.
+//! a full queue loses the row, counted, and backfill recovers it. [`TrackLog`] is
+//! the one way rows are written, by the writer and by backfill.
 
-use std::collections::HashSet;
-use std::sync::Arc;
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use seatrack_common::keys::RobotId;
+use seatrack_common::time::now_us;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 use tracing::{debug, warn};
 
 use super::live_seqs::LiveSeqs;
+use crate::events::Events;
+use crate::fleet::FleetEvent;
 use crate::metrics::Metrics;
 use crate::store::{Store, StoreError, TrackRow};
 
@@ -22,25 +26,120 @@ pub const WRITER_QUEUE: usize = 100_000;
 pub const WRITER_BATCH: usize = 2_000;
 pub const WRITER_FLUSH: Duration = Duration::from_millis(50);
 
-/// Inserts `rows` (skipping stored ones) and counts them: for the writer and backfill.
-pub async fn write_rows(
-    store: &Store,
-    metrics: &Metrics,
-    rows: &[TrackRow],
-) -> Result<u64, StoreError> {
-    if rows.is_empty() {
-        return Ok(0);
+/// At most one `seq_conflict` event per robot in this long (every conflict is
+/// counted in `/metrics` all the same).
+pub const CONFLICT_EVENT_INTERVAL: Duration = Duration::from_secs(10);
+/// Robots remembered for [`CONFLICT_EVENT_INTERVAL`]; past it the memory starts
+/// again (an insecure shore hears any robot id).
+const CONFLICT_ROBOTS: usize = 4096;
+
+/// The one way track rows reach the fleet log, for the writer and backfill alike:
+/// inserted (skipping stored ones) and counted. A row whose (robot_id, seq) is stored
+/// with other content is a conflict: the stored row is kept, the conflict counted
+/// (`zenoh_refused{reason="seq_conflict"}`) and raised as a `seq_conflict` event,
+/// never dropped silently as a duplicate.
+pub struct TrackLog {
+    store: Store,
+    metrics: Arc<Metrics>,
+    events: Events,
+    /// When each robot's last `seq_conflict` event was raised.
+    conflict_events: Mutex<HashMap<String, Instant>>,
+}
+
+impl TrackLog {
+    pub fn new(store: Store, metrics: Arc<Metrics>, events: Events) -> TrackLog {
+        TrackLog {
+            store,
+            metrics,
+            events,
+            conflict_events: Mutex::new(HashMap::new()),
+        }
     }
-    let started = Instant::now();
-    let inserted = store.insert_tracks(rows).await?;
-    metrics
-        .db_write_seconds
-        .observe(started.elapsed().as_secs_f64());
-    metrics.track_rows_inserted.inc_by(inserted);
-    metrics
-        .track_rows_duplicate
-        .inc_by(rows.len() as u64 - inserted);
-    Ok(inserted)
+
+    /// Writes `rows`; returns how many were new.
+    pub async fn write(&self, rows: &[TrackRow]) -> Result<u64, StoreError> {
+        if rows.is_empty() {
+            return Ok(0);
+        }
+        let started = Instant::now();
+        let inserted = self.store.insert_tracks(rows).await?;
+        self.metrics
+            .db_write_seconds
+            .observe(started.elapsed().as_secs_f64());
+        self.metrics.track_rows_inserted.inc_by(inserted);
+        let skipped = rows.len() as u64 - inserted;
+        if skipped == 0 {
+            return Ok(inserted);
+        }
+        let conflicts = match self.store.conflicting_tracks(rows).await {
+            Ok(conflicts) => conflicts,
+            Err(error) => {
+                // The rows are stored; only the comparison is missing.
+                warn!(rows = skipped, %error, "cannot compare skipped track rows with the stored ones");
+                Vec::new()
+            }
+        };
+        self.metrics
+            .track_rows_duplicate
+            .inc_by(skipped.saturating_sub(conflicts.len() as u64));
+        self.report_conflicts(&conflicts).await;
+        Ok(inserted)
+    }
+
+    async fn report_conflicts(&self, conflicts: &[(String, i64)]) {
+        if conflicts.is_empty() {
+            return;
+        }
+        self.metrics
+            .count_zenoh_refused_by("seq_conflict", conflicts.len() as u64);
+        let mut by_robot: BTreeMap<&str, Vec<i64>> = BTreeMap::new();
+        for (robot_id, seq) in conflicts {
+            by_robot.entry(robot_id.as_str()).or_default().push(*seq);
+        }
+        let now = Instant::now();
+        for (robot_id, seqs) in by_robot {
+            let due = {
+                let mut last = self
+                    .conflict_events
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner());
+                if last.len() >= CONFLICT_ROBOTS && !last.contains_key(robot_id) {
+                    last.clear();
+                }
+                match last.get(robot_id) {
+                    Some(at) if now.duration_since(*at) < CONFLICT_EVENT_INTERVAL => false,
+                    _ => {
+                        last.insert(robot_id.to_owned(), now);
+                        true
+                    }
+                }
+            };
+            if !due {
+                continue;
+            }
+            let (first, last) = (
+                seqs.iter().min().copied().unwrap_or_default(),
+                seqs.iter().max().copied().unwrap_or_default(),
+            );
+            warn!(
+                robot_id,
+                rows = seqs.len(),
+                first_seq = first,
+                "track updates reuse sequence numbers stored with other content; the stored ones are kept"
+            );
+            self.events
+                .emit(FleetEvent::new(
+                    RobotId::new(robot_id.to_owned()).ok(),
+                    now_us(),
+                    "seq_conflict",
+                    format!(
+                        "{} track updates came with a seq the fleet log holds with other content (seq {first}..={last}); the stored ones are kept (a forger, or a robot whose journal started again)",
+                        seqs.len()
+                    ),
+                ))
+                .await;
+        }
+    }
 }
 
 /// The writer task: drains `receiver` until shutdown (then what is queued), noting
@@ -48,6 +147,7 @@ pub async fn write_rows(
 pub struct Writer {
     pub store: Store,
     pub metrics: Arc<Metrics>,
+    pub log: Arc<TrackLog>,
     pub live: Arc<LiveSeqs>,
 }
 
@@ -84,7 +184,7 @@ impl Writer {
                     known.insert(row.robot_id.clone());
                 }
             }
-            match write_rows(&self.store, &self.metrics, &batch).await {
+            match self.log.write(&batch).await {
                 Ok(_) => self.live.note_stored(&batch),
                 Err(error) => {
                     self.metrics.track_rows_lost.inc_by(batch.len() as u64);

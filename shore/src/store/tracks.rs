@@ -134,6 +134,32 @@ impl Store {
         Ok(inserted)
     }
 
+    /// The (robot_id, seq) of each of `rows` that is stored with another body: a
+    /// track update that reused a sequence number the fleet log already holds under
+    /// different content (a forger's, or a robot's whose journal started again). The
+    /// stored row is kept; this only finds them. The database compares the bodies
+    /// (the rows go to it as for an insert; only the conflicts come back).
+    pub async fn conflicting_tracks(
+        &self,
+        rows: &[TrackRow],
+    ) -> Result<Vec<(String, i64)>, StoreError> {
+        let mut conflicts = Vec::new();
+        for chunk in rows.chunks(TRACK_BATCH_ROWS) {
+            let sql = track_conflict_sql(chunk.len(), self.backend);
+            let mut query = sqlx::query(&sql);
+            for row in chunk {
+                query = query
+                    .bind(row.robot_id.as_str())
+                    .bind(row.seq)
+                    .bind(row.body.as_str());
+            }
+            for found in query.fetch_all(&self.pool).await? {
+                conflicts.push((found.try_get(0)?, found.try_get(1)?));
+            }
+        }
+        Ok(conflicts)
+    }
+
     /// Track rows of `robot_id` captured within `range`, oldest first, at most
     /// `limit`, starting after sequence number `after_seq` (for paging).
     pub async fn tracks(
@@ -211,12 +237,19 @@ fn track_insert_sql(rows: usize, backend: Backend) -> String {
     sql.push_str(
         "INSERT INTO tracks (robot_id, seq, frame_seq, captured_at_us, received_at_us, locked_track_id, track_count, source, body) VALUES ",
     );
+    push_placeholders(&mut sql, rows, COLUMNS, backend);
+    sql.push_str(" ON CONFLICT (robot_id, seq) DO NOTHING");
+    sql
+}
+
+/// `(p,p,..),(p,p,..)`: `rows` tuples of `columns` placeholders.
+fn push_placeholders(sql: &mut String, rows: usize, columns: usize, backend: Backend) {
     for row in 0..rows {
         if row > 0 {
             sql.push(',');
         }
         sql.push('(');
-        for column in 0..COLUMNS {
+        for column in 0..columns {
             if column > 0 {
                 sql.push(',');
             }
@@ -224,13 +257,31 @@ fn track_insert_sql(rows: usize, backend: Backend) -> String {
                 Backend::Sqlite => sql.push('?'),
                 Backend::Postgres => {
                     sql.push('$');
-                    sql.push_str(&(row * COLUMNS + column + 1).to_string());
+                    sql.push_str(&(row * columns + column + 1).to_string());
                 }
             }
         }
         sql.push(')');
     }
-    sql.push_str(" ON CONFLICT (robot_id, seq) DO NOTHING");
+}
+
+/// The conflict check: the candidate rows as a `VALUES` list joined to the stored
+/// ones, returning those whose body differs (placeholders as in
+/// [`track_insert_sql`]).
+fn track_conflict_sql(rows: usize, backend: Backend) -> String {
+    const COLUMNS: usize = 3;
+    let mut sql = String::with_capacity(200 + rows * 16);
+    sql.push_str("WITH candidate (robot_id, seq, body) AS (VALUES ");
+    push_placeholders(&mut sql, rows, COLUMNS, backend);
+    // A correlated subquery, not a join: both databases then look each candidate up
+    // by the primary key. PostgreSQL planned the join as a hash join over a sequential
+    // scan of the whole table (78 ms for 500 candidates against 68 k rows).
+    sql.push_str(
+        ") SELECT candidate.robot_id, candidate.seq FROM candidate WHERE \
+         (SELECT tracks.body FROM tracks \
+          WHERE tracks.robot_id = candidate.robot_id AND tracks.seq = candidate.seq) \
+         <> candidate.body",
+    );
     sql
 }
 
@@ -260,6 +311,13 @@ mod tests {
             "{sql}"
         );
         assert!(sql.ends_with("ON CONFLICT (robot_id, seq) DO NOTHING"));
+        let sql = track_conflict_sql(2, Backend::Postgres);
+        assert!(
+            sql.starts_with(
+                "WITH candidate (robot_id, seq, body) AS (VALUES ($1,$2,$3),($4,$5,$6)) SELECT"
+            ),
+            "{sql}"
+        );
         let sql = track_insert_sql(2, Backend::Sqlite);
         assert!(
             sql.contains("VALUES (?,?,?,?,?,?,?,?,?),(?,?,?,?,?,?,?,?,?) ON CONFLICT"),
