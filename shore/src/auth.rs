@@ -35,6 +35,8 @@ pub enum AuthError {
     WeakPassword,
     #[error("user {0:?} already exists")]
     UserExists(String),
+    #[error("no user {0:?}")]
+    UnknownUser(String),
     #[error("password hashing failed: {0}")]
     Hash(String),
     #[error(transparent)]
@@ -135,6 +137,20 @@ pub async fn set_user(
         username: username.to_owned(),
         role,
     })
+}
+
+/// Gives the existing account `username` a new password, keeping its role. Every
+/// session of the account ends in the fleet log (the caller closes its live
+/// connections: [`LiveSessions::revoke_user`]).
+pub async fn reset_password(
+    store: &Store,
+    username: &str,
+    password: &str,
+) -> Result<User, AuthError> {
+    let Some(existing) = store.user(username).await? else {
+        return Err(AuthError::UnknownUser(username.to_owned()));
+    };
+    set_user(store, username, password, existing.role).await
 }
 
 async fn user_row(username: &str, password: &str, role: Role) -> Result<UserRow, AuthError> {

@@ -187,6 +187,7 @@ const ROUTES: &[(&str, &str)] = &[
     ("get", "/api/v1/auth/me"),
     ("get", "/api/v1/users"),
     ("post", "/api/v1/users"),
+    ("put", "/api/v1/users/{username}/password"),
     ("get", "/api/v1/robots"),
     ("get", "/api/v1/robots/{robot_id}"),
     ("get", "/api/v1/robots/{robot_id}/missions"),

@@ -425,6 +425,85 @@ async fn websockets_check_origin_bound_messages_and_close_on_logout() {
 }
 
 #[tokio::test(flavor = "multi_thread")]
+async fn a_password_reset_ends_the_accounts_sessions_and_sockets() {
+    let shore = TestShore::start().await;
+    let address = serve(&shore).await;
+    let admin = shore.token("admin").await;
+    let viewer = shore.token("vic").await;
+    let operator = shore.token("olga").await;
+    let (mut socket, _) = within(
+        "the viewer's websocket",
+        tokio_tungstenite::connect_async(ws_request(address, &viewer, None).await),
+    )
+    .await
+    .unwrap();
+    assert_eq!(next_text(&mut socket).await.unwrap()["type"], "hello");
+    let reset = |who: &'static str, token: &str, password: &'static str| {
+        let token = token.to_owned();
+        let shore = &shore;
+        async move {
+            shore
+                .call(
+                    "PUT",
+                    &format!("/api/v1/users/{who}/password"),
+                    Some(&token),
+                    Some(json!({"password": password})),
+                )
+                .await
+                .0
+        }
+    };
+
+    // Refused: not an admin, no such account, a weak password; nothing changed.
+    assert_eq!(
+        reset("vic", &operator, "a-new-password").await,
+        StatusCode::FORBIDDEN
+    );
+    assert_eq!(
+        reset("nobody", &admin, "a-new-password").await,
+        StatusCode::NOT_FOUND
+    );
+    assert_eq!(reset("vic", &admin, "short").await, StatusCode::BAD_REQUEST);
+    let (status, _) = shore
+        .call("GET", "/api/v1/auth/me", Some(&viewer), None)
+        .await;
+    assert_eq!(status, StatusCode::OK);
+
+    // The reset: the old session and its socket end, the old password is refused.
+    assert_eq!(
+        reset("vic", &admin, "a-new-password").await,
+        StatusCode::NO_CONTENT
+    );
+    let (status, _) = shore
+        .call("GET", "/api/v1/auth/me", Some(&viewer), None)
+        .await;
+    assert_eq!(status, StatusCode::UNAUTHORIZED);
+    assert!(
+        next_text(&mut socket).await.is_none(),
+        "the socket outlived the password"
+    );
+    let login = async |password: &str| {
+        shore
+            .call(
+                "POST",
+                "/api/v1/auth/login",
+                None,
+                Some(json!({"username": "vic", "password": password})),
+            )
+            .await
+    };
+    assert_eq!(login(PASSWORD).await.0, StatusCode::UNAUTHORIZED);
+    let (status, body) = login("a-new-password").await;
+    assert_eq!(status, StatusCode::OK, "{body}");
+    assert_eq!(body["role"], "viewer", "the role is kept");
+    // Other accounts' sessions are untouched.
+    let (status, _) = shore
+        .call("GET", "/api/v1/auth/me", Some(&operator), None)
+        .await;
+    assert_eq!(status, StatusCode::OK);
+}
+
+#[tokio::test(flavor = "multi_thread")]
 async fn password_guessing_is_refused_and_the_owner_still_logs_in() {
     let shore = TestShore::start().await;
     let address = serve(&shore).await;

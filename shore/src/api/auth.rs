@@ -8,7 +8,7 @@ use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::error::{ApiError, ApiJson, ErrorBody};
+use super::error::{ApiError, ApiJson, ApiPath, ErrorBody};
 use super::state::AppState;
 use crate::auth::{self, LoginOutcome, Role, SESSION_COOKIE, User};
 
@@ -231,6 +231,34 @@ pub async fn create_user(
         auth::add_user(&state.store, &new_user.username, &new_user.password, role).await?;
     tracing::info!(by = %user.username, username = %created.username, role = %created.role, "user created");
     Ok((StatusCode::CREATED, axum::Json(UserView::from(&created))))
+}
+
+/// A new password for an account.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NewPassword {
+    /// At least 8 characters.
+    pub password: String,
+}
+
+/// Reset an account's password (admins only): every session of the account ends,
+/// and its open websockets are closed.
+#[utoipa::path(put, path = "/api/v1/users/{username}/password", tag = "auth", request_body = NewPassword,
+    params(("username" = String, Path)),
+    responses((status = 204), (status = 400, body = ErrorBody), (status = 401, body = ErrorBody),
+        (status = 403, body = ErrorBody), (status = 404, body = ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])))]
+pub async fn reset_password(
+    State(state): State<AppState>,
+    AuthUser(user): AuthUser,
+    ApiPath(username): ApiPath<String>,
+    ApiJson(new_password): ApiJson<NewPassword>,
+) -> Result<StatusCode, ApiError> {
+    require_admin(&user)?;
+    let reset = auth::reset_password(&state.store, &username, &new_password.password).await?;
+    state.live_sessions.revoke_user(&reset.username);
+    tracing::info!(by = %user.username, username = %reset.username, "password reset; the account's sessions ended");
+    Ok(StatusCode::NO_CONTENT)
 }
 
 fn require_admin(user: &User) -> Result<(), ApiError> {

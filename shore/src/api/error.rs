@@ -177,6 +177,7 @@ impl From<AuthError> for ApiError {
                 ApiError::BadRequest(error.to_string())
             }
             AuthError::UserExists(_) => ApiError::Conflict(error.to_string()),
+            AuthError::UnknownUser(_) => ApiError::NotFound(error.to_string()),
             AuthError::Hash(_) | AuthError::Store(_) => ApiError::Internal(error.to_string()),
         }
     }

@@ -78,6 +78,7 @@ pub fn router_and_openapi() -> (Router<AppState>, utoipa::openapi::OpenApi) {
         .routes(routes!(auth::logout))
         .routes(routes!(auth::me))
         .routes(routes!(auth::list_users, auth::create_user))
+        .routes(routes!(auth::reset_password))
         .routes(routes!(robots::list_robots))
         .routes(routes!(robots::get_robot))
         .routes(routes!(robots::missions))
