@@ -49,6 +49,14 @@ pub enum UserCommand {
         #[arg(long, value_name = "FILE")]
         password_file: Option<PathBuf>,
     },
+    /// Give an existing account a new password (from --password-file, else stdin, else
+    /// a random one printed once), keeping its role; every session of it ends (for a
+    /// running shore, `PUT /api/v1/users/NAME/password` also closes its websockets)
+    Passwd {
+        username: String,
+        #[arg(long, value_name = "FILE")]
+        password_file: Option<PathBuf>,
+    },
     /// List accounts
     List,
 }
@@ -212,6 +220,26 @@ pub async fn main(args: ShoreArgs) -> anyhow::Result<()> {
     }
 }
 
+/// A password from `file`, else from stdin when it is not a terminal, else a random
+/// one (`true`: generated, to be shown once).
+fn read_password(file: Option<&std::path::Path>) -> anyhow::Result<(String, bool)> {
+    match file {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read {}", path.display()))?;
+            Ok((text.trim_end_matches(['\n', '\r']).to_owned(), false))
+        }
+        None if !std::io::stdin().is_terminal() => {
+            let mut text = String::new();
+            std::io::stdin()
+                .read_to_string(&mut text)
+                .context("cannot read the password from stdin")?;
+            Ok((text.trim_end_matches(['\n', '\r']).to_owned(), false))
+        }
+        None => Ok((auth::random_password(), true)),
+    }
+}
+
 async fn user_command(store_args: &StoreArgs, action: UserCommand) -> anyhow::Result<()> {
     let store = store_args.open().await?;
     match action {
@@ -221,23 +249,23 @@ async fn user_command(store_args: &StoreArgs, action: UserCommand) -> anyhow::Re
             password_file,
         } => {
             let role: Role = role.parse()?;
-            let (password, generated) = match password_file {
-                Some(path) => {
-                    let text = std::fs::read_to_string(&path)
-                        .with_context(|| format!("cannot read {}", path.display()))?;
-                    (text.trim_end_matches(['\n', '\r']).to_owned(), false)
-                }
-                None if !std::io::stdin().is_terminal() => {
-                    let mut text = String::new();
-                    std::io::stdin()
-                        .read_to_string(&mut text)
-                        .context("cannot read the password from stdin")?;
-                    (text.trim_end_matches(['\n', '\r']).to_owned(), false)
-                }
-                None => (auth::random_password(), true),
-            };
+            let (password, generated) = read_password(password_file.as_deref())?;
             let user = auth::add_user(&store, &username, &password, role).await?;
             println!("created {} ({})", user.username, user.role);
+            if generated {
+                println!("password (shown once): {password}");
+            }
+        }
+        UserCommand::Passwd {
+            username,
+            password_file,
+        } => {
+            let (password, generated) = read_password(password_file.as_deref())?;
+            let user = auth::reset_password(&store, &username, &password).await?;
+            println!(
+                "new password for {} ({}); its sessions ended",
+                user.username, user.role
+            );
             if generated {
                 println!("password (shown once): {password}");
             }
@@ -386,5 +414,49 @@ mod tests {
         }
         assert_eq!(cli.shore.server.store.data_dir, PathBuf::from("/tmp/x"));
         assert!(Cli::try_parse_from(["shore", "--http", "not-an-address"]).is_err());
+    }
+
+    #[tokio::test]
+    async fn user_passwd_gives_an_account_a_new_password_and_keeps_its_role() {
+        let dir = tempfile::tempdir().unwrap();
+        let data_dir = dir.path().join("data");
+        let data_dir = data_dir.to_str().unwrap();
+        let password_file = dir.path().join("pw");
+        let run = async |words: &[&str]| {
+            let mut argv = vec!["shore", "user"];
+            argv.extend_from_slice(words);
+            argv.extend_from_slice(&["--data-dir", data_dir]);
+            main(Cli::try_parse_from(argv).unwrap().shore).await
+        };
+        let file = password_file.to_str().unwrap();
+        std::fs::write(&password_file, "first-password\n").unwrap();
+        run(&["add", "bob", "--role", "viewer", "--password-file", file])
+            .await
+            .unwrap();
+        std::fs::write(&password_file, "second-password\n").unwrap();
+        run(&["passwd", "bob", "--password-file", file])
+            .await
+            .unwrap();
+        let error = run(&["passwd", "nobody", "--password-file", file])
+            .await
+            .unwrap_err();
+        assert_eq!(error.to_string(), "no user \"nobody\"");
+
+        let store = Store::open_sqlite_in(std::path::Path::new(data_dir))
+            .await
+            .unwrap();
+        let ttl = Duration::from_secs(60);
+        assert!(
+            auth::login(&store, "bob", "first-password", ttl)
+                .await
+                .unwrap()
+                .is_none()
+        );
+        let login = auth::login(&store, "bob", "second-password", ttl)
+            .await
+            .unwrap()
+            .expect("the new password logs in");
+        assert_eq!(login.user.role, Role::Viewer);
+        store.close().await;
     }
 }
