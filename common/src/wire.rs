@@ -770,60 +770,58 @@ pub enum JournalRequest {
 impl JournalRequest {
     /// Parses Zenoh selector parameters: `since=42;limit=500` asks for a page,
     /// `since=42;until=90;count=1` for a count (`&` also separates).
-    pub fn parse(parameters: &str) -> Result<Self, String> {
+    pub fn parse(parameters: &str) -> Result<Self, JournalQueryError> {
         let mut since = 0;
         let mut limit = None;
         let mut until = None;
         let mut count = false;
+        let number = |name: &'static str, value: &str| {
+            value
+                .parse::<u64>()
+                .map_err(|_| JournalQueryError::NotANumber {
+                    name,
+                    value: value.to_owned(),
+                    expected: if name == "limit" {
+                        "count"
+                    } else {
+                        "sequence number"
+                    },
+                })
+        };
         for pair in parameters.split([';', '&']).filter(|pair| !pair.is_empty()) {
             let (name, value) = pair.split_once('=').unwrap_or((pair, ""));
             match name {
-                "since" => {
-                    since = value
-                        .parse()
-                        .map_err(|_| format!("since={value:?} is not a sequence number"))?
-                }
+                "since" => since = number("since", value)?,
                 "limit" => {
-                    let parsed: u32 = value
-                        .parse()
-                        .map_err(|_| format!("limit={value:?} is not a count"))?;
+                    let parsed = u32::try_from(number("limit", value)?).unwrap_or(u32::MAX);
                     if parsed == 0 || parsed > JournalQuery::MAX_LIMIT {
-                        return Err(format!(
-                            "limit must be within 1..{}",
-                            JournalQuery::MAX_LIMIT
-                        ));
+                        return Err(JournalQueryError::LimitOutOfRange);
                     }
                     limit = Some(parsed);
                 }
-                "until" => {
-                    until = Some(
-                        value
-                            .parse::<u64>()
-                            .map_err(|_| format!("until={value:?} is not a sequence number"))?,
-                    )
-                }
+                "until" => until = Some(number("until", value)?),
                 "count" => {
                     if value != "1" {
-                        return Err(format!("count={value:?}: the only count mode is count=1"));
+                        return Err(JournalQueryError::CountMode(value.to_owned()));
                     }
                     count = true;
                 }
-                other => return Err(format!("unknown journal query parameter {other:?}")),
+                other => return Err(JournalQueryError::UnknownParameter(other.to_owned())),
             }
         }
         if count {
             if limit.is_some() {
-                return Err("limit does not apply to a count query (count=1)".to_owned());
+                return Err(JournalQueryError::LimitOnCount);
             }
             if let Some(until) = until
                 && until <= since
             {
-                return Err(format!("until={until} must be greater than since={since}"));
+                return Err(JournalQueryError::EmptyRange { since, until });
             }
             return Ok(JournalRequest::Count(JournalCountQuery { since, until }));
         }
         if until.is_some() {
-            return Err("until is only accepted with count=1".to_owned());
+            return Err(JournalQueryError::UntilWithoutCount);
         }
         Ok(JournalRequest::Page(JournalQuery {
             since,
@@ -832,18 +830,41 @@ impl JournalRequest {
     }
 }
 
+/// Why a journal query's selector parameters were refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum JournalQueryError {
+    #[error("{name}={value:?} is not a {expected}")]
+    NotANumber {
+        name: &'static str,
+        value: String,
+        expected: &'static str,
+    },
+    #[error("limit must be within 1..{}", JournalQuery::MAX_LIMIT)]
+    LimitOutOfRange,
+    #[error("count={0:?}: the only count mode is count=1")]
+    CountMode(String),
+    #[error("unknown journal query parameter {0:?}")]
+    UnknownParameter(String),
+    #[error("limit does not apply to a count query (count=1)")]
+    LimitOnCount,
+    #[error("until={until} must be greater than since={since}")]
+    EmptyRange { since: u64, until: u64 },
+    #[error("until is only accepted with count=1")]
+    UntilWithoutCount,
+    #[error("count=1 asks for a JournalCount, not a page")]
+    CountNotPage,
+}
+
 impl JournalQuery {
     pub const DEFAULT_LIMIT: u32 = 1000;
     pub const MAX_LIMIT: u32 = 10_000;
 
     /// Parses the parameters of a page query such as `since=42;limit=500` (see
     /// [`JournalRequest::parse`]); a count query is refused.
-    pub fn parse(parameters: &str) -> Result<Self, String> {
+    pub fn parse(parameters: &str) -> Result<Self, JournalQueryError> {
         match JournalRequest::parse(parameters)? {
             JournalRequest::Page(query) => Ok(query),
-            JournalRequest::Count(_) => {
-                Err("count=1 asks for a JournalCount, not a page".to_owned())
-            }
+            JournalRequest::Count(_) => Err(JournalQueryError::CountNotPage),
         }
     }
 

@@ -362,7 +362,9 @@ impl SimRobot {
                         return; // dropped: the querier gets the end of replies, none
                     }
                     // Pages only: `JournalQuery::parse` refuses a count query.
-                    let reply = JournalQuery::parse(query.parameters().as_str()).and_then(|q| {
+                    let parsed = JournalQuery::parse(query.parameters().as_str())
+                        .map_err(|error| error.to_string());
+                    let reply = parsed.and_then(|q| {
                         if uncapped.load(Ordering::SeqCst) {
                             uncapped_page(&served, &served_robot, q).map(|page| wire::encode(&page))
                         } else {

@@ -371,8 +371,8 @@ fn journal_count_parameters() {
     for (parameters, expected) in cases {
         let parsed = JournalRequest::parse(parameters);
         assert_eq!(
-            parsed.as_ref().map_err(String::as_str),
-            expected.as_ref().map_err(|e| *e),
+            parsed.map_err(|e| e.to_string()),
+            expected.map_err(str::to_owned),
             "{parameters}"
         );
     }

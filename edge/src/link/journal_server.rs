@@ -91,7 +91,7 @@ pub async fn serve_declared(
                 .await
                 .unwrap_or_else(|e| Err(format!("journal reader failed: {e}")))
             }
-            Err(message) => Err(message),
+            Err(error) => Err(error.to_string()),
         };
         let sent = match reply {
             Ok(payload) => query.reply(query.key_expr().clone(), payload).await,
