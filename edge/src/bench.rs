@@ -1,7 +1,13 @@
-//! `seatrack edge --bench SECONDS`: the whole edge pipeline (`pipeline::run`) on the
-//! synthetic source, the process pinned to one core, publishing to a subscriber in
-//! the same process over loopback Zenoh.
+//! `seatrack edge --bench SECONDS`: the whole edge pipeline (`pipeline::run`), the
+//! process pinned to one core, publishing to a subscriber in the same process over
+//! loopback Zenoh.
 //!
+//! On a recorded source (an OTB folder or a video file: real footage, where the COCO
+//! detector finds people to lock) it makes one measurement, [`RecordedReport`]: the
+//! pipeline paced at the recording's frame rate, with the detector's rate and cost
+//! and how many track updates carried a lock. A recording shorter than the run loops.
+//!
+//! On the synthetic source, [`BenchReport`]:
 //! Five measurements in one command, so their ratios hold on a noisy machine:
 //! 1. **baseline**: the synthetic renderer alone (`SyntheticSource::next_frame` in a
 //!    loop), the cost of producing frames at all; rendering is part of the synthetic
@@ -41,8 +47,10 @@ const CPU: usize = 0;
 
 #[derive(Debug, thiserror::Error)]
 pub enum BenchError {
-    #[error("the benchmark needs a synthetic source (sim or sim:NAME), not {0:?}")]
-    NotSynthetic(String),
+    #[error(
+        "the benchmark runs on the synthetic sea (sim, sim:NAME), an OTB folder or a video file, not {0:?}"
+    )]
+    Unsupported(String),
     #[error(transparent)]
     Source(#[from] SourceError),
     #[error("cannot pin the process to one cpu: {0}")]
@@ -69,6 +77,8 @@ pub struct RunFigures {
     pub frames_streamed: u64,
     pub stages: StageTotals,
     pub frames: u64,
+    /// Track updates that carried a locked target (`locked_track_id`), of `frames`.
+    pub locked: u64,
     /// Capture -> received by the subscriber, milliseconds.
     pub latency_p50_ms: f64,
     pub latency_p99_ms: f64,
@@ -140,11 +150,102 @@ fn pin_threads(cpu: usize, chosen: impl Fn(&str) -> bool) -> std::io::Result<()>
     Ok(())
 }
 
-/// Runs the three measurements, each pipeline run for `window` after a warm-up.
-pub async fn run(config: EdgeConfig, window: Duration) -> Result<BenchReport, BenchError> {
-    let SourceSpec::Synthetic(scenario) = SourceSpec::parse(&config.source) else {
-        return Err(BenchError::NotSynthetic(config.source.clone()));
-    };
+/// What `seatrack edge --bench` measured: on the synthetic sea or on a recording.
+#[derive(Debug, Clone)]
+pub enum Report {
+    Synthetic(BenchReport),
+    Recorded(RecordedReport),
+}
+
+impl fmt::Display for Report {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Report::Synthetic(report) => report.fmt(f),
+            Report::Recorded(report) => report.fmt(f),
+        }
+    }
+}
+
+/// `seatrack edge --bench` on a recorded source.
+#[derive(Debug, Clone)]
+pub struct RecordedReport {
+    pub source: String,
+    /// The detector model the pipeline ran.
+    pub model: String,
+    pub detect_every: u32,
+    pub stream_max_fps: f32,
+    /// The recording's frame rate, at which its frames are delivered.
+    pub frame_rate: f64,
+    pub paced: RunFigures,
+}
+
+impl fmt::Display for RecordedReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "edge pipeline benchmark: {} at its {:.1} fps, detector {} every {} frames (on its own thread at nice +{}), JPEG at {} fps, one core (cpu {CPU}), loopback subscriber",
+            self.source,
+            self.frame_rate,
+            self.model,
+            self.detect_every,
+            crate::pipeline::DETECTOR_NICE,
+            self.stream_max_fps
+        )?;
+        write!(f, "{}", self.paced)
+    }
+}
+
+/// Runs the measurements for the configured source, each pipeline run for `window`
+/// after a warm-up.
+pub async fn run(config: EdgeConfig, window: Duration) -> Result<Report, BenchError> {
+    match SourceSpec::parse(&config.source) {
+        SourceSpec::Synthetic(scenario) => Ok(Report::Synthetic(
+            run_synthetic(config, scenario, window).await?,
+        )),
+        spec @ (SourceSpec::Otb(_) | SourceSpec::File(_)) => {
+            Ok(Report::Recorded(run_recorded(config, spec, window).await?))
+        }
+        _ => Err(BenchError::Unsupported(config.source.clone())),
+    }
+}
+
+/// The pipeline on a recording, paced at its frame rate. A recording shorter than the
+/// warm-up and `window` loops: the edge reopens a source that ended, the scene jumps
+/// back to its first frame, and the lock is re-acquired there, as after any loss.
+async fn run_recorded(
+    config: EdgeConfig,
+    spec: SourceSpec,
+    window: Duration,
+) -> Result<RecordedReport, BenchError> {
+    let frame_rate = spec
+        .open(Duration::from_secs(10))?
+        .frame_period()
+        .map_or(30.0, |period| 1.0 / period.as_secs_f64().max(1e-3));
+    pin_process_to(CPU).map_err(BenchError::Pin)?;
+    let paced = run_pipeline(
+        &config,
+        SyntheticPacing::CameraRate,
+        window,
+        Frames::Read,
+        None,
+    )
+    .await?;
+    Ok(RecordedReport {
+        source: config.source.clone(),
+        model: config.detector_choice(&spec).model.display().to_string(),
+        detect_every: config.detect_every,
+        stream_max_fps: config.stream.max_fps,
+        frame_rate,
+        paced,
+    })
+}
+
+/// The synthetic sea's five measurements.
+async fn run_synthetic(
+    config: EdgeConfig,
+    scenario: String,
+    window: Duration,
+) -> Result<BenchReport, BenchError> {
     // Before pinning: afterwards the process sees one CPU.
     let two_cpus = std::thread::available_parallelism().is_ok_and(|n| n.get() >= 2);
     pin_process_to(CPU).map_err(BenchError::Pin)?;
@@ -281,6 +382,7 @@ async fn open(settings: ZenohSettings) -> Result<zenoh::Session, BenchError> {
 #[derive(Default)]
 struct Received {
     latencies_us: Vec<i64>,
+    locked: u64,
 }
 
 /// How the shore takes the frame stream.
@@ -328,6 +430,7 @@ async fn run_pipeline(
                 if let Ok(update) = wire::decode::<TrackUpdate>(&sample.payload().to_bytes()) {
                     let mut received = received.lock().unwrap_or_else(|p| p.into_inner());
                     received.latencies_us.push(at - update.captured_at_us);
+                    received.locked += u64::from(update.locked_track_id.is_some());
                 }
             })
             .await
@@ -375,12 +478,7 @@ async fn run_pipeline(
     tokio::time::sleep(WARM_UP).await;
 
     let take = |received: &Mutex<Received>| {
-        std::mem::take(
-            &mut received
-                .lock()
-                .unwrap_or_else(|p| p.into_inner())
-                .latencies_us,
-        )
+        std::mem::take(&mut *received.lock().unwrap_or_else(|p| p.into_inner()))
     };
     take(&received);
     let stages_before = observed.stages.snapshot();
@@ -392,7 +490,10 @@ async fn run_pipeline(
     let seconds = started.elapsed().as_secs_f64();
     let cpu_seconds = process_cpu_s() - cpu_before;
     let load_after = load_average();
-    let mut latencies = take(&received);
+    let Received {
+        latencies_us: mut latencies,
+        locked,
+    } = take(&received);
     let stages = observed.stages.snapshot().since(&stages_before);
     let streamed = frames_streamed.load(std::sync::atomic::Ordering::Relaxed) - streamed_before;
 
@@ -421,6 +522,7 @@ async fn run_pipeline(
         frames_streamed: streamed,
         stages,
         frames,
+        locked,
         latency_p50_ms: quantile(0.5),
         latency_p99_ms: quantile(0.99),
         latency_max_ms: quantile(1.0),
@@ -476,6 +578,13 @@ impl fmt::Display for RunFigures {
             f,
             "  the stages: {staged:.2} of the {:.2} CPU ms per frame (the rest: Zenoh on both sides, the runtime, the subscriber, the MCU link and simulator)",
             self.cpu_seconds * 1000.0 / self.frames as f64
+        )?;
+        writeln!(
+            f,
+            "  a locked target in {} of the {} track updates ({:.0} %)",
+            self.locked,
+            self.frames,
+            100.0 * self.locked as f64 / self.frames.max(1) as f64
         )?;
         writeln!(
             f,
