@@ -107,6 +107,16 @@ pub fn auc(success: &[f32]) -> f32 {
 }
 
 /// The median of a sample (0 for none).
+/// The `q` quantile of `values` by nearest rank (0 when empty).
+pub fn quantile(values: &[f64], q: f64) -> f64 {
+    if values.is_empty() {
+        return 0.0;
+    }
+    let mut v = values.to_vec();
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[((v.len() - 1) as f64 * q.clamp(0.0, 1.0)).round() as usize]
+}
+
 pub fn median(values: &[f64]) -> f64 {
     if values.is_empty() {
         return 0.0;
@@ -134,6 +144,9 @@ pub struct Scores {
     /// Mean time of one `update`, ms: for the lock, which runs its detector on every
     /// Nth frame, the cost at the detector's real rate (the median skips it).
     pub mean_ms_per_frame: f64,
+    /// The 99th percentile of one `update`, ms (nearest rank): the tracker's tail,
+    /// which sets the pipeline's p99 latency.
+    pub p99_ms_per_frame: f64,
     pub frames_scored: usize,
 }
 
@@ -161,6 +174,7 @@ impl Scores {
             } else {
                 record.update_ms.iter().sum::<f64>() / record.update_ms.len() as f64
             },
+            p99_ms_per_frame: quantile(&record.update_ms, 0.99),
             frames_scored: record.center_errors.len(),
         }
     }
@@ -196,6 +210,10 @@ mod tests {
         assert!((s.mean_center_error - 35.0 / 3.0).abs() < 1e-4);
         assert_eq!(s.ms_per_frame, 3.0);
         assert_eq!(s.mean_ms_per_frame, 3.0);
+        assert_eq!(s.p99_ms_per_frame, 5.0);
+        assert_eq!(quantile(&[5.0, 1.0, 9.0, 3.0], 0.99), 9.0);
+        assert_eq!(quantile(&[5.0, 1.0, 9.0, 3.0], 0.0), 1.0);
+        assert_eq!(quantile(&[], 0.5), 0.0);
         let success = success_curve(&r.ious);
         // IoU > 0 at threshold 0: frames 1 and 4 (the far box has IoU exactly 0)
         assert_eq!(success[0], 0.5);

@@ -130,6 +130,7 @@ impl Report {
             "success_auc": round(f64::from(s.success_auc), 4),
             "ms_per_frame": round(s.ms_per_frame, 4),
             "mean_ms_per_frame": round(s.mean_ms_per_frame, 4),
+            "p99_ms_per_frame": round(s.p99_ms_per_frame, 4),
             "mean_center_error": mean,
             "frames_lost": s.frames_lost,
             "frames_scored": s.frames_scored,
