@@ -79,6 +79,8 @@ pub struct RunFigures {
     pub frames: u64,
     /// Track updates that carried a locked target (`locked_track_id`), of `frames`.
     pub locked: u64,
+    /// Where the slowest updates' time went (those at or above the p99 latency).
+    pub tail: Tail,
     /// Capture -> received by the subscriber, milliseconds.
     pub latency_p50_ms: f64,
     pub latency_p99_ms: f64,
@@ -86,6 +88,47 @@ pub struct RunFigures {
     /// The machine's load average (`/proc/loadavg`) just before and after the window.
     pub load_before: String,
     pub load_after: String,
+}
+
+/// The updates at or above the p99 latency, split by the timings each carries
+/// (`TrackUpdate::timings`): means, milliseconds.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Tail {
+    pub updates: usize,
+    /// The vision thread's wall time on the frame (candidates and the tracker).
+    pub track_ms: f64,
+    /// Capture timestamp to the hand-off to Zenoh (the track above, then the
+    /// queue to the publisher, journaling).
+    pub to_publish_ms: f64,
+    /// Hand-off to Zenoh to the subscriber's callback.
+    pub transport_ms: f64,
+    /// Of these updates, how many came from a frame the detector's results were
+    /// folded in on (`timings.detect_us` set).
+    pub with_detection: usize,
+}
+
+/// One track update as the subscriber received it.
+#[derive(Debug, Clone, Copy)]
+struct Arrival {
+    latency_us: i64,
+    track_us: u32,
+    to_publish_us: u32,
+    detection: bool,
+}
+
+impl Tail {
+    fn of(arrivals: &[Arrival], p99_us: i64) -> Tail {
+        let tail: Vec<&Arrival> = arrivals.iter().filter(|a| a.latency_us >= p99_us).collect();
+        let n = tail.len().max(1) as f64;
+        let mean = |f: &dyn Fn(&Arrival) -> f64| tail.iter().map(|a| f(a)).sum::<f64>() / n;
+        Tail {
+            updates: tail.len(),
+            track_ms: mean(&|a| f64::from(a.track_us) / 1000.0),
+            to_publish_ms: mean(&|a| f64::from(a.to_publish_us) / 1000.0),
+            transport_ms: mean(&|a| (a.latency_us - i64::from(a.to_publish_us)) as f64 / 1000.0),
+            with_detection: tail.iter().filter(|a| a.detection).count(),
+        }
+    }
 }
 
 /// What `seatrack edge --bench` prints.
@@ -381,7 +424,7 @@ async fn open(settings: ZenohSettings) -> Result<zenoh::Session, BenchError> {
 
 #[derive(Default)]
 struct Received {
-    latencies_us: Vec<i64>,
+    arrivals: Vec<Arrival>,
     locked: u64,
 }
 
@@ -429,7 +472,12 @@ async fn run_pipeline(
                 let at = now_us();
                 if let Ok(update) = wire::decode::<TrackUpdate>(&sample.payload().to_bytes()) {
                     let mut received = received.lock().unwrap_or_else(|p| p.into_inner());
-                    received.latencies_us.push(at - update.captured_at_us);
+                    received.arrivals.push(Arrival {
+                        latency_us: at - update.captured_at_us,
+                        track_us: update.timings.track_us,
+                        to_publish_us: update.timings.capture_to_publish_us,
+                        detection: update.timings.detect_us.is_some(),
+                    });
                     received.locked += u64::from(update.locked_track_id.is_some());
                 }
             })
@@ -490,10 +538,8 @@ async fn run_pipeline(
     let seconds = started.elapsed().as_secs_f64();
     let cpu_seconds = process_cpu_s() - cpu_before;
     let load_after = load_average();
-    let Received {
-        latencies_us: mut latencies,
-        locked,
-    } = take(&received);
+    let Received { arrivals, locked } = take(&received);
+    let mut latencies: Vec<i64> = arrivals.iter().map(|a| a.latency_us).collect();
     let stages = observed.stages.snapshot().since(&stages_before);
     let streamed = frames_streamed.load(std::sync::atomic::Ordering::Relaxed) - streamed_before;
 
@@ -523,6 +569,7 @@ async fn run_pipeline(
         stages,
         frames,
         locked,
+        tail: Tail::of(&arrivals, (quantile(0.99) * 1000.0).round() as i64),
         latency_p50_ms: quantile(0.5),
         latency_p99_ms: quantile(0.99),
         latency_max_ms: quantile(1.0),
@@ -590,6 +637,15 @@ impl fmt::Display for RunFigures {
             f,
             "  capture -> TrackUpdate at the subscriber: p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
             self.latency_p50_ms, self.latency_p99_ms, self.latency_max_ms
+        )?;
+        writeln!(
+            f,
+            "  the {} updates at or above p99, mean: vision thread {:.2} ms, capture -> handed to zenoh {:.2} ms, zenoh -> subscriber {:.2} ms; {} on a frame a detector run was folded in on",
+            self.tail.updates,
+            self.tail.track_ms,
+            self.tail.to_publish_ms,
+            self.tail.transport_ms,
+            self.tail.with_detection
         )?;
         writeln!(
             f,
