@@ -196,8 +196,8 @@ fn pin_threads(cpu: usize, chosen: impl Fn(&str) -> bool) -> std::io::Result<()>
 /// What `seatrack edge --bench` measured: on the synthetic sea or on a recording.
 #[derive(Debug, Clone)]
 pub enum Report {
-    Synthetic(BenchReport),
-    Recorded(RecordedReport),
+    Synthetic(Box<BenchReport>),
+    Recorded(Box<RecordedReport>),
 }
 
 impl fmt::Display for Report {
@@ -242,12 +242,12 @@ impl fmt::Display for RecordedReport {
 /// after a warm-up.
 pub async fn run(config: EdgeConfig, window: Duration) -> Result<Report, BenchError> {
     match SourceSpec::parse(&config.source) {
-        SourceSpec::Synthetic(scenario) => Ok(Report::Synthetic(
+        SourceSpec::Synthetic(scenario) => Ok(Report::Synthetic(Box::new(
             run_synthetic(config, scenario, window).await?,
-        )),
-        spec @ (SourceSpec::Otb(_) | SourceSpec::File(_)) => {
-            Ok(Report::Recorded(run_recorded(config, spec, window).await?))
-        }
+        ))),
+        spec @ (SourceSpec::Otb(_) | SourceSpec::File(_)) => Ok(Report::Recorded(Box::new(
+            run_recorded(config, spec, window).await?,
+        ))),
         _ => Err(BenchError::Unsupported(config.source.clone())),
     }
 }
