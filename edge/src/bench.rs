@@ -135,10 +135,7 @@ impl Tail {
 #[derive(Debug, Clone)]
 pub struct BenchReport {
     pub scenario: String,
-    /// The detector model the pipeline ran.
-    pub model: String,
-    pub detect_every: u32,
-    pub stream_max_fps: f32,
+    pub setup: Setup,
     pub render_fps: f64,
     /// Wall-clock and CPU milliseconds per rendered frame.
     pub render_ms: f64,
@@ -193,6 +190,43 @@ fn pin_threads(cpu: usize, chosen: impl Fn(&str) -> bool) -> std::io::Result<()>
     Ok(())
 }
 
+/// The pipeline every run of one bench shares: its detector, how often it runs, the
+/// JPEG stream's rate.
+#[derive(Debug, Clone)]
+pub struct Setup {
+    /// The detector model the pipeline ran.
+    pub model: String,
+    pub detect_every: u32,
+    pub stream_max_fps: f32,
+}
+
+impl Setup {
+    fn of(config: &EdgeConfig) -> Setup {
+        Setup {
+            model: config
+                .detector_choice(&SourceSpec::parse(&config.source))
+                .model
+                .display()
+                .to_string(),
+            detect_every: config.detect_every,
+            stream_max_fps: config.stream.max_fps,
+        }
+    }
+}
+
+impl fmt::Display for Setup {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "detector {} every {} frames (on its own thread at nice +{}), JPEG at {} fps, one core (cpu {CPU}), loopback subscriber",
+            self.model,
+            self.detect_every,
+            crate::pipeline::DETECTOR_NICE,
+            self.stream_max_fps
+        )
+    }
+}
+
 /// What `seatrack edge --bench` measured: on the synthetic sea or on a recording.
 #[derive(Debug, Clone)]
 pub enum Report {
@@ -213,10 +247,7 @@ impl fmt::Display for Report {
 #[derive(Debug, Clone)]
 pub struct RecordedReport {
     pub source: String,
-    /// The detector model the pipeline ran.
-    pub model: String,
-    pub detect_every: u32,
-    pub stream_max_fps: f32,
+    pub setup: Setup,
     /// The recording's frame rate, at which its frames are delivered.
     pub frame_rate: f64,
     pub paced: RunFigures,
@@ -226,13 +257,8 @@ impl fmt::Display for RecordedReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(
             f,
-            "edge pipeline benchmark: {} at its {:.1} fps, detector {} every {} frames (on its own thread at nice +{}), JPEG at {} fps, one core (cpu {CPU}), loopback subscriber",
-            self.source,
-            self.frame_rate,
-            self.model,
-            self.detect_every,
-            crate::pipeline::DETECTOR_NICE,
-            self.stream_max_fps
+            "edge pipeline benchmark: {} at its {:.1} fps, {}",
+            self.source, self.frame_rate, self.setup
         )?;
         write!(f, "{}", self.paced)
     }
@@ -265,19 +291,10 @@ async fn run_recorded(
         .frame_period()
         .map_or(30.0, |period| 1.0 / period.as_secs_f64().max(1e-3));
     pin_process_to(CPU).map_err(BenchError::Pin)?;
-    let paced = run_pipeline(
-        &config,
-        SyntheticPacing::CameraRate,
-        window,
-        Frames::Read,
-        None,
-    )
-    .await?;
+    let paced = run_paced(&config, window).await?;
     Ok(RecordedReport {
         source: config.source.clone(),
-        model: config.detector_choice(&spec).model.display().to_string(),
-        detect_every: config.detect_every,
-        stream_max_fps: config.stream.max_fps,
+        setup: Setup::of(&config),
         frame_rate,
         paced,
     })
@@ -323,14 +340,7 @@ async fn run_synthetic(
         None,
     )
     .await?;
-    let paced = run_pipeline(
-        &config,
-        SyntheticPacing::CameraRate,
-        window,
-        Frames::Read,
-        None,
-    )
-    .await?;
+    let paced = run_paced(&config, window).await?;
     // Full-size, high-quality frames into a frame link that has backed up.
     let mut heavy = config.clone();
     heavy.stream.scale = 1.0;
@@ -361,13 +371,7 @@ async fn run_synthetic(
     .await?;
     Ok(BenchReport {
         scenario,
-        model: config
-            .detector_choice(&SourceSpec::parse(&config.source))
-            .model
-            .display()
-            .to_string(),
-        detect_every: config.detect_every,
-        stream_max_fps: config.stream.max_fps,
+        setup: Setup::of(&config),
         render_fps,
         render_ms,
         render_cpu_ms,
@@ -437,6 +441,19 @@ enum Frames {
     /// shore that stops reading frames (a one-slot FIFO never drained): the frame link
     /// backs up, as a congested radio link does.
     StalledOnTheirOwnLink,
+}
+
+/// The pipeline at the source's own rate, frames read as they come: the run whose
+/// latency a subscriber sees.
+async fn run_paced(config: &EdgeConfig, window: Duration) -> Result<RunFigures, BenchError> {
+    run_pipeline(
+        config,
+        SyntheticPacing::CameraRate,
+        window,
+        Frames::Read,
+        None,
+    )
+    .await
 }
 
 async fn run_pipeline(
@@ -659,12 +676,8 @@ impl fmt::Display for BenchReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(
             f,
-            "edge pipeline benchmark: sim:{}, detector {} every {} frames (on its own thread at nice +{}), JPEG at {} fps, one core (cpu {CPU}), loopback subscriber",
-            self.scenario,
-            self.model,
-            self.detect_every,
-            crate::pipeline::DETECTOR_NICE,
-            self.stream_max_fps
+            "edge pipeline benchmark: sim:{}, {}",
+            self.scenario, self.setup
         )?;
         writeln!(
             f,
