@@ -342,6 +342,22 @@ async fn ws_request(
     request
 }
 
+type Socket =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+/// A websocket to the shore at `address` as `token`'s session (from `origin`, if
+/// given), past its `hello`.
+async fn open_socket(address: SocketAddr, token: &str, origin: Option<&str>) -> Socket {
+    let (mut socket, _) = within(
+        "the websocket",
+        tokio_tungstenite::connect_async(ws_request(address, token, origin).await),
+    )
+    .await
+    .unwrap();
+    assert_eq!(next_text(&mut socket).await.unwrap()["type"], "hello");
+    socket
+}
+
 /// The next text message, skipping frames and pings; `None` once the socket ends.
 async fn next_text<S>(socket: &mut S) -> Option<serde_json::Value>
 where
@@ -375,13 +391,7 @@ async fn websockets_check_origin_bound_messages_and_close_on_logout() {
     }
     // The shore's own origin passes.
     let own = format!("http://{address}");
-    let (mut socket, _) = within(
-        "the websocket",
-        tokio_tungstenite::connect_async(ws_request(address, &token, Some(&own)).await),
-    )
-    .await
-    .unwrap();
-    assert_eq!(next_text(&mut socket).await.unwrap()["type"], "hello");
+    let mut socket = open_socket(address, &token, Some(&own)).await;
 
     // Too many robots in one subscription: an error, nothing subscribed.
     let many: Vec<String> = (0..300).map(|index| format!("r{index}")).collect();
@@ -410,13 +420,7 @@ async fn websockets_check_origin_bound_messages_and_close_on_logout() {
 
     // A message over 64 KiB closes the socket.
     let token = shore.token("vic").await;
-    let (mut socket, _) = within(
-        "the websocket",
-        tokio_tungstenite::connect_async(ws_request(address, &token, None).await),
-    )
-    .await
-    .unwrap();
-    assert_eq!(next_text(&mut socket).await.unwrap()["type"], "hello");
+    let mut socket = open_socket(address, &token, None).await;
     let _ = socket.send(Message::text("x".repeat(100 * 1024))).await;
     assert!(
         next_text(&mut socket).await.is_none(),
@@ -431,13 +435,7 @@ async fn a_password_reset_ends_the_accounts_sessions_and_sockets() {
     let admin = shore.token("admin").await;
     let viewer = shore.token("vic").await;
     let operator = shore.token("olga").await;
-    let (mut socket, _) = within(
-        "the viewer's websocket",
-        tokio_tungstenite::connect_async(ws_request(address, &viewer, None).await),
-    )
-    .await
-    .unwrap();
-    assert_eq!(next_text(&mut socket).await.unwrap()["type"], "hello");
+    let mut socket = open_socket(address, &viewer, None).await;
     let reset = |who: &'static str, token: &str, password: &'static str| {
         let token = token.to_owned();
         let shore = &shore;
