@@ -781,11 +781,6 @@ impl JournalRequest {
                 .map_err(|_| JournalQueryError::NotANumber {
                     name,
                     value: value.to_owned(),
-                    expected: if name == "limit" {
-                        "count"
-                    } else {
-                        "sequence number"
-                    },
                 })
         };
         for pair in parameters.split([';', '&']).filter(|pair| !pair.is_empty()) {
@@ -830,15 +825,21 @@ impl JournalRequest {
     }
 }
 
+/// What a journal query's numeric parameter `name` counts: `limit` entries, the
+/// others sequence numbers.
+fn number_kind(name: &str) -> &'static str {
+    if name == "limit" {
+        "count"
+    } else {
+        "sequence number"
+    }
+}
+
 /// Why a journal query's selector parameters were refused.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum JournalQueryError {
-    #[error("{name}={value:?} is not a {expected}")]
-    NotANumber {
-        name: &'static str,
-        value: String,
-        expected: &'static str,
-    },
+    #[error("{name}={value:?} is not a {}", number_kind(.name))]
+    NotANumber { name: &'static str, value: String },
     #[error("limit must be within 1..{}", JournalQuery::MAX_LIMIT)]
     LimitOutOfRange,
     #[error("count={0:?}: the only count mode is count=1")]

@@ -346,6 +346,7 @@ fn journal_count_parameters() {
             "until=-1;count=1",
             Err("until=\"-1\" is not a sequence number"),
         ),
+        ("limit=many", Err("limit=\"many\" is not a count")),
         (
             "since=1;until=5",
             Err("until is only accepted with count=1"),
