@@ -345,6 +345,17 @@ pub fn features(
         0.0,
         imgproc::INTER_LINEAR,
     )?;
+    let (cw, ch) = (template.width / cell, template.height / cell);
+    cell_planes(&resized, cell)?
+        .iter()
+        .map(|plane| Mat::new_rows_cols_with_data(ch, cw, plane)?.try_clone())
+        .collect()
+}
+
+/// The [`features`] of a grey image (8-bit, its size a multiple of `cell`), one
+/// row-major plane of cells per channel.
+fn cell_planes(resized: &Mat, cell: i32) -> opencv::Result<Vec<Vec<f32>>> {
+    let template = resized.size()?;
     let mut grey_f = Mat::default();
     resized.convert_to(&mut grey_f, CV_32F, 1.0 / 255.0, 0.0)?;
     let (mut gx, mut gy) = (Mat::default(), Mat::default());
@@ -412,15 +423,7 @@ pub fn features(
         })
         .collect();
     let px_per_cell = (cell * cell) as f32;
-    let mut channels: Vec<Mat> = Vec::with_capacity(CHANNELS);
-    for _ in 0..CHANNELS {
-        channels.push(Mat::new_rows_cols_with_default(
-            ch as i32,
-            cw as i32,
-            CV_32F,
-            Scalar::all(0.0),
-        )?);
-    }
+    let mut planes = vec![vec![0.0f32; cw * ch]; CHANNELS];
     for cy in 0..ch {
         for cx in 0..cw {
             let mut e = 0.0;
@@ -433,15 +436,13 @@ pub fn features(
             }
             let norm = (e / n).sqrt() + 1e-3;
             let idx = cy * cw + cx;
-            for b in 0..ORIENTATIONS {
-                let v = (hist[idx * ORIENTATIONS + b] / norm).min(0.4);
-                *channels[b].at_2d_mut::<f32>(cy as i32, cx as i32)? = v;
+            for (b, plane) in planes[..ORIENTATIONS].iter_mut().enumerate() {
+                plane[idx] = (hist[idx * ORIENTATIONS + b] / norm).min(0.4);
             }
-            *channels[ORIENTATIONS].at_2d_mut::<f32>(cy as i32, cx as i32)? =
-                level[idx] / px_per_cell - 0.5;
+            planes[ORIENTATIONS][idx] = level[idx] / px_per_cell - 0.5;
         }
     }
-    Ok(channels)
+    Ok(planes)
 }
 
 #[cfg(test)]
