@@ -345,17 +345,6 @@ pub fn features(
         0.0,
         imgproc::INTER_LINEAR,
     )?;
-    let (cw, ch) = (template.width / cell, template.height / cell);
-    cell_planes(&resized, cell)?
-        .iter()
-        .map(|plane| Mat::new_rows_cols_with_data(ch, cw, plane)?.try_clone())
-        .collect()
-}
-
-/// The [`features`] of a grey image (8-bit, its size a multiple of `cell`), one
-/// row-major plane of cells per channel.
-fn cell_planes(resized: &Mat, cell: i32) -> opencv::Result<Vec<Vec<f32>>> {
-    let template = resized.size()?;
     let mut grey_f = Mat::default();
     resized.convert_to(&mut grey_f, CV_32F, 1.0 / 255.0, 0.0)?;
     let (mut gx, mut gy) = (Mat::default(), Mat::default());
@@ -442,7 +431,10 @@ fn cell_planes(resized: &Mat, cell: i32) -> opencv::Result<Vec<Vec<f32>>> {
             planes[ORIENTATIONS][idx] = level[idx] / px_per_cell - 0.5;
         }
     }
-    Ok(planes)
+    planes
+        .iter()
+        .map(|plane| Mat::new_rows_cols_with_data(ch as i32, cw as i32, plane)?.try_clone())
+        .collect()
 }
 
 #[cfg(test)]
