@@ -36,6 +36,9 @@ pub const DEFAULT_JUMP_SIZES: f32 = 2.5;
 /// Default reach of the distance gate, in lengths of the candidate's predicted motion
 /// since the last update (a reversal lands up to twice its motion from the prediction).
 pub const DEFAULT_JUMP_MOTIONS: f32 = 2.0;
+/// Default bound on how much a detection's width and height may differ from a
+/// candidate's predicted ones (as a factor, either way) for the two to pair.
+pub const DEFAULT_MAX_SIZE_RATIO: f32 = 2.0;
 
 /// Tuning of the candidate tracker.
 #[derive(Debug, Clone, PartialEq)]
@@ -47,6 +50,12 @@ pub struct CandidateConfig {
     /// `jump_sizes` box sizes plus `jump_motions` times the predicted motion.
     pub jump_sizes: f32,
     pub jump_motions: f32,
+    /// A detection pairs with a candidate only when its width and its height are each
+    /// within this factor of the candidate's predicted ones (DeepSORT gates on the
+    /// box's height and aspect ratio for the same reason): one detection boxing two
+    /// people who overlap is not either of them, and absorbed it would widen the
+    /// candidate's box and with it the distance gate above.
+    pub max_size_ratio: f32,
     /// Extra assignment cost for pairing a detection with a candidate of another
     /// class (the classifier may flicker; a same-class pair wins a close call).
     pub class_switch_cost: f32,
@@ -64,6 +73,7 @@ impl Default for CandidateConfig {
             min_iou: DEFAULT_MIN_IOU,
             jump_sizes: DEFAULT_JUMP_SIZES,
             jump_motions: DEFAULT_JUMP_MOTIONS,
+            max_size_ratio: DEFAULT_MAX_SIZE_RATIO,
             class_switch_cost: 0.3,
             noise: CandidateNoise::default(),
             confidence_smoothing: 0.5,
@@ -195,6 +205,9 @@ impl CandidateTracker {
                 detections
                     .iter()
                     .map(|d| {
+                        if !similar_size(p, &d.bbox_in_image, self.config.max_size_ratio) {
+                            return big;
+                        }
                         let overlap = p.iou(&d.bbox_in_image);
                         let same_class = d.class_id == slot.candidate.class_id;
                         if overlap >= self.config.min_iou {
@@ -405,6 +418,15 @@ impl AutoLockPolicy {
             })
             .map(|(_, c)| c)
     }
+}
+
+/// Whether `b`'s width and height are each within `ratio` times (either way) of `a`'s.
+fn similar_size(a: &BBox, b: &BBox, ratio: f32) -> bool {
+    let within = |x: f32, y: f32| {
+        let r = x.max(1.0) / y.max(1.0);
+        r <= ratio && r * ratio >= 1.0
+    };
+    within(a.width, b.width) && within(a.height, b.height)
 }
 
 #[cfg(test)]

@@ -106,6 +106,44 @@ fn ids_survive_a_short_occlusion_and_crossing() {
 }
 
 #[test]
+fn one_detection_boxing_two_people_takes_neither_id() {
+    // Two walkers 40x90 side by side, detected apart for 4 runs; then one run has a
+    // single detection boxing both (150 px wide, as YOLOX gives when they overlap),
+    // then they are detected apart again.
+    let mut tracker = CandidateTracker::new(CandidateConfig::default());
+    let apart = |t: f32| {
+        vec![
+            det(0, 0.9, 100.0 + t, 200.0, 40.0, 90.0),
+            det(0, 0.9, 190.0 + t, 200.0, 40.0, 90.0),
+        ]
+    };
+    for k in 0..4 {
+        tracker.update(&apart(k as f32), 0.1);
+    }
+    let ids: Vec<u32> = tracker.candidates().iter().map(|c| c.track_id).collect();
+    assert_eq!(ids.len(), 2);
+    let merged = [det(0, 0.5, 100.0, 195.0, 150.0, 100.0)];
+    let after_merge = tracker.update(&merged, 0.1).to_vec();
+    for c in after_merge.iter().filter(|c| ids.contains(&c.track_id)) {
+        assert_eq!(c.state, CandidateState::Coasting, "{c:?}");
+        assert!(
+            c.bbox_in_image.width < 50.0,
+            "the merged box was absorbed: {c:?}"
+        );
+    }
+    let again = tracker.update(&apart(5.0), 0.1);
+    let left = again
+        .iter()
+        .find(|c| c.bbox_in_image.x < 150.0)
+        .map(|c| c.track_id);
+    let right = again
+        .iter()
+        .find(|c| c.bbox_in_image.x > 150.0)
+        .map(|c| c.track_id);
+    assert_eq!((left, right), (Some(ids[0]), Some(ids[1])));
+}
+
+#[test]
 fn a_target_faster_than_its_size_keeps_its_id() {
     // A 40 px ring thrown about at 80 px per detector run (16 px/frame, detector on
     // every 5th frame at 30 fps), reversing every 4 runs: no prediction overlaps
