@@ -8,7 +8,11 @@
 //! - the tracker measured the target this frame (`locked`) and a matched candidate of
 //!   the lock's class covers its box (IoU >= [`VERIFY_IOU`]): verified; if that is not
 //!   the lock's own candidate (the candidate tracker swapped ids between look-alikes),
-//!   the lock takes its id ([`Handoff::Adopted`]) and the tracker carries on;
+//!   the lock takes its id ([`Handoff::Adopted`]) and the tracker carries on, unless
+//!   the lock's own candidate was matched steadily this run ([`Candidate::steady`])
+//!   away from the tracker's box: then its id did not move, the tracker did (onto a
+//!   look-alike passing in front), and it restarts on the candidate
+//!   ([`Handoff::Restarted`]);
 //! - its candidate was matched (`confirmed` or `tentative`) and the tracker agrees (not
 //!   lost, IoU >= [`VERIFY_IOU`]): verified, nothing to do;
 //! - its candidate was matched but the tracker is lost or elsewhere: the tracker
@@ -221,6 +225,23 @@ impl TargetLock {
             self.unverified_runs = 0;
             if under.track_id == self.track_id {
                 return Handoff::Kept;
+            }
+            // ... unless the lock's own candidate was matched steadily this run, away
+            // from the tracker: its id did not move, so it is the tracker that moved,
+            // onto a look-alike passing in front of the target.
+            if let Some(own) = candidates.get(self.track_id).filter(|own| {
+                own.class_id == class_id
+                    && own.state == CandidateState::Confirmed
+                    && own.steady
+                    && b.iou(&own.bbox_in_image) < VERIFY_IOU
+            }) {
+                self.last_seen = Some(own.bbox_in_image);
+                self.init_on = Some(Restart::of(own, detected_at_us));
+                tracing::debug!(
+                    track_id = self.track_id,
+                    "tracker left its steady candidate: restarted on it"
+                );
+                return Handoff::Restarted;
             }
             let from = self.track_id;
             self.track_id = under.track_id;
@@ -436,6 +457,36 @@ mod tests {
             }
         }
         assert_eq!(lock.track_id(), 1);
+    }
+
+    #[test]
+    fn a_tracker_that_left_its_steady_candidate_is_restarted_on_it() {
+        let mut candidates = CandidateTracker::new(CandidateConfig::default());
+        let target = det(1, 100.0, 100.0);
+        let look_alike = det(1, 160.0, 100.0);
+        fed(&mut candidates, &[target.clone(), look_alike.clone()], 3);
+        let own = candidates.candidates()[0].track_id;
+        let other = candidates.candidates()[1].track_id;
+        let mut lock = TargetLock::on_candidate(&candidates.candidates()[0], None);
+        // The tracker measures the look-alike, whose candidate covers its box, while
+        // the lock's own candidate is detected where it was: the tracker moved.
+        lock.last = Some((look_alike.bbox_in_image, TrackState::Locked, 0.9));
+        fed(&mut candidates, &[target.clone(), look_alike.clone()], 1);
+        assert!(candidates.get(own).is_some_and(|c| c.steady));
+        assert_eq!(lock.after_detection(&candidates, None), Handoff::Restarted);
+        assert_eq!(lock.track_id(), own);
+        // The same, but the lock's candidate missed this run (not steady): its id may
+        // be what moved, and the lock follows the tracker onto the other candidate.
+        lock.last = Some((look_alike.bbox_in_image, TrackState::Locked, 0.9));
+        fed(&mut candidates, &[look_alike], 1);
+        assert!(candidates.get(own).is_some_and(|c| !c.steady));
+        assert_eq!(
+            lock.after_detection(&candidates, None),
+            Handoff::Adopted {
+                from: own,
+                to: other
+            }
+        );
     }
 
     #[test]

@@ -36,6 +36,9 @@ pub const DEFAULT_JUMP_SIZES: f32 = 2.5;
 /// Default reach of the distance gate, in lengths of the candidate's predicted motion
 /// since the last update (a reversal lands up to twice its motion from the prediction).
 pub const DEFAULT_JUMP_MOTIONS: f32 = 2.0;
+/// IoU of a candidate's prediction with the detection it was matched to, at or above
+/// which the match is [`Candidate::steady`]: the candidate followed one object.
+pub const STEADY_IOU: f32 = 0.5;
 /// Default bound on how much a detection's width and height may differ from a
 /// candidate's predicted ones (as a factor, either way) for the two to pair.
 pub const DEFAULT_MAX_SIZE_RATIO: f32 = 2.0;
@@ -120,6 +123,10 @@ pub struct Candidate {
     /// Matched updates in total, and missed updates in a row.
     pub hits: u32,
     pub misses: u32,
+    /// Matched this update to a detection its prediction overlapped by IoU >=
+    /// [`STEADY_IOU`]: its id did not jump to another object in this update (a
+    /// swap among look-alikes pairs it with a detection away from its prediction).
+    pub steady: bool,
 }
 
 impl Candidate {
@@ -249,6 +256,7 @@ impl CandidateTracker {
                 continue;
             }
             c.misses += 1;
+            c.steady = false;
             let previous = c.state;
             c.state = match c.state {
                 CandidateState::Tentative => CandidateState::Lost,
@@ -293,6 +301,7 @@ impl CandidateTracker {
     fn absorb(&mut self, slot_index: usize, d: &Detection) {
         let config = &self.config;
         let slot = &mut self.slots[slot_index];
+        slot.candidate.steady = slot.filter.bbox().iou(&d.bbox_in_image) >= STEADY_IOU;
         slot.filter.update(&d.bbox_in_image, &config.noise);
         if slot.class_votes.len() <= d.class_id {
             slot.class_votes.resize(d.class_id + 1, 0.0);
@@ -348,6 +357,7 @@ impl CandidateTracker {
             state,
             hits: 1,
             misses: 0,
+            steady: false,
         };
         tracing::trace!(track_id, class_id = d.class_id, "candidate spawned");
         self.slots.push(Slot {

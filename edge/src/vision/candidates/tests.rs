@@ -204,6 +204,7 @@ fn auto_lock_prefers_class_priority_then_confidence_and_sticks() {
         state,
         hits: 5,
         misses: 0,
+        steady: false,
     };
     let policy = AutoLockPolicy::default();
     let candidates = vec![
