@@ -175,6 +175,14 @@ impl TargetLock {
         self.last
     }
 
+    /// Restarts the tracker on `candidate`'s box (from the detector run at
+    /// `detected_at_us`) at the next frame: the target is where the candidate is.
+    fn restart_on(&mut self, candidate: &Candidate, detected_at_us: Option<i64>) {
+        self.last_seen = Some(candidate.bbox_in_image);
+        self.init_on = Some(Restart::of(candidate, detected_at_us));
+        self.unverified_runs = 0;
+    }
+
     /// Counts a detector run in which no detection of the lock's class covered the
     /// measuring tracker; true once [`MAX_UNVERIFIED_RUNS`] have come in a row.
     fn drifted_after_unverified_run(&mut self) -> bool {
@@ -235,8 +243,7 @@ impl TargetLock {
                     && own.steady
                     && b.iou(&own.bbox_in_image) < VERIFY_IOU
             }) {
-                self.last_seen = Some(own.bbox_in_image);
-                self.init_on = Some(Restart::of(own, detected_at_us));
+                self.restart_on(own, detected_at_us);
                 tracing::debug!(
                     track_id = self.track_id,
                     "tracker left its steady candidate: restarted on it"
@@ -292,9 +299,7 @@ impl TargetLock {
                     }
                     Handoff::Kept
                 } else {
-                    self.unverified_runs = 0;
-                    self.last_seen = Some(own.bbox_in_image);
-                    self.init_on = Some(Restart::of(own, detected_at_us));
+                    self.restart_on(own, detected_at_us);
                     tracing::debug!(
                         track_id = self.track_id,
                         "tracker disagrees with the candidate: restarted on it"
@@ -352,9 +357,7 @@ impl TargetLock {
                 match chosen {
                     Some(c) => {
                         self.track_id = c.track_id;
-                        self.last_seen = Some(c.bbox_in_image);
-                        self.init_on = Some(Restart::of(c, detected_at_us));
-                        self.unverified_runs = 0;
+                        self.restart_on(c, detected_at_us);
                         tracing::info!(
                             from,
                             to = c.track_id,
