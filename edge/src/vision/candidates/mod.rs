@@ -9,7 +9,10 @@
 //! detector runs on every 5th frame, so 15-20 px per frame is 75-100 px) overlaps no
 //! prediction, so a second gate pairs same-class boxes by centre distance, within a
 //! few box sizes plus the candidate's own predicted motion; such pairs cost more than
-//! any overlapping pair, so overlap still wins. Lifecycle ([`CandidateState`], named as on the wire):
+//! any overlapping pair, so overlap still wins. A coasting candidate (missed last
+//! update) pairs by distance only within its filter's own uncertainty as well
+//! (`coast_gate`, a Mahalanobis gate as SORT-style trackers use): while it is hidden,
+//! a newcomer where it could not have got to is a new candidate, not its id. Lifecycle ([`CandidateState`], named as on the wire):
 //! `tentative` (fewer than `confirm_hits` matches; dropped at its first miss) ->
 //! `confirmed` (matched this update) <-> `coasting` (missed, box predicted) ->
 //! `lost` (missed more than `max_coast_updates` times running; reported once, then
@@ -39,6 +42,10 @@ pub const DEFAULT_JUMP_MOTIONS: f32 = 2.0;
 /// IoU of a candidate's prediction with the detection it was matched to, at or above
 /// which the match is [`Candidate::steady`]: the candidate followed one object.
 pub const STEADY_IOU: f32 = 0.5;
+/// Default gate of a coasting candidate's distance pairs: the squared Mahalanobis
+/// distance of the detection's centre under the candidate filter's predicted
+/// covariance, at 99 % of chi-square with 2 degrees of freedom.
+pub const DEFAULT_COAST_GATE: f32 = 9.21;
 /// Default bound on how much a detection's width and height may differ from a
 /// candidate's predicted ones (as a factor, either way) for the two to pair.
 pub const DEFAULT_MAX_SIZE_RATIO: f32 = 2.0;
@@ -59,6 +66,13 @@ pub struct CandidateConfig {
     /// people who overlap is not either of them, and absorbed it would widen the
     /// candidate's box and with it the distance gate above.
     pub max_size_ratio: f32,
+    /// A coasting candidate (missed last update) pairs with a detection it does not
+    /// overlap only when the detection's centre is within this squared Mahalanobis
+    /// distance of its prediction, under its filter's own uncertainty (which grows
+    /// the longer it goes unseen): a hidden walker's id does not pass to a newcomer
+    /// where the walker could not have got to. Matched candidates keep the distance
+    /// gate alone, so a fast target keeps its id through its reversals.
+    pub coast_gate: f32,
     /// Extra assignment cost for pairing a detection with a candidate of another
     /// class (the classifier may flicker; a same-class pair wins a close call).
     pub class_switch_cost: f32,
@@ -77,6 +91,7 @@ impl Default for CandidateConfig {
             jump_sizes: DEFAULT_JUMP_SIZES,
             jump_motions: DEFAULT_JUMP_MOTIONS,
             max_size_ratio: DEFAULT_MAX_SIZE_RATIO,
+            coast_gate: DEFAULT_COAST_GATE,
             class_switch_cost: 0.3,
             noise: CandidateNoise::default(),
             confidence_smoothing: 0.5,
@@ -227,8 +242,11 @@ impl CandidateTracker {
                         } else {
                             let ((px, py), (dx, dy)) = (p.center(), d.bbox_in_image.center());
                             let distance = (dx - px).hypot(dy - py);
+                            let plausible = slot.candidate.state != CandidateState::Coasting
+                                || slot.filter.centre_gate(dx, dy, &self.config.noise)
+                                    <= self.config.coast_gate;
                             // Above every overlapping pair's cost (at most 1 + switch).
-                            if same_class && distance <= reach {
+                            if same_class && distance <= reach && plausible {
                                 f64::from(
                                     1.0 + self.config.class_switch_cost + distance / reach.max(1.0),
                                 )

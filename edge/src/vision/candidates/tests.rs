@@ -187,6 +187,71 @@ fn a_target_faster_than_its_size_keeps_its_id() {
     assert_eq!(buoys, 1, "the buoy is never taken for the ring");
 }
 
+/// A walker 30x65 px standing for 6 detector runs, missed for one (behind a pole),
+/// then a newcomer of his size 100 px away, and then the walker again; returns the
+/// ids of the newcomer's and the walker's candidates at that last run.
+fn hidden_walker_and_newcomer(config: CandidateConfig) -> (u32, u32, u32) {
+    let dt_s = 1.0 / 6.0;
+    let walker = det(0, 0.8, 220.0, 270.0, 30.0, 65.0);
+    let mut tracker = CandidateTracker::new(config);
+    for _ in 0..6 {
+        tracker.update(std::slice::from_ref(&walker), dt_s);
+    }
+    let walker_id = tracker.candidates()[0].track_id;
+    tracker.update(&[], dt_s);
+    let newcomer = det(0, 0.8, 120.0, 275.0, 30.0, 70.0);
+    let candidates = tracker.update(std::slice::from_ref(&newcomer), dt_s);
+    let newcomer_id = candidates
+        .iter()
+        .find(|c| c.bbox_in_image.iou(&newcomer.bbox_in_image) > 0.5)
+        .map(|c| c.track_id)
+        .unwrap();
+    let newcomer_moved = det(0, 0.8, 128.0, 275.0, 30.0, 70.0);
+    let candidates = tracker.update(&[walker.clone(), newcomer_moved], dt_s);
+    let walker_now = candidates
+        .iter()
+        .find(|c| c.bbox_in_image.iou(&walker.bbox_in_image) > 0.5)
+        .map(|c| c.track_id)
+        .unwrap();
+    (walker_id, newcomer_id, walker_now)
+}
+
+#[test]
+fn a_hidden_walker_does_not_take_a_newcomer_beyond_his_reach() {
+    let (walker, newcomer, walker_again) = hidden_walker_and_newcomer(CandidateConfig::default());
+    assert_ne!(newcomer, walker, "the newcomer took the hidden walker's id");
+    assert_eq!(walker_again, walker, "the walker is back under his own id");
+    // The distance gate alone (2.5 box heights, 162 px) lets the coasting walker's
+    // candidate jump to the newcomer.
+    let ungated = CandidateConfig {
+        coast_gate: f32::INFINITY,
+        ..CandidateConfig::default()
+    };
+    let (walker, newcomer, _) = hidden_walker_and_newcomer(ungated);
+    assert_eq!(newcomer, walker);
+}
+
+#[test]
+fn a_fast_target_unseen_for_a_while_is_looked_for_wider() {
+    // The ring of the test above at 80 px per run, not detected for three runs (0.5 s):
+    // it is found again 60 px off its coasting prediction, overlapping it nowhere.
+    // That is within its filter's uncertainty, which has grown while it was unseen.
+    let mut tracker = CandidateTracker::new(CandidateConfig::default());
+    let ring = |x: f32| det(1, 0.8, x, 220.0, 40.0, 40.0);
+    for k in 0..6 {
+        tracker.update(&[ring(100.0 + 80.0 * k as f32)], 1.0 / 6.0);
+    }
+    let id = tracker.candidates()[0].track_id;
+    for _ in 0..3 {
+        tracker.update(&[], 1.0 / 6.0);
+    }
+    let predicted_x = 100.0 + 80.0 * 9.0;
+    let candidates = tracker.update(&[ring(predicted_x - 60.0)], 1.0 / 6.0);
+    assert_eq!(candidates.len(), 1, "{candidates:?}");
+    assert_eq!(candidates[0].track_id, id);
+    assert_eq!(candidates[0].state, CandidateState::Confirmed);
+}
+
 #[test]
 fn auto_lock_prefers_class_priority_then_confidence_and_sticks() {
     let names: Vec<String> = ["person", "life_ring", "buoy", "boat", "debris"]
