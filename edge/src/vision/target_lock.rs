@@ -12,7 +12,9 @@
 //!   the lock's own candidate was matched steadily this run ([`Candidate::steady`])
 //!   away from the tracker's box: then its id did not move, the tracker did (onto a
 //!   look-alike passing in front), and it restarts on the candidate
-//!   ([`Handoff::Restarted`]);
+//!   ([`Handoff::Restarted`]); nor does it take the id of a look-alike's steady
+//!   candidate while its own is coasting (missed this run: the target may be behind
+//!   the look-alike), and keeps its own;
 //! - its candidate was matched (`confirmed` or `tentative`) and the tracker agrees (not
 //!   lost, IoU >= [`VERIFY_IOU`]): verified, nothing to do;
 //! - its candidate was matched but the tracker is lost or elsewhere: the tracker
@@ -250,6 +252,22 @@ impl TargetLock {
                 );
                 return Handoff::Restarted;
             }
+            // ... and a look-alike's candidate matched steadily this run has followed
+            // its own object: while the lock's own candidate is only missed (coasting:
+            // the target may be behind the look-alike), the tracker covering the
+            // look-alike does not make it the target.
+            if under.steady
+                && candidates.get(self.track_id).is_some_and(|own| {
+                    own.class_id == class_id && own.state == CandidateState::Coasting
+                })
+            {
+                tracing::debug!(
+                    track_id = self.track_id,
+                    other = under.track_id,
+                    "own candidate missed, a steady look-alike under the tracker: id kept"
+                );
+                return Handoff::Kept;
+            }
             let from = self.track_id;
             self.track_id = under.track_id;
             tracing::debug!(
@@ -408,7 +426,7 @@ impl TargetLock {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::vision::candidates::CandidateConfig;
+    use crate::vision::candidates::{CandidateConfig, DEFAULT_MAX_COAST_UPDATES};
     use crate::vision::detect::Detection;
 
     fn det(class_id: usize, x: f32, y: f32) -> Detection {
@@ -463,6 +481,40 @@ mod tests {
     }
 
     #[test]
+    fn a_missed_target_keeps_its_id_from_a_steady_look_alike_under_the_tracker() {
+        // Target and look-alike tracked apart; then the target is missed (behind the
+        // look-alike) while the tracker's box covers the look-alike, matched steadily.
+        let setup = || {
+            let mut candidates = CandidateTracker::new(CandidateConfig::default());
+            let target = det(1, 100.0, 100.0);
+            let look_alike = det(1, 160.0, 100.0);
+            fed(&mut candidates, &[target, look_alike.clone()], 3);
+            let (own, other) = (
+                candidates.candidates()[0].track_id,
+                candidates.candidates()[1].track_id,
+            );
+            let mut lock = TargetLock::on_candidate(&candidates.candidates()[0], None);
+            lock.last = Some((look_alike.bbox_in_image, TrackState::Locked, 0.9));
+            (candidates, lock, look_alike, own, other)
+        };
+        let (mut candidates, mut lock, look_alike, own, _) = setup();
+        fed(&mut candidates, std::slice::from_ref(&look_alike), 1);
+        assert_eq!(candidates.get(own).unwrap().state, CandidateState::Coasting);
+        assert_eq!(lock.after_detection(&candidates, None), Handoff::Kept);
+        assert_eq!(lock.track_id(), own);
+        // Once the target's candidate is gone, the candidate under the tracker lends
+        // the lock its id as before.
+        let (mut candidates, mut lock, look_alike, own, other) = setup();
+        for _ in 0..=DEFAULT_MAX_COAST_UPDATES + 1 {
+            lock.last = Some((look_alike.bbox_in_image, TrackState::Locked, 0.9));
+            fed(&mut candidates, std::slice::from_ref(&look_alike), 1);
+            lock.after_detection(&candidates, None);
+        }
+        assert!(candidates.get(own).is_none());
+        assert_eq!(lock.track_id(), other);
+    }
+
+    #[test]
     fn a_tracker_that_left_its_steady_candidate_is_restarted_on_it() {
         let mut candidates = CandidateTracker::new(CandidateConfig::default());
         let target = det(1, 100.0, 100.0);
@@ -480,9 +532,13 @@ mod tests {
         assert_eq!(lock.track_id(), own);
         // The same, but the lock's candidate missed this run (not steady): its id may
         // be what moved, and the lock follows the tracker onto the other candidate.
-        lock.last = Some((look_alike.bbox_in_image, TrackState::Locked, 0.9));
-        fed(&mut candidates, &[look_alike], 1);
+        // The lock's own candidate missed, and the look-alike's matched off its
+        // prediction (not steady: ids may have moved): the lock follows its tracker.
+        let moved = det(1, 172.0, 100.0);
+        lock.last = Some((moved.bbox_in_image, TrackState::Locked, 0.9));
+        fed(&mut candidates, &[moved], 1);
         assert!(candidates.get(own).is_some_and(|c| !c.steady));
+        assert!(candidates.get(other).is_some_and(|c| !c.steady));
         assert_eq!(
             lock.after_detection(&candidates, None),
             Handoff::Adopted {
