@@ -236,12 +236,14 @@ impl TargetLock {
             if under.track_id == self.track_id {
                 return Handoff::Kept;
             }
+            let own = candidates
+                .get(self.track_id)
+                .filter(|own| own.class_id == class_id);
             // ... unless the lock's own candidate was matched steadily this run, away
             // from the tracker: its id did not move, so it is the tracker that moved,
             // onto a look-alike passing in front of the target.
-            if let Some(own) = candidates.get(self.track_id).filter(|own| {
-                own.class_id == class_id
-                    && own.state == CandidateState::Confirmed
+            if let Some(own) = own.filter(|own| {
+                own.state == CandidateState::Confirmed
                     && own.steady
                     && b.iou(&own.bbox_in_image) < VERIFY_IOU
             }) {
@@ -256,11 +258,7 @@ impl TargetLock {
             // its own object: while the lock's own candidate is only missed (coasting:
             // the target may be behind the look-alike), the tracker covering the
             // look-alike does not make it the target.
-            if under.steady
-                && candidates.get(self.track_id).is_some_and(|own| {
-                    own.class_id == class_id && own.state == CandidateState::Coasting
-                })
-            {
+            if under.steady && own.is_some_and(|own| own.state == CandidateState::Coasting) {
                 tracing::debug!(
                     track_id = self.track_id,
                     other = under.track_id,
@@ -530,8 +528,6 @@ mod tests {
         assert!(candidates.get(own).is_some_and(|c| c.steady));
         assert_eq!(lock.after_detection(&candidates, None), Handoff::Restarted);
         assert_eq!(lock.track_id(), own);
-        // The same, but the lock's candidate missed this run (not steady): its id may
-        // be what moved, and the lock follows the tracker onto the other candidate.
         // The lock's own candidate missed, and the look-alike's matched off its
         // prediction (not steady: ids may have moved): the lock follows its tracker.
         let moved = det(1, 172.0, 100.0);

@@ -243,7 +243,7 @@ impl CandidateTracker {
                             let ((px, py), (dx, dy)) = (p.center(), d.bbox_in_image.center());
                             let distance = (dx - px).hypot(dy - py);
                             let plausible = slot.candidate.state != CandidateState::Coasting
-                                || slot.filter.centre_gate(dx, dy, &self.config.noise)
+                                || slot.filter.center_gate(dx, dy, &self.config.noise)
                                     <= self.config.coast_gate;
                             // Above every overlapping pair's cost (at most 1 + switch).
                             if same_class && distance <= reach && plausible {

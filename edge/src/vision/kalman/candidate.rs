@@ -116,15 +116,15 @@ impl CandidateKalman {
     /// the predicted centre covariance plus the detection noise (chi-square with 2
     /// degrees of freedom when the filter's noise figures hold). Infinite if that
     /// covariance is degenerate.
-    pub fn centre_gate(&self, cx: f32, cy: f32, noise: &CandidateNoise) -> f32 {
+    pub fn center_gate(&self, cx: f32, cy: f32, noise: &CandidateNoise) -> f32 {
         let r = noise.centre_noise_px.powi(2);
-        let (s00, s01, s11) = (self.p[(0, 0)] + r, self.p[(0, 1)], self.p[(1, 1)] + r);
-        let det = s00 * s11 - s01 * s01;
-        if !det.is_finite() || det <= 0.0 {
-            return f32::INFINITY;
-        }
-        let (dx, dy) = (cx - self.x[0], cy - self.x[1]);
-        (s11 * dx * dx - 2.0 * s01 * dx * dy + s00 * dy * dy) / det
+        super::squared_mahalanobis_2d(
+            f64::from(self.p[(0, 0)] + r),
+            f64::from(self.p[(0, 1)]),
+            f64::from(self.p[(1, 1)] + r),
+            f64::from(cx - self.x[0]),
+            f64::from(cy - self.x[1]),
+        ) as f32
     }
 
     pub fn bbox(&self) -> BBox {
@@ -150,7 +150,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_centre_gate_grows_with_the_time_unseen() {
+    fn the_center_gate_grows_with_the_time_unseen() {
         let noise = CandidateNoise::default();
         let mut kf = CandidateKalman::new(&BBox::new(0.0, 0.0, 10.0, 10.0), &noise);
         for _ in 0..5 {
@@ -159,12 +159,12 @@ mod tests {
         }
         kf.predict(0.2, &noise);
         let (cx, cy) = kf.bbox().center();
-        assert!(kf.centre_gate(cx, cy, &noise) < 1e-3);
-        let seen = kf.centre_gate(cx + 30.0, cy, &noise);
+        assert!(kf.center_gate(cx, cy, &noise) < 1e-3);
+        let seen = kf.center_gate(cx + 30.0, cy, &noise);
         for _ in 0..3 {
             kf.predict(0.2, &noise);
         }
-        let unseen = kf.centre_gate(cx + 30.0, cy, &noise);
+        let unseen = kf.center_gate(cx + 30.0, cy, &noise);
         assert!(seen > 9.21 && unseen < seen, "{seen} {unseen}");
     }
 

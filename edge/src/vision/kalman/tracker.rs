@@ -118,12 +118,7 @@ impl TrackerKalman {
         let s00 = self.p[(0, 0)] + self.noise.center_px.powi(2);
         let s11 = self.p[(1, 1)] + self.noise.center_px.powi(2);
         let s01 = self.p[(0, 1)];
-        let (dx, dy) = (cx - self.x[0], cy - self.x[1]);
-        let det = s00 * s11 - s01 * s01;
-        if det <= 0.0 {
-            return f64::INFINITY;
-        }
-        (s11 * dx * dx - 2.0 * s01 * dx * dy + s00 * dy * dy) / det
+        super::squared_mahalanobis_2d(s00, s01, s11, cx - self.x[0], cy - self.x[1])
     }
 
     /// Corrects the state with a measurement whose noise is `noise_scale` times the
