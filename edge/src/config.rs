@@ -12,6 +12,7 @@ use serde::Deserialize;
 
 use crate::link::journal::JournalCaps;
 use crate::robot::control::ControlConfig;
+use crate::vision::candidates;
 use crate::vision::detect::{
     self, DetectError, Detector, DetectorConfig, NmsMode, OtherClasses, Placement,
 };
@@ -174,7 +175,10 @@ pub struct DetectorSection {
     /// The model for real footage: a camera, a device, a file, a URL, a GStreamer
     /// pipeline or an OTB folder.
     pub real_model: PathBuf,
-    /// Minimum score (objectness x class) a detection needs.
+    /// Minimum score (objectness x class) a detection needs to be reported. The
+    /// default is the candidate tracker's low bound (0.1): detections below its
+    /// `min_confidence` (0.25) only keep existing candidates matched, and never
+    /// start one (`vision::candidates`).
     pub confidence_threshold: f32,
     /// IoU above which NMS suppresses the weaker of two boxes.
     pub iou_threshold: f32,
@@ -195,7 +199,7 @@ impl Default for DetectorSection {
         DetectorSection {
             sea_model: default_model_path(),
             real_model: default_real_model_path(),
-            confidence_threshold: detect::DEFAULT_CONFIDENCE_THRESHOLD,
+            confidence_threshold: candidates::DEFAULT_LOW_CONFIDENCE,
             iou_threshold: detect::DEFAULT_IOU_THRESHOLD,
             nms: NmsMode::PerClass,
             max_detections: detect::DEFAULT_MAX_DETECTIONS,
@@ -617,7 +621,7 @@ mod tests {
                 d.max_detections
             ),
             (
-                detect::DEFAULT_CONFIDENCE_THRESHOLD,
+                candidates::DEFAULT_LOW_CONFIDENCE,
                 detect::DEFAULT_IOU_THRESHOLD,
                 NmsMode::PerClass,
                 detect::DEFAULT_MAX_DETECTIONS

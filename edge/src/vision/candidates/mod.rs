@@ -12,7 +12,18 @@
 //! any overlapping pair, so overlap still wins. A coasting candidate (missed last
 //! update) pairs by distance only within its filter's own uncertainty as well
 //! (`coast_gate`, a Mahalanobis gate as SORT-style trackers use): while it is hidden,
-//! a newcomer where it could not have got to is a new candidate, not its id. Lifecycle ([`CandidateState`], named as on the wire):
+//! a newcomer where it could not have got to is a new candidate, not its id.
+//!
+//! Detections are associated in two rounds, as ByteTrack does (Zhang et al., ECCV
+//! 2022): those scoring at least `min_confidence` first, as above, and may start new
+//! candidates; then the weaker ones (the detector is asked for boxes down to
+//! [`DEFAULT_LOW_CONFIDENCE`]) pair only with the confirmed or coasting candidates
+//! left over, and only by overlap (`low_min_iou`). A person half hidden by a
+//! team-mate or a pole scores low but is still where their candidate predicts: the
+//! candidate stays matched instead of coasting, so its id is not left for a
+//! look-alike's detection to take. A weak detection says where a candidate is, not
+//! what: it moves the box but leaves the class votes and the confidence alone, and it
+//! never starts a candidate. Lifecycle ([`CandidateState`], named as on the wire):
 //! `tentative` (fewer than `confirm_hits` matches; dropped at its first miss) ->
 //! `confirmed` (matched this update) <-> `coasting` (missed, box predicted) ->
 //! `lost` (missed more than `max_coast_updates` times running; reported once, then
@@ -46,6 +57,15 @@ pub const STEADY_IOU: f32 = 0.5;
 /// distance of the detection's centre under the candidate filter's predicted
 /// covariance, at 99 % of chi-square with 2 degrees of freedom.
 pub const DEFAULT_COAST_GATE: f32 = 9.21;
+/// Default score a detection needs to pair in the first round and to start a
+/// candidate: the detector's own default threshold.
+pub const DEFAULT_MIN_CONFIDENCE: f32 = super::detect::DEFAULT_CONFIDENCE_THRESHOLD;
+/// The lowest score the edge asks the detector for (ByteTrack's low bound): the
+/// detections between this and `min_confidence` only keep existing candidates matched.
+pub const DEFAULT_LOW_CONFIDENCE: f32 = 0.1;
+/// Default IoU a weak detection needs with a candidate's prediction to pair with it
+/// in the second round (ByteTrack's).
+pub const DEFAULT_LOW_MIN_IOU: f32 = 0.5;
 /// Default bound on how much a detection's width and height may differ from a
 /// candidate's predicted ones (as a factor, either way) for the two to pair.
 pub const DEFAULT_MAX_SIZE_RATIO: f32 = 2.0;
@@ -73,6 +93,11 @@ pub struct CandidateConfig {
     /// where the walker could not have got to. Matched candidates keep the distance
     /// gate alone, so a fast target keeps its id through its reversals.
     pub coast_gate: f32,
+    /// Detections scoring at least this pair in the first round and may start a
+    /// candidate; weaker ones pair in the second round only.
+    pub min_confidence: f32,
+    /// IoU with a leftover candidate's prediction a weak detection needs to pair.
+    pub low_min_iou: f32,
     /// Extra assignment cost for pairing a detection with a candidate of another
     /// class (the classifier may flicker; a same-class pair wins a close call).
     pub class_switch_cost: f32,
@@ -92,6 +117,8 @@ impl Default for CandidateConfig {
             jump_motions: DEFAULT_JUMP_MOTIONS,
             max_size_ratio: DEFAULT_MAX_SIZE_RATIO,
             coast_gate: DEFAULT_COAST_GATE,
+            min_confidence: DEFAULT_MIN_CONFIDENCE,
+            low_min_iou: DEFAULT_LOW_MIN_IOU,
             class_switch_cost: 0.3,
             noise: CandidateNoise::default(),
             confidence_smoothing: 0.5,
@@ -162,6 +189,18 @@ impl Candidate {
     }
 }
 
+/// The assignment cost of a pair that is no pair (the assignment needs finite costs).
+const NO_PAIR: f64 = 1e6;
+
+/// Which round of the association a detection paired in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Round {
+    /// At least `min_confidence`.
+    Strong,
+    /// Below it: only keeps a candidate matched.
+    Weak,
+}
+
 #[derive(Debug, Clone)]
 struct Slot {
     candidate: Candidate,
@@ -195,8 +234,9 @@ impl CandidateTracker {
     }
 
     /// Advances every candidate by `dt_s` seconds and folds in one detector run's
-    /// detections; returns all candidates (including those lost in this update,
-    /// reported once), ordered by track id.
+    /// detections (strong ones first, then weak ones: see the module's doc); returns
+    /// all candidates (including those lost in this update, reported once), ordered
+    /// by track id.
     pub fn update(&mut self, detections: &[Detection], dt_s: f32) -> &[Candidate] {
         let dt_s = if dt_s.is_finite() && dt_s > 0.0 {
             dt_s
@@ -209,13 +249,12 @@ impl CandidateTracker {
         for slot in &mut self.slots {
             slot.filter.predict(dt_s, &self.config.noise);
         }
-        let detections: Vec<&Detection> = detections
+        let (detections, weak): (Vec<&Detection>, Vec<&Detection>) = detections
             .iter()
             .filter(|d| d.bbox_in_image.is_valid() && d.confidence.is_finite())
-            .collect();
+            .partition(|d| d.confidence >= self.config.min_confidence);
 
         let predicted: Vec<BBox> = self.slots.iter().map(|s| s.filter.bbox()).collect();
-        let big = 1e6_f64;
         let cost: Vec<Vec<f64>> = predicted
             .iter()
             .zip(&self.slots)
@@ -228,7 +267,7 @@ impl CandidateTracker {
                     .iter()
                     .map(|d| {
                         if !similar_size(p, &d.bbox_in_image, self.config.max_size_ratio) {
-                            return big;
+                            return NO_PAIR;
                         }
                         let overlap = p.iou(&d.bbox_in_image);
                         let same_class = d.class_id == slot.candidate.class_id;
@@ -251,7 +290,7 @@ impl CandidateTracker {
                                     1.0 + self.config.class_switch_cost + distance / reach.max(1.0),
                                 )
                             } else {
-                                big
+                                NO_PAIR
                             }
                         }
                     })
@@ -262,12 +301,13 @@ impl CandidateTracker {
         let mut detection_used = vec![false; detections.len()];
         let mut slot_matched = vec![false; self.slots.len()];
         for (slot_index, detection_index) in assignment.into_iter().enumerate() {
-            if let Some(j) = detection_index.filter(|&j| cost[slot_index][j] < big) {
+            if let Some(j) = detection_index.filter(|&j| cost[slot_index][j] < NO_PAIR) {
                 detection_used[j] = true;
                 slot_matched[slot_index] = true;
-                self.absorb(slot_index, detections[j]);
+                self.absorb(slot_index, detections[j], Round::Strong);
             }
         }
+        self.pair_weak(&predicted, &weak, &mut slot_matched);
         for (slot, matched) in self.slots.iter_mut().zip(&slot_matched) {
             let c = &mut slot.candidate;
             if *matched {
@@ -316,32 +356,77 @@ impl CandidateTracker {
         self.snapshot.iter().find(|c| c.track_id == track_id)
     }
 
-    fn absorb(&mut self, slot_index: usize, d: &Detection) {
+    /// The second round: the confirmed and coasting candidates the strong detections
+    /// left unmatched pair with the weak detections they overlap (same class, IoU >=
+    /// `low_min_iou`, similar size), by the same optimal assignment on `1 - IoU`.
+    fn pair_weak(&mut self, predicted: &[BBox], weak: &[&Detection], slot_matched: &mut [bool]) {
+        let left: Vec<usize> = (0..self.slots.len())
+            .filter(|&i| {
+                !slot_matched[i] && self.slots[i].candidate.state != CandidateState::Tentative
+            })
+            .collect();
+        if left.is_empty() || weak.is_empty() {
+            return;
+        }
+        let config = &self.config;
+        let cost: Vec<Vec<f64>> = left
+            .iter()
+            .map(|&i| {
+                let p = &predicted[i];
+                weak.iter()
+                    .map(|d| {
+                        let overlap = p.iou(&d.bbox_in_image);
+                        if overlap >= config.low_min_iou
+                            && d.class_id == self.slots[i].candidate.class_id
+                            && similar_size(p, &d.bbox_in_image, config.max_size_ratio)
+                        {
+                            f64::from(1.0 - overlap)
+                        } else {
+                            NO_PAIR
+                        }
+                    })
+                    .collect()
+            })
+            .collect();
+        for (k, j) in hungarian(&cost).into_iter().enumerate() {
+            if let Some(j) = j.filter(|&j| cost[k][j] < NO_PAIR) {
+                slot_matched[left[k]] = true;
+                self.absorb(left[k], weak[j], Round::Weak);
+            }
+        }
+    }
+
+    fn absorb(&mut self, slot_index: usize, d: &Detection, round: Round) {
         let config = &self.config;
         let slot = &mut self.slots[slot_index];
         slot.candidate.steady = slot.filter.bbox().iou(&d.bbox_in_image) >= STEADY_IOU;
         slot.filter.update(&d.bbox_in_image, &config.noise);
-        if slot.class_votes.len() <= d.class_id {
-            slot.class_votes.resize(d.class_id + 1, 0.0);
+        // A weak detection moves the box; what the candidate is stays as the strong
+        // ones said (a run of weak person boxes would otherwise vote the class away).
+        if round == Round::Strong {
+            if slot.class_votes.len() <= d.class_id {
+                slot.class_votes.resize(d.class_id + 1, 0.0);
+            }
+            let alpha = config.confidence_smoothing.clamp(0.0, 1.0);
+            for (class_id, vote) in slot.class_votes.iter_mut().enumerate() {
+                let seen = if class_id == d.class_id {
+                    d.confidence
+                } else {
+                    0.0
+                };
+                *vote = (1.0 - alpha) * *vote + alpha * seen;
+            }
+            let (best_class, _) = slot.class_votes.iter().copied().enumerate().fold(
+                (d.class_id, f32::MIN),
+                |best, (i, v)| {
+                    if v > best.1 { (i, v) } else { best }
+                },
+            );
+            slot.candidate.class_id = best_class;
+            slot.candidate.confidence =
+                (1.0 - alpha) * slot.candidate.confidence + alpha * d.confidence;
         }
-        let alpha = config.confidence_smoothing.clamp(0.0, 1.0);
-        for (class_id, vote) in slot.class_votes.iter_mut().enumerate() {
-            let seen = if class_id == d.class_id {
-                d.confidence
-            } else {
-                0.0
-            };
-            *vote = (1.0 - alpha) * *vote + alpha * seen;
-        }
-        let (best_class, _) = slot.class_votes.iter().copied().enumerate().fold(
-            (d.class_id, f32::MIN),
-            |best, (i, v)| {
-                if v > best.1 { (i, v) } else { best }
-            },
-        );
         let c = &mut slot.candidate;
-        c.class_id = best_class;
-        c.confidence = (1.0 - alpha) * c.confidence + alpha * d.confidence;
         c.hits += 1;
         c.misses = 0;
         let previous = c.state;

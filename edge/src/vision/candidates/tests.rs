@@ -1,5 +1,6 @@
 //! Tests of the candidate tracker: its Kalman filter, the lifecycle, ids through
-//! occlusions, crossings and fast motion, and the auto-lock policy.
+//! occlusions, crossings and fast motion, the weak detections' second round, and the
+//! auto-lock policy.
 
 use super::*;
 
@@ -250,6 +251,85 @@ fn a_fast_target_unseen_for_a_while_is_looked_for_wider() {
     assert_eq!(candidates.len(), 1, "{candidates:?}");
     assert_eq!(candidates[0].track_id, id);
     assert_eq!(candidates[0].state, CandidateState::Confirmed);
+}
+
+/// A person confirmed by three strong detections, then seen for `weak_runs` runs only
+/// by weak ones (a team-mate in front): the candidate after each of those runs.
+fn half_hidden(config: CandidateConfig, weak_runs: usize) -> Vec<Candidate> {
+    let dt_s = 1.0 / 6.0;
+    let mut tracker = CandidateTracker::new(config);
+    for k in 0..3 {
+        tracker.update(
+            &[det(0, 0.8, 200.0 + 6.0 * k as f32, 150.0, 30.0, 70.0)],
+            dt_s,
+        );
+    }
+    (3..3 + weak_runs)
+        .map(|k| {
+            let seen = det(0, 0.15, 200.0 + 6.0 * k as f32, 150.0, 30.0, 70.0);
+            let candidates = tracker.update(&[seen], dt_s);
+            assert_eq!(candidates.len(), 1, "a weak detection started a candidate");
+            candidates[0].clone()
+        })
+        .collect()
+}
+
+#[test]
+fn a_half_hidden_person_stays_matched_by_weak_detections() {
+    let runs = half_hidden(CandidateConfig::default(), 5);
+    let first_id = runs[0].track_id;
+    for c in &runs {
+        assert_eq!(c.track_id, first_id);
+        assert_eq!(c.state, CandidateState::Confirmed, "{c:?}");
+        assert_eq!(c.misses, 0);
+        assert!(c.steady, "it followed its own object: {c:?}");
+        // A weak box says where, not what: the class and confidence are the strong
+        // detections' (0.8 smoothed), not pulled down to 0.15.
+        assert_eq!(c.class_id, 0);
+        assert!(c.confidence > 0.7, "{c:?}");
+    }
+    let last = runs.last().unwrap();
+    assert!(
+        (last.bbox_in_image.x - (200.0 + 6.0 * 7.0)).abs() < 3.0,
+        "the box followed: {last:?}"
+    );
+    // Without the second round the same person coasts on the prediction and is lost.
+    let one_round = CandidateConfig {
+        low_min_iou: f32::INFINITY,
+        ..CandidateConfig::default()
+    };
+    let states: Vec<CandidateState> = half_hidden(one_round, 5).iter().map(|c| c.state).collect();
+    assert_eq!(states[0], CandidateState::Coasting);
+}
+
+#[test]
+fn a_weak_detection_starts_nothing_and_pairs_only_by_overlap() {
+    let dt_s = 1.0 / 6.0;
+    let mut tracker = CandidateTracker::new(CandidateConfig::default());
+    assert!(
+        tracker
+            .update(&[det(0, 0.2, 50.0, 50.0, 30.0, 70.0)], dt_s)
+            .is_empty(),
+        "a weak detection alone is no candidate"
+    );
+    let person = |x: f32, confidence: f32| det(0, confidence, x, 150.0, 30.0, 70.0);
+    for _ in 0..3 {
+        tracker.update(&[person(200.0, 0.8)], dt_s);
+    }
+    // 40 px aside (no overlap; a strong box there would pair by distance): no pair.
+    let candidates = tracker.update(&[person(240.0, 0.2)], dt_s);
+    assert_eq!(candidates.len(), 1);
+    assert_eq!(candidates[0].state, CandidateState::Coasting);
+    // Of another class, or twice the size, where it is: no pair either.
+    let other_class = det(1, 0.2, 200.0, 150.0, 30.0, 70.0);
+    let twice = det(0, 0.2, 185.0, 115.0, 60.0, 140.0);
+    let candidates = tracker.update(&[other_class, twice], dt_s);
+    assert_eq!(candidates.len(), 1);
+    assert_eq!(candidates[0].misses, 2, "{candidates:?}");
+    // A tentative candidate is not kept alive by a weak box: it is dropped at its miss.
+    let mut tracker = CandidateTracker::new(CandidateConfig::default());
+    tracker.update(&[person(200.0, 0.8)], dt_s);
+    assert!(tracker.update(&[person(200.0, 0.2)], dt_s).is_empty());
 }
 
 #[test]
