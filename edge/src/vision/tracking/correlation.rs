@@ -380,25 +380,32 @@ pub fn features(
     let mut hist = vec![0.0f32; cw * ch * ORIENTATIONS];
     let mut level = vec![0.0f32; cw * ch];
     let bin_width = std::f32::consts::PI / ORIENTATIONS as f32;
-    for y in 0..(ch * cell as usize) {
+    let cell = cell as usize;
+    // Row by row, and within a row cell by cell, so each cell's sums add up in the
+    // same order as pixel by pixel, without a division per pixel.
+    for y in 0..(ch * cell) {
         let m = mag.at_row::<f32>(y as i32)?;
         let a = ang.at_row::<f32>(y as i32)?;
         let g = grey_f.at_row::<f32>(y as i32)?;
-        let cy = y / cell as usize;
-        for x in 0..(cw * cell as usize) {
-            let cx = x / cell as usize;
-            let idx = cy * cw + cx;
-            level[idx] += g[x];
-            let mut t = a[x] / bin_width;
-            // unsigned orientation: fold 0..2pi onto 0..pi
-            if t >= ORIENTATIONS as f32 {
-                t -= ORIENTATIONS as f32;
+        let row = (y / cell) * cw;
+        for cx in 0..cw {
+            let idx = row + cx;
+            let span = cx * cell..(cx + 1) * cell;
+            let cell_hist = &mut hist[idx * ORIENTATIONS..(idx + 1) * ORIENTATIONS];
+            for ((&m, &a), &g) in m[span.clone()].iter().zip(&a[span.clone()]).zip(&g[span]) {
+                level[idx] += g;
+                let mut t = a / bin_width;
+                // unsigned orientation: fold 0..2pi onto 0..pi
+                if t >= ORIENTATIONS as f32 {
+                    t -= ORIENTATIONS as f32;
+                }
+                // t >= 0 (cartToPolar's angles are 0..2pi): truncation is floor.
+                let b0 = (t as usize).min(ORIENTATIONS - 1);
+                let frac = t - b0 as f32;
+                let b1 = (b0 + 1) % ORIENTATIONS;
+                cell_hist[b0] += m * (1.0 - frac);
+                cell_hist[b1] += m * frac;
             }
-            let b0 = (t.floor() as usize).min(ORIENTATIONS - 1);
-            let frac = t - b0 as f32;
-            let b1 = (b0 + 1) % ORIENTATIONS;
-            hist[idx * ORIENTATIONS + b0] += m[x] * (1.0 - frac);
-            hist[idx * ORIENTATIONS + b1] += m[x] * frac;
         }
     }
     // Normalise each cell by the gradient energy of its 3x3 neighbourhood (HOG's
