@@ -207,6 +207,12 @@ impl TargetLock {
             .last
             .filter(|(_, state, _)| *state != TrackState::Lost)
             .map(|(b, _, _)| b);
+        // The lock's class is the one the operator chose: a candidate the candidate
+        // tracker has since matched to a detection of another class (its id wandered
+        // onto a car beside the walker) is no longer the lock's.
+        let own = candidates
+            .get(self.track_id)
+            .filter(|own| own.class_id == class_id);
         // The tracker measured the target this frame: the candidate of the lock's class
         // that covers its box best is the target, whatever id the candidate tracker gave
         // it. Among look-alikes crossing (players of one team) the candidates' ids can
@@ -236,9 +242,6 @@ impl TargetLock {
             if under.track_id == self.track_id {
                 return Handoff::Kept;
             }
-            let own = candidates
-                .get(self.track_id)
-                .filter(|own| own.class_id == class_id);
             // ... unless the lock's own candidate was matched steadily this run, away
             // from the tracker: its id did not move, so it is the tracker that moved,
             // onto a look-alike passing in front of the target.
@@ -278,13 +281,8 @@ impl TargetLock {
                 to: under.track_id,
             };
         }
-        // The lock's class is the one the operator chose: a candidate the candidate
-        // tracker has since matched to a detection of another class (its id wandered
-        // onto a car beside the walker) is no longer the lock's.
-        match candidates
-            .get(self.track_id)
-            .filter(|own| own.class_id == class_id)
-        {
+        // Not measured (or nothing covers the tracker): the lock's own candidate decides.
+        match own {
             Some(own)
                 if matches!(
                     own.state,
