@@ -57,11 +57,29 @@ pub struct Perception {
     pub locked: Option<(BBox, TrackState, f32)>,
 }
 
+/// The detector classes whose objects carry their momentum through a detector run, so
+/// their candidates are held to the motion gate ([`CandidateConfig::inert_classes`]).
+pub const INERT_CLASS_NAMES: [&str; 2] = ["person", "boat"];
+
 /// How the core is set up.
-#[derive(Debug, Clone, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct VisionConfig {
+    /// The candidate tracker's tuning; its `inert_classes` are set from
+    /// `inert_class_names` and the detector's class names.
     pub candidates: CandidateConfig,
     pub auto_lock: AutoLockPolicy,
+    /// Names of the inert classes: [`INERT_CLASS_NAMES`] by default.
+    pub inert_class_names: Vec<String>,
+}
+
+impl Default for VisionConfig {
+    fn default() -> VisionConfig {
+        VisionConfig {
+            candidates: CandidateConfig::default(),
+            auto_lock: AutoLockPolicy::default(),
+            inert_class_names: INERT_CLASS_NAMES.map(str::to_owned).to_vec(),
+        }
+    }
 }
 
 /// The perception state between frames.
@@ -79,9 +97,16 @@ pub struct VisionCore {
 impl VisionCore {
     /// A core for a detector with `class_names`.
     pub fn new(class_names: Vec<String>, config: VisionConfig) -> VisionCore {
+        let mut candidates = config.candidates;
+        candidates.inert_classes = class_names
+            .iter()
+            .enumerate()
+            .filter(|(_, name)| config.inert_class_names.contains(name))
+            .map(|(class_id, _)| class_id)
+            .collect();
         VisionCore {
             class_names,
-            candidates: CandidateTracker::new(config.candidates),
+            candidates: CandidateTracker::new(candidates),
             policy: config.auto_lock,
             locked: None,
             auto_lock: true,

@@ -11,8 +11,14 @@
 //! few box sizes plus the candidate's own predicted motion; such pairs cost more than
 //! any overlapping pair, so overlap still wins. A coasting candidate (missed last
 //! update) pairs by distance only within its filter's own uncertainty as well
-//! (`coast_gate`, a Mahalanobis gate as SORT-style trackers use): while it is hidden,
-//! a newcomer where it could not have got to is a new candidate, not its id.
+//! (`motion_gate`, a Mahalanobis gate as SORT-style trackers use): while it is hidden,
+//! a newcomer where it could not have got to is a new candidate, not its id. A matched
+//! candidate of an inert class (`inert_classes`: people and boats carry their
+//! momentum through a run) is held to the same gate around its prediction, or around
+//! that prediction mirrored about its last position, where one that turned back
+//! lands: a player the detector missed does not take a team-mate's box a few hundred
+//! pixels away. A thrown life ring may turn back anywhere within a run, so a matched
+//! one of a class not named inert keeps the distance gate alone.
 //!
 //! Detections are associated in two rounds, as ByteTrack does (Zhang et al., ECCV
 //! 2022): those scoring at least `min_confidence` first, as above, and may start new
@@ -53,10 +59,10 @@ pub const DEFAULT_JUMP_MOTIONS: f32 = 2.0;
 /// IoU of a candidate's prediction with the detection it was matched to, at or above
 /// which the match is [`Candidate::steady`]: the candidate followed one object.
 pub const STEADY_IOU: f32 = 0.5;
-/// Default gate of a coasting candidate's distance pairs: the squared Mahalanobis
-/// distance of the detection's centre under the candidate filter's predicted
-/// covariance, at 99 % of chi-square with 2 degrees of freedom.
-pub const DEFAULT_COAST_GATE: f32 = 9.21;
+/// Default gate of a candidate's distance pairs: the squared Mahalanobis distance of
+/// the detection's centre under the candidate filter's predicted covariance, at 99 %
+/// of chi-square with 2 degrees of freedom.
+pub const DEFAULT_MOTION_GATE: f32 = 9.21;
 /// Default score a detection needs to pair in the first round and to start a
 /// candidate: the detector's own default threshold.
 pub const DEFAULT_MIN_CONFIDENCE: f32 = super::detect::DEFAULT_CONFIDENCE_THRESHOLD;
@@ -86,13 +92,21 @@ pub struct CandidateConfig {
     /// people who overlap is not either of them, and absorbed it would widen the
     /// candidate's box and with it the distance gate above.
     pub max_size_ratio: f32,
-    /// A coasting candidate (missed last update) pairs with a detection it does not
-    /// overlap only when the detection's centre is within this squared Mahalanobis
-    /// distance of its prediction, under its filter's own uncertainty (which grows
-    /// the longer it goes unseen): a hidden walker's id does not pass to a newcomer
-    /// where the walker could not have got to. Matched candidates keep the distance
-    /// gate alone, so a fast target keeps its id through its reversals.
-    pub coast_gate: f32,
+    /// A coasting candidate pairs with a detection it does not overlap only when the
+    /// detection's centre is within this squared Mahalanobis distance of its
+    /// prediction, under its filter's own uncertainty (which grows the longer it goes
+    /// unseen): a hidden walker's id does not pass to a newcomer where he could not
+    /// have got to. A matched candidate of an inert class is held to it too, around
+    /// its prediction or that prediction mirrored about its last position (it
+    /// turned back): a missed player's id does not pass to a team-mate's box beside
+    /// him.
+    pub motion_gate: f32,
+    /// The classes whose objects carry their momentum through a detector run
+    /// (people, boats: `VisionConfig::inert_class_names`), so a matched candidate's
+    /// distance pairs are held to `motion_gate`. Others (a thrown life ring, debris
+    /// in the surf) may turn back anywhere within a run, and a matched one keeps the
+    /// distance gate alone. Empty by default.
+    pub inert_classes: Vec<usize>,
     /// Detections scoring at least this pair in the first round and may start a
     /// candidate; weaker ones pair in the second round only.
     pub min_confidence: f32,
@@ -116,7 +130,8 @@ impl Default for CandidateConfig {
             jump_sizes: DEFAULT_JUMP_SIZES,
             jump_motions: DEFAULT_JUMP_MOTIONS,
             max_size_ratio: DEFAULT_MAX_SIZE_RATIO,
-            coast_gate: DEFAULT_COAST_GATE,
+            motion_gate: DEFAULT_MOTION_GATE,
+            inert_classes: Vec::new(),
             min_confidence: DEFAULT_MIN_CONFIDENCE,
             low_min_iou: DEFAULT_LOW_MIN_IOU,
             class_switch_cost: 0.3,
@@ -281,9 +296,7 @@ impl CandidateTracker {
                         } else {
                             let ((px, py), (dx, dy)) = (p.center(), d.bbox_in_image.center());
                             let distance = (dx - px).hypot(dy - py);
-                            let plausible = slot.candidate.state != CandidateState::Coasting
-                                || slot.filter.center_gate(dx, dy, &self.config.noise)
-                                    <= self.config.coast_gate;
+                            let plausible = self.plausible(slot, (dx, dy), dt_s);
                             // Above every overlapping pair's cost (at most 1 + switch).
                             if same_class && distance <= reach && plausible {
                                 f64::from(
@@ -354,6 +367,32 @@ impl CandidateTracker {
     /// The candidate with `track_id`, if it is still alive.
     pub fn get(&self, track_id: u32) -> Option<&Candidate> {
         self.snapshot.iter().find(|c| c.track_id == track_id)
+    }
+
+    /// Whether `slot`'s candidate could have moved to a detection centred at
+    /// `(dx, dy)` in `dt_s` seconds (its box does not overlap the prediction): within
+    /// `motion_gate` of its prediction; or, unless it is coasting, of its prediction
+    /// mirrored about its last position, where an inert target that turned back
+    /// lands (a coasting candidate's last position is itself a prediction, so it has
+    /// no reversal to go by); or, for a class not in `inert_classes`, anywhere
+    /// unless it is coasting.
+    fn plausible(&self, slot: &Slot, (dx, dy): (f32, f32), dt_s: f32) -> bool {
+        let (gate, noise) = (self.config.motion_gate, &self.config.noise);
+        if slot.filter.center_gate(dx, dy, noise) <= gate {
+            return true;
+        }
+        let coasting = slot.candidate.state == CandidateState::Coasting;
+        if !self.config.inert_classes.contains(&slot.candidate.class_id) {
+            // Thrown or carried: it may be anywhere its reach allows, unless unseen.
+            return !coasting;
+        }
+        if coasting {
+            return false;
+        }
+        // Mirroring the prediction is testing the mirrored detection against it.
+        let v = slot.filter.velocity();
+        let (mx, my) = (dx + 2.0 * v.x_px_s * dt_s, dy + 2.0 * v.y_px_s * dt_s);
+        slot.filter.center_gate(mx, my, noise) <= gate
     }
 
     /// The second round: the confirmed and coasting candidates the strong detections

@@ -148,8 +148,20 @@ fn one_detection_boxing_two_people_takes_neither_id() {
 fn a_target_faster_than_its_size_keeps_its_id() {
     // A 40 px ring thrown about at 80 px per detector run (16 px/frame, detector on
     // every 5th frame at 30 fps), reversing every 4 runs: no prediction overlaps
-    // the next detection, and a buoy sits still nearby.
-    let mut tracker = CandidateTracker::new(CandidateConfig::default());
+    // the next detection, and a buoy sits still nearby. The same whether its class is
+    // taken as inert or not: its reversals fall between detector runs, where the
+    // mirrored prediction catches them.
+    let inert = CandidateConfig {
+        inert_classes: vec![1, 2],
+        ..CandidateConfig::default()
+    };
+    for config in [CandidateConfig::default(), inert] {
+        ring_keeps_its_id(config);
+    }
+}
+
+fn ring_keeps_its_id(config: CandidateConfig) {
+    let mut tracker = CandidateTracker::new(config);
     let mut ring_ids = Vec::new();
     let mut x = 100.0f32;
     let mut step = 80.0f32;
@@ -225,11 +237,57 @@ fn a_hidden_walker_does_not_take_a_newcomer_beyond_his_reach() {
     // The distance gate alone (2.5 box heights, 162 px) lets the coasting walker's
     // candidate jump to the newcomer.
     let ungated = CandidateConfig {
-        coast_gate: f32::INFINITY,
+        motion_gate: f32::INFINITY,
         ..CandidateConfig::default()
     };
     let (walker, newcomer, _) = hidden_walker_and_newcomer(ungated);
     assert_eq!(newcomer, walker);
+}
+
+/// A walker 30x65 px standing for 6 detector runs; at the 7th the detector misses him
+/// and finds a team-mate 120 px to his side, nobody's candidate yet. Returns the
+/// walker's id, the id the team-mate's box went to, and the walker's state then.
+fn missed_walker_and_team_mate(config: CandidateConfig) -> (u32, u32, Option<CandidateState>) {
+    let mut tracker = CandidateTracker::new(config);
+    for _ in 0..6 {
+        tracker.update(&[det(0, 0.9, 100.0, 100.0, 30.0, 65.0)], 1.0 / 6.0);
+    }
+    let walker = tracker.candidates()[0].track_id;
+    let candidates = tracker.update(&[det(0, 0.9, 220.0, 100.0, 30.0, 65.0)], 1.0 / 6.0);
+    let team_mate = candidates
+        .iter()
+        .find(|c| c.state != CandidateState::Coasting)
+        .expect("the team-mate's box matched a candidate")
+        .track_id;
+    (walker, team_mate, tracker.get(walker).map(|c| c.state))
+}
+
+#[test]
+fn a_missed_walker_does_not_take_a_team_mates_box_beside_him() {
+    let inert = CandidateConfig {
+        inert_classes: vec![0],
+        ..CandidateConfig::default()
+    };
+    let (walker, team_mate, state) = missed_walker_and_team_mate(inert.clone());
+    assert_ne!(
+        team_mate, walker,
+        "the missed walker's id went to his team-mate"
+    );
+    assert_eq!(
+        state,
+        Some(CandidateState::Coasting),
+        "the walker coasts where he was"
+    );
+    // The distance gate alone (2.5 box heights, 162 px) gives his id to the team-mate:
+    // with the gate off, and for a class not named inert.
+    let ungated = CandidateConfig {
+        motion_gate: f32::INFINITY,
+        ..inert
+    };
+    for config in [ungated, CandidateConfig::default()] {
+        let (walker, team_mate, _) = missed_walker_and_team_mate(config);
+        assert_eq!(team_mate, walker);
+    }
 }
 
 #[test]
