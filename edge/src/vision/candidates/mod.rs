@@ -296,9 +296,11 @@ impl CandidateTracker {
                         } else {
                             let ((px, py), (dx, dy)) = (p.center(), d.bbox_in_image.center());
                             let distance = (dx - px).hypot(dy - py);
-                            let plausible = self.plausible(slot, (dx, dy), dt_s);
                             // Above every overlapping pair's cost (at most 1 + switch).
-                            if same_class && distance <= reach && plausible {
+                            if same_class
+                                && distance <= reach
+                                && self.plausible(slot, (dx, dy), dt_s)
+                            {
                                 f64::from(
                                     1.0 + self.config.class_switch_cost + distance / reach.max(1.0),
                                 )
@@ -377,14 +379,14 @@ impl CandidateTracker {
     /// no reversal to go by); or, for a class not in `inert_classes`, anywhere
     /// unless it is coasting.
     fn plausible(&self, slot: &Slot, (dx, dy): (f32, f32), dt_s: f32) -> bool {
+        let coasting = slot.candidate.state == CandidateState::Coasting;
+        if !coasting && !self.config.inert_classes.contains(&slot.candidate.class_id) {
+            // Thrown or carried: it may be anywhere its reach allows.
+            return true;
+        }
         let (gate, noise) = (self.config.motion_gate, &self.config.noise);
         if slot.filter.center_gate(dx, dy, noise) <= gate {
             return true;
-        }
-        let coasting = slot.candidate.state == CandidateState::Coasting;
-        if !self.config.inert_classes.contains(&slot.candidate.class_id) {
-            // Thrown or carried: it may be anywhere its reach allows, unless unseen.
-            return !coasting;
         }
         if coasting {
             return false;
