@@ -58,17 +58,17 @@ pub struct Perception {
 }
 
 /// The detector classes whose objects carry their momentum through a detector run, so
-/// their candidates are held to the motion gate ([`CandidateConfig::inert_classes`]).
+/// their candidates are held to the motion gate ([`CandidateTracker::with_inert_classes`]).
 pub const INERT_CLASS_NAMES: [&str; 2] = ["person", "boat"];
 
 /// How the core is set up.
 #[derive(Debug, Clone, PartialEq)]
 pub struct VisionConfig {
-    /// The candidate tracker's tuning; its `inert_classes` are set from
-    /// `inert_class_names` and the detector's class names.
+    /// The candidate tracker's tuning.
     pub candidates: CandidateConfig,
     pub auto_lock: AutoLockPolicy,
-    /// Names of the inert classes: [`INERT_CLASS_NAMES`] by default.
+    /// Names of the inert classes: [`INERT_CLASS_NAMES`] by default. Resolved against
+    /// the detector's class names into the candidate tracker's inert class ids.
     pub inert_class_names: Vec<String>,
 }
 
@@ -97,8 +97,7 @@ pub struct VisionCore {
 impl VisionCore {
     /// A core for a detector with `class_names`.
     pub fn new(class_names: Vec<String>, config: VisionConfig) -> VisionCore {
-        let mut candidates = config.candidates;
-        candidates.inert_classes = class_names
+        let inert_classes = class_names
             .iter()
             .enumerate()
             .filter(|(_, name)| config.inert_class_names.contains(name))
@@ -106,7 +105,7 @@ impl VisionCore {
             .collect();
         VisionCore {
             class_names,
-            candidates: CandidateTracker::new(candidates),
+            candidates: CandidateTracker::new(config.candidates).with_inert_classes(inert_classes),
             policy: config.auto_lock,
             locked: None,
             auto_lock: true,

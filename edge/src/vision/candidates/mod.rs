@@ -13,7 +13,7 @@
 //! update) pairs by distance only within its filter's own uncertainty as well
 //! (`motion_gate`, a Mahalanobis gate as SORT-style trackers use): while it is hidden,
 //! a newcomer where it could not have got to is a new candidate, not its id. A matched
-//! candidate of an inert class (`inert_classes`: people and boats carry their
+//! candidate of an inert class (`with_inert_classes`: people and boats carry their
 //! momentum through a run) is held to the same gate around its prediction, or around
 //! that prediction mirrored about its last position, where one that turned back
 //! lands: a player the detector missed does not take a team-mate's box a few hundred
@@ -101,12 +101,6 @@ pub struct CandidateConfig {
     /// turned back): a missed player's id does not pass to a team-mate's box beside
     /// him.
     pub motion_gate: f32,
-    /// The classes whose objects carry their momentum through a detector run
-    /// (people, boats: `VisionConfig::inert_class_names`), so a matched candidate's
-    /// distance pairs are held to `motion_gate`. Others (a thrown life ring, debris
-    /// in the surf) may turn back anywhere within a run, and a matched one keeps the
-    /// distance gate alone. Empty by default.
-    pub inert_classes: Vec<usize>,
     /// Detections scoring at least this pair in the first round and may start a
     /// candidate; weaker ones pair in the second round only.
     pub min_confidence: f32,
@@ -131,7 +125,6 @@ impl Default for CandidateConfig {
             jump_motions: DEFAULT_JUMP_MOTIONS,
             max_size_ratio: DEFAULT_MAX_SIZE_RATIO,
             motion_gate: DEFAULT_MOTION_GATE,
-            inert_classes: Vec::new(),
             min_confidence: DEFAULT_MIN_CONFIDENCE,
             low_min_iou: DEFAULT_LOW_MIN_IOU,
             class_switch_cost: 0.3,
@@ -229,6 +222,8 @@ struct Slot {
 #[derive(Debug, Clone)]
 pub struct CandidateTracker {
     config: CandidateConfig,
+    /// The class ids held to the motion gate when matched ([`Self::with_inert_classes`]).
+    inert_classes: Vec<usize>,
     slots: Vec<Slot>,
     next_track_id: u32,
     snapshot: Vec<Candidate>,
@@ -238,14 +233,31 @@ impl CandidateTracker {
     pub fn new(config: CandidateConfig) -> CandidateTracker {
         CandidateTracker {
             config,
+            inert_classes: Vec::new(),
             slots: Vec::new(),
             next_track_id: 1,
             snapshot: Vec::new(),
         }
     }
 
+    /// The same tracker with `class_ids` as its inert classes: those whose objects
+    /// carry their momentum through a detector run (people, boats: `VisionCore`
+    /// resolves `VisionConfig::inert_class_names` against the detector's classes), so
+    /// a matched candidate's distance pairs are held to `motion_gate`. Others (a
+    /// thrown life ring, debris in the surf) may turn back anywhere within a run, and
+    /// a matched one keeps the distance gate alone. None by default.
+    pub fn with_inert_classes(mut self, class_ids: Vec<usize>) -> CandidateTracker {
+        self.inert_classes = class_ids;
+        self
+    }
+
     pub fn config(&self) -> &CandidateConfig {
         &self.config
+    }
+
+    /// The class ids held to the motion gate when matched.
+    pub fn inert_classes(&self) -> &[usize] {
+        &self.inert_classes
     }
 
     /// Advances every candidate by `dt_s` seconds and folds in one detector run's
@@ -376,11 +388,11 @@ impl CandidateTracker {
     /// `motion_gate` of its prediction; or, unless it is coasting, of its prediction
     /// mirrored about its last position, where an inert target that turned back
     /// lands (a coasting candidate's last position is itself a prediction, so it has
-    /// no reversal to go by); or, for a class not in `inert_classes`, anywhere
+    /// no reversal to go by); or, for a class not among the inert classes, anywhere
     /// unless it is coasting.
     fn plausible(&self, slot: &Slot, (dx, dy): (f32, f32), dt_s: f32) -> bool {
         let coasting = slot.candidate.state == CandidateState::Coasting;
-        if !coasting && !self.config.inert_classes.contains(&slot.candidate.class_id) {
+        if !coasting && !self.inert_classes.contains(&slot.candidate.class_id) {
             // Thrown or carried: it may be anywhere its reach allows.
             return true;
         }

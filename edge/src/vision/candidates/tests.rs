@@ -151,17 +151,14 @@ fn a_target_faster_than_its_size_keeps_its_id() {
     // the next detection, and a buoy sits still nearby. The same whether its class is
     // taken as inert or not: its reversals fall between detector runs, where the
     // mirrored prediction catches them.
-    let inert = CandidateConfig {
-        inert_classes: vec![1, 2],
-        ..CandidateConfig::default()
-    };
-    for config in [CandidateConfig::default(), inert] {
-        ring_keeps_its_id(config);
+    for inert_classes in [vec![], vec![1, 2]] {
+        ring_keeps_its_id(
+            CandidateTracker::new(CandidateConfig::default()).with_inert_classes(inert_classes),
+        );
     }
 }
 
-fn ring_keeps_its_id(config: CandidateConfig) {
-    let mut tracker = CandidateTracker::new(config);
+fn ring_keeps_its_id(mut tracker: CandidateTracker) {
     let mut ring_ids = Vec::new();
     let mut x = 100.0f32;
     let mut step = 80.0f32;
@@ -247,8 +244,9 @@ fn a_hidden_walker_does_not_take_a_newcomer_beyond_his_reach() {
 /// A walker 30x65 px standing for 6 detector runs; at the 7th the detector misses him
 /// and finds a team-mate 120 px to his side, nobody's candidate yet. Returns the
 /// walker's id, the id the team-mate's box went to, and the walker's state then.
-fn missed_walker_and_team_mate(config: CandidateConfig) -> (u32, u32, Option<CandidateState>) {
-    let mut tracker = CandidateTracker::new(config);
+fn missed_walker_and_team_mate(
+    mut tracker: CandidateTracker,
+) -> (u32, u32, Option<CandidateState>) {
     for _ in 0..6 {
         tracker.update(&[det(0, 0.9, 100.0, 100.0, 30.0, 65.0)], 1.0 / 6.0);
     }
@@ -264,11 +262,9 @@ fn missed_walker_and_team_mate(config: CandidateConfig) -> (u32, u32, Option<Can
 
 #[test]
 fn a_missed_walker_does_not_take_a_team_mates_box_beside_him() {
-    let inert = CandidateConfig {
-        inert_classes: vec![0],
-        ..CandidateConfig::default()
-    };
-    let (walker, team_mate, state) = missed_walker_and_team_mate(inert.clone());
+    let walker_is_inert = |config| CandidateTracker::new(config).with_inert_classes(vec![0]);
+    let (walker, team_mate, state) =
+        missed_walker_and_team_mate(walker_is_inert(CandidateConfig::default()));
     assert_ne!(
         team_mate, walker,
         "the missed walker's id went to his team-mate"
@@ -282,10 +278,11 @@ fn a_missed_walker_does_not_take_a_team_mates_box_beside_him() {
     // with the gate off, and for a class not named inert.
     let ungated = CandidateConfig {
         motion_gate: f32::INFINITY,
-        ..inert
+        ..CandidateConfig::default()
     };
-    for config in [ungated, CandidateConfig::default()] {
-        let (walker, team_mate, _) = missed_walker_and_team_mate(config);
+    let not_inert = CandidateTracker::new(CandidateConfig::default());
+    for tracker in [walker_is_inert(ungated), not_inert] {
+        let (walker, team_mate, _) = missed_walker_and_team_mate(tracker);
         assert_eq!(team_mate, walker);
     }
 }

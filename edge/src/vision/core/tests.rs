@@ -214,11 +214,11 @@ fn a_target_that_vanishes_and_returns_elsewhere_is_reacquired() {
 fn people_and_boats_are_the_inert_classes() {
     let core = VisionCore::new(classes(), VisionConfig::default());
     // person and boat carry their momentum; a life ring may be thrown about.
-    assert_eq!(core.candidates().config().inert_classes, vec![0, 2]);
+    assert_eq!(core.candidates().inert_classes(), [0, 2]);
     let none = VisionConfig {
         inert_class_names: Vec::new(),
         ..VisionConfig::default()
     };
     let core = VisionCore::new(classes(), none);
-    assert!(core.candidates().config().inert_classes.is_empty());
+    assert!(core.candidates().inert_classes().is_empty());
 }
