@@ -243,3 +243,103 @@ fn the_whole_tracker_stays_locked_on_the_pale_hull() {
         assert!((cx - (x as f32 + 20.0)).abs() < 6.0, "frame {i}: {cx}");
     }
 }
+
+/// A 30x40 red box with a white cross (the target, its left edge at `x`) in front of
+/// a plain 60x80 red box (a look-alike, its left edge at `other`), on a dark,
+/// striped ground.
+fn crossed_target_beside_look_alike(x: i32, other: i32, seq: u64) -> Frame {
+    use opencv::core::{CV_8UC3, Mat, Point, Rect, Scalar};
+    use opencv::imgproc;
+    let mut img =
+        Mat::new_rows_cols_with_default(240, 320, CV_8UC3, Scalar::new(90.0, 60.0, 30.0, 0.0))
+            .unwrap();
+    for y in (0..240).step_by(8) {
+        imgproc::line(
+            &mut img,
+            Point::new(0, y),
+            Point::new(319, y + 4),
+            Scalar::new(110.0, 80.0, 45.0, 0.0),
+            2,
+            8,
+            0,
+        )
+        .unwrap();
+    }
+    let red = Scalar::new(40.0, 40.0, 200.0, 0.0);
+    imgproc::rectangle(&mut img, Rect::new(other, 80, 60, 80), red, -1, 8, 0).unwrap();
+    imgproc::rectangle(&mut img, Rect::new(x, 100, 30, 40), red, -1, 8, 0).unwrap();
+    let white = Scalar::new(235.0, 235.0, 235.0, 0.0);
+    imgproc::line(
+        &mut img,
+        Point::new(x + 15, 104),
+        Point::new(x + 15, 135),
+        white,
+        3,
+        8,
+        0,
+    )
+    .unwrap();
+    imgproc::line(
+        &mut img,
+        Point::new(x + 4, 114),
+        Point::new(x + 25, 114),
+        white,
+        3,
+        8,
+        0,
+    )
+    .unwrap();
+    Frame::new(img, None, seq, seq * 33_333).unwrap()
+}
+
+#[test]
+fn a_clear_correlation_peak_holds_the_target_beside_a_look_alike() {
+    use super::camshift_kalman::{CamShiftKalman, Config};
+    // The target moves right at 2 px a frame; the look-alike comes from the right at
+    // 2 px a frame until it is 10 px behind the target, then moves with it: the
+    // colour window merges the two, but only the target has the cross the
+    // correlation filter learnt, and its peak stays clear (PSR 16-23 once merged).
+    let at = |i: i32| {
+        let x = 80 + 2 * i;
+        (x, (x + 200 - 4 * i).max(x + 20))
+    };
+    let run = |config: Config| {
+        let mut t = CamShiftKalman::new(config);
+        let (x, other) = at(0);
+        t.init(
+            &crossed_target_beside_look_alike(x, other, 0),
+            BBox::new(x as f32, 100.0, 30.0, 40.0),
+        )
+        .unwrap();
+        (1..60)
+            .map(|i| {
+                let (x, other) = at(i);
+                let e = t
+                    .update(&crossed_target_beside_look_alike(x, other, i as u64))
+                    .unwrap();
+                let off = e
+                    .bbox_in_image
+                    .map_or(f32::INFINITY, |b| (b.center().0 - (x as f32 + 15.0)).abs());
+                (i, e.state, off)
+            })
+            .collect::<Vec<_>>()
+    };
+    // The filter's peak stands when the colour window takes in the look-alike.
+    for (i, state, off) in run(Config::default()) {
+        assert!(
+            state == TrackerState::Locked && off < 6.0,
+            "frame {i}: {state:?}, {off:.1} px off the target"
+        );
+    }
+    // Withdrawn whenever the window merges, it leaves the prediction to the colour
+    // window, which slides onto the look-alike.
+    let never = Config {
+        cf_reacquire_psr: f32::INFINITY,
+        ..Config::default()
+    };
+    let worst = run(never)
+        .into_iter()
+        .map(|(_, _, off)| off)
+        .fold(0.0f32, f32::max);
+    assert!(worst > 20.0, "{worst:.1} px at worst");
+}

@@ -18,7 +18,9 @@
 //!    similarity of its histogram to the model, the Kalman gate on its centre, and,
 //!    when the frame has depth, whether something nearer than the target covers it;
 //! 6. the correlation peak is withdrawn when the colour window merged with a
-//!    look-alike seen near the target, or something nearer covers it;
+//!    look-alike seen near the target, unless the peak is clear enough to
+//!    re-acquire on (two look-alikes would give it two peaks), or when something
+//!    nearer covers it;
 //! 7. accepted (either cue): Kalman update, `Locked`, and on a confident frame the
 //!    correlation filter learns. Refused: coast on the prediction (`Coasting`), and
 //!    after `lost_after_us` report `Lost`.
@@ -133,7 +135,9 @@ pub struct Config {
     /// The correlation filter's own parameters.
     pub cf: CfConfig,
     /// A correlation peak is a measurement when its peak-to-sidelobe ratio is at
-    /// least this while locked, `cf_reacquire_psr` while coasting.
+    /// least this while locked, `cf_reacquire_psr` while coasting. A peak at
+    /// `cf_reacquire_psr` or above also stands when the colour window merged with a
+    /// look-alike (step 6).
     pub cf_min_psr: f32,
     pub cf_reacquire_psr: f32,
     /// The filter learns the frame when its peak is at least this clear.
@@ -390,6 +394,7 @@ impl Tracker for CamShiftKalman {
         // The colour window says a look-alike overlaps the target, or something
         // nearer covers it: the correlation peak cannot be trusted either.
         let mut colour_veto = false;
+        let mut depth_veto = false;
         if self.state == TrackerState::Locked || !cfg.parts.occlusion || cf_hit.is_some() {
             let seed_box = if cfg.parts.kalman_seed {
                 predicted
@@ -417,6 +422,7 @@ impl Tracker for CamShiftKalman {
                     && !occluded_by_depth;
                 colour_veto = cfg.parts.occlusion
                     && ((c.merged && self.distractor_near()) || occluded_by_depth);
+                depth_veto = occluded_by_depth;
                 if good || !cfg.parts.occlusion {
                     accepted = Some(c);
                 }
@@ -464,7 +470,10 @@ impl Tracker for CamShiftKalman {
         let mut cf_agrees = false;
         if let Some(r) = cf_hit {
             support = self.colour_support(r.center, &predicted)?;
-            cf_agrees = !colour_veto;
+            // ... except that a peak clear enough to re-acquire on is one match, not
+            // two: a look-alike beside the target would give the filter a second
+            // peak and a low ratio. Something nearer in depth still covers it.
+            cf_agrees = !colour_veto || (r.psr >= cfg.cf_reacquire_psr && !depth_veto);
             if cfg.parts.occlusion && !cf_agrees {
                 cf_hit = None;
                 if let Some(p) = prior.take() {
