@@ -143,9 +143,61 @@ impl VisionCore {
             .max(MIN_DETECT_DT_S);
         self.last_detect_at_us = Some(run.captured_at_us);
         self.candidates.update(&run.detections, dt_s);
-        self.locked
+        let handoff = self
+            .locked
             .as_mut()
-            .map(|lock| lock.after_detection(&self.candidates, Some(run.captured_at_us)))
+            .map(|lock| lock.after_detection(&self.candidates, Some(run.captured_at_us)));
+        // What a lock's hand-off was decided on, for tracing a loss run by run
+        // (`--log seatrack_edge::vision::core=debug`); formatted only when enabled.
+        if tracing::enabled!(tracing::Level::DEBUG) {
+            tracing::debug!("{}", self.describe_run(run, handoff));
+        }
+        handoff
+    }
+
+    /// A detector run as the lock saw it: the hand-off, the lock and its tracker's
+    /// last box, then one line per detection and per candidate (boxes in pixels,
+    /// velocities in px/s).
+    pub fn describe_run(&self, run: &DetectorRun, handoff: Option<Handoff>) -> String {
+        use std::fmt::Write;
+        let class = |id: usize| self.class_names.get(id).map_or("?", String::as_str);
+        let b = |b: &BBox| format!("({:.0},{:.0} {:.0}x{:.0})", b.x, b.y, b.width, b.height);
+        let mut out = format!(
+            "detector run on frame {}: handoff {handoff:?}",
+            run.frame_seq
+        );
+        match &self.locked {
+            Some(lock) => {
+                let _ = write!(out, ", lock #{}", lock.track_id());
+                if let Some((bbox, state, _)) = lock.last() {
+                    let _ = write!(out, ", tracker {} {state:?}", b(&bbox));
+                }
+            }
+            None => out.push_str(", no lock"),
+        }
+        for d in &run.detections {
+            let _ = write!(
+                out,
+                "\n  detection {} {:.2} {}",
+                class(d.class_id),
+                d.confidence,
+                b(&d.bbox_in_image)
+            );
+        }
+        for c in self.candidates.candidates() {
+            let _ = write!(
+                out,
+                "\n  candidate #{} {} {:?}{} {} v({:.0},{:.0})",
+                c.track_id,
+                class(c.class_id),
+                c.state,
+                if c.steady { " steady" } else { "" },
+                b(&c.bbox_in_image),
+                c.velocity.x_px_s,
+                c.velocity.y_px_s
+            );
+        }
+        out
     }
 
     /// The operator locks candidate `track_id`; its tracker starts at the next frame.

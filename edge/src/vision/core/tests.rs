@@ -222,3 +222,43 @@ fn people_and_boats_are_the_inert_classes() {
     let core = VisionCore::new(classes(), none);
     assert!(core.candidates().inert_classes().is_empty());
 }
+
+#[test]
+fn a_detector_run_is_described_with_its_handoff_lock_detections_and_candidates() {
+    let mut core = VisionCore::new(classes(), VisionConfig::default());
+    let at = |seq: u64| Some((40 + 3 * seq as i32, 100));
+    play(&mut core, (0..20).map(|seq| (seq, at(seq))));
+    let lock = core.locked_track_id().expect("auto-locked");
+    // A run with the target and a ring beside it.
+    let detected = run(20, vec![detection(0, (100, 100)), detection(1, (200, 50))]);
+    let handoff = core.apply_detections(&detected);
+    let text = core.describe_run(&detected, handoff);
+    let lines: Vec<&str> = text.lines().collect();
+    assert!(
+        lines[0].starts_with(&format!(
+            "detector run on frame 20: handoff {handoff:?}, lock #{lock}, tracker ("
+        )),
+        "{text}"
+    );
+    assert!(lines[0].ends_with("Locked"), "{text}");
+    assert_eq!(lines[1], "  detection person 0.90 (100,100 24x24)");
+    assert_eq!(lines[2], "  detection life_ring 0.90 (200,50 24x24)");
+    let candidates: Vec<&&str> = lines[3..].iter().collect();
+    assert_eq!(
+        candidates.len(),
+        core.candidates().candidates().len(),
+        "{text}"
+    );
+    assert!(
+        candidates
+            .iter()
+            .any(|l| l.starts_with(&format!("  candidate #{lock} person Confirmed steady ("))),
+        "{text}"
+    );
+    assert!(
+        candidates
+            .iter()
+            .any(|l| l.contains(" life_ring Tentative (200,50 24x24) v(0,0)")),
+        "{text}"
+    );
+}
