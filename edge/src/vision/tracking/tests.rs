@@ -146,25 +146,40 @@ fn names_round_trip() {
     assert!("meanshift".parse::<TrackerKind>().is_err());
 }
 
-/// A light-grey box (a pale hull) on a blue, striped sea at `x`.
-fn pale_hull_at(x: i32, seq: u64) -> Frame {
-    use opencv::core::{CV_8UC3, Mat, Point, Rect, Scalar};
+/// A 320x240 `ground` crossed by slanting 2 px lines of `stripe` every `spacing` rows,
+/// each dropping half its spacing across the image: texture for the trackers' gradients.
+fn striped_ground(
+    ground: opencv::core::Scalar,
+    stripe: opencv::core::Scalar,
+    spacing: i32,
+) -> opencv::core::Mat {
+    use opencv::core::{CV_8UC3, Mat, Point};
     use opencv::imgproc;
-    let mut img =
-        Mat::new_rows_cols_with_default(240, 320, CV_8UC3, Scalar::new(140.0, 90.0, 40.0, 0.0))
-            .unwrap();
-    for y in (0..240).step_by(6) {
+    let mut img = Mat::new_rows_cols_with_default(240, 320, CV_8UC3, ground).unwrap();
+    for y in (0..240).step_by(spacing as usize) {
         imgproc::line(
             &mut img,
             Point::new(0, y),
-            Point::new(319, y + 3),
-            Scalar::new(165.0, 115.0, 55.0, 0.0),
+            Point::new(319, y + spacing / 2),
+            stripe,
             2,
             8,
             0,
         )
         .unwrap();
     }
+    img
+}
+
+/// A light-grey box (a pale hull) on a blue, striped sea at `x`.
+fn pale_hull_at(x: i32, seq: u64) -> Frame {
+    use opencv::core::{Rect, Scalar};
+    use opencv::imgproc;
+    let mut img = striped_ground(
+        Scalar::new(140.0, 90.0, 40.0, 0.0),
+        Scalar::new(165.0, 115.0, 55.0, 0.0),
+        6,
+    );
     imgproc::rectangle(
         &mut img,
         Rect::new(x, 100, 40, 24),
@@ -248,23 +263,13 @@ fn the_whole_tracker_stays_locked_on_the_pale_hull() {
 /// a plain 60x80 red box (a look-alike, its left edge at `other`), on a dark,
 /// striped ground.
 fn crossed_target_beside_look_alike(x: i32, other: i32, seq: u64) -> Frame {
-    use opencv::core::{CV_8UC3, Mat, Point, Rect, Scalar};
+    use opencv::core::{Point, Rect, Scalar};
     use opencv::imgproc;
-    let mut img =
-        Mat::new_rows_cols_with_default(240, 320, CV_8UC3, Scalar::new(90.0, 60.0, 30.0, 0.0))
-            .unwrap();
-    for y in (0..240).step_by(8) {
-        imgproc::line(
-            &mut img,
-            Point::new(0, y),
-            Point::new(319, y + 4),
-            Scalar::new(110.0, 80.0, 45.0, 0.0),
-            2,
-            8,
-            0,
-        )
-        .unwrap();
-    }
+    let mut img = striped_ground(
+        Scalar::new(90.0, 60.0, 30.0, 0.0),
+        Scalar::new(110.0, 80.0, 45.0, 0.0),
+        8,
+    );
     let red = Scalar::new(40.0, 40.0, 200.0, 0.0);
     imgproc::rectangle(&mut img, Rect::new(other, 80, 60, 80), red, -1, 8, 0).unwrap();
     imgproc::rectangle(&mut img, Rect::new(x, 100, 30, 40), red, -1, 8, 0).unwrap();

@@ -391,9 +391,10 @@ impl Tracker for CamShiftKalman {
             };
         }
         let mut accepted: Option<Candidate> = None;
-        // The colour window says a look-alike overlaps the target, or something
-        // nearer covers it: the correlation peak cannot be trusted either.
-        let mut colour_veto = false;
+        // The colour window says a look-alike overlaps the target (`merge_veto`), or
+        // something nearer covers it (`depth_veto`): the correlation peak cannot be
+        // trusted either.
+        let mut merge_veto = false;
         let mut depth_veto = false;
         if self.state == TrackerState::Locked || !cfg.parts.occlusion || cf_hit.is_some() {
             let seed_box = if cfg.parts.kalman_seed {
@@ -420,9 +421,8 @@ impl Tracker for CamShiftKalman {
                     && !c.merged
                     && !gated
                     && !occluded_by_depth;
-                colour_veto = cfg.parts.occlusion
-                    && ((c.merged && self.distractor_near()) || occluded_by_depth);
-                depth_veto = occluded_by_depth;
+                merge_veto = cfg.parts.occlusion && c.merged && self.distractor_near();
+                depth_veto = cfg.parts.occlusion && occluded_by_depth;
                 if good || !cfg.parts.occlusion {
                     accepted = Some(c);
                 }
@@ -473,7 +473,7 @@ impl Tracker for CamShiftKalman {
             // ... except that a peak clear enough to re-acquire on is one match, not
             // two: a look-alike beside the target would give the filter a second
             // peak and a low ratio. Something nearer in depth still covers it.
-            cf_agrees = !colour_veto || (r.psr >= cfg.cf_reacquire_psr && !depth_veto);
+            cf_agrees = !depth_veto && (!merge_veto || r.psr >= cfg.cf_reacquire_psr);
             if cfg.parts.occlusion && !cf_agrees {
                 cf_hit = None;
                 if let Some(p) = prior.take() {
