@@ -342,6 +342,10 @@ impl CandidateTracker {
             }
             c.misses += 1;
             c.steady = false;
+            // Unseen, its size is not measured: the rate learnt while it was would
+            // shrink or swell the box over the runs it coasts, past the size its
+            // object's next detection can pair with (`max_size_ratio`).
+            slot.filter.hold_size();
             let previous = c.state;
             c.state = match c.state {
                 CandidateState::Tentative => CandidateState::Lost,

@@ -127,6 +127,15 @@ impl CandidateKalman {
         ) as f32
     }
 
+    /// Stops the size changing: the box keeps its current size through the
+    /// predictions that follow, until a measurement says otherwise. For a box no
+    /// detection measures (a coasting candidate), whose size rate, extrapolated over
+    /// runs unseen, would otherwise shrink or swell it past what it could pair with.
+    pub fn hold_size(&mut self) {
+        self.x[6] = 0.0;
+        self.x[7] = 0.0;
+    }
+
     pub fn bbox(&self) -> BBox {
         let (w, h) = (self.x[2].max(1.0), self.x[3].max(1.0));
         BBox {
