@@ -148,10 +148,9 @@ impl VisionCore {
             .as_mut()
             .map(|lock| lock.after_detection(&self.candidates, Some(run.captured_at_us)));
         // What a lock's hand-off was decided on, for tracing a loss run by run
-        // (`--log seatrack_edge::vision::core=debug`); formatted only when enabled.
-        if tracing::enabled!(tracing::Level::DEBUG) {
-            tracing::debug!("{}", self.describe_run(run, handoff));
-        }
+        // (`--log seatrack_edge::vision::core=debug`); `tracing` evaluates an event's
+        // arguments only when the event is enabled, so it is formatted only then.
+        tracing::debug!("{}", self.describe_run(run, handoff));
         handoff
     }
 
