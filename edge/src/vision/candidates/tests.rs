@@ -226,35 +226,31 @@ fn hidden_walker_and_newcomer(config: CandidateConfig) -> (u32, u32, u32) {
     (walker_id, newcomer_id, walker_now)
 }
 
-/// A walker coming towards the camera and turning away (the box shrinks by 4 px a
-/// run), hidden for `hidden` runs, then seen again where he stood, at the size he
-/// had. Returns his id before, his coasting box's width at the end of the gap, and
-/// the id of the candidate on the returning detection.
-fn shrinking_then_hidden(hidden: usize) -> (u32, f32, u32) {
+#[test]
+fn a_coasting_candidate_keeps_its_size_and_its_object() {
+    // A walker going away from the camera (his box shrinks by 4 px a run) is hidden
+    // for six runs, then seen again where he stood, at the size he had. His size
+    // rate is not extrapolated through the gap: unseen, the box keeps the size it
+    // was last measured at (about 40 px; without the rule it coasts down to 16 px,
+    // which the size gate keeps from his returning 40 px box), and pairs again.
     let mut tracker = CandidateTracker::new(CandidateConfig::default());
     for k in 0..6 {
         let w = 60.0 - 4.0 * k as f32;
         tracker.update(&[det(0, 0.9, 200.0, 100.0, w, 2.0 * w)], 0.2);
     }
     let before = tracker.candidates()[0].track_id;
-    for _ in 0..hidden {
+    for _ in 0..6 {
         tracker.update(&[], 0.2);
     }
     let coasting_width = tracker.get(before).map_or(0.0, |c| c.bbox_in_image.width);
-    let after = tracker.update(&[det(0, 0.9, 200.0, 100.0, 40.0, 80.0)], 0.2);
-    (before, coasting_width, after[0].track_id)
-}
-
-#[test]
-fn a_coasting_candidate_keeps_its_size_and_its_object() {
-    // Its size rate is not extrapolated through the gap: unseen, it keeps the size
-    // it was last measured at (about 40 px), and pairs with its object again.
-    let (before, coasting_width, after) = shrinking_then_hidden(6);
     assert!(
         (35.0..=45.0).contains(&coasting_width),
         "coasting width {coasting_width}"
     );
-    assert_eq!(after, before);
+    let after = tracker.update(&[det(0, 0.9, 200.0, 100.0, 40.0, 80.0)], 0.2);
+    let ids_and_states: Vec<(u32, CandidateState)> =
+        after.iter().map(|c| (c.track_id, c.state)).collect();
+    assert_eq!(ids_and_states, vec![(before, CandidateState::Confirmed)]);
 }
 
 #[test]
