@@ -349,15 +349,20 @@ async fn the_arm64_tracker_scores_what_the_amd64_one_does_on_real_sequences() {
             );
         }
     }
-    for tracker in ["camshift", "camshift-kalman"] {
+    // camshift-kalman's correlation filter goes through OpenCV's float SIMD kernels,
+    // which round differently on NEON and SSE, and a sequence where the tracker is
+    // near a decision flips with that: on 2026-12-24 Couple scored 0.643 on amd64 and
+    // 0.507 on arm64 (19 of its 140 frames), 0.785 against 0.775 pooled. A broken
+    // arm64 build (a colour conversion or a kernel gone wrong) moves far more.
+    for (tracker, within) in [("camshift", 0.005), ("camshift-kalman", 0.02)] {
         for key in keys {
             let (x, y) = (
                 amd64["overall"][tracker][key].as_f64().unwrap(),
                 arm64["overall"][tracker][key].as_f64().unwrap(),
             );
             assert!(
-                (x - y).abs() <= 0.005,
-                "{tracker} pooled {key}: amd64 {x} vs arm64 {y} (within rounding: 0.005)"
+                (x - y).abs() <= within,
+                "{tracker} pooled {key}: amd64 {x} vs arm64 {y} (within rounding: {within})"
             );
         }
     }

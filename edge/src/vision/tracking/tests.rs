@@ -337,9 +337,13 @@ fn a_clear_correlation_peak_holds_the_target_beside_a_look_alike() {
         );
     }
     // Withdrawn whenever the window merges, it leaves the prediction to the colour
-    // window, which slides onto the look-alike.
+    // window. Its shape bound and the size held while a look-alike is near (either
+    // alone; see the next test) now keep that window on the target here too (3 px at
+    // worst); without them as well, it slides onto the look-alike.
     let never = Config {
         cf_reacquire_psr: f32::INFINITY,
+        max_aspect_change: f32::INFINITY,
+        look_alike_size_scale: 1.0,
         ..Config::default()
     };
     let worst = run(never)
@@ -347,4 +351,99 @@ fn a_clear_correlation_peak_holds_the_target_beside_a_look_alike() {
         .map(|(_, _, off)| off)
         .fold(0.0f32, f32::max);
     assert!(worst > 20.0, "{worst:.1} px at worst");
+}
+
+/// A 24x40 red box with a white bar (the target, top-left at 140,60), a plain red
+/// 24x40 box (a look-alike) below it whose top edge is at `other_top`, and a smaller
+/// red box (another look-alike) up and to the left, on a dark striped ground.
+fn target_among_look_alikes(other_top: i32, seq: u64) -> Frame {
+    use opencv::core::{Point, Rect, Scalar};
+    use opencv::imgproc;
+    let mut img = striped_ground(
+        Scalar::new(90.0, 60.0, 30.0, 0.0),
+        Scalar::new(110.0, 80.0, 45.0, 0.0),
+        8,
+    );
+    let red = Scalar::new(40.0, 40.0, 200.0, 0.0);
+    imgproc::rectangle(&mut img, Rect::new(116, 36, 16, 24), red, -1, 8, 0).unwrap();
+    imgproc::rectangle(&mut img, Rect::new(140, other_top, 24, 40), red, -1, 8, 0).unwrap();
+    imgproc::rectangle(&mut img, Rect::new(140, 60, 24, 40), red, -1, 8, 0).unwrap();
+    let white = Scalar::new(235.0, 235.0, 235.0, 0.0);
+    imgproc::line(
+        &mut img,
+        Point::new(144, 72),
+        Point::new(159, 72),
+        white,
+        3,
+        8,
+        0,
+    )
+    .unwrap();
+    Frame::new(img, None, seq, seq * 33_333).unwrap()
+}
+
+#[test]
+fn a_look_alike_touching_the_target_does_not_stretch_its_box() {
+    use super::camshift_kalman::{CamShiftKalman, Config};
+    // The target stands still; one look-alike comes up from below at 2 px a frame
+    // until it touches the target's lower edge, and stays there, while another stands
+    // up and to the left (team-mates in one colour). The colour window creeps down
+    // onto the lower one, a few per cent a frame, under the growth bound. Returns the
+    // largest height and the largest vertical offset of the target's centre.
+    let other_top = |i: i32| (180 - 2 * i).max(100);
+    let run = |config: Config| {
+        let mut t = CamShiftKalman::new(config);
+        t.init(
+            &target_among_look_alikes(other_top(0), 0),
+            BBox::new(140.0, 60.0, 24.0, 40.0),
+        )
+        .unwrap();
+        let (mut height, mut off) = (0.0f32, 0.0f32);
+        for i in 1..100 {
+            let e = t
+                .update(&target_among_look_alikes(other_top(i), i as u64))
+                .unwrap();
+            assert_eq!(e.state, TrackerState::Locked, "frame {i}");
+            let b = e.bbox_in_image.unwrap();
+            height = height.max(b.height);
+            off = off.max((b.center().1 - 80.0).abs());
+        }
+        (height, off)
+    };
+    // The window's shape changes at most 1 % a frame, and its size counts for little
+    // while a look-alike is near: the box stays within 22 % of the target's height.
+    let (height, off) = run(Config::default());
+    assert!(
+        height < 1.22 * 40.0 && off < 4.0,
+        "{height:.1} px tall, {off:.1} px off"
+    );
+    // Either rule alone lets it stretch farther; without both it takes in most of the
+    // look-alike (about 74 px tall, 11 px off).
+    for (name, config) in [
+        (
+            "no aspect bound",
+            Config {
+                max_aspect_change: f32::INFINITY,
+                ..Config::default()
+            },
+        ),
+        (
+            "size measured as usual",
+            Config {
+                look_alike_size_scale: 1.0,
+                ..Config::default()
+            },
+        ),
+        (
+            "neither",
+            Config {
+                max_aspect_change: f32::INFINITY,
+                look_alike_size_scale: 1.0,
+                ..Config::default()
+            },
+        ),
+    ] {
+        let (height, _) = run(config);
+        assert!(height > 1.22 * 40.0, "{name}: {height:.1} px tall");
+    }
 }

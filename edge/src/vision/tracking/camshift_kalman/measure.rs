@@ -202,6 +202,13 @@ impl CamShiftKalman {
             let g = cfg.max_growth;
             w = w.clamp(predicted.width / g, predicted.width * g);
             h = h.clamp(predicted.height / g, predicted.height * g);
+            // ... and its shape changes slowly: a window stretching onto a neighbour
+            // of the target's colour keeps its area but not its new aspect.
+            let a = cfg.max_aspect_change;
+            let predicted_aspect = predicted.width / predicted.height.max(1.0);
+            let aspect = (w / h.max(1.0)).clamp(predicted_aspect / a, predicted_aspect * a);
+            let area = w * h;
+            (w, h) = ((area * aspect).sqrt(), (area / aspect).sqrt());
             if merged {
                 // Re-find the centre with a window that cannot grow.
                 let mut fixed = BBox::from_center(

@@ -55,7 +55,7 @@ pub struct Parts {
     pub kalman_seed: bool,
     /// Down-weight colours common in the ring around the initial box.
     pub background_weighting: bool,
-    /// Bound the window's growth relative to the prediction.
+    /// Bound the window's growth and its change of shape relative to the prediction.
     pub growth_bound: bool,
     /// Detect occlusion and coast on the prediction (off: always measure).
     pub occlusion: bool,
@@ -115,6 +115,10 @@ pub struct Config {
     /// Largest factor by which the window's width or height may differ from the
     /// prediction in one frame.
     pub max_growth: f32,
+    /// Largest factor by which the window's aspect ratio (width over height) may
+    /// differ from the prediction's in one frame, its area kept. A colour window
+    /// that takes in a same-coloured neighbour stretches towards it.
+    pub max_aspect_change: f32,
     /// A raw window larger than `merge_area` times the predicted area has merged with
     /// a same-coloured neighbour: not trusted.
     pub merge_area: f32,
@@ -148,6 +152,10 @@ pub struct Config {
     /// When the correlation filter has placed the centre, CamShift's centre counts
     /// this many times its configured noise (its size as configured).
     pub colour_center_scale: f64,
+    /// While a look-alike is near (the distractor memory), CamShift's width and
+    /// height count this many times their configured noise: the window may hold
+    /// part of the look-alike, so its size says little about the target's.
+    pub look_alike_size_scale: f64,
 }
 
 impl Default for Config {
@@ -163,6 +171,7 @@ impl Default for Config {
             background_scale: 2.0,
             search_scale: 2.5,
             max_growth: 1.15,
+            max_aspect_change: 1.01,
             merge_area: 1.7,
             min_mass_ratio: 0.35,
             min_similarity: 0.3,
@@ -176,6 +185,7 @@ impl Default for Config {
             cf_learn_psr: 6.0,
             cf_noise_psr: 8.0,
             colour_center_scale: 4.0,
+            look_alike_size_scale: 16.0,
         }
     }
 }
@@ -481,6 +491,11 @@ impl Tracker for CamShiftKalman {
                 }
             }
         }
+        let size_scale = if self.distractor_near() {
+            cfg.look_alike_size_scale
+        } else {
+            1.0
+        };
         if let Some(c) = &accepted {
             let kf = self.kalman.as_mut().ok_or(TrackError::NotInitialised)?;
             let (cx, cy) = c.bbox.center();
@@ -495,7 +510,7 @@ impl Tracker for CamShiftKalman {
                 } else {
                     1.0
                 };
-                kf.update_scaled(measurement(&c.bbox), center_scale, 1.0);
+                kf.update_scaled(measurement(&c.bbox), center_scale, size_scale);
             } else {
                 *kf = TrackerKalman::new(measurement(&c.bbox), cfg.noise);
             }
