@@ -50,8 +50,8 @@ impl BBox {
             && self.height > 0.0
     }
 
-    /// Intersection over union; 0 for disjoint or invalid boxes.
-    pub fn iou(&self, other: &BBox) -> f32 {
+    /// Area of the intersection; 0 for disjoint or invalid boxes.
+    fn intersection(&self, other: &BBox) -> f32 {
         if !self.is_valid() || !other.is_valid() {
             return 0.0;
         }
@@ -60,8 +60,26 @@ impl BBox {
         if ix <= 0.0 || iy <= 0.0 {
             return 0.0;
         }
-        let inter = ix * iy;
+        ix * iy
+    }
+
+    /// Intersection over union; 0 for disjoint or invalid boxes.
+    pub fn iou(&self, other: &BBox) -> f32 {
+        let inter = self.intersection(other);
+        if inter == 0.0 {
+            return 0.0;
+        }
         inter / (self.area() + other.area() - inter)
+    }
+
+    /// The share of this box's area that lies inside `other` (0..=1); 0 for disjoint
+    /// or invalid boxes.
+    pub fn inside_fraction(&self, other: &BBox) -> f32 {
+        let inter = self.intersection(other);
+        if inter == 0.0 {
+            return 0.0;
+        }
+        inter / self.area()
     }
 
     /// Euclidean distance between the centres, in pixels.
@@ -162,6 +180,24 @@ mod tests {
         assert_eq!(a.iou(&a), 1.0);
         let empty = BBox::new(0.0, 0.0, 0.0, 0.0);
         assert_eq!(empty.iou(&empty), 0.0);
+    }
+
+    #[test]
+    fn the_share_of_a_box_inside_another() {
+        let small = BBox::new(10.0, 10.0, 10.0, 20.0);
+        let large = BBox::new(0.0, 0.0, 40.0, 40.0);
+        assert_eq!(small.inside_fraction(&large), 1.0);
+        assert_eq!(large.inside_fraction(&small), 200.0 / 1600.0);
+        // half of it sticks out to the right
+        let half = BBox::new(35.0, 10.0, 10.0, 20.0);
+        assert_eq!(half.inside_fraction(&large), 0.5);
+        assert_eq!(BBox::new(50.0, 50.0, 5.0, 5.0).inside_fraction(&large), 0.0);
+        assert_eq!(BBox::new(5.0, 5.0, 0.0, 5.0).inside_fraction(&large), 0.0);
+        assert_eq!(
+            BBox::new(f32::NAN, 5.0, 5.0, 5.0).inside_fraction(&large),
+            0.0
+        );
+        assert_eq!(small.inside_fraction(&BBox::new(0.0, 0.0, -4.0, 4.0)), 0.0);
     }
 
     #[test]

@@ -16,7 +16,9 @@
 //!   candidate while its own is coasting (missed this run: the target may be behind
 //!   the look-alike), and keeps its own;
 //! - its candidate was matched (`confirmed` or `tentative`) and the tracker agrees (not
-//!   lost, IoU >= [`VERIFY_IOU`]): verified, nothing to do;
+//!   lost, IoU >= [`VERIFY_IOU`], or measuring with its box at least [`VERIFY_INSIDE`]
+//!   inside the candidate's: the detector boxed the target with a look-alike
+//!   overlapping it): verified, nothing to do;
 //! - its candidate was matched but the tracker is lost or elsewhere: the tracker
 //!   restarts on the candidate's box ([`Handoff::Restarted`]), except that a tracker
 //!   that measured the target this frame is not moved farther than its box's smaller
@@ -44,6 +46,11 @@ use super::tracking::{TrackError, Tracker, TrackerKind};
 
 /// IoU of the tracker's box with its candidate's for the two to agree.
 pub const VERIFY_IOU: f32 = 0.3;
+/// A measuring tracker whose box lies at least this much inside its own candidate's
+/// box agrees with it, whatever their IoU. When two look-alikes overlap (players of
+/// one team), the detector boxes them as one, far larger than the target, and the
+/// candidate takes that box; the tracker restarted on it would lose the target.
+pub const VERIFY_INSIDE: f32 = 0.8;
 /// A measuring tracker is restarted on its own candidate only when the candidate's
 /// centre is within this many of the tracker box's smaller side; farther, the
 /// candidate is taken to be on another object (a crossing look-alike's detection).
@@ -289,7 +296,9 @@ impl TargetLock {
                     CandidateState::Confirmed | CandidateState::Tentative
                 ) =>
             {
-                let agrees = tracked.is_some_and(|b| b.iou(&own.bbox_in_image) >= VERIFY_IOU);
+                let agrees = tracked.is_some_and(|b| b.iou(&own.bbox_in_image) >= VERIFY_IOU)
+                    || measured
+                        .is_some_and(|b| b.inside_fraction(&own.bbox_in_image) >= VERIFY_INSIDE);
                 // A tracker that measured the target this frame is not pulled across the
                 // image by its candidate: a candidate far from it took another object's
                 // detection (no candidate covers the tracker's box, see above).
@@ -508,6 +517,45 @@ mod tests {
         }
         assert!(candidates.get(own).is_none());
         assert_eq!(lock.track_id(), other);
+    }
+
+    #[test]
+    fn a_measuring_tracker_inside_its_merged_candidate_is_kept() {
+        let person = |x: f32, y: f32, w: f32, h: f32| Detection {
+            class_id: 1,
+            confidence: 0.9,
+            bbox_in_image: BBox::new(x, y, w, h),
+        };
+        let mut candidates = CandidateTracker::new(CandidateConfig::default());
+        fed(&mut candidates, &[person(100.0, 100.0, 40.0, 80.0)], 3);
+        let own = candidates.candidates()[0].track_id;
+        let mut lock = TargetLock::on_candidate(&candidates.candidates()[0], None);
+        // A team-mate overlaps the target from below: the detector boxes both as one
+        // person, and the target's candidate takes that box.
+        let tracker_box = BBox::new(100.0, 100.0, 40.0, 80.0);
+        for run in 0..6 {
+            lock.last = Some((tracker_box, TrackState::Locked, 0.9));
+            fed(&mut candidates, &[person(82.0, 100.0, 76.0, 150.0)], 1);
+            assert_eq!(
+                lock.after_detection(&candidates, None),
+                Handoff::Kept,
+                "run {run}"
+            );
+        }
+        // By IoU alone the two disagree, and the candidate's centre is near enough
+        // for a restart there.
+        let candidate = candidates.get(own).unwrap().bbox_in_image;
+        assert!(tracker_box.iou(&candidate) < VERIFY_IOU, "{candidate:?}");
+        assert!(tracker_box.inside_fraction(&candidate) >= VERIFY_INSIDE);
+        assert!(
+            tracker_box.center_distance(&candidate)
+                <= RESTART_GATE_SIZES * tracker_box.width.min(tracker_box.height)
+        );
+        // A tracker that has lost the target is restarted on the candidate as before.
+        lock.last = Some((tracker_box, TrackState::Coasting, 0.5));
+        fed(&mut candidates, &[person(82.0, 100.0, 76.0, 150.0)], 1);
+        assert_eq!(lock.after_detection(&candidates, None), Handoff::Restarted);
+        assert_eq!(lock.track_id(), own);
     }
 
     #[test]
