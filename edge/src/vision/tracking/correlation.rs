@@ -37,6 +37,12 @@ pub struct CfConfig {
     pub lambda: f64,
     /// Learning rate of the running averages on a confident frame.
     pub learning_rate: f64,
+    /// In training, the window outside the target counts this much, a Gaussian
+    /// over the target's box (sigma half its size) bringing the target back to
+    /// full weight: the filter learns the target, not the static edges of the
+    /// background around it (after CSRT's spatial reliability and SRDCF). 1 trains
+    /// on the whole window alike. Detection always sees the whole window.
+    pub surround_weight: f32,
 }
 
 impl Default for CfConfig {
@@ -48,6 +54,7 @@ impl Default for CfConfig {
             sigma_factor: 0.1,
             lambda: 1e-3,
             learning_rate: 0.02,
+            surround_weight: 0.5,
         }
     }
 }
@@ -71,6 +78,8 @@ pub struct CorrelationFilter {
     cells: Size,
     /// Window size (image pixels) per target size: the window is target * padding.
     window: Mat,
+    /// The window the filter is trained through: [`CfConfig::surround_weight`].
+    train_window: Mat,
     /// DFT of the desired response.
     g: Mat,
     numerators: Vec<Mat>,
@@ -107,16 +116,33 @@ impl CorrelationFilter {
         }
         let mut g = Mat::default();
         core::dft(&y, &mut g, core::DFT_COMPLEX_OUTPUT, 0)?;
+        // The training window: the target's box (in cells) at full weight, the
+        // background around it at `surround_weight`.
+        let mut train_window = window.clone();
+        let w = config.surround_weight;
+        let (half_w, half_h) = (
+            cells_w as f32 / config.padding / 2.0,
+            cells_h as f32 / config.padding / 2.0,
+        );
+        for r in 0..cells_h {
+            let row = train_window.at_row_mut::<f32>(r)?;
+            for (c, v) in row.iter_mut().enumerate() {
+                let dx = (c as f32 - c_x) / half_w;
+                let dy = (r as f32 - c_y) / half_h;
+                *v *= w + (1.0 - w) * (-0.5 * (dx * dx + dy * dy)).exp();
+            }
+        }
         let mut filter = Self {
             config,
             template,
             cells,
             window,
+            train_window,
             g,
             numerators: Vec::new(),
             denominator: Mat::default(),
         };
-        let spectra = filter.spectra(bgr, bbox.center(), (pad_w, pad_h))?;
+        let spectra = filter.spectra(bgr, bbox.center(), (pad_w, pad_h), &filter.train_window)?;
         let (num, den) = filter.train_terms(&spectra)?;
         filter.numerators = num;
         filter.denominator = den;
@@ -132,13 +158,19 @@ impl CorrelationFilter {
     }
 
     /// The windowed feature channels' spectra of the window of `size` (image pixels)
-    /// centred at `center`.
-    fn spectra(&self, bgr: &Mat, center: (f32, f32), size: (f32, f32)) -> opencv::Result<Vec<Mat>> {
+    /// centred at `center`, through `window` (the detection or the training window).
+    fn spectra(
+        &self,
+        bgr: &Mat,
+        center: (f32, f32),
+        size: (f32, f32),
+        window: &Mat,
+    ) -> opencv::Result<Vec<Mat>> {
         let features = features(bgr, center, size, self.template, self.config.cell_px)?;
         let mut out = Vec::with_capacity(features.len());
         for f in features {
             let mut windowed = Mat::default();
-            core::multiply(&f, &self.window, &mut windowed, 1.0, -1)?;
+            core::multiply(&f, window, &mut windowed, 1.0, -1)?;
             let mut spectrum = Mat::default();
             core::dft(&windowed, &mut spectrum, core::DFT_COMPLEX_OUTPUT, 0)?;
             out.push(spectrum);
@@ -175,7 +207,7 @@ impl CorrelationFilter {
         size: (f32, f32),
     ) -> opencv::Result<CfResult> {
         let window = self.window_size(size);
-        let spectra = self.spectra(bgr, center, window)?;
+        let spectra = self.spectra(bgr, center, window, &self.window)?;
         let mut sum = Mat::default();
         for (i, (z, a)) in spectra.iter().zip(&self.numerators).enumerate() {
             let mut p = Mat::default();
@@ -231,7 +263,7 @@ impl CorrelationFilter {
         rate: f64,
     ) -> opencv::Result<()> {
         let window = self.window_size(size);
-        let spectra = self.spectra(bgr, center, window)?;
+        let spectra = self.spectra(bgr, center, window, &self.train_window)?;
         let (num, den) = self.train_terms(&spectra)?;
         for (old, new) in self.numerators.iter_mut().zip(&num) {
             let mut mixed = Mat::default();
@@ -511,6 +543,60 @@ mod tests {
         let flat = Mat::new_rows_cols_with_default(200, 240, CV_8UC3, Scalar::all(128.0)).unwrap();
         let none = cf.detect(&flat, bbox.center(), (40.0, 40.0)).unwrap();
         assert!(none.psr < found.psr / 2.0, "{none:?} vs {found:?}");
+    }
+
+    /// A 16x16 target (a dark square with a bright bar) at (60,52) and, beside it
+    /// inside the filter's window, a bright post and a kerb line: either can be left
+    /// out.
+    fn target_and_kerb(target: bool, kerb: bool) -> Mat {
+        let mut img =
+            Mat::new_rows_cols_with_default(120, 200, CV_8UC3, Scalar::all(90.0)).unwrap();
+        let kerb_parts = [
+            (Rect::new(44, 36, 4, 50), 230.0),
+            (Rect::new(30, 74, 70, 3), 230.0),
+        ];
+        let target_parts = [
+            (Rect::new(60, 52, 16, 16), 40.0),
+            (Rect::new(63, 57, 10, 5), 150.0),
+        ];
+        let parts = kerb_parts
+            .iter()
+            .filter(|_| kerb)
+            .chain(target_parts.iter().filter(|_| target));
+        for (r, v) in parts {
+            imgproc::rectangle(&mut img, *r, Scalar::all(*v), -1, 8, 0).unwrap();
+        }
+        img
+    }
+
+    #[test]
+    fn a_small_target_is_learnt_before_the_background_edges() {
+        let bbox = BBox::new(60.0, 52.0, 16.0, 16.0);
+        let psr = |surround_weight: f32, target: bool, kerb: bool| {
+            let config = CfConfig {
+                surround_weight,
+                ..CfConfig::default()
+            };
+            let cf = CorrelationFilter::new(config, &target_and_kerb(true, true), &bbox).unwrap();
+            cf.detect(&target_and_kerb(target, kerb), bbox.center(), (16.0, 16.0))
+                .unwrap()
+                .psr
+        };
+        // Trained on the target beside the kerb, the filter answers the target alone
+        // more clearly, and the kerb alone less, when the background counted half in
+        // training (PSR 118 and 4.7) than when it counted fully (82 and 5.8).
+        let weighted = CfConfig::default().surround_weight;
+        assert!(weighted < 1.0);
+        let (target_weighted, target_plain) = (psr(weighted, true, false), psr(1.0, true, false));
+        let (kerb_weighted, kerb_plain) = (psr(weighted, false, true), psr(1.0, false, true));
+        assert!(
+            target_weighted > 1.2 * target_plain,
+            "target alone: PSR {target_weighted:.1} against {target_plain:.1}"
+        );
+        assert!(
+            kerb_weighted < kerb_plain,
+            "kerb alone: PSR {kerb_weighted:.1} against {kerb_plain:.1}"
+        );
     }
 
     #[test]

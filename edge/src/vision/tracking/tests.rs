@@ -300,6 +300,7 @@ fn crossed_target_beside_look_alike(x: i32, other: i32, seq: u64) -> Frame {
 #[test]
 fn a_clear_correlation_peak_holds_the_target_beside_a_look_alike() {
     use super::camshift_kalman::{CamShiftKalman, Config};
+    use super::correlation::CfConfig;
     // The target moves right at 2 px a frame; the look-alike comes from the right at
     // 2 px a frame until it is 10 px behind the target, then moves with it: the
     // colour window merges the two, but only the target has the cross the
@@ -338,12 +339,17 @@ fn a_clear_correlation_peak_holds_the_target_beside_a_look_alike() {
     }
     // Withdrawn whenever the window merges, it leaves the prediction to the colour
     // window. Its shape bound and the size held while a look-alike is near (either
-    // alone; see the next test) now keep that window on the target here too (3 px at
-    // worst); without them as well, it slides onto the look-alike.
+    // alone; see the next test), and the filter trained with its surround at half
+    // weight, each now keep the tracker on the target here too (3 px at worst);
+    // without them as well, it slides onto the look-alike.
     let never = Config {
         cf_reacquire_psr: f32::INFINITY,
         max_aspect_change: f32::INFINITY,
         look_alike_size_scale: 1.0,
+        cf: CfConfig {
+            surround_weight: 1.0,
+            ..CfConfig::default()
+        },
         ..Config::default()
     };
     let worst = run(never)
