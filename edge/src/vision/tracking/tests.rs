@@ -338,10 +338,10 @@ fn a_clear_correlation_peak_holds_the_target_beside_a_look_alike() {
         );
     }
     // Withdrawn whenever the window merges, it leaves the prediction to the colour
-    // window. Its shape bound and the size held while a look-alike is near (either
-    // alone; see the next test), and the filter trained with its surround at half
-    // weight, each now keep the tracker on the target here too (3 px at worst);
-    // without them as well, it slides onto the look-alike.
+    // window. Its shape bound, the size held while a look-alike is near, and the
+    // filter trained with its surround at half weight each keep the tracker on the
+    // target here too, alone with the other two off (within 4 px); without all
+    // three as well, it slides onto the look-alike.
     let never = Config {
         cf_reacquire_psr: f32::INFINITY,
         max_aspect_change: f32::INFINITY,
