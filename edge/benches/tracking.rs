@@ -1,6 +1,7 @@
-//! One tracker `update` on a 640x480 synthetic frame, for every shipped tracker, so
-//! their costs read as ratios against plain CamShift from one run
-//! (`docs/benchmarks.md`, section Tracking).
+//! One tracker `update` on a 640x480 synthetic frame, for every shipped tracker, and
+//! the camera-motion estimate inside `camshift-kalman`'s, so their costs read as
+//! ratios against plain CamShift from one run (`docs/benchmarks.md`, section
+//! Tracking).
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -9,6 +10,7 @@ use criterion::{Criterion, criterion_group, criterion_main};
 use seatrack_edge::vision::frame::Frame;
 use seatrack_edge::vision::synthetic::scenarios::{self, TARGET_INDEX};
 use seatrack_edge::vision::tracking::TrackerKind;
+use seatrack_edge::vision::tracking::camera_motion::{CameraMotion, MotionConfig};
 
 /// Frames rendered once up front; each timed `update` takes the next one in order.
 const FRAMES: u32 = 60;
@@ -49,6 +51,22 @@ fn bench_updates(c: &mut Criterion) {
             });
         });
     }
+    // The camera-motion estimate alone, the part of `camshift-kalman`'s update
+    // that sees the whole frame.
+    group.bench_function("camera_motion (inside camshift-kalman)", |b| {
+        b.iter_custom(|iters| {
+            let mut motion = CameraMotion::new(MotionConfig::default());
+            let mut total = Duration::ZERO;
+            for i in 0..iters {
+                let frame = &frames[i as usize % frames.len()];
+                let start = Instant::now();
+                let shift = motion.shift(&frame.color).expect("shift");
+                total += start.elapsed();
+                black_box(shift);
+            }
+            total
+        });
+    });
     group.finish();
 }
 

@@ -144,7 +144,7 @@ impl TrackerEvalArgs {
 /// The ablation's variants: everything on, then each part off in turn.
 pub fn ablation_variants() -> Vec<TrackerSpec> {
     let all = Parts::default();
-    let variants: [(&str, Parts); 11] = [
+    let variants: [(&str, Parts); 12] = [
         ("camshift-kalman (all parts)", all),
         (
             "- kalman seed",
@@ -213,6 +213,13 @@ pub fn ablation_variants() -> Vec<TrackerSpec> {
             "- confident updates",
             Parts {
                 confident_updates: false,
+                ..all
+            },
+        ),
+        (
+            "- camera motion",
+            Parts {
+                camera_motion: false,
                 ..all
             },
         ),

@@ -171,6 +171,14 @@ impl TrackerKalman {
         }
     }
 
+    /// Adds `(dx, dy)` px per frame to the velocity, its uncertainty unchanged:
+    /// the camera's motion changed by that much, and the target's in the image
+    /// with it.
+    pub fn add_velocity(&mut self, dx: f64, dy: f64) {
+        self.x[2] += dx;
+        self.x[3] += dy;
+    }
+
     /// Multiplies the velocity by `factor` (damping while coasting blind).
     pub fn damp_velocity(&mut self, factor: f64) {
         self.x[2] *= factor;

@@ -13,6 +13,7 @@
 //! `Coasting` while it is predicted only, `Lost` once the tracker has given up; it
 //! becomes the wire's `TrackState` only when a message is built.
 
+pub mod camera_motion;
 pub mod camshift;
 pub mod camshift_kalman;
 pub mod correlation;

@@ -341,8 +341,15 @@ fn a_clear_correlation_peak_holds_the_target_beside_a_look_alike() {
     // window. Its shape bound, the size held while a look-alike is near, and the
     // filter trained with its surround at half weight each keep the tracker on the
     // target here too, alone with the other two off (within 4 px); without all
-    // three as well, it slides onto the look-alike.
+    // three as well, it slides onto the look-alike. (The camera's motion is off
+    // too: the ground's stripes say nothing about horizontal shifts, so what it
+    // measures here is the two boxes moving, and its changes happen to hold the
+    // target's velocity.)
     let never = Config {
+        parts: super::camshift_kalman::Parts {
+            camera_motion: false,
+            ..Default::default()
+        },
         cf_reacquire_psr: f32::INFINITY,
         max_aspect_change: f32::INFINITY,
         look_alike_size_scale: 1.0,
@@ -452,4 +459,124 @@ fn a_look_alike_touching_the_target_does_not_stretch_its_box() {
         let (height, _) = run(config);
         assert!(height > 1.22 * 40.0, "{name}: {height:.1} px tall");
     }
+}
+
+/// A hand-held camera's view of a textured quay (rectangles of many colours, none
+/// red) with a red box with a white cross walking right at 1 px a frame: the
+/// 320x240 view's top-left corner in the 800x500 world is at `view`. Returns the
+/// frame and the target's box in it.
+fn target_seen_by_shaking_camera(view: (i32, i32), seq: u64) -> (Frame, BBox) {
+    use opencv::core::{CV_8UC3, Mat, Point, Rect, Scalar};
+    use opencv::imgproc;
+    use opencv::prelude::*;
+    let mut world =
+        Mat::new_rows_cols_with_default(500, 800, CV_8UC3, Scalar::new(70.0, 80.0, 75.0, 0.0))
+            .unwrap();
+    let mut seed = 11u32;
+    for _ in 0..400 {
+        seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+        let (x, y) = ((seed >> 8) % 780, (seed >> 16) % 480);
+        let (w, h) = (6 + (seed % 29) as i32, 6 + ((seed >> 3) % 23) as i32);
+        let g = f64::from((seed >> 5) % 200) + 30.0;
+        // greens, blues and greys: no red in the scene
+        let colour = Scalar::new(g, 0.5 * g + 60.0, 0.4 * g, 0.0);
+        imgproc::rectangle(
+            &mut world,
+            Rect::new(x as i32, y as i32, w, h),
+            colour,
+            -1,
+            8,
+            0,
+        )
+        .unwrap();
+    }
+    let target = Rect::new(200 + seq as i32, 230, 24, 36);
+    imgproc::rectangle(
+        &mut world,
+        target,
+        Scalar::new(40.0, 40.0, 200.0, 0.0),
+        -1,
+        8,
+        0,
+    )
+    .unwrap();
+    let white = Scalar::new(235.0, 235.0, 235.0, 0.0);
+    let (cx, cy) = (target.x + 12, target.y + 18);
+    imgproc::line(
+        &mut world,
+        Point::new(cx - 8, cy),
+        Point::new(cx + 8, cy),
+        white,
+        3,
+        8,
+        0,
+    )
+    .unwrap();
+    imgproc::line(
+        &mut world,
+        Point::new(cx, cy - 10),
+        Point::new(cx, cy + 10),
+        white,
+        3,
+        8,
+        0,
+    )
+    .unwrap();
+    let img = Mat::roi(&world, Rect::new(view.0, view.1, 320, 240))
+        .unwrap()
+        .try_clone()
+        .unwrap();
+    let b = BBox::new(
+        (target.x - view.0) as f32,
+        (target.y - view.1) as f32,
+        24.0,
+        36.0,
+    );
+    (Frame::new(img, None, seq, seq * 33_333).unwrap(), b)
+}
+
+#[test]
+fn a_jerking_camera_does_not_shake_off_the_target() {
+    use super::camshift_kalman::{CamShiftKalman, Config, Parts};
+    // The camera pans right at half a pixel a frame, and every 6 frames its view
+    // jumps 48 px right and 16 down, or back (OTB's Couple: up to 42 px): twice
+    // the target's width, past the correlation filter's window.
+    let view = |i: u64| {
+        let jerk = if (i / 6) % 2 == 1 { 48 } else { 0 };
+        (120 + jerk + i as i32 / 2, 120 + jerk / 3)
+    };
+    let run = |camera_motion: bool| {
+        let mut t = CamShiftKalman::new(Config {
+            parts: Parts {
+                camera_motion,
+                ..Parts::default()
+            },
+            ..Config::default()
+        });
+        let (f, b) = target_seen_by_shaking_camera(view(0), 0);
+        t.init(&f, b).unwrap();
+        let (mut worst, mut locked) = (0.0f32, 0);
+        for i in 1..80 {
+            let (f, b) = target_seen_by_shaking_camera(view(i), i);
+            let e = t.update(&f).unwrap();
+            locked += u32::from(e.state == TrackerState::Locked);
+            worst = worst.max(
+                e.bbox_in_image
+                    .map_or(f32::INFINITY, |e| e.center_distance(&b)),
+            );
+        }
+        (worst, locked)
+    };
+    // Each jerk changes the camera's velocity, and the prediction moves with it.
+    let (worst, locked) = run(true);
+    assert!(
+        worst < 5.0 && locked == 79,
+        "{worst:.1} px at worst, locked {locked} of 79"
+    );
+    // Without it the prediction stays behind at every jerk (about 65 px at worst).
+    let (worst, _) = run(false);
+    assert!(
+        worst > 30.0,
+        "without camera motion: {worst:.1} px at worst"
+    );
 }

@@ -1,13 +1,14 @@
 //! Ours (`camshift-kalman`): CamShift seeded by a Kalman prediction, with a
 //! background-weighted colour model over a colour space chosen per target, a
 //! correlation filter as a second, shape-aware cue measured into the same Kalman
-//! filter, distractor awareness, a bound on window growth, occlusion detection,
-//! coasting, re-acquisition and loss. `docs/tracking.md` explains each part and
+//! filter, the camera's own motion in the prediction, distractor awareness, a
+//! bound on window growth, occlusion detection, coasting, re-acquisition and loss. `docs/tracking.md` explains each part and
 //! measures what it buys (the switches in [`Parts`] drive that ablation).
 //!
 //! One update:
-//! 1. predict the box with the Kalman filter ([`super::kalman`]), and correct its
-//!    centre with the correlation peak there ([`super::correlation`]);
+//! 1. add the change of the camera's own motion ([`super::camera_motion`]) to the
+//!    velocity, predict the box with the Kalman filter ([`super::kalman`]), and
+//!    correct its centre with the correlation peak there ([`super::correlation`]);
 //! 2. convert only a search region around the prediction to HSV and back-project the
 //!    model there (the whole frame when lost or when the prediction left the image);
 //! 3. run `cv::CamShift` from the predicted window (locked) or from the best colour
@@ -27,6 +28,7 @@
 
 use opencv::core::{Mat, Rect};
 
+use super::camera_motion::{CameraMotion, MotionConfig};
 use super::correlation::{CfConfig, CfResult, CorrelationFilter};
 use super::histogram::{Buffers, ColourSpace, inner};
 use super::{Estimate, TrackError, Tracker, TrackerKind, TrackerState, init_rect};
@@ -73,6 +75,9 @@ pub struct Parts {
     /// Learn the correlation filter only on confident frames (off: every frame
     /// with a box, as KCF does).
     pub confident_updates: bool,
+    /// Measure the camera's own motion on the whole frame and add its changes to
+    /// the predicted velocity (off: the image's motion is the target's).
+    pub camera_motion: bool,
 }
 
 impl Default for Parts {
@@ -88,6 +93,7 @@ impl Default for Parts {
             correlation: true,
             feature_selection: true,
             confident_updates: true,
+            camera_motion: true,
         }
     }
 }
@@ -156,6 +162,8 @@ pub struct Config {
     /// height count this many times their configured noise: the window may hold
     /// part of the look-alike, so its size says little about the target's.
     pub look_alike_size_scale: f64,
+    /// The camera-motion estimate's own parameters.
+    pub motion: MotionConfig,
 }
 
 impl Default for Config {
@@ -186,6 +194,7 @@ impl Default for Config {
             cf_noise_psr: 8.0,
             colour_center_scale: 4.0,
             look_alike_size_scale: 16.0,
+            motion: MotionConfig::default(),
         }
     }
 }
@@ -230,6 +239,10 @@ pub struct CamShiftKalman {
     cf: Option<CorrelationFilter>,
     /// Frames since a look-alike was last seen near the target.
     distractor_age: u32,
+    /// The background's shift from frame to frame.
+    motion: CameraMotion,
+    /// The background's last measured velocity in the image, px per frame.
+    camera_velocity: Option<(f64, f64)>,
 }
 
 impl CamShiftKalman {
@@ -248,6 +261,8 @@ impl CamShiftKalman {
             buffers: Buffers::new(),
             cf: None,
             distractor_age: u32::MAX,
+            motion: CameraMotion::new(config.motion),
+            camera_velocity: None,
         }
     }
 
@@ -288,6 +303,11 @@ impl Tracker for CamShiftKalman {
         self.last_window = rect;
         self.depth_mm = Self::target_depth(frame, inner(rect, self.config.inner_fraction))?;
         self.distractor_age = u32::MAX;
+        self.motion.reset();
+        self.camera_velocity = None;
+        if self.config.parts.camera_motion {
+            self.motion.shift(&frame.color)?;
+        }
         self.cf = if self.config.parts.correlation {
             Some(CorrelationFilter::new(
                 self.config.cf,
@@ -322,7 +342,25 @@ impl Tracker for CamShiftKalman {
             1.0
         };
         self.last_us = now;
+        // The camera's own motion (after the frame-to-frame registration of
+        // trackers on moving platforms): the velocity is the target's motion in the
+        // image, a steady pan included, so what it cannot foresee is a change of the
+        // camera's motion (a jerk of the hand, the robot turning or thrown by a
+        // wave). That change, per frame, goes into the velocity. A steady shift is
+        // left to the velocity, so a drift that is not the camera (the sea's waves
+        // travelling) does not move a prediction on its own while coasting.
+        let shift = if cfg.parts.camera_motion {
+            self.motion
+                .shift(&frame.color)?
+                .map(|s| (f64::from(s.dx) / dt, f64::from(s.dy) / dt))
+        } else {
+            None
+        };
         let kf = self.kalman.as_mut().ok_or(TrackError::NotInitialised)?;
+        if let (Some((vx, vy)), Some((px, py))) = (shift, self.camera_velocity) {
+            kf.add_velocity(vx - px, vy - py);
+        }
+        self.camera_velocity = shift;
         kf.predict(dt);
         if self.state != TrackerState::Locked {
             kf.damp_velocity(cfg.coast_damping.powf(dt));
