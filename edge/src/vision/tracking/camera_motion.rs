@@ -223,6 +223,13 @@ mod tests {
             None,
             "sensor noise on a flat sea is no motion"
         );
+        let mut m = CameraMotion::new(MotionConfig::default());
+        assert_eq!(m.shift(&flat).unwrap(), None);
+        assert_eq!(
+            m.shift(&flat).unwrap(),
+            None,
+            "two flat frames: nothing to go by"
+        );
     }
 
     #[test]
