@@ -33,29 +33,6 @@ impl CamShiftKalman {
         }))
     }
 
-    /// Back-projection mass (relative to the initial one) of the inner box of a
-    /// target of `size` centred at `center` (image pixels), from the loaded region.
-    pub(super) fn colour_support(
-        &self,
-        center: (f32, f32),
-        size: &BBox,
-    ) -> Result<f64, TrackError> {
-        let model = self.model.as_ref().ok_or(TrackError::NotInitialised)?;
-        let region = self.buffers.region;
-        let bp = &self.buffers.backproj;
-        let local = BBox::from_center(
-            center.0 - region.x as f32,
-            center.1 - region.y as f32,
-            size.width,
-            size.height,
-        );
-        let Some(rect) = local.to_rect_clipped(bp.cols(), bp.rows()) else {
-            return Ok(0.0);
-        };
-        let core_rect = inner(rect, self.config.inner_fraction);
-        Ok(core::mean(&Mat::roi(bp, core_rect)?, &core::no_array())?[0] / 255.0 / model.mass)
-    }
-
     pub(super) fn predicted_box(&self) -> BBox {
         let Some(kf) = &self.kalman else {
             return BBox::default();

@@ -510,17 +510,13 @@ impl Tracker for CamShiftKalman {
             accepted = best.map(|(_, c)| c);
         }
 
-        // The correlation peak is a measurement only where the colour model agrees
-        // that the target is there (its back-projection mass at the peak's box):
-        // a filter that has matched the sea after the target left, or an occluder,
-        // must not carry the filter away.
-        let mut support = -1.0;
+        // The correlation peak is withdrawn when the colour window merged with a
+        // look-alike seen near the target (the filter may be matching the look-alike
+        // too), except that a peak clear enough to re-acquire on is one match, not
+        // two: a look-alike beside the target would give the filter a second peak
+        // and a low ratio. Something nearer in depth covers it regardless.
         let mut cf_agrees = false;
         if let Some(r) = cf_hit {
-            support = self.colour_support(r.center, &predicted)?;
-            // ... except that a peak clear enough to re-acquire on is one match, not
-            // two: a look-alike beside the target would give the filter a second
-            // peak and a low ratio. Something nearer in depth still covers it.
             cf_agrees = !depth_veto && (!merge_veto || r.psr >= cfg.cf_reacquire_psr);
             if cfg.parts.occlusion && !cf_agrees {
                 cf_hit = None;
@@ -579,7 +575,6 @@ impl Tracker for CamShiftKalman {
         tracing::trace!(
             frame_seq = frame.frame_seq,
             psr = cf_psr,
-            support,
             cf = cf_hit.is_some(),
             colour = accepted.is_some(),
             similarity = accepted.map_or(-1.0, |c| c.similarity),
