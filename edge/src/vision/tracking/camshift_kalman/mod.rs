@@ -2,8 +2,9 @@
 //! background-weighted colour model over a colour space chosen per target, a
 //! correlation filter as a second, shape-aware cue measured into the same Kalman
 //! filter, the camera's own motion in the prediction, distractor awareness, a
-//! bound on window growth, occlusion detection, coasting, re-acquisition and loss. `docs/tracking.md` explains each part and
-//! measures what it buys (the switches in [`Parts`] drive that ablation).
+//! bound on window growth, occlusion detection, coasting, re-acquisition and loss.
+//! `docs/tracking.md` explains each part and measures what it buys (the switches
+//! in [`Parts`] drive that ablation).
 //!
 //! One update:
 //! 1. add the change of the camera's own motion ([`super::camera_motion`]) to the
