@@ -216,20 +216,14 @@ mod tests {
             Mat::new_rows_cols_with_default(240, 320, core::CV_8UC3, Scalar::all(120.0)).unwrap();
         let mut noisy = flat.clone();
         core::randn(&mut noisy, &Scalar::all(120.0), &Scalar::all(3.0)).unwrap();
-        let mut m = CameraMotion::new(MotionConfig::default());
-        assert_eq!(m.shift(&flat).unwrap(), None);
-        assert_eq!(
-            m.shift(&noisy).unwrap(),
-            None,
-            "sensor noise on a flat sea is no motion"
-        );
-        let mut m = CameraMotion::new(MotionConfig::default());
-        assert_eq!(m.shift(&flat).unwrap(), None);
-        assert_eq!(
-            m.shift(&flat).unwrap(),
-            None,
-            "two flat frames: nothing to go by"
-        );
+        for (next, why) in [
+            (&noisy, "sensor noise on a flat sea is no motion"),
+            (&flat, "two flat frames: nothing to go by"),
+        ] {
+            let mut m = CameraMotion::new(MotionConfig::default());
+            assert_eq!(m.shift(&flat).unwrap(), None);
+            assert_eq!(m.shift(next).unwrap(), None, "{why}");
+        }
     }
 
     #[test]
