@@ -312,3 +312,53 @@ fn the_lock_tracker_picks_the_candidate_under_the_operators_box_and_follows_it()
     region.init(&first, sea).expect("a region lock starts");
     assert_eq!(region.first_lock(), Some(FirstLock::Region(REGION_ID_BASE)));
 }
+
+/// `seatrack eval --trackers lock --detect-every 2,5` runs the whole lock once per
+/// detector rate, as `lock@2` and `lock@5`, and writes their mean over the rates.
+#[test]
+fn the_lock_at_several_detector_rates_reports_each_and_their_mean() {
+    use clap::Parser as _;
+
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: seatrack_edge::eval::TrackerEvalArgs,
+    }
+    let tmp = TempDir::new("lock-rates");
+    let out = tmp.0.join("out");
+    let cli = Cli::try_parse_from([
+        "eval",
+        "--suite",
+        "synthetic",
+        "--scenarios",
+        "fast_motion",
+        "--max-frames",
+        "40",
+        "--trackers",
+        "lock",
+        "--detect-every",
+        "2,5",
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .expect("eval arguments");
+    let reports = seatrack_edge::eval::cli::run(&cli.args).expect("the eval runs");
+    assert_eq!(reports[0].trackers, ["lock@2", "lock@5"]);
+    let read = |name: &str| -> serde_json::Value {
+        let path = out.join(name);
+        let text =
+            std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        serde_json::from_str(&text).expect("JSON")
+    };
+    let summary = read("summary.json");
+    let rates = read("lock_rates.json");
+    assert_eq!(rates["detect_every"], serde_json::json!([2, 5]));
+    let at = |label: &str| summary["overall"][label]["precision_20"].as_f64().unwrap();
+    let mean = rates["mean_precision_20"].as_f64().unwrap();
+    assert!(
+        (mean - (at("lock@2") + at("lock@5")) / 2.0).abs() < 1e-3,
+        "{rates} against {summary}"
+    );
+    // the lock follows the target at both rates on this scenario's first frames
+    assert!(at("lock@2") > 0.5 && at("lock@5") > 0.5, "{summary}");
+}

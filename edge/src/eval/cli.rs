@@ -44,9 +44,16 @@ pub struct TrackerEvalArgs {
     /// source: the synthetic-sea model on synthetic scenes, the real-world one on video)
     #[arg(long, value_name = "PATH")]
     pub model: Option<PathBuf>,
-    /// The lock runs the detector on every Nth frame, as the edge's `detect_every`
-    #[arg(long, value_name = "N", default_value_t = crate::config::DEFAULT_DETECT_EVERY)]
-    pub detect_every: u32,
+    /// The lock runs the detector on every Nth frame, as the edge's `detect_every`.
+    /// Several rates (`2,3,4,5,6,7,10`) run the lock once at each, as `lock@N`, and
+    /// report their mean (`lock_rates.json`): how much a score owes to one rate
+    #[arg(
+        long,
+        value_name = "N",
+        value_delimiter = ',',
+        default_values_t = [crate::config::DEFAULT_DETECT_EVERY]
+    )]
+    pub detect_every: Vec<u32>,
     /// Only these synthetic scenarios (default: all)
     #[arg(long, value_delimiter = ',', value_name = "NAME")]
     pub scenarios: Vec<String>,
@@ -90,20 +97,74 @@ impl std::str::FromStr for EvalTracker {
 }
 
 impl TrackerEvalArgs {
-    /// The trackers to run, in the order given.
+    /// The lock's detector rates, checked: each at least 1, none twice.
+    fn detect_rates(&self) -> anyhow::Result<&[u32]> {
+        anyhow::ensure!(
+            !self.detect_every.is_empty(),
+            "--detect-every needs at least one rate"
+        );
+        for (i, n) in self.detect_every.iter().enumerate() {
+            anyhow::ensure!(
+                *n >= 1,
+                "--detect-every {n}: the detector runs on every Nth frame, N at least 1"
+            );
+            anyhow::ensure!(
+                !self.detect_every[..i].contains(n),
+                "--detect-every lists {n} twice"
+            );
+        }
+        Ok(&self.detect_every)
+    }
+
+    /// The lock's label at detector rate `rate`: `lock` when one rate runs (as the
+    /// CI's floor reads it), `lock@N` when several do.
+    fn lock_label(&self, rate: u32) -> String {
+        if self.detect_every.len() == 1 {
+            lock::NAME.to_string()
+        } else {
+            format!("{}@{rate}", lock::NAME)
+        }
+    }
+
+    /// The trackers to run, in the order given; the lock once per detector rate.
     fn tracker_specs(&self) -> Vec<TrackerSpec> {
         self.trackers
             .iter()
-            .map(|tracker| match *tracker {
-                EvalTracker::Single(kind) => TrackerSpec::of(kind),
-                EvalTracker::Lock => {
-                    let (model, detect_every) = (self.model.clone(), self.detect_every);
-                    TrackerSpec::lock(move |seq| {
-                        lock::settings_for(seq, model.as_deref(), detect_every)
+            .flat_map(|tracker| match *tracker {
+                EvalTracker::Single(kind) => vec![TrackerSpec::of(kind)],
+                EvalTracker::Lock => self
+                    .detect_every
+                    .iter()
+                    .map(|&detect_every| {
+                        let model = self.model.clone();
+                        TrackerSpec::lock(self.lock_label(detect_every), move |seq| {
+                            lock::settings_for(seq, model.as_deref(), detect_every)
+                        })
                     })
-                }
+                    .collect(),
             })
             .collect()
+    }
+
+    /// The lock's overall scores at each of several detector rates in `report`, and
+    /// their mean; `None` unless the lock ran at more than one rate.
+    pub fn lock_rates(&self, report: &Report) -> Option<LockRates> {
+        if self.detect_every.len() < 2 || !self.trackers.contains(&EvalTracker::Lock) {
+            return None;
+        }
+        let mut rates = LockRates::default();
+        for &rate in &self.detect_every {
+            let label = self.lock_label(rate);
+            let at = report.trackers.iter().position(|t| *t == label)?;
+            let scores = report.overall.get(at)?;
+            rates.rates.push(rate);
+            rates.precision_20.push(scores.precision_20);
+            rates.success_auc.push(scores.success_auc);
+        }
+        let n = rates.rates.len() as f32;
+        rates.mean_precision_20 = rates.precision_20.iter().sum::<f32>() / n;
+        rates.mean_success_auc = rates.success_auc.iter().sum::<f32>() / n;
+        Some(rates)
     }
 
     fn sequences(&self) -> anyhow::Result<Vec<EvalSequence>> {
@@ -138,6 +199,52 @@ impl TrackerEvalArgs {
             out = out.into_iter().map(|s| s.truncated(n)).collect();
         }
         Ok(out)
+    }
+}
+
+/// The lock's overall scores at several detector rates, pooled over a set's
+/// sequences at each rate, and their mean over the rates.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LockRates {
+    pub rates: Vec<u32>,
+    pub precision_20: Vec<f32>,
+    pub success_auc: Vec<f32>,
+    pub mean_precision_20: f32,
+    pub mean_success_auc: f32,
+}
+
+impl LockRates {
+    /// `lock_rates.json`: the rates, the scores at each, and the mean.
+    pub fn to_json(&self) -> serde_json::Value {
+        let round = |v: f32| (f64::from(v) * 1e4).round() / 1e4;
+        serde_json::json!({
+            "detect_every": self.rates,
+            "precision_20": self.precision_20.iter().copied().map(round).collect::<Vec<_>>(),
+            "success_auc": self.success_auc.iter().copied().map(round).collect::<Vec<_>>(),
+            "mean_precision_20": round(self.mean_precision_20),
+            "mean_success_auc": round(self.mean_success_auc),
+        })
+    }
+
+    /// One line for the summary: the mean and the rate the lock did worst at.
+    pub fn summary(&self) -> String {
+        let worst = self
+            .rates
+            .iter()
+            .zip(&self.precision_20)
+            .min_by(|a, b| a.1.total_cmp(b.1));
+        let rates: Vec<String> = self.rates.iter().map(u32::to_string).collect();
+        let mut line = format!(
+            "lock at {} detector rates (--detect-every {}): mean precision@20 {:.3}, success AUC {:.3}",
+            self.rates.len(),
+            rates.join(","),
+            self.mean_precision_20,
+            self.mean_success_auc
+        );
+        if let Some((rate, p)) = worst {
+            line.push_str(&format!("; lowest {p:.3}, at --detect-every {rate}"));
+        }
+        line
     }
 }
 
@@ -304,6 +411,7 @@ fn under_floor(args: &TrackerEvalArgs, set: &str, report: &Report) -> Vec<String
 /// (`--min-precision`, `--min-auc`) is not met.
 pub fn run(args: &TrackerEvalArgs) -> anyhow::Result<Vec<Report>> {
     let started = Instant::now();
+    args.detect_rates()?;
     let sequences = args.sequences()?;
     anyhow::ensure!(!sequences.is_empty(), "no sequences to evaluate");
     anyhow::ensure!(!args.trackers.is_empty(), "no trackers to evaluate");
@@ -336,11 +444,19 @@ pub fn run(args: &TrackerEvalArgs) -> anyhow::Result<Vec<Report>> {
             );
         }
         println!("{set}:\n\n{}", report.markdown());
+        let mut wrote = written.len();
+        if let Some(rates) = args.lock_rates(&report) {
+            let json = out.join("lock_rates.json");
+            let text = serde_json::to_string_pretty(&rates.to_json()).unwrap_or_default();
+            std::fs::write(&json, text + "\n").with_context(|| json.display().to_string())?;
+            wrote += 1;
+            println!("{set}: {}", rates.summary());
+        }
         println!(
             "{set}: evaluated {} trackers on {} sequences; wrote {} files into {}",
             trackers.len(),
             sequences.len(),
-            written.len(),
+            wrote,
             out.display()
         );
         failures.extend(under_floor(args, set, &report));
@@ -364,7 +480,7 @@ mod tests {
             otb: Vec::new(),
             trackers: vec![EvalTracker::Single(TrackerKind::CamShiftKalman)],
             model: None,
-            detect_every: crate::config::DEFAULT_DETECT_EVERY,
+            detect_every: vec![crate::config::DEFAULT_DETECT_EVERY],
             scenarios: Vec::new(),
             max_frames: None,
             ablation: false,
@@ -397,5 +513,100 @@ mod tests {
                 .starts_with("otb: camshift-kalman precision@20 0.500 is below the floor 0.600"),
             "{failures:?}"
         );
+    }
+
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: TrackerEvalArgs,
+    }
+
+    fn parse(extra: &[&str]) -> TrackerEvalArgs {
+        use clap::Parser as _;
+        let mut argv = vec![
+            "eval",
+            "--out",
+            "unused",
+            "--trackers",
+            "camshift-kalman,lock",
+        ];
+        argv.extend_from_slice(extra);
+        Cli::try_parse_from(argv).expect("eval arguments").args
+    }
+
+    #[test]
+    fn the_lock_runs_once_per_detector_rate_and_keeps_its_name_at_one() {
+        let one = parse(&[]);
+        assert_eq!(one.detect_every, vec![crate::config::DEFAULT_DETECT_EVERY]);
+        let labels = |a: &TrackerEvalArgs| {
+            a.tracker_specs()
+                .into_iter()
+                .map(|t| t.label)
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(labels(&one), ["camshift-kalman", "lock"]);
+        let several = parse(&["--detect-every", "2,5,10"]);
+        assert_eq!(several.detect_rates().unwrap(), [2, 5, 10]);
+        assert_eq!(
+            labels(&several),
+            ["camshift-kalman", "lock@2", "lock@5", "lock@10"]
+        );
+    }
+
+    #[test]
+    fn a_rate_of_zero_or_a_repeated_rate_is_refused_by_name() {
+        let zero = parse(&["--detect-every", "5,0"]);
+        let err = zero.detect_rates().unwrap_err().to_string();
+        assert!(err.contains("--detect-every 0"), "{err}");
+        let twice = parse(&["--detect-every", "5,3,5"]);
+        let err = twice.detect_rates().unwrap_err().to_string();
+        assert_eq!(err, "--detect-every lists 5 twice");
+        // the error comes before any sequence is read
+        let err = run(&twice).unwrap_err().to_string();
+        assert_eq!(err, "--detect-every lists 5 twice");
+        use clap::Parser as _;
+        let err = Cli::try_parse_from(["eval", "--out", "o", "--detect-every", "5,x"])
+            .err()
+            .expect("not a number");
+        assert!(err.to_string().contains("--detect-every"), "{err}");
+    }
+
+    #[test]
+    fn the_mean_over_rates_is_of_each_rates_pooled_scores() {
+        // lock@2 on the target on both frames, lock@5 on one of two: 1.0 and 0.5
+        let t = BBox::new(0.0, 0.0, 10.0, 10.0);
+        let off = BBox::new(30.0, 0.0, 10.0, 10.0);
+        let (mut on, mut half, mut single) = (
+            TrackRecord::default(),
+            TrackRecord::default(),
+            TrackRecord::default(),
+        );
+        for r in [&mut on, &mut half, &mut single] {
+            r.add(Some(t), Some(t), 1.0);
+        }
+        on.add(Some(t), Some(t), 1.0);
+        half.add(Some(off), Some(t), 1.0);
+        single.add(Some(t), Some(t), 1.0);
+        let report = Report::new(&EvalResult {
+            trackers: vec!["camshift-kalman".into(), "lock@2".into(), "lock@5".into()],
+            sequences: vec![SequenceResult {
+                name: "s".into(),
+                records: vec![single, on, half],
+            }],
+        });
+        let args = parse(&["--detect-every", "2,5"]);
+        let rates = args.lock_rates(&report).expect("two rates");
+        assert_eq!(rates.rates, [2, 5]);
+        assert_eq!(rates.precision_20, [1.0, 0.5]);
+        assert!((rates.mean_precision_20 - 0.75).abs() < 1e-6, "{rates:?}");
+        let line = rates.summary();
+        assert!(line.contains("mean precision@20 0.750"), "{line}");
+        assert!(
+            line.ends_with("lowest 0.500, at --detect-every 5"),
+            "{line}"
+        );
+        assert_eq!(rates.to_json()["detect_every"], serde_json::json!([2, 5]));
+        // one rate: no mean to report
+        assert!(parse(&[]).lock_rates(&report).is_none());
     }
 }

@@ -122,10 +122,11 @@ impl TrackerSpec {
         }
     }
 
-    /// The robot's whole lock (`lock`), its detector chosen per sequence.
-    pub fn lock(choose: impl Fn(&EvalSequence) -> LockSettings + 'static) -> Self {
+    /// The robot's whole lock, labelled `label` (`lock`, or `lock@N` at one of several
+    /// detector rates), its detector chosen per sequence.
+    pub fn lock(label: String, choose: impl Fn(&EvalSequence) -> LockSettings + 'static) -> Self {
         Self {
-            label: super::lock::NAME.to_string(),
+            label,
             make: Box::new(move |seq| {
                 Ok(Box::new(LockTracker::open(&choose(seq))?) as Box<dyn Tracker + Send>)
             }),
