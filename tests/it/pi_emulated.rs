@@ -15,10 +15,10 @@ use seatrack::demo::{Demo, DemoOptions};
 use seatrack::fleet;
 use seatrack_common::keys::RobotId;
 use seatrack_common::wire::{McuHealth, TrackState};
-use seatrack_edge::eval::TrackerEvalArgs;
 use serde_json::json;
 
 use crate::system_support::{Api, Live, Ws};
+use crate::tracking::EvalCli;
 
 /// The Raspberry Pi 4's processor. qemu's default (`max`) adds SVE and SME, which no
 /// Pi has and ONNX Runtime has kernels for (docs/deployment-pi.md: one CI run of the
@@ -270,12 +270,6 @@ fn scores(summary: &Path) -> serde_json::Value {
     let text =
         std::fs::read_to_string(summary).unwrap_or_else(|e| panic!("{}: {e}", summary.display()));
     serde_json::from_str(&text).expect("summary.json is JSON")
-}
-
-#[derive(Parser)]
-struct EvalCli {
-    #[command(flatten)]
-    args: TrackerEvalArgs,
 }
 
 /// camshift is integer arithmetic end to end and must score identically on every

@@ -313,20 +313,22 @@ fn the_lock_tracker_picks_the_candidate_under_the_operators_box_and_follows_it()
     assert_eq!(region.first_lock(), Some(FirstLock::Region(REGION_ID_BASE)));
 }
 
+/// `seatrack eval`'s arguments, parsed as the CLI parses them.
+#[derive(clap::Parser)]
+pub(crate) struct EvalCli {
+    #[command(flatten)]
+    pub(crate) args: seatrack_edge::eval::TrackerEvalArgs,
+}
+
 /// `seatrack eval --trackers lock --detect-every 2,5` runs the whole lock once per
 /// detector rate, as `lock@2` and `lock@5`, and writes their mean over the rates.
 #[test]
 fn the_lock_at_several_detector_rates_reports_each_and_their_mean() {
     use clap::Parser as _;
 
-    #[derive(clap::Parser)]
-    struct Cli {
-        #[command(flatten)]
-        args: seatrack_edge::eval::TrackerEvalArgs,
-    }
     let tmp = TempDir::new("lock-rates");
     let out = tmp.0.join("out");
-    let cli = Cli::try_parse_from([
+    let cli = EvalCli::try_parse_from([
         "eval",
         "--suite",
         "synthetic",

@@ -9,7 +9,7 @@ use anyhow::Context as _;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::lock;
-use super::report::Report;
+use super::report::{Report, rounded, write_json};
 use super::run::{EvalSequence, TrackerSpec, evaluate};
 use crate::vision::source::OtbSequence;
 use crate::vision::synthetic::scenarios;
@@ -161,9 +161,6 @@ impl TrackerEvalArgs {
             rates.precision_20.push(scores.precision_20);
             rates.success_auc.push(scores.success_auc);
         }
-        let n = rates.rates.len() as f32;
-        rates.mean_precision_20 = rates.precision_20.iter().sum::<f32>() / n;
-        rates.mean_success_auc = rates.success_auc.iter().sum::<f32>() / n;
         Some(rates)
     }
 
@@ -209,20 +206,30 @@ pub struct LockRates {
     pub rates: Vec<u32>,
     pub precision_20: Vec<f32>,
     pub success_auc: Vec<f32>,
-    pub mean_precision_20: f32,
-    pub mean_success_auc: f32,
+}
+
+fn mean(values: &[f32]) -> f32 {
+    values.iter().sum::<f32>() / values.len().max(1) as f32
 }
 
 impl LockRates {
+    pub fn mean_precision_20(&self) -> f32 {
+        mean(&self.precision_20)
+    }
+
+    pub fn mean_success_auc(&self) -> f32 {
+        mean(&self.success_auc)
+    }
+
     /// `lock_rates.json`: the rates, the scores at each, and the mean.
     pub fn to_json(&self) -> serde_json::Value {
-        let round = |v: f32| (f64::from(v) * 1e4).round() / 1e4;
+        let round = |v: f32| rounded(f64::from(v), 4);
         serde_json::json!({
             "detect_every": self.rates,
             "precision_20": self.precision_20.iter().copied().map(round).collect::<Vec<_>>(),
             "success_auc": self.success_auc.iter().copied().map(round).collect::<Vec<_>>(),
-            "mean_precision_20": round(self.mean_precision_20),
-            "mean_success_auc": round(self.mean_success_auc),
+            "mean_precision_20": round(self.mean_precision_20()),
+            "mean_success_auc": round(self.mean_success_auc()),
         })
     }
 
@@ -238,8 +245,8 @@ impl LockRates {
             "lock at {} detector rates (--detect-every {}): mean precision@20 {:.3}, success AUC {:.3}",
             self.rates.len(),
             rates.join(","),
-            self.mean_precision_20,
-            self.mean_success_auc
+            self.mean_precision_20(),
+            self.mean_success_auc()
         );
         if let Some((rate, p)) = worst {
             line.push_str(&format!("; lowest {p:.3}, at --detect-every {rate}"));
@@ -436,8 +443,8 @@ pub fn run(args: &TrackerEvalArgs) -> anyhow::Result<Vec<Report>> {
             std::fs::write(&md, ablation.markdown_overall())
                 .with_context(|| md.display().to_string())?;
             let json = out.join("ablation.json");
-            let text = serde_json::to_string_pretty(&ablation.summary_json()).unwrap_or_default();
-            std::fs::write(&json, text + "\n").with_context(|| json.display().to_string())?;
+            write_json(&json, &ablation.summary_json())
+                .with_context(|| json.display().to_string())?;
             println!(
                 "ablation of camshift-kalman ({set}):\n\n{}",
                 ablation.markdown_overall()
@@ -447,8 +454,7 @@ pub fn run(args: &TrackerEvalArgs) -> anyhow::Result<Vec<Report>> {
         let mut wrote = written.len();
         if let Some(rates) = args.lock_rates(&report) {
             let json = out.join("lock_rates.json");
-            let text = serde_json::to_string_pretty(&rates.to_json()).unwrap_or_default();
-            std::fs::write(&json, text + "\n").with_context(|| json.display().to_string())?;
+            write_json(&json, &rates.to_json()).with_context(|| json.display().to_string())?;
             wrote += 1;
             println!("{set}: {}", rates.summary());
         }
@@ -598,7 +604,7 @@ mod tests {
         let rates = args.lock_rates(&report).expect("two rates");
         assert_eq!(rates.rates, [2, 5]);
         assert_eq!(rates.precision_20, [1.0, 0.5]);
-        assert!((rates.mean_precision_20 - 0.75).abs() < 1e-6, "{rates:?}");
+        assert!((rates.mean_precision_20() - 0.75).abs() < 1e-6, "{rates:?}");
         let line = rates.summary();
         assert!(line.contains("mean precision@20 0.750"), "{line}");
         assert!(

@@ -18,6 +18,19 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError {
     move |source| ReportError::Io { path, source }
 }
 
+/// `v` rounded to `digits` decimals, as the reports' JSON gives scores.
+pub(super) fn rounded(v: f64, digits: i32) -> f64 {
+    let f = 10f64.powi(digits);
+    (v * f).round() / f
+}
+
+/// Writes `value` to `path` as pretty JSON with a final newline (every JSON file
+/// of a report: `summary.json`, `ablation.json`, `lock_rates.json`).
+pub(super) fn write_json(path: &Path, value: &Value) -> std::io::Result<()> {
+    let text = serde_json::to_string_pretty(value).unwrap_or_default();
+    std::fs::write(path, text + "\n")
+}
+
 /// A sequence or tracker name as a file name: anything but letters, digits, `-`
 /// and `_` becomes `_` (an OTB folder's name is the user's).
 fn file_name(name: &str) -> String {
@@ -116,21 +129,17 @@ impl Report {
     }
 
     fn scores_json(s: &Scores) -> Value {
-        let round = |v: f64, digits: i32| {
-            let f = 10f64.powi(digits);
-            (v * f).round() / f
-        };
         let mean = if s.mean_center_error.is_finite() {
-            json!(round(f64::from(s.mean_center_error), 2))
+            json!(rounded(f64::from(s.mean_center_error), 2))
         } else {
             Value::Null
         };
         json!({
-            "precision_20": round(f64::from(s.precision_20), 4),
-            "success_auc": round(f64::from(s.success_auc), 4),
-            "ms_per_frame": round(s.ms_per_frame, 4),
-            "mean_ms_per_frame": round(s.mean_ms_per_frame, 4),
-            "p99_ms_per_frame": round(s.p99_ms_per_frame, 4),
+            "precision_20": rounded(f64::from(s.precision_20), 4),
+            "success_auc": rounded(f64::from(s.success_auc), 4),
+            "ms_per_frame": rounded(s.ms_per_frame, 4),
+            "mean_ms_per_frame": rounded(s.mean_ms_per_frame, 4),
+            "p99_ms_per_frame": rounded(s.p99_ms_per_frame, 4),
             "mean_center_error": mean,
             "frames_lost": s.frames_lost,
             "frames_scored": s.frames_scored,
@@ -147,8 +156,8 @@ impl Report {
             .zip(&self.sequence_mean)
         {
             let mut v = Self::scores_json(s);
-            v["sequence_mean_precision_20"] = json!((f64::from(*p) * 1e4).round() / 1e4);
-            v["sequence_mean_success_auc"] = json!((f64::from(*a) * 1e4).round() / 1e4);
+            v["sequence_mean_precision_20"] = json!(rounded(f64::from(*p), 4));
+            v["sequence_mean_success_auc"] = json!(rounded(f64::from(*a), 4));
             overall.insert(t.clone(), v);
         }
         let mut sequences = Map::new();
@@ -215,8 +224,7 @@ impl Report {
         std::fs::create_dir_all(out).map_err(io(out))?;
         let mut written = Vec::new();
         let summary = out.join("summary.json");
-        let text = serde_json::to_string_pretty(&self.summary_json()).unwrap_or_default();
-        std::fs::write(&summary, text + "\n").map_err(io(&summary))?;
+        write_json(&summary, &self.summary_json()).map_err(io(&summary))?;
         written.push(summary);
         let table = out.join("table.md");
         std::fs::write(&table, self.markdown()).map_err(io(&table))?;
