@@ -212,7 +212,11 @@ async fn the_arm64_edge_under_emulation_reports_to_the_shore_and_obeys_it() {
         while ws.next_track(&robot_id).await.locked_track_id != Some(track_id) {}
     })
     .await;
-    emulated("its MCU link healthy and its controller driving", async {
+    // Locked, but not necessarily on `track_id`: the lock takes another candidate's id
+    // when the candidate tracker swaps ids between look-alikes (`Handoff::Adopted`,
+    // edge::vision::target_lock), which emulation's slow detector makes likelier.
+    let mut last: Option<seatrack_common::wire::RobotStatus> = None;
+    let driving = tokio::time::timeout(EMULATED_STEP, async {
         loop {
             let m = ws.next_json_of("status").await;
             if m["robot_id"] != robot_id.as_str() {
@@ -220,16 +224,22 @@ async fn the_arm64_edge_under_emulation_reports_to_the_shore_and_obeys_it() {
             }
             let status: seatrack_common::wire::RobotStatus =
                 serde_json::from_value(m["status"].clone()).expect("a RobotStatus");
-            if status.locked_track_id == Some(track_id)
+            if status.locked_track_id.is_some()
                 && status.controller.engaged
                 && status.mcu.health == Some(McuHealth::Connected)
                 && status.mcu.reconciled == Some(true)
             {
                 return;
             }
+            last = Some(status);
         }
     })
     .await;
+    assert!(
+        driving.is_ok(),
+        "timed out after {EMULATED_STEP:?} waiting for its MCU link healthy and its \
+         controller driving; the last status: {last:?}"
+    );
 
     // Stop: acked only once the MCU simulator has it, which then reports the latched
     // stop in its own telemetry.
