@@ -12,18 +12,15 @@ use std::time::Duration;
 
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::ZenohSettings;
-use seatrack_common::wire::{self, FrameMeta, TrackUpdate, examples};
+use seatrack_common::wire::{self, FrameMeta, TrackUpdate};
 use seatrack_edge::link::journal::{Journal, JournalCaps, SharedJournal};
 use seatrack_edge::link::publisher::{EdgeLink, OutgoingFrame};
-use seatrack_tests::{ANY_PORT, open_listening, open_session, wait_until, within};
+use seatrack_tests::{ANY_PORT, example, open_listening, open_session, wait_until, within};
 use zenoh::handlers::FifoChannel;
 
 const BURST: u64 = 300;
 const FRAME_BYTES: usize = 4 << 20;
 
-fn example<T: wire::WireMessage>(name: &str) -> T {
-    wire::decode(examples::get(name).unwrap().as_bytes()).unwrap()
-}
 
 #[tokio::test(flavor = "multi_thread")]
 async fn tracks_are_not_held_up_by_a_backed_up_frame_link() {

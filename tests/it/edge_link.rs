@@ -2,16 +2,13 @@
 //! metadata, liveliness, and command intake.
 
 use seatrack_common::keys::{RobotId, Topic};
-use seatrack_common::wire::{self, Command, FrameMeta, JournalQuery, TrackUpdate, examples};
+use seatrack_common::wire::{self, Command, FrameMeta, JournalQuery, TrackUpdate};
 use seatrack_edge::link::commands::{CommandIntake, DEFAULT_MAX_COMMAND_AGE, Intake};
 use seatrack_edge::link::journal::{Journal, JournalCaps, SharedJournal};
 use seatrack_edge::link::publisher::{EdgeLink, OutgoingFrame};
-use seatrack_tests::{SessionPair, wait_until, within};
+use seatrack_tests::{SessionPair, example, wait_until, within};
 use zenoh::sample::SampleKind;
 
-fn example<T: wire::WireMessage>(name: &str) -> T {
-    wire::decode(examples::get(name).unwrap().as_bytes()).unwrap()
-}
 
 #[tokio::test(flavor = "multi_thread")]
 async fn tracks_are_journaled_then_published_with_their_sequence_number() {

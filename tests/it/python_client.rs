@@ -10,14 +10,13 @@ use seatrack_common::keys::RobotId;
 use seatrack_common::session::ZenohSettings;
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{
-    self, AckOutcome, CommandAck, CommandAction, FrameMeta, RejectReason, RobotStatus, TrackUpdate,
-    examples,
+    AckOutcome, CommandAck, CommandAction, FrameMeta, RejectReason, RobotStatus, TrackUpdate,
 };
 use seatrack_edge::link::commands::{CommandIntake, DEFAULT_MAX_COMMAND_AGE, Intake};
 use seatrack_edge::link::journal::{Journal, JournalCaps, SharedJournal};
 use seatrack_edge::link::journal_server;
 use seatrack_edge::link::publisher::{EdgeLink, OutgoingFrame};
-use seatrack_tests::{ANY_PORT, open_listening, within};
+use seatrack_tests::{ANY_PORT, example, open_listening, within};
 use tokio_util::sync::CancellationToken;
 
 fn repo_root() -> PathBuf {
@@ -27,9 +26,6 @@ fn repo_root() -> PathBuf {
         .to_path_buf()
 }
 
-fn example<T: wire::WireMessage>(name: &str) -> T {
-    wire::decode(examples::get(name).unwrap().as_bytes()).unwrap()
-}
 
 #[tokio::test(flavor = "multi_thread")]
 async fn the_python_client_reads_everything_and_commands_the_edge() {

@@ -3,14 +3,11 @@
 use seatrack_common::keys::{RobotId, RobotKey, Topic};
 use seatrack_common::wire::{
     self, Command, CommandAck, FrameMeta, JournalPage, JournalQuery, RobotStatus, TrackUpdate,
-    WireMessage, examples,
+    WireMessage,
 };
-use seatrack_tests::{SessionPair, wait_until, within};
+use seatrack_tests::{SessionPair, example, wait_until, within};
 use zenoh::sample::SampleKind;
 
-fn example<T: WireMessage>(name: &str) -> T {
-    wire::decode(examples::get(name).unwrap().as_bytes()).unwrap()
-}
 
 /// Waits until `publisher` sees a matching subscriber, so the first put is not lost.
 async fn wait_for_match(publisher: &zenoh::pubsub::Publisher<'_>) {

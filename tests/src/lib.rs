@@ -21,6 +21,14 @@ pub fn count_zenoh_tls_refusals() {
     });
 }
 
+/// The wire protocol's named example of `T` (`seatrack_common::wire::examples`),
+/// decoded as the shore and the edge decode it.
+pub fn example<T: seatrack_common::wire::WireMessage>(name: &str) -> T {
+    let json = seatrack_common::wire::examples::get(name)
+        .unwrap_or_else(|| panic!("no wire example named {name}"));
+    seatrack_common::wire::decode(json.as_bytes()).expect("the wire examples decode")
+}
+
 /// The longest any single await in a test may take.
 pub const STEP_TIMEOUT: Duration = Duration::from_secs(10);
 
