@@ -26,6 +26,9 @@ pub struct Metrics {
     registry: Registry,
     /// Messages accepted, by topic.
     pub ingest_messages: Family<Labels, Counter>,
+    /// Messages dropped because ingest's queue was full, by topic (`unknown` for a key
+    /// that names none): zenoh's receive threads never wait for ingest.
+    pub ingest_dropped: Family<Labels, Counter>,
     /// Payloads refused, by robot and topic.
     pub malformed: Family<Labels, Counter>,
     /// Capture (edge clock) to the shore decoding the message, seconds, by topic.
@@ -102,6 +105,7 @@ impl Metrics {
         let mut registry = Registry::with_prefix("seatrack_shore");
         let metrics = Metrics {
             ingest_messages: Family::default(),
+            ingest_dropped: Family::default(),
             malformed: Family::default(),
             capture_to_ingest: Family::new_with_constructor(latency_histogram as fn() -> Histogram),
             capture_to_websocket: latency_histogram(),
@@ -128,6 +132,11 @@ impl Metrics {
             "ingest_messages",
             "Zenoh messages accepted, by topic",
             metrics.ingest_messages.clone(),
+        );
+        registry.register(
+            "ingest_dropped",
+            "Zenoh messages dropped with ingest's queue full, by topic",
+            metrics.ingest_dropped.clone(),
         );
         registry.register(
             "malformed_payloads",

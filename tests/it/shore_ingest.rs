@@ -2,7 +2,8 @@
 //! robot, and backfill from a journal queryable speaking the documented
 //! `JournalPage` protocol, closing gaps exactly once (robot outage, shore restart);
 //! the count probe against the edge's own journal and queryable skips what live
-//! ingest stored and reads in full after a missed track or ack.
+//! ingest stored and reads in full after a missed track or ack; a stalled fleet log
+//! never stalls Zenoh's receive threads.
 
 use std::sync::Arc;
 
@@ -715,4 +716,105 @@ async fn a_catch_up_run_skips_the_proven_range_and_reads_only_what_follows() {
     );
     assert_eq!(missed, (11..=15).collect::<Vec<_>>());
     assert_eq!(shore.store.journal_cursor(&robot_id).await.unwrap(), 16);
+}
+
+/// A fleet log that stalls (another writer holds its SQLite file, so every write
+/// waits out the busy timeout) stalls ingest's dispatch, but never Zenoh: the
+/// subscription's callback only queues, so the shore's session still receives what
+/// the robot sends at once, and what does not fit ingest's queue is dropped and
+/// counted. Acks have a queue of their own and are not dropped with the tracks.
+/// (Zenoh's default FIFO handler blocks its receive thread when full: the robot's
+/// link, and every other link served by that thread, would stop.)
+#[tokio::test(flavor = "multi_thread")]
+async fn a_stalled_fleet_log_never_blocks_zenohs_receive_threads() {
+    use sqlx::Connection;
+    use seatrack_common::wire::{McuHealth, RobotStatus};
+
+    let shore = TestShore::start().await;
+    let mut robot = shore.robot("sphere-45").await;
+    robot.ready(&shore).await;
+    let probe = within(
+        "a probe on the shore's own session",
+        shore
+            .session
+            .declare_subscriber(robot.robot_id.key(Topic::Status).to_string())
+            .with(zenoh::handlers::RingChannel::new(64)),
+    )
+    .await
+    .unwrap();
+
+    let file = shore.data_dir().join(seatrack_shore::store::SQLITE_FILE);
+    let mut writer = within(
+        "another writer on the fleet log",
+        sqlx::SqliteConnection::connect(&format!("sqlite://{}", file.display())),
+    )
+    .await
+    .unwrap();
+    within("its lock", sqlx::query("BEGIN EXCLUSIVE").execute(&mut writer))
+        .await
+        .unwrap();
+
+    // Statuses whose MCU health changes each time: ingest stores a fleet event for
+    // each, and waits on the lock (5 s of busy timeout each).
+    let mut status: RobotStatus = seatrack_tests::example("RobotStatus");
+    status.robot_id = robot.robot_id.clone();
+    for health in [McuHealth::Unresponsive, McuHealth::Connected, McuHealth::Unresponsive] {
+        status.mcu.health = Some(health);
+        robot.put_raw(Topic::Status, wire::encode(&status)).await;
+    }
+    // Then more tracks than ingest's queue holds, and an ack.
+    let flood = seatrack_shore::ingest::DISPATCH_QUEUE as u64 * 2;
+    for seq in 1..=flood {
+        robot.track(seq, true).await;
+    }
+    let ack = CommandAck {
+        robot_id: robot.robot_id.clone(),
+        seq: flood + 1,
+        command_id: "no-such-command".into(),
+        acked_at_us: now_us(),
+        outcome: AckOutcome::Accepted,
+    };
+    robot.put_raw(Topic::Ack, wire::encode(&ack)).await;
+    // A last status, the marker: the shore's session gets it while ingest still waits.
+    status.mcu.health = Some(McuHealth::Connected);
+    status.seq = flood + 2;
+    robot.put_raw(Topic::Status, wire::encode(&status)).await;
+    let marker = within("the marker on the shore's session, ingest stalled", async {
+        loop {
+            let sample = probe.recv_async().await.unwrap();
+            let got: RobotStatus = wire::decode(&sample.payload().to_bytes()).unwrap();
+            if got.seq == flood + 2 {
+                return got;
+            }
+        }
+    })
+    .await;
+    assert_eq!(marker.mcu.health, Some(McuHealth::Connected));
+    let dropped = shore
+        .metric("seatrack_shore_ingest_dropped_total{topic=\"tracks\"}")
+        .await;
+    assert!(
+        dropped > 0,
+        "{flood} tracks behind a stalled dispatch, none dropped: was the queue bypassed?"
+    );
+    assert_eq!(
+        shore
+            .metric("seatrack_shore_ingest_dropped_total{topic=\"ack\"}")
+            .await,
+        0,
+        "the ack was dropped with the tracks"
+    );
+
+    within("the lock released", sqlx::query("ROLLBACK").execute(&mut writer))
+        .await
+        .unwrap();
+    // Ingest catches up: the ack, queued on its own, is dispatched (an ack no command
+    // awaits is counted as refused).
+    wait_until("the ack to be dispatched", async || {
+        shore
+            .metric("seatrack_shore_zenoh_refused_total{reason=\"unmatched_ack\"}")
+            .await
+            == 1
+    })
+    .await;
 }

@@ -43,7 +43,7 @@ pub struct TestShore {
     /// or where it connects (to a listening edge).
     pub endpoint: String,
     /// The data directory (kept alive as long as the shore when the fixture owns it).
-    _data: DataDir,
+    data: DataDir,
     pub store: Store,
 }
 
@@ -152,12 +152,17 @@ impl TestShore {
             app,
             session,
             endpoint,
-            _data: data,
+            data,
             store,
         }
     }
 
     /// The running shore (until [`TestShore::stop`] or [`TestShore::kill`]).
+    /// Where its fleet log and frames are.
+    pub fn data_dir(&self) -> &Path {
+        self.data.path()
+    }
+
     pub fn running(&self) -> &Shore {
         self.shore.as_ref().expect("running shore")
     }

@@ -12,7 +12,9 @@
 //! - `options`: [`IngestOptions`].
 //!
 //! This module only wires them: [`Ingest::start`] declares the subscriptions and
-//! starts the tasks. No part imports this module.
+//! starts the tasks. The subscription's callback only queues (acks apart from the
+//! rest), so Zenoh's receive threads never wait for the fleet log. No part imports
+//! this module.
 
 mod backfill;
 mod dispatch;
@@ -24,8 +26,9 @@ mod writer;
 
 use std::sync::{Arc, Mutex};
 
-use seatrack_common::keys::{self, RobotId, Topic};
+use seatrack_common::keys::{self, RobotId, RobotKey, Topic};
 use tokio::sync::mpsc;
+use zenoh::sample::Sample;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 use tracing::info;
@@ -51,6 +54,14 @@ use crate::events::Events;
 use crate::fleet::{Fleet, Frame};
 use crate::metrics::Metrics;
 use crate::store::{Store, StoreError, TrackRow};
+
+/// Samples of every topic but acks waiting for dispatch; when it is full, a new
+/// one is dropped and counted (`ingest_dropped`): a track comes back by backfill,
+/// a status or a frame is superseded by the next. Zenoh's own default was the same
+/// size, blocking when full.
+pub const DISPATCH_QUEUE: usize = 256;
+/// Acks waiting for dispatch, on their own so that they never wait behind tracks.
+pub const ACK_QUEUE: usize = 256;
 
 /// Why ingest could not start.
 #[derive(Debug, thiserror::Error)]
@@ -157,9 +168,36 @@ impl Ingest {
             );
         }
         self.recorder.load_total().await?;
+        // The callback only queues: it runs on one of zenoh's receive threads, which
+        // every link of the process shares, and a callback that waited for the fleet
+        // log would stall them all (zenoh's FIFO handler blocks when full). Acks have
+        // their own queue, so an operator's command is answered while tracks wait.
+        let (samples_tx, mut samples) = mpsc::channel::<Sample>(DISPATCH_QUEUE);
+        let (acks_tx, mut acks) = mpsc::channel::<Sample>(ACK_QUEUE);
+        let metrics = self.metrics.clone();
         let subscriber = self
             .session
             .declare_subscriber(keys::fleet())
+            .callback(move |sample| {
+                let topic = sample
+                    .key_expr()
+                    .as_str()
+                    .parse::<RobotKey>()
+                    .ok()
+                    .map(|key| key.topic);
+                let queue = if topic == Some(Topic::Ack) {
+                    &acks_tx
+                } else {
+                    &samples_tx
+                };
+                if let Err(mpsc::error::TrySendError::Full(_)) = queue.try_send(sample) {
+                    let topic = topic.map_or("unknown", Topic::as_str);
+                    metrics
+                        .ingest_dropped
+                        .get_or_create(&vec![("topic", topic.to_owned())])
+                        .inc();
+                }
+            })
             .await
             .map_err(IngestError::Subscribe)?;
         let liveliness = self
@@ -181,12 +219,27 @@ impl Ingest {
         let dispatch = self.dispatch.clone();
         let stop = shutdown.clone();
         tracker.spawn(async move {
+            // The subscription lives as long as this task.
+            let _subscriber = subscriber;
             loop {
                 tokio::select! {
                     _ = stop.cancelled() => break,
-                    sample = subscriber.recv_async() => match sample {
-                        Ok(sample) => dispatch.on_sample(&sample).await,
-                        Err(_) => break,
+                    sample = samples.recv() => match sample {
+                        Some(sample) => dispatch.on_sample(&sample).await,
+                        None => break,
+                    },
+                }
+            }
+        });
+        let dispatch = self.dispatch.clone();
+        let stop = shutdown.clone();
+        tracker.spawn(async move {
+            loop {
+                tokio::select! {
+                    _ = stop.cancelled() => break,
+                    sample = acks.recv() => match sample {
+                        Some(sample) => dispatch.on_sample(&sample).await,
+                        None => break,
                     },
                 }
             }
