@@ -21,7 +21,6 @@ use zenoh::handlers::FifoChannel;
 const BURST: u64 = 300;
 const FRAME_BYTES: usize = 4 << 20;
 
-
 #[tokio::test(flavor = "multi_thread")]
 async fn tracks_are_not_held_up_by_a_backed_up_frame_link() {
     let dir = tempfile::tempdir().unwrap();

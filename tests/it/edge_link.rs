@@ -9,7 +9,6 @@ use seatrack_edge::link::publisher::{EdgeLink, OutgoingFrame};
 use seatrack_tests::{SessionPair, example, wait_until, within};
 use zenoh::sample::SampleKind;
 
-
 #[tokio::test(flavor = "multi_thread")]
 async fn tracks_are_journaled_then_published_with_their_sequence_number() {
     let dir = tempfile::tempdir().unwrap();

@@ -26,7 +26,6 @@ fn repo_root() -> PathBuf {
         .to_path_buf()
 }
 
-
 #[tokio::test(flavor = "multi_thread")]
 async fn the_python_client_reads_everything_and_commands_the_edge() {
     let python = repo_root().join(".deps/pyclient/bin/python");

@@ -727,8 +727,8 @@ async fn a_catch_up_run_skips_the_proven_range_and_reads_only_what_follows() {
 /// link, and every other link served by that thread, would stop.)
 #[tokio::test(flavor = "multi_thread")]
 async fn a_stalled_fleet_log_never_blocks_zenohs_receive_threads() {
-    use sqlx::Connection;
     use seatrack_common::wire::{McuHealth, RobotStatus};
+    use sqlx::Connection;
 
     let shore = TestShore::start().await;
     let mut robot = shore.robot("sphere-45").await;
@@ -750,15 +750,22 @@ async fn a_stalled_fleet_log_never_blocks_zenohs_receive_threads() {
     )
     .await
     .unwrap();
-    within("its lock", sqlx::query("BEGIN EXCLUSIVE").execute(&mut writer))
-        .await
-        .unwrap();
+    within(
+        "its lock",
+        sqlx::query("BEGIN EXCLUSIVE").execute(&mut writer),
+    )
+    .await
+    .unwrap();
 
     // Statuses whose MCU health changes each time: ingest stores a fleet event for
     // each, and waits on the lock (5 s of busy timeout each).
     let mut status: RobotStatus = seatrack_tests::example("RobotStatus");
     status.robot_id = robot.robot_id.clone();
-    for health in [McuHealth::Unresponsive, McuHealth::Connected, McuHealth::Unresponsive] {
+    for health in [
+        McuHealth::Unresponsive,
+        McuHealth::Connected,
+        McuHealth::Unresponsive,
+    ] {
         status.mcu.health = Some(health);
         robot.put_raw(Topic::Status, wire::encode(&status)).await;
     }
@@ -805,9 +812,12 @@ async fn a_stalled_fleet_log_never_blocks_zenohs_receive_threads() {
         "the ack was dropped with the tracks"
     );
 
-    within("the lock released", sqlx::query("ROLLBACK").execute(&mut writer))
-        .await
-        .unwrap();
+    within(
+        "the lock released",
+        sqlx::query("ROLLBACK").execute(&mut writer),
+    )
+    .await
+    .unwrap();
     // Ingest catches up: the ack, queued on its own, is dispatched (an ack no command
     // awaits is counted as refused).
     wait_until("the ack to be dispatched", async || {

@@ -8,7 +8,6 @@ use seatrack_common::wire::{
 use seatrack_tests::{SessionPair, example, wait_until, within};
 use zenoh::sample::SampleKind;
 
-
 /// Waits until `publisher` sees a matching subscriber, so the first put is not lost.
 async fn wait_for_match(publisher: &zenoh::pubsub::Publisher<'_>) {
     wait_until("a matching subscriber", async || {

@@ -28,10 +28,10 @@ use std::sync::{Arc, Mutex};
 
 use seatrack_common::keys::{self, RobotId, RobotKey, Topic};
 use tokio::sync::mpsc;
-use zenoh::sample::Sample;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 use tracing::info;
+use zenoh::sample::Sample;
 
 pub use backfill::{
     BACKFILL_RETRIES, BACKFILL_RETRY_FIRST, BACKFILL_RETRY_MAX, BackfillError, BackfillReport,
