@@ -157,12 +157,12 @@ impl TestShore {
         }
     }
 
-    /// The running shore (until [`TestShore::stop`] or [`TestShore::kill`]).
     /// Where its fleet log and frames are.
     pub fn data_dir(&self) -> &Path {
         self.data.path()
     }
 
+    /// The running shore (until [`TestShore::stop`] or [`TestShore::kill`]).
     pub fn running(&self) -> &Shore {
         self.shore.as_ref().expect("running shore")
     }

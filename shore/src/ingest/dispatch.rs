@@ -7,13 +7,13 @@
 use std::sync::Arc;
 
 use bytes::Bytes;
-use seatrack_common::keys::{self, RobotId, RobotKey, Topic};
+use seatrack_common::keys::{self, KeyError, RobotId, RobotKey, Topic};
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{self, CommandAck, RobotStatus, TrackUpdate};
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 use tracing::{debug, info, trace, warn};
-use zenoh::sample::SampleKind;
+use zenoh::sample::{Sample, SampleKind};
 
 use super::backfill::Backfill;
 use super::live_seqs::LiveSeqs;
@@ -40,15 +40,38 @@ pub struct Dispatch {
     pub backfill: Arc<Backfill>,
 }
 
+/// One message on `seatrack/**` with its key parsed, once, by the subscription's
+/// callback (which queues it by topic) for dispatch.
+pub struct Incoming {
+    pub key: Result<RobotKey, KeyError>,
+    pub sample: Sample,
+}
+
+impl Incoming {
+    pub fn new(sample: Sample) -> Incoming {
+        Incoming {
+            key: sample.key_expr().as_str().parse(),
+            sample,
+        }
+    }
+
+    /// The topic its key names, if it is a robot's key.
+    pub fn topic(&self) -> Option<Topic> {
+        self.key.as_ref().ok().map(|key| key.topic)
+    }
+}
+
 impl Dispatch {
     /// One message on `seatrack/**`: decoded, checked, handed on; refused ones counted.
-    pub async fn on_sample(&self, sample: &zenoh::sample::Sample) {
+    pub async fn on_sample(&self, incoming: &Incoming) {
         let received_at_us = now_us();
-        let key: RobotKey = match sample.key_expr().as_str().parse() {
+        let sample = &incoming.sample;
+        let key = match &incoming.key {
             Ok(key) => key,
             Err(error) => {
                 let robot_id = robot_of_key(sample.key_expr().as_str());
-                self.refusals.refuse(robot_id.as_ref(), None, &error.into());
+                self.refusals
+                    .refuse(robot_id.as_ref(), None, &error.clone().into());
                 return;
             }
         };

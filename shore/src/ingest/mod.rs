@@ -26,12 +26,11 @@ mod writer;
 
 use std::sync::{Arc, Mutex};
 
-use seatrack_common::keys::{self, RobotId, RobotKey, Topic};
+use seatrack_common::keys::{self, RobotId, Topic};
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 use tracing::info;
-use zenoh::sample::Sample;
 
 pub use backfill::{
     BACKFILL_RETRIES, BACKFILL_RETRY_FIRST, BACKFILL_RETRY_MAX, BackfillError, BackfillReport,
@@ -44,7 +43,7 @@ pub use refusal::Refusal;
 pub use writer::{WRITER_BATCH, WRITER_FLUSH, WRITER_QUEUE};
 
 use self::backfill::{Backfill, BackfillParts};
-use self::dispatch::Dispatch;
+use self::dispatch::{Dispatch, Incoming};
 use self::live_seqs::LiveSeqs;
 use self::recorder::Recorder;
 use self::refusal::Refusals;
@@ -62,6 +61,23 @@ use crate::store::{Store, StoreError, TrackRow};
 pub const DISPATCH_QUEUE: usize = 256;
 /// Acks waiting for dispatch, on their own so that they never wait behind tracks.
 pub const ACK_QUEUE: usize = 256;
+
+/// Dispatches what `queue` holds, in order, until `stop` or the queue closes.
+async fn dispatch_from(
+    mut queue: mpsc::Receiver<Incoming>,
+    dispatch: &Dispatch,
+    stop: &CancellationToken,
+) {
+    loop {
+        tokio::select! {
+            _ = stop.cancelled() => break,
+            incoming = queue.recv() => match incoming {
+                Some(incoming) => dispatch.on_sample(&incoming).await,
+                None => break,
+            },
+        }
+    }
+}
 
 /// Why ingest could not start.
 #[derive(Debug, thiserror::Error)]
@@ -172,25 +188,21 @@ impl Ingest {
         // every link of the process shares, and a callback that waited for the fleet
         // log would stall them all (zenoh's FIFO handler blocks when full). Acks have
         // their own queue, so an operator's command is answered while tracks wait.
-        let (samples_tx, mut samples) = mpsc::channel::<Sample>(DISPATCH_QUEUE);
-        let (acks_tx, mut acks) = mpsc::channel::<Sample>(ACK_QUEUE);
+        let (samples_tx, samples) = mpsc::channel::<Incoming>(DISPATCH_QUEUE);
+        let (acks_tx, acks) = mpsc::channel::<Incoming>(ACK_QUEUE);
         let metrics = self.metrics.clone();
         let subscriber = self
             .session
             .declare_subscriber(keys::fleet())
             .callback(move |sample| {
-                let topic = sample
-                    .key_expr()
-                    .as_str()
-                    .parse::<RobotKey>()
-                    .ok()
-                    .map(|key| key.topic);
+                let incoming = Incoming::new(sample);
+                let topic = incoming.topic();
                 let queue = if topic == Some(Topic::Ack) {
                     &acks_tx
                 } else {
                     &samples_tx
                 };
-                if let Err(mpsc::error::TrySendError::Full(_)) = queue.try_send(sample) {
+                if let Err(mpsc::error::TrySendError::Full(_)) = queue.try_send(incoming) {
                     let topic = topic.map_or("unknown", Topic::as_str);
                     metrics
                         .ingest_dropped
@@ -216,34 +228,14 @@ impl Ingest {
         let stop = shutdown.clone();
         tracker.spawn(async move { recorder.run(queues.recordings, stop).await });
 
-        let dispatch = self.dispatch.clone();
-        let stop = shutdown.clone();
+        let (dispatch, stop) = (self.dispatch.clone(), shutdown.clone());
         tracker.spawn(async move {
             // The subscription lives as long as this task.
             let _subscriber = subscriber;
-            loop {
-                tokio::select! {
-                    _ = stop.cancelled() => break,
-                    sample = samples.recv() => match sample {
-                        Some(sample) => dispatch.on_sample(&sample).await,
-                        None => break,
-                    },
-                }
-            }
+            dispatch_from(samples, &dispatch, &stop).await;
         });
-        let dispatch = self.dispatch.clone();
-        let stop = shutdown.clone();
-        tracker.spawn(async move {
-            loop {
-                tokio::select! {
-                    _ = stop.cancelled() => break,
-                    sample = acks.recv() => match sample {
-                        Some(sample) => dispatch.on_sample(&sample).await,
-                        None => break,
-                    },
-                }
-            }
-        });
+        let (dispatch, stop) = (self.dispatch.clone(), shutdown.clone());
+        tracker.spawn(async move { dispatch_from(acks, &dispatch, &stop).await });
 
         let dispatch = self.dispatch.clone();
         let stop = shutdown.clone();
