@@ -236,7 +236,8 @@ pub struct StageTimings {
     pub detect_us: Option<u32>,
     /// Candidate association plus the locked tracker's update.
     pub track_us: u32,
-    /// From the capture timestamp to the moment this message was handed to Zenoh.
+    /// From the capture timestamp to the moment this message was handed to the edge's
+    /// tracks uplink (the thread that puts it to Zenoh).
     pub capture_to_publish_us: u32,
 }
 

@@ -8,8 +8,10 @@
 //! - **one lock** (before issue 17): one `Mutex<Journal>` for everything; the
 //!   publisher locks, stamps, appends, unlocks and puts (the old `EdgeLink`), and the
 //!   backfill locks, reads and encodes a page (the old journal queryable).
-//! - **shared** (now): the real `EdgeLink::send_tracks` on a `SharedJournal` and the
-//!   real `journal_server::answer`, which reads pages from a snapshot without the lock.
+//! - **shared** (now): the real `EdgeLink::send_tracks` on a `SharedJournal` (the
+//!   append, then the hand-off to the tracks uplink, whose thread does the put) and
+//!   the real `journal_server::answer`, which reads pages from a snapshot without the
+//!   lock.
 //!
 //! The backfill runs on a thread of its own, as the queryable's reads run on tokio's
 //! blocking pool. Puts go to a subscriber on the same Zenoh session (no network).
@@ -86,7 +88,7 @@ impl Locking {
                 tracks.put(wire::encode(&update)).await.expect("put");
             }
             Locking::Shared { link, .. } => {
-                link.send_tracks(update).await.expect("send tracks");
+                link.send_tracks(update).expect("send tracks");
             }
         }
     }
@@ -263,7 +265,7 @@ async fn run(rounds: usize, samples: usize) {
         }
     }
     println!(
-        "track publish latency (journal append + put), {rounds} x {samples} publishes a case, \
+        "track publish latency (journal append + put; shared: + hand-off to the uplink), {rounds} x {samples} publishes a case, \
          backfill of {BACKFILL_ENTRIES} entries in pages of {PAGE_LIMIT}; {} updates received",
         received.load(Ordering::Relaxed)
     );

@@ -97,10 +97,11 @@ pub struct Tail {
     pub updates: usize,
     /// The vision thread's wall time on the frame (candidates and the tracker).
     pub track_ms: f64,
-    /// Capture timestamp to the hand-off to Zenoh (the track above, then the
-    /// queue to the publisher, journaling).
+    /// Capture timestamp to the hand-off to the tracks uplink (the track above,
+    /// then the queue to the async loop, journaling).
     pub to_publish_ms: f64,
-    /// Hand-off to Zenoh to the subscriber's callback.
+    /// Hand-off to the uplink to the subscriber's callback (the uplink thread's
+    /// put, Zenoh on both sides).
     pub transport_ms: f64,
     /// Of these updates, how many came from a frame the detector's results were
     /// folded in on (`timings.detect_us` set).
@@ -657,7 +658,7 @@ impl fmt::Display for RunFigures {
         )?;
         writeln!(
             f,
-            "  the {} updates at or above p99, mean: vision thread {:.2} ms, capture -> handed to zenoh {:.2} ms, zenoh -> subscriber {:.2} ms; {} on a frame a detector run was folded in on",
+            "  the {} updates at or above p99, mean: vision thread {:.2} ms, capture -> handed to the uplink {:.2} ms, uplink -> subscriber {:.2} ms; {} on a frame a detector run was folded in on",
             self.tail.updates,
             self.tail.track_ms,
             self.tail.to_publish_ms,

@@ -27,7 +27,8 @@ pub enum Stage {
     Control,
     /// Scaling and JPEG-encoding a streamed frame.
     Jpeg,
-    /// Journaling and publishing one track update.
+    /// Journaling one track update and handing it to the tracks uplink (whose
+    /// thread does the Zenoh put, not timed here).
     Publish,
 }
 

@@ -14,11 +14,13 @@ use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::ZenohSettings;
 use seatrack_common::wire::{self, FrameMeta, TrackUpdate};
 use seatrack_edge::link::journal::{Journal, JournalCaps, SharedJournal};
-use seatrack_edge::link::publisher::{EdgeLink, OutgoingFrame};
+use seatrack_edge::link::publisher::{EdgeLink, OutgoingFrame, UPLINK_QUEUE};
 use seatrack_tests::{ANY_PORT, example, open_listening, open_session, wait_until, within};
 use zenoh::handlers::FifoChannel;
 
-const BURST: u64 = 300;
+/// Fewer than the tracks uplink's queue holds, so none may be dropped.
+const BURST: u64 = 200;
+const _: () = assert!((BURST as usize) < UPLINK_QUEUE);
 const FRAME_BYTES: usize = 4 << 20;
 
 #[tokio::test(flavor = "multi_thread")]
@@ -107,12 +109,7 @@ async fn tracks_are_not_held_up_by_a_backed_up_frame_link() {
     let mut first_seq = None;
     for frame_seq in 0..BURST {
         update.frame_seq = frame_seq;
-        let seq = within(
-            "a track update to be sent",
-            link.send_tracks(update.clone()),
-        )
-        .await
-        .unwrap();
+        let seq = link.send_tracks(update.clone()).unwrap();
         first_seq.get_or_insert(seq);
     }
     let first_seq = first_seq.unwrap();
@@ -127,6 +124,7 @@ async fn tracks_are_not_held_up_by_a_backed_up_frame_link() {
     }
     // Every track got through while the shore was still not reading frames.
     assert!(frames.len() <= 1, "the frame FIFO was not drained");
+    assert_eq!(link.counters().uplink_dropped.load(Ordering::SeqCst), 0);
 
     flooding.store(false, Ordering::SeqCst);
     flood.join().unwrap();

@@ -57,7 +57,7 @@ async fn tracks_are_journaled_then_published_with_their_sequence_number() {
     update.robot_id = robot_id.clone();
     for frame_seq in 0..3 {
         update.frame_seq = frame_seq;
-        let seq = link.send_tracks(update.clone()).await.unwrap();
+        let seq = link.send_tracks(update.clone()).unwrap();
         assert_eq!(seq, frame_seq + 1);
     }
     for expected_seq in 1..=3 {

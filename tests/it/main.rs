@@ -10,6 +10,7 @@ mod edge_faults;
 mod edge_frames;
 mod edge_link;
 mod edge_service;
+mod edge_uplink;
 mod journal;
 mod mcu_pty;
 mod mcu_supervision;

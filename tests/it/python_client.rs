@@ -72,7 +72,7 @@ async fn the_python_client_reads_everything_and_commands_the_edge() {
                 tokio::select! { _ = shutdown.cancelled() => break, _ = tick.tick() => {} }
                 update.frame_seq = frame_seq;
                 update.captured_at_us = now_us();
-                link.send_tracks(update.clone()).await.unwrap();
+                link.send_tracks(update.clone()).unwrap();
                 meta.frame_seq = frame_seq;
                 link.offer_frame(OutgoingFrame {
                     meta: meta.clone(),
@@ -80,7 +80,7 @@ async fn the_python_client_reads_everything_and_commands_the_edge() {
                 });
                 if frame_seq % 6 == 0 {
                     status.sent_at_us = now_us();
-                    link.send_status(status.clone()).await.unwrap();
+                    link.send_status(status.clone()).unwrap();
                 }
             }
         })
@@ -113,7 +113,7 @@ async fn the_python_client_reads_everything_and_commands_the_edge() {
                     acked_at_us: now_us(),
                     outcome,
                 };
-                link.send_ack(ack).await.unwrap();
+                link.send_ack(ack).unwrap();
                 seen.push(command);
             }
             seen

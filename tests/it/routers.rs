@@ -68,7 +68,7 @@ async fn edge_to_shore(edge_router: &str, shore_router: &str) {
     update.robot_id = robot_id.clone();
     for frame_seq in 0..5 {
         update.frame_seq = frame_seq;
-        link.send_tracks(update.clone()).await.unwrap();
+        link.send_tracks(update.clone()).unwrap();
     }
     for seq in 1..=5 {
         let sample = within("a track update across routers", tracks.recv_async())

@@ -6,9 +6,21 @@
 //! shore misses live it can backfill by `seq`. The append is the only journal work on
 //! this path: reads and fsync happen elsewhere, without the writer's lock
 //! ([`SharedJournal`]).
+//!
+//! **The caller never waits on the network.** Tracks, status and acks are put with
+//! `CongestionControl::Block`, and Zenoh's `put` (its future too) blocks the calling
+//! thread while the link's transmit queue is full, for up to `wait_before_close` (5 s
+//! by default), on a slow or stalled uplink. So each of the three topics has an
+//! *uplink*: a thread of its own that does the puts, fed through a bounded queue
+//! ([`UPLINK_QUEUE`]). A send journals the message and hands it to the queue; a full
+//! queue drops the live copy (counted in [`LinkCounters::uplink_dropped`]), which the
+//! shore backfills from the journal. The pipeline's command loop, which sends tracks
+//! and acks, is therefore always free to take the next command: a STOP is acted on
+//! while the uplink is congested. One thread per topic, so a blocked track put does
+//! not hold an ack back either (Zenoh queues each priority on its own).
 
-use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, mpsc as std_mpsc};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -49,6 +61,14 @@ pub const TRACKS_PRIORITY: Priority = Priority::InteractiveHigh;
 pub const STATUS_PRIORITY: Priority = Priority::InteractiveLow;
 pub const FRAME_PRIORITY: Priority = Priority::DataLow;
 
+/// Messages of one topic (tracks, status or acks) waiting for its uplink thread. At
+/// 30 track updates a second this is over 8 s of a stalled link; what does not fit is
+/// dropped live and backfilled from the journal.
+pub const UPLINK_QUEUE: usize = 256;
+/// How long [`EdgeLink::close`] lets the uplinks send what is queued; what is left
+/// after that is in the journal for the shore's backfill.
+pub const CLOSE_DRAIN: Duration = Duration::from_secs(2);
+
 /// A JPEG frame waiting to be streamed.
 #[derive(Debug, Clone)]
 pub struct OutgoingFrame {
@@ -61,15 +81,20 @@ pub struct OutgoingFrame {
 pub struct LinkCounters {
     pub frames_sent: AtomicU64,
     pub frames_failed: AtomicU64,
+    /// Tracks, status and acks journaled but not published live because their
+    /// uplink's queue was full (the shore backfills them).
+    pub uplink_dropped: AtomicU64,
+    /// Tracks, status and acks whose put failed (journaled: the shore backfills them).
+    pub uplink_failed: AtomicU64,
 }
 
 /// The edge's open link to the fleet.
 pub struct EdgeLink {
     robot_id: RobotId,
     journal: SharedJournal,
-    tracks: Publisher<'static>,
-    status: Publisher<'static>,
-    acks: Publisher<'static>,
+    tracks: Uplink,
+    status: Uplink,
+    acks: Uplink,
     frames: Arc<LatestSlot<OutgoingFrame>>,
     frame_thread: Option<JoinHandle<()>>,
     counters: Arc<LinkCounters>,
@@ -100,9 +125,9 @@ impl EdgeLink {
     /// Declares the robot's publishers and liveliness token on `session`.
     ///
     /// Tracks, status and acks are reliable and block under congestion (they are
-    /// small and must not be lost); frames are low priority, dropped under congestion
-    /// and latest-only, published from their own thread because a blocked `put` must
-    /// never stall the async runtime or the pipeline.
+    /// small and must not be lost), each put from its own uplink thread; frames are
+    /// low priority, dropped under congestion and latest-only, published from their
+    /// own thread. A blocked `put` never stalls the async runtime or the pipeline.
     pub async fn open(
         session: &zenoh::Session,
         robot_id: RobotId,
@@ -153,6 +178,9 @@ impl EdgeLink {
 
         let frames = Arc::new(LatestSlot::new());
         let counters = Arc::new(LinkCounters::default());
+        let tracks = Uplink::spawn(&robot_id, Topic::Tracks, tracks, &counters)?;
+        let status = Uplink::spawn(&robot_id, Topic::Status, status, &counters)?;
+        let acks = Uplink::spawn(&robot_id, Topic::Ack, acks, &counters)?;
         let frame_thread = {
             let frames = frames.clone();
             let counters = counters.clone();
@@ -195,10 +223,11 @@ impl EdgeLink {
     }
 
     /// Stamps `message` with the journal's next sequence number, appends it, and only
-    /// then publishes it: whatever the shore misses live, it can backfill by `seq`.
-    async fn journal_then_publish<T: WireMessage + Clone>(
+    /// then hands it to its uplink: whatever the shore misses live, it can backfill by
+    /// `seq`. Never waits on the network.
+    fn journal_then_publish<T: WireMessage + Clone>(
         &self,
-        publisher: &Publisher<'static>,
+        uplink: &Uplink,
         mut message: T,
         seq_of: fn(&mut T) -> &mut u64,
         record: fn(T) -> JournalRecord,
@@ -207,26 +236,24 @@ impl EdgeLink {
             *seq_of(&mut message) = seq;
             record(message.clone())
         })?;
-        put(publisher, wire::encode(&message)).await?;
+        uplink.offer(wire::encode(&message), &self.counters);
         Ok(seq)
     }
 
-    /// Journals and publishes a frame's track update; returns its sequence number.
-    pub async fn send_tracks(&self, update: TrackUpdate) -> Result<u64, LinkError> {
+    /// Journals a frame's track update and hands it to the tracks uplink; returns its
+    /// sequence number.
+    pub fn send_tracks(&self, update: TrackUpdate) -> Result<u64, LinkError> {
         self.journal_then_publish(&self.tracks, update, |u| &mut u.seq, JournalRecord::Track)
-            .await
     }
 
-    /// Journals and publishes a status.
-    pub async fn send_status(&self, status: RobotStatus) -> Result<u64, LinkError> {
+    /// Journals a status and hands it to the status uplink.
+    pub fn send_status(&self, status: RobotStatus) -> Result<u64, LinkError> {
         self.journal_then_publish(&self.status, status, |s| &mut s.seq, JournalRecord::Status)
-            .await
     }
 
-    /// Journals and publishes a command's ack.
-    pub async fn send_ack(&self, ack: CommandAck) -> Result<u64, LinkError> {
+    /// Journals a command's ack and hands it to the ack uplink.
+    pub fn send_ack(&self, ack: CommandAck) -> Result<u64, LinkError> {
         self.journal_then_publish(&self.acks, ack, |a| &mut a.seq, JournalRecord::Ack)
-            .await
     }
 
     /// Journals a command as received (before it is acted on).
@@ -241,10 +268,12 @@ impl EdgeLink {
         self.frames.offer(frame);
     }
 
-    /// Stops the frame thread, flushes the journal and withdraws the liveliness token.
-    /// The flush is the one fsync on the async runtime: nothing is published any more.
+    /// Stops the frame thread, lets the uplinks send what is queued (for up to
+    /// [`CLOSE_DRAIN`]), flushes the journal and withdraws the liveliness token. The
+    /// flush is the one fsync on the async runtime: nothing is published any more.
     pub async fn close(mut self) -> Result<(), LinkError> {
         self.shutdown_frames();
+        self.drain_uplinks().await;
         self.journal.sync()?;
         if let Some(alive) = self.alive.take() {
             alive.undeclare().await.map_err(|e| LinkError::Publish {
@@ -263,22 +292,116 @@ impl EdgeLink {
             tracing::error!(robot_id = %self.robot_id, "frame thread panicked");
         }
     }
+
+    /// Closes the uplinks' queues and waits, up to [`CLOSE_DRAIN`], for their threads
+    /// to send what was queued. A thread still in a blocked put after that is left to
+    /// finish on its own: what it holds is journaled.
+    async fn drain_uplinks(&mut self) {
+        let deadline = Instant::now() + CLOSE_DRAIN;
+        let threads: Vec<(Topic, JoinHandle<()>)> =
+            [&mut self.tracks, &mut self.status, &mut self.acks]
+                .into_iter()
+                .filter_map(|uplink| uplink.close().map(|thread| (uplink.topic, thread)))
+                .collect();
+        while threads.iter().any(|(_, thread)| !thread.is_finished()) && Instant::now() < deadline {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        for (topic, thread) in threads {
+            if !thread.is_finished() {
+                tracing::warn!(robot_id = %self.robot_id, topic = topic.as_str(), "uplink still blocked at close; the rest is left to the shore's backfill");
+            } else if thread.join().is_err() {
+                tracing::error!(robot_id = %self.robot_id, topic = topic.as_str(), "uplink thread panicked");
+            }
+        }
+    }
 }
 
 impl Drop for EdgeLink {
     fn drop(&mut self) {
         self.shutdown_frames();
+        // The uplink threads end once their queues are sent; not waited for here.
+        for uplink in [&mut self.tracks, &mut self.status, &mut self.acks] {
+            uplink.close();
+        }
     }
 }
 
-async fn put(publisher: &Publisher<'static>, payload: Vec<u8>) -> Result<(), LinkError> {
-    publisher
-        .put(payload)
-        .await
-        .map_err(|e| LinkError::Publish {
-            key: publisher.key_expr().to_string(),
-            message: e.to_string(),
+/// One topic's publisher, on a thread of its own, fed through a bounded queue.
+struct Uplink {
+    topic: Topic,
+    queue: Option<std_mpsc::SyncSender<Vec<u8>>>,
+    thread: Option<JoinHandle<()>>,
+    /// Held only when a message is dropped.
+    warns: Mutex<WarnLimit>,
+}
+
+impl Uplink {
+    fn spawn(
+        robot_id: &RobotId,
+        topic: Topic,
+        publisher: Publisher<'static>,
+        counters: &Arc<LinkCounters>,
+    ) -> Result<Uplink, LinkError> {
+        let (queue, queued) = std_mpsc::sync_channel(UPLINK_QUEUE);
+        let (counters, thread_robot_id) = (counters.clone(), robot_id.clone());
+        let thread = std::thread::Builder::new()
+            .name(format!("{}-{robot_id}", topic.as_str()))
+            .spawn(move || publish_queued(&publisher, &queued, &counters, &thread_robot_id))
+            .map_err(|e| LinkError::Declare {
+                what: "an uplink thread",
+                key: robot_id.key(topic).to_string(),
+                message: e.to_string(),
+            })?;
+        Ok(Uplink {
+            topic,
+            queue: Some(queue),
+            thread: Some(thread),
+            warns: Mutex::new(WarnLimit::default()),
         })
+    }
+
+    /// Queues `payload` for the thread; never waits. A full (or closed) queue drops
+    /// it, counted in `counters`.
+    fn offer(&self, payload: Vec<u8>, counters: &LinkCounters) {
+        let Some(queue) = &self.queue else { return };
+        if queue.try_send(payload).is_err() {
+            counters.uplink_dropped.fetch_add(1, Ordering::Relaxed);
+            let mut warns = self.warns.lock().unwrap_or_else(|p| p.into_inner());
+            if let Some(suppressed) = warns.allow("uplink full", Instant::now()) {
+                tracing::warn!(
+                    topic = self.topic.as_str(),
+                    suppressed,
+                    "uplink queue full: not published live, left to the shore's backfill"
+                );
+            }
+        }
+    }
+
+    /// Closes the queue (the thread ends once it has sent what is queued) and hands
+    /// back the thread, once.
+    fn close(&mut self) -> Option<JoinHandle<()>> {
+        self.queue = None;
+        self.thread.take()
+    }
+}
+
+/// An uplink thread: put each queued message, in order, until the queue is closed
+/// and empty.
+fn publish_queued(
+    publisher: &Publisher<'static>,
+    queued: &std_mpsc::Receiver<Vec<u8>>,
+    counters: &LinkCounters,
+    robot_id: &RobotId,
+) {
+    let mut warns = WarnLimit::default();
+    while let Ok(payload) = queued.recv() {
+        if let Err(e) = publisher.put(payload).wait() {
+            counters.uplink_failed.fetch_add(1, Ordering::Relaxed);
+            if let Some(suppressed) = warns.allow("uplink put", Instant::now()) {
+                tracing::warn!(robot_id = %robot_id, key = %publisher.key_expr(), error = %e, suppressed, "not published; left to the shore's backfill");
+            }
+        }
+    }
 }
 
 /// The frame thread: send the newest frame whenever there is one, until closed.

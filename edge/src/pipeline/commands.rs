@@ -48,7 +48,7 @@ pub(super) fn record(link: &EdgeLink, command: &Command) {
     }
 }
 
-pub(super) async fn ack(link: &EdgeLink, command: &Command, outcome: AckOutcome) {
+pub(super) fn ack(link: &EdgeLink, command: &Command, outcome: AckOutcome) {
     tracing::info!(command_id = %command.command_id, ?outcome, "command acked");
     let ack = CommandAck {
         robot_id: command.robot_id.clone(),
@@ -57,7 +57,7 @@ pub(super) async fn ack(link: &EdgeLink, command: &Command, outcome: AckOutcome)
         acked_at_us: now_us(),
         outcome,
     };
-    if let Err(error) = link.send_ack(ack).await {
+    if let Err(error) = link.send_ack(ack) {
         tracing::warn!(command_id = %command.command_id, %error, "ack not sent");
     }
 }
@@ -153,7 +153,7 @@ pub(super) async fn handle_command(
         }
         CommandAction::Release => ask_vision(requests, VisionRequest::Release).await,
     };
-    ack(link, &command, outcome).await;
+    ack(link, &command, outcome);
 }
 
 pub(super) fn apply_stream_change(settings: &mut StreamSettings, change: &StreamChange) {

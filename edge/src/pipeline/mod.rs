@@ -17,8 +17,10 @@
 //! is always this frame's. The detector thread runs at a lower scheduling priority
 //! (nice +[`DETECTOR_NICE`]): on a busy core, capture, tracking and publishing win and
 //! the detector falls behind (fewer detections), not the tracks.
-//! The async side publishes tracks, status and acks, handles commands, and runs the
-//! MCU link, the simulator and the journal queryable.
+//! The async side journals tracks, status and acks and hands them to the link's
+//! uplink threads (`link::publisher`: it never waits on the network, so a congested
+//! uplink cannot hold a command back), handles commands, and runs the MCU link, the
+//! simulator and the journal queryable.
 //! **Invariant:** a `Stop` reaches the MCU before its ack is sent, and on shutdown the
 //! MCU is stopped before the journal is flushed and the liveliness token withdrawn.
 
@@ -296,10 +298,10 @@ pub async fn run_observed(
             update = tracks_rx.recv() => match update {
                 Some(mut update) => {
                     update.timings.capture_to_publish_us = u32::try_from(now_us().saturating_sub(update.captured_at_us)).unwrap_or(u32::MAX);
-                    // CPU time of this worker thread: the journal append and the put
-                    // (which does not yield on an uncongested link).
+                    // CPU time of this worker thread: the journal append and the hand-off
+                    // to the tracks uplink (its thread does the put).
                     let cpu = CpuTimer::start();
-                    if let Err(error) = link.send_tracks(update).await
+                    if let Err(error) = link.send_tracks(update)
                         && let Some(suppressed) = warns.allow("track send", Instant::now())
                     {
                         tracing::warn!(robot_id = %robot_id, %error, suppressed, "track update not sent");
@@ -338,11 +340,11 @@ pub async fn run_observed(
                         operator_contact(&robot_id, &mut last_contact, &shared, &mcu, Some(desired_mode)).await;
                     }
                     record(&link, &command);
-                    ack(&link, &command, rejection.into()).await;
+                    ack(&link, &command, rejection.into());
                 }
                 Some(Intake::Replayed { command, rejection }) => {
                     record(&link, &command);
-                    ack(&link, &command, rejection.into()).await;
+                    ack(&link, &command, rejection.into());
                 }
                 Some(Intake::Malformed(_)) => {}
                 None => break, // the session closed
@@ -363,7 +365,7 @@ pub async fn run_observed(
                     Some((previous, at)) => at.elapsed() >= STATUS_PERIOD || status_changed(previous, &status),
                 };
                 if due {
-                    if let Err(error) = link.send_status(status.clone()).await {
+                    if let Err(error) = link.send_status(status.clone()) {
                         tracing::warn!(robot_id = %robot_id, %error, "status not sent");
                     }
                     last_status = Some((status, Instant::now()));
@@ -390,7 +392,7 @@ pub async fn run_observed(
     }
     // Track updates already made still go into the journal.
     while let Ok(update) = tracks_rx.try_recv() {
-        let _ = link.send_tracks(update).await;
+        let _ = link.send_tracks(update);
     }
     link_cancel.cancel();
     let _ = mcu_task.await;
