@@ -9,6 +9,8 @@
 //! - The whole edge service (synthetic camera, the in-process MCU simulator): a STOP
 //!   sent meanwhile must reach the MCU while the flood is still blocked, and its ack
 //!   must reach the shore once the uplink flows again.
+//! - The same with a journal reply blocked on the congested uplink, on a runtime of
+//!   one worker: the reply must not hold the worker the command loop needs.
 //! - `EdgeLink` alone: sends never wait; what overflows the tracks uplink's queue is
 //!   counted and dropped live but kept in the journal.
 
@@ -21,7 +23,8 @@ use std::time::{Duration, Instant};
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::ZenohSettings;
 use seatrack_common::wire::{
-    self, AckOutcome, CommandAck, CommandAction, JournalCountQuery, TrackUpdate,
+    self, AckOutcome, CommandAck, CommandAction, JournalCountQuery, JournalPage, JournalQuery,
+    TrackUpdate,
 };
 use seatrack_edge::link::journal::{Journal, JournalCaps, SharedJournal};
 use seatrack_edge::link::publisher::{EdgeLink, TRACKS_PRIORITY, UPLINK_QUEUE};
@@ -34,7 +37,7 @@ use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
 use zenoh::Wait;
 use zenoh::handlers::FifoChannel;
-use zenoh::qos::CongestionControl;
+use zenoh::qos::{CongestionControl, Priority};
 
 use crate::edge_service::{command, config};
 
@@ -156,9 +159,9 @@ impl Joined {
         .await;
     }
 
-    /// Pauses the uplink and floods it on the tracks' priority until a put stays
-    /// blocked: from then on, every put on that priority blocks.
-    async fn congest(&self) -> Flood {
+    /// Pauses the uplink and floods it on `priority` until a put stays blocked:
+    /// from then on, every put on that priority blocks.
+    async fn congest(&self, priority: Priority) -> Flood {
         let key = "seatrack-test/uplink-flood";
         let sink = within(
             "the flood's subscriber",
@@ -170,7 +173,7 @@ impl Joined {
             "the flood's publisher",
             self.edge
                 .declare_publisher(key)
-                .priority(TRACKS_PRIORITY)
+                .priority(priority)
                 .congestion_control(CongestionControl::Block),
         )
         .await
@@ -240,10 +243,13 @@ impl Flood {
     }
 }
 
-#[tokio::test(flavor = "multi_thread")]
-async fn a_stop_is_obeyed_while_the_uplink_is_congested() {
+/// The whole edge service behind a congested uplink (flooded on `priority`); with
+/// `journal_query`, the shore asks for a journal page once it is congested, so the
+/// edge's reply blocks. A STOP must reach the MCU while the flood is still blocked,
+/// and its ack the shore once the uplink flows again.
+async fn stop_while_congested(robot_id: &str, priority: Priority, journal_query: bool) {
     let dir = tempfile::tempdir().unwrap();
-    let robot_id = RobotId::new("sphere-95").unwrap();
+    let robot_id = RobotId::new(robot_id).unwrap();
     let joined = Joined::open(dir.path()).await;
     let shore = &joined.shore;
     let acks = within(
@@ -306,7 +312,29 @@ async fn a_stop_is_obeyed_while_the_uplink_is_congested() {
     .await
     .unwrap();
 
-    let flood = joined.congest().await;
+    let flood = joined.congest(priority).await;
+    let page = if journal_query {
+        let query = JournalQuery {
+            since: 0,
+            limit: 100,
+        };
+        let replies = within(
+            "the journal query",
+            shore.get(format!(
+                "{}?{}",
+                robot_id.key(Topic::Journal),
+                query.to_parameters()
+            )),
+        )
+        .await
+        .unwrap();
+        // The query crosses the open direction at once; give the edge the moment it
+        // takes to read the page and block in its reply.
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        Some(replies)
+    } else {
+        None
+    };
     // The STOP crosses the relay's open direction and must reach the MCU while the
     // uplink is still congested.
     let stop = command(&robot_id, "stop-congested", CommandAction::Stop);
@@ -335,12 +363,32 @@ async fn a_stop_is_obeyed_while_the_uplink_is_congested() {
     })
     .await;
     assert_eq!(ack.outcome, AckOutcome::Accepted);
+    if let Some(replies) = page {
+        let reply = within("the journal reply", replies.recv_async())
+            .await
+            .unwrap();
+        let page: JournalPage =
+            wire::decode(&reply.result().expect("a page").payload().to_bytes()).unwrap();
+        assert!(!page.entries.is_empty());
+    }
 
     shutdown.cancel();
     within("the service to stop", service)
         .await
         .unwrap()
         .unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_stop_is_obeyed_while_the_uplink_is_congested() {
+    stop_while_congested("sphere-95", TRACKS_PRIORITY, false).await;
+}
+
+/// One worker, so a reply blocked on it would hold the command loop too.
+#[tokio::test(flavor = "multi_thread", worker_threads = 1)]
+async fn a_stop_is_obeyed_while_a_journal_reply_is_blocked() {
+    // A get's reply goes at the query's priority, `Data` by default.
+    stop_while_congested("sphere-97", Priority::Data, true).await;
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -368,7 +416,7 @@ async fn a_full_uplink_drops_live_copies_and_the_journal_keeps_them() {
         .edge_sees_subscriber(robot_id.key(Topic::Tracks).to_string())
         .await;
 
-    let flood = joined.congest().await;
+    let flood = joined.congest(TRACKS_PRIORITY).await;
     // Every send returns at once; the uplink's thread takes at most one and blocks in
     // its put, the queue holds UPLINK_QUEUE, the newest of the rest are dropped live.
     let mut update: TrackUpdate = example("TrackUpdate");

@@ -4,12 +4,16 @@
 //!
 //! Answers are read from a snapshot of the journal's segments ([`SharedJournal`]), so
 //! a backfill paging the journal never holds the lock the publisher appends under.
+//! Reading and replying run on tokio's blocking pool, one query at a time: a reply
+//! blocks its thread while the uplink is congested (see `publisher`), and that
+//! thread must not be one of the runtime's workers.
 
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::wire::{self, JournalRequest};
 
 use tokio_util::sync::CancellationToken;
 
+use zenoh::Wait;
 use zenoh::handlers::FifoChannelHandler;
 use zenoh::query::{Query, Queryable};
 
@@ -44,7 +48,8 @@ pub async fn declare(
 /// Answers journal queries until `shutdown` is cancelled.
 ///
 /// A query with bad parameters gets a Zenoh error reply naming the problem; reading
-/// the journal happens on the blocking pool so disk I/O never stalls the runtime.
+/// the journal and replying happen on the blocking pool, so neither disk I/O nor a
+/// congested uplink stalls the runtime.
 pub async fn serve(
     session: zenoh::Session,
     robot_id: RobotId,
@@ -81,27 +86,32 @@ pub async fn serve_declared(
             },
         };
         let parsed = JournalRequest::parse(query.parameters().as_str());
-        let reply = match parsed {
-            Ok(request) => {
-                let journal = journal.clone();
-                let robot_id = robot_id.clone();
-                tokio::task::spawn_blocking(move || {
-                    answer(&journal, &robot_id, request).map_err(|e| e.to_string())
-                })
-                .await
-                .unwrap_or_else(|e| Err(format!("journal reader failed: {e}")))
+        let journal = journal.clone();
+        let thread_robot_id = robot_id.clone();
+        // The read and the reply both on the blocking pool: the reply is put with the
+        // query's congestion control (`Block` for a get), and Zenoh's put blocks its
+        // thread while the uplink is congested, which must never be a runtime worker.
+        let sent = tokio::task::spawn_blocking(move || {
+            let reply = parsed
+                .map_err(|error| error.to_string())
+                .and_then(|request| {
+                    answer(&journal, &thread_robot_id, request).map_err(|e| e.to_string())
+                });
+            match reply {
+                Ok(payload) => query.reply(query.key_expr().clone(), payload).wait(),
+                Err(message) => {
+                    tracing::warn!(robot_id = %thread_robot_id, %message, "journal query refused");
+                    query.reply_err(message).wait()
+                }
             }
-            Err(error) => Err(error.to_string()),
-        };
-        let sent = match reply {
-            Ok(payload) => query.reply(query.key_expr().clone(), payload).await,
-            Err(message) => {
-                tracing::warn!(robot_id = %robot_id, %message, "journal query refused");
-                query.reply_err(message).await
+        })
+        .await;
+        match sent {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => {
+                tracing::warn!(robot_id = %robot_id, error = %e, "journal reply not sent")
             }
-        };
-        if let Err(e) = sent {
-            tracing::warn!(robot_id = %robot_id, error = %e, "journal reply not sent");
+            Err(e) => tracing::error!(robot_id = %robot_id, error = %e, "journal reader failed"),
         }
     }
 }
