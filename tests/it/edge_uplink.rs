@@ -12,7 +12,8 @@
 //! - The same with a journal reply blocked on the congested uplink, on a runtime of
 //!   one worker: the reply must not hold the worker the command loop needs.
 //! - `EdgeLink` alone: sends never wait; what overflows the tracks uplink's queue is
-//!   counted and dropped live but kept in the journal.
+//!   counted and dropped live but kept in the journal; and closing the link while
+//!   the uplink is stalled returns after `CLOSE_DRAIN`, the journal holding it all.
 
 use std::net::SocketAddr;
 use std::path::Path;
@@ -448,4 +449,55 @@ async fn a_full_uplink_drops_live_copies_and_the_journal_keeps_them() {
     }
     within("close", link.close()).await.unwrap();
     assert!(tracks.is_empty(), "nothing after the last queued update");
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn closing_on_a_stalled_uplink_does_not_wait_for_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let robot_id = RobotId::new("sphere-98").unwrap();
+    let joined = Joined::open(dir.path()).await;
+    let _tracks = within(
+        "tracks",
+        joined
+            .shore
+            .declare_subscriber(robot_id.key(Topic::Tracks).to_string())
+            .callback(|_| {}),
+    )
+    .await
+    .unwrap();
+    let journal = SharedJournal::new(
+        Journal::open(dir.path().join("journal"), JournalCaps::default()).unwrap(),
+    );
+    let link = EdgeLink::open(&joined.edge, robot_id.clone(), journal.clone())
+        .await
+        .unwrap();
+    joined
+        .edge_sees_subscriber(robot_id.key(Topic::Tracks).to_string())
+        .await;
+
+    let flood = joined.congest(TRACKS_PRIORITY).await;
+    let mut update: TrackUpdate = example("TrackUpdate");
+    update.robot_id = robot_id.clone();
+    for frame_seq in 0..5 {
+        update.frame_seq = frame_seq;
+        link.send_tracks(update.clone()).unwrap();
+    }
+    // The tracks uplink is stuck in its put (for Zenoh's 60 s here): close gives it
+    // CLOSE_DRAIN, then leaves the rest to the journal, flushed.
+    within("close on a stalled uplink", link.close())
+        .await
+        .unwrap();
+    assert!(flood.still_blocked(), "the uplink stayed stalled");
+    let reopened = Journal::open(dir.path().join("journal"), JournalCaps::default()).unwrap();
+    let count = reopened
+        .count(
+            &robot_id,
+            JournalCountQuery {
+                since: 0,
+                until: None,
+            },
+        )
+        .unwrap();
+    assert_eq!(count.tracks, 5, "every update is in the journal's files");
+    flood.release(&joined.relay).await;
 }
