@@ -98,7 +98,7 @@ pub struct Tail {
     /// The vision thread's wall time on the frame (candidates and the tracker).
     pub track_ms: f64,
     /// Capture timestamp to the hand-off to the tracks uplink (the track above,
-    /// then the queue to the async loop, journaling).
+    /// then the controller and the journal append, all on the vision thread).
     pub to_publish_ms: f64,
     /// Hand-off to the uplink to the subscriber's callback (the uplink thread's
     /// put, Zenoh on both sides).

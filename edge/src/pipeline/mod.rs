@@ -6,7 +6,8 @@
 //! hands frames to the **vision** thread through a bounded queue of 2 (a full queue
 //! drops the new frame: capture never waits). The vision thread runs the locked
 //! tracker and the controller on every frame, drives the MCU (latest-wins, never
-//! waits), sends the frame's `TrackUpdate`, then hands every `detect_every`-th frame
+//! waits), journals the frame's `TrackUpdate` and hands it to the link's tracks
+//! uplink (its own thread puts it: `link::publisher`), then hands every `detect_every`-th frame
 //! to the **detector** thread ([`detector`]: latest-only, one pending frame, shared
 //! through an `Arc`, not copied) and encodes JPEGs at the stream rate. Detector runs
 //! come back over a channel and are folded into the candidate tracker (and the lock
@@ -17,10 +18,10 @@
 //! is always this frame's. The detector thread runs at a lower scheduling priority
 //! (nice +[`DETECTOR_NICE`]): on a busy core, capture, tracking and publishing win and
 //! the detector falls behind (fewer detections), not the tracks.
-//! The async side journals tracks, status and acks and hands them to the link's
-//! uplink threads (`link::publisher`: it never waits on the network, so a congested
-//! uplink cannot hold a command back), handles commands, and runs the MCU link, the
-//! simulator and the journal queryable.
+//! The async side journals status and acks and hands them to their uplinks the same
+//! way (neither side ever waits on the network, so a congested uplink cannot hold a
+//! command back), handles commands, and runs the MCU link, the simulator and the
+//! journal queryable.
 //! **Invariant:** a `Stop` reaches the MCU before its ack is sent, and on shutdown the
 //! MCU is stopped before the journal is flushed and the liveliness token withdrawn.
 
@@ -40,12 +41,11 @@ use commands::{ack, handle_command, operator_contact, record};
 use status::{build_status, status_changed};
 use vision::{VisionContext, vision_loop};
 
-use seatrack_common::time::now_us;
 use seatrack_common::wire::{
     BoxNorm, CommandAction, ControllerOutput, LinkState, RejectReason, Rejection, RobotStatus,
-    StageRates, StreamSettings, TrackUpdate,
+    StageRates, StreamSettings,
 };
-use tokio::sync::{mpsc, oneshot, watch};
+use tokio::sync::{oneshot, watch};
 use tokio_util::sync::CancellationToken;
 
 use crate::config::EdgeConfig;
@@ -58,16 +58,13 @@ use crate::robot::mcu::Mode;
 use crate::robot::mcu_link::{McuLink, McuLinkConfig};
 use crate::robot::sim::{self, SimConfig, SimConnector};
 use crate::robot::transport::{Connector, McuSpec, McuSpecError};
-use crate::stages::{CpuTimer, Stage, StageStats};
+use crate::stages::StageStats;
 use crate::vision::detect::DetectError;
 use crate::vision::frame::Frame;
 use crate::vision::source::{SourceError, SourceSpec};
-use crate::warn_limit::WarnLimit;
 
 /// Frames waiting between capture and vision; more are dropped at capture.
 const FRAME_QUEUE: usize = 2;
-/// Track updates waiting between vision and the publisher.
-const TRACK_QUEUE: usize = 256;
 /// How often the status is checked for changes (it is sent at 1 Hz regardless).
 const STATUS_POLL: Duration = Duration::from_millis(100);
 const STATUS_PERIOD: Duration = Duration::from_secs(1);
@@ -236,7 +233,8 @@ pub async fn run_observed(
     let threads_stop = Arc::new(AtomicBool::new(false));
     let (frames_tx, frames_rx) = std_mpsc::sync_channel::<Captured>(FRAME_QUEUE);
     let (requests_tx, requests_rx) = std_mpsc::channel::<VisionRequest>();
-    let (tracks_tx, mut tracks_rx) = mpsc::channel::<TrackUpdate>(TRACK_QUEUE);
+    // Dropped when the vision thread returns: the loop below notices an early end.
+    let (vision_alive, mut vision_ended) = oneshot::channel::<()>();
     let (mode_tx, mut mode_rx) = watch::channel(Mode::Idle);
     let pose = sim_handle.as_ref().map(|handle| handle.watch());
     let capture = {
@@ -268,10 +266,10 @@ pub async fn run_observed(
             link: link.clone(),
             mcu: mcu.clone(),
             mode_tx,
-            tracks_tx,
         };
         let stop = threads_stop.clone();
         spawn_thread("vision", move || {
+            let _alive = vision_alive;
             let jobs = ctx.detect_jobs.clone();
             vision_loop(ctx, frames_rx, requests_rx, &stop);
             // The detector thread ends with the vision thread.
@@ -291,29 +289,14 @@ pub async fn run_observed(
     let mut mode_open = true;
     let no_contact_limit = config.safety.stop_after_no_contact();
     let mut last_contact = Instant::now();
-    let mut warns = WarnLimit::default();
     loop {
         tokio::select! {
             () = shutdown.cancelled() => break,
-            update = tracks_rx.recv() => match update {
-                Some(mut update) => {
-                    update.timings.capture_to_publish_us = u32::try_from(now_us().saturating_sub(update.captured_at_us)).unwrap_or(u32::MAX);
-                    // CPU time of this worker thread: the journal append and the hand-off
-                    // to the tracks uplink (its thread does the put).
-                    let cpu = CpuTimer::start();
-                    if let Err(error) = link.send_tracks(update)
-                        && let Some(suppressed) = warns.allow("track send", Instant::now())
-                    {
-                        tracing::warn!(robot_id = %robot_id, %error, suppressed, "track update not sent");
-                    }
-                    shared.stages.record(Stage::Publish, cpu.elapsed_us());
-                }
-                None => {
-                    tracing::error!(robot_id = %robot_id, "the vision thread ended");
-                    result = Err(PipelineError::Thread { what: "vision", message: "ended early".into() });
-                    break;
-                }
-            },
+            _ = &mut vision_ended => {
+                tracing::error!(robot_id = %robot_id, "the vision thread ended");
+                result = Err(PipelineError::Thread { what: "vision", message: "ended early".into() });
+                break;
+            }
             changed = mode_rx.changed(), if mode_open => match changed {
                 Ok(()) => {
                     // The link reconciles the MCU to it (and keeps doing so after a
@@ -389,10 +372,6 @@ pub async fn run_observed(
         if !joined {
             tracing::error!(robot_id = %robot_id, thread = name, "thread panicked");
         }
-    }
-    // Track updates already made still go into the journal.
-    while let Ok(update) = tracks_rx.try_recv() {
-        let _ = link.send_tracks(update);
     }
     link_cancel.cancel();
     let _ = mcu_task.await;

@@ -1,6 +1,7 @@
 //! The vision thread: the operator's selections between frames, the detector runs
 //! folded into the `VisionCore`, the locked tracker and the controller on every frame
-//! (drives to the MCU, latest-wins), the frame's `TrackUpdate` to the publisher, every
+//! (drives to the MCU, latest-wins), the frame's `TrackUpdate` journaled and handed to
+//! the tracks uplink (`link::publisher`: never waits on the network), every
 //! `detect_every`-th frame to the detector, and the JPEG stream within its budget.
 
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -11,11 +12,12 @@ use opencv::core::{Mat, Size, Vector};
 use opencv::prelude::*;
 use opencv::{imgcodecs, imgproc};
 use seatrack_common::keys::RobotId;
+use seatrack_common::time::now_us;
 use seatrack_common::wire::{
     BoxNorm, ControllerOutput, FrameMeta, ImageSize, RejectReason, Rejection, StageRates,
     StageTimings, StreamSettings, TrackUpdate,
 };
-use tokio::sync::{mpsc, watch};
+use tokio::sync::watch;
 
 use super::{Captured, Reply, Shared, VisionRequest, detector, elapsed_us, lock};
 use crate::link::budget::FrameBudget;
@@ -39,7 +41,6 @@ pub(super) struct VisionContext {
     pub(super) link: Arc<EdgeLink>,
     pub(super) mcu: McuLink,
     pub(super) mode_tx: watch::Sender<Mode>,
-    pub(super) tracks_tx: mpsc::Sender<TrackUpdate>,
 }
 
 struct Rates {
@@ -171,7 +172,7 @@ pub(super) fn vision_loop(
 
         // The track update.
         let locked_track_id = perception.locked_track_id;
-        let update = TrackUpdate {
+        let mut update = TrackUpdate {
             robot_id: ctx.robot_id.clone(),
             seq: 0,
             frame_seq: frame.frame_seq,
@@ -192,11 +193,18 @@ pub(super) fn vision_loop(
             ?detect_us,
             "frame processed"
         );
-        if ctx.tracks_tx.try_send(update).is_err()
-            && let Some(suppressed) = warns.allow("track queue", Instant::now())
+        // Journaled and handed to the tracks uplink here, before this frame's JPEG
+        // is encoded and offered: the track is always put ahead of its frame, and no
+        // other thread stands between the two.
+        update.timings.capture_to_publish_us =
+            u32::try_from(now_us().saturating_sub(update.captured_at_us)).unwrap_or(u32::MAX);
+        let cpu = CpuTimer::start();
+        if let Err(error) = ctx.link.send_tracks(update)
+            && let Some(suppressed) = warns.allow("track send", Instant::now())
         {
-            tracing::warn!(suppressed, "track update queue full; update dropped");
+            tracing::warn!(robot_id = %ctx.robot_id, %error, suppressed, "track update not journaled");
         }
+        ctx.shared.stages.record(Stage::Publish, cpu.elapsed_us());
 
         // Every Nth frame to the detector, after this frame's update is on its way
         // (on a shared core the detector thread then runs behind it, not before it).
