@@ -14,9 +14,10 @@
 //! *uplink*: a thread of its own that does the puts, fed through a bounded queue
 //! ([`UPLINK_QUEUE`]). A send journals the message and hands it to the queue; a full
 //! queue drops the live copy (counted in [`LinkCounters::uplink_dropped`]), which the
-//! shore backfills from the journal. The pipeline's command loop, which sends tracks
-//! and acks, is therefore always free to take the next command: a STOP is acted on
-//! while the uplink is congested. One thread per topic, so a blocked track put does
+//! shore backfills from the journal. The pipeline's vision thread, which sends the
+//! tracks, never stalls on the network, and its command loop, which sends status and
+//! acks, is always free to take the next command: a STOP is acted on while the
+//! uplink is congested. One thread per topic, so a blocked track put does
 //! not hold an ack back either (Zenoh queues each priority on its own).
 
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -328,6 +329,7 @@ impl Drop for EdgeLink {
 
 /// One topic's publisher, on a thread of its own, fed through a bounded queue.
 struct Uplink {
+    robot_id: RobotId,
     topic: Topic,
     queue: Option<std_mpsc::SyncSender<Vec<u8>>>,
     thread: Option<JoinHandle<()>>,
@@ -353,6 +355,7 @@ impl Uplink {
                 message: e.to_string(),
             })?;
         Ok(Uplink {
+            robot_id: robot_id.clone(),
             topic,
             queue: Some(queue),
             thread: Some(thread),
@@ -369,6 +372,7 @@ impl Uplink {
             let mut warns = self.warns.lock().unwrap_or_else(|p| p.into_inner());
             if let Some(suppressed) = warns.allow("uplink full", Instant::now()) {
                 tracing::warn!(
+                    robot_id = %self.robot_id,
                     topic = self.topic.as_str(),
                     suppressed,
                     "uplink queue full: not published live, left to the shore's backfill"
