@@ -16,14 +16,54 @@ use seatrack_edge::robot::mcu::Mode;
 use seatrack_edge::robot::sim::SimProbe;
 use seatrack_edge::vision::source::export_scenario;
 use seatrack_edge::vision::synthetic::scenarios;
-use seatrack_tests::{SessionPair, wait_until, within};
+use seatrack_tests::{SessionPair, within};
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 use zenoh::handlers::{FifoChannelHandler, RingChannel, RingChannelHandler};
 use zenoh::pubsub::Subscriber;
 use zenoh::sample::Sample;
 
-use crate::edge_service::{command, config};
+use crate::edge_service::{command, command_publisher, config};
+
+/// The edge service running on a session, and what it lets a test watch.
+pub(crate) struct Service {
+    pub(crate) observed: Observed,
+    shutdown: CancellationToken,
+    handle: JoinHandle<Result<(), pipeline::PipelineError>>,
+}
+
+impl Service {
+    /// Starts `pipeline::run_observed` on `session` and waits until it is up.
+    pub(crate) async fn start(config: EdgeConfig, session: zenoh::Session) -> Service {
+        let shutdown = CancellationToken::new();
+        let (observed_tx, observed_rx) = tokio::sync::oneshot::channel();
+        let handle = tokio::spawn(pipeline::run_observed(
+            config,
+            session,
+            shutdown.clone(),
+            move |observed| {
+                let _ = observed_tx.send(observed);
+            },
+        ));
+        let observed = within("the service to come up", observed_rx)
+            .await
+            .expect("the service started");
+        Service {
+            observed,
+            shutdown,
+            handle,
+        }
+    }
+
+    /// Shuts the service down; it must stop cleanly.
+    pub(crate) async fn stop(self) {
+        self.shutdown.cancel();
+        within("the service to stop", self.handle)
+            .await
+            .unwrap()
+            .unwrap();
+    }
+}
 
 /// A running edge service and a shore-side view of it.
 pub(crate) struct Running {
@@ -31,9 +71,7 @@ pub(crate) struct Running {
     pub(crate) pair: SessionPair,
     status: Subscriber<RingChannelHandler<Sample>>,
     acks: Subscriber<FifoChannelHandler<Sample>>,
-    observed: Observed,
-    shutdown: CancellationToken,
-    service: JoinHandle<Result<(), pipeline::PipelineError>>,
+    service: Service,
 }
 
 impl Running {
@@ -55,32 +93,18 @@ impl Running {
         )
         .await
         .unwrap();
-        let shutdown = CancellationToken::new();
-        let (observed_tx, observed_rx) = tokio::sync::oneshot::channel();
-        let service = tokio::spawn(pipeline::run_observed(
-            config,
-            pair.listener.clone(),
-            shutdown.clone(),
-            move |observed| {
-                let _ = observed_tx.send(observed);
-            },
-        ));
-        let observed = within("the service to come up", observed_rx)
-            .await
-            .expect("the service started");
+        let service = Service::start(config, pair.listener.clone()).await;
         Running {
             robot_id,
             pair,
             status,
             acks,
-            observed,
-            shutdown,
             service,
         }
     }
 
     fn sim(&self) -> &SimProbe {
-        self.observed.sim.as_ref().expect("mcu = sim")
+        self.service.observed.sim.as_ref().expect("mcu = sim")
     }
 
     /// Waits for a status that satisfies `condition`.
@@ -115,18 +139,7 @@ impl Running {
 
     /// Publishes a command and waits for its ack.
     pub(crate) async fn command(&self, command_id: &str, action: CommandAction) -> CommandAck {
-        let commands = within(
-            "commands",
-            self.pair
-                .connector
-                .declare_publisher(self.robot_id.key(Topic::Cmd).to_string()),
-        )
-        .await
-        .unwrap();
-        wait_until("the edge's command subscriber", async || {
-            commands.matching_status().await.unwrap().matching()
-        })
-        .await;
+        let commands = command_publisher(&self.pair.connector, &self.robot_id).await;
         let command = command(&self.robot_id, command_id, action);
         commands.put(wire::encode(&command)).await.unwrap();
         within("the ack", async {
@@ -143,11 +156,7 @@ impl Running {
     }
 
     pub(crate) async fn stop(self) {
-        self.shutdown.cancel();
-        within("the service to stop", self.service)
-            .await
-            .unwrap()
-            .unwrap();
+        self.service.stop().await;
     }
 }
 

@@ -17,6 +17,7 @@ use seatrack_edge::pipeline;
 use seatrack_tests::{SessionPair, wait_until, within};
 use tokio_util::sync::CancellationToken;
 use zenoh::handlers::RingChannel;
+use zenoh::pubsub::Publisher;
 use zenoh::sample::SampleKind;
 
 pub(crate) fn config(robot_id: &str, journal: &std::path::Path) -> EdgeConfig {
@@ -37,6 +38,25 @@ pub(crate) fn command(robot_id: &RobotId, command_id: &str, action: CommandActio
     command.issued_at_us = now_us();
     command.action = action;
     command
+}
+
+/// A publisher on `robot_id`'s command key, once the edge's command subscriber has
+/// reached `session`.
+pub(crate) async fn command_publisher(
+    session: &zenoh::Session,
+    robot_id: &RobotId,
+) -> Publisher<'static> {
+    let commands = within(
+        "commands",
+        session.declare_publisher(robot_id.key(Topic::Cmd).to_string()),
+    )
+    .await
+    .unwrap();
+    wait_until("the edge's command subscriber", async || {
+        commands.matching_status().await.unwrap().matching()
+    })
+    .await;
+    commands
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -84,13 +104,6 @@ async fn the_edge_service_publishes_and_obeys_the_operator() {
     )
     .await
     .unwrap();
-    let commands = within(
-        "commands",
-        shore.declare_publisher(robot_id.key(Topic::Cmd).to_string()),
-    )
-    .await
-    .unwrap();
-
     let shutdown = CancellationToken::new();
     let service = tokio::spawn(pipeline::run(
         config(robot_id.as_str(), dir.path()),
@@ -139,11 +152,8 @@ async fn the_edge_service_publishes_and_obeys_the_operator() {
     .unwrap();
     assert!(!first_status.operator_stop);
 
-    // Commands: wait until the edge's command subscriber is matched.
-    wait_until("the edge's command subscriber", async || {
-        commands.matching_status().await.unwrap().matching()
-    })
-    .await;
+    // Commands: once the edge's command subscriber is matched.
+    let commands = command_publisher(shore, &robot_id).await;
     let send_and_ack = async |cmd: Command| -> CommandAck {
         commands.put(wire::encode(&cmd)).await.unwrap();
         within("the ack", async {

@@ -29,18 +29,17 @@ use seatrack_common::wire::{
 };
 use seatrack_edge::link::journal::{Journal, JournalCaps, SharedJournal};
 use seatrack_edge::link::publisher::{EdgeLink, TRACKS_PRIORITY, UPLINK_QUEUE};
-use seatrack_edge::pipeline;
 use seatrack_edge::robot::mcu::Mode;
 use seatrack_tests::{ANY_PORT, example, open_listening, open_session, wait_until, within};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::watch;
-use tokio_util::sync::CancellationToken;
 use zenoh::Wait;
 use zenoh::handlers::FifoChannel;
 use zenoh::qos::{CongestionControl, Priority};
 
-use crate::edge_service::{command, config};
+use crate::edge_faults::Service;
+use crate::edge_service::{command, command_publisher, config};
 
 /// One flood message: a handful fill the loopback socket buffers.
 const FLOOD_BYTES: usize = 1 << 20;
@@ -149,6 +148,20 @@ impl Joined {
         ))
         .await;
         Joined { shore, relay, edge }
+    }
+
+    /// An `EdgeLink` for `robot_id` on the edge's session, journaling into
+    /// `dir/journal`, once the shore's subscriber of its tracks (declared before)
+    /// has reached the edge.
+    async fn open_link(&self, dir: &Path, robot_id: &RobotId) -> (SharedJournal, EdgeLink) {
+        let journal =
+            SharedJournal::new(Journal::open(dir.join("journal"), JournalCaps::default()).unwrap());
+        let link = EdgeLink::open(&self.edge, robot_id.clone(), journal.clone())
+            .await
+            .unwrap();
+        self.edge_sees_subscriber(robot_id.key(Topic::Tracks).to_string())
+            .await;
+        (journal, link)
     }
 
     /// Waits until the shore's subscription to `key` has reached the edge.
@@ -274,31 +287,14 @@ async fn stop_while_congested(robot_id: &str, priority: Priority, journal_query:
             .unwrap(),
         );
     }
-    let commands = within(
-        "commands",
-        shore.declare_publisher(robot_id.key(Topic::Cmd).to_string()),
-    )
-    .await
-    .unwrap();
 
-    let shutdown = CancellationToken::new();
-    let (observed_tx, observed_rx) = tokio::sync::oneshot::channel();
-    let service = tokio::spawn(pipeline::run_observed(
+    let service = Service::start(
         config(robot_id.as_str(), &dir.path().join("journal")),
         joined.edge.clone(),
-        shutdown.clone(),
-        move |observed| {
-            let _ = observed_tx.send(observed);
-        },
-    ));
-    let observed = within("the service to come up", observed_rx)
-        .await
-        .expect("the service started");
-    let sim = observed.sim.expect("mcu = sim");
-    wait_until("the edge's command subscriber", async || {
-        commands.matching_status().await.unwrap().matching()
-    })
+    )
     .await;
+    let sim = service.observed.sim.clone().expect("mcu = sim");
+    let commands = command_publisher(shore, &robot_id).await;
     for topic in [Topic::Tracks, Topic::Status] {
         joined
             .edge_sees_subscriber(robot_id.key(topic).to_string())
@@ -373,11 +369,7 @@ async fn stop_while_congested(robot_id: &str, priority: Priority, journal_query:
         assert!(!page.entries.is_empty());
     }
 
-    shutdown.cancel();
-    within("the service to stop", service)
-        .await
-        .unwrap()
-        .unwrap();
+    service.stop().await;
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -407,15 +399,7 @@ async fn a_full_uplink_drops_live_copies_and_the_journal_keeps_them() {
     )
     .await
     .unwrap();
-    let journal = SharedJournal::new(
-        Journal::open(dir.path().join("journal"), JournalCaps::default()).unwrap(),
-    );
-    let link = EdgeLink::open(&joined.edge, robot_id.clone(), journal.clone())
-        .await
-        .unwrap();
-    joined
-        .edge_sees_subscriber(robot_id.key(Topic::Tracks).to_string())
-        .await;
+    let (journal, link) = joined.open_link(dir.path(), &robot_id).await;
 
     let flood = joined.congest(TRACKS_PRIORITY).await;
     // Every send returns at once; the uplink's thread takes at most one and blocks in
@@ -465,15 +449,7 @@ async fn closing_on_a_stalled_uplink_does_not_wait_for_it() {
     )
     .await
     .unwrap();
-    let journal = SharedJournal::new(
-        Journal::open(dir.path().join("journal"), JournalCaps::default()).unwrap(),
-    );
-    let link = EdgeLink::open(&joined.edge, robot_id.clone(), journal.clone())
-        .await
-        .unwrap();
-    joined
-        .edge_sees_subscriber(robot_id.key(Topic::Tracks).to_string())
-        .await;
+    let (_journal, link) = joined.open_link(dir.path(), &robot_id).await;
 
     let flood = joined.congest(TRACKS_PRIORITY).await;
     let mut update: TrackUpdate = example("TrackUpdate");
