@@ -237,7 +237,7 @@ impl EdgeLink {
             *seq_of(&mut message) = seq;
             record(message.clone())
         })?;
-        uplink.offer(wire::encode(&message), &self.counters);
+        uplink.offer(wire::encode(&message));
         Ok(seq)
     }
 
@@ -331,6 +331,7 @@ impl Drop for EdgeLink {
 struct Uplink {
     robot_id: RobotId,
     topic: Topic,
+    counters: Arc<LinkCounters>,
     queue: Option<std_mpsc::SyncSender<Vec<u8>>>,
     thread: Option<JoinHandle<()>>,
     /// Held only when a message is dropped.
@@ -345,10 +346,10 @@ impl Uplink {
         counters: &Arc<LinkCounters>,
     ) -> Result<Uplink, LinkError> {
         let (queue, queued) = std_mpsc::sync_channel(UPLINK_QUEUE);
-        let (counters, thread_robot_id) = (counters.clone(), robot_id.clone());
+        let (thread_counters, thread_robot_id) = (counters.clone(), robot_id.clone());
         let thread = std::thread::Builder::new()
             .name(format!("{}-{robot_id}", topic.as_str()))
-            .spawn(move || publish_queued(&publisher, &queued, &counters, &thread_robot_id))
+            .spawn(move || publish_queued(&publisher, &queued, &thread_counters, &thread_robot_id))
             .map_err(|e| LinkError::Declare {
                 what: "an uplink thread",
                 key: robot_id.key(topic).to_string(),
@@ -357,18 +358,19 @@ impl Uplink {
         Ok(Uplink {
             robot_id: robot_id.clone(),
             topic,
+            counters: counters.clone(),
             queue: Some(queue),
             thread: Some(thread),
             warns: Mutex::new(WarnLimit::default()),
         })
     }
 
-    /// Queues `payload` for the thread; never waits. A full (or closed) queue drops
-    /// it, counted in `counters`.
-    fn offer(&self, payload: Vec<u8>, counters: &LinkCounters) {
+    /// Queues `payload` for the thread; never waits. A full queue (or an ended
+    /// thread) drops it, counted in `uplink_dropped`; after `close` it is ignored.
+    fn offer(&self, payload: Vec<u8>) {
         let Some(queue) = &self.queue else { return };
         if queue.try_send(payload).is_err() {
-            counters.uplink_dropped.fetch_add(1, Ordering::Relaxed);
+            self.counters.uplink_dropped.fetch_add(1, Ordering::Relaxed);
             let mut warns = self.warns.lock().unwrap_or_else(|p| p.into_inner());
             if let Some(suppressed) = warns.allow("uplink full", Instant::now()) {
                 tracing::warn!(
