@@ -95,7 +95,12 @@ pub async fn serve_declared(
             let reply = parsed
                 .map_err(|error| error.to_string())
                 .and_then(|request| {
-                    answer(&journal, &thread_robot_id, request).map_err(|e| e.to_string())
+                    // A reader that panics still gets the querier an error reply.
+                    let read = std::panic::AssertUnwindSafe(|| {
+                        answer(&journal, &thread_robot_id, request).map_err(|e| e.to_string())
+                    });
+                    std::panic::catch_unwind(read)
+                        .unwrap_or_else(|_| Err("journal reader failed: it panicked".to_owned()))
                 });
             match reply {
                 Ok(payload) => query.reply(query.key_expr().clone(), payload).wait(),
@@ -111,7 +116,9 @@ pub async fn serve_declared(
             Ok(Err(e)) => {
                 tracing::warn!(robot_id = %robot_id, error = %e, "journal reply not sent")
             }
-            Err(e) => tracing::error!(robot_id = %robot_id, error = %e, "journal reader failed"),
+            Err(e) => {
+                tracing::error!(robot_id = %robot_id, error = %e, "journal reply task failed")
+            }
         }
     }
 }
