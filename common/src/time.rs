@@ -13,9 +13,24 @@ pub fn now_us() -> i64 {
         .unwrap_or(0)
 }
 
+/// Seconds from `then_us` to `now_us` (both unix microseconds), 0 when `then_us`
+/// is later. Timestamps from the network are any `i64` a peer chose: the
+/// difference saturates instead of overflowing.
+pub fn seconds_between(then_us: i64, now_us: i64) -> f64 {
+    now_us.saturating_sub(then_us).max(0) as f64 / 1e6
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn seconds_between_saturates_on_any_timestamps() {
+        assert_eq!(seconds_between(1_000_000, 3_500_000), 2.5);
+        assert_eq!(seconds_between(3_500_000, 1_000_000), 0.0);
+        assert_eq!(seconds_between(i64::MIN, i64::MAX), i64::MAX as f64 / 1e6);
+        assert_eq!(seconds_between(i64::MAX, i64::MIN), 0.0);
+    }
 
     #[test]
     fn now_is_after_2024() {

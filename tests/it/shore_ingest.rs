@@ -828,3 +828,88 @@ async fn a_stalled_fleet_log_never_blocks_zenohs_receive_threads() {
     })
     .await;
 }
+
+/// Capture times are whatever a robot's clock (or an attacker holding a robot's
+/// identity) says. The extremes of `i64` once overflowed the shore's latency and
+/// recording arithmetic and, in a build with overflow checks, killed the one task
+/// that ingests every robot's tracks and frames.
+#[tokio::test(flavor = "multi_thread")]
+async fn extreme_capture_times_are_kept_and_ingest_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open_sqlite_in(dir.path()).await.unwrap();
+    let mut options = crate::shore_support::test_options(dir.path());
+    options.ingest.record_frames_every = Some(std::time::Duration::from_micros(1));
+    let shore = TestShore::start_with(store, dir, Some(options)).await;
+    let mut robot = shore.robot("clock-1").await;
+    robot.ready(&shore).await;
+    let robot_id = robot.robot_id.clone();
+    let mut first = track_update(&robot_id, 1, &[1]);
+    first.captured_at_us = i64::MIN;
+    robot.put_raw(Topic::Tracks, wire::encode(&first)).await;
+    let fleet = shore.running().state.fleet.clone();
+    for (frame_seq, captured_at_us) in [(1, i64::MIN), (2, i64::MAX), (3, i64::MIN), (4, now_us())]
+    {
+        let meta = wire::FrameMeta {
+            robot_id: robot_id.clone(),
+            frame_seq,
+            captured_at_us,
+            image: wire::ImageSize {
+                width_px: 320,
+                height_px: 240,
+            },
+            jpeg_quality: 70,
+        };
+        within(
+            "put frame",
+            robot
+                .session
+                .put(
+                    robot_id.key(Topic::Frame).to_string(),
+                    jpeg(frame_seq as u8),
+                )
+                .attachment(wire::encode(&meta)),
+        )
+        .await
+        .unwrap();
+        let (fleet, id) = (fleet.clone(), robot_id.clone());
+        shore
+            .wait_for("the frame", move |_| {
+                fleet
+                    .latest_frame(&id)
+                    .is_some_and(|f| f.meta.frame_seq == frame_seq)
+            })
+            .await;
+    }
+    let mut second = track_update(&robot_id, 2, &[1]);
+    second.captured_at_us = i64::MAX;
+    robot.put_raw(Topic::Tracks, wire::encode(&second)).await;
+
+    wait_for_seqs(&shore.store, &robot_id, &[1, 2]).await;
+    let stored = shore
+        .store
+        .tracks(&robot_id, TimeRange::default(), None, 10)
+        .await
+        .unwrap();
+    assert_eq!(
+        stored
+            .iter()
+            .map(|t| t.update.captured_at_us)
+            .collect::<Vec<_>>(),
+        [i64::MIN, i64::MAX],
+        "stored as sent"
+    );
+    // Recording is paced by the shore's clock, so the frames' own times neither
+    // stop nor skip it: every frame is recorded (one a microsecond at most, and
+    // each arrived after the one before was ingested).
+    let recorded = shore.store.clone();
+    let id = robot_id.clone();
+    wait_until("all four frames recorded", async || {
+        recorded
+            .frames(&id, Default::default(), 10)
+            .await
+            .unwrap()
+            .len()
+            == 4
+    })
+    .await;
+}

@@ -229,6 +229,37 @@ async fn a_slow_client_gets_the_latest_frame_only() {
     );
 }
 
+/// A robot's capture times reach the session as sent; at the extremes of `i64`
+/// the session's latency metric once overflowed and, with overflow checks, ended
+/// the viewer's session.
+#[tokio::test(flavor = "multi_thread")]
+async fn extreme_capture_times_reach_the_client() {
+    let fleet = Arc::new(Fleet::new());
+    let metrics = Arc::new(Metrics::new());
+    let mut client = client(&fleet, &metrics);
+    client.next_json().await;
+    client.subscribe(&["*"], true).await;
+    let robot_id = RobotId::new("r1").unwrap();
+    for (seq, captured_at_us) in [(1, i64::MIN), (2, i64::MAX)] {
+        let mut update = track_update(&robot_id, seq, &[1]);
+        update.captured_at_us = captured_at_us;
+        fleet.update_tracks(Arc::new(update), 0);
+        let track = client.next_json().await;
+        assert_eq!(track["update"]["captured_at_us"], captured_at_us, "{track}");
+        let mut meta = frame(&robot_id, seq).meta.clone();
+        meta.captured_at_us = captured_at_us;
+        fleet.update_frame(Arc::new(Frame::new(meta, Bytes::from(jpeg(seq as u8)), 0)));
+        loop {
+            if let WsOut::Binary(bytes) = client.next().await {
+                let (header, _) = decode_frame(&bytes).expect("a frame message");
+                assert_eq!(header["captured_at_us"], captured_at_us, "{header}");
+                break;
+            }
+        }
+    }
+    assert_eq!(metrics.websocket_clients.get(), 1);
+}
+
 #[tokio::test(flavor = "multi_thread")]
 async fn a_client_that_falls_behind_is_told_and_resynchronised() {
     let fleet = Arc::new(Fleet::new());

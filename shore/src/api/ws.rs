@@ -24,7 +24,7 @@ use axum::response::Response;
 use bytes::Bytes;
 use futures_util::{Sink, SinkExt, Stream, StreamExt};
 use seatrack_common::keys::{KeyError, RobotId};
-use seatrack_common::time::now_us;
+use seatrack_common::time::{now_us, seconds_between};
 use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast::error::{RecvError, TryRecvError};
 use tokio_util::sync::CancellationToken;
@@ -268,7 +268,7 @@ pub async fn run_session<I, O>(
                     && let Some(frame) = pending_frames.remove(&robot_id)
                 {
                     open = outgoing.send(WsOut::Binary(frame.encoded_once(encode_frame))).await.is_ok();
-                    metrics.capture_to_websocket.observe((now_us() - frame.meta.captured_at_us).max(0) as f64 / 1e6);
+                    metrics.capture_to_websocket.observe(seconds_between(frame.meta.captured_at_us, now_us()));
                     last_frame_sent = Some(robot_id);
                 }
             }
@@ -332,7 +332,7 @@ async fn forward_live<O: Sink<WsOut> + Unpin>(
     if let LiveMessage::Track(update) = &live.message {
         metrics
             .capture_to_websocket
-            .observe((now_us() - update.captured_at_us).max(0) as f64 / 1e6);
+            .observe(seconds_between(update.captured_at_us, now_us()));
     }
     sent
 }

@@ -119,7 +119,7 @@ impl Dispatch {
     }
 
     fn observe_latency(&self, topic: Topic, captured_at_us: i64, received_at_us: i64) {
-        let seconds = (received_at_us - captured_at_us).max(0) as f64 / 1e6;
+        let seconds = seatrack_common::time::seconds_between(captured_at_us, received_at_us);
         self.metrics
             .capture_to_ingest
             .get_or_create(&vec![("topic", topic.as_str().to_owned())])

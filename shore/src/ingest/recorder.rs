@@ -90,12 +90,15 @@ impl Recorder {
         let mut state = self.state();
         let last = state.last_recorded.get(&frame.meta.robot_id).copied();
         let every_us = i64::try_from(every.as_micros()).unwrap_or(i64::MAX);
-        if last.is_some_and(|last| frame.meta.captured_at_us - last < every_us) {
+        // Paced by the shore's own clock: a robot's capture times are whatever its
+        // clock (or an attacker) says, and must neither stop the recording (a clock
+        // stepped back) nor speed it up.
+        if last.is_some_and(|last| frame.received_at_us.saturating_sub(last) < every_us) {
             return;
         }
         state
             .last_recorded
-            .insert(frame.meta.robot_id.clone(), frame.meta.captured_at_us);
+            .insert(frame.meta.robot_id.clone(), frame.received_at_us);
         let robot_id = frame.meta.robot_id.clone();
         if self.queue.try_send(frame).is_err() {
             state.dropped += 1;
