@@ -475,7 +475,9 @@ async fn garbage_on_every_input_is_refused_and_counted_and_loses_nothing() {
     )
     .await;
 
-    // Journal replies: a robot whose journal answers garbage, then another robot's page.
+    // Journal replies: a robot whose journal answers garbage, then another robot's
+    // page, then a page whose entry's sequence number is past the fleet log's 63 bits
+    // (once an overflow in the cursor arithmetic that ended the backfill task).
     let liar = within(
         "a session",
         open_session(ZenohSettings::loopback(
@@ -494,6 +496,17 @@ async fn garbage_on_every_input_is_refused_and_counted_and_loses_nothing() {
             next_since: None,
             entries: vec![],
         }),
+        wire::encode(&wire::JournalPage {
+            robot_id: liar_id.clone(),
+            first_available_seq: 1,
+            dropped: 0,
+            next_since: None,
+            entries: vec![wire::JournalEntry {
+                seq: u64::MAX,
+                recorded_at_us: now_us(),
+                record: wire::JournalRecord::Track(track_update(&liar_id, 1, &[])),
+            }],
+        }),
     ]));
     let runtime = tokio::runtime::Handle::current();
     let answers = replies.clone();
@@ -510,7 +523,7 @@ async fn garbage_on_every_input_is_refused_and_counted_and_loses_nothing() {
     .await
     .unwrap();
     let mut liar_expected = BTreeMap::new();
-    for count in 1..=2u64 {
+    for count in 1..=3u64 {
         // Each appearance makes the shore backfill, and so read one bad reply.
         let token = within(
             "the liar's token",
@@ -677,7 +690,7 @@ async fn garbage_on_every_input_is_refused_and_counted_and_loses_nothing() {
     );
     assert!(
         metrics.contains(
-            r#"seatrack_shore_malformed_payloads_total{robot_id="liar-3",topic="journal"} 2"#
+            r#"seatrack_shore_malformed_payloads_total{robot_id="liar-3",topic="journal"} 3"#
         ),
         "{metrics}"
     );

@@ -38,7 +38,7 @@ use super::writer::TrackLog;
 use crate::events::Events;
 use crate::fleet::{Fleet, FleetEvent};
 use crate::metrics::Metrics;
-use crate::store::{Store, StoreError, TrackRow, TrackSource};
+use crate::store::{Store, StoreError, TrackRow, TrackSource, to_db};
 
 /// First wait before a robot's arrival backfill is retried when its journal did not
 /// answer; it doubles up to [`BACKFILL_RETRY_MAX`], [`BACKFILL_RETRIES`] runs in all.
@@ -365,6 +365,19 @@ impl Backfill {
             let Some(page) = page else {
                 return Ok(report);
             };
+            // Every sequence number the page gives must fit the fleet log (63 bits):
+            // past it, the cursor arithmetic below would overflow.
+            let sequence_numbers = page
+                .entries
+                .iter()
+                .map(|entry| ("seq", entry.seq))
+                .chain(page.next_since.map(|next| ("next_since", next)))
+                .chain([("first_available_seq", page.first_available_seq)]);
+            for (field, value) in sequence_numbers {
+                if let Err(error) = to_db(field, value) {
+                    return Err(self.refuse(robot_id, error.into()));
+                }
+            }
             report.answered = true;
             report.pages += 1;
             // Entries below the journal's oldest were dropped by its caps. On a robot's
