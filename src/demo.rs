@@ -194,9 +194,7 @@ impl Demo {
         let shutdown = CancellationToken::new();
         let shore_options = ShoreOptions {
             ingest: IngestOptions {
-                record_frames_every: (options.record_frames_fps > 0.0
-                    && options.record_frames_fps.is_finite())
-                .then(|| Duration::from_secs_f64(1.0 / options.record_frames_fps)),
+                record_frames_every: IngestOptions::record_every(options.record_frames_fps),
                 frames_dir: options.data_dir.join("frames"),
                 enrolled: enrolled.map(|robots| robots.into_iter().collect()),
                 ..IngestOptions::default()

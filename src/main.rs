@@ -126,8 +126,7 @@ async fn edge(args: seatrack_edge::cli::EdgeArgs) -> anyhow::Result<()> {
     let config = args.to_config()?;
     if let Some(seconds) = args.bench {
         let report =
-            seatrack_edge::bench::run(config, std::time::Duration::from_secs_f32(seconds.max(1.0)))
-                .await?;
+            seatrack_edge::bench::run(config, std::time::Duration::from_secs_f32(seconds)).await?;
         println!("{report}");
         return Ok(());
     }

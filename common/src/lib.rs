@@ -5,6 +5,7 @@
 //! documented field by field in `docs/protocol.md` (checked against this code by
 //! tests). The crate does no I/O of its own.
 
+pub mod args;
 pub mod keys;
 pub mod session;
 pub mod time;

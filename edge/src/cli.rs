@@ -11,6 +11,7 @@
 
 use std::path::PathBuf;
 
+use seatrack_common::args::number_in;
 use seatrack_common::keys::RobotId;
 use seatrack_common::session::ZenohArgs;
 
@@ -82,7 +83,7 @@ pub struct EdgeArgs {
     pub stop_after_no_contact_s: Option<f32>,
     /// Measure the pipeline for SECONDS (synthetic source, one core, loopback
     /// subscriber) and print the report instead of running the service
-    #[arg(long, value_name = "SECONDS")]
+    #[arg(long, value_name = "SECONDS", value_parser = number_in(1.0f32, 86_400.0))]
     pub bench: Option<f32>,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
@@ -177,6 +178,19 @@ mod tests {
         let cli = Cli::try_parse_from(std::iter::once("edge").chain(args.iter().copied()))
             .map_err(|e| e.to_string())?;
         cli.edge.to_config().map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn a_bench_time_outside_a_second_to_a_day_is_a_usage_error() {
+        for seconds in ["inf", "1e30", "0.5", "NaN"] {
+            let error = parse(&["--bench", seconds]).unwrap_err();
+            assert!(
+                error.contains("must be between 1 and 86400"),
+                "{seconds}: {error}"
+            );
+        }
+        let cli = Cli::try_parse_from(["edge", "--bench", "15"]).unwrap();
+        assert_eq!(cli.edge.bench, Some(15.0));
     }
 
     #[test]

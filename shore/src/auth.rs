@@ -355,6 +355,9 @@ impl Drop for LiveSession<'_> {
     }
 }
 
+/// The longest wait a rate-limited client is told (`Retry-After`).
+pub const MAX_COMMAND_WAIT: Duration = Duration::from_secs(3600);
+
 /// Per-user token buckets for commands.
 #[derive(Debug)]
 pub struct RateLimiter {
@@ -384,10 +387,12 @@ impl RateLimiter {
         if *tokens >= 1.0 {
             *tokens -= 1.0;
             Ok(())
-        } else if self.per_second > 0.0 {
-            Err(Duration::from_secs_f64((1.0 - *tokens) / self.per_second))
         } else {
-            Err(Duration::from_secs(3600))
+            // A rate of 0 (or one so small the wait is past `Duration`) waits the
+            // longest a client is ever told to.
+            let wait = Duration::try_from_secs_f64((1.0 - *tokens) / self.per_second)
+                .unwrap_or(MAX_COMMAND_WAIT);
+            Err(wait.min(MAX_COMMAND_WAIT))
         }
     }
 }
@@ -466,5 +471,19 @@ mod tests {
                 .check("alice", start + Duration::from_millis(600))
                 .is_ok()
         );
+    }
+
+    #[test]
+    fn a_rate_too_small_for_a_duration_waits_the_longest() {
+        for rate in [0.0, 1e-20, f64::MIN_POSITIVE, f64::NAN] {
+            let limiter = RateLimiter::new(rate, 1);
+            let start = Instant::now();
+            assert!(limiter.check("alice", start).is_ok());
+            assert_eq!(
+                limiter.check("alice", start),
+                Err(MAX_COMMAND_WAIT),
+                "{rate}"
+            );
+        }
     }
 }

@@ -9,6 +9,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
+use seatrack_common::args::number_in;
 use seatrack_common::keys::RobotId;
 use seatrack_common::session::{AccessControl, Security, ZenohArgs, ZenohMode, ZenohSettings};
 use tokio_util::sync::CancellationToken;
@@ -111,7 +112,7 @@ pub struct ServerArgs {
     #[arg(long, value_name = "DAYS", default_value_t = 30)]
     pub retention_days: u32,
     /// Record this many JPEG frames per second per robot to disk for replay (0: off)
-    #[arg(long, value_name = "FPS", default_value_t = 0.0)]
+    #[arg(long, value_name = "FPS", default_value_t = 0.0, value_parser = number_in(0.0, 1000.0))]
     pub record_frames_fps: f64,
     /// Cap on recorded frames on disk, in MiB; the oldest are deleted first
     #[arg(long, value_name = "MIB", default_value_t = 1024)]
@@ -120,7 +121,7 @@ pub struct ServerArgs {
     #[arg(long, value_name = "MS", default_value_t = 3000)]
     pub ack_timeout_ms: u64,
     /// Commands per second allowed per user (burst: --command-burst)
-    #[arg(long, value_name = "N", default_value_t = 5.0)]
+    #[arg(long, value_name = "N", default_value_t = 5.0, value_parser = number_in(0.001, 1000.0))]
     pub command_rate: f64,
     #[arg(long, value_name = "N", default_value_t = 10)]
     pub command_burst: u32,
@@ -140,9 +141,7 @@ impl ServerArgs {
         let web_dir = Some(self.web_dir.clone().unwrap_or_else(default_web_dir));
         ShoreOptions {
             ingest: IngestOptions {
-                record_frames_every: (self.record_frames_fps > 0.0
-                    && self.record_frames_fps.is_finite())
-                .then(|| Duration::from_secs_f64(1.0 / self.record_frames_fps)),
+                record_frames_every: IngestOptions::record_every(self.record_frames_fps),
                 record_frames_max_bytes: self.record_frames_max_mib.saturating_mul(1 << 20),
                 frames_dir: self.store.data_dir.join("frames"),
                 ..IngestOptions::default()
@@ -414,6 +413,19 @@ mod tests {
         }
         assert_eq!(cli.shore.server.store.data_dir, PathBuf::from("/tmp/x"));
         assert!(Cli::try_parse_from(["shore", "--http", "not-an-address"]).is_err());
+        // Rates that would become no `Duration` are usage errors naming the range.
+        for (flag, value) in [
+            ("--command-rate", "1e-20"),
+            ("--command-rate", "inf"),
+            ("--record-frames-fps", "NaN"),
+            ("--record-frames-fps", "5000"),
+        ] {
+            let error = Cli::try_parse_from(["shore", flag, value]).unwrap_err();
+            assert!(
+                error.to_string().contains("must be between"),
+                "{flag} {value}: {error}"
+            );
+        }
     }
 
     #[tokio::test]

@@ -16,6 +16,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use anyhow::Context;
+use seatrack_common::args::number_in;
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::ZenohSettings;
 use seatrack_shore::auth::{self, Role};
@@ -30,7 +31,7 @@ use crate::netns::Netns;
 #[derive(Debug, Clone, clap::Args)]
 pub struct LinkArgs {
     /// Seconds each of the two measurements (unthrottled, throttled) runs
-    #[arg(long, default_value_t = 20.0)]
+    #[arg(long, default_value_t = 20.0, value_parser = number_in(1.0, 86_400.0))]
     pub seconds: f64,
     /// The robot -> shore rate limit, as `tc` spells it
     #[arg(long, default_value = "1mbit")]
@@ -51,7 +52,7 @@ pub struct LinkArgs {
     /// How often the shore re-reads the edge's journal while it is online, seconds
     /// (the shore's default is 30; each re-read sends the journal since the shore's
     /// backfill cursor robot -> shore, over the same link)
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, default_value_t = 30.0, value_parser = number_in(1.0, 86_400.0))]
     pub backfill_interval_s: f64,
 }
 

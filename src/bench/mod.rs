@@ -21,6 +21,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use futures_util::StreamExt;
+use seatrack_common::args::number_in;
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{self, Command, CommandAction, TrackUpdate};
@@ -53,7 +54,7 @@ pub enum BenchWhat {
 #[derive(Debug, Clone, clap::Args)]
 pub struct LatencyArgs {
     /// Seconds each of the two measurements runs (3 for a quick CI run)
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, default_value_t = 30.0, value_parser = number_in(0.5, 86_400.0))]
     pub seconds: f64,
     /// Simulated robots streaming at once (1..=8); the websocket client takes them
     /// all, commands go to the first

@@ -43,3 +43,33 @@ impl Default for IngestOptions {
         }
     }
 }
+
+impl IngestOptions {
+    /// `record_frames_every` for recording `fps` frames per second: `None` (off) at
+    /// 0 or below, and a rate too small for a `Duration` waits the longest one (the
+    /// first frame is recorded, then none).
+    pub fn record_every(fps: f64) -> Option<Duration> {
+        (fps > 0.0).then(|| Duration::try_from_secs_f64(1.0 / fps).unwrap_or(Duration::MAX))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn record_every_is_off_at_zero_and_never_panics() {
+        assert_eq!(IngestOptions::record_every(0.0), None);
+        assert_eq!(IngestOptions::record_every(-1.0), None);
+        assert_eq!(IngestOptions::record_every(f64::NAN), None);
+        assert_eq!(
+            IngestOptions::record_every(4.0),
+            Some(Duration::from_millis(250))
+        );
+        assert_eq!(IngestOptions::record_every(1e-300), Some(Duration::MAX));
+        assert_eq!(
+            IngestOptions::record_every(f64::INFINITY),
+            Some(Duration::ZERO)
+        );
+    }
+}
