@@ -100,6 +100,10 @@ fn clear_errors_for_bad_models_and_inputs() {
     let err = open("wrong_input.onnx", None).unwrap_err();
     assert!(matches!(err, DetectError::InputShape { .. }), "{err}");
     assert!(err.to_string().contains("[1, 3, H, W]"), "{err}");
+    // A static width of 2^32 once became 0 (`as u32`) and panicked on the first frame.
+    let err = open("huge_input.onnx", None).unwrap_err();
+    assert!(matches!(err, DetectError::InputShape { .. }), "{err}");
+    assert!(err.to_string().contains("at most 4096"), "{err}");
 
     let err = open("no_such_model.onnx", None).unwrap_err();
     assert!(matches!(err, DetectError::ModelMissing(_)), "{err}");

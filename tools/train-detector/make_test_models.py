@@ -1,7 +1,7 @@
 """Builds the tiny ONNX models the Rust detector tests load (models/testdata/).
 
 Each model takes a [1, 3, 32, 32] float image and returns a fixed output tensor in one
-of the layouts seatrack reads (plus two it must refuse), so the tests know exactly
+of the layouts seatrack reads (plus three it must refuse), so the tests know exactly
 which boxes must come out. Run through `tools/train-detector/run test-models`.
 """
 
@@ -56,6 +56,8 @@ def main(out_dir):
         "yolov8_3class": fixed_output_model("yolov8", v8),
         "wrong_output": fixed_output_model("wrong_output", np.zeros((1, 10), np.float32)),
         "wrong_input": fixed_output_model("wrong_input", v5, input_shape=(1, 1, 32, 32)),
+        # A static width of 2^32: refused, not truncated to 0 (or allocated).
+        "huge_input": fixed_output_model("huge_input", v5, input_shape=(1, 3, 32, 1 << 32)),
     }
     for name, model in models.items():
         path = os.path.join(out_dir, name + ".onnx")

@@ -42,6 +42,8 @@ pub const DEFAULT_IOU_THRESHOLD: f32 = 0.45;
 pub const DEFAULT_MAX_DETECTIONS: usize = 100;
 /// Input size assumed for a model whose input dimensions are dynamic (YOLO's 640).
 pub const DEFAULT_DYNAMIC_INPUT: u32 = 640;
+/// The largest input side seatrack feeds a model, static or set by a sidecar.
+pub const MAX_INPUT_SIDE: u32 = 4096;
 
 /// One detected object.
 #[derive(Debug, Clone, PartialEq)]
@@ -114,7 +116,7 @@ pub enum DetectError {
     )]
     Arity { found: usize, outputs: usize },
     #[error(
-        "model input has shape {shape:?} of {ty}; seatrack feeds one float32 image [1, 3, H, W] (letterboxed)"
+        "model input has shape {shape:?} of {ty}; seatrack feeds one float32 image [1, 3, H, W] (letterboxed), H and W at most {MAX_INPUT_SIDE}"
     )]
     InputShape { shape: Vec<i64>, ty: String },
     #[error(
@@ -280,8 +282,10 @@ impl Detector {
         if !is_f32 || shape.len() != 4 || !(shape[0] == 1 || shape[0] == -1) || shape[1] != 3 {
             return Err(input_err());
         }
+        // A static side past MAX_INPUT_SIDE is a broken or hostile model file: the
+        // input buffer alone would be gigabytes.
         let dim = |d: i64, dynamic: u32| {
-            if d > 0 {
+            if d > 0 && d <= i64::from(MAX_INPUT_SIDE) {
                 Ok(d as u32)
             } else if d == -1 {
                 Ok(dynamic)

@@ -30,6 +30,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
+use super::MAX_INPUT_SIDE;
 use super::classes::OtherClasses;
 use super::decode::LayoutKind;
 use super::letterbox::{ColourOrder, InputFormat, PAD_BYTE, PixelRange, Placement, Resize};
@@ -48,7 +49,7 @@ pub enum SidecarError {
         source: Box<toml::de::Error>,
     },
     #[error(
-        "model sidecar {path}: input size {width}x{height} must be positive multiples of 8 up to 4096"
+        "model sidecar {path}: input size {width}x{height} must be positive multiples of 8 up to {MAX_INPUT_SIDE}"
     )]
     Size {
         path: PathBuf,
@@ -127,7 +128,7 @@ impl Sidecar {
             source: Box::new(source),
         })?;
         if let Some([width, height]) = sidecar.input.size {
-            let fits = |d: u32| d > 0 && d.is_multiple_of(8) && d <= 4096;
+            let fits = |d: u32| d > 0 && d.is_multiple_of(8) && d <= MAX_INPUT_SIDE;
             if !fits(width) || !fits(height) {
                 return Err(SidecarError::Size {
                     path: path.to_path_buf(),
