@@ -343,6 +343,11 @@ impl Default for JournalSection {
     }
 }
 
+/// The largest journal size cap, MiB (1 PiB).
+pub const MAX_JOURNAL_MIB: u64 = 1 << 30;
+/// The largest journal age cap, hours (100 years).
+pub const MAX_JOURNAL_AGE_HOURS: u64 = 100 * 366 * 24;
+
 impl JournalSection {
     pub fn caps(&self) -> JournalCaps {
         JournalCaps {
@@ -506,8 +511,18 @@ impl EdgeConfig {
                     .into(),
             );
         }
-        if config.journal.max_age_hours == 0 {
-            return invalid("journal.max_age_hours must be at least 1".into());
+        // Past these the caps' byte and second counts would overflow.
+        if config.journal.max_mib > MAX_JOURNAL_MIB {
+            return invalid(format!(
+                "journal.max_mib = {} must be at most {MAX_JOURNAL_MIB} (1 PiB)",
+                config.journal.max_mib
+            ));
+        }
+        if !(1..=MAX_JOURNAL_AGE_HOURS).contains(&config.journal.max_age_hours) {
+            return invalid(format!(
+                "journal.max_age_hours = {} must be 1 to {MAX_JOURNAL_AGE_HOURS} (100 years)",
+                config.journal.max_age_hours
+            ));
         }
         let c = config.controller;
         if ![c.kp, c.ki, c.kd, c.range_kp]
@@ -631,6 +646,35 @@ mod tests {
         assert_eq!(d.other_classes, Some(OtherClasses::Keep));
         assert_eq!(d.letterbox, None);
         assert_eq!(d.class_map, None);
+    }
+
+    #[test]
+    fn journal_caps_past_what_their_arithmetic_holds_are_refused() {
+        let base = "robot_id = \"r1\"\nsource = \"sim\"\nmcu = \"sim\"\n[journal]\n";
+        for (section, field) in [
+            (
+                "max_age_hours = 18446744073709551615",
+                "journal.max_age_hours",
+            ),
+            ("max_age_hours = 878401", "journal.max_age_hours"),
+            ("max_mib = 18446744073709551615", "journal.max_mib"),
+        ] {
+            let error = EdgeConfig::parse(&format!("{base}{section}\n"), Path::new("e.toml"))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                error.contains(field) && error.contains("must be"),
+                "{error}"
+            );
+        }
+        let config = EdgeConfig::parse(
+            &format!(
+                "{base}max_age_hours = {MAX_JOURNAL_AGE_HOURS}\nmax_mib = {MAX_JOURNAL_MIB}\n"
+            ),
+            Path::new("e.toml"),
+        )
+        .unwrap();
+        assert_eq!(config.journal.caps().max_bytes, 1 << 50);
     }
 
     #[test]

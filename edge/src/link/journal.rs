@@ -76,7 +76,18 @@ pub enum JournalError {
     OutOfSequence { seq: u64, expected: u64 },
     #[error("cannot start the journal's sync thread: {0}")]
     SyncThread(io::Error),
+    /// A segment file whose name is a sequence number no journal writes (0, or past
+    /// the fleet log's 63 bits): not this journal's, or damaged. Left for the
+    /// operator to move away, rather than guessed at.
+    #[error(
+        "journal {path}: a segment's first sequence number must be 1 to {MAX_SEQ}; move the file out of the journal directory"
+    )]
+    SegmentName { path: PathBuf },
 }
+
+/// The largest sequence number a journal holds: the fleet log stores them as
+/// signed 64-bit integers.
+pub const MAX_SEQ: u64 = i64::MAX as u64;
 
 impl JournalError {
     /// A segment file that was listed is gone: the caps dropped it while a reader
@@ -168,10 +179,15 @@ impl Journal {
             let Some(first) = name
                 .to_str()
                 .and_then(|n| n.strip_suffix(".seg"))
-                .and_then(|n| n.parse().ok())
+                .and_then(|n| n.parse::<u64>().ok())
             else {
                 continue;
             };
+            if !(1..=MAX_SEQ).contains(&first) {
+                return Err(JournalError::SegmentName {
+                    path: dir.join(name),
+                });
+            }
             firsts.push(first);
         }
         firsts.sort_unstable();

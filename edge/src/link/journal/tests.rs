@@ -91,6 +91,27 @@ fn sequence_numbers_continue_across_reopen() {
 }
 
 #[test]
+fn a_segment_named_outside_the_sequence_range_is_refused_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut journal = Journal::open(dir.path(), JournalCaps::default()).unwrap();
+    append_n(&mut journal, 5);
+    journal.sync().unwrap();
+    drop(journal);
+    // 0 once underflowed `first_seq - 1`, and u64::MAX overflowed `last_seq + 1`.
+    for name in ["00000000000000000000.seg", "18446744073709551615.seg"] {
+        let stray = dir.path().join(name);
+        std::fs::write(&stray, b"").unwrap();
+        let error = Journal::open(dir.path(), JournalCaps::default()).unwrap_err();
+        assert!(matches!(error, JournalError::SegmentName { .. }), "{error}");
+        assert!(error.to_string().contains(name), "{error}");
+        std::fs::remove_file(&stray).unwrap();
+        // The journal's own segments are untouched.
+        let journal = Journal::open(dir.path(), JournalCaps::default()).unwrap();
+        assert_eq!(journal.next_seq(), 6);
+    }
+}
+
+#[test]
 fn a_record_out_of_sequence_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let mut journal = Journal::open(dir.path(), JournalCaps::default()).unwrap();
