@@ -48,6 +48,9 @@ pub struct Metrics {
     pub track_rows_duplicate: Counter,
     /// Track updates the writer could not keep (queue full or write failed).
     pub track_rows_lost: Counter,
+    /// Messages (or backfill runs) whose handling panicked, by `task`: caught, and
+    /// the task went on with the next. Any count here is a shore bug to report.
+    pub ingest_panics: Family<Labels, Counter>,
     /// Journal entries read by backfill.
     pub backfill_entries: Counter,
     /// Count probes of a backfill run, by `result`: `complete` (the range was proven
@@ -116,6 +119,7 @@ impl Metrics {
             track_rows_inserted: Counter::default(),
             track_rows_duplicate: Counter::default(),
             track_rows_lost: Counter::default(),
+            ingest_panics: Family::default(),
             backfill_entries: Counter::default(),
             backfill_probes: Family::default(),
             commands: Family::default(),
@@ -187,6 +191,11 @@ impl Metrics {
             "track_rows_lost",
             "Track rows the writer could not store",
             metrics.track_rows_lost.clone(),
+        );
+        registry.register(
+            "ingest_panics",
+            "Ingest work that panicked, caught (a shore bug), by task",
+            metrics.ingest_panics.clone(),
         );
         registry.register(
             "backfill_entries",

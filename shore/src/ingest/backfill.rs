@@ -461,7 +461,13 @@ impl Backfill {
                 _ = stop.cancelled() => break,
                 _ = every.tick() => {
                     for robot_id in self.parts.fleet.online_robots() {
-                        self.run_logged(&robot_id, BackfillScope::Periodic).await;
+                        super::supervised::caught(
+                            &self.parts.metrics,
+                            "backfill",
+                            || format!("periodic backfill of {robot_id}"),
+                            self.run_logged(&robot_id, BackfillScope::Periodic),
+                        )
+                        .await;
                     }
                 }
             }

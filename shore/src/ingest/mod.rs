@@ -22,6 +22,7 @@ mod live_seqs;
 mod options;
 mod recorder;
 mod refusal;
+mod supervised;
 mod writer;
 
 use std::sync::{Arc, Mutex};
@@ -62,21 +63,22 @@ pub const DISPATCH_QUEUE: usize = 256;
 /// Acks waiting for dispatch, on their own so that they never wait behind tracks.
 pub const ACK_QUEUE: usize = 256;
 
-/// Dispatches what `queue` holds, in order, until `stop` or the queue closes.
+/// Dispatches what `queue` holds, in order, until `stop` or the queue closes; a
+/// message whose handling panics is dropped and counted (`supervised`).
 async fn dispatch_from(
-    mut queue: mpsc::Receiver<Incoming>,
+    queue: mpsc::Receiver<Incoming>,
     dispatch: &Dispatch,
     stop: &CancellationToken,
 ) {
-    loop {
-        tokio::select! {
-            _ = stop.cancelled() => break,
-            incoming = queue.recv() => match incoming {
-                Some(incoming) => dispatch.on_sample(&incoming).await,
-                None => break,
-            },
-        }
-    }
+    supervised::each(
+        queue,
+        stop,
+        &dispatch.metrics,
+        "dispatch",
+        |incoming| format!("message on {}", incoming.sample.key_expr()),
+        async |incoming| dispatch.on_sample(&incoming).await,
+    )
+    .await;
 }
 
 /// Why ingest could not start.
@@ -245,7 +247,15 @@ impl Ingest {
                 tokio::select! {
                     _ = stop.cancelled() => break,
                     sample = liveliness.recv_async() => match sample {
-                        Ok(sample) => dispatch.on_liveliness(&sample, &spawner, &stop).await,
+                        Ok(sample) => {
+                            supervised::caught(
+                                &dispatch.metrics,
+                                "liveliness",
+                                || format!("liveliness of {}", sample.key_expr()),
+                                dispatch.on_liveliness(&sample, &spawner, &stop),
+                            )
+                            .await;
+                        }
                         Err(_) => break,
                     },
                 }
