@@ -10,6 +10,12 @@ use seatrack_common::keys::RobotId;
 
 use crate::store::{TrackRow, to_db};
 
+/// The most ack seqs kept per robot. A robot's acks are its own to send (an
+/// enrolled robot's, too, and any number of them), and they are pruned only as
+/// backfill moves the cursor: past this the lowest go. Fewer live acks than the
+/// journal counts is a probe that fails and a full read, never a range skipped.
+pub const MAX_LIVE_ACKS: usize = 4096;
+
 /// Per robot, what live ingest stored.
 #[derive(Debug, Default)]
 pub struct LiveSeqs {
@@ -58,11 +64,12 @@ impl LiveSeqs {
     /// (the probe compares them with it).
     pub fn note_ack(&self, robot_id: &RobotId, seq: u64) {
         if to_db("seq", seq).is_ok() {
-            self.lock()
-                .entry(robot_id.clone())
-                .or_default()
-                .acks
-                .insert(seq);
+            let mut live = self.lock();
+            let acks = &mut live.entry(robot_id.clone()).or_default().acks;
+            acks.insert(seq);
+            while acks.len() > MAX_LIVE_ACKS {
+                acks.pop_first();
+            }
         }
     }
 
@@ -88,5 +95,28 @@ impl LiveSeqs {
         if let Some(seqs) = self.lock().get_mut(robot_id) {
             seqs.acks = seqs.acks.split_off(&cursor);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_robot_cannot_grow_its_live_acks_past_the_cap() {
+        let live = LiveSeqs::default();
+        let robot = RobotId::new("r1").unwrap();
+        for seq in 1..=(MAX_LIVE_ACKS as u64 + 100) {
+            live.note_ack(&robot, seq);
+        }
+        let (until, acks) = live.probe_range(&robot, 1).unwrap();
+        assert_eq!(until, MAX_LIVE_ACKS as u64 + 101);
+        // The lowest 100 went: a probe of [1, until) now counts fewer acks than
+        // the journal holds, so it fails and the range is read.
+        assert_eq!(acks, MAX_LIVE_ACKS as u64);
+        assert_eq!(
+            live.probe_range(&robot, 101).unwrap(),
+            (until, MAX_LIVE_ACKS as u64)
+        );
     }
 }
