@@ -120,20 +120,23 @@ impl Commands {
         }
     }
 
-    fn register(&self, robot_id: &RobotId, command_id: &str) -> oneshot::Receiver<CommandAck> {
-        let (sender, receiver) = oneshot::channel();
+    fn register(&self, robot_id: &RobotId, command_id: &str) -> Waiter<'_> {
+        let (sender, ack) = oneshot::channel();
+        let key = (robot_id.clone(), command_id.to_owned());
         self.pending
             .lock()
             .unwrap_or_else(|p| p.into_inner())
-            .insert((robot_id.clone(), command_id.to_owned()), sender);
-        receiver
+            .insert(key.clone(), sender);
+        Waiter {
+            commands: self,
+            key,
+            ack,
+        }
     }
 
-    fn forget(&self, robot_id: &RobotId, command_id: &str) {
-        self.pending
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .remove(&(robot_id.clone(), command_id.to_owned()));
+    /// Commands in flight, waiting for their acks.
+    pub fn awaiting(&self) -> usize {
+        self.pending.lock().unwrap_or_else(|p| p.into_inner()).len()
     }
 
     /// Sends `action` to `robot_id` on behalf of `user` and waits for the ack.
@@ -198,7 +201,7 @@ impl Commands {
             })
             .await?;
 
-        let waiter = self.register(robot_id, &command.command_id);
+        let mut waiter = self.register(robot_id, &command.command_id);
         let published = self
             .session
             .put(robot_id.key(Topic::Cmd).to_string(), wire::encode(&command))
@@ -206,7 +209,7 @@ impl Commands {
             .priority(Priority::InteractiveHigh)
             .await;
         if let Err(error) = published {
-            self.forget(robot_id, &command.command_id);
+            drop(waiter);
             self.store
                 .complete_command(
                     robot_id.as_str(),
@@ -218,10 +221,10 @@ impl Commands {
         }
         info!(username = %user.username, robot_id = %robot_id, command_id = %command.command_id, action = kind, "command sent");
 
-        let ack = match tokio::time::timeout(self.ack_timeout, waiter).await {
+        let ack = match tokio::time::timeout(self.ack_timeout, &mut waiter.ack).await {
             Ok(Ok(ack)) => ack,
             _ => {
-                self.forget(robot_id, &command.command_id);
+                drop(waiter);
                 self.metrics.count_command(CommandOutcome::Timeout.as_str());
                 self.store
                     .complete_command(
@@ -261,6 +264,26 @@ impl Commands {
             ))
             .await;
         Ok(ack)
+    }
+}
+
+/// A command's entry in [`Commands`]' pending map while `issue` waits for its ack.
+/// Dropped, it leaves the map: after the ack, the timeout, a failed publish, or an
+/// `issue` future dropped mid-wait (its HTTP client went away), which before left
+/// the entry for good when no ack came.
+struct Waiter<'a> {
+    commands: &'a Commands,
+    key: (RobotId, String),
+    ack: oneshot::Receiver<CommandAck>,
+}
+
+impl Drop for Waiter<'_> {
+    fn drop(&mut self) {
+        self.commands
+            .pending
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .remove(&self.key);
     }
 }
 

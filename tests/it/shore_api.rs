@@ -989,3 +989,56 @@ async fn static_files_cors_and_the_websocket_route() {
         1
     );
 }
+
+/// A command whose request goes away while it waits for the robot's ack (the
+/// HTTP client disconnected) leaves nothing waiting: before, with no ack ever
+/// coming, its entry stayed in the pending map for good.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_command_dropped_while_it_waits_leaves_nothing_waiting() {
+    let mut options = test_options(tempfile::tempdir().unwrap().path());
+    // Long enough that only the drop can end the wait.
+    options.ack_timeout = Duration::from_secs(60);
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open_sqlite_in(dir.path()).await.unwrap();
+    let shore = TestShore::start_with(store, dir, Some(options)).await;
+    // Online, but nothing answers its command key.
+    let session = within(
+        "a robot session",
+        seatrack_tests::open_session(seatrack_common::session::ZenohSettings::loopback(
+            vec![],
+            vec![shore.endpoint.clone()],
+        )),
+    )
+    .await;
+    let robot_id = RobotId::new("mute-1").unwrap();
+    let _token = within(
+        "liveliness",
+        session
+            .liveliness()
+            .declare_token(robot_id.key(Topic::Alive).to_string()),
+    )
+    .await
+    .unwrap();
+    shore.wait_online(&robot_id, true).await;
+    let commands = shore.running().state.commands.clone();
+    let operator = seatrack_shore::auth::User {
+        username: "olga".into(),
+        role: seatrack_shore::auth::Role::Operator,
+    };
+    let waiting = {
+        let (commands, robot_id) = (commands.clone(), robot_id.clone());
+        tokio::spawn(async move {
+            commands
+                .issue(&operator, &robot_id, CommandAction::Stop)
+                .await
+        })
+    };
+    let seen = commands.clone();
+    wait_until("the command to wait for its ack", async || {
+        seen.awaiting() == 1
+    })
+    .await;
+    waiting.abort();
+    assert!(waiting.await.unwrap_err().is_cancelled());
+    assert_eq!(commands.awaiting(), 0);
+}
