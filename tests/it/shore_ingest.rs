@@ -913,3 +913,165 @@ async fn extreme_capture_times_are_kept_and_ingest_goes_on() {
     })
     .await;
 }
+
+/// A liveliness token that comes and goes while the robot's journal is slow to
+/// answer starts one arrival backfill, not one per appearance: before, each
+/// appearance queued a run of its own behind the robot's lock.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_flapping_token_starts_one_arrival_backfill() {
+    let shore = TestShore::start().await;
+    let robot = within(
+        "a robot session",
+        open_session(ZenohSettings::loopback(
+            vec![],
+            vec![shore.endpoint.clone()],
+        )),
+    )
+    .await;
+    let robot_id = RobotId::new("flap-1").unwrap();
+    // The journal holds its queries until told to answer, then answers all,
+    // held and new, with an empty page.
+    let held: Arc<std::sync::Mutex<(bool, Vec<zenoh::query::Query>)>> = Arc::default();
+    let queries = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let page = wire::encode(&wire::JournalPage {
+        robot_id: robot_id.clone(),
+        first_available_seq: 1,
+        dropped: 0,
+        next_since: None,
+        entries: vec![],
+    });
+    let runtime = tokio::runtime::Handle::current();
+    let (state, count, reply) = (held.clone(), queries.clone(), page.clone());
+    let _journal = within(
+        "the journal",
+        robot
+            .declare_queryable(robot_id.key(Topic::Journal).to_string())
+            .callback(move |query| {
+                count.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                let mut state = state.lock().unwrap();
+                if state.0 {
+                    let reply = reply.clone();
+                    runtime.spawn(async move {
+                        let _ = query.reply(query.key_expr().clone(), reply).await;
+                    });
+                } else {
+                    state.1.push(query);
+                }
+            }),
+    )
+    .await
+    .unwrap();
+    let ingest = ingest(&shore);
+    let mut last_token = None;
+    for appearance in 1..=5 {
+        let token = within(
+            "the token",
+            robot
+                .liveliness()
+                .declare_token(robot_id.key(Topic::Alive).to_string()),
+        )
+        .await
+        .unwrap();
+        shore.wait_online(&robot_id, true).await;
+        if appearance == 1 {
+            wait_until("the first run's query", async || {
+                queries.load(std::sync::atomic::Ordering::SeqCst) == 1
+            })
+            .await;
+        }
+        assert_eq!(ingest.arrival_backfills(), 1, "appearance {appearance}");
+        if appearance < 5 {
+            within("the token to go", token.undeclare()).await.unwrap();
+            shore.wait_online(&robot_id, false).await;
+        } else {
+            last_token = Some(token);
+        }
+    }
+    // Answer: the one arrival run reads its empty page and ends.
+    let waiting = {
+        let mut state = held.lock().unwrap();
+        state.0 = true;
+        std::mem::take(&mut state.1)
+    };
+    for query in waiting {
+        within(
+            "a reply",
+            query.reply(query.key_expr().clone(), page.clone()),
+        )
+        .await
+        .unwrap();
+    }
+    // Runs of one robot are served in turn: when this one is done, every run
+    // queued before it is too.
+    within("a run after them", ingest.backfill(&robot_id))
+        .await
+        .unwrap();
+    wait_until("the arrival run to end", async || {
+        ingest.arrival_backfills() == 0
+    })
+    .await;
+    assert_eq!(
+        queries.load(std::sync::atomic::Ordering::SeqCst),
+        2,
+        "the arrival run's page and this run's"
+    );
+    drop(last_token);
+}
+
+/// A journal that always has a next page (each empty, one seq on) cannot hold a
+/// run for good: it stops at `MAX_PAGES_PER_RUN`, its cursor where the pages
+/// left it, and the next run goes on from there.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_journal_without_end_stops_a_run_at_the_page_limit() {
+    let shore = TestShore::start().await;
+    let robot = within(
+        "a robot session",
+        open_session(ZenohSettings::loopback(
+            vec![],
+            vec![shore.endpoint.clone()],
+        )),
+    )
+    .await;
+    let robot_id = RobotId::new("endless-1").unwrap();
+    let runtime = tokio::runtime::Handle::current();
+    let answering = robot_id.clone();
+    let _journal = within(
+        "the journal",
+        robot
+            .declare_queryable(robot_id.key(Topic::Journal).to_string())
+            .callback(move |query| {
+                let Ok(wire::JournalRequest::Page(asked)) =
+                    wire::JournalRequest::parse(query.parameters().as_str())
+                else {
+                    return;
+                };
+                let page = wire::encode(&wire::JournalPage {
+                    robot_id: answering.clone(),
+                    first_available_seq: 1,
+                    dropped: 0,
+                    next_since: Some(asked.since + 1),
+                    entries: vec![],
+                });
+                runtime.spawn(async move {
+                    let _ = query.reply(query.key_expr().clone(), page).await;
+                });
+            }),
+    )
+    .await
+    .unwrap();
+    let ingest = ingest(&shore);
+    let limit = seatrack_shore::ingest::MAX_PAGES_PER_RUN;
+    let report = tokio::time::timeout(
+        std::time::Duration::from_secs(120),
+        ingest.backfill(&robot_id),
+    )
+    .await
+    .expect("the run ends")
+    .unwrap();
+    assert_eq!(report.pages, limit);
+    // The cursor moved one seq a page, from 0; the next run starts there.
+    assert_eq!(
+        shore.store.journal_cursor(&robot_id).await.unwrap(),
+        u64::from(limit)
+    );
+}

@@ -19,7 +19,7 @@
 //! be journaled later. Anything else (a gap, an error, an edge without count queries,
 //! no live seqs known yet) falls back to the paging read.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -45,6 +45,12 @@ use crate::store::{Store, StoreError, TrackRow, TrackSource, to_db};
 pub const BACKFILL_RETRY_FIRST: Duration = Duration::from_secs(1);
 pub const BACKFILL_RETRY_MAX: Duration = Duration::from_secs(8);
 pub const BACKFILL_RETRIES: u32 = 6;
+/// The most journal pages one run reads; the cursor has moved with each, so the
+/// next run goes on from there. A journal's replies are its robot's to choose, and
+/// one that always has a next page would otherwise hold the run (and the periodic
+/// round, which runs robots one after another) for good. The edge's default
+/// journal (256 MiB) is under 1200 pages of 200 tracks.
+pub const MAX_PAGES_PER_RUN: u32 = 2000;
 
 /// Why backfill of one robot stopped short.
 #[derive(Debug, thiserror::Error)]
@@ -140,6 +146,25 @@ pub struct Backfill {
     page: u32,
     timeout: Duration,
     locks: Mutex<HashMap<RobotId, Arc<tokio::sync::Mutex<()>>>>,
+    /// Robots whose arrival backfill is queued or running: a token that comes and
+    /// goes many times starts one, not one per appearance.
+    arriving: Mutex<HashSet<RobotId>>,
+}
+
+/// A robot's place in [`Backfill::arriving`], left when dropped.
+struct Arriving<'a> {
+    backfill: &'a Backfill,
+    robot_id: RobotId,
+}
+
+impl Drop for Arriving<'_> {
+    fn drop(&mut self) {
+        self.backfill
+            .arriving
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .remove(&self.robot_id);
+    }
 }
 
 impl Backfill {
@@ -150,14 +175,38 @@ impl Backfill {
             page: options.backfill_page,
             timeout: options.backfill_timeout,
             locks: Mutex::new(HashMap::new()),
+            arriving: Mutex::new(HashSet::new()),
         }
+    }
+
+    /// Robots whose arrival backfill is queued or running.
+    pub fn arrivals(&self) -> usize {
+        self.arriving
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .len()
     }
 
     /// The backfill when a robot appears: a run whose journal did not answer (the
     /// robot's queryable not reachable yet) is retried after [`BACKFILL_RETRY_FIRST`],
     /// doubling up to [`BACKFILL_RETRY_MAX`], while the robot stays online, at most
-    /// [`BACKFILL_RETRIES`] times (then the periodic run takes over).
+    /// [`BACKFILL_RETRIES`] times (then the periodic run takes over). While one is
+    /// queued or running for the robot, another arrival adds none: the one there
+    /// reads to the journal's end.
     pub async fn on_arrival(&self, robot_id: &RobotId) {
+        if !self
+            .arriving
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(robot_id.clone())
+        {
+            debug!(robot_id = %robot_id, "backfill: an arrival run is already queued");
+            return;
+        }
+        let _arriving = Arriving {
+            backfill: self,
+            robot_id: robot_id.clone(),
+        };
         let mut delay = BACKFILL_RETRY_FIRST;
         for attempt in 1..=BACKFILL_RETRIES {
             let result = self.run(robot_id, BackfillScope::ToEnd).await;
@@ -434,6 +483,10 @@ impl Backfill {
                     .advance_journal_cursor(robot_id, next)
                     .await?;
                 if page.next_since.is_none() || next <= since {
+                    return Ok(report);
+                }
+                if report.pages >= MAX_PAGES_PER_RUN {
+                    info!(robot_id = %robot_id, pages = report.pages, next, "backfill: page limit of one run reached; the next run goes on from here");
                     return Ok(report);
                 }
                 since = next;

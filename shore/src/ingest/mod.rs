@@ -35,7 +35,7 @@ use tracing::info;
 
 pub use backfill::{
     BACKFILL_RETRIES, BACKFILL_RETRY_FIRST, BACKFILL_RETRY_MAX, BackfillError, BackfillReport,
-    BackfillScope,
+    BackfillScope, MAX_PAGES_PER_RUN,
 };
 pub use dispatch::mcu_events;
 pub use options::IngestOptions;
@@ -295,5 +295,10 @@ impl Ingest {
     /// (a track row the writer wrote, or an ack received); `None` when none is known.
     pub fn live_high_water(&self, robot_id: &RobotId) -> Option<u64> {
         self.live.high_water(robot_id)
+    }
+
+    /// Robots whose arrival backfill is queued or running (at most one each).
+    pub fn arrival_backfills(&self) -> usize {
+        self.backfill.arrivals()
     }
 }
