@@ -417,7 +417,7 @@ mod shore {
         .unwrap();
         let (address, server) = seatrack_shore::testing::serve_on_loopback(
             shore.app(),
-            seatrack_shore::http::HEADER_READ_TIMEOUT,
+            seatrack_shore::http::ServeLimits::default(),
         )
         .await
         .unwrap();

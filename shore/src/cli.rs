@@ -131,6 +131,10 @@ pub struct ServerArgs {
     /// Mark the session cookie Secure (when served over HTTPS)
     #[arg(long)]
     pub secure_cookie: bool,
+    /// HTTP connections open at once (websockets and streams included); past it
+    /// new clients wait to be accepted
+    #[arg(long, value_name = "N", default_value_t = crate::http::MAX_CONNECTIONS, value_parser = number_in(1usize, 65_536))]
+    pub http_max_connections: usize,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -150,6 +154,10 @@ impl ServerArgs {
                 web_dir,
                 cors_origins: self.cors_origin.clone(),
                 secure_cookie: self.secure_cookie,
+                limits: crate::http::ServeLimits {
+                    max_connections: self.http_max_connections,
+                    ..crate::http::ServeLimits::default()
+                },
                 ..ApiOptions::default()
             },
             ack_timeout: Duration::from_millis(self.ack_timeout_ms),

@@ -11,6 +11,11 @@
 //!   (~40 ms on Linux), which was the whole of the frames' p99 tail in
 //!   `seatrack bench latency`;
 //! - the peer's address as axum's `ConnectInfo` (the login guard keys on it);
+//! - a **connection limit**: at most [`ServeLimits::max_connections`] open at once
+//!   (default [`MAX_CONNECTIONS`]); past it the loop stops accepting until one
+//!   ends, and new clients wait in the kernel's backlog, so a flood of connections
+//!   cannot run the shore out of file descriptors (its fleet log and Zenoh need
+//!   some too);
 //! - graceful shutdown: no new connections, open ones finish their request (at most
 //!   [`DRAIN_TIMEOUT`]).
 //!
@@ -20,6 +25,7 @@
 
 use std::future::Future;
 use std::net::SocketAddr;
+use std::sync::Arc;
 use std::time::Duration;
 
 use axum::extract::ConnectInfo;
@@ -27,6 +33,7 @@ use hyper::body::Incoming;
 use hyper_util::rt::{TokioIo, TokioTimer};
 use hyper_util::service::TowerToHyperService;
 use tokio::net::TcpListener;
+use tokio::sync::Semaphore;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 use tower::ServiceExt;
@@ -38,23 +45,53 @@ pub const HEADER_READ_TIMEOUT: Duration = Duration::from_secs(10);
 pub const DRAIN_TIMEOUT: Duration = Duration::from_secs(5);
 /// Pause after a failed accept (e.g. out of file descriptors) before the next.
 const ACCEPT_BACKOFF: Duration = Duration::from_millis(100);
+/// Default most connections open at once: under the 1024 file descriptors a
+/// process gets by default, with room for the fleet log and Zenoh.
+pub const MAX_CONNECTIONS: usize = 512;
+
+/// The accept loop's bounds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ServeLimits {
+    /// A client that has not sent a whole request head by then is disconnected
+    /// ([`HEADER_READ_TIMEOUT`]; shorter in tests).
+    pub header_read_timeout: Duration,
+    /// Connections open at once; past it, new ones wait to be accepted.
+    pub max_connections: usize,
+}
+
+impl Default for ServeLimits {
+    fn default() -> Self {
+        ServeLimits {
+            header_read_timeout: HEADER_READ_TIMEOUT,
+            max_connections: MAX_CONNECTIONS,
+        }
+    }
+}
 
 /// Serves `app` on `listener` until `shutdown` resolves, then lets open connections
-/// finish (at most [`DRAIN_TIMEOUT`]). `header_read_timeout` is
-/// [`HEADER_READ_TIMEOUT`] outside tests.
+/// finish (at most [`DRAIN_TIMEOUT`]).
 pub async fn serve(
     listener: TcpListener,
     app: axum::Router,
-    header_read_timeout: Duration,
+    limits: ServeLimits,
     shutdown: impl Future<Output = ()>,
 ) -> std::io::Result<()> {
     let mut http = hyper::server::conn::http1::Builder::new();
     http.timer(TokioTimer::new())
-        .header_read_timeout(header_read_timeout);
+        .header_read_timeout(limits.header_read_timeout);
     let connections = TaskTracker::new();
     let draining = CancellationToken::new();
+    let open = Arc::new(Semaphore::new(limits.max_connections.max(1)));
     tokio::pin!(shutdown);
     loop {
+        // A free place first: at the limit, the next client waits in the backlog.
+        let place = tokio::select! {
+            place = open.clone().acquire_owned() => match place {
+                Ok(place) => place,
+                Err(_) => break,
+            },
+            () = &mut shutdown => break,
+        };
         let (tcp, peer) = tokio::select! {
             accepted = listener.accept() => match accepted {
                 Ok(accepted) => accepted,
@@ -82,6 +119,7 @@ pub async fn serve(
             .with_upgrades();
         let draining = draining.clone();
         connections.spawn(async move {
+            let _place = place;
             tokio::pin!(connection);
             let ended = tokio::select! {
                 ended = connection.as_mut() => ended,

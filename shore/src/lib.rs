@@ -180,12 +180,9 @@ impl Shore {
     pub async fn serve(self, listener: TcpListener) -> std::io::Result<()> {
         let app = self.app();
         let shutdown = self.shutdown.clone();
-        http::serve(
-            listener,
-            app,
-            self.state.options.header_read_timeout,
-            async move { shutdown.cancelled_owned().await },
-        )
+        http::serve(listener, app, self.state.options.limits, async move {
+            shutdown.cancelled_owned().await
+        })
         .await?;
         self.stop().await;
         Ok(())

@@ -30,7 +30,7 @@ use sqlx::Connection;
 /// stop serving).
 pub async fn serve_on_loopback(
     app: axum::Router,
-    header_read_timeout: Duration,
+    limits: crate::http::ServeLimits,
 ) -> std::io::Result<(
     std::net::SocketAddr,
     tokio::task::JoinHandle<std::io::Result<()>>,
@@ -40,7 +40,7 @@ pub async fn serve_on_loopback(
     let server = tokio::spawn(crate::http::serve(
         listener,
         app,
-        header_read_timeout,
+        limits,
         std::future::pending(),
     ));
     Ok((address, server))

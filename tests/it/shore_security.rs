@@ -13,6 +13,7 @@ use seatrack_common::session::ZenohSettings;
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{self, AckOutcome, Command, CommandAck};
 use seatrack_shore::ShoreOptions;
+use seatrack_shore::http::ServeLimits;
 use seatrack_shore::ingest::IngestOptions;
 use seatrack_shore::store::{Store, TimeRange};
 use seatrack_tests::{open_session, wait_until, within};
@@ -34,15 +35,26 @@ async fn shore_with(options: impl FnOnce(&mut ShoreOptions)) -> TestShore {
 
 /// Serves `shore`'s app on a real loopback socket (client addresses known).
 async fn serve(shore: &TestShore) -> SocketAddr {
-    serve_with(shore, seatrack_shore::http::HEADER_READ_TIMEOUT).await
+    serve_limited(shore, ServeLimits::default()).await
 }
 
 /// [`serve`] through the shore's accept loop with this header-read timeout.
 async fn serve_with(shore: &TestShore, header_read_timeout: Duration) -> SocketAddr {
-    let (address, _server) =
-        seatrack_shore::testing::serve_on_loopback(shore.app.clone(), header_read_timeout)
-            .await
-            .unwrap();
+    serve_limited(
+        shore,
+        ServeLimits {
+            header_read_timeout,
+            ..ServeLimits::default()
+        },
+    )
+    .await
+}
+
+/// [`serve`] through the shore's accept loop with these limits.
+async fn serve_limited(shore: &TestShore, limits: ServeLimits) -> SocketAddr {
+    let (address, _server) = seatrack_shore::testing::serve_on_loopback(shore.app.clone(), limits)
+        .await
+        .unwrap();
     address
 }
 
@@ -657,6 +669,53 @@ async fn half_sent_requests_are_disconnected_after_the_header_read_timeout() {
         .unwrap();
     assert!(
         String::from_utf8_lossy(&answer).starts_with("HTTP/1.1 401"),
+        "{}",
+        String::from_utf8_lossy(&answer)
+    );
+}
+
+/// A flood of connections cannot run the shore out of file descriptors: past
+/// `max_connections` the accept loop waits, and the next client is served once
+/// an open connection ends.
+#[tokio::test(flavor = "multi_thread")]
+async fn connections_past_the_limit_wait_until_one_ends() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let shore = TestShore::start().await;
+    let address = serve_limited(
+        &shore,
+        ServeLimits {
+            max_connections: 2,
+            ..ServeLimits::default()
+        },
+    )
+    .await;
+    // Two connections that send nothing (the header-read timeout, 10 s, would
+    // close them later) hold both places.
+    let first = tokio::net::TcpStream::connect(address).await.unwrap();
+    let _second = tokio::net::TcpStream::connect(address).await.unwrap();
+    let mut third = tokio::net::TcpStream::connect(address).await.unwrap();
+    third
+        .write_all(b"GET /healthz HTTP/1.1\r\nHost: shore\r\nConnection: close\r\n\r\n")
+        .await
+        .unwrap();
+    let mut buffer = [0u8; 256];
+    // Not served while both places are held: nothing to read for half a second.
+    assert!(
+        tokio::time::timeout(Duration::from_millis(500), third.read(&mut buffer))
+            .await
+            .is_err(),
+        "the third connection was served past the limit"
+    );
+    drop(first);
+    let mut answer = Vec::new();
+    within(
+        "the third connection's answer",
+        third.read_to_end(&mut answer),
+    )
+    .await
+    .unwrap();
+    assert!(
+        String::from_utf8_lossy(&answer).starts_with("HTTP/1.1 200"),
         "{}",
         String::from_utf8_lossy(&answer)
     );

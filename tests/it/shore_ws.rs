@@ -323,7 +323,7 @@ async fn a_real_client_sees_tracks_frames_and_events_from_zenoh() {
     let token = shore.token("vic").await;
     let (address, server) = seatrack_shore::testing::serve_on_loopback(
         shore.app.clone(),
-        seatrack_shore::http::HEADER_READ_TIMEOUT,
+        seatrack_shore::http::ServeLimits::default(),
     )
     .await
     .unwrap();

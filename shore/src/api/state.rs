@@ -22,9 +22,8 @@ pub struct ApiOptions {
     pub session_ttl: Duration,
     /// Mark the session cookie `Secure` (set when served behind TLS).
     pub secure_cookie: bool,
-    /// A client that has not sent a whole request head by then is disconnected
-    /// ([`crate::http::HEADER_READ_TIMEOUT`]; shorter in tests).
-    pub header_read_timeout: Duration,
+    /// The HTTP accept loop's bounds (header-read timeout, connections open).
+    pub limits: crate::http::ServeLimits,
 }
 
 impl Default for ApiOptions {
@@ -34,7 +33,7 @@ impl Default for ApiOptions {
             cors_origins: Vec::new(),
             session_ttl: crate::auth::DEFAULT_SESSION_TTL,
             secure_cookie: false,
-            header_read_timeout: crate::http::HEADER_READ_TIMEOUT,
+            limits: crate::http::ServeLimits::default(),
         }
     }
 }
