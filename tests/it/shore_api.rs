@@ -1002,14 +1002,7 @@ async fn a_command_dropped_while_it_waits_leaves_nothing_waiting() {
     let store = Store::open_sqlite_in(dir.path()).await.unwrap();
     let shore = TestShore::start_with(store, dir, Some(options)).await;
     // Online, but nothing answers its command key.
-    let session = within(
-        "a robot session",
-        seatrack_tests::open_session(seatrack_common::session::ZenohSettings::loopback(
-            vec![],
-            vec![shore.endpoint.clone()],
-        )),
-    )
-    .await;
+    let session = shore.bare_session().await;
     let robot_id = RobotId::new("mute-1").unwrap();
     let _token = within(
         "liveliness",

@@ -920,14 +920,7 @@ async fn extreme_capture_times_are_kept_and_ingest_goes_on() {
 #[tokio::test(flavor = "multi_thread")]
 async fn a_flapping_token_starts_one_arrival_backfill() {
     let shore = TestShore::start().await;
-    let robot = within(
-        "a robot session",
-        open_session(ZenohSettings::loopback(
-            vec![],
-            vec![shore.endpoint.clone()],
-        )),
-    )
-    .await;
+    let robot = shore.bare_session().await;
     let robot_id = RobotId::new("flap-1").unwrap();
     // The journal holds its queries until told to answer, then answers all,
     // held and new, with an empty page.
@@ -1024,14 +1017,7 @@ async fn a_flapping_token_starts_one_arrival_backfill() {
 #[tokio::test(flavor = "multi_thread")]
 async fn a_journal_without_end_stops_a_run_at_the_page_limit() {
     let shore = TestShore::start().await;
-    let robot = within(
-        "a robot session",
-        open_session(ZenohSettings::loopback(
-            vec![],
-            vec![shore.endpoint.clone()],
-        )),
-    )
-    .await;
+    let robot = shore.bare_session().await;
     let robot_id = RobotId::new("endless-1").unwrap();
     let runtime = tokio::runtime::Handle::current();
     let answering = robot_id.clone();

@@ -172,6 +172,16 @@ impl TestShore {
         SimRobot::connect(&self.endpoint, name).await
     }
 
+    /// A peer joined to this shore with nothing declared: a robot that answers
+    /// nothing until the test declares what it does.
+    pub async fn bare_session(&self) -> zenoh::Session {
+        within(
+            "a robot session",
+            open_session(ZenohSettings::loopback(vec![], vec![self.endpoint.clone()])),
+        )
+        .await
+    }
+
     pub async fn token(&self, username: &str) -> String {
         let (status, body) = self
             .call(
