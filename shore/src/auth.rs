@@ -4,7 +4,7 @@
 //! **Invariant:** a password or token is never logged or stored in the clear.
 
 use std::collections::HashMap;
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use argon2::Argon2;
@@ -267,8 +267,8 @@ fn dummy_hash() -> &'static str {
     DUMMY.get_or_init(|| hash_password(&random_password()).unwrap_or_default())
 }
 
-/// Live connections (websockets) by the session they were opened with, so ending
-/// a session closes them at once.
+/// Live connections (websockets and MJPEG streams) by the session they were opened
+/// with, so ending a session closes them at once.
 #[derive(Debug, Default)]
 pub struct LiveSessions {
     next_id: std::sync::atomic::AtomicU64,
@@ -284,8 +284,8 @@ struct LiveEntry {
 }
 
 /// A registered connection; dropping it unregisters.
-pub struct LiveSession<'a> {
-    sessions: &'a LiveSessions,
+pub struct LiveSession {
+    sessions: Arc<LiveSessions>,
     id: u64,
     /// Cancelled when the session ends (or the parent token is).
     pub closed: CancellationToken,
@@ -295,11 +295,11 @@ impl LiveSessions {
     /// Registers a connection of `token`'s session (of `username`), closed when that
     /// session ends, as a child of `parent` (the shore's shutdown).
     pub fn register(
-        &self,
+        self: &Arc<Self>,
         token: &str,
         username: &str,
         parent: &CancellationToken,
-    ) -> LiveSession<'_> {
+    ) -> LiveSession {
         let closed = parent.child_token();
         let id = self
             .next_id
@@ -311,7 +311,7 @@ impl LiveSessions {
             closed: closed.clone(),
         });
         LiveSession {
-            sessions: self,
+            sessions: self.clone(),
             id,
             closed,
         }
@@ -348,7 +348,7 @@ impl LiveSessions {
     }
 }
 
-impl Drop for LiveSession<'_> {
+impl Drop for LiveSession {
     fn drop(&mut self) {
         let id = self.id;
         self.sessions.lock().retain(|entry| entry.id != id);
@@ -440,7 +440,7 @@ mod tests {
 
     #[test]
     fn ending_a_session_closes_its_connections_only() {
-        let sessions = LiveSessions::default();
+        let sessions = Arc::new(LiveSessions::default());
         let shutdown = CancellationToken::new();
         let a = sessions.register("token-a", "olga", &shutdown);
         let b = sessions.register("token-b", "olga", &shutdown);

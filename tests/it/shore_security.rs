@@ -21,7 +21,7 @@ use serde_json::json;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tokio_tungstenite::tungstenite::{self, Message};
 
-use crate::shore_support::{PASSWORD, TestShore, test_options};
+use crate::shore_support::{PASSWORD, TestShore, jpeg, test_options};
 
 async fn shore_with(options: impl FnOnce(&mut ShoreOptions)) -> TestShore {
     let dir = tempfile::tempdir().unwrap();
@@ -440,6 +440,35 @@ async fn websockets_check_origin_bound_messages_and_close_on_logout() {
     );
 }
 
+/// An MJPEG stream of `robot` opened with `token`, read up to its first frame.
+async fn mjpeg_stream(address: SocketAddr, token: &str, robot: &str) -> tokio::net::TcpStream {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut tcp = tokio::net::TcpStream::connect(address).await.unwrap();
+    tcp.write_all(
+        format!(
+            "GET /api/v1/robots/{robot}/mjpeg HTTP/1.1\r\nHost: shore\r\nAuthorization: Bearer {token}\r\nConnection: close\r\n\r\n"
+        )
+        .as_bytes(),
+    )
+    .await
+    .unwrap();
+    let mut read = Vec::new();
+    let mut buffer = [0u8; 4096];
+    while !String::from_utf8_lossy(&read).contains("Content-Type: image/jpeg") {
+        let n = within("the stream's first frame", tcp.read(&mut buffer))
+            .await
+            .unwrap();
+        assert!(n > 0, "closed: {}", String::from_utf8_lossy(&read));
+        read.extend_from_slice(&buffer[..n]);
+    }
+    assert!(
+        String::from_utf8_lossy(&read).starts_with("HTTP/1.1 200"),
+        "{}",
+        String::from_utf8_lossy(&read)
+    );
+    tcp
+}
+
 #[tokio::test(flavor = "multi_thread")]
 async fn a_password_reset_ends_the_accounts_sessions_and_sockets() {
     let shore = TestShore::start().await;
@@ -447,6 +476,12 @@ async fn a_password_reset_ends_the_accounts_sessions_and_sockets() {
     let admin = shore.token("admin").await;
     let viewer = shore.token("vic").await;
     let operator = shore.token("olga").await;
+    // An MJPEG stream of the session, its first frame read (the robot online
+    // before the socket opens, so the socket sees no event of it).
+    let mut robot = shore.robot("cam-1").await;
+    robot.ready(&shore).await;
+    robot.put_frame(1, jpeg(1)).await;
+    let mut stream = mjpeg_stream(address, &viewer, "cam-1").await;
     let mut socket = open_socket(address, &viewer, None).await;
     let reset = |who: &'static str, token: &str, password: &'static str| {
         let token = token.to_owned();
@@ -492,6 +527,14 @@ async fn a_password_reset_ends_the_accounts_sessions_and_sockets() {
         next_text(&mut socket).await.is_none(),
         "the socket outlived the password"
     );
+    // The stream ends too (before, it went on for as long as the robot sent).
+    let mut rest = Vec::new();
+    within(
+        "the MJPEG stream to end",
+        tokio::io::AsyncReadExt::read_to_end(&mut stream, &mut rest),
+    )
+    .await
+    .unwrap();
     let login = async |password: &str| {
         shore
             .call(

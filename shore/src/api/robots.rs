@@ -474,14 +474,17 @@ pub async fn latest_frame(
 pub const MJPEG_BOUNDARY: &str = "seatrackframe";
 
 /// The robot's frames as an MJPEG stream (`multipart/x-mixed-replace`), latest-only:
-/// a slow viewer skips frames, it never queues them.
+/// a slow viewer skips frames, it never queues them. The stream is a live
+/// connection of its session, as a websocket is: logout or a password reset ends
+/// it.
 #[utoipa::path(get, path = "/api/v1/robots/{robot_id}/mjpeg", tag = "live", params(("robot_id" = String, Path)),
     responses((status = 200, description = "multipart/x-mixed-replace stream of JPEGs", content_type = "multipart/x-mixed-replace"),
         (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody)),
     security(("bearer" = []), ("cookie" = [])))]
 pub async fn mjpeg(
     State(state): State<AppState>,
-    AuthUser(_user): AuthUser,
+    AuthUser(user): AuthUser,
+    headers: axum::http::HeaderMap,
     ApiPath(robot_id): ApiPath<String>,
 ) -> Result<Response, ApiError> {
     let robot_id = parse_robot_id(&robot_id)?;
@@ -490,8 +493,13 @@ pub async fn mjpeg(
         .watch_frame(&robot_id)
         .ok_or_else(|| ApiError::NotFound(format!("robot {robot_id} is not known")))?;
     watch.mark_changed();
-    let shutdown = state.shutdown.clone();
-    let parts = futures_util::stream::unfold(watch, |mut watch| async move {
+    // AuthUser found a token in these headers.
+    let token = super::auth::request_token(&headers).unwrap_or_default();
+    let live = state
+        .live_sessions
+        .register(&token, &user.username, &state.shutdown);
+    let closed = live.closed.clone();
+    let parts = futures_util::stream::unfold((watch, live), |(mut watch, live)| async move {
         loop {
             watch.changed().await.ok()?;
             let frame = watch.borrow_and_update().clone();
@@ -504,11 +512,11 @@ pub async fn mjpeg(
                 .into_bytes();
                 part.extend_from_slice(&frame.jpeg);
                 part.extend_from_slice(b"\r\n");
-                return Some((Ok::<_, Infallible>(Bytes::from(part)), watch));
+                return Some((Ok::<_, Infallible>(Bytes::from(part)), (watch, live)));
             }
         }
     })
-    .take_until(async move { shutdown.cancelled_owned().await });
+    .take_until(async move { closed.cancelled_owned().await });
     let mut response = Body::from_stream(parts).into_response();
     let content_type = format!("multipart/x-mixed-replace; boundary={MJPEG_BOUNDARY}");
     if let Ok(value) = HeaderValue::from_str(&content_type) {
