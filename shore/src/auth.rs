@@ -257,6 +257,11 @@ pub async fn authenticate(store: &Store, token: &str) -> Result<Option<User>, Au
     }))
 }
 
+/// When the session `token` expires (unix microseconds), if it exists.
+pub async fn session_expires_at(store: &Store, token: &str) -> Result<Option<i64>, AuthError> {
+    Ok(store.session_expires_at(&token_hash(token)).await?)
+}
+
 pub async fn logout(store: &Store, token: &str) -> Result<(), AuthError> {
     Ok(store.delete_session(&token_hash(token)).await?)
 }
@@ -293,14 +298,28 @@ pub struct LiveSession {
 
 impl LiveSessions {
     /// Registers a connection of `token`'s session (of `username`), closed when that
-    /// session ends, as a child of `parent` (the shore's shutdown).
+    /// session ends (logout, a password reset, or its expiry at `expires_at_us`),
+    /// as a child of `parent` (the shore's shutdown).
     pub fn register(
         self: &Arc<Self>,
         token: &str,
         username: &str,
+        expires_at_us: i64,
         parent: &CancellationToken,
     ) -> LiveSession {
         let closed = parent.child_token();
+        // The session's expiry ends it too; the timer goes with the connection.
+        // (At most a year: a timer that far out is as good as none.)
+        let left_us = u64::try_from(expires_at_us.saturating_sub(now_us()))
+            .unwrap_or(0)
+            .min(365 * 86_400 * 1_000_000);
+        let expiry = closed.clone();
+        tokio::spawn(async move {
+            tokio::select! {
+                () = tokio::time::sleep(Duration::from_micros(left_us)) => expiry.cancel(),
+                () = expiry.cancelled() => {}
+            }
+        });
         let id = self
             .next_id
             .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
@@ -350,6 +369,8 @@ impl LiveSessions {
 
 impl Drop for LiveSession {
     fn drop(&mut self) {
+        // Ends its expiry timer.
+        self.closed.cancel();
         let id = self.id;
         self.sessions.lock().retain(|entry| entry.id != id);
     }
@@ -438,13 +459,13 @@ mod tests {
         );
     }
 
-    #[test]
-    fn ending_a_session_closes_its_connections_only() {
+    #[tokio::test]
+    async fn ending_a_session_closes_its_connections_only() {
         let sessions = Arc::new(LiveSessions::default());
         let shutdown = CancellationToken::new();
-        let a = sessions.register("token-a", "olga", &shutdown);
-        let b = sessions.register("token-b", "olga", &shutdown);
-        let c = sessions.register("token-c", "ivan", &shutdown);
+        let a = sessions.register("token-a", "olga", i64::MAX, &shutdown);
+        let b = sessions.register("token-b", "olga", i64::MAX, &shutdown);
+        let c = sessions.register("token-c", "ivan", i64::MAX, &shutdown);
         sessions.revoke_token("token-a");
         assert!(a.closed.is_cancelled());
         assert!(!b.closed.is_cancelled() && !c.closed.is_cancelled());
@@ -454,6 +475,23 @@ mod tests {
         assert_eq!(sessions.len(), 1);
         shutdown.cancel();
         assert!(c.closed.is_cancelled());
+    }
+
+    #[tokio::test]
+    async fn a_session_s_expiry_closes_its_connections() {
+        let sessions = Arc::new(LiveSessions::default());
+        let shutdown = CancellationToken::new();
+        let soon = sessions.register("token-a", "olga", now_us() + 50_000, &shutdown);
+        let later = sessions.register("token-b", "olga", i64::MAX, &shutdown);
+        tokio::time::timeout(Duration::from_secs(10), soon.closed.cancelled())
+            .await
+            .expect("closed at its session's expiry");
+        assert!(!later.closed.is_cancelled());
+        // One already expired is closed at once.
+        let gone = sessions.register("token-c", "olga", 0, &shutdown);
+        tokio::time::timeout(Duration::from_secs(10), gone.closed.cancelled())
+            .await
+            .expect("closed at once");
     }
 
     #[test]

@@ -763,3 +763,28 @@ async fn connections_past_the_limit_wait_until_one_ends() {
         String::from_utf8_lossy(&answer)
     );
 }
+
+/// A session's live connections end when it expires, as they do at logout:
+/// before, a websocket or stream opened with it outlived it.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_session_that_expires_closes_its_socket_and_stream() {
+    let shore = shore_with(|options| options.api.session_ttl = Duration::from_secs(2)).await;
+    let address = serve(&shore).await;
+    let mut robot = shore.robot("cam-2").await;
+    robot.ready(&shore).await;
+    robot.put_frame(1, jpeg(1)).await;
+    let viewer = shore.token("vic").await;
+    let mut stream = mjpeg_stream(address, &viewer, "cam-2").await;
+    let mut socket = open_socket(address, &viewer, None).await;
+    assert!(
+        next_text(&mut socket).await.is_none(),
+        "the socket outlived its session"
+    );
+    let mut rest = Vec::new();
+    within(
+        "the MJPEG stream to end",
+        tokio::io::AsyncReadExt::read_to_end(&mut stream, &mut rest),
+    )
+    .await
+    .unwrap();
+}

@@ -495,9 +495,12 @@ pub async fn mjpeg(
     watch.mark_changed();
     // AuthUser found a token in these headers.
     let token = super::auth::request_token(&headers).unwrap_or_default();
+    let expires_at_us = crate::auth::session_expires_at(&state.store, &token)
+        .await?
+        .ok_or(ApiError::Unauthorized)?;
     let live = state
         .live_sessions
-        .register(&token, &user.username, &state.shutdown);
+        .register(&token, &user.username, expires_at_us, &state.shutdown);
     let closed = live.closed.clone();
     let parts = futures_util::stream::unfold((watch, live), |(mut watch, live)| async move {
         loop {

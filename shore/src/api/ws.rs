@@ -508,6 +508,9 @@ pub async fn websocket(
     check_origin(&headers, &state.options.cors_origins)?;
     // AuthUser found a token in these headers.
     let token = super::auth::request_token(&headers).unwrap_or_default();
+    let expires_at_us = crate::auth::session_expires_at(&state.store, &token)
+        .await?
+        .ok_or(ApiError::Unauthorized)?;
     let upgrade = upgrade
         .max_message_size(MAX_CLIENT_MESSAGE_BYTES)
         .max_frame_size(MAX_CLIENT_MESSAGE_BYTES);
@@ -536,9 +539,10 @@ pub async fn websocket(
             }))
         });
         // Logout (or the shore's shutdown) ends the session.
-        let live = state
-            .live_sessions
-            .register(&token, &user.username, &state.shutdown);
+        let live =
+            state
+                .live_sessions
+                .register(&token, &user.username, expires_at_us, &state.shutdown);
         run_session(
             state.fleet.clone(),
             state.metrics.clone(),

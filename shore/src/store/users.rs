@@ -106,6 +106,16 @@ impl Store {
         Ok(row)
     }
 
+    /// When the session `token_hash` expires (unix microseconds), if it exists.
+    pub async fn session_expires_at(&self, token_hash: &str) -> Result<Option<i64>, StoreError> {
+        let row: Option<(i64,)> =
+            sqlx::query_as("SELECT expires_at_us FROM sessions WHERE token_hash = $1")
+                .bind(token_hash)
+                .fetch_optional(&self.pool)
+                .await?;
+        Ok(row.map(|(at,)| at))
+    }
+
     /// Ends every session of `username` (its password changed); how many there were.
     pub async fn delete_user_sessions(&self, username: &str) -> Result<u64, StoreError> {
         let done = sqlx::query("DELETE FROM sessions WHERE username = $1")
