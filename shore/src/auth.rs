@@ -272,6 +272,19 @@ fn dummy_hash() -> &'static str {
     DUMMY.get_or_init(|| hash_password(&random_password()).unwrap_or_default())
 }
 
+/// The most live connections (websockets and MJPEG streams together) one user may
+/// have open: the dashboard opens two sockets and a stream or two per tab.
+pub const MAX_LIVE_PER_USER: usize = 32;
+
+/// A user has [`MAX_LIVE_PER_USER`] live connections open already.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "{username} has {MAX_LIVE_PER_USER} live connections (websockets and streams) open; close one first"
+)]
+pub struct LiveLimit {
+    pub username: String,
+}
+
 /// Live connections (websockets and MJPEG streams) by the session they were opened
 /// with, so ending a session closes them at once.
 #[derive(Debug, Default)]
@@ -289,6 +302,7 @@ struct LiveEntry {
 }
 
 /// A registered connection; dropping it unregisters.
+#[derive(Debug)]
 pub struct LiveSession {
     sessions: Arc<LiveSessions>,
     id: u64,
@@ -306,7 +320,18 @@ impl LiveSessions {
         username: &str,
         expires_at_us: i64,
         parent: &CancellationToken,
-    ) -> LiveSession {
+    ) -> Result<LiveSession, LiveLimit> {
+        let mut open = self.lock();
+        if open
+            .iter()
+            .filter(|entry| entry.username == username)
+            .count()
+            >= MAX_LIVE_PER_USER
+        {
+            return Err(LiveLimit {
+                username: username.to_owned(),
+            });
+        }
         let closed = parent.child_token();
         // The session's expiry ends it too; the timer goes with the connection.
         // (At most a year: a timer that far out is as good as none.)
@@ -323,17 +348,17 @@ impl LiveSessions {
         let id = self
             .next_id
             .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        self.lock().push(LiveEntry {
+        open.push(LiveEntry {
             id,
             token_hash: token_hash(token),
             username: username.to_owned(),
             closed: closed.clone(),
         });
-        LiveSession {
+        Ok(LiveSession {
             sessions: self.clone(),
             id,
             closed,
-        }
+        })
     }
 
     /// Closes the connections of the session `token`.
@@ -463,9 +488,15 @@ mod tests {
     async fn ending_a_session_closes_its_connections_only() {
         let sessions = Arc::new(LiveSessions::default());
         let shutdown = CancellationToken::new();
-        let a = sessions.register("token-a", "olga", i64::MAX, &shutdown);
-        let b = sessions.register("token-b", "olga", i64::MAX, &shutdown);
-        let c = sessions.register("token-c", "ivan", i64::MAX, &shutdown);
+        let a = sessions
+            .register("token-a", "olga", i64::MAX, &shutdown)
+            .unwrap();
+        let b = sessions
+            .register("token-b", "olga", i64::MAX, &shutdown)
+            .unwrap();
+        let c = sessions
+            .register("token-c", "ivan", i64::MAX, &shutdown)
+            .unwrap();
         sessions.revoke_token("token-a");
         assert!(a.closed.is_cancelled());
         assert!(!b.closed.is_cancelled() && !c.closed.is_cancelled());
@@ -478,17 +509,37 @@ mod tests {
     }
 
     #[tokio::test]
+    async fn a_user_has_at_most_the_live_limit_open() {
+        let sessions = Arc::new(LiveSessions::default());
+        let shutdown = CancellationToken::new();
+        let mut open: Vec<LiveSession> = (0..MAX_LIVE_PER_USER)
+            .map(|_| sessions.register("t", "olga", i64::MAX, &shutdown).unwrap())
+            .collect();
+        let refused = sessions
+            .register("t", "olga", i64::MAX, &shutdown)
+            .unwrap_err();
+        assert!(refused.to_string().contains("close one first"), "{refused}");
+        let _other = sessions.register("u", "ivan", i64::MAX, &shutdown).unwrap();
+        open.pop();
+        let _again = sessions.register("t", "olga", i64::MAX, &shutdown).unwrap();
+    }
+
+    #[tokio::test]
     async fn a_session_s_expiry_closes_its_connections() {
         let sessions = Arc::new(LiveSessions::default());
         let shutdown = CancellationToken::new();
-        let soon = sessions.register("token-a", "olga", now_us() + 50_000, &shutdown);
-        let later = sessions.register("token-b", "olga", i64::MAX, &shutdown);
+        let soon = sessions
+            .register("token-a", "olga", now_us() + 50_000, &shutdown)
+            .unwrap();
+        let later = sessions
+            .register("token-b", "olga", i64::MAX, &shutdown)
+            .unwrap();
         tokio::time::timeout(Duration::from_secs(10), soon.closed.cancelled())
             .await
             .expect("closed at its session's expiry");
         assert!(!later.closed.is_cancelled());
         // One already expired is closed at once.
-        let gone = sessions.register("token-c", "olga", 0, &shutdown);
+        let gone = sessions.register("token-c", "olga", 0, &shutdown).unwrap();
         tokio::time::timeout(Duration::from_secs(10), gone.closed.cancelled())
             .await
             .expect("closed at once");

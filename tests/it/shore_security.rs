@@ -788,3 +788,43 @@ async fn a_session_that_expires_closes_its_socket_and_stream() {
     .await
     .unwrap();
 }
+
+/// One user cannot hold every connection the shore has: past
+/// `MAX_LIVE_PER_USER` websockets and streams together, the next is refused
+/// with 429 before the upgrade, and once one closes the next is let in.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_user_past_the_live_limit_is_refused_until_one_closes() {
+    let shore = TestShore::start().await;
+    let address = serve(&shore).await;
+    let viewer = shore.token("vic").await;
+    let mut robot = shore.robot("cam-3").await;
+    robot.ready(&shore).await;
+    robot.put_frame(1, jpeg(1)).await;
+    let limit = seatrack_shore::auth::MAX_LIVE_PER_USER;
+    let stream = mjpeg_stream(address, &viewer, "cam-3").await;
+    let mut sockets = Vec::new();
+    for _ in 1..limit {
+        sockets.push(open_socket(address, &viewer, None).await);
+    }
+    let refused = tokio_tungstenite::connect_async(ws_request(address, &viewer, None).await).await;
+    match refused {
+        Err(tungstenite::Error::Http(response)) => {
+            assert_eq!(response.status(), StatusCode::TOO_MANY_REQUESTS)
+        }
+        other => panic!(
+            "a socket past the limit was let in: {:?}",
+            other.map(|_| ())
+        ),
+    }
+    // Another user is not affected.
+    let operator = shore.token("olga").await;
+    let _theirs = open_socket(address, &operator, None).await;
+    // The stream closes; its place is free again.
+    drop(stream);
+    let seen = shore.running().state.live_sessions.clone();
+    wait_until("the stream's place to be free", async || {
+        seen.len() == limit // vic's sockets and olga's one
+    })
+    .await;
+    let _again = open_socket(address, &viewer, None).await;
+}

@@ -33,6 +33,8 @@ pub enum ApiError {
     Conflict(String),
     #[error("too many commands; retry in {} ms", retry_after.as_millis())]
     TooManyRequests { retry_after: Duration },
+    #[error(transparent)]
+    TooManyLive(#[from] crate::auth::LiveLimit),
     #[error("{0}")]
     LoginRefused(crate::login_guard::LoginRefused),
     #[error("{0}")]
@@ -71,6 +73,7 @@ impl ApiError {
             ApiError::NotFound(_) => StatusCode::NOT_FOUND,
             ApiError::Conflict(_) => StatusCode::CONFLICT,
             ApiError::TooManyRequests { .. } => StatusCode::TOO_MANY_REQUESTS,
+            ApiError::TooManyLive(_) => StatusCode::TOO_MANY_REQUESTS,
             ApiError::LoginRefused(crate::login_guard::LoginRefused::Busy) => {
                 StatusCode::SERVICE_UNAVAILABLE
             }
@@ -91,6 +94,7 @@ impl ApiError {
             ApiError::NotFound(_) => "not_found",
             ApiError::Conflict(_) => "conflict",
             ApiError::TooManyRequests { .. } => "too_many_requests",
+            ApiError::TooManyLive(_) => "too_many_live_connections",
             ApiError::LoginRefused(crate::login_guard::LoginRefused::Busy) => "unavailable",
             ApiError::LoginRefused(_) => "too_many_requests",
             ApiError::AckTimeout(_) => "ack_timeout",

@@ -498,9 +498,10 @@ pub async fn mjpeg(
     let expires_at_us = crate::auth::session_expires_at(&state.store, &token)
         .await?
         .ok_or(ApiError::Unauthorized)?;
-    let live = state
-        .live_sessions
-        .register(&token, &user.username, expires_at_us, &state.shutdown);
+    let live =
+        state
+            .live_sessions
+            .register(&token, &user.username, expires_at_us, &state.shutdown)?;
     let closed = live.closed.clone();
     let parts = futures_util::stream::unfold((watch, live), |(mut watch, live)| async move {
         loop {

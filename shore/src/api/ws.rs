@@ -511,6 +511,12 @@ pub async fn websocket(
     let expires_at_us = crate::auth::session_expires_at(&state.store, &token)
         .await?
         .ok_or(ApiError::Unauthorized)?;
+    // Logout, a password reset, the session's expiry (or the shore's shutdown)
+    // end the socket; past the user's live limit it is refused before the upgrade.
+    let live =
+        state
+            .live_sessions
+            .register(&token, &user.username, expires_at_us, &state.shutdown)?;
     let upgrade = upgrade
         .max_message_size(MAX_CLIENT_MESSAGE_BYTES)
         .max_frame_size(MAX_CLIENT_MESSAGE_BYTES);
@@ -538,11 +544,6 @@ pub async fn websocket(
                 WsOut::Binary(bytes) => Message::Binary(bytes),
             }))
         });
-        // Logout (or the shore's shutdown) ends the session.
-        let live =
-            state
-                .live_sessions
-                .register(&token, &user.username, expires_at_us, &state.shutdown);
         run_session(
             state.fleet.clone(),
             state.metrics.clone(),
