@@ -50,6 +50,24 @@ pub fn request_token(headers: &HeaderMap) -> Option<String> {
         .map(|(_, value)| value.to_owned())
 }
 
+/// Registers a live connection (a websocket or an MJPEG stream) of the session
+/// `headers` carry, for `user` (whom [`AuthUser`] found there): it closes when the
+/// session ends (logout, a password reset, its expiry) or the shore shuts down,
+/// and past the user's live limit it is refused.
+pub async fn live_connection(
+    state: &AppState,
+    user: &User,
+    headers: &HeaderMap,
+) -> Result<auth::LiveSession, ApiError> {
+    let token = request_token(headers).ok_or(ApiError::Unauthorized)?;
+    let expires_at_us = auth::session_expires_at(&state.store, &token)
+        .await?
+        .ok_or(ApiError::Unauthorized)?;
+    Ok(state
+        .live_sessions
+        .register(&token, &user.username, expires_at_us, &state.shutdown)?)
+}
+
 impl FromRequestParts<AppState> for AuthUser {
     type Rejection = ApiError;
 

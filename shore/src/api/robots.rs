@@ -493,15 +493,7 @@ pub async fn mjpeg(
         .watch_frame(&robot_id)
         .ok_or_else(|| ApiError::NotFound(format!("robot {robot_id} is not known")))?;
     watch.mark_changed();
-    // AuthUser found a token in these headers.
-    let token = super::auth::request_token(&headers).unwrap_or_default();
-    let expires_at_us = crate::auth::session_expires_at(&state.store, &token)
-        .await?
-        .ok_or(ApiError::Unauthorized)?;
-    let live =
-        state
-            .live_sessions
-            .register(&token, &user.username, expires_at_us, &state.shutdown)?;
+    let live = super::auth::live_connection(&state, &user, &headers).await?;
     let closed = live.closed.clone();
     let parts = futures_util::stream::unfold((watch, live), |(mut watch, live)| async move {
         loop {

@@ -506,17 +506,8 @@ pub async fn websocket(
     // A request that is not an upgrade leaves through the one error type too.
     let upgrade = upgrade.map_err(|rejection| ApiError::BadRequest(rejection.body_text()))?;
     check_origin(&headers, &state.options.cors_origins)?;
-    // AuthUser found a token in these headers.
-    let token = super::auth::request_token(&headers).unwrap_or_default();
-    let expires_at_us = crate::auth::session_expires_at(&state.store, &token)
-        .await?
-        .ok_or(ApiError::Unauthorized)?;
-    // Logout, a password reset, the session's expiry (or the shore's shutdown)
-    // end the socket; past the user's live limit it is refused before the upgrade.
-    let live =
-        state
-            .live_sessions
-            .register(&token, &user.username, expires_at_us, &state.shutdown)?;
+    // Past the user's live limit the socket is refused before the upgrade.
+    let live = super::auth::live_connection(&state, &user, &headers).await?;
     let upgrade = upgrade
         .max_message_size(MAX_CLIENT_MESSAGE_BYTES)
         .max_frame_size(MAX_CLIENT_MESSAGE_BYTES);
