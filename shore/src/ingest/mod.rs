@@ -75,7 +75,8 @@ async fn dispatch_from(
         stop,
         &dispatch.metrics,
         "dispatch",
-        |incoming| format!("message on {}", incoming.sample.key_expr()),
+        // The key, not a formatted string: it is taken for every message.
+        |incoming| incoming.sample.key_expr().clone(),
         async |incoming| dispatch.on_sample(&incoming).await,
     )
     .await;

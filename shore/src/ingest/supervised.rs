@@ -14,8 +14,8 @@ use tracing::error;
 
 use crate::metrics::Metrics;
 
-/// Awaits `work`, catching a panic in it: logged with `what()` and counted under
-/// `task`. True when it finished without one.
+/// Awaits `work`, catching a panic in it: logged with `what()` (called only then)
+/// and counted under `task`.
 ///
 /// Unwind safety: the state `work` touches is behind poison-tolerant locks and
 /// atomic counters, and the message it was handling is refused either way.
@@ -24,38 +24,36 @@ pub async fn caught<F>(
     task: &'static str,
     what: impl FnOnce() -> String,
     work: F,
-) -> bool
-where
+) where
     F: Future<Output = ()>,
 {
-    match AssertUnwindSafe(work).catch_unwind().await {
-        Ok(()) => true,
-        Err(panic) => {
-            let message = panic
-                .downcast_ref::<&str>()
-                .map(|s| (*s).to_owned())
-                .or_else(|| panic.downcast_ref::<String>().cloned())
-                .unwrap_or_else(|| "a panic without a message".to_owned());
-            error!(task, what = %what(), panic = %message, "ingest work panicked; dropped it and going on (a shore bug: please report it)");
-            metrics
-                .ingest_panics
-                .get_or_create(&vec![("task", task.to_owned())])
-                .inc();
-            false
-        }
+    if let Err(panic) = AssertUnwindSafe(work).catch_unwind().await {
+        let message = panic
+            .downcast_ref::<&str>()
+            .map(|s| (*s).to_owned())
+            .or_else(|| panic.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "a panic without a message".to_owned());
+        error!(task, what = %what(), panic = %message, "ingest work panicked; dropped it and going on (a shore bug: please report it)");
+        metrics
+            .ingest_panics
+            .get_or_create(&vec![("task", task.to_owned())])
+            .inc();
     }
 }
 
 /// Hands each item of `queue` to `handle`, in order, until `stop` or the queue
-/// closes; a panic in one is [`caught`] and the next is handled.
-pub async fn each<T, F, Fut>(
+/// closes; a panic in one is [`caught`] and the next is handled. `describe` names
+/// the item for that log line: something cheap to take on every item (it is
+/// formatted only after a panic).
+pub async fn each<T, D, F, Fut>(
     mut queue: mpsc::Receiver<T>,
     stop: &CancellationToken,
     metrics: &Metrics,
     task: &'static str,
-    describe: impl Fn(&T) -> String,
+    describe: impl Fn(&T) -> D,
     mut handle: F,
 ) where
+    D: std::fmt::Display,
     F: FnMut(T) -> Fut,
     Fut: Future<Output = ()>,
 {
@@ -65,7 +63,7 @@ pub async fn each<T, F, Fut>(
             item = queue.recv() => match item {
                 Some(item) => {
                     let what = describe(&item);
-                    caught(metrics, task, || what, handle(item)).await;
+                    caught(metrics, task, || what.to_string(), handle(item)).await;
                 }
                 None => break,
             },
@@ -93,7 +91,7 @@ mod tests {
             &CancellationToken::new(),
             &metrics,
             "test",
-            |item| format!("item {item}"),
+            |item| *item,
             |item| {
                 let handled = handled.clone();
                 async move {
@@ -116,7 +114,7 @@ mod tests {
     #[tokio::test]
     async fn work_without_a_panic_is_not_counted() {
         let metrics = Metrics::new();
-        assert!(caught(&metrics, "test", String::new, async {}).await);
+        caught(&metrics, "test", String::new, async {}).await;
         assert!(!metrics.render().contains("ingest_panics_total{"));
     }
 }
