@@ -440,6 +440,20 @@ async fn websockets_check_origin_bound_messages_and_close_on_logout() {
     );
 }
 
+/// Reads a `Connection: close` request's answer on `tcp` to its end (`what`
+/// names the wait) and checks its status line starts with `status`.
+async fn answered_with(tcp: &mut tokio::net::TcpStream, status: &str, what: &str) {
+    let mut answer = Vec::new();
+    within(what, tokio::io::AsyncReadExt::read_to_end(tcp, &mut answer))
+        .await
+        .unwrap();
+    assert!(
+        String::from_utf8_lossy(&answer).starts_with(status),
+        "{}",
+        String::from_utf8_lossy(&answer)
+    );
+}
+
 /// An MJPEG stream of `robot` opened with `token`, read up to its first frame.
 async fn mjpeg_stream(address: SocketAddr, token: &str, robot: &str) -> tokio::net::TcpStream {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -528,10 +542,9 @@ async fn a_password_reset_ends_the_accounts_sessions_and_sockets() {
         "the socket outlived the password"
     );
     // The stream ends too (before, it went on for as long as the robot sent).
-    let mut rest = Vec::new();
     within(
         "the MJPEG stream to end",
-        tokio::io::AsyncReadExt::read_to_end(&mut stream, &mut rest),
+        tokio::io::AsyncReadExt::read_to_end(&mut stream, &mut Vec::new()),
     )
     .await
     .unwrap();
@@ -706,15 +719,7 @@ async fn half_sent_requests_are_disconnected_after_the_header_read_timeout() {
     tcp.write_all(b"GET /api/v1/robots HTTP/1.1\r\nHost: shore\r\nConnection: close\r\n\r\n")
         .await
         .unwrap();
-    let mut answer = Vec::new();
-    within("an answer to a whole request", tcp.read_to_end(&mut answer))
-        .await
-        .unwrap();
-    assert!(
-        String::from_utf8_lossy(&answer).starts_with("HTTP/1.1 401"),
-        "{}",
-        String::from_utf8_lossy(&answer)
-    );
+    answered_with(&mut tcp, "HTTP/1.1 401", "an answer to a whole request").await;
 }
 
 /// A flood of connections cannot run the shore out of file descriptors: past
@@ -750,18 +755,7 @@ async fn connections_past_the_limit_wait_until_one_ends() {
         "the third connection was served past the limit"
     );
     drop(first);
-    let mut answer = Vec::new();
-    within(
-        "the third connection's answer",
-        third.read_to_end(&mut answer),
-    )
-    .await
-    .unwrap();
-    assert!(
-        String::from_utf8_lossy(&answer).starts_with("HTTP/1.1 200"),
-        "{}",
-        String::from_utf8_lossy(&answer)
-    );
+    answered_with(&mut third, "HTTP/1.1 200", "the third connection's answer").await;
 }
 
 /// A session's live connections end when it expires, as they do at logout:
@@ -780,10 +774,9 @@ async fn a_session_that_expires_closes_its_socket_and_stream() {
         next_text(&mut socket).await.is_none(),
         "the socket outlived its session"
     );
-    let mut rest = Vec::new();
     within(
         "the MJPEG stream to end",
-        tokio::io::AsyncReadExt::read_to_end(&mut stream, &mut rest),
+        tokio::io::AsyncReadExt::read_to_end(&mut stream, &mut Vec::new()),
     )
     .await
     .unwrap();
