@@ -19,6 +19,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 
 use crate::keys::{self, RobotId, Topic};
+use crate::wire;
 
 mod listening;
 pub use listening::{ListenError, open_listening};
@@ -34,6 +35,9 @@ pub const IDENTITY_KEY_FILE: &str = "node.key";
 pub const ENROLLED_ROBOTS_FILE: &str = "robots.txt";
 /// Beside it: the common names of the fleet's routers, one a line.
 pub const ENROLLED_ROUTERS_FILE: &str = "routers.txt";
+
+/// The Zenoh setting that caps a reassembled message ([`wire::MAX_MESSAGE_BYTES`]).
+pub const MAX_MESSAGE_SIZE_KEY: &str = "transport/link/rx/max_message_size";
 
 /// What kind of Zenoh node to be.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, clap::ValueEnum)]
@@ -481,6 +485,10 @@ impl ZenohSettings {
             })?,
             None => zenoh::Config::default(),
         };
+        let max_message = config
+            .get_json(MAX_MESSAGE_SIZE_KEY)
+            .ok()
+            .and_then(|value| value.parse::<usize>().ok());
         let mut set = |key: &'static str, value: String| {
             config
                 .insert_json5(key, &value)
@@ -550,6 +558,10 @@ impl ZenohSettings {
                 set("listen/endpoints", "[]".into())?;
             }
         }
+        // Lowered, never raised: a file may set a smaller cap.
+        if max_message.is_none_or(|bytes| bytes > wire::MAX_MESSAGE_BYTES) {
+            set(MAX_MESSAGE_SIZE_KEY, wire::MAX_MESSAGE_BYTES.to_string())?;
+        }
         if let Some(access_control) = &self.access_control {
             set("access_control", access_control.to_json().to_string())?;
             // Read-only, for the drops zenoh's `stats` count (the shore's
@@ -615,6 +627,51 @@ mod tests {
             two_links.get_json("transport/unicast/max_links").unwrap(),
             "2"
         );
+    }
+
+    #[test]
+    fn every_session_caps_a_message_at_the_largest_frame() {
+        let default = zenoh::Config::default();
+        let zenoh_default: usize = default
+            .get_json(MAX_MESSAGE_SIZE_KEY)
+            .unwrap()
+            .parse()
+            .unwrap();
+        assert!(
+            zenoh_default > wire::MAX_MESSAGE_BYTES,
+            "zenoh's default is {zenoh_default}"
+        );
+        let capped = |settings: &ZenohSettings| -> usize {
+            settings
+                .to_config()
+                .unwrap()
+                .get_json(MAX_MESSAGE_SIZE_KEY)
+                .unwrap()
+                .parse()
+                .unwrap()
+        };
+        let loopback = ZenohSettings::loopback(vec![], vec![]);
+        assert_eq!(capped(&loopback), wire::MAX_MESSAGE_BYTES);
+        assert_eq!(
+            capped(&ZenohSettings::client(vec![])),
+            wire::MAX_MESSAGE_BYTES
+        );
+
+        // A file's larger cap is lowered; a smaller one is kept.
+        let dir = tempfile::tempdir().unwrap();
+        for (in_file, expected) in [(1usize << 31, wire::MAX_MESSAGE_BYTES), (4 << 20, 4 << 20)] {
+            let path = dir.path().join("zenoh.json5");
+            std::fs::write(
+                &path,
+                format!("{{ transport: {{ link: {{ rx: {{ max_message_size: {in_file} }} }} }} }}"),
+            )
+            .unwrap();
+            let from_file = ZenohSettings {
+                config_file: Some(path),
+                ..loopback.clone()
+            };
+            assert_eq!(capped(&from_file), expected, "a file with {in_file}");
+        }
     }
 
     #[test]

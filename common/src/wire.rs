@@ -25,6 +25,14 @@ pub const MAX_JSON_BYTES: usize = 1 << 20;
 /// Largest JPEG accepted by [`check_jpeg`], in bytes.
 pub const MAX_JPEG_BYTES: usize = 8 << 20;
 
+/// Largest Zenoh message a seatrack session takes in, in bytes: the largest frame
+/// (a JPEG and its JSON attachment) with room for its key and Zenoh's headers. Every
+/// session's `transport/link/rx/max_message_size` is at most this
+/// ([`crate::session::ZenohSettings::to_config`]): Zenoh's own default is 1 GiB, and
+/// it reassembles a message in memory before a subscriber sees it, so a peer could
+/// make a node hold 1 GiB per link and priority with one put.
+pub const MAX_MESSAGE_BYTES: usize = MAX_JPEG_BYTES + MAX_JSON_BYTES + (64 << 10);
+
 /// Why a payload was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum WireError {

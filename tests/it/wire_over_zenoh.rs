@@ -1,6 +1,7 @@
 //! Every wire message round-trips through two real Zenoh sessions on loopback.
 
 use seatrack_common::keys::{RobotId, RobotKey, Topic};
+use seatrack_common::session::{MAX_MESSAGE_SIZE_KEY, ZenohSettings};
 use seatrack_common::wire::{
     self, Command, CommandAck, FrameMeta, JournalPage, JournalQuery, RobotStatus, TrackUpdate,
     WireMessage,
@@ -240,4 +241,77 @@ async fn liveliness_tokens_mark_a_robot_alive_and_gone() {
     within("undeclare", token.undeclare()).await.unwrap();
     let gone = within("robot leaves", alive.recv_async()).await.unwrap();
     assert_eq!(gone.kind(), SampleKind::Delete);
+}
+
+/// A peer with Zenoh's default configuration (a 1 GiB message cap) puts a message
+/// larger than any frame: the receiving session, capped at
+/// `wire::MAX_MESSAGE_BYTES`, drops it in Zenoh's reassembly and keeps the link, so
+/// the small message after it arrives first; the largest frame the wire allows (a
+/// JPEG of `MAX_JPEG_BYTES` with an attachment of `MAX_JSON_BYTES`) still arrives.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_message_larger_than_any_frame_is_dropped_and_the_link_carries_on() {
+    let (receiver, endpoint) = seatrack_tests::open_listening(ZenohSettings::loopback(
+        vec![seatrack_tests::ANY_PORT.to_owned()],
+        vec![],
+    ))
+    .await;
+    let mut config = ZenohSettings::loopback(vec![], vec![endpoint])
+        .to_config()
+        .unwrap();
+    config
+        .insert_json5(MAX_MESSAGE_SIZE_KEY, &(1usize << 30).to_string())
+        .unwrap();
+    let peer = within("the peer's session", zenoh::open(config))
+        .await
+        .unwrap();
+    let robot_id = RobotId::new("sphere-04").unwrap();
+    let subscriber = within(
+        "subscribe",
+        receiver.declare_subscriber(Topic::Frame.all_robots()),
+    )
+    .await
+    .unwrap();
+    let publisher = within(
+        "publisher",
+        peer.declare_publisher(robot_id.key(Topic::Frame).to_string()),
+    )
+    .await
+    .unwrap();
+    wait_for_match(&publisher).await;
+
+    let too_large = vec![1u8; wire::MAX_MESSAGE_BYTES + (1 << 20)];
+    let small = vec![2u8; 1000];
+    let largest_frame = vec![3u8; wire::MAX_JPEG_BYTES];
+    let largest_attachment = vec![b' '; wire::MAX_JSON_BYTES];
+    within("put too large", publisher.put(too_large))
+        .await
+        .unwrap();
+    within("put small", publisher.put(small.clone()))
+        .await
+        .unwrap();
+    within(
+        "put the largest frame",
+        publisher
+            .put(largest_frame.clone())
+            .attachment(largest_attachment.clone()),
+    )
+    .await
+    .unwrap();
+
+    let first = within("the first sample", subscriber.recv_async())
+        .await
+        .unwrap();
+    assert_eq!(
+        first.payload().len(),
+        small.len(),
+        "the message larger than any frame was delivered"
+    );
+    let second = within("the largest frame", subscriber.recv_async())
+        .await
+        .unwrap();
+    assert_eq!(second.payload().to_bytes().as_ref(), &largest_frame[..]);
+    assert_eq!(
+        second.attachment().map(|a| a.len()),
+        Some(largest_attachment.len())
+    );
 }
