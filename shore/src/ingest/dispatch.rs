@@ -10,15 +10,16 @@ use bytes::Bytes;
 use seatrack_common::keys::{self, KeyError, RobotId, RobotKey, Topic};
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{self, CommandAck, RobotStatus, TrackUpdate};
-use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 use tracing::{debug, info, trace, warn};
 use zenoh::sample::{Sample, SampleKind};
 
 use super::backfill::Backfill;
 use super::live_seqs::LiveSeqs;
+use super::queue;
 use super::recorder::Recorder;
 use super::refusal::{Refusal, Refusals};
+use super::writer::row_bytes;
 use crate::commands::Commands;
 use crate::events::Events;
 use crate::fleet::{Fleet, FleetEvent, Frame, PresenceChange};
@@ -35,7 +36,7 @@ pub struct Dispatch {
     pub refusals: Arc<Refusals>,
     pub live: Arc<LiveSeqs>,
     /// The writer's queue of live track rows.
-    pub tracks: mpsc::Sender<TrackRow>,
+    pub tracks: queue::Sender<TrackRow>,
     pub recorder: Arc<Recorder>,
     pub backfill: Arc<Backfill>,
 }
@@ -58,6 +59,13 @@ impl Incoming {
     /// The topic its key names, if it is a robot's key.
     pub fn topic(&self) -> Option<Topic> {
         self.key.as_ref().ok().map(|key| key.topic)
+    }
+
+    /// What it holds in memory: its key, payload and attachment.
+    pub fn bytes(&self) -> usize {
+        self.sample.key_expr().as_str().len()
+            + self.sample.payload().len()
+            + self.sample.attachment().map_or(0, |a| a.len())
     }
 }
 
@@ -138,7 +146,8 @@ impl Dispatch {
         trace!(robot_id = %robot_id, seq = update.seq, "track update");
         self.observe_latency(Topic::Tracks, update.captured_at_us, received_at_us);
         self.fleet.update_tracks(Arc::new(update), received_at_us);
-        if self.tracks.try_send(row).is_err() {
+        let bytes = row_bytes(&row);
+        if self.tracks.try_send(row, bytes).is_err() {
             // Backfill re-reads this robot's journal from its cursor and recovers it.
             self.metrics.track_rows_lost.inc();
         }

@@ -8,6 +8,7 @@
 //!   probe that proves a range stored without reading it;
 //! - `recorder`: frame recording on its own task;
 //! - `live_seqs`: what live ingest stored, for the probe;
+//! - `queue`: the queues between the tasks, bounded by count and by bytes;
 //! - `refusal`: why input was refused, counted and warned about in one place;
 //! - `options`: [`IngestOptions`].
 //!
@@ -20,6 +21,7 @@ mod backfill;
 mod dispatch;
 mod live_seqs;
 mod options;
+mod queue;
 mod recorder;
 mod refusal;
 mod supervised;
@@ -39,13 +41,14 @@ pub use backfill::{
 };
 pub use dispatch::mcu_events;
 pub use options::IngestOptions;
-pub use recorder::{RECORD_QUEUE, RecordError};
+pub use recorder::{RECORD_QUEUE, RECORD_QUEUE_BYTES, RecordError};
 pub use refusal::Refusal;
-pub use writer::{WRITER_BATCH, WRITER_FLUSH, WRITER_QUEUE};
+pub use writer::{WRITER_BATCH, WRITER_FLUSH, WRITER_QUEUE, WRITER_QUEUE_BYTES};
 
 use self::backfill::{Backfill, BackfillParts};
 use self::dispatch::{Dispatch, Incoming};
 use self::live_seqs::LiveSeqs;
+use self::queue::{NotQueued, Queued};
 use self::recorder::Recorder;
 use self::refusal::Refusals;
 use self::writer::{TrackLog, Writer};
@@ -55,18 +58,24 @@ use crate::fleet::{Fleet, Frame};
 use crate::metrics::Metrics;
 use crate::store::{Store, StoreError, TrackRow};
 
-/// Samples of every topic but acks waiting for dispatch; when it is full, a new
-/// one is dropped and counted (`ingest_dropped`): a track comes back by backfill,
-/// a status or a frame is superseded by the next. Zenoh's own default was the same
-/// size, blocking when full.
+/// Samples of every topic but acks waiting for dispatch; when it is full (this
+/// many, or [`DISPATCH_QUEUE_BYTES`]), a new one is dropped and counted
+/// (`ingest_dropped`): a track comes back by backfill, a status or a frame is
+/// superseded by the next. Zenoh's own default was the same size, blocking when
+/// full.
 pub const DISPATCH_QUEUE: usize = 256;
+/// Bytes of the samples (key, payload, attachment) queued for dispatch or being
+/// dispatched: 256 frames of 256 KiB, or 7 of the wire's largest.
+pub const DISPATCH_QUEUE_BYTES: usize = 64 << 20;
 /// Acks waiting for dispatch, on their own so that they never wait behind tracks.
 pub const ACK_QUEUE: usize = 256;
+/// Bytes of the acks queued or being dispatched (an ack is a few hundred bytes).
+pub const ACK_QUEUE_BYTES: usize = 16 << 20;
 
 /// Dispatches what `queue` holds, in order, until `stop` or the queue closes; a
 /// message whose handling panics is dropped and counted (`supervised`).
 async fn dispatch_from(
-    queue: mpsc::Receiver<Incoming>,
+    queue: mpsc::Receiver<Queued<Incoming>>,
     dispatch: &Dispatch,
     stop: &CancellationToken,
 ) {
@@ -76,8 +85,9 @@ async fn dispatch_from(
         &dispatch.metrics,
         "dispatch",
         // The key, not a formatted string: it is taken for every message.
-        |incoming| incoming.sample.key_expr().clone(),
-        async |incoming| dispatch.on_sample(&incoming).await,
+        |queued| queued.item.sample.key_expr().clone(),
+        // The sample's bytes are given back once it is handled.
+        async |queued| dispatch.on_sample(&queued.item).await,
     )
     .await;
 }
@@ -106,8 +116,8 @@ pub struct Ingest {
 }
 
 struct Queues {
-    tracks: mpsc::Receiver<TrackRow>,
-    recordings: mpsc::Receiver<Arc<Frame>>,
+    tracks: mpsc::Receiver<Queued<TrackRow>>,
+    recordings: mpsc::Receiver<Queued<Arc<Frame>>>,
 }
 
 impl Ingest {
@@ -120,7 +130,7 @@ impl Ingest {
         events: Events,
         options: IngestOptions,
     ) -> Arc<Ingest> {
-        let (tracks_tx, tracks) = mpsc::channel(WRITER_QUEUE);
+        let (tracks_tx, tracks) = queue::channel(WRITER_QUEUE, WRITER_QUEUE_BYTES);
         let (recorder, recordings) = Recorder::new(store.clone(), &options);
         let recorder = Arc::new(recorder);
         let live = Arc::new(LiveSeqs::default());
@@ -191,8 +201,8 @@ impl Ingest {
         // every link of the process shares, and a callback that waited for the fleet
         // log would stall them all (zenoh's FIFO handler blocks when full). Acks have
         // their own queue, so an operator's command is answered while tracks wait.
-        let (samples_tx, samples) = mpsc::channel::<Incoming>(DISPATCH_QUEUE);
-        let (acks_tx, acks) = mpsc::channel::<Incoming>(ACK_QUEUE);
+        let (samples_tx, samples) = queue::channel(DISPATCH_QUEUE, DISPATCH_QUEUE_BYTES);
+        let (acks_tx, acks) = queue::channel(ACK_QUEUE, ACK_QUEUE_BYTES);
         let metrics = self.metrics.clone();
         let subscriber = self
             .session
@@ -205,7 +215,8 @@ impl Ingest {
                 } else {
                     &samples_tx
                 };
-                if let Err(mpsc::error::TrySendError::Full(_)) = queue.try_send(incoming) {
+                let bytes = incoming.bytes();
+                if let Err(NotQueued::Full) = queue.try_send(incoming, bytes) {
                     let topic = topic.map_or("unknown", Topic::as_str);
                     metrics
                         .ingest_dropped

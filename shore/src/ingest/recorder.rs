@@ -15,11 +15,15 @@ use tokio_util::sync::CancellationToken;
 use tracing::warn;
 
 use super::options::IngestOptions;
+use super::queue::{self, Queued};
 use crate::fleet::Frame;
 use crate::store::{FrameRecord, Store, StoreError};
 
 /// Frames waiting for the recorder task (a few seconds of every robot at 2 fps).
 pub const RECORD_QUEUE: usize = 256;
+/// Bytes of the frames waiting for the recorder or being written: 256 frames of
+/// 256 KiB, or 7 of the wire's largest.
+pub const RECORD_QUEUE_BYTES: usize = 64 << 20;
 
 /// Why a frame was not recorded.
 #[derive(Debug, thiserror::Error)]
@@ -43,7 +47,7 @@ pub struct Recorder {
     every: Option<Duration>,
     max_bytes: u64,
     frames_dir: PathBuf,
-    queue: mpsc::Sender<Arc<Frame>>,
+    queue: queue::Sender<Arc<Frame>>,
     state: Mutex<RecorderState>,
 }
 
@@ -57,8 +61,11 @@ struct RecorderState {
 
 impl Recorder {
     /// The recorder and the queue its task ([`Recorder::run`]) drains.
-    pub fn new(store: Store, options: &IngestOptions) -> (Recorder, mpsc::Receiver<Arc<Frame>>) {
-        let (queue, receiver) = mpsc::channel(RECORD_QUEUE);
+    pub fn new(
+        store: Store,
+        options: &IngestOptions,
+    ) -> (Recorder, mpsc::Receiver<Queued<Arc<Frame>>>) {
+        let (queue, receiver) = queue::channel(RECORD_QUEUE, RECORD_QUEUE_BYTES);
         let recorder = Recorder {
             store,
             every: options.record_frames_every,
@@ -100,7 +107,8 @@ impl Recorder {
             .last_recorded
             .insert(frame.meta.robot_id.clone(), frame.received_at_us);
         let robot_id = frame.meta.robot_id.clone();
-        if self.queue.try_send(frame).is_err() {
+        let bytes = frame.jpeg.len();
+        if self.queue.try_send(frame, bytes).is_err() {
             state.dropped += 1;
             if state.dropped.is_power_of_two() {
                 warn!(%robot_id, dropped = state.dropped, "frame recorder is behind; frames not recorded");
@@ -110,17 +118,21 @@ impl Recorder {
 
     /// The recorder task: records what is queued until shutdown, then what was
     /// queued before it.
-    pub async fn run(&self, mut frames: mpsc::Receiver<Arc<Frame>>, stop: CancellationToken) {
+    pub async fn run(
+        &self,
+        mut frames: mpsc::Receiver<Queued<Arc<Frame>>>,
+        stop: CancellationToken,
+    ) {
         loop {
             let frame = tokio::select! {
                 _ = stop.cancelled() => break,
                 frame = frames.recv() => frame,
             };
             let Some(frame) = frame else { break };
-            self.record_logged(&frame).await;
+            self.record_logged(&frame.item).await;
         }
         while let Ok(frame) = frames.try_recv() {
-            self.record_logged(&frame).await;
+            self.record_logged(&frame.item).await;
         }
     }
 

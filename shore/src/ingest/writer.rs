@@ -14,6 +14,7 @@ use tokio_util::sync::CancellationToken;
 use tracing::{debug, warn};
 
 use super::live_seqs::LiveSeqs;
+use super::queue::Queued;
 use crate::events::Events;
 use crate::fleet::FleetEvent;
 use crate::metrics::Metrics;
@@ -22,6 +23,10 @@ use crate::store::{Store, StoreError, TrackRow};
 /// Most track rows waiting for the writer (about 1 minute of 50 robots at 30 Hz);
 /// beyond it rows are counted as lost and backfill recovers them.
 pub const WRITER_QUEUE: usize = 100_000;
+/// Bytes of the track rows queued for the writer or in its batch ([`row_bytes`]):
+/// the count above at 2.6 KiB a row. A row is its update's JSON, up to the wire's
+/// 1 MiB, so the count alone allowed 100 GB.
+pub const WRITER_QUEUE_BYTES: usize = 256 << 20;
 /// The writer flushes when this many rows wait or [`WRITER_FLUSH`] has passed.
 pub const WRITER_BATCH: usize = 2_000;
 pub const WRITER_FLUSH: Duration = Duration::from_millis(50);
@@ -32,6 +37,11 @@ pub const CONFLICT_EVENT_INTERVAL: Duration = Duration::from_secs(10);
 /// Robots remembered for [`CONFLICT_EVENT_INTERVAL`]; past it the memory starts
 /// again (an insecure shore hears any robot id).
 const CONFLICT_ROBOTS: usize = 4096;
+
+/// What a queued track row holds in memory, for [`WRITER_QUEUE_BYTES`].
+pub fn row_bytes(row: &TrackRow) -> usize {
+    std::mem::size_of::<TrackRow>() + row.robot_id.len() + row.body.len()
+}
 
 /// The one way track rows reach the fleet log, for the writer and backfill alike:
 /// inserted (skipping stored ones) and counted. A row whose (robot_id, seq) is stored
@@ -152,8 +162,19 @@ pub struct Writer {
 }
 
 impl Writer {
-    pub async fn run(self, mut receiver: mpsc::Receiver<TrackRow>, shutdown: CancellationToken) {
+    pub async fn run(
+        self,
+        mut receiver: mpsc::Receiver<Queued<TrackRow>>,
+        shutdown: CancellationToken,
+    ) {
         let mut batch = Vec::with_capacity(WRITER_BATCH);
+        // The batch's bytes of the queue's budget, given back once it is written.
+        let mut held = Vec::with_capacity(WRITER_BATCH);
+        let add = |queued: Queued<TrackRow>, batch: &mut Vec<TrackRow>, held: &mut Vec<_>| {
+            let (row, bytes) = queued.into_parts();
+            batch.push(row);
+            held.push(bytes);
+        };
         let mut known: HashSet<String> = HashSet::new();
         loop {
             let first = tokio::select! {
@@ -164,11 +185,11 @@ impl Writer {
                 }
             };
             let Some(first) = first else { break };
-            batch.push(first);
+            add(first, &mut batch, &mut held);
             let deadline = tokio::time::Instant::now() + WRITER_FLUSH;
             while batch.len() < WRITER_BATCH {
                 match tokio::time::timeout_at(deadline, receiver.recv()).await {
-                    Ok(Some(row)) => batch.push(row),
+                    Ok(Some(row)) => add(row, &mut batch, &mut held),
                     Ok(None) | Err(_) => break,
                 }
             }
@@ -192,7 +213,71 @@ impl Writer {
                 }
             }
             batch.clear();
+            held.clear();
         }
         debug!("fleet-log writer stopped");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use seatrack_common::wire::{TrackUpdate, examples};
+
+    use super::super::queue;
+    use super::*;
+    use crate::fleet::Fleet;
+    use crate::store::TrackSource;
+
+    /// The writer holds its batch's bytes of the queue's budget until the batch is
+    /// stored, then gives them back: a writer that is behind refuses new rows by
+    /// bytes, and one that has caught up takes them again.
+    #[tokio::test]
+    async fn the_writer_gives_the_queue_its_bytes_back_once_the_rows_are_stored() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open_sqlite_in(dir.path()).await.unwrap();
+        let metrics = Arc::new(Metrics::new());
+        let events = Events::new(store.clone(), Arc::new(Fleet::new()));
+        let update: TrackUpdate = examples::decoded("TrackUpdate");
+        let rows: Vec<TrackRow> = (0..3)
+            .map(|seq| {
+                let update = TrackUpdate {
+                    seq,
+                    ..update.clone()
+                };
+                TrackRow::from_update(&update, 1, TrackSource::Live).unwrap()
+            })
+            .collect();
+        let bytes = row_bytes(&rows[0]);
+        // Room for two rows' bytes, and for ten rows by count.
+        let (sender, receiver) = queue::channel(10, 2 * bytes);
+        for row in &rows[..2] {
+            sender.try_send(row.clone(), bytes).unwrap();
+        }
+        assert_eq!(
+            sender.try_send(rows[2].clone(), bytes),
+            Err(queue::NotQueued::Full),
+            "the third row's bytes are over the budget"
+        );
+
+        let writer = Writer {
+            store: store.clone(),
+            metrics: metrics.clone(),
+            log: Arc::new(TrackLog::new(store.clone(), metrics, events)),
+            live: Arc::new(LiveSeqs::default()),
+        };
+        let stop = CancellationToken::new();
+        let task = tokio::spawn(writer.run(receiver, stop.clone()));
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while store.track_count().await.unwrap() < 2 || sender.available_bytes() < 2 * bytes {
+            assert!(Instant::now() < deadline, "the rows were not written");
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        sender.try_send(rows[2].clone(), bytes).unwrap();
+        stop.cancel();
+        tokio::time::timeout(Duration::from_secs(30), task)
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(store.track_count().await.unwrap(), 3);
     }
 }
