@@ -6,7 +6,9 @@
 //! - `live` (tracks, status, events) is a bounded broadcast: a client that falls
 //!   behind gets `Lagged(n)` from it and is told and resynchronised, never silently
 //!   skipped;
-//! - `frames` is lossy by design: clients keep only the latest frame per robot.
+//! - `frames` is lossy by design: it says which robot has a new frame, and a client
+//!   reads that robot's latest (`latest_frame`). The frames themselves are held once,
+//!   the latest per robot: a client that falls behind pins none.
 //!
 //! **Invariant:** nothing here does I/O or awaits; every lock is held only to copy
 //! or replace a value.
@@ -22,7 +24,9 @@ use tokio::sync::{broadcast, watch};
 
 /// Capacity of the live broadcast: about 3 s of 50 robots at 30 Hz.
 pub const LIVE_CAPACITY: usize = 4096;
-/// Capacity of the frame broadcast; frames are latest-only, so lapping is harmless.
+/// Capacity of the frame notifications (the robot's id, for each frame); frames are
+/// latest-only, so lapping is harmless: a client that lapped looks at every robot's
+/// latest frame.
 pub const FRAME_CAPACITY: usize = 256;
 /// At most one warning per robot and topic in this interval about refused payloads.
 pub const MALFORMED_WARN_INTERVAL: Duration = Duration::from_secs(10);
@@ -172,7 +176,8 @@ impl RobotEntry {
 pub struct Fleet {
     robots: Mutex<BTreeMap<RobotId, RobotEntry>>,
     live: broadcast::Sender<Arc<Live>>,
-    frames: broadcast::Sender<Arc<Frame>>,
+    /// The robot whose latest frame has just changed.
+    frames: broadcast::Sender<RobotId>,
     /// Payloads on keys that name no valid robot.
     unattributed_malformed: Mutex<u64>,
 }
@@ -213,8 +218,14 @@ impl Fleet {
         self.live.subscribe()
     }
 
-    pub fn subscribe_frames(&self) -> broadcast::Receiver<Arc<Frame>> {
+    /// The ids of robots as each gets a new frame ([`Fleet::latest_frame`]).
+    pub fn subscribe_frames(&self) -> broadcast::Receiver<RobotId> {
         self.frames.subscribe()
+    }
+
+    /// Every robot the fleet knows.
+    pub fn robot_ids(&self) -> Vec<RobotId> {
+        self.robots().keys().cloned().collect()
     }
 
     /// The latest frame of one robot, as a watch (for MJPEG streams).
@@ -305,7 +316,7 @@ impl Fleet {
                 entry.frame.send_replace(Some(frame.clone()));
             }
         }
-        let _ = self.frames.send(frame);
+        let _ = self.frames.send(frame.meta.robot_id.clone());
     }
 
     pub fn publish_event(&self, event: Arc<FleetEvent>) {

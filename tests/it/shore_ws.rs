@@ -229,6 +229,46 @@ async fn a_slow_client_gets_the_latest_frame_only() {
     );
 }
 
+/// A client that reads nothing pins no frame: the fleet holds each robot's latest,
+/// and the session holds at most the one it is stuck sending. Frames used to be
+/// fanned out through a broadcast of the frames themselves, whose ring kept the
+/// last 256 alive for a client that had not read them (256 of the wire's largest
+/// are 2 GiB).
+#[tokio::test(flavor = "multi_thread")]
+async fn a_stalled_client_pins_no_frame() {
+    let fleet = Arc::new(Fleet::new());
+    let metrics = Arc::new(Metrics::new());
+    let mut client = client(&fleet, &metrics);
+    client.next_json().await;
+    client.subscribe(&["*"], true).await;
+    let robot_id = RobotId::new("r1").unwrap();
+    let mut sent = Vec::new();
+    for frame_seq in 1..=300 {
+        let frame = frame(&robot_id, frame_seq);
+        sent.push(Arc::downgrade(&frame));
+        fleet.update_frame(frame);
+        // Let the session take what it can, as it would between arrivals.
+        tokio::task::yield_now().await;
+    }
+    let alive: Vec<u64> = sent
+        .iter()
+        .filter_map(|frame| frame.upgrade().map(|frame| frame.meta.frame_seq))
+        .collect();
+    assert!(alive.contains(&300), "the latest frame is held: {alive:?}");
+    assert!(
+        alive.len() <= 2,
+        "frames held for a stalled client: {alive:?}"
+    );
+    // The client still gets the latest once it reads.
+    let mut last = 0;
+    while last != 300 {
+        if let WsOut::Binary(bytes) = client.next().await {
+            let (header, _) = decode_frame(&bytes).expect("a frame message");
+            last = header["frame_seq"].as_u64().unwrap();
+        }
+    }
+}
+
 /// A robot's capture times reach the session as sent; at the extremes of `i64`
 /// the session's latency metric once overflowed and, with overflow checks, ended
 /// the viewer's session.

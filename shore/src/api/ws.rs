@@ -15,7 +15,7 @@
 //!   `/api/v1/robots/{robot_id}/tracks`).
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::sync::Arc;
+use std::sync::{Arc, Weak};
 
 use axum::extract::State;
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
@@ -194,8 +194,7 @@ pub async fn run_session<I, O>(
     let mut live = fleet.subscribe_live();
     let mut frames = fleet.subscribe_frames();
     let mut subscription = Subscription::default();
-    let mut pending_frames: BTreeMap<RobotId, Arc<Frame>> = BTreeMap::new();
-    let mut last_frame_sent: Option<RobotId> = None;
+    let mut pending_frames = PendingFrames::default();
     let role = user.role.to_string();
     let hello = ServerMessage::Hello {
         protocol: WS_PROTOCOL,
@@ -238,15 +237,22 @@ pub async fn run_session<I, O>(
                 // Take every frame already waiting, so only the newest per robot is sent.
                 while let Some(result) = received.take() {
                     match result {
-                        Ok(frame) => {
-                            if subscription.frames && subscription.wants(&frame.meta.robot_id)
-                                && pending_frames.insert(frame.meta.robot_id.clone(), frame).is_some()
+                        Ok(robot_id) => {
+                            if subscription.frames && subscription.wants(&robot_id)
+                                && !pending_frames.wait_for(robot_id)
                             {
                                 metrics.websocket_frames_dropped.inc();
                             }
                         }
                         Err(RecvError::Lagged(missed)) => {
                             metrics.websocket_frames_dropped.inc_by(missed);
+                            if subscription.frames {
+                                for robot_id in fleet.robot_ids() {
+                                    if subscription.wants(&robot_id) {
+                                        pending_frames.wait_for(robot_id);
+                                    }
+                                }
+                            }
                         }
                         Err(RecvError::Closed) => open = false,
                     }
@@ -258,24 +264,83 @@ pub async fn run_session<I, O>(
                 }
             }
             _ = std::future::ready(()), if !pending_frames.is_empty() => {
-                // Round-robin over robots with a waiting frame.
-                let next = last_frame_sent
-                    .as_ref()
-                    .and_then(|last| pending_frames.range::<RobotId, _>((std::ops::Bound::Excluded(last), std::ops::Bound::Unbounded)).next())
-                    .or_else(|| pending_frames.iter().next())
-                    .map(|(robot_id, _)| robot_id.clone());
-                if let Some(robot_id) = next
-                    && let Some(frame) = pending_frames.remove(&robot_id)
-                {
+                if let Some(frame) = pending_frames.next(&fleet) {
                     open = outgoing.send(WsOut::Binary(frame.encoded_once(encode_frame))).await.is_ok();
                     metrics.capture_to_websocket.observe(seconds_between(frame.meta.captured_at_us, now_us()));
-                    last_frame_sent = Some(robot_id);
                 }
             }
         }
     }
     let _ = outgoing.close().await;
     metrics.websocket_clients.dec();
+}
+
+/// The robots a client is to be sent a frame of: those whose latest frame changed
+/// since it was last sent one of theirs. It holds ids, not frames: what is sent is
+/// the robot's latest frame when its turn comes, read from the fleet, so a client
+/// that falls behind pins no frame.
+#[derive(Debug, Default)]
+struct PendingFrames {
+    waiting: BTreeSet<RobotId>,
+    /// The frame last sent of each robot, so a robot marked waiting after a lapped
+    /// notification is not sent the same frame again. A `Weak` keeps only its
+    /// allocation's identity, not its JPEG.
+    sent: BTreeMap<RobotId, Weak<Frame>>,
+    /// Where the round-robin over waiting robots stands.
+    last: Option<RobotId>,
+}
+
+impl PendingFrames {
+    /// Marks the robot as having a new frame; `false` when it was already waiting
+    /// (the frame it waited with is superseded).
+    fn wait_for(&mut self, robot_id: RobotId) -> bool {
+        self.waiting.insert(robot_id)
+    }
+
+    fn is_empty(&self) -> bool {
+        self.waiting.is_empty()
+    }
+
+    fn clear(&mut self) {
+        self.waiting.clear();
+        self.sent.clear();
+    }
+
+    fn retain(&mut self, mut keep: impl FnMut(&RobotId) -> bool) {
+        self.waiting.retain(&mut keep);
+        self.sent.retain(|robot_id, _| keep(robot_id));
+    }
+
+    /// The next waiting robot's latest frame, round-robin over the waiting robots,
+    /// skipping any whose latest frame this client has been sent already.
+    fn next(&mut self, fleet: &Fleet) -> Option<Arc<Frame>> {
+        use std::ops::Bound::{Excluded, Unbounded};
+        loop {
+            let robot_id = self
+                .last
+                .as_ref()
+                .and_then(|last| {
+                    self.waiting
+                        .range::<RobotId, _>((Excluded(last), Unbounded))
+                        .next()
+                })
+                .or_else(|| self.waiting.first())
+                .cloned()?;
+            self.waiting.remove(&robot_id);
+            self.last = Some(robot_id.clone());
+            let Some(frame) = fleet.latest_frame(&robot_id) else {
+                continue;
+            };
+            let sent = self
+                .sent
+                .get(&robot_id)
+                .is_some_and(|sent| std::ptr::eq(sent.as_ptr(), Arc::as_ptr(&frame)));
+            if !sent {
+                self.sent.insert(robot_id, Arc::downgrade(&frame));
+                return Some(frame);
+            }
+        }
+    }
 }
 
 async fn send<O: Sink<WsOut> + Unpin>(outgoing: &mut O, message: &ServerMessage<'_>) -> bool {
@@ -342,7 +407,7 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
     fleet: &Fleet,
     metrics: &Metrics,
     subscription: &mut Subscription,
-    pending_frames: &mut BTreeMap<RobotId, Arc<Frame>>,
+    pending_frames: &mut PendingFrames,
     outgoing: &mut O,
 ) -> bool {
     let message = match serde_json::from_str::<ClientMessage>(text) {
@@ -408,7 +473,7 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
             for robot_id in &ids {
                 subscription.robots.remove(robot_id);
             }
-            pending_frames.retain(|robot_id, _| subscription.wants(robot_id));
+            pending_frames.retain(|robot_id| subscription.wants(robot_id));
             send_subscribed(subscription, outgoing).await
         }
     }
