@@ -538,6 +538,8 @@ async fn events_users_and_sessions(store: Store) {
 async fn frames_index_and_retention(store: Store) {
     let r1 = RobotId::new("r1").unwrap();
     store.touch_robot(&r1, 0).await.unwrap();
+    // Received in the opposite order to their capture times: the robot's clock
+    // went back.
     for captured_at_us in [100, 200, 300] {
         let frame = FrameRecord {
             robot_id: "r1".into(),
@@ -545,12 +547,17 @@ async fn frames_index_and_retention(store: Store) {
             frame_seq: captured_at_us / 100,
             path: format!("r1/{captured_at_us}.jpg"),
             size_bytes: 1000,
+            received_at_us: 400 - captured_at_us,
         };
         store.insert_frame(&frame).await.unwrap();
         store.insert_frame(&frame).await.unwrap();
     }
     assert_eq!(store.frames_bytes().await.unwrap(), 3000);
-    assert_eq!(store.oldest_frames(1).await.unwrap()[0].captured_at_us, 100);
+    assert_eq!(
+        store.oldest_frames(1).await.unwrap()[0].captured_at_us,
+        300,
+        "the oldest is the first received, whatever the robot's clock said"
+    );
     let in_range = store
         .frames(
             &r1,
@@ -564,16 +571,33 @@ async fn frames_index_and_retention(store: Store) {
         .unwrap();
     assert_eq!(in_range.len(), 2);
 
-    store
-        .insert_tracks(&rows(&r1, 1..=3, TrackSource::Live))
-        .await
-        .unwrap();
-    let newest = track_update(&r1, 3, &[]).captured_at_us;
-    let (purged, old_frames) = store.purge_before(newest).await.unwrap();
+    // Retention goes by the shore's clock: seq 1 was captured "in the future" and
+    // seq 3 in 1970 (a Pi without a real-time clock), and both go by when they
+    // were received.
+    let mut tracks = rows(&r1, 1..=3, TrackSource::Live);
+    for (row, (captured_at_us, received_at_us)) in
+        tracks
+            .iter_mut()
+            .zip([(i64::MAX, 100), (200, 200), (0, 300)])
+    {
+        row.captured_at_us = captured_at_us;
+        row.received_at_us = received_at_us;
+    }
+    store.insert_tracks(&tracks).await.unwrap();
+    let (purged, old_frames) = store.purge_before(250).await.unwrap();
     assert_eq!(purged.tracks, 2);
-    assert_eq!(purged.frames, 3);
-    assert_eq!(old_frames.len(), 3, "the caller gets the files to delete");
     assert_eq!(store.track_seqs(&r1).await.unwrap(), [3]);
+    assert_eq!(purged.frames, 2);
+    let mut purged_paths: Vec<_> = old_frames.iter().map(|f| f.path.as_str()).collect();
+    purged_paths.sort();
+    assert_eq!(
+        purged_paths,
+        ["r1/200.jpg", "r1/300.jpg"],
+        "the caller gets the files to delete"
+    );
+    assert_eq!(store.frames_bytes().await.unwrap(), 1000);
+    let (purged, _) = store.purge_before(301).await.unwrap();
+    assert_eq!((purged.tracks, purged.frames), (1, 1));
     assert_eq!(store.frames_bytes().await.unwrap(), 0);
 }
 

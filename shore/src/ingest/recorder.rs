@@ -166,6 +166,7 @@ impl Recorder {
             frame_seq,
             path: relative,
             size_bytes: frame.jpeg.len() as i64,
+            received_at_us: frame.received_at_us,
         };
         self.store
             .touch_robot(&frame.meta.robot_id, frame.received_at_us)

@@ -14,12 +14,16 @@ pub struct FrameRecord {
     /// Relative to the frames directory.
     pub path: String,
     pub size_bytes: i64,
+    /// When the shore received it (its clock): what retention and the recording
+    /// cap go by.
+    pub received_at_us: i64,
 }
 
 impl Store {
     pub async fn insert_frame(&self, frame: &FrameRecord) -> Result<(), StoreError> {
         sqlx::query(
-            "INSERT INTO frames (robot_id, captured_at_us, frame_seq, path, size_bytes) VALUES ($1, $2, $3, $4, $5) \
+            "INSERT INTO frames (robot_id, captured_at_us, frame_seq, path, size_bytes, received_at_us) \
+             VALUES ($1, $2, $3, $4, $5, $6) \
              ON CONFLICT (robot_id, captured_at_us, frame_seq) DO NOTHING",
         )
         .bind(frame.robot_id.as_str())
@@ -27,6 +31,7 @@ impl Store {
         .bind(frame.frame_seq)
         .bind(frame.path.as_str())
         .bind(frame.size_bytes)
+        .bind(frame.received_at_us)
         .execute(&self.pool)
         .await?;
         Ok(())
@@ -40,7 +45,7 @@ impl Store {
     ) -> Result<Vec<FrameRecord>, StoreError> {
         let (from_us, to_us) = range.bounds();
         let rows = sqlx::query_as(
-            "SELECT robot_id, captured_at_us, frame_seq, path, size_bytes FROM frames \
+            "SELECT robot_id, captured_at_us, frame_seq, path, size_bytes, received_at_us FROM frames \
              WHERE robot_id = $1 AND captured_at_us >= $2 AND captured_at_us <= $3 ORDER BY captured_at_us LIMIT $4",
         )
         .bind(robot_id.as_str())
@@ -68,7 +73,7 @@ impl Store {
     /// The `count` oldest recorded frames (to enforce the recording cap).
     pub async fn oldest_frames(&self, count: u32) -> Result<Vec<FrameRecord>, StoreError> {
         let rows = sqlx::query_as(
-            "SELECT robot_id, captured_at_us, frame_seq, path, size_bytes FROM frames ORDER BY captured_at_us LIMIT $1",
+            "SELECT robot_id, captured_at_us, frame_seq, path, size_bytes, received_at_us FROM frames ORDER BY received_at_us LIMIT $1",
         )
         .bind(i64::from(count))
         .fetch_all(&self.pool)

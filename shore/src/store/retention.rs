@@ -15,20 +15,23 @@ pub struct Purged {
 
 impl Store {
     /// Deletes everything recorded before `before_us` (frames: only their index rows;
-    /// the caller removes the files it gets back). Users are kept.
+    /// the caller removes the files it gets back). Users are kept. Everything goes
+    /// by the shore's clock: tracks and frames by when they were received, never by
+    /// the capture time a robot's clock gave them.
     pub async fn purge_before(
         &self,
         before_us: i64,
     ) -> Result<(Purged, Vec<FrameRecord>), StoreError> {
         let old_frames: Vec<FrameRecord> = sqlx::query_as(
-            "SELECT robot_id, captured_at_us, frame_seq, path, size_bytes FROM frames WHERE captured_at_us < $1",
+            "SELECT robot_id, captured_at_us, frame_seq, path, size_bytes, received_at_us FROM frames \
+             WHERE received_at_us < $1",
         )
         .bind(before_us)
         .fetch_all(&self.pool)
         .await?;
         let mut purged = Purged::default();
         let mut tx = self.pool.begin().await?;
-        purged.tracks = sqlx::query("DELETE FROM tracks WHERE captured_at_us < $1")
+        purged.tracks = sqlx::query("DELETE FROM tracks WHERE received_at_us < $1")
             .bind(before_us)
             .execute(&mut *tx)
             .await?
@@ -49,7 +52,7 @@ impl Store {
                 .execute(&mut *tx)
                 .await?
                 .rows_affected();
-        purged.frames = sqlx::query("DELETE FROM frames WHERE captured_at_us < $1")
+        purged.frames = sqlx::query("DELETE FROM frames WHERE received_at_us < $1")
             .bind(before_us)
             .execute(&mut *tx)
             .await?
