@@ -40,6 +40,8 @@ pub struct Metrics {
     pub websocket_frames_dropped: Counter,
     /// Clients that fell behind on tracks/events and were resynchronised.
     pub websocket_resyncs: Counter,
+    /// Clients closed for taking longer than `api::ws::SEND_TIMEOUT` over a message.
+    pub websocket_send_timeouts: Counter,
     /// Time of one fleet-log batch write, seconds.
     pub db_write_seconds: Histogram,
     pub track_rows_inserted: Counter,
@@ -115,6 +117,7 @@ impl Metrics {
             websocket_clients: Gauge::default(),
             websocket_frames_dropped: Counter::default(),
             websocket_resyncs: Counter::default(),
+            websocket_send_timeouts: Counter::default(),
             db_write_seconds: latency_histogram(),
             track_rows_inserted: Counter::default(),
             track_rows_duplicate: Counter::default(),
@@ -171,6 +174,11 @@ impl Metrics {
             "websocket_resyncs",
             "Websocket clients told they fell behind and resynchronised",
             metrics.websocket_resyncs.clone(),
+        );
+        registry.register(
+            "websocket_send_timeouts",
+            "Websocket clients closed for taking too long over a message",
+            metrics.websocket_send_timeouts.clone(),
         );
         registry.register(
             "db_write_seconds",

@@ -7,7 +7,7 @@ use bytes::Bytes;
 use futures_util::{SinkExt, StreamExt};
 use seatrack_common::keys::RobotId;
 use seatrack_common::wire::{FrameMeta, ImageSize};
-use seatrack_shore::api::ws::{WsIn, WsOut, decode_frame, run_session};
+use seatrack_shore::api::ws::{SEND_TIMEOUT, WsIn, WsOut, decode_frame, run_session};
 use seatrack_shore::auth::{Role, User};
 use seatrack_shore::fleet::{Fleet, Frame, LIVE_CAPACITY};
 use seatrack_shore::metrics::Metrics;
@@ -298,6 +298,43 @@ async fn extreme_capture_times_reach_the_client() {
         }
     }
     assert_eq!(metrics.websocket_clients.get(), 1);
+}
+
+/// A client that takes no message for `SEND_TIMEOUT` (a laptop gone from the WiFi
+/// without closing) is closed, and counted; one that reads, however slowly, within
+/// it is not. On tokio's paused clock: the runtime skips ahead while all wait.
+#[tokio::test(start_paused = true)]
+async fn a_client_that_takes_no_message_is_closed_after_the_send_timeout() {
+    let fleet = Arc::new(Fleet::new());
+    let metrics = Arc::new(Metrics::new());
+    let mut client = client(&fleet, &metrics);
+    client.next_json().await;
+    client.subscribe(&["r1"], false).await;
+    let robot_id = RobotId::new("r1").unwrap();
+    for seq in 1..=4 {
+        fleet.update_tracks(Arc::new(track_update(&robot_id, seq, &[])), 0);
+    }
+    // A slow reader: one message every three quarters of the timeout.
+    for seq in 1..=3 {
+        tokio::time::sleep(SEND_TIMEOUT * 3 / 4).await;
+        let message = client.next_json().await;
+        assert_eq!(message["update"]["seq"], seq);
+    }
+    assert!(!client.task.is_finished());
+    assert_eq!(metrics.websocket_send_timeouts.get(), 0);
+
+    // Then none: one more is buffered, the session waits to send the next.
+    for seq in 5..=6 {
+        fleet.update_tracks(Arc::new(track_update(&robot_id, seq, &[])), 0);
+    }
+    let started = tokio::time::Instant::now();
+    tokio::time::timeout(SEND_TIMEOUT * 3, &mut client.task)
+        .await
+        .expect("the session ended")
+        .unwrap();
+    assert!(started.elapsed() >= SEND_TIMEOUT, "{:?}", started.elapsed());
+    assert_eq!(metrics.websocket_send_timeouts.get(), 1);
+    assert_eq!(metrics.websocket_clients.get(), 0);
 }
 
 #[tokio::test(flavor = "multi_thread")]

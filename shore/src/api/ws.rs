@@ -16,6 +16,7 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::{Arc, Weak};
+use std::time::Duration;
 
 use axum::extract::State;
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
@@ -44,6 +45,32 @@ pub const WS_PROTOCOL: u32 = 1;
 pub const MAX_CLIENT_MESSAGE_BYTES: usize = 64 * 1024;
 /// Most robot ids one connection may subscribe to by name (`"*"` is one).
 pub const MAX_SUBSCRIPTIONS: usize = 256;
+
+/// Longest a client may take to accept one message. A client that takes longer (a
+/// laptop gone from the WiFi without closing, a browser that stopped reading) is
+/// closed, so its connection stops counting against its user's live limit and the
+/// shore's, instead of lasting until TCP gives up (15 minutes or more).
+pub const SEND_TIMEOUT: Duration = Duration::from_secs(20);
+
+/// The session's side of the socket: every message sent under [`SEND_TIMEOUT`].
+struct Outgoing<O> {
+    sink: O,
+    timed_out: bool,
+}
+
+impl<O: Sink<WsOut> + Unpin> Outgoing<O> {
+    /// Sends `message`; `false` when the socket is closed or the client took longer
+    /// than [`SEND_TIMEOUT`] (then the session ends).
+    async fn send(&mut self, message: WsOut) -> bool {
+        match tokio::time::timeout(SEND_TIMEOUT, self.sink.send(message)).await {
+            Ok(sent) => sent.is_ok(),
+            Err(_) => {
+                self.timed_out = true;
+                false
+            }
+        }
+    }
+}
 
 /// A message from the client, as the session sees it.
 #[derive(Debug, Clone, PartialEq)]
@@ -184,13 +211,17 @@ pub async fn run_session<I, O>(
     metrics: Arc<Metrics>,
     user: User,
     mut incoming: I,
-    mut outgoing: O,
+    outgoing: O,
     shutdown: CancellationToken,
 ) where
     I: Stream<Item = WsIn> + Unpin,
     O: Sink<WsOut> + Unpin,
 {
     metrics.websocket_clients.inc();
+    let mut outgoing = Outgoing {
+        sink: outgoing,
+        timed_out: false,
+    };
     let mut live = fleet.subscribe_live();
     let mut frames = fleet.subscribe_frames();
     let mut subscription = Subscription::default();
@@ -201,7 +232,7 @@ pub async fn run_session<I, O>(
         username: &user.username,
         role: &role,
     };
-    let mut open = outgoing.send(hello.to_out()).await.is_ok();
+    let mut open = outgoing.send(hello.to_out()).await;
     while open {
         // Biased, in this order: tracks and events before frames, so a 60 KB JPEG
         // never waits in front of a track update (frames are latest-only and can
@@ -265,13 +296,20 @@ pub async fn run_session<I, O>(
             }
             _ = std::future::ready(()), if !pending_frames.is_empty() => {
                 if let Some(frame) = pending_frames.next(&fleet) {
-                    open = outgoing.send(WsOut::Binary(frame.encoded_once(encode_frame))).await.is_ok();
+                    open = outgoing.send(WsOut::Binary(frame.encoded_once(encode_frame))).await;
                     metrics.capture_to_websocket.observe(seconds_between(frame.meta.captured_at_us, now_us()));
                 }
             }
         }
     }
-    let _ = outgoing.close().await;
+    if outgoing.timed_out {
+        // Not closed politely: the close would wait behind the message the client
+        // is not taking. Dropping the socket ends the connection.
+        metrics.websocket_send_timeouts.inc();
+        tracing::warn!(username = %user.username, "websocket client took no message for {} s; closed", SEND_TIMEOUT.as_secs());
+    } else {
+        let _ = tokio::time::timeout(SEND_TIMEOUT, outgoing.sink.close()).await;
+    }
     metrics.websocket_clients.dec();
 }
 
@@ -343,14 +381,17 @@ impl PendingFrames {
     }
 }
 
-async fn send<O: Sink<WsOut> + Unpin>(outgoing: &mut O, message: &ServerMessage<'_>) -> bool {
-    outgoing.send(message.to_out()).await.is_ok()
+async fn send<O: Sink<WsOut> + Unpin>(
+    outgoing: &mut Outgoing<O>,
+    message: &ServerMessage<'_>,
+) -> bool {
+    outgoing.send(message.to_out()).await
 }
 
 async fn send_snapshot<O: Sink<WsOut> + Unpin>(
     fleet: &Fleet,
     subscription: &Subscription,
-    outgoing: &mut O,
+    outgoing: &mut Outgoing<O>,
 ) -> bool {
     let robots = fleet
         .snapshots()
@@ -365,7 +406,7 @@ async fn forward_live<O: Sink<WsOut> + Unpin>(
     live: &Live,
     subscription: &Subscription,
     metrics: &Metrics,
-    outgoing: &mut O,
+    outgoing: &mut Outgoing<O>,
 ) -> bool {
     let wanted = match &live.message {
         LiveMessage::Track(update) => subscription.wants(&update.robot_id),
@@ -393,7 +434,7 @@ async fn forward_live<O: Sink<WsOut> + Unpin>(
         }
         .to_text(),
     });
-    let sent = outgoing.send(WsOut::Text(text)).await.is_ok();
+    let sent = outgoing.send(WsOut::Text(text)).await;
     if let LiveMessage::Track(update) = &live.message {
         metrics
             .capture_to_websocket
@@ -408,7 +449,7 @@ async fn handle_client<O: Sink<WsOut> + Unpin>(
     metrics: &Metrics,
     subscription: &mut Subscription,
     pending_frames: &mut PendingFrames,
-    outgoing: &mut O,
+    outgoing: &mut Outgoing<O>,
 ) -> bool {
     let message = match serde_json::from_str::<ClientMessage>(text) {
         Ok(message) => message,
@@ -498,7 +539,7 @@ fn parse_robots(robots: Vec<String>) -> Result<(bool, Vec<RobotId>), KeyError> {
 async fn refuse_robot_id<O: Sink<WsOut> + Unpin>(
     metrics: &Metrics,
     error: &KeyError,
-    outgoing: &mut O,
+    outgoing: &mut Outgoing<O>,
 ) -> bool {
     metrics.count_websocket_malformed("robot_id");
     send(
@@ -537,7 +578,7 @@ pub fn check_origin(headers: &axum::http::HeaderMap, allowed: &[String]) -> Resu
 /// Tells the client what it is now subscribed to.
 async fn send_subscribed<O: Sink<WsOut> + Unpin>(
     subscription: &Subscription,
-    outgoing: &mut O,
+    outgoing: &mut Outgoing<O>,
 ) -> bool {
     let robots = subscription
         .robots
