@@ -6,6 +6,13 @@
 //!   hold connections (and their memory) for ever (slowloris); hyper starts it
 //!   whenever it waits for a request head, so it is the idle timeout of a silent or
 //!   kept-alive connection too;
+//! - a **write timeout**: a write that makes no progress for [`WRITE_TIMEOUT`] (a
+//!   client that stopped reading, or left the network without closing) ends the
+//!   connection, upgraded ones (websockets) included, so it stops holding a
+//!   connection place and its user's live limit until TCP gives up, 15 minutes or
+//!   more; an MJPEG stream has no message boundaries for the websocket's own
+//!   `SEND_TIMEOUT` to go by. A slow client that reads is not affected: the timer
+//!   starts again with every byte written (`tokio-io-timeout`);
 //! - `TCP_NODELAY` on every connection: a JPEG frame spans many TCP segments, and
 //!   with Nagle on, its last partial segment waits for the client's delayed ACK
 //!   (~40 ms on Linux), which was the whole of the frames' p99 tail in
@@ -34,6 +41,7 @@ use hyper_util::rt::{TokioIo, TokioTimer};
 use hyper_util::service::TowerToHyperService;
 use tokio::net::TcpListener;
 use tokio::sync::Semaphore;
+use tokio_io_timeout::TimeoutStream;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 use tower::ServiceExt;
@@ -41,6 +49,8 @@ use tracing::{debug, warn};
 
 /// Longest a client may take to send a request's head (request line and headers).
 pub const HEADER_READ_TIMEOUT: Duration = Duration::from_secs(10);
+/// Longest a write to a client may wait for the client to take any of it.
+pub const WRITE_TIMEOUT: Duration = Duration::from_secs(20);
 /// Longest open connections get to finish after shutdown.
 pub const DRAIN_TIMEOUT: Duration = Duration::from_secs(5);
 /// Pause after a failed accept (e.g. out of file descriptors) before the next.
@@ -57,6 +67,9 @@ pub struct ServeLimits {
     pub header_read_timeout: Duration,
     /// Connections open at once; past it, new ones wait to be accepted.
     pub max_connections: usize,
+    /// A write the client takes nothing of for this long ends the connection
+    /// ([`WRITE_TIMEOUT`]; shorter in tests).
+    pub write_timeout: Duration,
 }
 
 impl Default for ServeLimits {
@@ -64,6 +77,7 @@ impl Default for ServeLimits {
         ServeLimits {
             header_read_timeout: HEADER_READ_TIMEOUT,
             max_connections: MAX_CONNECTIONS,
+            write_timeout: WRITE_TIMEOUT,
         }
     }
 }
@@ -114,8 +128,13 @@ pub async fn serve(
                     .insert(ConnectInfo::<SocketAddr>(peer));
                 request
             });
+        let mut tcp = TimeoutStream::new(tcp);
+        tcp.set_write_timeout(Some(limits.write_timeout));
         let connection = http
-            .serve_connection(TokioIo::new(tcp), TowerToHyperService::new(service))
+            .serve_connection(
+                TokioIo::new(Box::pin(tcp)),
+                TowerToHyperService::new(service),
+            )
             .with_upgrades();
         let draining = draining.clone();
         connections.spawn(async move {

@@ -758,6 +758,53 @@ async fn connections_past_the_limit_wait_until_one_ends() {
     answered_with(&mut third, "HTTP/1.1 200", "the third connection's answer").await;
 }
 
+/// A client that stops reading an MJPEG stream is let go once the shore's write
+/// has waited `write_timeout` for it: before, the stream held its connection
+/// place (and its user's live limit) until TCP gave up. Here the stream holds the
+/// only place, so a request on another connection is answered only once it is let
+/// go.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_client_that_stops_reading_a_stream_is_let_go_after_the_write_timeout() {
+    use tokio::io::AsyncWriteExt;
+    let shore = TestShore::start().await;
+    let address = serve_limited(
+        &shore,
+        ServeLimits {
+            max_connections: 1,
+            write_timeout: Duration::from_millis(500),
+            ..ServeLimits::default()
+        },
+    )
+    .await;
+    let mut robot = shore.robot("cam-4").await;
+    robot.ready(&shore).await;
+    robot.put_frame(1, jpeg(1)).await;
+    let viewer = shore.token("vic").await;
+    // Read up to its first frame, then never again.
+    let _stream = mjpeg_stream(address, &viewer, "cam-4").await;
+    let mut next = tokio::net::TcpStream::connect(address).await.unwrap();
+    next.write_all(b"GET /healthz HTTP/1.1\r\nHost: shore\r\nConnection: close\r\n\r\n")
+        .await
+        .unwrap();
+    // Frames of 1 MiB fill the kernel's buffers, and the shore's write waits.
+    let large: Vec<u8> = [
+        &[0xFF, 0xD8, 0xFF, 0xE0][..],
+        &vec![0u8; 1 << 20],
+        &[0xFF, 0xD9],
+    ]
+    .concat();
+    let feed = async {
+        for frame_seq in 2..=200 {
+            robot.put_frame(frame_seq, large.clone()).await;
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    };
+    tokio::select! {
+        () = answered_with(&mut next, "HTTP/1.1 200", "a request after the stalled stream") => {}
+        () = feed => panic!("the stalled stream held the only place through 200 frames"),
+    }
+}
+
 /// A session's live connections end when it expires, as they do at logout:
 /// before, a websocket or stream opened with it outlived it.
 #[tokio::test(flavor = "multi_thread")]
