@@ -7,8 +7,8 @@ use std::path::Path;
 
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::wire::{
-    self, AckOutcome, CommandAck, CommandAction, DriveMode, LinkState, RobotStatus, SafetyStop,
-    StreamChange,
+    self, AckOutcome, BoxNorm, CommandAck, CommandAction, DriveMode, LinkState, RejectReason,
+    RobotStatus, SafetyStop, StreamChange,
 };
 use seatrack_edge::config::EdgeConfig;
 use seatrack_edge::pipeline::{self, Observed};
@@ -239,6 +239,58 @@ async fn a_vanished_camera_is_reported_and_reopened() {
         s.camera == LinkState::Connected && s.rates.capture_fps > 0.0
     })
     .await;
+    edge.stop().await;
+}
+
+/// While the camera sends nothing, a region (which starts on the next frame) is
+/// refused instead of waiting, and a STOP behind it still acts: the command loop
+/// used to wait for the region's answer with no bound, and with no frame coming
+/// no later command, STOP included, was ever handled.
+#[tokio::test(flavor = "multi_thread")]
+async fn while_the_camera_is_gone_a_region_is_refused_and_stop_still_acts() {
+    let dir = tempfile::tempdir().unwrap();
+    let camera = dir.path().join("camera");
+    let scenario = scenarios::by_name("fog").unwrap();
+    export_scenario(&scenario, &camera, 20).unwrap();
+    let mut config = config("sphere-84", &dir.path().join("journal"));
+    config.source = format!("otb:{}", camera.display());
+    let edge = Running::start("sphere-84", config).await;
+    edge.status_where("the camera connected", |s| {
+        s.camera == LinkState::Connected && s.rates.capture_fps > 0.0
+    })
+    .await;
+    std::fs::rename(&camera, dir.path().join("unplugged")).unwrap();
+    edge.status_where("a status showing the camera lost", |s| {
+        s.camera == LinkState::Reconnecting
+    })
+    .await;
+
+    let region = CommandAction::SelectRegion {
+        bbox_norm: BoxNorm {
+            x: 0.4,
+            y: 0.4,
+            width: 0.2,
+            height: 0.2,
+        },
+    };
+    let refused = edge.command("region-1", region).await;
+    assert!(
+        matches!(
+            &refused.outcome,
+            AckOutcome::Rejected {
+                reason: RejectReason::Unavailable,
+                ..
+            }
+        ),
+        "{:?}",
+        refused.outcome
+    );
+    assert_eq!(
+        edge.command("stop-1", CommandAction::Stop).await.outcome,
+        AckOutcome::Accepted
+    );
+    edge.sim_where("the mcu stopped", |s| s.telemetry.stop_latched)
+        .await;
     edge.stop().await;
 }
 

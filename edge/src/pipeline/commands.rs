@@ -4,7 +4,7 @@
 
 use std::sync::atomic::Ordering;
 use std::sync::mpsc as std_mpsc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use seatrack_common::keys::RobotId;
 use seatrack_common::time::now_us;
@@ -62,6 +62,13 @@ pub(super) fn ack(link: &EdgeLink, command: &Command, outcome: AckOutcome) {
     }
 }
 
+/// Longest the command loop waits for the vision thread's answer. Commands are
+/// handled one at a time, so an answer that never came (a region waits for the
+/// next frame, and a stalled camera sends none) kept every later command, STOP
+/// included, waiting for good. Past it the command is refused, and the vision
+/// thread drops a request whose asker has gone.
+pub(super) const VISION_ANSWER_TIMEOUT: Duration = Duration::from_secs(1);
+
 pub(super) async fn ask_vision(
     requests: &std_mpsc::Sender<VisionRequest>,
     make: impl FnOnce(Reply) -> VisionRequest,
@@ -73,12 +80,19 @@ pub(super) async fn ask_vision(
             detail: "the vision thread has stopped".into(),
         };
     }
-    match answer.await {
-        Ok(Ok(())) => AckOutcome::Accepted,
-        Ok(Err(rejection)) => rejection.into(),
-        Err(_) => AckOutcome::Rejected {
+    match tokio::time::timeout(VISION_ANSWER_TIMEOUT, answer).await {
+        Ok(Ok(Ok(()))) => AckOutcome::Accepted,
+        Ok(Ok(Err(rejection))) => rejection.into(),
+        Ok(Err(_)) => AckOutcome::Rejected {
             reason: RejectReason::Unavailable,
             detail: "the vision thread has stopped".into(),
+        },
+        Err(_) => AckOutcome::Rejected {
+            reason: RejectReason::Unavailable,
+            detail: format!(
+                "the vision thread did not answer within {} ms (no frames from the camera?)",
+                VISION_ANSWER_TIMEOUT.as_millis()
+            ),
         },
     }
 }

@@ -19,6 +19,7 @@ use seatrack_common::wire::{
 };
 use tokio::sync::watch;
 
+use super::commands::VISION_ANSWER_TIMEOUT;
 use super::{Captured, Reply, Shared, VisionRequest, detector, elapsed_us, lock};
 use crate::link::budget::FrameBudget;
 use crate::link::latest::LatestSlot;
@@ -74,6 +75,7 @@ pub(super) fn vision_loop(
         captured_dropped_at: 0,
     };
     let mut pending_region: Vec<(BoxNorm, Reply)> = Vec::new();
+    let mut last_frame_at = Instant::now();
     let mut warns = WarnLimit::default();
 
     while !stop.load(Ordering::SeqCst) {
@@ -86,7 +88,22 @@ pub(super) fn vision_loop(
                     });
                     let _ = reply.send(answer);
                 }
-                VisionRequest::SelectRegion(region, reply) => pending_region.push((region, reply)),
+                // A region starts on the next frame; with none for a while (a
+                // stalled camera) it is refused now rather than left waiting.
+                VisionRequest::SelectRegion(region, reply) => {
+                    let waited = last_frame_at.elapsed();
+                    if waited > VISION_ANSWER_TIMEOUT {
+                        let _ = reply.send(Err(Rejection::new(
+                            RejectReason::Unavailable,
+                            format!(
+                                "no frame from the camera for {:.1} s: a region starts on one",
+                                waited.as_secs_f64()
+                            ),
+                        )));
+                    } else {
+                        pending_region.push((region, reply));
+                    }
+                }
                 VisionRequest::Release(reply) => {
                     core.release();
                     let _ = reply.send(Ok(()));
@@ -98,10 +115,16 @@ pub(super) fn vision_loop(
             Err(std_mpsc::RecvTimeoutError::Timeout) => continue,
             Err(std_mpsc::RecvTimeoutError::Disconnected) => return,
         };
+        last_frame_at = Instant::now();
         // Owned here; the detector thread gets a second handle, never a copy.
         let frame = Arc::new(captured.frame);
         let image = image_size(&frame);
         for (region, reply) in pending_region.drain(..) {
+            // Its asker gave up (`VISION_ANSWER_TIMEOUT`) and has refused it: not
+            // applied, so the robot does what its ack said.
+            if reply.is_closed() {
+                continue;
+            }
             let answer = core
                 .select_region(&frame, region)
                 .map(drop)
