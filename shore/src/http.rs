@@ -49,6 +49,10 @@ use tracing::{debug, warn};
 
 /// Longest a client may take to send a request's head (request line and headers).
 pub const HEADER_READ_TIMEOUT: Duration = Duration::from_secs(10);
+/// Longest a client may take to send a request's whole body (`api`'s body
+/// middleware: a body trickled a byte at a time would otherwise hold its
+/// connection for ever, since the header-read timeout ends with the head).
+pub const BODY_READ_TIMEOUT: Duration = Duration::from_secs(10);
 /// Longest a write to a client may wait for the client to take any of it.
 pub const WRITE_TIMEOUT: Duration = Duration::from_secs(20);
 /// Longest open connections get to finish after shutdown.
@@ -70,6 +74,10 @@ pub struct ServeLimits {
     /// A write the client takes nothing of for this long ends the connection
     /// ([`WRITE_TIMEOUT`]; shorter in tests).
     pub write_timeout: Duration,
+    /// A request whose whole body has not arrived by then is answered 408
+    /// ([`BODY_READ_TIMEOUT`]; applied by the app, which reads it from
+    /// `ApiOptions::limits`).
+    pub body_read_timeout: Duration,
 }
 
 impl Default for ServeLimits {
@@ -78,6 +86,7 @@ impl Default for ServeLimits {
             header_read_timeout: HEADER_READ_TIMEOUT,
             max_connections: MAX_CONNECTIONS,
             write_timeout: WRITE_TIMEOUT,
+            body_read_timeout: BODY_READ_TIMEOUT,
         }
     }
 }

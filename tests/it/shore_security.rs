@@ -805,6 +805,52 @@ async fn a_client_that_stops_reading_a_stream_is_let_go_after_the_write_timeout(
     }
 }
 
+/// A request whose body stops coming is answered 408 once the body-read timeout
+/// has passed, and counted; before, a body trickled (or never finished) held its
+/// connection for as long as the client liked, as a slow head did before the
+/// header-read timeout. A whole body is read as before.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_body_that_stops_coming_is_answered_408() {
+    use tokio::io::AsyncWriteExt;
+    let shore = shore_with(|options| {
+        options.api.limits.body_read_timeout = Duration::from_millis(500);
+    })
+    .await;
+    let address = serve(&shore).await;
+    let login = |body: &str, length: usize| {
+        format!(
+            "POST /api/v1/auth/login HTTP/1.1\r\nHost: shore\r\nContent-Type: application/json\r\n\
+             Content-Length: {length}\r\nConnection: close\r\n\r\n{body}"
+        )
+    };
+    let whole = format!(r#"{{"username":"vic","password":"{PASSWORD}"}}"#);
+    let mut stalled = tokio::net::TcpStream::connect(address).await.unwrap();
+    stalled
+        .write_all(login(&whole[..10], whole.len()).as_bytes())
+        .await
+        .unwrap();
+    answered_with(
+        &mut stalled,
+        "HTTP/1.1 408",
+        "the answer to a body that stopped",
+    )
+    .await;
+    let series = r#"seatrack_shore_http_rejected_total{reason="request_timeout"}"#;
+    assert_eq!(shore.metric(series).await, 1);
+
+    let mut whole_body = tokio::net::TcpStream::connect(address).await.unwrap();
+    whole_body
+        .write_all(login(&whole, whole.len()).as_bytes())
+        .await
+        .unwrap();
+    answered_with(
+        &mut whole_body,
+        "HTTP/1.1 200",
+        "the answer to a whole body",
+    )
+    .await;
+}
+
 /// A session's live connections end when it expires, as they do at logout:
 /// before, a websocket or stream opened with it outlived it.
 #[tokio::test(flavor = "multi_thread")]

@@ -122,6 +122,10 @@ pub fn app(state: AppState) -> Router {
     }
     router = router.layer(axum::middleware::from_fn_with_state(
         state.clone(),
+        read_body_within,
+    ));
+    router = router.layer(axum::middleware::from_fn_with_state(
+        state.clone(),
         count_rejections,
     ));
     router = router.layer(axum::middleware::from_fn(security_headers));
@@ -179,6 +183,54 @@ async fn security_headers(
         headers.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
     }
     response
+}
+
+/// Largest request body read (axum's own default for its extractors, which apply
+/// it again).
+pub const MAX_BODY_BYTES: usize = 2 << 20;
+
+/// Reads a request's whole body before its handler runs, within
+/// `ServeLimits::body_read_timeout` (408 past it): the header-read timeout ends with
+/// the request's head, and a body sent a byte at a time held its connection, and
+/// one of the shore's connection places, for as long as the client liked. Requests
+/// without a body (GETs, websocket upgrades) pass untouched.
+async fn read_body_within(
+    State(state): State<AppState>,
+    request: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> axum::response::Response {
+    use axum::body::HttpBody;
+    if request.body().is_end_stream() {
+        return next.run(request).await;
+    }
+    let (parts, body) = request.into_parts();
+    let limit = state.options.limits.body_read_timeout;
+    let bytes = match tokio::time::timeout(limit, axum::body::to_bytes(body, MAX_BODY_BYTES)).await
+    {
+        Ok(Ok(bytes)) => bytes,
+        Ok(Err(error)) => {
+            let too_large = std::error::Error::source(&error)
+                .is_some_and(|source| source.is::<http_body_util::LengthLimitError>());
+            return if too_large {
+                ApiError::PayloadTooLarge(format!("the body is over {MAX_BODY_BYTES} bytes"))
+            } else {
+                ApiError::BadRequest(format!("cannot read the body: {error}"))
+            }
+            .into_response();
+        }
+        Err(_) => {
+            return ApiError::RequestTimeout(format!(
+                "the body did not arrive within {} s",
+                limit.as_secs_f64()
+            ))
+            .into_response();
+        }
+    };
+    next.run(axum::extract::Request::from_parts(
+        parts,
+        axum::body::Body::from(bytes),
+    ))
+    .await
 }
 
 /// Counts every request [`ApiError`] refused (marked [`error::Rejected`]) by its code,
