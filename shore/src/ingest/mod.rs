@@ -8,6 +8,7 @@
 //!   probe that proves a range stored without reading it;
 //! - `recorder`: frame recording on its own task;
 //! - `live_seqs`: what live ingest stored, for the probe;
+//! - `latest`: the liveliness changes waiting, the latest per robot;
 //! - `queue`: the queues between the tasks, bounded by count and by bytes;
 //! - `refusal`: why input was refused, counted and warned about in one place;
 //! - `options`: [`IngestOptions`].
@@ -19,6 +20,7 @@
 
 mod backfill;
 mod dispatch;
+mod latest;
 mod live_seqs;
 mod options;
 mod queue;
@@ -47,6 +49,7 @@ pub use writer::{WRITER_BATCH, WRITER_FLUSH, WRITER_QUEUE, WRITER_QUEUE_BYTES};
 
 use self::backfill::{Backfill, BackfillParts};
 use self::dispatch::{Dispatch, Incoming};
+use self::latest::LatestByKey;
 use self::live_seqs::LiveSeqs;
 use self::queue::{NotQueued, Queued};
 use self::recorder::Recorder;
@@ -67,6 +70,10 @@ pub const DISPATCH_QUEUE: usize = 256;
 /// Bytes of the samples (key, payload, attachment) queued for dispatch or being
 /// dispatched: 256 frames of 256 KiB, or 7 of the wire's largest.
 pub const DISPATCH_QUEUE_BYTES: usize = 64 << 20;
+/// Robots whose liveliness change may wait for its task at once (the latest change
+/// of each); a change of another robot past it is dropped and counted
+/// (`ingest_dropped{topic="alive"}`). An enrolled fleet is far smaller.
+pub const PRESENCE_WAITING: usize = 4096;
 /// Acks waiting for dispatch, on their own so that they never wait behind tracks.
 pub const ACK_QUEUE: usize = 256;
 /// Bytes of the acks queued or being dispatched (an ack is a few hundred bytes).
@@ -226,11 +233,25 @@ impl Ingest {
             })
             .await
             .map_err(IngestError::Subscribe)?;
+        // Liveliness changes never wait either: the latest per robot is kept for
+        // the task (`latest`), where Zenoh's default FIFO would block its receive
+        // thread behind a flapping token.
+        let presence = Arc::new(LatestByKey::new(PRESENCE_WAITING));
+        let offered = presence.clone();
+        let metrics = self.metrics.clone();
         let liveliness = self
             .session
             .liveliness()
             .declare_subscriber(Topic::Alive.all_robots())
             .history(true)
+            .callback(move |sample| {
+                if !offered.offer(sample.key_expr().as_str().to_owned(), sample) {
+                    metrics
+                        .ingest_dropped
+                        .get_or_create(&vec![("topic", Topic::Alive.as_str().to_owned())])
+                        .inc();
+                }
+            })
             .await
             .map_err(IngestError::Subscribe)?;
         let Some(queues) = self.queues.lock().unwrap_or_else(|p| p.into_inner()).take() else {
@@ -255,21 +276,21 @@ impl Ingest {
         let stop = shutdown.clone();
         let spawner = tracker.clone();
         tracker.spawn(async move {
+            // The subscription lives as long as this task.
+            let _liveliness = liveliness;
             loop {
-                tokio::select! {
+                let samples = tokio::select! {
                     _ = stop.cancelled() => break,
-                    sample = liveliness.recv_async() => match sample {
-                        Ok(sample) => {
-                            supervised::caught(
-                                &dispatch.metrics,
-                                "liveliness",
-                                || format!("liveliness of {}", sample.key_expr()),
-                                dispatch.on_liveliness(&sample, &spawner, &stop),
-                            )
-                            .await;
-                        }
-                        Err(_) => break,
-                    },
+                    samples = presence.take() => samples,
+                };
+                for sample in samples {
+                    supervised::caught(
+                        &dispatch.metrics,
+                        "liveliness",
+                        || format!("liveliness of {}", sample.key_expr()),
+                        dispatch.on_liveliness(&sample, &spawner, &stop),
+                    )
+                    .await;
                 }
             }
         });
