@@ -6,6 +6,7 @@
 //! never stalls Zenoh's receive threads.
 
 use std::sync::Arc;
+use std::time::Duration;
 
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::ZenohSettings;
@@ -18,7 +19,7 @@ use seatrack_shore::store::{CommandAnswer, CommandRecord, Store, TimeRange, Trac
 use seatrack_tests::{open_session, wait_until, within};
 use tokio_util::sync::CancellationToken;
 
-use crate::shore_support::{SimRobot, TestShore, jpeg, track_update};
+use crate::shore_support::{SimRobot, TestShore, jpeg, test_options, track_update};
 
 /// Waits until the fleet log holds exactly `expected` for `robot_id`.
 async fn wait_for_seqs(store: &Store, robot_id: &RobotId, expected: &[u64]) {
@@ -1009,6 +1010,71 @@ async fn a_flapping_token_starts_one_arrival_backfill() {
         "the arrival run's page and this run's"
     );
     drop(last_token);
+}
+
+/// A journal that answers slowly and always has a next page cannot hold the
+/// shore's shutdown while a periodic round reads it. Before, the round's run went
+/// on for up to `MAX_PAGES_PER_RUN` pages (here 2000 x 100 ms) behind the arrival
+/// run, and `stop` waited for it; now it stops at once (and the round's run is cut
+/// at its interval).
+#[tokio::test(flavor = "multi_thread")]
+async fn a_slow_endless_journal_does_not_hold_shutdown() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = within("open the fleet log", Store::open_sqlite_in(dir.path()))
+        .await
+        .unwrap();
+    let mut options = test_options(dir.path());
+    options.ingest.backfill_interval = Duration::from_millis(500);
+    let mut shore = TestShore::start_with(store, dir, Some(options)).await;
+    let robot = shore.bare_session().await;
+    let robot_id = RobotId::new("endless-2").unwrap();
+    let runtime = tokio::runtime::Handle::current();
+    let answering = robot_id.clone();
+    let queries = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let counted = queries.clone();
+    let _journal = within(
+        "the journal",
+        robot
+            .declare_queryable(robot_id.key(Topic::Journal).to_string())
+            .callback(move |query| {
+                counted.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                let Ok(wire::JournalRequest::Page(asked)) =
+                    wire::JournalRequest::parse(query.parameters().as_str())
+                else {
+                    return;
+                };
+                let since = asked.since;
+                let page = wire::encode(&wire::JournalPage {
+                    robot_id: answering.clone(),
+                    first_available_seq: 1,
+                    dropped: 0,
+                    next_since: Some(since + 1),
+                    entries: vec![],
+                });
+                runtime.spawn(async move {
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                    let _ = query.reply(query.key_expr().clone(), page).await;
+                });
+            }),
+    )
+    .await
+    .unwrap();
+    let _token = within(
+        "liveliness",
+        robot
+            .liveliness()
+            .declare_token(robot_id.key(Topic::Alive).to_string()),
+    )
+    .await
+    .unwrap();
+    shore.wait_online(&robot_id, true).await;
+    wait_until("the journal being read", async || {
+        queries.load(std::sync::atomic::Ordering::SeqCst) >= 5
+    })
+    .await;
+    // Two intervals: a periodic round has begun, behind the arrival run.
+    tokio::time::sleep(Duration::from_millis(1000)).await;
+    shore.stop().await;
 }
 
 /// A journal that always has a next page (each empty, one seq on) cannot hold a

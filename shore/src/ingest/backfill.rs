@@ -505,7 +505,11 @@ impl Backfill {
     }
 
     /// The periodic run over every online robot, every `backfill_interval`, until
-    /// `stop`.
+    /// `stop`. One robot's run takes at most one interval (a journal that answers
+    /// each page just inside the query timeout would otherwise hold the round, and
+    /// every other robot's run behind it, for hours), and `stop` does not wait for
+    /// it. Cutting a run loses nothing: the cursor moves page by page, and the next
+    /// round goes on from it.
     pub async fn run_periodically(&self, stop: CancellationToken) {
         let mut every = tokio::time::interval(self.interval);
         every.tick().await;
@@ -514,13 +518,18 @@ impl Backfill {
                 _ = stop.cancelled() => break,
                 _ = every.tick() => {
                     for robot_id in self.parts.fleet.online_robots() {
-                        super::supervised::caught(
+                        let run = super::supervised::caught(
                             &self.parts.metrics,
                             "backfill",
                             || format!("periodic backfill of {robot_id}"),
                             self.run_logged(&robot_id, BackfillScope::Periodic),
-                        )
-                        .await;
+                        );
+                        tokio::select! {
+                            _ = stop.cancelled() => return,
+                            ran = tokio::time::timeout(self.interval, run) => if ran.is_err() {
+                                info!(robot_id = %robot_id, "periodic backfill cut at its interval; the next round goes on from its cursor");
+                            },
+                        }
                     }
                 }
             }
