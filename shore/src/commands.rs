@@ -16,6 +16,7 @@ use seatrack_common::time::now_us;
 use seatrack_common::wire::{self, Command, CommandAck, CommandAction, RejectReason};
 use tokio::sync::oneshot;
 use tracing::{info, warn};
+use zenoh::Wait;
 use zenoh::qos::{CongestionControl, Priority};
 
 use crate::auth::{RateLimiter, User};
@@ -202,12 +203,22 @@ impl Commands {
             .await?;
 
         let mut waiter = self.register(robot_id, &command.command_id);
-        let published = self
-            .session
-            .put(robot_id.key(Topic::Cmd).to_string(), wire::encode(&command))
-            .congestion_control(CongestionControl::Block)
-            .priority(Priority::InteractiveHigh)
-            .await;
+        // Zenoh's put runs on the calling thread, and with `Block` it waits while the
+        // link is congested (up to Zenoh's `wait_before_close`, 5 s): on the blocking
+        // pool, so a congested robot link never holds a runtime worker, and the
+        // HTTP and dispatch tasks behind it.
+        let session = self.session.clone();
+        let key = robot_id.key(Topic::Cmd).to_string();
+        let payload = wire::encode(&command);
+        let published = tokio::task::spawn_blocking(move || {
+            session
+                .put(key, payload)
+                .congestion_control(CongestionControl::Block)
+                .priority(Priority::InteractiveHigh)
+                .wait()
+        })
+        .await
+        .unwrap_or_else(|joined| Err(format!("the publishing task failed: {joined}").into()));
         if let Err(error) = published {
             drop(waiter);
             self.store
