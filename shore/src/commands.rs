@@ -7,7 +7,7 @@
 //! **Invariant:** an ack completes a command only when it comes from the robot the
 //! command was sent to (waiters and audit rows are keyed by `(robot_id, command_id)`).
 
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -67,6 +67,8 @@ pub struct Commands {
     events: Events,
     /// Commands in flight, waiting for their acks, by `(robot_id, command_id)`.
     pending: Mutex<HashMap<(RobotId, String), oneshot::Sender<CommandAck>>>,
+    /// Commands whose wait ended without their ack, whose late ack is recorded.
+    unanswered: Mutex<Unanswered>,
     ack_timeout: Duration,
     limiter: RateLimiter,
 }
@@ -88,28 +90,46 @@ impl Commands {
             metrics,
             events,
             pending: Mutex::new(HashMap::new()),
+            unanswered: Mutex::new(Unanswered::default()),
             ack_timeout,
             limiter,
         }
     }
 
     /// An ack that arrived live on `robot_id`'s key: handed to `robot_id`'s command
-    /// waiting for it, or else (late, after the timeout, or another station's)
-    /// recorded in the audit log if it answers a command of ours of this robot. An
-    /// ack that answers none is counted (`zenoh_refused{reason="unmatched_ack"}`).
+    /// waiting for it, or else, late (its command's wait ended without it, one of the
+    /// last [`MAX_UNANSWERED`]), recorded in the audit log. Any other ack answers no
+    /// command this shore is waiting on and is counted
+    /// (`zenoh_refused{reason="unmatched_ack"}`) without touching the fleet log, so
+    /// a robot that floods forged acks costs a map lookup each, and the ack queue
+    /// that every robot shares drains at once. (An ack that comes after a shore
+    /// restart, or past the last 4096, still completes its audit entry through
+    /// backfill, from the robot's journal.)
     pub async fn on_ack(&self, robot_id: &RobotId, ack: CommandAck) {
+        let key = (robot_id.clone(), ack.command_id.clone());
         let waiter = self
             .pending
             .lock()
             .unwrap_or_else(|p| p.into_inner())
-            .remove(&(robot_id.clone(), ack.command_id.clone()));
+            .remove(&key);
         let ack = match waiter {
             Some(waiter) => match waiter.send(ack) {
                 Ok(()) => return,
                 // The waiter gave up just now: record it as a late ack.
                 Err(ack) => ack,
             },
-            None => ack,
+            None => {
+                let late = self
+                    .unanswered
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .remove(&key);
+                if !late {
+                    self.metrics.count_zenoh_refused("unmatched_ack");
+                    return;
+                }
+                ack
+            }
         };
         match self.store.record_ack(&ack).await {
             Ok(true) => {}
@@ -290,11 +310,56 @@ struct Waiter<'a> {
 
 impl Drop for Waiter<'_> {
     fn drop(&mut self) {
-        self.commands
+        let unanswered = self
+            .commands
             .pending
             .lock()
             .unwrap_or_else(|p| p.into_inner())
-            .remove(&self.key);
+            .remove(&self.key)
+            .is_some();
+        // Still waiting: no ack came, so a late one is to be recorded.
+        if unanswered {
+            self.commands
+                .unanswered
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .insert(self.key.clone());
+        }
+    }
+}
+
+/// Most commands remembered as unanswered (their late ack recorded live); the
+/// oldest is forgotten past it.
+pub const MAX_UNANSWERED: usize = 4096;
+
+/// The last [`MAX_UNANSWERED`] commands whose wait ended without their ack.
+#[derive(Default)]
+struct Unanswered {
+    /// Each key with the number it was inserted under.
+    keys: HashMap<(RobotId, String), u64>,
+    /// Keys in insertion order, with their numbers: a key removed and inserted
+    /// again is forgotten by its newer number only.
+    order: VecDeque<((RobotId, String), u64)>,
+    inserted: u64,
+}
+
+impl Unanswered {
+    fn insert(&mut self, key: (RobotId, String)) {
+        self.inserted += 1;
+        self.keys.insert(key.clone(), self.inserted);
+        self.order.push_back((key, self.inserted));
+        while self.order.len() > MAX_UNANSWERED {
+            if let Some((old, number)) = self.order.pop_front()
+                && self.keys.get(&old) == Some(&number)
+            {
+                self.keys.remove(&old);
+            }
+        }
+    }
+
+    /// Whether `key` was unanswered (it is not any more).
+    fn remove(&mut self, key: &(RobotId, String)) -> bool {
+        self.keys.remove(key).is_some()
     }
 }
 

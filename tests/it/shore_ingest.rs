@@ -830,6 +830,103 @@ async fn a_stalled_fleet_log_never_blocks_zenohs_receive_threads() {
     .await;
 }
 
+/// An ack that answers no command the shore waits on is refused without the fleet
+/// log (counted at once while another writer holds it), so a robot flooding
+/// forged acks cannot hold the ack queue every robot shares; the late ack of a
+/// command that timed out is still recorded live. Before, every ack that no
+/// waiter took queried the fleet log, and waited on its lock.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_forged_ack_is_refused_without_the_fleet_log_and_a_late_one_recorded() {
+    use sqlx::Connection;
+
+    let dir = tempfile::tempdir().unwrap();
+    let store = within("open the fleet log", Store::open_sqlite_in(dir.path()))
+        .await
+        .unwrap();
+    let mut options = test_options(dir.path());
+    options.ack_timeout = Duration::from_millis(300);
+    let shore = TestShore::start_with(store, dir, Some(options)).await;
+    let operator = shore.token("olga").await;
+    let robot = shore.bare_session().await;
+    let robot_id = RobotId::new("mute-2").unwrap();
+    let _token = within(
+        "liveliness",
+        robot
+            .liveliness()
+            .declare_token(robot_id.key(Topic::Alive).to_string()),
+    )
+    .await
+    .unwrap();
+    shore.wait_online(&robot_id, true).await;
+    let (status, _) = shore
+        .call(
+            "POST",
+            "/api/v1/robots/mute-2/commands",
+            Some(&operator),
+            Some(serde_json::json!({"type": "stop"})),
+        )
+        .await;
+    assert_eq!(status, reqwest::StatusCode::GATEWAY_TIMEOUT);
+    let (_, audit) = shore
+        .call("GET", "/api/v1/commands", Some(&operator), None)
+        .await;
+    let command_id = audit[0]["command_id"].as_str().unwrap().to_owned();
+    let ack = |seq: u64, command_id: &str| {
+        wire::encode(&CommandAck {
+            robot_id: robot_id.clone(),
+            seq,
+            command_id: command_id.to_owned(),
+            acked_at_us: now_us(),
+            outcome: AckOutcome::Accepted,
+        })
+    };
+
+    let file = shore.data_dir().join(seatrack_shore::store::SQLITE_FILE);
+    let mut writer = within(
+        "another writer on the fleet log",
+        sqlx::SqliteConnection::connect(&format!("sqlite://{}", file.display())),
+    )
+    .await
+    .unwrap();
+    within(
+        "its lock",
+        sqlx::query("BEGIN EXCLUSIVE").execute(&mut writer),
+    )
+    .await
+    .unwrap();
+    let key = robot_id.key(Topic::Ack).to_string();
+    within(
+        "put a forged ack",
+        robot.put(key.clone(), ack(1, "forged-1")),
+    )
+    .await
+    .unwrap();
+    let unmatched = "seatrack_shore_zenoh_refused_total{reason=\"unmatched_ack\"}";
+    wait_until(
+        "the forged ack refused while the fleet log is locked",
+        async || shore.metric(unmatched).await == 1,
+    )
+    .await;
+    within(
+        "the lock released",
+        sqlx::query("ROLLBACK").execute(&mut writer),
+    )
+    .await
+    .unwrap();
+
+    within("put the late ack", robot.put(key, ack(2, &command_id)))
+        .await
+        .unwrap();
+    wait_until("the late ack in the audit log", async || {
+        let (_, audit) = shore
+            .call("GET", "/api/v1/commands", Some(&operator), None)
+            .await;
+        audit[0]["outcome"] == "accepted"
+    })
+    .await;
+    assert_eq!(shore.metric(unmatched).await, 1);
+}
+
 /// Capture times are whatever a robot's clock (or an attacker holding a robot's
 /// identity) says. The extremes of `i64` once overflowed the shore's latency and
 /// recording arithmetic and, in a build with overflow checks, killed the one task
