@@ -3,7 +3,7 @@
 //! the operators going quiet (the `[safety]` no-contact stop). Each step waits for
 //! the status the shore would see, under `within`.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::wire::{
@@ -101,6 +101,31 @@ impl Running {
             acks,
             service,
         }
+    }
+
+    /// An edge whose camera is a folder of frames under `dir` (the fog scenario,
+    /// exported), once it delivers; and the folder.
+    async fn with_folder_camera(robot_id: &str, dir: &Path) -> (Running, PathBuf) {
+        let camera = dir.join("camera");
+        let scenario = scenarios::by_name("fog").unwrap();
+        export_scenario(&scenario, &camera, 20).unwrap();
+        let mut config = config(robot_id, &dir.join("journal"));
+        config.source = format!("otb:{}", camera.display());
+        let edge = Running::start(robot_id, config).await;
+        edge.status_where("the camera connected", |s| {
+            s.camera == LinkState::Connected && s.rates.capture_fps > 0.0
+        })
+        .await;
+        (edge, camera)
+    }
+
+    /// Moves the folder camera away to `to` and waits for the status saying so.
+    async fn unplug(&self, camera: &Path, to: &Path) {
+        std::fs::rename(camera, to).unwrap();
+        self.status_where("a status showing the camera lost", |s| {
+            s.camera == LinkState::Reconnecting
+        })
+        .await;
     }
 
     fn sim(&self) -> &SimProbe {
@@ -213,24 +238,11 @@ async fn a_lost_mcu_link_stops_driving_and_reconnecting_resumes() {
 #[tokio::test(flavor = "multi_thread")]
 async fn a_vanished_camera_is_reported_and_reopened() {
     let dir = tempfile::tempdir().unwrap();
-    let camera = dir.path().join("camera");
+    let (edge, camera) = Running::with_folder_camera("sphere-82", dir.path()).await;
     let unplugged = dir.path().join("unplugged");
-    let scenario = scenarios::by_name("fog").unwrap();
-    export_scenario(&scenario, &camera, 20).unwrap();
-    let mut config = config("sphere-82", &dir.path().join("journal"));
-    config.source = format!("otb:{}", camera.display());
-    let edge = Running::start("sphere-82", config).await;
-    edge.status_where("the camera connected", |s| {
-        s.camera == LinkState::Connected && s.rates.capture_fps > 0.0
-    })
-    .await;
 
     // The camera goes away (its frames can no longer be read or reopened).
-    std::fs::rename(&camera, &unplugged).unwrap();
-    edge.status_where("a status showing the camera lost", |s| {
-        s.camera == LinkState::Reconnecting
-    })
-    .await;
+    edge.unplug(&camera, &unplugged).await;
     assert!(!Path::new(&camera).exists());
 
     // It comes back: the edge reopens it by itself.
@@ -249,21 +261,8 @@ async fn a_vanished_camera_is_reported_and_reopened() {
 #[tokio::test(flavor = "multi_thread")]
 async fn while_the_camera_is_gone_a_region_is_refused_and_stop_still_acts() {
     let dir = tempfile::tempdir().unwrap();
-    let camera = dir.path().join("camera");
-    let scenario = scenarios::by_name("fog").unwrap();
-    export_scenario(&scenario, &camera, 20).unwrap();
-    let mut config = config("sphere-84", &dir.path().join("journal"));
-    config.source = format!("otb:{}", camera.display());
-    let edge = Running::start("sphere-84", config).await;
-    edge.status_where("the camera connected", |s| {
-        s.camera == LinkState::Connected && s.rates.capture_fps > 0.0
-    })
-    .await;
-    std::fs::rename(&camera, dir.path().join("unplugged")).unwrap();
-    edge.status_where("a status showing the camera lost", |s| {
-        s.camera == LinkState::Reconnecting
-    })
-    .await;
+    let (edge, camera) = Running::with_folder_camera("sphere-84", dir.path()).await;
+    edge.unplug(&camera, &dir.path().join("unplugged")).await;
 
     let region = CommandAction::SelectRegion {
         bbox_norm: BoxNorm {

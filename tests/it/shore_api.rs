@@ -892,12 +892,7 @@ async fn unanswered_commands_time_out_and_commands_are_rate_limited() {
     ))
     .await;
     let robot_id = RobotId::new("mute").unwrap();
-    let _token = silent
-        .liveliness()
-        .declare_token(robot_id.key(Topic::Alive).to_string())
-        .await
-        .unwrap();
-    shore.wait_online(&robot_id, true).await;
+    let _token = shore.go_online(&silent, &robot_id).await;
 
     const MUTE: &str = "/api/v1/robots/mute/commands";
     let stop = || json!({"type": "stop"});
@@ -1004,15 +999,7 @@ async fn a_command_dropped_while_it_waits_leaves_nothing_waiting() {
     // Online, but nothing answers its command key.
     let session = shore.bare_session().await;
     let robot_id = RobotId::new("mute-1").unwrap();
-    let _token = within(
-        "liveliness",
-        session
-            .liveliness()
-            .declare_token(robot_id.key(Topic::Alive).to_string()),
-    )
-    .await
-    .unwrap();
-    shore.wait_online(&robot_id, true).await;
+    let _token = shore.go_online(&session, &robot_id).await;
     let commands = shore.running().state.commands.clone();
     let operator = seatrack_shore::auth::User {
         username: "olga".into(),

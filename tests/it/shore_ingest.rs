@@ -19,7 +19,7 @@ use seatrack_shore::store::{CommandAnswer, CommandRecord, Store, TimeRange, Trac
 use seatrack_tests::{open_session, wait_until, within};
 use tokio_util::sync::CancellationToken;
 
-use crate::shore_support::{SimRobot, TestShore, jpeg, test_options, track_update};
+use crate::shore_support::{SimRobot, TestShore, jpeg, track_update};
 
 /// Waits until the fleet log holds exactly `expected` for `robot_id`.
 async fn wait_for_seqs(store: &Store, robot_id: &RobotId, expected: &[u64]) {
@@ -421,6 +421,32 @@ async fn wait_for_high_water(ingest: &Ingest, robot_id: &RobotId, seq: u64) {
     .await;
 }
 
+/// Another writer on `shore`'s SQLite fleet log, holding its lock
+/// (`BEGIN EXCLUSIVE`) until [`unlock_fleet_log`]: every write of the shore waits.
+async fn lock_fleet_log(shore: &TestShore) -> sqlx::SqliteConnection {
+    use sqlx::Connection;
+    let file = shore.data_dir().join(seatrack_shore::store::SQLITE_FILE);
+    let mut writer = within(
+        "another writer on the fleet log",
+        sqlx::SqliteConnection::connect(&format!("sqlite://{}", file.display())),
+    )
+    .await
+    .unwrap();
+    within(
+        "its lock",
+        sqlx::query("BEGIN EXCLUSIVE").execute(&mut writer),
+    )
+    .await
+    .unwrap();
+    writer
+}
+
+async fn unlock_fleet_log(writer: &mut sqlx::SqliteConnection) {
+    within("the lock released", sqlx::query("ROLLBACK").execute(writer))
+        .await
+        .unwrap();
+}
+
 async fn periodic_backfill(ingest: &Ingest, robot_id: &RobotId) -> BackfillReport {
     within(
         "periodic backfill",
@@ -729,7 +755,6 @@ async fn a_catch_up_run_skips_the_proven_range_and_reads_only_what_follows() {
 #[tokio::test(flavor = "multi_thread")]
 async fn a_stalled_fleet_log_never_blocks_zenohs_receive_threads() {
     use seatrack_common::wire::{McuHealth, RobotStatus};
-    use sqlx::Connection;
 
     let shore = TestShore::start().await;
     let mut robot = shore.robot("sphere-45").await;
@@ -744,19 +769,7 @@ async fn a_stalled_fleet_log_never_blocks_zenohs_receive_threads() {
     .await
     .unwrap();
 
-    let file = shore.data_dir().join(seatrack_shore::store::SQLITE_FILE);
-    let mut writer = within(
-        "another writer on the fleet log",
-        sqlx::SqliteConnection::connect(&format!("sqlite://{}", file.display())),
-    )
-    .await
-    .unwrap();
-    within(
-        "its lock",
-        sqlx::query("BEGIN EXCLUSIVE").execute(&mut writer),
-    )
-    .await
-    .unwrap();
+    let mut writer = lock_fleet_log(&shore).await;
 
     // Statuses whose MCU health changes each time: ingest stores a fleet event for
     // each, and waits on the lock (5 s of busy timeout each).
@@ -813,12 +826,7 @@ async fn a_stalled_fleet_log_never_blocks_zenohs_receive_threads() {
         "the ack was dropped with the tracks"
     );
 
-    within(
-        "the lock released",
-        sqlx::query("ROLLBACK").execute(&mut writer),
-    )
-    .await
-    .unwrap();
+    unlock_fleet_log(&mut writer).await;
     // Ingest catches up: the ack, queued on its own, is dispatched (an ack no command
     // awaits is counted as refused).
     wait_until("the ack to be dispatched", async || {
@@ -837,27 +845,14 @@ async fn a_stalled_fleet_log_never_blocks_zenohs_receive_threads() {
 /// waiter took queried the fleet log, and waited on its lock.
 #[tokio::test(flavor = "multi_thread")]
 async fn a_forged_ack_is_refused_without_the_fleet_log_and_a_late_one_recorded() {
-    use sqlx::Connection;
-
-    let dir = tempfile::tempdir().unwrap();
-    let store = within("open the fleet log", Store::open_sqlite_in(dir.path()))
-        .await
-        .unwrap();
-    let mut options = test_options(dir.path());
-    options.ack_timeout = Duration::from_millis(300);
-    let shore = TestShore::start_with(store, dir, Some(options)).await;
+    let shore = TestShore::start_configured(|options| {
+        options.ack_timeout = Duration::from_millis(300);
+    })
+    .await;
     let operator = shore.token("olga").await;
     let robot = shore.bare_session().await;
     let robot_id = RobotId::new("mute-2").unwrap();
-    let _token = within(
-        "liveliness",
-        robot
-            .liveliness()
-            .declare_token(robot_id.key(Topic::Alive).to_string()),
-    )
-    .await
-    .unwrap();
-    shore.wait_online(&robot_id, true).await;
+    let _token = shore.go_online(&robot, &robot_id).await;
     let (status, _) = shore
         .call(
             "POST",
@@ -881,19 +876,7 @@ async fn a_forged_ack_is_refused_without_the_fleet_log_and_a_late_one_recorded()
         })
     };
 
-    let file = shore.data_dir().join(seatrack_shore::store::SQLITE_FILE);
-    let mut writer = within(
-        "another writer on the fleet log",
-        sqlx::SqliteConnection::connect(&format!("sqlite://{}", file.display())),
-    )
-    .await
-    .unwrap();
-    within(
-        "its lock",
-        sqlx::query("BEGIN EXCLUSIVE").execute(&mut writer),
-    )
-    .await
-    .unwrap();
+    let mut writer = lock_fleet_log(&shore).await;
     let key = robot_id.key(Topic::Ack).to_string();
     within(
         "put a forged ack",
@@ -907,12 +890,7 @@ async fn a_forged_ack_is_refused_without_the_fleet_log_and_a_late_one_recorded()
         async || shore.metric(unmatched).await == 1,
     )
     .await;
-    within(
-        "the lock released",
-        sqlx::query("ROLLBACK").execute(&mut writer),
-    )
-    .await
-    .unwrap();
+    unlock_fleet_log(&mut writer).await;
 
     within("put the late ack", robot.put(key, ack(2, &command_id)))
         .await
@@ -1017,7 +995,13 @@ async fn extreme_capture_times_are_kept_and_ingest_goes_on() {
 /// appearance queued a run of its own behind the robot's lock.
 #[tokio::test(flavor = "multi_thread")]
 async fn a_flapping_token_starts_one_arrival_backfill() {
-    let shore = TestShore::start().await;
+    // The journal holds the arrival run's query through five appearances: on a
+    // loaded machine that outlasted the 5 s query timeout, and the run's retry
+    // was a third query.
+    let shore = TestShore::start_configured(|options| {
+        options.ingest.backfill_timeout = Duration::from_secs(60);
+    })
+    .await;
     let robot = shore.bare_session().await;
     let robot_id = RobotId::new("flap-1").unwrap();
     // The journal holds its queries until told to answer, then answers all,
@@ -1055,15 +1039,7 @@ async fn a_flapping_token_starts_one_arrival_backfill() {
     let ingest = ingest(&shore);
     let mut last_token = None;
     for appearance in 1..=5 {
-        let token = within(
-            "the token",
-            robot
-                .liveliness()
-                .declare_token(robot_id.key(Topic::Alive).to_string()),
-        )
-        .await
-        .unwrap();
-        shore.wait_online(&robot_id, true).await;
+        let token = shore.go_online(&robot, &robot_id).await;
         if appearance == 1 {
             wait_until("the first run's query", async || {
                 queries.load(std::sync::atomic::Ordering::SeqCst) == 1
@@ -1116,13 +1092,10 @@ async fn a_flapping_token_starts_one_arrival_backfill() {
 /// at its interval).
 #[tokio::test(flavor = "multi_thread")]
 async fn a_slow_endless_journal_does_not_hold_shutdown() {
-    let dir = tempfile::tempdir().unwrap();
-    let store = within("open the fleet log", Store::open_sqlite_in(dir.path()))
-        .await
-        .unwrap();
-    let mut options = test_options(dir.path());
-    options.ingest.backfill_interval = Duration::from_millis(500);
-    let mut shore = TestShore::start_with(store, dir, Some(options)).await;
+    let mut shore = TestShore::start_configured(|options| {
+        options.ingest.backfill_interval = Duration::from_millis(500);
+    })
+    .await;
     let robot = shore.bare_session().await;
     let robot_id = RobotId::new("endless-2").unwrap();
     let runtime = tokio::runtime::Handle::current();
@@ -1156,15 +1129,7 @@ async fn a_slow_endless_journal_does_not_hold_shutdown() {
     )
     .await
     .unwrap();
-    let _token = within(
-        "liveliness",
-        robot
-            .liveliness()
-            .declare_token(robot_id.key(Topic::Alive).to_string()),
-    )
-    .await
-    .unwrap();
-    shore.wait_online(&robot_id, true).await;
+    let _token = shore.go_online(&robot, &robot_id).await;
     wait_until("the journal being read", async || {
         queries.load(std::sync::atomic::Ordering::SeqCst) >= 5
     })

@@ -12,26 +12,15 @@ use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::session::ZenohSettings;
 use seatrack_common::time::now_us;
 use seatrack_common::wire::{self, AckOutcome, Command, CommandAck};
-use seatrack_shore::ShoreOptions;
 use seatrack_shore::http::ServeLimits;
 use seatrack_shore::ingest::IngestOptions;
-use seatrack_shore::store::{Store, TimeRange};
+use seatrack_shore::store::TimeRange;
 use seatrack_tests::{open_session, wait_until, within};
 use serde_json::json;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tokio_tungstenite::tungstenite::{self, Message};
 
-use crate::shore_support::{PASSWORD, TestShore, jpeg, test_options};
-
-async fn shore_with(options: impl FnOnce(&mut ShoreOptions)) -> TestShore {
-    let dir = tempfile::tempdir().unwrap();
-    let store = within("open the fleet log", Store::open_sqlite_in(dir.path()))
-        .await
-        .unwrap();
-    let mut shore_options = test_options(dir.path());
-    options(&mut shore_options);
-    TestShore::start_with(store, dir, Some(shore_options)).await
-}
+use crate::shore_support::{PASSWORD, TestShore, jpeg};
 
 /// Serves `shore`'s app on a real loopback socket (client addresses known).
 async fn serve(shore: &TestShore) -> SocketAddr {
@@ -61,7 +50,7 @@ async fn serve_limited(shore: &TestShore, limits: ServeLimits) -> SocketAddr {
 #[tokio::test(flavor = "multi_thread")]
 async fn robots_that_are_not_enrolled_are_refused_counted_and_never_stored() {
     let enrolled = RobotId::new("sphere-01").unwrap();
-    let shore = shore_with(|options| {
+    let shore = TestShore::start_configured(|options| {
         options.ingest = IngestOptions {
             enrolled: Some(BTreeSet::from([enrolled.clone()])),
             ..options.ingest.clone()
@@ -116,7 +105,9 @@ async fn robots_that_are_not_enrolled_are_refused_counted_and_never_stored() {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn an_ack_on_another_robots_key_completes_nothing() {
-    let shore = shore_with(|options| options.ack_timeout = Duration::from_millis(800)).await;
+    let shore =
+        TestShore::start_configured(|options| options.ack_timeout = Duration::from_millis(800))
+            .await;
     let operator = shore.token("olga").await;
     // The commanded robot is alive but never answers.
     let mute_id = RobotId::new("mute").unwrap();
@@ -812,7 +803,7 @@ async fn a_client_that_stops_reading_a_stream_is_let_go_after_the_write_timeout(
 #[tokio::test(flavor = "multi_thread")]
 async fn a_body_that_stops_coming_is_answered_408() {
     use tokio::io::AsyncWriteExt;
-    let shore = shore_with(|options| {
+    let shore = TestShore::start_configured(|options| {
         options.api.limits.body_read_timeout = Duration::from_millis(500);
     })
     .await;
@@ -855,7 +846,9 @@ async fn a_body_that_stops_coming_is_answered_408() {
 /// before, a websocket or stream opened with it outlived it.
 #[tokio::test(flavor = "multi_thread")]
 async fn a_session_that_expires_closes_its_socket_and_stream() {
-    let shore = shore_with(|options| options.api.session_ttl = Duration::from_secs(2)).await;
+    let shore =
+        TestShore::start_configured(|options| options.api.session_ttl = Duration::from_secs(2))
+            .await;
     let address = serve(&shore).await;
     let mut robot = shore.robot("cam-2").await;
     robot.ready(&shore).await;

@@ -103,6 +103,17 @@ impl TestShore {
         TestShore::start_with(store, dir, None).await
     }
 
+    /// A shore as [`TestShore::start`], with [`test_options`] changed by `change`.
+    pub async fn start_configured(change: impl FnOnce(&mut ShoreOptions)) -> TestShore {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let store = within("open the fleet log", Store::open_sqlite_in(dir.path()))
+            .await
+            .expect("sqlite store");
+        let mut options = test_options(dir.path());
+        change(&mut options);
+        TestShore::start_with(store, dir, Some(options)).await
+    }
+
     pub async fn start_with(
         store: Store,
         dir: tempfile::TempDir,
@@ -180,6 +191,25 @@ impl TestShore {
             open_session(ZenohSettings::loopback(vec![], vec![self.endpoint.clone()])),
         )
         .await
+    }
+
+    /// Declares `robot_id`'s liveliness token on `session` and waits until this
+    /// shore sees the robot online; the token keeps it online.
+    pub async fn go_online(
+        &self,
+        session: &zenoh::Session,
+        robot_id: &RobotId,
+    ) -> zenoh::liveliness::LivelinessToken {
+        let token = within(
+            "liveliness",
+            session
+                .liveliness()
+                .declare_token(robot_id.key(Topic::Alive).to_string()),
+        )
+        .await
+        .unwrap();
+        self.wait_online(robot_id, true).await;
+        token
     }
 
     pub async fn token(&self, username: &str) -> String {

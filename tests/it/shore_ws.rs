@@ -90,6 +90,16 @@ impl Client {
     }
 }
 
+/// A fresh fleet and a session on it, past its hello and subscribed to `robots`.
+async fn subscribed(robots: &[&str], frames: bool) -> (Arc<Fleet>, Arc<Metrics>, Client) {
+    let fleet = Arc::new(Fleet::new());
+    let metrics = Arc::new(Metrics::new());
+    let mut client = client(&fleet, &metrics);
+    client.next_json().await;
+    client.subscribe(robots, frames).await;
+    (fleet, metrics, client)
+}
+
 fn frame(robot_id: &RobotId, frame_seq: u64) -> Arc<Frame> {
     let meta = FrameMeta {
         robot_id: robot_id.clone(),
@@ -200,11 +210,7 @@ async fn hello_subscribe_and_bad_messages() {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_slow_client_gets_the_latest_frame_only() {
-    let fleet = Arc::new(Fleet::new());
-    let metrics = Arc::new(Metrics::new());
-    let mut client = client(&fleet, &metrics);
-    client.next_json().await;
-    client.subscribe(&["*"], true).await;
+    let (fleet, metrics, mut client) = subscribed(&["*"], true).await;
     let robot_id = RobotId::new("r1").unwrap();
     // The client reads nothing while ten frames arrive.
     for frame_seq in 1..=10 {
@@ -236,11 +242,7 @@ async fn a_slow_client_gets_the_latest_frame_only() {
 /// are 2 GiB).
 #[tokio::test(flavor = "multi_thread")]
 async fn a_stalled_client_pins_no_frame() {
-    let fleet = Arc::new(Fleet::new());
-    let metrics = Arc::new(Metrics::new());
-    let mut client = client(&fleet, &metrics);
-    client.next_json().await;
-    client.subscribe(&["*"], true).await;
+    let (fleet, _metrics, mut client) = subscribed(&["*"], true).await;
     let robot_id = RobotId::new("r1").unwrap();
     let mut sent = Vec::new();
     for frame_seq in 1..=300 {
@@ -274,11 +276,7 @@ async fn a_stalled_client_pins_no_frame() {
 /// the viewer's session.
 #[tokio::test(flavor = "multi_thread")]
 async fn extreme_capture_times_reach_the_client() {
-    let fleet = Arc::new(Fleet::new());
-    let metrics = Arc::new(Metrics::new());
-    let mut client = client(&fleet, &metrics);
-    client.next_json().await;
-    client.subscribe(&["*"], true).await;
+    let (fleet, metrics, mut client) = subscribed(&["*"], true).await;
     let robot_id = RobotId::new("r1").unwrap();
     for (seq, captured_at_us) in [(1, i64::MIN), (2, i64::MAX)] {
         let mut update = track_update(&robot_id, seq, &[1]);
@@ -305,11 +303,7 @@ async fn extreme_capture_times_reach_the_client() {
 /// it is not. On tokio's paused clock: the runtime skips ahead while all wait.
 #[tokio::test(start_paused = true)]
 async fn a_client_that_takes_no_message_is_closed_after_the_send_timeout() {
-    let fleet = Arc::new(Fleet::new());
-    let metrics = Arc::new(Metrics::new());
-    let mut client = client(&fleet, &metrics);
-    client.next_json().await;
-    client.subscribe(&["r1"], false).await;
+    let (fleet, metrics, mut client) = subscribed(&["r1"], false).await;
     let robot_id = RobotId::new("r1").unwrap();
     for seq in 1..=4 {
         fleet.update_tracks(Arc::new(track_update(&robot_id, seq, &[])), 0);
@@ -339,11 +333,7 @@ async fn a_client_that_takes_no_message_is_closed_after_the_send_timeout() {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_client_that_falls_behind_is_told_and_resynchronised() {
-    let fleet = Arc::new(Fleet::new());
-    let metrics = Arc::new(Metrics::new());
-    let mut client = client(&fleet, &metrics);
-    client.next_json().await;
-    client.subscribe(&["r1"], false).await;
+    let (fleet, metrics, mut client) = subscribed(&["r1"], false).await;
     let robot_id = RobotId::new("r1").unwrap();
     let total = (LIVE_CAPACITY * 2) as u64;
     for seq in 1..=total {
