@@ -42,6 +42,8 @@ pub struct Metrics {
     pub websocket_resyncs: Counter,
     /// Clients closed for taking longer than `api::ws::SEND_TIMEOUT` over a message.
     pub websocket_send_timeouts: Counter,
+    /// Clients closed for sending nothing, not even a pong, for `api::ws::SILENT_FOR`.
+    pub websocket_silent: Counter,
     /// Time of one fleet-log batch write, seconds.
     pub db_write_seconds: Histogram,
     pub track_rows_inserted: Counter,
@@ -118,6 +120,7 @@ impl Metrics {
             websocket_frames_dropped: Counter::default(),
             websocket_resyncs: Counter::default(),
             websocket_send_timeouts: Counter::default(),
+            websocket_silent: Counter::default(),
             db_write_seconds: latency_histogram(),
             track_rows_inserted: Counter::default(),
             track_rows_duplicate: Counter::default(),
@@ -179,6 +182,11 @@ impl Metrics {
             "websocket_send_timeouts",
             "Websocket clients closed for taking too long over a message",
             metrics.websocket_send_timeouts.clone(),
+        );
+        registry.register(
+            "websocket_silent",
+            "Websocket clients closed for sending nothing, not even a pong",
+            metrics.websocket_silent.clone(),
         );
         registry.register(
             "db_write_seconds",

@@ -7,7 +7,9 @@ use bytes::Bytes;
 use futures_util::{SinkExt, StreamExt};
 use seatrack_common::keys::RobotId;
 use seatrack_common::wire::{FrameMeta, ImageSize};
-use seatrack_shore::api::ws::{SEND_TIMEOUT, WsIn, WsOut, decode_frame, run_session};
+use seatrack_shore::api::ws::{
+    PING_EVERY, SEND_TIMEOUT, SILENT_FOR, WsIn, WsOut, decode_frame, run_session,
+};
 use seatrack_shore::auth::{Role, User};
 use seatrack_shore::fleet::{Fleet, Frame, LIVE_CAPACITY};
 use seatrack_shore::metrics::Metrics;
@@ -329,6 +331,40 @@ async fn a_client_that_takes_no_message_is_closed_after_the_send_timeout() {
     assert!(started.elapsed() >= SEND_TIMEOUT, "{:?}", started.elapsed());
     assert_eq!(metrics.websocket_send_timeouts.get(), 1);
     assert_eq!(metrics.websocket_clients.get(), 0);
+}
+
+/// The session pings its client every `PING_EVERY`; one that answers stays, one
+/// that has sent nothing, not even a pong, for `SILENT_FOR` is closed and counted
+/// (a laptop gone while nothing was written to it, which the write timeouts cannot
+/// see). On tokio's paused clock.
+#[tokio::test(start_paused = true)]
+async fn a_client_that_answers_no_ping_is_closed() {
+    let (_fleet, metrics, mut client) = subscribed(&["r1"], false).await;
+    let next = async |client: &mut Client| {
+        tokio::time::timeout(PING_EVERY * 2, client.from_session.recv())
+            .await
+            .expect("a message within two ping intervals")
+    };
+    for _ in 0..3 {
+        assert_eq!(next(&mut client).await, Some(WsOut::Ping));
+        client.to_session.send(WsIn::Pong).unwrap();
+    }
+    let last_pong = tokio::time::Instant::now();
+    // Silent from now on: the pings are taken, not answered.
+    while let Some(message) = next(&mut client).await {
+        assert_eq!(message, WsOut::Ping);
+    }
+    tokio::time::timeout(PING_EVERY, &mut client.task)
+        .await
+        .expect("the session ended")
+        .unwrap();
+    let silent = last_pong.elapsed();
+    assert!(
+        silent >= SILENT_FOR && silent <= SILENT_FOR + PING_EVERY,
+        "{silent:?}"
+    );
+    assert_eq!(metrics.websocket_silent.get(), 1);
+    assert_eq!(metrics.websocket_send_timeouts.get(), 0);
 }
 
 #[tokio::test(flavor = "multi_thread")]

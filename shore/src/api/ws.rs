@@ -72,11 +72,21 @@ impl<O: Sink<WsOut> + Unpin> Outgoing<O> {
     }
 }
 
+/// How often the session pings its client (a browser answers with a pong by
+/// itself).
+pub const PING_EVERY: Duration = Duration::from_secs(30);
+/// A client heard nothing from (no pong, no message) for this long is closed: it
+/// has gone without closing, and while nothing is written to it the write
+/// timeouts cannot tell.
+pub const SILENT_FOR: Duration = Duration::from_secs(75);
+
 /// A message from the client, as the session sees it.
 #[derive(Debug, Clone, PartialEq)]
 pub enum WsIn {
     Text(String),
     Binary(Bytes),
+    /// The answer to a [`WsOut::Ping`].
+    Pong,
     Close,
 }
 
@@ -85,6 +95,8 @@ pub enum WsIn {
 pub enum WsOut {
     Text(String),
     Binary(Bytes),
+    /// Asks for a pong ([`PING_EVERY`]).
+    Ping,
 }
 
 /// What a client may send.
@@ -233,6 +245,8 @@ pub async fn run_session<I, O>(
         role: &role,
     };
     let mut open = outgoing.send(hello.to_out()).await;
+    let mut heard_at = tokio::time::Instant::now();
+    let mut ping = tokio::time::interval_at(heard_at + PING_EVERY, PING_EVERY);
     while open {
         // Biased, in this order: tracks and events before frames, so a 60 KB JPEG
         // never waits in front of a track update (frames are latest-only and can
@@ -242,7 +256,9 @@ pub async fn run_session<I, O>(
             _ = shutdown.cancelled() => break,
             message = incoming.next() => {
                 let Some(message) = message else { break };
+                heard_at = tokio::time::Instant::now();
                 open = match message {
+                    WsIn::Pong => true,
                     WsIn::Close => false,
                     WsIn::Binary(_) => {
                         metrics.count_websocket_malformed("binary");
@@ -250,6 +266,14 @@ pub async fn run_session<I, O>(
                     }
                     WsIn::Text(text) => handle_client(&text, &fleet, &metrics, &mut subscription, &mut pending_frames, &mut outgoing).await,
                 };
+            }
+            _ = ping.tick() => {
+                if heard_at.elapsed() >= SILENT_FOR {
+                    metrics.websocket_silent.inc();
+                    tracing::warn!(username = %user.username, "websocket client silent for {} s; closed", SILENT_FOR.as_secs());
+                    break;
+                }
+                open = outgoing.send(WsOut::Ping).await;
             }
             received = live.recv() => {
                 open = match received {
@@ -632,13 +656,16 @@ pub async fn websocket(
                     Some(WsIn::Close)
                 }
                 Ok(Message::Close(_)) => Some(WsIn::Close),
-                Ok(Message::Ping(_) | Message::Pong(_)) => None,
+                Ok(Message::Pong(_)) => Some(WsIn::Pong),
+                // Answered by axum's socket itself.
+                Ok(Message::Ping(_)) => None,
             })
         });
         let outgoing = sink.with(|message: WsOut| {
             std::future::ready(Ok::<_, axum::Error>(match message {
                 WsOut::Text(text) => Message::Text(text.into()),
                 WsOut::Binary(bytes) => Message::Binary(bytes),
+                WsOut::Ping => Message::Ping(Bytes::new()),
             }))
         });
         run_session(
