@@ -7,7 +7,7 @@
 //! **Invariant:** an ack completes a command only when it comes from the robot the
 //! command was sent to (waiters and audit rows are keyed by `(robot_id, command_id)`).
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -332,34 +332,30 @@ impl Drop for Waiter<'_> {
 /// oldest is forgotten past it.
 pub const MAX_UNANSWERED: usize = 4096;
 
-/// The last [`MAX_UNANSWERED`] commands whose wait ended without their ack.
+/// The last [`MAX_UNANSWERED`] commands whose wait ended without their ack. A key
+/// is inserted once at most (a command's id is a fresh UUID, and its `Waiter` drops
+/// once), so a key answered early is left in `order` to age out with the rest.
 #[derive(Default)]
 struct Unanswered {
-    /// Each key with the number it was inserted under.
-    keys: HashMap<(RobotId, String), u64>,
-    /// Keys in insertion order, with their numbers: a key removed and inserted
-    /// again is forgotten by its newer number only.
-    order: VecDeque<((RobotId, String), u64)>,
-    inserted: u64,
+    keys: HashSet<(RobotId, String)>,
+    /// The keys in the order they were inserted.
+    order: VecDeque<(RobotId, String)>,
 }
 
 impl Unanswered {
     fn insert(&mut self, key: (RobotId, String)) {
-        self.inserted += 1;
-        self.keys.insert(key.clone(), self.inserted);
-        self.order.push_back((key, self.inserted));
-        while self.order.len() > MAX_UNANSWERED {
-            if let Some((old, number)) = self.order.pop_front()
-                && self.keys.get(&old) == Some(&number)
-            {
-                self.keys.remove(&old);
-            }
+        self.keys.insert(key.clone());
+        self.order.push_back(key);
+        if self.order.len() > MAX_UNANSWERED
+            && let Some(oldest) = self.order.pop_front()
+        {
+            self.keys.remove(&oldest);
         }
     }
 
     /// Whether `key` was unanswered (it is not any more).
     fn remove(&mut self, key: &(RobotId, String)) -> bool {
-        self.keys.remove(key).is_some()
+        self.keys.remove(key)
     }
 }
 
