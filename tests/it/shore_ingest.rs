@@ -1085,6 +1085,50 @@ async fn a_flapping_token_starts_one_arrival_backfill() {
     drop(last_token);
 }
 
+/// `robot_id`'s journal on `robot`, with no end: every page it is asked for is
+/// empty and names the next seq, answered after `delay`. Also the number of queries
+/// it got.
+async fn endless_journal(
+    robot: &zenoh::Session,
+    robot_id: &RobotId,
+    delay: Duration,
+) -> (
+    zenoh::query::Queryable<()>,
+    Arc<std::sync::atomic::AtomicU64>,
+) {
+    let runtime = tokio::runtime::Handle::current();
+    let answering = robot_id.clone();
+    let queries = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let counted = queries.clone();
+    let journal = within(
+        "the journal",
+        robot
+            .declare_queryable(robot_id.key(Topic::Journal).to_string())
+            .callback(move |query| {
+                counted.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                let Ok(wire::JournalRequest::Page(asked)) =
+                    wire::JournalRequest::parse(query.parameters().as_str())
+                else {
+                    return;
+                };
+                let page = wire::encode(&wire::JournalPage {
+                    robot_id: answering.clone(),
+                    first_available_seq: 1,
+                    dropped: 0,
+                    next_since: Some(asked.since + 1),
+                    entries: vec![],
+                });
+                runtime.spawn(async move {
+                    tokio::time::sleep(delay).await;
+                    let _ = query.reply(query.key_expr().clone(), page).await;
+                });
+            }),
+    )
+    .await
+    .unwrap();
+    (journal, queries)
+}
+
 /// A journal that answers slowly and always has a next page cannot hold the
 /// shore's shutdown while a periodic round reads it. Before, the round's run went
 /// on for up to `MAX_PAGES_PER_RUN` pages (here 2000 x 100 ms) behind the arrival
@@ -1098,37 +1142,7 @@ async fn a_slow_endless_journal_does_not_hold_shutdown() {
     .await;
     let robot = shore.bare_session().await;
     let robot_id = RobotId::new("endless-2").unwrap();
-    let runtime = tokio::runtime::Handle::current();
-    let answering = robot_id.clone();
-    let queries = Arc::new(std::sync::atomic::AtomicU64::new(0));
-    let counted = queries.clone();
-    let _journal = within(
-        "the journal",
-        robot
-            .declare_queryable(robot_id.key(Topic::Journal).to_string())
-            .callback(move |query| {
-                counted.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-                let Ok(wire::JournalRequest::Page(asked)) =
-                    wire::JournalRequest::parse(query.parameters().as_str())
-                else {
-                    return;
-                };
-                let since = asked.since;
-                let page = wire::encode(&wire::JournalPage {
-                    robot_id: answering.clone(),
-                    first_available_seq: 1,
-                    dropped: 0,
-                    next_since: Some(since + 1),
-                    entries: vec![],
-                });
-                runtime.spawn(async move {
-                    tokio::time::sleep(Duration::from_millis(100)).await;
-                    let _ = query.reply(query.key_expr().clone(), page).await;
-                });
-            }),
-    )
-    .await
-    .unwrap();
+    let (_journal, queries) = endless_journal(&robot, &robot_id, Duration::from_millis(100)).await;
     let _token = shore.go_online(&robot, &robot_id).await;
     wait_until("the journal being read", async || {
         queries.load(std::sync::atomic::Ordering::SeqCst) >= 5
@@ -1147,32 +1161,7 @@ async fn a_journal_without_end_stops_a_run_at_the_page_limit() {
     let shore = TestShore::start().await;
     let robot = shore.bare_session().await;
     let robot_id = RobotId::new("endless-1").unwrap();
-    let runtime = tokio::runtime::Handle::current();
-    let answering = robot_id.clone();
-    let _journal = within(
-        "the journal",
-        robot
-            .declare_queryable(robot_id.key(Topic::Journal).to_string())
-            .callback(move |query| {
-                let Ok(wire::JournalRequest::Page(asked)) =
-                    wire::JournalRequest::parse(query.parameters().as_str())
-                else {
-                    return;
-                };
-                let page = wire::encode(&wire::JournalPage {
-                    robot_id: answering.clone(),
-                    first_available_seq: 1,
-                    dropped: 0,
-                    next_since: Some(asked.since + 1),
-                    entries: vec![],
-                });
-                runtime.spawn(async move {
-                    let _ = query.reply(query.key_expr().clone(), page).await;
-                });
-            }),
-    )
-    .await
-    .unwrap();
+    let (_journal, _queries) = endless_journal(&robot, &robot_id, Duration::ZERO).await;
     let ingest = ingest(&shore);
     let limit = seatrack_shore::ingest::MAX_PAGES_PER_RUN;
     let report = tokio::time::timeout(

@@ -445,18 +445,28 @@ async fn answered_with(tcp: &mut tokio::net::TcpStream, status: &str, what: &str
     );
 }
 
+/// A whole `/healthz` request, on a connection that closes after its answer.
+const HEALTHZ: &[u8] = b"GET /healthz HTTP/1.1\r\nHost: shore\r\nConnection: close\r\n\r\n";
+
+/// A new connection to `address` on which `request` (raw HTTP) has been sent.
+async fn sent(address: SocketAddr, request: &[u8]) -> tokio::net::TcpStream {
+    use tokio::io::AsyncWriteExt;
+    let mut tcp = tokio::net::TcpStream::connect(address).await.unwrap();
+    tcp.write_all(request).await.unwrap();
+    tcp
+}
+
 /// An MJPEG stream of `robot` opened with `token`, read up to its first frame.
 async fn mjpeg_stream(address: SocketAddr, token: &str, robot: &str) -> tokio::net::TcpStream {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let mut tcp = tokio::net::TcpStream::connect(address).await.unwrap();
-    tcp.write_all(
+    use tokio::io::AsyncReadExt;
+    let mut tcp = sent(
+        address,
         format!(
             "GET /api/v1/robots/{robot}/mjpeg HTTP/1.1\r\nHost: shore\r\nAuthorization: Bearer {token}\r\nConnection: close\r\n\r\n"
         )
         .as_bytes(),
     )
-    .await
-    .unwrap();
+    .await;
     let mut read = Vec::new();
     let mut buffer = [0u8; 4096];
     while !String::from_utf8_lossy(&read).contains("Content-Type: image/jpeg") {
@@ -706,10 +716,11 @@ async fn half_sent_requests_are_disconnected_after_the_header_read_timeout() {
             );
         }
     }
-    let mut tcp = tokio::net::TcpStream::connect(address).await.unwrap();
-    tcp.write_all(b"GET /api/v1/robots HTTP/1.1\r\nHost: shore\r\nConnection: close\r\n\r\n")
-        .await
-        .unwrap();
+    let mut tcp = sent(
+        address,
+        b"GET /api/v1/robots HTTP/1.1\r\nHost: shore\r\nConnection: close\r\n\r\n",
+    )
+    .await;
     answered_with(&mut tcp, "HTTP/1.1 401", "an answer to a whole request").await;
 }
 
@@ -718,7 +729,7 @@ async fn half_sent_requests_are_disconnected_after_the_header_read_timeout() {
 /// an open connection ends.
 #[tokio::test(flavor = "multi_thread")]
 async fn connections_past_the_limit_wait_until_one_ends() {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    use tokio::io::AsyncReadExt;
     let shore = TestShore::start().await;
     let address = serve_limited(
         &shore,
@@ -732,11 +743,7 @@ async fn connections_past_the_limit_wait_until_one_ends() {
     // close them later) hold both places.
     let first = tokio::net::TcpStream::connect(address).await.unwrap();
     let _second = tokio::net::TcpStream::connect(address).await.unwrap();
-    let mut third = tokio::net::TcpStream::connect(address).await.unwrap();
-    third
-        .write_all(b"GET /healthz HTTP/1.1\r\nHost: shore\r\nConnection: close\r\n\r\n")
-        .await
-        .unwrap();
+    let mut third = sent(address, HEALTHZ).await;
     let mut buffer = [0u8; 256];
     // Not served while both places are held: nothing to read for half a second.
     assert!(
@@ -756,7 +763,6 @@ async fn connections_past_the_limit_wait_until_one_ends() {
 /// go.
 #[tokio::test(flavor = "multi_thread")]
 async fn a_client_that_stops_reading_a_stream_is_let_go_after_the_write_timeout() {
-    use tokio::io::AsyncWriteExt;
     let shore = TestShore::start().await;
     let address = serve_limited(
         &shore,
@@ -773,10 +779,7 @@ async fn a_client_that_stops_reading_a_stream_is_let_go_after_the_write_timeout(
     let viewer = shore.token("vic").await;
     // Read up to its first frame, then never again.
     let _stream = mjpeg_stream(address, &viewer, "cam-4").await;
-    let mut next = tokio::net::TcpStream::connect(address).await.unwrap();
-    next.write_all(b"GET /healthz HTTP/1.1\r\nHost: shore\r\nConnection: close\r\n\r\n")
-        .await
-        .unwrap();
+    let mut next = sent(address, HEALTHZ).await;
     // Frames of 1 MiB fill the kernel's buffers, and the shore's write waits.
     let large: Vec<u8> = [
         &[0xFF, 0xD8, 0xFF, 0xE0][..],
@@ -802,7 +805,6 @@ async fn a_client_that_stops_reading_a_stream_is_let_go_after_the_write_timeout(
 /// header-read timeout. A whole body is read as before.
 #[tokio::test(flavor = "multi_thread")]
 async fn a_body_that_stops_coming_is_answered_408() {
-    use tokio::io::AsyncWriteExt;
     let shore = TestShore::start_configured(|options| {
         options.api.limits.body_read_timeout = Duration::from_millis(500);
     })
@@ -815,11 +817,7 @@ async fn a_body_that_stops_coming_is_answered_408() {
         )
     };
     let whole = format!(r#"{{"username":"vic","password":"{PASSWORD}"}}"#);
-    let mut stalled = tokio::net::TcpStream::connect(address).await.unwrap();
-    stalled
-        .write_all(login(&whole[..10], whole.len()).as_bytes())
-        .await
-        .unwrap();
+    let mut stalled = sent(address, login(&whole[..10], whole.len()).as_bytes()).await;
     answered_with(
         &mut stalled,
         "HTTP/1.1 408",
@@ -829,11 +827,7 @@ async fn a_body_that_stops_coming_is_answered_408() {
     let series = r#"seatrack_shore_http_rejected_total{reason="request_timeout"}"#;
     assert_eq!(shore.metric(series).await, 1);
 
-    let mut whole_body = tokio::net::TcpStream::connect(address).await.unwrap();
-    whole_body
-        .write_all(login(&whole, whole.len()).as_bytes())
-        .await
-        .unwrap();
+    let mut whole_body = sent(address, login(&whole, whole.len()).as_bytes()).await;
     answered_with(
         &mut whole_body,
         "HTTP/1.1 200",
