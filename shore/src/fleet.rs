@@ -3,9 +3,9 @@
 //! counts of refused payloads, and the live fan-out to websocket clients.
 //!
 //! Two fan-outs with different promises:
-//! - `live` (tracks, status, events) is a bounded broadcast: a client that falls
-//!   behind gets `Lagged(n)` from it and is told and resynchronised, never silently
-//!   skipped;
+//! - `live` (tracks, status, events) is a fan-out bounded by count and by bytes
+//!   ([`live`]): a client that falls behind gets `Lagged(n)` from it and is told and
+//!   resynchronised, never silently skipped;
 //! - `frames` is lossy by design: it says which robot has a new frame, and a client
 //!   reads that robot's latest (`latest_frame`). The frames themselves are held once,
 //!   the latest per robot: a client that falls behind pins none.
@@ -22,8 +22,10 @@ use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::wire::{FrameMeta, RobotStatus, TrackUpdate};
 use tokio::sync::{broadcast, watch};
 
-/// Capacity of the live broadcast: about 3 s of 50 robots at 30 Hz.
-pub const LIVE_CAPACITY: usize = 4096;
+pub mod live;
+
+pub use live::{LIVE_BYTES, LIVE_CAPACITY, Lagged, LiveReceiver};
+
 /// Capacity of the frame notifications (the robot's id, for each frame); frames are
 /// latest-only, so lapping is harmless: a client that lapped looks at every robot's
 /// latest frame.
@@ -175,7 +177,7 @@ impl RobotEntry {
 /// The registry and the fan-outs. Shared as `Arc<Fleet>`.
 pub struct Fleet {
     robots: Mutex<BTreeMap<RobotId, RobotEntry>>,
-    live: broadcast::Sender<Arc<Live>>,
+    live: live::LiveSender,
     /// The robot whose latest frame has just changed.
     frames: broadcast::Sender<RobotId>,
     /// Payloads on keys that name no valid robot.
@@ -200,7 +202,7 @@ impl Fleet {
     pub fn new() -> Fleet {
         Fleet {
             robots: Mutex::new(BTreeMap::new()),
-            live: broadcast::channel(LIVE_CAPACITY).0,
+            live: live::LiveSender::new(LIVE_CAPACITY, LIVE_BYTES),
             frames: broadcast::channel(FRAME_CAPACITY).0,
             unattributed_malformed: Mutex::new(0),
         }
@@ -214,8 +216,13 @@ impl Fleet {
             .unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
-    pub fn subscribe_live(&self) -> broadcast::Receiver<Arc<Live>> {
+    pub fn subscribe_live(&self) -> LiveReceiver {
         self.live.subscribe()
+    }
+
+    /// Messages and bytes ([`live::held_bytes`]) the live fan-out holds now.
+    pub fn live_held(&self) -> (usize, usize) {
+        self.live.held()
     }
 
     /// The ids of robots as each gets a new frame ([`Fleet::latest_frame`]).
@@ -294,7 +301,7 @@ impl Fleet {
                 entry.tracks = Some(update.clone());
             }
         }
-        let _ = self.live.send(Live::new(LiveMessage::Track(update)));
+        self.live.send(LiveMessage::Track(update));
     }
 
     /// Stores the robot's latest status and sends it live; returns the one it replaced.
@@ -305,7 +312,7 @@ impl Fleet {
                 .get_mut(&status.robot_id)
                 .and_then(|entry| entry.status.replace(status.clone()))
         };
-        let _ = self.live.send(Live::new(LiveMessage::Status(status)));
+        self.live.send(LiveMessage::Status(status));
         previous
     }
 
@@ -320,7 +327,7 @@ impl Fleet {
     }
 
     pub fn publish_event(&self, event: Arc<FleetEvent>) {
-        let _ = self.live.send(Live::new(LiveMessage::Event(event)));
+        self.live.send(LiveMessage::Event(event));
     }
 
     /// Counts a refused payload. Returns `Some(count since the last warning)` when a
@@ -470,5 +477,34 @@ mod tests {
         let snapshot = fleet.snapshot(&robot_id).unwrap();
         assert_eq!(snapshot.malformed.get("tracks"), Some(&7));
         assert_eq!(snapshot.malformed.get("status"), Some(&1));
+    }
+
+    #[test]
+    fn a_stalled_client_holds_the_live_byte_bound_of_the_largest_track_updates() {
+        let fleet = Fleet::new();
+        let robot_id = RobotId::new("r1").unwrap();
+        let mut stalled = fleet.subscribe_live();
+        // About the largest a robot can send: 1 MiB of JSON is some 4000 tracks.
+        let ids: Vec<u32> = (0..4000).collect();
+        let sent = 200u64;
+        for seq in 1..=sent {
+            let update = crate::testing::track_update(&robot_id, seq, &ids);
+            fleet.update_tracks(Arc::new(update), 0);
+            let (_, bytes) = fleet.live_held();
+            assert!(bytes <= LIVE_BYTES, "{bytes} bytes held");
+        }
+        let (held, _) = fleet.live_held();
+        assert!(held > 1 && (held as u64) < sent, "{held} held");
+        assert_eq!(
+            stalled.try_recv().unwrap().unwrap_err(),
+            Lagged(sent - held as u64)
+        );
+        let Some(Ok(next)) = stalled.try_recv() else {
+            panic!("the oldest held comes next")
+        };
+        let LiveMessage::Track(update) = &next.message else {
+            panic!("a track update")
+        };
+        assert_eq!(update.seq, sent - held as u64 + 1);
     }
 }

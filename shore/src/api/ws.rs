@@ -36,7 +36,7 @@ use super::logs::EventView;
 use super::robots::RobotView;
 use super::state::AppState;
 use crate::auth::User;
-use crate::fleet::{Fleet, Frame, Live, LiveMessage};
+use crate::fleet::{Fleet, Frame, Lagged, Live, LiveMessage};
 use crate::metrics::Metrics;
 
 /// Version of the websocket message set.
@@ -278,13 +278,12 @@ pub async fn run_session<I, O>(
             received = live.recv() => {
                 open = match received {
                     Ok(message) => forward_live(&message, &subscription, &metrics, &mut outgoing).await,
-                    Err(RecvError::Lagged(missed)) => {
+                    Err(Lagged(missed)) => {
                         metrics.websocket_resyncs.inc();
                         tracing::warn!(username = %user.username, missed, "websocket client fell behind; resynchronising");
                         send(&mut outgoing, &ServerMessage::Lagged { missed }).await
                             && send_snapshot(&fleet, &subscription, &mut outgoing).await
                     }
-                    Err(RecvError::Closed) => false,
                 };
             }
             received = frames.recv() => {
@@ -678,4 +677,100 @@ pub async fn websocket(
         )
         .await;
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fleet::live::held_bytes;
+    use crate::fleet::{FleetEvent, LiveMessage};
+    use seatrack_common::wire::{Track, TrackState, TrackUpdate};
+
+    /// The longest text serde_json writes for an `f32`.
+    const LONGEST_F32: f32 = -1.1754944e-38;
+
+    /// What holding the message costs at least: its decoded parts and the text a
+    /// client encodes of it.
+    fn at_least(message: &LiveMessage, text: &str) -> usize {
+        let decoded = match message {
+            LiveMessage::Track(update) => {
+                size_of::<TrackUpdate>()
+                    + update
+                        .tracks
+                        .iter()
+                        .map(|track| size_of::<Track>() + track.class.len())
+                        .sum::<usize>()
+            }
+            LiveMessage::Status(_) => 0,
+            LiveMessage::Event(event) => {
+                size_of::<FleetEvent>() + event.detail.len() + event.kind.len()
+            }
+        };
+        decoded + text.len()
+    }
+
+    fn text_of(message: LiveMessage) -> (LiveMessage, String) {
+        let text = match &message {
+            LiveMessage::Track(update) => ServerMessage::Track {
+                robot_id: update.robot_id.as_str(),
+                update,
+            }
+            .to_text(),
+            LiveMessage::Event(event) => ServerMessage::Event {
+                event: EventView::from(&**event),
+            }
+            .to_text(),
+            LiveMessage::Status(_) => unreachable!("not built here"),
+        };
+        (message, text)
+    }
+
+    #[test]
+    fn what_the_live_fan_out_counts_covers_the_longest_encoding() {
+        let robot_id = RobotId::new("r".repeat(64)).unwrap();
+        let mut update = crate::testing::track_update(&robot_id, u64::MAX, &[u32::MAX; 50]);
+        update.frame_seq = u64::MAX;
+        update.captured_at_us = i64::MIN;
+        update.image.width_px = u32::MAX;
+        update.locked_track_id = Some(u32::MAX);
+        update.timings.detect_us = Some(u32::MAX);
+        for (n, track) in update.tracks.iter_mut().enumerate() {
+            // Control characters, escaped as `\u00XX`: the longest JSON per byte.
+            track.class = "\u{1f}".repeat(n);
+            track.confidence = LONGEST_F32;
+            for value in [
+                &mut track.bbox_in_image.x,
+                &mut track.bbox_in_image.y,
+                &mut track.bbox_in_image.width,
+                &mut track.bbox_in_image.height,
+                &mut track.bbox_norm.x,
+                &mut track.bbox_norm.y,
+                &mut track.bbox_norm.width,
+                &mut track.bbox_norm.height,
+                &mut track.velocity.x_px_s,
+                &mut track.velocity.y_px_s,
+            ] {
+                *value = LONGEST_F32;
+            }
+            track.state = TrackState::Tentative;
+        }
+        let event = FleetEvent::new(
+            Some(robot_id),
+            i64::MIN,
+            "mcu_mode_refused",
+            "\u{1}".repeat(300),
+        );
+        for message in [
+            LiveMessage::Track(Arc::new(update)),
+            LiveMessage::Event(Arc::new(event)),
+        ] {
+            let (message, text) = text_of(message);
+            assert!(
+                held_bytes(&message) >= at_least(&message, &text),
+                "{} < {} for {text}",
+                held_bytes(&message),
+                at_least(&message, &text)
+            );
+        }
+    }
 }
