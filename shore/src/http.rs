@@ -55,6 +55,11 @@ pub const HEADER_READ_TIMEOUT: Duration = Duration::from_secs(10);
 pub const BODY_READ_TIMEOUT: Duration = Duration::from_secs(10);
 /// Longest a write to a client may wait for the client to take any of it.
 pub const WRITE_TIMEOUT: Duration = Duration::from_secs(20);
+/// An MJPEG stream whose robot sends no new frame for this long sends its latest
+/// frame again (`api::robots::mjpeg`): HTTP has no ping, and a stream with nothing
+/// to write would never start the write timeout, so a client gone from an idle
+/// stream would hold its place until its session expired.
+pub const STREAM_IDLE_REPEAT: Duration = Duration::from_secs(10);
 /// Longest open connections get to finish after shutdown.
 pub const DRAIN_TIMEOUT: Duration = Duration::from_secs(5);
 /// Pause after a failed accept (e.g. out of file descriptors) before the next.
@@ -78,6 +83,9 @@ pub struct ServeLimits {
     /// ([`BODY_READ_TIMEOUT`]; applied by the app, which reads it from
     /// `ApiOptions::limits`).
     pub body_read_timeout: Duration,
+    /// An idle MJPEG stream repeats its latest frame this often
+    /// ([`STREAM_IDLE_REPEAT`]; applied by the app, from `ApiOptions::limits`).
+    pub stream_idle_repeat: Duration,
 }
 
 impl Default for ServeLimits {
@@ -87,6 +95,7 @@ impl Default for ServeLimits {
             max_connections: MAX_CONNECTIONS,
             write_timeout: WRITE_TIMEOUT,
             body_read_timeout: BODY_READ_TIMEOUT,
+            stream_idle_repeat: STREAM_IDLE_REPEAT,
         }
     }
 }

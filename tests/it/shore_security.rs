@@ -799,6 +799,46 @@ async fn a_client_that_stops_reading_a_stream_is_let_go_after_the_write_timeout(
     }
 }
 
+/// The same for a stream whose robot has gone quiet: it repeats its latest frame
+/// every `stream_idle_repeat`, so the write timeout finds the client that stopped
+/// reading. Before, an idle stream wrote nothing, started no write timeout, and
+/// held its place (and its user's live limit) until the session expired.
+#[tokio::test(flavor = "multi_thread")]
+async fn an_idle_stream_to_a_client_that_stopped_reading_is_let_go() {
+    let shore = TestShore::start_configured(|options| {
+        options.api.limits.stream_idle_repeat = Duration::from_millis(20);
+    })
+    .await;
+    let address = serve_limited(
+        &shore,
+        ServeLimits {
+            max_connections: 1,
+            write_timeout: Duration::from_millis(500),
+            ..ServeLimits::default()
+        },
+    )
+    .await;
+    let mut robot = shore.robot("cam-5").await;
+    robot.ready(&shore).await;
+    // One frame of 1 MiB, and then none: repeated, it fills the kernel's buffers.
+    let large: Vec<u8> = [
+        &[0xFF, 0xD8, 0xFF, 0xE0][..],
+        &vec![0u8; 1 << 20],
+        &[0xFF, 0xD9],
+    ]
+    .concat();
+    robot.put_frame(1, large).await;
+    let viewer = shore.token("vic").await;
+    let _stream = mjpeg_stream(address, &viewer, "cam-5").await;
+    let mut next = sent(address, HEALTHZ).await;
+    answered_with(
+        &mut next,
+        "HTTP/1.1 200",
+        "a request after the idle, stalled stream",
+    )
+    .await;
+}
+
 /// A request whose body stops coming is answered 408 once the body-read timeout
 /// has passed, and counted; before, a body trickled (or never finished) held its
 /// connection for as long as the client liked, as a slow head did before the

@@ -474,7 +474,9 @@ pub async fn latest_frame(
 pub const MJPEG_BOUNDARY: &str = "seatrackframe";
 
 /// The robot's frames as an MJPEG stream (`multipart/x-mixed-replace`), latest-only:
-/// a slow viewer skips frames, it never queues them. The stream is a live
+/// a slow viewer skips frames, it never queues them. While the robot sends none,
+/// the latest is sent again every `ServeLimits::stream_idle_repeat` (10 s), so the
+/// write timeout finds a viewer that has gone. The stream is a live
 /// connection of its session, as a websocket is: logout or a password reset ends
 /// it.
 #[utoipa::path(get, path = "/api/v1/robots/{robot_id}/mjpeg", tag = "live", params(("robot_id" = String, Path)),
@@ -495,10 +497,18 @@ pub async fn mjpeg(
     watch.mark_changed();
     let live = super::auth::live_connection(&state, &user, &headers).await?;
     let closed = live.closed.clone();
-    let parts = futures_util::stream::unfold((watch, live), |(mut watch, live)| async move {
+    let repeat_every = state.options.limits.stream_idle_repeat;
+    let parts = futures_util::stream::unfold((watch, live), move |(mut watch, live)| async move {
         loop {
-            watch.changed().await.ok()?;
-            let frame = watch.borrow_and_update().clone();
+            let frame = match tokio::time::timeout(repeat_every, watch.changed()).await {
+                Ok(changed) => {
+                    changed.ok()?;
+                    watch.borrow_and_update().clone()
+                }
+                // Idle: the latest frame again, so that a client which has gone
+                // is found by the write timeout (`http::STREAM_IDLE_REPEAT`).
+                Err(_) => watch.borrow().clone(),
+            };
             if let Some(frame) = frame {
                 let mut part = format!(
                     "--{MJPEG_BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {}\r\nX-Captured-At-Us: {}\r\n\r\n",
