@@ -1,10 +1,11 @@
 //! A network namespace joined to this one by a veth pair, for the WiFi-cut test and
 //! the throttled-link benchmark: the far end of a robot's link, made with `ip`.
 //!
-//! The namespace is `seatrack-<pid>`; the host's end of the veth stays in the
-//! caller's namespace. Both ends carry addresses of one /30 in 10.213.0.0/16 (chosen
-//! from the process id, so parallel runs on one machine do not collide) and nothing
-//! else; dropping the [`Netns`] deletes the namespace and with it the pair.
+//! The namespace is `seatrack-<pid>-<n>`, the process's `n`th; the host's end of
+//! the veth stays in the caller's namespace. Both ends carry addresses of one /30
+//! in 10.213.0.0/16 (chosen from the process id and `n`, so parallel runs on one
+//! machine and parallel tests in one process do not collide) and nothing else;
+//! dropping the [`Netns`] deletes the namespace and with it the pair.
 
 use std::process::Command;
 
@@ -47,8 +48,10 @@ fn run(program: &str, args: &[&str]) -> Result<(), NetnsError> {
 impl Netns {
     /// Creates the namespace and the pair, both ends up.
     pub fn create() -> Result<Netns, NetnsError> {
+        static CREATED: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+        let n = CREATED.fetch_add(1, std::sync::atomic::Ordering::Relaxed) % 8;
         let pid = std::process::id();
-        let name = format!("seatrack-{pid}");
+        let name = format!("seatrack-{pid}-{n}");
         match run("ip", &["netns", "add", &name]) {
             Err(NetnsError::Command { stderr, .. })
                 if stderr.contains("Permission denied")
@@ -60,12 +63,13 @@ impl Netns {
             }
             other => other?,
         }
-        let base = (pid % 16_384) * 4;
+        let base = ((pid % 2_048) * 8 + n) * 4;
         let (third, fourth) = (base >> 8, base & 255);
+        // Interface names are at most 15 bytes: "st", 7 digits of pid, n, one letter.
         let net = Netns {
-            host_if: format!("st{pid}s"),
+            host_if: format!("st{pid}{n}s"),
             host_addr: format!("10.213.{third}.{}", fourth + 1),
-            ns_if: format!("st{pid}e"),
+            ns_if: format!("st{pid}{n}e"),
             ns_addr: format!("10.213.{third}.{}", fourth + 2),
             name,
         };

@@ -13,6 +13,11 @@
 //!   more; an MJPEG stream has no message boundaries for the websocket's own
 //!   `SEND_TIMEOUT` to go by. A slow client that reads is not affected: the timer
 //!   starts again with every byte written (`tokio-io-timeout`);
+//! - `TCP_USER_TIMEOUT` on every connection: data the client has not acknowledged
+//!   for [`TCP_USER_TIMEOUT`] (it left the network without closing: out of WiFi
+//!   range, asleep) ends the connection at its next write, where TCP's own
+//!   retransmissions would go on for 15 minutes and more and the write timeout
+//!   would wait for the kernel's send buffer to fill first;
 //! - `TCP_NODELAY` on every connection: a JPEG frame spans many TCP segments, and
 //!   with Nagle on, its last partial segment waits for the client's delayed ACK
 //!   (~40 ms on Linux), which was the whole of the frames' p99 tail in
@@ -55,6 +60,9 @@ pub const HEADER_READ_TIMEOUT: Duration = Duration::from_secs(10);
 pub const BODY_READ_TIMEOUT: Duration = Duration::from_secs(10);
 /// Longest a write to a client may wait for the client to take any of it.
 pub const WRITE_TIMEOUT: Duration = Duration::from_secs(20);
+/// Longest data written to a client may go unacknowledged before the kernel ends
+/// the connection (`TCP_USER_TIMEOUT`, Linux).
+pub const TCP_USER_TIMEOUT: Duration = Duration::from_secs(30);
 /// An MJPEG stream whose robot sends no new frame for this long sends its latest
 /// frame again (`api::robots::mjpeg`): HTTP has no ping, and a stream with nothing
 /// to write would never start the write timeout, so a client gone from an idle
@@ -86,6 +94,9 @@ pub struct ServeLimits {
     /// An idle MJPEG stream repeats its latest frame this often
     /// ([`STREAM_IDLE_REPEAT`]; applied by the app, from `ApiOptions::limits`).
     pub stream_idle_repeat: Duration,
+    /// Written data unacknowledged this long ends the connection
+    /// ([`TCP_USER_TIMEOUT`]; shorter in tests).
+    pub tcp_user_timeout: Duration,
 }
 
 impl Default for ServeLimits {
@@ -96,6 +107,7 @@ impl Default for ServeLimits {
             write_timeout: WRITE_TIMEOUT,
             body_read_timeout: BODY_READ_TIMEOUT,
             stream_idle_repeat: STREAM_IDLE_REPEAT,
+            tcp_user_timeout: TCP_USER_TIMEOUT,
         }
     }
 }
@@ -137,6 +149,12 @@ pub async fn serve(
         };
         if let Err(error) = tcp.set_nodelay(true) {
             debug!(%error, "http: cannot set TCP_NODELAY on a connection");
+        }
+        #[cfg(target_os = "linux")]
+        if let Err(error) =
+            socket2::SockRef::from(&tcp).set_tcp_user_timeout(Some(limits.tcp_user_timeout))
+        {
+            debug!(%error, "http: cannot set TCP_USER_TIMEOUT on a connection");
         }
         let service = app
             .clone()

@@ -2,7 +2,8 @@
 //! its own, joined to the shore by a veth pair this test creates; the link goes down
 //! for 5 s and comes back. The edge must track on, the shore must mark the robot
 //! offline within the liveliness lease, and after the return the fleet log must hold
-//! every track the edge journaled, each once.
+//! every track the edge journaled, each once. And a dashboard viewer that leaves the
+//! network the same way, from the shore's MJPEG stream (at the end).
 //!
 //! Why a child process: a socket belongs to the network namespace of the thread that
 //! creates it, and zenoh opens its sockets on its own runtime threads. Those are
@@ -33,11 +34,12 @@ use seatrack_common::keys::RobotId;
 use seatrack_common::session::ZenohSettings;
 use seatrack_common::time::now_us;
 use seatrack_edge::pipeline;
+use seatrack_shore::http::ServeLimits;
 use seatrack_shore::store::{Store, TrackSource};
 use seatrack_tests::{wait_until, wait_until_long, within};
 use tokio_util::sync::CancellationToken;
 
-use crate::shore_support::TestShore;
+use crate::shore_support::{TestShore, jpeg};
 use crate::system_support::{
     assert_unique, edge_config, journal_track_seqs, journal_track_seqs_live,
 };
@@ -282,4 +284,103 @@ async fn a_wifi_cut_is_survived_and_backfilled() {
     );
     shore.stop().await;
     drop(net);
+}
+
+/// A viewer inside the namespace: connects to the shore's stream, says `streaming`
+/// once its first frame has come, then reads on for ever.
+const STREAM_VIEWER: &str = r#"
+import socket, sys
+host, port, token, robot = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4]
+s = socket.create_connection((host, port), timeout=10)
+s.sendall(f"GET /api/v1/robots/{robot}/mjpeg HTTP/1.1\r\nHost: shore\r\nAuthorization: Bearer {token}\r\n\r\n".encode())
+seen = b""
+while b"image/jpeg" not in seen:
+    data = s.recv(65536)
+    if not data:
+        sys.exit("closed before the first frame: " + seen.decode(errors="replace"))
+    seen += data
+print("streaming", flush=True)
+s.settimeout(None)
+while s.recv(65536):
+    pass
+"#;
+
+/// A viewer that leaves the network without closing (its link cut: no reset, no
+/// more ACKs) from an idle stream is let go within the shore's TCP user timeout:
+/// the stream repeats its latest frame, the kernel gives up on the unacknowledged
+/// data, and the next write ends the connection. Before, the repeats went into the
+/// kernel's send buffer until it filled, and only then did the write timeout start.
+#[tokio::test(flavor = "multi_thread")]
+#[ignore = "needs root (a network namespace and a veth pair); CI runs it with --include-ignored"]
+async fn a_viewer_gone_from_the_network_is_let_go_within_the_tcp_user_timeout() {
+    const USER_TIMEOUT: Duration = Duration::from_secs(1);
+    let net = match Netns::create() {
+        Ok(net) => net,
+        Err(NetnsError::Unavailable(reason)) => panic!(
+            "{reason}; the gone-viewer test needs to create network namespaces (run as root)"
+        ),
+        Err(error) => panic!("cannot set up the namespace: {error}"),
+    };
+    let shore = TestShore::start_configured(|options| {
+        options.api.limits.stream_idle_repeat = Duration::from_millis(100);
+    })
+    .await;
+    let listener = tokio::net::TcpListener::bind((net.host_addr.as_str(), 0))
+        .await
+        .unwrap();
+    let port = listener.local_addr().unwrap().port();
+    let _server = tokio::spawn(seatrack_shore::http::serve(
+        listener,
+        shore.app.clone(),
+        ServeLimits {
+            tcp_user_timeout: USER_TIMEOUT,
+            ..ServeLimits::default()
+        },
+        std::future::pending(),
+    ));
+    let mut robot = shore.robot("cam-6").await;
+    robot.ready(&shore).await;
+    robot.put_frame(1, jpeg(1)).await;
+    let viewer_token = shore.token("vic").await;
+    let mut viewer = KilledOnDrop(
+        net.command("python3")
+            .args(["-c", STREAM_VIEWER, &net.host_addr, &port.to_string()])
+            .args([viewer_token.as_str(), "cam-6"])
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("python3 runs in the namespace"),
+    );
+    let mut stdout = viewer.0.stdout.take().unwrap();
+    let said = within(
+        "the viewer's first frame",
+        tokio::task::spawn_blocking(move || {
+            let mut line = [0u8; 10];
+            stdout.read_exact(&mut line).map(|()| line)
+        }),
+    )
+    .await
+    .unwrap();
+    assert_eq!(&said.expect("the viewer says it streams"), b"streaming\n");
+    let live = shore.running().state.live_sessions.clone();
+    assert_eq!(live.len(), 1, "the stream is the one live connection");
+
+    net.set_host_link(false).expect("cut the viewer's link");
+    let cut_at = Instant::now();
+    wait_until("the gone viewer's stream to end", async || live.is_empty()).await;
+    // The write timeout (20 s) has not come into it.
+    assert!(
+        cut_at.elapsed() < USER_TIMEOUT * 5,
+        "{:?} after the cut",
+        cut_at.elapsed()
+    );
+}
+
+/// A child process killed (and reaped) when the test ends, however it ends.
+struct KilledOnDrop(std::process::Child);
+
+impl Drop for KilledOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
 }
