@@ -838,6 +838,85 @@ async fn a_stalled_fleet_log_never_blocks_zenohs_receive_threads() {
     .await;
 }
 
+/// One robot flooding the shore while its dispatch is stalled fills only its share
+/// of the queue: another robot's status, sent after the flood, is still taken and
+/// reaches the fleet state once the fleet log is free. Before, the flood filled
+/// the whole queue and every other robot's samples were dropped with its own.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_robot_flooding_a_stalled_shore_does_not_crowd_out_the_others() {
+    use seatrack_common::wire::{McuHealth, RobotStatus};
+
+    let shore = TestShore::start().await;
+    let mut flooder = shore.robot("sphere-46").await;
+    flooder.ready(&shore).await;
+    let mut other = shore.robot("sphere-47").await;
+    other.ready(&shore).await;
+    let probe = within(
+        "a probe on the shore's own session",
+        shore
+            .session
+            .declare_subscriber("seatrack/*/status")
+            .with(zenoh::handlers::RingChannel::new(64)),
+    )
+    .await
+    .unwrap();
+    let seen_on_the_shore = async |robot_id: &RobotId, seq: u64| {
+        within("the status on the shore's session", async {
+            loop {
+                let sample = probe.recv_async().await.unwrap();
+                let got: RobotStatus = wire::decode(&sample.payload().to_bytes()).unwrap();
+                if got.robot_id == *robot_id && got.seq == seq {
+                    return;
+                }
+            }
+        })
+        .await
+    };
+    let mut writer = lock_fleet_log(&shore).await;
+
+    // The flooder stalls dispatch (each health change is a fleet event to store,
+    // which waits on the lock), then sends far more than the whole queue holds.
+    let mut status: RobotStatus = seatrack_tests::example("RobotStatus");
+    status.robot_id = flooder.robot_id.clone();
+    for health in [McuHealth::Unresponsive, McuHealth::Connected] {
+        status.mcu.health = Some(health);
+        flooder.put_raw(Topic::Status, wire::encode(&status)).await;
+    }
+    let flood = seatrack_shore::ingest::DISPATCH_QUEUE as u64 * 2;
+    for seq in 1..=flood {
+        flooder.track(seq, true).await;
+    }
+    // The last, a marker: once the shore's session has it, it has had the flood.
+    status.seq = flood + 1;
+    flooder.put_raw(Topic::Status, wire::encode(&status)).await;
+    seen_on_the_shore(&flooder.robot_id, flood + 1).await;
+    // Then the other robot's status, after the flood.
+    let mut theirs: RobotStatus = seatrack_tests::example("RobotStatus");
+    theirs.robot_id = other.robot_id.clone();
+    theirs.seq = 1_000;
+    other.put_raw(Topic::Status, wire::encode(&theirs)).await;
+    seen_on_the_shore(&other.robot_id, 1_000).await;
+    let dropped = shore
+        .metric("seatrack_shore_ingest_dropped_total{topic=\"tracks\"}")
+        .await;
+    assert!(
+        dropped > 0,
+        "the flood was not dropped: was dispatch stalled?"
+    );
+
+    unlock_fleet_log(&mut writer).await;
+    shore
+        .wait_for("the other robot's status in the fleet state", |running| {
+            running
+                .state
+                .fleet
+                .snapshot(&other.robot_id)
+                .and_then(|snapshot| snapshot.status)
+                .is_some_and(|status| status.seq == 1_000)
+        })
+        .await;
+}
+
 /// An ack that answers no command the shore waits on is refused without the fleet
 /// log (counted at once while another writer holds it), so a robot flooding
 /// forged acks cannot hold the ack queue every robot shares; the late ack of a

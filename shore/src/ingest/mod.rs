@@ -70,6 +70,14 @@ pub const DISPATCH_QUEUE: usize = 256;
 /// Bytes of the samples (key, payload, attachment) queued for dispatch or being
 /// dispatched: 256 frames of 256 KiB, or 7 of the wire's largest.
 pub const DISPATCH_QUEUE_BYTES: usize = 64 << 20;
+/// Most of the dispatch queue one robot's samples may hold at once, by count and
+/// by bytes (a quarter of each): a robot flooding the queue (a fault, or a stolen
+/// identity) has the rest dropped and counted (`ingest_dropped`), and the others'
+/// samples still find room. At one robot's usual 40 samples a second the share is
+/// more than 1.5 s of them.
+pub const DISPATCH_SHARE: usize = DISPATCH_QUEUE / 4;
+/// The bytes of [`DISPATCH_SHARE`].
+pub const DISPATCH_SHARE_BYTES: usize = DISPATCH_QUEUE_BYTES / 4;
 /// Robots whose liveliness change may wait for its task at once (the latest change
 /// of each); a change of another robot past it is dropped and counted
 /// (`ingest_dropped{topic="alive"}`). An enrolled fleet is far smaller.
@@ -78,6 +86,9 @@ pub const PRESENCE_WAITING: usize = 4096;
 pub const ACK_QUEUE: usize = 256;
 /// Bytes of the acks queued or being dispatched (an ack is a few hundred bytes).
 pub const ACK_QUEUE_BYTES: usize = 16 << 20;
+/// Most of the ack queue one robot's acks may hold, by count and by bytes (a
+/// quarter), as [`DISPATCH_SHARE`].
+pub const ACK_SHARE: usize = ACK_QUEUE / 4;
 
 /// Dispatches what `queue` holds, in order, until `stop` or the queue closes; a
 /// message whose handling panics is dropped and counted (`supervised`).
@@ -208,8 +219,12 @@ impl Ingest {
         // every link of the process shares, and a callback that waited for the fleet
         // log would stall them all (zenoh's FIFO handler blocks when full). Acks have
         // their own queue, so an operator's command is answered while tracks wait.
+        // Each robot may hold a share of each queue: one that floods cannot crowd
+        // out the fleet.
         let (samples_tx, samples) = queue::channel(DISPATCH_QUEUE, DISPATCH_QUEUE_BYTES);
+        let samples_tx = samples_tx.with_shares(DISPATCH_SHARE, DISPATCH_SHARE_BYTES);
         let (acks_tx, acks) = queue::channel(ACK_QUEUE, ACK_QUEUE_BYTES);
+        let acks_tx = acks_tx.with_shares(ACK_SHARE, ACK_QUEUE_BYTES / 4);
         let metrics = self.metrics.clone();
         let subscriber = self
             .session
@@ -223,7 +238,10 @@ impl Ingest {
                     &samples_tx
                 };
                 let bytes = incoming.bytes();
-                if let Err(NotQueued::Full) = queue.try_send(incoming, bytes) {
+                let robot_id = incoming.key.as_ref().ok().map(|key| key.robot_id.clone());
+                if let Err(NotQueued::Full | NotQueued::OverShare) =
+                    queue.try_send_from(robot_id.as_ref(), incoming, bytes)
+                {
                     let topic = topic.map_or("unknown", Topic::as_str);
                     metrics
                         .ingest_dropped
