@@ -572,6 +572,9 @@ impl WireMessage for Command {
     const NAME: &'static str = "Command";
 }
 
+/// Longest `command_id` a command may carry, in bytes.
+pub const MAX_COMMAND_ID_BYTES: usize = 64;
+
 /// Why the edge refused a command.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -618,7 +621,7 @@ impl From<Rejection> for AckOutcome {
 impl Command {
     /// Checks the command's own fields (what the edge can check without its state).
     pub fn validate(&self) -> Result<(), Rejection> {
-        if self.command_id.is_empty() || self.command_id.len() > 64 {
+        if self.command_id.is_empty() || self.command_id.len() > MAX_COMMAND_ID_BYTES {
             return Err(Rejection::new(
                 RejectReason::InvalidArgument,
                 "command_id must be 1..64 bytes",

@@ -306,8 +306,9 @@ impl DetectorChoice {
 #[derive(Debug, Clone, Copy, PartialEq, Default, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SafetySection {
-    /// Stop the robot after this many seconds without operator contact (any command
-    /// for this robot that is not stale); it follows again at the next contact.
+    /// Stop the robot after this many seconds without operator contact (a command
+    /// the edge accepts: not stale, not replayed, not refused); it follows again at
+    /// the next contact.
     /// Absent (the default): the robot keeps following whatever the shore does.
     pub stop_after_no_contact_s: Option<f32>,
 }

@@ -311,7 +311,41 @@ async fn without_operator_contact_the_robot_stops_until_the_next_command() {
     })
     .await;
 
-    // Any command is contact: the stop ends and the robot follows its target again.
+    // A refused command (a stream scale out of range, which no shore sends) is no
+    // contact: the stop stays. Before, it ended the stop and restored the mode.
+    let refused = edge
+        .command(
+            "bad-1",
+            CommandAction::SetStream {
+                change: StreamChange {
+                    max_fps: None,
+                    jpeg_quality: None,
+                    scale: Some(2.0),
+                    max_kbps: None,
+                },
+            },
+        )
+        .await;
+    assert!(
+        matches!(
+            refused.outcome,
+            AckOutcome::Rejected {
+                reason: RejectReason::InvalidArgument,
+                ..
+            }
+        ),
+        "{:?}",
+        refused.outcome
+    );
+    let after = edge
+        .status_where("a status after the refusal", |s| {
+            s.sent_at_us > refused.acked_at_us
+        })
+        .await;
+    assert_eq!(after.safety_stop, Some(SafetyStop::NoOperatorContact));
+    assert!(!after.controller.engaged);
+
+    // An accepted command is contact: the stop ends and the robot follows again.
     let change = StreamChange {
         max_fps: None,
         jpeg_quality: None,
@@ -340,5 +374,42 @@ async fn without_operator_contact_the_robot_stops_until_the_next_command() {
         s.safety_stop == Some(SafetyStop::NoOperatorContact) && !s.controller.engaged
     })
     .await;
+    edge.stop().await;
+}
+
+/// A command on this robot's key that names another robot is refused as stale,
+/// and the ack is this robot's own: before, it carried the other robot's id, which
+/// the shore refuses on this robot's key (so nobody was answered, and this robot
+/// was counted for it).
+#[tokio::test(flavor = "multi_thread")]
+async fn a_command_for_another_robot_is_refused_in_this_robots_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let edge = Running::start("sphere-84", config("sphere-84", dir.path())).await;
+    let commands = command_publisher(&edge.pair.connector, &edge.robot_id).await;
+    let other = RobotId::new("sphere-85").unwrap();
+    let foreign = command(&other, "foreign-1", CommandAction::Stop);
+    commands.put(wire::encode(&foreign)).await.unwrap();
+    let ack = within("the ack", async {
+        loop {
+            let ack: CommandAck =
+                wire::decode(&edge.acks.recv_async().await.unwrap().payload().to_bytes()).unwrap();
+            if ack.command_id == "foreign-1" {
+                return ack;
+            }
+        }
+    })
+    .await;
+    assert_eq!(ack.robot_id, edge.robot_id);
+    assert!(
+        matches!(
+            ack.outcome,
+            AckOutcome::Rejected {
+                reason: RejectReason::StaleCommand,
+                ..
+            }
+        ),
+        "{:?}",
+        ack.outcome
+    );
     edge.stop().await;
 }

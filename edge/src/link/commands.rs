@@ -140,18 +140,26 @@ pub fn classify(payload: &[u8], robot_id: &RobotId, now_us: i64, max_age: Durati
     }
 }
 
-/// A refused command, cut to what the journal should keep of it: its id, its action
-/// (bounded by the wire checks) and at most [`MAX_ISSUED_BY_LEN`] bytes of `issued_by`,
-/// so refused payloads cannot fill the journal and evict history.
+/// A refused command, cut to what the journal should keep of it: its action
+/// (bounded by the wire checks), at most [`wire::MAX_COMMAND_ID_BYTES`] bytes of its id
+/// and at most [`MAX_ISSUED_BY_LEN`] of `issued_by`, so refused payloads cannot
+/// fill the journal and evict history (nor make one record larger than a page of
+/// the journal's replies).
 fn rejected(mut command: Command, rejection: Rejection) -> Intake {
-    if command.issued_by.len() > MAX_ISSUED_BY_LEN {
-        let mut end = MAX_ISSUED_BY_LEN;
-        while !command.issued_by.is_char_boundary(end) {
+    cut(&mut command.command_id, wire::MAX_COMMAND_ID_BYTES);
+    cut(&mut command.issued_by, MAX_ISSUED_BY_LEN);
+    Intake::Rejected { command, rejection }
+}
+
+/// Cuts `text` to at most `max` bytes, on a character boundary.
+fn cut(text: &mut String, max: usize) {
+    if text.len() > max {
+        let mut end = max;
+        while !text.is_char_boundary(end) {
             end -= 1;
         }
-        command.issued_by.truncate(end);
+        text.truncate(end);
     }
-    Intake::Rejected { command, rejection }
 }
 
 /// [`classify`], then a replay check against `recent`: a command that passed every
@@ -328,6 +336,26 @@ mod tests {
                 assert!(command.issued_by.len() <= MAX_ISSUED_BY_LEN);
             }
             other => panic!("a 900 KB issued_by was not refused: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_long_command_id_is_refused_and_cut() {
+        let now = 1_765_536_004_000_000;
+        let mut long: Command = wire::decode(&stop_at(now - 100_000)).unwrap();
+        long.command_id = "é".repeat(450_000);
+        match classify(&wire::encode(&long), &robot(), now, DEFAULT_MAX_COMMAND_AGE) {
+            Intake::Rejected { command, rejection } => {
+                assert_eq!(rejection.reason, RejectReason::InvalidArgument);
+                assert!(
+                    !command.command_id.is_empty()
+                        && command.command_id.len() <= wire::MAX_COMMAND_ID_BYTES,
+                    "{} bytes kept",
+                    command.command_id.len()
+                );
+                assert!(wire::encode(&command).len() < 1024);
+            }
+            other => panic!("a 900 KB command_id was not refused: {other:?}"),
         }
     }
 

@@ -254,6 +254,12 @@ impl EdgeLink {
 
     /// Journals a command's ack and hands it to the ack uplink.
     pub fn send_ack(&self, ack: CommandAck) -> Result<u64, LinkError> {
+        // Whatever robot the command named, the ack is this robot's: one with
+        // another's id on this key is refused by the shore and answers nobody.
+        let ack = CommandAck {
+            robot_id: self.robot_id.clone(),
+            ..ack
+        };
         self.journal_then_publish(&self.acks, ack, |a| &mut a.seq, JournalRecord::Ack)
     }
 

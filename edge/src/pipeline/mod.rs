@@ -42,8 +42,8 @@ use status::{build_status, status_changed};
 use vision::{VisionContext, vision_loop};
 
 use seatrack_common::wire::{
-    BoxNorm, CommandAction, ControllerOutput, LinkState, RejectReason, Rejection, RobotStatus,
-    StageRates, StreamSettings,
+    BoxNorm, CommandAction, ControllerOutput, LinkState, Rejection, RobotStatus, StageRates,
+    StreamSettings,
 };
 use tokio::sync::{oneshot, watch};
 use tokio_util::sync::CancellationToken;
@@ -317,11 +317,11 @@ pub async fn run_observed(
                     handle_command(command, &link, &mcu, &shared, &requests_tx, desired_mode).await;
                 }
                 Some(Intake::Rejected { command, rejection }) => {
-                    // A stale command (old, or for another robot) is no sign of an operator now.
-                    if rejection.reason != RejectReason::StaleCommand {
-                        let desired_mode = *mode_rx.borrow();
-                        operator_contact(&robot_id, &mut last_contact, &shared, &mcu, Some(desired_mode)).await;
-                    }
+                    // No sign of an operator: the shore sends only commands that pass
+                    // these checks, so a refused one is stale (old, or for another
+                    // robot) or from something else, and must neither hold off the
+                    // no-contact stop nor end it (which restores the mode: a refused
+                    // stop made the robot move).
                     record(&link, &command);
                     ack(&link, &command, rejection.into());
                 }
