@@ -315,3 +315,63 @@ async fn the_simulator_follows_the_spec_where_the_issue_found_it_did_not() {
     );
     cancel.cancel();
 }
+
+/// Fills the pty's buffer towards the MCU through a non-blocking open of `device`,
+/// as a hung MCU's unread input fills it; the file is kept open by the caller.
+fn fill_towards_the_mcu(device: &std::path::Path) -> std::fs::File {
+    use std::io::Write;
+    use std::os::unix::fs::OpenOptionsExt;
+    let mut file = std::fs::OpenOptions::new()
+        .write(true)
+        .custom_flags(libc::O_NONBLOCK | libc::O_NOCTTY)
+        .open(device)
+        .expect("open the pty's device a second time");
+    let mut written = 0usize;
+    loop {
+        match file.write(&[0u8; 4096]) {
+            Ok(n) => written += n,
+            Err(error) if error.kind() == std::io::ErrorKind::WouldBlock => break,
+            Err(error) => panic!("filling the pty: {error}"),
+        }
+        assert!(written < 64 << 20, "the pty took 64 MiB and is not full");
+    }
+    file
+}
+
+/// An MCU that stops reading (hung firmware whose USB stack still runs: the device
+/// stays open and takes no more bytes) blocks the link's next write. The write is
+/// bounded by `reopen_after`: the device is reopened and a request is answered
+/// (refused, the MCU being unresponsive). Before, the link task waited in that
+/// write for good: no request answered (a Stop from the operator hung the edge's
+/// command loop), no silence noticed, no reopen.
+#[tokio::test(flavor = "multi_thread")]
+async fn an_mcu_that_stops_reading_is_reopened_and_a_request_still_answered() {
+    use tokio_serial::SerialPort;
+    let cancel = CancellationToken::new();
+    // The MCU's end of the pty, never read.
+    let (_mcu_end, link_end) = tokio_serial::SerialStream::pair().expect("open a pty");
+    let device = std::path::PathBuf::from(link_end.name().expect("the pty's device"));
+    let (link, _task) = McuLink::spawn(
+        Arc::new(SerialConnector::new(&device, DEFAULT_BAUD)),
+        Default::default(),
+        cancel.child_token(),
+    );
+    let mut status = link.status();
+    within("the link to open the pty", status.wait_for(|s| s.connected))
+        .await
+        .expect("link running");
+    let _filled = fill_towards_the_mcu(&device);
+    // A heartbeat (10 Hz) is now waiting to be written.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let answered = within("the stop to be answered", link.stop()).await;
+    assert!(
+        matches!(answered, Err(McuLinkError::Unresponsive)),
+        "{answered:?}"
+    );
+    let reopened = within("the device reopened", status.wait_for(|s| s.reopens >= 1))
+        .await
+        .expect("link running")
+        .clone();
+    assert_eq!(reopened.health, Health::Unresponsive);
+    cancel.cancel();
+}

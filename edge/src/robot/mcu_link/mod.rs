@@ -99,8 +99,9 @@ pub struct McuLinkConfig {
     /// No valid frame from the MCU for this long: the link is `unresponsive` (Drives
     /// stop, one Stop is sent). The MCU sends a valid frame at least every 100 ms.
     pub silence_timeout: Duration,
-    /// Silent for this long: the device is closed and opened again (and again, every
-    /// `reopen_after`, while the silence lasts).
+    /// Silent for this long, or a write the device takes nothing of for this long
+    /// (the MCU stopped reading): the device is closed and opened again (and again,
+    /// every `reopen_after`, while it lasts).
     pub reopen_after: Duration,
     /// Wait after a failed mode reconciliation attempt, doubling from `retry_min` up
     /// to `retry_max`; attempts go on for as long as the mismatch lasts.

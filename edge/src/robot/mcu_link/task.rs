@@ -66,6 +66,11 @@ enum Ended {
     Transport(#[from] TransportError),
     #[error("the mcu was silent for {silent_ms} ms; reopening the device")]
     Silent { silent_ms: u64 },
+    /// A write the device took none of for `reopen_after`: the MCU stopped reading
+    /// (hung firmware whose USB stack still runs). Without a bound, the link task
+    /// would wait in the write for good: no request answered, no silence noticed.
+    #[error("the mcu took no byte for {stalled_ms} ms; reopening the device")]
+    Stalled { stalled_ms: u64 },
 }
 
 pub(super) async fn run(
@@ -106,7 +111,7 @@ pub(super) async fn run(
             &mut supervisor,
         )
         .await;
-        let silent = matches!(ended, Err(Ended::Silent { .. }));
+        let silent = matches!(ended, Err(Ended::Silent { .. } | Ended::Stalled { .. }));
         reopens += u64::from(silent);
         if silent {
             // Still unresponsive while the device is reopened.
@@ -121,7 +126,9 @@ pub(super) async fn run(
         });
         match ended {
             Ok(()) => return,
-            Err(error @ Ended::Silent { .. }) => tracing::warn!(%error, device),
+            Err(error @ (Ended::Silent { .. } | Ended::Stalled { .. })) => {
+                tracing::warn!(%error, device)
+            }
             Err(error) => tracing::warn!(%error, device, "mcu link lost, reconnecting"),
         }
     }
@@ -207,11 +214,16 @@ async fn serve(
             }
         }
         let flow = supervisor.poll(now, &mut pi, &mut out);
-        if !out.is_empty()
-            && let Err(error) = transport.send(&out).await
-        {
-            out.clear();
-            break Err(error.into());
+        if !out.is_empty() {
+            match tokio::time::timeout(config.reopen_after, transport.send(&out)).await {
+                Ok(Ok(())) => {}
+                Ok(Err(error)) => break Err(error.into()),
+                Err(_) => {
+                    break Err(Ended::Stalled {
+                        stalled_ms: config.reopen_after.as_millis() as u64,
+                    });
+                }
+            }
         }
         let sent = count_frames(&out);
         out.clear();
