@@ -219,3 +219,69 @@ async fn count_queries_count_a_range_and_say_what_was_dropped() {
     shutdown.cancel();
     within("the server to stop", server).await.unwrap().unwrap();
 }
+
+/// Journal queries that wait for an answer (the edge declares its queryable before
+/// it serves it, and a count over a long journal takes seconds on a Pi) never hold
+/// up what else the link carries to the robot: past `QUERIES_WAITING` the oldest is
+/// dropped. Before, they waited in Zenoh's default FIFO of 256, which blocks the
+/// link's receive thread when full: a command sent after the queries (a Stop) was
+/// not delivered.
+#[tokio::test(flavor = "multi_thread")]
+async fn waiting_journal_queries_never_hold_up_the_robots_commands() {
+    let pair = SessionPair::open().await;
+    let robot_id = RobotId::new("sphere-14").unwrap();
+    // Declared, never served: every query waits.
+    let _queries = within(
+        "the journal queryable",
+        journal_server::declare(&pair.listener, &robot_id),
+    )
+    .await
+    .unwrap();
+    let cmd_key = robot_id.key(Topic::Cmd).to_string();
+    let commands = within(
+        "a command subscriber",
+        pair.listener.declare_subscriber(cmd_key.clone()),
+    )
+    .await
+    .unwrap();
+    // Once a probe arrives, both declarations (made in order on one session) have
+    // reached the querier.
+    wait_until("the subscriber known to the other session", async || {
+        pair.connector.put(cmd_key.clone(), "probe").await.unwrap();
+        tokio::time::timeout(std::time::Duration::from_millis(100), commands.recv_async())
+            .await
+            .is_ok()
+    })
+    .await;
+    while commands.try_recv().ok().flatten().is_some() {}
+
+    let journal_key = robot_id.key(Topic::Journal).to_string();
+    let mut waiting = Vec::new();
+    for _ in 0..600 {
+        waiting.push(
+            within(
+                "a journal query sent",
+                pair.connector
+                    .get(format!("{journal_key}?since=0"))
+                    .timeout(std::time::Duration::from_secs(60)),
+            )
+            .await
+            .unwrap(),
+        );
+    }
+    pair.connector.put(cmd_key, "stop").await.unwrap();
+    let delivered = within("the command sent after the queries", async {
+        loop {
+            let sample = commands.recv_async().await.unwrap();
+            if sample.payload().try_to_string().unwrap() == "stop" {
+                return sample;
+            }
+        }
+    })
+    .await;
+    assert_eq!(delivered.payload().try_to_string().unwrap(), "stop");
+    // The oldest queries were dropped: their queriers have their (empty) answer.
+    let answered = waiting.remove(0);
+    let first = within("the first query's end", answered.recv_async()).await;
+    assert!(first.is_err(), "a dropped query has no reply: {first:?}");
+}

@@ -7,6 +7,12 @@
 //! Reading and replying run on tokio's blocking pool, one query at a time: a reply
 //! blocks its thread while the uplink is congested (see `publisher`), and that
 //! thread must not be one of the runtime's workers.
+//!
+//! Queries wait in a ring of [`QUERIES_WAITING`]: when it is full the oldest is
+//! dropped (its querier gets an empty answer at once). Zenoh's default handler, a
+//! FIFO of 256, blocks the receive thread of the query's link when it is full, and
+//! with it everything else that link carries to this robot, its commands (a Stop)
+//! included.
 
 use seatrack_common::keys::{RobotId, Topic};
 use seatrack_common::wire::{self, JournalRequest};
@@ -14,11 +20,18 @@ use seatrack_common::wire::{self, JournalRequest};
 use tokio_util::sync::CancellationToken;
 
 use zenoh::Wait;
-use zenoh::handlers::FifoChannelHandler;
+use zenoh::handlers::{RingChannel, RingChannelHandler};
 use zenoh::query::{Query, Queryable};
 
 use super::journal::{JournalError, SharedJournal};
 use super::publisher::LinkError;
+
+/// Journal queries that may wait for an answer; past it the oldest is dropped. The
+/// shore asks one page at a time per robot.
+pub const QUERIES_WAITING: usize = 16;
+
+/// The declared queryable's handler.
+pub type Queries = Queryable<RingChannelHandler<Query>>;
 
 #[derive(Debug, thiserror::Error)]
 pub enum JournalServerError {
@@ -29,14 +42,12 @@ pub enum JournalServerError {
 /// The journal queryable, declared. The edge declares it before its liveliness token
 /// (`EdgeLink::open`), so the shore's first backfill after the robot appears always
 /// finds an answer; queries that arrive before [`serve_declared`] runs wait in its
-/// queue.
-pub async fn declare(
-    session: &zenoh::Session,
-    robot_id: &RobotId,
-) -> Result<Queryable<FifoChannelHandler<Query>>, LinkError> {
+/// ring.
+pub async fn declare(session: &zenoh::Session, robot_id: &RobotId) -> Result<Queries, LinkError> {
     let key = robot_id.key(Topic::Journal).to_string();
     session
         .declare_queryable(key.clone())
+        .with(RingChannel::new(QUERIES_WAITING))
         .await
         .map_err(|e| LinkError::Declare {
             what: "the journal queryable",
@@ -72,7 +83,7 @@ pub async fn serve(
 /// Answers the queries of a [`declare`]d queryable until `shutdown` is cancelled or
 /// the session closes.
 pub async fn serve_declared(
-    queryable: Queryable<FifoChannelHandler<Query>>,
+    queryable: Queries,
     robot_id: RobotId,
     journal: SharedJournal,
     shutdown: CancellationToken,
