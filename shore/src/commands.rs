@@ -168,28 +168,34 @@ impl Commands {
         action: CommandAction,
     ) -> Result<CommandAck, CommandError> {
         let kind = action_type(&action);
+        // Every attempt counts against its user's rate, refused ones too: each
+        // refusal below is a fleet event (a row, and a message to every viewer).
+        if let Err(retry_after) = self.limiter.check(&user.username, Instant::now()) {
+            self.metrics.count_command("rate_limited");
+            return Err(CommandError::RateLimited { retry_after });
+        }
         if !user.role.can_command() {
             self.metrics.count_command("forbidden");
             warn!(username = %user.username, role = %user.role, robot_id = %robot_id, action = kind, "command refused: role may not command");
-            self.events
-                .emit(FleetEvent::new(
-                    Some(robot_id.clone()),
-                    now_us(),
-                    "command_refused",
-                    format!(
-                        "{} ({}) may not command: {kind} not sent",
-                        user.username, user.role
-                    ),
-                ))
-                .await;
+            // An event of a robot the fleet knows; one naming any other id is
+            // only counted and logged.
+            if self.fleet.is_online(robot_id).is_some() {
+                self.events
+                    .emit(FleetEvent::new(
+                        Some(robot_id.clone()),
+                        now_us(),
+                        "command_refused",
+                        format!(
+                            "{} ({}) may not command: {kind} not sent",
+                            user.username, user.role
+                        ),
+                    ))
+                    .await;
+            }
             return Err(CommandError::Forbidden {
                 username: user.username.clone(),
                 role: user.role,
             });
-        }
-        if let Err(retry_after) = self.limiter.check(&user.username, Instant::now()) {
-            self.metrics.count_command("rate_limited");
-            return Err(CommandError::RateLimited { retry_after });
         }
         match self.fleet.is_online(robot_id) {
             None => return Err(CommandError::UnknownRobot(robot_id.clone())),

@@ -918,6 +918,51 @@ async fn unanswered_commands_time_out_and_commands_are_rate_limited() {
     assert!(answers[1].headers.contains_key(header::RETRY_AFTER));
 }
 
+/// A viewer's commands are refused, and count against its rate like anyone's:
+/// before, the refusals were never limited, and each stored a fleet event and sent
+/// it to every viewer. One naming a robot the fleet does not know stores none.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_viewers_refused_commands_are_rate_limited_too() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open_sqlite_in(dir.path()).await.unwrap();
+    let options = ShoreOptions {
+        command_rate: 0.001,
+        command_burst: 3,
+        ..test_options(dir.path())
+    };
+    let shore = TestShore::start_with(store, dir, Some(options)).await;
+    let viewer = shore.token("vic").await;
+    let robot = shore.bare_session().await;
+    let robot_id = RobotId::new("watched").unwrap();
+    let _token = shore.go_online(&robot, &robot_id).await;
+    let stop = || json!({"type": "stop"});
+    check(
+        &shore,
+        vec![
+            post("/api/v1/robots/watched/commands", Some(&viewer), stop())
+                .is(StatusCode::FORBIDDEN),
+            post("/api/v1/robots/nobody-1/commands", Some(&viewer), stop())
+                .is(StatusCode::FORBIDDEN),
+            post("/api/v1/robots/watched/commands", Some(&viewer), stop())
+                .is(StatusCode::FORBIDDEN),
+            post("/api/v1/robots/watched/commands", Some(&viewer), stop())
+                .is(StatusCode::TOO_MANY_REQUESTS),
+            post("/api/v1/robots/nobody-2/commands", Some(&viewer), stop())
+                .is(StatusCode::TOO_MANY_REQUESTS),
+        ],
+    )
+    .await;
+    let events = check_one(&shore, get("/api/v1/events", Some(&viewer))).await;
+    let robots: Vec<&str> = events
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|event| event["kind"] == "command_refused")
+        .map(|event| event["robot_id"].as_str().unwrap())
+        .collect();
+    assert_eq!(robots, ["watched", "watched"]);
+}
+
 #[tokio::test(flavor = "multi_thread")]
 async fn static_files_cors_and_the_websocket_route() {
     let dir = tempfile::tempdir().unwrap();

@@ -141,7 +141,9 @@ pub async fn login(
         Ok(pass) => pass,
         Err(refused) => {
             state.metrics.count_login(refused.reason());
-            tracing::warn!(username = %request.username, address = ?address, %refused, "login refused before checking");
+            // The name as sent is not checked yet: log at most 64 bytes of it, escaped.
+            let username: String = request.username.chars().take(64).collect();
+            tracing::warn!(username = ?username, username_bytes = request.username.len(), address = ?address, %refused, "login refused before checking");
             return Err(ApiError::LoginRefused(refused));
         }
     };
