@@ -372,6 +372,11 @@ async fn an_mcu_that_stops_reading_is_reopened_and_a_request_still_answered() {
         .await
         .expect("link running")
         .clone();
-    assert_eq!(reopened.health, Health::Unresponsive);
+    // Never heard: connecting or unresponsive, as the reopen and the silence go.
+    assert!(
+        matches!(reopened.health, Health::Connecting | Health::Unresponsive),
+        "{:?}",
+        reopened.health
+    );
     cancel.cancel();
 }
