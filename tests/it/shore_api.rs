@@ -466,6 +466,9 @@ async fn robots_tracks_exports_and_frames() {
             get("/api/v1/robots/bad$id", Some(&token)).is(StatusCode::BAD_REQUEST),
             get("/api/v1/robots", None).is(StatusCode::UNAUTHORIZED),
             get("/api/v1/robots/sphere-01/missions", Some(&token)),
+            get("/api/v1/robots/sphere-01/missions?limit=1", Some(&token)),
+            get("/api/v1/robots/sphere-01/missions?limit=0", Some(&token))
+                .is(StatusCode::BAD_REQUEST),
         ],
     )
     .await;
@@ -477,6 +480,7 @@ async fn robots_tracks_exports_and_frames() {
     let missions = &answers[5].body;
     assert_eq!(missions.as_array().map(Vec::len), Some(1));
     assert!(missions[0]["ended_at_us"].is_null());
+    assert_eq!(answers[6].body, answers[5].body);
 
     // History by time range, paged.
     let from = crate::shore_support::track_update(&robot_id, 2, &[]).captured_at_us;

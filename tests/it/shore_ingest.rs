@@ -96,7 +96,7 @@ async fn backfill_closes_a_robot_outage_exactly_once() {
     assert_eq!(shore.store.journal_cursor(&robot_id).await.unwrap(), 51);
 
     // Two online periods, two missions, the first closed.
-    let missions = shore.store.missions(&robot_id).await.unwrap();
+    let missions = shore.store.missions(&robot_id, 1000).await.unwrap();
     assert_eq!(missions.len(), 2);
     assert!(missions[0].ended_at_us.is_some() && missions[1].ended_at_us.is_none());
 }
@@ -194,7 +194,7 @@ async fn a_restarted_shore_backfills_what_it_missed() {
     let second = TestShore::start_on(store, dir, session, robot_endpoint, None).await;
     second.wait_online(&robot_id, true).await;
     wait_for_seqs(&second.store, &robot_id, &(1..=60).collect::<Vec<_>>()).await;
-    let missions = second.store.missions(&robot_id).await.unwrap();
+    let missions = second.store.missions(&robot_id, 1000).await.unwrap();
     assert_eq!(
         missions.len(),
         2,

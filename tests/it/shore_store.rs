@@ -220,7 +220,7 @@ async fn missions_and_backfill_cursor(store: Store) {
     let second = store.start_mission(&r1, 300).await.unwrap();
     store.touch_robot(&r1, 400).await.unwrap();
     assert_eq!(store.close_open_missions().await.unwrap(), 1);
-    let missions = store.missions(&r1).await.unwrap();
+    let missions = store.missions(&r1, 1000).await.unwrap();
     assert_eq!(missions.len(), 2);
     assert_eq!(
         (missions[0].mission_id.as_str(), missions[0].ended_at_us),
@@ -230,6 +230,14 @@ async fn missions_and_backfill_cursor(store: Store) {
         (missions[1].mission_id.as_str(), missions[1].ended_at_us),
         (second.as_str(), Some(400))
     );
+
+    // A limit takes the newest, still oldest first.
+    let third = store.start_mission(&r1, 500).await.unwrap();
+    let newest: Vec<String> = (store.missions(&r1, 2).await.unwrap())
+        .into_iter()
+        .map(|mission| mission.mission_id)
+        .collect();
+    assert_eq!(newest, [second.clone(), third]);
 
     assert_eq!(store.journal_cursor(&r1).await.unwrap(), 0);
     store.advance_journal_cursor(&r1, 42).await.unwrap();
@@ -533,6 +541,35 @@ async fn events_users_and_sessions(store: Store) {
     assert_eq!(store.session_user("unknown", 500).await.unwrap(), None);
     store.delete_session("live").await.unwrap();
     assert_eq!(store.session_user("live", 500).await.unwrap(), None);
+
+    // A login past the user's session cap ends the oldest; one that has expired by
+    // then ends too (before, every session stayed until retention).
+    let cap = seatrack_shore::store::MAX_SESSIONS_PER_USER as i64;
+    for n in 0..cap + 6 {
+        let token = format!("s{n}");
+        store
+            .create_session(&token, "olga", 100 + n, 10_000)
+            .await
+            .unwrap();
+    }
+    let live = async |n: i64| {
+        store
+            .session_user(&format!("s{n}"), 200)
+            .await
+            .unwrap()
+            .is_some()
+    };
+    for n in 0..6 {
+        assert!(!live(n).await, "s{n}, among the oldest, still live");
+    }
+    for n in 6..cap + 6 {
+        assert!(live(n).await, "s{n}, among the newest, ended");
+    }
+    assert_eq!(
+        store.session_user("expired", 5).await.unwrap(),
+        None,
+        "expired, gone"
+    );
 }
 
 async fn frames_index_and_retention(store: Store) {

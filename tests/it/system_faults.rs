@@ -97,7 +97,7 @@ async fn a_killed_shore_restarts_and_backfills_every_track_exactly_once() {
         .backfill_to_journal(&edge_session, &robot_id, &journal_dir, &journal)
         .await;
 
-    let missions = second.store.missions(&robot_id).await.unwrap();
+    let missions = second.store.missions(&robot_id, 1000).await.unwrap();
     assert_eq!(missions.len(), 2, "one mission per shore run: {missions:?}");
     assert!(
         missions[0].ended_at_us.is_some(),
@@ -173,7 +173,7 @@ async fn a_restarted_edge_is_the_same_robot_on_a_new_mission_without_duplicates(
         [robot_id.as_str()],
         "one robot, not two"
     );
-    let missions = shore.store.missions(&robot_id).await.unwrap();
+    let missions = shore.store.missions(&robot_id, 1000).await.unwrap();
     assert_eq!(
         missions.len(),
         2,

@@ -276,7 +276,7 @@ async fn a_wifi_cut_is_survived_and_backfilled() {
     shore
         .backfill_to_journal(&shore.session, &robot_id, &journal_dir, &journal)
         .await;
-    let missions = shore.store.missions(&robot_id).await.unwrap();
+    let missions = shore.store.missions(&robot_id, 1000).await.unwrap();
     assert_eq!(
         missions.len(),
         2,

@@ -6,7 +6,7 @@ use utoipa::{IntoParams, ToSchema};
 
 use super::auth::AuthUser;
 use super::error::{ApiError, ApiQuery, ErrorBody};
-use super::robots::{DEFAULT_LIMIT, MAX_LIMIT, parse_robot_id};
+use super::robots::{checked_limit, parse_robot_id};
 use super::state::AppState;
 use crate::fleet::FleetEvent;
 use crate::store::{CommandRecord, EventRecord, TimeRange};
@@ -28,15 +28,7 @@ pub struct LogQuery {
 impl LogQuery {
     fn parts(&self) -> Result<(Option<seatrack_common::RobotId>, TimeRange, u32), ApiError> {
         let robot_id = self.robot_id.as_deref().map(parse_robot_id).transpose()?;
-        let limit = match self.limit {
-            None => DEFAULT_LIMIT,
-            Some(limit) if (1..=MAX_LIMIT).contains(&limit) => limit,
-            Some(limit) => {
-                return Err(ApiError::BadRequest(format!(
-                    "limit must be within 1..{MAX_LIMIT}, not {limit}"
-                )));
-            }
-        };
+        let limit = checked_limit(self.limit)?;
         if let (Some(from), Some(to)) = (self.from_us, self.to_us)
             && from > to
         {

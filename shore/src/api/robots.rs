@@ -27,6 +27,26 @@ pub const MAX_LIMIT: u32 = 10_000;
 /// Rows per database page while streaming an export.
 const EXPORT_PAGE: u32 = 2000;
 
+/// `limit` as a list takes it: [`DEFAULT_LIMIT`] when absent, 400 outside 1..[`MAX_LIMIT`].
+pub fn checked_limit(limit: Option<u32>) -> Result<u32, ApiError> {
+    match limit {
+        None => Ok(DEFAULT_LIMIT),
+        Some(limit) if (1..=MAX_LIMIT).contains(&limit) => Ok(limit),
+        Some(limit) => Err(ApiError::BadRequest(format!(
+            "limit must be within 1..{MAX_LIMIT}, not {limit}"
+        ))),
+    }
+}
+
+/// A page size alone.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
+pub struct LimitQuery {
+    /// At most this many items, the newest (default 1000, at most 10000).
+    pub limit: Option<u32>,
+}
+
 pub fn parse_robot_id(raw: &str) -> Result<RobotId, ApiError> {
     RobotId::new(raw).map_err(|e| ApiError::BadRequest(e.to_string()))
 }
@@ -73,13 +93,7 @@ impl RangeQuery {
     }
 
     pub fn limit(&self) -> Result<u32, ApiError> {
-        match self.limit {
-            None => Ok(DEFAULT_LIMIT),
-            Some(limit) if (1..=MAX_LIMIT).contains(&limit) => Ok(limit),
-            Some(limit) => Err(ApiError::BadRequest(format!(
-                "limit must be within 1..{MAX_LIMIT}, not {limit}"
-            ))),
-        }
+        checked_limit(self.limit)
     }
 }
 
@@ -209,17 +223,19 @@ pub struct MissionView {
     pub ended_at_us: Option<i64>,
 }
 
-/// A robot's missions (online periods), oldest first.
-#[utoipa::path(get, path = "/api/v1/robots/{robot_id}/missions", tag = "robots", params(("robot_id" = String, Path)),
+/// A robot's newest missions (online periods), oldest first.
+#[utoipa::path(get, path = "/api/v1/robots/{robot_id}/missions", tag = "robots", params(("robot_id" = String, Path), LimitQuery),
     responses((status = 200, body = [MissionView]), (status = 400, body = ErrorBody), (status = 401, body = ErrorBody)),
     security(("bearer" = []), ("cookie" = [])))]
 pub async fn missions(
     State(state): State<AppState>,
     AuthUser(_user): AuthUser,
     ApiPath(robot_id): ApiPath<String>,
+    ApiQuery(query): ApiQuery<LimitQuery>,
 ) -> Result<axum::Json<Vec<MissionView>>, ApiError> {
     let robot_id = parse_robot_id(&robot_id)?;
-    let missions = state.store.missions(&robot_id).await?;
+    let limit = checked_limit(query.limit)?;
+    let missions = state.store.missions(&robot_id, limit).await?;
     Ok(axum::Json(
         missions
             .into_iter()

@@ -220,20 +220,28 @@ impl Store {
         limit: u32,
     ) -> Result<Vec<CommandRecord>, StoreError> {
         let (from_us, to_us) = range.bounds();
-        let rows = sqlx::query_as(
-            "SELECT command_id, robot_id, issued_by, issued_at_us, action_type, action, outcome, reason, detail, acked_at_us, ack_seq \
-             FROM commands WHERE ($1 = '' OR robot_id = $1) AND issued_at_us >= $2 AND issued_at_us <= $3 \
-             ORDER BY issued_at_us DESC LIMIT $4",
-        )
-        .bind(robot_id.map(RobotId::as_str).unwrap_or(""))
-        .bind(from_us)
-        .bind(to_us)
-        .bind(i64::from(limit))
-        .fetch_all(&self.pool)
-        .await?;
+        // Two queries, not `($1 = '' OR robot_id = $1)`, which no index serves.
+        let query = match robot_id {
+            Some(robot_id) => sqlx::query_as(COMMANDS_OF_ROBOT).bind(robot_id.as_str()),
+            None => sqlx::query_as(COMMANDS),
+        };
+        let rows = query
+            .bind(from_us)
+            .bind(to_us)
+            .bind(i64::from(limit))
+            .fetch_all(&self.pool)
+            .await?;
         Ok(rows)
     }
 }
+
+const COMMANDS: &str = "SELECT command_id, robot_id, issued_by, issued_at_us, action_type, action, outcome, reason, detail, acked_at_us, ack_seq \
+     FROM commands WHERE issued_at_us >= $1 AND issued_at_us <= $2 \
+     ORDER BY issued_at_us DESC LIMIT $3";
+/// By the index `commands_by_robot` (migration 0003).
+pub(super) const COMMANDS_OF_ROBOT: &str = "SELECT command_id, robot_id, issued_by, issued_at_us, action_type, action, outcome, reason, detail, acked_at_us, ack_seq \
+     FROM commands WHERE robot_id = $1 AND issued_at_us >= $2 AND issued_at_us <= $3 \
+     ORDER BY issued_at_us DESC LIMIT $4";
 
 #[cfg(test)]
 mod tests {

@@ -35,16 +35,53 @@ impl Store {
         limit: u32,
     ) -> Result<Vec<EventRecord>, StoreError> {
         let (from_us, to_us) = range.bounds();
-        let rows = sqlx::query_as(
-            "SELECT event_id, robot_id, at_us, kind, detail FROM events \
-             WHERE ($1 = '' OR robot_id = $1) AND at_us >= $2 AND at_us <= $3 ORDER BY at_us DESC LIMIT $4",
-        )
-        .bind(robot_id.map(RobotId::as_str).unwrap_or(""))
-        .bind(from_us)
-        .bind(to_us)
-        .bind(i64::from(limit))
-        .fetch_all(&self.pool)
-        .await?;
+        // Two queries, not `($1 = '' OR robot_id = $1)`, which no index serves.
+        let query = match robot_id {
+            Some(robot_id) => sqlx::query_as(EVENTS_OF_ROBOT).bind(robot_id.as_str()),
+            None => sqlx::query_as(EVENTS),
+        };
+        let rows = query
+            .bind(from_us)
+            .bind(to_us)
+            .bind(i64::from(limit))
+            .fetch_all(&self.pool)
+            .await?;
         Ok(rows)
+    }
+}
+
+const EVENTS: &str = "SELECT event_id, robot_id, at_us, kind, detail FROM events \
+     WHERE at_us >= $1 AND at_us <= $2 ORDER BY at_us DESC LIMIT $3";
+/// By the index `events_by_robot` (migration 0003).
+const EVENTS_OF_ROBOT: &str = "SELECT event_id, robot_id, at_us, kind, detail FROM events \
+     WHERE robot_id = $1 AND at_us >= $2 AND at_us <= $3 ORDER BY at_us DESC LIMIT $4";
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// SQLite's plan for a query, one line per step.
+    async fn plan(store: &Store, query: &str) -> String {
+        let rows: Vec<(i64, i64, i64, String)> =
+            sqlx::query_as(&format!("EXPLAIN QUERY PLAN {query}"))
+                .fetch_all(&store.pool)
+                .await
+                .unwrap();
+        rows.into_iter()
+            .map(|(_, _, _, detail)| detail)
+            .collect::<Vec<_>>()
+            .join("; ")
+    }
+
+    /// Filtered by robot, the logs are read by their robot's index: a robot with no
+    /// rows costs nothing, not a walk over every row of the table.
+    #[tokio::test]
+    async fn the_logs_of_one_robot_are_read_by_its_index() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open_sqlite_in(dir.path()).await.unwrap();
+        let events = plan(&store, EVENTS_OF_ROBOT).await;
+        assert!(events.contains("INDEX events_by_robot"), "{events}");
+        let commands = plan(&store, super::super::audit::COMMANDS_OF_ROBOT).await;
+        assert!(commands.contains("INDEX commands_by_robot"), "{commands}");
     }
 }

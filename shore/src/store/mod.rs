@@ -31,4 +31,5 @@ pub use frames::FrameRecord;
 pub use retention::Purged;
 pub use robots::{Mission, RobotRow};
 pub use tracks::{StoredTrack, TRACK_BATCH_ROWS, TrackRow, TrackSource};
+pub use users::MAX_SESSIONS_PER_USER;
 pub use users::UserRow;

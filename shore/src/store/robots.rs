@@ -116,11 +116,20 @@ impl Store {
         Ok(done.rows_affected())
     }
 
-    pub async fn missions(&self, robot_id: &RobotId) -> Result<Vec<Mission>, StoreError> {
+    /// The robot's newest `limit` missions, oldest first.
+    pub async fn missions(
+        &self,
+        robot_id: &RobotId,
+        limit: u32,
+    ) -> Result<Vec<Mission>, StoreError> {
         let rows = sqlx::query_as(
-            "SELECT mission_id, robot_id, started_at_us, ended_at_us FROM missions WHERE robot_id = $1 ORDER BY started_at_us",
+            "SELECT mission_id, robot_id, started_at_us, ended_at_us FROM \
+             (SELECT mission_id, robot_id, started_at_us, ended_at_us FROM missions \
+              WHERE robot_id = $1 ORDER BY started_at_us DESC LIMIT $2) AS newest \
+             ORDER BY started_at_us",
         )
         .bind(robot_id.as_str())
+        .bind(i64::from(limit))
         .fetch_all(&self.pool)
         .await?;
         Ok(rows)

@@ -15,6 +15,9 @@ pub struct UserRow {
     pub created_at_us: i64,
 }
 
+/// Sessions one user may hold: at a login past it, the oldest ends.
+pub const MAX_SESSIONS_PER_USER: u32 = 64;
+
 impl Store {
     /// Creates a user; `false` if the name is taken.
     pub async fn create_user(&self, user: &UserRow) -> Result<bool, StoreError> {
@@ -72,6 +75,9 @@ impl Store {
         Ok(from_db(row.try_get(0)?))
     }
 
+    /// Stores a new session of `username`, and ends the user's expired ones and
+    /// those past the newest [`MAX_SESSIONS_PER_USER`]: every login makes a row, and
+    /// only retention (30 days, or never) deleted them.
     pub async fn create_session(
         &self,
         token_hash: &str,
@@ -79,13 +85,26 @@ impl Store {
         now_us: i64,
         expires_at_us: i64,
     ) -> Result<(), StoreError> {
+        let mut transaction = self.pool.begin().await?;
         sqlx::query("INSERT INTO sessions (token_hash, username, created_at_us, expires_at_us) VALUES ($1, $2, $3, $4)")
             .bind(token_hash)
             .bind(username)
             .bind(now_us)
             .bind(expires_at_us)
-            .execute(&self.pool)
+            .execute(&mut *transaction)
             .await?;
+        sqlx::query(
+            "DELETE FROM sessions WHERE username = $1 AND token_hash <> $2 AND (expires_at_us <= $3 \
+             OR token_hash NOT IN (SELECT token_hash FROM sessions WHERE username = $1 AND token_hash <> $2 \
+             ORDER BY created_at_us DESC, token_hash LIMIT $4))",
+        )
+        .bind(username)
+        .bind(token_hash)
+        .bind(now_us)
+        .bind(i64::from(MAX_SESSIONS_PER_USER - 1))
+        .execute(&mut *transaction)
+        .await?;
+        transaction.commit().await?;
         Ok(())
     }
 
