@@ -1,6 +1,12 @@
-//! Login defences: failed logins limited per client address and per account
-//! (governor's keyed GCRA limiters), and password hashing on a small bounded pool.
+//! Login defences: logins limited per client address and per account (governor's
+//! keyed GCRA limiters), and password hashing on a small bounded pool.
 //!
+//! - **Every login per address**: right or wrong, an address may start
+//!   [`ADDRESS_LOGINS_BURST`] logins at once, then one every [`ADDRESS_LOGIN_EVERY`];
+//!   past that its logins are refused (429) before any hashing. Spent when a login
+//!   starts, so a burst sent at once is cut at the burst too, and an account's own
+//!   credentials (a leaked password, a script gone wrong) cannot keep the hash
+//!   workers busy for everyone else.
 //! - **Per address**: after [`ADDRESS_FAILURES_BURST`] failed logins, an address gets
 //!   one more try every [`ADDRESS_FAILURE_EVERY`]; until then its logins are refused
 //!   (429) before any hashing, so a flood of guesses costs the shore nothing.
@@ -31,6 +37,8 @@ use governor::clock::{Clock, DefaultClock};
 use governor::{DefaultKeyedRateLimiter, Quota};
 use tokio::sync::Semaphore;
 
+pub const ADDRESS_LOGINS_BURST: u32 = 30;
+pub const ADDRESS_LOGIN_EVERY: Duration = Duration::from_secs(2);
 pub const ADDRESS_FAILURES_BURST: u32 = 10;
 pub const ADDRESS_FAILURE_EVERY: Duration = Duration::from_secs(6);
 pub const ACCOUNT_FAILURES_BURST: u32 = 10;
@@ -47,6 +55,8 @@ pub const MAX_TRACKED: usize = 10_000;
 pub enum LoginRefused {
     #[error("too many failed logins from this address; retry in {} s", retry_after.as_secs().max(1))]
     Address { retry_after: Duration },
+    #[error("too many logins from this address; retry in {} s", retry_after.as_secs().max(1))]
+    AddressRate { retry_after: Duration },
     #[error("too many logins of this account at once; retry in {} s", retry_after.as_secs().max(1))]
     Account { retry_after: Duration },
     #[error("the shore is busy checking other logins; retry in a second")]
@@ -58,6 +68,7 @@ impl LoginRefused {
     pub fn reason(&self) -> &'static str {
         match self {
             LoginRefused::Address { .. } => "address",
+            LoginRefused::AddressRate { .. } => "address_rate",
             LoginRefused::Account { .. } => "account",
             LoginRefused::Busy => "busy",
         }
@@ -67,6 +78,7 @@ impl LoginRefused {
 /// The shore's login defences (one per shore).
 pub struct LoginGuard {
     clock: DefaultClock,
+    address_logins: Mutex<DefaultKeyedRateLimiter<IpAddr>>,
     address_failures: Mutex<DefaultKeyedRateLimiter<IpAddr>>,
     account_failures: DefaultKeyedRateLimiter<String>,
     /// Addresses refused until the instant.
@@ -104,8 +116,31 @@ fn address_key(address: IpAddr) -> IpAddr {
     }
 }
 
-fn address_limiter() -> DefaultKeyedRateLimiter<IpAddr> {
-    DefaultKeyedRateLimiter::keyed(quota(ADDRESS_FAILURES_BURST, ADDRESS_FAILURE_EVERY))
+fn address_limiter(burst: u32, every: Duration) -> DefaultKeyedRateLimiter<IpAddr> {
+    DefaultKeyedRateLimiter::keyed(quota(burst, every))
+}
+
+/// Spends one from `address`'s budget in `limiter`, keeping the limiter at most
+/// [`MAX_TRACKED`] addresses (expired ones dropped first; if that is not enough,
+/// every budget starts afresh); the wait until the next one when none is left.
+fn spend(
+    limiter: &Mutex<DefaultKeyedRateLimiter<IpAddr>>,
+    address: IpAddr,
+    burst: u32,
+    every: Duration,
+    clock: &DefaultClock,
+) -> Result<(), Duration> {
+    let mut limiter = lock(limiter);
+    if limiter.len() >= MAX_TRACKED {
+        limiter.retain_recent();
+        limiter.shrink_to_fit();
+        if limiter.len() >= MAX_TRACKED {
+            *limiter = address_limiter(burst, every);
+        }
+    }
+    limiter
+        .check_key(&address)
+        .map_err(|not_until| not_until.wait_time_from(clock.now()))
 }
 
 impl Default for LoginGuard {
@@ -134,7 +169,11 @@ impl LoginGuard {
     pub fn new() -> LoginGuard {
         LoginGuard {
             clock: DefaultClock::default(),
-            address_failures: Mutex::new(address_limiter()),
+            address_logins: Mutex::new(address_limiter(ADDRESS_LOGINS_BURST, ADDRESS_LOGIN_EVERY)),
+            address_failures: Mutex::new(address_limiter(
+                ADDRESS_FAILURES_BURST,
+                ADDRESS_FAILURE_EVERY,
+            )),
             account_failures: DefaultKeyedRateLimiter::keyed(quota(
                 ACCOUNT_FAILURES_BURST,
                 ACCOUNT_FAILURE_EVERY,
@@ -154,6 +193,16 @@ impl LoginGuard {
     ) -> Result<LoginPass, LoginRefused> {
         let now = Instant::now();
         self.check_address(address)?;
+        if let Some(address) = address.map(address_key) {
+            spend(
+                &self.address_logins,
+                address,
+                ADDRESS_LOGINS_BURST,
+                ADDRESS_LOGIN_EVERY,
+                &self.clock,
+            )
+            .map_err(|retry_after| LoginRefused::AddressRate { retry_after })?;
+        }
         let slot = {
             let mut backing_off = lock(&self.backing_off);
             match backing_off.get(username) {
@@ -222,19 +271,14 @@ impl LoginGuard {
     pub fn failed(&self, address: Option<IpAddr>, account: Option<&str>) {
         let now = Instant::now();
         if let Some(address) = address.map(address_key) {
-            let limited = {
-                let mut limiter = lock(&self.address_failures);
-                if limiter.len() >= MAX_TRACKED {
-                    limiter.retain_recent();
-                    limiter.shrink_to_fit();
-                    if limiter.len() >= MAX_TRACKED {
-                        *limiter = address_limiter();
-                    }
-                }
-                limiter.check_key(&address)
-            };
-            if let Err(not_until) = limited {
-                let wait = not_until.wait_time_from(self.clock.now());
+            let limited = spend(
+                &self.address_failures,
+                address,
+                ADDRESS_FAILURES_BURST,
+                ADDRESS_FAILURE_EVERY,
+                &self.clock,
+            );
+            if let Err(wait) = limited {
                 let mut blocked = lock(&self.blocked);
                 if blocked.len() >= MAX_TRACKED {
                     blocked.retain(|_, until| *until > now);
@@ -261,6 +305,7 @@ impl LoginGuard {
     pub fn tracked(&self) -> usize {
         lock(&self.blocked).len()
             + lock(&self.backing_off).len()
+            + lock(&self.address_logins).len()
             + lock(&self.address_failures).len()
             + self.account_failures.len()
     }
@@ -300,6 +345,36 @@ mod tests {
         let refused = guard.admit(Some(attacker), "olga").await.err().unwrap();
         assert_eq!(refused.reason(), "address");
         assert!(guard.admit(Some(owner), "olga").await.is_ok());
+    }
+
+    #[tokio::test]
+    async fn an_address_past_its_login_rate_is_refused_even_with_no_failures() {
+        let guard = LoginGuard::new();
+        let busy: IpAddr = "192.0.2.9".parse().unwrap();
+        for index in 0..ADDRESS_LOGINS_BURST {
+            // Each login right (no failure recorded), and done before the next starts.
+            drop(
+                guard
+                    .admit(Some(busy), "olga")
+                    .await
+                    .unwrap_or_else(|refused| {
+                        panic!("login {index} of the burst refused: {refused}")
+                    }),
+            );
+        }
+        let refused = guard.admit(Some(busy), "olga").await.err().unwrap();
+        assert_eq!(refused.reason(), "address_rate");
+        let LoginRefused::AddressRate { retry_after } = refused else {
+            unreachable!()
+        };
+        assert!(retry_after <= ADDRESS_LOGIN_EVERY, "{retry_after:?}");
+        // The same account from another address is untouched.
+        assert!(
+            guard
+                .admit(Some("192.0.2.10".parse().unwrap()), "olga")
+                .await
+                .is_ok()
+        );
     }
 
     #[tokio::test]

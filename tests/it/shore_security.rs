@@ -638,6 +638,64 @@ async fn password_guessing_is_refused_and_the_owner_still_logs_in() {
     );
 }
 
+/// Right passwords cost a hash too: a burst of correct logins from one address (a
+/// leaked password, a script gone wrong) is cut at the address's login burst before
+/// any hashing, and an operator elsewhere still logs in.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_burst_of_right_logins_from_one_address_is_cut_before_hashing() {
+    use seatrack_shore::login_guard::ADDRESS_LOGINS_BURST;
+    let shore = TestShore::start().await;
+    let address = serve(&shore).await;
+    let url = format!("http://{address}/api/v1/auth/login");
+    let busy = reqwest::Client::new();
+    let burst = 2 * ADDRESS_LOGINS_BURST;
+    let logins = (0..burst).map(|_| {
+        let busy = busy.clone();
+        let url = url.clone();
+        async move {
+            busy.post(&url)
+                .json(&json!({"username": "olga", "password": PASSWORD}))
+                .send()
+                .await
+                .map(|response| response.status())
+        }
+    });
+    let statuses = within(
+        "a burst of right logins",
+        futures_util::future::join_all(logins),
+    )
+    .await;
+    let mut counted = std::collections::BTreeMap::<u16, u32>::new();
+    for status in statuses {
+        *counted.entry(status.unwrap().as_u16()).or_default() += 1;
+    }
+    eprintln!("{burst} concurrent right logins: {counted:?}");
+    // At most the burst was let through to a password check (a refill of one or
+    // two during the burst at most), and every other was refused before it.
+    let refused = counted.get(&429).copied().unwrap_or(0);
+    assert!(refused + 2 >= burst - ADDRESS_LOGINS_BURST, "{counted:?}");
+    assert!(
+        shore
+            .metric("seatrack_shore_logins_total{result=\"address_rate\"}")
+            .await
+            >= u64::from(refused)
+    );
+    let owner = reqwest::Client::builder()
+        .local_address(Some("127.0.0.2".parse().unwrap()))
+        .build()
+        .unwrap();
+    let response = within(
+        "the login from elsewhere",
+        owner
+            .post(&url)
+            .json(&json!({"username": "olga", "password": PASSWORD}))
+            .send(),
+    )
+    .await
+    .unwrap();
+    assert_eq!(response.status(), StatusCode::OK);
+}
+
 /// Slowloris: connections that send half a request head and stall are closed after
 /// the header-read timeout, while a whole request on a new connection is answered.
 /// The header-read timeout is the idle timeout too: hyper starts it whenever it

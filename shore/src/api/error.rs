@@ -133,6 +133,7 @@ impl IntoResponse for ApiError {
             ApiError::TooManyRequests { retry_after }
             | ApiError::LoginRefused(
                 crate::login_guard::LoginRefused::Address { retry_after }
+                | crate::login_guard::LoginRefused::AddressRate { retry_after }
                 | crate::login_guard::LoginRefused::Account { retry_after },
             ) => Some(*retry_after),
             ApiError::LoginRefused(crate::login_guard::LoginRefused::Busy) => {
