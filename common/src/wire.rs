@@ -121,6 +121,46 @@ pub fn decode<T: WireMessage>(bytes: &[u8]) -> Result<T, WireError> {
     serde_json::from_slice(bytes).map_err(|source| WireError::Malformed { message, source })
 }
 
+/// Cuts `text` to at most `max` bytes, on a character boundary: how a string from
+/// the network is kept to a bound where it is stored or passed on.
+pub fn cut(text: &mut String, max: usize) {
+    if text.len() > max {
+        let mut end = max;
+        while !text.is_char_boundary(end) {
+            end -= 1;
+        }
+        text.truncate(end);
+    }
+}
+
+/// Deserializers that refuse what JSON can carry but a finite `f32` cannot hold:
+/// serde reads `1e39` into an `f32` as infinity, and serde_json writes infinity back
+/// as `null`, which no reader then parses. A message with one is malformed, refused
+/// where it arrives, rather than stored and found unreadable later.
+mod finite {
+    use serde::{Deserialize, Deserializer, de::Error};
+
+    pub fn f32<'de, D: Deserializer<'de>>(deserializer: D) -> Result<f32, D::Error> {
+        let value = f32::deserialize(deserializer)?;
+        if value.is_finite() {
+            Ok(value)
+        } else {
+            Err(D::Error::custom(
+                "a number outside the range of a 32-bit float",
+            ))
+        }
+    }
+
+    pub fn option_f32<'de, D: Deserializer<'de>>(deserializer: D) -> Result<Option<f32>, D::Error> {
+        match Option::<f32>::deserialize(deserializer)? {
+            Some(value) if !value.is_finite() => Err(D::Error::custom(
+                "a number outside the range of a 32-bit float",
+            )),
+            value => Ok(value),
+        }
+    }
+}
+
 // ---------------------------------------------------------------------------
 // Geometry
 
@@ -134,9 +174,13 @@ pub struct ImageSize {
 /// An axis-aligned box in image pixels, origin top-left, `x`/`y` its top-left corner.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct BoxPx {
+    #[serde(deserialize_with = "finite::f32")]
     pub x: f32,
+    #[serde(deserialize_with = "finite::f32")]
     pub y: f32,
+    #[serde(deserialize_with = "finite::f32")]
     pub width: f32,
+    #[serde(deserialize_with = "finite::f32")]
     pub height: f32,
 }
 
@@ -145,9 +189,13 @@ pub struct BoxPx {
 /// the operator's clicks arrive in whatever the streamed frame's scale.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct BoxNorm {
+    #[serde(deserialize_with = "finite::f32")]
     pub x: f32,
+    #[serde(deserialize_with = "finite::f32")]
     pub y: f32,
+    #[serde(deserialize_with = "finite::f32")]
     pub width: f32,
+    #[serde(deserialize_with = "finite::f32")]
     pub height: f32,
 }
 
@@ -196,7 +244,9 @@ impl BoxNorm {
 /// Image-plane velocity of a box centre, in pixels per second.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct VelocityPx {
+    #[serde(deserialize_with = "finite::f32")]
     pub x_px_s: f32,
+    #[serde(deserialize_with = "finite::f32")]
     pub y_px_s: f32,
 }
 
@@ -228,6 +278,7 @@ pub struct Track {
     /// `debris`, ...), or `region` for an operator-drawn region.
     pub class: String,
     /// 0..1: detector confidence, or tracker confidence for the locked track.
+    #[serde(deserialize_with = "finite::f32")]
     pub confidence: f32,
     pub bbox_in_image: BoxPx,
     pub bbox_norm: BoxNorm,
@@ -351,18 +402,24 @@ pub enum LinkState {
 /// Battery as reported by the MCU.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Battery {
+    #[serde(deserialize_with = "finite::f32")]
     pub voltage_v: f32,
     /// 0..100 estimated from voltage, if the pack is known.
+    #[serde(default, deserialize_with = "finite::option_f32")]
     pub percent: Option<f32>,
 }
 
 /// Rates of the edge's stages over the last second, frames per second.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct StageRates {
+    #[serde(deserialize_with = "finite::f32")]
     pub capture_fps: f32,
+    #[serde(deserialize_with = "finite::f32")]
     pub detect_fps: f32,
+    #[serde(deserialize_with = "finite::f32")]
     pub track_fps: f32,
     /// JPEG frames sent to the shore.
+    #[serde(deserialize_with = "finite::f32")]
     pub stream_fps: f32,
 }
 
@@ -440,8 +497,10 @@ pub struct McuStatus {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ControllerOutput {
     /// -1..1 of the mode's maximum yaw rate; positive turns right (clockwise from above).
+    #[serde(deserialize_with = "finite::f32")]
     pub yaw_rate: f32,
     /// -1..1 of the mode's maximum forward speed.
+    #[serde(deserialize_with = "finite::f32")]
     pub forward_speed: f32,
     /// Whether the controller is driving (a target is locked and nothing stops it).
     pub engaged: bool,
@@ -451,10 +510,12 @@ pub struct ControllerOutput {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct StreamSettings {
     /// Most frames per second sent; 0 pauses the stream.
+    #[serde(deserialize_with = "finite::f32")]
     pub max_fps: f32,
     /// JPEG quality, 1..100.
     pub jpeg_quality: u8,
     /// Scale of the sent image relative to the captured one, (0, 1].
+    #[serde(deserialize_with = "finite::f32")]
     pub scale: f32,
     /// Byte-rate budget of the JPEG payloads, kbit/s (1000 bit/s); 0 is no budget.
     /// A frame that does not fit is skipped. Absent in older messages (read as 0).

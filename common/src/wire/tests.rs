@@ -126,6 +126,48 @@ fn malformed_payloads_are_typed_errors() {
     }
 }
 
+/// serde reads a number past `f32::MAX` as infinity and serde_json writes that
+/// back as `null`: a message carrying one would be stored and then be unreadable.
+#[test]
+fn a_number_too_large_for_a_float_is_malformed() {
+    let tracks = [
+        ("\"confidence\": 0.91", "\"confidence\": 1e39"),
+        ("\"x_px_s\": -12.5", "\"x_px_s\": -1e39"),
+    ];
+    for (from, to) in tracks {
+        let json = example("TrackUpdate").replacen(from, to, 1);
+        assert_ne!(json, example("TrackUpdate"), "{from}");
+        let error = decode::<TrackUpdate>(json.as_bytes()).unwrap_err();
+        assert!(
+            matches!(error, WireError::Malformed { .. }),
+            "{to}: {error}"
+        );
+        assert!(error.to_string().contains("32-bit float"), "{error}");
+    }
+    let statuses = [
+        ("\"voltage_v\": 11.7", "\"voltage_v\": 1e39"),
+        ("\"percent\": 64.0", "\"percent\": 1e40"),
+        ("\"yaw_rate\": -0.12", "\"yaw_rate\": 1e39"),
+        ("\"max_fps\": 10.0", "\"max_fps\": 1e39"),
+    ];
+    for (from, to) in statuses {
+        let json = example("RobotStatus").replacen(from, to, 1);
+        assert_ne!(json, example("RobotStatus"), "{from}");
+        let error = decode::<RobotStatus>(json.as_bytes()).unwrap_err();
+        assert!(
+            matches!(error, WireError::Malformed { .. }),
+            "{to}: {error}"
+        );
+    }
+    // The largest finite value still reads, and a battery without a percentage too.
+    let json = example("TrackUpdate").replacen("\"confidence\": 0.91", "\"confidence\": 3.4e38", 1);
+    assert!(decode::<TrackUpdate>(json.as_bytes()).is_ok());
+    let json = example("RobotStatus").replacen(", \"percent\": 64.0", "", 1);
+    assert_ne!(json, example("RobotStatus"));
+    let status = decode::<RobotStatus>(json.as_bytes()).unwrap();
+    assert_eq!(status.battery.map(|b| b.percent), Some(None));
+}
+
 #[test]
 fn a_mistyped_field_names_itself() {
     let json = example("TrackUpdate").replace("\"frame_seq\": 1207", "\"frame_seq\": \"x\"");

@@ -146,20 +146,9 @@ pub fn classify(payload: &[u8], robot_id: &RobotId, now_us: i64, max_age: Durati
 /// fill the journal and evict history (nor make one record larger than a page of
 /// the journal's replies).
 fn rejected(mut command: Command, rejection: Rejection) -> Intake {
-    cut(&mut command.command_id, wire::MAX_COMMAND_ID_BYTES);
-    cut(&mut command.issued_by, MAX_ISSUED_BY_LEN);
+    wire::cut(&mut command.command_id, wire::MAX_COMMAND_ID_BYTES);
+    wire::cut(&mut command.issued_by, MAX_ISSUED_BY_LEN);
     Intake::Rejected { command, rejection }
-}
-
-/// Cuts `text` to at most `max` bytes, on a character boundary.
-fn cut(text: &mut String, max: usize) {
-    if text.len() > max {
-        let mut end = max;
-        while !text.is_char_boundary(end) {
-            end -= 1;
-        }
-        text.truncate(end);
-    }
 }
 
 /// [`classify`], then a replay check against `recent`: a command that passed every

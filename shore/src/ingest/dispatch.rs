@@ -287,6 +287,9 @@ impl Dispatch {
     }
 }
 
+/// The most bytes of a robot's `last_mode_error` an `mcu_mode_refused` event quotes.
+pub const MAX_MODE_ERROR_BYTES: usize = 256;
+
 /// The fleet events a change of the MCU link's state is worth (`mcu_health`,
 /// `mcu_reboot`, `mcu_mode_refused`), from the previous status to `now`. The first
 /// status of a robot raises an event only if its link is not healthy.
@@ -325,6 +328,10 @@ pub fn mcu_events(
     if let Some(error) = &now.last_mode_error
         && previous.is_none_or(|p| p.last_mode_error.is_none())
     {
+        // The robot's own words: kept to a bound in the fleet log and on every
+        // dashboard (a status may be up to the wire's 1 MiB).
+        let mut error = error.clone();
+        wire::cut(&mut error, MAX_MODE_ERROR_BYTES);
         let wanted = now
             .mode_wanted
             .map_or("stopped".to_owned(), |m| format!("{m:?}").to_lowercase());
@@ -412,6 +419,23 @@ mod tests {
         assert!(
             kinds(Some(&refused), &still_refused).is_empty(),
             "one event per run of failures, not per failure"
+        );
+        // The robot's error text is quoted to a bound, on a character boundary.
+        let long = mcu(serde_json::json!({
+            "mode_wanted": "water", "reconciled": false, "mode_failures": 1,
+            "last_mode_error": "é".repeat(100_000)
+        }));
+        let events = mcu_events(Some(&healthy), &long);
+        assert_eq!(events[0].0, "mcu_mode_refused");
+        assert!(
+            events[0].1.len() < super::MAX_MODE_ERROR_BYTES + 200,
+            "{} bytes",
+            events[0].1.len()
+        );
+        assert!(
+            events[0]
+                .1
+                .contains(&"é".repeat(super::MAX_MODE_ERROR_BYTES / 2))
         );
         // An older edge (no health field) raises nothing.
         let old: McuStatus = serde_json::from_value(serde_json::json!({
