@@ -680,6 +680,74 @@ async fn recorded_frames_are_capped_and_replayable() {
     assert_eq!(recorded.bytes.to_vec(), jpeg(4));
 }
 
+/// The recording cap counts what is stored: a robot repeating one frame's metadata
+/// (its file is kept, the repeats add nothing), and frames retention deleted behind
+/// the recorder's back, never make it delete another robot's frames under the cap.
+#[tokio::test(flavor = "multi_thread")]
+async fn the_recording_cap_counts_only_what_is_stored() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open_sqlite_in(dir.path()).await.unwrap();
+    let mut options = test_options(dir.path());
+    options.ingest.record_frames_every = Some(Duration::from_micros(1));
+    let unit = jpeg(0).len() as u64;
+    options.ingest.record_frames_max_bytes = 3 * unit;
+    let shore = TestShore::start_with(store, dir, Some(options)).await;
+    let store = shore.store.clone();
+    let mut witness = shore.robot("rec-a").await;
+    witness.ready(&shore).await;
+    let mut repeater = shore.robot("rec-b").await;
+    repeater.ready(&shore).await;
+    let recorded = async |robot: &RobotId| {
+        let frames = store.frames(robot, Default::default(), 100).await.unwrap();
+        frames.iter().map(|f| f.frame_seq).collect::<Vec<_>>()
+    };
+    // Frames are recorded in the order they arrive, one task: once a later frame
+    // of the robot is recorded, everything it sent before has been handled.
+    let put_and_wait = async |robot: &crate::shore_support::SimRobot,
+                              frame_seq: u64,
+                              captured_at_us: i64,
+                              marker: u8| {
+        robot
+            .put_frame_at(frame_seq, captured_at_us, jpeg(marker))
+            .await;
+        let id = robot.robot_id.clone();
+        wait_until("the frame recorded", async || {
+            recorded(&id).await.contains(&(frame_seq as i64))
+        })
+        .await;
+    };
+
+    // 1. Retention deletes frames without telling the recorder.
+    for frame_seq in 1..=3 {
+        put_and_wait(&witness, frame_seq, 1_000 + frame_seq as i64, 1).await;
+    }
+    let (_, purged) = store
+        .purge_before(seatrack_common::time::now_us() + 1)
+        .await
+        .unwrap();
+    assert_eq!(purged.len(), 3);
+    put_and_wait(&witness, 4, 2_000, 4).await;
+
+    // 2. One frame's metadata sent over and over, then a new frame.
+    for marker in 5..=9 {
+        repeater.put_frame_at(1, 3_000, jpeg(marker)).await;
+    }
+    put_and_wait(&repeater, 2, 3_001, 10).await;
+
+    // 3 units stored (witness 4, repeater 1 and 2): at the cap, not over it.
+    assert_eq!(recorded(&witness.robot_id).await, vec![4]);
+    assert_eq!(recorded(&repeater.robot_id).await, vec![1, 2]);
+    assert_eq!(store.frames_bytes().await.unwrap(), 3 * unit);
+    // The first of the repeated frames is the one kept.
+    let first = store
+        .frames(&repeater.robot_id, Default::default(), 1)
+        .await
+        .unwrap()
+        .remove(0);
+    let file = std::fs::read(shore.running().state.frames_dir.join(&first.path)).unwrap();
+    assert_eq!(file, jpeg(5));
+}
+
 type Wiretap =
     zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
 const PROBE_KEY: &str = "seatrack/probe/cmd";

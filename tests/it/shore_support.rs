@@ -557,10 +557,15 @@ impl SimRobot {
     }
 
     pub async fn put_frame(&self, frame_seq: u64, jpeg: Vec<u8>) {
+        self.put_frame_at(frame_seq, now_us(), jpeg).await;
+    }
+
+    /// A frame whose metadata says it was captured at `captured_at_us`.
+    pub async fn put_frame_at(&self, frame_seq: u64, captured_at_us: i64, jpeg: Vec<u8>) {
         let meta = wire::FrameMeta {
             robot_id: self.robot_id.clone(),
             frame_seq,
-            captured_at_us: now_us(),
+            captured_at_us,
             image: ImageSize {
                 width_px: 320,
                 height_px: 240,

@@ -150,16 +150,6 @@ impl Recorder {
             frame.meta.robot_id, frame.meta.captured_at_us, frame.meta.frame_seq
         );
         let path = self.frames_dir.join(&relative);
-        let jpeg = frame.jpeg.clone();
-        let write_path = path.clone();
-        tokio::task::spawn_blocking(move || {
-            if let Some(parent) = write_path.parent() {
-                std::fs::create_dir_all(parent)?;
-            }
-            std::fs::write(&write_path, &jpeg)
-        })
-        .await?
-        .map_err(|source| RecordError::Write { path, source })?;
         let record = FrameRecord {
             robot_id: frame.meta.robot_id.to_string(),
             captured_at_us: frame.meta.captured_at_us,
@@ -171,7 +161,30 @@ impl Recorder {
         self.store
             .touch_robot(&frame.meta.robot_id, frame.received_at_us)
             .await?;
-        self.store.insert_frame(&record).await?;
+        // Indexed first: a frame the robot already sent under this capture time and
+        // frame_seq (a repeat, or an attacker's) keeps its file, and adds nothing to
+        // the bytes counted against the cap.
+        if !self.store.insert_frame(&record).await? {
+            return Ok(());
+        }
+        let jpeg = frame.jpeg.clone();
+        let write_path = path.clone();
+        let written = tokio::task::spawn_blocking(move || {
+            if let Some(parent) = write_path.parent() {
+                std::fs::create_dir_all(parent)?;
+            }
+            std::fs::write(&write_path, &jpeg)
+        })
+        .await;
+        let written = match written {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(source)) => Err(RecordError::Write { path, source }),
+            Err(join) => Err(RecordError::Task(join)),
+        };
+        if let Err(error) = written {
+            self.store.delete_frame(&record).await?;
+            return Err(error);
+        }
         let over = {
             let mut state = self.state();
             state.total_bytes += frame.jpeg.len() as u64;
@@ -184,6 +197,9 @@ impl Recorder {
     }
 
     async fn enforce_cap(&self) -> Result<(), StoreError> {
+        // The count kept here is a hint: retention deletes frames without telling
+        // it. Before deleting anything, take the true total from the index.
+        self.load_total().await?;
         loop {
             if self.state().total_bytes <= self.max_bytes {
                 return Ok(());

@@ -20,8 +20,10 @@ pub struct FrameRecord {
 }
 
 impl Store {
-    pub async fn insert_frame(&self, frame: &FrameRecord) -> Result<(), StoreError> {
-        sqlx::query(
+    /// Indexes a recorded frame; false (and nothing changed) when the robot already
+    /// has a frame of that capture time and `frame_seq`: the first one stays.
+    pub async fn insert_frame(&self, frame: &FrameRecord) -> Result<bool, StoreError> {
+        let inserted = sqlx::query(
             "INSERT INTO frames (robot_id, captured_at_us, frame_seq, path, size_bytes, received_at_us) \
              VALUES ($1, $2, $3, $4, $5, $6) \
              ON CONFLICT (robot_id, captured_at_us, frame_seq) DO NOTHING",
@@ -33,8 +35,9 @@ impl Store {
         .bind(frame.size_bytes)
         .bind(frame.received_at_us)
         .execute(&self.pool)
-        .await?;
-        Ok(())
+        .await?
+        .rows_affected();
+        Ok(inserted == 1)
     }
 
     pub async fn frames(
@@ -59,15 +62,12 @@ impl Store {
 
     /// Total bytes of recorded frames.
     pub async fn frames_bytes(&self) -> Result<u64, StoreError> {
-        // SUM over BIGINT is NUMERIC in PostgreSQL, which `Any` cannot decode: sum here.
-        let rows = sqlx::query("SELECT size_bytes FROM frames")
-            .fetch_all(&self.pool)
+        // SUM over BIGINT is NUMERIC in PostgreSQL, which `Any` cannot decode: cast
+        // back (a sum past i64 would be 8 EiB of frames).
+        let row = sqlx::query("SELECT CAST(COALESCE(SUM(size_bytes), 0) AS BIGINT) FROM frames")
+            .fetch_one(&self.pool)
             .await?;
-        let mut total = 0u64;
-        for row in &rows {
-            total += from_db(row.try_get(0)?);
-        }
-        Ok(total)
+        Ok(from_db(row.try_get(0)?))
     }
 
     /// The `count` oldest recorded frames (to enforce the recording cap).
