@@ -202,6 +202,54 @@ async fn track_history_pages_by_time_and_seq(store: Store) {
         .await
         .unwrap();
     assert!(other.is_empty());
+
+    // A page cut by its limit says more may follow; the last one does not.
+    let cut = store
+        .track_page(&r1, range, None, 4, usize::MAX)
+        .await
+        .unwrap();
+    assert!(cut.more && cut.rows.len() == 4);
+    let last = store
+        .track_page(&r1, range, Some(23), 100, usize::MAX)
+        .await
+        .unwrap();
+    assert!(!last.more && last.rows.len() == 6);
+
+    // Large updates (a robot's may be up to the wire's 1 MiB each): a page ends once
+    // its rows reach the byte budget, with the row that reached it, and says more
+    // may follow; the next page goes on from its last row.
+    let many: Vec<u32> = (0..200).collect();
+    let big: Vec<TrackRow> = (101..=105)
+        .map(|seq| {
+            TrackRow::from_update(&track_update(&r1, seq, &many), 5, TrackSource::Live).unwrap()
+        })
+        .collect();
+    let size = big[0].body.len();
+    assert!(size > 20_000, "{size}");
+    store.insert_tracks(&big).await.unwrap();
+    let seqs = |rows: &[seatrack_shore::store::StoredTrack]| -> Vec<u64> {
+        rows.iter().map(|t| t.seq).collect()
+    };
+    let page = store
+        .track_page(&r1, TimeRange::default(), Some(100), 100, 2 * size + 1)
+        .await
+        .unwrap();
+    assert_eq!(seqs(&page.rows), [101, 102, 103]);
+    assert!(page.more);
+    assert_eq!(page.rows[0].update.tracks.len(), 200);
+    let page = store
+        .track_page(&r1, TimeRange::default(), Some(103), 100, 2 * size + 1)
+        .await
+        .unwrap();
+    assert_eq!(seqs(&page.rows), [104, 105]);
+    assert!(!page.more);
+    // A budget smaller than one row still gives that row.
+    let page = store
+        .track_page(&r1, TimeRange::default(), Some(100), 100, 1)
+        .await
+        .unwrap();
+    assert_eq!(seqs(&page.rows), [101]);
+    assert!(page.more);
 }
 
 async fn missions_and_backfill_cursor(store: Store) {

@@ -19,13 +19,17 @@ use super::auth::AuthUser;
 use super::error::{ApiError, ApiPath, ApiQuery, ErrorBody};
 use super::state::AppState;
 use crate::fleet::RobotSnapshot;
-use crate::store::{Store, TimeRange};
+use crate::store::{Store, TimeRange, TrackRows};
 
 /// Default and largest page of history.
 pub const DEFAULT_LIMIT: u32 = 1000;
 pub const MAX_LIMIT: u32 = 10_000;
 /// Rows per database page while streaming an export.
 const EXPORT_PAGE: u32 = 2000;
+/// Most bytes of stored track JSON read for one page of history or of an export
+/// (`Store::track_page`): 10 000 updates of a few tracks each fit, 10 000 of the
+/// wire's largest (1 MiB) would not.
+pub const PAGE_BYTES: usize = 16 << 20;
 
 /// `limit` as a list takes it: [`DEFAULT_LIMIT`] when absent, 400 outside 1..[`MAX_LIMIT`].
 pub fn checked_limit(limit: Option<u32>) -> Result<u32, ApiError> {
@@ -255,7 +259,7 @@ pub struct TrackPage {
     pub robot_id: String,
     /// `TrackUpdate` wire messages (docs/protocol.md), by `seq`.
     #[schema(value_type = Vec<Object>)]
-    pub updates: Vec<serde_json::Value>,
+    pub updates: Vec<TrackUpdate>,
     /// Pass as `after_seq` for the next page; `null` when this page is the last.
     pub next_after_seq: Option<u64>,
 }
@@ -272,19 +276,22 @@ pub async fn tracks(
 ) -> Result<axum::Json<TrackPage>, ApiError> {
     let robot_id = parse_robot_id(&robot_id)?;
     let limit = query.limit()?;
-    let rows = state
+    let page = state
         .store
-        .tracks(&robot_id, query.range()?, query.after_seq()?, limit)
+        .track_page(
+            &robot_id,
+            query.range()?,
+            query.after_seq()?,
+            limit,
+            PAGE_BYTES,
+        )
         .await?;
-    let next_after_seq = if rows.len() as u32 == limit {
-        rows.last().map(|row| row.seq)
+    let next_after_seq = if page.more {
+        page.rows.last().map(|row| row.seq)
     } else {
         None
     };
-    let updates = rows
-        .iter()
-        .filter_map(|row| serde_json::to_value(&row.update).ok())
-        .collect();
+    let updates = page.rows.into_iter().map(|row| row.update).collect();
     Ok(axum::Json(TrackPage {
         robot_id: robot_id.to_string(),
         updates,
@@ -346,9 +353,12 @@ pub async fn export_tracks(
             let robot_id = robot_id.clone();
             async move {
                 let (store, after) = cursor?;
-                match store.tracks(&robot_id, range, after, EXPORT_PAGE).await {
-                    Ok(rows) if rows.is_empty() => None,
-                    Ok(rows) => {
+                match store
+                    .track_page(&robot_id, range, after, EXPORT_PAGE, PAGE_BYTES)
+                    .await
+                {
+                    Ok(page) if page.rows.is_empty() => None,
+                    Ok(TrackRows { rows, more }) => {
                         let last = rows.last().map(|row| row.seq);
                         let mut chunk = String::new();
                         for row in &rows {
@@ -362,11 +372,7 @@ pub async fn export_tracks(
                                 }
                             }
                         }
-                        let next = if rows.len() as u32 == EXPORT_PAGE {
-                            Some((store, last))
-                        } else {
-                            None
-                        };
+                        let next = if more { Some((store, last)) } else { None };
                         Some((Ok(Bytes::from(chunk)), next))
                     }
                     Err(error) => Some((Err(std::io::Error::other(error.to_string())), None)),

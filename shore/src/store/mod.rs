@@ -30,6 +30,6 @@ pub use events::EventRecord;
 pub use frames::FrameRecord;
 pub use retention::Purged;
 pub use robots::{Mission, RobotRow};
-pub use tracks::{StoredTrack, TRACK_BATCH_ROWS, TrackRow, TrackSource};
+pub use tracks::{StoredTrack, TRACK_BATCH_ROWS, TrackRow, TrackRows, TrackSource};
 pub use users::MAX_SESSIONS_PER_USER;
 pub use users::UserRow;

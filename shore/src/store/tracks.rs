@@ -72,6 +72,14 @@ impl TrackRow {
     }
 }
 
+/// A page of stored track rows.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackRows {
+    pub rows: Vec<StoredTrack>,
+    /// The page was cut by its limit or its size: ask again after its last `seq`.
+    pub more: bool,
+}
+
 /// A stored track row, read back.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StoredTrack {
@@ -169,12 +177,31 @@ impl Store {
         after_seq: Option<u64>,
         limit: u32,
     ) -> Result<Vec<StoredTrack>, StoreError> {
+        Ok(self
+            .track_page(robot_id, range, after_seq, limit, usize::MAX)
+            .await?
+            .rows)
+    }
+
+    /// [`Store::tracks`], ending the page early once its rows' stored JSON reaches
+    /// `max_bytes` (it always holds one row, if any is left): a robot's updates
+    /// may be up to the wire's 1 MiB each, and a page of 10 000 of them would be
+    /// read, decoded and answered in memory at once.
+    pub async fn track_page(
+        &self,
+        robot_id: &RobotId,
+        range: TimeRange,
+        after_seq: Option<u64>,
+        limit: u32,
+        max_bytes: usize,
+    ) -> Result<TrackRows, StoreError> {
+        use futures_util::TryStreamExt;
         let (from_us, to_us) = range.bounds();
         let after = match after_seq {
             Some(seq) => to_db("after_seq", seq)?,
             None => -1,
         };
-        let rows = sqlx::query(
+        let query = sqlx::query(
             "SELECT seq, received_at_us, source, body FROM tracks \
              WHERE robot_id = $1 AND captured_at_us >= $2 AND captured_at_us <= $3 AND seq > $4 \
              ORDER BY seq LIMIT $5",
@@ -183,10 +210,26 @@ impl Store {
         .bind(from_us)
         .bind(to_us)
         .bind(after)
-        .bind(i64::from(limit))
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(stored_track).collect()
+        .bind(i64::from(limit));
+        let mut found = query.fetch(&self.pool);
+        let mut page = TrackRows {
+            rows: Vec::new(),
+            more: false,
+        };
+        let mut bytes = 0usize;
+        while let Some(row) = found.try_next().await? {
+            let (track, body_bytes) = stored_track(&row)?;
+            page.rows.push(track);
+            bytes = bytes.saturating_add(body_bytes);
+            if bytes >= max_bytes {
+                // Cut by size: more may follow (a cut at the last row costs the
+                // client one empty page).
+                page.more = true;
+                return Ok(page);
+            }
+        }
+        page.more = page.rows.len() as u64 == u64::from(limit);
+        Ok(page)
     }
 
     /// Every stored sequence number of `robot_id`, ascending (for completeness checks).
@@ -285,18 +328,20 @@ fn track_conflict_sql(rows: usize, backend: Backend) -> String {
     sql
 }
 
-fn stored_track(row: &AnyRow) -> Result<StoredTrack, StoreError> {
+/// A stored track row and the bytes of its stored JSON.
+fn stored_track(row: &AnyRow) -> Result<(StoredTrack, usize), StoreError> {
     let body: String = row.try_get(3)?;
     let update = wire::decode::<TrackUpdate>(body.as_bytes()).map_err(|e| StoreError::Corrupt {
         what: "track row",
         detail: e.to_string(),
     })?;
-    Ok(StoredTrack {
+    let track = StoredTrack {
         seq: from_db(row.try_get(0)?),
         received_at_us: row.try_get(1)?,
         source: row.try_get::<String, _>(2)?.parse()?,
         update,
-    })
+    };
+    Ok((track, body.len()))
 }
 
 #[cfg(test)]
