@@ -897,6 +897,58 @@ async fn an_idle_stream_to_a_client_that_stopped_reading_is_let_go() {
     .await;
 }
 
+/// A stream of a robot that has sent no frame yet still writes (empty lines of the
+/// multipart preamble) while idle, so that a viewer gone from the network is found
+/// by the write and TCP timeouts; before, it wrote nothing until the first frame,
+/// and a stream opened to a silent robot lasted as long as its session.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_stream_of_a_robot_without_frames_still_writes_while_idle() {
+    use tokio::io::AsyncReadExt;
+    let shore = TestShore::start_configured(|options| {
+        options.api.limits.stream_idle_repeat = Duration::from_millis(20);
+    })
+    .await;
+    let address = serve(&shore).await;
+    let mut robot = shore.robot("cam-6").await;
+    robot.ready(&shore).await;
+    let viewer = shore.token("vic").await;
+    let mut tcp = sent(
+        address,
+        format!(
+            "GET /api/v1/robots/cam-6/mjpeg HTTP/1.1\r\nHost: shore\r\nAuthorization: Bearer {viewer}\r\nConnection: close\r\n\r\n"
+        )
+        .as_bytes(),
+    )
+    .await;
+    let mut read = Vec::new();
+    let mut buffer = [0u8; 4096];
+    // The head, then chunks of the body: chunked encoding, each an empty line.
+    let body_at = |read: &[u8]| {
+        read.windows(4)
+            .position(|w| w == b"\r\n\r\n")
+            .map(|at| at + 4)
+    };
+    while body_at(&read).is_none_or(|at| read.len() < at + 3 * b"2\r\n\r\n\r\n".len()) {
+        let n = within("bytes of the idle stream", tcp.read(&mut buffer))
+            .await
+            .unwrap();
+        assert!(n > 0, "closed: {}", String::from_utf8_lossy(&read));
+        read.extend_from_slice(&buffer[..n]);
+    }
+    let text = String::from_utf8_lossy(&read);
+    assert!(text.starts_with("HTTP/1.1 200"), "{text}");
+    assert!(!text.contains("image/jpeg\r\nContent-Length"), "{text}");
+    // The robot's first frame then comes as the stream's first part.
+    robot.put_frame(1, jpeg(1)).await;
+    while !String::from_utf8_lossy(&read).contains("Content-Type: image/jpeg") {
+        let n = within("the first frame", tcp.read(&mut buffer))
+            .await
+            .unwrap();
+        assert!(n > 0, "closed");
+        read.extend_from_slice(&buffer[..n]);
+    }
+}
+
 /// A request whose body stops coming is answered 408 once the body-read timeout
 /// has passed, and counted; before, a body trickled (or never finished) held its
 /// connection for as long as the client liked, as a slow head did before the

@@ -498,7 +498,8 @@ pub const MJPEG_BOUNDARY: &str = "seatrackframe";
 /// The robot's frames as an MJPEG stream (`multipart/x-mixed-replace`), latest-only:
 /// a slow viewer skips frames, it never queues them. While the robot sends none,
 /// the latest is sent again every `ServeLimits::stream_idle_repeat` (10 s), so the
-/// write timeout finds a viewer that has gone. The stream is a live
+/// write timeout finds a viewer that has gone; before the robot's first frame, an
+/// empty line of the multipart preamble is, for the same reason. The stream is a live
 /// connection of its session, as a websocket is: logout or a password reset ends
 /// it.
 #[utoipa::path(get, path = "/api/v1/robots/{robot_id}/mjpeg", tag = "live", params(("robot_id" = String, Path)),
@@ -520,18 +521,29 @@ pub async fn mjpeg(
     let live = super::auth::live_connection(&state, &user, &headers).await?;
     let closed = live.closed.clone();
     let repeat_every = state.options.limits.stream_idle_repeat;
-    let parts = futures_util::stream::unfold((watch, live), move |(mut watch, live)| async move {
+    let parts = futures_util::stream::unfold(
+        (watch, live, false),
+        move |(mut watch, live, mut sent_a_frame)| async move {
         loop {
-            let frame = match tokio::time::timeout(repeat_every, watch.changed()).await {
+            let (frame, idle) = match tokio::time::timeout(repeat_every, watch.changed()).await {
                 Ok(changed) => {
                     changed.ok()?;
-                    watch.borrow_and_update().clone()
+                    (watch.borrow_and_update().clone(), false)
                 }
                 // Idle: the latest frame again, so that a client which has gone
                 // is found by the write timeout (`http::STREAM_IDLE_REPEAT`).
-                Err(_) => watch.borrow().clone(),
+                Err(_) => (watch.borrow().clone(), true),
             };
+            if frame.is_none() && idle && !sent_a_frame {
+                // No frame from the robot yet: an empty line of the multipart
+                // preamble (which readers ignore), for the same reason.
+                return Some((
+                    Ok(Bytes::from_static(b"\r\n")),
+                    (watch, live, sent_a_frame),
+                ));
+            }
             if let Some(frame) = frame {
+                sent_a_frame = true;
                 let mut part = format!(
                     "--{MJPEG_BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {}\r\nX-Captured-At-Us: {}\r\n\r\n",
                     frame.jpeg.len(),
@@ -540,7 +552,10 @@ pub async fn mjpeg(
                 .into_bytes();
                 part.extend_from_slice(&frame.jpeg);
                 part.extend_from_slice(b"\r\n");
-                return Some((Ok::<_, Infallible>(Bytes::from(part)), (watch, live)));
+                return Some((
+                    Ok::<_, Infallible>(Bytes::from(part)),
+                    (watch, live, sent_a_frame),
+                ));
             }
         }
     })
