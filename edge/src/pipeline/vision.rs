@@ -52,6 +52,50 @@ struct Rates {
     captured_dropped_at: u64,
 }
 
+/// Answers one operator request between frames: a selection or release at once, a
+/// region queued for the next frame (`pending_region`), or refused when the camera
+/// has sent nothing for `waited`. A request whose asker gave up
+/// (`VISION_ANSWER_TIMEOUT`) has been refused to the operator already: it is not
+/// applied, so the robot does what its ack said.
+fn answer_request(
+    core: &mut VisionCore,
+    request: VisionRequest,
+    waited: Duration,
+    pending_region: &mut Vec<(BoxNorm, Reply)>,
+) {
+    match request {
+        VisionRequest::SelectTrack(_, reply)
+        | VisionRequest::SelectRegion(_, reply)
+        | VisionRequest::Release(reply)
+            if reply.is_closed() => {}
+        VisionRequest::SelectTrack(track_id, reply) => {
+            let answer = core
+                .select_track(track_id)
+                .map_err(|error| Rejection::new(RejectReason::UnknownTrack, error.to_string()));
+            let _ = reply.send(answer);
+        }
+        // A region starts on the next frame; with none for a while (a stalled
+        // camera) it is refused now rather than left waiting.
+        VisionRequest::SelectRegion(region, reply) => {
+            if waited > VISION_ANSWER_TIMEOUT {
+                let _ = reply.send(Err(Rejection::new(
+                    RejectReason::Unavailable,
+                    format!(
+                        "no frame from the camera for {:.1} s: a region starts on one",
+                        waited.as_secs_f64()
+                    ),
+                )));
+            } else {
+                pending_region.push((region, reply));
+            }
+        }
+        VisionRequest::Release(reply) => {
+            core.release();
+            let _ = reply.send(Ok(()));
+        }
+    }
+}
+
 pub(super) fn vision_loop(
     mut ctx: VisionContext,
     frames: std_mpsc::Receiver<Captured>,
@@ -81,34 +125,12 @@ pub(super) fn vision_loop(
     while !stop.load(Ordering::SeqCst) {
         // Requests between frames: selections apply to the next frame.
         while let Ok(request) = requests.try_recv() {
-            match request {
-                VisionRequest::SelectTrack(track_id, reply) => {
-                    let answer = core.select_track(track_id).map_err(|error| {
-                        Rejection::new(RejectReason::UnknownTrack, error.to_string())
-                    });
-                    let _ = reply.send(answer);
-                }
-                // A region starts on the next frame; with none for a while (a
-                // stalled camera) it is refused now rather than left waiting.
-                VisionRequest::SelectRegion(region, reply) => {
-                    let waited = last_frame_at.elapsed();
-                    if waited > VISION_ANSWER_TIMEOUT {
-                        let _ = reply.send(Err(Rejection::new(
-                            RejectReason::Unavailable,
-                            format!(
-                                "no frame from the camera for {:.1} s: a region starts on one",
-                                waited.as_secs_f64()
-                            ),
-                        )));
-                    } else {
-                        pending_region.push((region, reply));
-                    }
-                }
-                VisionRequest::Release(reply) => {
-                    core.release();
-                    let _ = reply.send(Ok(()));
-                }
-            }
+            answer_request(
+                &mut core,
+                request,
+                last_frame_at.elapsed(),
+                &mut pending_region,
+            );
         }
         let captured = match frames.recv_timeout(Duration::from_millis(100)) {
             Ok(captured) => captured,
@@ -120,8 +142,7 @@ pub(super) fn vision_loop(
         let frame = Arc::new(captured.frame);
         let image = image_size(&frame);
         for (region, reply) in pending_region.drain(..) {
-            // Its asker gave up (`VISION_ANSWER_TIMEOUT`) and has refused it: not
-            // applied, so the robot does what its ack said.
+            // Its asker gave up meanwhile (see `answer_request`).
             if reply.is_closed() {
                 continue;
             }
@@ -346,4 +367,114 @@ fn encode_jpeg(color: &Mat, stream: StreamSettings) -> Result<(Vec<u8>, ImageSiz
             height_px: image.rows().max(0) as u32,
         },
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use opencv::core::{CV_8UC3, Scalar};
+    use tokio::sync::oneshot;
+
+    use super::*;
+    use crate::vision::frame::Frame;
+
+    fn locked_on_a_region() -> VisionCore {
+        let mut core = VisionCore::new(vec!["person".to_owned()], VisionConfig::default());
+        let mut image =
+            Mat::new_rows_cols_with_default(120, 160, CV_8UC3, Scalar::new(150.0, 90.0, 30.0, 0.0))
+                .unwrap();
+        imgproc::rectangle(
+            &mut image,
+            opencv::core::Rect::new(64, 48, 32, 24),
+            Scalar::new(20.0, 90.0, 240.0, 0.0),
+            imgproc::FILLED,
+            imgproc::LINE_8,
+            0,
+        )
+        .unwrap();
+        let frame = Frame::new(image, None, 0, 0).unwrap();
+        let region = BoxNorm {
+            x: 0.4,
+            y: 0.4,
+            width: 0.2,
+            height: 0.2,
+        };
+        core.select_region(&frame, region).unwrap();
+        assert!(core.locked_track_id().is_some());
+        core
+    }
+
+    /// The command loop stopped waiting for the vision thread (`VISION_ANSWER_TIMEOUT`)
+    /// and acked the command as refused: when the thread comes to it, it must not act.
+    #[test]
+    fn a_request_whose_asker_gave_up_is_not_applied() {
+        let mut core = locked_on_a_region();
+        let locked = core.locked_track_id();
+        let mut pending = Vec::new();
+        let given_up = || {
+            let (reply, answer) = oneshot::channel();
+            drop(answer);
+            reply
+        };
+        answer_request(
+            &mut core,
+            VisionRequest::Release(given_up()),
+            Duration::ZERO,
+            &mut pending,
+        );
+        assert_eq!(core.locked_track_id(), locked, "released though refused");
+        let region = BoxNorm {
+            x: 0.1,
+            y: 0.1,
+            width: 0.2,
+            height: 0.2,
+        };
+        answer_request(
+            &mut core,
+            VisionRequest::SelectRegion(region, given_up()),
+            Duration::ZERO,
+            &mut pending,
+        );
+        assert!(pending.is_empty(), "a refused region queued");
+
+        // The same requests with their askers waiting are applied.
+        let (reply, mut answer) = oneshot::channel();
+        answer_request(
+            &mut core,
+            VisionRequest::Release(reply),
+            Duration::ZERO,
+            &mut pending,
+        );
+        assert_eq!(answer.try_recv(), Ok(Ok(())));
+        assert_eq!(core.locked_track_id(), None);
+        let (reply, _answer) = oneshot::channel();
+        answer_request(
+            &mut core,
+            VisionRequest::SelectRegion(region, reply),
+            Duration::ZERO,
+            &mut pending,
+        );
+        assert_eq!(pending.len(), 1);
+    }
+
+    #[test]
+    fn a_region_is_refused_while_the_camera_sends_nothing() {
+        let mut core = locked_on_a_region();
+        let mut pending = Vec::new();
+        let (reply, mut answer) = oneshot::channel();
+        let region = BoxNorm {
+            x: 0.1,
+            y: 0.1,
+            width: 0.2,
+            height: 0.2,
+        };
+        answer_request(
+            &mut core,
+            VisionRequest::SelectRegion(region, reply),
+            VISION_ANSWER_TIMEOUT * 2,
+            &mut pending,
+        );
+        assert!(pending.is_empty());
+        let refused = answer.try_recv().unwrap().unwrap_err();
+        assert_eq!(refused.reason, RejectReason::Unavailable);
+    }
 }
