@@ -396,7 +396,8 @@ impl StreamSection {
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CommandsSection {
-    /// Commands issued longer ago than this are refused as stale.
+    /// Commands issued longer ago than this are refused as stale (all but STOP,
+    /// which acts whatever its age).
     pub max_age_ms: u64,
 }
 

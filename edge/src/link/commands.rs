@@ -10,7 +10,7 @@ use std::collections::{HashSet, VecDeque};
 use std::time::Duration;
 
 use seatrack_common::keys::{RobotId, Topic};
-use seatrack_common::wire::{self, Command, RejectReason, Rejection, WireError};
+use seatrack_common::wire::{self, Command, CommandAction, RejectReason, Rejection, WireError};
 use zenoh::handlers::FifoChannelHandler;
 use zenoh::pubsub::Subscriber;
 use zenoh::sample::Sample;
@@ -105,6 +105,12 @@ pub fn check(
             RejectReason::StaleCommand,
             format!("command is for {}, this is {robot_id}", command.robot_id),
         ));
+    }
+    // STOP acts whatever its age: stopping is always safe, and a robot whose clock
+    // is off (at sea, with no time server) must still stop when told. A replayed
+    // STOP is still refused by its id (`classify_once`).
+    if matches!(command.action, CommandAction::Stop) {
+        return Ok(());
     }
     let age_us = now_us.saturating_sub(command.issued_at_us);
     if age_us > i64::try_from(max_age.as_micros()).unwrap_or(i64::MAX) {
@@ -255,9 +261,14 @@ mod tests {
     }
 
     fn stop_at(issued_at_us: i64) -> Vec<u8> {
+        action_at(CommandAction::Stop, issued_at_us)
+    }
+
+    fn action_at(action: CommandAction, issued_at_us: i64) -> Vec<u8> {
         let mut command: Command =
             wire::decode(examples::get("Command:stop").unwrap().as_bytes()).unwrap();
         command.issued_at_us = issued_at_us;
+        command.action = action;
         wire::encode(&command)
     }
 
@@ -269,14 +280,25 @@ mod tests {
             classify(&stop_at(now - 100_000), &robot(), now, age),
             Intake::Command(_)
         ));
+        // A STOP acts whatever its age or the clocks (another robot's is still
+        // refused, below).
+        for issued_at_us in [now - 6_000_000, now + 60_000_000, 0, i64::MAX] {
+            assert!(
+                matches!(
+                    classify(&stop_at(issued_at_us), &robot(), now, age),
+                    Intake::Command(_)
+                ),
+                "{issued_at_us}"
+            );
+        }
         let cases: [(Vec<u8>, RobotId, Option<RejectReason>); 4] = [
             (
-                stop_at(now - 6_000_000),
+                action_at(CommandAction::Resume, now - 6_000_000),
                 robot(),
                 Some(RejectReason::StaleCommand),
             ),
             (
-                stop_at(now + 60_000_000),
+                action_at(CommandAction::Release, now + 60_000_000),
                 robot(),
                 Some(RejectReason::StaleCommand),
             ),
