@@ -45,9 +45,11 @@ impl Service {
                 let _ = observed_tx.send(observed);
             },
         ));
-        let observed = within("the service to come up", observed_rx)
-            .await
-            .expect("the service started");
+        let observed = match within("the service to come up", observed_rx).await {
+            Ok(observed) => observed,
+            // It ended before it was up: say why.
+            Err(_) => panic!("the service did not start: {:?}", handle.await),
+        };
         Service {
             observed,
             shutdown,
