@@ -256,6 +256,24 @@ async fn a_vanished_camera_is_reported_and_reopened() {
     edge.stop().await;
 }
 
+/// A camera that stops sending frames stops the robot's motion: the controller is
+/// stepped once a frame, and the MCU keeps the last drive while the link's
+/// heartbeat feeds its watchdog, so before, a robot that was moving when its camera
+/// went drove on blind (or spun searching) until it came back.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_robot_whose_camera_stops_stops_moving() {
+    let dir = tempfile::tempdir().unwrap();
+    let (edge, camera) = Running::with_folder_camera("sphere-86", dir.path()).await;
+    let moving = |s: &seatrack_edge::robot::sim::SimSnapshot| {
+        s.drive.yaw_rate != 0.0 || s.drive.forward_speed != 0.0
+    };
+    edge.sim_where("the robot moving", moving).await;
+    edge.unplug(&camera, &dir.path().join("unplugged")).await;
+    edge.sim_where("the drive stopped without frames", |s| !moving(s))
+        .await;
+    edge.stop().await;
+}
+
 /// While the camera sends nothing, a region (which starts on the next frame) is
 /// refused instead of waiting, and a STOP behind it still acts: the command loop
 /// used to wait for the region's answer with no bound, and with no frame coming

@@ -25,7 +25,7 @@ use crate::link::budget::FrameBudget;
 use crate::link::latest::LatestSlot;
 use crate::link::publisher::{EdgeLink, OutgoingFrame};
 use crate::robot::control::{ControlConfig, ControlInput, Controller};
-use crate::robot::mcu::Mode;
+use crate::robot::mcu::{Drive, Mode};
 use crate::robot::mcu_link::McuLink;
 use crate::stages::{CpuTimer, Stage};
 use crate::vision::core::{DetectorRun, VisionConfig, VisionCore, image_size};
@@ -120,6 +120,8 @@ pub(super) fn vision_loop(
     };
     let mut pending_region: Vec<(BoxNorm, Reply)> = Vec::new();
     let mut last_frame_at = Instant::now();
+    // No frame for longer than the coast hold: the drive was stopped.
+    let mut blind = false;
     let mut warns = WarnLimit::default();
 
     while !stop.load(Ordering::SeqCst) {
@@ -134,10 +136,29 @@ pub(super) fn vision_loop(
         }
         let captured = match frames.recv_timeout(Duration::from_millis(100)) {
             Ok(captured) => captured,
-            Err(std_mpsc::RecvTimeoutError::Timeout) => continue,
+            Err(std_mpsc::RecvTimeoutError::Timeout) => {
+                // No frame, so the controller is not stepped, and the MCU keeps the
+                // last drive (the link's heartbeat feeds its watchdog): past the
+                // controller's coast hold, the robot stops moving until frames
+                // come back rather than drive on blind.
+                let waited = last_frame_at.elapsed();
+                if !blind && waited > controller.config().coast_hold {
+                    blind = true;
+                    let limits = controller.config().land;
+                    ctx.mcu
+                        .drive(Drive::still(limits.max_yaw_rate_dps, limits.max_speed_mps));
+                    tracing::warn!(
+                        robot_id = %ctx.robot_id,
+                        waited_ms = waited.as_millis() as u64,
+                        "no frame from the camera: motion stopped until frames come back"
+                    );
+                }
+                continue;
+            }
             Err(std_mpsc::RecvTimeoutError::Disconnected) => return,
         };
         last_frame_at = Instant::now();
+        blind = false;
         // Owned here; the detector thread gets a second handle, never a copy.
         let frame = Arc::new(captured.frame);
         let image = image_size(&frame);
