@@ -256,6 +256,53 @@ async fn a_vanished_camera_is_reported_and_reopened() {
     edge.stop().await;
 }
 
+/// A RESUME the MCU link cannot carry out (its cable pulled) is refused, and the
+/// stop stays in force, on the edge and, once the link is back, on the MCU: before,
+/// the refused resume had already lifted the operator's stop and left the link
+/// wanting the moving mode, so the robot moved when the cable came back.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_refused_resume_leaves_the_stop_in_force() {
+    let dir = tempfile::tempdir().unwrap();
+    let edge = Running::start("sphere-87", config("sphere-87", dir.path())).await;
+    edge.status_where("the robot following its auto-locked target", following)
+        .await;
+    assert_eq!(
+        edge.command("stop-1", CommandAction::Stop).await.outcome,
+        AckOutcome::Accepted
+    );
+    edge.sim().set_plugged(false).await;
+    edge.status_where("a status showing the mcu link lost", |s| {
+        s.mcu.link != LinkState::Connected
+    })
+    .await;
+    let resume = edge.command("resume-1", CommandAction::Resume).await;
+    assert!(
+        matches!(resume.outcome, AckOutcome::Rejected { .. }),
+        "{:?}",
+        resume.outcome
+    );
+    edge.status_where("the operator's stop still in force", |s| s.operator_stop)
+        .await;
+
+    edge.sim().set_plugged(true).await;
+    edge.status_where("the link back and reconciled to what it wants", |s| {
+        s.mcu.link == LinkState::Connected && s.mcu.reconciled == Some(true)
+    })
+    .await;
+    let after = edge.sim().snapshot();
+    assert!(
+        after.telemetry.stop_latched || after.telemetry.mode_in_force == Mode::Idle,
+        "the mcu took a moving mode after a refused resume: {:?}",
+        after.telemetry
+    );
+    assert!(
+        edge.status_where("a status after the reconnect", |_| true)
+            .await
+            .operator_stop
+    );
+    edge.stop().await;
+}
+
 /// A camera that stops sending frames stops the robot's motion: the controller is
 /// stepped once a frame, and the MCU keeps the last drive while the link's
 /// heartbeat feeds its watchdog, so before, a robot that was moving when its camera

@@ -125,10 +125,20 @@ pub(super) async fn handle_command(
             let mode = lock(&shared.mode_override).unwrap_or(desired_mode);
             match mcu.set_mode(mode).await {
                 Ok(()) => AckOutcome::Accepted,
-                Err(error) => AckOutcome::Rejected {
-                    reason: RejectReason::Unavailable,
-                    detail: error.to_string(),
-                },
+                Err(error) => {
+                    // Not resumed, as the ack will say: the stop stays in force. The
+                    // link keeps wanting what it was last asked for, so it is asked
+                    // for the stop again; else a link that came back would take the
+                    // mode, and the robot would move after a refused resume.
+                    shared.operator_stop.store(true, Ordering::SeqCst);
+                    if let Err(again) = mcu.stop().await {
+                        tracing::debug!(%again, "the stop is wanted again; the link applies it when it can");
+                    }
+                    AckOutcome::Rejected {
+                        reason: RejectReason::Unavailable,
+                        detail: error.to_string(),
+                    }
+                }
             }
         }
         CommandAction::SetMode { mode } => {
