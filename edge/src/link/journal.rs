@@ -308,12 +308,22 @@ impl Journal {
             .last_mut()
             .expect("a segment was just ensured");
         if self.writer.is_none() {
-            let file = OpenOptions::new()
+            match OpenOptions::new()
                 .create(true)
                 .append(true)
                 .open(&segment.path)
-                .map_err(io_error(&segment.path))?;
-            self.writer = Some(file);
+            {
+                Ok(file) => self.writer = Some(file),
+                Err(source) => {
+                    let path = segment.path.clone();
+                    // A segment this append began and could not create is not kept:
+                    // the next append begins it again.
+                    if needs_new_segment {
+                        self.segments.pop();
+                    }
+                    return Err(JournalError::Io { path, source });
+                }
+            }
         }
         let writer = self.writer.as_mut().expect("writer was just opened");
         let mut record = Vec::with_capacity(HEADER_BYTES as usize + payload.len());
@@ -321,7 +331,20 @@ impl Journal {
         record.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
         record.extend_from_slice(&payload);
         // One write call per record: a crash leaves at most one partial record at the end.
-        writer.write_all(&record).map_err(io_error(&segment.path))?;
+        if let Err(source) = writer.write_all(&record) {
+            // A write that failed part-way (a full disk) left part of the record: cut
+            // the file back to its whole records, so that the next append follows
+            // one (a partial record in the middle would end the segment at the next
+            // open, and every record after it with it).
+            if let Err(error) = writer.set_len(segment.bytes) {
+                tracing::warn!(path = %segment.path.display(), %error, "cannot cut a failed journal write back; the segment is reopened");
+            }
+            self.writer = None;
+            return Err(JournalError::Io {
+                path: segment.path.clone(),
+                source,
+            });
+        }
         segment.bytes += record.len() as u64;
         segment.last_seq = seq;
         segment.newest_recorded_at_us = recorded_at_us;

@@ -459,3 +459,86 @@ fn count_reports_what_the_caps_dropped() {
     let odd = (first..=200).filter(|seq| seq % 2 == 1).count() as u64;
     assert_eq!((count.tracks, count.acks), (odd, 201 - first - odd));
 }
+
+/// A small tmpfs of its own, unmounted when dropped.
+struct SmallDisk {
+    dir: tempfile::TempDir,
+}
+
+impl SmallDisk {
+    fn mount(bytes: u64) -> SmallDisk {
+        let dir = tempfile::tempdir().unwrap();
+        let status = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={bytes}"), "tmpfs"])
+            .arg(dir.path())
+            .status()
+            .expect("mount runs");
+        assert!(status.success(), "mount -t tmpfs failed (not root?)");
+        SmallDisk { dir }
+    }
+
+    fn path(&self) -> &Path {
+        self.dir.path()
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount")
+            .arg(self.dir.path())
+            .status();
+    }
+}
+
+/// A full disk: appends fail, part-way through a record at least once, and once
+/// space is freed the journal goes on from its last whole record, every entry
+/// readable after a reopen. Before, the part of a record a failed write left stayed
+/// in the segment, the next records followed it, and the next open ended the
+/// segment there, losing every record after it.
+#[test]
+#[ignore = "needs root: mounts a small tmpfs"]
+fn a_full_disk_loses_only_the_records_it_refused() {
+    let disk = SmallDisk::mount(256 << 10);
+    // Most of the disk is taken by something else, freed later.
+    let filler = disk.path().join("filler");
+    std::fs::write(&filler, vec![0u8; 200 << 10]).unwrap();
+    let dir = disk.path().join("journal");
+    // One segment (the default caps' are MiBs): records cross the disk's pages, so a
+    // write can stop part-way through one.
+    let mut journal = Journal::open(&dir, JournalCaps::default()).unwrap();
+    let mut refused = 0;
+    let mut written = 0u64;
+    for _ in 0..2000 {
+        let seq = journal.next_seq();
+        match journal.append(seq as i64 * 1_000, track(seq)) {
+            Ok(_) => written += 1,
+            Err(JournalError::Io { .. }) => refused += 1,
+            Err(other) => panic!("{other}"),
+        }
+        if refused >= 20 {
+            break;
+        }
+    }
+    assert!(
+        refused >= 20 && written > 0,
+        "written {written}, refused {refused}"
+    );
+    std::fs::remove_file(&filler).unwrap();
+    for _ in 0..10 {
+        let seq = journal.next_seq();
+        journal.append(seq as i64 * 1_000, track(seq)).unwrap();
+        written += 1;
+    }
+    drop(journal);
+    let journal = Journal::open(&dir, JournalCaps::default()).unwrap();
+    assert_eq!(
+        journal.recovery().truncated_bytes,
+        0,
+        "a partial record was left"
+    );
+    let entries: Vec<u64> = journal
+        .entries_since(&robot(), 0)
+        .map(|entry| entry.unwrap().seq)
+        .collect();
+    assert_eq!(entries, (1..=written).collect::<Vec<_>>());
+}
