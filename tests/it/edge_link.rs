@@ -90,6 +90,86 @@ async fn tracks_are_journaled_then_published_with_their_sequence_number() {
     );
 }
 
+/// A journal that cannot be written (its directory gone, as a failed or full disk
+/// would make it) loses track updates to backfill but still answers commands and
+/// reports status live: the shore's "exactly one ack" does not hang on the disk.
+#[tokio::test(flavor = "multi_thread")]
+async fn acks_and_status_go_out_live_when_the_journal_cannot_be_written() {
+    use seatrack_common::wire::{CommandAck, RobotStatus};
+    let dir = tempfile::tempdir().unwrap();
+    let journal_dir = dir.path().join("journal");
+    let robot_id = RobotId::new("sphere-24").unwrap();
+    let journal = SharedJournal::new(Journal::open(&journal_dir, JournalCaps::default()).unwrap());
+    let pair = SessionPair::open().await;
+    let everything = within(
+        "subscribe",
+        pair.connector
+            .declare_subscriber(format!("seatrack/{robot_id}/*")),
+    )
+    .await
+    .unwrap();
+    let link = EdgeLink::open(&pair.listener, robot_id.clone(), journal.clone())
+        .await
+        .unwrap();
+    let probe = pair
+        .listener
+        .declare_publisher(robot_id.key(Topic::Ack).to_string())
+        .await
+        .unwrap();
+    wait_until("a matching subscriber", async || {
+        probe.matching_status().await.unwrap().matching()
+    })
+    .await;
+    std::fs::remove_dir_all(&journal_dir).unwrap();
+
+    let mut update: TrackUpdate = example("TrackUpdate");
+    update.robot_id = robot_id.clone();
+    assert!(
+        link.send_tracks(update).is_err(),
+        "journaled into a removed directory"
+    );
+    let mut ack: CommandAck = example("CommandAck:accepted");
+    ack.command_id = "stop-on-a-full-disk".into();
+    assert!(link.send_ack(ack).is_err());
+    let mut status: RobotStatus = example("RobotStatus");
+    status.robot_id = robot_id.clone();
+    assert!(link.send_status(status).is_err());
+
+    // The ack and the status arrive; the track update, which the shore would store
+    // by a sequence number the journal has not taken, does not.
+    let mut keys = Vec::new();
+    for _ in 0..2 {
+        let sample = within("a live message", everything.recv_async())
+            .await
+            .unwrap();
+        keys.push(sample.key_expr().as_str().to_owned());
+        if sample.key_expr().as_str().ends_with("/ack") {
+            let ack: CommandAck = wire::decode(&sample.payload().to_bytes()).unwrap();
+            assert_eq!(ack.command_id, "stop-on-a-full-disk");
+            assert_eq!(ack.robot_id, robot_id);
+            assert_eq!(ack.seq, seatrack_edge::link::publisher::LIVE_ONLY_SEQ);
+        }
+    }
+    keys.sort();
+    assert_eq!(
+        keys,
+        [
+            format!("seatrack/{robot_id}/ack"),
+            format!("seatrack/{robot_id}/status")
+        ]
+    );
+    assert!(
+        tokio::time::timeout(
+            std::time::Duration::from_millis(300),
+            everything.recv_async()
+        )
+        .await
+        .is_err(),
+        "the unjournaled track update was published"
+    );
+    drop(link);
+}
+
 #[tokio::test(flavor = "multi_thread")]
 async fn frames_stream_as_jpeg_with_metadata() {
     let dir = tempfile::tempdir().unwrap();

@@ -39,6 +39,20 @@ use super::journal::{JournalError, SharedJournal};
 use super::latest::LatestSlot;
 use crate::warn_limit::WarnLimit;
 
+/// The `seq` of a status or ack sent live although the journal could not take it
+/// (journal sequence numbers start at 1).
+pub const LIVE_ONLY_SEQ: u64 = 0;
+
+/// What becomes of a message the journal cannot take ([`EdgeLink`]'s
+/// journal-then-publish).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Unjournaled {
+    /// Not sent either.
+    Lost,
+    /// Sent live all the same.
+    LiveAnyway,
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum LinkError {
     #[error("cannot declare {what} on {key}: {message}")]
@@ -226,30 +240,63 @@ impl EdgeLink {
     /// Stamps `message` with the journal's next sequence number, appends it, and only
     /// then hands it to its uplink: whatever the shore misses live, it can backfill by
     /// `seq`. Never waits on the network.
+    ///
+    /// When the journal cannot take it (a full or failed disk), a message that is
+    /// `LiveAnyway` is still handed to its uplink, with `seq` 0: no journal entry
+    /// carries 0, so the shore counts it in no proof of a journal range, and the
+    /// next entry keeps the number the journal did not take. A `Lost` one is not
+    /// sent (the shore stores track rows by their seq). Either way the error is
+    /// returned.
     fn journal_then_publish<T: WireMessage + Clone>(
         &self,
         uplink: &Uplink,
         mut message: T,
         seq_of: fn(&mut T) -> &mut u64,
         record: fn(T) -> JournalRecord,
+        unjournaled: Unjournaled,
     ) -> Result<u64, LinkError> {
-        let seq = self.journal.append_next(now_us(), |seq| {
+        let journaled = self.journal.append_next(now_us(), |seq| {
             *seq_of(&mut message) = seq;
             record(message.clone())
-        })?;
-        uplink.offer(wire::encode(&message));
-        Ok(seq)
+        });
+        match journaled {
+            Ok(seq) => {
+                uplink.offer(wire::encode(&message));
+                Ok(seq)
+            }
+            Err(error) => {
+                if unjournaled == Unjournaled::LiveAnyway {
+                    *seq_of(&mut message) = LIVE_ONLY_SEQ;
+                    uplink.offer(wire::encode(&message));
+                }
+                Err(error.into())
+            }
+        }
     }
 
     /// Journals a frame's track update and hands it to the tracks uplink; returns its
     /// sequence number.
     pub fn send_tracks(&self, update: TrackUpdate) -> Result<u64, LinkError> {
-        self.journal_then_publish(&self.tracks, update, |u| &mut u.seq, JournalRecord::Track)
+        self.journal_then_publish(
+            &self.tracks,
+            update,
+            |u| &mut u.seq,
+            JournalRecord::Track,
+            Unjournaled::Lost,
+        )
     }
 
     /// Journals a status and hands it to the status uplink.
     pub fn send_status(&self, status: RobotStatus) -> Result<u64, LinkError> {
-        self.journal_then_publish(&self.status, status, |s| &mut s.seq, JournalRecord::Status)
+        // Live without the journal too: the dashboard's view of the robot (its MCU's
+        // health, its stops) must not freeze because the disk is full.
+        self.journal_then_publish(
+            &self.status,
+            status,
+            |s| &mut s.seq,
+            JournalRecord::Status,
+            Unjournaled::LiveAnyway,
+        )
     }
 
     /// Journals a command's ack and hands it to the ack uplink.
@@ -260,7 +307,15 @@ impl EdgeLink {
             robot_id: self.robot_id.clone(),
             ..ack
         };
-        self.journal_then_publish(&self.acks, ack, |a| &mut a.seq, JournalRecord::Ack)
+        // Live without the journal too: every command the edge acts on is answered,
+        // a STOP on a full disk included.
+        self.journal_then_publish(
+            &self.acks,
+            ack,
+            |a| &mut a.seq,
+            JournalRecord::Ack,
+            Unjournaled::LiveAnyway,
+        )
     }
 
     /// Journals a command as received (before it is acted on).

@@ -58,7 +58,7 @@ pub(super) fn ack(link: &EdgeLink, command: &Command, outcome: AckOutcome) {
         outcome,
     };
     if let Err(error) = link.send_ack(ack) {
-        tracing::warn!(command_id = %command.command_id, %error, "ack not sent");
+        tracing::warn!(command_id = %command.command_id, %error, "ack not journaled; sent live only");
     }
 }
 

@@ -349,7 +349,7 @@ pub async fn run_observed(
                 };
                 if due {
                     if let Err(error) = link.send_status(status.clone()) {
-                        tracing::warn!(robot_id = %robot_id, %error, "status not sent");
+                        tracing::warn!(robot_id = %robot_id, %error, "status not journaled; sent live only");
                     }
                     last_status = Some((status, Instant::now()));
                 }

@@ -204,7 +204,11 @@ impl Dispatch {
         let ack = wire::decode::<CommandAck>(payload)?;
         Refusal::check_robot(robot_id, &ack.robot_id)?;
         self.fleet.update_presence_seen(robot_id, received_at_us);
-        self.live.note_ack(robot_id, ack.seq);
+        // Seq 0: sent live although its journal could not take it (a full disk on
+        // the robot): no journal entry, so it proves nothing about a range.
+        if ack.seq > 0 {
+            self.live.note_ack(robot_id, ack.seq);
+        }
         self.commands.on_ack(robot_id, ack).await;
         Ok(())
     }
