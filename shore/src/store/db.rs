@@ -145,6 +145,33 @@ impl Store {
         Ok(Some(row.try_get::<String, _>(0)?))
     }
 
+    /// The rows of a log (events, commands), newest first: the whole fleet's by
+    /// `all` (`$1`, `$2` the range, `$3` the limit) or one robot's by `of_robot`
+    /// (`$1` the robot, then the same). Two queries, not `($1 = '' OR robot_id =
+    /// $1)`, which no index serves.
+    pub(super) async fn log_rows<T>(
+        &self,
+        (all, of_robot): (&'static str, &'static str),
+        robot_id: Option<&seatrack_common::keys::RobotId>,
+        range: TimeRange,
+        limit: u32,
+    ) -> Result<Vec<T>, StoreError>
+    where
+        T: for<'r> sqlx::FromRow<'r, sqlx::any::AnyRow> + Send + Unpin,
+    {
+        let (from_us, to_us) = range.bounds();
+        let query = match robot_id {
+            Some(robot_id) => sqlx::query_as(of_robot).bind(robot_id.as_str()),
+            None => sqlx::query_as(all),
+        };
+        Ok(query
+            .bind(from_us)
+            .bind(to_us)
+            .bind(i64::from(limit))
+            .fetch_all(&self.pool)
+            .await?)
+    }
+
     pub async fn close(&self) {
         self.pool.close().await;
     }

@@ -34,19 +34,8 @@ impl Store {
         range: TimeRange,
         limit: u32,
     ) -> Result<Vec<EventRecord>, StoreError> {
-        let (from_us, to_us) = range.bounds();
-        // Two queries, not `($1 = '' OR robot_id = $1)`, which no index serves.
-        let query = match robot_id {
-            Some(robot_id) => sqlx::query_as(EVENTS_OF_ROBOT).bind(robot_id.as_str()),
-            None => sqlx::query_as(EVENTS),
-        };
-        let rows = query
-            .bind(from_us)
-            .bind(to_us)
-            .bind(i64::from(limit))
-            .fetch_all(&self.pool)
-            .await?;
-        Ok(rows)
+        self.log_rows((EVENTS, EVENTS_OF_ROBOT), robot_id, range, limit)
+            .await
     }
 }
 
