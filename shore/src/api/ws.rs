@@ -425,6 +425,26 @@ async fn send_snapshot<O: Sink<WsOut> + Unpin>(
     send(outgoing, &ServerMessage::Snapshot { robots }).await
 }
 
+/// The websocket text of a live message (what every client is sent of it).
+fn live_text(message: &LiveMessage) -> String {
+    match message {
+        LiveMessage::Track(update) => ServerMessage::Track {
+            robot_id: update.robot_id.as_str(),
+            update,
+        }
+        .to_text(),
+        LiveMessage::Status(status) => ServerMessage::Status {
+            robot_id: status.robot_id.as_str(),
+            status,
+        }
+        .to_text(),
+        LiveMessage::Event(event) => ServerMessage::Event {
+            event: EventView::from(&**event),
+        }
+        .to_text(),
+    }
+}
+
 async fn forward_live<O: Sink<WsOut> + Unpin>(
     live: &Live,
     subscription: &Subscription,
@@ -441,22 +461,7 @@ async fn forward_live<O: Sink<WsOut> + Unpin>(
         return true;
     }
     // Encoded by the first client to get here, shared by the others.
-    let text = live.encoded_once(|message| match message {
-        LiveMessage::Track(update) => ServerMessage::Track {
-            robot_id: update.robot_id.as_str(),
-            update,
-        }
-        .to_text(),
-        LiveMessage::Status(status) => ServerMessage::Status {
-            robot_id: status.robot_id.as_str(),
-            status,
-        }
-        .to_text(),
-        LiveMessage::Event(event) => ServerMessage::Event {
-            event: EventView::from(&**event),
-        }
-        .to_text(),
-    });
+    let text = live.encoded_once(live_text);
     let sent = outgoing.send(WsOut::Text(text)).await;
     if let LiveMessage::Track(update) = &live.message {
         metrics
@@ -709,22 +714,6 @@ mod tests {
         decoded + text.len()
     }
 
-    fn text_of(message: LiveMessage) -> (LiveMessage, String) {
-        let text = match &message {
-            LiveMessage::Track(update) => ServerMessage::Track {
-                robot_id: update.robot_id.as_str(),
-                update,
-            }
-            .to_text(),
-            LiveMessage::Event(event) => ServerMessage::Event {
-                event: EventView::from(&**event),
-            }
-            .to_text(),
-            LiveMessage::Status(_) => unreachable!("not built here"),
-        };
-        (message, text)
-    }
-
     #[test]
     fn what_the_live_fan_out_counts_covers_the_longest_encoding() {
         let robot_id = RobotId::new("r".repeat(64)).unwrap();
@@ -764,7 +753,7 @@ mod tests {
             LiveMessage::Track(Arc::new(update)),
             LiveMessage::Event(Arc::new(event)),
         ] {
-            let (message, text) = text_of(message);
+            let text = live_text(&message);
             assert!(
                 held_bytes(&message) >= at_least(&message, &text),
                 "{} < {} for {text}",
