@@ -576,27 +576,7 @@ async fn password_guessing_is_refused_and_the_owner_still_logs_in() {
     let address = serve(&shore).await;
     let url = format!("http://{address}/api/v1/auth/login");
     let attacker = reqwest::Client::new();
-    let guesses = (0..64).map(|index| {
-        let attacker = attacker.clone();
-        let url = url.clone();
-        async move {
-            attacker
-                .post(&url)
-                .json(&json!({"username": "olga", "password": format!("guess-{index}")}))
-                .send()
-                .await
-                .map(|response| response.status())
-        }
-    });
-    let statuses = within(
-        "64 concurrent guesses",
-        futures_util::future::join_all(guesses),
-    )
-    .await;
-    let mut counted = std::collections::BTreeMap::<u16, u32>::new();
-    for status in statuses {
-        *counted.entry(status.unwrap().as_u16()).or_default() += 1;
-    }
+    let counted = concurrent_logins(&attacker, &url, 64, |index| format!("guess-{index}")).await;
     eprintln!("64 concurrent wrong logins: {counted:?}");
     assert_eq!(counted.get(&200), None);
     assert!(
@@ -614,22 +594,9 @@ async fn password_guessing_is_refused_and_the_owner_still_logs_in() {
     assert!(again.headers().contains_key("retry-after"));
 
     // The account's owner, from another loopback address, gets in.
-    let owner = reqwest::Client::builder()
-        .local_address(Some("127.0.0.2".parse().unwrap()))
-        .build()
-        .unwrap();
     let started = Instant::now();
-    let response = within(
-        "the owner's login",
-        owner
-            .post(&url)
-            .json(&json!({"username": "olga", "password": PASSWORD}))
-            .send(),
-    )
-    .await
-    .unwrap();
+    assert_eq!(login_from_elsewhere(&url).await, StatusCode::OK);
     eprintln!("the owner logged in after {:?}", started.elapsed());
-    assert_eq!(response.status(), StatusCode::OK);
     assert!(
         shore
             .metric("seatrack_shore_logins_total{result=\"address\"}")
@@ -647,28 +614,9 @@ async fn a_burst_of_right_logins_from_one_address_is_cut_before_hashing() {
     let shore = TestShore::start().await;
     let address = serve(&shore).await;
     let url = format!("http://{address}/api/v1/auth/login");
-    let busy = reqwest::Client::new();
     let burst = 2 * ADDRESS_LOGINS_BURST;
-    let logins = (0..burst).map(|_| {
-        let busy = busy.clone();
-        let url = url.clone();
-        async move {
-            busy.post(&url)
-                .json(&json!({"username": "olga", "password": PASSWORD}))
-                .send()
-                .await
-                .map(|response| response.status())
-        }
-    });
-    let statuses = within(
-        "a burst of right logins",
-        futures_util::future::join_all(logins),
-    )
-    .await;
-    let mut counted = std::collections::BTreeMap::<u16, u32>::new();
-    for status in statuses {
-        *counted.entry(status.unwrap().as_u16()).or_default() += 1;
-    }
+    let counted =
+        concurrent_logins(&reqwest::Client::new(), &url, burst, |_| PASSWORD.into()).await;
     eprintln!("{burst} concurrent right logins: {counted:?}");
     // At most the burst was let through to a password check (a refill of one or
     // two during the burst at most), and every other was refused before it.
@@ -680,20 +628,47 @@ async fn a_burst_of_right_logins_from_one_address_is_cut_before_hashing() {
             .await
             >= u64::from(refused)
     );
-    let owner = reqwest::Client::builder()
+    assert_eq!(login_from_elsewhere(&url).await, StatusCode::OK);
+}
+
+/// `count` logins as olga sent at once by `client` to `url`, the `index`th with
+/// `password(index)`: how many were answered with each status.
+async fn concurrent_logins(
+    client: &reqwest::Client,
+    url: &str,
+    count: u32,
+    password: impl Fn(u32) -> String,
+) -> std::collections::BTreeMap<u16, u32> {
+    let logins = (0..count).map(|index| {
+        let request = client
+            .post(url)
+            .json(&json!({"username": "olga", "password": password(index)}));
+        async move { request.send().await.map(|response| response.status()) }
+    });
+    let statuses = within("concurrent logins", futures_util::future::join_all(logins)).await;
+    let mut counted = std::collections::BTreeMap::new();
+    for status in statuses {
+        *counted.entry(status.unwrap().as_u16()).or_default() += 1;
+    }
+    counted
+}
+
+/// olga's login with her password from another loopback address (127.0.0.2).
+async fn login_from_elsewhere(url: &str) -> StatusCode {
+    let client = reqwest::Client::builder()
         .local_address(Some("127.0.0.2".parse().unwrap()))
         .build()
         .unwrap();
-    let response = within(
+    within(
         "the login from elsewhere",
-        owner
-            .post(&url)
+        client
+            .post(url)
             .json(&json!({"username": "olga", "password": PASSWORD}))
             .send(),
     )
     .await
-    .unwrap();
-    assert_eq!(response.status(), StatusCode::OK);
+    .unwrap()
+    .status()
 }
 
 /// Slowloris: connections that send half a request head and stall are closed after
