@@ -398,6 +398,16 @@ mod tests {
     use super::*;
     use crate::vision::frame::Frame;
 
+    /// A region a fifth of the image's side, its top-left corner at (`at`, `at`).
+    fn region_at(at: f32) -> BoxNorm {
+        BoxNorm {
+            x: at,
+            y: at,
+            width: 0.2,
+            height: 0.2,
+        }
+    }
+
     fn locked_on_a_region() -> VisionCore {
         let mut core = VisionCore::new(vec!["person".to_owned()], VisionConfig::default());
         let mut image =
@@ -413,13 +423,7 @@ mod tests {
         )
         .unwrap();
         let frame = Frame::new(image, None, 0, 0).unwrap();
-        let region = BoxNorm {
-            x: 0.4,
-            y: 0.4,
-            width: 0.2,
-            height: 0.2,
-        };
-        core.select_region(&frame, region).unwrap();
+        core.select_region(&frame, region_at(0.4)).unwrap();
         assert!(core.locked_track_id().is_some());
         core
     }
@@ -443,12 +447,7 @@ mod tests {
             &mut pending,
         );
         assert_eq!(core.locked_track_id(), locked, "released though refused");
-        let region = BoxNorm {
-            x: 0.1,
-            y: 0.1,
-            width: 0.2,
-            height: 0.2,
-        };
+        let region = region_at(0.1);
         answer_request(
             &mut core,
             VisionRequest::SelectRegion(region, given_up()),
@@ -482,12 +481,7 @@ mod tests {
         let mut core = locked_on_a_region();
         let mut pending = Vec::new();
         let (reply, mut answer) = oneshot::channel();
-        let region = BoxNorm {
-            x: 0.1,
-            y: 0.1,
-            width: 0.2,
-            height: 0.2,
-        };
+        let region = region_at(0.1);
         answer_request(
             &mut core,
             VisionRequest::SelectRegion(region, reply),
