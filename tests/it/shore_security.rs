@@ -456,17 +456,22 @@ async fn sent(address: SocketAddr, request: &[u8]) -> tokio::net::TcpStream {
     tcp
 }
 
-/// An MJPEG stream of `robot` opened with `token`, read up to its first frame.
-async fn mjpeg_stream(address: SocketAddr, token: &str, robot: &str) -> tokio::net::TcpStream {
-    use tokio::io::AsyncReadExt;
-    let mut tcp = sent(
+/// An MJPEG stream of `robot` requested with `token`, nothing read yet.
+async fn mjpeg_requested(address: SocketAddr, token: &str, robot: &str) -> tokio::net::TcpStream {
+    sent(
         address,
         format!(
             "GET /api/v1/robots/{robot}/mjpeg HTTP/1.1\r\nHost: shore\r\nAuthorization: Bearer {token}\r\nConnection: close\r\n\r\n"
         )
         .as_bytes(),
     )
-    .await;
+    .await
+}
+
+/// An MJPEG stream of `robot` opened with `token`, read up to its first frame.
+async fn mjpeg_stream(address: SocketAddr, token: &str, robot: &str) -> tokio::net::TcpStream {
+    use tokio::io::AsyncReadExt;
+    let mut tcp = mjpeg_requested(address, token, robot).await;
     let mut read = Vec::new();
     let mut buffer = [0u8; 4096];
     while !String::from_utf8_lossy(&read).contains("Content-Type: image/jpeg") {
@@ -887,14 +892,7 @@ async fn a_stream_of_a_robot_without_frames_still_writes_while_idle() {
     let mut robot = shore.robot("cam-6").await;
     robot.ready(&shore).await;
     let viewer = shore.token("vic").await;
-    let mut tcp = sent(
-        address,
-        format!(
-            "GET /api/v1/robots/cam-6/mjpeg HTTP/1.1\r\nHost: shore\r\nAuthorization: Bearer {viewer}\r\nConnection: close\r\n\r\n"
-        )
-        .as_bytes(),
-    )
-    .await;
+    let mut tcp = mjpeg_requested(address, &viewer, "cam-6").await;
     let mut read = Vec::new();
     let mut buffer = [0u8; 4096];
     // The head, then chunks of the body: chunked encoding, each an empty line.
