@@ -456,6 +456,30 @@ async fn sent(address: SocketAddr, request: &[u8]) -> tokio::net::TcpStream {
     tcp
 }
 
+/// The shore served with one connection place and a write timeout of 500 ms: a
+/// stalled stream holds the only place until its write times out.
+async fn serve_one_stalled_write_at_a_time(shore: &TestShore) -> SocketAddr {
+    serve_limited(
+        shore,
+        ServeLimits {
+            max_connections: 1,
+            write_timeout: Duration::from_millis(500),
+            ..ServeLimits::default()
+        },
+    )
+    .await
+}
+
+/// A whole JPEG of 1 MiB: a few fill the kernel's socket buffers.
+fn large_jpeg() -> Vec<u8> {
+    [
+        &[0xFF, 0xD8, 0xFF, 0xE0][..],
+        &vec![0u8; 1 << 20],
+        &[0xFF, 0xD9],
+    ]
+    .concat()
+}
+
 /// An MJPEG stream of `robot` requested with `token`, nothing read yet.
 async fn mjpeg_requested(address: SocketAddr, token: &str, robot: &str) -> tokio::net::TcpStream {
     sent(
@@ -802,15 +826,7 @@ async fn connections_past_the_limit_wait_until_one_ends() {
 #[tokio::test(flavor = "multi_thread")]
 async fn a_client_that_stops_reading_a_stream_is_let_go_after_the_write_timeout() {
     let shore = TestShore::start().await;
-    let address = serve_limited(
-        &shore,
-        ServeLimits {
-            max_connections: 1,
-            write_timeout: Duration::from_millis(500),
-            ..ServeLimits::default()
-        },
-    )
-    .await;
+    let address = serve_one_stalled_write_at_a_time(&shore).await;
     let mut robot = shore.robot("cam-4").await;
     robot.ready(&shore).await;
     robot.put_frame(1, jpeg(1)).await;
@@ -819,12 +835,7 @@ async fn a_client_that_stops_reading_a_stream_is_let_go_after_the_write_timeout(
     let _stream = mjpeg_stream(address, &viewer, "cam-4").await;
     let mut next = sent(address, HEALTHZ).await;
     // Frames of 1 MiB fill the kernel's buffers, and the shore's write waits.
-    let large: Vec<u8> = [
-        &[0xFF, 0xD8, 0xFF, 0xE0][..],
-        &vec![0u8; 1 << 20],
-        &[0xFF, 0xD9],
-    ]
-    .concat();
+    let large = large_jpeg();
     let feed = async {
         for frame_seq in 2..=200 {
             robot.put_frame(frame_seq, large.clone()).await;
@@ -847,24 +858,11 @@ async fn an_idle_stream_to_a_client_that_stopped_reading_is_let_go() {
         options.api.limits.stream_idle_repeat = Duration::from_millis(20);
     })
     .await;
-    let address = serve_limited(
-        &shore,
-        ServeLimits {
-            max_connections: 1,
-            write_timeout: Duration::from_millis(500),
-            ..ServeLimits::default()
-        },
-    )
-    .await;
+    let address = serve_one_stalled_write_at_a_time(&shore).await;
     let mut robot = shore.robot("cam-5").await;
     robot.ready(&shore).await;
     // One frame of 1 MiB, and then none: repeated, it fills the kernel's buffers.
-    let large: Vec<u8> = [
-        &[0xFF, 0xD8, 0xFF, 0xE0][..],
-        &vec![0u8; 1 << 20],
-        &[0xFF, 0xD9],
-    ]
-    .concat();
+    let large = large_jpeg();
     robot.put_frame(1, large).await;
     let viewer = shore.token("vic").await;
     let _stream = mjpeg_stream(address, &viewer, "cam-5").await;
